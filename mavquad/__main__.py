@@ -1,0 +1,5 @@
+import sys
+
+from mavquad.cli import main
+
+sys.exit(main())

@@ -1,0 +1,71 @@
+"""Scalar / array backend: one source of numerics for one vehicle or a batch.
+
+The physics and the controllers are written once, with arithmetic operators and the
+few functions below. Called with Python floats they run on the ``math`` module (no
+numpy per-call overhead on 12-element states); called with ``numpy`` arrays of shape
+``(N,)`` they run vectorised over N vehicles. ``+ - * /`` and ``sqrt`` are correctly
+rounded in both, so a vehicle's trajectory is bit-identical in either form wherever
+only those are used (the physics); transcendental functions may differ by an ulp
+between libm and numpy.
+"""
+
+from __future__ import annotations
+
+import math
+from types import SimpleNamespace
+
+import numpy as np
+
+
+def _fclip(x: float, lo: float, hi: float) -> float:
+    return lo if x < lo else (hi if x > hi else x)
+
+
+def _fwhere(cond: bool, a: float, b: float) -> float:
+    return a if cond else b
+
+
+def _fwrap_pi(a: float) -> float:
+    return math.remainder(a, 2.0 * math.pi)
+
+
+def _awrap_pi(a: np.ndarray) -> np.ndarray:
+    return np.remainder(a + math.pi, 2.0 * math.pi) - math.pi
+
+
+FLOAT = SimpleNamespace(
+    sqrt=math.sqrt,
+    sin=math.sin,
+    cos=math.cos,
+    tan=math.tan,
+    asin=math.asin,
+    atan2=math.atan2,
+    fabs=abs,
+    clip=_fclip,
+    where=_fwhere,
+    minimum=min,
+    maximum=max,
+    wrap_pi=_fwrap_pi,
+    isfinite=math.isfinite,
+)
+
+ARRAY = SimpleNamespace(
+    sqrt=np.sqrt,
+    sin=np.sin,
+    cos=np.cos,
+    tan=np.tan,
+    asin=np.arcsin,
+    atan2=np.arctan2,
+    fabs=np.abs,
+    clip=np.clip,
+    where=np.where,
+    minimum=np.minimum,
+    maximum=np.maximum,
+    wrap_pi=_awrap_pi,
+    isfinite=np.isfinite,
+)
+
+
+def backend(x) -> SimpleNamespace:
+    """The namespace that fits ``x``: ``ARRAY`` for numpy arrays, ``FLOAT`` otherwise."""
+    return ARRAY if isinstance(x, np.ndarray) else FLOAT

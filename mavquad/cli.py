@@ -1,0 +1,171 @@
+"""The ``mavquad`` command.
+
+``mavquad sim``: the direct, in-process runner (a controller flying the thesis quadrotor
+with no MAVLink), reporting metrics and optionally writing time series and figures.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import math
+import sys
+from pathlib import Path
+from typing import Optional, Sequence
+
+log = logging.getLogger("mavquad")
+
+CONTROLLERS = ("pid",)
+WINDS = ("none", "case1", "case2")
+
+
+def _finite(text: str) -> float:
+    try:
+        v = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not a number: {text!r}") from None
+    if not math.isfinite(v):
+        raise argparse.ArgumentTypeError(f"must be finite, got {text!r}")
+    return v
+
+
+def _positive(text: str) -> float:
+    v = _finite(text)
+    if v <= 0:
+        raise argparse.ArgumentTypeError(f"must be positive, got {text!r}")
+    return v
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="mavquad",
+        description="Sliding-mode quadrotor controllers (Sudakar 2020) over MAVLink, with a built-in SITL.")
+    parser.add_argument("-v", "--verbose", action="store_true", help="log progress to stderr")
+    sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+
+    sim = sub.add_parser(
+        "sim", help="fly a controller on the thesis quadrotor in-process (no MAVLink)",
+        description="Fly a controller on the thesis quadrotor in-process. Thesis defaults: start "
+                    "hovering at the origin, ideal actuators, no ground, RK4 at 1 kHz, step waypoint.")
+    sim.add_argument("--controller", choices=CONTROLLERS, default="pid")
+    sim.add_argument("--waypoint", nargs=3, type=_finite, metavar=("X", "Y", "Z"), default=[1.0, 1.0, 1.0],
+                     help="waypoint in the thesis frame (ENU, z up) [m]; default 1 1 1")
+    sim.add_argument("--duration", type=_positive, default=15.0, help="flight time [s] (default 15)")
+    sim.add_argument("--wind", choices=WINDS, default="none",
+                     help="disturbance: thesis case II (smooth wind at the CoM), case I (reconstructed "
+                          "profile of forces on arms 1 and 4), or none")
+    sim.add_argument("--dt", type=_positive, default=1e-3, help="physics step [s] (default 0.001)")
+    sim.add_argument("--control-rate", type=_positive, default=None, metavar="HZ",
+                     help="controller rate [Hz]; default: every physics step")
+    sim.add_argument("--limits", action="store_true",
+                     help="saturate motors to [0, F_max] (thrust-to-weight 2) instead of ideal actuators")
+    sim.add_argument("--motor-lag", type=_finite, default=0.0, metavar="TAU_S",
+                     help="motor time constant [s] (needs --limits); default 0 = ideal")
+    sim.add_argument("--ground", action="store_true", help="add a ground plane at z = 0")
+    sim.add_argument("--settle-time", type=_finite, default=10.0, metavar="S",
+                     help="metrics window starts here [s] (default 10, as the thesis spec)")
+    sim.add_argument("--out", type=Path, default=None, metavar="DIR",
+                     help="write record.csv, record.npz, metrics.json and PNG figures here")
+    sim.add_argument("--json", action="store_true", help="print the metrics as one JSON object")
+    sim.set_defaults(func=cmd_sim)
+    return parser
+
+
+def make_controller(name: str, params, thrust_max_N: Optional[float] = None):
+    if name == "pid":
+        from mavquad.control.pid import PIDController
+
+        return PIDController(params, thrust_max_N=thrust_max_N)
+    raise ValueError(f"unknown controller {name!r}; choose from {', '.join(CONTROLLERS)}")
+
+
+def cmd_sim(args: argparse.Namespace) -> int:
+    from dataclasses import replace
+
+    from mavquad.metrics import flight_metrics
+    from mavquad.vehicle import THESIS_QUADROTOR
+    from sitl.direct import Scenario, Waypoint, fly
+    from sitl.wind import make_wind
+
+    if args.motor_lag < 0:
+        raise ValueError("--motor-lag must be >= 0")
+    if args.motor_lag > 0 and not args.limits:
+        raise ValueError("--motor-lag needs --limits (a lagging motor is a physical, saturated motor)")
+    params = replace(THESIS_QUADROTOR, motor_time_constant_s=args.motor_lag)
+    control_period = 1
+    if args.control_rate is not None:
+        control_period = max(1, int(round(1.0 / (args.control_rate * args.dt))))
+    wind = None if args.wind == "none" else make_wind(args.wind, params)
+    scenario = Scenario(waypoints=(Waypoint(tuple(args.waypoint)),), duration_s=args.duration, params=params,
+                        dt_s=args.dt, control_period_steps=control_period, saturate=args.limits,
+                        ground=args.ground, wind=wind)
+    controller = make_controller(args.controller, params, params.thrust_max_N if args.limits else None)
+    log.info("flying %s to %s for %.1f s (wind %s)", args.controller, args.waypoint, args.duration, args.wind)
+    result = fly(controller, scenario)
+    metrics = flight_metrics(result.record, settle_time_s=args.settle_time)
+    metrics["diverged"] = result.diverged
+    metrics["status"] = result.status.value
+    if result.reason:
+        metrics["reason"] = result.reason
+    metrics["controller"] = args.controller
+    metrics["wind"] = args.wind
+    metrics["waypoint_m"] = list(args.waypoint)
+    metrics["dt_s"] = args.dt
+
+    if args.out is not None:
+        from mavquad.plots import write_figures
+
+        out: Path = args.out
+        out.mkdir(parents=True, exist_ok=True)
+        result.record.save_csv(out / "record.csv")
+        result.record.save_npz(out / "record.npz")
+        (out / "metrics.json").write_text(json.dumps(metrics, indent=2) + "\n")
+        figures = write_figures(result.record, out)
+        log.info("wrote %s", ", ".join(str(p) for p in [out / "record.csv", out / "metrics.json", *figures]))
+
+    if args.json:
+        print(json.dumps(metrics))
+    else:
+        _print_summary(metrics, args.out)
+    return 0
+
+
+def _fmt(v, unit: str = "", scale: float = 1.0, nd: int = 3) -> str:
+    return "n/a" if v is None else f"{v * scale:.{nd}f}{unit}"
+
+
+def _print_summary(m: dict, out: Optional[Path]) -> None:
+    status = "DIVERGED: " + m.get("reason", "") if m["diverged"] else "completed"
+    print(f"{m['controller']} to {m['waypoint_m']} (wind {m['wind']}): {status}")
+    print(f"  final error      {_fmt(m['final_error_m'], ' m', nd=4)}")
+    w0, w1 = m["settle_window_s"]
+    print(f"  max deviation    {_fmt(m['max_deviation_m'], ' m', nd=4)}  (t in [{w0:.1f}, {w1:.1f}] s)")
+    axis = m.get("max_deviation_axis_m")
+    if axis:
+        print("    per axis       " + "  ".join(f"{n}={_fmt(v, ' m', nd=4)}" for n, v in zip("xyz", axis)))
+    print(f"  rms error        {_fmt(m['rms_error_m'], ' m', nd=4)}")
+    print(f"  settling (5 cm)  {_fmt(m['settling_time_s'], ' s', nd=2)}")
+    print(f"  max tilt         {_fmt(m['max_tilt_deg'], ' deg', nd=1)}")
+    print(f"  chattering       {_fmt(m['chattering_n_per_s'], ' N/s', nd=2)}")
+    if out is not None:
+        print(f"  wrote {out}/ (record.csv, record.npz, metrics.json, figures)")
+
+
+def main(argv: Optional[Sequence[str]] = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    logging.basicConfig(level=logging.INFO if args.verbose else logging.WARNING,
+                        format="%(levelname)s %(name)s: %(message)s")
+    try:
+        return args.func(args)
+    except (ValueError, OSError) as exc:
+        print(f"mavquad: error: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("mavquad: interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

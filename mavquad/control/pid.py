@@ -1,0 +1,169 @@
+"""Cascaded PID baseline of the thesis's Chapter 4 comparison (spec §3.2, [RECON]).
+
+Position part, eqs (P1)–(P4): a PID on the world position error gives a desired
+acceleration, mapped by the exact inversion (C10) to thrust and desired roll/pitch.
+Attitude part, eq (P5): a PID on the Euler-angle error gives body torques. Gains default
+to spec §10.3. Works on one vehicle (floats) or a batch (numpy arrays of shape (N,)).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, fields
+from typing import Optional
+
+from mavquad._xp import backend
+from mavquad.control.types import AttitudeTarget, Reference, State, Wrench
+from mavquad.frames import euler_from_quaternion, quaternion_from_euler
+from mavquad.vehicle import QuadrotorParams
+
+
+@dataclass(frozen=True)
+class PIDGains:
+    """Spec §10.3. Position gains per axis (x, y, z); attitude gains in 1/s² and 1/s."""
+
+    kp_pos: tuple = (4.0, 4.0, 4.0)  # 1/s^2
+    ki_pos: tuple = (1.0, 1.0, 1.0)  # 1/s^3
+    kd_pos: tuple = (3.5, 3.5, 3.5)  # 1/s
+    kp_att: float = 400.0  # roll, pitch
+    ki_att: float = 0.0
+    kd_att: float = 40.0
+    kp_yaw: float = 100.0
+    kd_yaw: float = 20.0
+    max_tilt_deg: float = 35.0
+    # Anti-windup: each position integrator is clamped so that its contribution stays
+    # within this acceleration, and it stops integrating while a limit is active.
+    integral_limit_m_s2: float = 2.0
+    attitude_integral_limit_rad_s2: float = 20.0
+
+    def __post_init__(self) -> None:
+        for f in fields(self):
+            v = getattr(self, f.name)
+            vals = v if isinstance(v, tuple) else (v,)
+            if len(vals) not in (1, 3) or not all(isinstance(a, (int, float)) and math.isfinite(a) and a >= 0
+                                                  for a in vals):
+                raise ValueError(f"PID gain {f.name} must be non-negative finite number(s), got {v!r}")
+        if not 0 < self.max_tilt_deg < 90:
+            raise ValueError(f"max_tilt_deg must be in (0, 90), got {self.max_tilt_deg}")
+
+
+class PIDController:
+    """Cascaded PID (spec §3.2): ``update`` returns a Wrench; the two parts are separable.
+
+    ``thrust_max_N``: the collective-thrust limit the controller respects (``None`` for the
+    thesis's ideal actuators); reaching it freezes the position integrators (anti-windup).
+    """
+
+    name = "pid"
+    interfaces = ("direct", "attitude")
+
+    def __init__(self, params: QuadrotorParams, gains: PIDGains = PIDGains(),
+                 thrust_max_N: Optional[float] = None) -> None:
+        self.params = params
+        self.gains = gains
+        self.thrust_max_N = thrust_max_N
+        self._tilt_max = math.radians(gains.max_tilt_deg)
+        self.reset(None, 0.0)
+
+    def reset(self, state: Optional[State], t: float) -> None:
+        zero = 0.0 * state.position_m[0] if state is not None else 0.0
+        self._ix = self._iy = self._iz = zero  # ∫ e_pos dt per axis [m s]
+        self._iphi = self._itheta = zero  # ∫ e_att dt [rad s]
+        self._t_prev = self._t_prev_att = t
+        self.limited = False  # a tilt or thrust limit was active at the last update
+
+    # -- position part: (P1)-(P4) -------------------------------------------------------
+    def _position(self, t: float, state: State, ref: Reference):
+        g = self.gains
+        p = self.params
+        xp = backend(state.position_m[0])
+        dt = t - self._t_prev
+        x, y, z = state.position_m
+        vx, vy, vz = state.velocity_m_s
+        rx, ry, rz = ref.position_m
+        rvx, rvy, rvz = ref.velocity_m_s
+        rax, ray, raz = ref.acceleration_m_s2
+        ex, ey, ez = rx - x, ry - y, rz - z  # (P1)
+        kp, ki, kd = g.kp_pos, g.ki_pos, g.kd_pos
+        # (P2), derivative on the velocity error (zero reference velocity for a step).
+        ux = kp[0] * ex + ki[0] * self._ix + kd[0] * (rvx - vx) + rax
+        uy = kp[1] * ey + ki[1] * self._iy + kd[1] * (rvy - vy) + ray
+        az = kp[2] * ez + ki[2] * self._iz + kd[2] * (rvz - vz) + raz
+        # (C10) with heading psi_des; (P3) desired attitude, tilt clamped.
+        psi_d = ref.yaw_rad
+        cpsi, spsi = xp.cos(psi_d), xp.sin(psi_d)
+        gz = az + p.g_m_s2
+        t_norm = xp.sqrt(ux * ux + uy * uy + gz * gz)
+        tm = self._tilt_max
+        phi_d = xp.asin(xp.clip((ux * spsi - uy * cpsi) / xp.maximum(t_norm, 1e-9), -1.0, 1.0))
+        theta_d = xp.atan2(ux * cpsi + uy * spsi, gz)
+        phi_c = xp.clip(phi_d, -tm, tm)
+        theta_c = xp.clip(theta_d, -tm, tm)
+        # (P4) thrust with the measured attitude; the cosine is floored so that a large
+        # tilt cannot ask for unbounded thrust.
+        phi, theta, _ = state.euler_rad
+        tilt_cos = xp.maximum(xp.cos(phi) * xp.cos(theta), 0.2)
+        thrust = p.mass_kg * gz / tilt_cos
+        thrust = xp.maximum(thrust, 0.0)
+        limited = (phi_c != phi_d) | (theta_c != theta_d)
+        if self.thrust_max_N is not None:
+            capped = xp.minimum(thrust, self.thrust_max_N)
+            limited = limited | (capped != thrust)
+            thrust = capped
+        # Conditional integration (anti-windup): integrate only while no limit is active.
+        if dt > 0.0:
+            lim = g.integral_limit_m_s2
+            keep = xp.where(limited, 0.0, dt)
+            self._ix = xp.clip(self._ix + keep * ex, -lim / max(ki[0], 1e-12), lim / max(ki[0], 1e-12))
+            self._iy = xp.clip(self._iy + keep * ey, -lim / max(ki[1], 1e-12), lim / max(ki[1], 1e-12))
+            self._iz = xp.clip(self._iz + keep * ez, -lim / max(ki[2], 1e-12), lim / max(ki[2], 1e-12))
+        self.limited = limited
+        return thrust, phi_c, theta_c, psi_d
+
+    # -- attitude part: (P5) ------------------------------------------------------------
+    def _attitude(self, t: float, state: State, phi_d, theta_d, psi_d):
+        g = self.gains
+        p = self.params
+        xp = backend(state.position_m[0])
+        dt = t - self._t_prev_att
+        self._t_prev_att = t
+        phi, theta, psi = state.euler_rad
+        pr, qr, rr = state.body_rates_rad_s
+        # Euler rates from body rates, eq (6), for the derivative terms.
+        sf, cf = xp.sin(phi), xp.cos(phi)
+        ct = xp.cos(theta)
+        sqcr = sf * qr + cf * rr
+        phidot = pr + sqcr * xp.sin(theta) / ct
+        thetadot = cf * qr - sf * rr
+        psidot = sqcr / ct
+        e_phi = phi_d - phi
+        e_theta = theta_d - theta
+        e_psi = xp.wrap_pi(psi_d - psi)
+        if dt > 0.0 and g.ki_att > 0.0:
+            lim = g.attitude_integral_limit_rad_s2 / g.ki_att
+            self._iphi = xp.clip(self._iphi + dt * e_phi, -lim, lim)
+            self._itheta = xp.clip(self._itheta + dt * e_theta, -lim, lim)
+        u_phi = p.Ixx_kg_m2 * (g.kp_att * e_phi + g.ki_att * self._iphi - g.kd_att * phidot)
+        u_theta = p.Iyy_kg_m2 * (g.kp_att * e_theta + g.ki_att * self._itheta - g.kd_att * thetadot)
+        u_psi = p.Izz_kg_m2 * (g.kp_yaw * e_psi - g.kd_yaw * psidot)
+        return u_phi, u_theta, u_psi
+
+    # -- the contract -------------------------------------------------------------------
+    def update(self, t: float, state: State, reference: Reference) -> Wrench:
+        """Direct mode: thrust [N] and body torques [N m] for the physics."""
+        thrust, phi_d, theta_d, psi_d = self._position(t, state, reference)
+        torque = self._attitude(t, state, phi_d, theta_d, psi_d)
+        self._t_prev = t
+        return Wrench(thrust, torque)
+
+    def position_loop(self, t: float, state: State, reference: Reference) -> AttitudeTarget:
+        """Offboard ``attitude`` interface: the position part alone (P1)–(P4)."""
+        thrust, phi_d, theta_d, psi_d = self._position(t, state, reference)
+        self._t_prev = t
+        return AttitudeTarget(thrust, quaternion_from_euler(phi_d, theta_d, psi_d))
+
+    def attitude_loop(self, t: float, state: State, target: AttitudeTarget) -> Wrench:
+        """The attitude part alone (P5): torques that track ``target``."""
+        phi_d, theta_d, psi_d = euler_from_quaternion(*target.attitude_q)
+        torque = self._attitude(t, state, phi_d, theta_d, psi_d)
+        return Wrench(target.thrust_N, torque)

@@ -1,0 +1,122 @@
+"""Thesis-style PNG figures of a :class:`~mavquad.record.FlightRecord`.
+
+Headless and side-effect free: figures are built with :class:`matplotlib.figure.Figure`
+and rendered by :class:`~matplotlib.backends.backend_agg.FigureCanvasAgg` directly, so
+pyplot's global state and the process-wide backend are never touched and no figure is
+kept alive after a call returns.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+from matplotlib.backends.backend_agg import FigureCanvasAgg
+from matplotlib.figure import Figure
+
+from mavquad.record import FlightRecord
+
+DPI = 110
+FIGSIZE_STACK = (8.0, 7.0)  # one subplot per channel
+FIGSIZE_SINGLE = (8.0, 4.5)  # all channels on one axes
+
+FIGURE_NAMES = ("position.png", "orientation.png", "motor_forces.png", "motor_speeds.png",
+                "wind.png")
+
+
+def _title(record: FlightRecord, what: str) -> str:
+    bits = [what]
+    meta = record.meta or {}
+    if meta.get("controller"):
+        bits.append(f"controller: {meta['controller']}")
+    if meta.get("wind"):
+        bits.append(f"wind: {meta['wind']}")
+    return " | ".join(bits)
+
+
+def _save(fig: Figure, path) -> Path:
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    FigureCanvasAgg(fig)
+    fig.savefig(path, dpi=DPI, format="png")
+    return path
+
+
+def _stacked(record: FlightRecord, path, series: np.ndarray, labels, unit: str, what: str,
+             reference: np.ndarray | None = None) -> Path:
+    """One subplot per column of ``series``, shared time axis; optional dashed reference."""
+    t = np.asarray(record.t_s, dtype=float)
+    n = series.shape[1]
+    fig = Figure(figsize=FIGSIZE_STACK, layout="constrained")
+    axes = fig.subplots(n, 1, sharex=True, squeeze=False)[:, 0]
+    for i, ax in enumerate(axes):
+        ax.plot(t, series[:, i], lw=1.3, label=labels[i])
+        if reference is not None:
+            ax.plot(t, reference[:, i], "--", lw=1.1, color="tab:red", label=f"{labels[i]} ref")
+            ax.legend(loc="best", fontsize=8)
+        ax.set_ylabel(f"{labels[i]} [{unit}]")
+        ax.grid(True, alpha=0.3)
+    axes[-1].set_xlabel("time [s]")
+    fig.suptitle(_title(record, what))
+    return _save(fig, path)
+
+
+def _overlay(record: FlightRecord, path, series: np.ndarray, labels, ylabel: str,
+             what: str) -> Path:
+    """All columns of ``series`` on one axes."""
+    t = np.asarray(record.t_s, dtype=float)
+    fig = Figure(figsize=FIGSIZE_SINGLE, layout="constrained")
+    ax = fig.add_subplot()
+    for i, lab in enumerate(labels):
+        ax.plot(t, series[:, i], lw=1.1, label=lab)
+    ax.set_xlabel("time [s]")
+    ax.set_ylabel(ylabel)
+    ax.grid(True, alpha=0.3)
+    ax.legend(loc="best", fontsize=8, ncol=len(labels))
+    ax.set_title(_title(record, what))
+    return _save(fig, path)
+
+
+def plot_position(record: FlightRecord, path) -> Path:
+    """x, y, z [m] vs time, one subplot each, reference (waypoint) dashed."""
+    return _stacked(record, path, np.asarray(record.position_m, dtype=float), ("x", "y", "z"),
+                    "m", "Position (ENU)",
+                    reference=np.asarray(record.reference_position_m, dtype=float))
+
+
+def plot_orientation(record: FlightRecord, path) -> Path:
+    """Roll phi, pitch theta, yaw psi [deg] vs time, one subplot each."""
+    return _stacked(record, path, np.degrees(np.asarray(record.euler_rad, dtype=float)),
+                    ("phi", "theta", "psi"), "deg", "Orientation (ZYX Euler)")
+
+
+def plot_motor_forces(record: FlightRecord, path) -> Path:
+    """Motor forces F1..F4 [N] vs time."""
+    return _overlay(record, path, np.asarray(record.motor_forces_N, dtype=float),
+                    ("F1", "F2", "F3", "F4"), "force [N]", "Motor forces")
+
+
+def plot_motor_speeds(record: FlightRecord, path) -> Path:
+    """Motor speeds w1..w4 [rad/s] vs time."""
+    return _overlay(record, path, np.asarray(record.motor_speeds_rad_s, dtype=float),
+                    ("w1", "w2", "w3", "w4"), "speed [rad/s]", "Motor speeds")
+
+
+def plot_wind(record: FlightRecord, path) -> Path:
+    """World-frame wind force Wx, Wy, Wz [N] vs time (plotted even when all zero)."""
+    W = np.asarray(record.wind_force_N, dtype=float)
+    finite = W[np.isfinite(W)]
+    what = "Wind force" if finite.size and np.any(finite != 0.0) else "Wind force (none)"
+    return _overlay(record, path, W, ("Wx", "Wy", "Wz"), "force [N]", what)
+
+
+def write_figures(record: FlightRecord, out_dir, prefix: str = "") -> list[Path]:
+    """Write the five figures into ``out_dir`` (created) as ``{prefix}{name}.png``.
+
+    Names: position.png, orientation.png, motor_forces.png, motor_speeds.png, wind.png.
+    Returns the paths in that order.
+    """
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    funcs = (plot_position, plot_orientation, plot_motor_forces, plot_motor_speeds, plot_wind)
+    return [f(record, out_dir / f"{prefix}{name}") for f, name in zip(funcs, FIGURE_NAMES)]

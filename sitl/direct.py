@@ -1,0 +1,258 @@
+"""The in-process runner: a controller flying the physics with no MAVLink (``mavquad sim``).
+
+This reproduces the thesis (spec §2.9, §13 A-14): by default the vehicle starts hovering at
+the origin with ideal actuators and no ground, the controller's torques go straight to the
+physics (the ``direct`` interface), and the waypoint is a step. The same physics runs the
+SITL with the real limits switched on; only the settings differ.
+
+``fly`` runs one vehicle on plain floats; ``fly_batch`` runs N vehicles at once on numpy
+arrays through the very same physics and controller code.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from enum import Enum
+from typing import Optional, Sequence
+
+import numpy as np
+
+from mavquad.control.types import Reference, State
+from mavquad.frames import euler_from_quaternion, rotation_matrix_from_quaternion
+from mavquad.record import FlightRecord
+from mavquad.vehicle import THESIS_QUADROTOR, QuadrotorParams, motor_forces_from_wrench, rotor_speed_from_force
+from sitl.physics import NO_EXTERNAL, STATE_SIZE, External, Physics, batch, hover_state
+
+#: Divergence criteria (issue #2): tilt beyond 90°, a non-finite state, or an error over 100 m.
+DIVERGENCE_ERROR_M = 100.0
+
+
+class ExitStatus(str, Enum):
+    COMPLETED = "completed"
+    DIVERGED = "diverged"
+
+
+@dataclass(frozen=True)
+class Waypoint:
+    """A position to hold from ``start_s`` on (thesis frame, z up, relative to the origin)."""
+
+    position_m: tuple
+    start_s: float = 0.0
+    yaw_rad: float = 0.0
+
+
+@dataclass(frozen=True)
+class Scenario:
+    """Everything a direct run needs besides the controller. Defaults are the thesis's."""
+
+    waypoints: tuple = (Waypoint((1.0, 1.0, 1.0)),)
+    duration_s: float = 15.0
+    params: QuadrotorParams = THESIS_QUADROTOR
+    dt_s: float = 1e-3
+    control_period_steps: int = 1  # the controller runs every k physics steps (ZOH between)
+    saturate: bool = False  # thesis: ideal actuators
+    ground: bool = False  # thesis: no ground
+    wind: Optional[object] = None  # a sitl.wind model: external(t, state) -> External
+    initial_state: Optional[tuple] = None  # default: hovering at the origin
+    record_every: int = 1
+
+    def __post_init__(self) -> None:
+        if not (math.isfinite(self.duration_s) and self.duration_s > 0):
+            raise ValueError(f"duration_s must be positive, got {self.duration_s!r}")
+        if not self.waypoints:
+            raise ValueError("a scenario needs at least one waypoint")
+        for w in self.waypoints:
+            if len(w.position_m) != 3 or not all(math.isfinite(float(v)) for v in w.position_m):
+                raise ValueError(f"waypoint position must be 3 finite numbers, got {w.position_m!r}")
+        if int(self.control_period_steps) < 1 or int(self.record_every) < 1:
+            raise ValueError("control_period_steps and record_every must be >= 1")
+
+    def physics(self) -> Physics:
+        return Physics(self.params, self.dt_s, saturate=self.saturate, ground=self.ground)
+
+
+@dataclass
+class Result:
+    record: FlightRecord
+    status: ExitStatus
+    reason: str = ""
+    final_state: tuple = field(default=(), repr=False)
+
+    @property
+    def diverged(self) -> bool:
+        return self.status is ExitStatus.DIVERGED
+
+
+def state_for_controller(t: float, s) -> State:
+    """The controller's view of a physics state (perfect state knowledge in direct mode)."""
+    qw, qx, qy, qz = s[6], s[7], s[8], s[9]
+    return State(t, (s[0], s[1], s[2]), (s[3], s[4], s[5]), (qw, qx, qy, qz),
+                 euler_from_quaternion(qw, qx, qy, qz), (s[10], s[11], s[12]))
+
+
+def _reference_schedule(scenario: Scenario, n_steps: int):
+    """(step index at which each waypoint starts, its Reference), in time order."""
+    out = []
+    for w in sorted(scenario.waypoints, key=lambda w: w.start_s):
+        k = max(0, int(round(w.start_s / scenario.dt_s)))
+        out.append((k, Reference(tuple(float(v) for v in w.position_m), yaw_rad=float(w.yaw_rad))))
+    if out[0][0] != 0:
+        raise ValueError("the first waypoint must start at t = 0")
+    return out
+
+
+def fly(controller, scenario: Scenario = Scenario()) -> Result:
+    """Fly one vehicle for ``scenario.duration_s``; stops early (DIVERGED) on divergence."""
+    physics = scenario.physics()
+    params = scenario.params
+    dt = scenario.dt_s
+    n_steps = int(round(scenario.duration_s / dt))
+    s = tuple(float(v) for v in (scenario.initial_state or hover_state(params)))
+    if len(s) != STATE_SIZE:
+        raise ValueError(f"initial_state must have {STATE_SIZE} values")
+    schedule = _reference_schedule(scenario, n_steps)
+    wind = scenario.wind
+    ctrl_every = int(scenario.control_period_steps)
+    rec_every = int(scenario.record_every)
+
+    controller.reset(state_for_controller(0.0, s), 0.0)
+    step = physics.step
+    mix = motor_forces_from_wrench
+    update = controller.update
+    lim2 = DIVERGENCE_ERROR_M * DIVERGENCE_ERROR_M
+
+    states = [s]
+    exts = [NO_EXTERNAL]
+    refs = [schedule[0][1].position_m]
+    next_switch = 1
+    ref = schedule[0][1]
+    rx, ry, rz = ref.position_m
+    cmd = (0.0, 0.0, 0.0, 0.0)
+    ext = NO_EXTERNAL
+    status, reason = ExitStatus.COMPLETED, ""
+    for k in range(n_steps):
+        t = k * dt
+        if next_switch < len(schedule) and k >= schedule[next_switch][0]:
+            ref = schedule[next_switch][1]
+            rx, ry, rz = ref.position_m
+            next_switch += 1
+        if k % ctrl_every == 0:
+            w = update(t, state_for_controller(t, s), ref)
+            cmd = mix(params, w.thrust_N, *w.torque_Nm)
+        if wind is not None:
+            ext = wind.external(t, s)
+        s = step(s, cmd, ext)
+        if (k + 1) % rec_every == 0:
+            states.append(s)
+            exts.append(ext)
+            refs.append(ref.position_m)
+        ex, ey, ez = s[0] - rx, s[1] - ry, s[2] - rz
+        # Divergence: NaN fails every comparison, so "not (e2 < lim2)" also catches it;
+        # qx^2 + qy^2 > 1/2 is R_BW[2][2] < 0, i.e. a tilt beyond 90°.
+        if not (ex * ex + ey * ey + ez * ez < lim2) or s[7] * s[7] + s[8] * s[8] > 0.5:
+            status = ExitStatus.DIVERGED
+            if not all(math.isfinite(v) for v in s):
+                reason = f"non-finite state at t = {t + dt:.3f} s"
+            elif s[7] * s[7] + s[8] * s[8] > 0.5:
+                reason = f"tilt beyond 90 deg at t = {t + dt:.3f} s"
+            else:
+                reason = f"position error beyond {DIVERGENCE_ERROR_M:.0f} m at t = {t + dt:.3f} s"
+            if (k + 1) % rec_every != 0:
+                states.append(s)
+                exts.append(ext)
+                refs.append(ref.position_m)
+            n_done = k + 1
+            break
+    else:
+        n_done = n_steps
+
+    t_s = np.arange(len(states), dtype=float) * (dt * rec_every)
+    if status is ExitStatus.DIVERGED:
+        t_s[-1] = n_done * dt
+    record = make_record(params, t_s, np.array(states), np.array(exts), np.array(refs))
+    record.meta.update({
+        "controller": getattr(controller, "name", type(controller).__name__),
+        "wind": getattr(wind, "name", "none") if wind is not None else "none",
+        "dt_s": dt, "control_period_s": dt * ctrl_every, "saturate": scenario.saturate,
+        "ground": scenario.ground, "status": status.value, "reason": reason,
+    })
+    return Result(record, status, reason, s)
+
+
+def make_record(params: QuadrotorParams, t_s, states, exts, refs) -> FlightRecord:
+    """Physics states (K, 17) and disturbance inputs (K, 7) -> a FlightRecord."""
+    with np.errstate(invalid="ignore", over="ignore"):
+        qw, qx, qy, qz = states[:, 6], states[:, 7], states[:, 8], states[:, 9]
+        euler = np.column_stack(euler_from_quaternion(qw, qx, qy, qz))
+        forces = states[:, 13:17]
+        # World-frame disturbance force: the world part plus the body +z part rotated.
+        rot = rotation_matrix_from_quaternion(qw, qx, qy, qz)
+        fb = exts[:, 3]
+        wind = np.column_stack([exts[:, 0] + rot[0][2] * fb, exts[:, 1] + rot[1][2] * fb,
+                                exts[:, 2] + rot[2][2] * fb])
+        speeds = rotor_speed_from_force(params, forces)
+    return FlightRecord(t_s=t_s, position_m=states[:, 0:3].copy(), velocity_m_s=states[:, 3:6].copy(),
+                        euler_rad=euler, body_rates_rad_s=states[:, 10:13].copy(),
+                        reference_position_m=np.asarray(refs, dtype=float), motor_forces_N=forces.copy(),
+                        motor_speeds_rad_s=speeds, wind_force_N=wind, meta={})
+
+
+@dataclass
+class BatchResult:
+    final_state: tuple  # tuple of STATE_SIZE arrays of shape (N,)
+    diverged: np.ndarray  # (N,) bool
+    diverged_at_s: np.ndarray  # (N,) time of divergence, NaN where none
+    final_error_m: np.ndarray  # (N,) distance to the last waypoint, NaN where diverged
+
+
+def fly_batch(controller, waypoints_m: np.ndarray, scenario: Scenario = Scenario(),
+              initial_states: Optional[Sequence] = None) -> BatchResult:
+    """Fly N vehicles at once, each to its own waypoint ``waypoints_m[i]`` (shape (N, 3)).
+
+    The controller must be built for the batch (its arithmetic on arrays of shape (N,));
+    the physics is the same code as ``fly``. A vehicle that diverges is frozen where it
+    diverged (its state stops changing) and reported; the others fly on.
+    """
+    wp = np.asarray(waypoints_m, dtype=float)
+    if wp.ndim != 2 or wp.shape[1] != 3:
+        raise ValueError(f"waypoints_m must have shape (N, 3), got {wp.shape}")
+    n = wp.shape[0]
+    params = scenario.params
+    physics = scenario.physics()
+    dt = scenario.dt_s
+    n_steps = int(round(scenario.duration_s / dt))
+    if initial_states is None:
+        initial_states = [scenario.initial_state or hover_state(params)] * n
+    s = batch(initial_states)
+    ref = Reference((wp[:, 0].copy(), wp[:, 1].copy(), wp[:, 2].copy()))
+    rx, ry, rz = ref.position_m
+    wind = scenario.wind
+    ctrl_every = int(scenario.control_period_steps)
+    diverged = np.zeros(n, dtype=bool)
+    diverged_at = np.full(n, np.nan)
+    controller.reset(state_for_controller(0.0, s), 0.0)
+    cmd = None
+    ext = NO_EXTERNAL
+    lim2 = DIVERGENCE_ERROR_M * DIVERGENCE_ERROR_M
+    with np.errstate(invalid="ignore", over="ignore", divide="ignore"):
+        for k in range(n_steps):
+            t = k * dt
+            if k % ctrl_every == 0:
+                w = controller.update(t, state_for_controller(t, s), ref)
+                cmd = motor_forces_from_wrench(params, w.thrust_N, *w.torque_Nm)
+            if wind is not None:
+                ext = External(*(np.broadcast_to(np.asarray(v, dtype=float), (n,)) for v in wind.external(t, s)))
+            new = physics.step(s, cmd, ext)
+            e2 = (new[0] - rx) ** 2 + (new[1] - ry) ** 2 + (new[2] - rz) ** 2
+            bad = ~(e2 < lim2) | (new[7] * new[7] + new[8] * new[8] > 0.5)
+            newly = bad & ~diverged
+            if newly.any():
+                diverged_at[newly] = t + dt
+                diverged |= newly
+            if diverged.any():
+                new = tuple(np.where(diverged, a, b) for a, b in zip(s, new))
+            s = new
+    err = np.sqrt((s[0] - rx) ** 2 + (s[1] - ry) ** 2 + (s[2] - rz) ** 2)
+    err[diverged] = np.nan
+    return BatchResult(s, diverged, diverged_at, err)
