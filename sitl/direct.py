@@ -22,7 +22,7 @@ from mavquad.control.types import Reference, State
 from mavquad.frames import euler_from_quaternion, rotation_matrix_from_quaternion
 from mavquad.record import FlightRecord
 from mavquad.vehicle import THESIS_QUADROTOR, QuadrotorParams, motor_forces_from_wrench, rotor_speed_from_force
-from sitl.physics import NO_EXTERNAL, STATE_SIZE, External, Physics, batch, hover_state
+from sitl.physics import NO_EXTERNAL, STATE_SIZE, External, Physics, hover_state
 
 #: Divergence criteria (issue #2): tilt beyond 90°, a non-finite state, or an error over 100 m.
 DIVERGENCE_ERROR_M = 100.0
@@ -108,16 +108,23 @@ def fly(controller, scenario: Scenario = Scenario()) -> Result:
     params = scenario.params
     dt = scenario.dt_s
     n_steps = int(round(scenario.duration_s / dt))
-    s = tuple(float(v) for v in (scenario.initial_state or hover_state(params)))
-    if len(s) != STATE_SIZE:
+    initial = [float(v) for v in (scenario.initial_state or hover_state(params))]
+    if len(initial) != STATE_SIZE:
         raise ValueError(f"initial_state must have {STATE_SIZE} values")
     schedule = _reference_schedule(scenario, n_steps)
     wind = scenario.wind
     ctrl_every = int(scenario.control_period_steps)
     rec_every = int(scenario.record_every)
 
+    # The physics state lives in a (17, 1) array stepped in place by the compiled kernel;
+    # the controller and the record see it as plain floats (one tolist() per step).
+    S = np.array(initial, dtype=np.float64).reshape(STATE_SIZE, 1)
+    cmd = np.zeros((4, 1))
+    E = np.zeros((len(External._fields), 1))
+    cmd_col, e_col, s_col = cmd[:, 0], E[:, 0], S[:, 0]
+    s = initial
     controller.reset(state_for_controller(0.0, s), 0.0)
-    step = physics.step
+    step = physics.step_inplace
     mix = motor_forces_from_wrench
     update = controller.update
     lim2 = DIVERGENCE_ERROR_M * DIVERGENCE_ERROR_M
@@ -128,9 +135,9 @@ def fly(controller, scenario: Scenario = Scenario()) -> Result:
     next_switch = 1
     ref = schedule[0][1]
     rx, ry, rz = ref.position_m
-    cmd = (0.0, 0.0, 0.0, 0.0)
     ext = NO_EXTERNAL
     status, reason = ExitStatus.COMPLETED, ""
+    n_done = n_steps
     for k in range(n_steps):
         t = k * dt
         if next_switch < len(schedule) and k >= schedule[next_switch][0]:
@@ -139,10 +146,12 @@ def fly(controller, scenario: Scenario = Scenario()) -> Result:
             next_switch += 1
         if k % ctrl_every == 0:
             w = update(t, state_for_controller(t, s), ref)
-            cmd = mix(params, w.thrust_N, *w.torque_Nm)
+            cmd_col[:] = mix(params, w.thrust_N, *w.torque_Nm)
         if wind is not None:
             ext = wind.external(t, s)
-        s = step(s, cmd, ext)
+            e_col[:] = ext
+        step(S, cmd, E)
+        s = s_col.tolist()
         if (k + 1) % rec_every == 0:
             states.append(s)
             exts.append(ext)
@@ -164,8 +173,6 @@ def fly(controller, scenario: Scenario = Scenario()) -> Result:
                 refs.append(ref.position_m)
             n_done = k + 1
             break
-    else:
-        n_done = n_steps
 
     t_s = np.arange(len(states), dtype=float) * (dt * rec_every)
     if status is ExitStatus.DIVERGED:
@@ -177,7 +184,7 @@ def fly(controller, scenario: Scenario = Scenario()) -> Result:
         "dt_s": dt, "control_period_s": dt * ctrl_every, "saturate": scenario.saturate,
         "ground": scenario.ground, "status": status.value, "reason": reason,
     })
-    return Result(record, status, reason, s)
+    return Result(record, status, reason, tuple(s))
 
 
 def make_record(params: QuadrotorParams, t_s, states, exts, refs) -> FlightRecord:
@@ -224,35 +231,45 @@ def fly_batch(controller, waypoints_m: np.ndarray, scenario: Scenario = Scenario
     n_steps = int(round(scenario.duration_s / dt))
     if initial_states is None:
         initial_states = [scenario.initial_state or hover_state(params)] * n
-    s = batch(initial_states)
+    S = np.ascontiguousarray(np.asarray(initial_states, dtype=np.float64).T)
+    if S.shape != (STATE_SIZE, n):
+        raise ValueError(f"initial_states must be N = {n} states of {STATE_SIZE} values")
     ref = Reference((wp[:, 0].copy(), wp[:, 1].copy(), wp[:, 2].copy()))
     rx, ry, rz = ref.position_m
     wind = scenario.wind
     ctrl_every = int(scenario.control_period_steps)
     diverged = np.zeros(n, dtype=bool)
     diverged_at = np.full(n, np.nan)
+    s = tuple(S)  # row views: the batch state as the controller sees it
     controller.reset(state_for_controller(0.0, s), 0.0)
-    cmd = None
-    ext = NO_EXTERNAL
+    cmd = np.zeros((4, n))
+    E = np.zeros((len(External._fields), n))
     lim2 = DIVERGENCE_ERROR_M * DIVERGENCE_ERROR_M
+    last_good = S.copy()
     with np.errstate(invalid="ignore", over="ignore", divide="ignore"):
         for k in range(n_steps):
             t = k * dt
             if k % ctrl_every == 0:
                 w = controller.update(t, state_for_controller(t, s), ref)
-                cmd = motor_forces_from_wrench(params, w.thrust_N, *w.torque_Nm)
+                for i, f in enumerate(motor_forces_from_wrench(params, w.thrust_N, *w.torque_Nm)):
+                    cmd[i] = f
             if wind is not None:
-                ext = External(*(np.broadcast_to(np.asarray(v, dtype=float), (n,)) for v in wind.external(t, s)))
-            new = physics.step(s, cmd, ext)
-            e2 = (new[0] - rx) ** 2 + (new[1] - ry) ** 2 + (new[2] - rz) ** 2
-            bad = ~(e2 < lim2) | (new[7] * new[7] + new[8] * new[8] > 0.5)
-            newly = bad & ~diverged
-            if newly.any():
-                diverged_at[newly] = t + dt
-                diverged |= newly
-            if diverged.any():
-                new = tuple(np.where(diverged, a, b) for a, b in zip(s, new))
-            s = new
+                for i, v in enumerate(wind.external(t, s)):
+                    E[i] = v
+            physics.step_inplace(S, cmd, E)
+            if k % 10 == 9 or k == n_steps - 1:
+                # A diverged vehicle is put back where it last was sound and stays there.
+                e2 = (S[0] - rx) ** 2 + (S[1] - ry) ** 2 + (S[2] - rz) ** 2
+                bad = ~(e2 < lim2) | (S[7] * S[7] + S[8] * S[8] > 0.5)
+                newly = bad & ~diverged
+                if newly.any():
+                    diverged_at[newly] = t + dt
+                    diverged |= newly
+                if diverged.any():
+                    S[:, diverged] = last_good[:, diverged]
+                    cmd[:, diverged] = 0.0
+                last_good[:, ~diverged] = S[:, ~diverged]
+    s = tuple(S[i].copy() for i in range(STATE_SIZE))
     err = np.sqrt((s[0] - rx) ** 2 + (s[1] - ry) ** 2 + (s[2] - rz) ** 2)
     err[diverged] = np.nan
     return BatchResult(s, diverged, diverged_at, err)

@@ -26,7 +26,6 @@ from typing import NamedTuple
 
 import numpy as np
 
-from mavquad._xp import ARRAY, FLOAT
 from mavquad.vehicle import QuadrotorParams
 
 STATE_FIELDS = (
@@ -90,6 +89,10 @@ class Physics:
     ``[0, w_max]``). ``False`` gives the thesis's ideal actuators (forces may be negative,
     spec A-3); it requires ``params.motor_time_constant_s == 0``. ``ground``: a ground
     plane at z = 0 (the thesis has none, spec A-14).
+
+    Two entry points, one kernel: ``step`` (a pure function on state tuples, for one vehicle
+    or a batch) and ``step_inplace`` (arrays of shape (17, N), what the runners use: no
+    conversion, about a microsecond per vehicle-step compiled).
     """
 
     params: QuadrotorParams
@@ -105,71 +108,111 @@ class Physics:
             raise ValueError("a motor lag needs saturated (physical, non-negative) motors")
         p = self.params
         h = float(self.dt_s)
-        consts = (
+        # Rotor-speed lag solved exactly over a step (w -> w_c with time constant tau):
+        # decay factors to the RK4 stage times t + h/2 and t + h.
+        e_half, e_full = (math.exp(-0.5 * h / tau), math.exp(-h / tau)) if tau > 0 else (0.0, 0.0)
+        consts = np.array([
             1.0 / p.mass_kg, p.arm_length_m, p.km_N_m_s2 / p.kf_N_s2,
             # Gyroscopic coefficients of (2), divided by the inertia.
             (p.Iyy_kg_m2 - p.Izz_kg_m2) / p.Ixx_kg_m2, (p.Izz_kg_m2 - p.Ixx_kg_m2) / p.Iyy_kg_m2,
             (p.Ixx_kg_m2 - p.Iyy_kg_m2) / p.Izz_kg_m2,
             1.0 / p.Ixx_kg_m2, 1.0 / p.Iyy_kg_m2, 1.0 / p.Izz_kg_m2, p.g_m_s2,
             h, 0.5 * h, 0.25 * h, h / 6.0, h / 12.0, h * h / 6.0,
-        )
+            p.motor_force_max_N, 1.0 if self.saturate else 0.0, 1.0 if self.ground else 0.0,
+            1.0 if tau > 0 else 0.0, e_half, e_full, p.kf_N_s2,
+        ])
+        consts.setflags(write=False)
         object.__setattr__(self, "_consts", consts)
-        # Rotor-speed lag solved exactly over a step (w -> w_c with time constant tau):
-        # decay factors to the RK4 stage times t + h/2 and t + h.
-        lag = (math.exp(-0.5 * h / tau), math.exp(-h / tau)) if tau > 0 else None
-        object.__setattr__(self, "_lag", lag)
 
-    def step(self, state: tuple, motor_cmd_N, ext: External = NO_EXTERNAL) -> tuple:
+    def step_inplace(self, state: np.ndarray, motor_cmd_N: np.ndarray, ext: np.ndarray) -> None:
+        """Advance every vehicle of ``state`` (float64, shape (17, N)) by one step, in place.
+
+        ``motor_cmd_N``: (4, N) commanded motor forces, held over the step; ``ext``: (7, N)
+        disturbance inputs in the order of ``External``. All C-contiguous float64.
+        """
+        _step_many(self._consts, state, motor_cmd_N, ext)
+
+    def step(self, state: tuple, motor_cmd_N, ext=NO_EXTERNAL) -> tuple:
         """Advance ``state`` by one step of ``dt_s``; pure (returns a new state tuple).
 
-        ``motor_cmd_N``: commanded motor forces (F1, F2, F3, F4) [N], held over the step.
+        ``state`` is a tuple of 17 floats (one vehicle) or of 17 arrays of shape (N,);
+        ``motor_cmd_N`` = (F1, F2, F3, F4) commanded [N]; ``ext`` an ``External``.
         """
-        c = self._consts
-        x = state[0]
-        xp = ARRAY if isinstance(x, np.ndarray) or isinstance(motor_cmd_N[0], np.ndarray) else FLOAT
-        c1, c2, c3, c4 = motor_cmd_N
-        if self.saturate:
-            fmax = self.params.motor_force_max_N
-            clip = xp.clip
-            c1, c2, c3, c4 = clip(c1, 0.0, fmax), clip(c2, 0.0, fmax), clip(c3, 0.0, fmax), clip(c4, 0.0, fmax)
-        l, cyaw = c[1], c[2]
-        lag = self._lag
-        if lag is None:
-            # Ideal motors: the actual forces are the commands, constant over the step.
-            w0 = wm = w1 = (c1 + c2 + c3 + c4, (c4 - c2) * l, (c3 - c1) * l, cyaw * (c2 + c4 - c1 - c3))
-            forces = (c1, c2, c3, c4)
-        else:
-            kf = self.params.kf_N_s2
-            sqrt = xp.sqrt
-            _, _, _, _, _, _, _, _, _, _, _, _, _, f1, f2, f3, f4 = state
-            wc = (sqrt(c1 / kf), sqrt(c2 / kf), sqrt(c3 / kf), sqrt(c4 / kf))
-            w_0 = (sqrt(f1 / kf), sqrt(f2 / kf), sqrt(f3 / kf), sqrt(f4 / kf))
-            stage = []
-            for e in (1.0, lag[0], lag[1]):
-                fs = [kf * (a + (b - a) * e) * (a + (b - a) * e) for a, b in zip(wc, w_0)]
-                stage.append((fs[0] + fs[1] + fs[2] + fs[3], (fs[3] - fs[1]) * l, (fs[2] - fs[0]) * l,
-                              cyaw * (fs[1] + fs[3] - fs[0] - fs[2]), fs))
-            w0, wm, w1 = (s[:4] for s in stage)
-            forces = tuple(stage[2][4])
-        if xp is FLOAT:
-            new = _rk4_one(c, state[:13], w0, wm, w1, ext)
-        else:
-            new = _rk4_many(c, *_as_batch(state[:13], w0, wm, w1, ext))
-        if self.ground:
-            new = _ground_contact(xp, c, new, w1[0] + ext[3], ext[2])
-        return new + forces
+        single = not any(isinstance(v, np.ndarray) for v in (state[0], *motor_cmd_N, *ext))
+        n = 1 if single else max(np.size(v) for v in (*state, *motor_cmd_N, *ext))
+
+        def arr(values):
+            return np.ascontiguousarray(
+                np.vstack([np.broadcast_to(np.asarray(v, dtype=np.float64), (n,)) for v in values]))
+
+        s, cmd, e = arr(state), arr(motor_cmd_N), arr(ext)
+        if s.shape[0] != STATE_SIZE or cmd.shape[0] != 4 or e.shape[0] != len(External._fields):
+            raise ValueError("state, motor command or external input of the wrong size")
+        _step_many(self._consts, s, cmd, e)
+        if single:
+            return tuple(s[:, 0].tolist())
+        return tuple(s[i].copy() for i in range(STATE_SIZE))
 
 
-def _as_batch(state13, w0, wm, w1, ext):
-    """Every batch input as a contiguous float64 array of shape (N,) (floats broadcast)."""
-    n = max(np.size(v) for group in (state13, w0, ext) for v in group)
+def _vehicle_step(c, s, cmd, ext, i):
+    """One vehicle (column ``i``) one step: motor limits and lag, RK4, ground; in place."""
+    lo, fmax, saturate, ground, lag = 0.0, c[16], c[17], c[18], c[19]
+    c1, c2, c3, c4 = cmd[0, i], cmd[1, i], cmd[2, i], cmd[3, i]
+    if saturate > 0.0:
+        c1 = min(max(c1, lo), fmax)
+        c2 = min(max(c2, lo), fmax)
+        c3 = min(max(c3, lo), fmax)
+        c4 = min(max(c4, lo), fmax)
+    l, cyaw = c[1], c[2]
+    if lag > 0.0:
+        # Rotor speed w(t) = w_c + (w_0 - w_c) e^(-t/tau), forces F = kf w^2, sampled at the
+        # RK4 stage times: the motor's exact response to a held command.
+        kf = c[22]
+        wc1, wc2, wc3, wc4 = math.sqrt(c1 / kf), math.sqrt(c2 / kf), math.sqrt(c3 / kf), math.sqrt(c4 / kf)
+        d1 = math.sqrt(s[13, i] / kf) - wc1
+        d2 = math.sqrt(s[14, i] / kf) - wc2
+        d3 = math.sqrt(s[15, i] / kf) - wc3
+        d4 = math.sqrt(s[16, i] / kf) - wc4
+        f1, f2, f3, f4 = s[13, i], s[14, i], s[15, i], s[16, i]
+        w0 = (f1 + f2 + f3 + f4, (f4 - f2) * l, (f3 - f1) * l, cyaw * (f2 + f4 - f1 - f3))
+        e = c[20]
+        f1, f2 = kf * (wc1 + d1 * e) * (wc1 + d1 * e), kf * (wc2 + d2 * e) * (wc2 + d2 * e)
+        f3, f4 = kf * (wc3 + d3 * e) * (wc3 + d3 * e), kf * (wc4 + d4 * e) * (wc4 + d4 * e)
+        wm = (f1 + f2 + f3 + f4, (f4 - f2) * l, (f3 - f1) * l, cyaw * (f2 + f4 - f1 - f3))
+        e = c[21]
+        f1, f2 = kf * (wc1 + d1 * e) * (wc1 + d1 * e), kf * (wc2 + d2 * e) * (wc2 + d2 * e)
+        f3, f4 = kf * (wc3 + d3 * e) * (wc3 + d3 * e), kf * (wc4 + d4 * e) * (wc4 + d4 * e)
+        w1 = (f1 + f2 + f3 + f4, (f4 - f2) * l, (f3 - f1) * l, cyaw * (f2 + f4 - f1 - f3))
+    else:
+        # Ideal motors: the actual forces are the commands, constant over the step.
+        f1, f2, f3, f4 = c1, c2, c3, c4
+        w0 = (f1 + f2 + f3 + f4, (f4 - f2) * l, (f3 - f1) * l, cyaw * (f2 + f4 - f1 - f3))
+        wm = w0
+        w1 = w0
+    st = (s[0, i], s[1, i], s[2, i], s[3, i], s[4, i], s[5, i], s[6, i], s[7, i], s[8, i], s[9, i],
+          s[10, i], s[11, i], s[12, i])
+    ex = (ext[0, i], ext[1, i], ext[2, i], ext[3, i], ext[4, i], ext[5, i], ext[6, i])
+    r = _rk4(c, st, w0, wm, w1, ex)
+    for k in range(13):
+        s[k, i] = r[k]
+    s[13, i], s[14, i], s[15, i], s[16, i] = f1, f2, f3, f4
+    if ground > 0.0 and s[2, i] <= 0.0:
+        # Ground plane at z = 0, inelastic. While the vertical force (the thrust's vertical
+        # part plus any world-frame vertical force) does not exceed the weight, friction and
+        # the normal force hold the vehicle: velocity and body rates are zeroed.
+        s[2, i] = 0.0
+        qx, qy = s[7, i], s[8, i]
+        lift = ((1.0 - 2.0 * (qx * qx + qy * qy)) * (w1[0] + ex[3]) + ex[2]) * c[0] - c[9]
+        if lift <= 0.0:
+            for k in (3, 4, 5, 10, 11, 12):
+                s[k, i] = 0.0
+        elif s[5, i] < 0.0:
+            s[5, i] = 0.0
 
-    def arr(group):
-        return tuple(np.ascontiguousarray(np.broadcast_to(np.asarray(v, dtype=np.float64), (n,)))
-                     for v in group)
 
-    w0a = arr(w0)
-    return (arr(state13), w0a, w0a if wm is w0 else arr(wm), w0a if w1 is w0 else arr(w1), arr(ext))
+def _step_many_py(c, s, cmd, ext):
+    for i in range(s.shape[1]):
+        _vehicle_step(c, s, cmd, ext, i)
 
 
 def _rk4(c, state, w0, wm, w1, ext):
@@ -180,7 +223,8 @@ def _rk4(c, state, w0, wm, w1, ext):
     every simulation: compiled by numba (``_rk4_one``, ``_rk4_many``) it costs about a
     microsecond per vehicle-step; the same source runs as plain Python without numba.
     """
-    inv_m, l, cyaw, a_p, a_q, a_r, inv_ixx, inv_iyy, inv_izz, g, h, h2, h4, h6, h12, hh6 = c
+    inv_m, a_p, a_q, a_r, inv_ixx, inv_iyy, inv_izz, g = c[0], c[3], c[4], c[5], c[6], c[7], c[8], c[9]
+    h, h2, h4, h6, h12, hh6 = c[10], c[11], c[12], c[13], c[14], c[15]
     x, y, z, vx, vy, vz, qw, qx, qy, qz, p, q, r = state
     ex, ey, ez, eb, tx, ty, tz = ext
     # World-frame disturbance and gravity, eq (1): constant over the step.
@@ -287,59 +331,15 @@ def _rk4(c, state, w0, wm, w1, ext):
             r + h6 * (dr1 + 2.0 * (dr2 + dr3) + dr4))
 
 
-def _rk4_many_py(c, state, w0, wm, w1, ext):
-    """``_rk4`` over a batch: vehicle i of every input array -> vehicle i of the output."""
-    n = state[0].shape[0]
-    out = np.empty((13, n))
-    for i in range(n):
-        si = (state[0][i], state[1][i], state[2][i], state[3][i], state[4][i], state[5][i], state[6][i],
-              state[7][i], state[8][i], state[9][i], state[10][i], state[11][i], state[12][i])
-        w0i = (w0[0][i], w0[1][i], w0[2][i], w0[3][i])
-        wmi = (wm[0][i], wm[1][i], wm[2][i], wm[3][i])
-        w1i = (w1[0][i], w1[1][i], w1[2][i], w1[3][i])
-        ei = (ext[0][i], ext[1][i], ext[2][i], ext[3][i], ext[4][i], ext[5][i], ext[6][i])
-        r = _rk4_one(c, si, w0i, wmi, w1i, ei)
-        for k in range(13):
-            out[k, i] = r[k]
-    return (out[0], out[1], out[2], out[3], out[4], out[5], out[6], out[7], out[8], out[9], out[10],
-            out[11], out[12])
-
-
 # The hot path is compiled when numba is there (a declared dependency) and the user has not
 # asked for plain Python (MAVQUAD_NO_JIT=1: for debugging, profiling and coverage). Both run
-# the source above; IEEE arithmetic without fast-math makes them agree to the bit.
+# the source above; IEEE arithmetic without fast-math makes every vehicle's result the same
+# to the bit whether it flies alone or in a batch.
 if os.environ.get("MAVQUAD_NO_JIT", "") not in ("", "0"):
-    _rk4_one = _rk4
-    _rk4_many = _rk4_many_py
+    _step_many = _step_many_py
 else:
     import numba
 
-    _rk4_one = numba.njit(cache=True)(_rk4)
-    _rk4_many = numba.njit(cache=True)(_rk4_many_py)
-
-
-def _ground_contact(xp, c, s, thrust_N, fz_world_N):
-    """Ground plane at z = 0: no penetration; a vehicle on it that is not lifting off is held.
-
-    The contact is inelastic. While the vertical force (the thrust's vertical part plus any
-    world-frame vertical force) does not exceed the weight, friction and the normal force
-    hold the vehicle: velocity and body rates are zeroed, so it stays put.
-    """
-    x, y, z, vx, vy, vz, qw, qx, qy, qz, p, q, r = s
-    inv_m, g = c[0], c[9]
-    if xp is FLOAT:
-        if z > 0.0:
-            return s
-        lift = ((1.0 - 2.0 * (qx * qx + qy * qy)) * thrust_N + fz_world_N) * inv_m - g
-        if lift <= 0.0:
-            return (x, y, 0.0, 0.0, 0.0, 0.0, qw, qx, qy, qz, 0.0, 0.0, 0.0)
-        return (x, y, 0.0, vx, vy, (vz if vz > 0.0 else 0.0), qw, qx, qy, qz, p, q, r)
-    on = z <= 0.0
-    if not on.any():
-        return s
-    lift = ((1.0 - 2.0 * (qx * qx + qy * qy)) * thrust_N + fz_world_N) * inv_m - g
-    held = on & (lift <= 0.0)
-    w = np.where
-    return (x, y, w(on, 0.0, z), w(held, 0.0, vx), w(held, 0.0, vy),
-            w(on, w(held, 0.0, np.maximum(vz, 0.0)), vz), qw, qx, qy, qz,
-            w(held, 0.0, p), w(held, 0.0, q), w(held, 0.0, r))
+    _rk4 = numba.njit(cache=True)(_rk4)
+    _vehicle_step = numba.njit(cache=True)(_vehicle_step)
+    _step_many = numba.njit(cache=True)(_step_many_py)

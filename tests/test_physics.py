@@ -194,7 +194,7 @@ def _euler_rhs(forces, ext):
 def _manoeuvre():
     """20 segments of 0.25 s: doublets in roll, pitch, yaw, varying climb, disturbances."""
     doublet = (1.0, -1.0, -1.0, 1.0)
-    amp = (1.5, 2.5, 1.0, 2.0, 3.0)
+    amp = (2.0, 3.5, 1.5, 3.0, 4.0)
     segs = []
     for k in range(20):
         a, sgn = amp[k // 4], doublet[k % 4]
@@ -211,7 +211,7 @@ def _manoeuvre():
 def test_manoeuvre_matches_literal_euler_equations():
     phi0, theta0, psi0 = 0.05, -0.03, 0.3
     q0 = quaternion_from_euler(phi0, theta0, psi0)
-    pqr0 = (0.1, -0.05, 0.02)
+    pqr0 = (0.02, -0.01, 0.05)
     s = (1.0, -2.0, 5.0, 0.2, -0.1, 0.05) + tuple(q0) + pqr0 + (0.0,) * 4
     ref = np.array([1.0, -2.0, 5.0, 0.2, -0.1, 0.05, phi0, theta0, psi0, *pqr0])
     max_tilt = max_rate = 0.0

@@ -12,7 +12,9 @@ import math
 from dataclasses import dataclass, fields
 from typing import Optional
 
-from mavquad._xp import backend
+import numpy as np
+
+from mavquad._xp import ARRAY, FLOAT, backend
 from mavquad.control.types import AttitudeTarget, Reference, State, Wrench
 from mavquad.frames import euler_from_quaternion, quaternion_from_euler
 from mavquad.vehicle import QuadrotorParams
@@ -47,6 +49,10 @@ class PIDGains:
             raise ValueError(f"max_tilt_deg must be in (0, 90), got {self.max_tilt_deg}")
 
 
+def _triple(v) -> tuple:
+    return tuple(float(a) for a in v) if isinstance(v, tuple) and len(v) == 3 else (float(v[0] if isinstance(v, tuple) else v),) * 3
+
+
 class PIDController:
     """Cascaded PID (spec §3.2): ``update`` returns a Wrench; the two parts are separable.
 
@@ -62,7 +68,15 @@ class PIDController:
         self.params = params
         self.gains = gains
         self.thrust_max_N = thrust_max_N
-        self._tilt_max = math.radians(gains.max_tilt_deg)
+        g = gains
+        kp, ki, kd = (_triple(v) for v in (g.kp_pos, g.ki_pos, g.kd_pos))
+        # Integrator clamps (anti-windup): |Ki * integral| <= integral_limit_m_s2.
+        imax = tuple(g.integral_limit_m_s2 / k if k > 0 else 0.0 for k in ki)
+        self._pos_gains = (kp, ki, kd, imax, math.radians(g.max_tilt_deg))
+        self._att_gains = (params.Ixx_kg_m2 * g.kp_att, params.Ixx_kg_m2 * g.ki_att, params.Ixx_kg_m2 * g.kd_att,
+                           params.Iyy_kg_m2 * g.kp_att, params.Iyy_kg_m2 * g.ki_att, params.Iyy_kg_m2 * g.kd_att,
+                           params.Izz_kg_m2 * g.kp_yaw, params.Izz_kg_m2 * g.kd_yaw,
+                           g.attitude_integral_limit_rad_s2 / g.ki_att if g.ki_att > 0 else 0.0)
         self.reset(None, 0.0)
 
     def reset(self, state: Optional[State], t: float) -> None:
@@ -73,97 +87,90 @@ class PIDController:
         self.limited = False  # a tilt or thrust limit was active at the last update
 
     # -- position part: (P1)-(P4) -------------------------------------------------------
-    def _position(self, t: float, state: State, ref: Reference):
-        g = self.gains
-        p = self.params
-        xp = backend(state.position_m[0])
-        dt = t - self._t_prev
+    def _position(self, t: float, state: State, ref: Reference, xp, cos_phi, cos_theta):
+        (kpx, kpy, kpz), (kix, kiy, kiz), (kdx, kdy, kdz), (imx, imy, imz), tilt_max = self._pos_gains
         x, y, z = state.position_m
         vx, vy, vz = state.velocity_m_s
         rx, ry, rz = ref.position_m
         rvx, rvy, rvz = ref.velocity_m_s
         rax, ray, raz = ref.acceleration_m_s2
         ex, ey, ez = rx - x, ry - y, rz - z  # (P1)
-        kp, ki, kd = g.kp_pos, g.ki_pos, g.kd_pos
         # (P2), derivative on the velocity error (zero reference velocity for a step).
-        ux = kp[0] * ex + ki[0] * self._ix + kd[0] * (rvx - vx) + rax
-        uy = kp[1] * ey + ki[1] * self._iy + kd[1] * (rvy - vy) + ray
-        az = kp[2] * ez + ki[2] * self._iz + kd[2] * (rvz - vz) + raz
-        # (C10) with heading psi_des; (P3) desired attitude, tilt clamped.
+        ux = kpx * ex + kix * self._ix + kdx * (rvx - vx) + rax
+        uy = kpy * ey + kiy * self._iy + kdy * (rvy - vy) + ray
+        gz = kpz * ez + kiz * self._iz + kdz * (rvz - vz) + raz + self.params.g_m_s2
+        # (C10) with heading psi_des: exact inversion of (M1) for the desired attitude (P3).
         psi_d = ref.yaw_rad
         cpsi, spsi = xp.cos(psi_d), xp.sin(psi_d)
-        gz = az + p.g_m_s2
         t_norm = xp.sqrt(ux * ux + uy * uy + gz * gz)
-        tm = self._tilt_max
         phi_d = xp.asin(xp.clip((ux * spsi - uy * cpsi) / xp.maximum(t_norm, 1e-9), -1.0, 1.0))
         theta_d = xp.atan2(ux * cpsi + uy * spsi, gz)
-        phi_c = xp.clip(phi_d, -tm, tm)
-        theta_c = xp.clip(theta_d, -tm, tm)
+        phi_c = xp.clip(phi_d, -tilt_max, tilt_max)
+        theta_c = xp.clip(theta_d, -tilt_max, tilt_max)
         # (P4) thrust with the measured attitude; the cosine is floored so that a large
         # tilt cannot ask for unbounded thrust.
-        phi, theta, _ = state.euler_rad
-        tilt_cos = xp.maximum(xp.cos(phi) * xp.cos(theta), 0.2)
-        thrust = p.mass_kg * gz / tilt_cos
-        thrust = xp.maximum(thrust, 0.0)
+        thrust = xp.maximum(self.params.mass_kg * gz / xp.maximum(cos_phi * cos_theta, 0.2), 0.0)
         limited = (phi_c != phi_d) | (theta_c != theta_d)
         if self.thrust_max_N is not None:
             capped = xp.minimum(thrust, self.thrust_max_N)
             limited = limited | (capped != thrust)
             thrust = capped
         # Conditional integration (anti-windup): integrate only while no limit is active.
+        dt = t - self._t_prev
         if dt > 0.0:
-            lim = g.integral_limit_m_s2
             keep = xp.where(limited, 0.0, dt)
-            self._ix = xp.clip(self._ix + keep * ex, -lim / max(ki[0], 1e-12), lim / max(ki[0], 1e-12))
-            self._iy = xp.clip(self._iy + keep * ey, -lim / max(ki[1], 1e-12), lim / max(ki[1], 1e-12))
-            self._iz = xp.clip(self._iz + keep * ez, -lim / max(ki[2], 1e-12), lim / max(ki[2], 1e-12))
+            self._ix = xp.clip(self._ix + keep * ex, -imx, imx)
+            self._iy = xp.clip(self._iy + keep * ey, -imy, imy)
+            self._iz = xp.clip(self._iz + keep * ez, -imz, imz)
         self.limited = limited
         return thrust, phi_c, theta_c, psi_d
 
     # -- attitude part: (P5) ------------------------------------------------------------
-    def _attitude(self, t: float, state: State, phi_d, theta_d, psi_d):
-        g = self.gains
-        p = self.params
-        xp = backend(state.position_m[0])
-        dt = t - self._t_prev_att
-        self._t_prev_att = t
+    def _attitude(self, t: float, state: State, phi_d, theta_d, psi_d, xp, sin_phi, cos_phi, cos_theta):
+        kp_r, ki_r, kd_r, kp_p, ki_p, kd_p, kp_y, kd_y, ilim = self._att_gains
         phi, theta, psi = state.euler_rad
         pr, qr, rr = state.body_rates_rad_s
         # Euler rates from body rates, eq (6), for the derivative terms.
-        sf, cf = xp.sin(phi), xp.cos(phi)
-        ct = xp.cos(theta)
-        sqcr = sf * qr + cf * rr
-        phidot = pr + sqcr * xp.sin(theta) / ct
-        thetadot = cf * qr - sf * rr
-        psidot = sqcr / ct
+        sqcr = sin_phi * qr + cos_phi * rr
+        phidot = pr + sqcr * xp.sin(theta) / cos_theta
+        thetadot = cos_phi * qr - sin_phi * rr
+        psidot = sqcr / cos_theta
         e_phi = phi_d - phi
         e_theta = theta_d - theta
         e_psi = xp.wrap_pi(psi_d - psi)
-        if dt > 0.0 and g.ki_att > 0.0:
-            lim = g.attitude_integral_limit_rad_s2 / g.ki_att
-            self._iphi = xp.clip(self._iphi + dt * e_phi, -lim, lim)
-            self._itheta = xp.clip(self._itheta + dt * e_theta, -lim, lim)
-        u_phi = p.Ixx_kg_m2 * (g.kp_att * e_phi + g.ki_att * self._iphi - g.kd_att * phidot)
-        u_theta = p.Iyy_kg_m2 * (g.kp_att * e_theta + g.ki_att * self._itheta - g.kd_att * thetadot)
-        u_psi = p.Izz_kg_m2 * (g.kp_yaw * e_psi - g.kd_yaw * psidot)
+        dt = t - self._t_prev_att
+        self._t_prev_att = t
+        if dt > 0.0 and ilim > 0.0:
+            self._iphi = xp.clip(self._iphi + dt * e_phi, -ilim, ilim)
+            self._itheta = xp.clip(self._itheta + dt * e_theta, -ilim, ilim)
+        # Gains are pre-multiplied by the inertia: U = I (Kp e + Ki integral - Kd rate).
+        u_phi = kp_r * e_phi + ki_r * self._iphi - kd_r * phidot
+        u_theta = kp_p * e_theta + ki_p * self._itheta - kd_p * thetadot
+        u_psi = kp_y * e_psi - kd_y * psidot
         return u_phi, u_theta, u_psi
 
     # -- the contract -------------------------------------------------------------------
     def update(self, t: float, state: State, reference: Reference) -> Wrench:
         """Direct mode: thrust [N] and body torques [N m] for the physics."""
-        thrust, phi_d, theta_d, psi_d = self._position(t, state, reference)
-        torque = self._attitude(t, state, phi_d, theta_d, psi_d)
+        phi, theta, _ = state.euler_rad
+        xp = ARRAY if isinstance(phi, np.ndarray) else FLOAT
+        sin_phi, cos_phi, cos_theta = xp.sin(phi), xp.cos(phi), xp.cos(theta)
+        thrust, phi_d, theta_d, psi_d = self._position(t, state, reference, xp, cos_phi, cos_theta)
         self._t_prev = t
-        return Wrench(thrust, torque)
+        return Wrench(thrust, self._attitude(t, state, phi_d, theta_d, psi_d, xp, sin_phi, cos_phi, cos_theta))
 
     def position_loop(self, t: float, state: State, reference: Reference) -> AttitudeTarget:
         """Offboard ``attitude`` interface: the position part alone (P1)–(P4)."""
-        thrust, phi_d, theta_d, psi_d = self._position(t, state, reference)
+        phi, theta, _ = state.euler_rad
+        xp = backend(phi)
+        thrust, phi_d, theta_d, psi_d = self._position(t, state, reference, xp, xp.cos(phi), xp.cos(theta))
         self._t_prev = t
         return AttitudeTarget(thrust, quaternion_from_euler(phi_d, theta_d, psi_d))
 
     def attitude_loop(self, t: float, state: State, target: AttitudeTarget) -> Wrench:
         """The attitude part alone (P5): torques that track ``target``."""
         phi_d, theta_d, psi_d = euler_from_quaternion(*target.attitude_q)
-        torque = self._attitude(t, state, phi_d, theta_d, psi_d)
+        phi, theta, _ = state.euler_rad
+        xp = backend(phi)
+        torque = self._attitude(t, state, phi_d, theta_d, psi_d, xp, xp.sin(phi), xp.cos(phi), xp.cos(theta))
         return Wrench(target.thrust_N, torque)
