@@ -26,7 +26,8 @@ def _fwhere(cond: bool, a: float, b: float) -> float:
 
 
 def _fwrap_pi(a: float) -> float:
-    return math.remainder(a, 2.0 * math.pi)
+    # Same formula (and so the same [-pi, pi) convention) as the array path.
+    return (a + math.pi) % (2.0 * math.pi) - math.pi
 
 
 def _awrap_pi(a: np.ndarray) -> np.ndarray:

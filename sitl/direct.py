@@ -11,7 +11,9 @@ arrays through the very same physics and controller code.
 
 from __future__ import annotations
 
+import gc
 import math
+from itertools import chain
 from dataclasses import dataclass, field
 from enum import Enum
 from typing import Optional, Sequence
@@ -60,6 +62,12 @@ class Scenario:
     def __post_init__(self) -> None:
         if not (math.isfinite(self.duration_s) and self.duration_s > 0):
             raise ValueError(f"duration_s must be positive, got {self.duration_s!r}")
+        if not (math.isfinite(self.dt_s) and self.dt_s > 0):
+            raise ValueError(f"dt_s must be positive, got {self.dt_s!r}")
+        n_steps = self.duration_s / self.dt_s  # the runners fly round(n_steps) steps
+        if not (math.isfinite(n_steps) and round(n_steps) >= 1):
+            raise ValueError(f"duration_s = {self.duration_s!r} s with dt_s = {self.dt_s!r} s "
+                             "is not a usable number of physics steps")
         if not self.waypoints:
             raise ValueError("a scenario needs at least one waypoint")
         for w in self.waypoints:
@@ -119,65 +127,88 @@ def fly(controller, scenario: Scenario = Scenario()) -> Result:
     # The physics state lives in a (17, 1) array stepped in place by the compiled kernel;
     # the controller and the record see it as plain floats (one tolist() per step).
     S = np.array(initial, dtype=np.float64).reshape(STATE_SIZE, 1)
-    cmd = np.zeros((4, 1))
     E = np.zeros((len(External._fields), 1))
-    cmd_col, e_col, s_col = cmd[:, 0], E[:, 0], S[:, 0]
+    e_col, s_col = E[:, 0], S[:, 0]
+    f1 = f2 = f3 = f4 = 0.0
     s = initial
     controller.reset(state_for_controller(0.0, s), 0.0)
-    step = physics.step_inplace
+    step = physics.step_one
     mix = motor_forces_from_wrench
     update = controller.update
     lim2 = DIVERGENCE_ERROR_M * DIVERGENCE_ERROR_M
 
     states = [s]
     exts = [NO_EXTERNAL]
-    refs = [schedule[0][1].position_m]
+    # ``ref`` is the waypoint in force at the current time; one that starts at step k is
+    # flown from step k on and shows in the record from the sample at t = k dt on.
     next_switch = 1
     ref = schedule[0][1]
+    while next_switch < len(schedule) and schedule[next_switch][0] <= 0:
+        ref = schedule[next_switch][1]
+        next_switch += 1
+    refs = [ref.position_m]
     rx, ry, rz = ref.position_m
     ext = NO_EXTERNAL
     status, reason = ExitStatus.COMPLETED, ""
     n_done = n_steps
-    for k in range(n_steps):
-        t = k * dt
-        if next_switch < len(schedule) and k >= schedule[next_switch][0]:
-            ref = schedule[next_switch][1]
-            rx, ry, rz = ref.position_m
-            next_switch += 1
-        if k % ctrl_every == 0:
-            w = update(t, state_for_controller(t, s), ref)
-            cmd_col[:] = mix(params, w.thrust_N, *w.torque_Nm)
-        if wind is not None:
-            ext = wind.external(t, s)
-            e_col[:] = ext
-        step(S, cmd, E)
-        s = s_col.tolist()
-        if (k + 1) % rec_every == 0:
-            states.append(s)
-            exts.append(ext)
-            refs.append(ref.position_m)
-        ex, ey, ez = s[0] - rx, s[1] - ry, s[2] - rz
-        # Divergence: NaN fails every comparison, so "not (e2 < lim2)" also catches it;
-        # qx^2 + qy^2 > 1/2 is R_BW[2][2] < 0, i.e. a tilt beyond 90°.
-        if not (ex * ex + ey * ey + ez * ez < lim2) or s[7] * s[7] + s[8] * s[8] > 0.5:
-            status = ExitStatus.DIVERGED
-            if not all(math.isfinite(v) for v in s):
-                reason = f"non-finite state at t = {t + dt:.3f} s"
-            elif s[7] * s[7] + s[8] * s[8] > 0.5:
-                reason = f"tilt beyond 90 deg at t = {t + dt:.3f} s"
-            else:
-                reason = f"position error beyond {DIVERGENCE_ERROR_M:.0f} m at t = {t + dt:.3f} s"
-            if (k + 1) % rec_every != 0:
+    # The loop appends ~20,000 small lists; the cyclic garbage collector would re-scan them
+    # all again and again (about 15% of the loop, measured). Nothing here makes cycles.
+    gc_was_enabled = gc.isenabled()
+    gc.disable()
+    try:
+        for k in range(n_steps):
+            t = k * dt
+            if k % ctrl_every == 0:
+                w = update(t, state_for_controller(t, s), ref)
+                f1, f2, f3, f4 = mix(params, w.thrust_N, *w.torque_Nm)
+            if wind is not None:
+                ext = wind.external(t, s)
+                e_col[:] = ext
+            step(S, f1, f2, f3, f4, E)
+            s = s_col.tolist()
+            # Switch before recording: the sample at (k + 1) dt carries the waypoint in force then.
+            while next_switch < len(schedule) and k + 1 >= schedule[next_switch][0]:
+                ref = schedule[next_switch][1]
+                rx, ry, rz = ref.position_m
+                next_switch += 1
+            if (k + 1) % rec_every == 0:
                 states.append(s)
                 exts.append(ext)
                 refs.append(ref.position_m)
-            n_done = k + 1
-            break
+            ex, ey, ez = s[0] - rx, s[1] - ry, s[2] - rz
+            # Divergence: NaN fails every comparison, so "not (e2 < lim2)" also catches it;
+            # qx^2 + qy^2 > 1/2 is R_BW[2][2] < 0, i.e. a tilt beyond 90°.
+            if not (ex * ex + ey * ey + ez * ez < lim2) or s[7] * s[7] + s[8] * s[8] > 0.5:
+                status = ExitStatus.DIVERGED
+                if not all(math.isfinite(v) for v in s):
+                    reason = f"non-finite state at t = {t + dt:.3f} s"
+                elif s[7] * s[7] + s[8] * s[8] > 0.5:
+                    reason = f"tilt beyond 90 deg at t = {t + dt:.3f} s"
+                else:
+                    reason = f"position error beyond {DIVERGENCE_ERROR_M:.0f} m at t = {t + dt:.3f} s"
+                if (k + 1) % rec_every != 0:
+                    states.append(s)
+                    exts.append(ext)
+                    refs.append(ref.position_m)
+                n_done = k + 1
+                break
+
+    finally:
+        if gc_was_enabled:
+            gc.enable()
 
     t_s = np.arange(len(states), dtype=float) * (dt * rec_every)
     if status is ExitStatus.DIVERGED:
         t_s[-1] = n_done * dt
-    record = make_record(params, t_s, np.array(states), np.array(exts), np.array(refs))
+    # Lists of tuples -> arrays: fromiter over a flat chain is several times faster than
+    # np.array's type inference on a list of sequences.
+    n_rec = len(states)
+    states_a = np.fromiter(chain.from_iterable(states), dtype=np.float64, count=n_rec * STATE_SIZE)
+    exts_a = (np.fromiter(chain.from_iterable(exts), dtype=np.float64, count=n_rec * len(External._fields))
+              if wind is not None else np.zeros(n_rec * len(External._fields)))
+    refs_a = np.fromiter(chain.from_iterable(refs), dtype=np.float64, count=n_rec * 3)
+    record = make_record(params, t_s, states_a.reshape(n_rec, STATE_SIZE),
+                         exts_a.reshape(n_rec, len(External._fields)), refs_a.reshape(n_rec, 3))
     record.meta.update({
         "controller": getattr(controller, "name", type(controller).__name__),
         "wind": getattr(wind, "name", "none") if wind is not None else "none",

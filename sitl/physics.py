@@ -132,6 +132,11 @@ class Physics:
         """
         _step_many(self._consts, state, motor_cmd_N, ext)
 
+    def step_one(self, state: np.ndarray, f1: float, f2: float, f3: float, f4: float,
+                 ext: np.ndarray) -> None:
+        """``step_inplace`` for one vehicle (``state`` (17, 1), ``ext`` (7, 1)), commands as floats."""
+        _step_one(self._consts, state, f1, f2, f3, f4, ext)
+
     def step(self, state: tuple, motor_cmd_N, ext=NO_EXTERNAL) -> tuple:
         """Advance ``state`` by one step of ``dt_s``; pure (returns a new state tuple).
 
@@ -213,6 +218,13 @@ def _vehicle_step(c, s, cmd, ext, i):
 def _step_many_py(c, s, cmd, ext):
     for i in range(s.shape[1]):
         _vehicle_step(c, s, cmd, ext, i)
+
+
+def _step_one_py(c, s, f1, f2, f3, f4, ext):
+    """One vehicle, commands as plain floats: the cheapest call from Python's hot loop."""
+    cmd = np.empty((4, 1))
+    cmd[0, 0], cmd[1, 0], cmd[2, 0], cmd[3, 0] = f1, f2, f3, f4
+    _vehicle_step(c, s, cmd, ext, 0)
 
 
 def _rk4(c, state, w0, wm, w1, ext):
@@ -337,9 +349,11 @@ def _rk4(c, state, w0, wm, w1, ext):
 # to the bit whether it flies alone or in a batch.
 if os.environ.get("MAVQUAD_NO_JIT", "") not in ("", "0"):
     _step_many = _step_many_py
+    _step_one = _step_one_py
 else:
     import numba
 
     _rk4 = numba.njit(cache=True)(_rk4)
     _vehicle_step = numba.njit(cache=True)(_vehicle_step)
     _step_many = numba.njit(cache=True)(_step_many_py)
+    _step_one = numba.njit(cache=True)(_step_one_py)

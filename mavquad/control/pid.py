@@ -49,6 +49,9 @@ class PIDGains:
             raise ValueError(f"max_tilt_deg must be in (0, 90), got {self.max_tilt_deg}")
 
 
+_MIN_VERTICAL_FRACTION = 0.05
+
+
 def _triple(v) -> tuple:
     return tuple(float(a) for a in v) if isinstance(v, tuple) and len(v) == 3 else (float(v[0] if isinstance(v, tuple) else v),) * 3
 
@@ -98,7 +101,10 @@ class PIDController:
         # (P2), derivative on the velocity error (zero reference velocity for a step).
         ux = kpx * ex + kix * self._ix + kdx * (rvx - vx) + rax
         uy = kpy * ey + kiy * self._iy + kdy * (rvy - vy) + ray
-        gz = kpz * ez + kiz * self._iz + kdz * (rvz - vz) + raz + self.params.g_m_s2
+        gz_cmd = kpz * ez + kiz * self._iz + kdz * (rvz - vz) + raz + self.params.g_m_s2
+        # Rotors only push up: a descent asking for more than free fall (az + g < 0) would
+        # flip atan2 to a 180° pitch. Floor the vertical specific force at 5% of g instead.
+        gz = xp.maximum(gz_cmd, _MIN_VERTICAL_FRACTION * self.params.g_m_s2)
         # (C10) with heading psi_des: exact inversion of (M1) for the desired attitude (P3).
         psi_d = ref.yaw_rad
         cpsi, spsi = xp.cos(psi_d), xp.sin(psi_d)
@@ -110,7 +116,7 @@ class PIDController:
         # (P4) thrust with the measured attitude; the cosine is floored so that a large
         # tilt cannot ask for unbounded thrust.
         thrust = xp.maximum(self.params.mass_kg * gz / xp.maximum(cos_phi * cos_theta, 0.2), 0.0)
-        limited = (phi_c != phi_d) | (theta_c != theta_d)
+        limited = (phi_c != phi_d) | (theta_c != theta_d) | (gz != gz_cmd)
         if self.thrust_max_N is not None:
             capped = xp.minimum(thrust, self.thrust_max_N)
             limited = limited | (capped != thrust)
