@@ -192,13 +192,18 @@ def fly(controller, scenario: Scenario = Scenario()) -> Result:
                     refs.append(ref.position_m)
                 n_done = k + 1
                 break
-
+        else:
+            if n_steps % rec_every != 0:
+                # The final state is always in the record, even off the recording grid.
+                states.append(s)
+                exts.append(ext)
+                refs.append(ref.position_m)
     finally:
         if gc_was_enabled:
             gc.enable()
 
     t_s = np.arange(len(states), dtype=float) * (dt * rec_every)
-    if status is ExitStatus.DIVERGED:
+    if status is ExitStatus.DIVERGED or n_steps % rec_every != 0:
         t_s[-1] = n_done * dt
     # Lists of tuples -> arrays: fromiter over a flat chain is several times faster than
     # np.array's type inference on a list of sequences.

@@ -205,3 +205,11 @@ def test_waypoint_schedule(record_every):
 def test_first_waypoint_must_start_at_zero():
     with pytest.raises(ValueError):
         fly(PIDController(P), Scenario(waypoints=(Waypoint((1.0, 1.0, 1.0), 1.0),), duration_s=0.1))
+
+
+def test_record_always_ends_with_the_final_state():
+    # 1,005 steps recorded every 10: samples at 0, 10, ..., 1000 steps and the final 1005th.
+    r = fly(PIDController(P), Scenario(duration_s=1.005, record_every=10))
+    assert r.record.t_s[-1] == pytest.approx(1.005, abs=1e-12)
+    np.testing.assert_array_equal(r.record.position_m[-1], r.final_state[:3])
+    assert len(r.record) == 102
