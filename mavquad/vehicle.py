@@ -91,12 +91,18 @@ def wrench_from_motor_forces(params: QuadrotorParams, f1, f2, f3, f4):
 
     Returns ``(T, U_phi, U_theta, U_psi)`` in N and N·m (FLU body frame).
     """
-    l = params.arm_length_m
-    c = params.km_N_m_s2 / params.kf_N_s2
+    return mixer_wrench(params.arm_length_m, params.km_N_m_s2 / params.kf_N_s2, f1, f2, f3, f4)
+
+
+def mixer_wrench(arm_length_m, yaw_moment_ratio_m, f1, f2, f3, f4):
+    """Eqs (3)–(5) on plain numbers: ``(T, U_phi, U_theta, U_psi)`` from the motor forces.
+
+    Parameter-object-free so the compiled physics kernel can use the very same lines.
+    """
     thrust = f1 + f2 + f3 + f4
-    u_phi = (f4 - f2) * l  # (3)
-    u_theta = (f3 - f1) * l  # (4)
-    u_psi = c * (f2 + f4 - f1 - f3)  # (5)
+    u_phi = (f4 - f2) * arm_length_m  # (3)
+    u_theta = (f3 - f1) * arm_length_m  # (4)
+    u_psi = yaw_moment_ratio_m * (f2 + f4 - f1 - f3)  # (5)
     return thrust, u_phi, u_theta, u_psi
 
 

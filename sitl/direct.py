@@ -99,7 +99,7 @@ def state_for_controller(t: float, s) -> State:
                  euler_from_quaternion(qw, qx, qy, qz), (s[10], s[11], s[12]))
 
 
-def _reference_schedule(scenario: Scenario, n_steps: int):
+def _reference_schedule(scenario: Scenario):
     """(step index at which each waypoint starts, its Reference), in time order."""
     out = []
     for w in sorted(scenario.waypoints, key=lambda w: w.start_s):
@@ -119,7 +119,7 @@ def fly(controller, scenario: Scenario = Scenario()) -> Result:
     initial = [float(v) for v in (scenario.initial_state or hover_state(params))]
     if len(initial) != STATE_SIZE:
         raise ValueError(f"initial_state must have {STATE_SIZE} values")
-    schedule = _reference_schedule(scenario, n_steps)
+    schedule = _reference_schedule(scenario)
     wind = scenario.wind
     ctrl_every = int(scenario.control_period_steps)
     rec_every = int(scenario.record_every)
@@ -186,24 +186,20 @@ def fly(controller, scenario: Scenario = Scenario()) -> Result:
                     reason = f"tilt beyond 90 deg at t = {t + dt:.3f} s"
                 else:
                     reason = f"position error beyond {DIVERGENCE_ERROR_M:.0f} m at t = {t + dt:.3f} s"
-                if (k + 1) % rec_every != 0:
-                    states.append(s)
-                    exts.append(ext)
-                    refs.append(ref.position_m)
                 n_done = k + 1
                 break
-        else:
-            if n_steps % rec_every != 0:
-                # The final state is always in the record, even off the recording grid.
-                states.append(s)
-                exts.append(ext)
-                refs.append(ref.position_m)
     finally:
         if gc_was_enabled:
             gc.enable()
+    off_grid = n_done % rec_every != 0
+    if off_grid:
+        # The last state (final or diverged) is always in the record, even off the grid.
+        states.append(s)
+        exts.append(ext)
+        refs.append(ref.position_m)
 
     t_s = np.arange(len(states), dtype=float) * (dt * rec_every)
-    if status is ExitStatus.DIVERGED or n_steps % rec_every != 0:
+    if off_grid:
         t_s[-1] = n_done * dt
     # Lists of tuples -> arrays: fromiter over a flat chain is several times faster than
     # np.array's type inference on a list of sequences.

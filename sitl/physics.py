@@ -26,7 +26,7 @@ from typing import NamedTuple
 
 import numpy as np
 
-from mavquad.vehicle import QuadrotorParams
+from mavquad.vehicle import QuadrotorParams, mixer_wrench
 
 STATE_FIELDS = (
     "x", "y", "z",  # position, world ENU [m]
@@ -171,27 +171,23 @@ def _vehicle_step(c, s, cmd, ext, i):
     l, cyaw = c[1], c[2]
     if lag > 0.0:
         # Rotor speed w(t) = w_c + (w_0 - w_c) e^(-t/tau), forces F = kf w^2, sampled at the
-        # RK4 stage times: the motor's exact response to a held command.
-        kf = c[22]
+        # RK4 stage times t, t + h/2, t + h: the motor's exact response to a held command.
+        kf, e_half, e_full = c[22], c[20], c[21]
         wc1, wc2, wc3, wc4 = math.sqrt(c1 / kf), math.sqrt(c2 / kf), math.sqrt(c3 / kf), math.sqrt(c4 / kf)
         d1 = math.sqrt(s[13, i] / kf) - wc1
         d2 = math.sqrt(s[14, i] / kf) - wc2
         d3 = math.sqrt(s[15, i] / kf) - wc3
         d4 = math.sqrt(s[16, i] / kf) - wc4
-        f1, f2, f3, f4 = s[13, i], s[14, i], s[15, i], s[16, i]
-        w0 = (f1 + f2 + f3 + f4, (f4 - f2) * l, (f3 - f1) * l, cyaw * (f2 + f4 - f1 - f3))
-        e = c[20]
-        f1, f2 = kf * (wc1 + d1 * e) * (wc1 + d1 * e), kf * (wc2 + d2 * e) * (wc2 + d2 * e)
-        f3, f4 = kf * (wc3 + d3 * e) * (wc3 + d3 * e), kf * (wc4 + d4 * e) * (wc4 + d4 * e)
-        wm = (f1 + f2 + f3 + f4, (f4 - f2) * l, (f3 - f1) * l, cyaw * (f2 + f4 - f1 - f3))
-        e = c[21]
-        f1, f2 = kf * (wc1 + d1 * e) * (wc1 + d1 * e), kf * (wc2 + d2 * e) * (wc2 + d2 * e)
-        f3, f4 = kf * (wc3 + d3 * e) * (wc3 + d3 * e), kf * (wc4 + d4 * e) * (wc4 + d4 * e)
-        w1 = (f1 + f2 + f3 + f4, (f4 - f2) * l, (f3 - f1) * l, cyaw * (f2 + f4 - f1 - f3))
+        w0 = _mixer_wrench(l, cyaw, s[13, i], s[14, i], s[15, i], s[16, i])
+        wm = _mixer_wrench(l, cyaw, _lag_force(kf, wc1, d1, e_half), _lag_force(kf, wc2, d2, e_half),
+                           _lag_force(kf, wc3, d3, e_half), _lag_force(kf, wc4, d4, e_half))
+        f1, f2 = _lag_force(kf, wc1, d1, e_full), _lag_force(kf, wc2, d2, e_full)
+        f3, f4 = _lag_force(kf, wc3, d3, e_full), _lag_force(kf, wc4, d4, e_full)
+        w1 = _mixer_wrench(l, cyaw, f1, f2, f3, f4)
     else:
         # Ideal motors: the actual forces are the commands, constant over the step.
         f1, f2, f3, f4 = c1, c2, c3, c4
-        w0 = (f1 + f2 + f3 + f4, (f4 - f2) * l, (f3 - f1) * l, cyaw * (f2 + f4 - f1 - f3))
+        w0 = _mixer_wrench(l, cyaw, f1, f2, f3, f4)
         wm = w0
         w1 = w0
     st = (s[0, i], s[1, i], s[2, i], s[3, i], s[4, i], s[5, i], s[6, i], s[7, i], s[8, i], s[9, i],
@@ -213,6 +209,12 @@ def _vehicle_step(c, s, cmd, ext, i):
                 s[k, i] = 0.0
         elif s[5, i] < 0.0:
             s[5, i] = 0.0
+
+
+def _lag_force(kf, w_c, w0_minus_wc, decay):
+    """Motor force kf w^2 at rotor speed w = w_c + (w_0 - w_c) * decay."""
+    w = w_c + w0_minus_wc * decay
+    return kf * w * w
 
 
 def _step_many_py(c, s, cmd, ext):
@@ -347,6 +349,8 @@ def _rk4(c, state, w0, wm, w1, ext):
 # asked for plain Python (MAVQUAD_NO_JIT=1: for debugging, profiling and coverage). Both run
 # the source above; IEEE arithmetic without fast-math makes every vehicle's result the same
 # to the bit whether it flies alone or in a batch.
+_mixer_wrench = mixer_wrench
+
 if os.environ.get("MAVQUAD_NO_JIT", "") not in ("", "0"):
     _step_many = _step_many_py
     _step_one = _step_one_py
@@ -354,6 +358,8 @@ else:
     import numba
 
     _rk4 = numba.njit(cache=True)(_rk4)
+    _mixer_wrench = numba.njit(cache=True)(mixer_wrench)
+    _lag_force = numba.njit(cache=True)(_lag_force)
     _vehicle_step = numba.njit(cache=True)(_vehicle_step)
     _step_many = numba.njit(cache=True)(_step_many_py)
     _step_one = numba.njit(cache=True)(_step_one_py)

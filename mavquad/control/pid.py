@@ -12,11 +12,9 @@ import math
 from dataclasses import dataclass, fields
 from typing import Optional
 
-import numpy as np
-
-from mavquad._xp import ARRAY, FLOAT, backend
+from mavquad._xp import backend
 from mavquad.control.types import AttitudeTarget, Reference, State, Wrench
-from mavquad.frames import euler_from_quaternion, quaternion_from_euler
+from mavquad.frames import euler_from_quaternion, euler_rates_from_body_rates, quaternion_from_euler
 from mavquad.vehicle import QuadrotorParams
 
 
@@ -53,7 +51,10 @@ _MIN_VERTICAL_FRACTION = 0.05
 
 
 def _triple(v) -> tuple:
-    return tuple(float(a) for a in v) if isinstance(v, tuple) and len(v) == 3 else (float(v[0] if isinstance(v, tuple) else v),) * 3
+    """A per-axis gain (x, y, z) from one number, a 1-tuple or a 3-tuple."""
+    if isinstance(v, tuple):
+        return tuple(float(a) for a in v) if len(v) == 3 else (float(v[0]),) * 3
+    return (float(v),) * 3
 
 
 class PIDController:
@@ -90,7 +91,7 @@ class PIDController:
         self.limited = False  # a tilt or thrust limit was active at the last update
 
     # -- position part: (P1)-(P4) -------------------------------------------------------
-    def _position(self, t: float, state: State, ref: Reference, xp, cos_phi, cos_theta):
+    def _position(self, t: float, state: State, ref: Reference, xp):
         (kpx, kpy, kpz), (kix, kiy, kiz), (kdx, kdy, kdz), (imx, imy, imz), tilt_max = self._pos_gains
         x, y, z = state.position_m
         vx, vy, vz = state.velocity_m_s
@@ -115,7 +116,9 @@ class PIDController:
         theta_c = xp.clip(theta_d, -tilt_max, tilt_max)
         # (P4) thrust with the measured attitude; the cosine is floored so that a large
         # tilt cannot ask for unbounded thrust.
-        thrust = xp.maximum(self.params.mass_kg * gz / xp.maximum(cos_phi * cos_theta, 0.2), 0.0)
+        phi, theta, _ = state.euler_rad
+        tilt_cos = xp.maximum(xp.cos(phi) * xp.cos(theta), 0.2)
+        thrust = xp.maximum(self.params.mass_kg * gz / tilt_cos, 0.0)
         limited = (phi_c != phi_d) | (theta_c != theta_d) | (gz != gz_cmd)
         if self.thrust_max_N is not None:
             capped = xp.minimum(thrust, self.thrust_max_N)
@@ -132,15 +135,11 @@ class PIDController:
         return thrust, phi_c, theta_c, psi_d
 
     # -- attitude part: (P5) ------------------------------------------------------------
-    def _attitude(self, t: float, state: State, phi_d, theta_d, psi_d, xp, sin_phi, cos_phi, cos_theta):
+    def _attitude(self, t: float, state: State, phi_d, theta_d, psi_d, xp):
         kp_r, ki_r, kd_r, kp_p, ki_p, kd_p, kp_y, kd_y, ilim = self._att_gains
         phi, theta, psi = state.euler_rad
-        pr, qr, rr = state.body_rates_rad_s
         # Euler rates from body rates, eq (6), for the derivative terms.
-        sqcr = sin_phi * qr + cos_phi * rr
-        phidot = pr + sqcr * xp.sin(theta) / cos_theta
-        thetadot = cos_phi * qr - sin_phi * rr
-        psidot = sqcr / cos_theta
+        phidot, thetadot, psidot = euler_rates_from_body_rates(phi, theta, *state.body_rates_rad_s)
         e_phi = phi_d - phi
         e_theta = theta_d - theta
         e_psi = xp.wrap_pi(psi_d - psi)
@@ -158,25 +157,19 @@ class PIDController:
     # -- the contract -------------------------------------------------------------------
     def update(self, t: float, state: State, reference: Reference) -> Wrench:
         """Direct mode: thrust [N] and body torques [N m] for the physics."""
-        phi, theta, _ = state.euler_rad
-        xp = ARRAY if isinstance(phi, np.ndarray) else FLOAT
-        sin_phi, cos_phi, cos_theta = xp.sin(phi), xp.cos(phi), xp.cos(theta)
-        thrust, phi_d, theta_d, psi_d = self._position(t, state, reference, xp, cos_phi, cos_theta)
+        xp = backend(state.position_m[0])
+        thrust, phi_d, theta_d, psi_d = self._position(t, state, reference, xp)
         self._t_prev = t
-        return Wrench(thrust, self._attitude(t, state, phi_d, theta_d, psi_d, xp, sin_phi, cos_phi, cos_theta))
+        return Wrench(thrust, self._attitude(t, state, phi_d, theta_d, psi_d, xp))
 
     def position_loop(self, t: float, state: State, reference: Reference) -> AttitudeTarget:
         """Offboard ``attitude`` interface: the position part alone (P1)–(P4)."""
-        phi, theta, _ = state.euler_rad
-        xp = backend(phi)
-        thrust, phi_d, theta_d, psi_d = self._position(t, state, reference, xp, xp.cos(phi), xp.cos(theta))
+        thrust, phi_d, theta_d, psi_d = self._position(t, state, reference, backend(state.position_m[0]))
         self._t_prev = t
         return AttitudeTarget(thrust, quaternion_from_euler(phi_d, theta_d, psi_d))
 
     def attitude_loop(self, t: float, state: State, target: AttitudeTarget) -> Wrench:
         """The attitude part alone (P5): torques that track ``target``."""
         phi_d, theta_d, psi_d = euler_from_quaternion(*target.attitude_q)
-        phi, theta, _ = state.euler_rad
-        xp = backend(phi)
-        torque = self._attitude(t, state, phi_d, theta_d, psi_d, xp, xp.sin(phi), xp.cos(phi), xp.cos(theta))
+        torque = self._attitude(t, state, phi_d, theta_d, psi_d, backend(state.position_m[0]))
         return Wrench(target.thrust_N, torque)
