@@ -2,6 +2,7 @@
 
 ``mavquad sim``: the direct, in-process runner (a controller flying the thesis quadrotor
 with no MAVLink), reporting metrics and optionally writing time series and figures.
+``mavquad sitl``: the built-in PX4-like SITL (``sitl/cli.py``, also ``python -m sitl``).
 """
 
 from __future__ import annotations
@@ -69,7 +70,22 @@ def build_parser() -> argparse.ArgumentParser:
                      help="write record.csv, record.npz, metrics.json and PNG figures here")
     sim.add_argument("--json", action="store_true", help="print the metrics as one JSON object")
     sim.set_defaults(func=cmd_sim)
+
+    from sitl.cli import add_arguments as add_sitl_arguments
+
+    sitl = sub.add_parser(
+        "sitl", help="run the built-in PX4-like SITL quadrotor (MAVLink on PX4 SITL's ports)",
+        description="Run the built-in PX4-like SITL: the thesis quadrotor behind a MAVLink endpoint that "
+                    "MAVSDK, pymavlink and ground stations fly as a PX4 vehicle. Ctrl-C stops it.")
+    add_sitl_arguments(sitl)
+    sitl.set_defaults(func=cmd_sitl)
     return parser
+
+
+def cmd_sitl(args: argparse.Namespace) -> int:
+    from sitl.cli import run
+
+    return run(args)
 
 
 def make_controller(name: str, params, thrust_max_N: Optional[float] = None):

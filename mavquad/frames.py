@@ -221,3 +221,36 @@ def euler_thesis_to_mavlink(phi, theta, psi):
 def euler_mavlink_to_thesis(roll, pitch, yaw):
     """MAVLink (roll, pitch, yaw) of FRD w.r.t. NED -> thesis (phi, theta, psi); psi in (-pi, pi]."""
     return roll, -pitch, _wrap_pi(0.5 * math.pi - yaw)
+
+
+# ---------------------------------------------------------------------------------------
+# LOCAL_NED <-> WGS-84 around a reference point (PX4's MapProjection, azimuthal equidistant)
+# ---------------------------------------------------------------------------------------
+
+EARTH_RADIUS_M = 6371000.0  # PX4 CONSTANTS_RADIUS_OF_EARTH
+
+
+def geodetic_from_ned(north_m, east_m, ref_lat_deg, ref_lon_deg):
+    """Local NED north/east [m] -> (lat, lon) [deg] around the reference (PX4 MapProjection::reproject)."""
+    lat0, lon0 = math.radians(ref_lat_deg), math.radians(ref_lon_deg)
+    x, y = north_m / EARTH_RADIUS_M, east_m / EARTH_RADIUS_M
+    c = math.sqrt(x * x + y * y)
+    if c < 1e-15:
+        return ref_lat_deg, ref_lon_deg
+    sin_c, cos_c = math.sin(c), math.cos(c)
+    lat = math.asin(cos_c * math.sin(lat0) + x * sin_c * math.cos(lat0) / c)
+    lon = lon0 + math.atan2(y * sin_c, c * math.cos(lat0) * cos_c - x * math.sin(lat0) * sin_c)
+    return math.degrees(lat), math.degrees(lon)
+
+
+def ned_from_geodetic(lat_deg, lon_deg, ref_lat_deg, ref_lon_deg):
+    """(lat, lon) [deg] -> local NED (north, east) [m] around the reference (PX4 MapProjection::project)."""
+    lat0, lon0 = math.radians(ref_lat_deg), math.radians(ref_lon_deg)
+    lat, lon = math.radians(lat_deg), math.radians(lon_deg)
+    cos_d_lon = math.cos(lon - lon0)
+    arg = max(-1.0, min(1.0, math.sin(lat0) * math.sin(lat) + math.cos(lat0) * math.cos(lat) * cos_d_lon))
+    c = math.acos(arg)
+    k = c / math.sin(c) if abs(c) > 1e-12 else 1.0
+    north = k * (math.cos(lat0) * math.sin(lat) - math.sin(lat0) * math.cos(lat) * cos_d_lon) * EARTH_RADIUS_M
+    east = k * math.cos(lat) * math.sin(lon - lon0) * EARTH_RADIUS_M
+    return north, east

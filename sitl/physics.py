@@ -137,6 +137,11 @@ class Physics:
         """``step_inplace`` for one vehicle (``state`` (17, 1), ``ext`` (7, 1)), commands as floats."""
         _step_one(self._consts, state, f1, f2, f3, f4, ext)
 
+    def step_one_n(self, state: np.ndarray, f1: float, f2: float, f3: float, f4: float,
+                   ext: np.ndarray, n: int) -> None:
+        """``n`` calls of ``step_one`` with the same command and disturbance, in one call."""
+        _step_one_n(self._consts, state, f1, f2, f3, f4, ext, n)
+
     def step(self, state: tuple, motor_cmd_N, ext=NO_EXTERNAL) -> tuple:
         """Advance ``state`` by one step of ``dt_s``; pure (returns a new state tuple).
 
@@ -227,6 +232,14 @@ def _step_one_py(c, s, f1, f2, f3, f4, ext):
     cmd = np.empty((4, 1))
     cmd[0, 0], cmd[1, 0], cmd[2, 0], cmd[3, 0] = f1, f2, f3, f4
     _vehicle_step(c, s, cmd, ext, 0)
+
+
+def _step_one_n_py(c, s, f1, f2, f3, f4, ext, n):
+    """``n`` steps of one vehicle with the command held (a controller slower than the physics)."""
+    cmd = np.empty((4, 1))
+    cmd[0, 0], cmd[1, 0], cmd[2, 0], cmd[3, 0] = f1, f2, f3, f4
+    for _ in range(n):
+        _vehicle_step(c, s, cmd, ext, 0)
 
 
 def _rk4(c, state, w0, wm, w1, ext):
@@ -354,6 +367,7 @@ _mixer_wrench = mixer_wrench
 if os.environ.get("MAVQUAD_NO_JIT", "") not in ("", "0"):
     _step_many = _step_many_py
     _step_one = _step_one_py
+    _step_one_n = _step_one_n_py
 else:
     import numba
 
@@ -363,3 +377,4 @@ else:
     _vehicle_step = numba.njit(cache=True)(_vehicle_step)
     _step_many = numba.njit(cache=True)(_step_many_py)
     _step_one = numba.njit(cache=True)(_step_one_py)
+    _step_one_n = numba.njit(cache=True)(_step_one_n_py)

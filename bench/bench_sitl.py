@@ -1,0 +1,204 @@
+"""Benchmark: how much faster than real time the built-in SITL flies over MAVLink.
+
+Lockstep (the issue's target: a 60 s flight at least 20x faster than real time): the SITL
+runs as its own process (``python -m sitl --lockstep``, as the bridge will start it); a
+pymavlink client plays the bridge: it streams one SET_POSITION_TARGET_LOCAL_NED per 4 ms
+step and waits for the step's ODOMETRY before the next, arms, takes off, switches to
+OFFBOARD, flies a square for the rest of the flight and lands. The figure printed is
+simulated seconds per wall-clock second for the whole flight, MAVLink both ways included.
+
+Also measured in the same run: the vehicle alone (physics + PX4-like autopilot, no MAVLink)
+and the realtime clock at a high ``--speedup`` (the speed the SITL sustains on this machine).
+
+    python bench/bench_sitl.py            # 60 s flight
+    python bench/bench_sitl.py --quick    # 20 s flight
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import os
+import subprocess
+import sys
+import time
+
+os.environ.setdefault("MAVLINK20", "1")
+
+from pymavlink import mavutil  # noqa: E402
+
+MASK_POSITION = 0x9F8  # position + yaw (MAVSDK's set_position_ned)
+INSTANCE = 11
+
+
+class _Conn:
+    """A bare UDP endpoint with a pymavlink codec: bind, reply to whoever talks to us.
+
+    (pymavlink's ``recv_match`` costs far more per message than the SITL's whole step; the
+    bridge reads its socket the same way.)
+    """
+
+    def __init__(self, port: int) -> None:
+        import socket
+
+        from pymavlink.dialects.v20 import common as mavlink
+
+        self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        self.sock.bind(("127.0.0.1", port))
+        self.sock.settimeout(5.0)
+        self.peer = None
+        self.mav = mavlink.MAVLink(self, 245, 190)
+        self.mav.robust_parsing = True
+        self.pending = []
+
+    def write(self, buf: bytes) -> None:
+        if self.peer is not None:
+            self.sock.sendto(buf, self.peer)
+
+    def recv_match(self, blocking=True, timeout=5.0):
+        while not self.pending:
+            try:
+                data, self.peer = self.sock.recvfrom(65535)
+            except OSError:
+                return None
+            self.pending.extend(self.mav.parse_buffer(data) or ())
+        return self.pending.pop(0)
+
+    def wait_heartbeat(self, timeout=10.0):
+        t_end = time.monotonic() + timeout
+        while time.monotonic() < t_end:
+            m = self.recv_match()
+            if m is not None and m.get_type() == "HEARTBEAT":
+                return m
+        return None
+
+
+class LockstepClient:
+    """The bridge's side of lockstep: one setpoint per step, then wait for the step's ODOMETRY."""
+
+    def __init__(self, port: int, step_ms: int = 4) -> None:
+        self.conn = _Conn(port)
+        self.step_ms = step_ms
+        self.t_ms = 0
+        self.setpoint = (0.0, 0.0, 0.0, 0.0)
+        self.last = {}
+        self.target = 1
+
+    def wait_heartbeat(self, timeout_s: float = 10.0) -> None:
+        hb = self.conn.wait_heartbeat(timeout=timeout_s)
+        if hb is None:
+            raise RuntimeError("no heartbeat from the SITL")
+        self.target = hb.get_srcSystem()
+
+    def step(self) -> None:
+        n, e, d, yaw = self.setpoint
+        self.conn.mav.set_position_target_local_ned_send(self.t_ms, self.target, 1, 1, MASK_POSITION, n, e, d,
+                                                         0, 0, 0, 0, 0, 0, yaw, 0)
+        target = self.t_ms + self.step_ms
+        deadline = time.monotonic() + 5.0
+        while True:
+            m = self.conn.recv_match(blocking=True, timeout=5.0)
+            if m is None or time.monotonic() > deadline:
+                raise RuntimeError(f"the SITL stopped stepping at t = {self.t_ms} ms")
+            self.last[m.get_type()] = m
+            if m.get_type() == "ODOMETRY" and m.time_usec >= target * 1000:
+                self.t_ms = m.time_usec // 1000
+                return
+
+    def command(self, cmd: int, *params: float) -> int:
+        p = list(params) + [math.nan] * (7 - len(params))
+        self.last.pop("COMMAND_ACK", None)
+        self.conn.mav.command_long_send(self.target, 1, cmd, 0, *p)
+        for _ in range(50):
+            self.step()
+            ack = self.last.get("COMMAND_ACK")
+            if ack is not None and ack.command == cmd:
+                return ack.result
+        raise RuntimeError(f"no ACK for command {cmd}")
+
+    def mode(self) -> str:
+        hb = self.last.get("HEARTBEAT")
+        return mavutil.interpret_px4_mode(hb.base_mode, hb.custom_mode) if hb else "?"
+
+
+TRIMMED_STREAMS = (30, 31, 32, 33, 105, 141, 83, 85, 245, 1, 147, 242, 2, 74, 24)
+
+
+def fly_lockstep(duration_s: float, trim_streams: bool = False) -> dict:
+    log = open(os.path.join(os.path.dirname(os.path.abspath(__file__)), "bench_sitl.log"), "w")
+    proc = subprocess.Popen([sys.executable, "-m", "sitl", "--lockstep", "--instance", str(INSTANCE), "--no-gcs"],
+                            stdout=subprocess.DEVNULL, stderr=log)
+    try:
+        c = LockstepClient(14540 + INSTANCE)
+        c.wait_heartbeat()  # the idle heartbeat; from then on udpin replies to the SITL's port
+        wall0 = time.perf_counter()
+        c.setpoint = (0.0, 0.0, -2.5, 0.0)
+        for _ in range(10):
+            c.step()
+        if trim_streams:
+            # The bridge needs only the per-step ODOMETRY, HEARTBEAT and ACKs: switch the rest off.
+            for msg_id in TRIMMED_STREAMS:
+                assert c.command(511, msg_id, -1) == 0, f"SET_MESSAGE_INTERVAL {msg_id} refused"
+        assert c.command(400, 1) == 0, "arm refused"
+        assert c.command(176, 1 | 128, 6, 0) == 0, "offboard refused"
+        square = [(0.0, 0.0), (3.0, 0.0), (3.0, 3.0), (0.0, 3.0)]
+        steps = int(duration_s * 1000 / c.step_ms)
+        for k in range(steps):
+            n, e = square[(k * c.step_ms // 5000) % 4]
+            c.setpoint = (n, e, -2.5, 0.0)
+            c.step()
+        wall = time.perf_counter() - wall0
+        pos = c.last.get("LOCAL_POSITION_NED")
+        sim_s = c.t_ms / 1000.0
+        c.conn.sock.close()
+        return dict(sim_s=sim_s, wall_s=wall, ratio=sim_s / wall, mode=c.mode(),
+                    final_position_ned=(round(pos.x, 2), round(pos.y, 2), round(pos.z, 2)) if pos else None)
+    finally:
+        proc.terminate()
+        proc.wait(5)
+
+
+def vehicle_only(duration_s: float) -> float:
+    from pymavlink.dialects.v20 import common as m
+    from sitl.sim import SitlVehicle
+
+    v = SitlVehicle()
+    a = v.autopilot
+    v.advance_to(0.1)
+    a.command(v.t_s, m.MAV_CMD_COMPONENT_ARM_DISARM, (1, 0, 0, 0, 0, 0, 0))
+    a.command(v.t_s, m.MAV_CMD_NAV_TAKEOFF, (math.nan,) * 7)
+    t0 = time.perf_counter()
+    v.advance_to(duration_s)
+    return duration_s / (time.perf_counter() - t0)
+
+
+def realtime_sustained(speedup: float, wall_s: float) -> float:
+    from sitl.server import SitlConfig, SitlServer, px4_links
+    from sitl.sim import SitlVehicle
+
+    v = SitlVehicle()
+    srv = SitlServer(v, SitlConfig(links=px4_links(INSTANCE + 1, gcs=False), speedup=speedup)).start()
+    try:
+        time.sleep(wall_s)
+    finally:
+        srv.stop()
+    return v.t_s / wall_s
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--quick", action="store_true", help="20 s flight instead of 60 s")
+    args = ap.parse_args()
+    duration = 20.0 if args.quick else 60.0
+    print(f"vehicle alone (physics 1 kHz + autopilot 250 Hz, no MAVLink): {vehicle_only(duration):.1f}x real time")
+    print(f"realtime clock asked for x100, sustained for 3 s: {realtime_sustained(100.0, 3.0):.1f}x real time")
+    for trim in (False, True):
+        r = fly_lockstep(duration, trim_streams=trim)
+        what = "only the per-step ODOMETRY streamed" if trim else "PX4's onboard streams at default rates"
+        print(f"lockstep flight over MAVLink, 250 Hz setpoints, {what}: {r['sim_s']:.1f} s simulated in "
+              f"{r['wall_s']:.2f} s wall = {r['ratio']:.1f}x real time (target >= 20x); mode {r['mode']}, "
+              f"final NED {r['final_position_ned']}")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,190 @@
+"""The simulated vehicle behind the SITL: physics + wind + sensors + the PX4-like autopilot.
+
+Pure of I/O: no sockets, no clocks. ``SitlVehicle.advance_to(t)`` integrates the physics at
+1 kHz (``sitl/physics.py``), runs the autopilot every ``control_period_steps`` physics steps
+(250 Hz by default, the rate of PX4's SITL IMU and rate loop) on a state estimate made from
+the true state plus seeded sensor noise, and holds its motor commands in between. The
+server decides how simulation time relates to the wall clock.
+
+The physics is in the thesis frame (ENU / FLU); the autopilot and MAVLink in NED / FRD. The
+conversion is here, through ``mavquad/frames.py`` only.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import random
+from dataclasses import dataclass
+from typing import NamedTuple, Optional
+
+import numpy as np
+
+from mavquad.frames import (body_rates_flu_to_frd, body_flu_to_frd, geodetic_from_ned, position_enu_to_ned,
+                            quaternion_enu_flu_to_ned_frd, quaternion_from_euler, quaternion_multiply,
+                            quaternion_normalize, quaternion_rotate, quaternion_conjugate, velocity_enu_to_ned)
+from mavquad.vehicle import THESIS_QUADROTOR, QuadrotorParams
+from sitl.autopilot import Autopilot, Estimate
+from sitl.params import ParamStore, default_store
+from sitl.physics import Physics, rest_state
+from sitl.wind import NoWind, ConstantWind
+
+#: The SITL's default vehicle: the thesis quadrotor with a 20 ms rotor-speed lag (a real ESC
+#: and motor; the thesis's ideal actuators are the direct runner's default, not the SITL's).
+SITL_QUADROTOR = dataclasses.replace(THESIS_QUADROTOR, motor_time_constant_s=0.02, name="thesis-sitl")
+
+#: PX4 SITL's default home (Zurich, as PX4's gazebo worlds and jMAVSim).
+DEFAULT_HOME = (47.397742, 8.545594, 488.0)
+
+G_M_S2 = 9.80665
+
+
+@dataclass(frozen=True)
+class SensorNoise:
+    """Standard deviations of the estimate the autopilot and the telemetry see (seeded)."""
+
+    position_m: float = 0.0
+    velocity_m_s: float = 0.0
+    attitude_rad: float = 0.0
+    gyro_rad_s: float = 0.0
+    accel_m_s2: float = 0.0
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        for f in ("position_m", "velocity_m_s", "attitude_rad", "gyro_rad_s", "accel_m_s2"):
+            v = getattr(self, f)
+            if not (isinstance(v, (int, float)) and math.isfinite(v) and v >= 0):
+                raise ValueError(f"sensor noise {f} must be a finite number >= 0, got {v!r}")
+
+    @property
+    def any(self) -> bool:
+        return any((self.position_m, self.velocity_m_s, self.attitude_rad, self.gyro_rad_s, self.accel_m_s2))
+
+
+class Telemetry(NamedTuple):
+    """A snapshot for the MAVLink streams, in MAVLink's frames and units."""
+
+    t_s: float
+    position_ned: tuple
+    velocity_ned: tuple
+    q_ned_frd: tuple
+    rates_frd: tuple
+    accel_frd: tuple  # specific force, body FRD [m/s^2] (HIGHRES_IMU)
+    lat_deg: float
+    lon_deg: float
+    alt_amsl_m: float
+    motor_forces_N: tuple
+
+
+class SitlVehicle:
+    """One simulated PX4-like quadrotor. ``advance_to(t_s)`` moves it forward in time."""
+
+    def __init__(self, vehicle: QuadrotorParams = SITL_QUADROTOR, params: Optional[ParamStore] = None,
+                 wind=None, noise: SensorNoise = SensorNoise(), home=DEFAULT_HOME,
+                 physics_dt_s: float = 1e-3, control_period_steps: int = 4, ground: bool = True) -> None:
+        self.vehicle = vehicle
+        self.params = params if params is not None else default_store()
+        self.wind = wind if wind is not None else NoWind()
+        self.noise = noise
+        self.home = tuple(float(v) for v in home)
+        self.physics = Physics(vehicle, physics_dt_s, saturate=True, ground=ground)
+        self.dt_s = physics_dt_s
+        self._dt_us = int(round(physics_dt_s * 1e6))
+        if abs(self._dt_us - physics_dt_s * 1e6) > 1e-6:
+            raise ValueError(f"the physics step must be a whole number of microseconds, got {physics_dt_s!r}")
+        self.control_period_steps = int(control_period_steps)
+        self.autopilot = Autopilot(vehicle, self.params)
+        self.autopilot.home_alt_m = self.home[2]
+        self._rng = random.Random(noise.seed)
+        self._constant_ext = None
+        if isinstance(self.wind, (NoWind, ConstantWind)):
+            e = self.wind.external(0.0, None)
+            self._constant_ext = np.ascontiguousarray(np.array(e, dtype=float).reshape(7, 1))
+        self._ext = np.zeros((7, 1))
+        # Load (or compile) the physics kernels now, not on the first step of a realtime run.
+        scratch = np.ascontiguousarray(np.array(rest_state(vehicle), dtype=float).reshape(-1, 1))
+        self.physics.step_one_n(scratch, 0.0, 0.0, 0.0, 0.0, self._ext, 1)
+        self.physics.step_one(scratch, 0.0, 0.0, 0.0, 0.0, self._ext)
+        self.reset()
+
+    def reset(self) -> None:
+        self.state = np.ascontiguousarray(np.array(rest_state(self.vehicle), dtype=float).reshape(-1, 1))
+        self.steps = 0
+        self.autopilot.reset()
+        self._accel_world = (0.0, 0.0, 0.0)
+        self._motor_cmd = (0.0, 0.0, 0.0, 0.0)
+        self.estimate = self._estimate()
+        self._motor_cmd = self.autopilot.update(0.0, self.estimate)
+
+    @property
+    def t_s(self) -> float:
+        return self.steps * self.dt_s
+
+    @property
+    def t_us(self) -> int:
+        """Simulation time in whole microseconds, exact (no float rounding in timestamps)."""
+        return self.steps * self._dt_us
+
+    def truth(self) -> tuple:
+        """The true state in the physics' layout (ENU / FLU; see sitl.physics.STATE_FIELDS)."""
+        return tuple(self.state[:, 0].tolist())
+
+    def advance_to(self, t_s: float) -> None:
+        """Integrate up to ``t_s`` (to the nearest physics step), running the autopilot on its grid."""
+        target = int(round(t_s / self.dt_s))
+        k = self.control_period_steps
+        while self.steps < target:
+            n = min(k - self.steps % k, target - self.steps)
+            v0 = (self.state[3, 0], self.state[4, 0], self.state[5, 0])
+            f1, f2, f3, f4 = self._motor_cmd
+            if self._constant_ext is not None:
+                self.physics.step_one_n(self.state, f1, f2, f3, f4, self._constant_ext, n)
+                self.steps += n
+            else:
+                for _ in range(n):
+                    e = self.wind.external(self.t_s, self.truth())
+                    ext = self._ext
+                    for i in range(7):
+                        ext[i, 0] = e[i]
+                    self.physics.step_one(self.state, f1, f2, f3, f4, ext)
+                    self.steps += 1
+            h = n * self.dt_s
+            s = self.state
+            self._accel_world = ((s[3, 0] - v0[0]) / h, (s[4, 0] - v0[1]) / h, (s[5, 0] - v0[2]) / h)
+            if self.steps % k == 0:
+                self.estimate = self._estimate()
+                self._motor_cmd = self.autopilot.update(self.t_s, self.estimate)
+
+    def _estimate(self) -> Estimate:
+        s = self.state[:, 0]
+        pos = position_enu_to_ned(float(s[0]), float(s[1]), float(s[2]))
+        vel = velocity_enu_to_ned(float(s[3]), float(s[4]), float(s[5]))
+        q = quaternion_enu_flu_to_ned_frd(float(s[6]), float(s[7]), float(s[8]), float(s[9]))
+        rates = body_rates_flu_to_frd(float(s[10]), float(s[11]), float(s[12]))
+        n = self.noise
+        if n.any:
+            g = self._rng.gauss
+            pos = tuple(v + g(0.0, n.position_m) for v in pos) if n.position_m else pos
+            vel = tuple(v + g(0.0, n.velocity_m_s) for v in vel) if n.velocity_m_s else vel
+            rates = tuple(v + g(0.0, n.gyro_rad_s) for v in rates) if n.gyro_rad_s else rates
+            if n.attitude_rad:
+                dq = quaternion_from_euler(g(0.0, n.attitude_rad), g(0.0, n.attitude_rad), g(0.0, n.attitude_rad))
+                q = quaternion_normalize(*quaternion_multiply(q, dq))
+        return Estimate(self.t_s, pos, vel, q, rates)
+
+    def telemetry(self) -> Telemetry:
+        """What the MAVLink streams report now (the autopilot's estimate, plus IMU and GPS)."""
+        est = self.estimate
+        s = self.state[:, 0]
+        # Specific force = acceleration minus gravity, in the body frame (what an IMU measures).
+        ax, ay, az = self._accel_world
+        fw = (ax, ay, az + self.vehicle.g_m_s2)
+        qw, qx, qy, qz = float(s[6]), float(s[7]), float(s[8]), float(s[9])
+        f_flu = quaternion_rotate(*quaternion_conjugate(qw, qx, qy, qz), *fw)
+        acc = body_flu_to_frd(*f_flu)
+        if self.noise.accel_m_s2:
+            acc = tuple(v + self._rng.gauss(0.0, self.noise.accel_m_s2) for v in acc)
+        lat, lon = geodetic_from_ned(est.position_ned[0], est.position_ned[1], self.home[0], self.home[1])
+        return Telemetry(self.t_s, est.position_ned, est.velocity_ned, est.q_ned_frd, est.rates_frd, acc,
+                         lat, lon, self.home[2] - est.position_ned[2],
+                         tuple(float(v) for v in s[13:17]))
