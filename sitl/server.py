@@ -57,6 +57,7 @@ ONBOARD_STREAMS = {
     M.MAVLINK_MSG_ID_EXTENDED_SYS_STATE: 5.0, M.MAVLINK_MSG_ID_SYS_STATUS: 5.0,
     M.MAVLINK_MSG_ID_BATTERY_STATUS: 0.5, M.MAVLINK_MSG_ID_HOME_POSITION: 0.5, M.MAVLINK_MSG_ID_SYSTEM_TIME: 1.0,
     M.MAVLINK_MSG_ID_VFR_HUD: 10.0, M.MAVLINK_MSG_ID_GPS_RAW_INT: 10.0,
+    M.MAVLINK_MSG_ID_GPS_GLOBAL_ORIGIN: 1.0, M.MAVLINK_MSG_ID_SCALED_PRESSURE: 1.0,
 }
 NORMAL_STREAMS = {
     M.MAVLINK_MSG_ID_ATTITUDE: 15.0, M.MAVLINK_MSG_ID_ATTITUDE_QUATERNION: 10.0,
@@ -65,6 +66,7 @@ NORMAL_STREAMS = {
     M.MAVLINK_MSG_ID_POSITION_TARGET_LOCAL_NED: 1.5, M.MAVLINK_MSG_ID_EXTENDED_SYS_STATE: 1.0,
     M.MAVLINK_MSG_ID_SYS_STATUS: 1.0, M.MAVLINK_MSG_ID_BATTERY_STATUS: 0.5, M.MAVLINK_MSG_ID_HOME_POSITION: 0.5,
     M.MAVLINK_MSG_ID_SYSTEM_TIME: 1.0, M.MAVLINK_MSG_ID_VFR_HUD: 4.0, M.MAVLINK_MSG_ID_GPS_RAW_INT: 1.0,
+    M.MAVLINK_MSG_ID_GPS_GLOBAL_ORIGIN: 0.1, M.MAVLINK_MSG_ID_SCALED_PRESSURE: 1.0,
 }
 STREAM_SETS = {"onboard": ONBOARD_STREAMS, "normal": NORMAL_STREAMS}
 
@@ -811,9 +813,24 @@ def _build_gps_raw_int(srv, link, tel: Telemetry):
         int(round(tel.alt_amsl_m * 1000)), 500, 800, 100, 0, 0)
 
 
+def _pressure_hpa(alt_amsl_m: float) -> float:
+    """ISA barometric pressure at an altitude (what the simulated barometer reads)."""
+    return 1013.25 * (1.0 - 2.25577e-5 * alt_amsl_m) ** 5.25588
+
+
+def _build_scaled_pressure(srv, link, tel: Telemetry):
+    return link.mav.scaled_pressure_encode(_ms(srv), _pressure_hpa(tel.alt_amsl_m), 0.0, 2500, 0)
+
+
+def _build_gps_global_origin(srv, link, tel):
+    lat, lon, alt = srv.vehicle.home  # the EKF origin is where it booted, the home
+    return link.mav.gps_global_origin_encode(int(round(lat * 1e7)), int(round(lon * 1e7)), int(round(alt * 1000)),
+                                             _us(srv))
+
+
 def _build_highres_imu(srv, link, tel: Telemetry):
     alt = tel.alt_amsl_m
-    pressure_hpa = 1013.25 * (1.0 - 2.25577e-5 * alt) ** 5.25588
+    pressure_hpa = _pressure_hpa(alt)
     return link.mav.highres_imu_encode(_us(srv), *tel.accel_frd, *tel.rates_frd, 0.21, 0.0, 0.43,
                                        pressure_hpa, 0.0, alt, 25.0, 0x1FFF, 0)
 
@@ -922,6 +939,8 @@ _BUILDERS = {
     M.MAVLINK_MSG_ID_SYSTEM_TIME: _build_system_time,
     M.MAVLINK_MSG_ID_VFR_HUD: _build_vfr_hud,
     M.MAVLINK_MSG_ID_AUTOPILOT_VERSION: _build_autopilot_version,
+    M.MAVLINK_MSG_ID_GPS_GLOBAL_ORIGIN: _build_gps_global_origin,
+    M.MAVLINK_MSG_ID_SCALED_PRESSURE: _build_scaled_pressure,
 }
 
 _MAVLINK_COMMANDS = {

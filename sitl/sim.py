@@ -135,7 +135,8 @@ class SitlVehicle:
         k = self.control_period_steps
         while self.steps < target:
             n = min(k - self.steps % k, target - self.steps)
-            v0 = (self.state[3, 0], self.state[4, 0], self.state[5, 0])
+            st = self.state
+            v0x, v0y, v0z = st[3, 0], st[4, 0], st[5, 0]
             f1, f2, f3, f4 = self._motor_cmd
             if self._constant_ext is not None:
                 self.physics.step_one_n(self.state, f1, f2, f3, f4, self._constant_ext, n)
@@ -148,19 +149,19 @@ class SitlVehicle:
                         ext[i, 0] = e[i]
                     self.physics.step_one(self.state, f1, f2, f3, f4, ext)
                     self.steps += 1
-            h = n * self.dt_s
-            s = self.state
-            self._accel_world = ((s[3, 0] - v0[0]) / h, (s[4, 0] - v0[1]) / h, (s[5, 0] - v0[2]) / h)
+            inv_h = 1.0 / (n * self.dt_s)
+            self._accel_world = (float(st[3, 0] - v0x) * inv_h, float(st[4, 0] - v0y) * inv_h,
+                                 float(st[5, 0] - v0z) * inv_h)
             if self.steps % k == 0:
                 self.estimate = self._estimate()
                 self._motor_cmd = self.autopilot.update(self.t_s, self.estimate)
 
     def _estimate(self) -> Estimate:
-        s = self.state[:, 0]
-        pos = position_enu_to_ned(float(s[0]), float(s[1]), float(s[2]))
-        vel = velocity_enu_to_ned(float(s[3]), float(s[4]), float(s[5]))
-        q = quaternion_enu_flu_to_ned_frd(float(s[6]), float(s[7]), float(s[8]), float(s[9]))
-        rates = body_rates_flu_to_frd(float(s[10]), float(s[11]), float(s[12]))
+        s = self.state[:, 0].tolist()
+        pos = position_enu_to_ned(s[0], s[1], s[2])
+        vel = velocity_enu_to_ned(s[3], s[4], s[5])
+        q = quaternion_enu_flu_to_ned_frd(s[6], s[7], s[8], s[9])
+        rates = body_rates_flu_to_frd(s[10], s[11], s[12])
         n = self.noise
         if n.any:
             g = self._rng.gauss
@@ -175,11 +176,11 @@ class SitlVehicle:
     def telemetry(self) -> Telemetry:
         """What the MAVLink streams report now (the autopilot's estimate, plus IMU and GPS)."""
         est = self.estimate
-        s = self.state[:, 0]
+        s = self.state[:, 0].tolist()
         # Specific force = acceleration minus gravity, in the body frame (what an IMU measures).
         ax, ay, az = self._accel_world
         fw = (ax, ay, az + self.vehicle.g_m_s2)
-        qw, qx, qy, qz = float(s[6]), float(s[7]), float(s[8]), float(s[9])
+        qw, qx, qy, qz = s[6], s[7], s[8], s[9]
         f_flu = quaternion_rotate(*quaternion_conjugate(qw, qx, qy, qz), *fw)
         acc = body_flu_to_frd(*f_flu)
         if self.noise.accel_m_s2:
@@ -187,4 +188,4 @@ class SitlVehicle:
         lat, lon = geodetic_from_ned(est.position_ned[0], est.position_ned[1], self.home[0], self.home[1])
         return Telemetry(self.t_s, est.position_ned, est.velocity_ned, est.q_ned_frd, est.rates_frd, acc,
                          lat, lon, self.home[2] - est.position_ned[2],
-                         tuple(float(v) for v in s[13:17]))
+                         tuple(s[13:17]))
