@@ -249,7 +249,8 @@ class Autopilot:
     def _cmd_arm_disarm(self, t_s: float, p: tuple) -> int:
         p1 = p[0]
         if not math.isfinite(p1) or round(p1) not in (0, 1):
-            return DENIED
+            self.say(mavlink.MAV_SEVERITY_CRITICAL, "Unsupported ARM_DISARM param")
+            return UNSUPPORTED
         force = math.isfinite(p[1]) and int(round(p[1])) == FORCE_MAGIC
         if round(p1) == 1:
             if self.armed:
@@ -301,7 +302,7 @@ class Autopilot:
             elif base_mode & _MANUAL:
                 main, sub = (MAIN_STABILIZED if base_mode & _STAB else MAIN_MANUAL), 0
             else:
-                return DENIED
+                return ACCEPTED  # no mode flag at all: PX4's TRANSITION_NOT_CHANGED
         if main == MAIN_AUTO:
             target = {SUB_AUTO_TAKEOFF: NavState.AUTO_TAKEOFF, SUB_AUTO_LOITER: NavState.AUTO_LOITER,
                       SUB_AUTO_RTL: NavState.AUTO_RTL, SUB_AUTO_LAND: NavState.AUTO_LAND}.get(sub)
@@ -325,7 +326,7 @@ class Autopilot:
             self.say(mavlink.MAV_SEVERITY_CRITICAL, "Mode not available in this SITL (needs RC)")
             return TEMPORARILY_REJECTED
         else:
-            return TEMPORARILY_REJECTED
+            return ACCEPTED  # unknown main mode: PX4 leaves the state alone and still accepts
         self._enter(target, t_s)
         return ACCEPTED
 
@@ -423,21 +424,22 @@ class Autopilot:
         if type_mask & POS_FORCE_SET and (type_mask & (POS_AX | POS_AY | POS_AZ)) != (POS_AX | POS_AY | POS_AZ):
             return self._reject("force setpoints are not supported")  # PX4: FORCE_SET with acceleration
 
-        def field(values, bits):
-            return tuple(NAN if type_mask & b else float(v) for v, b in zip(values, bits))
-
-        p = field(pos, (POS_X, POS_Y, POS_Z))
-        v = field(vel, (POS_VX, POS_VY, POS_VZ))
-        a = field(acc, (POS_AX, POS_AY, POS_AZ))
+        isfinite = math.isfinite
+        p = (NAN if type_mask & POS_X else float(pos[0]), NAN if type_mask & POS_Y else float(pos[1]),
+             NAN if type_mask & POS_Z else float(pos[2]))
+        v = (NAN if type_mask & POS_VX else float(vel[0]), NAN if type_mask & POS_VY else float(vel[1]),
+             NAN if type_mask & POS_VZ else float(vel[2]))
+        a = (NAN if type_mask & POS_AX else float(acc[0]), NAN if type_mask & POS_AY else float(acc[1]),
+             NAN if type_mask & POS_AZ else float(acc[2]))
         y = NAN if type_mask & POS_YAW else float(yaw)
         yr = NAN if type_mask & POS_YAW_RATE else float(yaw_rate)
-        # Used fields must be finite (NaN means "ignored" only through the mask bits).
-        for name, used, bits in (("position", p, (POS_X, POS_Y, POS_Z)), ("velocity", v, (POS_VX, POS_VY, POS_VZ)),
-                                 ("acceleration", a, (POS_AX, POS_AY, POS_AZ))):
-            for val, b in zip(used, bits):
-                if not type_mask & b and not math.isfinite(val):
-                    return self._reject(f"{name} setpoint not finite")
-        if (not type_mask & POS_YAW and not math.isfinite(y)) or (not type_mask & POS_YAW_RATE and not math.isfinite(yr)):
+        # Used fields must be finite: NaN means "ignored" only through the mask bits.
+        for name, used, bits in (("position", p, POS_X | POS_Y | POS_Z), ("velocity", v, POS_VX | POS_VY | POS_VZ),
+                                 ("acceleration", a, POS_AX | POS_AY | POS_AZ)):
+            if type_mask & bits != bits and not (isfinite(used[0] + used[1] + used[2])) and any(
+                    not type_mask & b and not isfinite(x) for x, b in zip(used, _BITS[bits])):
+                return self._reject(f"{name} setpoint not finite")
+        if (not type_mask & POS_YAW and not isfinite(y)) or (not type_mask & POS_YAW_RATE and not isfinite(yr)):
             return self._reject("yaw setpoint not finite")
         if frame == mavlink.MAV_FRAME_BODY_NED:
             if self.estimate is None:
@@ -449,12 +451,12 @@ class Autopilot:
                 v = (c * v[0] - s * v[1], s * v[0] + c * v[1], v[2])
             if all(math.isfinite(x) for x in a):
                 a = quaternion_rotate(*self.estimate.q_ned_frd, *a)
-        has = dict(position=any(math.isfinite(x) for x in p), velocity=any(math.isfinite(x) for x in v),
-                   acceleration=any(math.isfinite(x) for x in a))
-        if not any(has.values()):
+        has_p = isfinite(p[0]) or isfinite(p[1]) or isfinite(p[2])
+        has_v = isfinite(v[0]) or isfinite(v[1]) or isfinite(v[2])
+        has_a = isfinite(a[0]) or isfinite(a[1]) or isfinite(a[2])
+        if not (has_p or has_v or has_a):
             return self._reject("position target with every field ignored")
-        self.ocm = dict(position=has["position"], velocity=has["velocity"], acceleration=has["acceleration"],
-                        attitude=False, body_rate=False)
+        self.ocm = dict(position=has_p, velocity=has_v, acceleration=has_a, attitude=False, body_rate=False)
         self.ocm_t_s = t_s
         self.trajectory_sp = (p, v, a, y, yr)
         self.counters["setpoints_accepted"] += 1
@@ -700,6 +702,9 @@ class Autopilot:
             return tuple(self._carrot), (NAN, NAN, NAN), yaw, NAN
         return (0.0, 0.0, NAN), (NAN, NAN, self.params["MPC_LAND_SPEED"]), yaw, NAN
 
+
+_BITS = {POS_X | POS_Y | POS_Z: (POS_X, POS_Y, POS_Z), POS_VX | POS_VY | POS_VZ: (POS_VX, POS_VY, POS_VZ),
+         POS_AX | POS_AY | POS_AZ: (POS_AX, POS_AY, POS_AZ)}
 
 _COMMANDS = {
     mavlink.MAV_CMD_COMPONENT_ARM_DISARM: Autopilot._cmd_arm_disarm,

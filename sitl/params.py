@@ -133,6 +133,14 @@ class ParamStore(dict):
         return encode(d.kind, self[name])
 
 
+#: Ranges of flight-control parameters from PX4's parameter metadata, where a value outside
+#: would break the controller (the rest only need to be >= 0).
+CONTROL_PARAM_RANGES = {
+    "MC_AIRMODE": (0, 2), "MC_YAW_WEIGHT": (0.0, 1.0), "MPC_THR_HOVER": (0.1, 0.8), "MPC_THR_MIN": (0.05, 0.5),
+    "MPC_THR_MAX": (0.0, 1.0), "MPC_TILTMAX_AIR": (20.0, 89.0), "MPC_THR_XY_MARG": (0.0, 0.5),
+}
+
+
 def default_store(extra_defs=()) -> ParamStore:
     """The SITL's parameter set: autopilot parameters plus the flight-control core's."""
     from sitl.px4_control import CONTROL_PARAMS
@@ -141,6 +149,7 @@ def default_store(extra_defs=()) -> ParamStore:
     names = {d.name for d in defs}
     for name, (default, kind, description) in CONTROL_PARAMS.items():
         if name not in names:
-            defs.append(ParamDef(name, default, kind, description, 0.0 if default >= 0 else -math.inf))
+            lo, hi = CONTROL_PARAM_RANGES.get(name, (0.0 if default >= 0 else -math.inf, math.inf))
+            defs.append(ParamDef(name, default, kind, description, lo, hi))
     defs.extend(extra_defs)
     return ParamStore(defs)

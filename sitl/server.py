@@ -422,10 +422,8 @@ class SitlServer:
                 return
             except OSError:
                 return
-            if link.config.kind == "udp":
-                link.remote = addr  # reply to whoever talks to us (PX4's UDP links do)
             self.stats["rx_bytes"] += len(data)
-            self._parse(link, data)
+            self._parse(link, data, addr)
 
     def _drop_link(self, link: Link) -> None:
         link.close()
@@ -433,7 +431,7 @@ class SitlServer:
         if link in self.links:
             self.links.remove(link)
 
-    def _parse(self, link: Link, data: bytes) -> None:
+    def _parse(self, link: Link, data: bytes, addr=None) -> None:
         try:
             msgs = link.mav.parse_buffer(data)
         except Exception as e:  # robust_parsing makes this rare; never let input kill the server
@@ -441,6 +439,11 @@ class SitlServer:
             log.debug("unparseable input on %s: %s", link.name, e)
             return
         for msg in msgs or ():
+            # Reply to whoever talks MAVLink to us (PX4's UDP links do), but only once a packet
+            # proved valid: a stray datagram of garbage must not take the telemetry away.
+            if addr is not None and link.config.kind == "udp" and addr != link.remote \
+                    and msg.get_type() != "BAD_DATA" and msg.get_srcSystem() != self.config.system_id:
+                link.remote = addr
             try:
                 self._handle(link, msg)
             except Exception:  # a bug in a handler must not take the vehicle down
@@ -461,6 +464,9 @@ class SitlServer:
                 self.stats["unknown_message"] += 1
             else:
                 self.stats["bad_data"] += 1
+            return
+        if mtype.startswith("UNKNOWN_"):  # pymavlink's MAVLink_unknown: a valid frame, unknown id
+            self.stats["unknown_message"] += 1
             return
         self.stats["rx_packets"] += 1
         if msg.get_srcSystem() == self.config.system_id and msg.get_srcComponent() == self.config.component_id:
@@ -640,17 +646,23 @@ class SitlServer:
 
     def _setpoint_rejected(self, link: Link, why: str) -> None:
         self.stats["setpoints_rejected"] += 1
+        self._warn_limited(link, f"Setpoint rejected: {why}")
+
+    def _warn_limited(self, link: Link, text: str) -> None:
+        """A warning STATUSTEXT to ``link``, at most one per STATUSTEXT_REJECT_INTERVAL_S."""
         t = self.vehicle.t_s
         if t - link.last_reject_text_s >= STATUSTEXT_REJECT_INTERVAL_S:
             link.last_reject_text_s = t
-            link.send(link.mav.statustext_encode(M.MAV_SEVERITY_WARNING, f"Setpoint rejected: {why}"[:50].encode()))
+            link.send(link.mav.statustext_encode(M.MAV_SEVERITY_WARNING, text[:50].encode()))
 
     def _on_set_mode(self, link: Link, msg) -> None:
-        if msg.target_system != self.config.system_id:
+        """SET_MODE (11): PX4 turns it into DO_SET_MODE and answers with COMMAND_ACK(176)."""
+        if msg.target_system not in (0, self.config.system_id):
             self.stats["wrong_target"] += 1
             return
         main, sub = (msg.custom_mode >> 16) & 0xFF, (msg.custom_mode >> 24) & 0xFF
-        self.autopilot.set_mode(self.vehicle.t_s, msg.base_mode, main, sub)
+        result = self.autopilot.set_mode(self.vehicle.t_s, msg.base_mode, main, sub)
+        self._ack(link, msg, M.MAV_CMD_DO_SET_MODE, result)
         self._after_autopilot()
 
     def _on_manual_control(self, link: Link, msg) -> None:
@@ -689,7 +701,11 @@ class SitlServer:
         params = self.autopilot.params
         name = msg.param_id
         if name not in params:
-            self.send_statustext(M.MAV_SEVERITY_WARNING, f"Parameter {name} not found")
+            self._warn_limited(link, f"Parameter {name} not found")
+            return
+        d = params.definition(name)
+        if msg.param_type != d.mav_type:  # PX4 mavlink_parameters.cpp: INT32/INT32, REAL32/REAL32 only
+            self._warn_limited(link, f"Param {name}: types mismatch")
             return
         value = param_decode(msg.param_type, msg.param_value)
         why = params.set(name, value)

@@ -231,8 +231,8 @@ def test_arming_rules(vehicle):
     assert a.armed
     assert cmd(vehicle, M.MAV_CMD_COMPONENT_ARM_DISARM, 1) == ap.ACCEPTED  # already armed: no-op
     assert cmd(vehicle, M.MAV_CMD_COMPONENT_ARM_DISARM, 0) == ap.ACCEPTED
-    assert cmd(vehicle, M.MAV_CMD_COMPONENT_ARM_DISARM, 7) == ap.DENIED
-    assert cmd(vehicle, M.MAV_CMD_COMPONENT_ARM_DISARM, NAN) == ap.DENIED
+    assert cmd(vehicle, M.MAV_CMD_COMPONENT_ARM_DISARM, 7) == ap.UNSUPPORTED  # PX4: 'Unsupported ARM_DISARM param'
+    assert cmd(vehicle, M.MAV_CMD_COMPONENT_ARM_DISARM, NAN) == ap.UNSUPPORTED
     # arming in OFFBOARD needs the setpoint stream (and is allowed with it, PX4 1.14+)
     level_attitude(a, vehicle.t_s, thrust=0.0)
     cmd(vehicle, M.MAV_CMD_DO_SET_MODE, 1, 6, 0)

@@ -1,0 +1,456 @@
+"""Shared pytest fixtures.
+
+Add fixtures here; do not remove or change the ones other test modules use.
+"""
+
+from __future__ import annotations
+
+import os
+import struct
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import pytest
+
+REPO_ROOT = Path(__file__).resolve().parents[1]
+
+
+# ===================================================================================================
+# SITL over raw MAVLink (pymavlink): tests/test_sitl_pymavlink.py, tests/test_sitl_fuzz.py
+#
+# ``sitl_process`` / ``module_sitl_process`` start ``python -m sitl`` as a user would;
+# ``sitl_server`` runs a SitlServer in-process (for its ``stats``); ``mav_client`` opens a
+# pymavlink connection wrapped in :class:`MavClient`. Each test module picks its own PX4
+# instance numbers (ports 14580+N / 14540+N, system id 1+N), never 0 (the MAVSDK tests' ports).
+# ===================================================================================================
+
+def mavutil_v2():
+    """pymavlink's mavutil speaking MAVLink 2 (its default ``all`` dialect, a superset of ``common``),
+    switching to v2 ``common`` if mavutil was imported before without MAVLINK20."""
+    os.environ["MAVLINK20"] = "1"
+    from pymavlink import mavutil
+
+    if getattr(mavutil.mavlink, "WIRE_PROTOCOL_VERSION", "") != "2.0":
+        mavutil.set_dialect("common")
+    return mavutil
+
+
+class SetpointStream:
+    """Sends ``factory()`` at ``rate_hz`` from a thread, as an offboard client streams setpoints.
+
+    ``factory`` returns a pymavlink message (built fresh each time) or None to skip a cycle;
+    swap it with :meth:`set`. :attr:`last_sent` is the ``time.monotonic()`` of the last send.
+    """
+
+    def __init__(self, client: "MavClient", factory, rate_hz: float) -> None:
+        self.client = client
+        self.factory = factory
+        self.period = 1.0 / rate_hz
+        self.sent = 0
+        self.last_sent = None
+        self.error = None
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, name="setpoints", daemon=True)
+        self._thread.start()
+
+    def set(self, factory) -> None:
+        self.factory = factory
+
+    def _run(self) -> None:
+        next_t = time.monotonic()
+        while not self._stop.is_set():
+            try:
+                msg = self.factory()
+                if msg is not None:
+                    self.client.send(msg)
+                    self.sent += 1
+                    self.last_sent = time.monotonic()
+            except Exception as e:  # surfaced by stop(); a dead stream must not look like a SITL failsafe
+                self.error = e
+                return
+            next_t += self.period
+            delay = next_t - time.monotonic()
+            if delay < -0.5:  # fell far behind (a stalled test machine): restart the schedule
+                next_t = time.monotonic()
+            self._stop.wait(max(0.0, delay))
+
+    def stop(self) -> float:
+        """Stop streaming; returns the monotonic time of the last setpoint sent."""
+        self._stop.set()
+        self._thread.join(2.0)
+        if self.error is not None:
+            raise RuntimeError(f"the setpoint stream died: {self.error!r}") from self.error
+        return self.last_sent
+
+    @property
+    def alive(self) -> bool:
+        return self._thread.is_alive()
+
+
+class MavClient:
+    """A pymavlink connection with the waiting/bookkeeping a test needs.
+
+    Every received message passes through :meth:`recv`, which remembers the latest message of
+    each type (:attr:`last`), all STATUSTEXTs (:attr:`statustexts`, ``(monotonic, severity,
+    text)``) and the vehicle's latest HEARTBEAT (:attr:`heartbeat`, compid 1 of the target).
+    Sends are serialized by a lock so a :class:`SetpointStream` thread can share the link.
+    """
+
+    def __init__(self, url: str, target_system: int = 1, target_component: int = 1, source_system: int = 255,
+                 source_component: int = 190, signing_key: bytes | None = None) -> None:
+        self.mavutil = mavutil_v2()
+        self.mavlink = self.mavutil.mavlink
+        self.conn = self.mavutil.mavlink_connection(url, source_system=source_system,
+                                                    source_component=source_component)
+        if signing_key is not None:
+            self.conn.setup_signing(signing_key, sign_outgoing=True)
+        self.mav = self.conn.mav
+        self.target_system = target_system
+        self.target_component = target_component
+        self.lock = threading.Lock()
+        self.last: dict = {}
+        self.statustexts: list = []
+        self.heartbeat = None
+        self.heartbeat_time = None
+        self.received = 0
+        self.streams: list[SetpointStream] = []
+        self.t0 = time.monotonic()
+
+    def note(self, text: str) -> None:
+        """A timestamped line in the test's captured output (shown when the test fails)."""
+        print(f"[{time.monotonic() - self.t0:7.2f} s] {text}", flush=True)
+
+    # ------------------------------------------------------------------ receive
+
+    def recv(self, timeout: float = 0.1):
+        """One message (or None after ``timeout`` s), recorded in the bookkeeping."""
+        m = self.conn.recv_match(blocking=True, timeout=timeout)
+        if m is None:
+            return None
+        self.received += 1
+        mtype = m.get_type()
+        self.last[mtype] = m
+        if mtype == "STATUSTEXT":
+            self.statustexts.append((time.monotonic(), m.severity, m.text))
+        elif (mtype == "HEARTBEAT" and m.get_srcSystem() == self.target_system
+              and m.get_srcComponent() == self.target_component):
+            self.heartbeat = m
+            self.heartbeat_time = time.monotonic()
+        return m
+
+    def wait(self, mtype, cond=None, timeout: float = 5.0, what: str | None = None):
+        """The first message of type ``mtype`` (a name, a set of names, or None: any) satisfying ``cond``."""
+        types = None if mtype is None else {mtype} if isinstance(mtype, str) else set(mtype)
+        deadline = time.monotonic() + timeout
+        while True:
+            left = deadline - time.monotonic()
+            if left <= 0:
+                break
+            m = self.recv(min(left, 0.2))
+            if m is not None and (types is None or m.get_type() in types) and (cond is None or cond(m)):
+                return m
+        raise AssertionError(f"timed out after {timeout:g} s waiting for {what or sorted(types or ['any'])}; "
+                             f"heartbeat={self.heartbeat}, last statustexts={self.statustexts[-5:]}")
+
+    def poll(self, duration: float) -> None:
+        """Receive (and record) everything for ``duration`` seconds."""
+        end = time.monotonic() + duration
+        while time.monotonic() < end:
+            self.recv(min(0.05, max(0.0, end - time.monotonic())))
+
+    def drain(self) -> int:
+        """Read what is already queued, without waiting."""
+        n = 0
+        while self.conn.recv_match(blocking=False) is not None:
+            n += 1
+        return n
+
+    def wait_heartbeat(self, cond=None, timeout: float = 5.0, what: str | None = None):
+        def ok(m):
+            return (m.get_srcSystem() == self.target_system and m.get_srcComponent() == self.target_component
+                    and (cond is None or cond(m)))
+        return self.wait("HEARTBEAT", ok, timeout, what or "vehicle HEARTBEAT")
+
+    def wait_steady(self, mtype: str, cond, hold_s: float, timeout: float = 10.0, what: str | None = None):
+        """Wait until every ``mtype`` message satisfies ``cond`` for ``hold_s`` seconds in a row."""
+        deadline = time.monotonic() + timeout
+        since = None
+        last = None
+        while time.monotonic() < deadline:
+            m = self.recv(0.2)
+            if m is None or m.get_type() != mtype:
+                continue
+            last = m
+            now = time.monotonic()
+            if cond(m):
+                since = since if since is not None else now
+                if now - since >= hold_s:
+                    return m
+            else:
+                since = None
+        raise AssertionError(f"timed out after {timeout:g} s waiting for {what or mtype} to hold {hold_s:g} s; "
+                             f"last {mtype}: {last}; heartbeat={self.heartbeat}; "
+                             f"last statustexts={self.statustexts[-5:]}")
+
+    def flightmode(self, hb=None) -> str:
+        hb = hb or self.heartbeat
+        return self.mavutil.interpret_px4_mode(hb.base_mode, hb.custom_mode)
+
+    def wait_mode(self, name: str, timeout: float = 5.0):
+        return self.wait_heartbeat(lambda m: self.flightmode(m) == name, timeout, f"flight mode {name}")
+
+    def wait_armed(self, armed: bool = True, timeout: float = 5.0):
+        flag = self.mavlink.MAV_MODE_FLAG_SAFETY_ARMED
+        return self.wait_heartbeat(lambda m: bool(m.base_mode & flag) == armed, timeout,
+                                   "armed" if armed else "disarmed")
+
+    @property
+    def armed(self) -> bool:
+        return bool(self.heartbeat and self.heartbeat.base_mode & self.mavlink.MAV_MODE_FLAG_SAFETY_ARMED)
+
+    # ------------------------------------------------------------------ send
+
+    def send(self, msg) -> None:
+        with self.lock:
+            self.mav.send(msg)
+
+    def send_heartbeat(self) -> None:
+        m = self.mavlink
+        self.send(self.mav.heartbeat_encode(m.MAV_TYPE_GCS, m.MAV_AUTOPILOT_INVALID, 0, 0, 0))
+
+    def command(self, command: int, *params: float, target_system: int | None = None,
+                target_component: int | None = None, timeout: float = 2.0, retries: int = 0):
+        """COMMAND_LONG; returns its COMMAND_ACK (or None if none came in ``timeout``)."""
+        p = list(params) + [0.0] * (7 - len(params))
+        ts = self.target_system if target_system is None else target_system
+        tc = self.target_component if target_component is None else target_component
+        for attempt in range(retries + 1):
+            self.send(self.mav.command_long_encode(ts, tc, command, attempt, *p))
+            try:
+                return self.wait("COMMAND_ACK", lambda m: m.command == command, timeout, f"ACK of command {command}")
+            except AssertionError:
+                continue
+        return None
+
+    def command_result(self, command: int, *params: float, **kw) -> int | None:
+        ack = self.command(command, *params, **kw)
+        return None if ack is None else ack.result
+
+    def set_mode(self, main: int, sub: int = 0, **kw) -> int | None:
+        """DO_SET_MODE(CUSTOM_MODE_ENABLED | armed, main, sub) as MAVSDK sends it; the ACK result."""
+        m = self.mavlink
+        base = m.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED | (m.MAV_MODE_FLAG_SAFETY_ARMED if self.armed else 0)
+        return self.command_result(m.MAV_CMD_DO_SET_MODE, base, main, sub, **kw)
+
+    def stream(self, factory, rate_hz: float) -> SetpointStream:
+        s = SetpointStream(self, factory, rate_hz)
+        self.streams.append(s)
+        return s
+
+    # ------------------------------------------------------------------ setpoint builders
+
+    def attitude_target(self, q=(1.0, 0.0, 0.0, 0.0), thrust: float = 0.5, rates=(0.0, 0.0, 0.0), type_mask: int = 7):
+        return self.mav.set_attitude_target_encode(int(time.monotonic() * 1000) & 0xFFFFFFFF, self.target_system,
+                                                   self.target_component, type_mask, list(q), *rates, thrust)
+
+    def position_target_local_ned(self, pos=(0.0, 0.0, 0.0), vel=(0.0, 0.0, 0.0), acc=(0.0, 0.0, 0.0),
+                                  yaw: float = 0.0, yaw_rate: float = 0.0, type_mask: int = 0x9F8,
+                                  frame: int = 1):
+        return self.mav.set_position_target_local_ned_encode(
+            int(time.monotonic() * 1000) & 0xFFFFFFFF, self.target_system, self.target_component, frame, type_mask,
+            *pos, *vel, *acc, yaw, yaw_rate)
+
+    # ------------------------------------------------------------------ parameters
+
+    @staticmethod
+    def int_to_wire(value: int) -> float:
+        """PX4 byte-wise int32 encoding: the int's bits reinterpreted as the float param_value."""
+        return struct.unpack("<f", struct.pack("<i", int(value)))[0]
+
+    @staticmethod
+    def wire_to_int(value: float) -> int:
+        return struct.unpack("<i", struct.pack("<f", value))[0]
+
+    def param_value(self, m) -> float:
+        """A PARAM_VALUE's value, int32 decoded byte-wise (param_type 6)."""
+        return float(self.wire_to_int(m.param_value)) if m.param_type == 6 else m.param_value
+
+    def param_set(self, name: str, value: float, param_type: int = 9, timeout: float = 1.0):
+        """PARAM_SET (int32 types sent byte-wise); returns the PARAM_VALUE echo or None."""
+        wire = self.int_to_wire(value) if param_type == 6 else float(value)
+        self.send(self.mav.param_set_encode(self.target_system, self.target_component, name.encode(), wire,
+                                            param_type))
+        try:
+            return self.wait("PARAM_VALUE", lambda m: m.param_id == name, timeout, f"PARAM_VALUE {name}")
+        except AssertionError:
+            return None
+
+    def param_get(self, name: str, timeout: float = 1.0):
+        self.send(self.mav.param_request_read_encode(self.target_system, self.target_component, name.encode(), -1))
+        try:
+            return self.wait("PARAM_VALUE", lambda m: m.param_id == name, timeout, f"PARAM_VALUE {name}")
+        except AssertionError:
+            return None
+
+    def param_list(self, timeout: float = 5.0) -> list:
+        """PARAM_REQUEST_LIST; every PARAM_VALUE received until all ``param_count`` indexes came."""
+        self.send(self.mav.param_request_list_encode(self.target_system, self.target_component))
+        got: list = []
+        indexes: set = set()
+        deadline = time.monotonic() + timeout
+        while time.monotonic() < deadline:
+            m = self.recv(0.2)
+            if m is None or m.get_type() != "PARAM_VALUE":
+                continue
+            got.append(m)
+            indexes.add(m.param_index)
+            if len(indexes) >= m.param_count:
+                break
+        return got
+
+    # ------------------------------------------------------------------ telemetry shortcuts
+
+    def position_ned(self, timeout: float = 2.0):
+        m = self.wait("LOCAL_POSITION_NED", timeout=timeout)
+        return (m.x, m.y, m.z)
+
+    def close(self) -> None:
+        for s in self.streams:
+            try:
+                s.stop()
+            except RuntimeError:
+                pass
+        self.streams.clear()
+        self.conn.close()
+
+
+class SitlProcess:
+    """``python -m sitl --instance N --no-gcs ARGS`` in a subprocess (stderr to a file)."""
+
+    def __init__(self, instance: int, args=(), log_dir: Path | None = None, gcs: bool = False) -> None:
+        self.instance = instance
+        self.system_id = 1 + instance
+        self.local_port = 14580 + instance
+        self.remote_port = 14540 + instance
+        self.url = f"udpin:127.0.0.1:{self.remote_port}"
+        cmd = [sys.executable, "-m", "sitl", "--instance", str(instance), *([] if gcs else ["--no-gcs"]),
+               *map(str, args)]
+        self.cmd = cmd
+        log_dir = Path(log_dir) if log_dir else Path(os.environ.get("TMPDIR", "/tmp"))
+        self.stderr_path = log_dir / f"sitl-{instance}-{os.getpid()}-{time.monotonic_ns()}.log"
+        self._stderr = open(self.stderr_path, "w+")
+        env = dict(os.environ, PYTHONPATH=os.pathsep.join(filter(None, [str(REPO_ROOT),
+                                                                         os.environ.get("PYTHONPATH")])))
+        self.proc = subprocess.Popen(cmd, cwd=REPO_ROOT, stdin=subprocess.DEVNULL, stdout=subprocess.PIPE,
+                                     stderr=self._stderr, text=True, env=env)
+        self.banner = self._read_banner(20.0)
+
+    def _read_banner(self, timeout: float) -> str:
+        out: list = []
+        t = threading.Thread(target=lambda: out.append(self.proc.stdout.readline()), daemon=True)
+        t.start()
+        t.join(timeout)
+        if not out or not out[0]:
+            self.stop()
+            raise RuntimeError(f"SITL {self.cmd} did not start: {self.stderr()}")
+        return out[0].strip()
+
+    def stderr(self) -> str:
+        if not self._stderr.closed:
+            self._stderr.flush()
+        return self.stderr_path.read_text(errors="replace")
+
+    @property
+    def alive(self) -> bool:
+        return self.proc.poll() is None
+
+    def stop(self, timeout: float = 5.0) -> int | None:
+        """SIGTERM (the CLI's clean stop, it prints its counters), then SIGKILL if needed.
+        Idempotent; afterwards :attr:`stdout_tail` holds what it printed after the banner."""
+        if self._stderr.closed:
+            return self.proc.returncode
+        if self.proc.poll() is None:
+            self.proc.terminate()
+            try:
+                self.proc.wait(timeout)
+            except subprocess.TimeoutExpired:
+                self.proc.kill()
+                self.proc.wait(timeout)
+        self.stdout_tail = self.proc.stdout.read() if self.proc.stdout else ""
+        if self.proc.stdout:
+            self.proc.stdout.close()
+        self._stderr.close()
+        return self.proc.returncode
+
+
+def _process_factory(tmp_dir: Path):
+    procs: list[SitlProcess] = []
+
+    def start(instance: int, *args, gcs: bool = False) -> SitlProcess:
+        p = SitlProcess(instance, args, tmp_dir, gcs=gcs)
+        procs.append(p)
+        return p
+
+    return start, procs
+
+
+@pytest.fixture
+def sitl_process(tmp_path):
+    """Factory: ``sitl_process(N, "--speedup", 2, ...)`` -> a running :class:`SitlProcess`."""
+    start, procs = _process_factory(tmp_path)
+    yield start
+    for p in procs:
+        p.stop()
+
+
+@pytest.fixture(scope="module")
+def module_sitl_process(tmp_path_factory):
+    """Module-scoped :func:`sitl_process` (one SITL shared by a module's tests)."""
+    start, procs = _process_factory(tmp_path_factory.mktemp("sitl"))
+    yield start
+    for p in procs:
+        p.stop()
+
+
+@pytest.fixture
+def sitl_server():
+    """Factory: ``sitl_server(N, speedup=.., params={..}, **SitlConfig kwargs)`` -> a started
+    in-process :class:`sitl.server.SitlServer` on PX4 instance N's ports (no GCS link).
+    Stopped at teardown; a failure inside the server thread fails the test there."""
+    servers = []
+
+    def start(instance: int, params: dict | None = None, tcp_port: int | None = None, **config):
+        from sitl.server import SitlConfig, SitlServer, px4_links
+        from sitl.sim import SitlVehicle
+
+        vehicle = SitlVehicle()
+        for name, value in (params or {}).items():
+            why = vehicle.params.set(name, value)
+            assert why is None, why
+        cfg = SitlConfig(links=px4_links(instance=instance, gcs=False, tcp_port=tcp_port),
+                         system_id=1 + instance, **config)
+        srv = SitlServer(vehicle, cfg).start()
+        servers.append(srv)
+        return srv
+
+    yield start
+    for srv in servers:
+        srv.stop()
+
+
+@pytest.fixture
+def mav_client():
+    """Factory: ``mav_client(url, target_system=.., signing_key=..)`` -> :class:`MavClient`, closed at teardown."""
+    clients = []
+
+    def connect(url: str, **kw) -> MavClient:
+        c = MavClient(url, **kw)
+        clients.append(c)
+        return c
+
+    yield connect
+    for c in clients:
+        c.close()
