@@ -10,6 +10,11 @@ simulated seconds per wall-clock second for the whole flight, MAVLink both ways 
 Also measured in the same run: the vehicle alone (physics + PX4-like autopilot, no MAVLink)
 and the realtime clock at a high ``--speedup`` (the speed the SITL sustains on this machine).
 
+Four lockstep runs: setpoints at 250 Hz (4 ms steps, the bridge's default rate) and at
+100 Hz (``--lockstep-step-ms 10``), each with PX4's onboard streams at their default rates
+and with every stream but the per-step ODOMETRY switched off (SET_MESSAGE_INTERVAL -1, what
+a bridge that reads its state from ODOMETRY does).
+
     python bench/bench_sitl.py            # 60 s flight
     python bench/bench_sitl.py --quick    # 20 s flight
 """
@@ -31,6 +36,16 @@ MASK_POSITION = 0x9F8  # position + yaw (MAVSDK's set_position_ned)
 INSTANCE = 11
 
 
+def _decode(mav, data: bytes):
+    """One whole packet through pymavlink's decode(), else its byte-wise parser (as the SITL)."""
+    if mav.buf_len() == 0:
+        try:
+            return [mav.decode(bytearray(data))]
+        except Exception:
+            pass
+    return mav.parse_buffer(data) or []
+
+
 class _Conn:
     """A bare UDP endpoint with a pymavlink codec: bind, reply to whoever talks to us.
 
@@ -45,7 +60,7 @@ class _Conn:
 
         self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         self.sock.bind(("127.0.0.1", port))
-        self.sock.settimeout(5.0)
+        self.sock.setblocking(False)
         self.peer = None
         self.mav = mavlink.MAVLink(self, 245, 190)
         self.mav.robust_parsing = True
@@ -56,12 +71,16 @@ class _Conn:
             self.sock.sendto(buf, self.peer)
 
     def recv_match(self, blocking=True, timeout=5.0):
+        """Busy-polls (see SitlServer._serve_lockstep: a blocking wake-up costs more than a step)."""
+        deadline = time.monotonic() + timeout
         while not self.pending:
             try:
                 data, self.peer = self.sock.recvfrom(65535)
-            except OSError:
-                return None
-            self.pending.extend(self.mav.parse_buffer(data) or ())
+            except BlockingIOError:
+                if time.monotonic() > deadline:
+                    return None
+                continue
+            self.pending.extend(_decode(self.mav, data))
         return self.pending.pop(0)
 
     def wait_heartbeat(self, timeout=10.0):
@@ -73,11 +92,34 @@ class _Conn:
         return None
 
 
+class _LoopbackConn(_Conn):
+    """The same client over the embedded SITL's in-process loopback link (no socket)."""
+
+    def __init__(self, loopback) -> None:
+        from pymavlink.dialects.v20 import common as mavlink
+
+        self.loop = loopback
+        self.mav = mavlink.MAVLink(self, 245, 190)
+        self.mav.robust_parsing = True
+        self.pending = []
+
+    def write(self, buf: bytes) -> None:
+        self.loop.send(buf)
+
+    def recv_match(self, blocking=True, timeout=5.0):
+        if not self.pending:
+            data = self.loop.recv()
+            if not data:
+                return None
+            self.pending.extend(_decode(self.mav, data))
+        return self.pending.pop(0) if self.pending else None
+
+
 class LockstepClient:
     """The bridge's side of lockstep: one setpoint per step, then wait for the step's ODOMETRY."""
 
-    def __init__(self, port: int, step_ms: int = 4) -> None:
-        self.conn = _Conn(port)
+    def __init__(self, port: int, step_ms: int = 4, loopback=None) -> None:
+        self.conn = _Conn(port) if loopback is None else _LoopbackConn(loopback)
         self.step_ms = step_ms
         self.t_ms = 0
         self.setpoint = (0.0, 0.0, 0.0, 0.0)
@@ -124,35 +166,53 @@ class LockstepClient:
 TRIMMED_STREAMS = (30, 31, 32, 33, 105, 141, 83, 85, 245, 1, 147, 242, 2, 74, 24)
 
 
-def fly_lockstep(duration_s: float, trim_streams: bool = False) -> dict:
+def _fly(c: "LockstepClient", duration_s: float, trim_streams: bool) -> dict:
+    """Arm, OFFBOARD, a square at 2.5 m for ``duration_s``; the wall time of it all."""
+    wall0 = time.perf_counter()
+    c.setpoint = (0.0, 0.0, -2.5, 0.0)
+    for _ in range(10):
+        c.step()
+    if trim_streams:
+        # The bridge needs only the per-step ODOMETRY, HEARTBEAT and ACKs: switch the rest off.
+        for msg_id in TRIMMED_STREAMS:
+            assert c.command(511, msg_id, -1) == 0, f"SET_MESSAGE_INTERVAL {msg_id} refused"
+    assert c.command(400, 1) == 0, "arm refused"
+    assert c.command(176, 1 | 128, 6, 0) == 0, "offboard refused"
+    square = [(0.0, 0.0), (3.0, 0.0), (3.0, 3.0), (0.0, 3.0)]
+    steps = int(duration_s * 1000 / c.step_ms)
+    for k in range(steps):
+        n, e = square[(k * c.step_ms // 5000) % 4]
+        c.setpoint = (n, e, -2.5, 0.0)
+        c.step()
+    wall = time.perf_counter() - wall0
+    pos = c.last.get("ODOMETRY")
+    sim_s = c.t_ms / 1000.0
+    return dict(sim_s=sim_s, wall_s=wall, ratio=sim_s / wall, mode=c.mode(),
+                final_position_ned=(round(pos.x, 2), round(pos.y, 2), round(pos.z, 2)) if pos else None)
+
+
+def fly_lockstep_embedded(duration_s: float, trim_streams: bool = False, step_ms: int = 4) -> dict:
+    """The embedded SITL in this process, over its loopback link: no socket, no second process."""
+    from sitl.server import SitlConfig, SitlServer
+    from sitl.sim import SitlVehicle
+
+    srv = SitlServer(SitlVehicle(), SitlConfig(links=[], clock="lockstep", lockstep_step_s=step_ms / 1000.0))
+    c = LockstepClient(0, step_ms, loopback=srv.open_loopback())
+    c.wait_heartbeat()
+    return _fly(c, duration_s, trim_streams)
+
+
+def fly_lockstep(duration_s: float, trim_streams: bool = False, step_ms: int = 4) -> dict:
     log = open(os.path.join(os.path.dirname(os.path.abspath(__file__)), "bench_sitl.log"), "w")
-    proc = subprocess.Popen([sys.executable, "-m", "sitl", "--lockstep", "--instance", str(INSTANCE), "--no-gcs"],
+    proc = subprocess.Popen([sys.executable, "-m", "sitl", "--lockstep", "--instance", str(INSTANCE), "--no-gcs",
+                             "--lockstep-step-ms", str(step_ms)],
                             stdout=subprocess.DEVNULL, stderr=log)
     try:
-        c = LockstepClient(14540 + INSTANCE)
+        c = LockstepClient(14540 + INSTANCE, step_ms)
         c.wait_heartbeat()  # the idle heartbeat; from then on udpin replies to the SITL's port
-        wall0 = time.perf_counter()
-        c.setpoint = (0.0, 0.0, -2.5, 0.0)
-        for _ in range(10):
-            c.step()
-        if trim_streams:
-            # The bridge needs only the per-step ODOMETRY, HEARTBEAT and ACKs: switch the rest off.
-            for msg_id in TRIMMED_STREAMS:
-                assert c.command(511, msg_id, -1) == 0, f"SET_MESSAGE_INTERVAL {msg_id} refused"
-        assert c.command(400, 1) == 0, "arm refused"
-        assert c.command(176, 1 | 128, 6, 0) == 0, "offboard refused"
-        square = [(0.0, 0.0), (3.0, 0.0), (3.0, 3.0), (0.0, 3.0)]
-        steps = int(duration_s * 1000 / c.step_ms)
-        for k in range(steps):
-            n, e = square[(k * c.step_ms // 5000) % 4]
-            c.setpoint = (n, e, -2.5, 0.0)
-            c.step()
-        wall = time.perf_counter() - wall0
-        pos = c.last.get("LOCAL_POSITION_NED")
-        sim_s = c.t_ms / 1000.0
+        r = _fly(c, duration_s, trim_streams)
         c.conn.sock.close()
-        return dict(sim_s=sim_s, wall_s=wall, ratio=sim_s / wall, mode=c.mode(),
-                    final_position_ned=(round(pos.x, 2), round(pos.y, 2), round(pos.z, 2)) if pos else None)
+        return r
     finally:
         proc.terminate()
         proc.wait(5)
@@ -187,17 +247,25 @@ def realtime_sustained(speedup: float, wall_s: float) -> float:
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--quick", action="store_true", help="20 s flight instead of 60 s")
+    ap.add_argument("--quick", action="store_true", help="20 s flights instead of 60 s, one run each")
+    ap.add_argument("--repeat", type=int, default=3, help="runs per configuration (default 3)")
     args = ap.parse_args()
     duration = 20.0 if args.quick else 60.0
+    if args.quick:
+        args.repeat = 1
     print(f"vehicle alone (physics 1 kHz + autopilot 250 Hz, no MAVLink): {vehicle_only(duration):.1f}x real time")
     print(f"realtime clock asked for x100, sustained for 3 s: {realtime_sustained(100.0, 3.0):.1f}x real time")
-    for trim in (False, True):
-        r = fly_lockstep(duration, trim_streams=trim)
-        what = "only the per-step ODOMETRY streamed" if trim else "PX4's onboard streams at default rates"
-        print(f"lockstep flight over MAVLink, 250 Hz setpoints, {what}: {r['sim_s']:.1f} s simulated in "
-              f"{r['wall_s']:.2f} s wall = {r['ratio']:.1f}x real time (target >= 20x); mode {r['mode']}, "
-              f"final NED {r['final_position_ned']}")
+    print(f"lockstep flights of {duration:.0f} s (target >= 20x real time); each the median of {args.repeat} "
+          f"runs [min..max]:")
+    for where, fn in (("SITL process over UDP", fly_lockstep), ("embedded SITL, loopback link", fly_lockstep_embedded)):
+        for step_ms, trim in ((4, False), (4, True), (10, False), (10, True)):
+            runs = [fn(duration, trim_streams=trim, step_ms=step_ms) for _ in range(args.repeat)]
+            ratios = sorted(r["ratio"] for r in runs)
+            r = runs[0]
+            what = "only the per-step ODOMETRY" if trim else "PX4 onboard streams"
+            print(f"  {where:29s} {1000 // step_ms:3d} Hz setpoints, {what:27s}: "
+                  f"{ratios[len(ratios) // 2]:5.1f}x [{ratios[0]:.1f}..{ratios[-1]:.1f}]  "
+                  f"(mode {r['mode']}, final NED {r['final_position_ned']})")
 
 
 if __name__ == "__main__":

@@ -30,7 +30,7 @@ from typing import Optional
 
 from pymavlink.dialects.v20 import common as mavlink
 
-from mavquad.frames import euler_from_quaternion, ned_from_geodetic
+from mavquad.frames import euler_from_quaternion, ned_from_geodetic, quaternion_conjugate, quaternion_rotate
 from sitl import autopilot as ap
 from sitl.params import decode as param_decode
 from sitl.sim import SitlVehicle, Telemetry
@@ -79,7 +79,8 @@ SIGNING_EPOCH_S = 1420070400  # 2015-01-01, MAVLink 2 signing timestamps count 1
 # target_system 0 for the two capability requests.
 TARGET_SYSTEM_ZERO_OK = {M.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES, M.MAV_CMD_REQUEST_PROTOCOL_VERSION}
 
-STATUSTEXT_REJECT_INTERVAL_S = 5.0  # at most one "setpoint rejected" STATUSTEXT per link per 5 s
+STATUSTEXT_REJECT_INTERVAL_S = 5.0
+LOCKSTEP_SPIN_S = 0.5  # lockstep: keep busy-polling this long after the last packet  # at most one "setpoint rejected" STATUSTEXT per link per 5 s
 
 
 @dataclass(frozen=True)
@@ -174,6 +175,8 @@ class Link:
             if self.config.kind == "udp":
                 if self.remote is not None:
                     self.sock.sendto(buf, self.remote)
+            elif self.config.kind == "loopback":
+                self.sock.inbox.extend(buf)
             else:
                 self.sock.sendall(buf)
             srv.stats["tx_packets"] += 1
@@ -194,11 +197,33 @@ class Link:
     def close(self) -> None:
         if not self.closed:
             self.closed = True
-            if self.config.kind == "tcp":
+            if self.config.kind != "loopback":
                 try:
                     self.sock.close()
                 except OSError:
                     pass
+
+
+class LoopbackConnection:
+    """Client end of :meth:`SitlServer.open_loopback`: ``send(bytes)``, ``recv() -> bytes``."""
+
+    def __init__(self, server: "SitlServer") -> None:
+        self.server = server
+        self.inbox = bytearray()
+        self.link: Optional[Link] = None
+
+    def send(self, data: bytes) -> None:
+        self.server.stats["rx_bytes"] += len(data)
+        self.server._parse(self.link, bytes(data))
+
+    def recv(self) -> bytes:
+        data = bytes(self.inbox)
+        self.inbox.clear()
+        return data
+
+    def close(self) -> None:
+        if self.link is not None:
+            self.server._drop_link(self.link)
 
 
 class SitlServer:
@@ -292,14 +317,33 @@ class SitlServer:
 
     def close(self) -> None:
         for link in self.links:
-            try:
-                link.sock.close()
-            except OSError:
-                pass
-            link.closed = True
+            link.close()
+            if link.config.kind == "udp":
+                try:
+                    link.sock.close()
+                except OSError:
+                    pass
         for _, sock in self._listeners:
             sock.close()
         self.links, self._listeners, self._socket_link = [], [], {}
+
+    def open_loopback(self, mode: str = "onboard") -> "LoopbackConnection":
+        """An in-process MAVLink link, for lockstep without sockets (the embedded SITL).
+
+        The client end writes MAVLink bytes with ``send``: the server parses them at once, in
+        the caller's thread (so in lockstep a setpoint advances the vehicle before ``send``
+        returns), and ``recv`` returns everything the vehicle sent since. The same bytes,
+        packed and parsed by pymavlink, as over UDP; no socket, no thread, no wake-up.
+        Do not mix with a running ``serve`` thread.
+        """
+        conn = LoopbackConnection(self)
+        lc = LinkConfig(f"loopback{len(self.links)}", ("loopback", 0), None, mode, "loopback")
+        link = Link(self, lc, conn, None)
+        conn.link = link
+        self.links.append(link)
+        self._send_heartbeat(link)
+        self._emit_due(self.vehicle.t_s)
+        return conn
 
     def __enter__(self) -> "SitlServer":
         return self.start()
@@ -325,7 +369,8 @@ class SitlServer:
             self._serve_realtime()
 
     def _sockets(self):
-        return [link.sock for link in self.links if not link.closed] + [s for _, s in self._listeners]
+        return [link.sock for link in self.links if not link.closed and link.config.kind != "loopback"] + \
+            [s for _, s in self._listeners]
 
     def _serve_realtime(self) -> None:
         speed = self.config.speedup
@@ -348,12 +393,41 @@ class SitlServer:
             self._poll(max(0.0, min(next_wall - time.monotonic(), 0.05)))
 
     def _serve_lockstep(self) -> None:
+        """Lockstep: busy-poll while the bridge is stepping, sleep in select() once idle.
+
+        A lockstep step is a ping-pong with the client. On a virtual machine, waking a
+        process blocked in select() costs one to three hundred microseconds, more than the
+        step itself, so while packets keep coming the server polls its sockets without
+        blocking (one core at 100 %, as a lockstep simulator is entitled to). After
+        LOCKSTEP_SPIN_S without input it blocks again, so an idle SITL costs nothing.
+        """
+        last_rx = time.monotonic()
         while not self._stop.is_set():
+            if self._poll_nowait():
+                last_rx = time.monotonic()
+                continue
+            now = time.monotonic()
+            if now - last_rx < LOCKSTEP_SPIN_S:
+                continue
+            before = self.stats["rx_bytes"]
             self._poll(0.2)
             now = time.monotonic()
+            if self.stats["rx_bytes"] != before:
+                last_rx = now  # input again: spin for the next setpoint
             if now - self._wall_last_heartbeat > 1.0:  # idle: let clients discover us
                 self._send_heartbeat_all()
                 self._wall_last_heartbeat = now
+
+    def _poll_nowait(self) -> bool:
+        """Read every socket without blocking; True if anything arrived."""
+        before = self.stats["rx_bytes"]
+        n_links = len(self.links)
+        for link in list(self.links):
+            if not link.closed and link.config.kind != "loopback":
+                self._read(link.sock)
+        for _, listener in self._listeners:
+            self._read(listener)
+        return self.stats["rx_bytes"] != before or len(self.links) != n_links
 
     def _step(self, t_s: float) -> None:
         self.vehicle.advance_to(t_s)
@@ -432,8 +506,19 @@ class SitlServer:
             self.links.remove(link)
 
     def _parse(self, link: Link, data: bytes, addr=None) -> None:
+        msgs = None
+        if link.config.kind != "tcp" and link.mav.buf_len() == 0:
+            # A datagram is usually exactly one packet: pymavlink's decode() checks the frame
+            # (length, CRC, signature) at a fraction of the cost of its byte-wise parser.
+            # Anything else (garbage, several packets, a bad CRC) goes through parse_buffer,
+            # which resynchronises and reports BAD_DATA as usual.
+            try:
+                msgs = (link.mav.decode(bytearray(data)),)
+            except Exception:
+                msgs = None
         try:
-            msgs = link.mav.parse_buffer(data)
+            if msgs is None:
+                msgs = link.mav.parse_buffer(data)
         except Exception as e:  # robust_parsing makes this rare; never let input kill the server
             self.stats["bad_data"] += 1
             log.debug("unparseable input on %s: %s", link.name, e)
@@ -851,17 +936,16 @@ def _build_highres_imu(srv, link, tel: Telemetry):
                                        pressure_hpa, 0.0, alt, 25.0, 0x1FFF, 0)
 
 
+_UNKNOWN_COVARIANCE = [math.nan] + [0.0] * 20  # MAVLink: first element NaN = covariance unknown
+
+
 def _build_odometry(srv, link, tel: Telemetry):
-    nan_cov = [math.nan] + [0.0] * 20
+    """ODOMETRY as PX4 streams it: LOCAL_NED pose, velocity in the body frame (child BODY_FRD)."""
+    q = tel.q_ned_frd
+    v_body = quaternion_rotate(*quaternion_conjugate(*q), *tel.velocity_ned)
     return link.mav.odometry_encode(
-        _us(srv), M.MAV_FRAME_LOCAL_NED, M.MAV_FRAME_BODY_FRD, *tel.position_ned, list(tel.q_ned_frd),
-        *_rotate_to_body(tel.q_ned_frd, tel.velocity_ned), *tel.rates_frd, nan_cov, nan_cov, 0,
-        M.MAV_ESTIMATOR_TYPE_NAIVE, 100)
-
-
-def _rotate_to_body(q, v):
-    from mavquad.frames import quaternion_conjugate, quaternion_rotate
-    return quaternion_rotate(*quaternion_conjugate(*q), *v)
+        _us(srv), M.MAV_FRAME_LOCAL_NED, M.MAV_FRAME_BODY_FRD, *tel.position_ned, list(q),
+        *v_body, *tel.rates_frd, _UNKNOWN_COVARIANCE, _UNKNOWN_COVARIANCE, 0, M.MAV_ESTIMATOR_TYPE_NAIVE, 100)
 
 
 def _build_altitude(srv, link, tel: Telemetry):
