@@ -343,3 +343,46 @@ def test_params_bytewise_int_encoding_and_validation():
     assert list(params) == sorted(params)
     with pytest.raises(TypeError):
         params["COM_OF_LOSS_T"] = 3.0
+
+
+def test_wind_is_rejected_by_hold_and_noise_is_seeded():
+    from sitl.sim import SensorNoise
+    from sitl.wind import make_wind
+
+    v = SitlVehicle(wind=make_wind("constant", force=(1.0, 0.5, 0.0)))
+    v.advance_to(0.5)
+    airborne(v)
+    hold = (0.0, 0.0, -2.5)  # where the takeoff ended
+    pushed = max(math.dist(v.estimate.position_ned[:2], hold[:2]) for _ in range(20) if run(v, 0.1) is None)
+    run(v, 20.0)
+    held = math.dist(v.estimate.position_ned, hold)
+    assert pushed > 0.02, "a 1.1 N wind must move a 1.08 kg vehicle at first"
+    assert held < 0.15, f"Hold's velocity integrator must bring it back (still {held:.2f} m off)"
+
+    noise = SensorNoise(position_m=0.05, attitude_rad=0.01, gyro_rad_s=0.01, seed=7)
+    a, b = SitlVehicle(noise=noise), SitlVehicle(noise=noise)
+    c = SitlVehicle(noise=SensorNoise(position_m=0.05, attitude_rad=0.01, gyro_rad_s=0.01, seed=8))
+    for w in (a, b, c):
+        w.advance_to(1.0)
+    assert a.estimate == b.estimate != c.estimate
+    assert 0.0 < abs(a.estimate.position_ned[0]) < 0.3
+
+
+def test_latency_delays_what_the_vehicle_sends():
+    from sitl.server import SitlConfig, SitlServer
+
+    srv = SitlServer(SitlVehicle(), SitlConfig(links=[], clock="lockstep", latency_s=0.05))
+    loop = srv.open_loopback()
+    mav = M.MAVLink(None, 245, 190)
+    parser = M.MAVLink(None, 245, 190)
+    parser.robust_parsing = True
+    loop.recv()
+    loop.send(mav.command_long_encode(1, 1, M.MAV_CMD_COMPONENT_ARM_DISARM, 0, 1, 0, 0, 0, 0, 0, 0).pack(mav))
+    setpoint = mav.set_attitude_target_encode(0, 1, 1, 7, [1, 0, 0, 0], 0, 0, 0, 0.0)
+    acked_at = None
+    for k in range(30):
+        loop.send(setpoint.pack(mav))  # each advances 4 ms
+        for m in parser.parse_buffer(loop.recv()) or ():
+            if m.get_type() == "COMMAND_ACK" and acked_at is None:
+                acked_at = srv.vehicle.t_s
+    assert acked_at is not None and 0.048 <= acked_at <= 0.056, acked_at
