@@ -1,0 +1,161 @@
+"""A MAVLink connection to one autopilot: any pymavlink URL, or an in-process transport.
+
+``Connection(url)`` opens what pymavlink opens (``udpin:0.0.0.0:14540``, ``udpout:…``,
+``tcp:host:port``, ``/dev/ttyACM0,921600``); ``Connection(transport=…)`` speaks through an
+object with ``send(bytes)`` / ``recv() -> bytes`` (the embedded SITL's loopback link). It
+heartbeats as an onboard computer, keeps :class:`VehicleTelemetry` up to date, logs every
+packet both ways to a tlog when given a writer, and runs commands with PX4/MAVSDK's
+retry rule (0.5 s timeout, 3 retries) and a clear error naming what the autopilot said.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from typing import Callable, Optional
+
+from pymavlink.dialects.v20 import common as mavlink
+
+from mavquad.link.telemetry import VehicleTelemetry
+
+MAV_TYPE_ONBOARD_CONTROLLER = 18
+MAV_AUTOPILOT_INVALID = 8
+MAV_COMP_ID_ONBOARD_COMPUTER = 191
+
+RESULT_NAMES = {0: "ACCEPTED", 1: "TEMPORARILY_REJECTED", 2: "DENIED", 3: "UNSUPPORTED", 4: "FAILED",
+                5: "IN_PROGRESS", 6: "CANCELLED"}
+
+
+class LinkError(RuntimeError):
+    """The vehicle did not do what was asked; the message says what it said."""
+
+
+class Connection:
+    def __init__(self, url: Optional[str] = None, *, transport=None, source_system: int = 245,
+                 source_component: int = MAV_COMP_ID_ONBOARD_COMPUTER, tlog=None,
+                 clock: Callable[[], float] = time.monotonic) -> None:
+        if (url is None) == (transport is None):
+            raise ValueError("give a connection URL or a transport, not both")
+        self.url = url or "loopback"
+        self.clock = clock
+        self.tlog = tlog
+        self.telemetry = VehicleTelemetry()
+        self._transport = transport
+        self._pending: list = []
+        if transport is not None:
+            self.mav = mavlink.MAVLink(self, source_system, source_component)
+            self.mav.robust_parsing = True
+            self._master = None
+        else:
+            from pymavlink import mavutil
+
+            try:
+                self._master = mavutil.mavlink_connection(url, source_system=source_system,
+                                                          source_component=source_component, dialect="common",
+                                                          robust_parsing=True)
+            except Exception as e:  # pymavlink raises many kinds for a bad URL / busy port / no device
+                raise LinkError(f"cannot open {url!r}: {e}") from e
+            self.mav = self._master.mav
+            self.mav.set_send_callback(self._on_send)
+        self._next_heartbeat = -math.inf
+
+    # ------------------------------------------------------------------ bytes
+    def write(self, buf: bytes) -> None:  # the loopback MAVLink object writes here
+        self._transport.send(buf)
+        if self.tlog is not None:
+            self.tlog.write_bytes(bytes(buf))
+
+    def _on_send(self, msg, *args) -> None:  # pymavlink's send callback (URL connections)
+        if self.tlog is not None:
+            self.tlog.write_bytes(bytes(msg.get_msgbuf()))
+
+    def send(self, msg) -> None:
+        self.mav.send(msg)
+
+    def _receive_one(self):
+        if self._master is not None:
+            return self._master.recv_msg()
+        if not self._pending:
+            data = self._transport.recv()
+            if data:
+                self._pending.extend(self.mav.parse_buffer(data) or ())
+        return self._pending.pop(0) if self._pending else None
+
+    def poll(self, timeout_s: float = 0.0) -> list:
+        """Receive every message available (waiting up to ``timeout_s`` for the first)."""
+        out = []
+        deadline = self.clock() + timeout_s
+        while True:
+            self.heartbeat_if_due()
+            msg = self._receive_one()
+            if msg is None:
+                if out or self.clock() >= deadline:
+                    return out
+                if self._master is not None:
+                    self._master.select(min(0.01, max(0.0, deadline - self.clock())))
+                continue
+            if msg.get_type() == "BAD_DATA":
+                continue
+            if self.tlog is not None:
+                self.tlog.write_bytes(bytes(msg.get_msgbuf()))
+            self.telemetry.update(msg, self.clock())
+            out.append(msg)
+
+    def heartbeat_if_due(self) -> None:
+        now = self.clock()
+        if now >= self._next_heartbeat:
+            self._next_heartbeat = now + 1.0
+            if self._master is None or self._can_send():
+                self.send(self.mav.heartbeat_encode(MAV_TYPE_ONBOARD_CONTROLLER, MAV_AUTOPILOT_INVALID, 0, 0, 0))
+
+    def _can_send(self) -> bool:
+        # a udpin connection knows no peer before the vehicle spoke
+        return getattr(self._master, "last_address", True) is not None
+
+    def close(self) -> None:
+        if self._master is not None:
+            self._master.close()
+
+    # ------------------------------------------------------------------ waiting
+    def wait_for(self, predicate, timeout_s: float, what: str):
+        """Poll until ``predicate()`` is true; LinkError naming ``what`` otherwise."""
+        deadline = self.clock() + timeout_s
+        while not predicate():
+            if self.clock() > deadline:
+                raise LinkError(f"timed out after {timeout_s:g} s waiting for {what}{self._last_words()}")
+            self.poll(0.02)
+
+    def wait_vehicle(self, timeout_s: float = 15.0) -> VehicleTelemetry:
+        self.wait_for(lambda: self.telemetry.heartbeats > 0, timeout_s, f"a vehicle HEARTBEAT on {self.url}")
+        return self.telemetry
+
+    def _last_words(self) -> str:
+        texts = [t for _, t in self.telemetry.statustexts[-3:]]
+        return f" (vehicle said: {' | '.join(texts)})" if texts else ""
+
+    # ------------------------------------------------------------------ commands
+    def command(self, command: int, *params: float, timeout_s: float = 0.5, retries: int = 3,
+                accept_in_progress: bool = False) -> int:
+        """COMMAND_LONG with retries; returns the MAV_RESULT. Raises LinkError on no answer."""
+        p = [float(v) for v in params] + [math.nan] * (7 - len(params))
+        t = self.telemetry
+        target = t.system_id if t.system_id is not None else 1
+        for attempt in range(retries + 1):
+            t.acks.pop(command, None)
+            self.send(self.mav.command_long_encode(target, 1, command, attempt, *p))
+            try:
+                self.wait_for(lambda: command in t.acks, timeout_s, f"COMMAND_ACK of command {command}")
+            except LinkError:
+                continue
+            result = t.acks[command][0]
+            if result == 5 and not accept_in_progress:  # IN_PROGRESS: wait for the final ACK
+                t.acks.pop(command, None)
+                self.wait_for(lambda: command in t.acks, 3.0, f"the final COMMAND_ACK of command {command}")
+                result = t.acks[command][0]
+            return result
+        raise LinkError(f"no COMMAND_ACK for command {command} after {retries + 1} tries{self._last_words()}")
+
+    def require(self, command: int, *params: float, what: str) -> None:
+        result = self.command(command, *params)
+        if result != 0:
+            raise LinkError(f"{what} refused: {RESULT_NAMES.get(result, result)}{self._last_words()}")

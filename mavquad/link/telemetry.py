@@ -1,0 +1,142 @@
+"""Telemetry: the one place MAVLink messages from the vehicle are decoded into numbers.
+
+``VehicleTelemetry.update(msg)`` keeps the latest of each quantity in MAVLink's frames
+(LOCAL_NED, body FRD); ``state()`` gives the controllers' ``State`` in the thesis frame
+(ENU / FLU) through ``mavquad.frames``, with the linear acceleration from HIGHRES_IMU's
+specific force when the vehicle sends it.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from typing import Optional
+
+from mavquad.control.types import State
+from mavquad.frames import (body_frd_to_flu, body_rates_frd_to_flu, euler_from_quaternion, position_ned_to_enu,
+                            quaternion_ned_frd_to_enu_flu, quaternion_normalize, quaternion_rotate,
+                            velocity_ned_to_enu)
+
+G_M_S2 = 9.80665
+MAV_AUTOPILOT_PX4 = 12
+MAV_AUTOPILOT_ARDUPILOTMEGA = 3
+
+
+@dataclass
+class VehicleTelemetry:
+    """Latest values from the autopilot (component 1 of ``system_id``), MAVLink frames."""
+
+    system_id: Optional[int] = None
+    autopilot: Optional[int] = None  # HEARTBEAT.autopilot: 12 PX4, 3 ArduPilot
+    vehicle_type: Optional[int] = None
+    base_mode: int = 0
+    custom_mode: int = 0
+    system_status: int = 0
+    landed_state: int = 0
+    time_boot_ms: int = 0
+    position_ned: Optional[tuple] = None
+    velocity_ned: Optional[tuple] = None
+    q_ned_frd: Optional[tuple] = None
+    rates_frd: Optional[tuple] = None
+    specific_force_frd: Optional[tuple] = None
+    home: Optional[tuple] = None  # (lat_deg, lon_deg, alt_m)
+    statustexts: list = field(default_factory=list)
+    acks: dict = field(default_factory=dict)  # command -> (result, time)
+    heartbeats: int = 0
+    last_heartbeat_wall_s: float = -math.inf
+    last_state_wall_s: float = -math.inf
+
+    @property
+    def armed(self) -> bool:
+        return bool(self.base_mode & 128)
+
+    def update(self, msg, wall_s: float = 0.0) -> None:
+        """Take one received message (anything not from the autopilot is ignored)."""
+        mtype = msg.get_type()
+        if mtype == "HEARTBEAT":
+            if msg.autopilot == 8 or msg.type == 6:  # a GCS or another companion, not the vehicle
+                return
+            if self.system_id is None:
+                self.system_id = msg.get_srcSystem()
+            if msg.get_srcSystem() != self.system_id or msg.get_srcComponent() != 1:
+                return
+            self.autopilot, self.vehicle_type = msg.autopilot, msg.type
+            self.base_mode, self.custom_mode, self.system_status = msg.base_mode, msg.custom_mode, msg.system_status
+            self.heartbeats += 1
+            self.last_heartbeat_wall_s = wall_s
+            return
+        if self.system_id is not None and msg.get_srcSystem() != self.system_id:
+            return
+        handler = _DECODERS.get(mtype)
+        if handler is not None:
+            handler(self, msg, wall_s)
+
+    def _odometry(self, msg, wall_s):
+        if msg.frame_id != 1 or msg.child_frame_id != 12:  # LOCAL_NED pose, BODY_FRD twist (as PX4)
+            return
+        q = quaternion_normalize(*msg.q)
+        if q is None:
+            return
+        self.position_ned = (msg.x, msg.y, msg.z)
+        self.q_ned_frd = q
+        self.velocity_ned = quaternion_rotate(*q, msg.vx, msg.vy, msg.vz)
+        self.rates_frd = (msg.rollspeed, msg.pitchspeed, msg.yawspeed)
+        self.time_boot_ms = msg.time_usec // 1000
+        self.last_state_wall_s = wall_s
+
+    def _local_position(self, msg, wall_s):
+        self.position_ned = (msg.x, msg.y, msg.z)
+        self.velocity_ned = (msg.vx, msg.vy, msg.vz)
+        self.time_boot_ms = msg.time_boot_ms
+        self.last_state_wall_s = wall_s
+
+    def _attitude_quaternion(self, msg, wall_s):
+        q = quaternion_normalize(msg.q1, msg.q2, msg.q3, msg.q4)
+        if q is not None:
+            self.q_ned_frd = q
+            self.rates_frd = (msg.rollspeed, msg.pitchspeed, msg.yawspeed)
+
+    def _highres_imu(self, msg, wall_s):
+        self.specific_force_frd = (msg.xacc, msg.yacc, msg.zacc)
+
+    def _extended_sys_state(self, msg, wall_s):
+        self.landed_state = msg.landed_state
+
+    def _home(self, msg, wall_s):
+        self.home = (msg.latitude * 1e-7, msg.longitude * 1e-7, msg.altitude * 1e-3)
+
+    def _statustext(self, msg, wall_s):
+        self.statustexts.append((msg.severity, msg.text))
+
+    def _ack(self, msg, wall_s):
+        self.acks[msg.command] = (msg.result, wall_s)
+
+    @property
+    def has_state(self) -> bool:
+        return None not in (self.position_ned, self.velocity_ned, self.q_ned_frd, self.rates_frd)
+
+    def state(self, t_s: float, origin_enu=(0.0, 0.0, 0.0)) -> State:
+        """The controllers' State (thesis frame), positions relative to ``origin_enu``."""
+        if not self.has_state:
+            raise RuntimeError("no position/attitude telemetry from the vehicle yet")
+        x, y, z = position_ned_to_enu(*self.position_ned)
+        q = quaternion_ned_frd_to_enu_flu(*self.q_ned_frd)
+        acc = None
+        if self.specific_force_frd is not None:
+            fx, fy, fz = quaternion_rotate(*q, *body_frd_to_flu(*self.specific_force_frd))
+            acc = (fx, fy, fz - G_M_S2)  # a = specific force + gravity (ENU, z up)
+        return State(t_s, (x - origin_enu[0], y - origin_enu[1], z - origin_enu[2]),
+                     velocity_ned_to_enu(*self.velocity_ned), q, euler_from_quaternion(*q),
+                     body_rates_frd_to_flu(*self.rates_frd), acc)
+
+
+_DECODERS = {
+    "ODOMETRY": VehicleTelemetry._odometry,
+    "LOCAL_POSITION_NED": VehicleTelemetry._local_position,
+    "ATTITUDE_QUATERNION": VehicleTelemetry._attitude_quaternion,
+    "HIGHRES_IMU": VehicleTelemetry._highres_imu,
+    "EXTENDED_SYS_STATE": VehicleTelemetry._extended_sys_state,
+    "HOME_POSITION": VehicleTelemetry._home,
+    "STATUSTEXT": VehicleTelemetry._statustext,
+    "COMMAND_ACK": VehicleTelemetry._ack,
+}

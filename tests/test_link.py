@@ -1,0 +1,128 @@
+"""mavquad.link: telemetry -> State, setpoint encoding, PX4 handshakes — and the PID flying
+the SITL through MAVLink end to end (attitude interface)."""
+
+from __future__ import annotations
+
+import math
+import os
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+from pymavlink.dialects.v20 import common as M
+
+from mavquad.control.pid import PIDController
+from mavquad.control.types import AttitudeTarget, Reference
+from mavquad.frames import euler_from_quaternion, quaternion_from_euler
+from mavquad.link import px4
+from mavquad.link.connection import Connection, LinkError
+from mavquad.link.setpoints import ATTITUDE_MASK, RATES_MASK, SetpointError, attitude_setpoint
+from mavquad.link.telemetry import VehicleTelemetry
+from mavquad.vehicle import THESIS_QUADROTOR
+
+REPO = Path(__file__).resolve().parents[1]
+INSTANCE = 12
+HOVER_N = THESIS_QUADROTOR.weight_N
+
+
+def test_setpoint_encoding_frames_thrust_and_masks():
+    # Level, facing east in the thesis frame (psi = 0) is yaw +90 deg in NED.
+    f = attitude_setpoint(AttitudeTarget(HOVER_N, (1.0, 0.0, 0.0, 0.0)), HOVER_N, 0.5)
+    assert f.type_mask == ATTITUDE_MASK and abs(f.thrust - 0.5) < 1e-12
+    roll, pitch, yaw = euler_from_quaternion(*f.q)
+    assert abs(roll) < 1e-12 and abs(pitch) < 1e-12 and abs(math.degrees(yaw) - 90.0) < 1e-9
+    # Thesis roll phi about x_B (forward) is MAVLink roll; thesis pitch theta is -pitch (FLU y is left).
+    f = attitude_setpoint(AttitudeTarget(HOVER_N, quaternion_from_euler(0.1, 0.2, 0.0)), HOVER_N, 0.5)
+    roll, pitch, _ = euler_from_quaternion(*f.q)
+    assert abs(roll - 0.1) < 1e-9 and abs(pitch + 0.2) < 1e-9
+    assert attitude_setpoint(AttitudeTarget(3 * HOVER_N, (1, 0, 0, 0)), HOVER_N, 0.5).thrust == 1.0  # clipped
+    assert attitude_setpoint(AttitudeTarget(-1.0, (1, 0, 0, 0)), HOVER_N, 0.5).thrust == 0.0
+    r = attitude_setpoint(AttitudeTarget(HOVER_N, (1, 0, 0, 0), (0.1, 0.2, 0.3)), HOVER_N, 0.5, "rates")
+    assert r.type_mask == RATES_MASK and r.body_rates_frd == (0.1, -0.2, -0.3) and r.q == (0, 0, 0, 0)
+    for bad in (AttitudeTarget(math.nan, (1, 0, 0, 0)), AttitudeTarget(HOVER_N, (0, 0, 0, 0)),
+                AttitudeTarget(HOVER_N, (math.nan, 0, 0, 0)), AttitudeTarget(HOVER_N, (1, 0, 0, 0), (math.inf, 0, 0))):
+        with pytest.raises(SetpointError):
+            attitude_setpoint(bad, HOVER_N, 0.5)
+
+
+def test_telemetry_decodes_odometry_and_imu_into_thesis_state():
+    enc = M.MAVLink(None, 1, 1)
+
+    def packed(msg):  # as received: the header (source system, component) is set by packing
+        msg.pack(enc)
+        return msg
+
+    t = VehicleTelemetry()
+    t.update(packed(enc.heartbeat_encode(2, 12, 29, 0x03040000, 3, 3)))
+    q_ned = (math.cos(math.pi / 4), 0.0, 0.0, math.sin(math.pi / 4))  # yaw 90 deg: facing east
+    cov = [math.nan] + [0.0] * 20
+    # 2 m north, 1 m east, 3 m up; 1 m/s forward (east) in the body frame.
+    t.update(packed(enc.odometry_encode(5_000_000, 1, 12, 2.0, 1.0, -3.0, list(q_ned), 1.0, 0.0, 0.0, 0.1, 0.2, 0.3,
+                                        cov, cov, 0, 0, 100)))
+    t.update(packed(enc.highres_imu_encode(0, 0.0, 0.0, -9.80665, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0)))
+    s = t.state(5.0)
+    assert all(abs(a - b) < 1e-6 for a, b in zip(s.position_m, (1.0, 2.0, 3.0)))
+    assert all(abs(a - b) < 1e-6 for a, b in zip(s.velocity_m_s, (1.0, 0.0, 0.0)))
+    assert all(abs(a - b) < 1e-6 for a, b in zip(s.euler_rad, (0.0, 0.0, 0.0)))  # thesis psi = 0 faces east
+    assert all(abs(a - b) < 1e-6 for a, b in zip(s.body_rates_rad_s, (0.1, -0.2, -0.3)))
+    assert all(abs(a) < 1e-6 for a in s.acceleration_m_s2)  # at rest: specific force cancels gravity
+    assert t.system_id == 1 and not t.armed
+
+
+@pytest.fixture(scope="module")
+def sitl(tmp_path_factory):
+    log = open(tmp_path_factory.mktemp("sitl") / "sitl.log", "w")
+    proc = subprocess.Popen([sys.executable, "-m", "sitl", "--instance", str(INSTANCE), "--no-gcs"],
+                            cwd=REPO, stdout=log, stderr=subprocess.STDOUT, env={**os.environ})
+    yield proc
+    proc.terminate()
+    proc.wait(10)
+    log.close()
+
+
+def test_pid_flies_the_sitl_over_mavlink(sitl):
+    link = Connection(f"udpin:127.0.0.1:{14540 + INSTANCE}")
+    try:
+        t = link.wait_vehicle(timeout_s=20)
+        assert t.autopilot == 12 and t.system_id == 1 + INSTANCE
+        link.wait_for(lambda: t.has_state and t.home is not None, 5, "state and home")
+        assert link.command(31999) == M.MAV_RESULT_UNSUPPORTED
+        with pytest.raises(LinkError, match="TEMPORARILY_REJECTED"):
+            px4.set_mode(link, "OFFBOARD")  # no setpoints yet
+        px4.arm(link)
+        px4.takeoff(link, 2.5)
+
+        start = t.state(0.0)
+        origin = start.position_m
+        pid = PIDController(THESIS_QUADROTOR, thrust_max_N=THESIS_QUADROTOR.thrust_max_N)
+        goal = Reference((1.0, 1.0, 1.0))
+        t0 = time.monotonic()
+        pid.reset(t.state(0.0, origin), 0.0)
+        switched = False
+        worst_gap = 0.0
+        last = time.monotonic()
+        while time.monotonic() - t0 < 12.0:
+            link.poll(0.0)
+            now = time.monotonic()
+            worst_gap = max(worst_gap, now - last)
+            last = now
+            state = t.state(now - t0, origin)
+            target = pid.position_loop(now - t0, state, goal)
+            f = attitude_setpoint(target, THESIS_QUADROTOR.weight_N, 0.5)
+            link.send(link.mav.set_attitude_target_encode(int((now - t0) * 1000), t.system_id, 1, f.type_mask,
+                                                          list(f.q), *f.body_rates_frd, f.thrust))
+            if not switched:
+                px4.set_mode(link, "OFFBOARD")
+                switched = True
+            link.poll(0.02)  # ~50 Hz
+        final = t.state(0.0, origin)
+        err = math.dist(final.position_m, goal.position_m)
+        print(f"PID over MAVLink: {err:.3f} m from the goal after 12 s; longest loop gap {worst_gap * 1e3:.0f} ms")
+        assert err < 0.15, f"PID over MAVLink ended {err:.3f} m from (1, 1, 1) relative to the offboard start"
+        px4.set_mode(link, "HOLD")
+        px4.land(link, timeout_s=30)
+        assert not t.armed
+    finally:
+        link.close()
