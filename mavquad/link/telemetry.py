@@ -34,6 +34,7 @@ class VehicleTelemetry:
     system_status: int = 0
     landed_state: int = 0
     time_boot_ms: int = 0
+    odometry_time_us: int = 0  # lockstep: the step's last message is ODOMETRY at the new time
     position_ned: Optional[tuple] = None
     velocity_ned: Optional[tuple] = None
     q_ned_frd: Optional[tuple] = None
@@ -82,6 +83,7 @@ class VehicleTelemetry:
         self.velocity_ned = quaternion_rotate(*q, msg.vx, msg.vy, msg.vz)
         self.rates_frd = (msg.rollspeed, msg.pitchspeed, msg.yawspeed)
         self.time_boot_ms = msg.time_usec // 1000
+        self.odometry_time_us = msg.time_usec
         self.last_state_wall_s = wall_s
 
     def _local_position(self, msg, wall_s):

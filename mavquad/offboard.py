@@ -1,0 +1,276 @@
+"""The Python API for offboard mission scripts: a controller of the thesis flying a vehicle
+over MAVLink, handing control back to the autopilot on exit, error or Ctrl-C.
+
+    from mavquad.offboard import Offboard
+    from mavquad.control.pid import PIDController
+    with Offboard("udpin:0.0.0.0:14540", tlog_path="runs/x/flight.tlog") as ob:
+        ob.arm()
+        ob.takeoff(2.5)
+        ob.start(PIDController(ob.vehicle), interface="attitude")
+        ob.fly_to((1.0, 1.0, 1.0), hold_s=5.0)     # thesis frame, relative to where offboard began
+        ob.land()
+
+Waypoints are in the thesis frame (x east, y north, z up) relative to the point where
+offboard control began. The control loop runs at ``rate_hz`` on the wall clock, or — against
+the embedded SITL in lockstep — one step per setpoint, on the vehicle's clock (each step
+ends with the vehicle's ODOMETRY). PX4 only for now (the ArduPilot flavour is still to come).
+
+Safety (every step): telemetry older than ``telemetry_timeout_s``, a position outside the
+geofence box around the offboard origin, or any exception → control handed back (Hold, or
+Land if ``on_abort="land"``) and said so; setpoints are limited to ``max_tilt_deg`` and
+``max_thrust_norm`` before they are sent.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import time
+from dataclasses import dataclass
+from typing import Callable, Optional
+
+from mavquad.control.types import AttitudeTarget, Reference, State
+from mavquad.frames import euler_from_quaternion, quaternion_from_euler
+from mavquad.link import px4
+from mavquad.link.connection import Connection, LinkError
+from mavquad.link.setpoints import SetpointError, attitude_setpoint
+from mavquad.vehicle import THESIS_QUADROTOR, QuadrotorParams
+
+log = logging.getLogger("mavquad.offboard")
+
+
+class SafetyAbort(RuntimeError):
+    """The flight was stopped by a safety rule; control went back to the autopilot."""
+
+
+@dataclass(frozen=True)
+class Safety:
+    geofence_m: float = 20.0  # half-size of the box around the offboard origin (each axis; z above it)
+    max_tilt_deg: float = 35.0
+    max_thrust_norm: float = 0.9
+    telemetry_timeout_s: float = 0.5
+    on_abort: str = "hold"  # "hold" or "land"
+
+    def __post_init__(self) -> None:
+        if self.on_abort not in ("hold", "land"):
+            raise ValueError(f"on_abort must be 'hold' or 'land', got {self.on_abort!r}")
+        for name in ("geofence_m", "max_tilt_deg", "max_thrust_norm", "telemetry_timeout_s"):
+            v = getattr(self, name)
+            if not (math.isfinite(v) and v > 0):
+                raise ValueError(f"safety {name} must be a positive number, got {v!r}")
+
+
+class Offboard:
+    def __init__(self, url: Optional[str] = None, *, transport=None, lockstep: bool = False, tlog=None,
+                 vehicle: QuadrotorParams = THESIS_QUADROTOR, rate_hz: float = 250.0, safety: Safety = Safety(),
+                 hover_thrust_norm: float = 0.5, on_step: Optional[Callable] = None) -> None:
+        if not (math.isfinite(rate_hz) and 0 < rate_hz <= 1000):
+            raise ValueError(f"rate_hz must be in (0, 1000], got {rate_hz!r}")
+        self.link = Connection(url, transport=transport, tlog=tlog)
+        self.lockstep = lockstep
+        self.vehicle = vehicle
+        self.rate_hz = rate_hz
+        self.safety = safety
+        self.hover_thrust_norm = hover_thrust_norm
+        self.on_step = on_step  # called with (t, state, reference, target) after each setpoint
+        self.controller = None
+        self.interface = None
+        self.origin_enu = None
+        self.t0_s = None
+        self.active = False
+        self._last_state_time_ms = None
+
+    # ------------------------------------------------------------------ lifecycle
+    def __enter__(self) -> "Offboard":
+        self.connect()
+        return self
+
+    def __exit__(self, exc_type, exc, tb) -> bool:
+        if exc_type is not None and self.active:
+            why = "interrupted (Ctrl-C)" if exc_type is KeyboardInterrupt else f"{exc_type.__name__}: {exc}"
+            self.hand_back(why)
+        self.link.close()
+        return False
+
+    def connect(self, timeout_s: float = 20.0) -> None:
+        t = self.link.wait_vehicle(timeout_s)
+        if t.autopilot != 12:
+            raise LinkError(f"autopilot type {t.autopilot} is not PX4 (12); only PX4 is supported so far")
+        self._wait(lambda: t.has_state and t.home is not None, 10.0, "position, attitude and home telemetry")
+
+    @property
+    def telemetry(self):
+        return self.link.telemetry
+
+    def now_s(self) -> float:
+        """Mission time: the vehicle's clock (lockstep) or the wall clock, from offboard start."""
+        base = self.telemetry.time_boot_ms / 1000.0 if self.lockstep else time.monotonic()
+        return base - (self.t0_s or 0.0)
+
+    def _wait(self, predicate, timeout_s: float, what: str) -> None:
+        """Wait for ``predicate``; in lockstep the vehicle only moves while we step it."""
+        if not self.lockstep:
+            self.link.wait_for(predicate, timeout_s, what)
+            return
+        steps = int(timeout_s * self.rate_hz)
+        for _ in range(steps):
+            if predicate():
+                return
+            self._step_idle()
+        raise LinkError(f"timed out after {timeout_s:g} s (vehicle time) waiting for {what}")
+
+    def _step_idle(self) -> None:
+        """One lockstep step with a proof-of-life setpoint that PX4 ignores outside OFFBOARD."""
+        t = self.telemetry
+        q = t.q_ned_frd or (1.0, 0.0, 0.0, 0.0)
+        self._send_attitude(7, q, (0.0, 0.0, 0.0), 0.0)
+        self._wait_step()
+
+    def _wait_step(self) -> None:
+        t = self.telemetry
+        before = t.odometry_time_us
+        for _ in range(200):
+            self.link.poll(0.01)
+            if t.odometry_time_us > before:
+                return
+        raise LinkError("the lockstep SITL stopped stepping")
+
+    def _send_attitude(self, mask, q, rates, thrust) -> None:
+        t = self.telemetry
+        self.link.send(self.link.mav.set_attitude_target_encode(
+            t.time_boot_ms & 0xFFFFFFFF, t.system_id or 1, 1, mask, list(q), *rates, thrust))
+
+    # ------------------------------------------------------------------ autopilot actions
+    def _run_lockstep(self, fn, *args, **kw):
+        """Commands over a lockstep link: the ACK comes once the vehicle has stepped."""
+        if not self.lockstep:
+            return fn(self.link, *args, **kw)
+        link = self.link
+        original = link.wait_for
+
+        def stepping_wait(predicate, timeout_s, what):
+            self._wait(predicate, timeout_s, what)
+
+        link.wait_for = stepping_wait
+        try:
+            return fn(link, *args, **kw)
+        finally:
+            link.wait_for = original
+
+    def arm(self) -> None:
+        self._run_lockstep(px4.arm)
+
+    def takeoff(self, altitude_m: float) -> None:
+        self._run_lockstep(px4.takeoff, altitude_m)
+
+    def land(self) -> None:
+        self.active = False
+        self._run_lockstep(px4.land)
+
+    def hold(self) -> None:
+        self.active = False
+        self._run_lockstep(px4.set_mode, "HOLD")
+
+    def hand_back(self, why: str) -> None:
+        """Stop offboard control: Hold (or Land) and say why."""
+        action = "LAND" if self.safety.on_abort == "land" else "HOLD"
+        log.warning("handing control back to the autopilot (%s): %s", action, why)
+        self.active = False
+        try:
+            if action == "LAND":
+                self._run_lockstep(px4.land, wait_disarm=False)
+            else:
+                self._run_lockstep(px4.set_mode, "HOLD")
+        except LinkError as e:
+            log.error("the autopilot did not confirm %s: %s", action, e)
+
+    # ------------------------------------------------------------------ offboard control
+    def start(self, controller, interface: str = "attitude") -> None:
+        """Stream the controller's setpoints, then switch to OFFBOARD (PX4 needs the stream first)."""
+        if interface not in getattr(controller, "interfaces", ()):
+            raise ValueError(f"controller {getattr(controller, 'name', controller)!r} does not support interface "
+                             f"{interface!r} (it supports {', '.join(controller.interfaces)})")
+        if interface == "direct":
+            raise ValueError("the 'direct' interface is in-process only (mavquad sim); over MAVLink use "
+                             "'attitude' or 'rates'")
+        self.controller, self.interface = controller, interface
+        state = self.telemetry.state(0.0)
+        self.origin_enu = state.position_m
+        self.t0_s = None
+        self.t0_s = self.now_s()
+        here = self.state()
+        controller.reset(here, 0.0)
+        self._hold_ref = Reference((0.0, 0.0, 0.0), yaw_rad=here.euler_rad[2])
+        self.step(self._hold_ref)
+        self.active = True
+        self._run_lockstep(px4.set_mode, "OFFBOARD")
+
+    def state(self) -> State:
+        return self.telemetry.state(self.now_s(), self.origin_enu or (0.0, 0.0, 0.0))
+
+    def step(self, reference: Reference) -> AttitudeTarget:
+        """One control step: read telemetry, check safety, compute, limit, send."""
+        link, t = self.link, self.telemetry
+        if not self.lockstep:
+            link.poll(0.0)
+            if time.monotonic() - t.last_state_wall_s > self.safety.telemetry_timeout_s:
+                raise SafetyAbort(f"no telemetry for more than {self.safety.telemetry_timeout_s:g} s")
+        state = self.state()
+        fence = self.safety.geofence_m
+        if any(abs(v) > fence for v in state.position_m):
+            raise SafetyAbort(f"geofence: {tuple(round(v, 2) for v in state.position_m)} m is outside the "
+                              f"{fence:g} m box around the offboard origin")
+        target = self.controller.position_loop(state.t_s, state, reference)
+        target = self._limit(target)
+        try:
+            f = attitude_setpoint(target, self.vehicle.weight_N, self.hover_thrust_norm, self.interface)
+        except SetpointError as e:
+            raise SafetyAbort(f"the controller produced an invalid setpoint: {e}") from e
+        self._send_attitude(f.type_mask, f.q, f.body_rates_frd, f.thrust)
+        if self.lockstep:
+            self._wait_step()
+        if self.on_step is not None:
+            self.on_step(state.t_s, state, reference, target)
+        return target
+
+    def _limit(self, target: AttitudeTarget) -> AttitudeTarget:
+        phi, theta, psi = euler_from_quaternion(*target.attitude_q)
+        tilt = math.degrees(math.acos(max(-1.0, min(1.0, math.cos(phi) * math.cos(theta)))))
+        q = target.attitude_q
+        if tilt > self.safety.max_tilt_deg:
+            k = self.safety.max_tilt_deg / tilt
+            q = quaternion_from_euler(phi * k, theta * k, psi)
+        thrust_max = self.safety.max_thrust_norm * self.vehicle.weight_N / self.hover_thrust_norm
+        return AttitudeTarget(min(target.thrust_N, thrust_max), q, target.body_rates_ff_rad_s)
+
+    def run(self, reference: Reference, duration_s: float, until: Optional[Callable[[State], bool]] = None) -> State:
+        """Fly ``reference`` for ``duration_s`` (or until ``until(state)``); returns the last state."""
+        if not self.active:
+            raise RuntimeError("offboard control is not active: call start() first")
+        period = 1.0 / self.rate_hz
+        end = self.now_s() + duration_s
+        next_tick = time.monotonic()
+        while self.now_s() < end:
+            self.step(reference)
+            state = self.state()
+            if until is not None and until(state):
+                return state
+            if not self.lockstep:
+                next_tick += period
+                delay = next_tick - time.monotonic()
+                if delay > 0:
+                    self.link.poll(delay)
+                else:
+                    next_tick = time.monotonic()
+        return self.state()
+
+    def fly_to(self, position_m, hold_s: float = 0.0, acceptance_radius_m: float = 0.1, yaw_rad: float = 0.0,
+               timeout_s: float = 60.0) -> State:
+        """Fly to ``position_m`` (thesis frame, relative to the offboard origin), then hold ``hold_s``."""
+        ref = Reference(tuple(float(v) for v in position_m), yaw_rad=yaw_rad)
+        state = self.run(ref, timeout_s, until=lambda s: math.dist(s.position_m, ref.position_m) <= acceptance_radius_m)
+        if math.dist(state.position_m, ref.position_m) > acceptance_radius_m:
+            raise SafetyAbort(f"did not reach {ref.position_m} within {acceptance_radius_m:g} m in {timeout_s:g} s")
+        if hold_s > 0:
+            state = self.run(ref, hold_s)
+        return state
