@@ -48,20 +48,26 @@ def build_parser() -> argparse.ArgumentParser:
     sim = sub.add_parser(
         "sim", help="fly a controller on the thesis quadrotor in-process (no MAVLink)",
         description="Fly a controller on the thesis quadrotor in-process. Thesis defaults: start "
-                    "hovering at the origin, ideal actuators, no ground, RK4 at 1 kHz, step waypoint.")
-    sim.add_argument("--controller", choices=CONTROLLERS, default="pid")
-    sim.add_argument("--waypoint", nargs=3, type=_finite, metavar=("X", "Y", "Z"), default=[1.0, 1.0, 1.0],
+                    "hovering at the origin, ideal actuators, no ground, RK4 at 1 kHz, step waypoint. "
+                    "With --mission FILE the scenario comes from a mission file (mavquad/mission.py); "
+                    "--waypoint, --duration, --wind, --control-rate, --limits, --motor-lag and --ground, "
+                    "when given, override the mission's values.")
+    sim.add_argument("--mission", type=Path, default=None, metavar="FILE",
+                     help="mission file (TOML): vehicle, controller and gains, start, waypoints, SITL settings; "
+                          "explicit options below override it (not --controller: the mission names its own)")
+    sim.add_argument("--controller", choices=CONTROLLERS, default=None, help="controller (default pid)")
+    sim.add_argument("--waypoint", nargs=3, type=_finite, metavar=("X", "Y", "Z"), default=None,
                      help="waypoint in the thesis frame (ENU, z up) [m]; default 1 1 1")
-    sim.add_argument("--duration", type=_positive, default=15.0, help="flight time [s] (default 15)")
-    sim.add_argument("--wind", choices=WINDS, default="none",
+    sim.add_argument("--duration", type=_positive, default=None, help="flight time [s] (default 15)")
+    sim.add_argument("--wind", choices=WINDS, default=None,
                      help="disturbance: thesis case II (smooth wind at the CoM), case I (reconstructed "
-                          "profile of forces on arms 1 and 4), or none")
+                          "profile of forces on arms 1 and 4), or none (default)")
     sim.add_argument("--dt", type=_positive, default=1e-3, help="physics step [s] (default 0.001)")
     sim.add_argument("--control-rate", type=_positive, default=None, metavar="HZ",
-                     help="controller rate [Hz]; default: every physics step")
+                     help="controller rate [Hz]; default: every physics step (a mission: its rate_hz)")
     sim.add_argument("--limits", action="store_true",
                      help="saturate motors to [0, F_max] (thrust-to-weight 2) instead of ideal actuators")
-    sim.add_argument("--motor-lag", type=_finite, default=0.0, metavar="TAU_S",
+    sim.add_argument("--motor-lag", type=_finite, default=None, metavar="TAU_S",
                      help="motor time constant [s] (needs --limits); default 0 = ideal")
     sim.add_argument("--ground", action="store_true", help="add a ground plane at z = 0")
     sim.add_argument("--settle-time", type=_finite, default=10.0, metavar="S",
@@ -96,38 +102,100 @@ def make_controller(name: str, params, thrust_max_N: Optional[float] = None):
     raise ValueError(f"unknown controller {name!r}; choose from {', '.join(CONTROLLERS)}")
 
 
-def cmd_sim(args: argparse.Namespace) -> int:
+def _sim_setup(args: argparse.Namespace):
+    """(scenario, controller, controller name, wind name, final waypoint, mission or None) for ``sim``.
+
+    Without --mission: the command line alone, thesis defaults. With --mission: the mission's
+    scenario (direct runs start hovering at the origin for start modes "hover" and "takeoff",
+    at rest on the ground for "ground"), overridden by the options given explicitly.
+    """
     from dataclasses import replace
 
-    from mavquad.metrics import flight_metrics
     from mavquad.vehicle import THESIS_QUADROTOR
-    from sitl.direct import Scenario, Waypoint, fly
+    from sitl.direct import Scenario, Waypoint
+    from sitl.physics import rest_state
     from sitl.wind import make_wind
 
-    if args.motor_lag < 0:
+    mission = None
+    if args.mission is not None:
+        from mavquad.mission import load_mission
+
+        if args.controller is not None:
+            raise ValueError("--controller cannot be combined with --mission (the mission names its controller "
+                             "and gains)")
+        mission = load_mission(args.mission)
+        for notice in mission.notices_for_direct():
+            print(f"mavquad: notice: {notice}", file=sys.stderr)
+        if mission.start.mode == "takeoff":
+            log.info("direct run: starting hovering at the origin (as the thesis) instead of taking off to %g m",
+                     mission.start.altitude_m)
+
+    if args.motor_lag is not None and args.motor_lag < 0:
         raise ValueError("--motor-lag must be >= 0")
-    if args.motor_lag > 0 and not args.limits:
+    params = mission.vehicle_params() if mission else THESIS_QUADROTOR
+    if args.motor_lag is not None:
+        params = replace(params, motor_time_constant_s=args.motor_lag)
+    saturate = args.limits or (mission is not None and not mission.sitl.ideal_actuators)
+    if params.motor_time_constant_s > 0 and not saturate:
         raise ValueError("--motor-lag needs --limits (a lagging motor is a physical, saturated motor)")
-    params = replace(THESIS_QUADROTOR, motor_time_constant_s=args.motor_lag)
+    on_ground = mission is not None and mission.start.mode == "ground"
+    ground = args.ground or on_ground or (mission is not None and mission.sitl.ground)
+
+    control_rate = args.control_rate if args.control_rate is not None else (
+        mission.controller.rate_hz if mission else None)
     control_period = 1
-    if args.control_rate is not None:
-        control_period = max(1, int(round(1.0 / (args.control_rate * args.dt))))
-    wind = None if args.wind == "none" else make_wind(args.wind, params)
-    scenario = Scenario(waypoints=(Waypoint(tuple(args.waypoint)),), duration_s=args.duration, params=params,
-                        dt_s=args.dt, control_period_steps=control_period, saturate=args.limits,
-                        ground=args.ground, wind=wind)
-    controller = make_controller(args.controller, params, params.thrust_max_N if args.limits else None)
-    log.info("flying %s to %s for %.1f s (wind %s)", args.controller, args.waypoint, args.duration, args.wind)
+    if control_rate is not None:
+        control_period = max(1, int(round(1.0 / (control_rate * args.dt))))
+
+    if args.waypoint is not None:
+        waypoints = (Waypoint(tuple(args.waypoint)),)
+    elif mission is not None:
+        waypoints = tuple(Waypoint(tuple(p), s, y) for p, s, y in mission.direct_waypoints())
+    else:
+        waypoints = (Waypoint((1.0, 1.0, 1.0)),)
+    duration = args.duration if args.duration is not None else (mission.duration_s if mission else 15.0)
+
+    if args.wind is not None:
+        wind_name, wind_kw = args.wind, {}
+    elif mission is not None:
+        wind_name, wind_kw = mission.sitl.wind, mission.sitl.wind_kwargs()
+    else:
+        wind_name, wind_kw = "none", {}
+    wind = None if wind_name == "none" else make_wind(wind_name, params, **wind_kw)
+
+    scenario = Scenario(waypoints=waypoints, duration_s=duration, params=params, dt_s=args.dt,
+                        control_period_steps=control_period, saturate=saturate, ground=ground, wind=wind,
+                        initial_state=rest_state(params) if on_ground else None)
+    thrust_max = params.thrust_max_N if saturate else None
+    if mission is not None:
+        name = mission.controller.name
+        controller = mission.build_controller(params, thrust_max)
+    else:
+        name = args.controller or "pid"
+        controller = make_controller(name, params, thrust_max)
+    final_wp = list(max(waypoints, key=lambda w: w.start_s).position_m)
+    return scenario, controller, name, wind_name, final_wp, mission
+
+
+def cmd_sim(args: argparse.Namespace) -> int:
+    from mavquad.metrics import flight_metrics
+    from sitl.direct import fly
+
+    scenario, controller, controller_name, wind_name, final_wp, mission = _sim_setup(args)
+    log.info("flying %s to %s for %.1f s (wind %s)", controller_name, final_wp, scenario.duration_s, wind_name)
     result = fly(controller, scenario)
     metrics = flight_metrics(result.record, settle_time_s=args.settle_time)
     metrics["diverged"] = result.diverged
     metrics["status"] = result.status.value
     if result.reason:
         metrics["reason"] = result.reason
-    metrics["controller"] = args.controller
-    metrics["wind"] = args.wind
-    metrics["waypoint_m"] = list(args.waypoint)
+    metrics["controller"] = controller_name
+    metrics["wind"] = wind_name
+    metrics["waypoint_m"] = final_wp
     metrics["dt_s"] = args.dt
+    if mission is not None:
+        metrics["mission"] = mission.name
+        metrics["mission_file"] = mission.source
 
     if args.out is not None:
         from mavquad.plots import write_figures

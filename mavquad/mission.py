@@ -1,0 +1,661 @@
+"""Mission files (TOML) -> validated, immutable mission objects.
+
+A mission is the product's main input: the same file runs in-process with ``mavquad sim``
+(the direct runner, reproducing the thesis) and against an autopilot with ``mavquad fly``.
+:func:`load_mission` reads a file, :func:`parse_mission` a string or an already parsed dict;
+both return a :class:`Mission` or raise :class:`MissionError`, whose message is
+``"{file}: {key path}: {problem}"``, e.g.
+``missions/x.toml: waypoints[1].position_m: expected 3 numbers, got 2``. Everything is
+checked: TOML syntax (with tomllib's line and column), unknown keys at every level (the error
+lists the valid ones), missing required keys, types (a boolean is not a number, an integer
+is a number), finiteness and ranges. This module imports nothing from ``sitl``.
+
+The format (thesis frame: world x east, y north, z up; SI units; times in seconds)::
+
+    [mission]
+    name = "pid_waypoint"        # required, string
+    description = "..."          # optional, string
+    duration_s = 15.0            # required, in (0, 3600]: flight time from the start of
+                                 # offboard control (direct runs: the whole run)
+
+    [vehicle]
+    preset = "thesis"            # required; only "thesis" (THESIS_QUADROTOR) for now
+    # optional overrides of QuadrotorParams fields (all > 0, motor_time_constant_s >= 0):
+    # mass_kg, arm_length_m, Ixx_kg_m2, Iyy_kg_m2, Izz_kg_m2, kf_N_s2, km_N_m_s2, g_m_s2,
+    # thrust_to_weight, motor_time_constant_s
+
+    [controller]
+    name = "pid"                 # required; one of CONTROLLERS (now: "pid")
+    interface = "attitude"       # required; "direct" | "attitude" | "rates", and one the
+                                 # controller supports (PIDController.interfaces)
+    rate_hz = 250.0              # required, in (0, 1000]: setpoint / control rate
+    adaptation_freeze_s = 30.0   # optional, >= 0: adaptive controllers freeze their
+                                 # coefficients from then on; others ignore it (a notice)
+
+    [controller.gains]           # optional; keys: fields of the controller's gain dataclass
+    # kp_pos = [4.0, 4.0, 4.0]   # (PIDGains for "pid"); a per-axis field takes one number
+                                 # or an array of as many numbers as its default has
+
+    [start]
+    mode = "takeoff"             # required: "takeoff" (the autopilot takes off to altitude_m
+                                 # under its own control, offboard control begins there),
+                                 # "ground" (offboard control from standing on the ground) or
+                                 # "hover" (the thesis: start hovering at the origin; direct
+                                 # runs only). Direct runs start hovering at the origin for
+                                 # "takeoff" too, as the thesis does.
+    altitude_m = 2.5             # required for "takeoff" (and only there), in (0, 100]
+
+    [[waypoints]]                # at least one; positions relative to where offboard
+    position_m = [1.0, 1.0, 1.0] # control begins (|each| <= 1000 m; not below the ground)
+    yaw_rad = 0.0                # optional, default 0, within [-2 pi, 2 pi]
+    hold_s = 10.0                # optional, >= 0: hold after reaching it (default: until
+                                 # the next waypoint's start_s, or the end)
+    acceptance_radius_m = 0.1    # optional, default 0.1, > 0 (used by the bridge only)
+    start_s = 0.0                # optional, >= 0: switch to this waypoint at this time. If
+                                 # absent, the bridge switches after reaching the previous
+                                 # waypoint and holding its hold_s; direct runs (no "reached"
+                                 # test) start it at the previous start + the previous hold_s,
+                                 # so the previous waypoint then needs hold_s. The first
+                                 # waypoint starts at 0; start times increase and are
+                                 # < duration_s.
+
+    [sitl]                       # optional; SITL-only: ignored, with a notice, against a
+    wind = "none"                # real autopilot. wind: one of WIND_NAMES
+    wind_force_N = [0.5, 0, 0]   # required for "constant" / "gust" (and only there), world ENU
+    wind_start_s = 0.0           # "case1", "case2", "gust": wind clock start, >= 0 (default 0)
+    gust_duration_s = 1.0        # "gust" only, > 0 (default 1)
+    noise = { position_m = 0.0, velocity_m_s = 0.0, attitude_deg = 0.0, gyro_deg_s = 0.0,
+              accel_m_s2 = 0.0 } # sensor noise sigmas, >= 0 (default 0); the SITL only:
+                                 # direct runs give the controller the true state
+    seed = 0                     # noise seed, integer >= 0
+    ideal_actuators = true       # direct runs: the thesis's ideal actuators (true, default)
+                                 # or saturated motors (false); the SITL is always saturated
+    ground = false               # direct runs: ground plane (forced on by start.mode "ground")
+
+Direct runs fly the controller's direct form (its torques straight to the physics, as the
+thesis); ``interface`` is what ``mavquad fly`` sends. A motor lag
+(``vehicle.motor_time_constant_s > 0``) needs ``sitl.ideal_actuators = false``.
+"""
+
+from __future__ import annotations
+
+import difflib
+import math
+import re
+import tomllib
+from dataclasses import dataclass, field, fields, replace
+from pathlib import Path
+from typing import Any, Callable, Mapping, Optional, Union
+
+from mavquad.control.pid import PIDController, PIDGains
+from mavquad.vehicle import THESIS_QUADROTOR, QuadrotorParams
+
+#: Wind models of ``sitl.wind`` (kept equal to ``sitl.wind.WIND_NAMES`` by a test).
+WIND_NAMES = ("none", "case1", "case2", "constant", "gust")
+INTERFACES = ("direct", "attitude", "rates")
+START_MODES = ("takeoff", "ground", "hover")
+VEHICLE_PRESETS: Mapping[str, QuadrotorParams] = {"thesis": THESIS_QUADROTOR}
+MAX_RATE_HZ = 1000.0
+MAX_DURATION_S = 3600.0
+MAX_COORDINATE_M = 1000.0
+MAX_TAKEOFF_ALTITUDE_M = 100.0
+DEFAULT_ACCEPTANCE_RADIUS_M = 0.1
+
+
+class MissionError(ValueError):
+    """An invalid mission: ``"{file}: {key path}: {problem}"`` (no key path for file-level problems)."""
+
+    def __init__(self, source: str, key: str, problem: str) -> None:
+        self.source, self.key, self.problem = source, key, problem
+        super().__init__(f"{source}: {key}: {problem}" if key else f"{source}: {problem}")
+
+
+# ---------------------------------------------------------------------------------------------
+# Controller registry: name -> gains dataclass, supported interfaces, factory.
+# ---------------------------------------------------------------------------------------------
+
+@dataclass(frozen=True)
+class ControllerEntry:
+    """How a mission names and builds a controller.
+
+    ``factory(params, gains, thrust_max_N, adaptation_freeze_s)`` returns the controller;
+    ``adaptive``: whether ``adaptation_freeze_s`` means anything to it.
+    """
+
+    name: str
+    gains_type: type
+    interfaces: tuple
+    factory: Callable[..., Any]
+    adaptive: bool = False
+
+
+def _make_pid(params: QuadrotorParams, gains: PIDGains, thrust_max_N: Optional[float] = None,
+              adaptation_freeze_s: Optional[float] = None) -> PIDController:
+    return PIDController(params, gains, thrust_max_N=thrust_max_N)
+
+
+CONTROLLERS: dict = {
+    "pid": ControllerEntry("pid", PIDGains, tuple(PIDController.interfaces), _make_pid),
+}
+
+
+def register_controller(entry: ControllerEntry) -> None:
+    """Make a controller available to missions under ``entry.name``."""
+    CONTROLLERS[entry.name] = entry
+
+
+# ---------------------------------------------------------------------------------------------
+# The mission objects
+# ---------------------------------------------------------------------------------------------
+
+_VEHICLE_FIELDS = tuple(f.name for f in fields(QuadrotorParams) if f.name != "name")
+
+
+@dataclass(frozen=True)
+class VehicleSpec:
+    preset: str = "thesis"
+    overrides: tuple = ()  # ((QuadrotorParams field, value), ...) in file order
+
+    def params(self) -> QuadrotorParams:
+        return replace(VEHICLE_PRESETS[self.preset], **dict(self.overrides))
+
+
+@dataclass(frozen=True)
+class ControllerSpec:
+    name: str
+    interface: str
+    rate_hz: float
+    gains: Any  # an instance of the controller's gains dataclass (PIDGains for "pid")
+    adaptation_freeze_s: Optional[float] = None
+    gains_given: tuple = ()  # the gain keys the file set
+
+    @property
+    def entry(self) -> ControllerEntry:
+        return CONTROLLERS[self.name]
+
+
+@dataclass(frozen=True)
+class StartSpec:
+    mode: str
+    altitude_m: Optional[float] = None
+
+
+@dataclass(frozen=True)
+class WaypointSpec:
+    position_m: tuple
+    yaw_rad: float = 0.0
+    hold_s: Optional[float] = None
+    acceptance_radius_m: float = DEFAULT_ACCEPTANCE_RADIUS_M
+    start_s: Optional[float] = None
+
+
+@dataclass(frozen=True)
+class NoiseSpec:
+    """Sensor noise sigmas in the file's units (degrees for attitude and gyro)."""
+
+    position_m: float = 0.0
+    velocity_m_s: float = 0.0
+    attitude_deg: float = 0.0
+    gyro_deg_s: float = 0.0
+    accel_m_s2: float = 0.0
+
+    @property
+    def any(self) -> bool:
+        return any(getattr(self, f.name) > 0 for f in fields(self))
+
+
+@dataclass(frozen=True)
+class SitlSpec:
+    wind: str = "none"
+    wind_force_N: Optional[tuple] = None
+    wind_start_s: float = 0.0
+    gust_duration_s: float = 1.0
+    noise: NoiseSpec = NoiseSpec()
+    seed: int = 0
+    ideal_actuators: bool = True
+    ground: bool = False
+    given: tuple = ()  # the [sitl] keys the file set, in file order
+
+    def wind_kwargs(self) -> dict:
+        """Keyword arguments of ``sitl.wind.make_wind(self.wind, params, **kw)``."""
+        kw: dict = {}
+        if self.wind in ("constant", "gust"):
+            kw["force"] = self.wind_force_N
+        if self.wind in ("case1", "case2", "gust"):
+            kw["start_s"] = self.wind_start_s
+        if self.wind == "gust":
+            kw["duration_s"] = self.gust_duration_s
+        return kw
+
+
+@dataclass(frozen=True)
+class Mission:
+    name: str
+    duration_s: float
+    vehicle: VehicleSpec
+    controller: ControllerSpec
+    start: StartSpec
+    waypoints: tuple  # of WaypointSpec
+    sitl: SitlSpec = SitlSpec()
+    description: str = ""
+    source: str = field(default="<string>", compare=False)
+
+    def vehicle_params(self) -> QuadrotorParams:
+        return self.vehicle.params()
+
+    def build_controller(self, params: Optional[QuadrotorParams] = None, thrust_max_N: Optional[float] = None):
+        """The mission's controller with its gains, for ``params`` (default: the mission's vehicle)."""
+        entry = self.controller.entry
+        return entry.factory(params or self.vehicle_params(), self.controller.gains, thrust_max_N,
+                             self.controller.adaptation_freeze_s)
+
+    def direct_waypoints(self) -> list:
+        """``[(position_m, start_s, yaw_rad), ...]`` for the direct runner (switching by time)."""
+        starts = _direct_starts(self.waypoints, self.duration_s, self.source)
+        return [(w.position_m, s, w.yaw_rad) for w, s in zip(self.waypoints, starts)]
+
+    def notices(self) -> list:
+        """Settings every run ignores."""
+        out = []
+        c = self.controller
+        if c.adaptation_freeze_s is not None and not c.entry.adaptive:
+            out.append(f"{self.source}: controller.adaptation_freeze_s: ignored: controller {c.name!r} "
+                       "does not adapt its coefficients")
+        return out
+
+    def notices_for_direct(self) -> list:
+        """Settings a direct run (``mavquad sim``) ignores."""
+        out = self.notices()
+        given = self.sitl.given
+        for key in ("noise", "seed"):
+            if key in given:
+                out.append(f"{self.source}: sitl.{key}: ignored in direct runs: the controller sees the "
+                           "true state (sensor noise is simulated by the SITL)")
+        return out
+
+    def notices_for_sitl(self) -> list:
+        """Settings a run against the built-in SITL ignores (its motors are saturated, it has ground)."""
+        out = self.notices()
+        if "ideal_actuators" in self.sitl.given and self.sitl.ideal_actuators:
+            out.append(f"{self.source}: sitl.ideal_actuators: ignored: the SITL's motors are always saturated")
+        if "ground" in self.sitl.given and not self.sitl.ground:
+            out.append(f"{self.source}: sitl.ground: ignored: the SITL always has a ground")
+        return out
+
+    def notices_for_real_autopilot(self) -> list:
+        """The SITL-only settings a real autopilot run ignores: each ``[sitl]`` key the file sets
+        to something other than its default."""
+        out = self.notices()
+        default = SitlSpec()
+        for key in self.sitl.given:
+            value = getattr(self.sitl, key)
+            if value == getattr(default, key):
+                continue
+            shown = _toml_value(value)
+            out.append(f"{self.source}: sitl.{key} = {shown}: ignored: SITL-only setting, "
+                       "the vehicle is a real autopilot")
+        return out
+
+    def check_autopilot(self) -> None:
+        """Raise MissionError if this mission cannot fly against an autopilot (``mavquad fly``)."""
+        if self.start.mode == "hover":
+            raise MissionError(self.source, "start.mode", "'hover' is for direct runs only (a vehicle "
+                               "on an autopilot starts on the ground): use 'takeoff' or 'ground'")
+        if self.controller.interface == "direct":
+            raise MissionError(self.source, "controller.interface", "'direct' (torques to the physics) "
+                               "is for direct runs only: use 'attitude' or 'rates' against an autopilot")
+
+
+def _toml_value(v) -> str:
+    if isinstance(v, bool):
+        return "true" if v else "false"
+    if isinstance(v, str):
+        return f'"{v}"'
+    if isinstance(v, NoiseSpec):
+        return "{ " + ", ".join(f"{f.name} = {getattr(v, f.name):g}" for f in fields(v)) + " }"
+    if isinstance(v, tuple):
+        return "[" + ", ".join(_toml_value(a) for a in v) + "]"
+    return f"{v:g}" if isinstance(v, float) else str(v)
+
+
+# ---------------------------------------------------------------------------------------------
+# Loading and validation
+# ---------------------------------------------------------------------------------------------
+
+_TOP_KEYS = ("mission", "vehicle", "controller", "start", "waypoints", "sitl")
+_MISSION_KEYS = ("name", "description", "duration_s")
+_CONTROLLER_KEYS = ("name", "interface", "rate_hz", "adaptation_freeze_s", "gains")
+_START_KEYS = ("mode", "altitude_m")
+_WAYPOINT_KEYS = ("position_m", "yaw_rad", "hold_s", "acceptance_radius_m", "start_s")
+_SITL_KEYS = ("wind", "wind_force_N", "wind_start_s", "gust_duration_s", "noise", "seed",
+              "ideal_actuators", "ground")
+_NOISE_KEYS = tuple(f.name for f in fields(NoiseSpec))
+
+
+def _type_name(v) -> str:
+    if isinstance(v, bool):
+        return f"boolean {'true' if v else 'false'}"
+    if isinstance(v, int):
+        return f"integer {v}"
+    if isinstance(v, float):
+        return f"float {v!r}"
+    if isinstance(v, str):
+        return f"string {v!r}"
+    if isinstance(v, (list, tuple)):
+        return f"array of {len(v)}"
+    if isinstance(v, Mapping):
+        return "table"
+    return type(v).__name__  # dates and times
+
+
+class _Table:
+    """One TOML table under validation: typed getters that raise MissionError naming the key."""
+
+    def __init__(self, source: str, path: str, data, valid: tuple, what: str = "keys") -> None:
+        self.source, self.path = source, path
+        if not isinstance(data, Mapping):
+            raise MissionError(source, path or "<top level>", f"expected a table, got {_type_name(data)}")
+        self.data = data
+        for key in data:
+            if key not in valid:
+                close = difflib.get_close_matches(str(key), valid, n=1)
+                hint = f" (did you mean {close[0]!r}?)" if close else ""
+                raise MissionError(source, self.key(key),
+                                   f"unknown key{hint}; valid {what}: {', '.join(valid)}")
+
+    def key(self, k: str) -> str:
+        return f"{self.path}.{k}" if self.path else str(k)
+
+    def error(self, k: str, problem: str) -> MissionError:
+        return MissionError(self.source, self.key(k), problem)
+
+    def has(self, k: str) -> bool:
+        return k in self.data
+
+    def raw(self, k: str, required: bool):
+        if k not in self.data:
+            if required:
+                raise self.error(k, "missing required key")
+            return None
+        return self.data[k]
+
+    def string(self, k: str, required: bool = True, choices: Optional[tuple] = None,
+               default: Optional[str] = None) -> Optional[str]:
+        v = self.raw(k, required)
+        if v is None:
+            return default
+        if not isinstance(v, str):
+            raise self.error(k, f"expected a string, got {_type_name(v)}")
+        if choices is not None and v not in choices:
+            raise self.error(k, f"{v!r} is not one of: {', '.join(choices)}")
+        return v
+
+    def boolean(self, k: str, default: bool) -> bool:
+        v = self.raw(k, False)
+        if v is None:
+            return default
+        if not isinstance(v, bool):
+            raise self.error(k, f"expected true or false, got {_type_name(v)}")
+        return v
+
+    def number(self, k: str, required: bool = False, default: Optional[float] = None, **bounds) -> Optional[float]:
+        v = self.raw(k, required)
+        if v is None:
+            return default
+        return _check_number(v, lambda problem: self.error(k, problem), **bounds)
+
+    def integer(self, k: str, default: int, minimum: int) -> int:
+        v = self.raw(k, False)
+        if v is None:
+            return default
+        if isinstance(v, bool) or not isinstance(v, int):
+            raise self.error(k, f"expected an integer, got {_type_name(v)}")
+        if v < minimum:
+            raise self.error(k, f"must be >= {minimum}, got {v}")
+        return v
+
+    def vector(self, k: str, n: int, required: bool = True, **bounds) -> Optional[tuple]:
+        v = self.raw(k, required)
+        if v is None:
+            return None
+        if not isinstance(v, (list, tuple)):
+            raise self.error(k, f"expected an array of {n} numbers, got {_type_name(v)}")
+        if len(v) != n:
+            raise self.error(k, f"expected {n} numbers, got {len(v)}")
+        return tuple(_check_number(a, lambda problem, i=i: self.error(f"{k}[{i}]", problem), **bounds)
+                     for i, a in enumerate(v))
+
+
+def _check_number(v, err, gt: Optional[float] = None, ge: Optional[float] = None,
+                  le: Optional[float] = None, abs_le: Optional[float] = None, hint: str = "") -> float:
+    if isinstance(v, bool) or not isinstance(v, (int, float)):
+        raise err(f"expected a number, got {_type_name(v)}")
+    try:
+        x = float(v)
+    except OverflowError:
+        raise err(f"number too large: {v}") from None
+    if not math.isfinite(x):
+        raise err(f"must be a finite number, got {x!r}")
+    if gt is not None and not x > gt:
+        raise err(f"must be > {gt:g}, got {x:g}")
+    if ge is not None and not x >= ge:
+        raise err(f"must be >= {ge:g}, got {x:g}")
+    if le is not None and not x <= le:
+        raise err(f"must be <= {le:g}, got {x:g}{hint}")
+    if abs_le is not None and not abs(x) <= abs_le:
+        raise err(f"must be within [-{abs_le:g}, {abs_le:g}], got {x:g}{hint}")
+    return x
+
+
+_TOML_POS = re.compile(r"^(.*?)\s*\(at line (\d+), column (\d+)\)\s*$", re.S)
+
+
+def _parse_toml(text: str, source: str) -> dict:
+    try:
+        return tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:
+        msg = str(exc)
+        m = _TOML_POS.match(msg)
+        if m:
+            raise MissionError(source, f"line {m.group(2)}, column {m.group(3)}",
+                               f"TOML syntax error: {m.group(1)}") from None
+        raise MissionError(source, "", f"TOML syntax error: {msg}") from None
+
+
+def load_mission(path: Union[str, Path]) -> Mission:
+    """Read and validate a mission file; MissionError (naming the file) on any problem."""
+    source = str(path)
+    try:
+        data = Path(path).read_bytes()
+    except OSError as exc:
+        raise MissionError(source, "", f"cannot read the mission file: {exc.strerror or exc}") from None
+    try:
+        text = data.decode("utf-8")
+    except UnicodeDecodeError as exc:
+        raise MissionError(source, "", f"not UTF-8 text (byte {exc.start}): a mission is a TOML file") from None
+    return parse_mission(text, source)
+
+
+def parse_mission(text_or_dict: Union[str, Mapping], source: str = "<string>") -> Mission:
+    """Validate a mission given as TOML text or as an already parsed dict."""
+    data = _parse_toml(text_or_dict, source) if isinstance(text_or_dict, str) else text_or_dict
+    top = _Table(source, "", data, _TOP_KEYS, "top-level keys")
+    for k in ("mission", "vehicle", "controller", "start"):
+        if not top.has(k):
+            raise MissionError(source, k, f"missing required table [{k}]")
+
+    m = _Table(source, "mission", data["mission"], _MISSION_KEYS)
+    name = m.string("name")
+    if not name.strip():
+        raise m.error("name", "must not be empty")
+    description = m.string("description", required=False, default="")
+    duration = m.number("duration_s", required=True, gt=0.0, le=MAX_DURATION_S)
+
+    vehicle = _parse_vehicle(_Table(source, "vehicle", data["vehicle"], ("preset",) + _VEHICLE_FIELDS))
+    controller = _parse_controller(_Table(source, "controller", data["controller"], _CONTROLLER_KEYS))
+    start = _parse_start(_Table(source, "start", data["start"], _START_KEYS))
+    waypoints = _parse_waypoints(source, data.get("waypoints"), start)
+    sitl = _parse_sitl(_Table(source, "sitl", data.get("sitl", {}), _SITL_KEYS))
+
+    _direct_starts(waypoints, duration, source)  # timing is checked once, here
+    if sitl.ideal_actuators and vehicle.params().motor_time_constant_s > 0:
+        key = "sitl.ideal_actuators" if "ideal_actuators" in sitl.given else "vehicle.motor_time_constant_s"
+        raise MissionError(source, key, "a motor lag (vehicle.motor_time_constant_s > 0) needs saturated "
+                           "motors: set sitl.ideal_actuators = false")
+    if start.mode == "ground" and "ground" in sitl.given and not sitl.ground:
+        raise MissionError(source, "sitl.ground", "start.mode = 'ground' needs the ground plane: "
+                           "remove sitl.ground or set it to true")
+    return Mission(name=name, duration_s=duration, vehicle=vehicle, controller=controller, start=start,
+                   waypoints=waypoints, sitl=sitl, description=description, source=source)
+
+
+def _parse_vehicle(t: _Table) -> VehicleSpec:
+    preset = t.string("preset", choices=tuple(VEHICLE_PRESETS))
+    overrides = []
+    for k in t.data:
+        if k == "preset":
+            continue
+        if k == "motor_time_constant_s":
+            overrides.append((k, t.number(k, ge=0.0)))
+        else:
+            overrides.append((k, t.number(k, gt=0.0)))
+    spec = VehicleSpec(preset, tuple(overrides))
+    try:
+        spec.params()
+    except ValueError as exc:  # the parameter object's own checks, should the above miss one
+        raise MissionError(t.source, "vehicle", str(exc)) from None
+    return spec
+
+
+def _parse_controller(t: _Table) -> ControllerSpec:
+    name = t.string("name", choices=tuple(CONTROLLERS))
+    entry = CONTROLLERS[name]
+    interface = t.string("interface", choices=INTERFACES)
+    if interface not in entry.interfaces:
+        raise t.error("interface", f"controller {name!r} does not support interface {interface!r}; "
+                                   f"it supports: {', '.join(entry.interfaces)}")
+    rate = t.number("rate_hz", required=True, gt=0.0, le=MAX_RATE_HZ)
+    freeze = t.number("adaptation_freeze_s", ge=0.0)
+    gains, given = _parse_gains(t, entry)
+    return ControllerSpec(name, interface, rate, gains, freeze, given)
+
+
+def _parse_gains(t: _Table, entry: ControllerEntry):
+    cls = entry.gains_type
+    defaults = cls()
+    valid = tuple(f.name for f in fields(cls))
+    if not t.has("gains"):
+        return defaults, ()
+    g = _Table(t.source, "controller.gains", t.data["gains"], valid,
+               f"gains of controller {entry.name!r} ({cls.__name__})")
+    kw = {}
+    for k, v in g.data.items():
+        default = getattr(defaults, k)
+        if isinstance(default, tuple):
+            n = len(default)
+            if isinstance(v, (list, tuple)):
+                kw[k] = g.vector(k, n)
+            else:
+                x = _check_number(v, lambda p, k=k: g.error(k, f"{p} (or an array of {n} numbers)"))
+                kw[k] = (x,) * n
+        else:
+            kw[k] = g.number(k)
+    try:
+        gains = cls(**kw)
+    except ValueError as exc:  # the gain dataclass's own checks: name the gain when the message does
+        named = [k for k in kw if re.search(rf"\b{re.escape(k)}\b", str(exc))]
+        raise MissionError(t.source, f"controller.gains.{named[0]}" if len(named) == 1 else "controller.gains",
+                           str(exc)) from None
+    return gains, tuple(kw)
+
+
+def _parse_start(t: _Table) -> StartSpec:
+    mode = t.string("mode", choices=START_MODES)
+    if mode == "takeoff":
+        alt = t.number("altitude_m", required=True, gt=0.0, le=MAX_TAKEOFF_ALTITUDE_M)
+    else:
+        if t.has("altitude_m"):
+            raise t.error("altitude_m", f"only for mode 'takeoff', not {mode!r}")
+        alt = None
+    return StartSpec(mode, alt)
+
+
+def _parse_waypoints(source: str, raw, start: StartSpec) -> tuple:
+    if raw is None:
+        raise MissionError(source, "waypoints", "missing: at least one [[waypoints]] table is required")
+    if not isinstance(raw, list):
+        raise MissionError(source, "waypoints", f"expected an array of tables ([[waypoints]]), got {_type_name(raw)}")
+    if not raw:
+        raise MissionError(source, "waypoints", "at least one waypoint is required")
+    floor = {"ground": 0.0, "takeoff": -start.altitude_m if start.altitude_m else 0.0}.get(start.mode)
+    out = []
+    for i, w in enumerate(raw):
+        t = _Table(source, f"waypoints[{i}]", w, _WAYPOINT_KEYS)
+        pos = t.vector("position_m", 3, abs_le=MAX_COORDINATE_M)
+        if floor is not None and pos[2] < floor:
+            where = "the ground" if start.mode == "ground" else f"the ground ({start.altitude_m:g} m below the start)"
+            raise t.error("position_m", f"z = {pos[2]:g} m is below {where}: z is relative to where "
+                                        "offboard control begins, up")
+        yaw = t.number("yaw_rad", default=0.0, abs_le=2 * math.pi, hint=" (radians, not degrees; 2 pi = 6.283)")
+        hold = t.number("hold_s", ge=0.0)
+        radius = t.number("acceptance_radius_m", default=DEFAULT_ACCEPTANCE_RADIUS_M, gt=0.0)
+        start_s = t.number("start_s", ge=0.0)
+        out.append(WaypointSpec(pos, yaw, hold, radius, start_s))
+    return tuple(out)
+
+
+def _direct_starts(waypoints: tuple, duration_s: float, source: str) -> list:
+    """Start time of each waypoint in a direct run (time-switched), checked."""
+    starts: list = []
+    for i, w in enumerate(waypoints):
+        key = f"waypoints[{i}].start_s"
+        if i == 0:
+            if w.start_s not in (None, 0.0):
+                raise MissionError(source, key, f"the first waypoint starts when offboard control begins: "
+                                                f"start_s must be 0 or absent, got {w.start_s:g}")
+            starts.append(0.0)
+            continue
+        prev = waypoints[i - 1]
+        if w.start_s is not None:
+            s = w.start_s
+        elif prev.hold_s is None:
+            raise MissionError(source, key, f"missing: needs start_s, or hold_s on waypoints[{i - 1}], to be "
+                                            "timed (direct runs switch waypoints by time)")
+        else:
+            s = starts[-1] + prev.hold_s
+        if not s > starts[-1]:
+            raise MissionError(source, key, f"waypoint starts at t = {s:g} s, not after waypoints[{i - 1}] "
+                                            f"(t = {starts[-1]:g} s)")
+        if not s < duration_s:
+            raise MissionError(source, key, f"waypoint starts at t = {s:g} s, not before the end of the "
+                                            f"mission (mission.duration_s = {duration_s:g})")
+        starts.append(s)
+    return starts
+
+
+def _parse_sitl(t: _Table) -> SitlSpec:
+    wind = t.string("wind", required=False, choices=WIND_NAMES, default="none")
+    uses_force = wind in ("constant", "gust")
+    uses_start = wind in ("case1", "case2", "gust")
+    if uses_force:
+        force = t.vector("wind_force_N", 3, required=False)
+        if force is None:
+            raise t.error("wind_force_N", f"missing: wind {wind!r} needs wind_force_N = [fx, fy, fz] (N, world ENU)")
+    else:
+        if t.has("wind_force_N"):
+            raise t.error("wind_force_N", f"only for wind 'constant' or 'gust', not {wind!r}")
+        force = None
+    if not uses_start and t.has("wind_start_s"):
+        raise t.error("wind_start_s", f"only for wind 'case1', 'case2' or 'gust', not {wind!r}")
+    if wind != "gust" and t.has("gust_duration_s"):
+        raise t.error("gust_duration_s", f"only for wind 'gust', not {wind!r}")
+    start_s = t.number("wind_start_s", default=0.0, ge=0.0)
+    gust = t.number("gust_duration_s", default=1.0, gt=0.0)
+    noise = NoiseSpec()
+    if t.has("noise"):
+        n = _Table(t.source, "sitl.noise", t.data["noise"], _NOISE_KEYS)
+        noise = NoiseSpec(**{k: n.number(k, default=0.0, ge=0.0) for k in _NOISE_KEYS})
+    seed = t.integer("seed", 0, 0)
+    ideal = t.boolean("ideal_actuators", True)
+    ground = t.boolean("ground", False)
+    return SitlSpec(wind, force, start_s, gust, noise, seed, ideal, ground, tuple(t.data))

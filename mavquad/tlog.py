@@ -1,0 +1,511 @@
+"""Telemetry logs (``.tlog``) written and read exactly as MAVProxy / pymavlink do.
+
+Format (pymavlink ``mavutil.mavfile.recv_msg`` writes it, ``mavutil.mavlogfile`` reads it; see
+``../shared/protocol/PX4_OFFBOARD.md`` section 4.1): no file header, just records back to back, each
+
+* 8 bytes: big-endian uint64 microseconds since the Unix epoch (``struct.pack('>Q', usec)``).
+  pymavlink writes ``int(time.time() * 1e6) & ~3`` and its reader hands the low two bits back as
+  ``msg._link`` (``tusec & 0x3``); MAVProxy stores the link number there. The reader does *not* strip
+  those bits from the time: ``msg._timestamp == tusec * 1.0e-6``. :func:`read_tlog` reports the same.
+* the raw MAVLink frame: v1 (``0xFE``, 6-byte header + payload + 2-byte CRC) or v2 (``0xFD``,
+  10-byte header + payload + CRC + 13-byte signature when ``incompat_flags & 1``), byte for byte as it
+  went over the wire (MAVLink 2 trailing-zero payload truncation and signatures included).
+
+pymavlink's UDP connections (``mavudp``) never write a log (their ``recv_msg`` skips the logging the
+serial/TCP base class does), so the project writes tlogs itself, for both directions, with
+:class:`TlogWriter`. Such a file opens in ``mavlogdump.py``, MAVProxy's log tools, MAVExplorer and
+``mavutil.mavlink_connection(path)``.
+"""
+
+from __future__ import annotations
+
+import math
+import mmap
+import os
+import struct
+import threading
+import time
+from pathlib import Path
+from typing import Iterable, Iterator
+
+__all__ = [
+    "TlogWriter",
+    "TlogRecord",
+    "iter_tlog_records",
+    "read_tlog",
+    "tlog_summary",
+    "trim_truncated_tail",
+    "OFFBOARD_SYSTEM_ID",
+    "OFFBOARD_COMPONENT_ID",
+]
+
+#: MAVSDK's default own system id (``mavsdk_server --sysid`` default 245).
+OFFBOARD_SYSTEM_ID = 245
+#: MAV_COMP_ID_ONBOARD_COMPUTER (191) - an offboard controller's natural component id.
+OFFBOARD_COMPONENT_ID = 191
+
+_MAGIC_V1 = 0xFE
+_MAGIC_V2 = 0xFD
+_SIGNED_FLAG = 0x01  # MAVLINK_IFLAG_SIGNED
+_SIGNATURE_LEN = 13
+_MAX_FRAME = 10 + 255 + 2 + _SIGNATURE_LEN  # 280 bytes
+_TS = struct.Struct(">Q")
+#: pymavlink's resync window: after bad data it accepts a timestamp within 3 days of the last good one.
+_RESYNC_WINDOW_US = 3 * 24 * 60 * 60 * 1_000_000
+_NAME_LEN = 10  # char[10] in NAMED_VALUE_FLOAT / DEBUG_FLOAT_ARRAY
+_DEBUG_ARRAY_LEN = 58
+
+
+def _frame_length(buf, start: int = 0) -> int | None:
+    """Length of the MAVLink frame starting at ``buf[start]`` from its header, or None if the magic
+    byte is wrong or the header is not all there."""
+    n = len(buf) - start
+    if n < 2:
+        return None
+    magic = buf[start]
+    if magic == _MAGIC_V1:
+        return 6 + buf[start + 1] + 2
+    if magic == _MAGIC_V2:
+        if n < 3:
+            return None
+        sig = _SIGNATURE_LEN if buf[start + 2] & _SIGNED_FLAG else 0
+        return 10 + buf[start + 1] + 2 + sig
+    return None
+
+
+def _check_packet(packet) -> bytes:
+    """Cheap structural check of one whole MAVLink frame (magic byte and header-declared length;
+    the CRC is not recomputed). Returns it as ``bytes``; raises ValueError otherwise."""
+    if isinstance(packet, str) or not isinstance(packet, (bytes, bytearray, memoryview)):
+        raise ValueError(f"packet must be bytes, not {type(packet).__name__}")
+    packet = bytes(packet)
+    if not packet:
+        raise ValueError("empty packet")
+    if packet[0] not in (_MAGIC_V1, _MAGIC_V2):
+        raise ValueError(f"not a MAVLink frame: magic byte 0x{packet[0]:02X} (want 0xFE or 0xFD)")
+    min_len = 8 if packet[0] == _MAGIC_V1 else 12
+    if len(packet) < min_len:
+        raise ValueError(f"truncated MAVLink frame: {len(packet)} bytes, a header+CRC needs {min_len}")
+    want = _frame_length(packet)
+    if len(packet) != want:
+        raise ValueError(f"MAVLink frame length {len(packet)} != {want} declared by its header "
+                         "(one whole frame per record, signature included)")
+    return packet
+
+
+def _usec_field(t_unix_s: float, link_id: int) -> int:
+    if not 0 <= link_id <= 3:
+        raise ValueError(f"link_id must be 0..3 (the two low timestamp bits), got {link_id}")
+    t = float(t_unix_s)
+    if not math.isfinite(t) or t < 0:
+        raise ValueError(f"timestamp must be a finite non-negative Unix time, got {t_unix_s!r}")
+    usec = int(round(t * 1e6))
+    if usec >= 1 << 64:
+        raise ValueError(f"timestamp {t_unix_s!r} does not fit a uint64 of microseconds")
+    return (usec & ~3) | link_id
+
+
+def _name_bytes(name: str) -> bytes:
+    if not isinstance(name, str):
+        raise ValueError(f"name must be str, got {type(name).__name__}")
+    try:
+        raw = name.encode("ascii")
+    except UnicodeEncodeError:
+        raise ValueError(f"name {name!r} must be ASCII (MAVLink char[10])") from None
+    if len(raw) > _NAME_LEN:
+        raise ValueError(f"name {name!r} is {len(raw)} chars; MAVLink allows at most {_NAME_LEN}")
+    if b"\x00" in raw:
+        raise ValueError(f"name {name!r} contains NUL")
+    return raw
+
+
+def _uint(value, bits: int, what: str) -> int:
+    try:
+        v = int(value)
+    except (TypeError, ValueError, OverflowError):
+        raise ValueError(f"{what} must be an integer, got {value!r}") from None
+    if v != value or not 0 <= v < (1 << bits):
+        raise ValueError(f"{what} must be an integer in 0..{(1 << bits) - 1}, got {value!r}")
+    return v
+
+
+def _float32(value, what: str) -> float:
+    try:
+        v = float(value)
+    except (TypeError, ValueError):
+        raise ValueError(f"{what} must be a number, got {value!r}") from None
+    try:
+        struct.pack("<f", v)
+    except (OverflowError, struct.error):
+        raise ValueError(f"{what} {value!r} does not fit a float32") from None
+    return v
+
+
+class TlogWriter:
+    """Writes a ``.tlog`` record by record.
+
+    The file is created (parent directories too) and truncated: a tlog is one session; use a new path
+    per run rather than appending to an old one, whose last record may be cut short.
+
+    Every record is built in memory and handed to the OS with one unbuffered ``write`` (no Python-side
+    buffer), so a process that is killed keeps every record already written and loses at most the one
+    being written; readers skip such a truncated tail. ``fsync=True`` additionally survives a machine
+    crash, at a cost per record. Thread-safe: both directions of a link may log into one writer.
+
+    ``clock`` gives the Unix time for records written without an explicit ``t_unix_s``.
+    ``source_system`` / ``source_component`` identify the frames this writer packs itself
+    (:meth:`log_named_value`, :meth:`log_debug_array`): by default MAVSDK's system id 245 and
+    MAV_COMP_ID_ONBOARD_COMPUTER 191, i.e. "the offboard controller".
+    """
+
+    def __init__(self, path, *, clock=time.time, source_system: int = OFFBOARD_SYSTEM_ID,
+                 source_component: int = OFFBOARD_COMPONENT_ID, fsync: bool = False) -> None:
+        from pymavlink.dialects.v20 import common as mavlink  # MAVLink 2, as PX4 and MAVSDK speak
+
+        self.path = Path(path)
+        self.clock = clock
+        self.records = 0
+        self.fsync = bool(fsync)
+        self._lock = threading.Lock()
+        self._mavlink = mavlink
+        self._mav = mavlink.MAVLink(None, srcSystem=_uint(source_system, 8, "source_system"),
+                                    srcComponent=_uint(source_component, 8, "source_component"))
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        self._f = open(self.path, "wb", buffering=0)  # raw FileIO: each write() is an os.write()
+
+    @property
+    def source_system(self) -> int:
+        return self._mav.srcSystem
+
+    @property
+    def source_component(self) -> int:
+        return self._mav.srcComponent
+
+    @property
+    def closed(self) -> bool:
+        return self._f.closed
+
+    # -- writing -------------------------------------------------------------------------------
+
+    def write_bytes(self, packet: bytes, t_unix_s: float | None = None, link_id: int = 0) -> None:
+        """Append one record: the timestamp (``t_unix_s``, default ``clock()``, rounded to the µs,
+        low two bits replaced by ``link_id`` as pymavlink/MAVProxy do) and ``packet``, which must be
+        exactly one whole MAVLink v1/v2 frame; anything else raises ValueError and writes nothing,
+        because a reader cannot resynchronise reliably past a record with a lying length."""
+        packet = _check_packet(packet)
+        usec = _usec_field(self.clock() if t_unix_s is None else t_unix_s, link_id)
+        with self._lock:
+            self._write_locked(usec, packet)
+
+    def _write_locked(self, usec: int, packet: bytes) -> None:
+        if self._f.closed:
+            raise ValueError(f"TlogWriter for {self.path} is closed")
+        view = memoryview(_TS.pack(usec) + packet)  # one record, one write()
+        while view:  # a regular file takes it whole; loop anyway (signals, odd filesystems)
+            n = self._f.write(view)
+            view = view[n:]
+        if self.fsync:
+            os.fsync(self._f.fileno())
+        self.records += 1
+
+    def write_message(self, msg, t_unix_s: float | None = None, link_id: int = 0) -> None:
+        """Log a pymavlink message as it was on the wire (``msg.get_msgbuf()``: the bytes it was
+        decoded from, or packed into by ``mav.send``/``msg.pack``). A message that was never packed
+        has no wire form and raises ValueError; pack it with the sender's MAVLink instance first."""
+        buf = msg.get_msgbuf()
+        if not buf:
+            raise ValueError(f"{msg.get_type()} has no wire bytes yet (never packed/sent)")
+        self.write_bytes(buf, t_unix_s, link_id)
+
+    def _log_own(self, msg, t_unix_s: float | None) -> None:
+        """Pack ``msg`` as this writer's component and log it. Packing and writing share the lock, so
+        sequence numbers advance once per frame (as ``MAVLink.send`` does) and in file order even with
+        several threads: pymavlink's loss counter sees no gaps."""
+        usec = _usec_field(self.clock() if t_unix_s is None else t_unix_s, 0)
+        with self._lock:
+            if self._f.closed:
+                raise ValueError(f"TlogWriter for {self.path} is closed")
+            buf = msg.pack(self._mav)
+            self._write_locked(usec, _check_packet(buf))
+            self._mav.seq = (self._mav.seq + 1) % 256
+
+    def log_named_value(self, name: str, value: float, time_boot_ms: int,
+                        t_unix_s: float | None = None) -> None:
+        """Log NAMED_VALUE_FLOAT(``name``, ``value``) from this writer's system/component, packed by
+        pymavlink's MAVLink 2 encoder. For controller internals (sliding surfaces, adaptive
+        coefficients, ...) that no MAVLink message carries. ``name`` is at most 10 ASCII characters
+        (the MAVLink field is char[10]; longer raises ValueError). NaN and ±inf are allowed."""
+        msg = self._mavlink.MAVLink_named_value_float_message(
+            _uint(time_boot_ms, 32, "time_boot_ms"), _name_bytes(name), _float32(value, "value"))
+        self._log_own(msg, t_unix_s)
+
+    def log_debug_array(self, name: str, values: Iterable[float], time_boot_ms: int,
+                        array_id: int = 0, t_unix_s: float | None = None) -> None:
+        """Log DEBUG_FLOAT_ARRAY(``name``, ``array_id``, ``values``): up to 58 floats (more raises
+        ValueError), zero-padded to 58 (MAVLink 2 then drops the trailing zeros on the wire, so the
+        reader sees 58 values and must know how many are meaningful). The message's ``time_usec``
+        field is ``time_boot_ms * 1000``."""
+        data = [_float32(v, "value") for v in values]
+        if len(data) > _DEBUG_ARRAY_LEN:
+            raise ValueError(f"DEBUG_FLOAT_ARRAY holds at most {_DEBUG_ARRAY_LEN} floats, got {len(data)}")
+        data += [0.0] * (_DEBUG_ARRAY_LEN - len(data))
+        msg = self._mavlink.MAVLink_debug_float_array_message(
+            _uint(time_boot_ms, 32, "time_boot_ms") * 1000, _name_bytes(name),
+            _uint(array_id, 16, "array_id"), data)
+        self._log_own(msg, t_unix_s)
+
+    # -- lifetime ------------------------------------------------------------------------------
+
+    def close(self) -> None:
+        with self._lock:
+            if not self._f.closed:
+                self._f.close()
+
+    def __enter__(self) -> "TlogWriter":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    def __repr__(self) -> str:
+        state = "closed" if self._f.closed else "open"
+        return f"TlogWriter({str(self.path)!r}, records={self.records}, {state})"
+
+
+# ===========================================================================================
+# Reading
+# ===========================================================================================
+
+class TlogRecord:
+    """One complete, CRC-checked record: ``usec`` is the raw 64-bit field (link id in its low two
+    bits), ``packet`` the frame bytes, ``msg`` the decoded pymavlink message, ``offset`` the record's
+    position in the file."""
+
+    __slots__ = ("offset", "usec", "packet", "msg")
+
+    def __init__(self, offset: int, usec: int, packet: bytes, msg) -> None:
+        self.offset, self.usec, self.packet, self.msg = offset, usec, packet, msg
+
+    @property
+    def t_unix_s(self) -> float:
+        """As pymavlink reports it (``msg._timestamp``): ``usec * 1e-6``, link bits included."""
+        return self.usec * 1.0e-6
+
+    @property
+    def link_id(self) -> int:
+        return self.usec & 0x3
+
+    def __repr__(self) -> str:
+        return (f"TlogRecord(offset={self.offset}, usec={self.usec}, "
+                f"type={self.msg.get_type()}, len={len(self.packet)})")
+
+
+class _WalkStats:
+    __slots__ = ("records", "bad_records", "bad_bytes", "truncated_bytes")
+
+    def __init__(self) -> None:
+        self.records = self.bad_records = self.bad_bytes = self.truncated_bytes = 0
+
+
+def _load_dialect(dialect: str):
+    import importlib
+
+    return importlib.import_module(f"pymavlink.dialects.v20.{dialect}")
+
+
+def _walk(data, mav, stats: _WalkStats) -> Iterator[TlogRecord]:
+    """Walk records in ``data``. A record is accepted when its frame decodes (length and CRC; for a
+    message id unknown to the dialect, which has no CRC-extra, only the length). After bad bytes it
+    resynchronises as pymavlink does - the next offset whose timestamp lies within 3 days of the last
+    good one - and additionally requires a known, CRC-checked message there. An incomplete record at
+    the end (writer killed mid-write) ends the walk and is counted in ``truncated_bytes``."""
+    import sys
+
+    MAVError = sys.modules[type(mav).__module__].MAVError  # each dialect module has its own class
+    size = len(data)
+    ofs = 0
+    last_usec: int | None = None
+
+    def try_record(p: int, resync: bool):
+        """(record, end) for a good record at p; (None, 'short') if it runs past EOF; (None, None)."""
+        if p + 9 > size:
+            return None, "short"
+        flen = _frame_length(data, p + 8)
+        if flen is None:
+            if data[p + 8] in (_MAGIC_V1, _MAGIC_V2):
+                return None, "short"  # header itself cut off
+            return None, None
+        end = p + 8 + flen
+        if end > size:
+            return None, "short"
+        (usec,) = _TS.unpack_from(data, p)
+        if resync and last_usec is not None and abs(usec - last_usec) > _RESYNC_WINDOW_US:
+            return None, None
+        frame = bytes(data[p + 8:end])
+        try:
+            msg = mav.decode(bytearray(frame))
+        except (MAVError, struct.error, ValueError, TypeError, IndexError):
+            return None, None
+        if resync and msg.get_msgId() < 0:  # MAVLink_unknown: nothing validated it
+            return None, None
+        return TlogRecord(p, usec, frame, msg), end
+
+    while ofs < size:
+        rec, end = try_record(ofs, resync=False)
+        if rec is None:
+            if end == "short" and size - ofs <= 8 + _MAX_FRAME and not _later_record(try_record, ofs, size):
+                stats.truncated_bytes = size - ofs
+                return
+            # bad bytes: scan forward for the next plausible record
+            p = ofs + 1
+            while p < size:
+                rec, end = try_record(p, resync=True)
+                if rec is not None:
+                    break
+                p += 1
+            stats.bad_records += 1
+            stats.bad_bytes += p - ofs
+            if rec is None:
+                return
+        stats.records += 1
+        last_usec = rec.usec
+        ofs = end
+        yield rec
+
+
+def _later_record(try_record, ofs: int, size: int) -> bool:
+    """Whether a good record starts after ``ofs`` (so the short record at ofs is corruption, not the
+    truncated tail of a killed writer)."""
+    for p in range(ofs + 1, size - 8):
+        rec, _ = try_record(p, True)
+        if rec is not None:
+            return True
+    return False
+
+
+class _FileData:
+    """Read-only bytes of a file, memory-mapped (tlogs can be large); empty files give b''."""
+
+    def __init__(self, path) -> None:
+        self._f = open(path, "rb")
+        size = os.fstat(self._f.fileno()).st_size
+        self._map = mmap.mmap(self._f.fileno(), size, access=mmap.ACCESS_READ) if size else None
+
+    @property
+    def data(self):
+        return self._map if self._map is not None else b""
+
+    def close(self) -> None:
+        if self._map is not None:
+            self._map.close()
+        self._f.close()
+
+
+def iter_tlog_records(path, *, dialect: str = "all") -> Iterator[TlogRecord]:
+    """Every complete, valid record of the tlog at ``path`` as :class:`TlogRecord`, in file order.
+    Frames are decoded by pymavlink's own MAVLink 2 decoder for ``dialect`` (default ``all``, the
+    superset pymavlink's ``mavutil`` loads; it also decodes MAVLink 1 frames). Unsigned and signed
+    frames are accepted alike (signatures are kept, not verified: a log has no key)."""
+    mav = _load_dialect(dialect).MAVLink(None)
+    fd = _FileData(path)
+    try:
+        yield from _walk(fd.data, mav, _WalkStats())
+    finally:
+        fd.close()
+
+
+def read_tlog(path, *, types=None, dialect: str = "all") -> Iterator[tuple[float, object]]:
+    """``(t_unix_s, msg)`` for every complete record of the tlog at ``path``.
+
+    ``t_unix_s`` is what pymavlink reports as ``msg._timestamp`` for the same record
+    (``tusec * 1e-6``, link-id bits included); each message also gets ``_timestamp`` and ``_link``
+    like pymavlink's reader sets. ``types``: a message type name or iterable of names to keep
+    (e.g. ``{"ATTITUDE", "NAMED_VALUE_FLOAT"}``). Corrupt bytes are skipped (pymavlink-style resync)
+    and a truncated last record (writer killed mid-write) is ignored, never raised.
+    """
+    if isinstance(types, str):
+        types = {types}
+    elif types is not None:
+        types = set(types)
+    for rec in iter_tlog_records(path, dialect=dialect):
+        msg = rec.msg
+        if types is not None and msg.get_type() not in types:
+            continue
+        t = rec.t_unix_s
+        msg._timestamp = t
+        msg._link = rec.link_id
+        yield t, msg
+
+
+def tlog_summary(path, *, dialect: str = "all") -> dict:
+    """Summary of a tlog: ``records`` (complete valid records), ``counts`` per message type,
+    ``sources`` per ``"sys/comp"``, ``links`` per link id, ``first_t`` / ``last_t`` (Unix s of the
+    first and last record in file order, None if empty), ``duration_s``, ``bad_records`` (runs of
+    corrupt bytes skipped) with ``bad_bytes``, ``truncated_bytes`` (incomplete record at the end),
+    ``signed`` (frames carrying a MAVLink 2 signature), ``mavlink1`` (v1 frames) and ``bytes``."""
+    counts: dict[str, int] = {}
+    sources: dict[str, int] = {}
+    links: dict[int, int] = {}
+    first = last = None
+    signed = v1 = 0
+    stats = _WalkStats()
+    mav = _load_dialect(dialect).MAVLink(None)
+    fd = _FileData(path)
+    try:
+        size = len(fd.data)
+        for rec in _walk(fd.data, mav, stats):
+            msg = rec.msg
+            name = msg.get_type()
+            counts[name] = counts.get(name, 0) + 1
+            src = f"{msg.get_srcSystem()}/{msg.get_srcComponent()}"
+            sources[src] = sources.get(src, 0) + 1
+            links[rec.link_id] = links.get(rec.link_id, 0) + 1
+            if rec.packet[0] == _MAGIC_V1:
+                v1 += 1
+            elif rec.packet[2] & _SIGNED_FLAG:
+                signed += 1
+            if first is None:
+                first = rec.t_unix_s
+            last = rec.t_unix_s
+    finally:
+        fd.close()
+    return {
+        "path": str(path),
+        "bytes": size,
+        "records": stats.records,
+        "counts": dict(sorted(counts.items())),
+        "sources": sources,
+        "links": links,
+        "first_t": first,
+        "last_t": last,
+        "duration_s": (last - first) if first is not None else 0.0,
+        "bad_records": stats.bad_records,
+        "bad_bytes": stats.bad_bytes,
+        "truncated_bytes": stats.truncated_bytes,
+        "signed": signed,
+        "mavlink1": v1,
+    }
+
+
+def trim_truncated_tail(path) -> int:
+    """Cut an incomplete last record (a writer killed mid-write) off the tlog at ``path`` in place;
+    returns the number of bytes removed (0 if the file ends on a record boundary). Corrupt bytes
+    earlier in the file are left alone.
+
+    Why: pymavlink's ``mavutil.mavlink_connection(path)`` (a ``mavmmaplog``, hence ``mavlogdump.py``
+    and MAVExplorer too) raises ``AttributeError: 'NoneType' object has no attribute
+    '_instance_field'`` while indexing a tlog whose truncated last record is the first of its message
+    type; ``read_tlog`` and ``mavutil.mavlogfile(path)`` cope. Do not call it on a file still being
+    written."""
+    stats = _WalkStats()
+    mav = _load_dialect("all").MAVLink(None)
+    fd = _FileData(path)
+    try:
+        size = len(fd.data)
+        for _ in _walk(fd.data, mav, stats):
+            pass
+    finally:
+        fd.close()
+    if stats.truncated_bytes:
+        os.truncate(path, size - stats.truncated_bytes)
+    return stats.truncated_bytes

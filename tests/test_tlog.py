@@ -1,0 +1,452 @@
+"""mavquad.tlog: .tlog files byte-compatible with pymavlink / MAVProxy (read back by pymavlink itself)."""
+
+from __future__ import annotations
+
+import csv
+import importlib.util
+import io
+import math
+import os
+import signal
+import struct
+import subprocess
+import sys
+import textwrap
+import threading
+import time
+from pathlib import Path
+
+import pytest
+from pymavlink.dialects.v20 import common as M
+
+from mavquad.tlog import (TlogWriter, iter_tlog_records, read_tlog, tlog_summary,
+                          trim_truncated_tail)
+
+REPO_ROOT = Path(__file__).resolve().parents[1]
+T0 = 1_700_000_000.123456  # a Unix time with a full microsecond part
+
+
+def _mavutil_v2():
+    """pymavlink's mavutil speaking MAVLink 2 (same recipe as tests/conftest.py's mavutil_v2)."""
+    os.environ["MAVLINK20"] = "1"
+    from pymavlink import mavutil
+
+    if getattr(mavutil.mavlink, "WIRE_PROTOCOL_VERSION", "") != "2.0":
+        mavutil.set_dialect("common")
+    return mavutil
+
+
+def _usec(t: float, link: int = 0) -> int:
+    return (int(round(t * 1e6)) & ~3) | link
+
+
+class _Sender:
+    """A pymavlink MAVLink 2 encoder standing in for a vehicle (1/1 by default)."""
+
+    def __init__(self, sysid=1, compid=1, signing_key: bytes | None = None, sign_link_id=0):
+        self.mav = M.MAVLink(None, srcSystem=sysid, srcComponent=compid)
+        if signing_key is not None:
+            self.mav.signing.secret_key = signing_key
+            self.mav.signing.sign_outgoing = True
+            self.mav.signing.link_id = sign_link_id
+            self.mav.signing.timestamp = 123_456_789
+
+    def pack(self, msg, force_mavlink1=False):
+        msg.pack(self.mav, force_mavlink1=force_mavlink1)
+        self.mav.seq = (self.mav.seq + 1) % 256
+        return msg
+
+
+def _flight_log(path: Path):
+    """Write a small mixed log; return [(usec, packet_bytes, type, expected fields)] in file order."""
+    veh = _Sender(1, 1)
+    signed = _Sender(1, 1, signing_key=bytes(range(32)), sign_link_id=7)
+    gcs = _Sender(255, 190)
+    msgs = [
+        (veh.pack(M.MAVLink_heartbeat_message(2, 12, 157, 0x00060000, 4, 3)), 0,
+         {"custom_mode": 0x00060000, "base_mode": 157}),
+        (veh.pack(M.MAVLink_attitude_message(1234, 0.125, -0.25, 1.5, 0.01, -0.02, 0.03)), 1,
+         {"time_boot_ms": 1234, "roll": 0.125, "pitch": -0.25, "yaw": 1.5}),
+        (veh.pack(M.MAVLink_local_position_ned_message(1240, 1.0, -2.0, -3.5, 0.5, 0, -0.25)), 0,
+         {"x": 1.0, "y": -2.0, "z": -3.5, "vx": 0.5}),
+        (gcs.pack(M.MAVLink_command_long_message(1, 1, 400, 0, 1, math.nan, 0, 0, 0, 0, 0)), 2,
+         {"command": 400, "param1": 1.0}),
+        (veh.pack(M.MAVLink_sys_status_message(1, 1, 1, 500, 12000, -1, 80, 0, 0, 0, 0, 0, 0),
+                  force_mavlink1=True), 3, {"voltage_battery": 12000, "battery_remaining": 80}),
+        (signed.pack(M.MAVLink_altitude_message(1300, 10.0, 11.0, 12.0, 13.0, 14.0, 15.0)), 1,
+         {"altitude_amsl": 11.0}),
+    ]
+    out = []
+    with TlogWriter(path) as w:
+        for i, (msg, link, fields) in enumerate(msgs):
+            t = T0 + 0.01 * i
+            w.write_message(msg, t, link_id=link)
+            out.append((_usec(t, link), bytes(msg.get_msgbuf()), msg.get_type(), fields))
+        t = T0 + 0.01 * len(msgs)
+        w.log_named_value("s_roll", -0.75, 1400, t_unix_s=t)
+        out.append((_usec(t), None, "NAMED_VALUE_FLOAT", {"name": "s_roll", "value": -0.75}))
+        t += 0.01
+        w.log_debug_array("smc_k", [1.5, -2.5, 3.25], 1410, array_id=3, t_unix_s=t)
+        out.append((_usec(t), None, "DEBUG_FLOAT_ARRAY", {"name": "smc_k", "array_id": 3}))
+        assert w.records == len(out)
+    return out
+
+
+def _check_fields(msg, fields):
+    for k, v in fields.items():
+        assert getattr(msg, k) == pytest.approx(v), (msg.get_type(), k)
+
+
+# --------------------------------------------------------------------------------------------
+# the bytes
+# --------------------------------------------------------------------------------------------
+
+def test_record_is_big_endian_usec_plus_raw_frame(tmp_path):
+    veh = _Sender()
+    hb = veh.pack(M.MAVLink_heartbeat_message(2, 12, 129, 0, 4, 3))
+    p = tmp_path / "a.tlog"
+    with TlogWriter(p) as w:
+        w.write_message(hb, T0, link_id=2)
+        w.write_bytes(hb.get_msgbuf(), T0 + 1.0)
+    data = p.read_bytes()
+    n = len(hb.get_msgbuf())
+    assert len(data) == 2 * (8 + n)  # no file header
+    assert data[:8] == struct.pack(">Q", _usec(T0, 2)) and data[8:8 + n] == hb.get_msgbuf()
+    assert struct.unpack(">Q", data[8 + n:16 + n])[0] == 1_700_000_001_123_456 & ~3
+    assert w.records == 2 and w.path == p and w.closed
+
+
+def test_creates_parent_dirs_truncates_and_uses_clock(tmp_path):
+    p = tmp_path / "deep" / "er" / "x.tlog"
+    clock = iter([T0, T0 + 0.5]).__next__
+    with TlogWriter(p, clock=clock) as w:
+        w.log_named_value("a", 1.0, 0)
+    with TlogWriter(p, clock=clock) as w:  # a new writer starts a fresh file
+        w.log_named_value("b", 2.0, 0)
+    recs = list(read_tlog(p))
+    assert [m.name for _, m in recs] == ["b"]
+    assert recs[0][0] == _usec(T0 + 0.5) * 1e-6
+
+
+# --------------------------------------------------------------------------------------------
+# round trips
+# --------------------------------------------------------------------------------------------
+
+def test_roundtrip_read_tlog(tmp_path):
+    p = tmp_path / "flight.tlog"
+    expected = _flight_log(p)
+    got = list(read_tlog(p))
+    assert [m.get_type() for _, m in got] == [e[2] for e in expected]
+    for (t, msg), (usec, packet, _, fields) in zip(got, expected):
+        assert t == usec * 1e-6 == msg._timestamp  # what pymavlink reports, link bits included
+        assert msg._link == usec & 3
+        if packet is not None:
+            assert bytes(msg.get_msgbuf()) == packet
+        _check_fields(msg, fields)
+    assert [m.get_type() for _, m in read_tlog(p, types="ATTITUDE")] == ["ATTITUDE"]
+    assert {m.get_type() for _, m in read_tlog(p, types=["HEARTBEAT", "NAMED_VALUE_FLOAT"])} == {
+        "HEARTBEAT", "NAMED_VALUE_FLOAT"}
+    recs = list(iter_tlog_records(p))
+    assert [r.usec for r in recs] == [e[0] for e in expected]
+    assert recs[0].offset == 0 and recs[1].offset == 8 + len(recs[0].packet)
+
+
+def test_roundtrip_pymavlink_mavlink_connection(tmp_path):
+    mavutil = _mavutil_v2()
+    p = tmp_path / "flight.tlog"
+    expected = _flight_log(p)
+    conn = mavutil.mavlink_connection(str(p))
+    got = []
+    try:
+        while (m := conn.recv_match()) is not None:
+            got.append(m)
+    finally:
+        conn.close()
+    assert [m.get_type() for m in got] == [e[2] for e in expected]
+    for msg, (usec, packet, _, fields) in zip(got, expected):
+        assert msg._timestamp == usec * 1e-6  # pymavlink: tusec * 1.0e-6
+        assert round(msg._timestamp * 1e6) == usec  # preserved to the microsecond
+        assert msg._link == usec & 3
+        if packet is not None:
+            assert bytes(msg.get_msgbuf()) == packet  # signature and v1 frame included
+        _check_fields(msg, fields)
+    nv = got[-2]
+    assert (nv.get_srcSystem(), nv.get_srcComponent()) == (245, 191)
+
+    # the non-mmap reader (mavlogfile, robust parsing) agrees
+    f = mavutil.mavlogfile(str(p))
+    try:
+        seen = []
+        while (m := f.recv_match()) is not None:
+            seen.append((m.get_type(), m._timestamp, m._link))
+    finally:
+        f.close()
+    assert seen == [(m.get_type(), m._timestamp, m._link) for m in got]
+
+
+def _mavlogdump(*args):
+    """pymavlink's own mavlogdump.py as a user runs it (the module if importable, else the script
+    pip put next to the interpreter)."""
+    if importlib.util.find_spec("pymavlink.tools.mavlogdump") is not None:
+        cmd = [sys.executable, "-m", "pymavlink.tools.mavlogdump"]
+    else:
+        cmd = [sys.executable, str(Path(sys.executable).with_name("mavlogdump.py"))]
+    r = subprocess.run([*cmd, *args], capture_output=True, text=True, timeout=60)
+    assert r.returncode == 0, r.stderr
+    return r.stdout
+
+
+def test_mavlogdump_reads_it(tmp_path):
+    p = tmp_path / "flight.tlog"
+    expected = _flight_log(p)
+    out = _mavlogdump("--types", "ATTITUDE,NAMED_VALUE_FLOAT", "--format", "csv", str(p))
+    rows = list(csv.DictReader(io.StringIO(out)))
+    assert len(rows) == 2
+    att = next(r for r in rows if r["ATTITUDE.roll"])
+    nv = next(r for r in rows if r["NAMED_VALUE_FLOAT.name"])
+    assert float(att["ATTITUDE.roll"]) == 0.125 and float(att["ATTITUDE.yaw"]) == 1.5
+    assert int(att["ATTITUDE.time_boot_ms"]) == 1234
+    assert nv["NAMED_VALUE_FLOAT.name"] == "s_roll" and float(nv["NAMED_VALUE_FLOAT.value"]) == -0.75
+    usec = {e[2]: e[0] for e in expected}
+    assert round(float(att["timestamp"]) * 1e6) == usec["ATTITUDE"]
+    assert round(float(nv["timestamp"]) * 1e6) == usec["NAMED_VALUE_FLOAT"]
+
+    # the default format, source ids and link filter (mavlogdump --link compares msg._link)
+    out = _mavlogdump("--types", "DEBUG_FLOAT_ARRAY,SYS_STATUS,ALTITUDE", "--show-source", str(p))
+    assert "name : smc_k" in out and "array_id : 3" in out and "1.5, -2.5, 3.25" in out
+    assert "srcSystem=245 srcComponent=191" in out
+    assert "voltage_battery : 12000" in out and "altitude_amsl : 11.0" in out
+    out = _mavlogdump("--link", "1", str(p))
+    assert [line.split(": ", 1)[1].split()[0] for line in out.splitlines()] == ["ATTITUDE", "ALTITUDE"]
+
+
+def test_signed_mavlink2_frames_are_kept_byte_for_byte(tmp_path):
+    key = bytes(range(32))
+    s = _Sender(1, 1, signing_key=key, sign_link_id=9)
+    frames = [bytes(s.pack(M.MAVLink_attitude_message(i, 0.1 * i, 0, 0, 0, 0, 0)).get_msgbuf())
+              for i in range(3)]
+    assert all(f[0] == 0xFD and f[2] & 1 and len(f) == 10 + f[1] + 2 + 13 for f in frames)
+    p = tmp_path / "signed.tlog"
+    with TlogWriter(p) as w:
+        for i, f in enumerate(frames):
+            w.write_bytes(f, T0 + i)
+    data = p.read_bytes()
+    assert data == b"".join(struct.pack(">Q", _usec(T0 + i)) + f for i, f in enumerate(frames))
+    recs = list(iter_tlog_records(p))
+    # (pymavlink sets msg._signed only after verifying with a key; a keyless decoder keeps the bytes)
+    assert [r.packet for r in recs] == frames and [bytes(r.msg.get_msgbuf()) for r in recs] == frames
+    assert tlog_summary(p)["signed"] == 3
+
+    # pymavlink with the key verifies the logged signatures
+    rx = M.MAVLink(None)
+    rx.signing.secret_key = key
+    for r in recs:
+        m = rx.decode(bytearray(r.packet))
+        assert m._signed and m._link_id == 9
+    assert rx.signing.goodsig_count == 3 and rx.signing.badsig_count == 0
+
+
+# --------------------------------------------------------------------------------------------
+# damaged files
+# --------------------------------------------------------------------------------------------
+
+def test_truncated_last_record_is_skipped(tmp_path):
+    p = tmp_path / "flight.tlog"
+    expected = _flight_log(p)
+    data = p.read_bytes()
+    last = list(iter_tlog_records(p))[-1]
+    rec_len = len(data) - last.offset
+    for cut in range(1, rec_len):
+        q = tmp_path / f"cut{cut}.tlog"
+        q.write_bytes(data[:-cut])
+        got = list(read_tlog(q))
+        assert [m.get_type() for _, m in got] == [e[2] for e in expected[:-1]], cut
+        s = tlog_summary(q)
+        assert (s["records"], s["bad_records"], s["truncated_bytes"]) == (len(expected) - 1, 0,
+                                                                            rec_len - cut), cut
+    # pymavlink's mmap reader crashes on such a file when the cut record is the first of its type
+    # (AttributeError in mavmmaplog.init_arrays); trimming the tail makes it readable
+    q = tmp_path / "cut1.tlog"
+    assert trim_truncated_tail(q) == rec_len - 1 and trim_truncated_tail(q) == 0
+    assert q.read_bytes() == data[:last.offset]
+    mavutil = _mavutil_v2()
+    conn = mavutil.mavlink_connection(str(q))
+    n = 0
+    while conn.recv_match() is not None:
+        n += 1
+    conn.close()
+    assert n == len(expected) - 1
+
+
+def test_corrupt_bytes_mid_file_are_skipped(tmp_path):
+    p = tmp_path / "flight.tlog"
+    expected = _flight_log(p)
+    recs = list(iter_tlog_records(p))
+    data = bytearray(p.read_bytes())
+    data[recs[2].offset + 8 + 12] ^= 0xFF  # a payload byte of LOCAL_POSITION_NED: CRC fails
+    garbage = b"\x00\xfe\x09junk\xfd\xff" * 3
+    data[recs[4].offset:recs[4].offset] = garbage  # noise between two records
+    p.write_bytes(bytes(data))
+    types = [m.get_type() for _, m in read_tlog(p)]
+    assert types == [e[2] for i, e in enumerate(expected) if i != 2]
+    s = tlog_summary(p)
+    assert s["records"] == len(expected) - 1 and s["bad_records"] == 2
+    assert s["bad_bytes"] == len(recs[2].packet) + 8 + len(garbage)
+
+
+def test_empty_and_tiny_files(tmp_path):
+    p = tmp_path / "e.tlog"
+    TlogWriter(p).close()
+    assert p.read_bytes() == b"" and list(read_tlog(p)) == []
+    s = tlog_summary(p)
+    assert s["records"] == 0 and s["first_t"] is None and s["truncated_bytes"] == 0
+    p.write_bytes(b"\x00\x01\x02")
+    assert list(read_tlog(p)) == [] and tlog_summary(p)["truncated_bytes"] == 3
+
+
+# --------------------------------------------------------------------------------------------
+# validation
+# --------------------------------------------------------------------------------------------
+
+def test_invalid_packets_raise_and_write_nothing(tmp_path):
+    s = _Sender()
+    v2 = bytes(s.pack(M.MAVLink_attitude_message(1, 0.5, 0, 0, 0, 0, 0)).get_msgbuf())
+    v1 = bytes(s.pack(M.MAVLink_heartbeat_message(2, 12, 0, 0, 4, 3), force_mavlink1=True).get_msgbuf())
+    signed_flag_no_sig = bytes([v2[0], v2[1], v2[2] | 1]) + v2[3:]
+    bad = [b"", b"\x00" * 20, b"\xfd", v2[:-1], v2 + b"\x00", v1[:-1], v1 + b"\x00", v2[:9],
+           signed_flag_no_sig, "not bytes", None, 42]
+    p = tmp_path / "v.tlog"
+    with TlogWriter(p) as w:
+        for b in bad:
+            with pytest.raises(ValueError):
+                w.write_bytes(b, T0)
+        with pytest.raises(ValueError):
+            w.write_message(M.MAVLink_attitude_message(1, 0, 0, 0, 0, 0, 0), T0)  # never packed
+        for kw in ({"link_id": 4}, {"link_id": -1}):
+            with pytest.raises(ValueError):
+                w.write_bytes(v2, T0, **kw)
+        for t in (-1.0, math.nan, math.inf):
+            with pytest.raises(ValueError):
+                w.write_bytes(v2, t)
+        with pytest.raises(ValueError):
+            w.log_named_value("eleven_char", 1.0, 0)
+        with pytest.raises(ValueError):
+            w.log_named_value("ünï", 1.0, 0)
+        with pytest.raises(ValueError):
+            w.log_named_value("ok", 1.0, -1)
+        with pytest.raises(ValueError):
+            w.log_named_value("ok", 1e39, 0)  # beyond float32
+        with pytest.raises(ValueError):
+            w.log_debug_array("ok", [0.0] * 59, 0)
+        with pytest.raises(ValueError):
+            w.log_debug_array("ok", [1.0], 0, array_id=70000)
+        assert w.records == 0 and p.stat().st_size == 0
+        w.write_bytes(v1, T0)
+        w.write_bytes(v2, T0)
+    with pytest.raises(ValueError):
+        w.write_bytes(v2, T0)  # closed
+    assert [m.get_type() for _, m in read_tlog(p)] == ["HEARTBEAT", "ATTITUDE"]
+    assert tlog_summary(p)["mavlink1"] == 1
+
+
+def test_named_value_and_debug_array_encoding(tmp_path):
+    p = tmp_path / "nv.tlog"
+    with TlogWriter(p) as w:
+        w.log_named_value("sigma_roll", math.nan, 10, t_unix_s=T0)  # exactly 10 chars; NaN allowed
+        w.log_named_value("k", math.inf, 20, t_unix_s=T0)
+        w.log_debug_array("gains", [0.5 * i for i in range(1, 59)], 30, array_id=65535, t_unix_s=T0)
+        w.log_debug_array("empty", [], 40, t_unix_s=T0)
+    with TlogWriter(tmp_path / "other.tlog", source_system=7, source_component=42) as w2:
+        w2.log_named_value("x", 1.0, 0, t_unix_s=T0)
+    (t, a), (_, b), (_, c), (_, d) = read_tlog(p)
+    assert a.name == "sigma_roll" and math.isnan(a.value) and a.time_boot_ms == 10
+    assert b.value == math.inf
+    assert c.name == "gains" and c.array_id == 65535 and c.data == [0.5 * i for i in range(1, 59)]
+    assert c.time_usec == 30_000
+    assert d.name == "empty" and d.data == [0.0] * 58
+    for m in (a, b, c, d):
+        assert (m.get_srcSystem(), m.get_srcComponent()) == (245, 191)
+        assert m.get_msgbuf()[0] == 0xFD
+    assert [m.get_seq() for m in (a, b, c, d)] == [0, 1, 2, 3]
+    ((_, o),) = read_tlog(tmp_path / "other.tlog")
+    assert (o.get_srcSystem(), o.get_srcComponent()) == (7, 42)
+    assert (w2.source_system, w2.source_component) == (7, 42)
+
+
+# --------------------------------------------------------------------------------------------
+# crash safety and threads
+# --------------------------------------------------------------------------------------------
+
+_CHILD = textwrap.dedent("""
+    import os, sys, time
+    sys.path.insert(0, {root!r})
+    from mavquad.tlog import TlogWriter
+    w = TlogWriter({path!r})
+    n = int(sys.argv[1])
+    i = 0
+    while n < 0 or i < n:
+        w.log_named_value("i", float(i), i, t_unix_s={t0!r} + i * 1e-3)
+        i += 1
+        if i == 50 and n < 0:
+            print("ready", flush=True)
+    os._exit(0)  # no close(), no interpreter shutdown: only what reached the OS survives
+""")
+
+
+def test_writer_killed_without_close_keeps_every_record(tmp_path):
+    p = tmp_path / "killed.tlog"
+    script = _CHILD.format(root=str(REPO_ROOT), path=str(p), t0=T0)
+    r = subprocess.run([sys.executable, "-c", script, "37"], capture_output=True, text=True, timeout=60)
+    assert r.returncode == 0, r.stderr
+    vals = [m.value for _, m in read_tlog(p)]
+    assert vals == [float(i) for i in range(37)]
+    assert tlog_summary(p)["truncated_bytes"] == 0
+
+
+def test_writer_sigkilled_mid_stream_loses_at_most_one_record(tmp_path):
+    p = tmp_path / "sigkill.tlog"
+    script = _CHILD.format(root=str(REPO_ROOT), path=str(p), t0=T0)
+    proc = subprocess.Popen([sys.executable, "-c", script, "-1"], stdout=subprocess.PIPE, text=True)
+    try:
+        assert proc.stdout.readline().strip() == "ready"
+        time.sleep(0.05)
+    finally:
+        os.kill(proc.pid, signal.SIGKILL)
+        proc.wait(timeout=30)
+        proc.stdout.close()
+    vals = [m.value for _, m in read_tlog(p)]
+    assert len(vals) >= 50 and vals == [float(i) for i in range(len(vals))]
+    s = tlog_summary(p)
+    assert s["bad_records"] == 0 and s["records"] == len(vals)
+
+
+def test_concurrent_writers_threads(tmp_path):
+    p = tmp_path / "threads.tlog"
+    with TlogWriter(p) as w:
+        def run(k):
+            s = _Sender(1, k + 1)
+            for i in range(200):
+                w.write_message(s.pack(M.MAVLink_attitude_message(i, k, 0, 0, 0, 0, 0)), link_id=k)
+                w.log_named_value(f"t{k}", float(i), i)
+        threads = [threading.Thread(target=run, args=(k,)) for k in range(4)]
+        for t in threads:
+            t.start()
+        for t in threads:
+            t.join()
+    s = tlog_summary(p)
+    assert s["records"] == w.records == 1600 and s["bad_records"] == 0
+    assert s["counts"] == {"ATTITUDE": 800, "NAMED_VALUE_FLOAT": 800}
+    assert s["links"] == {0: 1000, 1: 200, 2: 200, 3: 200}  # named values: link 0
+    seqs = [m.get_seq() for _, m in read_tlog(p, types="NAMED_VALUE_FLOAT")]
+    assert seqs == [i % 256 for i in range(800)]  # one encoder, seq advanced once per frame
+
+
+def test_summary(tmp_path):
+    p = tmp_path / "flight.tlog"
+    expected = _flight_log(p)
+    s = tlog_summary(p)
+    assert s["records"] == len(expected) and s["bytes"] == p.stat().st_size
+    assert s["counts"]["NAMED_VALUE_FLOAT"] == 1 and sum(s["counts"].values()) == len(expected)
+    assert s["first_t"] == expected[0][0] * 1e-6 and s["last_t"] == expected[-1][0] * 1e-6
+    assert s["sources"] == {"1/1": 5, "255/190": 1, "245/191": 2}
+    assert (s["bad_records"], s["truncated_bytes"], s["signed"], s["mavlink1"]) == (0, 0, 1, 1)
