@@ -85,7 +85,108 @@ def build_parser() -> argparse.ArgumentParser:
                     "MAVSDK, pymavlink and ground stations fly as a PX4 vehicle. Ctrl-C stops it.")
     add_sitl_arguments(sitl)
     sitl.set_defaults(func=cmd_sitl)
+
+    fly = sub.add_parser(
+        "fly", help="fly a mission over MAVLink: the built-in SITL (lockstep) unless --connect",
+        description="Fly a mission file over MAVLink, log every packet both ways to a tlog, and report. "
+                    "Without --connect the built-in SITL is started in this process and stepped in "
+                    "lockstep (deterministic, faster than real time); with --connect URL (pymavlink "
+                    "syntax: udpin:0.0.0.0:14540, tcp:host:port, /dev/ttyACM0,921600) a real or external "
+                    "PX4 is flown on the wall clock.")
+    fly.add_argument("mission", type=Path, help="mission file (TOML), e.g. missions/thesis/pid_waypoint.toml")
+    fly.add_argument("--connect", metavar="URL", default=None, help="autopilot connection (default: built-in SITL)")
+    fly.add_argument("--out", type=Path, default=None, metavar="DIR",
+                     help="write flight.tlog, metrics.json, record.csv and figures here (default runs/<mission>)")
+    fly.add_argument("--on-abort", choices=("hold", "land"), default="hold",
+                     help="what the autopilot does when mavquad hands control back (default hold)")
+    fly.add_argument("--geofence", type=_positive, default=20.0, metavar="M",
+                     help="abort outside this box around the offboard origin [m] (default 20)")
+    fly.add_argument("--settle-time", type=_finite, default=10.0, metavar="S",
+                     help="metrics window starts here, from the start of offboard control [s] (default 10)")
+    fly.add_argument("--json", action="store_true", help="print the metrics as one JSON object")
+    fly.set_defaults(func=cmd_fly)
     return parser
+
+
+def cmd_fly(args: argparse.Namespace) -> int:
+    import dataclasses
+
+    from mavquad.link.connection import LinkError
+    from mavquad.metrics import flight_metrics
+    from mavquad.mission import load_mission
+    from mavquad.offboard import Offboard, Safety, SafetyAbort
+    from mavquad.plots import write_figures
+    from mavquad.runner import fly_mission
+    from mavquad.tlog import TlogWriter
+
+    mission = load_mission(args.mission)
+    mission.check_autopilot()
+    out: Path = args.out if args.out is not None else Path("runs") / mission.name
+    out.mkdir(parents=True, exist_ok=True)
+    safety = Safety(geofence_m=args.geofence, on_abort=args.on_abort)
+    rate = mission.controller.rate_hz
+    tlog = TlogWriter(out / "flight.tlog")
+    try:
+        if args.connect is None:
+            from sitl.server import SitlConfig, SitlServer
+            from sitl.sim import SITL_QUADROTOR, SensorNoise, SitlVehicle
+            from sitl.wind import make_wind
+
+            notices = mission.notices_for_sitl()
+            params = mission.vehicle_params()
+            if params.motor_time_constant_s == 0:  # the SITL's motors are physical: default lag
+                params = dataclasses.replace(params, motor_time_constant_s=SITL_QUADROTOR.motor_time_constant_s)
+            n = mission.sitl.noise
+            noise = SensorNoise(n.position_m, n.velocity_m_s, math.radians(n.attitude_deg), math.radians(n.gyro_deg_s),
+                                n.accel_m_s2, mission.sitl.seed)
+            wind = make_wind(mission.sitl.wind, params, **mission.sitl.wind_kwargs())
+            server = SitlServer(SitlVehicle(params, wind=wind, noise=noise),
+                                SitlConfig(links=[], clock="lockstep", lockstep_step_s=1.0 / rate))
+            ob = Offboard(transport=server.open_loopback(), lockstep=True, tlog=tlog, vehicle=params, rate_hz=rate,
+                          safety=safety)
+            where = "the built-in SITL (lockstep)"
+        else:
+            notices = mission.notices_for_real_autopilot()
+            ob = Offboard(args.connect, tlog=tlog, vehicle=mission.vehicle_params(), rate_hz=rate, safety=safety)
+            where = args.connect
+        for text in notices:
+            print(f"mavquad: notice: {text}", file=sys.stderr)
+        log.info("flying %s on %s", mission.name, where)
+        with ob:
+            record = fly_mission(mission, ob, tlog)
+    except (LinkError, SafetyAbort) as e:
+        print(f"mavquad fly: {e}", file=sys.stderr)
+        print(f"mavquad fly: the tlog so far is in {out / 'flight.tlog'}", file=sys.stderr)
+        return 1
+    finally:
+        tlog.close()
+    metrics = flight_metrics(record, settle_time_s=args.settle_time)
+    metrics = {k: _json_safe(v) for k, v in metrics.items()}
+    metrics.update(mission=mission.name, mission_file=str(args.mission), connect=args.connect or "built-in SITL",
+                   controller=mission.controller.name, interface=mission.controller.interface,
+                   waypoint_m=list(mission.waypoints[-1].position_m), tlog=str(out / "flight.tlog"),
+                   tlog_records=tlog.records)
+    record.save_csv(out / "record.csv")
+    (out / "metrics.json").write_text(json.dumps(metrics, indent=2) + "\n")
+    write_figures(record, out)
+    if args.json:
+        print(json.dumps(metrics))
+    else:
+        print(f"{mission.name} over MAVLink ({where}): completed")
+        print(f"  final error      {_fmt(metrics.get('final_error_m'), ' m', nd=4)}")
+        print(f"  max deviation    {_fmt(metrics.get('max_deviation_m'), ' m', nd=4)}")
+        print(f"  rms error        {_fmt(metrics.get('rms_error_m'), ' m', nd=4)}")
+        print(f"  wrote {out}/ (flight.tlog: {tlog.records} records, metrics.json, record.csv, figures)")
+    return 0
+
+
+def _json_safe(v):
+    """NaN/inf (e.g. control effort, unknown over MAVLink) become null: JSON has no NaN."""
+    if isinstance(v, float) and not math.isfinite(v):
+        return None
+    if isinstance(v, (list, tuple)):
+        return [_json_safe(x) for x in v]
+    return v
 
 
 def cmd_sitl(args: argparse.Namespace) -> int:

@@ -1,0 +1,81 @@
+"""The mission runner: a validated mission flown through the offboard API, with its record.
+
+``fly_mission(mission, offboard)`` takes off (or starts on the ground), starts offboard with
+the mission's controller and interface, flies the waypoints — switching by ``start_s`` where
+the mission gives one, else after reaching a waypoint within its acceptance radius and
+holding ``hold_s`` — until ``duration_s`` after offboard began, then Holds and lands. It
+returns a ``FlightRecord`` of what the controller saw (thesis frame, relative to the offboard
+origin) and logs the reference into the tlog as NAMED_VALUE_FLOAT, so the tlog alone says
+what was flown. Motor forces are not in the record (MAVLink reports none here): NaN.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+
+import numpy as np
+
+from mavquad.control.types import Reference
+from mavquad.mission import Mission
+from mavquad.offboard import Offboard
+from mavquad.record import FlightRecord
+
+log = logging.getLogger("mavquad.runner")
+
+
+def fly_mission(mission: Mission, ob: Offboard, tlog=None) -> FlightRecord:
+    mission.check_autopilot()
+    params = mission.vehicle_params()
+    controller = mission.build_controller(params, thrust_max_N=params.thrust_max_N)
+    rows: list = []
+
+    def on_step(t, state, reference, target):
+        rows.append((t, state.position_m, state.velocity_m_s, state.euler_rad, state.body_rates_rad_s,
+                     reference.position_m))
+        if tlog is not None:
+            ms = int(ob.telemetry.time_boot_ms)
+            for name, v in zip(("ref_x", "ref_y", "ref_z"), reference.position_m):
+                tlog.log_named_value(name, v, ms)
+
+    ob.on_step = on_step
+    ob.arm()
+    if mission.start.mode == "takeoff":
+        ob.takeoff(mission.start.altitude_m if mission.start.altitude_m is not None else 2.5)
+    ob.start(controller, mission.controller.interface)
+    end = mission.duration_s
+    wps = mission.waypoints
+    for i, wp in enumerate(wps):
+        ref = Reference(tuple(wp.position_m), yaw_rad=wp.yaw_rad)
+        remaining = end - ob.now_s()
+        if remaining <= 0:
+            break
+        nxt = wps[i + 1] if i + 1 < len(wps) else None
+        if nxt is None:
+            ob.run(ref, remaining)
+        elif nxt.start_s is not None:
+            ob.run(ref, min(remaining, nxt.start_s - ob.now_s()))
+        else:
+            state = ob.run(ref, remaining, until=lambda s: math.dist(s.position_m, ref.position_m)
+                           <= wp.acceptance_radius_m)
+            if math.dist(state.position_m, ref.position_m) <= wp.acceptance_radius_m and wp.hold_s:
+                ob.run(ref, min(wp.hold_s, max(0.0, end - ob.now_s())))
+    ob.hold()
+    ob.land()
+    return _record(rows, mission)
+
+
+def _record(rows: list, mission: Mission) -> FlightRecord:
+    k = len(rows)
+    if k == 0:
+        raise RuntimeError("the mission flew no control step")
+    cols = list(zip(*rows))
+    nan4 = np.full((k, 4), np.nan)
+    return FlightRecord(
+        t_s=np.asarray(cols[0], dtype=float), position_m=np.asarray(cols[1], dtype=float),
+        velocity_m_s=np.asarray(cols[2], dtype=float), euler_rad=np.asarray(cols[3], dtype=float),
+        body_rates_rad_s=np.asarray(cols[4], dtype=float), reference_position_m=np.asarray(cols[5], dtype=float),
+        motor_forces_N=nan4, motor_speeds_rad_s=nan4.copy(), wind_force_N=np.zeros((k, 3)),
+        meta={"mission": mission.name, "controller": mission.controller.name,
+              "interface": mission.controller.interface, "rate_hz": mission.controller.rate_hz,
+              "source": "mavlink"})

@@ -1,0 +1,52 @@
+"""`mavquad fly`: a thesis mission through MAVLink against the built-in SITL, tlog and report."""
+
+from __future__ import annotations
+
+import json
+import os
+
+os.environ.setdefault("MAVLINK20", "1")
+
+from pymavlink import mavutil  # noqa: E402
+
+from mavquad.cli import main  # noqa: E402
+
+
+def test_fly_pid_waypoint_mission_writes_tlog_and_metrics(tmp_path, capsys):
+    assert main(["fly", "missions/thesis/pid_waypoint.toml", "--out", str(tmp_path), "--json"]) == 0
+    metrics = json.loads(capsys.readouterr().out)
+    # Offboard from 2.5 m, (1, 1, 1) relative to there, 15 s: the PID as in the direct run (5.7 mm)
+    assert metrics["final_error_m"] < 0.02, metrics
+    assert metrics["connect"] == "built-in SITL" and metrics["interface"] == "attitude"
+    for name in ("flight.tlog", "metrics.json", "record.csv", "position.png"):
+        assert (tmp_path / name).stat().st_size > 0
+    # The tlog, read back by pymavlink: both directions, the handshakes, the setpoints, the reference.
+    log = mavutil.mavlink_connection(str(tmp_path / "flight.tlog"))
+    seen = {}
+    while True:
+        m = log.recv_match()
+        if m is None:
+            break
+        key = (m.get_type(), m.get_srcSystem())
+        seen[key] = seen.get(key, 0) + 1
+    assert seen[("COMMAND_LONG", 245)] >= 4  # arm, takeoff, offboard, hold, land
+    assert seen[("COMMAND_ACK", 1)] >= 4
+    assert seen[("SET_ATTITUDE_TARGET", 245)] > 15 * 250 * 0.9
+    assert seen[("NAMED_VALUE_FLOAT", 245)] > 1000
+    assert seen[("HEARTBEAT", 1)] > 10
+
+
+def test_fly_refuses_a_direct_only_mission(tmp_path, capsys):
+    bad = tmp_path / "hover.toml"
+    text = open("missions/thesis/pid_waypoint.toml").read()
+    bad.write_text(text.replace('mode = "takeoff"', 'mode = "hover"').replace("altitude_m = 2.5", ""))
+    assert main(["fly", str(bad), "--out", str(tmp_path / "out")]) == 2
+    err = capsys.readouterr().err
+    assert "start.mode" in err and "Traceback" not in err
+
+
+def test_fly_bad_connection_is_a_clear_error(tmp_path, capsys):
+    assert main(["fly", "missions/thesis/pid_waypoint.toml", "--connect", "tcp:256.1.1.1:5760",
+                 "--out", str(tmp_path)]) in (1, 2)
+    err = capsys.readouterr().err
+    assert "mavquad" in err and "Traceback" not in err
