@@ -50,3 +50,41 @@ def test_fly_bad_connection_is_a_clear_error(tmp_path, capsys):
                  "--out", str(tmp_path)]) in (1, 2)
     err = capsys.readouterr().err
     assert "mavquad" in err and "Traceback" not in err
+
+
+def test_same_mission_against_a_sitl_process_on_the_wall_clock(tmp_path, capsys):
+    """Changing only the connection string: the SITL as its own process on UDP, in real time."""
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    repo = Path(__file__).resolve().parents[1]
+    instance = 13
+    log = open(tmp_path / "sitl.log", "w")
+    proc = subprocess.Popen([sys.executable, "-m", "sitl", "--instance", str(instance), "--no-gcs"], cwd=repo,
+                            stdout=log, stderr=subprocess.STDOUT)
+    try:
+        rc = main(["fly", str(repo / "missions/thesis/pid_waypoint.toml"), "--connect",
+                   f"udpin:127.0.0.1:{14540 + instance}", "--out", str(tmp_path / "out"), "--json"])
+        assert rc == 0, capsys.readouterr().err
+        metrics = json.loads(capsys.readouterr().out)
+        assert metrics["final_error_m"] < 0.02, metrics
+        assert metrics["connect"] == f"udpin:127.0.0.1:{14540 + instance}"
+    finally:
+        proc.terminate()
+        proc.wait(10)
+        log.close()
+
+
+def test_example_api_script_flies_the_embedded_sitl(tmp_path):
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    repo = Path(__file__).resolve().parents[1]
+    out = subprocess.run([sys.executable, str(repo / "missions/examples/offboard_api.py"), "--tlog",
+                          str(tmp_path / "f.tlog")], cwd=repo, capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0, out.stderr
+    summary = json.loads(out.stdout.strip().splitlines()[-1])
+    assert summary["ok"] and max(summary["corner_errors_m"]) < 0.3, summary
+    assert (tmp_path / "f.tlog").stat().st_size > 10000
