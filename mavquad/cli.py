@@ -105,7 +105,41 @@ def build_parser() -> argparse.ArgumentParser:
                      help="metrics window starts here, from the start of offboard control [s] (default 10)")
     fly.add_argument("--json", action="store_true", help="print the metrics as one JSON object")
     fly.set_defaults(func=cmd_fly)
+
+    plot = sub.add_parser("plot", help="metrics and thesis-style figures from a tlog (a mavquad fly or a real flight)",
+                          description="Read a tlog (mavquad fly's flight.tlog, or any PX4 flight logged with the "
+                                      "offboard reference) and write metrics.json, record.csv and the figures.")
+    plot.add_argument("tlog", type=Path)
+    plot.add_argument("--out", type=Path, default=None, metavar="DIR", help="default: the tlog's directory")
+    plot.add_argument("--settle-time", type=_finite, default=10.0, metavar="S")
+    plot.add_argument("--json", action="store_true")
+    plot.set_defaults(func=cmd_plot)
     return parser
+
+
+def cmd_plot(args: argparse.Namespace) -> int:
+    from mavquad.flightlog import record_from_tlog
+    from mavquad.metrics import flight_metrics
+    from mavquad.plots import write_figures
+
+    if not args.tlog.is_file():
+        raise ValueError(f"{args.tlog}: no such file")
+    record = record_from_tlog(args.tlog)
+    out: Path = args.out if args.out is not None else args.tlog.parent
+    out.mkdir(parents=True, exist_ok=True)
+    metrics = {k: _json_safe(v) for k, v in flight_metrics(record, settle_time_s=args.settle_time).items()}
+    metrics["tlog"] = str(args.tlog)
+    record.save_csv(out / "record_from_tlog.csv")
+    (out / "metrics_from_tlog.json").write_text(json.dumps(metrics, indent=2) + "\n")
+    figures = write_figures(record, out, prefix="tlog_")
+    if args.json:
+        print(json.dumps(metrics))
+    else:
+        print(f"{args.tlog}: {len(record)} samples over {record.t_s[-1]:.1f} s of offboard flight")
+        print(f"  final error      {_fmt(metrics.get('final_error_m'), ' m', nd=4)}")
+        print(f"  max deviation    {_fmt(metrics.get('max_deviation_m'), ' m', nd=4)}")
+        print(f"  wrote {out}/ (metrics_from_tlog.json, record_from_tlog.csv, {len(figures)} figures tlog_*.png)")
+    return 0
 
 
 def cmd_fly(args: argparse.Namespace) -> int:

@@ -88,3 +88,15 @@ def test_example_api_script_flies_the_embedded_sitl(tmp_path):
     summary = json.loads(out.stdout.strip().splitlines()[-1])
     assert summary["ok"] and max(summary["corner_errors_m"]) < 0.3, summary
     assert (tmp_path / "f.tlog").stat().st_size > 10000
+
+
+def test_plot_from_the_tlog_agrees_with_the_flight(tmp_path, capsys):
+    assert main(["fly", "missions/thesis/pid_waypoint.toml", "--out", str(tmp_path), "--json"]) == 0
+    flown = json.loads(capsys.readouterr().out)
+    assert main(["plot", str(tmp_path / "flight.tlog"), "--json"]) == 0
+    replayed = json.loads(capsys.readouterr().out)
+    # The same flight read back from the tlog alone: same end point, same overshoot.
+    assert abs(replayed["final_error_m"] - flown["final_error_m"]) < 0.005
+    assert abs(replayed["overshoot_m"] - flown["overshoot_m"]) < 0.01
+    assert (tmp_path / "tlog_position.png").stat().st_size > 0
+    assert main(["plot", str(tmp_path / "missing.tlog")]) == 2

@@ -1,0 +1,60 @@
+"""A tlog read back as a ``FlightRecord``: the same metrics and figures for a real flight.
+
+The vehicle's messages are decoded by ``VehicleTelemetry`` (the one decoder); a sample is
+taken at every ODOMETRY (or LOCAL_POSITION_NED when the vehicle sends no ODOMETRY), on the
+vehicle's clock, from the first HEARTBEAT showing OFFBOARD to the first that no longer does.
+Positions and time are relative to where offboard control began, as in ``mavquad fly``'s
+own record (which starts at the first setpoint, a few steps earlier); the reference comes
+from the NAMED_VALUE_FLOAT ``ref_x/ref_y/ref_z`` records mavquad logs from the offboard
+component. Motor forces are not in a MAVLink log here: NaN.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from mavquad.link.telemetry import VehicleTelemetry
+from mavquad.record import FlightRecord
+from mavquad.tlog import read_tlog, tlog_summary
+
+OFFBOARD_CUSTOM_MODE = 6 << 16
+
+
+def record_from_tlog(path, vehicle_system: int | None = None) -> FlightRecord:
+    tel = VehicleTelemetry(system_id=vehicle_system)
+    ref = [np.nan, np.nan, np.nan]
+    rows = []
+    origin = t0 = None
+    sample_on = "ODOMETRY" if tlog_summary(Path(path))["counts"].get("ODOMETRY") else "LOCAL_POSITION_NED"
+    for _, msg in read_tlog(Path(path)):
+        mtype = msg.get_type()
+        if mtype == "NAMED_VALUE_FLOAT" and msg.name in ("ref_x", "ref_y", "ref_z"):
+            ref["xyz".index(msg.name[-1])] = msg.value
+            continue
+        if msg.get_srcComponent() != 1 and mtype != "HEARTBEAT":
+            continue
+        tel.update(msg)
+        if mtype == "HEARTBEAT" and msg.get_srcSystem() == tel.system_id and msg.get_srcComponent() == 1:
+            offboard = tel.custom_mode & 0x00FF0000 == OFFBOARD_CUSTOM_MODE
+            if origin is None and offboard and tel.has_state:
+                s = tel.state(0.0)
+                origin, t0 = s.position_m, tel.time_boot_ms / 1000.0
+            elif origin is not None and not offboard:
+                break  # offboard control ended (Hold, Land, a failsafe): the flight of interest is over
+        if origin is None or not tel.has_state or mtype != sample_on:
+            continue
+        t = tel.time_boot_ms / 1000.0 - t0
+        s = tel.state(t, origin)
+        rows.append((t, s.position_m, s.velocity_m_s, s.euler_rad, s.body_rates_rad_s, tuple(ref)))
+    if not rows:
+        raise ValueError(f"{path}: no offboard flight in this tlog (no HEARTBEAT showing OFFBOARD with telemetry)")
+    cols = list(zip(*rows))
+    k = len(rows)
+    return FlightRecord(
+        t_s=np.asarray(cols[0]), position_m=np.asarray(cols[1]), velocity_m_s=np.asarray(cols[2]),
+        euler_rad=np.asarray(cols[3]), body_rates_rad_s=np.asarray(cols[4]),
+        reference_position_m=np.asarray(cols[5]), motor_forces_N=np.full((k, 4), np.nan),
+        motor_speeds_rad_s=np.full((k, 4), np.nan), wind_force_N=np.zeros((k, 3)),
+        meta={"source": str(path), "controller": "from tlog"})
