@@ -103,6 +103,8 @@ def build_parser() -> argparse.ArgumentParser:
                      help="abort outside this box around the offboard origin [m] (default 20)")
     fly.add_argument("--settle-time", type=_finite, default=10.0, metavar="S",
                      help="metrics window starts here, from the start of offboard control [s] (default 10)")
+    fly.add_argument("--allow-param-change", action="store_true",
+                     help="ArduPilot: let mavquad set GUID_OPTIONS bit 3 (thrust as thrust) if it is not set")
     fly.add_argument("--json", action="store_true", help="print the metrics as one JSON object")
     fly.set_defaults(func=cmd_fly)
 
@@ -181,7 +183,8 @@ def cmd_fly(args: argparse.Namespace) -> int:
             where = "the built-in SITL (lockstep)"
         else:
             notices = mission.notices_for_real_autopilot()
-            ob = Offboard(args.connect, tlog=tlog, vehicle=mission.vehicle_params(), rate_hz=rate, safety=safety)
+            ob = Offboard(args.connect, tlog=tlog, vehicle=mission.vehicle_params(), rate_hz=rate, safety=safety,
+                          allow_param_change=args.allow_param_change)
             where = args.connect
         for text in notices:
             print(f"mavquad: notice: {text}", file=sys.stderr)

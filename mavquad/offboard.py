@@ -13,7 +13,9 @@ over MAVLink, handing control back to the autopilot on exit, error or Ctrl-C.
 Waypoints are in the thesis frame (x east, y north, z up) relative to the point where
 offboard control began. The control loop runs at ``rate_hz`` on the wall clock, or — against
 the embedded SITL in lockstep — one step per setpoint, on the vehicle's clock (each step
-ends with the vehicle's ODOMETRY). PX4 only for now (the ArduPilot flavour is still to come).
+ends with the vehicle's ODOMETRY). The flavour comes from the HEARTBEAT: PX4 (OFFBOARD,
+MPC_THR_HOVER) or ArduPilot (GUIDED with GUID_OPTIONS bit 3, MOT_THST_HOVER; see
+``link/ardupilot.py``, not yet flown against a real ArduCopter from this code).
 
 Safety (every step): telemetry older than ``telemetry_timeout_s``, a position outside the
 geofence box around the offboard origin, or any exception → control handed back (Hold, or
@@ -31,7 +33,7 @@ from typing import Callable, Optional
 
 from mavquad.control.types import AttitudeTarget, Reference, State
 from mavquad.frames import euler_from_quaternion, quaternion_from_euler
-from mavquad.link import px4
+from mavquad.link import ardupilot, px4
 from mavquad.link.connection import Connection, LinkError
 from mavquad.link.setpoints import SetpointError, attitude_setpoint
 from mavquad.vehicle import THESIS_QUADROTOR, QuadrotorParams
@@ -63,7 +65,8 @@ class Safety:
 class Offboard:
     def __init__(self, url: Optional[str] = None, *, transport=None, lockstep: bool = False, tlog=None,
                  vehicle: QuadrotorParams = THESIS_QUADROTOR, rate_hz: float = 250.0, safety: Safety = Safety(),
-                 hover_thrust_norm: float = 0.5, on_step: Optional[Callable] = None) -> None:
+                 hover_thrust_norm: Optional[float] = None, allow_param_change: bool = False,
+                 on_step: Optional[Callable] = None) -> None:
         if not (math.isfinite(rate_hz) and 0 < rate_hz <= 1000):
             raise ValueError(f"rate_hz must be in (0, 1000], got {rate_hz!r}")
         self.link = Connection(url, transport=transport, tlog=tlog)
@@ -71,7 +74,9 @@ class Offboard:
         self.vehicle = vehicle
         self.rate_hz = rate_hz
         self.safety = safety
-        self.hover_thrust_norm = hover_thrust_norm
+        self.hover_thrust_norm = hover_thrust_norm  # None: read MPC_THR_HOVER / MOT_THST_HOVER at connect
+        self.allow_param_change = allow_param_change
+        self.flavour = None
         self.on_step = on_step  # called with (t, state, reference, target) after each setpoint
         self.controller = None
         self.interface = None
@@ -93,10 +98,20 @@ class Offboard:
         return False
 
     def connect(self, timeout_s: float = 20.0) -> None:
+        """Wait for the vehicle, detect its flavour (PX4 or ArduPilot), read its hover thrust."""
         t = self.link.wait_vehicle(timeout_s)
-        if t.autopilot != 12:
-            raise LinkError(f"autopilot type {t.autopilot} is not PX4 (12); only PX4 is supported so far")
+        if t.autopilot == 12:
+            self.flavour = "px4"
+        elif t.autopilot == 3:
+            self.flavour = "ardupilot"
+            ardupilot.check_thrust_semantics(self.link, self.allow_param_change)
+        else:
+            raise LinkError(f"autopilot type {t.autopilot} is neither PX4 (12) nor ArduPilot (3)")
         self._wait(lambda: t.has_state and t.home is not None, 10.0, "position, attitude and home telemetry")
+        if self.hover_thrust_norm is None:
+            self.hover_thrust_norm = self._run_lockstep(
+                lambda link: link.param_get("MPC_THR_HOVER") if self.flavour == "px4"
+                else ardupilot.hover_thrust_norm(link))
 
     @property
     def telemetry(self):
@@ -157,19 +172,25 @@ class Offboard:
         finally:
             link.wait_for = original
 
+    @property
+    def _ap(self):
+        return ardupilot if self.flavour == "ardupilot" else px4
+
     def arm(self) -> None:
-        self._run_lockstep(px4.arm)
+        if self.flavour == "ardupilot":
+            self._run_lockstep(ardupilot.set_mode, "GUIDED")  # setpoints fly in GUIDED; take off from it
+        self._run_lockstep(self._ap.arm)
 
     def takeoff(self, altitude_m: float) -> None:
-        self._run_lockstep(px4.takeoff, altitude_m)
+        self._run_lockstep(self._ap.takeoff, altitude_m)
 
     def land(self) -> None:
         self.active = False
-        self._run_lockstep(px4.land)
+        self._run_lockstep(self._ap.land)
 
     def hold(self) -> None:
         self.active = False
-        self._run_lockstep(px4.set_mode, "HOLD")
+        self._run_lockstep(self._ap.set_mode, "HOLD" if self.flavour != "ardupilot" else "BRAKE")
 
     def hand_back(self, why: str) -> None:
         """Stop offboard control: Hold (or Land) and say why."""
@@ -178,7 +199,9 @@ class Offboard:
         self.active = False
         try:
             if action == "LAND":
-                self._run_lockstep(px4.land, wait_disarm=False)
+                self._run_lockstep(self._ap.land, wait_disarm=False)
+            elif self.flavour == "ardupilot":
+                self._run_lockstep(ardupilot.set_mode, "BRAKE")
             else:
                 self._run_lockstep(px4.set_mode, "HOLD")
         except LinkError as e:
@@ -203,7 +226,11 @@ class Offboard:
         self._hold_ref = Reference((0.0, 0.0, 0.0), yaw_rad=here.euler_rad[2])
         self.step(self._hold_ref)
         self.active = True
-        self._run_lockstep(px4.set_mode, "OFFBOARD")
+        if self.flavour == "ardupilot":
+            if ardupilot.current_mode(self.link) != "GUIDED":
+                self._run_lockstep(ardupilot.set_mode, "GUIDED")
+        else:
+            self._run_lockstep(px4.set_mode, "OFFBOARD")
 
     def state(self) -> State:
         return self.telemetry.state(self.now_s(), self.origin_enu or (0.0, 0.0, 0.0))

@@ -155,6 +155,35 @@ class Connection:
             return result
         raise LinkError(f"no COMMAND_ACK for command {command} after {retries + 1} tries{self._last_words()}")
 
+    def param_get(self, name: str, timeout_s: float = 1.0, retries: int = 2) -> float:
+        """PARAM_REQUEST_READ by name; LinkError if the autopilot does not answer."""
+        t = self.telemetry
+        for _ in range(retries + 1):
+            t.params.pop(name, None)
+            self.send(self.mav.param_request_read_encode(t.system_id or 1, 1, name.encode(), -1))
+            try:
+                self.wait_for(lambda: name in t.params, timeout_s, f"parameter {name}")
+            except LinkError:
+                continue
+            return t.param(name)
+        raise LinkError(f"the autopilot did not send parameter {name}{self._last_words()}")
+
+    def param_set(self, name: str, value: float, timeout_s: float = 1.0) -> float:
+        """PARAM_SET in the autopilot's encoding of its current type; returns the value it reports."""
+        t = self.telemetry
+        if name not in t.params:
+            self.param_get(name)
+        _, ptype = t.params[name]
+        wire = float(value)
+        if t.autopilot == 12 and ptype == 6:
+            import struct
+
+            wire = struct.unpack("<f", struct.pack("<i", int(value)))[0]
+        t.params.pop(name, None)
+        self.send(self.mav.param_set_encode(t.system_id or 1, 1, name.encode(), wire, ptype))
+        self.wait_for(lambda: name in t.params, timeout_s, f"the new value of {name}")
+        return t.param(name)
+
     def require(self, command: int, *params: float, what: str) -> None:
         result = self.command(command, *params)
         if result != 0:

@@ -43,6 +43,7 @@ class VehicleTelemetry:
     home: Optional[tuple] = None  # (lat_deg, lon_deg, alt_m)
     statustexts: list = field(default_factory=list)
     acks: dict = field(default_factory=dict)  # command -> (result, time)
+    params: dict = field(default_factory=dict)  # name -> (wire value, MAV_PARAM_TYPE) from PARAM_VALUE
     heartbeats: int = 0
     last_heartbeat_wall_s: float = -math.inf
     last_state_wall_s: float = -math.inf
@@ -113,6 +114,21 @@ class VehicleTelemetry:
     def _ack(self, msg, wall_s):
         self.acks[msg.command] = (msg.result, wall_s)
 
+    def _param_value(self, msg, wall_s):
+        self.params[msg.param_id] = (msg.param_value, msg.param_type)
+
+    def param(self, name: str):
+        """A parameter's value as the autopilot means it: PX4 sends int32 byte-wise
+        (PARAM_ENCODE_BYTEWISE), ArduPilot as a float cast (PARAM_ENCODE_C_CAST)."""
+        if name not in self.params:
+            return None
+        wire, ptype = self.params[name]
+        if self.autopilot == MAV_AUTOPILOT_PX4 and ptype == 6:  # MAV_PARAM_TYPE_INT32
+            import struct
+
+            return float(struct.unpack("<i", struct.pack("<f", wire))[0])
+        return float(wire)
+
     @property
     def has_state(self) -> bool:
         return None not in (self.position_ned, self.velocity_ned, self.q_ned_frd, self.rates_frd)
@@ -141,4 +157,5 @@ _DECODERS = {
     "HOME_POSITION": VehicleTelemetry._home,
     "STATUSTEXT": VehicleTelemetry._statustext,
     "COMMAND_ACK": VehicleTelemetry._ack,
+    "PARAM_VALUE": VehicleTelemetry._param_value,
 }

@@ -1,0 +1,90 @@
+"""ArduCopter's side of the handshakes (GUIDED), from ``protocol/ARDUPILOT_GUIDED.md``.
+
+Differences from PX4 that matter to a thesis controller:
+* there is no OFFBOARD mode: setpoints are flown in GUIDED, which must be entered *before*
+  the takeoff (NAV_TAKEOFF works only in GUIDED, armed);
+* SET_ATTITUDE_TARGET's ``thrust`` is a climb-rate demand unless GUID_OPTIONS has bit 3
+  (value 8): only then is it collective thrust 0..1 as the controllers need. We refuse to
+  fly without it, or set it when the user consents (``allow_param_change``);
+* newtons map to 0..1 through MOT_THST_HOVER (PX4: MPC_THR_HOVER);
+* arming is refused for the first ~40 s after boot ("Need Position Estimate"): we retry,
+  reading STATUSTEXT, within a bound;
+* targets expire after GUID_TIMEOUT (3 s): the streamer runs far faster than that.
+
+Not yet exercised against a real ArduCopter from this code (the facts were measured with
+pymavlink directly); the built-in SITL emulates PX4 only.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+
+from mavquad.link.connection import Connection, LinkError
+
+MODES = {"STABILIZE": 0, "GUIDED": 4, "LOITER": 5, "RTL": 6, "LAND": 9, "BRAKE": 17}
+GUID_OPTIONS_THRUST_AS_THRUST = 8
+MAV_CMD_DO_SET_MODE = 176
+MAV_CMD_COMPONENT_ARM_DISARM = 400
+MAV_CMD_NAV_TAKEOFF = 22
+
+
+def current_mode(link: Connection) -> str:
+    for name, n in MODES.items():
+        if link.telemetry.custom_mode == n:
+            return name
+    return f"mode {link.telemetry.custom_mode}"
+
+
+def set_mode(link: Connection, name: str, timeout_s: float = 3.0) -> None:
+    number = MODES[name]
+    link.require(MAV_CMD_DO_SET_MODE, 1, number, what=f"mode {name}")
+    link.wait_for(lambda: link.telemetry.custom_mode == number, timeout_s, f"the heartbeat to show {name}")
+
+
+def check_thrust_semantics(link: Connection, allow_param_change: bool) -> None:
+    """Make sure ``thrust`` means collective thrust (GUID_OPTIONS bit 3), or refuse."""
+    options = int(link.param_get("GUID_OPTIONS"))
+    if options & GUID_OPTIONS_THRUST_AS_THRUST:
+        return
+    if not allow_param_change:
+        raise LinkError(f"ArduPilot GUID_OPTIONS = {options}: SET_ATTITUDE_TARGET thrust would be read as a climb "
+                        f"rate, not a thrust. Set GUID_OPTIONS to {options | 8} (bit 3, "
+                        "SetAttitudeTarget_ThrustAsThrust) or let mavquad set it (--allow-param-change)")
+    got = int(link.param_set("GUID_OPTIONS", options | GUID_OPTIONS_THRUST_AS_THRUST))
+    if not got & GUID_OPTIONS_THRUST_AS_THRUST:
+        raise LinkError(f"ArduPilot did not accept GUID_OPTIONS = {options | 8} (it reports {got})")
+
+
+def hover_thrust_norm(link: Connection) -> float:
+    value = link.param_get("MOT_THST_HOVER")
+    if not (math.isfinite(value) and 0.05 < value < 0.95):
+        raise LinkError(f"implausible MOT_THST_HOVER = {value!r}")
+    return value
+
+
+def arm(link: Connection, timeout_s: float = 90.0, clock=time.monotonic) -> None:
+    """Arm, retrying while the EKF is not ready (ArduPilot refuses for ~40 s after boot)."""
+    deadline = clock() + timeout_s
+    while True:
+        result = link.command(MAV_CMD_COMPONENT_ARM_DISARM, 1)
+        if result == 0:
+            link.wait_for(lambda: link.telemetry.armed, 3.0, "the heartbeat to show armed")
+            return
+        if clock() > deadline:
+            raise LinkError(f"arming refused for {timeout_s:g} s{link._last_words()}")
+        link.poll(2.0)
+
+
+def takeoff(link: Connection, altitude_m: float, timeout_s: float = 60.0) -> None:
+    set_mode(link, "GUIDED")
+    link.require(MAV_CMD_NAV_TAKEOFF, *([math.nan] * 6), altitude_m, what="takeoff")
+    t = link.telemetry
+    link.wait_for(lambda: t.position_ned is not None and -t.position_ned[2] > altitude_m - 0.3, timeout_s,
+                  f"the takeoff to {altitude_m:g} m")
+
+
+def land(link: Connection, timeout_s: float = 90.0, wait_disarm: bool = True) -> None:
+    set_mode(link, "LAND")
+    if wait_disarm:
+        link.wait_for(lambda: not link.telemetry.armed, timeout_s, "landing and auto-disarm")
