@@ -96,7 +96,7 @@ def build_parser() -> argparse.ArgumentParser:
     fly.add_argument("mission", type=Path, help="mission file (TOML), e.g. missions/thesis/pid_waypoint.toml")
     fly.add_argument("--connect", metavar="URL", default=None, help="autopilot connection (default: built-in SITL)")
     fly.add_argument("--out", type=Path, default=None, metavar="DIR",
-                     help="write flight.tlog, metrics.json, record.csv and figures here (default runs/<mission>)")
+                     help="write flight.tlog, summary.json, record.csv and figures/ here (default runs/<mission>)")
     fly.add_argument("--on-abort", choices=("hold", "land"), default="hold",
                      help="what the autopilot does when mavquad hands control back (default hold)")
     fly.add_argument("--geofence", type=_positive, default=20.0, metavar="M",
@@ -189,8 +189,18 @@ def cmd_fly(args: argparse.Namespace) -> int:
         for text in notices:
             print(f"mavquad: notice: {text}", file=sys.stderr)
         log.info("flying %s on %s", mission.name, where)
+        def progress(t, state, reference):
+            err = math.dist(state.position_m, reference.position_m)
+            x, y, z = state.position_m
+            print(f"\rmavquad fly: t = {t:5.1f} / {mission.duration_s:g} s  position ({x:+.2f}, {y:+.2f}, {z:+.2f}) m  "
+                  f"error {err:.3f} m", end="", file=sys.stderr, flush=True)
+
         with ob:
-            record = fly_mission(mission, ob, tlog)
+            try:
+                record = fly_mission(mission, ob, tlog, progress=None if args.json else progress)
+            finally:
+                if not args.json:
+                    print(file=sys.stderr)
     except (LinkError, SafetyAbort) as e:
         print(f"mavquad fly: {e}", file=sys.stderr)
         print(f"mavquad fly: the tlog so far is in {out / 'flight.tlog'}", file=sys.stderr)
@@ -204,8 +214,8 @@ def cmd_fly(args: argparse.Namespace) -> int:
                    waypoint_m=list(mission.waypoints[-1].position_m), tlog=str(out / "flight.tlog"),
                    tlog_records=tlog.records)
     record.save_csv(out / "record.csv")
-    (out / "metrics.json").write_text(json.dumps(metrics, indent=2) + "\n")
-    write_figures(record, out)
+    (out / "summary.json").write_text(json.dumps(metrics, indent=2) + "\n")
+    write_figures(record, out / "figures")
     if args.json:
         print(json.dumps(metrics))
     else:
@@ -213,7 +223,7 @@ def cmd_fly(args: argparse.Namespace) -> int:
         print(f"  final error      {_fmt(metrics.get('final_error_m'), ' m', nd=4)}")
         print(f"  max deviation    {_fmt(metrics.get('max_deviation_m'), ' m', nd=4)}")
         print(f"  rms error        {_fmt(metrics.get('rms_error_m'), ' m', nd=4)}")
-        print(f"  wrote {out}/ (flight.tlog: {tlog.records} records, metrics.json, record.csv, figures)")
+        print(f"  wrote {out}/ (flight.tlog: {tlog.records} records, summary.json, record.csv, figures/)")
     return 0
 
 

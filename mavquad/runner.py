@@ -24,13 +24,19 @@ from mavquad.record import FlightRecord
 log = logging.getLogger("mavquad.runner")
 
 
-def fly_mission(mission: Mission, ob: Offboard, tlog=None) -> FlightRecord:
+def fly_mission(mission: Mission, ob: Offboard, tlog=None, progress=None, progress_period_s: float = 1.0) -> FlightRecord:
+    """Fly ``mission``; ``progress(t, state, reference)`` is called every ``progress_period_s``
+    of mission time (the CLI's progress line)."""
     mission.check_autopilot()
     params = mission.vehicle_params()
     controller = mission.build_controller(params, thrust_max_N=params.thrust_max_N)
     rows: list = []
+    next_progress = [0.0]
 
     def on_step(t, state, reference, target):
+        if progress is not None and t >= next_progress[0]:
+            next_progress[0] = t + progress_period_s
+            progress(t, state, reference)
         rows.append((t, state.position_m, state.velocity_m_s, state.euler_rad, state.body_rates_rad_s,
                      reference.position_m))
         if tlog is not None:

@@ -18,7 +18,7 @@ def test_fly_pid_waypoint_mission_writes_tlog_and_metrics(tmp_path, capsys):
     # Offboard from 2.5 m, (1, 1, 1) relative to there, 15 s: the PID as in the direct run (5.7 mm)
     assert metrics["final_error_m"] < 0.02, metrics
     assert metrics["connect"] == "built-in SITL" and metrics["interface"] == "attitude"
-    for name in ("flight.tlog", "metrics.json", "record.csv", "position.png"):
+    for name in ("flight.tlog", "summary.json", "record.csv", "figures/position.png"):
         assert (tmp_path / name).stat().st_size > 0
     # The tlog, read back by pymavlink: both directions, the handshakes, the setpoints, the reference.
     log = mavutil.mavlink_connection(str(tmp_path / "flight.tlog"))
