@@ -179,7 +179,7 @@ def cmd_fly(args: argparse.Namespace) -> int:
             server = SitlServer(SitlVehicle(params, wind=wind, noise=noise),
                                 SitlConfig(links=[], clock="lockstep", lockstep_step_s=1.0 / rate))
             ob = Offboard(transport=server.open_loopback(), lockstep=True, tlog=tlog, vehicle=params, rate_hz=rate,
-                          safety=safety)
+                          safety=safety, trim_streams=True)
             where = "the built-in SITL (lockstep)"
         else:
             notices = mission.notices_for_real_autopilot()

@@ -41,6 +41,13 @@ from mavquad.vehicle import THESIS_QUADROTOR, QuadrotorParams
 log = logging.getLogger("mavquad.offboard")
 
 
+#: Streams a lockstep run can do without (state from ODOMETRY, landed state from
+#: EXTENDED_SYS_STATE, acceleration from HIGHRES_IMU stay): ATTITUDE, ATTITUDE_QUATERNION,
+#: LOCAL_POSITION_NED, GLOBAL_POSITION_INT, GPS_RAW_INT, ALTITUDE, ATTITUDE_TARGET,
+#: POSITION_TARGET_LOCAL_NED, VFR_HUD, SYSTEM_TIME, GPS_GLOBAL_ORIGIN, SCALED_PRESSURE.
+TRIMMED_STREAMS = (30, 31, 32, 33, 24, 141, 83, 85, 74, 2, 49, 29)
+
+
 class SafetyAbort(RuntimeError):
     """The flight was stopped by a safety rule; control went back to the autopilot."""
 
@@ -66,6 +73,7 @@ class Offboard:
     def __init__(self, url: Optional[str] = None, *, transport=None, lockstep: bool = False, tlog=None,
                  vehicle: QuadrotorParams = THESIS_QUADROTOR, rate_hz: float = 250.0, safety: Safety = Safety(),
                  hover_thrust_norm: Optional[float] = None, allow_param_change: bool = False,
+                 trim_streams: bool = False,
                  on_step: Optional[Callable] = None) -> None:
         if not (math.isfinite(rate_hz) and 0 < rate_hz <= 1000):
             raise ValueError(f"rate_hz must be in (0, 1000], got {rate_hz!r}")
@@ -76,6 +84,7 @@ class Offboard:
         self.safety = safety
         self.hover_thrust_norm = hover_thrust_norm  # None: read MPC_THR_HOVER / MOT_THST_HOVER at connect
         self.allow_param_change = allow_param_change
+        self.trim_streams = trim_streams
         self.flavour = None
         self.on_step = on_step  # called with (t, state, reference, target) after each setpoint
         self.controller = None
@@ -108,6 +117,11 @@ class Offboard:
         else:
             raise LinkError(f"autopilot type {t.autopilot} is neither PX4 (12) nor ArduPilot (3)")
         self._wait(lambda: t.has_state and t.home is not None, 10.0, "position, attitude and home telemetry")
+        if self.trim_streams and self.lockstep:
+            # The state comes from the per-step ODOMETRY: switch off the streams that repeat it
+            # (a lockstep run is as fast as the messages it has to parse).
+            for msg_id in TRIMMED_STREAMS:
+                self._run_lockstep(lambda link, m=msg_id: link.command(511, m, -1))
         if self.hover_thrust_norm is None:
             self.hover_thrust_norm = self._run_lockstep(
                 lambda link: link.param_get("MPC_THR_HOVER") if self.flavour == "px4"

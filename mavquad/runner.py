@@ -5,8 +5,8 @@ the mission's controller and interface, flies the waypoints — switching by ``s
 the mission gives one, else after reaching a waypoint within its acceptance radius and
 holding ``hold_s`` — until ``duration_s`` after offboard began, then Holds and lands. It
 returns a ``FlightRecord`` of what the controller saw (thesis frame, relative to the offboard
-origin) and logs the reference into the tlog as NAMED_VALUE_FLOAT, so the tlog alone says
-what was flown. Motor forces are not in the record (MAVLink reports none here): NaN.
+origin) and logs the reference into the tlog as NAMED_VALUE_FLOAT (on change and at 10 Hz),
+so the tlog alone says what was flown. Motor forces are not in the record (MAVLink reports none here): NaN.
 """
 
 from __future__ import annotations
@@ -23,6 +23,8 @@ from mavquad.record import FlightRecord
 
 log = logging.getLogger("mavquad.runner")
 
+REFERENCE_LOG_PERIOD_S = 0.1
+
 
 def fly_mission(mission: Mission, ob: Offboard, tlog=None, progress=None, progress_period_s: float = 1.0) -> FlightRecord:
     """Fly ``mission``; ``progress(t, state, reference)`` is called every ``progress_period_s``
@@ -32,6 +34,7 @@ def fly_mission(mission: Mission, ob: Offboard, tlog=None, progress=None, progre
     controller = mission.build_controller(params, thrust_max_N=params.thrust_max_N)
     rows: list = []
     next_progress = [0.0]
+    last_ref = [None, -1.0]
 
     def on_step(t, state, reference, target):
         if progress is not None and t >= next_progress[0]:
@@ -39,7 +42,9 @@ def fly_mission(mission: Mission, ob: Offboard, tlog=None, progress=None, progre
             progress(t, state, reference)
         rows.append((t, state.position_m, state.velocity_m_s, state.euler_rad, state.body_rates_rad_s,
                      reference.position_m))
-        if tlog is not None:
+        if tlog is not None and (reference.position_m != last_ref[0] or t >= last_ref[1] + REFERENCE_LOG_PERIOD_S):
+            # on every change, and at 10 Hz so a log cut anywhere still says what was flown
+            last_ref[:] = [reference.position_m, t]
             ms = int(ob.telemetry.time_boot_ms)
             for name, v in zip(("ref_x", "ref_y", "ref_z"), reference.position_m):
                 tlog.log_named_value(name, v, ms)

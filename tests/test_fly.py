@@ -32,7 +32,7 @@ def test_fly_pid_waypoint_mission_writes_tlog_and_metrics(tmp_path, capsys):
     assert seen[("COMMAND_LONG", 245)] >= 4  # arm, takeoff, offboard, hold, land
     assert seen[("COMMAND_ACK", 1)] >= 4
     assert seen[("SET_ATTITUDE_TARGET", 245)] > 15 * 250 * 0.9
-    assert seen[("NAMED_VALUE_FLOAT", 245)] > 1000
+    assert seen[("NAMED_VALUE_FLOAT", 245)] > 3 * 10 * 15 * 0.9  # the reference at 10 Hz
     assert seen[("HEARTBEAT", 1)] > 10
 
 
