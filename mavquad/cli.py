@@ -103,6 +103,8 @@ def build_parser() -> argparse.ArgumentParser:
                      help="abort outside this box around the offboard origin [m] (default 20)")
     fly.add_argument("--settle-time", type=_finite, default=10.0, metavar="S",
                      help="metrics window starts here, from the start of offboard control [s] (default 10)")
+    fly.add_argument("--connect-timeout", type=_positive, default=20.0, metavar="S",
+                     help="give up if no vehicle heartbeat within this time [s] (default 20)")
     fly.add_argument("--allow-param-change", action="store_true",
                      help="ArduPilot: let mavquad set GUID_OPTIONS bit 3 (thrust as thrust) if it is not set")
     fly.add_argument("--json", action="store_true", help="print the metrics as one JSON object")
@@ -195,6 +197,7 @@ def cmd_fly(args: argparse.Namespace) -> int:
             print(f"\rmavquad fly: t = {t:5.1f} / {mission.duration_s:g} s  position ({x:+.2f}, {y:+.2f}, {z:+.2f}) m  "
                   f"error {err:.3f} m", end="", file=sys.stderr, flush=True)
 
+        ob.connect_timeout_s = args.connect_timeout
         with ob:
             try:
                 record = fly_mission(mission, ob, tlog, progress=None if args.json else progress)

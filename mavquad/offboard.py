@@ -95,8 +95,14 @@ class Offboard:
         self._last_state_time_ms = None
 
     # ------------------------------------------------------------------ lifecycle
+    connect_timeout_s = 20.0
+
     def __enter__(self) -> "Offboard":
-        self.connect()
+        try:
+            self.connect(self.connect_timeout_s)
+        except BaseException:
+            self.link.close()
+            raise
         return self
 
     def __exit__(self, exc_type, exc, tb) -> bool:

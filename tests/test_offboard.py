@@ -69,3 +69,49 @@ def test_unsupported_interface_is_a_clear_error():
     with embedded() as ob:
         with pytest.raises(ValueError, match="does not support interface 'rates'"):
             ob.start(pid(), interface="rates")
+
+
+def test_arming_denied_names_what_the_autopilot_said():
+    from mavquad.link.connection import LinkError
+
+    with embedded() as ob:
+        ob._run_lockstep(px4.set_mode, "LAND")  # PX4 refuses to arm in Land
+        with pytest.raises(LinkError, match="arming refused: TEMPORARILY_REJECTED.*not allowed in current mode"):
+            ob.arm()
+
+
+def test_no_heartbeat_is_a_clear_timeout(capsys, tmp_path):
+    from mavquad.cli import main
+
+    rc = main(["fly", "missions/thesis/pid_waypoint.toml", "--connect", "udpin:127.0.0.1:14598",
+               "--connect-timeout", "1", "--out", str(tmp_path)])
+    err = capsys.readouterr().err
+    assert rc == 1 and "timed out after 1 s waiting for a vehicle HEARTBEAT on udpin:127.0.0.1:14598" in err, err
+    assert "Traceback" not in err
+
+
+def test_link_lost_mid_flight_trips_the_watchdog(tmp_path):
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    repo = Path(__file__).resolve().parents[1]
+    log = open(tmp_path / "sitl.log", "w")
+    proc = subprocess.Popen([sys.executable, "-m", "sitl", "--instance", "14", "--no-gcs"], cwd=repo, stdout=log,
+                            stderr=subprocess.STDOUT)
+    try:
+        with Offboard("udpin:127.0.0.1:14554", rate_hz=100) as ob:
+            ob.arm()
+            ob.takeoff(2.5)
+            ob.start(pid())
+            ob.run(ob._hold_ref, 0.5)
+            proc.kill()  # the link goes silent
+            t0 = time.monotonic()
+            with pytest.raises(SafetyAbort, match="no telemetry for more than 0.5 s"):
+                ob.run(ob._hold_ref, 10.0)
+            assert time.monotonic() - t0 < 1.5
+            ob.active = False  # nobody to hand control back to
+    finally:
+        proc.kill()
+        proc.wait(10)
+        log.close()
