@@ -34,6 +34,21 @@ def test_fly_pid_waypoint_mission_writes_tlog_and_metrics(tmp_path, capsys):
     assert seen[("SET_ATTITUDE_TARGET", 245)] > 15 * 250 * 0.9
     assert seen[("NAMED_VALUE_FLOAT", 245)] > 3 * 10 * 15 * 0.9  # the reference at 10 Hz
     assert seen[("HEARTBEAT", 1)] > 10
+    # and by mavlogdump.py, as a user would: both directions of the handshake
+    import importlib.util
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    if importlib.util.find_spec("pymavlink.tools.mavlogdump") is not None:
+        cmd = [sys.executable, "-m", "pymavlink.tools.mavlogdump"]
+    else:
+        cmd = [sys.executable, str(Path(sys.executable).with_name("mavlogdump.py"))]
+    out = subprocess.run(cmd + ["--show-source", "--types", "COMMAND_LONG,COMMAND_ACK", str(tmp_path / "flight.tlog")],
+                         capture_output=True, text=True, timeout=60)
+    assert out.returncode == 0, out.stderr
+    assert "COMMAND_LONG" in out.stdout and "srcSystem=245" in out.stdout
+    assert "COMMAND_ACK" in out.stdout and "srcSystem=1" in out.stdout
 
 
 def test_fly_refuses_a_direct_only_mission(tmp_path, capsys):
