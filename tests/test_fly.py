@@ -115,3 +115,62 @@ def test_plot_from_the_tlog_agrees_with_the_flight(tmp_path, capsys):
     assert abs(replayed["overshoot_m"] - flown["overshoot_m"]) < 0.01
     assert (tmp_path / "tlog_position.png").stat().st_size > 0
     assert main(["plot", str(tmp_path / "missing.tlog")]) == 2
+
+
+def test_mavlink_lockstep_matches_the_same_flight_in_process(tmp_path, capsys):
+    """Equivalence (attitude interface): the PID flown through MAVLink in lockstep vs the same PID
+    calling the SITL's autopilot directly (no MAVLink). What differs is only the wire: float32
+    fields, frames converted and back. Reported, and within 5 cm RMS."""
+    import math
+
+    import numpy as np
+    from pymavlink.dialects.v20 import common as M
+
+    from mavquad.control.pid import PIDController
+    from mavquad.control.types import Reference, State
+    from mavquad.frames import (body_rates_frd_to_flu, euler_from_quaternion, position_ned_to_enu,
+                                quaternion_ned_frd_to_enu_flu, velocity_ned_to_enu)
+    from mavquad.link.setpoints import attitude_setpoint
+    from mavquad.vehicle import THESIS_QUADROTOR
+    from sitl.sim import SitlVehicle
+
+    assert main(["fly", "missions/thesis/pid_waypoint.toml", "--out", str(tmp_path), "--json"]) == 0
+    capsys.readouterr()
+    flown = np.loadtxt(tmp_path / "record.csv", delimiter=",", skiprows=1)
+    t_fly, p_fly = flown[:, 0], flown[:, 1:4]
+
+    v = SitlVehicle()
+    a = v.autopilot
+    v.advance_to(0.1)
+    assert a.command(v.t_s, M.MAV_CMD_COMPONENT_ARM_DISARM, (1,) + (math.nan,) * 6) == 0
+    assert a.command(v.t_s, M.MAV_CMD_NAV_TAKEOFF, (math.nan,) * 7) == 0
+    while a.nav_state.value != "AUTO.LOITER":
+        v.advance_to(v.t_s + 0.004)
+
+    def state(t, origin):
+        e = v.estimate
+        x, y, z = position_ned_to_enu(*e.position_ned)
+        q = quaternion_ned_frd_to_enu_flu(*e.q_ned_frd)
+        return State(t, (x - origin[0], y - origin[1], z - origin[2]), velocity_ned_to_enu(*e.velocity_ned), q,
+                     euler_from_quaternion(*q), body_rates_frd_to_flu(*e.rates_frd))
+
+    origin = state(0.0, (0.0, 0.0, 0.0)).position_m
+    pid = PIDController(THESIS_QUADROTOR, thrust_max_N=THESIS_QUADROTOR.thrust_max_N)
+    pid.reset(state(0.0, origin), 0.0)
+    goal = Reference((1.0, 1.0, 1.0))
+    t, rows, switched = 0.0, [], False
+    while t < 15.0:
+        s = state(t, origin)
+        f = attitude_setpoint(pid.position_loop(t, s, goal), THESIS_QUADROTOR.weight_N, 0.5)
+        assert a.set_attitude_target(v.t_s, f.type_mask, f.q, f.body_rates_frd, f.thrust) is None
+        if not switched:
+            assert a.command(v.t_s, M.MAV_CMD_DO_SET_MODE, (129, 6, 0, 0, 0, 0, 0)) == 0
+            switched = True
+        rows.append((t, *s.position_m))
+        v.advance_to(v.t_s + 0.004)
+        t += 0.004
+    direct = np.array(rows)
+    p_direct = np.column_stack([np.interp(t_fly, direct[:, 0], direct[:, k]) for k in (1, 2, 3)])
+    rms = float(np.sqrt(np.mean(np.sum((p_fly - p_direct) ** 2, axis=1))))
+    print(f"MAVLink lockstep vs in-process, same PID and autopilot: RMS difference {rms * 100:.2f} cm")
+    assert rms < 0.05
