@@ -15,27 +15,12 @@ import sys
 from pathlib import Path
 from typing import Optional, Sequence
 
+from mavquad.argtypes import finite as _finite, positive as _positive
+
 log = logging.getLogger("mavquad")
 
 CONTROLLERS = ("pid",)
 WINDS = ("none", "case1", "case2")
-
-
-def _finite(text: str) -> float:
-    try:
-        v = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"not a number: {text!r}") from None
-    if not math.isfinite(v):
-        raise argparse.ArgumentTypeError(f"must be finite, got {text!r}")
-    return v
-
-
-def _positive(text: str) -> float:
-    v = _finite(text)
-    if v <= 0:
-        raise argparse.ArgumentTypeError(f"must be positive, got {text!r}")
-    return v
 
 
 def build_parser() -> argparse.ArgumentParser:
