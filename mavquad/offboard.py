@@ -304,11 +304,13 @@ class Offboard:
                 return state
             if not self.lockstep:
                 next_tick += period
-                delay = next_tick - time.monotonic()
-                if delay > 0:
-                    self.link.poll(delay)
-                else:
-                    next_tick = time.monotonic()
+                if next_tick < time.monotonic() - period:
+                    next_tick = time.monotonic()  # fell behind by more than a period: do not burst
+                while True:  # read telemetry until the tick (poll returns early once it has read)
+                    delay = next_tick - time.monotonic()
+                    if delay <= 0:
+                        break
+                    self.link.poll(delay - 0.0015 if delay > 0.0025 else 0.0)  # sleep, then spin the last 1.5 ms
         return self.state()
 
     def fly_to(self, position_m, hold_s: float = 0.0, acceptance_radius_m: float = 0.1, yaw_rad: float = 0.0,
