@@ -174,3 +174,38 @@ def test_mavlink_lockstep_matches_the_same_flight_in_process(tmp_path, capsys):
     rms = float(np.sqrt(np.mean(np.sum((p_fly - p_direct) ** 2, axis=1))))
     print(f"MAVLink lockstep vs in-process, same PID and autopilot: RMS difference {rms * 100:.2f} cm")
     assert rms < 0.05
+
+
+def test_ctrl_c_hands_control_back_and_exits_130(tmp_path):
+    """Ctrl-C while `mavquad fly --connect` is flying: Hold, a message saying so, exit 130."""
+    import signal
+    import subprocess
+    import sys
+    import time
+    from pathlib import Path
+
+    repo = Path(__file__).resolve().parents[1]
+    instance = 16
+    log = open(tmp_path / "sitl.log", "w")
+    sitl = subprocess.Popen([sys.executable, "-m", "sitl", "--instance", str(instance), "--no-gcs"], cwd=repo,
+                            stdout=log, stderr=subprocess.STDOUT)
+    try:
+        fly = subprocess.Popen([sys.executable, "-m", "mavquad", "fly", "missions/thesis/pid_waypoint.toml",
+                                "--connect", f"udpin:127.0.0.1:{14540 + instance}", "--out", str(tmp_path / "out")],
+                               cwd=repo, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        deadline = time.monotonic() + 60
+        progress = ""
+        while "t =   2" not in progress:  # wait until offboard has flown 2 s
+            assert time.monotonic() < deadline and fly.poll() is None, "mavquad fly did not get going"
+            progress += fly.stderr.read(1)
+        fly.send_signal(signal.SIGINT)
+        out, err = fly.communicate(timeout=30)
+        err = progress + err
+        assert fly.returncode == 130, err
+        assert "handing control back to the autopilot (HOLD): interrupted (Ctrl-C)" in err
+        assert "Traceback" not in err
+        assert (tmp_path / "out" / "flight.tlog").stat().st_size > 0
+    finally:
+        sitl.terminate()
+        sitl.wait(10)
+        log.close()
