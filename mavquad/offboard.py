@@ -236,6 +236,12 @@ class Offboard:
         if interface == "direct":
             raise ValueError("the 'direct' interface is in-process only (mavquad sim); over MAVLink use "
                              "'attitude' or 'rates'")
+        needs = set(getattr(controller, "telemetry_needs", ())) - {"position", "velocity", "attitude", "body_rates"}
+        missing = needs - self.telemetry.available()
+        if missing:
+            raise LinkError(f"controller {getattr(controller, 'name', controller)!r} needs {', '.join(sorted(missing))} "
+                            "but the vehicle's telemetry gives none (acceleration comes from HIGHRES_IMU, angular "
+                            "acceleration from successive body rates)")
         self.controller, self.interface = controller, interface
         state = self.telemetry.state(0.0)
         self.origin_enu = state.position_m

@@ -126,3 +126,23 @@ def test_pid_flies_the_sitl_over_mavlink(sitl):
         assert not t.armed
     finally:
         link.close()
+
+
+def test_angular_acceleration_is_estimated_from_successive_body_rates():
+    enc = M.MAVLink(None, 1, 1)
+    t = VehicleTelemetry()
+    hb = enc.heartbeat_encode(2, 12, 29, 0, 3, 3)
+    hb.pack(enc)
+    t.update(hb)
+    cov = [math.nan] + [0.0] * 20
+    assert "angular_acceleration" not in t.available()
+    for k in range(250):  # 1 s at 250 Hz of p = 2 t (FRD): angular acceleration 2 rad/s^2 about x
+        time_us = k * 4000
+        m = enc.odometry_encode(time_us, 1, 12, 0, 0, 0, [1, 0, 0, 0], 0, 0, 0, 2.0 * time_us * 1e-6, 0, -1.0,
+                                cov, cov, 0, 0, 100)
+        m.pack(enc)
+        t.update(m)
+    s = t.state(1.0)
+    assert abs(s.angular_acceleration_rad_s2[0] - 2.0) < 1e-3  # FLU x = FRD x
+    assert abs(s.angular_acceleration_rad_s2[1]) < 1e-9 and abs(s.angular_acceleration_rad_s2[2]) < 1e-9
+    assert "angular_acceleration" in t.available() and "acceleration" not in t.available()

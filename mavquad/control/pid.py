@@ -66,6 +66,7 @@ class PIDController:
 
     name = "pid"
     interfaces = ("direct", "attitude")
+    telemetry_needs = ("position", "velocity", "attitude", "body_rates")
 
     def __init__(self, params: QuadrotorParams, gains: PIDGains = PIDGains(),
                  thrust_max_N: Optional[float] = None) -> None:

@@ -58,6 +58,9 @@ class Controller(Protocol):
 
     name: str
     interfaces: Tuple[str, ...]  # which of "direct", "attitude", "rates" it supports
+    # Optional: State fields it reads beyond position, velocity, attitude and body rates
+    # ("acceleration", "angular_acceleration"); the bridge refuses to start without them.
+    telemetry_needs: Tuple[str, ...]
 
     def reset(self, state: State, t: float) -> None: ...
 

@@ -18,6 +18,9 @@ from mavquad.frames import (body_frd_to_flu, body_rates_frd_to_flu, euler_from_q
                             velocity_ned_to_enu)
 
 G_M_S2 = 9.80665
+#: Angular acceleration is estimated by differencing the body rates and low-passing the result
+#: (first order, this cut-off), as PX4 derives its own rate derivative (IMU_DGYRO_CUTOFF, 30 Hz).
+ANGULAR_ACCEL_CUTOFF_HZ = 30.0
 MAV_AUTOPILOT_PX4 = 12
 MAV_AUTOPILOT_ARDUPILOTMEGA = 3
 
@@ -40,6 +43,8 @@ class VehicleTelemetry:
     q_ned_frd: Optional[tuple] = None
     rates_frd: Optional[tuple] = None
     specific_force_frd: Optional[tuple] = None
+    angular_accel_frd: Optional[tuple] = None  # estimated, see ANGULAR_ACCEL_CUTOFF_HZ
+    _rates_t_s: Optional[float] = None
     home: Optional[tuple] = None  # (lat_deg, lon_deg, alt_m)
     statustexts: list = field(default_factory=list)
     acks: dict = field(default_factory=dict)  # command -> (result, time)
@@ -82,7 +87,7 @@ class VehicleTelemetry:
         self.position_ned = (msg.x, msg.y, msg.z)
         self.q_ned_frd = q
         self.velocity_ned = quaternion_rotate(*q, msg.vx, msg.vy, msg.vz)
-        self.rates_frd = (msg.rollspeed, msg.pitchspeed, msg.yawspeed)
+        self._new_rates((msg.rollspeed, msg.pitchspeed, msg.yawspeed), msg.time_usec * 1e-6)
         self.time_boot_ms = msg.time_usec // 1000
         self.odometry_time_us = msg.time_usec
         self.last_state_wall_s = wall_s
@@ -97,7 +102,24 @@ class VehicleTelemetry:
         q = quaternion_normalize(msg.q1, msg.q2, msg.q3, msg.q4)
         if q is not None:
             self.q_ned_frd = q
-            self.rates_frd = (msg.rollspeed, msg.pitchspeed, msg.yawspeed)
+            self._new_rates((msg.rollspeed, msg.pitchspeed, msg.yawspeed), msg.time_boot_ms * 1e-3)
+
+    def _new_rates(self, rates: tuple, t_s: float) -> None:
+        """Body rates at the vehicle's time ``t_s``; updates the angular-acceleration estimate."""
+        prev, t_prev = self.rates_frd, self._rates_t_s
+        self.rates_frd = rates
+        if prev is None or t_prev is None or not t_s > t_prev:
+            if t_prev is None or t_s > t_prev:
+                self._rates_t_s = t_s
+            return
+        dt = t_s - t_prev
+        self._rates_t_s = t_s
+        raw = tuple((r - p) / dt for r, p in zip(rates, prev))
+        if self.angular_accel_frd is None:
+            self.angular_accel_frd = raw
+            return
+        alpha = dt / (dt + 1.0 / (2.0 * math.pi * ANGULAR_ACCEL_CUTOFF_HZ))
+        self.angular_accel_frd = tuple(a + alpha * (r - a) for a, r in zip(self.angular_accel_frd, raw))
 
     def _highres_imu(self, msg, wall_s):
         self.specific_force_frd = (msg.xacc, msg.yacc, msg.zacc)
@@ -143,9 +165,19 @@ class VehicleTelemetry:
         if self.specific_force_frd is not None:
             fx, fy, fz = quaternion_rotate(*q, *body_frd_to_flu(*self.specific_force_frd))
             acc = (fx, fy, fz - G_M_S2)  # a = specific force + gravity (ENU, z up)
+        ang = body_rates_frd_to_flu(*self.angular_accel_frd) if self.angular_accel_frd is not None else None
         return State(t_s, (x - origin_enu[0], y - origin_enu[1], z - origin_enu[2]),
                      velocity_ned_to_enu(*self.velocity_ned), q, euler_from_quaternion(*q),
-                     body_rates_frd_to_flu(*self.rates_frd), acc)
+                     body_rates_frd_to_flu(*self.rates_frd), acc, ang)
+
+    def available(self) -> set:
+        """Which optional State fields the telemetry so far can fill."""
+        out = set()
+        if self.specific_force_frd is not None:
+            out.add("acceleration")
+        if self.angular_accel_frd is not None:
+            out.add("angular_acceleration")
+        return out
 
 
 _DECODERS = {
