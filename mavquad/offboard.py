@@ -31,6 +31,7 @@ import time
 from dataclasses import dataclass
 from typing import Callable, Optional
 
+from mavquad.control.rates import rate_setpoint_from_torque
 from mavquad.control.types import AttitudeTarget, Reference, State
 from mavquad.frames import euler_from_quaternion, quaternion_from_euler
 from mavquad.link import ardupilot, px4
@@ -275,6 +276,11 @@ class Offboard:
                               f"{fence:g} m box around the offboard origin")
         target = self.controller.position_loop(state.t_s, state, reference)
         target = self._limit(target)
+        if self.interface == "rates":
+            # the controller's own attitude law offboard; its torque -> a body-rate setpoint
+            wrench = self.controller.attitude_loop(state.t_s, state, target)
+            rates = rate_setpoint_from_torque(self.vehicle, state.body_rates_rad_s, wrench.torque_Nm)
+            target = AttitudeTarget(target.thrust_N, target.attitude_q, rates)
         try:
             f = attitude_setpoint(target, self.vehicle.weight_N, self.hover_thrust_norm, self.interface)
         except SetpointError as e:

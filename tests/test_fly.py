@@ -5,6 +5,8 @@ from __future__ import annotations
 import json
 import os
 
+import pytest
+
 os.environ.setdefault("MAVLINK20", "1")
 
 from pymavlink import mavutil  # noqa: E402
@@ -117,9 +119,10 @@ def test_plot_from_the_tlog_agrees_with_the_flight(tmp_path, capsys):
     assert main(["plot", str(tmp_path / "missing.tlog")]) == 2
 
 
-def test_mavlink_lockstep_matches_the_same_flight_in_process(tmp_path, capsys):
-    """Equivalence (attitude interface): the PID flown through MAVLink in lockstep vs the same PID
-    calling the SITL's autopilot directly (no MAVLink). What differs is only the wire: float32
+@pytest.mark.parametrize("interface", ["attitude", "rates"])
+def test_mavlink_lockstep_matches_the_same_flight_in_process(tmp_path, capsys, interface):
+    """Equivalence: the PID flown through MAVLink in lockstep vs the same PID calling the SITL's
+    autopilot directly (no MAVLink), in each interface. What differs is only the wire: float32
     fields, frames converted and back. Reported, and within 5 cm RMS."""
     import math
 
@@ -127,14 +130,18 @@ def test_mavlink_lockstep_matches_the_same_flight_in_process(tmp_path, capsys):
     from pymavlink.dialects.v20 import common as M
 
     from mavquad.control.pid import PIDController
-    from mavquad.control.types import Reference, State
+    from mavquad.control.rates import rate_setpoint_from_torque
+    from mavquad.control.types import AttitudeTarget, Reference, State
     from mavquad.frames import (body_rates_frd_to_flu, euler_from_quaternion, position_ned_to_enu,
                                 quaternion_ned_frd_to_enu_flu, velocity_ned_to_enu)
     from mavquad.link.setpoints import attitude_setpoint
     from mavquad.vehicle import THESIS_QUADROTOR
     from sitl.sim import SitlVehicle
 
-    assert main(["fly", "missions/thesis/pid_waypoint.toml", "--out", str(tmp_path), "--json"]) == 0
+    mission = tmp_path / "m.toml"
+    mission.write_text(open("missions/thesis/pid_waypoint.toml").read().replace(
+        'interface = "attitude"', f'interface = "{interface}"'))
+    assert main(["fly", str(mission), "--out", str(tmp_path), "--json"]) == 0
     capsys.readouterr()
     flown = np.loadtxt(tmp_path / "record.csv", delimiter=",", skiprows=1)
     t_fly, p_fly = flown[:, 0], flown[:, 1:4]
@@ -161,7 +168,12 @@ def test_mavlink_lockstep_matches_the_same_flight_in_process(tmp_path, capsys):
     t, rows, switched = 0.0, [], False
     while t < 15.0:
         s = state(t, origin)
-        f = attitude_setpoint(pid.position_loop(t, s, goal), THESIS_QUADROTOR.weight_N, 0.5)
+        target = pid.position_loop(t, s, goal)
+        if interface == "rates":
+            torque = pid.attitude_loop(t, s, target).torque_Nm
+            target = AttitudeTarget(target.thrust_N, target.attitude_q,
+                                    rate_setpoint_from_torque(THESIS_QUADROTOR, s.body_rates_rad_s, torque))
+        f = attitude_setpoint(target, THESIS_QUADROTOR.weight_N, 0.5, interface)
         assert a.set_attitude_target(v.t_s, f.type_mask, f.q, f.body_rates_frd, f.thrust) is None
         if not switched:
             assert a.command(v.t_s, M.MAV_CMD_DO_SET_MODE, (129, 6, 0, 0, 0, 0, 0)) == 0
@@ -172,7 +184,7 @@ def test_mavlink_lockstep_matches_the_same_flight_in_process(tmp_path, capsys):
     direct = np.array(rows)
     p_direct = np.column_stack([np.interp(t_fly, direct[:, 0], direct[:, k]) for k in (1, 2, 3)])
     rms = float(np.sqrt(np.mean(np.sum((p_fly - p_direct) ** 2, axis=1))))
-    print(f"MAVLink lockstep vs in-process, same PID and autopilot: RMS difference {rms * 100:.2f} cm")
+    print(f"{interface}: MAVLink lockstep vs in-process, same PID and autopilot: RMS difference {rms * 100:.2f} cm")
     assert rms < 0.05
 
 

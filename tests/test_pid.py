@@ -360,3 +360,23 @@ def test_gains_accept_scalars_and_zeros():
     assert w.thrust_N == pytest.approx(M * (2.0 + G), rel=1e-15)
     c.update(1.0, state(), ref((0.0, 0.0, 1.0)))
     assert c._iz == 0.0  # Ki = 0: the integrator clamp is 0
+
+
+def test_rate_setpoint_from_torque_inverts_a_first_order_rate_loop():
+    """w_sp = w + alpha / K with alpha from eq (2): a rate loop dw/dt = K (w_sp - w) then gives
+    exactly the angular acceleration the torque asks for."""
+    from mavquad.control.rates import rate_setpoint_from_torque
+    from mavquad.vehicle import THESIS_QUADROTOR as P
+
+    w = (0.3, -0.2, 0.5)
+    tau = (0.01, -0.02, 0.003)
+    k = 25.0
+    sp = rate_setpoint_from_torque(P, w, tau, k)
+    alpha = [k * (s - x) for s, x in zip(sp, w)]
+    ix, iy, iz = P.Ixx_kg_m2, P.Iyy_kg_m2, P.Izz_kg_m2
+    p, q, r = w
+    # I alpha + w x (I w) == tau
+    assert abs(ix * alpha[0] + (q * iz * r - r * iy * q) - tau[0]) < 1e-12
+    assert abs(iy * alpha[1] + (r * ix * p - p * iz * r) - tau[1]) < 1e-12
+    assert abs(iz * alpha[2] + (p * iy * q - q * ix * p) - tau[2]) < 1e-12
+    assert rate_setpoint_from_torque(P, w, (0.0, 0.0, 0.0), k) != w  # gyroscopic term still acts

@@ -65,7 +65,7 @@ class PIDController:
     """
 
     name = "pid"
-    interfaces = ("direct", "attitude")
+    interfaces = ("direct", "attitude", "rates")
     telemetry_needs = ("position", "velocity", "attitude", "body_rates")
 
     def __init__(self, params: QuadrotorParams, gains: PIDGains = PIDGains(),
