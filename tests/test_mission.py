@@ -280,8 +280,6 @@ BROKEN = [
      "valid gains of controller 'pid' (PIDGains): kp_pos, ki_pos"),
     ("bad-interface", _sub('"attitude"', '"torque"'), "controller.interface",
      "'torque' is not one of: direct, attitude, rates"),
-    ("unsupported-interface", _sub('"attitude"', '"rates"'), "controller.interface",
-     "controller 'pid' does not support interface 'rates'; it supports: direct, attitude"),
     ("nan", _sub("duration_s = 5.0", "duration_s = nan"), "mission.duration_s", "must be a finite number"),
     ("inf-position", _sub("[1.0, 1.0, 1.0]", "[1.0, 1.0, inf]"), "waypoints[0].position_m[2]", "finite"),
     ("bool-as-number", _sub("rate_hz = 250.0", "rate_hz = true"), "controller.rate_hz",
@@ -390,3 +388,19 @@ def test_broken_mission_through_main(tmp_path, capsys, edit):
     assert code == 2 and out == ""
     lines = err.strip().splitlines()
     assert len(lines) == 1 and lines[0].startswith(f"mavquad: error: {path}: ")
+
+
+def test_interface_the_controller_does_not_support_is_an_error():
+    import dataclasses
+
+    from mavquad import mission as mm
+
+    entry = dataclasses.replace(mm.CONTROLLERS["pid"], name="pid_direct_only", interfaces=("direct",))
+    mm.CONTROLLERS["pid_direct_only"] = entry
+    try:
+        text = open("missions/thesis/pid_waypoint.toml").read().replace('name = "pid"', 'name = "pid_direct_only"')
+        with pytest.raises(mm.MissionError, match="controller 'pid_direct_only' does not support interface "
+                                                  "'attitude'; it supports: direct"):
+            mm.parse_mission(text, "x.toml")
+    finally:
+        mm.CONTROLLERS.pop("pid_direct_only")

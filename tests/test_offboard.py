@@ -66,9 +66,15 @@ def test_geofence_breach_aborts_to_land():
 
 
 def test_unsupported_interface_is_a_clear_error():
+    class DirectOnly:
+        name = "direct-only"
+        interfaces = ("direct",)
+
     with embedded() as ob:
         with pytest.raises(ValueError, match="does not support interface 'rates'"):
-            ob.start(pid(), interface="rates")
+            ob.start(DirectOnly(), interface="rates")
+        with pytest.raises(ValueError, match="in-process only"):
+            ob.start(pid(), interface="direct")
 
 
 def test_arming_denied_names_what_the_autopilot_said():
