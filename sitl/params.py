@@ -16,6 +16,8 @@ import math
 import struct
 from dataclasses import dataclass
 
+from mavquad.link.param_encoding import int32_to_wire, wire_to_int32
+
 MAV_PARAM_TYPE_INT32 = 6
 MAV_PARAM_TYPE_REAL32 = 9
 
@@ -65,7 +67,7 @@ AUTOPILOT_PARAMS = (
 def encode(kind: str, value: float) -> float:
     """Value -> the float that goes in ``param_value`` (int32 byte-wise, as PX4)."""
     if kind == "int":
-        return struct.unpack("<f", struct.pack("<i", int(value)))[0]
+        return int32_to_wire(value)
     return float(value)
 
 
@@ -73,7 +75,7 @@ def decode(mav_type: int, wire_value: float) -> float:
     """``param_value`` of PARAM_SET with ``param_type`` -> the value (int32 byte-wise)."""
     if mav_type in (MAV_PARAM_TYPE_INT32, 1, 2, 3, 4, 5):  # the int types are all sent byte-wise
         raw = struct.pack("<f", wire_value)
-        n = struct.unpack("<i", raw)[0]
+        n = wire_to_int32(wire_value)
         if mav_type in (1, 2):  # uint8 / int8 in the low byte
             n = raw[0] if mav_type == 1 else struct.unpack("<b", raw[:1])[0]
         elif mav_type in (3, 4):

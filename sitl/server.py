@@ -817,9 +817,7 @@ class SitlServer:
             link.send(link.mav.statustext_encode(severity, text[:50].encode()))
 
     def _send_heartbeat(self, link: Link) -> None:
-        a = self.autopilot
-        link.send(link.mav.heartbeat_encode(int(a.params["MAV_TYPE"]), M.MAV_AUTOPILOT_PX4, a.base_mode,
-                                            a.custom_mode, a.system_status, 3))
+        link.send(_build_heartbeat(self, link, None))
 
     def _send_heartbeat_all(self) -> None:
         for link in self.links:

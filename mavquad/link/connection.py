@@ -16,6 +16,7 @@ from typing import Callable, Optional
 
 from pymavlink.dialects.v20 import common as mavlink
 
+from mavquad.link.param_encoding import int32_to_wire
 from mavquad.link.telemetry import VehicleTelemetry
 
 MAV_TYPE_ONBOARD_CONTROLLER = 18
@@ -176,9 +177,7 @@ class Connection:
         _, ptype = t.params[name]
         wire = float(value)
         if t.autopilot == 12 and ptype == 6:
-            import struct
-
-            wire = struct.unpack("<f", struct.pack("<i", int(value)))[0]
+            wire = int32_to_wire(value)
         t.params.pop(name, None)
         self.send(self.mav.param_set_encode(t.system_id or 1, 1, name.encode(), wire, ptype))
         self.wait_for(lambda: name in t.params, timeout_s, f"the new value of {name}")

@@ -13,6 +13,7 @@ from dataclasses import dataclass, field
 from typing import Optional
 
 from mavquad.control.types import State
+from mavquad.link.param_encoding import wire_to_int32
 from mavquad.frames import (body_frd_to_flu, body_rates_frd_to_flu, euler_from_quaternion, position_ned_to_enu,
                             quaternion_ned_frd_to_enu_flu, quaternion_normalize, quaternion_rotate,
                             velocity_ned_to_enu)
@@ -146,9 +147,7 @@ class VehicleTelemetry:
             return None
         wire, ptype = self.params[name]
         if self.autopilot == MAV_AUTOPILOT_PX4 and ptype == 6:  # MAV_PARAM_TYPE_INT32
-            import struct
-
-            return float(struct.unpack("<i", struct.pack("<f", wire))[0])
+            return float(wire_to_int32(wire))
         return float(wire)
 
     @property
