@@ -59,6 +59,11 @@ def build_parser() -> argparse.ArgumentParser:
                      help="metrics window starts here [s] (default 10, as the thesis spec)")
     sim.add_argument("--out", type=Path, default=None, metavar="DIR",
                      help="write record.csv, record.npz, metrics.json and PNG figures here")
+    sim.add_argument("--interface", choices=("direct", "attitude", "rates"), default="direct",
+                     help="direct (default): the controller's torques straight to the physics, as the thesis. "
+                          "attitude / rates (needs --mission): the mission flown as `mavquad fly` flies it — "
+                          "takeoff, offboard, land — through the built-in SITL's PX4 inner loop in lockstep, "
+                          "with MAVLink messages handed over in process instead of bytes")
     sim.add_argument("--json", action="store_true", help="print the metrics as one JSON object")
     sim.set_defaults(func=cmd_sim)
 
@@ -131,9 +136,29 @@ def cmd_plot(args: argparse.Namespace) -> int:
     return 0
 
 
-def cmd_fly(args: argparse.Namespace) -> int:
+def embedded_sitl(mission):
+    """The built-in SITL for ``mission`` in lockstep, one step per setpoint (``mavquad fly``
+    without --connect, and ``mavquad sim --interface attitude|rates``): the mission's vehicle
+    (with the SITL's motor lag if it gives none), sensor noise and seed, and its wind from
+    the moment offboard control begins (the scenario's t = 0, as in a direct run)."""
     import dataclasses
 
+    from sitl.server import SitlConfig, SitlServer
+    from sitl.sim import SITL_QUADROTOR, SensorNoise, SitlVehicle
+    from sitl.wind import make_wind
+
+    params = mission.vehicle_params()
+    if params.motor_time_constant_s == 0:  # the SITL's motors are physical: default lag
+        params = dataclasses.replace(params, motor_time_constant_s=SITL_QUADROTOR.motor_time_constant_s)
+    n = mission.sitl.noise
+    noise = SensorNoise(n.position_m, n.velocity_m_s, math.radians(n.attitude_deg), math.radians(n.gyro_deg_s),
+                        n.accel_m_s2, mission.sitl.seed)
+    wind = make_wind(mission.sitl.wind, params, **mission.sitl.wind_kwargs())
+    return SitlServer(SitlVehicle(params, wind=wind, noise=noise, wind_from_offboard=True),
+                      SitlConfig(links=[], clock="lockstep", lockstep_step_s=1.0 / mission.controller.rate_hz))
+
+
+def cmd_fly(args: argparse.Namespace) -> int:
     from mavquad.link.connection import LinkError
     from mavquad.metrics import flight_metrics
     from mavquad.mission import load_mission
@@ -151,22 +176,10 @@ def cmd_fly(args: argparse.Namespace) -> int:
     tlog = TlogWriter(out / "flight.tlog")
     try:
         if args.connect is None:
-            from sitl.server import SitlConfig, SitlServer
-            from sitl.sim import SITL_QUADROTOR, SensorNoise, SitlVehicle
-            from sitl.wind import make_wind
-
             notices = mission.notices_for_sitl()
-            params = mission.vehicle_params()
-            if params.motor_time_constant_s == 0:  # the SITL's motors are physical: default lag
-                params = dataclasses.replace(params, motor_time_constant_s=SITL_QUADROTOR.motor_time_constant_s)
-            n = mission.sitl.noise
-            noise = SensorNoise(n.position_m, n.velocity_m_s, math.radians(n.attitude_deg), math.radians(n.gyro_deg_s),
-                                n.accel_m_s2, mission.sitl.seed)
-            wind = make_wind(mission.sitl.wind, params, **mission.sitl.wind_kwargs())
-            server = SitlServer(SitlVehicle(params, wind=wind, noise=noise),
-                                SitlConfig(links=[], clock="lockstep", lockstep_step_s=1.0 / rate))
-            ob = Offboard(transport=server.open_loopback(), lockstep=True, tlog=tlog, vehicle=params, rate_hz=rate,
-                          safety=safety, trim_streams=True)
+            server = embedded_sitl(mission)
+            ob = Offboard(transport=server.open_loopback(), lockstep=True, tlog=tlog, vehicle=server.vehicle.vehicle,
+                          rate_hz=rate, safety=safety, trim_streams=True)
             where = "the built-in SITL (lockstep)"
         else:
             notices = mission.notices_for_real_autopilot()
@@ -313,9 +326,77 @@ def _sim_setup(args: argparse.Namespace):
     return scenario, controller, name, wind_name, final_wp, mission
 
 
+_DIRECT_ONLY_SIM_OPTIONS = ("controller", "waypoint", "duration", "wind", "control_rate", "limits", "motor_lag",
+                            "ground")
+
+
+def _sim_through_autopilot(args: argparse.Namespace) -> int:
+    """``mavquad sim --interface attitude|rates``: the mission on the SITL's inner loop, no wire."""
+    import dataclasses
+
+    from mavquad.link.connection import LinkError
+    from mavquad.metrics import flight_metrics
+    from mavquad.mission import load_mission
+    from mavquad.offboard import Offboard, SafetyAbort
+    from mavquad.runner import fly_mission
+
+    if args.mission is None:
+        raise ValueError(f"--interface {args.interface} needs --mission (it flies the mission as `mavquad fly` does)")
+    given = [f"--{k.replace('_', '-')}" for k in _DIRECT_ONLY_SIM_OPTIONS
+             if getattr(args, k) not in (None, False) and not (k == "dt" and args.dt == 1e-3)]
+    if given or args.dt != 1e-3:
+        raise ValueError(f"{', '.join(given + (['--dt'] if args.dt != 1e-3 else []))}: direct runs only; "
+                         f"--interface {args.interface} flies the mission's own settings on the SITL")
+    mission = load_mission(args.mission)
+    entry = mission.controller.entry
+    if args.interface not in entry.interfaces:
+        raise ValueError(f"controller {mission.controller.name!r} does not support interface {args.interface!r} "
+                         f"(it supports {', '.join(entry.interfaces)})")
+    mission = dataclasses.replace(mission, controller=dataclasses.replace(mission.controller, interface=args.interface))
+    mission.check_autopilot()
+    for notice in mission.notices_for_sitl():
+        print(f"mavquad: notice: {notice}", file=sys.stderr)
+    server = embedded_sitl(mission)
+    ob = Offboard(transport=server.open_loopback(messages=True), lockstep=True, vehicle=server.vehicle.vehicle,
+                  rate_hz=mission.controller.rate_hz, trim_streams=True)
+    try:
+        with ob:
+            record = fly_mission(mission, ob)
+    except (LinkError, SafetyAbort) as e:
+        print(f"mavquad sim: {e}", file=sys.stderr)
+        return 1
+    record.meta["source"] = "sitl inner loop (in process, no MAVLink bytes)"
+    metrics = {k: _json_safe(v) for k, v in flight_metrics(record, settle_time_s=args.settle_time).items()}
+    metrics.update(diverged=False, status="completed", controller=mission.controller.name, interface=args.interface,
+                   wind=mission.sitl.wind, waypoint_m=list(mission.waypoints[-1].position_m), mission=mission.name,
+                   mission_file=mission.source, sim_time_s=server.vehicle.t_s)
+    _write_sim_outputs(args, record, metrics)
+    return 0
+
+
+def _write_sim_outputs(args: argparse.Namespace, record, metrics: dict) -> None:
+    if args.out is not None:
+        from mavquad.plots import write_figures
+
+        out: Path = args.out
+        out.mkdir(parents=True, exist_ok=True)
+        record.save_csv(out / "record.csv")
+        record.save_npz(out / "record.npz")
+        (out / "metrics.json").write_text(json.dumps(metrics, indent=2) + "\n")
+        figures = write_figures(record, out)
+        log.info("wrote %s", ", ".join(str(p) for p in [out / "record.csv", out / "metrics.json", *figures]))
+    if args.json:
+        print(json.dumps(metrics))
+    else:
+        _print_summary(metrics, args.out)
+
+
 def cmd_sim(args: argparse.Namespace) -> int:
     from mavquad.metrics import flight_metrics
     from sitl.direct import fly
+
+    if args.interface != "direct":
+        return _sim_through_autopilot(args)
 
     scenario, controller, controller_name, wind_name, final_wp, mission = _sim_setup(args)
     log.info("flying %s to %s for %.1f s (wind %s)", controller_name, final_wp, scenario.duration_s, wind_name)
@@ -333,21 +414,7 @@ def cmd_sim(args: argparse.Namespace) -> int:
         metrics["mission"] = mission.name
         metrics["mission_file"] = mission.source
 
-    if args.out is not None:
-        from mavquad.plots import write_figures
-
-        out: Path = args.out
-        out.mkdir(parents=True, exist_ok=True)
-        result.record.save_csv(out / "record.csv")
-        result.record.save_npz(out / "record.npz")
-        (out / "metrics.json").write_text(json.dumps(metrics, indent=2) + "\n")
-        figures = write_figures(result.record, out)
-        log.info("wrote %s", ", ".join(str(p) for p in [out / "record.csv", out / "metrics.json", *figures]))
-
-    if args.json:
-        print(json.dumps(metrics))
-    else:
-        _print_summary(metrics, args.out)
+    _write_sim_outputs(args, result.record, metrics)
     return 0
 
 

@@ -142,6 +142,12 @@ class Physics:
         """``n`` calls of ``step_one`` with the same command and disturbance, in one call."""
         _step_one_n(self._consts, state, f1, f2, f3, f4, ext, n)
 
+    def step_one_series(self, state: np.ndarray, f1: float, f2: float, f3: float, f4: float,
+                        ext_series: np.ndarray, k0: int, n: int) -> None:
+        """``n`` calls of ``step_one`` with the same command, the disturbance of the k-th taken
+        from column ``k0 + k`` of ``ext_series`` (7, K), C-contiguous float64."""
+        _step_one_series(self._consts, state, f1, f2, f3, f4, ext_series, k0, n)
+
     def step(self, state: tuple, motor_cmd_N, ext=NO_EXTERNAL) -> tuple:
         """Advance ``state`` by one step of ``dt_s``; pure (returns a new state tuple).
 
@@ -166,6 +172,11 @@ class Physics:
 
 def _vehicle_step(c, s, cmd, ext, i):
     """One vehicle (column ``i``) one step: motor limits and lag, RK4, ground; in place."""
+    _vehicle_step_ex(c, s, cmd, i, (ext[0, i], ext[1, i], ext[2, i], ext[3, i], ext[4, i], ext[5, i], ext[6, i]))
+
+
+def _vehicle_step_ex(c, s, cmd, i, ex):
+    """``_vehicle_step`` with the disturbance given as a 7-tuple (the order of ``External``)."""
     lo, fmax, saturate, ground, lag = 0.0, c[16], c[17], c[18], c[19]
     c1, c2, c3, c4 = cmd[0, i], cmd[1, i], cmd[2, i], cmd[3, i]
     if saturate > 0.0:
@@ -197,7 +208,6 @@ def _vehicle_step(c, s, cmd, ext, i):
         w1 = w0
     st = (s[0, i], s[1, i], s[2, i], s[3, i], s[4, i], s[5, i], s[6, i], s[7, i], s[8, i], s[9, i],
           s[10, i], s[11, i], s[12, i])
-    ex = (ext[0, i], ext[1, i], ext[2, i], ext[3, i], ext[4, i], ext[5, i], ext[6, i])
     r = _rk4(c, st, w0, wm, w1, ex)
     for k in range(13):
         s[k, i] = r[k]
@@ -240,6 +250,16 @@ def _step_one_n_py(c, s, f1, f2, f3, f4, ext, n):
     cmd[0, 0], cmd[1, 0], cmd[2, 0], cmd[3, 0] = f1, f2, f3, f4
     for _ in range(n):
         _vehicle_step(c, s, cmd, ext, 0)
+
+
+def _step_one_series_py(c, s, f1, f2, f3, f4, ext_series, k0, n):
+    """``n`` steps of one vehicle with the command held and the disturbance of step k taken
+    from column ``k0 + k`` of ``ext_series`` (7, K): a time-varying wind tabulated ahead."""
+    cmd = np.empty((4, 1))
+    cmd[0, 0], cmd[1, 0], cmd[2, 0], cmd[3, 0] = f1, f2, f3, f4
+    for k in range(k0, k0 + n):
+        _vehicle_step_ex(c, s, cmd, 0, (ext_series[0, k], ext_series[1, k], ext_series[2, k], ext_series[3, k],
+                                        ext_series[4, k], ext_series[5, k], ext_series[6, k]))
 
 
 def _rk4(c, state, w0, wm, w1, ext):
@@ -368,13 +388,16 @@ if os.environ.get("MAVQUAD_NO_JIT", "") not in ("", "0"):
     _step_many = _step_many_py
     _step_one = _step_one_py
     _step_one_n = _step_one_n_py
+    _step_one_series = _step_one_series_py
 else:
     import numba
 
     _rk4 = numba.njit(cache=True)(_rk4)
     _mixer_wrench = numba.njit(cache=True)(mixer_wrench)
     _lag_force = numba.njit(cache=True)(_lag_force)
+    _vehicle_step_ex = numba.njit(cache=True)(_vehicle_step_ex)
     _vehicle_step = numba.njit(cache=True)(_vehicle_step)
     _step_many = numba.njit(cache=True)(_step_many_py)
     _step_one = numba.njit(cache=True)(_step_one_py)
     _step_one_n = numba.njit(cache=True)(_step_one_n_py)
+    _step_one_series = numba.njit(cache=True)(_step_one_series_py)

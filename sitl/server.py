@@ -31,6 +31,7 @@ from typing import Optional
 from pymavlink.dialects.v20 import common as mavlink
 
 from mavquad.frames import euler_from_quaternion, ned_from_geodetic, quaternion_conjugate, quaternion_rotate
+from mavquad.link.messages import stamp
 from sitl import autopilot as ap
 from sitl.params import decode as param_decode
 from sitl.sim import SitlVehicle, Telemetry
@@ -192,6 +193,10 @@ class Link:
             self._send_bytes(self.delayed.popleft()[1])
 
     def send(self, msg) -> None:
+        if self.config.kind == "loopback" and self.sock.messages:
+            self.sock.message_inbox.append(stamp(msg, self.mav))
+            self.server.stats["tx_packets"] += 1
+            return
         self.mav.send(msg)
 
     def close(self) -> None:
@@ -205,12 +210,29 @@ class Link:
 
 
 class LoopbackConnection:
-    """Client end of :meth:`SitlServer.open_loopback`: ``send(bytes)``, ``recv() -> bytes``."""
+    """Client end of :meth:`SitlServer.open_loopback`: ``send(bytes)``, ``recv() -> bytes``, or
+    with ``messages=True`` ``send_message(msg)``, ``recv_messages() -> list`` (no bytes at all)."""
 
-    def __init__(self, server: "SitlServer") -> None:
+    def __init__(self, server: "SitlServer", messages: bool = False) -> None:
         self.server = server
+        self.messages = messages
         self.inbox = bytearray()
+        self.message_inbox: list = []
         self.link: Optional[Link] = None
+
+    def send_message(self, msg) -> None:
+        """Hand a (stamped, see mavquad.link.messages) message to the vehicle, as if parsed."""
+        srv = self.server
+        srv.stats["rx_packets"] += 1
+        try:
+            srv._handle(self.link, msg)
+        except Exception:  # as _parse: a bug in a handler must not take the vehicle down
+            srv.stats["unhandled"] += 1
+            log.exception("error handling %s", msg.get_type())
+
+    def recv_messages(self) -> list:
+        out, self.message_inbox = self.message_inbox, []
+        return out
 
     def send(self, data: bytes) -> None:
         self.server.stats["rx_bytes"] += len(data)
@@ -327,7 +349,7 @@ class SitlServer:
             sock.close()
         self.links, self._listeners, self._socket_link = [], [], {}
 
-    def open_loopback(self, mode: str = "onboard") -> "LoopbackConnection":
+    def open_loopback(self, mode: str = "onboard", messages: bool = False) -> "LoopbackConnection":
         """An in-process MAVLink link, for lockstep without sockets (the embedded SITL).
 
         The client end writes MAVLink bytes with ``send``: the server parses them at once, in
@@ -335,8 +357,11 @@ class SitlServer:
         returns), and ``recv`` returns everything the vehicle sent since. The same bytes,
         packed and parsed by pymavlink, as over UDP; no socket, no thread, no wake-up.
         Do not mix with a running ``serve`` thread.
+
+        ``messages=True``: pymavlink message objects instead of bytes, both ways (no packing,
+        parsing, float32 rounding, signing or latency): the SITL's inner loop without the wire.
         """
-        conn = LoopbackConnection(self)
+        conn = LoopbackConnection(self, messages)
         lc = LinkConfig(f"loopback{len(self.links)}", ("loopback", 0), None, mode, "loopback")
         link = Link(self, lc, conn, None)
         conn.link = link

@@ -24,7 +24,7 @@ from mavquad.frames import (body_rates_flu_to_frd, body_flu_to_frd, geodetic_fro
                             quaternion_enu_flu_to_ned_frd, quaternion_from_euler, quaternion_multiply,
                             quaternion_normalize, quaternion_rotate, quaternion_conjugate, velocity_enu_to_ned)
 from mavquad.vehicle import THESIS_QUADROTOR, QuadrotorParams
-from sitl.autopilot import Autopilot, Estimate
+from sitl.autopilot import Autopilot, Estimate, NavState
 from sitl.params import ParamStore, default_store
 from sitl.physics import Physics, rest_state
 from sitl.wind import NoWind, ConstantWind
@@ -76,13 +76,22 @@ class Telemetry(NamedTuple):
     motor_forces_N: tuple
 
 
+#: Physics steps of wind tabulated at a time (1 s at 1 kHz).
+WIND_TABLE_STEPS = 1000
+
+
 class SitlVehicle:
     """One simulated PX4-like quadrotor. ``advance_to(t_s)`` moves it forward in time."""
 
     def __init__(self, vehicle: QuadrotorParams = SITL_QUADROTOR, params: Optional[ParamStore] = None,
                  wind=None, noise: SensorNoise = SensorNoise(), home=DEFAULT_HOME,
-                 physics_dt_s: float = 1e-3, control_period_steps: int = 4, ground: bool = True) -> None:
+                 physics_dt_s: float = 1e-3, control_period_steps: int = 4, ground: bool = True,
+                 wind_from_offboard: bool = False) -> None:
+        """``wind_from_offboard``: no wind until the autopilot first enters OFFBOARD, then the
+        wind's clock starts there (a thesis scenario's t = 0 is where its controller takes over;
+        ``mavquad fly`` sets it). Otherwise the wind's clock is the simulation's."""
         self.vehicle = vehicle
+        self.wind_from_offboard = bool(wind_from_offboard)
         self.params = params if params is not None else default_store()
         self.wind = wind if wind is not None else NoWind()
         self.noise = noise
@@ -101,15 +110,21 @@ class SitlVehicle:
             e = self.wind.external(0.0, None)
             self._constant_ext = np.ascontiguousarray(np.array(e, dtype=float).reshape(7, 1))
         self._ext = np.zeros((7, 1))
+        self._wind_table = np.zeros((7, 0))
+        self._wind_step0 = 0
+        self._zero_ext = np.zeros((7, 1))
         # Load (or compile) the physics kernels now, not on the first step of a realtime run.
         scratch = np.ascontiguousarray(np.array(rest_state(vehicle), dtype=float).reshape(-1, 1))
         self.physics.step_one_n(scratch, 0.0, 0.0, 0.0, 0.0, self._ext, 1)
         self.physics.step_one(scratch, 0.0, 0.0, 0.0, 0.0, self._ext)
+        self.physics.step_one_series(scratch, 0.0, 0.0, 0.0, 0.0, np.zeros((7, 1)), 0, 1)
         self.reset()
 
     def reset(self) -> None:
         self.state = np.ascontiguousarray(np.array(rest_state(self.vehicle), dtype=float).reshape(-1, 1))
         self.steps = 0
+        self._wind_origin_steps = None if self.wind_from_offboard else 0  # the wind's t = 0, in steps
+        self._wind_table = np.zeros((7, 0))
         self.autopilot.reset()
         self._accel_world = (0.0, 0.0, 0.0)
         self._motor_cmd = (0.0, 0.0, 0.0, 0.0)
@@ -138,23 +153,41 @@ class SitlVehicle:
             st = self.state
             v0x, v0y, v0z = st[3, 0], st[4, 0], st[5, 0]
             f1, f2, f3, f4 = self._motor_cmd
-            if self._constant_ext is not None:
+            if self._wind_origin_steps is None:
+                self.physics.step_one_n(self.state, f1, f2, f3, f4, self._zero_ext, n)
+                self.steps += n
+            elif self._constant_ext is not None:
                 self.physics.step_one_n(self.state, f1, f2, f3, f4, self._constant_ext, n)
                 self.steps += n
             else:
-                for _ in range(n):
-                    e = self.wind.external(self.t_s, self.truth())
-                    ext = self._ext
-                    for i in range(7):
-                        ext[i, 0] = e[i]
-                    self.physics.step_one(self.state, f1, f2, f3, f4, ext)
-                    self.steps += 1
+                k0 = self.steps - self._wind_step0
+                if k0 < 0 or k0 + n > self._wind_table.shape[1]:
+                    self._tabulate_wind(n)
+                    k0 = 0
+                self.physics.step_one_series(self.state, f1, f2, f3, f4, self._wind_table, k0, n)
+                self.steps += n
             inv_h = 1.0 / (n * self.dt_s)
             self._accel_world = (float(st[3, 0] - v0x) * inv_h, float(st[4, 0] - v0y) * inv_h,
                                  float(st[5, 0] - v0z) * inv_h)
             if self.steps % k == 0:
                 self.estimate = self._estimate()
                 self._motor_cmd = self.autopilot.update(self.t_s, self.estimate)
+                if self._wind_origin_steps is None and self.autopilot.nav_state is NavState.OFFBOARD:
+                    self._wind_origin_steps = self.steps
+
+    def _tabulate_wind(self, n: int) -> None:
+        """The wind of the next WIND_TABLE_STEPS physics steps (at least ``n``), computed at once:
+        every wind model depends on time only (sitl.wind), and one vectorised call per
+        simulated second costs less than one Python call per 1 ms step."""
+        count = max(n, WIND_TABLE_STEPS)
+        series = getattr(self.wind, "external_series", None)
+        step0 = self.steps - self._wind_origin_steps
+        if series is not None:
+            table = series(step0, self.dt_s, count)
+        else:  # a duck-typed wind with only external()
+            table = np.array([tuple(self.wind.external((step0 + k) * self.dt_s, None)) for k in range(count)]).T
+        self._wind_table = np.ascontiguousarray(table, dtype=float)
+        self._wind_step0 = self.steps
 
     def _estimate(self) -> Estimate:
         s = self.state[:, 0].tolist()

@@ -29,6 +29,15 @@ class Wind:
     def external(self, t_s: float, state) -> External:
         return NO_EXTERNAL
 
+    def external_series(self, step0: int, dt_s: float, n: int) -> np.ndarray:
+        """``external`` at the times ``(step0 + k) * dt_s``, k < n, as a (7, n) C-contiguous
+        array (the physics' ``step_one_series`` input). Every model here depends on time
+        only, which is what lets a simulator tabulate the wind ahead of the physics."""
+        out = np.empty((7, n))
+        for k in range(n):
+            out[:, k] = self.external((step0 + k) * dt_s, None)
+        return out
+
     def force_world_N(self, t_s: float, state) -> tuple:
         """Total disturbance force in world ENU [N]: world part + R_BW (0, 0, fz_body)."""
         e = self.external(t_s, state)
@@ -102,6 +111,14 @@ class ThesisCaseII(Wind):
         if t_s < self.start_s:
             return NO_EXTERNAL
         return External(*thesis_case2_force_N(t_s - self.start_s))
+
+    def external_series(self, step0: int, dt_s: float, n: int) -> np.ndarray:
+        t = (step0 + np.arange(n)) * dt_s
+        out = np.zeros((7, n))
+        on = t >= self.start_s
+        fx, fy, fz = thesis_case2_force_N(t - self.start_s)
+        out[0], out[1], out[2] = np.where(on, fx, 0.0), np.where(on, fy, 0.0), np.where(on, fz, 0.0)
+        return out
 
 
 def _switching(t: float) -> tuple:

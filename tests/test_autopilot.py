@@ -386,3 +386,22 @@ def test_latency_delays_what_the_vehicle_sends():
             if m.get_type() == "COMMAND_ACK" and acked_at is None:
                 acked_at = srv.vehicle.t_s
     assert acked_at is not None and 0.048 <= acked_at <= 0.056, acked_at
+
+
+@pytest.mark.parametrize("from_offboard", [True, False])
+def test_wind_clock_starts_at_offboard_when_asked(from_offboard):
+    """`mavquad fly`'s SITL holds the wind off until OFFBOARD (the scenario's t = 0): a 50 N
+    updraft lifts the disarmed vehicle off the ground at once only on the simulation's clock."""
+    from sitl.wind import StepGust
+
+    v = SitlVehicle(wind=StepGust((0.0, 0.0, 50.0), start_s=0.0, duration_s=1e6), wind_from_offboard=from_offboard)
+    run(v, 0.5)
+    assert (up(v) > 0.05) is not from_offboard
+    if from_offboard:
+        assert cmd(v, M.MAV_CMD_COMPONENT_ARM_DISARM, 1) == ap.ACCEPTED
+        run(v, 0.2, setpoint=lambda a, t: level_attitude(a, t, thrust=0.0))
+        assert up(v) < 0.01
+        level_attitude(v.autopilot, v.t_s, thrust=0.0)
+        assert cmd(v, M.MAV_CMD_DO_SET_MODE, 1, 6, 0) == ap.ACCEPTED
+        run(v, 0.5, setpoint=lambda a, t: level_attitude(a, t, thrust=0.0))
+        assert up(v) > 0.05  # the gust's own t = 0 is now

@@ -91,6 +91,10 @@ def test_out_dir_writes_everything(tmp_path, capsys):
     (["--wind", "bogus"], "bogus"),
     (["--controller", "smc9"], "smc9"),
     (["--control-rate", "0"], "positive"),
+    (["--interface", "attitude"], "needs --mission"),
+    (["--interface", "rates", "--mission", "missions/thesis/pid_waypoint.toml", "--wind", "case2"], "--wind"),
+    (["--interface", "attitude", "--mission", "missions/thesis/pid_waypoint.toml", "--dt", "0.002"], "--dt"),
+    (["--interface", "bogus"], "bogus"),
 ])
 def test_bad_input_is_a_clean_error(capsys, args, needle):
     try:

@@ -184,8 +184,24 @@ def test_mavlink_lockstep_matches_the_same_flight_in_process(tmp_path, capsys, i
     direct = np.array(rows)
     p_direct = np.column_stack([np.interp(t_fly, direct[:, 0], direct[:, k]) for k in (1, 2, 3)])
     rms = float(np.sqrt(np.mean(np.sum((p_fly - p_direct) ** 2, axis=1))))
-    print(f"{interface}: MAVLink lockstep vs in-process, same PID and autopilot: RMS difference {rms * 100:.2f} cm")
+    with capsys.disabled():
+        print(f"\n{interface}: MAVLink lockstep vs in-process, same PID and autopilot: RMS difference {rms * 100:.2f} cm")
     assert rms < 0.05
+
+    # The product's own in-process run: `mavquad sim --interface` flies the same mission through
+    # the same Offboard API and SITL, messages handed over as objects instead of bytes.
+    sim_out = tmp_path / "sim"
+    capsys.readouterr()
+    assert main(["sim", "--mission", str(mission), "--interface", interface, "--out", str(sim_out), "--json"]) == 0
+    sim_metrics = json.loads(capsys.readouterr().out)
+    assert sim_metrics["interface"] == interface and not sim_metrics["diverged"]
+    simmed = np.loadtxt(sim_out / "record.csv", delimiter=",", skiprows=1)
+    assert simmed.shape == flown.shape  # same steps: lockstep on the same clock
+    rms_sim = float(np.sqrt(np.mean(np.sum((p_fly - simmed[:, 1:4]) ** 2, axis=1))))
+    with capsys.disabled():
+        print(f"{interface}: mavquad fly vs mavquad sim --interface {interface}: RMS difference {rms_sim * 1e6:.1f} µm")
+    # only the wire differs (float32 fields): far below the 5 cm, but not zero
+    assert rms_sim < 0.005
 
 
 def test_ctrl_c_hands_control_back_and_exits_130(tmp_path):

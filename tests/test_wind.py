@@ -149,3 +149,16 @@ def test_drives_physics_single_and_batch():
             sb = sim.step(sb, (fb, fb, fb, fb), w.external(t, sb))
         assert physics.unbatch(sb, 1) == pytest.approx(s1, rel=1e-12, abs=1e-12)
         assert s1 != S0
+
+
+@pytest.mark.parametrize("name, kw", [("case2", {"start_s": 0.5}), ("case1", {}), ("gust", {"force": (1.0, -2.0, 0.5),
+                                      "start_s": 0.3, "duration_s": 0.2}), ("constant", {"force": (0.1, 0.2, 0.3)})])
+def test_external_series_is_external_at_each_step(name, kw):
+    """The SITL tabulates the wind ahead (external_series); it must be external() at every step."""
+    w = make_wind(name, QuadrotorParams(), **kw)
+    step0, dt, n = 39_500, 1e-3, 1500  # t = 39.5 .. 41 s: across the case I gust at 40 s
+    for s0 in (0, step0):
+        table = w.external_series(s0, dt, n)
+        assert table.shape == (7, n) and table.flags["C_CONTIGUOUS"]
+        want = np.array([tuple(w.external((s0 + k) * dt, None)) for k in range(n)]).T
+        np.testing.assert_allclose(table, want, rtol=0, atol=1e-12)

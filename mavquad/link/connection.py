@@ -16,6 +16,7 @@ from typing import Callable, Optional
 
 from pymavlink.dialects.v20 import common as mavlink
 
+from mavquad.link.messages import stamp
 from mavquad.link.param_encoding import int32_to_wire
 from mavquad.link.telemetry import VehicleTelemetry
 
@@ -42,6 +43,10 @@ class Connection:
         self.tlog = tlog
         self.telemetry = VehicleTelemetry()
         self._transport = transport
+        # An in-process transport that takes message objects (mavquad.link.messages): no bytes.
+        self._messages = bool(getattr(transport, "messages", False))
+        if self._messages and tlog is not None:
+            raise ValueError("a message-object transport has no wire bytes to log: no tlog")
         self._pending: list = []
         if transport is not None:
             self.mav = mavlink.MAVLink(self, source_system, source_component)
@@ -71,15 +76,21 @@ class Connection:
             self.tlog.write_bytes(bytes(msg.get_msgbuf()))
 
     def send(self, msg) -> None:
+        if self._messages:
+            self._transport.send_message(stamp(msg, self.mav))
+            return
         self.mav.send(msg)
 
     def _receive_one(self):
         if self._master is not None:
             return self._master.recv_msg()
         if not self._pending:
-            data = self._transport.recv()
-            if data:
-                self._pending.extend(self.mav.parse_buffer(data) or ())
+            if self._messages:
+                self._pending.extend(self._transport.recv_messages())
+            else:
+                data = self._transport.recv()
+                if data:
+                    self._pending.extend(self.mav.parse_buffer(data) or ())
         return self._pending.pop(0) if self._pending else None
 
     def poll(self, timeout_s: float = 0.0) -> list:
