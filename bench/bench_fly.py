@@ -23,11 +23,11 @@ MISSION = REPO / "missions/thesis/pid_wind_case2.toml"
 
 
 def fly_once(out: Path, messages: bool = False) -> tuple:
-    from mavquad.cli import embedded_sitl
     from mavquad.mission import load_mission
     from mavquad.offboard import Offboard
     from mavquad.runner import fly_mission
     from mavquad.tlog import TlogWriter
+    from sitl.embedded import embedded_sitl
 
     mission = load_mission(MISSION)
     server = embedded_sitl(mission)  # exactly what `mavquad fly` flies

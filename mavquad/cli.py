@@ -19,7 +19,7 @@ from mavquad.argtypes import finite as _finite, positive as _positive
 
 log = logging.getLogger("mavquad")
 
-CONTROLLERS = ("pid",)
+CONTROLLERS = ("pid", "smc", "hosmc")
 WINDS = ("none", "case1", "case2")
 
 
@@ -136,28 +136,6 @@ def cmd_plot(args: argparse.Namespace) -> int:
     return 0
 
 
-def embedded_sitl(mission):
-    """The built-in SITL for ``mission`` in lockstep, one step per setpoint (``mavquad fly``
-    without --connect, and ``mavquad sim --interface attitude|rates``): the mission's vehicle
-    (with the SITL's motor lag if it gives none), sensor noise and seed, and its wind from
-    the moment offboard control begins (the scenario's t = 0, as in a direct run)."""
-    import dataclasses
-
-    from sitl.server import SitlConfig, SitlServer
-    from sitl.sim import SITL_QUADROTOR, SensorNoise, SitlVehicle
-    from sitl.wind import make_wind
-
-    params = mission.vehicle_params()
-    if params.motor_time_constant_s == 0:  # the SITL's motors are physical: default lag
-        params = dataclasses.replace(params, motor_time_constant_s=SITL_QUADROTOR.motor_time_constant_s)
-    n = mission.sitl.noise
-    noise = SensorNoise(n.position_m, n.velocity_m_s, math.radians(n.attitude_deg), math.radians(n.gyro_deg_s),
-                        n.accel_m_s2, mission.sitl.seed)
-    wind = make_wind(mission.sitl.wind, params, **mission.sitl.wind_kwargs())
-    return SitlServer(SitlVehicle(params, wind=wind, noise=noise, wind_from_offboard=True),
-                      SitlConfig(links=[], clock="lockstep", lockstep_step_s=1.0 / mission.controller.rate_hz))
-
-
 def cmd_fly(args: argparse.Namespace) -> int:
     from mavquad.link.connection import LinkError
     from mavquad.metrics import flight_metrics
@@ -176,6 +154,8 @@ def cmd_fly(args: argparse.Namespace) -> int:
     tlog = TlogWriter(out / "flight.tlog")
     try:
         if args.connect is None:
+            from sitl.embedded import embedded_sitl
+
             notices = mission.notices_for_sitl()
             server = embedded_sitl(mission)
             ob = Offboard(transport=server.open_loopback(), lockstep=True, tlog=tlog, vehicle=server.vehicle.vehicle,
@@ -248,6 +228,11 @@ def make_controller(name: str, params, thrust_max_N: Optional[float] = None):
         from mavquad.control.pid import PIDController
 
         return PIDController(params, thrust_max_N=thrust_max_N)
+    if name in ("smc", "hosmc"):  # spec §10 default gains, as the PID's
+        from mavquad.mission import CONTROLLERS as REGISTRY
+
+        entry = REGISTRY[name]
+        return entry.factory(params, entry.gains_type(), thrust_max_N)
     raise ValueError(f"unknown controller {name!r}; choose from {', '.join(CONTROLLERS)}")
 
 
@@ -337,8 +322,7 @@ def _sim_through_autopilot(args: argparse.Namespace) -> int:
     from mavquad.link.connection import LinkError
     from mavquad.metrics import flight_metrics
     from mavquad.mission import load_mission
-    from mavquad.offboard import Offboard, SafetyAbort
-    from mavquad.runner import fly_mission
+    from mavquad.offboard import SafetyAbort
 
     if args.mission is None:
         raise ValueError(f"--interface {args.interface} needs --mission (it flies the mission as `mavquad fly` does)")
@@ -356,12 +340,10 @@ def _sim_through_autopilot(args: argparse.Namespace) -> int:
     mission.check_autopilot()
     for notice in mission.notices_for_sitl():
         print(f"mavquad: notice: {notice}", file=sys.stderr)
-    server = embedded_sitl(mission)
-    ob = Offboard(transport=server.open_loopback(messages=True), lockstep=True, vehicle=server.vehicle.vehicle,
-                  rate_hz=mission.controller.rate_hz, trim_streams=True)
+    from sitl.embedded import fly_embedded
+
     try:
-        with ob:
-            record = fly_mission(mission, ob)
+        record, server = fly_embedded(mission, messages=True)
     except (LinkError, SafetyAbort) as e:
         print(f"mavquad sim: {e}", file=sys.stderr)
         return 1

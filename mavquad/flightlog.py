@@ -6,7 +6,9 @@ vehicle's clock, from the first HEARTBEAT showing OFFBOARD to the first that no 
 Positions and time are relative to where offboard control began, as in ``mavquad fly``'s
 own record (which starts at the first setpoint, a few steps earlier); the reference comes
 from the NAMED_VALUE_FLOAT ``ref_x/ref_y/ref_z`` records mavquad logs from the offboard
-component. Motor forces are not in a MAVLink log here: NaN.
+component. Motor forces are the last SERVO_OUTPUT_RAW's outputs 1-4 through PX4's PWM range
+(``mavquad.vehicle.motor_force_from_pwm`` with ``params``, the thesis vehicle unless given);
+NaN where the log has none.
 """
 
 from __future__ import annotations
@@ -18,11 +20,13 @@ import numpy as np
 from mavquad.link.telemetry import VehicleTelemetry
 from mavquad.record import FlightRecord
 from mavquad.tlog import read_tlog, tlog_summary
+from mavquad.vehicle import THESIS_QUADROTOR, QuadrotorParams, rotor_speed_from_force
 
 OFFBOARD_CUSTOM_MODE = 6 << 16
+_NAN4 = (float("nan"),) * 4
 
 
-def record_from_tlog(path, vehicle_system: int | None = None) -> FlightRecord:
+def record_from_tlog(path, vehicle_system: int | None = None, params: QuadrotorParams = THESIS_QUADROTOR) -> FlightRecord:
     tel = VehicleTelemetry(system_id=vehicle_system)
     ref = [np.nan, np.nan, np.nan]
     rows = []
@@ -47,7 +51,8 @@ def record_from_tlog(path, vehicle_system: int | None = None) -> FlightRecord:
             continue
         t = tel.time_boot_ms / 1000.0 - t0
         s = tel.state(t, origin)
-        rows.append((t, s.position_m, s.velocity_m_s, s.euler_rad, s.body_rates_rad_s, tuple(ref)))
+        rows.append((t, s.position_m, s.velocity_m_s, s.euler_rad, s.body_rates_rad_s, tuple(ref),
+                     tel.motor_forces_N(params) or _NAN4))
     if not rows:
         raise ValueError(f"{path}: no offboard flight in this tlog (no HEARTBEAT showing OFFBOARD with telemetry)")
     cols = list(zip(*rows))
@@ -55,6 +60,7 @@ def record_from_tlog(path, vehicle_system: int | None = None) -> FlightRecord:
     return FlightRecord(
         t_s=np.asarray(cols[0]), position_m=np.asarray(cols[1]), velocity_m_s=np.asarray(cols[2]),
         euler_rad=np.asarray(cols[3]), body_rates_rad_s=np.asarray(cols[4]),
-        reference_position_m=np.asarray(cols[5]), motor_forces_N=np.full((k, 4), np.nan),
-        motor_speeds_rad_s=np.full((k, 4), np.nan), wind_force_N=np.zeros((k, 3)),
+        reference_position_m=np.asarray(cols[5]), motor_forces_N=np.asarray(cols[6], dtype=float),
+        motor_speeds_rad_s=rotor_speed_from_force(params, np.asarray(cols[6], dtype=float), np),
+        wind_force_N=np.zeros((k, 3)),
         meta={"source": str(path), "controller": "from tlog"})

@@ -74,7 +74,7 @@ class Offboard:
     def __init__(self, url: Optional[str] = None, *, transport=None, lockstep: bool = False, tlog=None,
                  vehicle: QuadrotorParams = THESIS_QUADROTOR, rate_hz: float = 250.0, safety: Safety = Safety(),
                  hover_thrust_norm: Optional[float] = None, allow_param_change: bool = False,
-                 trim_streams: bool = False,
+                 trim_streams: bool = False, servo_output_hz: Optional[float] = None,
                  on_step: Optional[Callable] = None) -> None:
         if not (math.isfinite(rate_hz) and 0 < rate_hz <= 1000):
             raise ValueError(f"rate_hz must be in (0, 1000], got {rate_hz!r}")
@@ -86,6 +86,11 @@ class Offboard:
         self.hover_thrust_norm = hover_thrust_norm  # None: read MPC_THR_HOVER / MOT_THST_HOVER at connect
         self.allow_param_change = allow_param_change
         self.trim_streams = trim_streams
+        # SERVO_OUTPUT_RAW rate to ask for (PX4 streams 10 Hz on the onboard link): the motor
+        # forces of the record and the tlog, e.g. the control rate for a chattering index.
+        if servo_output_hz is not None and not (math.isfinite(servo_output_hz) and 0 < servo_output_hz <= 1000):
+            raise ValueError(f"servo_output_hz must be in (0, 1000], got {servo_output_hz!r}")
+        self.servo_output_hz = servo_output_hz
         self.flavour = None
         self.on_step = on_step  # called with (t, state, reference, target) after each setpoint
         self.controller = None
@@ -129,6 +134,11 @@ class Offboard:
             # (a lockstep run is as fast as the messages it has to parse).
             for msg_id in TRIMMED_STREAMS:
                 self._run_lockstep(lambda link, m=msg_id: link.command(511, m, -1))
+        if self.servo_output_hz is not None:
+            result = self._run_lockstep(lambda link: link.command(511, 36, 1e6 / self.servo_output_hz))
+            if result != 0:
+                log.warning("the autopilot refused SERVO_OUTPUT_RAW at %g Hz (MAV_RESULT %s)", self.servo_output_hz,
+                            result)
         if self.hover_thrust_norm is None:
             self.hover_thrust_norm = self._run_lockstep(
                 lambda link: link.param_get("MPC_THR_HOVER") if self.flavour == "px4"

@@ -6,7 +6,8 @@ the mission gives one, else after reaching a waypoint within its acceptance radi
 holding ``hold_s`` — until ``duration_s`` after offboard began, then Holds and lands. It
 returns a ``FlightRecord`` of what the controller saw (thesis frame, relative to the offboard
 origin) and logs the reference into the tlog as NAMED_VALUE_FLOAT (on change and at 10 Hz),
-so the tlog alone says what was flown. Motor forces are not in the record (MAVLink reports none here): NaN.
+so the tlog alone says what was flown. Motor forces are the last SERVO_OUTPUT_RAW's commands
+(PX4 streams it at 10 Hz on the onboard link; NaN until the first), speeds follow from them.
 """
 
 from __future__ import annotations
@@ -20,10 +21,12 @@ from mavquad.control.types import Reference
 from mavquad.mission import Mission
 from mavquad.offboard import Offboard
 from mavquad.record import FlightRecord
+from mavquad.vehicle import rotor_speed_from_force
 
 log = logging.getLogger("mavquad.runner")
 
 REFERENCE_LOG_PERIOD_S = 0.1
+_NAN4 = (math.nan,) * 4
 
 
 def fly_mission(mission: Mission, ob: Offboard, tlog=None, progress=None, progress_period_s: float = 1.0) -> FlightRecord:
@@ -41,7 +44,7 @@ def fly_mission(mission: Mission, ob: Offboard, tlog=None, progress=None, progre
             next_progress[0] = t + progress_period_s
             progress(t, state, reference)
         rows.append((t, state.position_m, state.velocity_m_s, state.euler_rad, state.body_rates_rad_s,
-                     reference.position_m))
+                     reference.position_m, ob.telemetry.motor_forces_N(params) or _NAN4))
         if tlog is not None and (reference.position_m != last_ref[0] or t >= last_ref[1] + REFERENCE_LOG_PERIOD_S):
             # on every change, and at 10 Hz so a log cut anywhere still says what was flown
             last_ref[:] = [reference.position_m, t]
@@ -73,20 +76,21 @@ def fly_mission(mission: Mission, ob: Offboard, tlog=None, progress=None, progre
                 ob.run(ref, min(wp.hold_s, max(0.0, end - ob.now_s())))
     ob.hold()
     ob.land()
-    return _record(rows, mission)
+    return _record(rows, mission, params)
 
 
-def _record(rows: list, mission: Mission) -> FlightRecord:
+def _record(rows: list, mission: Mission, params) -> FlightRecord:
     k = len(rows)
     if k == 0:
         raise RuntimeError("the mission flew no control step")
     cols = list(zip(*rows))
-    nan4 = np.full((k, 4), np.nan)
+    forces = np.asarray(cols[6], dtype=float)
     return FlightRecord(
         t_s=np.asarray(cols[0], dtype=float), position_m=np.asarray(cols[1], dtype=float),
         velocity_m_s=np.asarray(cols[2], dtype=float), euler_rad=np.asarray(cols[3], dtype=float),
         body_rates_rad_s=np.asarray(cols[4], dtype=float), reference_position_m=np.asarray(cols[5], dtype=float),
-        motor_forces_N=nan4, motor_speeds_rad_s=nan4.copy(), wind_force_N=np.zeros((k, 3)),
+        motor_forces_N=forces, motor_speeds_rad_s=rotor_speed_from_force(params, forces, np),
+        wind_force_N=np.zeros((k, 3)),
         meta={"mission": mission.name, "controller": mission.controller.name,
               "interface": mission.controller.interface, "rate_hz": mission.controller.rate_hz,
               "source": "mavlink"})

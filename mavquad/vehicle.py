@@ -140,3 +140,21 @@ def thrust_to_norm(params: QuadrotorParams, thrust_N):
 def norm_to_thrust(params: QuadrotorParams, thrust_norm):
     """PX4-style normalized collective thrust -> N for this vehicle (inverse of thrust_to_norm)."""
     return thrust_norm * params.thrust_max_N
+
+
+#: PX4's PWM output range for armed motors (PWM_MAIN_MINn / PWM_MAIN_MAXn defaults) and the
+#: disarmed value (PWM_MAIN_DISn) [µs], as reported in SERVO_OUTPUT_RAW.
+PWM_MIN_US, PWM_MAX_US, PWM_DISARMED_US = 1000, 2000, 900
+
+
+def pwm_from_motor_force(params: QuadrotorParams, force_N: float) -> int:
+    """Motor force [N] -> PWM [µs] in [PWM_MIN_US, PWM_MAX_US]: output proportional to thrust,
+    which is what PX4 outputs with a matched THR_MDL_FAC (see thrust_to_norm)."""
+    u = min(max(force_N / params.motor_force_max_N, 0.0), 1.0)
+    return int(round(PWM_MIN_US + u * (PWM_MAX_US - PWM_MIN_US)))
+
+
+def motor_force_from_pwm(params: QuadrotorParams, pwm_us: float) -> float:
+    """Inverse of pwm_from_motor_force; a disarmed or idle output (<= PWM_MIN_US) is 0 N."""
+    u = min(max((pwm_us - PWM_MIN_US) / (PWM_MAX_US - PWM_MIN_US), 0.0), 1.0)
+    return u * params.motor_force_max_N

@@ -32,6 +32,7 @@ from pymavlink.dialects.v20 import common as mavlink
 
 from mavquad.frames import euler_from_quaternion, ned_from_geodetic, quaternion_conjugate, quaternion_rotate
 from mavquad.link.messages import stamp
+from mavquad.vehicle import PWM_DISARMED_US, pwm_from_motor_force
 from sitl import autopilot as ap
 from sitl.params import decode as param_decode
 from sitl.sim import SitlVehicle, Telemetry
@@ -59,6 +60,7 @@ ONBOARD_STREAMS = {
     M.MAVLINK_MSG_ID_BATTERY_STATUS: 0.5, M.MAVLINK_MSG_ID_HOME_POSITION: 0.5, M.MAVLINK_MSG_ID_SYSTEM_TIME: 1.0,
     M.MAVLINK_MSG_ID_VFR_HUD: 10.0, M.MAVLINK_MSG_ID_GPS_RAW_INT: 10.0,
     M.MAVLINK_MSG_ID_GPS_GLOBAL_ORIGIN: 1.0, M.MAVLINK_MSG_ID_SCALED_PRESSURE: 1.0,
+    M.MAVLINK_MSG_ID_SERVO_OUTPUT_RAW: 10.0,
 }
 NORMAL_STREAMS = {
     M.MAVLINK_MSG_ID_ATTITUDE: 15.0, M.MAVLINK_MSG_ID_ATTITUDE_QUATERNION: 10.0,
@@ -971,6 +973,17 @@ def _build_odometry(srv, link, tel: Telemetry):
         *v_body, *tel.rates_frd, _UNKNOWN_COVARIANCE, _UNKNOWN_COVARIANCE, 0, M.MAV_ESTIMATOR_TYPE_NAIVE, 100)
 
 
+def _build_servo_output_raw(srv, link, tel: Telemetry):
+    """The motor commands as PWM, servo i = thesis motor i (the SITL's airframe is the thesis's
+    '+' frame in its own numbering); PWM_DISARMED_US while disarmed, as PX4's PWM_MAIN_DISn."""
+    a = srv.autopilot
+    if a.armed:
+        pwm = [pwm_from_motor_force(srv.vehicle.vehicle, f) for f in a.last_motor_forces]
+    else:
+        pwm = [PWM_DISARMED_US] * 4
+    return link.mav.servo_output_raw_encode(srv.vehicle.t_us & 0xFFFFFFFF, 0, *pwm, 0, 0, 0, 0)
+
+
 def _build_altitude(srv, link, tel: Telemetry):
     rel = -tel.position_ned[2]
     return link.mav.altitude_encode(_us(srv), tel.alt_amsl_m, tel.alt_amsl_m, rel, rel, math.nan, rel)
@@ -1064,6 +1077,7 @@ _BUILDERS = {
     M.MAVLINK_MSG_ID_AUTOPILOT_VERSION: _build_autopilot_version,
     M.MAVLINK_MSG_ID_GPS_GLOBAL_ORIGIN: _build_gps_global_origin,
     M.MAVLINK_MSG_ID_SCALED_PRESSURE: _build_scaled_pressure,
+    M.MAVLINK_MSG_ID_SERVO_OUTPUT_RAW: _build_servo_output_raw,
 }
 
 _MAVLINK_COMMANDS = {

@@ -36,6 +36,17 @@ def test_fly_pid_waypoint_mission_writes_tlog_and_metrics(tmp_path, capsys):
     assert seen[("SET_ATTITUDE_TARGET", 245)] > 15 * 250 * 0.9
     assert seen[("NAMED_VALUE_FLOAT", 245)] > 3 * 10 * 15 * 0.9  # the reference at 10 Hz
     assert seen[("HEARTBEAT", 1)] > 10
+    assert seen[("SERVO_OUTPUT_RAW", 1)] > 15 * 10 * 0.9  # the motors, PX4's onboard 10 Hz
+    # The record's motor forces come from it: at the end, hovering, they carry the weight.
+    import numpy as np
+
+    flown = np.loadtxt(tmp_path / "record.csv", delimiter=",", skiprows=1)
+    header = (tmp_path / "record.csv").read_text().splitlines()[0].split(",")
+    forces = flown[:, [header.index(f"F{i}") for i in (1, 2, 3, 4)]]
+    assert np.isfinite(forces[-100:]).all()
+    from mavquad.vehicle import THESIS_QUADROTOR as P
+    assert forces[-100:].sum(axis=1).mean() == pytest.approx(P.weight_N, rel=0.03)
+    assert metrics["control_effort_N2s"] is not None and metrics["max_motor_force_N"] <= P.motor_force_max_N
     # and by mavlogdump.py, as a user would: both directions of the handshake
     import importlib.util
     import subprocess
@@ -115,6 +126,9 @@ def test_plot_from_the_tlog_agrees_with_the_flight(tmp_path, capsys):
     # The same flight read back from the tlog alone: same end point, same overshoot.
     assert abs(replayed["final_error_m"] - flown["final_error_m"]) < 0.005
     assert abs(replayed["overshoot_m"] - flown["overshoot_m"]) < 0.01
+    # motor forces from SERVO_OUTPUT_RAW in both (the record holds the last one per step)
+    assert replayed["max_motor_force_N"] == pytest.approx(flown["max_motor_force_N"], abs=0.01)
+    assert replayed["control_effort_N2s"] == pytest.approx(flown["control_effort_N2s"], rel=0.02)
     assert (tmp_path / "tlog_position.png").stat().st_size > 0
     assert main(["plot", str(tmp_path / "missing.tlog")]) == 2
 

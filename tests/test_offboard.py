@@ -121,3 +121,29 @@ def test_link_lost_mid_flight_trips_the_watchdog(tmp_path):
         proc.kill()
         proc.wait(10)
         log.close()
+
+
+def test_servo_output_rate_is_asked_for_and_gives_motor_forces_every_step():
+    count = []
+    with embedded(servo_output_hz=250.0) as ob:
+        ob.arm()
+        ob.link.poll(0.0)
+        seen_before = ob.telemetry.servo_raw_us
+        poll = ob.link.poll
+
+        def counting_poll(timeout_s=0.0):
+            msgs = poll(timeout_s)
+            count.extend(m for m in msgs if m.get_type() == "SERVO_OUTPUT_RAW")
+            return msgs
+
+        ob.link.poll = counting_poll
+        for _ in range(50):  # 0.2 s of vehicle time
+            ob._step_idle()
+    assert seen_before is not None
+    assert len(count) >= 45  # 250 Hz, not PX4's default 10 Hz
+    # armed on the ground: PX4's idle (TakeoffHandling) is a PWM within the armed range
+    assert all(1000 <= pwm <= 2000 for pwm in ob.telemetry.servo_raw_us)
+    forces = ob.telemetry.motor_forces_N(THESIS_QUADROTOR)
+    assert all(0.0 <= f < THESIS_QUADROTOR.motor_force_max_N for f in forces)
+    with pytest.raises(ValueError, match="servo_output_hz"):
+        embedded(servo_output_hz=0.0)

@@ -247,3 +247,16 @@ def test_valid_params_accepted():
     assert QuadrotorParams(mass_kg=2).mass_kg == 2
     assert QuadrotorParams() == P
     assert QuadrotorParams(name="other") == P  # the name is a label, not a constant
+
+
+def test_pwm_mapping_is_px4s_range_and_round_trips():
+    from mavquad.vehicle import PWM_MAX_US, PWM_MIN_US, motor_force_from_pwm, pwm_from_motor_force
+
+    p = THESIS_QUADROTOR
+    assert pwm_from_motor_force(p, 0.0) == PWM_MIN_US == 1000
+    assert pwm_from_motor_force(p, p.motor_force_max_N) == PWM_MAX_US == 2000
+    assert pwm_from_motor_force(p, -3.0) == 1000 and pwm_from_motor_force(p, 99.0) == 2000  # clipped
+    assert motor_force_from_pwm(p, 900) == 0.0  # disarmed (PWM_MAIN_DISn)
+    for f in (0.3, p.weight_N / 4, 0.9 * p.motor_force_max_N):
+        # 1 µs of PWM is F_max / 1000: the wire's resolution
+        assert motor_force_from_pwm(p, pwm_from_motor_force(p, f)) == pytest.approx(f, abs=p.motor_force_max_N / 1999)

@@ -17,6 +17,7 @@ from mavquad.link.param_encoding import wire_to_int32
 from mavquad.frames import (body_frd_to_flu, body_rates_frd_to_flu, euler_from_quaternion, position_ned_to_enu,
                             quaternion_ned_frd_to_enu_flu, quaternion_normalize, quaternion_rotate,
                             velocity_ned_to_enu)
+from mavquad.vehicle import motor_force_from_pwm
 
 G_M_S2 = 9.80665
 #: Angular acceleration is estimated by differencing the body rates and low-passing the result
@@ -45,6 +46,7 @@ class VehicleTelemetry:
     rates_frd: Optional[tuple] = None
     specific_force_frd: Optional[tuple] = None
     angular_accel_frd: Optional[tuple] = None  # estimated, see ANGULAR_ACCEL_CUTOFF_HZ
+    servo_raw_us: Optional[tuple] = None  # SERVO_OUTPUT_RAW outputs 1-4 (the motors) [µs PWM]
     _rates_t_s: Optional[float] = None
     home: Optional[tuple] = None  # (lat_deg, lon_deg, alt_m)
     statustexts: list = field(default_factory=list)
@@ -125,6 +127,10 @@ class VehicleTelemetry:
     def _highres_imu(self, msg, wall_s):
         self.specific_force_frd = (msg.xacc, msg.yacc, msg.zacc)
 
+    def _servo_output_raw(self, msg, wall_s):
+        if msg.port == 0:  # outputs 1-8: the motors of a quadrotor
+            self.servo_raw_us = (msg.servo1_raw, msg.servo2_raw, msg.servo3_raw, msg.servo4_raw)
+
     def _extended_sys_state(self, msg, wall_s):
         self.landed_state = msg.landed_state
 
@@ -169,6 +175,13 @@ class VehicleTelemetry:
                      velocity_ned_to_enu(*self.velocity_ned), q, euler_from_quaternion(*q),
                      body_rates_frd_to_flu(*self.rates_frd), acc, ang)
 
+    def motor_forces_N(self, params) -> Optional[tuple]:
+        """The motors' commanded forces from SERVO_OUTPUT_RAW (PX4's PWM range, thrust
+        proportional to output: mavquad.vehicle.motor_force_from_pwm), or None if none came."""
+        if self.servo_raw_us is None:
+            return None
+        return tuple(motor_force_from_pwm(params, pwm) for pwm in self.servo_raw_us)
+
     def available(self) -> set:
         """Which optional State fields the telemetry so far can fill."""
         out = set()
@@ -185,6 +198,7 @@ _DECODERS = {
     "ATTITUDE_QUATERNION": VehicleTelemetry._attitude_quaternion,
     "HIGHRES_IMU": VehicleTelemetry._highres_imu,
     "EXTENDED_SYS_STATE": VehicleTelemetry._extended_sys_state,
+    "SERVO_OUTPUT_RAW": VehicleTelemetry._servo_output_raw,
     "HOME_POSITION": VehicleTelemetry._home,
     "STATUSTEXT": VehicleTelemetry._statustext,
     "COMMAND_ACK": VehicleTelemetry._ack,

@@ -1,0 +1,49 @@
+"""The built-in SITL as ``mavquad fly`` starts it: one mission, lockstep, in this process.
+
+``embedded_sitl(mission)`` builds the vehicle and server for a mission; ``fly_embedded``
+flies the mission through the offboard API over the loopback link — MAVLink bytes (what
+``mavquad fly`` does, with a tlog) or, with ``messages=True``, the same messages handed over
+as objects (``mavquad sim --interface``) — and returns the record and the server.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from typing import Optional
+
+from sitl.server import SitlConfig, SitlServer
+from sitl.sim import SITL_QUADROTOR, SensorNoise, SitlVehicle
+from sitl.wind import make_wind
+
+
+def embedded_sitl(mission) -> SitlServer:
+    """The built-in SITL for ``mission`` in lockstep, one step per setpoint: the mission's vehicle
+    (with the SITL's motor lag if it gives none), sensor noise and seed, and its wind from the
+    moment offboard control begins (the scenario's t = 0, as in a direct run)."""
+    params = mission.vehicle_params()
+    if params.motor_time_constant_s == 0:  # the SITL's motors are physical: default lag
+        params = dataclasses.replace(params, motor_time_constant_s=SITL_QUADROTOR.motor_time_constant_s)
+    n = mission.sitl.noise
+    noise = SensorNoise(n.position_m, n.velocity_m_s, math.radians(n.attitude_deg), math.radians(n.gyro_deg_s),
+                        n.accel_m_s2, mission.sitl.seed)
+    wind = make_wind(mission.sitl.wind, params, **mission.sitl.wind_kwargs())
+    return SitlServer(SitlVehicle(params, wind=wind, noise=noise, wind_from_offboard=True),
+                      SitlConfig(links=[], clock="lockstep", lockstep_step_s=1.0 / mission.controller.rate_hz))
+
+
+def fly_embedded(mission, tlog=None, messages: bool = False, servo_output_hz: Optional[float] = None,
+                 safety=None, progress=None):
+    """Fly ``mission`` on a fresh embedded SITL; returns ``(record, server)``. Raises LinkError /
+    SafetyAbort as ``mavquad fly`` reports them."""
+    from mavquad.offboard import Offboard, Safety
+    from mavquad.runner import fly_mission
+
+    server = embedded_sitl(mission)
+    ob = Offboard(transport=server.open_loopback(messages=messages), lockstep=True, tlog=tlog,
+                  vehicle=server.vehicle.vehicle, rate_hz=mission.controller.rate_hz,
+                  safety=safety if safety is not None else Safety(), trim_streams=True,
+                  servo_output_hz=servo_output_hz)
+    with ob:
+        record = fly_mission(mission, ob, tlog, progress=progress)
+    return record, server
