@@ -108,7 +108,42 @@ def build_parser() -> argparse.ArgumentParser:
     plot.add_argument("--settle-time", type=_finite, default=10.0, metavar="S")
     plot.add_argument("--json", action="store_true")
     plot.set_defaults(func=cmd_plot)
+    _add_reproduce_parser(sub)
     return parser
+
+
+def _add_reproduce_parser(sub) -> None:
+    rep = sub.add_parser(
+        "reproduce", help="reproduce a thesis design's scenarios (spec §9): figures and a metrics table",
+        description="Run every scenario of a thesis design from its mission files (missions/thesis/), write the "
+                    "thesis-style figures and a table of per-axis max deviation, RMS error, chattering index and "
+                    "control effort per controller and case (design1.md, design1.json), and evaluate the spec §9 "
+                    "checks. design1: HOSMC vs classical SMC vs PID, rows D1-* (docs/design1.md).")
+    rep.add_argument("design", choices=("design1",), help="which design")
+    rep.add_argument("--out", type=Path, default=Path("runs") / "design1", metavar="DIR",
+                     help="write design1.md, design1.json and figures/ here (default runs/design1)")
+    rep.add_argument("--via", choices=("direct",), default="direct",
+                     help="how each mission is flown: direct = in-process on the thesis physics (default)")
+    rep.add_argument("--jobs", type=int, default=None, metavar="N",
+                     help="worker processes (default: the CPU count, at most 4)")
+    rep.add_argument("--json", action="store_true",
+                     help='print {"scenarios": {id: {controller: metrics}}, "checks": ...} as one JSON object')
+    rep.set_defaults(func=cmd_reproduce)
+
+
+def cmd_reproduce(args: argparse.Namespace) -> int:
+    from sitl.reproduce import _json_safe, markdown_table, reproduce_design1, write_report
+
+    if args.jobs is not None and args.jobs < 1:
+        raise ValueError("--jobs must be >= 1")
+    result = reproduce_design1(args.out, via=args.via, jobs=args.jobs)
+    write_report(result, args.out)
+    if args.json:
+        print(json.dumps(_json_safe(result)))
+    else:
+        print(markdown_table(result))
+        print(f"wrote {args.out}/design1.md, design1.json and figures/")
+    return 0
 
 
 def cmd_plot(args: argparse.Namespace) -> int:

@@ -62,7 +62,9 @@ The format (thesis frame: world x east, y north, z up; SI units; times in second
     [sitl]                       # optional; SITL-only: ignored, with a notice, against a
     wind = "none"                # real autopilot. wind: one of WIND_NAMES
     wind_force_N = [0.5, 0, 0]   # required for "constant" / "gust" (and only there), world ENU
-    wind_start_s = 0.0           # "case1", "case2", "gust": wind clock start, >= 0 (default 0)
+    wind_start_s = 0.0           # "case1", "case2", "gust": wind clock start, >= 0 (default 0),
+                                 # from the start of the run (direct) or of offboard control
+                                 # (mavquad fly: the built-in SITL is calm until OFFBOARD)
     gust_duration_s = 1.0        # "gust" only, > 0 (default 1)
     noise = { position_m = 0.0, velocity_m_s = 0.0, attitude_deg = 0.0, gyro_deg_s = 0.0,
               accel_m_s2 = 0.0 } # sensor noise sigmas, >= 0 (default 0); the SITL only:
@@ -87,7 +89,9 @@ from dataclasses import dataclass, field, fields, replace
 from pathlib import Path
 from typing import Any, Callable, Mapping, Optional, Union
 
+from mavquad.control.hosmc import HOSMCController, HOSMCGains
 from mavquad.control.pid import PIDController, PIDGains
+from mavquad.control.smc import SMCController, SMCGains
 from mavquad.vehicle import THESIS_QUADROTOR, QuadrotorParams
 
 #: Wind models of ``sitl.wind`` (kept equal to ``sitl.wind.WIND_NAMES`` by a test).
@@ -134,8 +138,20 @@ def _make_pid(params: QuadrotorParams, gains: PIDGains, thrust_max_N: Optional[f
     return PIDController(params, gains, thrust_max_N=thrust_max_N)
 
 
+def _make_smc(params: QuadrotorParams, gains: SMCGains, thrust_max_N: Optional[float] = None,
+              adaptation_freeze_s: Optional[float] = None) -> SMCController:
+    return SMCController(params, gains, thrust_max_N=thrust_max_N)
+
+
+def _make_hosmc(params: QuadrotorParams, gains: HOSMCGains, thrust_max_N: Optional[float] = None,
+                adaptation_freeze_s: Optional[float] = None) -> HOSMCController:
+    return HOSMCController(params, gains, thrust_max_N=thrust_max_N)
+
+
 CONTROLLERS: dict = {
     "pid": ControllerEntry("pid", PIDGains, tuple(PIDController.interfaces), _make_pid),
+    "smc": ControllerEntry("smc", SMCGains, tuple(SMCController.interfaces), _make_smc),
+    "hosmc": ControllerEntry("hosmc", HOSMCGains, tuple(HOSMCController.interfaces), _make_hosmc),
 }
 
 

@@ -23,7 +23,8 @@ import numpy as np
 from mavquad.control.types import Reference, State
 from mavquad.frames import euler_from_quaternion, rotation_matrix_from_quaternion
 from mavquad.record import FlightRecord
-from mavquad.vehicle import THESIS_QUADROTOR, QuadrotorParams, motor_forces_from_wrench, rotor_speed_from_force
+from mavquad.vehicle import (THESIS_QUADROTOR, QuadrotorParams, mixer_wrench, motor_forces_from_wrench,
+                             rotor_speed_from_force)
 from sitl.physics import NO_EXTERNAL, STATE_SIZE, External, Physics, hover_state
 
 #: Divergence criteria (issue #2): tilt beyond 90°, a non-finite state, or an error over 100 m.
@@ -92,11 +93,46 @@ class Result:
         return self.status is ExitStatus.DIVERGED
 
 
-def state_for_controller(t: float, s) -> State:
-    """The controller's view of a physics state (perfect state knowledge in direct mode)."""
+#: State fields beyond position, velocity, attitude and rates that the runners can provide.
+DERIVATIVE_NEEDS = ("acceleration", "angular_acceleration")
+
+
+def plant_derivatives(params: QuadrotorParams, s, ext=NO_EXTERNAL) -> tuple:
+    """Exact accelerations of the physics at state ``s``: ``(world acceleration, body angular
+    acceleration)``, eqs (1) and (2), with the state's motor forces ``s[13:17]`` (the forces
+    being applied) and the disturbance ``ext`` (an ``External``). Floats or (N,) arrays."""
+    qw, qx, qy, qz, p, q, r = s[6], s[7], s[8], s[9], s[10], s[11], s[12]
+    thrust, u_phi, u_theta, u_psi = mixer_wrench(params.arm_length_m, params.yaw_moment_ratio_m,
+                                                 s[13], s[14], s[15], s[16])
+    inv_m = 1.0 / params.mass_kg
+    t2m = 2.0 * (thrust + ext[3]) * inv_m  # 2 T / m, for R_BW e3 T / m
+    acc = ((qx * qz + qw * qy) * t2m + ext[0] * inv_m,  # (1)
+           (qy * qz - qw * qx) * t2m + ext[1] * inv_m,
+           (0.5 - (qx * qx + qy * qy)) * t2m + ext[2] * inv_m - params.g_m_s2)
+    ixx, iyy, izz = params.Ixx_kg_m2, params.Iyy_kg_m2, params.Izz_kg_m2
+    alpha = ((u_phi + ext[4]) / ixx + (iyy - izz) / ixx * q * r,  # (2)
+             (u_theta + ext[5]) / iyy + (izz - ixx) / iyy * r * p,
+             (u_psi + ext[6]) / izz + (ixx - iyy) / izz * p * q)
+    return acc, alpha
+
+
+def needs_derivatives(controller) -> bool:
+    """Whether a controller reads the acceleration fields of State (its ``telemetry_needs``)."""
+    return any(n in getattr(controller, "telemetry_needs", ()) for n in DERIVATIVE_NEEDS)
+
+
+def state_for_controller(t: float, s, params: Optional[QuadrotorParams] = None, ext=NO_EXTERNAL) -> State:
+    """The controller's view of a physics state (perfect state knowledge in direct mode).
+
+    With ``params``: also the exact world acceleration and body angular acceleration
+    (``plant_derivatives``, disturbance ``ext`` included), for jerk-level controllers.
+    """
     qw, qx, qy, qz = s[6], s[7], s[8], s[9]
+    acc = alpha = None
+    if params is not None:
+        acc, alpha = plant_derivatives(params, s, ext)
     return State(t, (s[0], s[1], s[2]), (s[3], s[4], s[5]), (qw, qx, qy, qz),
-                 euler_from_quaternion(qw, qx, qy, qz), (s[10], s[11], s[12]))
+                 euler_from_quaternion(qw, qx, qy, qz), (s[10], s[11], s[12]), acc, alpha)
 
 
 def _reference_schedule(scenario: Scenario):
@@ -131,7 +167,9 @@ def fly(controller, scenario: Scenario = Scenario()) -> Result:
     e_col, s_col = E[:, 0], S[:, 0]
     f1 = f2 = f3 = f4 = 0.0
     s = initial
-    controller.reset(state_for_controller(0.0, s), 0.0)
+    # Jerk-level controllers read the accelerations: exact from the physics derivative.
+    acc_params = params if needs_derivatives(controller) else None
+    controller.reset(state_for_controller(0.0, s, acc_params), 0.0)
     step = physics.step_one
     mix = motor_forces_from_wrench
     update = controller.update
@@ -158,12 +196,12 @@ def fly(controller, scenario: Scenario = Scenario()) -> Result:
     try:
         for k in range(n_steps):
             t = k * dt
-            if k % ctrl_every == 0:
-                w = update(t, state_for_controller(t, s), ref)
-                f1, f2, f3, f4 = mix(params, w.thrust_N, *w.torque_Nm)
             if wind is not None:
                 ext = wind.external(t, s)
                 e_col[:] = ext
+            if k % ctrl_every == 0:
+                w = update(t, state_for_controller(t, s, acc_params, ext), ref)
+                f1, f2, f3, f4 = mix(params, w.thrust_N, *w.torque_Nm)
             step(S, f1, f2, f3, f4, E)
             s = s_col.tolist()
             # Switch before recording: the sample at (k + 1) dt carries the waypoint in force then.
@@ -273,7 +311,8 @@ def fly_batch(controller, waypoints_m: np.ndarray, scenario: Scenario = Scenario
     diverged = np.zeros(n, dtype=bool)
     diverged_at = np.full(n, np.nan)
     s = tuple(S)  # row views: the batch state as the controller sees it
-    controller.reset(state_for_controller(0.0, s), 0.0)
+    acc_params = params if needs_derivatives(controller) else None
+    controller.reset(state_for_controller(0.0, s, acc_params), 0.0)
     cmd = np.zeros((4, n))
     E = np.zeros((len(External._fields), n))
     lim2 = DIVERGENCE_ERROR_M * DIVERGENCE_ERROR_M
@@ -281,13 +320,13 @@ def fly_batch(controller, waypoints_m: np.ndarray, scenario: Scenario = Scenario
     with np.errstate(invalid="ignore", over="ignore", divide="ignore"):
         for k in range(n_steps):
             t = k * dt
-            if k % ctrl_every == 0:
-                w = controller.update(t, state_for_controller(t, s), ref)
-                for i, f in enumerate(motor_forces_from_wrench(params, w.thrust_N, *w.torque_Nm)):
-                    cmd[i] = f
             if wind is not None:
                 for i, v in enumerate(wind.external(t, s)):
                     E[i] = v
+            if k % ctrl_every == 0:
+                w = controller.update(t, state_for_controller(t, s, acc_params, tuple(E)), ref)
+                for i, f in enumerate(motor_forces_from_wrench(params, w.thrust_N, *w.torque_Nm)):
+                    cmd[i] = f
             physics.step_inplace(S, cmd, E)
             if k % 10 == 9 or k == n_steps - 1:
                 # A diverged vehicle is put back where it last was sound and stays there.
@@ -305,3 +344,32 @@ def fly_batch(controller, waypoints_m: np.ndarray, scenario: Scenario = Scenario
     err = np.sqrt((s[0] - rx) ** 2 + (s[1] - ry) ** 2 + (s[2] - rz) ** 2)
     err[diverged] = np.nan
     return BatchResult(s, diverged, diverged_at, err)
+
+
+def scenario_from_mission(mission, dt_s: float = 1e-3, saturate: Optional[bool] = None):
+    """``(Scenario, controller)`` of a :class:`mavquad.mission.Mission` for a direct run.
+
+    The conversion ``mavquad sim --mission FILE`` makes when no option overrides the file:
+    the mission's vehicle, waypoints (switched by time), duration, wind, control rate
+    (``rate_hz`` -> a whole number of physics steps), actuators and ground; start hovering
+    at the origin (start modes "hover" and "takeoff", as the thesis) or at rest on the
+    ground ("ground"). ``saturate`` overrides ``sitl.ideal_actuators`` when given; with
+    saturated motors the controller gets ``thrust_max_N`` (its anti-windup).
+    """
+    from sitl.physics import rest_state
+    from sitl.wind import make_wind
+
+    params = mission.vehicle_params()
+    if saturate is None:
+        saturate = not mission.sitl.ideal_actuators
+    on_ground = mission.start.mode == "ground"
+    control_period = max(1, int(round(1.0 / (mission.controller.rate_hz * dt_s))))
+    waypoints = tuple(Waypoint(tuple(p), s, y) for p, s, y in mission.direct_waypoints())
+    wind_name = mission.sitl.wind
+    wind = None if wind_name == "none" else make_wind(wind_name, params, **mission.sitl.wind_kwargs())
+    scenario = Scenario(waypoints=waypoints, duration_s=mission.duration_s, params=params, dt_s=dt_s,
+                        control_period_steps=control_period, saturate=saturate,
+                        ground=on_ground or mission.sitl.ground, wind=wind,
+                        initial_state=rest_state(params) if on_ground else None)
+    controller = mission.build_controller(params, params.thrust_max_N if saturate else None)
+    return scenario, controller

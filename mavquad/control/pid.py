@@ -91,6 +91,10 @@ class PIDController:
         self._t_prev = self._t_prev_att = t
         self.limited = False  # a tilt or thrust limit was active at the last update
 
+    def internals(self) -> dict:
+        """The integrator states [m s, rad s] (names <= 10 chars, for NAMED_VALUE_FLOAT logging)."""
+        return {"i_x": self._ix, "i_y": self._iy, "i_z": self._iz, "i_phi": self._iphi, "i_theta": self._itheta}
+
     # -- position part: (P1)-(P4) -------------------------------------------------------
     def _position(self, t: float, state: State, ref: Reference, xp):
         (kpx, kpy, kpz), (kix, kiy, kiz), (kdx, kdy, kdz), (imx, imy, imz), tilt_max = self._pos_gains

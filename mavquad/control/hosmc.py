@@ -1,0 +1,349 @@
+"""Control Design I: the higher-order (multiple-sliding-surface) SMC of the thesis (spec §4).
+
+Every channel has a first-order surface ``S = (velocity error) + lambda (position error)``
+and the law also uses ``dS/dt``, which holds the acceleration error: the control variable is
+one derivative higher (jerk level). The position part, eqs (15), (18), (20), outputs
+``Tdot``, ``thetadot_des``, ``phidot_des``; the attitude part, eqs (22), (24), (26), outputs
+``taudot``. These are integrated into the controller's own states ``T, phi_des, theta_des,
+tau_phi, tau_theta, tau_psi`` (Fig. 2, spec §4.6), which are the applied inputs; the
+switching terms act before an integrator, so the applied inputs chatter much less.
+
+Signal choices (spec §4.6, A-7 to A-10): ``dS/dt`` uses the measured acceleration (the
+State's ``acceleration_m_s2``, world, and ``angular_acceleration_rad_s2``, body); the
+``lambda (ddot_des - ddot)`` terms use the model acceleration without disturbance;
+trigonometric and rate terms use the measured angles and Euler rates (6) and the state T;
+desired second and third derivatives of the attitude references are 0. The x/y laws are
+derived for psi = 0 (spec A-11): x and y are taken in the frame of the measured heading,
+where ``xddot = (T/m) c_phi s_theta`` and ``yddot = -(T/m) s_phi`` hold exactly.
+
+Integration (explicit Euler at the controller's own rate): each call first advances the
+states over the time since the previous call with the derivatives computed then, then
+evaluates the laws at the new states (evaluation order of spec §4.6) and returns the states.
+
+Switching function: ``sat(s) = s / (|s| + eta)`` with a separate eta per surface and for
+S and dS/dt (spec §4.7, A-12); ``eta = 0`` selects ``sign(s)``.
+
+Anti-windup [ADD, spec §2.7, A-3], active when the controller is given ``thrust_max_N``
+(the motors saturate): T is clamped to ``[r, 1 - r] * thrust_max_N`` (``r`` =
+``thrust_reserve_fraction``, leaving every motor a torque margin), ``phi_des`` and
+``theta_des`` to the tilt limit, and each torque to what the motors can produce at the
+current T and yaw torque (every allocated force (M3) within ``[0, F_max]``); while a state
+sits on a bound its derivative is zeroed if it points outward (conditional integration),
+and a clamped ``Tdot``, ``phidot_des``, ``thetadot_des`` is what the later laws see. With
+ideal actuators (the thesis, the default) nothing is clamped.
+
+Gains default to spec §10.1. Floats (one vehicle) or numpy arrays of shape (N,) (a batch).
+Pure: no I/O, no clocks.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Optional
+
+import numpy as np
+
+from mavquad._xp import backend
+from mavquad.control.smc import check_gains, switch, triple
+from mavquad.control.types import AttitudeTarget, Reference, State, Wrench
+from mavquad.frames import (body_rates_from_euler_rates, euler_from_quaternion, euler_rates_from_body_rates,
+                            quaternion_from_euler)
+from mavquad.vehicle import QuadrotorParams
+
+
+@dataclass(frozen=True)
+class HOSMCGains:
+    """Spec §10.1, named by role (spec A-31); per axis (x, y, z) and per (phi, theta, psi).
+
+    Thesis labels: position channels (15)–(20): ``k_S`` = K1 (on S) [1/s^2], ``k_sgnS`` =
+    K2 (on sw(S)) [m/s^3], ``k_sgnSd`` = K3 (on sw(dS/dt)) [m/s^3], ``k_Sd`` = K4 (on
+    dS/dt) [1/s]. Attitude channels (22)–(26) swap the indices: ``k_S`` = K1, ``k_sgnS``
+    = K2 [rad/s^3], ``k_Sd`` = K3 (on dS/dt), ``k_sgnSd`` = K4 (on sw(dS/dt)).
+    ``eta_*``: boundary layers of sat (units of the surface); 0 selects sign().
+    """
+
+    lambda_pos: tuple = (1.0, 1.0, 1.0)  # lambda_x, lambda_y, lambda_z [1/s]
+    k_S_pos: tuple = (40.0, 40.0, 40.0)
+    k_sgnS_pos: tuple = (1.0, 1.0, 1.0)
+    k_sgnSd_pos: tuple = (0.5, 0.5, 0.5)
+    k_Sd_pos: tuple = (6.0, 6.0, 6.0)
+    eta_S_pos: tuple = (0.05, 0.05, 0.05)  # [m/s]
+    eta_Sd_pos: tuple = (0.05, 0.05, 0.05)  # [m/s^2]
+    lambda_att: tuple = (20.0, 20.0, 5.0)  # lambda_phi, lambda_theta, lambda_psi [1/s]
+    k_S_att: tuple = (1600.0, 1600.0, 100.0)
+    k_sgnS_att: tuple = (2.0, 2.0, 0.5)
+    k_Sd_att: tuple = (80.0, 80.0, 20.0)
+    k_sgnSd_att: tuple = (1.0, 1.0, 0.5)
+    eta_S_att: tuple = (0.05, 0.05, 0.05)  # [rad/s]
+    eta_Sd_att: tuple = (0.05, 0.05, 0.05)  # [rad/s^2]
+    # Anti-windup (only with saturating motors, i.e. thrust_max_N given):
+    max_tilt_deg: float = 35.0
+    max_attitude_lead_deg: float = 10.0  # |phi_des - phi|, |theta_des - theta| bound
+    max_attitude_rate_deg_s: float = 60.0  # |phidot_des|, |thetadot_des| bound
+    thrust_reserve_fraction: float = 0.1
+    yaw_margin_fraction: float = 0.2  # share of the motors' margin the yaw torque may use
+
+    def __post_init__(self) -> None:
+        check_gains(self, "HOSMC")
+        if not 0 < self.max_tilt_deg < 90:
+            raise ValueError(f"max_tilt_deg must be in (0, 90), got {self.max_tilt_deg}")
+        if not 0 <= self.thrust_reserve_fraction < 0.5:
+            raise ValueError(f"thrust_reserve_fraction must be in [0, 0.5), got {self.thrust_reserve_fraction}")
+        if not 0 <= self.yaw_margin_fraction <= 1:
+            raise ValueError(f"yaw_margin_fraction must be in [0, 1], got {self.yaw_margin_fraction}")
+
+
+def _hold(x, xdot, lo, hi, xp):
+    """Conditional integration: zero a derivative that pushes a state further past a bound."""
+    return xp.where(((x >= hi) & (xdot > 0.0)) | ((x <= lo) & (xdot < 0.0)), 0.0 * xdot, xdot)
+
+
+class HOSMCController:
+    """Design I (spec §4): ``update`` returns a Wrench of the integrated inputs; the two parts
+    are separable (``position_loop`` -> T and desired attitude, ``attitude_loop`` -> torques).
+
+    ``thrust_max_N``: the collective-thrust limit of saturating motors (switches the
+    anti-windup on); ``None`` for the thesis's ideal actuators.
+    """
+
+    name = "hosmc"
+    interfaces = ("direct", "attitude", "rates")
+    telemetry_needs = ("position", "velocity", "attitude", "body_rates", "acceleration", "angular_acceleration")
+
+    def __init__(self, params: QuadrotorParams, gains: HOSMCGains = HOSMCGains(),
+                 thrust_max_N: Optional[float] = None) -> None:
+        self.params = params
+        self.gains = gains
+        self.thrust_max_N = thrust_max_N
+        g = gains
+        self._pos = tuple(triple(v) for v in (g.lambda_pos, g.k_S_pos, g.k_sgnS_pos, g.k_sgnSd_pos, g.k_Sd_pos,
+                                              g.eta_S_pos, g.eta_Sd_pos))
+        self._att = tuple(triple(v) for v in (g.lambda_att, g.k_S_att, g.k_sgnS_att, g.k_Sd_att, g.k_sgnSd_att,
+                                              g.eta_S_att, g.eta_Sd_att))
+        self._tilt_max = math.radians(g.max_tilt_deg)
+        self._lead_max = math.radians(g.max_attitude_lead_deg)
+        self._rate_max = math.radians(g.max_attitude_rate_deg_s)
+        if thrust_max_N is not None:
+            r = g.thrust_reserve_fraction
+            self._t_bounds = (r * thrust_max_N, (1.0 - r) * thrust_max_N)
+        self.reset(None, 0.0)
+
+    def reset(self, state: Optional[State], t: float) -> None:
+        """Integrator states (spec §4.6, A-13): T = m g, desired angles = measured, torques 0."""
+        zero = 0.0 * state.position_m[0] if state is not None else 0.0
+        self.T = zero + self.params.mass_kg * self.params.g_m_s2
+        phi0, theta0 = (state.euler_rad[0], state.euler_rad[1]) if state is not None else (zero, zero)
+        self.phi_des, self.theta_des = zero + phi0, zero + theta0
+        self.tau_phi = self.tau_theta = self.tau_psi = zero
+        self.Tdot = self.phidot_des = self.thetadot_des = zero
+        self.taudot_phi = self.taudot_theta = self.taudot_psi = zero
+        self._t_prev_pos = self._t_prev_att = t
+        self._surf = dict.fromkeys(("S_x", "Sd_x", "S_y", "Sd_y", "S_z", "Sd_z",
+                                    "S_phi", "Sd_phi", "S_theta", "Sd_theta", "S_psi", "Sd_psi"), zero)
+
+    # -- logging --------------------------------------------------------------------------
+    def lyapunov_z(self):
+        """Eq (13) of the altitude channel at the last update.
+
+        ``L = 1/2 K_z1 S_z^2 + K_z2 |S_z| + 1/2 (dS_z/dt)^2`` with sign(); with sat (eta > 0)
+        the middle term is ``K_z2 (|S| - eta ln(1 + |S|/eta))``, whose derivative is
+        ``K_z2 sat(S) dS/dt`` (so that (14)–(16) hold with sat in place of sign).
+        """
+        k1, k2, eta = self._pos[1][2], self._pos[2][2], self._pos[5][2]
+        s, sd = self._surf["S_z"], self._surf["Sd_z"]
+        a = abs(s) if not isinstance(s, np.ndarray) else np.abs(s)
+        log = np.log1p if isinstance(s, np.ndarray) else math.log1p
+        middle = a - eta * log(a / eta) if eta > 0.0 else a
+        return 0.5 * k1 * s * s + k2 * middle + 0.5 * sd * sd
+
+    def internals(self) -> dict:
+        """Sliding surfaces, integrated states and L_z (13) of the last update (names <= 10 chars)."""
+        out = dict(self._surf)
+        out.update(T=self.T, phi_des=self.phi_des, theta_des=self.theta_des, tau_phi=self.tau_phi,
+                   tau_theta=self.tau_theta, tau_psi=self.tau_psi, Tdot=self.Tdot, phidot_des=self.phidot_des,
+                   thetadot_d=self.thetadot_des, L_z=self.lyapunov_z())
+        return out
+
+    # -- position part: (9)-(20) ---------------------------------------------------------
+    def _position(self, t: float, state: State, ref: Reference, xp):
+        (lam_x, lam_y, lam_z), (kx1, ky1, kz1), (kx2, ky2, kz2), (kx3, ky3, kz3), (kx4, ky4, kz4), \
+            (nsx, nsy, nsz), (ndx, ndy, ndz) = self._pos
+        m, g = self.params.mass_kg, self.params.g_m_s2
+        acc = state.acceleration_m_s2
+        if acc is None:
+            raise ValueError("the HOSMC needs the measured acceleration (State.acceleration_m_s2)")
+        limits = self.thrust_max_N is not None
+        if limits:
+            t_lo, t_hi = self._t_bounds
+            tilt = self._tilt_max
+        # Integrate the position-part states with the derivatives of the previous call (Fig. 2).
+        dt = t - self._t_prev_pos
+        self._t_prev_pos = t
+        if dt > 0.0:
+            self.T = self.T + dt * self.Tdot
+            self.phi_des = self.phi_des + dt * self.phidot_des
+            self.theta_des = self.theta_des + dt * self.thetadot_des
+        phi, theta, psi = state.euler_rad
+        if limits:
+            # Clamp the integrated inputs: T to its range, the desired angles to the tilt
+            # limit and to a band around the achieved attitude (tracking anti-windup of the
+            # cascade: the desired attitude cannot run away from a torque-limited vehicle).
+            lead = self._lead_max
+            self.T = xp.clip(self.T, t_lo, t_hi)
+            self._phi_lo, self._phi_hi = xp.clip(phi - lead, -tilt, tilt), xp.clip(phi + lead, -tilt, tilt)
+            self._theta_lo, self._theta_hi = xp.clip(theta - lead, -tilt, tilt), xp.clip(theta + lead, -tilt, tilt)
+            self.phi_des = xp.clip(self.phi_des, self._phi_lo, self._phi_hi)
+            self.theta_des = xp.clip(self.theta_des, self._theta_lo, self._theta_hi)
+        T = self.T
+        x, y, z = state.position_m
+        vx, vy, vz = state.velocity_m_s
+        ax, ay, az = acc
+        rx, ry, rz = ref.position_m
+        rvx, rvy, rvz = ref.velocity_m_s
+        rax, ray, raz = ref.acceleration_m_s2
+        phidot, thetadot, _ = euler_rates_from_body_rates(phi, theta, *state.body_rates_rad_s)  # (6)
+        c_phi, s_phi = xp.cos(phi), xp.sin(phi)
+        c_th, s_th = xp.cos(theta), xp.sin(theta)
+        # x, y in the frame of the measured heading (A-11): (M2) holds there exactly.
+        c_psi, s_psi = xp.cos(psi), xp.sin(psi)
+        ex, ey = c_psi * (rx - x) + s_psi * (ry - y), -s_psi * (rx - x) + c_psi * (ry - y)
+        evx = c_psi * (rvx - vx) + s_psi * (rvy - vy)
+        evy = -s_psi * (rvx - vx) + c_psi * (rvy - vy)
+        eax = c_psi * (rax - ax) + s_psi * (ray - ay)
+        eay = -s_psi * (rax - ax) + c_psi * (ray - ay)
+        rax_h, ray_h = c_psi * rax + s_psi * ray, -s_psi * rax + c_psi * ray
+        T_div = xp.maximum(T, 1e-3 * m * g)  # (18), (20) divide by T (kept > 0, spec A-13)
+
+        # Altitude channel.
+        S_z = (rvz - vz) + lam_z * (rz - z)  # (9)
+        Sd_z = (raz - az) + lam_z * (rvz - vz)  # (10), measured Vzdot (A-7)
+        zddot_model = -g + (T / m) * c_th * c_phi  # model acceleration in (15) (A-8)
+        Tdot = m / (c_phi * c_th) * (T * thetadot * s_th * c_phi / m + T * phidot * c_th * s_phi / m  # (15) [CORR C-1]
+                                     + lam_z * (raz - zddot_model)
+                                     + kz1 * S_z + kz2 * switch(S_z, nsz, xp) + kz3 * switch(Sd_z, ndz, xp)
+                                     + kz4 * Sd_z)  # (Vzddot_des = 0)
+        if limits:
+            Tdot = _hold(T, Tdot, t_lo, t_hi, xp)
+
+        # x channel (pitch).
+        S_x = evx + lam_x * ex  # (17)
+        Sd_x = eax + lam_x * evx  # (17), dS_x/dt with the measured acceleration
+        xddot_model = (T / m) * c_phi * s_th
+        thetadot_des = m / (T_div * c_phi * c_th) * (  # (18)
+            -Tdot * c_phi * s_th / m - T * (-s_phi) * phidot * s_th / m
+            + lam_x * (rax_h - xddot_model)
+            + kx1 * S_x + kx2 * switch(S_x, nsx, xp) + kx3 * switch(Sd_x, ndx, xp) + kx4 * Sd_x)
+
+        # y channel (roll).
+        S_y = evy + lam_y * ey  # (19)
+        Sd_y = eay + lam_y * evy  # (19), dS_y/dt with the measured acceleration
+        yddot_model = -(T / m) * s_phi
+        phidot_des = m / (T_div * c_phi) * (  # (20)
+            -Tdot * s_phi / m - lam_y * (ray_h - yddot_model) - ky1 * S_y
+            - ky2 * switch(S_y, nsy, xp) - ky3 * switch(Sd_y, ndy, xp) - ky4 * Sd_y)
+        if limits:
+            rate = self._rate_max
+            thetadot_des = _hold(self.theta_des, xp.clip(thetadot_des, -rate, rate), self._theta_lo, self._theta_hi, xp)
+            phidot_des = _hold(self.phi_des, xp.clip(phidot_des, -rate, rate), self._phi_lo, self._phi_hi, xp)
+
+        self.Tdot, self.thetadot_des, self.phidot_des = Tdot, thetadot_des, phidot_des
+        s = self._surf
+        s["S_x"], s["Sd_x"], s["S_y"], s["Sd_y"], s["S_z"], s["Sd_z"] = S_x, Sd_x, S_y, Sd_y, S_z, Sd_z
+        return T, self.phi_des, self.theta_des, ref.yaw_rad, phidot_des, thetadot_des
+
+    # -- attitude part: (21)-(26) --------------------------------------------------------
+    def _torque_bounds(self, T, tau_psi, xp):
+        """Largest |tau| per axis keeping every force (M3) in [0, F_max] at thrust T [ADD]."""
+        p = self.params
+        f_max, l, c = p.motor_force_max_N, p.arm_length_m, p.yaw_moment_ratio_m
+        a = 0.25 * T
+        margin = xp.maximum(xp.minimum(a, f_max - a), 0.0)
+        psi_max = 4.0 * c * self.gains.yaw_margin_fraction * margin
+        y = xp.clip(tau_psi, -psi_max, psi_max) / (4.0 * c)
+        phi_max = 2.0 * l * xp.maximum(xp.minimum(a + y, f_max - a - y), 0.0)  # motors 2, 4
+        theta_max = 2.0 * l * xp.maximum(xp.minimum(a - y, f_max - a + y), 0.0)  # motors 1, 3
+        return phi_max, theta_max, psi_max
+
+    def _attitude(self, t: float, state: State, T, phi_des, theta_des, psi_des, phidot_des, thetadot_des, xp):
+        (lam_phi, lam_theta, lam_psi), (k1f, k1t, k1p), (k2f, k2t, k2p), (k3f, k3t, k3p), (k4f, k4t, k4p), \
+            (nsf, nst, nsp), (ndf, ndt, ndp) = self._att
+        p_ = self.params
+        ixx, iyy, izz = p_.Ixx_kg_m2, p_.Iyy_kg_m2, p_.Izz_kg_m2
+        limits = self.thrust_max_N is not None
+        alpha = state.angular_acceleration_rad_s2
+        if alpha is None:
+            raise ValueError("the HOSMC needs the measured angular acceleration (State.angular_acceleration_rad_s2)")
+        dt = t - self._t_prev_att
+        self._t_prev_att = t
+        if dt > 0.0:
+            self.tau_phi = self.tau_phi + dt * self.taudot_phi
+            self.tau_theta = self.tau_theta + dt * self.taudot_theta
+            self.tau_psi = self.tau_psi + dt * self.taudot_psi
+        if limits:
+            bf, bt, bp = self._torque_bounds(T, self.tau_psi, xp)
+            self.tau_psi = xp.clip(self.tau_psi, -bp, bp)
+            self.tau_phi = xp.clip(self.tau_phi, -bf, bf)
+            self.tau_theta = xp.clip(self.tau_theta, -bt, bt)
+        tau_phi, tau_theta, tau_psi = self.tau_phi, self.tau_theta, self.tau_psi
+        pdot, qdot, rdot = alpha
+        phi, theta, psi = state.euler_rad
+        p, q, r = state.body_rates_rad_s
+        phidot, thetadot, psidot = euler_rates_from_body_rates(phi, theta, p, q, r)  # (6)
+        # Model angular accelerations, eq (2) without disturbance (A-8), also in the gyroscopic terms.
+        pdot_m = tau_phi / ixx + (iyy - izz) / ixx * q * r
+        qdot_m = tau_theta / iyy + (izz - ixx) / iyy * r * p
+        rdot_m = tau_psi / izz + (ixx - iyy) / izz * p * q
+        # Roll.
+        S_phi = (phidot_des - phidot) + lam_phi * (phi_des - phi)  # (21)
+        Sd_phi = (0.0 - pdot) + lam_phi * (phidot_des - phidot)  # dS_phi/dt, phiddot ~ pdot (measured)
+        taudot_phi = ixx * (-(qdot_m * r + q * rdot_m) * (iyy - izz) / ixx  # (22), phidddot_des = 0
+                            + lam_phi * (0.0 - pdot_m)  # (phiddot_des = 0)
+                            + k1f * S_phi + k2f * switch(S_phi, nsf, xp) + k3f * Sd_phi + k4f * switch(Sd_phi, ndf, xp))
+        # Pitch.
+        S_theta = (thetadot_des - thetadot) + lam_theta * (theta_des - theta)  # (23)
+        Sd_theta = (0.0 - qdot) + lam_theta * (thetadot_des - thetadot)
+        taudot_theta = iyy * (-(rdot_m * p + r * pdot_m) * (izz - ixx) / iyy  # (24)
+                              + lam_theta * (0.0 - qdot_m)
+                              + k1t * S_theta + k2t * switch(S_theta, nst, xp) + k3t * Sd_theta
+                              + k4t * switch(Sd_theta, ndt, xp))
+        # Yaw (psidot_des = 0).
+        e_psi = xp.wrap_pi(psi_des - psi)
+        S_psi = (0.0 - psidot) + lam_psi * e_psi  # (25)
+        Sd_psi = (0.0 - rdot) + lam_psi * (0.0 - psidot)
+        taudot_psi = izz * (-(pdot_m * q + p * qdot_m) * (ixx - iyy) / izz  # (26) [CORR C-2: K_psi2, K_psi4]
+                            + lam_psi * (0.0 - rdot_m)
+                            + k1p * S_psi + k2p * switch(S_psi, nsp, xp) + k3p * Sd_psi + k4p * switch(Sd_psi, ndp, xp))
+        if limits:
+            taudot_phi = _hold(tau_phi, taudot_phi, -bf, bf, xp)
+            taudot_theta = _hold(tau_theta, taudot_theta, -bt, bt, xp)
+            taudot_psi = _hold(tau_psi, taudot_psi, -bp, bp, xp)
+        self.taudot_phi, self.taudot_theta, self.taudot_psi = taudot_phi, taudot_theta, taudot_psi
+        s = self._surf
+        s["S_phi"], s["Sd_phi"], s["S_theta"], s["Sd_theta"], s["S_psi"], s["Sd_psi"] = \
+            S_phi, Sd_phi, S_theta, Sd_theta, S_psi, Sd_psi
+        return tau_phi, tau_theta, tau_psi
+
+    # -- the contract -------------------------------------------------------------------
+    def update(self, t: float, state: State, reference: Reference) -> Wrench:
+        """Direct mode: the integrated T [N] and torques tau [N m] (U_phi = tau_phi, ...)."""
+        xp = backend(state.position_m[0])
+        T, phi_d, theta_d, psi_d, phidot_d, thetadot_d = self._position(t, state, reference, xp)
+        return Wrench(T, self._attitude(t, state, T, phi_d, theta_d, psi_d, phidot_d, thetadot_d, xp))
+
+    def position_loop(self, t: float, state: State, reference: Reference) -> AttitudeTarget:
+        """Offboard ``attitude`` interface: T and the integrated desired attitude, with the
+        desired angle rates (18), (20) as the body-rate feed-forward."""
+        xp = backend(state.position_m[0])
+        T, phi_d, theta_d, psi_d, phidot_d, thetadot_d = self._position(t, state, reference, xp)
+        rates = body_rates_from_euler_rates(phi_d, theta_d, phidot_d, thetadot_d, 0.0 * phidot_d)
+        return AttitudeTarget(T, quaternion_from_euler(phi_d, theta_d, psi_d), rates)
+
+    def attitude_loop(self, t: float, state: State, target: AttitudeTarget) -> Wrench:
+        """The attitude part alone, (21)–(26): integrated torques that track ``target`` (its
+        body-rate feed-forward carries the desired angle rates)."""
+        xp = backend(state.position_m[0])
+        phi_d, theta_d, psi_d = euler_from_quaternion(*target.attitude_q)
+        phidot_d, thetadot_d, _ = euler_rates_from_body_rates(phi_d, theta_d, *target.body_rates_ff_rad_s)
+        torque = self._attitude(t, state, target.thrust_N, phi_d, theta_d, psi_d, phidot_d, thetadot_d, xp)
+        return Wrench(target.thrust_N, torque)
