@@ -25,7 +25,8 @@ The format (thesis frame: world x east, y north, z up; SI units; times in second
     # thrust_to_weight, motor_time_constant_s
 
     [controller]
-    name = "pid"                 # required; one of CONTROLLERS (now: "pid")
+    name = "pid"                 # required; one of CONTROLLERS: "pid", "smc", "hosmc",
+                                 # "adaptive_pd" (Design II), "autotune_pd" (Design III)
     interface = "attitude"       # required; "direct" | "attitude" | "rates", and one the
                                  # controller supports (PIDController.interfaces)
     rate_hz = 250.0              # required, in (0, 1000]: setpoint / control rate
@@ -34,7 +35,8 @@ The format (thesis frame: world x east, y north, z up; SI units; times in second
 
     [controller.gains]           # optional; keys: fields of the controller's gain dataclass
     # kp_pos = [4.0, 4.0, 4.0]   # (PIDGains for "pid"); a per-axis field takes one number
-                                 # or an array of as many numbers as its default has
+                                 # or an array of as many numbers as its default has; a
+                                 # field that takes one or four (gamma_x) either
 
     [start]
     mode = "takeoff"             # required: "takeoff" (the autopilot takes off to altitude_m
@@ -89,6 +91,8 @@ from dataclasses import dataclass, field, fields, replace
 from pathlib import Path
 from typing import Any, Callable, Mapping, Optional, Union
 
+from mavquad.control.adaptive_pd import AdaptivePDController, AdaptivePDGains
+from mavquad.control.autotune_pd import AutotunePDController, AutotunePDGains
 from mavquad.control.hosmc import HOSMCController, HOSMCGains
 from mavquad.control.pid import PIDController, PIDGains
 from mavquad.control.smc import SMCController, SMCGains
@@ -148,10 +152,21 @@ def _make_hosmc(params: QuadrotorParams, gains: HOSMCGains, thrust_max_N: Option
     return HOSMCController(params, gains, thrust_max_N=thrust_max_N)
 
 
+def _make_adaptive(cls):
+    def factory(params: QuadrotorParams, gains, thrust_max_N: Optional[float] = None,
+                adaptation_freeze_s: Optional[float] = None):
+        return cls(params, gains, thrust_max_N=thrust_max_N, adaptation_freeze_s=adaptation_freeze_s)
+    return factory
+
+
 CONTROLLERS: dict = {
     "pid": ControllerEntry("pid", PIDGains, tuple(PIDController.interfaces), _make_pid),
     "smc": ControllerEntry("smc", SMCGains, tuple(SMCController.interfaces), _make_smc),
     "hosmc": ControllerEntry("hosmc", HOSMCGains, tuple(HOSMCController.interfaces), _make_hosmc),
+    "adaptive_pd": ControllerEntry("adaptive_pd", AdaptivePDGains, tuple(AdaptivePDController.interfaces),
+                                   _make_adaptive(AdaptivePDController), adaptive=True),
+    "autotune_pd": ControllerEntry("autotune_pd", AutotunePDGains, tuple(AutotunePDController.interfaces),
+                                   _make_adaptive(AutotunePDController), adaptive=True),
 }
 
 
@@ -565,9 +580,16 @@ def _parse_gains(t: _Table, entry: ControllerEntry):
     g = _Table(t.source, "controller.gains", t.data["gains"], valid,
                f"gains of controller {entry.name!r} ({cls.__name__})")
     kw = {}
+    one_or_more = {f.name for f in fields(cls) if f.type in ("object", object)}  # a number, or one per element
     for k, v in g.data.items():
         default = getattr(defaults, k)
-        if isinstance(default, tuple):
+        if isinstance(default, bool):
+            kw[k] = g.boolean(k, default)
+        elif isinstance(default, str):
+            kw[k] = g.string(k)
+        elif k in one_or_more and isinstance(v, list):
+            kw[k] = g.vector(k, len(v))
+        elif isinstance(default, tuple):
             n = len(default)
             if isinstance(v, (list, tuple)):
                 kw[k] = g.vector(k, n)

@@ -18,7 +18,8 @@ MPC_THR_HOVER) or ArduPilot (GUIDED with GUID_OPTIONS bit 3, MOT_THST_HOVER; see
 ``link/ardupilot.py``, not yet flown against a real ArduCopter from this code).
 
 Safety (every step): telemetry older than ``telemetry_timeout_s``, a position outside the
-geofence box around the offboard origin, or any exception → control handed back (Hold, or
+geofence box around the offboard origin, a measured tilt beyond ``max_attitude_deg`` (loss of
+control), or any exception → control handed back (Hold, or
 Land if ``on_abort="land"``) and said so; setpoints are limited to ``max_tilt_deg`` and
 ``max_thrust_norm`` before they are sent.
 """
@@ -59,12 +60,15 @@ class Safety:
     max_tilt_deg: float = 35.0
     max_thrust_norm: float = 0.9
     telemetry_timeout_s: float = 0.5
+    # Measured tilt beyond this is a loss of control (PX4's failure detector FD_FAIL_R/P: 60°):
+    # hand back rather than fly a flipped or crashed vehicle to the end of the mission.
+    max_attitude_deg: float = 60.0
     on_abort: str = "hold"  # "hold" or "land"
 
     def __post_init__(self) -> None:
         if self.on_abort not in ("hold", "land"):
             raise ValueError(f"on_abort must be 'hold' or 'land', got {self.on_abort!r}")
-        for name in ("geofence_m", "max_tilt_deg", "max_thrust_norm", "telemetry_timeout_s"):
+        for name in ("geofence_m", "max_tilt_deg", "max_thrust_norm", "telemetry_timeout_s", "max_attitude_deg"):
             v = getattr(self, name)
             if not (math.isfinite(v) and v > 0):
                 raise ValueError(f"safety {name} must be a positive number, got {v!r}")
@@ -284,6 +288,11 @@ class Offboard:
         if any(abs(v) > fence for v in state.position_m):
             raise SafetyAbort(f"geofence: {tuple(round(v, 2) for v in state.position_m)} m is outside the "
                               f"{fence:g} m box around the offboard origin")
+        phi, theta, _ = state.euler_rad
+        tilt_deg = math.degrees(math.acos(max(-1.0, min(1.0, math.cos(phi) * math.cos(theta)))))
+        if tilt_deg > self.safety.max_attitude_deg:
+            raise SafetyAbort(f"loss of control: the vehicle is tilted {tilt_deg:.0f}°, beyond "
+                              f"{self.safety.max_attitude_deg:g}° (as PX4's failure detector FD_FAIL_R/P)")
         target = self.controller.position_loop(state.t_s, state, reference)
         target = self._limit(target)
         if self.interface == "rates":

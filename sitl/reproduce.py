@@ -4,7 +4,9 @@ Every (scenario, controller) run is built FROM a mission file of ``missions/thes
 (``mavquad.mission.load_mission`` and ``sitl.direct.scenario_from_mission``, the conversion
 ``mavquad sim --mission`` makes) and goes through :func:`run_mission`, whose ``via``
 argument selects how it is flown: ``"direct"`` (the in-process runner, the thesis's ideal
-setting) is the one implemented here. The runs are spread over worker processes; each
+setting) or ``"mavlink"`` (the bridge and the embedded SITL in lockstep, as ``mavquad fly``;
+``reproduce_design1(via="mavlink")`` flies every run both ways, MAVLink in each interface the
+controller supports, and the table puts them side by side). The runs are spread over worker processes; each
 worker computes the metrics (``mavquad.metrics``) and writes its figures (the thesis's
 Figures 3–14); :func:`design1_checks` evaluates the spec §9 "Proposed check" of every D1
 row on the metrics; :func:`write_report` writes ``design1.md`` and ``design1.json``.
@@ -29,7 +31,9 @@ import numpy as np
 
 #: The thesis missions (repository checkout; the package is installed editable).
 MISSIONS_DIR = Path(__file__).resolve().parents[1] / "missions" / "thesis"
-VIAS = ("direct",)
+VIAS = ("direct", "mavlink")
+#: The offboard interfaces a MAVLink run flies, each where the controller supports it.
+MAVLINK_INTERFACES = ("attitude", "rates")
 SETTLE_TIME_S = 10.0  # spec §9: "max dev" is over t >= 10 s
 CONTROLLER_ORDER = ("hosmc", "smc", "pid")
 
@@ -110,9 +114,25 @@ def run_mission(mission, via: str = "direct", saturate: Optional[bool] = None):
     ``via``: ``"direct"`` flies the mission's controller in-process on the thesis physics
     (``sitl.direct.fly`` on ``scenario_from_mission``: start hovering at the origin, the
     mission's actuators unless ``saturate`` overrides them).
+    ``"mavlink"`` flies it as ``mavquad fly`` does: the bridge, MAVLink bytes over the loopback
+    link, the embedded SITL in lockstep (takeoff under the autopilot, the mission relative to
+    where offboard control begins, the SITL's saturating, lagging motors whatever ``saturate``
+    says), in the mission's interface, with SERVO_OUTPUT_RAW at the control rate so that the
+    motor forces (chattering, effort) are measured at every step. A safety abort (geofence,
+    tilt, link) is a status "aborted" with no record.
     """
     if via not in VIAS:
         raise ValueError(f"via {via!r} is not available; choose from {', '.join(VIAS)}")
+    if via == "mavlink":
+        from mavquad.link.connection import LinkError
+        from mavquad.offboard import SafetyAbort
+        from sitl.embedded import fly_embedded
+
+        try:
+            record, _ = fly_embedded(mission, servo_output_hz=mission.controller.rate_hz)
+        except (LinkError, SafetyAbort) as e:
+            return None, "aborted", str(e)
+        return record, "completed", ""
     from sitl.direct import fly, scenario_from_mission
 
     scenario, controller = scenario_from_mission(mission, saturate=saturate)
@@ -145,24 +165,35 @@ def _motor_speed_windows(record, windows=((10.0, 30.0), (40.0, 43.0), (50.0, 60.
     return out
 
 
+_METRIC_KEYS = ("max_deviation_axis_m", "max_deviation_m", "rms_error_axis_m", "rms_error_m", "final_error_m",
+                "settling_time_s", "chattering_n_per_s", "chattering_total_n_per_s", "control_effort_N2s",
+                "max_tilt_deg", "min_motor_force_N", "max_motor_force_N", "negative_force_fraction")
+
+
 def run_metrics(record, status: str, reason: str, mission) -> dict:
-    """The table's metrics of one run (units in the names; lengths in metres)."""
+    """The table's metrics of one run (units in the names; lengths in metres). ``record`` None
+    (an aborted MAVLink run): every number None."""
     from mavquad.metrics import chattering_window, flight_metrics
 
-    m = flight_metrics(record, settle_time_s=SETTLE_TIME_S)
-    keep = ("max_deviation_axis_m", "max_deviation_m", "rms_error_axis_m", "rms_error_m", "final_error_m",
-            "settling_time_s", "chattering_n_per_s", "chattering_total_n_per_s", "control_effort_N2s",
-            "max_tilt_deg", "min_motor_force_N", "max_motor_force_N", "negative_force_fraction")
-    out = {k: m[k] for k in keep}
-    out["chattering_10_30_n_per_s"] = chattering_window(record, 10.0, 30.0)
+    if record is None:
+        out = {k: None for k in _METRIC_KEYS}
+        out["max_deviation_axis_m"] = out["rms_error_axis_m"] = [None, None, None]
+        out["chattering_10_30_n_per_s"] = None
+        out["all_finite"] = False
+    else:
+        m = flight_metrics(record, settle_time_s=SETTLE_TIME_S)
+        out = {k: m[k] for k in _METRIC_KEYS}
+        out["chattering_10_30_n_per_s"] = chattering_window(record, 10.0, 30.0)
+        out["all_finite"] = bool(np.isfinite(record.position_m).all() and np.isfinite(record.motor_forces_N).all())
     out["status"], out["reason"] = status, reason
-    out["all_finite"] = bool(np.isfinite(record.position_m).all() and np.isfinite(record.motor_forces_N).all())
     out["mission"] = Path(mission.source).name
     out["controller"] = mission.controller.name
     out["rate_hz"] = mission.controller.rate_hz
     out["wind"] = mission.sitl.wind
-    out["dt_s"] = record.meta.get("dt_s")
-    out["saturate"] = record.meta.get("saturate")
+    out["interface"] = mission.controller.interface
+    meta = record.meta if record is not None else {}
+    out["dt_s"] = meta.get("dt_s")
+    out["saturate"] = meta.get("saturate")
     out["gains"] = {k: (list(v) if isinstance(v, tuple) else v) for k, v in asdict(mission.controller.gains).items()}
     if mission.sitl.wind == "case1":
         out["motor_speed_windows"] = _motor_speed_windows(record)
@@ -222,13 +253,16 @@ def _job(args) -> tuple:
     """Worker: fly one run, compute its metrics, write its figures. Returns (key, metrics)."""
     run, via, missions_dir, out_dir, figures = args
     mission = load_run_mission(run, missions_dir)
+    via, _, interface = via.partition(":")  # "mavlink:rates": that interface instead of the mission's
+    if interface:
+        mission = replace(mission, controller=replace(mission.controller, interface=interface))
     record, status, reason = run_mission(mission, via=via, saturate=run.saturate)
     metrics = run_metrics(record, status, reason, mission)
     metrics["via"] = via
-    if out_dir is not None:
+    if out_dir is not None and record is not None:
         for name, kind, title in figures:
             _write_figure(record, kind, Path(out_dir) / "figures" / name, title)
-    return run.key, metrics
+    return (_mavlink_key(run), f"{via}:{interface}") if interface else (run.key, via), metrics
 
 
 # ---------------------------------------------------------------------------------------------
@@ -256,21 +290,46 @@ def reproduce_design1(out_dir: Optional[Path] = None, via: str = "direct", jobs:
             r = next(r for r in chosen[sid][1] if r.label == label)
             num = name[3:5]
             figs[r.key].append((name, kind, f"{label}, {sid}" + (f" (thesis Fig. {int(num)})" if num.isdigit() else "")))
-    # Longest first, so the pool's tail is short.
+    # Longest first, so the pool's tail is short. Direct runs always (the thesis's setting,
+    # and the checks); with via "mavlink" each run also through the bridge in every interface
+    # its controller supports, MAVLink figures left out (the direct ones are the thesis's).
     order = sorted(runs, key=lambda k: -_duration(runs[k], missions_dir))
-    args = [(runs[k], via, Path(missions_dir), out_dir, figs[k]) for k in order]
+    args = [(runs[k], "direct", Path(missions_dir), out_dir, figs[k]) for k in order]
+    if via == "mavlink":
+        mavlink_runs = {_mavlink_key(r): r for r in runs.values()}  # saturate: the SITL's own
+        for k in sorted(mavlink_runs, key=lambda k: -_duration(mavlink_runs[k], missions_dir)):
+            r = mavlink_runs[k]
+            for itf in _interfaces(r, missions_dir):
+                args.insert(0, (r, f"mavlink:{itf}", Path(missions_dir), None, []))
     n_jobs = jobs if jobs is not None else min(4, os.cpu_count() or 1)
     if n_jobs <= 1:
         results = dict(map(_job, args))
     else:
         with ProcessPoolExecutor(max_workers=n_jobs) as pool:
             results = dict(pool.map(_job, args))
-    scen = {sid: {r.label: results[r.key] for r in rs} for sid, (_, rs) in chosen.items()}
+    scen = {sid: {r.label: dict(results[(r.key, "direct")]) for r in rs} for sid, (_, rs) in chosen.items()}
+    if via == "mavlink":
+        for sid, (_, rs) in chosen.items():
+            for r in rs:
+                scen[sid][r.label]["mavlink"] = {
+                    itf: results[(_mavlink_key(r), f"mavlink:{itf}")] for itf in MAVLINK_INTERFACES
+                    if (_mavlink_key(r), f"mavlink:{itf}") in results}
     out = {"scenarios": scen, "descriptions": {sid: d for sid, (d, _) in chosen.items()},
            "via": via, "settle_time_s": SETTLE_TIME_S}
     out["checks"] = design1_checks(scen)
     out["runtime_s"] = time.perf_counter() - t0
     return out
+
+
+def _mavlink_key(run: Run) -> tuple:
+    """A MAVLink run's identity: the SITL's motors always saturate, so ``saturate`` is moot."""
+    return (run.mission, run.spec10_gains)
+
+
+def _interfaces(run: Run, missions_dir: Path) -> tuple:
+    """The MAVLink interfaces ``run``'s controller supports, of MAVLINK_INTERFACES."""
+    mission = load_run_mission(run, missions_dir)
+    return tuple(i for i in MAVLINK_INTERFACES if i in mission.controller.entry.interfaces)
 
 
 def _duration(run: Run, missions_dir: Path) -> float:
@@ -384,11 +443,36 @@ def markdown_table(result: dict) -> str:
                          f"{_num(m['chattering_10_30_n_per_s'])} | {_num(m['control_effort_N2s'], 0)} | "
                          f"{_num(m['max_tilt_deg'], 1)} | `{m['mission']}` |")
         lines.append("")
+        if any("mavlink" in m for m in runs.values()):
+            lines += _mavlink_columns(runs)
     lines += ["## Spec §9 proposed checks", "", "| row | check | result |", "|---|---|---|"]
     for row, c in result["checks"].items():
         lines.append(f"| {row} | {c['check']} | {'pass' if c['passed'] else 'FAIL'} |")
     lines += ["", f"runtime {result['runtime_s']:.1f} s", ""]
     return "\n".join(lines)
+
+
+def _mavlink_columns(runs: dict) -> list:
+    """Direct and MAVLink (bridge + embedded SITL, lockstep) side by side for one scenario."""
+    lines = ["Direct vs through MAVLink (`mavquad fly`: takeoff under the autopilot, the SITL's PX4-like "
+             "inner loop, saturating motors with 20 ms lag; motor forces from SERVO_OUTPUT_RAW at the "
+             "control rate):", "",
+             "| controller | max dev x / y / z [cm]: direct | attitude | rates | chattering [N/s]: direct | "
+             "attitude | rates | MAVLink status |", "|---|---|---|---|---|---|---|---|"]
+    for label, m in runs.items():
+        ml = m.get("mavlink", {})
+
+        def dev(x):
+            return " / ".join(_cm(v) for v in x["max_deviation_axis_m"]) if x else "n/a"
+
+        def chat(x):
+            return _num(x["chattering_n_per_s"]) if x else "n/a"
+
+        status = "; ".join(f"{i}: {x['status']}" + (f" ({x['reason'][:60]})" if x.get("reason") else "")
+                           for i, x in ml.items()) or "n/a"
+        lines.append(f"| {label} | {dev(m)} | {dev(ml.get('attitude'))} | {dev(ml.get('rates'))} | {chat(m)} | "
+                     f"{chat(ml.get('attitude'))} | {chat(ml.get('rates'))} | {status} |")
+    return lines + [""]
 
 
 def _json_safe(v):

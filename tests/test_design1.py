@@ -178,4 +178,4 @@ def test_cli_reproduce_rejects_unknown_via(capsys):
     with pytest.raises(SystemExit):
         main(["reproduce", "design1", "--via", "carrier-pigeon"])
     with pytest.raises(ValueError, match="via"):
-        rep.run_mission(load_mission(rep.MISSIONS_DIR / "hosmc_waypoint.toml"), via="mavlink")
+        rep.run_mission(load_mission(rep.MISSIONS_DIR / "hosmc_waypoint.toml"), via="pigeon")

@@ -147,3 +147,24 @@ def test_servo_output_rate_is_asked_for_and_gives_motor_forces_every_step():
     assert all(0.0 <= f < THESIS_QUADROTOR.motor_force_max_N for f in forces)
     with pytest.raises(ValueError, match="servo_output_hz"):
         embedded(servo_output_hz=0.0)
+
+
+def test_loss_of_control_aborts_and_hands_back():
+    """A controller that rolls the vehicle over (measured tilt beyond max_attitude_deg) is stopped,
+    as PX4's failure detector would: control back to Hold, not a crash flown to the end."""
+    from mavquad.control.types import Wrench
+
+    class RollOver(PIDController):
+        def attitude_loop(self, t, state, target):
+            return Wrench(target.thrust_N, (0.2, 0.0, 0.0))  # a steady roll torque: it rolls over
+
+    with embedded(safety=Safety(max_tilt_deg=35.0, max_attitude_deg=50.0)) as ob:
+        ob.arm()
+        ob.takeoff(2.5)
+        ob.start(RollOver(THESIS_QUADROTOR, thrust_max_N=THESIS_QUADROTOR.thrust_max_N), interface="rates")
+        with pytest.raises(SafetyAbort, match="loss of control: the vehicle is tilted"):
+            ob.run(ob._hold_ref, 5.0)
+        ob.hand_back("loss of control")
+        assert px4.current_mode(ob.link) == "HOLD"
+    with pytest.raises(ValueError, match="max_attitude_deg"):
+        Safety(max_attitude_deg=0.0)
