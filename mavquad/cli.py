@@ -109,6 +109,7 @@ def build_parser() -> argparse.ArgumentParser:
     plot.add_argument("--json", action="store_true")
     plot.set_defaults(func=cmd_plot)
     _add_reproduce_parser(sub)
+    _add_study_parser(sub)
     return parser
 
 
@@ -122,8 +123,10 @@ def _add_reproduce_parser(sub) -> None:
     rep.add_argument("design", choices=("design1",), help="which design")
     rep.add_argument("--out", type=Path, default=Path("runs") / "design1", metavar="DIR",
                      help="write design1.md, design1.json and figures/ here (default runs/design1)")
-    rep.add_argument("--via", choices=("direct",), default="direct",
-                     help="how each mission is flown: direct = in-process on the thesis physics (default)")
+    rep.add_argument("--via", choices=("direct", "mavlink"), default="direct",
+                     help="how each mission is flown: direct = in-process on the thesis physics (default); "
+                          "mavlink = also through the bridge and the embedded SITL in lockstep, in each interface "
+                          "the controller supports (attitude, rates), side by side with direct (a few minutes)")
     rep.add_argument("--jobs", type=int, default=None, metavar="N",
                      help="worker processes (default: the CPU count, at most 4)")
     rep.add_argument("--json", action="store_true",
@@ -454,6 +457,51 @@ def _print_summary(m: dict, out: Optional[Path]) -> None:
     print(f"  chattering       {_fmt(m['chattering_n_per_s'], ' N/s', nd=2)}")
     if out is not None:
         print(f"  wrote {out}/ (record.csv, record.npz, metrics.json, figures)")
+
+
+def _add_study_parser(sub) -> None:
+    study = sub.add_parser(
+        "study", help="studies of the thesis designs (basin: Designs II/III from random coefficient sets)",
+        description="Studies of the thesis designs on the batch simulator (sitl/basin.py).")
+    studies = study.add_subparsers(dest="study", required=True, metavar="STUDY")
+    basin = studies.add_parser(
+        "basin", help="basin of attraction: random initial coefficient sets, with and without adaptation",
+        description="Draw N initial coefficient sets (Cx, Cy) (|C_i| log-uniform on [0.25, 4]; C1 and C2 each "
+                    "with the wrong sign with probability 0.25), fly each with the design's adaptation and "
+                    "with it frozen at 0 (the fixed PD of the initial set) on the batch simulator, and report "
+                    "the fractions that converge, oscillate or diverge (docs/design2_3.md).")
+    basin.add_argument("--design", type=int, required=True, metavar="2|3", help="Design II or Design III")
+    basin.add_argument("--samples", type=int, required=True, metavar="N", help="number of coefficient sets")
+    basin.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
+    basin.add_argument("--duration", type=_positive, default=None, metavar="S",
+                       help="flight time [s] (default: the thesis's, 60)")
+    basin.add_argument("--settle-window", type=_positive, default=10.0, metavar="S",
+                       help="converged = within 2 cm over the last S seconds (default 10)")
+    basin.add_argument("--out", type=Path, default=None, metavar="DIR", help="write basin.json and basin.png here")
+    basin.add_argument("--json", action="store_true", help="print the result as one JSON object")
+    basin.set_defaults(func=cmd_study)
+
+
+def cmd_study(args: argparse.Namespace) -> int:
+    from sitl.basin import basin_study, summary_text, write_outputs
+
+    if args.study != "basin":
+        raise ValueError(f"unknown study {args.study!r}")
+    if args.design not in (2, 3):
+        raise ValueError(f"--design must be 2 or 3, got {args.design}")
+    if args.samples <= 0:
+        raise ValueError(f"--samples must be >= 1, got {args.samples}")
+    result = basin_study(args.design, args.samples, seed=args.seed, duration_s=args.duration,
+                         settle_window_s=args.settle_window)
+    if args.out is not None:
+        write_outputs(result, args.out)
+    if args.json:
+        print(json.dumps(result))
+    else:
+        print(summary_text(result))
+        if args.out is not None:
+            print(f"  wrote {args.out}/ (basin.json, basin.png)")
+    return 0
 
 
 def main(argv: Optional[Sequence[str]] = None) -> int:

@@ -1,0 +1,381 @@
+"""Basin-of-attraction study of Designs II and III (issue #6; ``mavquad study basin``).
+
+The thesis claims that with the adaptation "a random set of coefficients" needs no manual
+tuning. This study measures it: draw N initial coefficient sets (Cx, Cy) from the documented
+distribution below, fly every set twice with :func:`sitl.direct.fly_batch` (one batch of N
+vehicles per mode), and classify each flight.
+
+**Modes.** ``adaptive``: the design's adaptation on (Design II (50)–(58), Design III
+(86)–(94)). ``fixed``: ``adaptation_freeze_s = 0`` (A8), i.e. the fixed PD (A4) of the
+initial coefficients. Same gains (default spec §10.4 / §10.5), same scenario.
+
+**Distribution** (:data:`DISTRIBUTION`, drawn per sample, x and y sets independent):
+
+* magnitudes ``|C_i|``, i = 1..4, log-uniform on [0.25, 4] (the thesis's cases use 0.3..3);
+* signs relative to the stable pattern of spec §8 (x: ``+ + + +``, y: ``− − + +``): C1 and C2
+  each get the *wrong* sign with probability 0.25, independently. These are the thesis's
+  wrong-sign coefficients (Design II Case III: Cx2 and Cy1). C3 and C4 keep their signs:
+  ``C4 > 0`` is no loss of generality (flipping all four signs leaves (49)/(54) and both
+  adaptation laws unchanged), and the thesis never flips C3.
+
+One coefficient set per sample; both axes of the sample are stable under §8 (Hurwitz) for
+about 7 % of draws (both axes need correct signs and ``|C2| C3 > |C1| C4``).
+
+**Outcomes** (``tol_m`` = 2 cm, ``settle_window_s`` = 10 s by default; T = the duration):
+
+* ``diverged``: the batch runner's divergence flag (tilt beyond 90°, an error over 100 m or a
+  non-finite state, checked every 10 ms) or a non-finite final or window error;
+* ``converged``: not diverged and the distance to the waypoint stays below ``tol_m`` over the
+  whole window ``[T − settle_window_s, T]`` (sampled at every controller call and at T);
+* ``oscillating``: neither (bounded in T but not settled inside ``tol_m``: a sustained or
+  growing oscillation, a slow drift, or a convergence still under way).
+
+Also recorded per sample: whether the initial set is Hurwitz on both axes (spec §8,
+:func:`mavquad.control.stability.coefficients_stable`) with the smaller margin, and for the
+adaptive mode the same for the final coefficients (NaN margin / ``False`` for a diverged
+flight, whose coefficients are not meaningful after the vehicle was frozen).
+
+Deterministic for a given seed (the runtime fields aside). Conditions otherwise those of
+spec §9: hover start at the origin, step waypoint, ideal actuators, no ground, RK4 at 1 ms,
+the controller every step.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import time
+from pathlib import Path
+from typing import Optional
+
+import numpy as np
+
+from mavquad.control.adaptive_pd import AdaptivePDController, AdaptivePDGains
+from mavquad.control.autotune_pd import AutotunePDController, AutotunePDGains
+from mavquad.control.stability import coefficients_stable
+from mavquad.vehicle import THESIS_QUADROTOR
+from sitl.direct import Scenario, Waypoint, fly_batch
+
+OUTCOMES = ("converged", "oscillating", "diverged")
+MODES = ("fixed", "adaptive")
+
+#: The sampling distribution of the initial coefficients (see the module docstring).
+DISTRIBUTION = {
+    "magnitude": "log-uniform",
+    "magnitude_range": (0.25, 4.0),
+    "stable_signs_x": (1, 1, 1, 1),
+    "stable_signs_y": (-1, -1, 1, 1),
+    "wrong_sign_probability": (0.25, 0.25, 0.0, 0.0),  # per coefficient C1..C4
+    "axes": "Cx and Cy drawn independently",
+    "description": ("|C_i| log-uniform on [0.25, 4] for i = 1..4 on each axis; signs from the spec §8 stable "
+                    "pattern (x: + + + +, y: - - + +) with C1 and C2 each flipped (wrong sign) with "
+                    "probability 0.25, independently; C3, C4 keep their signs (C4 > 0 without loss of "
+                    "generality); Cx and Cy independent"),
+}
+
+#: Per design: the thesis's waypoint and duration (spec §6.6, §7.3), controller and gains.
+DESIGNS = {
+    2: {"controller": AdaptivePDController, "gains": AdaptivePDGains, "waypoint": (0.5, 0.5, 0.5),
+        "duration_s": 60.0, "spec": "§6 (Design II), gains §10.4"},
+    3: {"controller": AutotunePDController, "gains": AutotunePDGains, "waypoint": (1.0, 1.0, 1.0),
+        "duration_s": 60.0, "spec": "§7 (Design III), gains §10.5"},
+}
+
+
+def draw_coefficients(samples: int, seed: int = 0) -> tuple:
+    """``(Cx, Cy)``, each an array of shape (samples, 4), from :data:`DISTRIBUTION`."""
+    rng = np.random.default_rng(seed)
+    lo, hi = DISTRIBUTION["magnitude_range"]
+    flip_p = np.asarray(DISTRIBUTION["wrong_sign_probability"], dtype=float)
+    out = []
+    for signs in (DISTRIBUTION["stable_signs_x"], DISTRIBUTION["stable_signs_y"]):
+        mag = np.exp(rng.uniform(math.log(lo), math.log(hi), size=(samples, 4)))
+        wrong = rng.random(size=(samples, 4)) < flip_p
+        out.append(mag * np.asarray(signs, dtype=float) * np.where(wrong, -1.0, 1.0))
+    return out[0], out[1]
+
+
+class _WindowTracker:
+    """Forwards to a batch controller and records, per vehicle, the largest distance to the
+    waypoint seen at the controller calls from ``t_from`` on (the settling window)."""
+
+    def __init__(self, inner, t_from: float) -> None:
+        self.inner = inner
+        self.name = inner.name
+        self.interfaces = inner.interfaces
+        self.telemetry_needs = inner.telemetry_needs
+        self.t_from = t_from
+        self.max_err2 = None
+
+    def reset(self, state, t):
+        self.inner.reset(state, t)
+        self.max_err2 = np.zeros(np.shape(state.position_m[0])) if state is not None else None
+
+    def update(self, t, state, ref):
+        if t >= self.t_from:
+            x, y, z = state.position_m
+            rx, ry, rz = ref.position_m
+            e2 = (x - rx) ** 2 + (y - ry) ** 2 + (z - rz) ** 2
+            # fmax would hide a NaN; a NaN error must show as NaN (diverged).
+            self.max_err2 = np.where(np.isnan(e2), np.nan, np.maximum(self.max_err2, e2))
+        return self.inner.update(t, state, ref)
+
+
+def _classify(diverged: np.ndarray, final_err: np.ndarray, window_max: np.ndarray, tol_m: float) -> np.ndarray:
+    """Outcome index into :data:`OUTCOMES` per vehicle (criteria in the module docstring)."""
+    bad = diverged | ~np.isfinite(final_err) | ~np.isfinite(window_max)
+    ok = ~bad & (window_max < tol_m) & (final_err < tol_m)
+    return np.where(bad, 2, np.where(ok, 0, 1))
+
+
+def _gains_dict(gains) -> dict:
+    d = {}
+    for f in dataclasses.fields(gains):
+        if f.name in ("Cx", "Cy"):
+            continue
+        v = getattr(gains, f.name)
+        d[f.name] = list(v) if isinstance(v, tuple) else v
+    return d
+
+
+def _fly_mode(design: int, gains, Cx: np.ndarray, Cy: np.ndarray, scenario: Scenario, waypoint,
+              window_s: float, tol_m: float, adaptive: bool) -> dict:
+    spec = DESIGNS[design]
+    n = Cx.shape[0]
+    g = dataclasses.replace(gains, Cx=tuple(Cx[:, i].copy() for i in range(4)),
+                            Cy=tuple(Cy[:, i].copy() for i in range(4)))
+    ctrl = spec["controller"](scenario.params, g, adaptation_freeze_s=None if adaptive else 0.0)
+    tracker = _WindowTracker(ctrl, scenario.duration_s - window_s)
+    t0 = time.perf_counter()
+    res = fly_batch(tracker, np.tile(np.asarray(waypoint, dtype=float), (n, 1)), scenario)
+    runtime = time.perf_counter() - t0
+    final_err = np.asarray(res.final_error_m, dtype=float)
+    with np.errstate(invalid="ignore"):
+        window_max = np.sqrt(tracker.max_err2)
+        window_max = np.where(np.isfinite(final_err), np.maximum(window_max, final_err), window_max)
+    outcome = _classify(res.diverged, final_err, window_max, tol_m)
+    Cx_f = np.column_stack([np.broadcast_to(np.asarray(c, dtype=float), (n,)) for c in ctrl.Cx])
+    Cy_f = np.column_stack([np.broadcast_to(np.asarray(c, dtype=float), (n,)) for c in ctrl.Cy])
+    with np.errstate(all="ignore"):
+        ok_f, margin_f = coefficients_stable(tuple(Cx_f.T), tuple(Cy_f.T), gains.Kx, gains.Ky,
+                                             scenario.params.g_m_s2)
+    dead = outcome == 2
+    ok_f = np.where(dead, False, ok_f)
+    margin_f = np.where(dead, np.nan, margin_f)
+    return {"outcome": outcome, "final_error_m": final_err, "window_max_error_m": window_max,
+            "diverged_at_s": np.asarray(res.diverged_at_s, dtype=float), "Cx_final": Cx_f, "Cy_final": Cy_f,
+            "final_hurwitz": np.asarray(ok_f, dtype=bool), "final_margin_1_s": np.asarray(margin_f, dtype=float),
+            "runtime_s": runtime}
+
+
+def _counts(outcome: np.ndarray, mask: Optional[np.ndarray] = None) -> dict:
+    o = outcome if mask is None else outcome[mask]
+    return {name: int(np.count_nonzero(o == i)) for i, name in enumerate(OUTCOMES)}
+
+
+def _fractions(counts: dict) -> dict:
+    n = sum(counts.values())
+    return {k: (v / n if n else None) for k, v in counts.items()}
+
+
+def _list(a) -> list:
+    """An array as JSON-ready nested lists (NaN/inf -> None)."""
+    a = np.asarray(a)
+    if a.dtype == bool:
+        return a.tolist()
+    return [_list(r) if np.ndim(r) else (float(r) if math.isfinite(float(r)) else None) for r in a]
+
+
+def basin_study(design: int, samples: Optional[int], seed: int = 0, duration_s: Optional[float] = None,
+                waypoint: Optional[tuple] = None, gains=None, coefficients: Optional[tuple] = None,
+                settle_window_s: float = 10.0, tol_m: float = 0.02, dt_s: float = 1e-3) -> dict:
+    """Run the basin-of-attraction study of Design ``design`` (2 or 3); returns a JSON-ready dict.
+
+    ``samples`` coefficient sets are drawn from :data:`DISTRIBUTION` with ``seed``, unless
+    ``coefficients = (Cx, Cy)`` (each (N, 4)) gives them (then ``samples`` may be None or must
+    be N). ``duration_s`` and ``waypoint`` default to the thesis's for the design (spec §6.6:
+    (0.5, 0.5, 0.5), §7.3: (1, 1, 1); 60 s). ``gains``: an ``AdaptivePDGains`` /
+    ``AutotunePDGains`` (its Cx, Cy are replaced by the samples); default §10.4 / §10.5.
+
+    Result keys: ``fractions`` and ``counts`` per mode (``fixed``, ``adaptive``),
+    ``by_initial_stability`` (initially Hurwitz or not × outcome, per mode), ``transitions``
+    (fixed outcome × adaptive outcome), ``final_hurwitz`` (adaptive mode, per outcome),
+    ``distribution``, ``criteria``, ``scenario``, ``gains``, ``seed``, ``runtime_s`` and the
+    per-sample data under ``per_sample``.
+    """
+    if isinstance(design, bool) or design not in DESIGNS:
+        raise ValueError(f"design must be 2 or 3, got {design!r}")
+    spec = DESIGNS[design]
+    if coefficients is not None:
+        Cx, Cy = (np.asarray(c, dtype=float) for c in coefficients)
+        if Cx.ndim != 2 or Cx.shape[1] != 4 or Cy.shape != Cx.shape or Cx.shape[0] < 1:
+            raise ValueError("coefficients must be (Cx, Cy), each of shape (N, 4) with N >= 1")
+        if not (np.all(np.isfinite(Cx)) and np.all(np.isfinite(Cy))):
+            raise ValueError("coefficients must be finite")
+        if samples is not None and samples != Cx.shape[0]:
+            raise ValueError(f"samples = {samples} but {Cx.shape[0]} coefficient sets were given")
+        samples = Cx.shape[0]
+        source = "given"
+    else:
+        if isinstance(samples, bool) or not isinstance(samples, (int, np.integer)) or samples <= 0:
+            raise ValueError(f"samples must be a positive integer, got {samples!r}")
+        Cx, Cy = draw_coefficients(int(samples), seed)
+        source = "drawn"
+    samples = int(samples)
+    duration_s = float(spec["duration_s"] if duration_s is None else duration_s)
+    waypoint = tuple(float(v) for v in (spec["waypoint"] if waypoint is None else waypoint))
+    if len(waypoint) != 3 or not all(math.isfinite(v) for v in waypoint):
+        raise ValueError(f"waypoint must be 3 finite numbers, got {waypoint!r}")
+    if not (math.isfinite(settle_window_s) and 0 < settle_window_s <= duration_s):
+        raise ValueError(f"settle_window_s must be in (0, duration_s], got {settle_window_s!r}")
+    if not (math.isfinite(tol_m) and tol_m > 0):
+        raise ValueError(f"tol_m must be > 0, got {tol_m!r}")
+    gains = spec["gains"]() if gains is None else gains
+    if not isinstance(gains, spec["gains"]):
+        raise ValueError(f"design {design} needs {spec['gains'].__name__} gains, got {type(gains).__name__}")
+    params = THESIS_QUADROTOR
+    scenario = Scenario(waypoints=(Waypoint(waypoint),), duration_s=duration_s, params=params, dt_s=dt_s)
+
+    t0 = time.perf_counter()
+    with np.errstate(all="ignore"):
+        ok0, margin0 = coefficients_stable(tuple(Cx.T), tuple(Cy.T), gains.Kx, gains.Ky, params.g_m_s2)
+    ok0 = np.asarray(ok0, dtype=bool)
+    runs = {m: _fly_mode(design, gains, Cx, Cy, scenario, waypoint, settle_window_s, tol_m, m == "adaptive")
+            for m in MODES}
+    runtime = time.perf_counter() - t0
+
+    counts = {m: _counts(runs[m]["outcome"]) for m in MODES}
+    by_initial = {m: {"hurwitz": _counts(runs[m]["outcome"], ok0), "not_hurwitz": _counts(runs[m]["outcome"], ~ok0)}
+                  for m in MODES}
+    fo, ao = runs["fixed"]["outcome"], runs["adaptive"]["outcome"]
+    transitions = {f: {a: int(np.count_nonzero((fo == i) & (ao == j))) for j, a in enumerate(OUTCOMES)}
+                   for i, f in enumerate(OUTCOMES)}
+    fh = runs["adaptive"]["final_hurwitz"]
+    final_hurwitz = {o: {"hurwitz": int(np.count_nonzero((ao == i) & fh)),
+                         "not_hurwitz": int(np.count_nonzero((ao == i) & ~fh))}
+                     for i, o in enumerate(OUTCOMES) if o != "diverged"}
+    per_sample = {
+        "Cx0": _list(Cx), "Cy0": _list(Cy), "initial_hurwitz": _list(ok0), "initial_margin_1_s": _list(margin0),
+    }
+    for m in MODES:
+        r = runs[m]
+        per_sample[m] = {"outcome": [OUTCOMES[i] for i in r["outcome"]], "final_error_m": _list(r["final_error_m"]),
+                         "window_max_error_m": _list(r["window_max_error_m"]),
+                         "diverged_at_s": _list(r["diverged_at_s"])}
+    per_sample["adaptive"].update({"Cx_final": _list(runs["adaptive"]["Cx_final"]),
+                                   "Cy_final": _list(runs["adaptive"]["Cy_final"]),
+                                   "final_hurwitz": _list(fh),
+                                   "final_margin_1_s": _list(runs["adaptive"]["final_margin_1_s"])})
+    return {
+        "study": "basin",
+        "design": design,
+        "controller": spec["controller"].name,
+        "spec": spec["spec"],
+        "samples": samples,
+        "seed": int(seed) if source == "drawn" else None,
+        "coefficients": source,
+        "distribution": {k: (list(v) if isinstance(v, tuple) else v) for k, v in DISTRIBUTION.items()}
+        if source == "drawn" else {"description": "coefficient sets given by the caller"},
+        "criteria": {
+            "diverged": "sitl.direct.fly_batch divergence flag (tilt > 90 deg, error > 100 m or non-finite state, "
+                        "checked every 10 ms), or a non-finite final/window error",
+            "converged": f"not diverged and distance to the waypoint < {tol_m} m over the whole last "
+                         f"{settle_window_s} s (every controller call, and at the end)",
+            "oscillating": "neither: bounded but not settled within the tolerance in the window",
+            "hurwitz": "spec §8 Routh-Hurwitz of both the x-theta and y-phi sliding cubics (A9); margin = "
+                       "-max Re(closed-loop poles), the smaller of the two axes",
+            "modes": "fixed = adaptation_freeze_s 0 (the fixed PD of the initial coefficients); "
+                     "adaptive = the design's adaptation on for the whole flight",
+        },
+        "scenario": {"waypoint_m": list(waypoint), "duration_s": duration_s, "dt_s": dt_s,
+                     "settle_window_s": settle_window_s, "tol_m": tol_m,
+                     "start": "hovering at the origin", "actuators": "ideal", "ground": False},
+        "gains": _gains_dict(gains),
+        "initial_hurwitz": {"count": int(np.count_nonzero(ok0)), "fraction": float(np.mean(ok0))},
+        "counts": counts,
+        "fractions": {m: _fractions(counts[m]) for m in MODES},
+        "by_initial_stability": by_initial,
+        "transitions": transitions,
+        "final_hurwitz": final_hurwitz,
+        "runtime_s": {"total": runtime, **{m: runs[m]["runtime_s"] for m in MODES}},
+        "per_sample": per_sample,
+    }
+
+
+_COLOURS = {"converged": "tab:green", "oscillating": "tab:orange", "diverged": "tab:red"}
+
+
+def plot_basin(result: dict, path) -> Path:
+    """Scatter: initial Hurwitz margin (x) vs the largest error in the settling window (y, log),
+    one panel per mode (fixed | adaptive), coloured by outcome; diverged flights on a band at
+    the top. Matplotlib Figure + Agg (no pyplot state), as :mod:`mavquad.plots`."""
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+
+    ps = result["per_sample"]
+    margin = np.array([np.nan if v is None else v for v in ps["initial_margin_1_s"]], dtype=float)
+    tol = result["scenario"]["tol_m"]
+    errs = {m: np.array([np.nan if v is None else v for v in ps[m]["window_max_error_m"]], dtype=float)
+            for m in MODES}
+    finite = np.concatenate([errs[m][np.isfinite(errs[m]) & (np.array(ps[m]["outcome"]) != "diverged")]
+                             for m in MODES])
+    top = max(10.0, float(np.max(finite)) * 3.0) if finite.size else 10.0  # the diverged band
+    fig = Figure(figsize=(11.0, 4.8), layout="constrained")
+    axes = fig.subplots(1, 2, sharey=True)
+    for ax, mode in zip(axes, MODES):
+        r = ps[mode]
+        err = errs[mode]
+        outcome = np.array(r["outcome"])
+        frac = result["fractions"][mode]
+        for o in OUTCOMES:
+            sel = outcome == o
+            y = np.where(sel & (o == "diverged"), top, err)[sel]
+            ax.scatter(margin[sel], y, s=9, alpha=0.6, color=_COLOURS[o], marker="x" if o == "diverged" else "o",
+                       label=f"{o} {frac[o] * 100:.1f} %")
+        ax.axvline(0.0, color="k", lw=0.8, ls="--")
+        ax.axhline(tol, color="tab:green", lw=0.8, ls=":")
+        ax.set_yscale("log")
+        ax.set_xlabel("initial Hurwitz margin, min over x and y [1/s] (> 0: stable)")
+        ax.set_title(f"{mode}" + (" (adaptation frozen at 0: PD of the initial C)" if mode == "fixed"
+                                  else " (adaptation on)"), fontsize=10)
+        ax.grid(True, alpha=0.3)
+        ax.legend(loc="lower left", fontsize=8)
+    axes[0].set_ylabel("max error over the settling window [m] (diverged: top band)")
+    fig.suptitle(f"Design {'II' if result['design'] == 2 else 'III'} basin of attraction: "
+                 f"{result['samples']} initial coefficient sets, seed {result['seed']}, "
+                 f"{result['scenario']['duration_s']:g} s to {tuple(result['scenario']['waypoint_m'])}")
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    FigureCanvasAgg(fig)
+    fig.savefig(path, dpi=110, format="png")
+    return path
+
+
+def summary_text(result: dict) -> str:
+    """A short human-readable report of a :func:`basin_study` result."""
+    lines = [f"basin study: design {result['design']} ({result['controller']}), {result['samples']} sets, "
+             f"seed {result['seed']}, {result['scenario']['duration_s']:g} s to "
+             f"{tuple(result['scenario']['waypoint_m'])}",
+             f"  initially Hurwitz: {result['initial_hurwitz']['count']} "
+             f"({result['initial_hurwitz']['fraction'] * 100:.1f} %)",
+             f"  {'mode':<10}" + "".join(f"{o:>13}" for o in OUTCOMES)]
+    for m in MODES:
+        f, c = result["fractions"][m], result["counts"][m]
+        lines.append(f"  {m:<10}" + "".join(f"{c[o]:>5} {f[o] * 100:5.1f} %" for o in OUTCOMES))
+    for m in MODES:
+        for k in ("hurwitz", "not_hurwitz"):
+            c = result["by_initial_stability"][m][k]
+            lines.append(f"  {m:<8} initially {k.replace('_', ' '):<11}" + "".join(f"{c[o]:>6}" for o in OUTCOMES))
+    lines.append(f"  runtime {result['runtime_s']['total']:.1f} s")
+    return "\n".join(lines)
+
+
+def write_outputs(result: dict, out_dir) -> tuple:
+    """Write ``basin.json`` and ``basin.png`` into ``out_dir``; returns their paths."""
+    import json
+
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    jp = out / "basin.json"
+    jp.write_text(json.dumps(result, indent=1) + "\n", encoding="utf-8")
+    return jp, plot_basin(result, out / "basin.png")
