@@ -6,7 +6,8 @@ vehicle's clock, from the first HEARTBEAT showing OFFBOARD to the first that no 
 Positions and time are relative to where offboard control began, as in ``mavquad fly``'s
 own record (which starts at the first setpoint, a few steps earlier); the reference comes
 from the NAMED_VALUE_FLOAT ``ref_x/ref_y/ref_z`` records mavquad logs from the offboard
-component. Motor forces are the last SERVO_OUTPUT_RAW's outputs 1-4 through PX4's PWM range
+component, and any other NAMED_VALUE_FLOAT (controller internals) goes to
+``meta["internals"]`` as ``{name: {"t_s": [...], "values": [...]}}``. Motor forces are the last SERVO_OUTPUT_RAW's outputs 1-4 through PX4's PWM range
 (``mavquad.vehicle.motor_force_from_pwm`` with ``params``, the thesis vehicle unless given);
 NaN where the log has none.
 """
@@ -30,12 +31,18 @@ def record_from_tlog(path, vehicle_system: int | None = None, params: QuadrotorP
     tel = VehicleTelemetry(system_id=vehicle_system)
     ref = [np.nan, np.nan, np.nan]
     rows = []
+    internals: dict = {}  # name -> (t_s list, value list), NAMED_VALUE_FLOAT other than ref_*
     origin = t0 = None
     sample_on = "ODOMETRY" if tlog_summary(Path(path))["counts"].get("ODOMETRY") else "LOCAL_POSITION_NED"
     for _, msg in read_tlog(Path(path)):
         mtype = msg.get_type()
-        if mtype == "NAMED_VALUE_FLOAT" and msg.name in ("ref_x", "ref_y", "ref_z"):
-            ref["xyz".index(msg.name[-1])] = msg.value
+        if mtype == "NAMED_VALUE_FLOAT":
+            if msg.name in ("ref_x", "ref_y", "ref_z"):
+                ref["xyz".index(msg.name[-1])] = msg.value
+            elif origin is not None:  # a controller internal, on the vehicle's clock
+                series = internals.setdefault(msg.name, ([], []))
+                series[0].append(msg.time_boot_ms / 1000.0 - t0)
+                series[1].append(msg.value)
             continue
         if msg.get_srcComponent() != 1 and mtype != "HEARTBEAT":
             continue
@@ -63,4 +70,5 @@ def record_from_tlog(path, vehicle_system: int | None = None, params: QuadrotorP
         reference_position_m=np.asarray(cols[5]), motor_forces_N=np.asarray(cols[6], dtype=float),
         motor_speeds_rad_s=rotor_speed_from_force(params, np.asarray(cols[6], dtype=float), np),
         wind_force_N=np.zeros((k, 3)),
-        meta={"source": str(path), "controller": "from tlog"})
+        meta={"source": str(path), "controller": "from tlog",
+              "internals": {k: {"t_s": t, "values": v} for k, (t, v) in internals.items()}})

@@ -6,7 +6,8 @@ the mission gives one, else after reaching a waypoint within its acceptance radi
 holding ``hold_s`` — until ``duration_s`` after offboard began, then Holds and lands. It
 returns a ``FlightRecord`` of what the controller saw (thesis frame, relative to the offboard
 origin) and logs the reference into the tlog as NAMED_VALUE_FLOAT (on change and at 10 Hz),
-so the tlog alone says what was flown. Motor forces are the last SERVO_OUTPUT_RAW's commands
+so the tlog alone says what was flown; a controller with ``internals()`` has them logged the
+same way at 10 Hz (and in ``record.meta["internals"]``). Motor forces are the last SERVO_OUTPUT_RAW's commands
 (PX4 streams it at 10 Hz on the onboard link; NaN until the first), speeds follow from them.
 """
 
@@ -26,6 +27,7 @@ from mavquad.vehicle import rotor_speed_from_force
 log = logging.getLogger("mavquad.runner")
 
 REFERENCE_LOG_PERIOD_S = 0.1
+INTERNALS_LOG_PERIOD_S = 0.1
 _NAN4 = (math.nan,) * 4
 
 
@@ -38,6 +40,9 @@ def fly_mission(mission: Mission, ob: Offboard, tlog=None, progress=None, progre
     rows: list = []
     next_progress = [0.0]
     last_ref = [None, -1.0]
+    internals_of = getattr(controller, "internals", None)
+    internals: dict = {"t_s": []}
+    next_internals = [0.0]
 
     def on_step(t, state, reference, target):
         if progress is not None and t >= next_progress[0]:
@@ -51,6 +56,17 @@ def fly_mission(mission: Mission, ob: Offboard, tlog=None, progress=None, progre
             ms = int(ob.telemetry.time_boot_ms)
             for name, v in zip(("ref_x", "ref_y", "ref_z"), reference.position_m):
                 tlog.log_named_value(name, v, ms)
+        if internals_of is not None and t >= next_internals[0]:
+            # the controller's own states (sliding surfaces, adaptive coefficients, integrators)
+            # at 10 Hz: in the record's meta, and in the tlog as NAMED_VALUE_FLOAT
+            next_internals[0] = t + INTERNALS_LOG_PERIOD_S
+            values = internals_of()
+            internals["t_s"].append(t)
+            ms = int(ob.telemetry.time_boot_ms)
+            for name, v in values.items():
+                internals.setdefault(name, []).append(float(v))
+                if tlog is not None:
+                    tlog.log_named_value(name, float(v), ms)
 
     ob.on_step = on_step
     ob.arm()
@@ -76,7 +92,10 @@ def fly_mission(mission: Mission, ob: Offboard, tlog=None, progress=None, progre
                 ob.run(ref, min(wp.hold_s, max(0.0, end - ob.now_s())))
     ob.hold()
     ob.land()
-    return _record(rows, mission, params)
+    record = _record(rows, mission, params)
+    if internals_of is not None:
+        record.meta["internals"] = internals
+    return record
 
 
 def _record(rows: list, mission: Mission, params) -> FlightRecord:

@@ -129,6 +129,13 @@ def test_plot_from_the_tlog_agrees_with_the_flight(tmp_path, capsys):
     # motor forces from SERVO_OUTPUT_RAW in both (the record holds the last one per step)
     assert replayed["max_motor_force_N"] == pytest.approx(flown["max_motor_force_N"], abs=0.01)
     assert replayed["control_effort_N2s"] == pytest.approx(flown["control_effort_N2s"], rel=0.02)
+    # the controller's internals (the PID's integrators) are in the tlog at 10 Hz
+    from mavquad.flightlog import record_from_tlog
+
+    internals = record_from_tlog(tmp_path / "flight.tlog").meta["internals"]
+    assert {"i_x", "i_y", "i_z", "i_phi", "i_theta"} <= set(internals)
+    assert len(internals["i_x"]["values"]) >= 14 * 10
+    assert internals["i_z"]["t_s"][0] >= 0.0  # on the offboard clock
     assert (tmp_path / "tlog_position.png").stat().st_size > 0
     assert main(["plot", str(tmp_path / "missing.tlog")]) == 2
 
