@@ -123,8 +123,24 @@ def test_sign_variant_switches_with_the_full_gain():
 
 
 def test_thrust_limit_is_respected():
+    # With saturating motors the thrust stays within [0.1, 0.9] thrust_max (thrust_reserve_fraction
+    # 0.1: every motor keeps a torque margin; before the torque limits it was clipped at 12.0).
     c = fresh(thrust_max_N=12.0)
-    assert c.update(0.0, state(), Reference((0.0, 0.0, 1.0))).thrust_N == 12.0
+    assert c.update(0.0, state(), Reference((0.0, 0.0, 1.0))).thrust_N == pytest.approx(10.8, rel=1e-15)
+
+
+def test_torques_limited_to_what_the_motors_give_with_saturating_motors():
+    # [ADD] With thrust_max_N, each torque (C9) is clipped so that every allocated force (M3) stays
+    # in [0, F_max] at the commanded thrust (yaw first, to 20 % of the margin); ideal actuators: not.
+    from mavquad.vehicle import motor_forces_from_wrench
+    st = state(euler=(0.0, 0.0, 0.0), rates=(0.0, 0.0, 0.0))
+    tgt = AttitudeTarget(M * G, quaternion_from_euler(0.5, -0.5, 1.0))
+    free = fresh().attitude_loop(0.0, st, tgt)
+    lim = fresh(thrust_max_N=P.thrust_max_N).attitude_loop(0.0, st, tgt)
+    assert all(abs(a) > abs(b) + 1e-6 for a, b in zip(free.torque_Nm, lim.torque_Nm))
+    forces = motor_forces_from_wrench(P, lim.thrust_N, *lim.torque_Nm)
+    assert all(-1e-9 <= f <= P.motor_force_max_N + 1e-9 for f in forces)
+    assert max(forces) == pytest.approx(P.motor_force_max_N, rel=1e-9) or min(forces) == pytest.approx(0.0, abs=1e-9)
 
 
 def test_batch_equals_floats():

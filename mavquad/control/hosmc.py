@@ -45,7 +45,7 @@ from typing import Optional
 import numpy as np
 
 from mavquad._xp import backend
-from mavquad.control.smc import check_gains, switch, triple
+from mavquad.control.smc import check_gains, switch, torque_bounds, triple
 from mavquad.control.types import AttitudeTarget, Reference, State, Wrench
 from mavquad.frames import (body_rates_from_euler_rates, euler_from_quaternion, euler_rates_from_body_rates,
                             quaternion_from_euler)
@@ -92,6 +92,12 @@ class HOSMCGains:
             raise ValueError(f"thrust_reserve_fraction must be in [0, 0.5), got {self.thrust_reserve_fraction}")
         if not 0 <= self.yaw_margin_fraction <= 1:
             raise ValueError(f"yaw_margin_fraction must be in [0, 1], got {self.yaw_margin_fraction}")
+
+
+#: Lead of the attitude setpoint over the desired attitude, per rad/s of desired angle rate [s]:
+#: 1 / MC_ROLL_P = 1 / MC_PITCH_P, PX4's attitude gain (6.5, its default and the built-in SITL's).
+#: Offboard ``attitude`` interface only (``position_loop``); direct runs never see it.
+ATTITUDE_SETPOINT_LEAD_S = 1.0 / 6.5
 
 
 def _hold(x, xdot, lo, hi, xp):
@@ -255,15 +261,7 @@ class HOSMCController:
     # -- attitude part: (21)-(26) --------------------------------------------------------
     def _torque_bounds(self, T, tau_psi, xp):
         """Largest |tau| per axis keeping every force (M3) in [0, F_max] at thrust T [ADD]."""
-        p = self.params
-        f_max, l, c = p.motor_force_max_N, p.arm_length_m, p.yaw_moment_ratio_m
-        a = 0.25 * T
-        margin = xp.maximum(xp.minimum(a, f_max - a), 0.0)
-        psi_max = 4.0 * c * self.gains.yaw_margin_fraction * margin
-        y = xp.clip(tau_psi, -psi_max, psi_max) / (4.0 * c)
-        phi_max = 2.0 * l * xp.maximum(xp.minimum(a + y, f_max - a - y), 0.0)  # motors 2, 4
-        theta_max = 2.0 * l * xp.maximum(xp.minimum(a - y, f_max - a + y), 0.0)  # motors 1, 3
-        return phi_max, theta_max, psi_max
+        return torque_bounds(self.params, T, tau_psi, self.gains.yaw_margin_fraction, xp)
 
     def _attitude(self, t: float, state: State, T, phi_des, theta_des, psi_des, phidot_des, thetadot_des, xp):
         (lam_phi, lam_theta, lam_psi), (k1f, k1t, k1p), (k2f, k2t, k2p), (k3f, k3t, k3p), (k4f, k4t, k4p), \
@@ -333,17 +331,32 @@ class HOSMCController:
 
     def position_loop(self, t: float, state: State, reference: Reference) -> AttitudeTarget:
         """Offboard ``attitude`` interface: T and the integrated desired attitude, with the
-        desired angle rates (18), (20) as the body-rate feed-forward."""
+        desired angle rates (18), (20) as the body-rate feed-forward.
+
+        An attitude-only setpoint carries no rates (PX4 ignores the feed-forward with the
+        attitude), and PX4's attitude loop, ``rate_sp = P (attitude_sp - attitude)``, would
+        make the vehicle lag the integrated ``phi_des, theta_des`` by ``phidot_des / P``,
+        while (18), (20) assume the vehicle turns at ``phidot_des, thetadot_des``. The
+        attitude sent therefore leads the desired one by ``ATTITUDE_SETPOINT_LEAD_S`` times
+        the desired rates, so that PX4 commands ``P (phi_des - phi) + phidot_des`` [ADD]
+        (measured: docs/design1.md, "Through MAVLink"). ``attitude_loop`` removes the lead
+        again, so the ``rates`` interface tracks ``phi_des, theta_des`` themselves.
+        """
         xp = backend(state.position_m[0])
         T, phi_d, theta_d, psi_d, phidot_d, thetadot_d = self._position(t, state, reference, xp)
-        rates = body_rates_from_euler_rates(phi_d, theta_d, phidot_d, thetadot_d, 0.0 * phidot_d)
-        return AttitudeTarget(T, quaternion_from_euler(phi_d, theta_d, psi_d), rates)
+        lead = ATTITUDE_SETPOINT_LEAD_S
+        phi_q, theta_q = phi_d + lead * phidot_d, theta_d + lead * thetadot_d
+        rates = body_rates_from_euler_rates(phi_q, theta_q, phidot_d, thetadot_d, 0.0 * phidot_d)
+        return AttitudeTarget(T, quaternion_from_euler(phi_q, theta_q, psi_d), rates)
 
     def attitude_loop(self, t: float, state: State, target: AttitudeTarget) -> Wrench:
         """The attitude part alone, (21)–(26): integrated torques that track ``target`` (its
-        body-rate feed-forward carries the desired angle rates)."""
+        body-rate feed-forward carries the desired angle rates; the attitude lead of
+        ``position_loop`` is taken off again)."""
         xp = backend(state.position_m[0])
-        phi_d, theta_d, psi_d = euler_from_quaternion(*target.attitude_q)
-        phidot_d, thetadot_d, _ = euler_rates_from_body_rates(phi_d, theta_d, *target.body_rates_ff_rad_s)
+        phi_q, theta_q, psi_d = euler_from_quaternion(*target.attitude_q)
+        phidot_d, thetadot_d, _ = euler_rates_from_body_rates(phi_q, theta_q, *target.body_rates_ff_rad_s)
+        lead = ATTITUDE_SETPOINT_LEAD_S
+        phi_d, theta_d = phi_q - lead * phidot_d, theta_q - lead * thetadot_d
         torque = self._attitude(t, state, target.thrust_N, phi_d, theta_d, psi_d, phidot_d, thetadot_d, xp)
         return Wrench(target.thrust_N, torque)

@@ -9,6 +9,17 @@ stabilising (spec A-4). The switching function is ``sat(s) = s / (|s| + eta)`` (
 §4.7); ``eta = 0`` is ``sign(s)``. Desired-angle rates come from a first-order dirty
 derivative of the desired angles (spec A-6), desired angular accelerations are 0.
 
+Torque and thrust limits [ADD, spec §2.7, A-3], active only when the controller is given
+``thrust_max_N`` (saturating motors): the thrust is kept within ``[r, 1 - r] * thrust_max_N``
+(``r`` = ``thrust_reserve_fraction``) and each torque (C9) is clipped to what the motors can
+produce at that thrust (every allocated force (M3) within ``[0, F_max]``, the yaw torque
+first and to a ``yaw_margin_fraction`` share of the margin), as in the HOSMC's anti-windup.
+Without them the sat-bounded but large torques of (C4)–(C6) (``k_att`` times the inertia:
+1.2 N m in yaw against at most 0.26 N m the motors give) clip the motors, the collective
+thrust is lost with them and the vehicle falls (measured: ``mavquad fly`` of D1-0 over the
+``rates`` interface, docs/design1.md "Through MAVLink"). With ideal actuators (the thesis,
+the default) nothing is clipped.
+
 Gains default to spec §10.2. Works on one vehicle (floats) or a batch (numpy arrays of
 shape (N,)); pure: no I/O, no clocks (time comes in as ``t``).
 """
@@ -71,6 +82,9 @@ class SMCGains:
     eta_att: tuple = (0.2, 0.2, 0.2)
     tau_ref_rate_s: float = 0.02  # dirty-derivative time constant of phi_des, theta_des
     max_tilt_deg: float = 35.0
+    # Limits (only with saturating motors, i.e. thrust_max_N given):
+    thrust_reserve_fraction: float = 0.1
+    yaw_margin_fraction: float = 0.2  # share of the motors' margin the yaw torque may use
 
     def __post_init__(self) -> None:
         check_gains(self, "SMC")
@@ -78,10 +92,28 @@ class SMCGains:
             raise ValueError(f"max_tilt_deg must be in (0, 90), got {self.max_tilt_deg}")
         if not self.tau_ref_rate_s > 0:
             raise ValueError(f"tau_ref_rate_s must be > 0, got {self.tau_ref_rate_s}")
+        if not 0 <= self.thrust_reserve_fraction < 0.5:
+            raise ValueError(f"thrust_reserve_fraction must be in [0, 0.5), got {self.thrust_reserve_fraction}")
+        if not 0 <= self.yaw_margin_fraction <= 1:
+            raise ValueError(f"yaw_margin_fraction must be in [0, 1], got {self.yaw_margin_fraction}")
 
     @property
     def uses_sign(self) -> bool:
         return any(e == 0.0 for e in triple(self.eta_pos) + triple(self.eta_att))
+
+
+def torque_bounds(params: QuadrotorParams, T, tau_psi, yaw_margin_fraction: float, xp) -> tuple:
+    """Largest ``|tau|`` per axis (roll, pitch, yaw) [N m] keeping every motor force (M3) in
+    ``[0, F_max]`` at collective thrust ``T`` with the yaw torque ``tau_psi`` (clipped first,
+    to ``yaw_margin_fraction`` of the margin) [ADD]."""
+    f_max, l, c = params.motor_force_max_N, params.arm_length_m, params.yaw_moment_ratio_m
+    a = 0.25 * T
+    margin = xp.maximum(xp.minimum(a, f_max - a), 0.0)
+    psi_max = 4.0 * c * yaw_margin_fraction * margin
+    y = xp.clip(tau_psi, -psi_max, psi_max) / (4.0 * c)
+    phi_max = 2.0 * l * xp.maximum(xp.minimum(a + y, f_max - a - y), 0.0)  # motors 2, 4
+    theta_max = 2.0 * l * xp.maximum(xp.minimum(a - y, f_max - a + y), 0.0)  # motors 1, 3
+    return phi_max, theta_max, psi_max
 
 
 _MIN_VERTICAL_FRACTION = 0.05  # as the PID: az + g floored at 5% of g (rotors only push up)
@@ -156,12 +188,13 @@ class SMCController:
         phi, theta, _ = state.euler_rad
         thrust = m * gz / xp.maximum(xp.cos(phi) * xp.cos(theta), _MIN_TILT_COS)
         if self.thrust_max_N is not None:
-            thrust = xp.minimum(thrust, self.thrust_max_N)
+            r = self.gains.thrust_reserve_fraction
+            thrust = xp.clip(thrust, r * self.thrust_max_N, (1.0 - r) * self.thrust_max_N)
         self._s.update(S_x=s_x, S_y=s_y, S_z=s_z, phi_des=phi_d, theta_des=theta_d)
         return thrust, phi_d, theta_d, psi_d
 
     # -- attitude part: (C4)-(C6), (C9) --------------------------------------------------
-    def _attitude(self, t: float, state: State, phi_r, theta_r, psi_r, xp):
+    def _attitude(self, t: float, state: State, phi_r, theta_r, psi_r, thrust, xp):
         (l6, l5, l4), (k6, k5, k4), (n6, n5, n4) = self._lam_att, self._k_att, self._eta_att
         p_ = self.params
         # Desired-angle rates: first-order dirty derivative (time constant tau_ref_rate_s),
@@ -195,6 +228,11 @@ class SMCController:
         u_phi = ixx * tau_phi - (iyy - izz) * q * r  # (C9)
         u_theta = iyy * tau_theta - (izz - ixx) * r * p
         u_psi = izz * tau_psi - (ixx - iyy) * p * q
+        if self.thrust_max_N is not None:  # [ADD] what the motors can give at this thrust
+            bf, bt, bp = torque_bounds(p_, thrust, u_psi, self.gains.yaw_margin_fraction, xp)
+            u_psi = xp.clip(u_psi, -bp, bp)
+            u_phi = xp.clip(u_phi, -bf, bf)
+            u_theta = xp.clip(u_theta, -bt, bt)
         self._s.update(S_phi=s_phi, S_theta=s_theta, S_psi=s_psi, phidot_des=phidot_r, thetadot_d=thetadot_r)
         return u_phi, u_theta, u_psi
 
@@ -203,7 +241,7 @@ class SMCController:
         """Direct mode: thrust [N] (C3) and body torques [N m] (C9) for the physics."""
         xp = backend(state.position_m[0])
         thrust, phi_d, theta_d, psi_d = self._position(state, reference, xp)
-        return Wrench(thrust, self._attitude(t, state, phi_d, theta_d, psi_d, xp))
+        return Wrench(thrust, self._attitude(t, state, phi_d, theta_d, psi_d, thrust, xp))
 
     def position_loop(self, t: float, state: State, reference: Reference) -> AttitudeTarget:
         """Offboard ``attitude`` interface: the position part alone, (C1)–(C3) and (C10)."""
@@ -213,5 +251,5 @@ class SMCController:
     def attitude_loop(self, t: float, state: State, target: AttitudeTarget) -> Wrench:
         """The attitude part alone, (C4)–(C6) and (C9): torques that track ``target``."""
         phi_d, theta_d, psi_d = euler_from_quaternion(*target.attitude_q)
-        torque = self._attitude(t, state, phi_d, theta_d, psi_d, backend(state.position_m[0]))
+        torque = self._attitude(t, state, phi_d, theta_d, psi_d, target.thrust_N, backend(state.position_m[0]))
         return Wrench(target.thrust_N, torque)
