@@ -119,33 +119,46 @@ def _add_reproduce_parser(sub) -> None:
         description="Run every scenario of a thesis design from its mission files (missions/thesis/), write the "
                     "thesis-style figures and a table of per-axis max deviation, RMS error, chattering index and "
                     "control effort per controller and case (design1.md, design1.json), and evaluate the spec §9 "
-                    "checks. design1: HOSMC vs classical SMC vs PID, rows D1-* (docs/design1.md).")
-    rep.add_argument("design", choices=("design1",), help="which design")
-    rep.add_argument("--out", type=Path, default=Path("runs") / "design1", metavar="DIR",
-                     help="write design1.md, design1.json and figures/ here (default runs/design1)")
+                    "checks. design1: HOSMC vs classical SMC vs PID, rows D1-* (docs/design1.md). design2 / "
+                    "design3: the self-adapting PD / the PD auto-tuner, rows D2-* / D3-*: converged, diverged, "
+                    "final error and coefficients, their Hurwitz verdict, time to converge (docs/design2_3.md).")
+    rep.add_argument("design", choices=("design1", "design2", "design3"), help="which design")
+    rep.add_argument("--out", type=Path, default=None, metavar="DIR",
+                     help="write DESIGN.md, DESIGN.json and figures/ here (default runs/DESIGN)")
     rep.add_argument("--via", choices=("direct", "mavlink"), default="direct",
                      help="how each mission is flown: direct = in-process on the thesis physics (default); "
                           "mavlink = also through the bridge and the embedded SITL in lockstep, in each interface "
-                          "the controller supports (attitude, rates), side by side with direct (a few minutes)")
+                          "the controller supports (attitude, rates; design2/3: rates only), side by side with "
+                          "direct (a few minutes)")
     rep.add_argument("--jobs", type=int, default=None, metavar="N",
                      help="worker processes (default: the CPU count, at most 4)")
     rep.add_argument("--json", action="store_true",
-                     help='print {"scenarios": {id: {controller: metrics}}, "checks": ...} as one JSON object')
+                     help='print {"scenarios": {id: {controller: metrics}}, "checks": ...} as one JSON object '
+                          '(design2/3: {"scenarios": {id: {converged, diverged, final_error_m, final_coefficients, '
+                          'final_hurwitz, time_to_converge_s, check, ...}}})')
     rep.set_defaults(func=cmd_reproduce)
 
 
 def cmd_reproduce(args: argparse.Namespace) -> int:
-    from sitl.reproduce import _json_safe, markdown_table, reproduce_design1, write_report
+    from sitl import reproduce as rep
+    from sitl.reproduce import _json_safe
 
     if args.jobs is not None and args.jobs < 1:
         raise ValueError("--jobs must be >= 1")
-    result = reproduce_design1(args.out, via=args.via, jobs=args.jobs)
-    write_report(result, args.out)
+    if args.out is None:
+        args.out = Path("runs") / args.design
+    if args.design == "design1":
+        result = rep.reproduce_design1(args.out, via=args.via, jobs=args.jobs)
+    else:  # designs II and III: sitl/reproduce_adaptive.py
+        from sitl import reproduce_adaptive as rep
+
+        result = rep.reproduce_adaptive(args.design, args.out, via=args.via, jobs=args.jobs)
+    rep.write_report(result, args.out)
     if args.json:
         print(json.dumps(_json_safe(result)))
     else:
-        print(markdown_table(result))
-        print(f"wrote {args.out}/design1.md, design1.json and figures/")
+        print(rep.markdown_table(result))
+        print(f"wrote {args.out}/{args.design}.md, {args.design}.json and figures/")
     return 0
 
 
