@@ -404,3 +404,28 @@ def test_interface_the_controller_does_not_support_is_an_error():
             mm.parse_mission(text, "x.toml")
     finally:
         mm.CONTROLLERS.pop("pid_direct_only")
+
+
+@pytest.mark.parametrize("line, key, problem", [
+    ('C4_projection = 3', "controller.gains.C4_projection", "true or false"),
+    ('regularisation = "bogus"', "controller.gains.regularisation", "one of"),
+    ('gamma_x = [0.1, 0.2]', "controller.gains.gamma_x", "one value or 4 values"),
+    ('Cx = [1, 1, 1]', "controller.gains.Cx", "4 numbers"),
+])
+def test_adaptive_gains_of_every_kind_are_validated(tmp_path, line, key, problem):
+    """Designs II/III gains are booleans, strings, per-coefficient arrays or one-or-four numbers."""
+    text = Path("missions/thesis/adaptive_pd_case2.toml").read_text()
+    text = text.replace("[controller.gains]\nCx = [1, 0.5, 1, 2]\n", "[controller.gains]\n")
+    bad = tmp_path / "bad.toml"
+    bad.write_text(text.replace("[controller.gains]\n", f"[controller.gains]\n{line}\n"))
+    with pytest.raises(MissionError) as e:
+        load_mission(bad)
+    assert e.value.key == key and problem in e.value.problem
+
+
+def test_adaptive_gains_one_or_four():
+    text = Path("missions/thesis/autotune_pd_case1.toml").read_text()
+    for value, want in (("0.02", 0.02), ("[0.01, 0.02, 0.03, 0.04]", (0.01, 0.02, 0.03, 0.04))):
+        m = parse_mission(text.replace("[controller.gains]\n", f"[controller.gains]\ngamma_x = {value}\n"), "m.toml")
+        assert m.controller.gains.gamma_x == want
+        assert m.controller.entry.adaptive and m.controller.name == "autotune_pd"
