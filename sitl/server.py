@@ -179,7 +179,7 @@ class Link:
                 if self.remote is not None:
                     self.sock.sendto(buf, self.remote)
             elif self.config.kind == "loopback":
-                self.sock.inbox.extend(buf)
+                self.sock.packets.append(bytes(buf))
             else:
                 self.sock.sendall(buf)
             srv.stats["tx_packets"] += 1
@@ -218,7 +218,7 @@ class LoopbackConnection:
     def __init__(self, server: "SitlServer", messages: bool = False) -> None:
         self.server = server
         self.messages = messages
-        self.inbox = bytearray()
+        self.packets: list = []
         self.message_inbox: list = []
         self.link: Optional[Link] = None
 
@@ -241,9 +241,14 @@ class LoopbackConnection:
         self.server._parse(self.link, bytes(data))
 
     def recv(self) -> bytes:
-        data = bytes(self.inbox)
-        self.inbox.clear()
+        data = b"".join(self.packets)
+        self.packets.clear()
         return data
+
+    def recv_packets(self) -> list:
+        """What the vehicle sent since, one whole MAVLink packet per item (as UDP datagrams)."""
+        out, self.packets = self.packets, []
+        return out
 
     def close(self) -> None:
         if self.link is not None:

@@ -146,3 +146,39 @@ def test_angular_acceleration_is_estimated_from_successive_body_rates():
     assert abs(s.angular_acceleration_rad_s2[0] - 2.0) < 1e-3  # FLU x = FRD x
     assert abs(s.angular_acceleration_rad_s2[1]) < 1e-9 and abs(s.angular_acceleration_rad_s2[2]) < 1e-9
     assert "angular_acceleration" in t.available() and "acceleration" not in t.available()
+
+
+def test_packet_transport_decodes_each_item_and_resynchronises_on_anything_else():
+    """A transport giving one packet per item (the embedded SITL's loopback) is decoded packet by
+    packet; an item that is not exactly one valid packet (garbage, two packets, a bad CRC) goes
+    through pymavlink's resynchronising parser: nothing valid is lost, nothing crashes."""
+    from pymavlink.dialects.v20 import common as M
+
+    from mavquad.link.connection import Connection
+
+    vehicle = M.MAVLink(None, 1, 1)
+
+    def packet(msg):
+        return bytes(msg.pack(vehicle))
+
+    hb = packet(vehicle.heartbeat_encode(2, 12, 0, 0, 3))
+    att = packet(vehicle.attitude_quaternion_encode(10, 1.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, [0, 0, 0, 0]))
+    bad_crc = bytearray(att)
+    bad_crc[-1] ^= 0xFF
+
+    class Packets:
+        def __init__(self, items):
+            self.items = items
+
+        def send(self, data):
+            pass
+
+        def recv_packets(self):
+            out, self.items = self.items, []
+            return out
+
+    items = [hb, b"\x00garbage" + att, hb + att, bytes(bad_crc), att]
+    link = Connection(transport=Packets(items))
+    got = [m.get_type() for m in link.poll(0.0)]
+    assert got.count("HEARTBEAT") == 2 and got.count("ATTITUDE_QUATERNION") == 3
+    assert link.telemetry.heartbeats == 2 and link.telemetry.q_ned_frd == (1.0, 0.0, 0.0, 0.0)

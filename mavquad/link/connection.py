@@ -45,6 +45,7 @@ class Connection:
         self._transport = transport
         # An in-process transport that takes message objects (mavquad.link.messages): no bytes.
         self._messages = bool(getattr(transport, "messages", False))
+        self._packets = hasattr(transport, "recv_packets")  # one packet per item: decode each directly
         if self._messages and tlog is not None:
             raise ValueError("a message-object transport has no wire bytes to log: no tlog")
         self._pending: list = []
@@ -87,11 +88,25 @@ class Connection:
         if not self._pending:
             if self._messages:
                 self._pending.extend(self._transport.recv_messages())
+            elif self._packets:
+                for packet in self._transport.recv_packets():
+                    self._pending.extend(self._parse_packet(packet))
             else:
                 data = self._transport.recv()
                 if data:
                     self._pending.extend(self.mav.parse_buffer(data) or ())
         return self._pending.pop(0) if self._pending else None
+
+    def _parse_packet(self, packet: bytes) -> list:
+        """One whole packet (a loopback item): pymavlink's decode() checks the frame (length,
+        CRC) at a fraction of its byte-wise parser's cost; anything else goes through
+        parse_buffer, which resynchronises and reports BAD_DATA as usual."""
+        if self.mav.buf_len() == 0:
+            try:
+                return [self.mav.decode(bytearray(packet))]
+            except Exception:
+                pass
+        return self.mav.parse_buffer(packet) or []
 
     def poll(self, timeout_s: float = 0.0) -> list:
         """Receive every message available (waiting up to ``timeout_s`` for the first)."""

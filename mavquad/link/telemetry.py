@@ -47,6 +47,7 @@ class VehicleTelemetry:
     specific_force_frd: Optional[tuple] = None
     angular_accel_frd: Optional[tuple] = None  # estimated, see ANGULAR_ACCEL_CUTOFF_HZ
     servo_raw_us: Optional[tuple] = None  # SERVO_OUTPUT_RAW outputs 1-4 (the motors) [µs PWM]
+    _forces_cache: Optional[tuple] = None
     _rates_t_s: Optional[float] = None
     home: Optional[tuple] = None  # (lat_deg, lon_deg, alt_m)
     statustexts: list = field(default_factory=list)
@@ -178,9 +179,15 @@ class VehicleTelemetry:
     def motor_forces_N(self, params) -> Optional[tuple]:
         """The motors' commanded forces from SERVO_OUTPUT_RAW (PX4's PWM range, thrust
         proportional to output: mavquad.vehicle.motor_force_from_pwm), or None if none came."""
-        if self.servo_raw_us is None:
+        raw = self.servo_raw_us
+        if raw is None:
             return None
-        return tuple(motor_force_from_pwm(params, pwm) for pwm in self.servo_raw_us)
+        cached = self._forces_cache
+        if cached is not None and cached[0] is raw and cached[1] is params:
+            return cached[2]  # asked every control step, changed at the stream's rate
+        forces = tuple(motor_force_from_pwm(params, pwm) for pwm in raw)
+        self._forces_cache = (raw, params, forces)
+        return forces
 
     def available(self) -> set:
         """Which optional State fields the telemetry so far can fill."""
