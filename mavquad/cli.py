@@ -91,6 +91,9 @@ def build_parser() -> argparse.ArgumentParser:
                      help="what the autopilot does when mavquad hands control back (default hold)")
     fly.add_argument("--geofence", type=_positive, default=20.0, metavar="M",
                      help="abort outside this box around the offboard origin [m] (default 20)")
+    fly.add_argument("--max-attitude", type=_positive, default=60.0, metavar="DEG",
+                     help="abort (loss of control) when the measured tilt exceeds this [deg] (default 60, as "
+                          "PX4's FD_FAIL_R/P)")
     fly.add_argument("--settle-time", type=_finite, default=10.0, metavar="S",
                      help="metrics window starts here, from the start of offboard control [s] (default 10)")
     fly.add_argument("--connect-timeout", type=_positive, default=20.0, metavar="S",
@@ -200,7 +203,7 @@ def cmd_fly(args: argparse.Namespace) -> int:
     mission.check_autopilot()
     out: Path = args.out if args.out is not None else Path("runs") / mission.name
     out.mkdir(parents=True, exist_ok=True)
-    safety = Safety(geofence_m=args.geofence, on_abort=args.on_abort)
+    safety = Safety(geofence_m=args.geofence, on_abort=args.on_abort, max_attitude_deg=args.max_attitude)
     rate = mission.controller.rate_hz
     tlog = TlogWriter(out / "flight.tlog")
     try:

@@ -258,3 +258,17 @@ def test_ctrl_c_hands_control_back_and_exits_130(tmp_path):
         sitl.terminate()
         sitl.wait(10)
         log.close()
+
+
+def test_loss_of_control_is_an_abort_with_exit_1(tmp_path, capsys):
+    """D2-II-0 (Design II, an unstable coefficient set, adaptation off) through the bridge: the
+    vehicle tips over within seconds; `mavquad fly` hands control back and says so, exit 1."""
+    code = main(["fly", "missions/thesis/adaptive_pd_case2_fixed.toml", "--out", str(tmp_path), "--json",
+                 "--max-attitude", "45"])
+    err = capsys.readouterr().err
+    assert code == 1 and "Traceback" not in err
+    assert "loss of control: the vehicle is tilted" in err and "beyond 45°" in err
+    assert (tmp_path / "flight.tlog").stat().st_size > 0
+    with pytest.raises(SystemExit) as e:  # argparse: a clean usage error
+        main(["fly", "missions/thesis/pid_waypoint.toml", "--max-attitude", "-1"])
+    assert e.value.code == 2 and "--max-attitude" in capsys.readouterr().err
