@@ -12,7 +12,8 @@ Figures 3–14); :func:`design1_checks` evaluates the spec §9 "Proposed check" 
 row on the metrics; :func:`write_report` writes ``design1.md`` and ``design1.json``.
 
 :func:`tune_design1` is the tuning procedure the D1 missions' gains come from (docs/design1.md):
-``python -m sitl.reproduce tune``.
+``python -m sitl.reproduce tune``; :func:`tune_design1_sitl` is the same procedure with every
+candidate flown through MAVLink on the embedded SITL: ``python -m sitl.reproduce tune --via sitl``.
 """
 
 from __future__ import annotations
@@ -624,8 +625,163 @@ def tune_design1(jobs: Optional[int] = None, missions_dir: Path = MISSIONS_DIR, 
     return result
 
 
+# ---------------------------------------------------------------------------------------------
+# The same tuning procedure on the SITL (docs/design1.md, "Tuned on the SITL")
+# ---------------------------------------------------------------------------------------------
+
+#: The same two principal gains per controller as TUNING_PARAMS, the coarse grids extended
+#: downwards (factor 2; the spec §10 points included): under PX4's attitude loop (P 6.5 rad/s)
+#: a useful position loop is slower than on ideal actuators.
+TUNING_PARAMS_SITL = {
+    "pid": (("w", (0.5, 1.0, 2.0, 4.0, 8.0)), ("z", (0.5, 1.0, 2.0, 4.0))),
+    "smc": (("lambda_pos", (0.5, 1.0, 2.0, 4.0, 8.0, 16.0)), ("k_pos", (1.0, 2.0, 4.0, 8.0, 16.0))),
+    "hosmc": (("lambda_pos", (0.25, 0.5, 1.0, 2.0)), ("k_sgnS_pos", (0.25, 0.5, 1.0, 2.0, 4.0, 8.0, 16.0))),
+}
+#: TUNING_LIMITS on the SITL. The peak-force bound is dropped: the SITL's motors saturate in
+#: [0, F_max] = [0, 5.3] N, so SERVO_OUTPUT_RAW never exceeds it. The chattering bound is
+#: re-measured on SERVO_OUTPUT_RAW (integer µs, one quantum = F_max / 1000 = 5.3 mN: a 1-µs
+#: dither on the four motors at 250 Hz alone is 5.3 N/s) and set, as the direct one, at about
+#: twice what the spec §10 sets give there: over 10-20 s of Case II through the SITL, HOSMC
+#: 18.0, SMC 7.7, PID 0.6 N/s (direct: below 0.5) -> 36 N/s (the ideal-actuator HOSMC's limit
+#: cycle: 98 N/s).
+TUNING_LIMITS_SITL = {"final_error_d1_0_m": 0.02, "max_tilt_deg": 35.0, "chattering_n_per_s": 36.0}
+#: The search flies D1-0 (15 s) and the first SITL_TUNING_CASE2_S of D1-II (metrics over
+#: t >= 10 s); the winners are then flown on the full missions.
+SITL_TUNING_CASE2_S = 20.0
+
+
+def _fly_sitl_metrics(mission) -> dict:
+    """``mission`` through the bridge on the embedded SITL (message objects, SERVO_OUTPUT_RAW at
+    the control rate); flight_metrics plus "status" ("completed"/"aborted") and "reason"."""
+    from mavquad.link.connection import LinkError
+    from mavquad.metrics import flight_metrics
+    from mavquad.offboard import SafetyAbort
+    from sitl.embedded import fly_embedded
+
+    try:
+        record, _ = fly_embedded(mission, messages=True, servo_output_hz=mission.controller.rate_hz)
+    except (LinkError, SafetyAbort) as e:
+        return {"status": "aborted", "reason": str(e)}
+    m = flight_metrics(record, settle_time_s=SETTLE_TIME_S)
+    m["status"], m["reason"] = "completed", ""
+    return m
+
+
+def _tune_sitl_job(args) -> tuple:
+    name, point, overrides, missions_dir, case2_s = args
+    out = {}
+    for case in ("waypoint", "wind_case2"):
+        mission = load_run_mission(Run(name, f"{_TUNING_BASES[name]}_{case}.toml"), missions_dir)
+        c = mission.controller
+        mission = replace(mission, controller=replace(c, gains=replace(c.gains, **overrides), interface="attitude"))
+        if case == "wind_case2" and case2_s is not None:
+            mission = replace(mission, duration_s=min(mission.duration_s, case2_s))
+        out[case] = _fly_sitl_metrics(mission)
+    return name, point, out
+
+
+def tuning_score_sitl(out: dict, axes: tuple = (0, 1, 2)) -> tuple:
+    """(feasible, objective) of a SITL candidate under TUNING_LIMITS_SITL; objective as
+    tuning_score (an aborted flight: infeasible, objective inf)."""
+    lim = TUNING_LIMITS_SITL
+    w, c = out["waypoint"], out["wind_case2"]
+    if not (w["status"] == c["status"] == "completed"):
+        return False, math.inf
+    ok = (w["final_error_m"] is not None and w["final_error_m"] < lim["final_error_d1_0_m"]
+          and all(m["max_tilt_deg"] is not None and m["max_tilt_deg"] <= lim["max_tilt_deg"] for m in (w, c))
+          and c["chattering_n_per_s"] is not None and c["chattering_n_per_s"] <= lim["chattering_n_per_s"])
+    return ok, max(_axes(c)[i] for i in axes)
+
+
+def tune_design1_sitl(jobs: int = 2, missions_dir: Path = MISSIONS_DIR, stream=None,
+                      case2_s: Optional[float] = SITL_TUNING_CASE2_S, params: Optional[dict] = None,
+                      confirm: bool = True) -> dict:
+    """:func:`tune_design1`'s procedure with every candidate flown through MAVLink on the
+    embedded SITL (``fly_embedded(mission, messages=True)``, the attitude interface, takeoff
+    to 2.5 m): the same two passes (x, y, z alike; then z alone), coarse grid then the factor
+    sqrt(2) grid around its optimum, on TUNING_PARAMS_SITL under TUNING_LIMITS_SITL, D1-II
+    shortened to ``case2_s``. ``confirm``: the winners are flown again on the full D1-0 and
+    D1-II missions (``result[name]["confirm"]``). Same result layout as tune_design1, plus
+    "confirm" and "runtime_s"."""
+    from mavquad.mission import load_mission
+
+    t0 = time.perf_counter()
+    params = TUNING_PARAMS_SITL if params is None else params
+    result: dict = {}
+    for name in params:
+        base = load_mission(Path(missions_dir) / f"{_TUNING_BASES[name]}_wind_case2.toml").controller.gains
+        result[name] = {"base": base, "gains": {}, "passes": {}}
+    f = math.sqrt(2.0)
+    with ProcessPoolExecutor(max_workers=max(1, jobs)) as pool:
+        for pass_name, axes in (("xyz", (0, 1, 2)), ("z", (2,))):
+            for name in result:
+                result[name]["passes"][pass_name] = {"table": [], "best": None}
+
+            def stage(points):
+                args = []
+                for name, pts in points.items():
+                    r = result[name]
+                    seen = {row[0] for row in r["passes"][pass_name]["table"]}
+                    gains = replace(r["base"], **r["gains"])
+                    args += [(name, pt, tuning_gains(name, *pt, gains, axes), Path(missions_dir), case2_s)
+                             for pt in pts if pt not in seen]
+                for name, pt, out in pool.map(_tune_sitl_job, args):
+                    ok, obj = tuning_score_sitl(out, axes)
+                    result[name]["passes"][pass_name]["table"].append((pt, ok, obj, out))
+                    if stream is not None:
+                        (pa, _), (pb, _) = params[name]
+                        c, w = out["wind_case2"], out["waypoint"]
+                        if "completed" != w["status"] or "completed" != c["status"]:
+                            print(f"{pass_name:3s} {name:5s} {pa}={pt[0]:<7.4g} {pb}={pt[1]:<7.4g} no  aborted: "
+                                  f"{(w['reason'] or c['reason'])[:80]}", file=stream, flush=True)
+                            continue
+                        md = "/".join(_cm(v) for v in _axes(c))
+                        print(f"{pass_name:3s} {name:5s} {pa}={pt[0]:<7.4g} {pb}={pt[1]:<7.4g} "
+                              f"{'ok ' if ok else 'no '} objective {_cm(obj):>7s} cm (x/y/z {md})  D1-0 final "
+                              f"{_cm(w['final_error_m'])} cm  tilt {max(w['max_tilt_deg'], c['max_tilt_deg']):5.1f}  "
+                              f"chattering {_num(c['chattering_n_per_s'])}", file=stream, flush=True)
+                for name, r in result.items():
+                    p = r["passes"][pass_name]
+                    feasible = [row for row in p["table"] if row[1]]
+                    if feasible:
+                        best = min(feasible, key=lambda row: row[2])
+                        p["best"], p["objective_m"] = best[0], best[2]
+
+            stage({name: [(a, b) for a in pa for b in pb] for name, ((_, pa), (_, pb)) in params.items()})
+            stage({name: [(r["passes"][pass_name]["best"][0] * i, r["passes"][pass_name]["best"][1] * j)
+                          for i in (1 / f, 1.0, f) for j in (1 / f, 1.0, f)]
+                   for name, r in result.items() if r["passes"][pass_name]["best"] is not None})
+            for name, r in result.items():
+                best = r["passes"][pass_name]["best"]
+                if best is not None:
+                    r["gains"] = tuning_gains(name, *best, replace(r["base"], **r["gains"]), axes)
+        if confirm:
+            names = [n for n in result if result[n]["gains"]]
+            args = [(n, "final", result[n]["gains"], Path(missions_dir), None) for n in names]
+            for name, _, out in pool.map(_tune_sitl_job, args):
+                result[name]["confirm"] = out
+                if stream is not None:
+                    c, w = out["wind_case2"], out["waypoint"]
+                    print(f"confirm {name}: full missions " + "; ".join(
+                        f"{k} {m['status']}" + (f" final {_cm(m['final_error_m'])} cm max dev "
+                                                f"{'/'.join(_cm(v) for v in _axes(m))} cm tilt "
+                                                f"{_num(m['max_tilt_deg'], 1)} chattering "
+                                                f"{_num(m['chattering_n_per_s'])}" if m["status"] == "completed" else "")
+                        for k, m in (("D1-0", w), ("D1-II", c))), file=stream, flush=True)
+    for r in result.values():
+        r["runtime_s"] = time.perf_counter() - t0
+    return result
+
+
 def main(argv=None) -> int:
     argv = sys.argv[1:] if argv is None else argv
+    if argv[:1] == ["tune"] and argv[1:] in (["--via", "sitl"], ["--via=sitl"]):
+        res = tune_design1_sitl(stream=sys.stdout)
+        for name, r in res.items():
+            bests = {k: (p["best"], _cm(p.get("objective_m"))) for k, p in r["passes"].items()}
+            print(f"tuned on the SITL {name}: {r['gains']}  (per pass: best point, objective [cm]: {bests})")
+        print(f"runtime {next(iter(res.values()))['runtime_s']:.0f} s")
+        return 0
     if argv[:1] == ["tune"]:
         res = tune_design1(stream=sys.stdout)
         for name, r in res.items():

@@ -9,6 +9,8 @@ oscillation and the bounds are loose; the spec §10 gains fly as they do directl
 
 Missions longer than needed for the claim are shortened (``duration_s``; the metrics window is
 t >= 10 s after offboard began): a wind mission to 20 s, a sign() (1 kHz) mission to 15 s.
+The missions tuned on the SITL (``*_sitl_*``, docs/design1.md "Tuned on the SITL") fly at their
+full durations (15 s and 60 s: the Case II ranking depends on the wind after 20 s).
 """
 
 from __future__ import annotations
@@ -63,7 +65,7 @@ def axes(m):
 def test_every_d1_mission_flies_the_attitude_interface():
     # The one rule (docs/design1.md): every D1 mission flies "attitude" through the bridge.
     for f in sorted(MISSIONS.glob("*.toml")):
-        if f.name.startswith(("hosmc_", "smc_", "pid_tuned_")):
+        if f.name.startswith(("hosmc_", "smc_", "pid_tuned_", "pid_sitl_")):
             assert load_mission(f).controller.interface == "attitude", f.name
 
 
@@ -145,3 +147,76 @@ def test_mavquad_fly_with_bytes_is_the_same_flight(tmp_path, capsys):
     assert flown.shape[0] == len(ref.t_s)
     rms = float(np.sqrt(np.mean(np.sum((flown[:, 1:4] - ref.position_m) ** 2, axis=1))))
     assert rms < 0.01
+
+
+# --- gains tuned on the SITL (missions/thesis/*_sitl_*; docs/design1.md, "Tuned on the SITL") --
+
+SITL_TUNED = ("hosmc", "smc", "pid")
+
+
+def test_sitl_tuned_missions_are_d1_missions_with_other_gains():
+    # The same scenario as the D1 missions (attitude interface, takeoff to 2.5 m, the same waypoint
+    # and wind), only the principal position gains from `python -m sitl.reproduce tune --via sitl`.
+    from sitl.reproduce import _TUNING_BASES
+
+    tuned = {"hosmc": {"lambda_pos": (0.5, 0.5, 0.7071), "k_sgnS_pos": (4.0, 4.0, 11.31)},
+             "smc": {"lambda_pos": (1.414, 1.414, 22.63), "k_pos": (4.0, 4.0, 8.0)},
+             "pid": {"kp_pos": (8.0, 8.0, 16.0), "kd_pos": (11.31, 11.31, 2.828), "ki_pos": (2.828, 2.828, 8.0)}}
+    for name in SITL_TUNED:
+        for case in ("waypoint", "wind_case2"):
+            m, d1 = mission(f"{name}_sitl_{case}"), mission(f"{_TUNING_BASES[name]}_{case}")
+            assert m.controller.interface == "attitude" and m.controller.name == name
+            assert m.start.mode == "takeoff" and m.start.altitude_m == 2.5
+            assert (m.duration_s, m.sitl.wind, m.waypoints) == (d1.duration_s, d1.sitl.wind, d1.waypoints)
+            assert dataclasses.replace(m.controller.gains, **{k: getattr(d1.controller.gains, k) for k in tuned[name]}) \
+                == d1.controller.gains
+            for k, v in tuned[name].items():
+                assert tuple(getattr(m.controller.gains, k)) == v, (name, case, k)
+
+
+@pytest.mark.parametrize("name", SITL_TUNED)
+def test_sitl_tuned_reach_the_waypoint(name):
+    # The tuning's D1-0 constraint (final error < 2 cm, tilt within the 35° limit) on the full mission.
+    # Measured (mavquad fly): HOSMC 0.09, SMC 1.26, PID 1.07 cm; tilt 17.6 / 24.8 / 34.3°.
+    m = fly(f"{name}_sitl_waypoint")
+    assert m["final_error_m"] < 0.02
+    assert m["max_tilt_deg"] <= 35.0
+
+
+#: Case II through MAVLink, max deviation x / y / z over 10-60 s (measured with mavquad fly):
+#: HOSMC 3.42 / 3.89 / 0.80, SMC 40.20 / 30.71 / 0.27, PID 34.87 / 33.95 / 8.18 cm.
+SITL_CASE2_BOUNDS = {"hosmc": ((0.0, 0.05), (0.0, 0.05), (0.0, 0.012)),
+                     "smc": ((0.30, 0.50), (0.22, 0.40), (0.0, 0.005)),
+                     "pid": ((0.28, 0.45), (0.27, 0.45), (0.06, 0.11))}
+
+
+@pytest.mark.parametrize("name", SITL_TUNED)
+def test_sitl_tuned_in_case2(name):
+    m = fly(f"{name}_sitl_wind_case2")
+    assert m["max_tilt_deg"] <= 36.0  # no loss of control (the autopilot's 35° limit)
+    for (lo, hi), v in zip(SITL_CASE2_BOUNDS[name], axes(m)):
+        assert lo <= v < hi, (name, axes(m))
+
+
+def test_sitl_tuned_case2_ranking():
+    # The thesis ranking (D1-II: max dev HOSMC < SMC < PID on every axis) through MAVLink with gains
+    # fit for the SITL: the HOSMC is best in x and y by a factor of 8-10, the SMC best in z; the
+    # SMC's x is worse than the PID's (40.2 against 34.9 cm), so the ranking holds on y only.
+    h, c, p = (axes(fly(f"{n}_sitl_wind_case2")) for n in SITL_TUNED)
+    assert all(h[i] < min(c[i], p[i]) / 5 for i in (0, 1))
+    assert c[2] < h[2] < p[2]
+    assert [a < b < d for a, b, d in zip(h, c, p)] == [False, True, False]
+
+
+def test_tuning_score_sitl_constraints():
+    from sitl.reproduce import TUNING_LIMITS_SITL, tuning_score_sitl
+
+    w = {"status": "completed", "final_error_m": 0.01, "max_tilt_deg": 30.0}
+    c = {"status": "completed", "max_tilt_deg": 30.0, "chattering_n_per_s": 20.0,
+         "max_deviation_axis_m": [0.03, 0.04, 0.01]}
+    assert tuning_score_sitl({"waypoint": w, "wind_case2": c}) == (True, 0.04)
+    assert tuning_score_sitl({"waypoint": w, "wind_case2": c}, axes=(2,)) == (True, 0.01)
+    for bad_w, bad_c in (({"final_error_m": 0.021}, {}), ({"max_tilt_deg": 35.2}, {}),
+                         ({}, {"chattering_n_per_s": TUNING_LIMITS_SITL["chattering_n_per_s"] + 1})):
+        assert not tuning_score_sitl({"waypoint": {**w, **bad_w}, "wind_case2": {**c, **bad_c}})[0]
+    assert tuning_score_sitl({"waypoint": {"status": "aborted", "reason": "tilt"}, "wind_case2": c}) == (False, math.inf)
