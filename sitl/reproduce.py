@@ -196,7 +196,7 @@ def run_metrics(record, status: str, reason: str, mission) -> dict:
     out["dt_s"] = meta.get("dt_s")
     out["saturate"] = meta.get("saturate")
     out["gains"] = {k: (list(v) if isinstance(v, tuple) else v) for k, v in asdict(mission.controller.gains).items()}
-    if mission.sitl.wind == "case1":
+    if mission.sitl.wind == "case1" and record is not None:
         out["motor_speed_windows"] = _motor_speed_windows(record)
     return out
 

@@ -54,6 +54,10 @@ def test_aborted_run_has_a_status_and_no_numbers(monkeypatch):
     m = rep.run_metrics(record, status, reason, mission)
     assert m["final_error_m"] is None and m["max_deviation_axis_m"] == [None, None, None]
     json.dumps(rep._json_safe(m))
+    # a Case I mission (whose metrics add the motor-speed windows) aborted too
+    case1 = rep.load_run_mission(rep.Run("hosmc", "hosmc_wind_case1.toml"))
+    m = rep.run_metrics(None, "aborted", "loss of control", case1)
+    assert m["status"] == "aborted" and "motor_speed_windows" not in m
 
 
 def test_cli_via_choices():
