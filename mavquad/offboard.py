@@ -291,7 +291,7 @@ class Offboard:
         phi, theta, _ = state.euler_rad
         tilt_deg = math.degrees(math.acos(max(-1.0, min(1.0, math.cos(phi) * math.cos(theta)))))
         if tilt_deg > self.safety.max_attitude_deg:
-            raise SafetyAbort(f"loss of control: the vehicle is tilted {tilt_deg:.0f}°, beyond "
+            raise SafetyAbort(f"loss of control: the vehicle is tilted {tilt_deg:.1f}°, beyond "
                               f"{self.safety.max_attitude_deg:g}° (as PX4's failure detector FD_FAIL_R/P)")
         target = self.controller.position_loop(state.t_s, state, reference)
         target = self._limit(target)
