@@ -566,17 +566,17 @@ def tuning_score(out: dict, axes: tuple = (0, 1, 2)) -> tuple:
     return ok, max(_axes(c)[i] for i in axes)
 
 
-def tune_design1(jobs: Optional[int] = None, missions_dir: Path = MISSIONS_DIR, stream=None) -> dict:
-    """The tuning procedure (see TUNING_PARAMS), in two passes: all three position axes with
-    the same gains (as spec §10), objective the largest per-axis max deviation; then the z
-    axis alone (x, y kept), objective the z max deviation. Each pass: coarse grid, then the
-    fine grid around its optimum. Returns ``{controller: {"gains": overrides of the final
-    point, "passes": {pass: {"best": (a, b), "objective_m": .., "table": [...]}}}}``."""
-    n_jobs = jobs if jobs is not None else min(4, os.cpu_count() or 1)
+def _two_pass_search(params: dict, missions_dir: Path, pool_map, job, job_args, score, report=None) -> dict:
+    """The search both tuning procedures share: for each controller of ``params`` (name ->
+    ((gain a, coarse values), (gain b, coarse values))), two passes — x, y, z alike, then z
+    alone — each a coarse grid, then the factor sqrt(2) grid around its optimum. A candidate is
+    ``job(job_args(name, point, overrides))`` -> (name, point, out), mapped by ``pool_map``;
+    ``score(out, axes)`` -> (feasible, objective); ``report(pass, name, point, ok, objective,
+    out)`` prints a line. Returns ``{controller: {"base", "gains", "passes"}}``."""
     from mavquad.mission import load_mission
 
     result: dict = {}
-    for name in TUNING_PARAMS:
+    for name in params:
         base = load_mission(Path(missions_dir) / f"{_TUNING_BASES[name]}_wind_case2.toml").controller.gains
         result[name] = {"base": base, "gains": {}, "passes": {}}
     f = math.sqrt(2.0)
@@ -590,23 +590,12 @@ def tune_design1(jobs: Optional[int] = None, missions_dir: Path = MISSIONS_DIR, 
                 r = result[name]
                 seen = {row[0] for row in r["passes"][pass_name]["table"]}
                 gains = replace(r["base"], **r["gains"])
-                args += [(name, pt, tuning_gains(name, *pt, gains, axes), Path(missions_dir)) for pt in pts
-                         if pt not in seen]
-            with ProcessPoolExecutor(max_workers=n_jobs) as pool:
-                for name, pt, out in pool.map(_tune_job, args):
-                    ok, obj = tuning_score(out, axes)
-                    result[name]["passes"][pass_name]["table"].append((pt, ok, obj, out))
-                    if stream is not None:
-                        c, w = out["wind_case2"], out["waypoint"]
-                        peak = max(max(abs(m["min_motor_force_N"] or 0), abs(m["max_motor_force_N"] or 0))
-                                   for m in (w, c))
-                        (pa, _), (pb, _) = TUNING_PARAMS[name]
-                        md = "/".join(_cm(v) for v in _axes(c))
-                        print(f"{pass_name:3s} {name:5s} {pa}={pt[0]:<7.4g} {pb}={pt[1]:<7.4g} "
-                              f"{'ok ' if ok else 'no '} objective {_cm(obj):>7s} cm (x/y/z {md})  D1-0 final "
-                              f"{_cm(w['final_error_m'])} cm  peak |F| {peak:6.1f} N  tilt "
-                              f"{max(w['max_tilt_deg'], c['max_tilt_deg']):5.1f}  chattering "
-                              f"{_num(c['chattering_n_per_s'])}", file=stream, flush=True)
+                args += [job_args(name, pt, tuning_gains(name, *pt, gains, axes)) for pt in pts if pt not in seen]
+            for name, pt, out in pool_map(job, args):
+                ok, obj = score(out, axes)
+                result[name]["passes"][pass_name]["table"].append((pt, ok, obj, out))
+                if report is not None:
+                    report(pass_name, name, pt, ok, obj, out)
             for name, r in result.items():
                 p = r["passes"][pass_name]
                 feasible = [row for row in p["table"] if row[1]]
@@ -614,7 +603,7 @@ def tune_design1(jobs: Optional[int] = None, missions_dir: Path = MISSIONS_DIR, 
                     best = min(feasible, key=lambda row: row[2])
                     p["best"], p["objective_m"] = best[0], best[2]
 
-        stage({name: [(a, b) for a in pa for b in pb] for name, ((_, pa), (_, pb)) in TUNING_PARAMS.items()})
+        stage({name: [(a, b) for a in pa for b in pb] for name, ((_, pa), (_, pb)) in params.items()})
         stage({name: [(r["passes"][pass_name]["best"][0] * i, r["passes"][pass_name]["best"][1] * j)
                       for i in (1 / f, 1.0, f) for j in (1 / f, 1.0, f)]
                for name, r in result.items() if r["passes"][pass_name]["best"] is not None})
@@ -623,6 +612,31 @@ def tune_design1(jobs: Optional[int] = None, missions_dir: Path = MISSIONS_DIR, 
             if best is not None:
                 r["gains"] = tuning_gains(name, *best, replace(r["base"], **r["gains"]), axes)
     return result
+
+
+def tune_design1(jobs: Optional[int] = None, missions_dir: Path = MISSIONS_DIR, stream=None) -> dict:
+    """The tuning procedure (see TUNING_PARAMS), in two passes: all three position axes with
+    the same gains (as spec §10), objective the largest per-axis max deviation; then the z
+    axis alone (x, y kept), objective the z max deviation. Each pass: coarse grid, then the
+    fine grid around its optimum. Returns ``{controller: {"gains": overrides of the final
+    point, "passes": {pass: {"best": (a, b), "objective_m": .., "table": [...]}}}}``."""
+    n_jobs = jobs if jobs is not None else min(4, os.cpu_count() or 1)
+
+    def report(pass_name, name, pt, ok, obj, out):
+        c, w = out["wind_case2"], out["waypoint"]
+        peak = max(max(abs(m["min_motor_force_N"] or 0), abs(m["max_motor_force_N"] or 0)) for m in (w, c))
+        (pa, _), (pb, _) = TUNING_PARAMS[name]
+        md = "/".join(_cm(v) for v in _axes(c))
+        print(f"{pass_name:3s} {name:5s} {pa}={pt[0]:<7.4g} {pb}={pt[1]:<7.4g} "
+              f"{'ok ' if ok else 'no '} objective {_cm(obj):>7s} cm (x/y/z {md})  D1-0 final "
+              f"{_cm(w['final_error_m'])} cm  peak |F| {peak:6.1f} N  tilt "
+              f"{max(w['max_tilt_deg'], c['max_tilt_deg']):5.1f}  chattering "
+              f"{_num(c['chattering_n_per_s'])}", file=stream, flush=True)
+
+    with ProcessPoolExecutor(max_workers=n_jobs) as pool:
+        return _two_pass_search(TUNING_PARAMS, missions_dir, pool.map, _tune_job,
+                                lambda name, pt, overrides: (name, pt, overrides, Path(missions_dir)),
+                                tuning_score, report if stream is not None else None)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -703,58 +717,27 @@ def tune_design1_sitl(jobs: int = 2, missions_dir: Path = MISSIONS_DIR, stream=N
     shortened to ``case2_s``. ``confirm``: the winners are flown again on the full D1-0 and
     D1-II missions (``result[name]["confirm"]``). Same result layout as tune_design1, plus
     "confirm" and "runtime_s"."""
-    from mavquad.mission import load_mission
-
     t0 = time.perf_counter()
     params = TUNING_PARAMS_SITL if params is None else params
-    result: dict = {}
-    for name in params:
-        base = load_mission(Path(missions_dir) / f"{_TUNING_BASES[name]}_wind_case2.toml").controller.gains
-        result[name] = {"base": base, "gains": {}, "passes": {}}
-    f = math.sqrt(2.0)
+
+    def report(pass_name, name, pt, ok, obj, out):
+        (pa, _), (pb, _) = params[name]
+        c, w = out["wind_case2"], out["waypoint"]
+        if "completed" != w["status"] or "completed" != c["status"]:
+            print(f"{pass_name:3s} {name:5s} {pa}={pt[0]:<7.4g} {pb}={pt[1]:<7.4g} no  aborted: "
+                  f"{(w['reason'] or c['reason'])[:80]}", file=stream, flush=True)
+            return
+        md = "/".join(_cm(v) for v in _axes(c))
+        print(f"{pass_name:3s} {name:5s} {pa}={pt[0]:<7.4g} {pb}={pt[1]:<7.4g} "
+              f"{'ok ' if ok else 'no '} objective {_cm(obj):>7s} cm (x/y/z {md})  D1-0 final "
+              f"{_cm(w['final_error_m'])} cm  tilt {max(w['max_tilt_deg'], c['max_tilt_deg']):5.1f}  "
+              f"chattering {_num(c['chattering_n_per_s'])}", file=stream, flush=True)
+
     with ProcessPoolExecutor(max_workers=max(1, jobs)) as pool:
-        for pass_name, axes in (("xyz", (0, 1, 2)), ("z", (2,))):
-            for name in result:
-                result[name]["passes"][pass_name] = {"table": [], "best": None}
-
-            def stage(points):
-                args = []
-                for name, pts in points.items():
-                    r = result[name]
-                    seen = {row[0] for row in r["passes"][pass_name]["table"]}
-                    gains = replace(r["base"], **r["gains"])
-                    args += [(name, pt, tuning_gains(name, *pt, gains, axes), Path(missions_dir), case2_s)
-                             for pt in pts if pt not in seen]
-                for name, pt, out in pool.map(_tune_sitl_job, args):
-                    ok, obj = tuning_score_sitl(out, axes)
-                    result[name]["passes"][pass_name]["table"].append((pt, ok, obj, out))
-                    if stream is not None:
-                        (pa, _), (pb, _) = params[name]
-                        c, w = out["wind_case2"], out["waypoint"]
-                        if "completed" != w["status"] or "completed" != c["status"]:
-                            print(f"{pass_name:3s} {name:5s} {pa}={pt[0]:<7.4g} {pb}={pt[1]:<7.4g} no  aborted: "
-                                  f"{(w['reason'] or c['reason'])[:80]}", file=stream, flush=True)
-                            continue
-                        md = "/".join(_cm(v) for v in _axes(c))
-                        print(f"{pass_name:3s} {name:5s} {pa}={pt[0]:<7.4g} {pb}={pt[1]:<7.4g} "
-                              f"{'ok ' if ok else 'no '} objective {_cm(obj):>7s} cm (x/y/z {md})  D1-0 final "
-                              f"{_cm(w['final_error_m'])} cm  tilt {max(w['max_tilt_deg'], c['max_tilt_deg']):5.1f}  "
-                              f"chattering {_num(c['chattering_n_per_s'])}", file=stream, flush=True)
-                for name, r in result.items():
-                    p = r["passes"][pass_name]
-                    feasible = [row for row in p["table"] if row[1]]
-                    if feasible:
-                        best = min(feasible, key=lambda row: row[2])
-                        p["best"], p["objective_m"] = best[0], best[2]
-
-            stage({name: [(a, b) for a in pa for b in pb] for name, ((_, pa), (_, pb)) in params.items()})
-            stage({name: [(r["passes"][pass_name]["best"][0] * i, r["passes"][pass_name]["best"][1] * j)
-                          for i in (1 / f, 1.0, f) for j in (1 / f, 1.0, f)]
-                   for name, r in result.items() if r["passes"][pass_name]["best"] is not None})
-            for name, r in result.items():
-                best = r["passes"][pass_name]["best"]
-                if best is not None:
-                    r["gains"] = tuning_gains(name, *best, replace(r["base"], **r["gains"]), axes)
+        result = _two_pass_search(
+            params, missions_dir, pool.map, _tune_sitl_job,
+            lambda name, pt, overrides: (name, pt, overrides, Path(missions_dir), case2_s),
+            tuning_score_sitl, report if stream is not None else None)
         if confirm:
             names = [n for n in result if result[n]["gains"]]
             args = [(n, "final", result[n]["gains"], Path(missions_dir), None) for n in names]
