@@ -30,7 +30,7 @@ from typing import NamedTuple, Optional
 
 from pymavlink.dialects.v20 import common as mavlink
 
-from mavquad.frames import euler_from_quaternion, quaternion_normalize, quaternion_rotate
+from mavquad.frames import euler_from_quaternion, quaternion_rotate
 from mavquad.vehicle import QuadrotorParams
 from sitl.params import ParamStore
 from sitl.px4_control import AttitudeControl, ControlAllocator, LandDetector, PositionControl, RateControl
@@ -393,23 +393,25 @@ class Autopilot:
             if not (math.isfinite(thrust) and -1.0 <= thrust <= 1.0):
                 return self._reject("thrust not finite or outside [-1, 1]")
             thrust_frd = (0.0, 0.0, -float(thrust))  # multicopter fill_thrust: thrust_body[2] = -thrust
+        isfinite = math.isfinite
         q_d = None
         if use_attitude:
-            n = math.sqrt(sum(v * v for v in q)) if all(math.isfinite(v) for v in q) else NAN
-            if not (math.isfinite(n) and abs(n - 1.0) <= 1e-3):
+            qw, qx, qy, qz = q
+            n = (math.sqrt(qw * qw + qx * qx + qy * qy + qz * qz)
+                 if isfinite(qw) and isfinite(qx) and isfinite(qy) and isfinite(qz) else NAN)
+            if not (isfinite(n) and abs(n - 1.0) <= 1e-3):
                 return self._reject("attitude quaternion not unit")
-            q_d = quaternion_normalize(*q)
+            q_d = (qw / n, qx / n, qy / n, qz / n)  # quaternion_normalize, the norm just computed
         rates = None
         if use_rates:
             yaw_rate = NAN if type_mask & ATT_YAW_RATE_IGNORE else body_rates_frd[2]
             rates = (body_rates_frd[0], body_rates_frd[1], yaw_rate)
-            if not all(math.isfinite(v) for v in rates[:2]) or not (math.isfinite(rates[2]) or math.isnan(yaw_rate)):
+            if not (isfinite(rates[0]) and isfinite(rates[1])) or not (isfinite(yaw_rate) or math.isnan(yaw_rate)):
                 return self._reject("body rates not finite")
         yaw_move = body_rates_frd[2] if not type_mask & ATT_YAW_RATE_IGNORE else NAN
-        if use_attitude and not math.isfinite(yaw_move):
+        if use_attitude and not isfinite(yaw_move):
             yaw_move = NAN
-        self.ocm = dict(position=False, velocity=False, acceleration=False, attitude=use_attitude,
-                        body_rate=use_rates)
+        self._set_ocm(False, False, False, use_attitude, use_rates)
         self.ocm_t_s = t_s
         self.attitude_sp = (q_d, thrust_frd, yaw_move) if use_attitude else None
         self.rates_sp = (rates, thrust_frd) if use_rates else None
@@ -456,7 +458,7 @@ class Autopilot:
         has_a = isfinite(a[0]) or isfinite(a[1]) or isfinite(a[2])
         if not (has_p or has_v or has_a):
             return self._reject("position target with every field ignored")
-        self.ocm = dict(position=has_p, velocity=has_v, acceleration=has_a, attitude=False, body_rate=False)
+        self._set_ocm(has_p, has_v, has_a, False, False)
         self.ocm_t_s = t_s
         self.trajectory_sp = (p, v, a, y, yr)
         self.counters["setpoints_accepted"] += 1
@@ -470,6 +472,18 @@ class Autopilot:
         self.manual = (max(-1.0, min(1.0, x / 1000.0)), max(-1.0, min(1.0, y / 1000.0)),
                        max(0.0, min(1.0, z / 1000.0)), max(-1.0, min(1.0, r / 1000.0)))
         self.manual_t_s = t_s
+
+    def _set_ocm(self, position: bool, velocity: bool, acceleration: bool, attitude: bool, body_rate: bool) -> None:
+        """offboard_control_mode's flags of an accepted setpoint (a new dict only when they change:
+        a client streams the same kind of setpoint at the control rate)."""
+        key = (position, velocity, acceleration, attitude, body_rate)
+        if key != self._ocm_key or self.ocm is not self._ocm_dict:
+            self.ocm = self._ocm_dict = dict(position=position, velocity=velocity, acceleration=acceleration,
+                                             attitude=attitude, body_rate=body_rate)
+            self._ocm_key = key
+
+    _ocm_key = None
+    _ocm_dict = None
 
     def _reject(self, why: str) -> str:
         self.counters["setpoints_rejected"] += 1
@@ -519,7 +533,8 @@ class Autopilot:
 
     def update(self, t_s: float, est: Estimate) -> tuple:
         """One control step at time ``t_s`` with the estimate; returns motor forces F1..F4 [N]."""
-        dt = 0.0 if self._last_update_s is None else max(0.0, t_s - self._last_update_s)
+        last = self._last_update_s
+        dt = 0.0 if last is None else max(0.0, t_s - last)
         self._last_update_s = t_s
         self.t_s = t_s
         first = self.estimate is None
@@ -529,9 +544,10 @@ class Autopilot:
             self.mode_changed = False
 
         # Failsafes (Commander, checked every cycle)
-        if self.nav_state is NavState.OFFBOARD and not self.offboard_available(t_s):
+        nav = self.nav_state
+        if nav is NavState.OFFBOARD and not self.offboard_available(t_s):
             self._failsafe_action(t_s, "no offboard signal")
-        if self.nav_state is NavState.POSCTL and not self.manual_available(t_s):
+        elif nav is NavState.POSCTL and not self.manual_available(t_s):
             self._failsafe_action(t_s, "manual control lost")
 
         if not self.armed:
@@ -544,9 +560,12 @@ class Autopilot:
         if rates_sp is None:
             rates_sp = self.attitude_control.update(est.q_ned_frd, q_sp, self._yawspeed_ff)
             self.last_q_sp = q_sp
-        thrust_norm = -thrust_frd[2] if math.isfinite(thrust_frd[2]) else self.last_thrust_norm
-        thrust_norm = max(0.0, min(1.0, thrust_norm))
-        rates_sp = tuple(0.0 if not math.isfinite(v) else v for v in rates_sp)
+        isfinite = math.isfinite
+        thrust_norm = -thrust_frd[2] if isfinite(thrust_frd[2]) else self.last_thrust_norm
+        thrust_norm = thrust_norm if thrust_norm < 1.0 else 1.0  # max(0, min(1, thrust_norm))
+        thrust_norm = thrust_norm if thrust_norm > 0.0 else 0.0
+        r0, r1, r2 = rates_sp
+        rates_sp = (r0 if isfinite(r0) else 0.0, r1 if isfinite(r1) else 0.0, r2 if isfinite(r2) else 0.0)
         torque = self.rate_control.update(dt, est.rates_frd, rates_sp, self.landed, self._saturated)
         forces, self._saturated = self.allocator.allocate(thrust_norm, torque)
         self.last_motor_forces = forces

@@ -31,12 +31,16 @@ read here (plus the two take-off/landing speeds the flight-task layer in ``sitl/
 reads) with defaults tuned for the thesis vehicle, as a PX4 airframe file would tune them.
 
 The per-step code is scalar ``math`` on floats (no numpy, no allocation beyond small tuples):
-it runs at 250 Hz inside a simulator that must run many times faster than real time.
+it runs at 250 Hz inside a simulator that must run many times faster than real time. The two
+costliest pieces, the attitude and rate controllers, are module-level kernels on plain numbers
+(``_attitude_rate_sp``, ``_rate_control``) that numba compiles as it does the physics
+(``sitl/physics.py``; ``MAVQUAD_NO_JIT=1`` runs them as Python, with bit-identical results).
 """
 
 from __future__ import annotations
 
 import math
+import os
 from typing import Mapping
 
 from mavquad.frames import body_flu_to_frd, body_frd_to_flu, quaternion_conjugate, quaternion_multiply
@@ -52,6 +56,9 @@ _isfinite = math.isfinite
 _sqrt = math.sqrt
 _D2R = math.pi / 180.0
 _TWO_PI = 2.0 * math.pi
+# frames.py's quaternion maths as the compiled kernels call it (compiled too: see the end)
+_quaternion_multiply = quaternion_multiply
+_quaternion_conjugate = quaternion_conjugate
 
 # ---------------------------------------------------------------------------------------------
 # Parameters
@@ -338,30 +345,49 @@ class RateControl:
         s0, s1, s2 = rates_sp_frd
         a0, a1, a2 = self._acc
         prev = self._prev
-        if prev is not None and dt_s > 0.0:
-            # angular acceleration: derivative of the measured rate, first-order low pass
-            fc = p["IMU_DGYRO_CUTOFF"]
-            k = dt_s / (dt_s + 1.0 / (_TWO_PI * fc)) if fc > 0.0 else 1.0
-            kd = k / dt_s
-            n0 = a0 + kd * (r0 - prev[0]) - k * a0
-            n1 = a1 + kd * (r1 - prev[1]) - k * a1
-            n2 = a2 + kd * (r2 - prev[2]) - k * a2
-            # a non-finite rate sample leaves the estimate as it was
-            a0 = n0 if n0 - n0 == 0.0 else a0
-            a1 = n1 if n1 - n1 == 0.0 else a1
-            a2 = n2 if n2 - n2 == 0.0 else a2
-            self._acc = (a0, a1, a2)
-        self._prev = rates_frd
+        has_prev = prev is not None
+        q0, q1, q2 = prev if has_prev else (0.0, 0.0, 0.0)
         i0, i1, i2 = self._int
-        dt_i = dt_s if (not landed and dt_s > 0.0) else 0.0  # no integration while landed
-        u0, i0 = _rate_pid(s0 - r0, s0, a0, i0, p["MC_ROLLRATE_P"], p["MC_ROLLRATE_I"], p["MC_ROLLRATE_D"],
-                           p["MC_ROLLRATE_K"], p["MC_ROLLRATE_FF"], p["MC_RR_INT_LIM"], saturated[0], dt_i)
-        u1, i1 = _rate_pid(s1 - r1, s1, a1, i1, p["MC_PITCHRATE_P"], p["MC_PITCHRATE_I"], p["MC_PITCHRATE_D"],
-                           p["MC_PITCHRATE_K"], p["MC_PITCHRATE_FF"], p["MC_PR_INT_LIM"], saturated[1], dt_i)
-        u2, i2 = _rate_pid(s2 - r2, s2, a2, i2, p["MC_YAWRATE_P"], p["MC_YAWRATE_I"], p["MC_YAWRATE_D"],
-                           p["MC_YAWRATE_K"], p["MC_YAWRATE_FF"], p["MC_YR_INT_LIM"], saturated[2], dt_i)
+        a0, a1, a2, i0, i1, i2, u0, u1, u2 = _rate_control(
+            dt_s, r0, r1, r2, s0, s1, s2, a0, a1, a2, has_prev, q0, q1, q2, i0, i1, i2, landed,
+            saturated[0], saturated[1], saturated[2], p["IMU_DGYRO_CUTOFF"],
+            p["MC_ROLLRATE_P"], p["MC_ROLLRATE_I"], p["MC_ROLLRATE_D"], p["MC_ROLLRATE_K"], p["MC_ROLLRATE_FF"],
+            p["MC_RR_INT_LIM"],
+            p["MC_PITCHRATE_P"], p["MC_PITCHRATE_I"], p["MC_PITCHRATE_D"], p["MC_PITCHRATE_K"], p["MC_PITCHRATE_FF"],
+            p["MC_PR_INT_LIM"],
+            p["MC_YAWRATE_P"], p["MC_YAWRATE_I"], p["MC_YAWRATE_D"], p["MC_YAWRATE_K"], p["MC_YAWRATE_FF"],
+            p["MC_YR_INT_LIM"])
+        self._acc = (a0, a1, a2)
+        self._prev = rates_frd
         self._int = (i0, i1, i2)
         return u0, u1, u2
+
+
+def _rate_control(dt_s, r0, r1, r2, s0, s1, s2, a0, a1, a2, has_prev, q0, q1, q2, i0, i1, i2, landed,
+                  sat0, sat1, sat2, dgyro_cutoff_hz,
+                  roll_p, roll_i, roll_d, roll_k, roll_ff, roll_lim,
+                  pitch_p, pitch_i, pitch_d, pitch_k, pitch_ff, pitch_lim,
+                  yaw_p, yaw_i, yaw_d, yaw_k, yaw_ff, yaw_lim):
+    """:meth:`RateControl.update` on plain numbers: rates ``r``, setpoints ``s``, the filtered
+    angular acceleration ``a``, the previous rates ``q`` (if ``has_prev``), the integrals ``i``;
+    returns ``(a0, a1, a2, i0, i1, i2, u0, u1, u2)``. Compiled by numba (see the end)."""
+    if has_prev and dt_s > 0.0:
+        # angular acceleration: derivative of the measured rate, first-order low pass
+        fc = dgyro_cutoff_hz
+        k = dt_s / (dt_s + 1.0 / (_TWO_PI * fc)) if fc > 0.0 else 1.0
+        kd = k / dt_s
+        n0 = a0 + kd * (r0 - q0) - k * a0
+        n1 = a1 + kd * (r1 - q1) - k * a1
+        n2 = a2 + kd * (r2 - q2) - k * a2
+        # a non-finite rate sample leaves the estimate as it was
+        a0 = n0 if n0 - n0 == 0.0 else a0
+        a1 = n1 if n1 - n1 == 0.0 else a1
+        a2 = n2 if n2 - n2 == 0.0 else a2
+    dt_i = dt_s if (not landed and dt_s > 0.0) else 0.0  # no integration while landed
+    u0, i0 = _rate_pid(s0 - r0, s0, a0, i0, roll_p, roll_i, roll_d, roll_k, roll_ff, roll_lim, sat0, dt_i)
+    u1, i1 = _rate_pid(s1 - r1, s1, a1, i1, pitch_p, pitch_i, pitch_d, pitch_k, pitch_ff, pitch_lim, sat1, dt_i)
+    u2, i2 = _rate_pid(s2 - r2, s2, a2, i2, yaw_p, yaw_i, yaw_d, yaw_k, yaw_ff, yaw_lim, sat2, dt_i)
+    return a0, a1, a2, i0, i1, i2, u0, u1, u2
 
 
 def _rate_pid(e, sp, ang_acc, integ, kp, ki, kd, kk, kff, lim, saturated, dt):
@@ -413,54 +439,63 @@ class AttitudeControl:
         p = self._params
         qw, qx, qy, qz = q_ned_frd
         dw, dx, dy, dz = q_sp_ned_frd
-        n = dw * dw + dx * dx + dy * dy + dz * dz
-        if not (n > 1e-12 and _isfinite(n)):
-            dw, dx, dy, dz = qw, qx, qy, qz  # no usable setpoint: hold the current attitude
-        else:
-            n = 1.0 / _sqrt(n)
-            dw, dx, dy, dz = dw * n, dx * n, dy * n, dz * n
-        q = (qw, qx, qy, qz)
-        yaw_w = p["MC_YAW_WEIGHT"]
-        yaw_w = 0.0 if yaw_w < 0.0 else (1.0 if yaw_w > 1.0 else yaw_w)
-        k_yaw = p["MC_YAW_P"]
-        if yaw_w > 1e-4:
-            k_yaw /= yaw_w  # compensate the yaw weight rescaling the output (setProportionalGain)
+        return _attitude_rate_sp(qw, qx, qy, qz, dw, dx, dy, dz, yawspeed_ff_rad_s, p["MC_YAW_WEIGHT"], p["MC_YAW_P"],
+                                 p["MC_ROLL_P"], p["MC_PITCH_P"], p["MC_ROLLRATE_MAX"], p["MC_PITCHRATE_MAX"],
+                                 p["MC_YAWRATE_MAX"])
 
-        # reduced desired attitude: the rotation of the current thrust axis onto the desired one
-        # (body z axes in the world, dcm_z), applied to q: corrects the tilt with full priority
-        qd_red = _quat_from_two_vectors(
-            2.0 * (qw * qy + qx * qz), 2.0 * (qy * qz - qw * qx), qw * qw - qx * qx - qy * qy + qz * qz,
-            2.0 * (dw * dy + dx * dz), 2.0 * (dy * dz - dw * dx), dw * dw - dx * dx - dy * dy + dz * dz)
-        if abs(qd_red[1]) > 1.0 - 1e-5 or abs(qd_red[2]) > 1.0 - 1e-5:
-            aw, ax, ay, az = dw, dx, dy, dz  # thrust axes opposite: full attitude control
-        else:
-            aw, ax, ay, az = quaternion_multiply(qd_red, q)
-        # the remaining yaw rotation qd_dyaw = qd_red^-1 qd = (cos, 0, 0, sin), scaled by the weight
-        yw, _, _, yz = quaternion_multiply((aw, -ax, -ay, -az), (dw, dx, dy, dz))
-        if yw < 0.0:
-            yw, yz = -yw, -yz
-        yw = 1.0 if yw > 1.0 else yw
-        yz = -1.0 if yz < -1.0 else (1.0 if yz > 1.0 else yz)
-        bw, bz = math.cos(yaw_w * math.acos(yw)), math.sin(yaw_w * math.asin(yz))
-        # qd = qd_red * (bw, 0, 0, bz)
-        qd = (aw * bw - az * bz, ax * bw + ay * bz, ay * bw - ax * bz, aw * bz + az * bw)
-        # attitude error qe = q^-1 qd, antipodal ambiguity removed: eq = 2 imag(canonical(qe))
-        ew, ex, ey, ez = quaternion_multiply(quaternion_conjugate(qw, qx, qy, qz), qd)
-        s = 2.0 if ew >= 0.0 else -2.0
-        rx = s * ex * p["MC_ROLL_P"]
-        ry = s * ey * p["MC_PITCH_P"]
-        rz = s * ez * k_yaw
-        # yaw-speed feed-forward about the world z axis, in the body: third row of R(q)
-        if yawspeed_ff_rad_s and yawspeed_ff_rad_s - yawspeed_ff_rad_s == 0.0:
-            rx += 2.0 * (qx * qz - qw * qy) * yawspeed_ff_rad_s
-            ry += 2.0 * (qy * qz + qw * qx) * yawspeed_ff_rad_s
-            rz += (qw * qw - qx * qx - qy * qy + qz * qz) * yawspeed_ff_rad_s
-        lx = p["MC_ROLLRATE_MAX"] * _D2R
-        ly = p["MC_PITCHRATE_MAX"] * _D2R
-        lz = p["MC_YAWRATE_MAX"] * _D2R
-        return (lx if rx > lx else (-lx if rx < -lx else rx),
-                ly if ry > ly else (-ly if ry < -ly else ry),
-                lz if rz > lz else (-lz if rz < -lz else rz))
+
+def _attitude_rate_sp(qw, qx, qy, qz, dw, dx, dy, dz, yawspeed_ff_rad_s, yaw_weight, yaw_p, roll_p, pitch_p,
+                      rollrate_max_deg_s, pitchrate_max_deg_s, yawrate_max_deg_s):
+    """:meth:`AttitudeControl.update` on plain numbers (the parameters as read from the store):
+    scalar arithmetic only, compiled by numba as the physics kernel (``MAVQUAD_NO_JIT=1``: Python)."""
+    n = dw * dw + dx * dx + dy * dy + dz * dz
+    if not (n > 1e-12 and _isfinite(n)):
+        dw, dx, dy, dz = qw, qx, qy, qz  # no usable setpoint: hold the current attitude
+    else:
+        n = 1.0 / _sqrt(n)
+        dw, dx, dy, dz = dw * n, dx * n, dy * n, dz * n
+    q = (qw, qx, qy, qz)
+    yaw_w = yaw_weight
+    yaw_w = 0.0 if yaw_w < 0.0 else (1.0 if yaw_w > 1.0 else yaw_w)
+    k_yaw = yaw_p
+    if yaw_w > 1e-4:
+        k_yaw /= yaw_w  # compensate the yaw weight rescaling the output (setProportionalGain)
+
+    # reduced desired attitude: the rotation of the current thrust axis onto the desired one
+    # (body z axes in the world, dcm_z), applied to q: corrects the tilt with full priority
+    qd_red = _quat_from_two_vectors(
+        2.0 * (qw * qy + qx * qz), 2.0 * (qy * qz - qw * qx), qw * qw - qx * qx - qy * qy + qz * qz,
+        2.0 * (dw * dy + dx * dz), 2.0 * (dy * dz - dw * dx), dw * dw - dx * dx - dy * dy + dz * dz)
+    if abs(qd_red[1]) > 1.0 - 1e-5 or abs(qd_red[2]) > 1.0 - 1e-5:
+        aw, ax, ay, az = dw, dx, dy, dz  # thrust axes opposite: full attitude control
+    else:
+        aw, ax, ay, az = _quaternion_multiply(qd_red, q)
+    # the remaining yaw rotation qd_dyaw = qd_red^-1 qd = (cos, 0, 0, sin), scaled by the weight
+    yw, _, _, yz = _quaternion_multiply((aw, -ax, -ay, -az), (dw, dx, dy, dz))
+    if yw < 0.0:
+        yw, yz = -yw, -yz
+    yw = 1.0 if yw > 1.0 else yw
+    yz = -1.0 if yz < -1.0 else (1.0 if yz > 1.0 else yz)
+    bw, bz = math.cos(yaw_w * math.acos(yw)), math.sin(yaw_w * math.asin(yz))
+    # qd = qd_red * (bw, 0, 0, bz)
+    qd = (aw * bw - az * bz, ax * bw + ay * bz, ay * bw - ax * bz, aw * bz + az * bw)
+    # attitude error qe = q^-1 qd, antipodal ambiguity removed: eq = 2 imag(canonical(qe))
+    ew, ex, ey, ez = _quaternion_multiply(_quaternion_conjugate(qw, qx, qy, qz), qd)
+    s = 2.0 if ew >= 0.0 else -2.0
+    rx = s * ex * roll_p
+    ry = s * ey * pitch_p
+    rz = s * ez * k_yaw
+    # yaw-speed feed-forward about the world z axis, in the body: third row of R(q)
+    if yawspeed_ff_rad_s and yawspeed_ff_rad_s - yawspeed_ff_rad_s == 0.0:
+        rx += 2.0 * (qx * qz - qw * qy) * yawspeed_ff_rad_s
+        ry += 2.0 * (qy * qz + qw * qx) * yawspeed_ff_rad_s
+        rz += (qw * qw - qx * qx - qy * qy + qz * qz) * yawspeed_ff_rad_s
+    lx = rollrate_max_deg_s * _D2R
+    ly = pitchrate_max_deg_s * _D2R
+    lz = yawrate_max_deg_s * _D2R
+    return (lx if rx > lx else (-lx if rx < -lx else rx),
+            ly if ry > ly else (-ly if ry < -ly else ry),
+            lz if rz > lz else (-lz if rz < -lz else rz))
 
 
 # ---------------------------------------------------------------------------------------------
@@ -902,3 +937,21 @@ class LandDetector:
         self._landed.update(True if not armed else self._maybe_landed.state, now, t_hyst)
         self.landed = self._landed.state
         return self.landed
+
+
+# ---------------------------------------------------------------------------------------------
+# Compiled kernels
+# ---------------------------------------------------------------------------------------------
+# As sitl/physics.py: the scalar kernels above are compiled by numba unless MAVQUAD_NO_JIT=1
+# asks for plain Python. IEEE arithmetic without fast-math, and the same libm: a flight is the
+# same to the bit either way.
+
+if os.environ.get("MAVQUAD_NO_JIT", "") in ("", "0"):
+    import numba
+
+    _quaternion_multiply = numba.njit(cache=True)(quaternion_multiply)
+    _quaternion_conjugate = numba.njit(cache=True)(quaternion_conjugate)
+    _quat_from_two_vectors = numba.njit(cache=True)(_quat_from_two_vectors)
+    _attitude_rate_sp = numba.njit(cache=True)(_attitude_rate_sp)
+    _rate_pid = numba.njit(cache=True)(_rate_pid)
+    _rate_control = numba.njit(cache=True)(_rate_control)

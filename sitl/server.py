@@ -30,7 +30,7 @@ from typing import Optional
 
 from pymavlink.dialects.v20 import common as mavlink
 
-from mavquad.frames import euler_from_quaternion, ned_from_geodetic, quaternion_conjugate, quaternion_rotate
+from mavquad.frames import euler_from_quaternion, ned_from_geodetic, quaternion_rotate
 from mavquad.link.messages import stamp
 from mavquad.vehicle import PWM_DISARMED_US, pwm_from_motor_force
 from sitl import autopilot as ap
@@ -144,6 +144,8 @@ class Link:
         self.sock = sock
         self.remote = remote
         self.closed = False
+        self._kind = config.kind
+        self._messages = config.kind == "loopback" and sock.messages  # message objects, no bytes
         cfg = server.config
         self.mav = mavlink.MAVLink(self, cfg.system_id, cfg.component_id)
         self.mav.robust_parsing = True
@@ -174,12 +176,13 @@ class Link:
         if self.closed:
             return
         srv = self.server
+        kind = self._kind
         try:
-            if self.config.kind == "udp":
+            if kind == "loopback":
+                self.sock.packets.append(bytes(buf))
+            elif kind == "udp":
                 if self.remote is not None:
                     self.sock.sendto(buf, self.remote)
-            elif self.config.kind == "loopback":
-                self.sock.packets.append(bytes(buf))
             else:
                 self.sock.sendall(buf)
             srv.stats["tx_packets"] += 1
@@ -195,7 +198,7 @@ class Link:
             self._send_bytes(self.delayed.popleft()[1])
 
     def send(self, msg) -> None:
-        if self.config.kind == "loopback" and self.sock.messages:
+        if self._messages:
             self.sock.message_inbox.append(stamp(msg, self.mav))
             self.server.stats["tx_packets"] += 1
             return
@@ -473,11 +476,17 @@ class SitlServer:
         reads up to it has seen everything of the step, whatever the timing: deterministic.
         It also carries the full state (position, attitude, velocity, rates).
         """
-        self.vehicle.advance_to(self.vehicle.t_s + self.config.lockstep_step_s)
-        self._emit_due(self.vehicle.t_s, marker_link=link)
+        vehicle = self.vehicle
+        vehicle.advance_to(vehicle.t_s + self.config.lockstep_step_s)
+        t = vehicle.t_s
+        self._emit_due(t, marker_link=link)
         self._wall_last_heartbeat = time.monotonic()
-        link.send(_build_odometry(self, link, self.vehicle.telemetry()))
-        link.flush_delayed(self.vehicle.t_s)
+        if vehicle.noise.accel_m_s2:
+            vehicle.telemetry()  # a telemetry snapshot draws the accelerometer noise: keep the sequence
+        est = vehicle.estimate  # ODOMETRY is the estimate: no telemetry snapshot needed
+        link.send(_odometry(self, link, est.position_ned, est.velocity_ned, est.q_ned_frd, est.rates_frd))
+        if link.delayed:
+            link.flush_delayed(t)
 
     def _poll(self, timeout_s: float) -> None:
         socks = self._sockets()
@@ -539,7 +548,7 @@ class SitlServer:
 
     def _parse(self, link: Link, data: bytes, addr=None) -> None:
         msgs = None
-        if link.config.kind != "tcp" and link.mav.buf_len() == 0:
+        if link._kind != "tcp" and link.mav.buf_len() == 0:
             # A datagram is usually exactly one packet: pymavlink's decode() checks the frame
             # (length, CRC, signature) at a fraction of the cost of its byte-wise parser.
             # Anything else (garbage, several packets, a bad CRC) goes through parse_buffer,
@@ -571,24 +580,26 @@ class SitlServer:
 
     def _handle(self, link: Link, msg) -> None:
         mtype = msg.get_type()
-        if mtype == "BAD_DATA":
-            reason = getattr(msg, "reason", "")
-            if "signature" in reason:
-                self.stats["unsigned_rejected"] += 1
-            elif "CRC" in reason or "crc" in reason:
-                self.stats["bad_crc"] += 1
-            elif "unknown" in reason.lower():
-                self.stats["unknown_message"] += 1
-            else:
-                self.stats["bad_data"] += 1
-            return
-        if mtype.startswith("UNKNOWN_"):  # pymavlink's MAVLink_unknown: a valid frame, unknown id
-            self.stats["unknown_message"] += 1
-            return
-        self.stats["rx_packets"] += 1
-        if msg.get_srcSystem() == self.config.system_id and msg.get_srcComponent() == self.config.component_id:
-            return  # our own packets echoed back
         handler = _HANDLERS.get(mtype)
+        if handler is None:
+            if mtype == "BAD_DATA":
+                reason = getattr(msg, "reason", "")
+                if "signature" in reason:
+                    self.stats["unsigned_rejected"] += 1
+                elif "CRC" in reason or "crc" in reason:
+                    self.stats["bad_crc"] += 1
+                elif "unknown" in reason.lower():
+                    self.stats["unknown_message"] += 1
+                else:
+                    self.stats["bad_data"] += 1
+                return
+            if mtype.startswith("UNKNOWN_"):  # pymavlink's MAVLink_unknown: a valid frame, unknown id
+                self.stats["unknown_message"] += 1
+                return
+        self.stats["rx_packets"] += 1
+        cfg = self.config
+        if msg.get_srcSystem() == cfg.system_id and msg.get_srcComponent() == cfg.component_id:
+            return  # our own packets echoed back
         if handler is None:
             if mtype not in ("HEARTBEAT", "SYSTEM_TIME", "REQUEST_DATA_STREAM", "RADIO_STATUS"):
                 self.stats["unhandled"] += 1
@@ -733,18 +744,20 @@ class SitlServer:
     # setpoints and other messages
 
     def _on_set_attitude_target(self, link: Link, msg) -> None:
-        if not self._for_us(msg.target_system, msg.target_component):
-            self.stats["wrong_target"] += 1
+        cfg = self.config
+        if not (msg.target_system in (0, cfg.system_id) and msg.target_component in (0, cfg.component_id)):
+            self.stats["wrong_target"] += 1  # not _for_us: this runs at the control rate
             return
         self.stats["setpoints"] += 1
-        if self.autopilot.params["MAV_FWDEXTSP"]:
-            why = self.autopilot.set_attitude_target(
+        a = self.autopilot
+        if a.params["MAV_FWDEXTSP"]:
+            why = a.set_attitude_target(
                 self.vehicle.t_s, msg.type_mask, tuple(msg.q),
                 (msg.body_roll_rate, msg.body_pitch_rate, msg.body_yaw_rate), msg.thrust,
                 tuple(getattr(msg, "thrust_body", (0.0, 0.0, 0.0))))
             if why:
                 self._setpoint_rejected(link, why)
-        if self.config.clock == "lockstep":
+        if cfg.clock == "lockstep":
             self._lockstep_advance(link)
 
     def _on_set_position_target_local_ned(self, link: Link, msg) -> None:
@@ -857,8 +870,11 @@ class SitlServer:
 
     def _emit_due(self, t: float, marker_link: Optional[Link] = None) -> None:
         """Send everything due at simulation time ``t``: autopilot output, heartbeat, streams."""
-        self._after_autopilot()
-        if t + 1e-9 >= self._next_heartbeat_s:
+        a = self.autopilot
+        if a.statustexts or a.mode_changed:
+            self._after_autopilot()
+        t_eps = t + 1e-9
+        if t_eps >= self._next_heartbeat_s:
             self._next_heartbeat_s = t + 1.0
             self._send_heartbeat_all()
         tel = None
@@ -868,22 +884,27 @@ class SitlServer:
                     self._send_param(link, link.param_queue.popleft())
                 if link.delayed:
                     link.flush_delayed(t)
-            if t + 1e-9 < link.next_any_due:
+            if t_eps < link.next_any_due:
                 continue
             due = link.next_due
+            earliest = math.inf
             for msg_id, interval in link.intervals.items():
                 nd = due.get(msg_id, 0.0)
-                if t + 1e-9 >= nd:
+                if t_eps >= nd:
                     if link is marker_link and msg_id == M.MAVLINK_MSG_ID_ODOMETRY:
-                        due[msg_id] = t + interval
-                        continue
-                    if tel is None:
-                        tel = self.vehicle.telemetry()
-                    link.send(_BUILDERS[msg_id](self, link, tel))
-                    # keep the phase; after a long gap restart from now
-                    nd += interval
-                    due[msg_id] = nd if nd > t else t + interval
-            link.next_any_due = min((due[k] for k in link.intervals), default=math.inf)
+                        nd = due[msg_id] = t + interval
+                    else:
+                        if tel is None:
+                            tel = self.vehicle.telemetry_view()  # fields computed as the builders ask
+                        link.send(_BUILDERS[msg_id](self, link, tel))
+                        # keep the phase; after a long gap restart from now
+                        nd += interval
+                        if nd <= t:
+                            nd = t + interval
+                        due[msg_id] = nd
+                if nd < earliest:
+                    earliest = nd
+            link.next_any_due = earliest
 
 
 # ---------------------------------------------------------------------- message builders
@@ -971,11 +992,20 @@ _UNKNOWN_COVARIANCE = [math.nan] + [0.0] * 20  # MAVLink: first element NaN = co
 
 def _build_odometry(srv, link, tel: Telemetry):
     """ODOMETRY as PX4 streams it: LOCAL_NED pose, velocity in the body frame (child BODY_FRD)."""
-    q = tel.q_ned_frd
-    v_body = quaternion_rotate(*quaternion_conjugate(*q), *tel.velocity_ned)
+    return _odometry(srv, link, tel.position_ned, tel.velocity_ned, tel.q_ned_frd, tel.rates_frd)
+
+
+def _odometry(srv, link, position_ned, velocity_ned, q, rates_frd):
+    """ODOMETRY of a pose, NED velocity and FRD rates (the lockstep marker sends it every step)."""
+    qw, qx, qy, qz = q
+    vbx, vby, vbz = quaternion_rotate(qw, -qx, -qy, -qz, *velocity_ned)  # NED -> body FRD (q conjugated)
     return link.mav.odometry_encode(
-        _us(srv), M.MAV_FRAME_LOCAL_NED, M.MAV_FRAME_BODY_FRD, *tel.position_ned, list(q),
-        *v_body, *tel.rates_frd, _UNKNOWN_COVARIANCE, _UNKNOWN_COVARIANCE, 0, M.MAV_ESTIMATOR_TYPE_NAIVE, 100)
+        srv.vehicle.t_us, _FRAME_LOCAL_NED, _FRAME_BODY_FRD, *position_ned, [qw, qx, qy, qz],
+        vbx, vby, vbz, *rates_frd, _UNKNOWN_COVARIANCE, _UNKNOWN_COVARIANCE, 0, _ESTIMATOR_NAIVE, 100)
+
+
+_FRAME_LOCAL_NED, _FRAME_BODY_FRD, _ESTIMATOR_NAIVE = M.MAV_FRAME_LOCAL_NED, M.MAV_FRAME_BODY_FRD, \
+    M.MAV_ESTIMATOR_TYPE_NAIVE
 
 
 def _build_servo_output_raw(srv, link, tel: Telemetry):

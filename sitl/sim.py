@@ -55,10 +55,13 @@ class SensorNoise:
             v = getattr(self, f)
             if not (isinstance(v, (int, float)) and math.isfinite(v) and v >= 0):
                 raise ValueError(f"sensor noise {f} must be a finite number >= 0, got {v!r}")
+        # frozen: whether any noise is on is known once (the estimate asks at every control step)
+        object.__setattr__(self, "_any", any((self.position_m, self.velocity_m_s, self.attitude_rad,
+                                              self.gyro_rad_s, self.accel_m_s2)))
 
     @property
     def any(self) -> bool:
-        return any((self.position_m, self.velocity_m_s, self.attitude_rad, self.gyro_rad_s, self.accel_m_s2))
+        return self._any
 
 
 class Telemetry(NamedTuple):
@@ -126,7 +129,7 @@ class SitlVehicle:
         self._wind_origin_steps = None if self.wind_from_offboard else 0  # the wind's t = 0, in steps
         self._wind_table = np.zeros((7, 0))
         self.autopilot.reset()
-        self._accel_world = (0.0, 0.0, 0.0)
+        self._accel_chunk = None  # (v0x, v0y, v0z, n) of the last chunk: see _accel_world
         self._motor_cmd = (0.0, 0.0, 0.0, 0.0)
         self.estimate = self._estimate()
         self._motor_cmd = self.autopilot.update(0.0, self.estimate)
@@ -146,34 +149,46 @@ class SitlVehicle:
 
     def advance_to(self, t_s: float) -> None:
         """Integrate up to ``t_s`` (to the nearest physics step), running the autopilot on its grid."""
-        target = int(round(t_s / self.dt_s))
+        dt = self.dt_s
+        target = int(round(t_s / dt))
         k = self.control_period_steps
-        while self.steps < target:
-            n = min(k - self.steps % k, target - self.steps)
+        physics = self.physics
+        steps = self.steps
+        while steps < target:
+            n = min(k - steps % k, target - steps)
             st = self.state
             v0x, v0y, v0z = st[3, 0], st[4, 0], st[5, 0]
             f1, f2, f3, f4 = self._motor_cmd
             if self._wind_origin_steps is None:
-                self.physics.step_one_n(self.state, f1, f2, f3, f4, self._zero_ext, n)
-                self.steps += n
+                physics.step_one_n(st, f1, f2, f3, f4, self._zero_ext, n)
             elif self._constant_ext is not None:
-                self.physics.step_one_n(self.state, f1, f2, f3, f4, self._constant_ext, n)
-                self.steps += n
+                physics.step_one_n(st, f1, f2, f3, f4, self._constant_ext, n)
             else:
-                k0 = self.steps - self._wind_step0
+                k0 = steps - self._wind_step0
                 if k0 < 0 or k0 + n > self._wind_table.shape[1]:
                     self._tabulate_wind(n)
                     k0 = 0
-                self.physics.step_one_series(self.state, f1, f2, f3, f4, self._wind_table, k0, n)
-                self.steps += n
-            inv_h = 1.0 / (n * self.dt_s)
-            self._accel_world = (float(st[3, 0] - v0x) * inv_h, float(st[4, 0] - v0y) * inv_h,
-                                 float(st[5, 0] - v0z) * inv_h)
-            if self.steps % k == 0:
-                self.estimate = self._estimate()
-                self._motor_cmd = self.autopilot.update(self.t_s, self.estimate)
+                physics.step_one_series(st, f1, f2, f3, f4, self._wind_table, k0, n)
+            steps += n
+            self.steps = steps
+            # the world acceleration over the chunk, for the IMU: computed when asked (telemetry)
+            self._accel_chunk = (v0x, v0y, v0z, n)
+            if steps % k == 0:
+                est = self.estimate = self._estimate()
+                self._motor_cmd = self.autopilot.update(steps * dt, est)
                 if self._wind_origin_steps is None and self.autopilot.nav_state is NavState.OFFBOARD:
-                    self._wind_origin_steps = self.steps
+                    self._wind_origin_steps = steps
+
+    @property
+    def _accel_world(self) -> tuple:
+        """World-frame acceleration over the last integrated chunk (its mean: velocity change / time)."""
+        chunk = self._accel_chunk
+        if chunk is None:
+            return (0.0, 0.0, 0.0)
+        v0x, v0y, v0z, n = chunk
+        st = self.state
+        inv_h = 1.0 / (n * self.dt_s)
+        return (float(st[3, 0] - v0x) * inv_h, float(st[4, 0] - v0y) * inv_h, float(st[5, 0] - v0z) * inv_h)
 
     def _tabulate_wind(self, n: int) -> None:
         """The wind of the next WIND_TABLE_STEPS physics steps (at least ``n``), computed at once:
@@ -204,21 +219,76 @@ class SitlVehicle:
             if n.attitude_rad:
                 dq = quaternion_from_euler(g(0.0, n.attitude_rad), g(0.0, n.attitude_rad), g(0.0, n.attitude_rad))
                 q = quaternion_normalize(*quaternion_multiply(q, dq))
-        return Estimate(self.t_s, pos, vel, q, rates)
+        return Estimate(self.steps * self.dt_s, pos, vel, q, rates)
+
+    def _specific_force_frd(self) -> tuple:
+        """Specific force = acceleration minus gravity, in the body frame (what an IMU measures),
+        without the accelerometer noise."""
+        st = self.state
+        ax, ay, az = self._accel_world
+        fw = (ax, ay, az + self.vehicle.g_m_s2)
+        qw, qx, qy, qz = float(st[6, 0]), float(st[7, 0]), float(st[8, 0]), float(st[9, 0])
+        f_flu = quaternion_rotate(*quaternion_conjugate(qw, qx, qy, qz), *fw)
+        return body_flu_to_frd(*f_flu)
 
     def telemetry(self) -> Telemetry:
         """What the MAVLink streams report now (the autopilot's estimate, plus IMU and GPS)."""
         est = self.estimate
-        s = self.state[:, 0].tolist()
-        # Specific force = acceleration minus gravity, in the body frame (what an IMU measures).
-        ax, ay, az = self._accel_world
-        fw = (ax, ay, az + self.vehicle.g_m_s2)
-        qw, qx, qy, qz = s[6], s[7], s[8], s[9]
-        f_flu = quaternion_rotate(*quaternion_conjugate(qw, qx, qy, qz), *fw)
-        acc = body_flu_to_frd(*f_flu)
+        acc = self._specific_force_frd()
         if self.noise.accel_m_s2:
             acc = tuple(v + self._rng.gauss(0.0, self.noise.accel_m_s2) for v in acc)
         lat, lon = geodetic_from_ned(est.position_ned[0], est.position_ned[1], self.home[0], self.home[1])
         return Telemetry(self.t_s, est.position_ned, est.velocity_ned, est.q_ned_frd, est.rates_frd, acc,
                          lat, lon, self.home[2] - est.position_ned[2],
-                         tuple(s[13:17]))
+                         tuple(self.state[13:17, 0].tolist()))
+
+    def telemetry_view(self):
+        """:meth:`telemetry` computed field by field as the streams ask (most steps need no IMU or
+        GPS); a full :class:`Telemetry` when the accelerometer is noisy (every snapshot draws
+        its noise, so the noise sequence stays what it is)."""
+        if self.noise.accel_m_s2:
+            return self.telemetry()
+        return _TelemetryView(self)
+
+
+class _TelemetryView:
+    """The fields of :class:`Telemetry` for one moment, each computed on first use."""
+
+    __slots__ = ("_vehicle", "t_s", "position_ned", "velocity_ned", "q_ned_frd", "rates_frd", "alt_amsl_m",
+                 "_accel", "_geo")
+
+    def __init__(self, vehicle: SitlVehicle) -> None:
+        est = vehicle.estimate
+        self._vehicle = vehicle
+        self.t_s = vehicle.t_s
+        self.position_ned = est.position_ned
+        self.velocity_ned = est.velocity_ned
+        self.q_ned_frd = est.q_ned_frd
+        self.rates_frd = est.rates_frd
+        self.alt_amsl_m = vehicle.home[2] - est.position_ned[2]
+        self._accel = None
+        self._geo = None
+
+    @property
+    def accel_frd(self) -> tuple:
+        if self._accel is None:
+            self._accel = self._vehicle._specific_force_frd()
+        return self._accel
+
+    @property
+    def lat_deg(self) -> float:
+        return self._geodetic()[0]
+
+    @property
+    def lon_deg(self) -> float:
+        return self._geodetic()[1]
+
+    def _geodetic(self) -> tuple:
+        if self._geo is None:
+            home = self._vehicle.home
+            self._geo = geodetic_from_ned(self.position_ned[0], self.position_ned[1], home[0], home[1])
+        return self._geo
+
+    @property
+    def motor_forces_N(self) -> tuple:
+        return tuple(self._vehicle.state[13:17, 0].tolist())
