@@ -162,12 +162,12 @@ class Offboard:
         if not self.lockstep:
             self.link.wait_for(predicate, timeout_s, what)
             return
-        steps = int(timeout_s * self.rate_hz)
-        for _ in range(steps):
-            if predicate():
-                return
+        t = self.telemetry
+        deadline_us = t.odometry_time_us + int(round(timeout_s * 1e6))  # the vehicle's clock, whatever its step
+        while not predicate():
+            if t.odometry_time_us >= deadline_us:
+                raise LinkError(f"timed out after {timeout_s:g} s (vehicle time) waiting for {what}")
             self._step_idle()
-        raise LinkError(f"timed out after {timeout_s:g} s (vehicle time) waiting for {what}")
 
     def _step_idle(self) -> None:
         """One lockstep step with a proof-of-life setpoint that PX4 ignores outside OFFBOARD."""
@@ -285,7 +285,8 @@ class Offboard:
                 raise SafetyAbort(f"no telemetry for more than {self.safety.telemetry_timeout_s:g} s")
         state = self.state()
         fence = self.safety.geofence_m
-        if any(abs(v) > fence for v in state.position_m):
+        x, y, z = state.position_m
+        if abs(x) > fence or abs(y) > fence or abs(z) > fence:
             raise SafetyAbort(f"geofence: {tuple(round(v, 2) for v in state.position_m)} m is outside the "
                               f"{fence:g} m box around the offboard origin")
         phi, theta, _ = state.euler_rad
@@ -312,14 +313,32 @@ class Offboard:
         return target
 
     def _limit(self, target: AttitudeTarget) -> AttitudeTarget:
-        phi, theta, psi = euler_from_quaternion(*target.attitude_q)
-        tilt = math.degrees(math.acos(max(-1.0, min(1.0, math.cos(phi) * math.cos(theta)))))
         q = target.attitude_q
-        if tilt > self.safety.max_tilt_deg:
-            k = self.safety.max_tilt_deg / tilt
-            q = quaternion_from_euler(phi * k, theta * k, psi)
+        qw, qx, qy, qz = q
+        # cos(tilt) = cos(phi) cos(theta) = 1 - 2 (qx^2 + qy^2) / |q|^2: far inside the limit
+        # (the usual case) nothing changes, and the Euler angles are not needed
+        n2 = qw * qw + qx * qx + qy * qy + qz * qz
+        if not (n2 > 0.0 and 1.0 - 2.0 * (qx * qx + qy * qy) / n2 > self._cos_tilt_margin):
+            phi, theta, psi = euler_from_quaternion(*q)
+            tilt = math.degrees(math.acos(max(-1.0, min(1.0, math.cos(phi) * math.cos(theta)))))
+            if tilt > self.safety.max_tilt_deg:
+                k = self.safety.max_tilt_deg / tilt
+                q = quaternion_from_euler(phi * k, theta * k, psi)
         thrust_max = self.safety.max_thrust_norm * self.vehicle.weight_N / self.hover_thrust_norm
+        if target.thrust_N <= thrust_max and q is target.attitude_q:
+            return target
         return AttitudeTarget(min(target.thrust_N, thrust_max), q, target.body_rates_ff_rad_s)
+
+    @property
+    def _cos_tilt_margin(self) -> float:
+        """cos(max_tilt) plus a margin that keeps the exact Euler test for the boundary cases."""
+        c = self._cos_tilt_cache
+        if c is None or c[0] != self.safety.max_tilt_deg:
+            c = self._cos_tilt_cache = (self.safety.max_tilt_deg,
+                                        math.cos(math.radians(self.safety.max_tilt_deg)) + 1e-6)
+        return c[1]
+
+    _cos_tilt_cache = None
 
     def run(self, reference: Reference, duration_s: float, until: Optional[Callable[[State], bool]] = None) -> State:
         """Fly ``reference`` for ``duration_s`` (or until ``until(state)``); returns the last state."""

@@ -13,6 +13,7 @@ same way at 10 Hz (and in ``record.meta["internals"]``). Motor forces are the la
 
 from __future__ import annotations
 
+import itertools
 import logging
 import math
 
@@ -103,11 +104,15 @@ def _record(rows: list, mission: Mission, params) -> FlightRecord:
     if k == 0:
         raise RuntimeError("the mission flew no control step")
     cols = list(zip(*rows))
-    forces = np.asarray(cols[6], dtype=float)
+
+    def series(col, width):  # rows of fixed-width tuples -> (k, width), flattened in C
+        return np.fromiter(itertools.chain.from_iterable(col), float, k * width).reshape(k, width)
+
+    forces = series(cols[6], 4)
     return FlightRecord(
-        t_s=np.asarray(cols[0], dtype=float), position_m=np.asarray(cols[1], dtype=float),
-        velocity_m_s=np.asarray(cols[2], dtype=float), euler_rad=np.asarray(cols[3], dtype=float),
-        body_rates_rad_s=np.asarray(cols[4], dtype=float), reference_position_m=np.asarray(cols[5], dtype=float),
+        t_s=np.fromiter(cols[0], float, k), position_m=series(cols[1], 3),
+        velocity_m_s=series(cols[2], 3), euler_rad=series(cols[3], 3),
+        body_rates_rad_s=series(cols[4], 3), reference_position_m=series(cols[5], 3),
         motor_forces_N=forces, motor_speeds_rad_s=rotor_speed_from_force(params, forces, np),
         wind_force_N=np.zeros((k, 3)),
         meta={"mission": mission.name, "controller": mission.controller.name,

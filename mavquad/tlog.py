@@ -52,6 +52,7 @@ _MAX_FRAME = 10 + 255 + 2 + _SIGNATURE_LEN  # 280 bytes
 _TS = struct.Struct(">Q")
 #: pymavlink's resync window: after bad data it accepts a timestamp within 3 days of the last good one.
 _RESYNC_WINDOW_US = 3 * 24 * 60 * 60 * 1_000_000
+_FLOAT32_MAX = 3.4028234663852886e38
 _NAME_LEN = 10  # char[10] in NAMED_VALUE_FLOAT / DEBUG_FLOAT_ARRAY
 _DEBUG_ARRAY_LEN = 58
 
@@ -170,6 +171,7 @@ class TlogWriter:
         self._mavlink = mavlink
         self._mav = mavlink.MAVLink(None, srcSystem=_uint(source_system, 8, "source_system"),
                                     srcComponent=_uint(source_component, 8, "source_component"))
+        self._names: dict = {}  # name -> its checked char[10] bytes
         self.path.parent.mkdir(parents=True, exist_ok=True)
         self._f = open(self.path, "wb", buffering=0)  # raw FileIO: each write() is an os.write()
 
@@ -196,6 +198,28 @@ class TlogWriter:
         usec = _usec_field(self.clock() if t_unix_s is None else t_unix_s, link_id)
         with self._lock:
             self._write_locked(usec, packet)
+
+    def write_frame(self, frame) -> None:
+        """Append one record for a frame pymavlink itself packed or decoded (``mav.send``'s
+        buffer, a decoded message's ``get_msgbuf()``), timestamped ``clock()``: the frame is whole
+        by construction, so the structural check of :meth:`write_bytes` is skipped. The bridge logs
+        every packet of a step this way; anything from elsewhere goes through ``write_bytes``."""
+        usec = int(round(self.clock() * 1e6))
+        if not 0 <= usec < 1 << 64:
+            raise ValueError(f"clock() gave {usec * 1e-6!r}, not a Unix time that fits a uint64 of µs")
+        record = _TS.pack(usec & ~3) + frame
+        with self._lock:
+            f = self._f
+            if f.closed:
+                raise ValueError(f"TlogWriter for {self.path} is closed")
+            n = f.write(record)  # one record, one write(); a regular file takes it whole
+            if n != len(record):
+                view = memoryview(record)[n:]
+                while view:
+                    view = view[f.write(view):]
+            if self.fsync:
+                os.fsync(f.fileno())
+            self.records += 1
 
     def _write_locked(self, usec: int, packet: bytes) -> None:
         if self._f.closed:
@@ -225,8 +249,8 @@ class TlogWriter:
         with self._lock:
             if self._f.closed:
                 raise ValueError(f"TlogWriter for {self.path} is closed")
-            buf = msg.pack(self._mav)
-            self._write_locked(usec, _check_packet(buf))
+            buf = msg.pack(self._mav)  # pymavlink's frame: whole by construction
+            self._write_locked(usec, bytes(buf))
             self._mav.seq = (self._mav.seq + 1) % 256
 
     def log_named_value(self, name: str, value: float, time_boot_ms: int,
@@ -235,9 +259,17 @@ class TlogWriter:
         pymavlink's MAVLink 2 encoder. For controller internals (sliding surfaces, adaptive
         coefficients, ...) that no MAVLink message carries. ``name`` is at most 10 ASCII characters
         (the MAVLink field is char[10]; longer raises ValueError). NaN and ±inf are allowed."""
-        msg = self._mavlink.MAVLink_named_value_float_message(
-            _uint(time_boot_ms, 32, "time_boot_ms"), _name_bytes(name), _float32(value, "value"))
-        self._log_own(msg, t_unix_s)
+        try:
+            raw = self._names[name]
+        except (KeyError, TypeError):
+            raw = _name_bytes(name)
+            self._names[name] = raw
+        # the common case checked inline (logged at 10 Hz per value); anything else by the helpers
+        if not (type(time_boot_ms) is int and 0 <= time_boot_ms <= 0xFFFFFFFF):
+            time_boot_ms = _uint(time_boot_ms, 32, "time_boot_ms")
+        if not (type(value) is float and -_FLOAT32_MAX <= value <= _FLOAT32_MAX):
+            value = _float32(value, "value")
+        self._log_own(self._mavlink.MAVLink_named_value_float_message(time_boot_ms, raw, value), t_unix_s)
 
     def log_debug_array(self, name: str, values: Iterable[float], time_boot_ms: int,
                         array_id: int = 0, t_unix_s: float | None = None) -> None:

@@ -70,11 +70,11 @@ class Connection:
     def write(self, buf: bytes) -> None:  # the loopback MAVLink object writes here
         self._transport.send(buf)
         if self.tlog is not None:
-            self.tlog.write_bytes(bytes(buf))
+            self.tlog.write_frame(buf)  # packed by pymavlink: a whole frame
 
     def _on_send(self, msg, *args) -> None:  # pymavlink's send callback (URL connections)
         if self.tlog is not None:
-            self.tlog.write_bytes(bytes(msg.get_msgbuf()))
+            self.tlog.write_frame(msg.get_msgbuf())
 
     def send(self, msg) -> None:
         if self._messages:
@@ -112,19 +112,20 @@ class Connection:
         """Receive every message available (waiting up to ``timeout_s`` for the first)."""
         out = []
         deadline = self.clock() + timeout_s
+        self.heartbeat_if_due()
         while True:
-            self.heartbeat_if_due()
             msg = self._receive_one()
             if msg is None:
                 if out or self.clock() >= deadline:
                     return out
+                self.heartbeat_if_due()  # while waiting: the vehicle's link timeout counts on it
                 if self._master is not None:
                     self._master.select(min(0.01, max(0.0, deadline - self.clock())))
                 continue
             if msg.get_type() == "BAD_DATA":
                 continue
             if self.tlog is not None:
-                self.tlog.write_bytes(bytes(msg.get_msgbuf()))
+                self.tlog.write_frame(msg.get_msgbuf())  # the frame pymavlink decoded it from
             self.telemetry.update(msg, self.clock())
             out.append(msg)
 

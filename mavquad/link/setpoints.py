@@ -21,6 +21,9 @@ ATTITUDE_MASK = 1 | 2 | 4  # body rates ignored: attitude + thrust (MAVSDK's set
 RATES_MASK = 128  # attitude ignored: body rates + thrust (MAVSDK's set_attitude_rate)
 
 
+_isfinite = math.isfinite
+
+
 class SetpointError(ValueError):
     """A controller output that must not go on the wire."""
 
@@ -49,7 +52,7 @@ def attitude_setpoint(target: AttitudeTarget, hover_thrust_N: float, hover_thrus
     """
     thrust = thrust_norm(target.thrust_N, hover_thrust_N, hover_thrust_norm)
     rates = body_rates_flu_to_frd(*target.body_rates_ff_rad_s)
-    if not all(math.isfinite(v) for v in rates):
+    if not (_isfinite(rates[0]) and _isfinite(rates[1]) and _isfinite(rates[2])):
         raise SetpointError(f"body rates not finite: {target.body_rates_ff_rad_s!r}")
     if interface == "rates":
         return AttitudeTargetFields(RATES_MASK, (0.0, 0.0, 0.0, 0.0), rates, thrust)
@@ -60,5 +63,5 @@ def attitude_setpoint(target: AttitudeTarget, hover_thrust_N: float, hover_thrus
         raise SetpointError(f"attitude quaternion not usable: {target.attitude_q!r}")
     q_ned = quaternion_normalize(*quaternion_enu_flu_to_ned_frd(*q))
     if q_ned[0] < 0:  # same rotation; w >= 0 keeps logs readable
-        q_ned = tuple(-v for v in q_ned)
+        q_ned = (-q_ned[0], -q_ned[1], -q_ned[2], -q_ned[3])
     return AttitudeTargetFields(ATTITUDE_MASK, q_ned, rates, thrust)

@@ -48,6 +48,7 @@ class VehicleTelemetry:
     angular_accel_frd: Optional[tuple] = None  # estimated, see ANGULAR_ACCEL_CUTOFF_HZ
     servo_raw_us: Optional[tuple] = None  # SERVO_OUTPUT_RAW outputs 1-4 (the motors) [µs PWM]
     _forces_cache: Optional[tuple] = None
+    _state_cache: Optional[tuple] = None
     _rates_t_s: Optional[float] = None
     home: Optional[tuple] = None  # (lat_deg, lon_deg, alt_m)
     statustexts: list = field(default_factory=list)
@@ -118,12 +119,13 @@ class VehicleTelemetry:
             return
         dt = t_s - t_prev
         self._rates_t_s = t_s
-        raw = tuple((r - p) / dt for r, p in zip(rates, prev))
+        r0, r1, r2 = (rates[0] - prev[0]) / dt, (rates[1] - prev[1]) / dt, (rates[2] - prev[2]) / dt
         if self.angular_accel_frd is None:
-            self.angular_accel_frd = raw
+            self.angular_accel_frd = (r0, r1, r2)
             return
         alpha = dt / (dt + 1.0 / (2.0 * math.pi * ANGULAR_ACCEL_CUTOFF_HZ))
-        self.angular_accel_frd = tuple(a + alpha * (r - a) for a, r in zip(self.angular_accel_frd, raw))
+        a0, a1, a2 = self.angular_accel_frd
+        self.angular_accel_frd = (a0 + alpha * (r0 - a0), a1 + alpha * (r1 - a1), a2 + alpha * (r2 - a2))
 
     def _highres_imu(self, msg, wall_s):
         self.specific_force_frd = (msg.xacc, msg.yacc, msg.zacc)
@@ -163,6 +165,14 @@ class VehicleTelemetry:
 
     def state(self, t_s: float, origin_enu=(0.0, 0.0, 0.0)) -> State:
         """The controllers' State (thesis frame), positions relative to ``origin_enu``."""
+        pos, vel, q_frd, rates, force, ang_acc = (self.position_ned, self.velocity_ned, self.q_ned_frd,
+                                                  self.rates_frd, self.specific_force_frd, self.angular_accel_frd)
+        c = self._state_cache
+        # Asked several times per control step (safety, controller, stop condition): the inputs are
+        # immutable tuples replaced on every update, so the same objects mean the same State.
+        if (c is not None and c[0] == t_s and c[1] == origin_enu and c[2] is pos and c[3] is vel
+                and c[4] is q_frd and c[5] is rates and c[6] is force and c[7] is ang_acc):
+            return c[8]
         if not self.has_state:
             raise RuntimeError("no position/attitude telemetry from the vehicle yet")
         x, y, z = position_ned_to_enu(*self.position_ned)
@@ -172,9 +182,11 @@ class VehicleTelemetry:
             fx, fy, fz = quaternion_rotate(*q, *body_frd_to_flu(*self.specific_force_frd))
             acc = (fx, fy, fz - G_M_S2)  # a = specific force + gravity (ENU, z up)
         ang = body_rates_frd_to_flu(*self.angular_accel_frd) if self.angular_accel_frd is not None else None
-        return State(t_s, (x - origin_enu[0], y - origin_enu[1], z - origin_enu[2]),
-                     velocity_ned_to_enu(*self.velocity_ned), q, euler_from_quaternion(*q),
-                     body_rates_frd_to_flu(*self.rates_frd), acc, ang)
+        state = State(t_s, (x - origin_enu[0], y - origin_enu[1], z - origin_enu[2]),
+                      velocity_ned_to_enu(*self.velocity_ned), q, euler_from_quaternion(*q),
+                      body_rates_frd_to_flu(*self.rates_frd), acc, ang)
+        self._state_cache = (t_s, tuple(origin_enu), pos, vel, q_frd, rates, force, ang_acc, state)
+        return state
 
     def motor_forces_N(self, params) -> Optional[tuple]:
         """The motors' commanded forces from SERVO_OUTPUT_RAW (PX4's PWM range, thrust
