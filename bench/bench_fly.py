@@ -12,6 +12,7 @@ target is 20x real time. Then the same flight with MAVLink message objects inste
 from __future__ import annotations
 
 import argparse
+import math
 import subprocess
 import sys
 import tempfile
@@ -44,6 +45,27 @@ def fly_once(out: Path, messages: bool = False) -> tuple:
     return server.vehicle.t_s, wall
 
 
+def codec_floor_s_per_step(steps: int = 5000) -> float:
+    """Wall time per control step of the MAVLink codec alone: what every lockstep step must
+    pack and decode through pymavlink whatever else is done — one SET_ATTITUDE_TARGET and one
+    ODOMETRY each way, and HIGHRES_IMU at 50 Hz (one step in five at 250 Hz)."""
+    from pymavlink.dialects.v20 import common as mavlink
+
+    client, vehicle = mavlink.MAVLink(None, 245, 191), mavlink.MAVLink(None, 1, 1)
+    nan21 = [math.nan] * 21
+    t0 = time.perf_counter()
+    for k in range(steps):
+        sat = client.set_attitude_target_encode(k, 1, 1, 7, [1.0, 0.0, 0.0, 0.0], 0.0, 0.0, 0.0, 0.5)
+        vehicle.decode(bytearray(sat.pack(client)))
+        odo = vehicle.odometry_encode(k * 4000, 1, 12, 0.1, 0.2, -2.5, [1.0, 0.0, 0.0, 0.0], 0.01, 0.02, 0.03,
+                                      0.001, 0.002, 0.003, nan21, nan21, 0, 0, 0)
+        client.decode(bytearray(odo.pack(vehicle)))
+        if k % 5 == 0:
+            imu = vehicle.highres_imu_encode(k * 4000, *([0.1] * 13), 0)
+            client.decode(bytearray(imu.pack(vehicle)))
+    return (time.perf_counter() - t0) / steps
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--repeat", type=int, default=3)
@@ -66,6 +88,11 @@ def main() -> None:
         print(f"the same flight without the wire (mavquad sim --interface attitude: message objects, no tlog): "
               f"median {median:.1f}x real time; MAVLink bytes + tlog cost "
               f"{100 * (1 - ratios[len(ratios) // 2] / median):.0f}% of the lockstep rate")
+        floor = codec_floor_s_per_step()
+        step_s = 1.0 / 250.0
+        print(f"the MAVLink codec alone (pymavlink pack + decode of what one 250 Hz step must carry): "
+              f"{floor * 1e6:.0f} us per step, a ceiling of {step_s / floor:.0f}x real time; the flight above "
+              f"spends {step_s / ratios[len(ratios) // 2] * 1e6:.0f} us per step")
         t0 = time.perf_counter()
         subprocess.run([sys.executable, "-m", "mavquad", "fly", str(MISSION), "--out", d, "--json"], check=True,
                        capture_output=True, cwd=REPO)
