@@ -17,8 +17,15 @@ from sitl.sim import SITL_QUADROTOR, SensorNoise, SitlVehicle
 from sitl.wind import make_wind
 
 
+#: Outside OFFBOARD (take-off, hold, landing) the client only watches the autopilot fly: one
+#: lockstep step per 20 ms (ODOMETRY at 50 Hz, above PX4's 30 Hz onboard stream) instead of one
+#: per control period. The physics (1 kHz) and the autopilot (250 Hz) run as always.
+IDLE_STEP_S = 0.02
+
+
 def embedded_sitl(mission) -> SitlServer:
-    """The built-in SITL for ``mission`` in lockstep, one step per setpoint: the mission's vehicle
+    """The built-in SITL for ``mission`` in lockstep, one control period per setpoint in OFFBOARD
+    (``IDLE_STEP_S`` per setpoint while the autopilot flies by itself): the mission's vehicle
     (with the SITL's motor lag if it gives none), sensor noise and seed, and its wind from the
     moment offboard control begins (the scenario's t = 0, as in a direct run)."""
     params = mission.vehicle_params()
@@ -28,8 +35,11 @@ def embedded_sitl(mission) -> SitlServer:
     noise = SensorNoise(n.position_m, n.velocity_m_s, math.radians(n.attitude_deg), math.radians(n.gyro_deg_s),
                         n.accel_m_s2, mission.sitl.seed)
     wind = make_wind(mission.sitl.wind, params, **mission.sitl.wind_kwargs())
+    step_s = 1.0 / mission.controller.rate_hz
     return SitlServer(SitlVehicle(params, wind=wind, noise=noise, wind_from_offboard=True),
-                      SitlConfig(links=[], clock="lockstep", lockstep_step_s=1.0 / mission.controller.rate_hz))
+                      SitlConfig(links=[], clock="lockstep", lockstep_step_s=step_s,
+                                 lockstep_idle_step_s=max(step_s, IDLE_STEP_S)))
+
 
 
 def fly_embedded(mission, tlog=None, messages: bool = False, servo_output_hz: Optional[float] = None,

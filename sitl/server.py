@@ -115,6 +115,9 @@ class SitlConfig:
     clock: str = "realtime"  # "realtime" or "lockstep"
     speedup: float = 1.0  # realtime only: simulation seconds per wall-clock second
     lockstep_step_s: float = 0.004  # lockstep: simulation time advanced per setpoint received
+    # lockstep: the time a setpoint advances while the vehicle is not in OFFBOARD, where setpoints
+    # are only proof of life and the autopilot flies (take-off, hold, landing); None: lockstep_step_s
+    lockstep_idle_step_s: Optional[float] = None
     latency_s: float = 0.0  # added to everything the vehicle sends (simulation time)
     signing_key: Optional[bytes] = None  # 32 bytes: sign everything sent, reject unsigned input
 
@@ -125,6 +128,9 @@ class SitlConfig:
             raise ValueError(f"speedup must be > 0, got {self.speedup!r}")
         if not (math.isfinite(self.lockstep_step_s) and 0 < self.lockstep_step_s <= 1.0):
             raise ValueError(f"lockstep step must be in (0, 1] s, got {self.lockstep_step_s!r}")
+        if self.lockstep_idle_step_s is not None and not (
+                math.isfinite(self.lockstep_idle_step_s) and 0 < self.lockstep_idle_step_s <= 1.0):
+            raise ValueError(f"lockstep idle step must be in (0, 1] s, got {self.lockstep_idle_step_s!r}")
         if not (math.isfinite(self.latency_s) and 0 <= self.latency_s <= 5.0):
             raise ValueError(f"latency must be in [0, 5] s, got {self.latency_s!r}")
         if self.signing_key is not None and len(self.signing_key) != 32:
@@ -271,6 +277,9 @@ class SitlServer:
       step the server sends the telemetry due and then ODOMETRY to the stepping link: the
       client waits for that ODOMETRY, so every run is deterministic. While no
       setpoint arrives for a wall-clock second it still heartbeats, so clients can connect.
+      With ``lockstep_idle_step_s``, a setpoint outside OFFBOARD (take-off, hold, landing: the
+      autopilot flies, the setpoint is only proof of life) advances that much instead; the
+      physics and the autopilot keep their own rates, only the client looks less often.
     """
 
     def __init__(self, vehicle: SitlVehicle, config: Optional[SitlConfig] = None) -> None:
@@ -477,7 +486,11 @@ class SitlServer:
         It also carries the full state (position, attitude, velocity, rates).
         """
         vehicle = self.vehicle
-        vehicle.advance_to(vehicle.t_s + self.config.lockstep_step_s)
+        cfg = self.config
+        step = cfg.lockstep_step_s
+        if cfg.lockstep_idle_step_s is not None and self.autopilot.nav_state is not ap.NavState.OFFBOARD:
+            step = cfg.lockstep_idle_step_s  # the autopilot flies: the client only watches
+        vehicle.advance_to(vehicle.t_s + step)
         t = vehicle.t_s
         self._emit_due(t, marker_link=link)
         self._wall_last_heartbeat = time.monotonic()
