@@ -94,6 +94,32 @@ def test_embedded_lockstep_is_deterministic_and_steps_4_ms():
     assert abs(a[-1][2]) > 0.05  # and the roll moved it sideways
 
 
+def test_lockstep_idle_step_applies_outside_offboard_only():
+    # SitlConfig.lockstep_idle_step_s (the embedded SITL: 20 ms) while the autopilot flies by
+    # itself; in OFFBOARD one control period per setpoint, as without it
+    srv = SitlServer(SitlVehicle(), SitlConfig(links=[], clock="lockstep", lockstep_idle_step_s=0.02))
+    loop = srv.open_loopback()
+    c = Client(loop.send, loop.recv)
+    assert c.next_message().get_type() == "HEARTBEAT"
+    t0 = c.step().time_usec
+    assert c.step().time_usec - t0 == 20000  # not in OFFBOARD: 20 ms
+    assert c.command(M.MAV_CMD_COMPONENT_ARM_DISARM, 1) == M.MAV_RESULT_ACCEPTED
+    assert c.command(M.MAV_CMD_DO_SET_MODE, 129, 6, 0) == M.MAV_RESULT_ACCEPTED  # OFFBOARD
+    t1 = c.step().time_usec
+    assert c.step().time_usec - t1 == 4000
+    assert c.command(M.MAV_CMD_DO_SET_MODE, 129, 4, 3) == M.MAV_RESULT_ACCEPTED  # AUTO.LOITER (Hold)
+    t2 = c.step().time_usec
+    assert c.step().time_usec - t2 == 20000
+
+
+def test_lockstep_idle_step_is_validated():
+    import pytest
+
+    for bad in (0.0, -0.01, math.nan, 2.0):
+        with pytest.raises(ValueError, match="idle step"):
+            SitlConfig(links=[], clock="lockstep", lockstep_idle_step_s=bad)
+
+
 def test_lockstep_over_udp_advances_only_per_setpoint(tmp_path):
     log = open(tmp_path / "sitl.log", "w")
     proc = subprocess.Popen([sys.executable, "-m", "sitl", "--lockstep", "--instance", str(INSTANCE), "--no-gcs"],
