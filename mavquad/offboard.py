@@ -48,6 +48,8 @@ log = logging.getLogger("mavquad.offboard")
 #: LOCAL_POSITION_NED, GLOBAL_POSITION_INT, GPS_RAW_INT, ALTITUDE, ATTITUDE_TARGET,
 #: POSITION_TARGET_LOCAL_NED, VFR_HUD, SYSTEM_TIME, GPS_GLOBAL_ORIGIN, SCALED_PRESSURE.
 TRIMMED_STREAMS = (30, 31, 32, 33, 24, 141, 83, 85, 74, 2, 49, 29)
+#: Trimmed too at start() when the controller does not need the acceleration (telemetry_needs).
+HIGHRES_IMU = 105
 
 
 class SafetyAbort(RuntimeError):
@@ -258,6 +260,10 @@ class Offboard:
                             "but the vehicle's telemetry gives none (acceleration comes from HIGHRES_IMU, angular "
                             "acceleration from successive body rates)")
         self.controller, self.interface = controller, interface
+        if self.trim_streams and self.lockstep and "acceleration" not in getattr(controller, "telemetry_needs", ()):
+            # nothing reads the IMU from here on: one stream fewer to pack, parse and log
+            if self._run_lockstep(lambda link: link.command(511, HIGHRES_IMU, -1)) == 0:
+                self.telemetry.specific_force_frd = None  # no stale acceleration in the State
         state = self.telemetry.state(0.0)
         self.origin_enu = state.position_m
         self.t0_s = None
