@@ -150,7 +150,9 @@ class TlogWriter:
 
     Every record is built in memory and handed to the OS with one unbuffered ``write`` (no Python-side
     buffer), so a process that is killed keeps every record already written and loses at most the one
-    being written; readers skip such a truncated tail. ``fsync=True`` additionally survives a machine
+    being written; readers skip such a truncated tail. The one exception is :meth:`write_frame` with
+    ``hold=True``: that record may wait for the next so both go in one ``write`` (the bridge's
+    setpoint and the vehicle's reply), and a kill then loses at most that last record. ``fsync=True`` additionally survives a machine
     crash, at a cost per record. Thread-safe: both directions of a link may log into one writer.
 
     ``clock`` gives the Unix time for records written without an explicit ``t_unix_s``.
@@ -172,6 +174,7 @@ class TlogWriter:
         self._mav = mavlink.MAVLink(None, srcSystem=_uint(source_system, 8, "source_system"),
                                     srcComponent=_uint(source_component, 8, "source_component"))
         self._names: dict = {}  # name -> its checked char[10] bytes
+        self._held: bytes | None = None  # at most one record waiting for the next (write_frame hold)
         self.path.parent.mkdir(parents=True, exist_ok=True)
         self._f = open(self.path, "wb", buffering=0)  # raw FileIO: each write() is an os.write()
 
@@ -199,38 +202,49 @@ class TlogWriter:
         with self._lock:
             self._write_locked(usec, packet)
 
-    def write_frame(self, frame) -> None:
+    def write_frame(self, frame, hold: bool = False) -> None:
         """Append one record for a frame pymavlink itself packed or decoded (``mav.send``'s
         buffer, a decoded message's ``get_msgbuf()``), timestamped ``clock()``: the frame is whole
         by construction, so the structural check of :meth:`write_bytes` is skipped. The bridge logs
-        every packet of a step this way; anything from elsewhere goes through ``write_bytes``."""
+        every packet of a step this way; anything from elsewhere goes through ``write_bytes``.
+
+        ``hold=True`` (what the bridge sends: the reply follows at once) lets this record wait in
+        memory for the next one, so that both reach the OS in one ``write``; at most one record
+        ever waits, so a killed process loses at most its last record, and ``close`` writes it."""
         usec = int(round(self.clock() * 1e6))
         if not 0 <= usec < 1 << 64:
             raise ValueError(f"clock() gave {usec * 1e-6!r}, not a Unix time that fits a uint64 of µs")
         record = _TS.pack(usec & ~3) + frame
         with self._lock:
-            f = self._f
-            if f.closed:
-                raise ValueError(f"TlogWriter for {self.path} is closed")
-            n = f.write(record)  # one record, one write(); a regular file takes it whole
-            if n != len(record):
-                view = memoryview(record)[n:]
-                while view:
-                    view = view[f.write(view):]
-            if self.fsync:
-                os.fsync(f.fileno())
-            self.records += 1
+            self._emit_locked(record, hold)
 
     def _write_locked(self, usec: int, packet: bytes) -> None:
-        if self._f.closed:
+        self._emit_locked(_TS.pack(usec) + packet)
+
+    def _emit_locked(self, record: bytes, hold: bool = False) -> None:
+        f = self._f
+        if f.closed:
             raise ValueError(f"TlogWriter for {self.path} is closed")
-        view = memoryview(_TS.pack(usec) + packet)  # one record, one write()
-        while view:  # a regular file takes it whole; loop anyway (signals, odd filesystems)
-            n = self._f.write(view)
-            view = view[n:]
-        if self.fsync:
-            os.fsync(self._f.fileno())
         self.records += 1
+        held = self._held
+        if held is None:
+            if hold:
+                self._held = record
+                return
+        else:
+            record = held + record
+            self._held = None
+        self._write_out(record)
+
+    def _write_out(self, data: bytes) -> None:
+        f = self._f
+        n = f.write(data)  # whole records, one write(); a regular file takes them whole
+        if n != len(data):  # loop anyway (signals, odd filesystems)
+            view = memoryview(data)[n:]
+            while view:
+                view = view[f.write(view):]
+        if self.fsync:
+            os.fsync(f.fileno())
 
     def write_message(self, msg, t_unix_s: float | None = None, link_id: int = 0) -> None:
         """Log a pymavlink message as it was on the wire (``msg.get_msgbuf()``: the bytes it was
@@ -291,6 +305,9 @@ class TlogWriter:
     def close(self) -> None:
         with self._lock:
             if not self._f.closed:
+                if self._held is not None:
+                    held, self._held = self._held, None
+                    self._write_out(held)
                 self._f.close()
 
     def __enter__(self) -> "TlogWriter":

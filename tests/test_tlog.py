@@ -450,3 +450,25 @@ def test_summary(tmp_path):
     assert s["first_t"] == expected[0][0] * 1e-6 and s["last_t"] == expected[-1][0] * 1e-6
     assert s["sources"] == {"1/1": 5, "255/190": 1, "245/191": 2}
     assert (s["bad_records"], s["truncated_bytes"], s["signed"], s["mavlink1"]) == (0, 0, 1, 1)
+
+
+def test_write_frame_hold_waits_for_the_next_record_and_close_writes_it(tmp_path):
+    # The bridge's sent frames wait for the vehicle's reply: both go to the OS in one write,
+    # never more than one record waits, and close() writes a waiting one.
+    p = tmp_path / "held.tlog"
+    veh, ctl = _Sender(1, 1), _Sender(245, 191)
+    sat = ctl.pack(M.MAVLink_set_attitude_target_message(1, 1, 1, 7, [1, 0, 0, 0], 0, 0, 0, 0.5))
+    odo = veh.pack(M.MAVLink_attitude_message(4, 0.1, 0.2, 0.3, 0, 0, 0))
+    with TlogWriter(p, clock=lambda: T0) as w:
+        w.write_frame(sat.get_msgbuf(), hold=True)
+        assert p.stat().st_size == 0 and w.records == 1  # waiting
+        w.write_frame(odo.get_msgbuf())
+        assert [m.get_type() for _, m in read_tlog(p)] == ["SET_ATTITUDE_TARGET", "ATTITUDE"]
+        w.write_frame(sat.get_msgbuf(), hold=True)
+        w.write_frame(sat.get_msgbuf(), hold=True)  # a second one does not wait behind the first
+        assert len(list(read_tlog(p))) == 4
+        w.write_frame(sat.get_msgbuf(), hold=True)
+        w.log_named_value("x", 1.0, 5)  # any record takes a waiting one along, in order
+        assert [m.get_type() for _, m in read_tlog(p)][-2:] == ["SET_ATTITUDE_TARGET", "NAMED_VALUE_FLOAT"]
+        w.write_frame(sat.get_msgbuf(), hold=True)
+    assert w.records == 7 and len(list(read_tlog(p))) == 7 and tlog_summary(p)["bad_records"] == 0

@@ -70,7 +70,7 @@ class Connection:
     def write(self, buf: bytes) -> None:  # the loopback MAVLink object writes here
         self._transport.send(buf)
         if self.tlog is not None:
-            self.tlog.write_frame(buf)  # packed by pymavlink: a whole frame
+            self.tlog.write_frame(buf, hold=True)  # packed by pymavlink; the reply's record takes it along
 
     def _on_send(self, msg, *args) -> None:  # pymavlink's send callback (URL connections)
         if self.tlog is not None:
