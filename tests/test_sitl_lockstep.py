@@ -169,3 +169,15 @@ def test_lockstep_over_udp_advances_only_per_setpoint(tmp_path):
         proc.terminate()
         proc.wait(10)
         log.close()
+
+
+def test_telemetry_view_equals_the_snapshot():
+    # the streams read a lazy view (fields computed on first use); it must say what telemetry() says
+    from sitl.sim import Telemetry
+
+    v = SitlVehicle()
+    v.state[2, 0], v.state[3, 0], v.state[4, 0] = 10.0, 1.5, -0.7  # falling, drifting: every field moves
+    v.advance_to(0.5)
+    snap, view = v.telemetry(), v.telemetry_view()
+    for name in Telemetry._fields:
+        assert getattr(view, name) == getattr(snap, name), name
