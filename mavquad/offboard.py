@@ -322,9 +322,11 @@ class Offboard:
         q = target.attitude_q
         qw, qx, qy, qz = q
         # cos(tilt) = cos(phi) cos(theta) = 1 - 2 (qx^2 + qy^2) / |q|^2: far inside the limit
-        # (the usual case) nothing changes, and the Euler angles are not needed
+        # (the usual case) nothing changes, and the Euler angles are not needed; the 1e-6 margin
+        # leaves the boundary cases to the exact Euler test
         n2 = qw * qw + qx * qx + qy * qy + qz * qz
-        if not (n2 > 0.0 and 1.0 - 2.0 * (qx * qx + qy * qy) / n2 > self._cos_tilt_margin):
+        cos_limit = math.cos(math.radians(self.safety.max_tilt_deg)) + 1e-6
+        if not (n2 > 0.0 and 1.0 - 2.0 * (qx * qx + qy * qy) / n2 > cos_limit):
             phi, theta, psi = euler_from_quaternion(*q)
             tilt = math.degrees(math.acos(max(-1.0, min(1.0, math.cos(phi) * math.cos(theta)))))
             if tilt > self.safety.max_tilt_deg:
@@ -334,17 +336,6 @@ class Offboard:
         if target.thrust_N <= thrust_max and q is target.attitude_q:
             return target
         return AttitudeTarget(min(target.thrust_N, thrust_max), q, target.body_rates_ff_rad_s)
-
-    @property
-    def _cos_tilt_margin(self) -> float:
-        """cos(max_tilt) plus a margin that keeps the exact Euler test for the boundary cases."""
-        c = self._cos_tilt_cache
-        if c is None or c[0] != self.safety.max_tilt_deg:
-            c = self._cos_tilt_cache = (self.safety.max_tilt_deg,
-                                        math.cos(math.radians(self.safety.max_tilt_deg)) + 1e-6)
-        return c[1]
-
-    _cos_tilt_cache = None
 
     def run(self, reference: Reference, duration_s: float, until: Optional[Callable[[State], bool]] = None) -> State:
         """Fly ``reference`` for ``duration_s`` (or until ``until(state)``); returns the last state."""

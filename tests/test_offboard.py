@@ -168,3 +168,43 @@ def test_loss_of_control_aborts_and_hands_back():
         assert px4.current_mode(ob.link) == "HOLD"
     with pytest.raises(ValueError, match="max_attitude_deg"):
         Safety(max_attitude_deg=0.0)
+
+
+def test_setpoint_tilt_limit_is_the_euler_rule_with_a_shortcut_far_inside():
+    # _limit skips the Euler angles when cos(tilt) is clearly above cos(limit); the result must be
+    # the Euler rule's (scale roll and pitch by limit / tilt) for any attitude, boundary included
+    import random
+
+    from mavquad.control.types import AttitudeTarget
+    from mavquad.frames import euler_from_quaternion, quaternion_from_euler
+
+    class _NoLink:
+        def send(self, data):
+            pass
+
+        def recv(self):
+            return b""
+
+    def euler_rule(q, limit_deg):
+        phi, theta, psi = euler_from_quaternion(*q)
+        tilt = math.degrees(math.acos(max(-1.0, min(1.0, math.cos(phi) * math.cos(theta)))))
+        if tilt > limit_deg:
+            k = limit_deg / tilt
+            return quaternion_from_euler(phi * k, theta * k, psi)
+        return q
+
+    ob = Offboard(transport=_NoLink(), safety=Safety(max_tilt_deg=35.0, max_thrust_norm=0.9),
+                  hover_thrust_norm=0.5)
+    thrust_max = 0.9 * THESIS_QUADROTOR.weight_N / 0.5
+    small = AttitudeTarget(THESIS_QUADROTOR.weight_N, quaternion_from_euler(0.1, -0.2, 1.0))
+    assert ob._limit(small) is small  # far inside, thrust within: the same object
+    rng = random.Random(4)
+    cases = [(50.0, 0.0), (0.0, -40.0), (30.0, 30.0), (35.0, 0.0), (34.9999999, 0.0), (35.0000001, 0.0)]
+    cases += [(rng.uniform(-60, 60), rng.uniform(-60, 60)) for _ in range(300)]
+    for roll_deg, pitch_deg in cases:
+        q = quaternion_from_euler(math.radians(roll_deg), math.radians(pitch_deg), 0.7)
+        out = ob._limit(AttitudeTarget(2 * thrust_max, q))
+        assert out.attitude_q == euler_rule(q, 35.0), (roll_deg, pitch_deg)
+        assert out.thrust_N == thrust_max
+    phi, theta, _ = euler_from_quaternion(*ob._limit(AttitudeTarget(1.0, quaternion_from_euler(0.9, 0.0, 0.0))).attitude_q)
+    assert math.degrees(phi) == pytest.approx(35.0) and theta == pytest.approx(0.0)
