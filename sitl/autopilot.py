@@ -33,7 +33,7 @@ from pymavlink.dialects.v20 import common as mavlink
 from mavquad.frames import euler_from_quaternion, quaternion_rotate
 from mavquad.vehicle import QuadrotorParams
 from sitl.params import ParamStore
-from sitl.px4_control import AttitudeControl, ControlAllocator, LandDetector, PositionControl, RateControl
+from sitl.px4_control import InnerLoop, PositionControl
 
 NAN = float("nan")
 FORCE_MAGIC = 21196  # COMPONENT_ARM_DISARM param2: force arm/disarm (skip checks)
@@ -120,11 +120,14 @@ class Autopilot:
     def __init__(self, vehicle: QuadrotorParams, params: ParamStore) -> None:
         self.vehicle = vehicle
         self.params = params
-        self.rate_control = RateControl(params)
-        self.attitude_control = AttitudeControl(params)
         self.position_control = PositionControl(params)
-        self.allocator = ControlAllocator(vehicle, params)
-        self.land_detector = LandDetector(params)
+        # attitude control -> rate control -> allocation -> land detection: one compiled call
+        # per step (armed)
+        self.inner_loop = InnerLoop(vehicle, params)
+        self.attitude_control = self.inner_loop.attitude_control
+        self.rate_control = self.inner_loop.rate_control
+        self.allocator = self.inner_loop.allocator
+        self.land_detector = self.inner_loop.land_detector
         self.statustexts: list[tuple[int, str]] = []
         self.mode_changed = False  # set on every mode/arming change: the server heartbeats at once
         self.home_alt_m = 0.0  # home altitude AMSL [m] (NAV_TAKEOFF param7 is AMSL)
@@ -558,24 +561,21 @@ class Autopilot:
 
         q_sp, thrust_frd, rates_sp = self._setpoints(dt, est)
         if rates_sp is None:
-            rates_sp = self.attitude_control.update(est.q_ned_frd, q_sp, self._yawspeed_ff)
             self.last_q_sp = q_sp
-        isfinite = math.isfinite
-        thrust_norm = -thrust_frd[2] if isfinite(thrust_frd[2]) else self.last_thrust_norm
+        else:
+            q_sp = None  # the body-rate setpoint is flown: no attitude control
+        thrust_norm = -thrust_frd[2] if math.isfinite(thrust_frd[2]) else self.last_thrust_norm
         thrust_norm = thrust_norm if thrust_norm < 1.0 else 1.0  # max(0, min(1, thrust_norm))
         thrust_norm = thrust_norm if thrust_norm > 0.0 else 0.0
-        r0, r1, r2 = rates_sp
-        rates_sp = (r0 if isfinite(r0) else 0.0, r1 if isfinite(r1) else 0.0, r2 if isfinite(r2) else 0.0)
-        torque = self.rate_control.update(dt, est.rates_frd, rates_sp, self.landed, self._saturated)
-        forces, self._saturated = self.allocator.allocate(thrust_norm, torque)
-        self.last_motor_forces = forces
-        self.last_thrust_norm = thrust_norm
-        self.last_rates_sp = rates_sp
-
+        # AttitudeControl (unless body rates are commanded) -> RateControl (anti-windup from the
+        # last allocation's saturation) -> ControlAllocator -> LandDetector, in one call
         was_landed = self.landed
         vz_sp = self.position_control.vel_sp[2] if self._pos_out is not None else NAN
-        self.landed = self.land_detector.update(dt, True, thrust_norm, est.velocity_ned, est.rates_frd,
-                                                -est.position_ned[2], vz_sp)
+        self.last_motor_forces, self.landed, self.last_rates_sp = self.inner_loop.step(
+            dt, est.q_ned_frd, est.rates_frd, q_sp, self._yawspeed_ff, rates_sp, thrust_norm, was_landed,
+            est.velocity_ned, -est.position_ned[2], vz_sp)
+        self.last_thrust_norm = thrust_norm
+
         if self.landed != was_landed:
             self.mode_changed = True
             if self.landed:
@@ -597,11 +597,10 @@ class Autopilot:
         self._pos_out = None
         self.rate_control.reset()
         self.position_control.reset()
-        self._saturated = (False, False, False)
+        self.allocator.clear_saturation()
         self.last_motor_forces = (0.0, 0.0, 0.0, 0.0)
         self.last_thrust_norm = 0.0
 
-    _saturated = (False, False, False)
     _yawspeed_ff = 0.0
     _pos_out = None
     _pos_dt = 0.0

@@ -90,7 +90,8 @@ class ParamStore(dict):
     A plain ``dict`` underneath (the flight-control core reads ``params["MC_ROLL_P"]`` at
     each update, tens of thousands of times per simulated second, so lookups must be C
     speed), but only :meth:`set` changes values: it validates type and range. Indexes are
-    the alphabetical order of the names, as PX4's.
+    the alphabetical order of the names, as PX4's. ``version`` counts the changes, so that a
+    controller may cache the values it reads until the next change.
     """
 
     def __init__(self, defs) -> None:
@@ -98,6 +99,7 @@ class ParamStore(dict):
         self._names = list(self._defs)
         self._index = {n: i for i, n in enumerate(self._names)}
         super().__init__((n, float(d.default)) for n, d in self._defs.items())
+        self.version = 0
 
     def __setitem__(self, name, value):
         raise TypeError("use ParamStore.set(name, value): it validates the value")
@@ -128,6 +130,7 @@ class ParamStore(dict):
         if not d.min <= v <= d.max:
             return f"{name}: {v:g} outside [{d.min:g}, {d.max:g}]"
         dict.__setitem__(self, name, v)
+        self.version += 1
         return None
 
     def wire_value(self, name: str) -> float:

@@ -26,15 +26,20 @@ state with :mod:`mavquad.frames`; the only frame change in this module is the FR
 torque handed to the thesis mixer, through :func:`mavquad.frames.body_frd_to_flu`.
 
 Parameters are read from the ``params`` mapping given at construction *at every update*, so a
-PARAM_SET takes effect at the next control step. :data:`CONTROL_PARAMS` lists every parameter
+PARAM_SET takes effect at the next control step (the compiled controllers keep the values of a
+:class:`sitl.params.ParamStore` in an array until its change counter moves; any other mapping is
+read at every call). :data:`CONTROL_PARAMS` lists every parameter
 read here (plus the two take-off/landing speeds the flight-task layer in ``sitl/autopilot.py``
 reads) with defaults tuned for the thesis vehicle, as a PX4 airframe file would tune them.
 
-The per-step code is scalar ``math`` on floats (no numpy, no allocation beyond small tuples):
-it runs at 250 Hz inside a simulator that must run many times faster than real time. The two
-costliest pieces, the attitude and rate controllers, are module-level kernels on plain numbers
-(``_attitude_rate_sp``, ``_rate_control``) that numba compiles as it does the physics
-(``sitl/physics.py``; ``MAVQUAD_NO_JIT=1`` runs them as Python, with bit-identical results).
+The per-step code is scalar ``math`` on floats (no allocation beyond small tuples): it runs at
+250 Hz inside a simulator that must run many times faster than real time. The attitude and rate
+controllers, the allocator and the land detector are module-level kernels on plain numbers and
+small float arrays (their state; ``_attitude_rate_sp``, ``_rate_control``, ``_allocate``,
+``_land_detect``) that numba compiles as it does the physics (``sitl/physics.py``;
+``MAVQUAD_NO_JIT=1`` runs them as Python, with bit-identical results). :class:`InnerLoop` runs
+the four of them in one compiled call per control step: a call into numba costs about a
+microsecond of argument boxing, as much as a controller's body.
 """
 
 from __future__ import annotations
@@ -42,6 +47,8 @@ from __future__ import annotations
 import math
 import os
 from typing import Mapping
+
+import numpy as np
 
 from mavquad.frames import body_flu_to_frd, body_frd_to_flu, quaternion_conjugate, quaternion_multiply
 from mavquad.vehicle import QuadrotorParams, mixer_wrench, motor_forces_from_wrench
@@ -59,6 +66,8 @@ _TWO_PI = 2.0 * math.pi
 # frames.py's quaternion maths as the compiled kernels call it (compiled too: see the end)
 _quaternion_multiply = quaternion_multiply
 _quaternion_conjugate = quaternion_conjugate
+_mixer_wrench = mixer_wrench
+_body_flu_to_frd = body_flu_to_frd
 
 # ---------------------------------------------------------------------------------------------
 # Parameters
@@ -305,6 +314,46 @@ def constrain_xy(v0x, v0y, v1x, v1y, max_norm):
 _I_FACTOR_RATE = math.radians(400.0)  # rate_control.cpp: I-gain reduction for large rate errors
 
 
+class _ParamVector:
+    """Some parameters' values as a float array, in a fixed order, for the compiled kernels.
+
+    Reading ~25 names from the mapping at every control step costs more than the control
+    law, so a :class:`sitl.params.ParamStore` (which counts its changes in ``version``) is
+    read again only after a PARAM_SET; a plain mapping is read at every call, so a change
+    made to it directly still takes effect at the next step. ``tail``: constants appended.
+    """
+
+    __slots__ = ("_params", "_names", "_tail", "_version", "_values", "_counted")
+
+    def __init__(self, params: Mapping[str, float], names, tail=()) -> None:
+        self._params = params
+        self._names = tuple(names)
+        self._tail = tuple(float(v) for v in tail)
+        self._counted = isinstance(getattr(params, "version", None), int)
+        self._version = None
+        self._values = None
+
+    def values(self) -> np.ndarray:
+        p = self._params
+        if self._counted:
+            if p.version == self._version:
+                return self._values
+            self._version = p.version
+        self._values = np.array([p[n] for n in self._names] + list(self._tail), dtype=np.float64)
+        return self._values
+
+
+#: The parameters of :func:`_rate_control`, in the order of its arguments.
+_RATE_PARAMS = ("IMU_DGYRO_CUTOFF",
+                "MC_ROLLRATE_P", "MC_ROLLRATE_I", "MC_ROLLRATE_D", "MC_ROLLRATE_K", "MC_ROLLRATE_FF", "MC_RR_INT_LIM",
+                "MC_PITCHRATE_P", "MC_PITCHRATE_I", "MC_PITCHRATE_D", "MC_PITCHRATE_K", "MC_PITCHRATE_FF",
+                "MC_PR_INT_LIM",
+                "MC_YAWRATE_P", "MC_YAWRATE_I", "MC_YAWRATE_D", "MC_YAWRATE_K", "MC_YAWRATE_FF", "MC_YR_INT_LIM")
+#: RateControl state: filtered angular acceleration [0:3], previous rates [3:6] (valid if
+#: [6] != 0), integrals [7:10]
+_RC_N = 10
+
+
 class RateControl:
     """PX4 ``RateControl`` (src/lib/rate_control/rate_control.cpp) with MulticopterRateControl's
     parameter handling (``MC_*RATE_K`` scales P, I and D; FF is not scaled).
@@ -316,51 +365,53 @@ class RateControl:
     only allowed to unwind on a saturated axis (``saturated`` from the allocator, or the output
     clip at +-1; the direction of saturation is the sign of the requested torque, as PX4's
     positive/negative saturation flags).
+
+    The state is a small float array (``state``: given by :class:`InnerLoop`, which runs this
+    controller, the allocator and the land detector in one compiled call).
     """
 
-    def __init__(self, params: Mapping[str, float]) -> None:
+    def __init__(self, params: Mapping[str, float], state: np.ndarray | None = None) -> None:
         self._params = params
+        self._par = _ParamVector(params, _RATE_PARAMS)
+        self._st = np.zeros(_RC_N) if state is None else state
         self.reset()
 
     def reset(self) -> None:
         """Zero the integrators and the derivative filter (PX4 resetIntegral + filter reset)."""
-        self._int = (0.0, 0.0, 0.0)
-        self._acc = (0.0, 0.0, 0.0)
-        self._prev = None
+        self._st.fill(0.0)
 
     def reset_integral(self) -> None:
         """RateControl::resetIntegral."""
-        self._int = (0.0, 0.0, 0.0)
+        self._st[7:10] = 0.0
 
     @property
     def integral(self) -> tuple[float, float, float]:
         """Current integrator state (normalized torque), PX4's rate_ctrl_status *speed_integ."""
-        return self._int
+        st = self._st
+        return float(st[7]), float(st[8]), float(st[9])
 
     def update(self, dt_s: float, rates_frd, rates_sp_frd, landed: bool,
                saturated=(False, False, False)) -> tuple[float, float, float]:
         """One step: normalized FRD torque, each component clipped to [-1, 1]."""
-        p = self._params
         r0, r1, r2 = rates_frd
         s0, s1, s2 = rates_sp_frd
-        a0, a1, a2 = self._acc
-        prev = self._prev
-        has_prev = prev is not None
-        q0, q1, q2 = prev if has_prev else (0.0, 0.0, 0.0)
-        i0, i1, i2 = self._int
-        a0, a1, a2, i0, i1, i2, u0, u1, u2 = _rate_control(
-            dt_s, r0, r1, r2, s0, s1, s2, a0, a1, a2, has_prev, q0, q1, q2, i0, i1, i2, landed,
-            saturated[0], saturated[1], saturated[2], p["IMU_DGYRO_CUTOFF"],
-            p["MC_ROLLRATE_P"], p["MC_ROLLRATE_I"], p["MC_ROLLRATE_D"], p["MC_ROLLRATE_K"], p["MC_ROLLRATE_FF"],
-            p["MC_RR_INT_LIM"],
-            p["MC_PITCHRATE_P"], p["MC_PITCHRATE_I"], p["MC_PITCHRATE_D"], p["MC_PITCHRATE_K"], p["MC_PITCHRATE_FF"],
-            p["MC_PR_INT_LIM"],
-            p["MC_YAWRATE_P"], p["MC_YAWRATE_I"], p["MC_YAWRATE_D"], p["MC_YAWRATE_K"], p["MC_YAWRATE_FF"],
-            p["MC_YR_INT_LIM"])
-        self._acc = (a0, a1, a2)
-        self._prev = rates_frd
-        self._int = (i0, i1, i2)
-        return u0, u1, u2
+        return _rate_control_step(self._st, self._par.values(), float(dt_s), float(r0), float(r1), float(r2),
+                                  float(s0), float(s1), float(s2), bool(landed),
+                                  bool(saturated[0]), bool(saturated[1]), bool(saturated[2]))
+
+
+def _rate_control_step(st, par, dt_s, r0, r1, r2, s0, s1, s2, landed, sat0, sat1, sat2):
+    """:func:`_rate_control` on the state array ``st`` (updated in place) and the parameter
+    array ``par`` (:data:`_RATE_PARAMS`); returns the torque ``(u0, u1, u2)``."""
+    a0, a1, a2, i0, i1, i2, u0, u1, u2 = _rate_control(
+        dt_s, r0, r1, r2, s0, s1, s2, st[0], st[1], st[2], st[6] != 0.0, st[3], st[4], st[5],
+        st[7], st[8], st[9], landed, sat0, sat1, sat2,
+        par[0], par[1], par[2], par[3], par[4], par[5], par[6], par[7], par[8], par[9], par[10], par[11],
+        par[12], par[13], par[14], par[15], par[16], par[17], par[18])
+    st[0], st[1], st[2] = a0, a1, a2
+    st[3], st[4], st[5], st[6] = r0, r1, r2, 1.0
+    st[7], st[8], st[9] = i0, i1, i2
+    return u0, u1, u2
 
 
 def _rate_control(dt_s, r0, r1, r2, s0, s1, s2, a0, a1, a2, has_prev, q0, q1, q2, i0, i1, i2, landed,
@@ -714,7 +765,7 @@ def _desaturation_gain(vec, u, u_max):
 
 
 def _desaturate(u, vec, u_max, reduce_only=False):
-    """ControlAllocationSequentialDesaturation::desaturateActuators, in place on the list ``u``.
+    """ControlAllocationSequentialDesaturation::desaturateActuators, in place on ``u`` (4 items).
 
     ``reduce_only``: only a negative gain along ``vec`` is applied (used with the thrust vector:
     "never increase the thrust to unsaturate").
@@ -755,9 +806,14 @@ class ControlAllocator:
     Outputs are clipped to [0, F_max]; an axis whose allocated torque differs from the request
     is flagged saturated (PX4's control_allocator_status unallocated torque), for the rate
     controller's anti-windup. ``params`` (optional) is read for ``MC_AIRMODE`` at each call.
+
+    The allocation itself is :func:`_allocate`, on the constants array (mixing columns, F_max,
+    arm, c, torque scale) and a state array (allocated / unallocated torque, saturation flags),
+    so that :class:`InnerLoop` can run it in the same compiled call as the rate controller.
     """
 
-    def __init__(self, vehicle: QuadrotorParams, params: Mapping[str, float] | None = None) -> None:
+    def __init__(self, vehicle: QuadrotorParams, params: Mapping[str, float] | None = None,
+                 state: np.ndarray | None = None) -> None:
         self.vehicle = vehicle
         self._params = params
         fmax = vehicle.motor_force_max_N
@@ -776,61 +832,102 @@ class ControlAllocator:
             cols.append(tuple(f / fmax for f in motor_forces_from_wrench(vehicle, 0.0, u_phi, u_theta, u_psi)))
         #: mixing columns (thrust, roll, pitch, yaw): motor command / F_max per unit input
         self._cols = (self._thrust_col, cols[0], cols[1], cols[2])
-        self.allocated_thrust_norm = 0.0
-        self.allocated_torque_norm = (0.0, 0.0, 0.0)
-        self.unallocated_torque_norm = (0.0, 0.0, 0.0)
+        #: what :func:`_allocate` needs: the columns [0:16], F_max, arm, c, torque scales [16:22]
+        self.constants = np.array(self._cols[0] + self._cols[1] + self._cols[2] + self._cols[3]
+                                  + (fmax, self._l, self._c) + self.torque_scale_Nm, dtype=np.float64)
+        self._st = np.zeros(_AL_N) if state is None else state
+        self._st.fill(0.0)
+
+    @property
+    def allocated_thrust_norm(self) -> float:
+        return float(self._st[0])
+
+    @property
+    def allocated_torque_norm(self) -> tuple[float, float, float]:
+        st = self._st
+        return float(st[1]), float(st[2]), float(st[3])
+
+    @property
+    def unallocated_torque_norm(self) -> tuple[float, float, float]:
+        st = self._st
+        return float(st[4]), float(st[5]), float(st[6])
+
+    @property
+    def saturated(self) -> tuple[bool, bool, bool]:
+        """The saturation flags of the last allocation (roll, pitch, yaw)."""
+        st = self._st
+        return bool(st[7]), bool(st[8]), bool(st[9])
+
+    def clear_saturation(self) -> None:
+        """Forget the last allocation's saturation flags (the rate controller is reset)."""
+        st = self._st
+        st[7] = st[8] = st[9] = 0.0
 
     def allocate(self, thrust_norm: float, torque_norm_frd):
         """``((F1, F2, F3, F4) in [0, F_max] N, (roll, pitch, yaw saturated))``."""
         tr, tp, ty = torque_norm_frd
-        t = thrust_norm if _isfinite(thrust_norm) else 0.0
-        tr = tr if _isfinite(tr) else 0.0
-        tp = tp if _isfinite(tp) else 0.0
-        ty = ty if _isfinite(ty) else 0.0
-        (c0, c1, c2, c3), (r0, r1, r2, r3), (p0, p1, p2, p3), (y0, y1, y2, y3) = self._cols
-        u0 = t * c0 + tr * r0 + tp * p0
-        u1 = t * c1 + tr * r1 + tp * p1
-        u2 = t * c2 + tr * r2 + tp * p2
-        u3 = t * c3 + tr * r3 + tp * p3
-        w0, w1, w2, w3 = u0 + ty * y0, u1 + ty * y1, u2 + ty * y2, u3 + ty * y3
-        fmax = self._fmax
-        if (0.0 <= u0 <= 1.0 and 0.0 <= u1 <= 1.0 and 0.0 <= u2 <= 1.0 and 0.0 <= u3 <= 1.0
-                and 0.0 <= w0 <= 1.0 and 0.0 <= w1 <= 1.0 and 0.0 <= w2 <= 1.0 and 0.0 <= w3 <= 1.0):
-            # nothing saturates: every desaturation step below is a no-op
-            self.allocated_thrust_norm = t
-            self.allocated_torque_norm = (tr, tp, ty)
-            self.unallocated_torque_norm = (0.0, 0.0, 0.0)
-            return (w0 * fmax, w1 * fmax, w2 * fmax, w3 * fmax), _NOT_SATURATED
-        ct, cr, cp, cy = self._cols
-        u = [u0, u1, u2, u3]
-        airmode = 1.0 if self._params is None else self._params.get("MC_AIRMODE", 1.0)
-        if airmode >= 1.0:
-            _desaturate(u, ct, 1.0)  # mixAirmodeRP
-        else:
-            _desaturate(u, ct, 1.0, reduce_only=True)  # mixAirmodeDisabled
-            _desaturate(u, cr, 1.0)
-            _desaturate(u, cp, 1.0)
-        # mixYaw
-        for i in range(4):
-            u[i] += ty * cy[i]
-        _desaturate(u, cy, 1.15)
-        _desaturate(u, ct, 1.0, reduce_only=True)
-        f = [0.0 if v < 0.0 else (fmax if v > 1.0 else v * fmax) for v in u]
-        # allocated wrench -> saturation flags (PX4 control_allocator_status unallocated torque)
-        thrust, u_phi, u_theta, u_psi = mixer_wrench(self._l, self._c, f[0], f[1], f[2], f[3])
-        ar, ap, ay = body_flu_to_frd(u_phi, u_theta, u_psi)
-        sr, sp, sy = self.torque_scale_Nm
-        ar, ap, ay = ar / sr, ap / sp, ay / sy
-        self.allocated_thrust_norm = thrust / (4.0 * fmax)
-        self.allocated_torque_norm = (ar, ap, ay)
-        dr, dp, dy = tr - ar, tp - ap, ty - ay
-        self.unallocated_torque_norm = (dr, dp, dy)
-        eps = 1e-6
-        return ((f[0], f[1], f[2], f[3]),
-                (dr > eps or dr < -eps, dp > eps or dp < -eps, dy > eps or dy < -eps))
+        p = self._params
+        airmode = 1.0 if p is None else float(p.get("MC_AIRMODE", 1.0))
+        f0, f1, f2, f3, s0, s1, s2 = _allocate(self.constants, self._st, float(thrust_norm), float(tr), float(tp),
+                                               float(ty), airmode)
+        return (f0, f1, f2, f3), (s0, s1, s2)
 
 
-_NOT_SATURATED = (False, False, False)
+#: ControlAllocator state: allocated thrust [0] and torque [1:4], unallocated torque [4:7],
+#: saturation flags [7:10], scratch motor commands [10:14]
+_AL_N = 14
+
+
+def _allocate(k, st, thrust_norm, tr, tp, ty, airmode):
+    """:meth:`ControlAllocator.allocate` on the constants ``k`` and the state ``st`` (updated);
+    returns ``(F1, F2, F3, F4, roll, pitch, yaw saturated)``."""
+    t = thrust_norm if _isfinite(thrust_norm) else 0.0
+    tr = tr if _isfinite(tr) else 0.0
+    tp = tp if _isfinite(tp) else 0.0
+    ty = ty if _isfinite(ty) else 0.0
+    u0 = t * k[0] + tr * k[4] + tp * k[8]
+    u1 = t * k[1] + tr * k[5] + tp * k[9]
+    u2 = t * k[2] + tr * k[6] + tp * k[10]
+    u3 = t * k[3] + tr * k[7] + tp * k[11]
+    w0, w1, w2, w3 = u0 + ty * k[12], u1 + ty * k[13], u2 + ty * k[14], u3 + ty * k[15]
+    fmax = k[16]
+    if (0.0 <= u0 <= 1.0 and 0.0 <= u1 <= 1.0 and 0.0 <= u2 <= 1.0 and 0.0 <= u3 <= 1.0
+            and 0.0 <= w0 <= 1.0 and 0.0 <= w1 <= 1.0 and 0.0 <= w2 <= 1.0 and 0.0 <= w3 <= 1.0):
+        # nothing saturates: every desaturation step below is a no-op
+        st[0], st[1], st[2], st[3] = t, tr, tp, ty
+        st[4], st[5], st[6] = 0.0, 0.0, 0.0
+        st[7], st[8], st[9] = 0.0, 0.0, 0.0
+        return w0 * fmax, w1 * fmax, w2 * fmax, w3 * fmax, False, False, False
+    ct, cr, cp, cy = k[0:4], k[4:8], k[8:12], k[12:16]
+    u = st[10:14]
+    u[0], u[1], u[2], u[3] = u0, u1, u2, u3
+    if airmode >= 1.0:
+        _desaturate(u, ct, 1.0)  # mixAirmodeRP
+    else:
+        _desaturate(u, ct, 1.0, True)  # mixAirmodeDisabled
+        _desaturate(u, cr, 1.0)
+        _desaturate(u, cp, 1.0)
+    # mixYaw
+    for i in range(4):
+        u[i] += ty * cy[i]
+    _desaturate(u, cy, 1.15)
+    _desaturate(u, ct, 1.0, True)
+    f0 = 0.0 if u[0] < 0.0 else (fmax if u[0] > 1.0 else u[0] * fmax)
+    f1 = 0.0 if u[1] < 0.0 else (fmax if u[1] > 1.0 else u[1] * fmax)
+    f2 = 0.0 if u[2] < 0.0 else (fmax if u[2] > 1.0 else u[2] * fmax)
+    f3 = 0.0 if u[3] < 0.0 else (fmax if u[3] > 1.0 else u[3] * fmax)
+    # allocated wrench -> saturation flags (PX4 control_allocator_status unallocated torque)
+    thrust, u_phi, u_theta, u_psi = _mixer_wrench(k[17], k[18], f0, f1, f2, f3)
+    ar, ap, ay = _body_flu_to_frd(u_phi, u_theta, u_psi)
+    ar, ap, ay = ar / k[19], ap / k[20], ay / k[21]
+    st[0] = thrust / (4.0 * fmax)
+    st[1], st[2], st[3] = ar, ap, ay
+    dr, dp, dy = tr - ar, tp - ap, ty - ay
+    st[4], st[5], st[6] = dr, dp, dy
+    eps = 1e-6
+    sr, sp, sy = dr > eps or dr < -eps, dp > eps or dp < -eps, dy > eps or dy < -eps
+    st[7], st[8], st[9] = 1.0 if sr else 0.0, 1.0 if sp else 0.0, 1.0 if sy else 0.0
+    return f0, f1, f2, f3, sr, sp, sy
 
 
 # ---------------------------------------------------------------------------------------------
@@ -838,26 +935,26 @@ _NOT_SATURATED = (False, False, False)
 # ---------------------------------------------------------------------------------------------
 
 
-class _Hysteresis:
-    """systemlib::Hysteresis: the state turns true only after the request has held for
-    ``time_from_false``; it turns false at once (time_from_true = 0, as the land detector)."""
+def _hysteresis(st, i, new_state, now, time_from_false):
+    """systemlib::Hysteresis on ``st[i:i+3]`` = (state, requested, since): the state turns true
+    only after the request has held for ``time_from_false``; it turns false at once
+    (time_from_true = 0, as the land detector)."""
+    if new_state == (st[i] != 0.0):
+        st[i + 1] = 1.0 if new_state else 0.0
+        return
+    if new_state != (st[i + 1] != 0.0):
+        st[i + 1] = 1.0 if new_state else 0.0
+        st[i + 2] = now
+    if not new_state or now - st[i + 2] >= time_from_false:
+        st[i] = 1.0 if new_state else 0.0
 
-    __slots__ = ("state", "_requested", "_since")
 
-    def __init__(self, state: bool) -> None:
-        self.state = state
-        self._requested = state
-        self._since = 0.0
-
-    def update(self, new_state: bool, now: float, time_from_false: float) -> None:
-        if new_state == self.state:
-            self._requested = new_state
-            return
-        if new_state != self._requested:
-            self._requested = new_state
-            self._since = now
-        if not new_state or now - self._since >= time_from_false:
-            self.state = new_state
+#: The parameters of :func:`_land_detect`, in the order it reads them from its array.
+_LAND_PARAMS = ("LNDMC_TRIG_TIME", "MPC_THR_MIN", "MPC_THR_HOVER", "LNDMC_Z_VEL_MAX", "LNDMC_XY_VEL_MAX",
+                "LNDMC_ROT_MAX")
+#: LandDetector state: time [0], then (state, requested, since) of ground contact [1:4], maybe
+#: landed [4:7] and landed [7:10]
+_LD_N = 10
 
 
 class LandDetector:
@@ -876,26 +973,33 @@ class LandDetector:
     leaves the state at once. Simplifications: no free-fall detection (no accelerometer input),
     no "commanded descent" requirement on ground contact (no trajectory setpoint input), no
     hover-thrust-estimator relaxation; ``height_above_ground_m`` NaN skips the close-to-ground check.
+
+    The state (time, and the three hysteresis' state / requested / since) is a small float
+    array, so that :class:`InnerLoop` can run :func:`_land_detect` in its compiled call.
     """
 
-    def __init__(self, params: Mapping[str, float]) -> None:
+    def __init__(self, params: Mapping[str, float], state: np.ndarray | None = None) -> None:
         self._params = params
+        self._par = _ParamVector(params, _LAND_PARAMS)
+        self._st = np.zeros(_LD_N) if state is None else state
         self.reset(landed=True)
 
     def reset(self, landed: bool = True) -> None:
-        self._t = 0.0
-        self._ground_contact = _Hysteresis(landed)
-        self._maybe_landed = _Hysteresis(landed)
-        self._landed = _Hysteresis(landed)
-        self.landed = landed
+        st = self._st
+        st.fill(1.0 if landed else 0.0)
+        st[0] = st[3] = st[6] = st[9] = 0.0
+
+    @property
+    def landed(self) -> bool:
+        return bool(self._st[7])
 
     @property
     def ground_contact(self) -> bool:
-        return self._ground_contact.state
+        return bool(self._st[1])
 
     @property
     def maybe_landed(self) -> bool:
-        return self._maybe_landed.state
+        return bool(self._st[4])
 
     def update(self, dt_s, armed, thrust_norm_sp, vel_ned, rates_frd, height_above_ground_m,
                vz_sp_ned: float = NAN) -> bool:
@@ -905,38 +1009,134 @@ class LandDetector:
         descent commanded faster than 1.1 LNDMC_Z_VEL_MAX that does not move the vehicle is a
         ground contact even before the thrust has dropped ("hit ground").
         """
-        p = self._params
-        self._t += dt_s if dt_s > 0.0 else 0.0
-        now = self._t
-        t_hyst = p["LNDMC_TRIG_TIME"] / 3.0
-        thr_min, thr_hover = p["MPC_THR_MIN"], p["MPC_THR_HOVER"]
-        maybe = self._maybe_landed.state
         if not armed:
-            gc = ml = True
+            return _land_detect_disarmed(self._st, self._par.values(), float(dt_s))
+        vx, vy, vz = vel_ned
+        return _land_detect(self._st, self._par.values(), float(dt_s), True, float(thrust_norm_sp),
+                            float(vx), float(vy), float(vz), float(rates_frd[0]), float(rates_frd[1]),
+                            float(height_above_ground_m), float(vz_sp_ned))
+
+
+def _land_detect(st, par, dt_s, armed, thrust_norm_sp, vx, vy, vz, rp, rq, height_above_ground_m, vz_sp_ned):
+    """:meth:`LandDetector.update` on the state ``st`` (updated) and the parameters ``par``
+    (:data:`_LAND_PARAMS`); returns the landed state."""
+    st[0] += dt_s if dt_s > 0.0 else 0.0
+    now = st[0]
+    t_hyst = par[0] / 3.0
+    thr_min, thr_hover = par[1], par[2]
+    maybe = st[4] != 0.0
+    gc = ml = True
+    if armed:
+        # _get_ground_contact_state
+        vz_max = par[3] * (2.5 if maybe else 1.0)
+        vertical = not abs(vz) <= vz_max  # NaN velocity counts as movement
+        horizontal = vx * vx + vy * vy > par[4] ** 2
+        low_thrust = thrust_norm_sp <= thr_min + (thr_hover - thr_min) * 0.3
+        close = (height_above_ground_m < DIST_FROM_GROUND_THRESHOLD
+                 if _isfinite(height_above_ground_m) else True)
+        in_descend = _isfinite(vz_sp_ned) and vz_sp_ned >= 1.1 * par[3]
+        gc = close and (low_thrust or in_descend) and not horizontal and not vertical
+    _hysteresis(st, 1, gc, now, t_hyst)
+    if armed:
+        # _get_maybe_landed_state
+        rot_max = par[5] * _D2R * (2.5 if maybe else 1.0)
+        ml = (thrust_norm_sp <= thr_min + (thr_hover - thr_min) * 0.1
+              and rp * rp + rq * rq <= rot_max * rot_max
+              and st[1] != 0.0)
+    _hysteresis(st, 4, ml, now, t_hyst)
+    # _get_landed_state
+    _hysteresis(st, 7, True if not armed else st[4] != 0.0, now, t_hyst)
+    return bool(st[7] != 0.0)
+
+
+def _land_detect_disarmed(st, par, dt_s):
+    """:func:`_land_detect` disarmed: it reads no input but the time step."""
+    return _land_detect(st, par, dt_s, False, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, NAN, NAN)
+
+
+# ---------------------------------------------------------------------------------------------
+# Rate control + allocation + land detection, one compiled call per control step
+# ---------------------------------------------------------------------------------------------
+
+#: The parameters of :func:`_attitude_rate_sp`, in the order of its arguments.
+_ATT_PARAMS = ("MC_YAW_WEIGHT", "MC_YAW_P", "MC_ROLL_P", "MC_PITCH_P", "MC_ROLLRATE_MAX", "MC_PITCHRATE_MAX",
+               "MC_YAWRATE_MAX")
+#: Where each controller's state sits in :attr:`InnerLoop.state`, and its parameters in the
+#: parameter vector (rate control, MC_AIRMODE, land detector, attitude control, then the
+#: allocator's constants).
+_IL_RC, _IL_AL, _IL_LD, _IL_N = 0, _RC_N, _RC_N + _AL_N, _RC_N + _AL_N + _LD_N
+_IP_AIRMODE = len(_RATE_PARAMS)
+_IP_LD = _IP_AIRMODE + 1
+_IP_ATT = _IP_LD + len(_LAND_PARAMS)
+_IP_AL = _IP_ATT + len(_ATT_PARAMS)
+
+
+class InnerLoop:
+    """The per-step chain of the armed vehicle below the setpoints: :class:`AttitudeControl`
+    (unless a body-rate setpoint is given) -> :class:`RateControl` -> :class:`ControlAllocator`
+    -> :class:`LandDetector`, in one compiled call.
+
+    Each controller is a numba kernel on a few floats; called one by one from Python, the
+    boxing of their arguments and the parameter reads cost more than their bodies. Here their
+    states are views into one array (:attr:`state`) and their parameters one vector (read
+    again only after a ParamStore change, see :class:`_ParamVector`), so a control step is one
+    crossing. The objects stay usable on their own (same state): the autopilot runs the land
+    detector alone while disarmed, and reads its and the rate controller's state.
+    """
+
+    def __init__(self, vehicle: QuadrotorParams, params: Mapping[str, float]) -> None:
+        self.state = np.zeros(_IL_N)
+        self.attitude_control = AttitudeControl(params)
+        self.rate_control = RateControl(params, self.state[_IL_RC:_IL_AL])
+        self.allocator = ControlAllocator(vehicle, params, self.state[_IL_AL:_IL_LD])
+        self.land_detector = LandDetector(params, self.state[_IL_LD:_IL_N])
+        self._par = _ParamVector(params, _RATE_PARAMS + ("MC_AIRMODE",) + _LAND_PARAMS + _ATT_PARAMS,
+                                 tail=self.allocator.constants)
+
+    def step(self, dt_s: float, q_ned_frd, rates_frd, q_sp_ned_frd, yawspeed_ff_rad_s: float, rates_sp_frd,
+             thrust_norm: float, landed: bool, vel_ned, height_above_ground_m: float, vz_sp_ned: float = NAN):
+        """One control step; returns ``((F1..F4), landed, rates_sp)``:
+
+        ``rates_sp = AttitudeControl.update(q_ned_frd, q_sp_ned_frd, yawspeed_ff_rad_s)`` if
+        ``q_sp_ned_frd`` is not None, else ``rates_sp_frd``, non-finite components zeroed;
+        ``RateControl.update(dt_s, rates_frd, rates_sp, landed, <last saturation>)``; its torque
+        and ``thrust_norm`` to ``ControlAllocator.allocate``; then ``LandDetector.update(dt_s,
+        True, thrust_norm, vel_ned, rates_frd, height_above_ground_m, vz_sp_ned)``.
+        """
+        qw, qx, qy, qz = q_ned_frd
+        r0, r1, r2 = rates_frd
+        if q_sp_ned_frd is None:
+            use_att = False
+            dw = dx = dy = dz = 0.0
+            s0, s1, s2 = rates_sp_frd
         else:
-            # _get_ground_contact_state
-            vx, vy, vz = vel_ned
-            vz_max = p["LNDMC_Z_VEL_MAX"] * (2.5 if maybe else 1.0)
-            vertical = not abs(vz) <= vz_max  # NaN velocity counts as movement
-            horizontal = vx * vx + vy * vy > p["LNDMC_XY_VEL_MAX"] ** 2
-            low_thrust = thrust_norm_sp <= thr_min + (thr_hover - thr_min) * 0.3
-            close = (height_above_ground_m < DIST_FROM_GROUND_THRESHOLD
-                     if _isfinite(height_above_ground_m) else True)
-            in_descend = _isfinite(vz_sp_ned) and vz_sp_ned >= 1.1 * p["LNDMC_Z_VEL_MAX"]
-            gc = close and (low_thrust or in_descend) and not horizontal and not vertical
-        self._ground_contact.update(gc, now, t_hyst)
-        if armed:
-            # _get_maybe_landed_state
-            rot_max = p["LNDMC_ROT_MAX"] * _D2R * (2.5 if maybe else 1.0)
-            rp, rq = rates_frd[0], rates_frd[1]
-            ml = (thrust_norm_sp <= thr_min + (thr_hover - thr_min) * 0.1
-                  and rp * rp + rq * rq <= rot_max * rot_max
-                  and self._ground_contact.state)
-        self._maybe_landed.update(ml, now, t_hyst)
-        # _get_landed_state
-        self._landed.update(True if not armed else self._maybe_landed.state, now, t_hyst)
-        self.landed = self._landed.state
-        return self.landed
+            use_att = True
+            dw, dx, dy, dz = q_sp_ned_frd
+            s0 = s1 = s2 = 0.0
+        vx, vy, vz = vel_ned
+        f0, f1, f2, f3, landed, s0, s1, s2 = _inner_loop(
+            self.state, self._par.values(), dt_s, qw, qx, qy, qz, r0, r1, r2, use_att, dw, dx, dy, dz,
+            yawspeed_ff_rad_s, s0, s1, s2, thrust_norm, landed, vx, vy, vz, height_above_ground_m, vz_sp_ned)
+        return (f0, f1, f2, f3), landed, (s0, s1, s2)
+
+
+def _inner_loop(st, par, dt_s, qw, qx, qy, qz, r0, r1, r2, use_att, dw, dx, dy, dz, yawspeed_ff, s0, s1, s2,
+                thrust_norm, landed, vx, vy, vz, height, vz_sp):
+    """:meth:`InnerLoop.step` on the state array and the parameter vector."""
+    if use_att:
+        pa = par[_IP_ATT:_IP_AL]
+        s0, s1, s2 = _attitude_rate_sp(qw, qx, qy, qz, dw, dx, dy, dz, yawspeed_ff,
+                                       pa[0], pa[1], pa[2], pa[3], pa[4], pa[5], pa[6])
+    s0 = s0 if _isfinite(s0) else 0.0
+    s1 = s1 if _isfinite(s1) else 0.0
+    s2 = s2 if _isfinite(s2) else 0.0
+    al = st[_IL_AL:_IL_LD]
+    u0, u1, u2 = _rate_control_step(st[_IL_RC:_IL_AL], par[0:_IP_AIRMODE], dt_s, r0, r1, r2, s0, s1, s2, landed,
+                                    al[7] != 0.0, al[8] != 0.0, al[9] != 0.0)
+    f0, f1, f2, f3, _, _, _ = _allocate(par[_IP_AL:], al, thrust_norm, u0, u1, u2, par[_IP_AIRMODE])
+    landed = _land_detect(st[_IL_LD:_IL_N], par[_IP_LD:_IP_ATT], dt_s, True, thrust_norm, vx, vy, vz, r0, r1,
+                          height, vz_sp)
+    return f0, f1, f2, f3, landed, s0, s1, s2
 
 
 # ---------------------------------------------------------------------------------------------
@@ -955,3 +1155,13 @@ if os.environ.get("MAVQUAD_NO_JIT", "") in ("", "0"):
     _attitude_rate_sp = numba.njit(cache=True)(_attitude_rate_sp)
     _rate_pid = numba.njit(cache=True)(_rate_pid)
     _rate_control = numba.njit(cache=True)(_rate_control)
+    _rate_control_step = numba.njit(cache=True)(_rate_control_step)
+    _mixer_wrench = numba.njit(cache=True)(mixer_wrench)
+    _body_flu_to_frd = numba.njit(cache=True)(body_flu_to_frd)
+    _desaturation_gain = numba.njit(cache=True)(_desaturation_gain)
+    _desaturate = numba.njit(cache=True)(_desaturate)
+    _allocate = numba.njit(cache=True)(_allocate)
+    _hysteresis = numba.njit(cache=True)(_hysteresis)
+    _land_detect = numba.njit(cache=True)(_land_detect)
+    _land_detect_disarmed = numba.njit(cache=True)(_land_detect_disarmed)
+    _inner_loop = numba.njit(cache=True)(_inner_loop)
