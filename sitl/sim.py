@@ -233,14 +233,12 @@ class SitlVehicle:
 
     def telemetry(self) -> Telemetry:
         """What the MAVLink streams report now (the autopilot's estimate, plus IMU and GPS)."""
-        est = self.estimate
-        acc = self._specific_force_frd()
+        v = _TelemetryView(self)  # the fields, computed in one place
+        acc = v.accel_frd
         if self.noise.accel_m_s2:
-            acc = tuple(v + self._rng.gauss(0.0, self.noise.accel_m_s2) for v in acc)
-        lat, lon = geodetic_from_ned(est.position_ned[0], est.position_ned[1], self.home[0], self.home[1])
-        return Telemetry(self.t_s, est.position_ned, est.velocity_ned, est.q_ned_frd, est.rates_frd, acc,
-                         lat, lon, self.home[2] - est.position_ned[2],
-                         tuple(self.state[13:17, 0].tolist()))
+            acc = tuple(a + self._rng.gauss(0.0, self.noise.accel_m_s2) for a in acc)
+        return Telemetry(v.t_s, v.position_ned, v.velocity_ned, v.q_ned_frd, v.rates_frd, acc,
+                         v.lat_deg, v.lon_deg, v.alt_amsl_m, v.motor_forces_N)
 
     def telemetry_view(self):
         """:meth:`telemetry` computed field by field as the streams ask (most steps need no IMU or
