@@ -302,12 +302,7 @@ def reproduce_design1(out_dir: Optional[Path] = None, via: str = "direct", jobs:
             r = mavlink_runs[k]
             for itf in _interfaces(r, missions_dir):
                 args.insert(0, (r, f"mavlink:{itf}", Path(missions_dir), None, []))
-    n_jobs = jobs if jobs is not None else min(4, os.cpu_count() or 1)
-    if n_jobs <= 1:
-        results = dict(map(_job, args))
-    else:
-        with ProcessPoolExecutor(max_workers=n_jobs) as pool:
-            results = dict(pool.map(_job, args))
+    results = run_jobs(_job, args, jobs)
     scen = {sid: {r.label: dict(results[(r.key, "direct")]) for r in rs} for sid, (_, rs) in chosen.items()}
     if via == "mavlink":
         for sid, (_, rs) in chosen.items():
@@ -474,6 +469,16 @@ def _mavlink_columns(runs: dict) -> list:
         lines.append(f"| {label} | {dev(m)} | {dev(ml.get('attitude'))} | {dev(ml.get('rates'))} | {chat(m)} | "
                      f"{chat(ml.get('attitude'))} | {chat(ml.get('rates'))} | {status} |")
     return lines + [""]
+
+
+def run_jobs(job, args: list, jobs: Optional[int] = None) -> dict:
+    """``dict(map(job, args))``, over ``jobs`` worker processes (default: up to 4, one per core);
+    ``job`` returns ``(key, value)`` and must be a module-level function (it is pickled)."""
+    n_jobs = jobs if jobs is not None else min(4, os.cpu_count() or 1)
+    if n_jobs <= 1:
+        return dict(map(job, args))
+    with ProcessPoolExecutor(max_workers=n_jobs) as pool:
+        return dict(pool.map(job, args))
 
 
 def _json_safe(v):

@@ -28,16 +28,14 @@ from __future__ import annotations
 
 import json
 import math
-import os
 import time
-from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Optional
 
 import numpy as np
 
-from sitl.reproduce import MISSIONS_DIR, _json_safe, _write_figure, run_metrics, run_mission
+from sitl.reproduce import MISSIONS_DIR, _json_safe, _write_figure, run_jobs, run_metrics, run_mission
 
 DESIGNS = ("design2", "design3")
 VIAS = ("direct", "mavlink")
@@ -428,12 +426,7 @@ def reproduce_adaptive(design: str, out_dir: Optional[Path] = None, via: str = "
         args += [(s, "mavlink", Path(missions_dir), None, md.get(s.sid)) for s in chosen]
     # MAVLink (about 0.5 s of wall time per flight second) first, longest first
     args.sort(key=lambda a: (a[1] != "mavlink", -(a[4] or dur[a[0].sid])))
-    n_jobs = jobs if jobs is not None else min(4, os.cpu_count() or 1)
-    if n_jobs <= 1:
-        results = dict(map(_job, args))
-    else:
-        with ProcessPoolExecutor(max_workers=n_jobs) as pool:
-            results = dict(pool.map(_job, args))
+    results = run_jobs(_job, args, jobs)
     scen = {s.sid: results[(s.sid, "direct")] for s in chosen}
     checks = adaptive_checks(scen)
     for sid, c in checks.items():
