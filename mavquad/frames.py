@@ -17,7 +17,7 @@ import math
 
 import numpy as np
 
-from mavquad._xp import FLOAT, backend
+from mavquad._xp import backend
 
 # ---------------------------------------------------------------------------------------
 # Thesis frame: Euler <-> quaternion, rotation matrix, Euler-rate kinematics (eq 6)
@@ -110,12 +110,12 @@ def quaternion_normalize(qw, qx, qy, qz):
     arbitrary attitude, so floats get ``None`` for the caller to reject. Arrays cannot
     return ``None`` per row: invalid rows become NaN in all four components.
     """
-    xp = backend(qw)
-    n = xp.sqrt(qw * qw + qx * qx + qy * qy + qz * qz)
-    if xp is FLOAT:
+    if not isinstance(qw, np.ndarray):  # floats (backend() inlined: every control step asks)
+        n = math.sqrt(qw * qw + qx * qx + qy * qy + qz * qz)
         if not (math.isfinite(n) and n >= 1e-6):
             return None
         return qw / n, qx / n, qy / n, qz / n
+    n = np.sqrt(qw * qw + qx * qx + qy * qy + qz * qz)
     ok = np.isfinite(n) & (n >= 1e-6)
     inv = np.where(ok, 1.0 / np.where(ok, n, 1.0), np.nan)
     return qw * inv, qx * inv, qy * inv, qz * inv
@@ -123,10 +123,14 @@ def quaternion_normalize(qw, qx, qy, qz):
 
 def quaternion_rotate(qw, qx, qy, qz, vx, vy, vz):
     """Rotate vector v by unit quaternion q (v' = q v q*), e.g. body -> world."""
-    (r00, r01, r02), (r10, r11, r12), (r20, r21, r22) = rotation_matrix_from_quaternion(qw, qx, qy, qz)
-    return (r00 * vx + r01 * vy + r02 * vz,
-            r10 * vx + r11 * vy + r12 * vz,
-            r20 * vx + r21 * vy + r22 * vz)
+    # R_BW of rotation_matrix_from_quaternion, written out (the same expressions, so the same
+    # bits): no nested tuples for what runs twice per lockstep step
+    return ((1.0 - 2.0 * (qy * qy + qz * qz)) * vx + (2.0 * (qx * qy - qw * qz)) * vy
+            + (2.0 * (qx * qz + qw * qy)) * vz,
+            (2.0 * (qx * qy + qw * qz)) * vx + (1.0 - 2.0 * (qx * qx + qz * qz)) * vy
+            + (2.0 * (qy * qz - qw * qx)) * vz,
+            (2.0 * (qx * qz - qw * qy)) * vx + (2.0 * (qy * qz + qw * qx)) * vy
+            + (1.0 - 2.0 * (qx * qx + qy * qy)) * vz)
 
 
 # ---------------------------------------------------------------------------------------

@@ -188,9 +188,26 @@ class Offboard:
         raise LinkError("the lockstep SITL stopped stepping")
 
     def _send_attitude(self, mask, q, rates, thrust) -> None:
-        t = self.telemetry
-        self.link.send(self.link.mav.set_attitude_target_encode(
-            t.time_boot_ms & 0xFFFFFFFF, t.system_id or 1, 1, mask, list(q), *rates, thrust))
+        """SET_ATTITUDE_TARGET; where the link packs at send, one message object refilled each step."""
+        t, link = self.telemetry, self.link
+        msg = self._attitude_target
+        if msg is None or msg[0] is not link:
+            m = link.mav.set_attitude_target_encode(t.time_boot_ms & 0xFFFFFFFF, t.system_id or 1, 1, mask, list(q),
+                                                    *rates, thrust)
+            if link.packs_at_send:
+                self._attitude_target = (link, m)
+            link.send(m)
+            return
+        m = msg[1]
+        m.time_boot_ms = t.time_boot_ms & 0xFFFFFFFF
+        m.target_system = t.system_id or 1
+        m.type_mask = mask
+        m.q = list(q)
+        m.body_roll_rate, m.body_pitch_rate, m.body_yaw_rate = rates
+        m.thrust = thrust
+        link.send(m)
+
+    _attitude_target = None
 
     # ------------------------------------------------------------------ autopilot actions
     def _run_lockstep(self, fn, *args, **kw):
@@ -295,13 +312,16 @@ class Offboard:
         if abs(x) > fence or abs(y) > fence or abs(z) > fence:
             raise SafetyAbort(f"geofence: {tuple(round(v, 2) for v in state.position_m)} m is outside the "
                               f"{fence:g} m box around the offboard origin")
+        limits = self._limits()
         phi, theta, _ = state.euler_rad
-        tilt_deg = math.degrees(math.acos(max(-1.0, min(1.0, math.cos(phi) * math.cos(theta)))))
-        if tilt_deg > self.safety.max_attitude_deg:
-            raise SafetyAbort(f"loss of control: the vehicle is tilted {tilt_deg:.1f}°, beyond "
-                              f"{self.safety.max_attitude_deg:g}° (as PX4's failure detector FD_FAIL_R/P)")
+        cos_tilt = math.cos(phi) * math.cos(theta)
+        if not cos_tilt > limits[3]:  # not far inside the limit: the exact rule decides
+            tilt_deg = math.degrees(math.acos(max(-1.0, min(1.0, cos_tilt))))
+            if tilt_deg > self.safety.max_attitude_deg:
+                raise SafetyAbort(f"loss of control: the vehicle is tilted {tilt_deg:.1f}°, beyond "
+                                  f"{self.safety.max_attitude_deg:g}° (as PX4's failure detector FD_FAIL_R/P)")
         target = self.controller.position_loop(state.t_s, state, reference)
-        target = self._limit(target)
+        target = self._limit(target, limits)
         if self.interface == "rates":
             # the controller's own attitude law offboard; its torque -> a body-rate setpoint
             wrench = self.controller.attitude_loop(state.t_s, state, target)
@@ -318,21 +338,38 @@ class Offboard:
             self.on_step(state.t_s, state, reference, target)
         return target
 
-    def _limit(self, target: AttitudeTarget) -> AttitudeTarget:
+    def _limits(self) -> tuple:
+        """(safety, vehicle, hover thrust, cos of the failure detector's tilt + 1e-9, cos of the
+        setpoint tilt limit + 1e-6, the thrust limit [N]): what the per-step checks compare
+        against, computed again only when one of the first three changes. The cosine margins
+        send every case near a boundary to the exact degree rule."""
+        c = self._limits_cache
+        safety, vehicle, hover = self.safety, self.vehicle, self.hover_thrust_norm
+        if c is None or c[0] is not safety or c[1] is not vehicle or c[2] != hover:
+            c = self._limits_cache = (
+                safety, vehicle, hover, math.cos(math.radians(safety.max_attitude_deg)) + 1e-9,
+                math.cos(math.radians(safety.max_tilt_deg)) + 1e-6,
+                safety.max_thrust_norm * vehicle.weight_N / hover)
+        return c
+
+    _limits_cache = None
+
+    def _limit(self, target: AttitudeTarget, limits: Optional[tuple] = None) -> AttitudeTarget:
+        if limits is None:
+            limits = self._limits()
         q = target.attitude_q
         qw, qx, qy, qz = q
         # cos(tilt) = cos(phi) cos(theta) = 1 - 2 (qx^2 + qy^2) / |q|^2: far inside the limit
         # (the usual case) nothing changes, and the Euler angles are not needed; the 1e-6 margin
         # leaves the boundary cases to the exact Euler test
         n2 = qw * qw + qx * qx + qy * qy + qz * qz
-        cos_limit = math.cos(math.radians(self.safety.max_tilt_deg)) + 1e-6
-        if not (n2 > 0.0 and 1.0 - 2.0 * (qx * qx + qy * qy) / n2 > cos_limit):
+        if not (n2 > 0.0 and 1.0 - 2.0 * (qx * qx + qy * qy) / n2 > limits[4]):
             phi, theta, psi = euler_from_quaternion(*q)
             tilt = math.degrees(math.acos(max(-1.0, min(1.0, math.cos(phi) * math.cos(theta)))))
             if tilt > self.safety.max_tilt_deg:
                 k = self.safety.max_tilt_deg / tilt
                 q = quaternion_from_euler(phi * k, theta * k, psi)
-        thrust_max = self.safety.max_thrust_norm * self.vehicle.weight_N / self.hover_thrust_norm
+        thrust_max = limits[5]
         if target.thrust_N <= thrust_max and q is target.attitude_q:
             return target
         return AttitudeTarget(min(target.thrust_N, thrust_max), q, target.body_rates_ff_rad_s)

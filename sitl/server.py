@@ -169,6 +169,7 @@ class Link:
         self.delayed: deque = deque()  # (due sim time, bytes) when latency is on
         self.last_reject_text_s = -math.inf
         self.param_queue: deque = deque()
+        self.odometry_message = None  # reused on a bytes link, see _odometry
 
     # pymavlink's MAVLink.send() calls file.write(buf)
     def write(self, buf: bytes) -> None:
@@ -1009,12 +1010,26 @@ def _build_odometry(srv, link, tel: Telemetry):
 
 
 def _odometry(srv, link, position_ned, velocity_ned, q, rates_frd):
-    """ODOMETRY of a pose, NED velocity and FRD rates (the lockstep marker sends it every step)."""
+    """ODOMETRY of a pose, NED velocity and FRD rates (the lockstep marker sends it every step).
+
+    On a bytes link the message object is reused: every caller sends it at once, pymavlink
+    packs it then, and nothing keeps it (a link of message objects gets a new one each time)."""
     qw, qx, qy, qz = q
     vbx, vby, vbz = quaternion_rotate(qw, -qx, -qy, -qz, *velocity_ned)  # NED -> body FRD (q conjugated)
-    return link.mav.odometry_encode(
-        srv.vehicle.t_us, _FRAME_LOCAL_NED, _FRAME_BODY_FRD, *position_ned, [qw, qx, qy, qz],
-        vbx, vby, vbz, *rates_frd, _UNKNOWN_COVARIANCE, _UNKNOWN_COVARIANCE, 0, _ESTIMATOR_NAIVE, 100)
+    msg = link.odometry_message
+    if msg is None:
+        msg = link.mav.odometry_encode(
+            srv.vehicle.t_us, _FRAME_LOCAL_NED, _FRAME_BODY_FRD, *position_ned, [qw, qx, qy, qz],
+            vbx, vby, vbz, *rates_frd, _UNKNOWN_COVARIANCE, _UNKNOWN_COVARIANCE, 0, _ESTIMATOR_NAIVE, 100)
+        if not link._messages:
+            link.odometry_message = msg
+        return msg
+    msg.time_usec = srv.vehicle.t_us
+    msg.x, msg.y, msg.z = position_ned
+    msg.q = [qw, qx, qy, qz]
+    msg.vx, msg.vy, msg.vz = vbx, vby, vbz
+    msg.rollspeed, msg.pitchspeed, msg.yawspeed = rates_frd
+    return msg
 
 
 _FRAME_LOCAL_NED, _FRAME_BODY_FRD, _ESTIMATOR_NAIVE = M.MAV_FRAME_LOCAL_NED, M.MAV_FRAME_BODY_FRD, \

@@ -46,9 +46,11 @@ class Connection:
         # An in-process transport that takes message objects (mavquad.link.messages): no bytes.
         self._messages = bool(getattr(transport, "messages", False))
         self._packets = hasattr(transport, "recv_packets")  # one packet per item: decode each directly
+        #: A sent message is packed at once and not kept (bytes on the wire, or a pymavlink URL):
+        #: a sender may refill and send the same message object again.
+        self.packs_at_send = not self._messages
         if self._messages and tlog is not None:
             raise ValueError("a message-object transport has no wire bytes to log: no tlog")
-        self._pending: list = []
         if transport is not None:
             self.mav = mavlink.MAVLink(self, source_system, source_component)
             self.mav.robust_parsing = True
@@ -82,20 +84,20 @@ class Connection:
             return
         self.mav.send(msg)
 
-    def _receive_one(self):
+    def _receive_batch(self):
+        """What has arrived, as a sequence of messages (empty if nothing)."""
         if self._master is not None:
-            return self._master.recv_msg()
-        if not self._pending:
-            if self._messages:
-                self._pending.extend(self._transport.recv_messages())
-            elif self._packets:
-                for packet in self._transport.recv_packets():
-                    self._pending.extend(self._parse_packet(packet))
-            else:
-                data = self._transport.recv()
-                if data:
-                    self._pending.extend(self.mav.parse_buffer(data) or ())
-        return self._pending.pop(0) if self._pending else None
+            msg = self._master.recv_msg()
+            return () if msg is None else (msg,)
+        if self._messages:
+            return self._transport.recv_messages()
+        if self._packets:
+            out = []
+            for packet in self._transport.recv_packets():
+                out.extend(self._parse_packet(packet))
+            return out
+        data = self._transport.recv()
+        return (self.mav.parse_buffer(data) or ()) if data else ()
 
     def _parse_packet(self, packet: bytes) -> list:
         """One whole packet (a loopback item): pymavlink's decode() checks the frame (length,
@@ -111,26 +113,34 @@ class Connection:
     def poll(self, timeout_s: float = 0.0) -> list:
         """Receive every message available (waiting up to ``timeout_s`` for the first)."""
         out = []
-        deadline = self.clock() + timeout_s
-        self.heartbeat_if_due()
+        clock, tlog, telemetry = self.clock, self.tlog, self.telemetry
+        now = clock()
+        deadline = now + timeout_s
+        self.heartbeat_if_due(now)
         while True:
-            msg = self._receive_one()
-            if msg is None:
-                if out or self.clock() >= deadline:
+            batch = self._receive_batch()
+            if not batch:
+                if out:
                     return out
-                self.heartbeat_if_due()  # while waiting: the vehicle's link timeout counts on it
+                now = clock()
+                if now >= deadline:
+                    return out
+                self.heartbeat_if_due(now)  # while waiting: the vehicle's link timeout counts on it
                 if self._master is not None:
-                    self._master.select(min(0.01, max(0.0, deadline - self.clock())))
+                    self._master.select(min(0.01, max(0.0, deadline - now)))
                 continue
-            if msg.get_type() == "BAD_DATA":
-                continue
-            if self.tlog is not None:
-                self.tlog.write_frame(msg.get_msgbuf())  # the frame pymavlink decoded it from
-            self.telemetry.update(msg, self.clock())
-            out.append(msg)
+            now = clock()  # arrived together: one receive time
+            for msg in batch:
+                if msg.get_type() == "BAD_DATA":
+                    continue
+                if tlog is not None:
+                    tlog.write_frame(msg.get_msgbuf())  # the frame pymavlink decoded it from
+                telemetry.update(msg, now)
+                out.append(msg)
 
-    def heartbeat_if_due(self) -> None:
-        now = self.clock()
+    def heartbeat_if_due(self, now: Optional[float] = None) -> None:
+        if now is None:
+            now = self.clock()
         if now >= self._next_heartbeat:
             self._next_heartbeat = now + 1.0
             if self._master is None or self._can_send():

@@ -173,18 +173,18 @@ class VehicleTelemetry:
         if (c is not None and c[0] == t_s and c[1] == origin_enu and c[2] is pos and c[3] is vel
                 and c[4] is q_frd and c[5] is rates and c[6] is force and c[7] is ang_acc):
             return c[8]
-        if not self.has_state:
+        if pos is None or vel is None or q_frd is None or rates is None:
             raise RuntimeError("no position/attitude telemetry from the vehicle yet")
-        x, y, z = position_ned_to_enu(*self.position_ned)
-        q = quaternion_ned_frd_to_enu_flu(*self.q_ned_frd)
+        x, y, z = position_ned_to_enu(*pos)
+        q = quaternion_ned_frd_to_enu_flu(*q_frd)
         acc = None
-        if self.specific_force_frd is not None:
-            fx, fy, fz = quaternion_rotate(*q, *body_frd_to_flu(*self.specific_force_frd))
+        if force is not None:
+            fx, fy, fz = quaternion_rotate(*q, *body_frd_to_flu(*force))
             acc = (fx, fy, fz - G_M_S2)  # a = specific force + gravity (ENU, z up)
-        ang = body_rates_frd_to_flu(*self.angular_accel_frd) if self.angular_accel_frd is not None else None
+        ang = body_rates_frd_to_flu(*ang_acc) if ang_acc is not None else None
         state = State(t_s, (x - origin_enu[0], y - origin_enu[1], z - origin_enu[2]),
-                      velocity_ned_to_enu(*self.velocity_ned), q, euler_from_quaternion(*q),
-                      body_rates_frd_to_flu(*self.rates_frd), acc, ang)
+                      velocity_ned_to_enu(*vel), q, euler_from_quaternion(*q),
+                      body_rates_frd_to_flu(*rates), acc, ang)
         self._state_cache = (t_s, tuple(origin_enu), pos, vel, q_frd, rates, force, ang_acc, state)
         return state
 
