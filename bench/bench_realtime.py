@@ -5,7 +5,7 @@ SET_ATTITUDE_TARGET arrives and when the autopilot first runs with it (its 250 H
 tick). The client is mavquad's offboard API flying the PID at 250 Hz on the wall clock (a
 hold after takeoff). Printed: the stream's period error (p50 / p99 / max, target p99 < 1 ms)
 and the time from sending a setpoint to the vehicle applying it (target: within one control
-period, 4 ms). Messages are matched by their MAVLink sequence number.
+period, 4 ms). Every setpoint is matched to its arrival (in order, by MAVLink sequence number).
 
     python bench/bench_realtime.py [--seconds 20]
 """
@@ -32,27 +32,26 @@ from sitl.sim import SitlVehicle
 out, seconds = sys.argv[1], float(sys.argv[2])
 vehicle = SitlVehicle()
 server = SitlServer(vehicle, SitlConfig(links=px4_links(%d, gcs=False), system_id=%d))
-received = {}   # seq -> (wall time received, control tick count then)
-applied = {}    # seq -> wall time of the first control tick after it arrived
+received = []  # (MAVLink seq, wall time received, control tick count then), in arrival order
+ticks = []     # (control tick count, wall time it ran), every tick
 original_on = server._on_set_attitude_target
+k = vehicle.control_period_steps
 def on_sat(link, msg):
-    received[msg.get_seq()] = (time.time(), vehicle.steps)
-    applied.pop(msg.get_seq(), None)  # sequence numbers wrap at 256: keep the latest use
+    received.append((msg.get_seq(), time.time(), vehicle.steps // k))
     original_on(link, msg)
 import sitl.server as s
 s._HANDLERS["SET_ATTITUDE_TARGET"] = lambda srv, link, msg: on_sat(link, msg)
 original_step = server._step
 def step(t):
+    before = vehicle.steps // k
     original_step(t)
-    now = time.time()
-    for seq, (t_rx, steps) in list(received.items()):
-        if seq not in applied and vehicle.steps // vehicle.control_period_steps > steps // vehicle.control_period_steps:
-            applied[seq] = now
+    if vehicle.steps // k > before:
+        ticks.append((vehicle.steps // k, time.time()))
 server._step = step
 server.start()
 time.sleep(seconds)
 server.stop()
-json.dump({"received": {k: v[0] for k, v in received.items()}, "applied": applied}, open(out, "w"))
+json.dump({"received": received, "ticks": ticks}, open(out, "w"))
 ''' % (INSTANCE, 1 + INSTANCE)
 
 
@@ -67,8 +66,7 @@ def main() -> None:
     with tempfile.TemporaryDirectory() as d:
         out = Path(d) / "sitl.json"
         proc = subprocess.Popen([sys.executable, "-c", SITL_SCRIPT, str(out), str(args.seconds + 25)], cwd=REPO)
-        sent = {}  # seq -> send time of its latest use
-        order = []  # (send time, seq)
+        sent = []  # (MAVLink seq, wall time sent) of every SET_ATTITUDE_TARGET
         try:
             ob = Offboard(f"udpin:127.0.0.1:{14540 + INSTANCE}", rate_hz=250.0)
             with ob:
@@ -79,9 +77,7 @@ def main() -> None:
                 def send(msg):
                     original_send(msg)
                     if msg.get_type() == "SET_ATTITUDE_TARGET":
-                        now = time.time()
-                        sent[msg.get_seq()] = now
-                        order.append(now)
+                        sent.append((msg.get_seq(), time.time()))
 
                 ob.link.send = send
                 ob.start(PIDController(THESIS_QUADROTOR, thrust_max_N=THESIS_QUADROTOR.thrust_max_N))
@@ -91,30 +87,38 @@ def main() -> None:
         finally:
             proc.wait(args.seconds + 60)
         sitl = json.load(open(out))
-    times = np.array(order)
+    times = np.array([t for _, t in sent])
     period_err_ms = np.abs(np.diff(times) - 1 / 250.0) * 1e3
-    rx = {int(k): v for k, v in sitl["received"].items()}
-    app = {int(k): v for k, v in sitl["applied"].items()}
-    # MAVLink sequence numbers wrap at 256: both sides keep each number's latest use, so the
-    # last 0.8 s of sends (200 setpoints, all numbers distinct) match one to one.
+    # Pair every send with its arrival: both sides log in order (UDP on the loopback keeps it),
+    # the 8-bit MAVLink sequence number must agree, and an arrival cannot precede its send.
+    rx = sitl["received"]
+    tick_count = np.array([c for c, _ in sitl["ticks"]])
+    tick_wall = np.array([w for _, w in sitl["ticks"]])
     lat_rx, lat_apply = [], []
-    last = [s for s, t in sent.items() if t > times[-1] - 0.8]
-    for s in last:
-        if s in rx and rx[s] >= sent[s] - 0.001:
-            lat_rx.append(rx[s] - sent[s])
-            if s in app:
-                lat_apply.append(app[s] - sent[s])
+    j = 0
+    for seq, t_send in sent:
+        while j < len(rx) and not (rx[j][0] == seq and rx[j][1] >= t_send - 0.001):
+            j += 1
+        if j == len(rx):
+            break
+        _, t_rx, tick_then = rx[j]
+        lat_rx.append(t_rx - t_send)
+        i = np.searchsorted(tick_count, tick_then, side="right")  # the first control tick after it came
+        if i < len(tick_count):
+            lat_apply.append(tick_wall[i] - t_send)
+        j += 1
     def pct(a, q):
         return float(np.percentile(a, q)) if len(a) else float("nan")
     print(f"250 Hz stream, {len(times)} setpoints over {times[-1] - times[0]:.1f} s: period error p50 "
           f"{pct(period_err_ms, 50):.3f} ms, p99 {pct(period_err_ms, 99):.3f} ms, max {period_err_ms.max():.3f} ms "
           f"(target p99 < 1 ms)")
     lat_rx_ms, lat_ap_ms = np.array(lat_rx) * 1e3, np.array(lat_apply) * 1e3
-    print(f"send -> SITL receives (last {len(lat_rx)} matched): p50 {pct(lat_rx_ms, 50):.3f} ms, "
-          f"p99 {pct(lat_rx_ms, 99):.3f} ms")
-    print(f"send -> autopilot applies it: p50 {pct(lat_ap_ms, 50):.3f} ms, p99 {pct(lat_ap_ms, 99):.3f} ms, "
-          f"max {lat_ap_ms.max() if len(lat_ap_ms) else float('nan'):.3f} ms (target within one 4 ms period)")
-
+    print(f"send -> SITL receives ({len(lat_rx)} of {len(sent)} matched): p50 {pct(lat_rx_ms, 50):.3f} ms, "
+          f"p99 {pct(lat_rx_ms, 99):.3f} ms, max {lat_rx_ms.max() if len(lat_rx_ms) else float('nan'):.3f} ms")
+    within = float(np.mean(lat_ap_ms <= 4.0)) * 100 if len(lat_ap_ms) else float("nan")
+    print(f"send -> autopilot applies it (its next 250 Hz tick): p50 {pct(lat_ap_ms, 50):.3f} ms, "
+          f"p99 {pct(lat_ap_ms, 99):.3f} ms, max {lat_ap_ms.max() if len(lat_ap_ms) else float('nan'):.3f} ms; "
+          f"{within:.2f} % within one 4 ms period (target: within one period)")
 
 if __name__ == "__main__":
     main()
