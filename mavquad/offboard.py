@@ -156,7 +156,7 @@ class Offboard:
 
     def now_s(self) -> float:
         """Mission time: the vehicle's clock (lockstep) or the wall clock, from offboard start."""
-        base = self.telemetry.time_boot_ms / 1000.0 if self.lockstep else time.monotonic()
+        base = self.link.telemetry.time_boot_ms / 1000.0 if self.lockstep else time.monotonic()
         return base - (self.t0_s or 0.0)
 
     def _wait(self, predicate, timeout_s: float, what: str) -> None:
@@ -297,12 +297,12 @@ class Offboard:
             self._run_lockstep(px4.set_mode, "OFFBOARD")
 
     def state(self) -> State:
-        return self.telemetry.state(self.now_s(), self.origin_enu or (0.0, 0.0, 0.0))
+        return self.link.telemetry.state(self.now_s(), self.origin_enu or (0.0, 0.0, 0.0))
 
     def step(self, reference: Reference) -> AttitudeTarget:
         """One control step: read telemetry, check safety, compute, limit, send."""
-        link, t = self.link, self.telemetry
         if not self.lockstep:
+            link, t = self.link, self.link.telemetry
             link.poll(0.0)
             if time.monotonic() - t.last_state_wall_s > self.safety.telemetry_timeout_s:
                 raise SafetyAbort(f"no telemetry for more than {self.safety.telemetry_timeout_s:g} s")

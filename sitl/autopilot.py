@@ -537,7 +537,8 @@ class Autopilot:
     def update(self, t_s: float, est: Estimate) -> tuple:
         """One control step at time ``t_s`` with the estimate; returns motor forces F1..F4 [N]."""
         last = self._last_update_s
-        dt = 0.0 if last is None else max(0.0, t_s - last)
+        dt = 0.0 if last is None else t_s - last
+        dt = dt if dt > 0.0 else 0.0  # max(0, dt), NaN included
         self._last_update_s = t_s
         self.t_s = t_s
         first = self.estimate is None

@@ -82,6 +82,7 @@ SIGNING_EPOCH_S = 1420070400  # 2015-01-01, MAVLink 2 signing timestamps count 1
 # target_system 0 for the two capability requests.
 TARGET_SYSTEM_ZERO_OK = {M.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES, M.MAV_CMD_REQUEST_PROTOCOL_VERSION}
 
+_ZERO3 = (0.0, 0.0, 0.0)
 STATUSTEXT_REJECT_INTERVAL_S = 5.0
 LOCKSTEP_SPIN_S = 0.5  # lockstep: keep busy-polling this long after the last packet  # at most one "setpoint rejected" STATUSTEXT per link per 5 s
 
@@ -765,10 +766,11 @@ class SitlServer:
         self.stats["setpoints"] += 1
         a = self.autopilot
         if a.params["MAV_FWDEXTSP"]:
+            # q and thrust_body as decoded (lists): set_attitude_target only reads them
             why = a.set_attitude_target(
-                self.vehicle.t_s, msg.type_mask, tuple(msg.q),
+                self.vehicle.t_s, msg.type_mask, msg.q,
                 (msg.body_roll_rate, msg.body_pitch_rate, msg.body_yaw_rate), msg.thrust,
-                tuple(getattr(msg, "thrust_body", (0.0, 0.0, 0.0))))
+                getattr(msg, "thrust_body", _ZERO3))
             if why:
                 self._setpoint_rejected(link, why)
         if cfg.clock == "lockstep":

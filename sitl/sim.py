@@ -205,7 +205,7 @@ class SitlVehicle:
         self._wind_step0 = self.steps
 
     def _estimate(self) -> Estimate:
-        s = self.state[:, 0].tolist()
+        s = self.state.ravel().tolist()  # (17, 1), C-contiguous: its one column
         pos = position_enu_to_ned(s[0], s[1], s[2])
         vel = velocity_enu_to_ned(s[3], s[4], s[5])
         q = quaternion_enu_flu_to_ned_frd(s[6], s[7], s[8], s[9])

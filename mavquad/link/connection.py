@@ -137,6 +137,8 @@ class Connection:
                     tlog.write_frame(msg.get_msgbuf())  # the frame pymavlink decoded it from
                 telemetry.update(msg, now)
                 out.append(msg)
+            if out and self._transport is not None:
+                return out  # an in-process transport hands over all it has at once: no second look
 
     def heartbeat_if_due(self, now: Optional[float] = None) -> None:
         if now is None:

@@ -23,6 +23,7 @@ G_M_S2 = 9.80665
 #: Angular acceleration is estimated by differencing the body rates and low-passing the result
 #: (first order, this cut-off), as PX4 derives its own rate derivative (IMU_DGYRO_CUTOFF, 30 Hz).
 ANGULAR_ACCEL_CUTOFF_HZ = 30.0
+_ANGULAR_ACCEL_TAU_S = 1.0 / (2.0 * math.pi * ANGULAR_ACCEL_CUTOFF_HZ)
 MAV_AUTOPILOT_PX4 = 12
 MAV_AUTOPILOT_ARDUPILOTMEGA = 3
 
@@ -123,7 +124,7 @@ class VehicleTelemetry:
         if self.angular_accel_frd is None:
             self.angular_accel_frd = (r0, r1, r2)
             return
-        alpha = dt / (dt + 1.0 / (2.0 * math.pi * ANGULAR_ACCEL_CUTOFF_HZ))
+        alpha = dt / (dt + _ANGULAR_ACCEL_TAU_S)
         a0, a1, a2 = self.angular_accel_frd
         self.angular_accel_frd = (a0 + alpha * (r0 - a0), a1 + alpha * (r1 - a1), a2 + alpha * (r2 - a2))
 
