@@ -5,7 +5,7 @@ the mission's controller and interface, flies the waypoints — switching by ``s
 the mission gives one, else after reaching a waypoint within its acceptance radius and
 holding ``hold_s`` — until ``duration_s`` after offboard began, then Holds and lands. It
 returns a ``FlightRecord`` of what the controller saw (thesis frame, relative to the offboard
-origin) and logs the reference into the tlog as NAMED_VALUE_FLOAT (on change and at 10 Hz),
+origin) and logs the reference into the tlog as NAMED_VALUE_FLOAT (on change and once a second),
 so the tlog alone says what was flown; a controller with ``internals()`` has them logged the
 same way at 10 Hz (and in ``record.meta["internals"]``). Motor forces are the last SERVO_OUTPUT_RAW's commands
 (PX4 streams it at 10 Hz on the onboard link; NaN until the first), speeds follow from them.
@@ -27,7 +27,10 @@ from mavquad.vehicle import rotor_speed_from_force
 
 log = logging.getLogger("mavquad.runner")
 
-REFERENCE_LOG_PERIOD_S = 0.1
+# The reference is logged on every change, which is what a reader needs (it holds the last value);
+# the periodic repeat only lets a log cut anywhere say what is flown. Once a second keeps that at
+# a tenth of the packing that 10 Hz cost (three NAMED_VALUE_FLOAT each time).
+REFERENCE_LOG_PERIOD_S = 1.0
 INTERNALS_LOG_PERIOD_S = 0.1
 _NAN4 = (math.nan,) * 4
 
@@ -52,7 +55,7 @@ def fly_mission(mission: Mission, ob: Offboard, tlog=None, progress=None, progre
         rows.append((t, state.position_m, state.velocity_m_s, state.euler_rad, state.body_rates_rad_s,
                      reference.position_m, ob.telemetry.motor_forces_N(params) or _NAN4))
         if tlog is not None and (reference.position_m != last_ref[0] or t >= last_ref[1] + REFERENCE_LOG_PERIOD_S):
-            # on every change, and at 10 Hz so a log cut anywhere still says what was flown
+            # on every change, and once a second so a log cut anywhere still says what is flown
             last_ref[:] = [reference.position_m, t]
             ms = int(ob.telemetry.time_boot_ms)
             for name, v in zip(("ref_x", "ref_y", "ref_z"), reference.position_m):

@@ -173,7 +173,7 @@ class TlogWriter:
         self._mavlink = mavlink
         self._mav = mavlink.MAVLink(None, srcSystem=_uint(source_system, 8, "source_system"),
                                     srcComponent=_uint(source_component, 8, "source_component"))
-        self._names: dict = {}  # name -> its checked char[10] bytes
+        self._names: dict = {}  # name -> its NAMED_VALUE_FLOAT message (name checked), see log_named_value
         self._held: bytes | None = None  # at most one record waiting for the next (write_frame hold)
         self.path.parent.mkdir(parents=True, exist_ok=True)
         self._f = open(self.path, "wb", buffering=0)  # raw FileIO: each write() is an os.write()
@@ -261,11 +261,14 @@ class TlogWriter:
         several threads: pymavlink's loss counter sees no gaps."""
         usec = _usec_field(self.clock() if t_unix_s is None else t_unix_s, 0)
         with self._lock:
-            if self._f.closed:
-                raise ValueError(f"TlogWriter for {self.path} is closed")
-            buf = msg.pack(self._mav)  # pymavlink's frame: whole by construction
-            self._write_locked(usec, bytes(buf))
-            self._mav.seq = (self._mav.seq + 1) % 256
+            self._pack_locked(msg, usec)
+
+    def _pack_locked(self, msg, usec: int) -> None:
+        if self._f.closed:
+            raise ValueError(f"TlogWriter for {self.path} is closed")
+        buf = msg.pack(self._mav)  # pymavlink's frame: whole by construction
+        self._write_locked(usec, bytes(buf))
+        self._mav.seq = (self._mav.seq + 1) % 256
 
     def log_named_value(self, name: str, value: float, time_boot_ms: int,
                         t_unix_s: float | None = None) -> None:
@@ -273,17 +276,20 @@ class TlogWriter:
         pymavlink's MAVLink 2 encoder. For controller internals (sliding surfaces, adaptive
         coefficients, ...) that no MAVLink message carries. ``name`` is at most 10 ASCII characters
         (the MAVLink field is char[10]; longer raises ValueError). NaN and ±inf are allowed."""
-        try:
-            raw = self._names[name]
-        except (KeyError, TypeError):
-            raw = _name_bytes(name)
-            self._names[name] = raw
         # the common case checked inline (logged at 10 Hz per value); anything else by the helpers
         if not (type(time_boot_ms) is int and 0 <= time_boot_ms <= 0xFFFFFFFF):
             time_boot_ms = _uint(time_boot_ms, 32, "time_boot_ms")
         if not (type(value) is float and -_FLOAT32_MAX <= value <= _FLOAT32_MAX):
             value = _float32(value, "value")
-        self._log_own(self._mavlink.MAVLink_named_value_float_message(time_boot_ms, raw, value), t_unix_s)
+        try:
+            msg = self._names[name]
+        except (KeyError, TypeError):
+            msg = self._mavlink.MAVLink_named_value_float_message(time_boot_ms, _name_bytes(name), value)
+            self._names[name] = msg
+        usec = _usec_field(self.clock() if t_unix_s is None else t_unix_s, 0)
+        with self._lock:  # one message object per name, refilled and packed under the lock
+            msg.time_boot_ms, msg.value = time_boot_ms, value
+            self._pack_locked(msg, usec)
 
     def log_debug_array(self, name: str, values: Iterable[float], time_boot_ms: int,
                         array_id: int = 0, t_unix_s: float | None = None) -> None:
