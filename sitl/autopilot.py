@@ -89,6 +89,10 @@ class NavState(str, Enum):
     AUTO_RTL = "AUTO.RTL"
 
 
+# Read at every control step: as module globals (an Enum member looked up on its class costs
+# about ten times a global's).
+_OFFBOARD, _POSCTL = NavState.OFFBOARD, NavState.POSCTL
+
 CUSTOM_MODE = {
     NavState.POSCTL: (MAIN_POSCTL, 0),
     NavState.OFFBOARD: (MAIN_OFFBOARD, 0),
@@ -549,9 +553,9 @@ class Autopilot:
 
         # Failsafes (Commander, checked every cycle)
         nav = self.nav_state
-        if nav is NavState.OFFBOARD and not self.offboard_available(t_s):
+        if nav is _OFFBOARD and not self.offboard_available(t_s):
             self._failsafe_action(t_s, "no offboard signal")
-        elif nav is NavState.POSCTL and not self.manual_available(t_s):
+        elif nav is _POSCTL and not self.manual_available(t_s):
             self._failsafe_action(t_s, "manual control lost")
 
         if not self.armed:
@@ -610,7 +614,7 @@ class Autopilot:
     def _setpoints(self, dt: float, est: Estimate):
         """(q_sp, thrust_body_frd, rates_sp or None) for the current navigation state."""
         self._yawspeed_ff = 0.0
-        if self.nav_state is NavState.OFFBOARD:
+        if self.nav_state is _OFFBOARD:
             if self.ocm["body_rate"] and self.rates_sp is not None:
                 rates, thrust = self.rates_sp
                 return None, thrust, rates

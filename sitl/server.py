@@ -83,6 +83,7 @@ SIGNING_EPOCH_S = 1420070400  # 2015-01-01, MAVLink 2 signing timestamps count 1
 TARGET_SYSTEM_ZERO_OK = {M.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES, M.MAV_CMD_REQUEST_PROTOCOL_VERSION}
 
 _ZERO3 = (0.0, 0.0, 0.0)
+_NAV_OFFBOARD = ap.NavState.OFFBOARD  # read at every lockstep step: a global, not an Enum lookup
 STATUSTEXT_REJECT_INTERVAL_S = 5.0
 LOCKSTEP_SPIN_S = 0.5  # lockstep: keep busy-polling this long after the last packet  # at most one "setpoint rejected" STATUSTEXT per link per 5 s
 
@@ -490,7 +491,7 @@ class SitlServer:
         vehicle = self.vehicle
         cfg = self.config
         step = cfg.lockstep_step_s
-        if cfg.lockstep_idle_step_s is not None and self.autopilot.nav_state is not ap.NavState.OFFBOARD:
+        if cfg.lockstep_idle_step_s is not None and self.autopilot.nav_state is not _NAV_OFFBOARD:
             step = cfg.lockstep_idle_step_s  # the autopilot flies: the client only watches
         vehicle.advance_to(vehicle.t_s + step)
         t = vehicle.t_s
