@@ -179,7 +179,7 @@ class Offboard:
         self._wait_step()
 
     def _wait_step(self) -> None:
-        t = self.telemetry
+        t = self.link.telemetry
         before = t.odometry_time_us
         for _ in range(200):
             self.link.poll(0.01)
@@ -189,7 +189,8 @@ class Offboard:
 
     def _send_attitude(self, mask, q, rates, thrust) -> None:
         """SET_ATTITUDE_TARGET; where the link packs at send, one message object refilled each step."""
-        t, link = self.telemetry, self.link
+        link = self.link
+        t = link.telemetry
         msg = self._attitude_target
         if msg is None or msg[0] is not link:
             m = link.mav.set_attitude_target_encode(t.time_boot_ms & 0xFFFFFFFF, t.system_id or 1, 1, mask, list(q),
@@ -328,7 +329,7 @@ class Offboard:
             rates = rate_setpoint_from_torque(self.vehicle, state.body_rates_rad_s, wrench.torque_Nm)
             target = AttitudeTarget(target.thrust_N, target.attitude_q, rates)
         try:
-            f = attitude_setpoint(target, self.vehicle.weight_N, self.hover_thrust_norm, self.interface)
+            f = attitude_setpoint(target, limits[6], self.hover_thrust_norm, self.interface)
         except SetpointError as e:
             raise SafetyAbort(f"the controller produced an invalid setpoint: {e}") from e
         self._send_attitude(f.type_mask, f.q, f.body_rates_frd, f.thrust)
@@ -340,8 +341,8 @@ class Offboard:
 
     def _limits(self) -> tuple:
         """(safety, vehicle, hover thrust, cos of the failure detector's tilt + 1e-9, cos of the
-        setpoint tilt limit + 1e-6, the thrust limit [N]): what the per-step checks compare
-        against, computed again only when one of the first three changes. The cosine margins
+        setpoint tilt limit + 1e-6, the thrust limit [N], the vehicle's weight [N]): what the
+        per-step checks compare against, computed again only when one of the first three changes. The cosine margins
         send every case near a boundary to the exact degree rule."""
         c = self._limits_cache
         safety, vehicle, hover = self.safety, self.vehicle, self.hover_thrust_norm
@@ -349,7 +350,7 @@ class Offboard:
             c = self._limits_cache = (
                 safety, vehicle, hover, math.cos(math.radians(safety.max_attitude_deg)) + 1e-9,
                 math.cos(math.radians(safety.max_tilt_deg)) + 1e-6,
-                safety.max_thrust_norm * vehicle.weight_N / hover)
+                safety.max_thrust_norm * vehicle.weight_N / hover, vehicle.weight_N)
         return c
 
     _limits_cache = None

@@ -48,16 +48,18 @@ def fly_mission(mission: Mission, ob: Offboard, tlog=None, progress=None, progre
     internals: dict = {"t_s": []}
     next_internals = [0.0]
 
+    telemetry = ob.link.telemetry
+
     def on_step(t, state, reference, target):
         if progress is not None and t >= next_progress[0]:
             next_progress[0] = t + progress_period_s
             progress(t, state, reference)
         rows.append((t, state.position_m, state.velocity_m_s, state.euler_rad, state.body_rates_rad_s,
-                     reference.position_m, ob.telemetry.motor_forces_N(params) or _NAN4))
+                     reference.position_m, telemetry.motor_forces_N(params) or _NAN4))
         if tlog is not None and (reference.position_m != last_ref[0] or t >= last_ref[1] + REFERENCE_LOG_PERIOD_S):
             # on every change, and once a second so a log cut anywhere still says what is flown
             last_ref[:] = [reference.position_m, t]
-            ms = int(ob.telemetry.time_boot_ms)
+            ms = int(telemetry.time_boot_ms)
             for name, v in zip(("ref_x", "ref_y", "ref_z"), reference.position_m):
                 tlog.log_named_value(name, v, ms)
         if internals_of is not None and t >= next_internals[0]:
@@ -66,7 +68,7 @@ def fly_mission(mission: Mission, ob: Offboard, tlog=None, progress=None, progre
             next_internals[0] = t + INTERNALS_LOG_PERIOD_S
             values = internals_of()
             internals["t_s"].append(t)
-            ms = int(ob.telemetry.time_boot_ms)
+            ms = int(telemetry.time_boot_ms)
             for name, v in values.items():
                 internals.setdefault(name, []).append(float(v))
                 if tlog is not None:
