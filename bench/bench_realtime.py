@@ -90,30 +90,37 @@ def main() -> None:
     times = np.array([t for _, t in sent])
     period_err_ms = np.abs(np.diff(times) - 1 / 250.0) * 1e3
     # Pair every send with its arrival: both sides log in order (UDP on the loopback keeps it),
-    # the 8-bit MAVLink sequence number must agree, and an arrival cannot precede its send.
+    # the 8-bit MAVLink sequence number must agree, and the arrival must come within 0.5 s
+    # after the send (a number comes back every 256 packets, about 1 s): a setpoint that never
+    # arrived is counted as lost instead of being paired with a later namesake.
     rx = sitl["received"]
     tick_count = np.array([c for c, _ in sitl["ticks"]])
     tick_wall = np.array([w for _, w in sitl["ticks"]])
     lat_rx, lat_apply = [], []
+    lost = 0
     j = 0
     for seq, t_send in sent:
-        while j < len(rx) and not (rx[j][0] == seq and rx[j][1] >= t_send - 0.001):
-            j += 1
-        if j == len(rx):
-            break
-        _, t_rx, tick_then = rx[j]
+        while j < len(rx) and rx[j][1] < t_send - 0.001:
+            j += 1  # arrivals from before this send (earlier setpoints that were not matched)
+        k = j
+        while k < len(rx) and rx[k][1] <= t_send + 0.5 and rx[k][0] != seq:
+            k += 1
+        if k == len(rx) or rx[k][0] != seq or rx[k][1] > t_send + 0.5:
+            lost += 1
+            continue
+        _, t_rx, tick_then = rx[k]
         lat_rx.append(t_rx - t_send)
         i = np.searchsorted(tick_count, tick_then, side="right")  # the first control tick after it came
         if i < len(tick_count):
             lat_apply.append(tick_wall[i] - t_send)
-        j += 1
+        j = k + 1
     def pct(a, q):
         return float(np.percentile(a, q)) if len(a) else float("nan")
     print(f"250 Hz stream, {len(times)} setpoints over {times[-1] - times[0]:.1f} s: period error p50 "
           f"{pct(period_err_ms, 50):.3f} ms, p99 {pct(period_err_ms, 99):.3f} ms, max {period_err_ms.max():.3f} ms "
           f"(target p99 < 1 ms)")
     lat_rx_ms, lat_ap_ms = np.array(lat_rx) * 1e3, np.array(lat_apply) * 1e3
-    print(f"send -> SITL receives ({len(lat_rx)} of {len(sent)} matched): p50 {pct(lat_rx_ms, 50):.3f} ms, "
+    print(f"send -> SITL receives ({len(lat_rx)} of {len(sent)} matched, {lost} not received): p50 {pct(lat_rx_ms, 50):.3f} ms, "
           f"p99 {pct(lat_rx_ms, 99):.3f} ms, max {lat_rx_ms.max() if len(lat_rx_ms) else float('nan'):.3f} ms")
     within = float(np.mean(lat_ap_ms <= 4.0)) * 100 if len(lat_ap_ms) else float("nan")
     print(f"send -> autopilot applies it (its next 250 Hz tick): p50 {pct(lat_ap_ms, 50):.3f} ms, "
