@@ -342,8 +342,8 @@ class Offboard:
     def _limits(self) -> tuple:
         """(safety, vehicle, hover thrust, cos of the failure detector's tilt + 1e-9, cos of the
         setpoint tilt limit + 1e-6, the thrust limit [N], the vehicle's weight [N]): what the
-        per-step checks compare against, computed again only when one of the first three changes. The cosine margins
-        send every case near a boundary to the exact degree rule."""
+        per-step checks compare against, computed again only when one of the first three
+        changes. The cosine margins send every case near a boundary to the exact degree rule."""
         c = self._limits_cache
         safety, vehicle, hover = self.safety, self.vehicle, self.hover_thrust_norm
         if c is None or c[0] is not safety or c[1] is not vehicle or c[2] != hover:
