@@ -6,6 +6,7 @@ Add fixtures here; do not remove or change the ones other test modules use.
 from __future__ import annotations
 
 import os
+import shutil
 import struct
 import subprocess
 import sys
@@ -454,3 +455,143 @@ def mav_client():
     yield connect
     for c in clients:
         c.close()
+
+
+# ===================================================================================================
+# Real autopilots (tests/real_autopilots.py): PX4 v1.15.2 SIH and ArduCopter 4.7.0-dev SITL
+#
+# ``px4`` / ``arducopter``: one instance per session, shared, booted and ready (PX4: "Ready for
+# takeoff!"; ArduCopter: EKF on GPS). A test that fails while using one marks it dirty: the next
+# test that asks for it gets a fresh boot. ``px4_fresh`` / ``arducopter_fresh``: a new instance
+# per test, just started, NOT waited for (ArduCopter: listening on SERIAL0, its physics not
+# started until a client connects). Skipped, with the reason, when the archives or unshare are
+# missing. The shared instances start booting as soon as collection finds a test that needs
+# them, so PX4's ~40 s boot overlaps the tests that run before. On a failure the test report
+# gets the tail of px4.log / sitl.log and the instance's directory is kept (ULogs included);
+# otherwise flight logs (~10 MB a minute) are deleted.
+# ===================================================================================================
+
+import real_autopilots as _ra  # noqa: E402  (tests/ is on sys.path: rootdir conftest)
+
+_SHARED_AUTOPILOTS: dict = {}
+_SHARED_START_ERRORS: dict = {}
+_REAL_FAILED = pytest.StashKey[bool]()
+
+
+def _start_shared(kind: str):
+    if kind in _SHARED_START_ERRORS:
+        raise RuntimeError(f"the shared {kind} did not start: {_SHARED_START_ERRORS[kind]}")
+    ap = _SHARED_AUTOPILOTS.get(kind)
+    if ap is None:
+        ap = _ra.RealAutopilot(kind, _ra.make_workdir(kind))
+        _SHARED_AUTOPILOTS[kind] = ap
+        ap.start()
+        ap.begin_ready_wait()
+    return ap
+
+
+def pytest_collection_finish(session):
+    if session.config.option.collectonly:
+        return
+    wanted = {name for item in session.items for name in getattr(item, "fixturenames", ())
+              if name in ("px4", "arducopter")}
+    for kind in sorted(wanted):
+        if _ra.unavailable_reason(kind) is None:
+            try:
+                _start_shared(kind)
+            except Exception as e:  # reported by the fixture, in the tests that need it
+                _SHARED_START_ERRORS[kind] = repr(e)
+
+
+def _shared_fixture(kind: str):
+    reason = _ra.unavailable_reason(kind)
+    if reason:
+        pytest.skip(reason)
+    ap = _start_shared(kind)
+    ap.wait_ready(150.0)
+    return ap
+
+
+def _finish_shared(ap) -> None:
+    ap.stop()
+    if ap.keep:
+        print(f"\n{ap.kind}: logs of failed tests kept in {ap.base_dir}")
+    else:
+        shutil.rmtree(ap.base_dir, ignore_errors=True)
+
+
+@pytest.fixture(scope="session")
+def px4():
+    """The session's real PX4 (SIH quadrotor), booted and ready; shared by the tests."""
+    ap = _shared_fixture("px4")
+    yield ap
+    _finish_shared(ap)
+
+
+@pytest.fixture(scope="session")
+def arducopter():
+    """The session's real ArduCopter SITL ('+' quad), its EKF on GPS; shared by the tests."""
+    ap = _shared_fixture("arducopter")
+    yield ap
+    _finish_shared(ap)
+
+
+@pytest.fixture(autouse=True)
+def _reboot_dirty_shared_autopilot(request):
+    """A shared autopilot a failed test may have left flying is rebooted before its next use."""
+    for kind in ("px4", "arducopter"):
+        ap = _SHARED_AUTOPILOTS.get(kind)
+        if kind in request.fixturenames and ap is not None and ap.dirty:
+            ap.restart()
+            ap.begin_ready_wait()
+            ap.wait_ready(150.0)
+    yield
+
+
+def _fresh_fixture(kind: str, tmp_path):
+    reason = _ra.unavailable_reason(kind)
+    if reason:
+        pytest.skip(reason)
+    ap = _ra.RealAutopilot(kind, tmp_path / kind)
+    try:
+        ap.start()
+        ap.wait_listening()
+        yield ap
+    finally:
+        ap.stop()
+
+
+@pytest.fixture
+def px4_fresh(tmp_path):
+    """A real PX4 booting now (not ready: arming is refused for its first ~40 s); this test's own."""
+    yield from _fresh_fixture("px4", tmp_path)
+
+
+@pytest.fixture
+def arducopter_fresh(tmp_path):
+    """A real ArduCopter started now; its physics and EKF start when the first client connects."""
+    yield from _fresh_fixture("arducopter", tmp_path)
+
+
+@pytest.hookimpl(hookwrapper=True)
+def pytest_runtest_makereport(item, call):
+    outcome = yield
+    rep = outcome.get_result()
+    aps = [v for v in getattr(item, "funcargs", {}).values() if isinstance(v, _ra.RealAutopilot)]
+    if not aps:
+        return
+    if rep.failed and rep.when in ("setup", "call"):
+        item.stash[_REAL_FAILED] = True
+        for ap in aps:
+            ap.keep = True
+            ap.dirty = True
+            ap.preserve_flight_logs()
+            rep.sections.append((f"{ap.kind} log, last lines (directory kept: {ap.workdir})", ap.tail(60)))
+    elif rep.when == "teardown" and not item.stash.get(_REAL_FAILED, False):
+        for ap in aps:
+            ap.delete_flight_logs()
+
+
+
+def pytest_unconfigure(config):
+    _ra.stop_all()

@@ -27,6 +27,11 @@ and 3 m up, with no obstacle checks.
 
 Timed phases are measured on the vehicle's clock (ATTITUDE time_boot_ms), so the script flies
 the same manoeuvre against a SITL run with ``--speedup``.
+
+Altitudes (the take-off check, the reported heights) are relative to home, MAVSDK's
+``position().relative_altitude_m`` (GLOBAL_POSITION_INT.relative_alt), never ``-down_m``: PX4's
+local NED origin is not home (on a real PX4 it lay 1.1-1.4 m above the ground). The
+``set_position_ned`` target is a local NED position, as PX4 takes it.
 """
 
 from __future__ import annotations
@@ -77,6 +82,7 @@ class State:
     def __init__(self) -> None:
         self.attitude = None  # EulerAngle
         self.pv = None  # PositionVelocityNed
+        self.position = None  # Position: relative_altitude_m is the height above home
         self.armed = None
         self.flight_mode = None
         self.landed_state = None
@@ -110,6 +116,11 @@ class State:
         return (p.north_m, p.east_m, p.down_m)
 
     @property
+    def height(self) -> float:
+        """Height above home [m]."""
+        return self.position.relative_altitude_m
+
+    @property
     def speed(self) -> float:
         v = self.pv.velocity
         return math.sqrt(v.north_m_s ** 2 + v.east_m_s ** 2 + v.down_m_s ** 2)
@@ -135,6 +146,7 @@ async def follow(state: State, telemetry: TelemetryAsync) -> list:
             log(f"vehicle says: {t.text}")
 
     coros = [attitude(), keep("pv", telemetry.subscribe_position_velocity_ned()),
+             keep("position", telemetry.subscribe_position()),
              keep("armed", telemetry.subscribe_armed()), keep("flight_mode", telemetry.subscribe_flight_mode()),
              keep("landed_state", telemetry.subscribe_landed_state()), keep("in_air", telemetry.subscribe_in_air()),
              keep("health", telemetry.subscribe_health()), texts()]
@@ -216,7 +228,8 @@ async def mission(args, summary, system, action, offboard, telemetry, info, stat
     await until(lambda: state.health.is_global_position_ok and state.health.is_home_position_ok
                 and state.health.is_armable, "health (global position, home, armable)")
     await until(lambda: state.flight_mode is not None and state.attitude is not None
-                and state.pv is not None and state.landed_state is not None, "telemetry")
+                and state.pv is not None and state.position is not None and state.landed_state is not None,
+                "telemetry")
 
     # -- who is it
     summary["system_id"] = await system.get_system_id()
@@ -245,10 +258,10 @@ async def mission(args, summary, system, action, offboard, telemetry, info, stat
     log(f"taking off to {takeoff_alt:.2f} m")
     t0 = time.monotonic()
     await action.takeoff()
-    await until(lambda: -state.ned[2] >= 0.95 * takeoff_alt, f"altitude {0.95 * takeoff_alt:.2f} m")
+    await until(lambda: state.height >= 0.95 * takeoff_alt, f"{0.95 * takeoff_alt:.2f} m above home")
     await until(lambda: state.landed_state == LandedState.IN_AIR, "landed state IN_AIR")
     await until(lambda: state.flight_mode == FlightMode.HOLD, "Hold after takeoff")
-    summary["takeoff"] = {"target_alt_m": takeoff_alt, "alt_m": -state.ned[2], "time_s": time.monotonic() - t0,
+    summary["takeoff"] = {"target_alt_m": takeoff_alt, "alt_m": state.height, "time_s": time.monotonic() - t0,
                           "mode_after": state.flight_mode.name}
 
     # -- hold
@@ -257,7 +270,7 @@ async def mission(args, summary, system, action, offboard, telemetry, info, stat
     h0 = state.ned
     await vehicle_sleep(state, 1.0, timeout)
     h1 = state.ned
-    summary["hold"] = {"alt_m": -h1[2], "drift_1s_m": math.dist(h0, h1), "flight_mode": state.flight_mode.name}
+    summary["hold"] = {"alt_m": state.height, "drift_1s_m": math.dist(h0, h1), "flight_mode": state.flight_mode.name}
 
     # -- offboard: attitude
     yaw0 = state.attitude.yaw_deg
@@ -272,7 +285,7 @@ async def mission(args, summary, system, action, offboard, telemetry, info, stat
 
     log(f"set_attitude: roll {ROLL_DEG:+g} deg, then {-ROLL_DEG:+g} deg, then level")
     phases = {}
-    alt_before = -state.ned[2]
+    alt_before = state.height
     for name, roll, th, dur in (("pos", ROLL_DEG, thrust, ROLL_PHASE_S), ("neg", -ROLL_DEG, thrust, ROLL_PHASE_S),
                                 ("level", 0.0, HOVER_THRUST, 1.0)):
         state.att_log = []
@@ -291,7 +304,7 @@ async def mission(args, summary, system, action, offboard, telemetry, info, stat
         "roll_cmd_deg": ROLL_DEG, "thrust": thrust, "yaw_cmd_deg": yaw0,
         "max_roll_deg": phases["pos"]["max_deg"], "min_roll_deg": phases["neg"]["min_deg"],
         "roll_error_deg": max(abs(phases["pos"]["mean_deg"] - ROLL_DEG), abs(phases["neg"]["mean_deg"] + ROLL_DEG)),
-        "alt_change_m": -state.ned[2] - alt_before, "phases": phases}
+        "alt_change_m": state.height - alt_before, "phases": phases}
 
     # -- offboard: body rates
     log(f"set_attitude_rate: yaw {YAW_RATE_DEG_S:g} deg/s for {YAW_PHASE_S:g} s")

@@ -4,10 +4,15 @@
     python -m sitl &                                   # PX4-like SITL: sends to udp 14540
     python missions/examples/pymavlink_offboard.py     # --url udpin:0.0.0.0:14540
 
-Steps: wait for the autopilot's heartbeat, arm, NAV_TAKEOFF, stream
-SET_POSITION_TARGET_LOCAL_NED (LOCAL_NED, position + yaw) at ``--rate`` Hz, switch to
-OFFBOARD (PX4 needs the stream first), fly to ``--target N E D`` and hold it, NAV_LAND,
-wait for the auto-disarm. The setpoints are sent from the same loop that reads telemetry, so
+Steps: wait for the autopilot's heartbeat, arm, NAV_TAKEOFF (to MIS_TAKEOFF_ALT above home),
+stream SET_POSITION_TARGET_LOCAL_NED (LOCAL_NED, position + yaw) at ``--rate`` Hz, switch to
+OFFBOARD (PX4 needs the stream first), fly to ``--target N E D`` and hold it, Hold (leaving
+OFFBOARD), NAV_LAND, wait for the auto-disarm.
+
+Altitudes are judged relative to home (GLOBAL_POSITION_INT.relative_alt), never from the local
+z: PX4's local NED origin is not home (on a real PX4 it lay 1.1-1.4 m above the ground), so
+``-z`` says nothing about the height above the take-off point. ``--target`` is a LOCAL_NED
+position, as PX4 takes it. The setpoints are sent from the same loop that reads telemetry, so
 a stalled script stops streaming and PX4's offboard-loss failsafe takes over.
 
 Prints one JSON line (a summary) on stdout; progress goes to stderr. Exit code 0 when the
@@ -44,6 +49,8 @@ class Offboard:
         self.sent_times: list[float] = []
         self.heartbeat = None
         self.position = None  # LOCAL_POSITION_NED
+        self.relative_alt_m = None  # GLOBAL_POSITION_INT.relative_alt: height above home
+        self.params: dict = {}
         self.landed_state = None
         self.statustexts: list[str] = []
         self.acks: list = []
@@ -72,6 +79,10 @@ class Offboard:
             self.heartbeat = msg
         elif t == "LOCAL_POSITION_NED":
             self.position = msg
+        elif t == "GLOBAL_POSITION_INT":
+            self.relative_alt_m = msg.relative_alt / 1000.0
+        elif t == "PARAM_VALUE":
+            self.params[msg.param_id] = msg.param_value
         elif t == "EXTENDED_SYS_STATE":
             self.landed_state = msg.landed_state
         elif t == "COMMAND_ACK":
@@ -154,7 +165,13 @@ def main(argv=None) -> int:
     log(f"system {hb.get_srcSystem()}, autopilot {hb.autopilot}, mode {v.master.flightmode}")
     M = mavutil.mavlink
 
-    # arm, take off (MIS_TAKEOFF_ALT), wait for Hold
+    # the take-off altitude PX4 will climb to, above home (its default 2.5 m if unanswered)
+    v.master.mav.param_request_read_send(v.master.target_system, v.master.target_component, b"MIS_TAKEOFF_ALT", -1)
+    v.spin(2.0, lambda: "MIS_TAKEOFF_ALT" in v.params)
+    takeoff_alt = v.params.get("MIS_TAKEOFF_ALT", 2.5)
+    summary["takeoff_alt_m"] = takeoff_alt
+
+    # arm, take off (MIS_TAKEOFF_ALT above home), wait for Hold there
     if v.command(M.MAV_CMD_COMPONENT_ARM_DISARM, 1, 0) != M.MAV_RESULT_ACCEPTED:
         return fail("arming refused")
     if not v.spin(3.0, v.armed):
@@ -163,10 +180,13 @@ def main(argv=None) -> int:
         return fail("takeoff refused")
     v.spin(3.0, lambda: v.mode() == (PX4_AUTO, PX4_AUTO_TAKEOFF))
     if not v.spin(min(30.0, left()), lambda: v.mode() == (PX4_AUTO, PX4_AUTO_LOITER) and v.position is not None
-                  and v.position.z < -1.0 and abs(v.position.vz) < 0.2):
-        return fail("takeoff did not complete")
+                  and v.relative_alt_m is not None and v.relative_alt_m >= 0.9 * takeoff_alt
+                  and abs(v.position.vz) < 0.2):
+        return fail(f"takeoff did not complete (height above home {v.relative_alt_m} m, "
+                    f"target {takeoff_alt:g} m)")
     p = v.position
-    log(f"took off: z = {p.z:.2f} m")
+    summary["takeoff_relative_alt_m"] = round(v.relative_alt_m, 2)
+    log(f"took off: {v.relative_alt_m:.2f} m above home (local z = {p.z:.2f} m)")
 
     # stream setpoints (first at the current position), then OFFBOARD
     v.setpoint = (p.x, p.y, p.z, math.radians(args.yaw))
@@ -210,14 +230,23 @@ def main(argv=None) -> int:
     summary["reached"] = True
     log(f"reached the target, error {summary['final_error_m']} m")
 
+    # leave offboard for Hold first (as MAVSDK's offboard.stop() does): PX4 returns to the mode
+    # the user chose last once it disarms after a landing, and a vehicle left in OFFBOARD with
+    # no setpoints refuses the next arming
+    result = v.command(M.MAV_CMD_DO_SET_MODE, base, PX4_AUTO, PX4_AUTO_LOITER)
+    if result != M.MAV_RESULT_ACCEPTED or not v.spin(3.0, lambda: v.mode() == (PX4_AUTO, PX4_AUTO_LOITER)):
+        return fail(f"Hold refused (result {result}, mode {v.mode()})")
+    v.setpoint = None
+
     # land and wait for the auto-disarm
     if v.command(M.MAV_CMD_NAV_LAND) != M.MAV_RESULT_ACCEPTED:
         return fail("land refused")
     v.spin(2.0, lambda: v.mode() == (PX4_AUTO, PX4_AUTO_LAND))
-    v.setpoint = None
     if not v.spin(min(60.0, left()), lambda: not v.armed()):
         return fail("did not disarm after landing")
+    v.spin(1.5)  # the heartbeat after the disarm: the mode it is left in
     summary["disarmed"] = True
+    summary["final_mode"] = list(v.mode())
     summary["landed_position_ned"] = [round(x, 2) for x in (v.position.x, v.position.y, v.position.z)]
     summary["elapsed_s"] = round(time.monotonic() - t0, 2)
     summary["ok"] = True

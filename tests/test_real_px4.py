@@ -1,0 +1,228 @@
+"""The bridge against a REAL PX4 (v1.15.2, SIH quadrotor), on the user's path.
+
+Every flight is ``mavquad fly MISSION --connect udpin:0.0.0.0:14540`` run as a subprocess inside
+the autopilot's network namespace; what is judged is what the user gets: the exit code, stderr,
+``summary.json`` and ``flight.tlog`` (read back with pymavlink). Targets (issue 13, part 3): final
+error <= 5 cm, max deviation after 10 s <= 10 cm, SET_ATTITUDE_TARGET >= 245 Hz over the link,
+every flight landed and disarmed. Fixtures: tests/conftest.py, tests/real_autopilots.py. About
+8 minutes of real time (PX4 runs in real time only; a boot takes ~40 s).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import re
+import signal
+import subprocess
+import sys
+import time
+
+import pytest
+
+import real_autopilots as ra
+from real_autopilots import REPO_ROOT
+
+
+def _reasons_in_log(px4) -> list[str]:
+    """PX4's own words for refusing to arm, as its console printed them (the same text goes out
+    as STATUSTEXT to a link that heartbeats as a GCS)."""
+    texts = []
+    for line in px4.log().splitlines():
+        m = re.search(r"WARN\s+\[(?:commander|health_and_arming_checks)\]\s+(.*\S)", line)
+        if m and ("denied" in m.group(1).lower() or "fail" in m.group(1).lower()):
+            texts.append(m.group(1))
+    return texts
+
+
+def _arm_commands(tlog) -> tuple[int, int]:
+    """(COMPONENT_ARM_DISARM(1) commands the bridge sent, TEMPORARILY_REJECTED ACKs it got)."""
+    mavutil = ra.mavutil_v2()
+    sent = rejected = 0
+    log = mavutil.mavlink_connection(str(tlog.path))
+    try:
+        while (m := log.recv_match(type=["COMMAND_LONG", "COMMAND_ACK"])) is not None:
+            if m.get_type() == "COMMAND_LONG" and m.command == 400 and m.param1 == 1:
+                sent += 1
+            elif m.get_type() == "COMMAND_ACK" and m.command == 400 and m.result == 1:
+                rejected += 1
+    finally:
+        log.close()
+    return sent, rejected
+
+
+def test_fresh_boot_arming_refused_with_reason_then_bridge_waits_and_flies_pid(px4_fresh, tmp_path):
+    """From a PX4 booting now: (1) with a short --ready-timeout the bridge shows PX4's reason,
+    says it waits, gives up without arming (exit 1); (2) started before PX4 is ready, the PID
+    attitude mission waits for readiness by itself and flies to the targets, landed, disarmed."""
+    px4 = px4_fresh
+    mission = ra.mission_file("px4", "pid", tmp_path, "attitude")
+    early = ra.fly(px4, mission, tmp_path / "early", "--ready-timeout", "8", timeout_s=60)
+    booted_s = time.monotonic() - px4.started_at
+    err = ra._progress_free(early.stderr)
+    reasons = _reasons_in_log(px4)
+    assert early.returncode == 1, "not ready: the bridge must give up with exit 1" + early.describe()
+    assert "Traceback" not in early.stderr, early.describe()
+    assert ra.PX4_READY_LINE not in px4.log(), f"PX4 became ready within {booted_s:.0f} s: nothing was tested"
+    assert reasons, f"PX4 printed no arming refusal in {booted_s:.0f} s:\n{px4.tail()}"
+    shown = [r for r in reasons if r[:30].lower() in err.lower()]
+    assert shown, f"none of PX4's reasons {sorted(set(reasons))} reached the user" + early.describe()
+    assert re.search(r"\bwait", err, re.I), "the user is not told that the bridge waits" + early.describe()
+    assert early.wall_s >= 8.0, f"gave up after {early.wall_s:.1f} s, before --ready-timeout 8" + early.describe()
+    if early.tlog is not None:
+        assert not early.tlog.ever_armed(), "armed although PX4 was not ready?"
+        sent, rejected = _arm_commands(early.tlog)
+        assert rejected >= 1, f"no TEMPORARILY_REJECTED arming in the tlog ({sent} arm commands sent)"
+    if early.summary is not None:
+        assert early.summary.get("outcome") == "aborted", early.describe()
+
+    started_s = time.monotonic() - px4.started_at
+    assert ra.PX4_READY_LINE not in px4.log(), "PX4 was ready before the flight: its readiness wait is untested"
+    flight = ra.fly(px4, mission, tmp_path / "flight")
+    ready_s = px4.wait_log(ra.PX4_READY_LINE, 1.0)
+    figures = ra.flight_figures(flight)
+    figures.update(started_after_boot_s=round(started_s, 1), px4_ready_after_boot_s=round(ready_s, 1),
+                   refused_early=sorted(set(reasons)), early_gave_up_after_s=round(early.wall_s, 1))
+    ra.record_figures("px4 fresh boot: pid attitude", figures)
+    assert re.search(r"\bwait", ra._progress_free(flight.stderr), re.I), \
+        "the bridge did not say it waits for PX4's readiness" + flight.describe()
+    ra.assert_flight_ok(flight)
+
+
+@pytest.mark.parametrize("controller,interface", [("pid", "rates"), ("hosmc", "attitude"), ("hosmc", "rates")])
+def test_mission_on_ready_px4(px4, tmp_path, controller, interface):
+    """The PID and the HOSMC waypoint missions, attitude and rates interfaces, on the shared PX4."""
+    mission = ra.mission_file("px4", controller, tmp_path, interface)
+    flight = ra.fly(px4, mission, tmp_path / "out")
+    ra.record_figures(f"px4: {controller} {interface}", ra.flight_figures(flight))
+    ra.assert_flight_ok(flight)
+    if interface == "rates":
+        # body rates + thrust, attitude ignored (SET_ATTITUDE_TARGET type_mask bit 7)
+        assert flight.tlog.setpoint_type_masks and all(m & 0x80 for m in flight.tlog.setpoint_type_masks), \
+            f"rates flight sent type_masks {flight.tlog.setpoint_type_masks}"
+
+
+def _example(px4, script: str, tmp_path, timeout_s: float, *args) -> tuple[subprocess.CompletedProcess, dict]:
+    r = px4.run([sys.executable, str(REPO_ROOT / "missions" / "examples" / script), *args], timeout_s, cwd=tmp_path)
+    try:
+        summary = json.loads(r.stdout[r.stdout.index("{"):])
+    except ValueError:
+        summary = {}
+    return r, summary
+
+
+def test_example_pymavlink_offboard_on_real_px4(px4, tmp_path):
+    """missions/examples/pymavlink_offboard.py, as its docstring runs it, against the real PX4."""
+    r, s = _example(px4, "pymavlink_offboard.py", tmp_path, 240, "--url", px4.url)
+    ra.record_figures("px4: pymavlink_offboard.py", {k: s.get(k) for k in (
+        "ok", "takeoff_relative_alt_m", "final_error_m", "final_mode", "setpoint_rate_hz", "offboard_s", "elapsed_s", "error")})
+    assert r.returncode == 0 and s.get("ok"), f"exit {r.returncode}: {s}\n{r.stderr[-3000:]}"
+    assert s["reached"] and s["disarmed"], s
+    # left in a mode that arms again (PX4 returns to the last chosen mode after a landing)
+    assert s["final_mode"][0] != ra.PX4_MAIN_MODE_OFFBOARD, s
+    # its take-off check is relative to home (PX4's local origin lies ~1.2 m above the ground)
+    assert s["takeoff_relative_alt_m"] >= 0.9 * s["takeoff_alt_m"], s
+
+
+def test_example_mavsdk_offboard_on_real_px4(px4, tmp_path):
+    """missions/examples/mavsdk_offboard.py (MAVSDK-Python 4) against the real PX4."""
+    pytest.importorskip("mavsdk", reason="MAVSDK-Python (the test extra) is not installed")
+    r, s = _example(px4, "mavsdk_offboard.py", tmp_path, 300, "--url", "udpin://0.0.0.0:14540", "--timeout", "60")
+    ra.record_figures("px4: mavsdk_offboard.py", {
+        "ok": s.get("ok"), "takeoff": s.get("takeoff"), "roll_error_deg": s.get("set_attitude", {}).get("roll_error_deg"),
+        "yaw_rate_deg_s": s.get("set_attitude_rate", {}).get("yaw_rate_deg_s"),
+        "final_error_m": s.get("set_position_ned", {}).get("final_error_m"), "error": s.get("error")})
+    assert r.returncode == 0 and s.get("ok"), f"exit {r.returncode}: {s.get('error')}\n{r.stderr[-3000:]}"
+    assert s["disarmed"] and s["landed"], s
+    to = s["takeoff"]
+    assert to["alt_m"] >= 0.95 * to["target_alt_m"], to  # relative to home, not -local z
+
+
+def test_offboard_loss_px4_failsafe_after_bridge_killed(px4, tmp_path):
+    """SIGKILL the bridge mid-flight: PX4 leaves OFFBOARD on its own within COM_OF_LOSS_T + 0.5 s,
+    as a second client on the GCS link (UDP 14550) sees it. PX4 heartbeats at 1 Hz, so the
+    heartbeat showing the new mode may come up to 1 s after the switch."""
+    loss_t = px4.param_get("COM_OF_LOSS_T")
+    watch = ra.Watcher(px4, px4.gcs_url, tmp_path / "gcs.jsonl")
+    mission = ra.mission_file("px4", "pid", tmp_path, "attitude", duration_s=60.0)
+    out = tmp_path / "out"
+    stderr = open(tmp_path / "bridge.stderr", "w")
+    bridge = px4.popen(ra.fly_argv(px4, mission, out), cwd=REPO_ROOT, stdout=subprocess.DEVNULL, stderr=stderr)
+    try:
+        on = watch.wait_for(lambda d: d["type"] == "HEARTBEAT" and d["src"] == [1, 1]
+                            and ra.px4_main_mode(d["custom_mode"]) == ra.PX4_MAIN_MODE_OFFBOARD
+                            and d["base_mode"] & ra.MAV_MODE_FLAG_SAFETY_ARMED, 150, "armed OFFBOARD heartbeat")
+        time.sleep(max(0.0, on["t"] + 3.0 - time.monotonic()))  # mid-flight, on the way to the waypoint
+        assert bridge.poll() is None, f"the bridge ended before it was killed: {(tmp_path / 'bridge.stderr').read_text()[-2000:]}"
+        t_kill, t_kill_unix = time.monotonic(), time.time()
+        os.kill(bridge.pid, signal.SIGKILL)
+        bridge.wait(5)
+        left = watch.wait_for(lambda d: d["type"] == "HEARTBEAT" and d["src"] == [1, 1] and d["t"] > t_kill
+                              and ra.px4_main_mode(d["custom_mode"]) != ra.PX4_MAIN_MODE_OFFBOARD,
+                              loss_t + 10, "heartbeat out of OFFBOARD after the bridge died")
+        time.sleep(1.5)  # the heartbeats after
+    finally:
+        watch.stop()
+        stderr.close()
+    hbs = watch.heartbeats()
+    last_off = max(d["t"] for d in hbs if d["t"] <= left["t"] and ra.px4_main_mode(d["custom_mode"]) == 6)
+    modes = [d for d in watch.events("CURRENT_MODE") if d["t"] > t_kill]
+    tlog = ra.TlogFlight(out / "flight.tlog") if (out / "flight.tlog").exists() else None
+    last_sp = (t_kill_unix - tlog.setpoint_times[-1]) if tlog and tlog.setpoint_times else None
+    figures = {"COM_OF_LOSS_T_s": loss_t, "mode_after": left["custom_mode"],
+               "px4_main_mode_after": ra.px4_main_mode(left["custom_mode"]),
+               "switch_seen_after_kill_s": round(left["t"] - t_kill, 3),
+               "last_offboard_heartbeat_after_kill_s": round(last_off - t_kill, 3),
+               "current_mode_after_kill": [(round(d["t"] - t_kill, 3), d.get("custom_mode")) for d in modes][:3],
+               "last_logged_setpoint_before_kill_s": None if last_sp is None else round(last_sp, 3),
+               "load": os.getloadavg()[0], "date": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime())}
+    ra.record_figures("px4: offboard loss (bridge SIGKILLed)", figures)
+    # the switch lies between the last OFFBOARD heartbeat and the first other one: the one seen
+    # at most one heartbeat period (1 s) after it happened
+    assert left["t"] - t_kill <= loss_t + 0.5 + 1.0, figures
+    assert last_off - t_kill <= loss_t + 0.5, figures
+    landed = px4.run([sys.executable, ra.__file__, "land", px4.url, "--timeout", "90"], 120)
+    assert landed.returncode == 0, f"PX4 did not land and disarm after the failsafe: {landed.stdout[-2000:]}"
+
+
+def test_link_lost_mid_flight_bridge_stops_at_once(px4_fresh, tmp_path):
+    """PX4 dies mid-flight (SIGKILL): the bridge notices the silent link (no heartbeat for 3 s),
+    exits 1 with a clear message, without spinning on the CPU meanwhile."""
+    px4 = px4_fresh
+    watch = ra.Watcher(px4, px4.gcs_url, tmp_path / "gcs.jsonl")
+    mission = ra.mission_file("px4", "pid", tmp_path, "attitude", duration_s=60.0)
+    out = tmp_path / "out"
+    err_path = tmp_path / "bridge.stderr"
+    with open(err_path, "w") as stderr:
+        bridge = px4.popen(ra.fly_argv(px4, mission, out), cwd=REPO_ROOT, stdout=subprocess.DEVNULL, stderr=stderr)
+        try:
+            on = watch.wait_for(lambda d: d["type"] == "HEARTBEAT" and d["src"] == [1, 1]
+                                and ra.px4_main_mode(d["custom_mode"]) == ra.PX4_MAIN_MODE_OFFBOARD, 200,
+                                "OFFBOARD heartbeat")
+            time.sleep(max(0.0, on["t"] + 2.0 - time.monotonic()))
+        finally:
+            watch.stop()
+        assert bridge.poll() is None, f"the bridge ended early: {err_path.read_text()[-2000:]}"
+        cpu0 = ra.cpu_seconds(bridge.pid)
+        t_stop = time.monotonic()
+        px4.stop_autopilot(signal.SIGKILL)
+        t_dead = time.monotonic()
+        waited, code, cpu_total = ra.wait_with_rusage(bridge, 20.0)
+    err = ra._progress_free(err_path.read_text())
+    assert waited is not None, f"the bridge still runs 20 s after PX4 died:\n{err[-2000:]}"
+    exit_after = t_dead - t_stop + waited
+    cpu_after = cpu_total - cpu0
+    summary = json.loads((out / "summary.json").read_text()) if (out / "summary.json").exists() else None
+    figures = {"exit": code, "exit_after_link_lost_s": round(exit_after, 2),
+               "cpu_after_link_lost_s": round(cpu_after, 3), "cpu_fraction": round(cpu_after / max(exit_after, 1e-3), 3),
+               "last_stderr": err.strip().splitlines()[-3:], "outcome": summary and summary.get("outcome"),
+               "hand_back": summary and summary.get("hand_back"), "load": os.getloadavg()[0],
+               "date": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime())}
+    ra.record_figures("px4: link lost mid-flight (PX4 killed)", figures)
+    assert code == 1, f"exit {code}, not 1 (aborted):\n{err[-2000:]}"
+    assert "Traceback" not in err, err[-3000:]
+    # UDP has no EOF: silence is the signal; 3 s without a heartbeat, noticed within a second
+    assert exit_after <= 4.0 + 0.5, figures
+    assert cpu_after <= 0.5 * exit_after, f"busy while the link was dead: {figures}"
+    assert summary is not None and summary.get("outcome") == "aborted", figures
+    assert summary.get("hand_back") is None or summary["hand_back"].get("confirmed") is False, figures
