@@ -98,6 +98,9 @@ def build_parser() -> argparse.ArgumentParser:
                      help="metrics window starts here, from the start of offboard control [s] (default 10)")
     fly.add_argument("--connect-timeout", type=_positive, default=20.0, metavar="S",
                      help="give up if no vehicle heartbeat within this time [s] (default 20)")
+    fly.add_argument("--ready-timeout", type=_positive, default=120.0, metavar="S",
+                     help="wait up to this long for the autopilot to accept arming (PX4 refuses for ~40 s after "
+                          "boot, ArduPilot until its EKF uses GPS), showing its reason [s] (default 120)")
     fly.add_argument("--allow-param-change", action="store_true",
                      help="ArduPilot: let mavquad set GUID_OPTIONS bit 3 (thrust as thrust) if it is not set")
     fly.add_argument("--json", action="store_true", help="print the metrics as one JSON object")
@@ -190,11 +193,15 @@ def cmd_plot(args: argparse.Namespace) -> int:
     return 0
 
 
+#: `mavquad fly` exit codes (README "Exit codes"): the outcome of the flight, for scripts and CI.
+EXIT_COMPLETED, EXIT_ABORTED, EXIT_INVALID_INPUT, EXIT_TAKEN_OVER, EXIT_INTERRUPTED = 0, 1, 2, 3, 130
+
+
 def cmd_fly(args: argparse.Namespace) -> int:
     from mavquad.link.connection import LinkError
     from mavquad.metrics import flight_metrics
     from mavquad.mission import load_mission
-    from mavquad.offboard import Offboard, Safety, SafetyAbort
+    from mavquad.offboard import Offboard, Safety, SafetyAbort, VehicleTakeover
     from mavquad.plots import write_figures
     from mavquad.runner import fly_mission
     from mavquad.tlog import TlogWriter
@@ -206,60 +213,120 @@ def cmd_fly(args: argparse.Namespace) -> int:
     safety = Safety(geofence_m=args.geofence, on_abort=args.on_abort, max_attitude_deg=args.max_attitude)
     rate = mission.controller.rate_hz
     tlog = TlogWriter(out / "flight.tlog")
+    ob = None
+    record = None
+    outcome, reason, code = "completed", None, EXIT_COMPLETED
+    where = args.connect or "the built-in SITL (lockstep)"
     try:
-        if args.connect is None:
-            from sitl.embedded import embedded_sitl
+        try:
+            if args.connect is None:
+                from sitl.embedded import embedded_sitl
 
-            notices = mission.notices_for_sitl()
-            server = embedded_sitl(mission)
-            ob = Offboard(transport=server.open_loopback(), lockstep=True, tlog=tlog, vehicle=server.vehicle.vehicle,
-                          rate_hz=rate, safety=safety, trim_streams=True)
-            where = "the built-in SITL (lockstep)"
-        else:
-            notices = mission.notices_for_real_autopilot()
-            ob = Offboard(args.connect, tlog=tlog, vehicle=mission.vehicle_params(), rate_hz=rate, safety=safety,
-                          allow_param_change=args.allow_param_change)
-            where = args.connect
-        for text in notices:
-            print(f"mavquad: notice: {text}", file=sys.stderr)
-        log.info("flying %s on %s", mission.name, where)
-        def progress(t, state, reference):
-            err = math.dist(state.position_m, reference.position_m)
-            x, y, z = state.position_m
-            print(f"\rmavquad fly: t = {t:5.1f} / {mission.duration_s:g} s  position ({x:+.2f}, {y:+.2f}, {z:+.2f}) m  "
-                  f"error {err:.3f} m", end="", file=sys.stderr, flush=True)
+                notices = mission.notices_for_sitl()
+                server = embedded_sitl(mission)
+                ob = Offboard(transport=server.open_loopback(), lockstep=True, tlog=tlog,
+                              vehicle=server.vehicle.vehicle, rate_hz=rate, safety=safety, trim_streams=True,
+                              ready_timeout_s=args.ready_timeout)
+            else:
+                notices = mission.notices_for_real_autopilot()
+                ob = Offboard(args.connect, tlog=tlog, vehicle=mission.vehicle_params(), rate_hz=rate, safety=safety,
+                              allow_param_change=args.allow_param_change, ready_timeout_s=args.ready_timeout)
+            for text in notices:
+                print(f"mavquad: notice: {text}", file=sys.stderr)
+            log.info("flying %s on %s", mission.name, where)
 
-        ob.connect_timeout_s = args.connect_timeout
-        with ob:
-            try:
-                record = fly_mission(mission, ob, tlog, progress=None if args.json else progress)
-            finally:
-                if not args.json:
-                    print(file=sys.stderr)
-    except (LinkError, SafetyAbort) as e:
-        print(f"mavquad fly: {e}", file=sys.stderr)
-        print(f"mavquad fly: the tlog so far is in {out / 'flight.tlog'}", file=sys.stderr)
-        return 1
+            def progress(t, state, reference):
+                err = math.dist(state.position_m, reference.position_m)
+                x, y, z = state.position_m
+                print(f"\rmavquad fly: t = {t:5.1f} / {mission.duration_s:g} s  position ({x:+.2f}, {y:+.2f}, "
+                      f"{z:+.2f}) m  error {err:.3f} m", end="", file=sys.stderr, flush=True)
+
+            ob.connect_timeout_s = args.connect_timeout
+            with ob:
+                try:
+                    record = fly_mission(mission, ob, tlog, progress=None if args.json else progress)
+                finally:
+                    if not args.json:
+                        print(file=sys.stderr)
+        except VehicleTakeover as e:
+            outcome, reason, code = "taken_over", str(e), EXIT_TAKEN_OVER
+            record = getattr(e, "record", None)
+        except KeyboardInterrupt as e:
+            outcome, reason, code = "interrupted", "interrupted (Ctrl-C)", EXIT_INTERRUPTED
+            record = getattr(e, "record", None)
+        except (LinkError, SafetyAbort) as e:
+            outcome, reason, code = "aborted", str(e), EXIT_ABORTED
+            record = getattr(e, "record", None)
+        except Exception as e:  # a bug of ours: said in one line, the vehicle handed back by Offboard.__exit__
+            log.debug("unexpected error", exc_info=True)
+            outcome, reason, code = "aborted", f"internal error: {type(e).__name__}: {e} (-v for the traceback)", \
+                EXIT_ABORTED
+            record = getattr(e, "record", None)
     finally:
         tlog.close()
-    metrics = flight_metrics(record, settle_time_s=args.settle_time)
-    metrics = {k: _json_safe(v) for k, v in metrics.items()}
-    metrics.update(mission=mission.name, mission_file=str(args.mission), connect=args.connect or "built-in SITL",
+    summary = {"outcome": outcome, "reason": reason,
+               "hand_back": _hand_back_summary(ob),
+               "hover_thrust_norm": ob.hover_thrust_norm if ob is not None else None,
+               "hover_thrust_source": ob.hover_thrust_source if ob is not None else None,
+               "link": _link_summary(ob, record)}
+    if record is not None:
+        metrics = flight_metrics(record, settle_time_s=args.settle_time)
+        summary.update({k: _json_safe(v) for k, v in metrics.items()})
+    summary.update(mission=mission.name, mission_file=str(args.mission), connect=args.connect or "built-in SITL",
                    controller=mission.controller.name, interface=mission.controller.interface,
                    waypoint_m=list(mission.waypoints[-1].position_m), tlog=str(out / "flight.tlog"),
                    tlog_records=tlog.records)
-    record.save_csv(out / "record.csv")
-    (out / "summary.json").write_text(json.dumps(metrics, indent=2) + "\n")
-    write_figures(record, out / "figures")
+    tlog_error = getattr(tlog, "error", None)
+    if tlog_error:
+        summary["tlog_error"] = str(tlog_error)
+    if record is not None:
+        record.save_csv(out / "record.csv")
+    (out / "summary.json").write_text(json.dumps(_json_safe_dict(summary), indent=2) + "\n")
+    if record is not None and outcome == "completed":
+        write_figures(record, out / "figures")
     if args.json:
-        print(json.dumps(metrics))
-    else:
+        print(json.dumps(_json_safe_dict(summary)))
+    if outcome != "completed":
+        print(f"mavquad fly: {reason}", file=sys.stderr)
+        hb = summary["hand_back"]
+        if hb is not None and hb.get("mode") and not hb.get("confirmed"):
+            print("mavquad fly: the hand-back to the autopilot was NOT confirmed: the vehicle is left to its own "
+                  "failsafes", file=sys.stderr)
+        print(f"mavquad fly: the tlog so far is in {out / 'flight.tlog'}", file=sys.stderr)
+        return code
+    if not args.json:
         print(f"{mission.name} over MAVLink ({where}): completed")
-        print(f"  final error      {_fmt(metrics.get('final_error_m'), ' m', nd=4)}")
-        print(f"  max deviation    {_fmt(metrics.get('max_deviation_m'), ' m', nd=4)}")
-        print(f"  rms error        {_fmt(metrics.get('rms_error_m'), ' m', nd=4)}")
+        print(f"  final error      {_fmt(summary.get('final_error_m'), ' m', nd=4)}")
+        print(f"  max deviation    {_fmt(summary.get('max_deviation_m'), ' m', nd=4)}")
+        print(f"  rms error        {_fmt(summary.get('rms_error_m'), ' m', nd=4)}")
         print(f"  wrote {out}/ (flight.tlog: {tlog.records} records, summary.json, record.csv, figures/)")
-    return 0
+    return EXIT_COMPLETED
+
+
+def _hand_back_summary(ob) -> Optional[dict]:
+    if ob is None or ob.hand_back_result is None:
+        return None
+    return dict(ob.hand_back_result)
+
+
+def _link_summary(ob, record) -> dict:
+    """Link figures for summary.json: the achieved setpoint rate from the record, the link's own
+    quality figures where the link measures them."""
+    out: dict = {}
+    if record is not None and len(record.t_s) > 1:
+        span = float(record.t_s[-1] - record.t_s[0])
+        out["setpoint_rate_hz"] = (len(record.t_s) - 1) / span if span > 0 else None
+    if ob is not None:
+        t = ob.link.telemetry
+        out["dropped_telemetry"] = dict(t.dropped)
+        quality = getattr(ob.link, "quality", None)
+        if quality is not None and hasattr(quality, "summary"):
+            out.update(quality.summary())
+    return out
+
+
+def _json_safe_dict(d: dict) -> dict:
+    return {k: (_json_safe_dict(v) if isinstance(v, dict) else _json_safe(v)) for k, v in d.items()}
 
 
 def _json_safe(v):

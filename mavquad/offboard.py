@@ -4,8 +4,8 @@ over MAVLink, handing control back to the autopilot on exit, error or Ctrl-C.
     from mavquad.offboard import Offboard
     from mavquad.control.pid import PIDController
     with Offboard("udpin:0.0.0.0:14540", tlog_path="runs/x/flight.tlog") as ob:
-        ob.arm()
-        ob.takeoff(2.5)
+        ob.arm()                                   # waits (bounded) until the autopilot accepts
+        ob.takeoff(2.5)                            # height above home
         ob.start(PIDController(ob.vehicle), interface="attitude")
         ob.fly_to((1.0, 1.0, 1.0), hold_s=5.0)     # thesis frame, relative to where offboard began
         ob.land()
@@ -15,19 +15,33 @@ offboard control began. The control loop runs at ``rate_hz`` on the wall clock, 
 the embedded SITL in lockstep — one step per setpoint, on the vehicle's clock (each step
 ends with the vehicle's ODOMETRY). The flavour comes from the HEARTBEAT: PX4 (OFFBOARD,
 MPC_THR_HOVER) or ArduPilot (GUIDED with GUID_OPTIONS bit 3, MOT_THST_HOVER; see
-``link/ardupilot.py``, not yet flown against a real ArduCopter from this code).
+``link/ardupilot.py``).
 
-Safety (every step): telemetry older than ``telemetry_timeout_s``, a position outside the
-geofence box around the offboard origin, a measured tilt beyond ``max_attitude_deg`` (loss of
-control), or any exception → control handed back (Hold, or
-Land if ``on_abort="land"``) and said so; setpoints are limited to ``max_tilt_deg`` and
-``max_thrust_norm`` before they are sent.
+Entering and leaving control is one state machine with no gaps (``_command``): every
+command is sent, re-sent when its ACK does not come, and confirmed by the ACK *or* by the
+heartbeat showing its effect (a lost ACK is not a failure); while the bridge is streaming,
+the stream goes on at the control rate during every wait (PX4 drops OFFBOARD after
+COM_OF_LOSS_T without it). Setpoints stream for ``PRESTREAM_S`` before OFFBOARD is asked for.
+
+The bridge watches the vehicle every step: if it leaves the bridge's mode (OFFBOARD / GUIDED)
+or disarms for any reason the bridge did not cause — a pilot's mode change, a failsafe — the
+bridge stops streaming at once, sends no mode command and raises :class:`VehicleTakeover`.
+A pilot's choice is never overridden.
+
+Safety (every step): telemetry older than ``telemetry_timeout_s`` (or only non-finite), a
+position outside the geofence box around the offboard origin, a measured tilt beyond
+``max_attitude_deg`` (loss of control), a lost link, or any exception → control handed back
+(Hold, or Land if ``on_abort="land"``), confirmed, and said so; setpoints are limited to
+``max_tilt_deg`` and ``max_thrust_norm`` before they are sent. From the moment the bridge arms
+a vehicle until it has landed and disarmed, or handed back and confirmed, every exit path
+hands back — or says plainly that it could not.
 """
 
 from __future__ import annotations
 
 import logging
 import math
+import statistics
 import time
 from dataclasses import dataclass
 from typing import Callable, Optional
@@ -36,7 +50,7 @@ from mavquad.control.rates import rate_setpoint_from_torque
 from mavquad.control.types import AttitudeTarget, Reference, State
 from mavquad.frames import euler_from_quaternion, quaternion_from_euler
 from mavquad.link import ardupilot, px4
-from mavquad.link.connection import Connection, LinkError
+from mavquad.link.connection import RESULT_NAMES, Connection, LinkError, LinkLost
 from mavquad.link.setpoints import SetpointError, attitude_setpoint
 from mavquad.vehicle import THESIS_QUADROTOR, QuadrotorParams
 
@@ -48,12 +62,31 @@ log = logging.getLogger("mavquad.offboard")
 #: LOCAL_POSITION_NED, GLOBAL_POSITION_INT, GPS_RAW_INT, ALTITUDE, ATTITUDE_TARGET,
 #: POSITION_TARGET_LOCAL_NED, VFR_HUD, SYSTEM_TIME, GPS_GLOBAL_ORIGIN, SCALED_PRESSURE.
 TRIMMED_STREAMS = (30, 31, 32, 33, 24, 141, 83, 85, 74, 2, 49, 29)
-#: Trimmed too at start() when the controller does not need the acceleration (telemetry_needs).
+#: Trimmed too before arming when the controller does not need the acceleration (telemetry_needs).
 HIGHRES_IMU = 105
+ATTITUDE_TARGET = 83
+MAV_CMD_SET_MESSAGE_INTERVAL = 511
+MAV_CMD_COMPONENT_ARM_DISARM = 400
+MAV_CMD_DO_SET_MODE = 176
+MAV_CMD_NAV_TAKEOFF = 22
+MAV_CMD_NAV_LAND = 21
+MAV_LANDED_STATE_ON_GROUND = 1
+#: Setpoints stream this long before OFFBOARD is asked for (PX4 accepts it only with a stream).
+PRESTREAM_S = 0.3
+#: How long the autopilot's own thrust is watched in Hold after take-off to measure the hover thrust.
+HOVER_MEASURE_S = 2.0
+_COMMAND_RETRY_S = 0.5  # PX4 / MAVSDK: an ACK not in 0.5 s is re-sent
+_COMMAND_RETRIES = 3
+_REJECTED_RETRY_S = 1.0  # a "not now" (TEMPORARILY_REJECTED, FAILED) is asked again after this
 
 
 class SafetyAbort(RuntimeError):
     """The flight was stopped by a safety rule; control went back to the autopilot."""
+
+
+class VehicleTakeover(RuntimeError):
+    """The vehicle left the bridge's control for a reason the bridge did not cause (a pilot's mode
+    change, a failsafe, a disarm): the bridge stopped streaming and sent no mode command."""
 
 
 @dataclass(frozen=True)
@@ -81,17 +114,26 @@ class Offboard:
                  vehicle: QuadrotorParams = THESIS_QUADROTOR, rate_hz: float = 250.0, safety: Safety = Safety(),
                  hover_thrust_norm: Optional[float] = None, allow_param_change: bool = False,
                  trim_streams: bool = False, servo_output_hz: Optional[float] = None,
-                 on_step: Optional[Callable] = None) -> None:
+                 on_step: Optional[Callable] = None, ready_timeout_s: float = 120.0,
+                 measure_hover: bool = True) -> None:
         if not (math.isfinite(rate_hz) and 0 < rate_hz <= 1000):
             raise ValueError(f"rate_hz must be in (0, 1000], got {rate_hz!r}")
-        self.link = Connection(url, transport=transport, tlog=tlog)
+        if not (math.isfinite(ready_timeout_s) and ready_timeout_s > 0):
+            raise ValueError(f"ready_timeout_s must be a positive number, got {ready_timeout_s!r}")
+        # lockstep: the vehicle's clock moves only when stepped, and _wait_step bounds that itself
+        self.link = Connection(url, transport=transport, tlog=tlog, heartbeat_timeout_s=None if lockstep else 3.0)
         self.lockstep = lockstep
         self.vehicle = vehicle
         self.rate_hz = rate_hz
         self.safety = safety
-        self.hover_thrust_norm = hover_thrust_norm  # None: read MPC_THR_HOVER / MOT_THST_HOVER at connect
+        #: None: the autopilot's parameter (MPC_THR_HOVER / MOT_THST_HOVER) at connect, then the
+        #: thrust the vehicle itself holds in Hold after take-off (``measure_hover``)
+        self.hover_thrust_norm = hover_thrust_norm
+        self.hover_thrust_source = "given" if hover_thrust_norm is not None else None
+        self.measure_hover = measure_hover and hover_thrust_norm is None
         self.allow_param_change = allow_param_change
         self.trim_streams = trim_streams
+        self.ready_timeout_s = ready_timeout_s
         # SERVO_OUTPUT_RAW rate to ask for (PX4 streams 10 Hz on the onboard link): the motor
         # forces of the record and the tlog, e.g. the control rate for a chattering index.
         if servo_output_hz is not None and not (math.isfinite(servo_output_hz) and 0 < servo_output_hz <= 1000):
@@ -103,7 +145,17 @@ class Offboard:
         self.interface = None
         self.origin_enu = None
         self.t0_s = None
+        #: streaming setpoints (from the pre-stream before OFFBOARD until control is handed over)
         self.active = False
+        #: the bridge armed the vehicle and has not yet seen it disarmed or handed it back
+        self.in_control = False
+        #: custom modes the vehicle may be in while the bridge has it; None: not watched
+        self._allowed_modes: Optional[frozenset] = None
+        self.taken_over: Optional[str] = None
+        #: what the last hand-back did: {"mode": "HOLD"|"LAND"|"BRAKE"|"DISARM"|None, "confirmed": bool, "why": str}
+        self.hand_back_result: Optional[dict] = None
+        self._hold_ref = None
+        self._next_tick = None
         self._last_state_time_ms = None
 
     # ------------------------------------------------------------------ lifecycle
@@ -118,58 +170,182 @@ class Offboard:
         return self
 
     def __exit__(self, exc_type, exc, tb) -> bool:
-        if exc_type is not None and self.active:
-            why = "interrupted (Ctrl-C)" if exc_type is KeyboardInterrupt else f"{exc_type.__name__}: {exc}"
+        if exc_type is not None and self.in_control and self.taken_over is None:
+            if exc_type is KeyboardInterrupt:
+                why = "interrupted (Ctrl-C)"
+            elif isinstance(exc, (SafetyAbort, LinkError)):
+                why = str(exc)
+            else:
+                why = f"{exc_type.__name__}: {exc}"
             self.hand_back(why)
         self.link.close()
         return False
 
     def connect(self, timeout_s: float = 20.0) -> None:
-        """Wait for the vehicle, detect its flavour (PX4 or ArduPilot), read its hover thrust."""
+        """Wait for the vehicle, detect its flavour (PX4 or ArduPilot), ask for its telemetry,
+        read its hover thrust parameter (a first guess; ``measure_hover_thrust`` measures it)."""
         t = self.link.wait_vehicle(timeout_s)
         if t.autopilot == 12:
             self.flavour = "px4"
         elif t.autopilot == 3:
             self.flavour = "ardupilot"
             ardupilot.check_thrust_semantics(self.link, self.allow_param_change)
+            self._request_streams(ardupilot.TELEMETRY_STREAMS)
         else:
             raise LinkError(f"autopilot type {t.autopilot} is neither PX4 (12) nor ArduPilot (3)")
-        self._wait(lambda: t.has_state and t.home is not None, 10.0, "position, attitude and home telemetry")
         if self.trim_streams and self.lockstep:
             # The state comes from the per-step ODOMETRY: switch off the streams that repeat it
             # (a lockstep run is as fast as the messages it has to parse).
             for msg_id in TRIMMED_STREAMS:
-                self._run_lockstep(lambda link, m=msg_id: link.command(511, m, -1))
+                self._run_lockstep(lambda link, m=msg_id: link.command(MAV_CMD_SET_MESSAGE_INTERVAL, m, -1))
         if self.servo_output_hz is not None:
-            result = self._run_lockstep(lambda link: link.command(511, 36, 1e6 / self.servo_output_hz))
+            result = self._run_lockstep(
+                lambda link: link.command(MAV_CMD_SET_MESSAGE_INTERVAL, 36, 1e6 / self.servo_output_hz))
             if result != 0:
                 log.warning("the autopilot refused SERVO_OUTPUT_RAW at %g Hz (MAV_RESULT %s)", self.servo_output_hz,
                             result)
         if self.hover_thrust_norm is None:
+            name = "MPC_THR_HOVER" if self.flavour == "px4" else "MOT_THST_HOVER"
             self.hover_thrust_norm = self._run_lockstep(
-                lambda link: link.param_get("MPC_THR_HOVER") if self.flavour == "px4"
-                else ardupilot.hover_thrust_norm(link))
+                lambda link: link.param_get(name) if self.flavour == "px4" else ardupilot.hover_thrust_norm(link))
+            self.hover_thrust_source = f"parameter {name}"
+
+    def _request_streams(self, streams: dict) -> None:
+        for msg_id, rate_hz in streams.items():
+            result = self._run_lockstep(lambda link: link.command(MAV_CMD_SET_MESSAGE_INTERVAL, msg_id, 1e6 / rate_hz))
+            if result != 0:
+                log.warning("the autopilot refused message %d at %g Hz (MAV_RESULT %s)", msg_id, rate_hz,
+                            RESULT_NAMES.get(result, result))
 
     @property
     def telemetry(self):
         return self.link.telemetry
+
+    @property
+    def _ap(self):
+        return ardupilot if self.flavour == "ardupilot" else px4
 
     def now_s(self) -> float:
         """Mission time: the vehicle's clock (lockstep) or the wall clock, from offboard start."""
         base = self.link.telemetry.time_boot_ms / 1000.0 if self.lockstep else time.monotonic()
         return base - (self.t0_s or 0.0)
 
+    def _clock(self) -> float:
+        """The clock waits count on: the vehicle's (lockstep) or the wall clock."""
+        return self.link.telemetry.odometry_time_us * 1e-6 if self.lockstep else time.monotonic()
+
+    # ------------------------------------------------------------------ waiting without gaps
+    def _tick(self) -> None:
+        """One unit of waiting: a control step while streaming (paced at the control rate), else a
+        lockstep step with a proof-of-life setpoint, else a short read of the link. The vehicle is
+        watched at each."""
+        if self.active:
+            self.step(self._hold_ref if self._reference is None else self._reference)
+            self._pace()
+            return
+        if self.lockstep:
+            self._step_idle()
+        else:
+            self.link.poll(0.02)
+        self._watch()
+
+    _reference = None
+
     def _wait(self, predicate, timeout_s: float, what: str) -> None:
-        """Wait for ``predicate``; in lockstep the vehicle only moves while we step it."""
-        if not self.lockstep:
-            self.link.wait_for(predicate, timeout_s, what)
+        """Tick until ``predicate()``; LinkError naming ``what`` after ``timeout_s`` (the vehicle's
+        clock in lockstep)."""
+        deadline = self._clock() + timeout_s
+        while not predicate():
+            if self._clock() > deadline:
+                raise LinkError(f"timed out after {timeout_s:g} s{' (vehicle time)' if self.lockstep else ''} "
+                                f"waiting for {what}{self.link.last_words()}")
+            self._tick()
+
+    def _command(self, what: str, command: int, params: tuple, confirmed: Optional[Callable[[], bool]] = None,
+                 timeout_s: float = 3.0, retry_not_now_s: float = 0.0, on_refusal: Optional[Callable] = None) -> None:
+        """Send ``command`` and tick until it took effect.
+
+        Done when ``confirmed()`` holds (whatever became of the ACK: a lost ACK is answered by the
+        heartbeat), or — with no ``confirmed`` — on ACCEPTED. No ACK within 0.5 s: sent again (3
+        times, as PX4/MAVSDK). TEMPORARILY_REJECTED / FAILED ("not now") are asked again every
+        second for ``retry_not_now_s`` (``on_refusal(result, reason)`` is told each time); any other
+        refusal, or "not now" after that, raises LinkError with the autopilot's own words.
+        """
+        t, link = self.telemetry, self.link
+        start = self._clock()
+        texts_before = len(t.statustexts)
+        sends = 0
+        accepted = False
+        while True:
+            t.acks.pop(command, None)
+            link.send_command(command, *params, confirmation=min(sends, 255))
+            sends += 1
+            sent = self._clock()
+            resend_at = sent + _COMMAND_RETRY_S
+            while True:
+                if confirmed is not None and confirmed():
+                    return
+                ack = t.acks.get(command)
+                now = self._clock()
+                if ack is not None and ack[0] != 5:  # 5: IN_PROGRESS, the final ACK follows
+                    result = ack[0]
+                    t.acks.pop(command, None)
+                    if result == 0:
+                        if confirmed is None:
+                            return
+                        accepted = True
+                        resend_at = math.inf  # accepted: only the confirmation is missing
+                    elif result in (1, 4) and now - start < retry_not_now_s:
+                        if on_refusal is not None:
+                            on_refusal(result, link.last_words(texts_before))
+                        texts_before = len(t.statustexts)
+                        self._wait_for_time(now + _REJECTED_RETRY_S)
+                        break
+                    else:
+                        raise LinkError(f"{what} refused: {RESULT_NAMES.get(result, result)}"
+                                        f"{link.last_words(texts_before)}")
+                if accepted and now - sent > timeout_s:
+                    raise LinkError(f"{what}: accepted, but the vehicle did not show it within {timeout_s:g} s"
+                                    f"{link.last_words(texts_before)}")
+                if now >= resend_at:
+                    if sends > _COMMAND_RETRIES:
+                        signed = " (is the link signed? the bridge's commands get no answer)" \
+                            if getattr(t, "signed_heartbeats", 0) else ""
+                        raise LinkError(f"no answer to {what} after {sends} tries{signed}"
+                                        f"{link.last_words(texts_before)}")
+                    break
+                self._tick()
+
+    def _wait_for_time(self, until: float) -> None:
+        while self._clock() < until:
+            self._tick()
+
+    def _watch(self) -> None:
+        """The vehicle is still in a mode the bridge has it in, and armed; else VehicleTakeover."""
+        allowed = self._allowed_modes
+        if allowed is None:
             return
         t = self.telemetry
-        deadline_us = t.odometry_time_us + int(round(timeout_s * 1e6))  # the vehicle's clock, whatever its step
-        while not predicate():
-            if t.odometry_time_us >= deadline_us:
-                raise LinkError(f"timed out after {timeout_s:g} s (vehicle time) waiting for {what}")
-            self._step_idle()
+        if t.custom_mode not in allowed or not t.base_mode & 128:
+            self._vehicle_left()
+
+    def _vehicle_left(self) -> None:
+        t = self.telemetry
+        ap = self._ap
+        allowed = self._allowed_modes or ()
+        self.active = False  # no setpoint after this one
+        self._allowed_modes = None
+        self.in_control = False  # nothing to hand back: the vehicle is in someone else's hands
+        mode = ap.mode_name(t.custom_mode)
+        offboard = ap.custom_mode(ap.OFFBOARD_MODE)
+        expected = ap.OFFBOARD_MODE if offboard in allowed else "/".join(sorted(ap.mode_name(m) for m in allowed))
+        if not t.armed:
+            why = f"vehicle disarmed (now {mode}; by the pilot, a failsafe or the autopilot)"
+        else:
+            why = f"vehicle left {expected}: now {mode} (pilot or failsafe)"
+        self.taken_over = why + self.link.last_words()
+        log.warning("%s; the bridge stopped streaming and sent no mode command", self.taken_over)
+        raise VehicleTakeover(self.taken_over)
 
     def _step_idle(self) -> None:
         """One lockstep step with a proof-of-life setpoint that PX4 ignores outside OFFBOARD."""
@@ -185,7 +361,24 @@ class Offboard:
             self.link.poll(0.01)
             if t.odometry_time_us > before:
                 return
-        raise LinkError("the lockstep SITL stopped stepping")
+        raise LinkLost("the lockstep SITL stopped stepping")
+
+    def _pace(self) -> None:
+        """Realtime: read telemetry until the next control tick (a no-op in lockstep)."""
+        if self.lockstep:
+            return
+        period = 1.0 / self.rate_hz
+        now = time.monotonic()
+        nxt = self._next_tick
+        nxt = now + period if nxt is None else nxt + period
+        if nxt < now - period:
+            nxt = now  # fell behind by more than a period: do not burst
+        self._next_tick = nxt
+        while True:  # read telemetry until the tick (poll returns early once it has read)
+            delay = nxt - time.monotonic()
+            if delay <= 0:
+                break
+            self.link.poll(delay - 0.0015 if delay > 0.0025 else 0.0)  # sleep, then spin the last 1.5 ms
 
     def _send_attitude(self, mask, q, rates, thrust) -> None:
         """SET_ATTITUDE_TARGET; where the link packs at send, one message object refilled each step."""
@@ -212,7 +405,8 @@ class Offboard:
 
     # ------------------------------------------------------------------ autopilot actions
     def _run_lockstep(self, fn, *args, **kw):
-        """Commands over a lockstep link: the ACK comes once the vehicle has stepped."""
+        """A blocking link call (parameters, stream requests): over a lockstep link the answer
+        comes once the vehicle has stepped."""
         if not self.lockstep:
             return fn(self.link, *args, **kw)
         link = self.link
@@ -227,44 +421,222 @@ class Offboard:
         finally:
             link.wait_for = original
 
-    @property
-    def _ap(self):
-        return ardupilot if self.flavour == "ardupilot" else px4
+    def _mode_is(self, name: str) -> Callable[[], bool]:
+        want = self._ap.custom_mode(name)
+        return lambda: self.telemetry.custom_mode == want
+
+    def _set_mode(self, name: str, timeout_s: float = 3.0) -> None:
+        self._command(f"mode {name}", MAV_CMD_DO_SET_MODE, self._ap.set_mode_params(self.link, name),
+                      confirmed=self._mode_is(name), timeout_s=timeout_s)
+
+    def require_telemetry(self, controller, timeout_s: float = 3.0) -> None:
+        """Before arming: ask for what ``controller.telemetry_needs`` adds to the basic state, and
+        refuse (LinkError, nothing armed) if the vehicle does not give it."""
+        needs = set(getattr(controller, "telemetry_needs", ())) - {"position", "velocity", "attitude", "body_rates"}
+        if self.flavour == "ardupilot":
+            for need in sorted(needs):
+                self._request_streams(ardupilot.EXTRA_STREAMS.get(need, {}))
+        if self.trim_streams and self.lockstep and "acceleration" not in needs:
+            # nothing reads the IMU from here on: one stream fewer to pack, parse and log
+            if self._run_lockstep(lambda link: link.command(MAV_CMD_SET_MESSAGE_INTERVAL, HIGHRES_IMU, -1)) == 0:
+                self.telemetry.specific_force_frd = None  # no stale acceleration in the State
+        name = getattr(controller, "name", controller)
+        try:
+            self._wait(lambda: not (needs - self.telemetry.available()), timeout_s, "the controller's telemetry")
+        except LinkError:
+            missing = needs - self.telemetry.available()
+            raise LinkError(f"controller {name!r} needs {', '.join(sorted(missing))} but the vehicle's telemetry "
+                            "gives none (acceleration comes from HIGHRES_IMU, angular acceleration from successive "
+                            "body rates); nothing was armed") from None
+
+    def wait_ready(self) -> None:
+        """Wait (``ready_timeout_s``) for the state, home and — ArduPilot — the streams it was asked for."""
+        t = self.telemetry
+        what = "position, attitude and home telemetry"
+        if self.flavour == "ardupilot":
+            what += " (ArduPilot: " + ", ".join(ardupilot.REQUIRED_STREAMS.values()) + ", HOME_POSITION)"
+        if not (t.has_state and t.home is not None):
+            log.warning("waiting up to %g s for the vehicle's %s", self.ready_timeout_s, what)
+        self._wait(lambda: t.has_state and t.home is not None, self.ready_timeout_s, what)
 
     def arm(self) -> None:
+        """Arm, waiting (``ready_timeout_s``) while the autopilot says "not now" — PX4 for ~40 s after
+        boot, ArduPilot until its EKF uses GPS — and showing its reason as it changes."""
+        started = self._clock()
+        self.wait_ready()
         if self.flavour == "ardupilot":
-            self._run_lockstep(ardupilot.set_mode, "GUIDED")  # setpoints fly in GUIDED; take off from it
-        self._run_lockstep(self._ap.arm)
+            self._set_mode("GUIDED")  # setpoints fly in GUIDED; take off from it
+        reasons: list = []
 
-    def takeoff(self, altitude_m: float) -> None:
-        self._run_lockstep(self._ap.takeoff, altitude_m)
+        def refused(result, reason):
+            text = reason or " (the autopilot gave no reason)"
+            if not reasons or reasons[-1] != text:
+                reasons.append(text)
+                log.warning("the autopilot refuses to arm yet (%s)%s; waiting up to %g s for it to be ready",
+                            RESULT_NAMES.get(result, result), text, self.ready_timeout_s)
 
-    def land(self) -> None:
-        self.active = False
-        self._run_lockstep(self._ap.land)
+        remaining = max(0.0, self.ready_timeout_s - (self._clock() - started))
+        self.in_control = True  # from the first arming request: an arming that lands late is ours
+        try:
+            self._command("arming", MAV_CMD_COMPONENT_ARM_DISARM, (1,), confirmed=lambda: self.telemetry.armed,
+                          retry_not_now_s=remaining, on_refusal=refused)
+        except LinkError:
+            if not self.telemetry.armed:
+                self.in_control = False
+            raise
+        self._allowed_modes = None
+
+    def takeoff(self, altitude_m: float, timeout_s: float = 40.0) -> None:
+        """Take off to ``altitude_m`` above home and wait there (PX4: until it holds in Hold)."""
+        t = self.telemetry
+        if self.flavour == "px4":
+            # home is set again at arming: the take-off altitude (AMSL) must come from the new one
+            homes = t.home_count
+            self._run_lockstep(lambda link: link.command(512, 242))  # REQUEST_MESSAGE HOME_POSITION
+            try:
+                self._wait(lambda: t.home_count > homes, 2.0, "HOME_POSITION after arming")
+            except LinkError:
+                log.warning("no fresh HOME_POSITION after arming: the take-off altitude uses the last one")
+        ap = self._ap
+        params = ap.takeoff_params(self.link, altitude_m)
+        takeoff_modes = [ap.custom_mode(m) for m in ap.TAKEOFF_MODES]
+        climbing = self._mode_is("TAKEOFF") if self.flavour == "px4" else (lambda: False)  # GUIDED: no mode change
+        self._command("takeoff", MAV_CMD_NAV_TAKEOFF, params, timeout_s=10.0,
+                      confirmed=lambda: climbing() or (t.height_above_home_m() or 0.0) > 0.5)
+        self._allowed_modes = frozenset(takeoff_modes)
+        done_mode = takeoff_modes[-1]
+        self._wait(lambda: (t.height_above_home_m() or 0.0) > altitude_m - 0.3 and t.custom_mode == done_mode,
+                   timeout_s, f"the takeoff to {altitude_m:g} m above home")
+        if self.measure_hover:
+            self.measure_hover_thrust()
+
+    def measure_hover_thrust(self, duration_s: float = HOVER_MEASURE_S) -> Optional[float]:
+        """The hover thrust the vehicle itself holds: the median of the autopilot's ATTITUDE_TARGET
+        thrust (tilt-compensated) over ``duration_s`` of hovering. The parameter read at connect
+        stays if too few samples come or the median is implausible. Returns the value used."""
+        t = self.telemetry
+        self._run_lockstep(lambda link: link.command(MAV_CMD_SET_MESSAGE_INTERVAL, ATTITUDE_TARGET, 20000))
+        samples: list = []
+        seen = [t.attitude_target_samples]
+
+        def collect() -> bool:
+            if t.attitude_target_samples != seen[0]:
+                seen[0] = t.attitude_target_samples
+                v = t.velocity_ned
+                q = t.q_ned_frd
+                if v is not None and q is not None and abs(v[2]) < 0.15 and abs(v[0]) + abs(v[1]) < 0.3:
+                    w, x, y, z = q
+                    cos_tilt = 1.0 - 2.0 * (x * x + y * y)
+                    samples.append(t.attitude_target_thrust * cos_tilt)
+            return False
+
+        end = self._clock() + duration_s
+        while self._clock() < end:
+            collect()
+            self._tick()
+        restore = -1 if self.trim_streams and self.lockstep else 0
+        self._run_lockstep(lambda link: link.command(MAV_CMD_SET_MESSAGE_INTERVAL, ATTITUDE_TARGET, restore))
+        first_guess = self.hover_thrust_norm
+        if len(samples) >= 5:
+            median = statistics.median(samples)
+            if 0.05 < median < 0.95 and (first_guess is None or 0.5 * first_guess < median < 1.5 * first_guess):
+                self.hover_thrust_norm = median
+                self.hover_thrust_source = (f"measured: median of {len(samples)} ATTITUDE_TARGET thrusts hovering "
+                                            f"after take-off (parameter: {first_guess:.4f})")
+                log.info("hover thrust %.4f (%s)", median, self.hover_thrust_source)
+                return median
+            log.warning("measured hover thrust %.3f is implausible against the parameter's %s: keeping the parameter",
+                        median, first_guess)
+        else:
+            log.warning("too few ATTITUDE_TARGET messages (%d) to measure the hover thrust: keeping %s",
+                        len(samples), self.hover_thrust_source)
+        return self.hover_thrust_norm
 
     def hold(self) -> None:
+        """Leave offboard control into the autopilot's own position hold (the stream goes on until
+        the vehicle shows the mode)."""
+        ap = self._ap
+        offboard, hold = ap.custom_mode(ap.OFFBOARD_MODE), ap.custom_mode(ap.HOLD_MODE)
+        self._allowed_modes = frozenset((offboard, hold))
+        self._set_mode(ap.HOLD_MODE)
         self.active = False
-        self._run_lockstep(self._ap.set_mode, "HOLD" if self.flavour != "ardupilot" else "BRAKE")
+        self._allowed_modes = frozenset((hold,))
 
-    def hand_back(self, why: str) -> None:
-        """Stop offboard control: Hold (or Land) and say why."""
-        action = "LAND" if self.safety.on_abort == "land" else "HOLD"
-        log.warning("handing control back to the autopilot (%s): %s", action, why)
+    def land(self, timeout_s: float = 90.0) -> None:
+        """Land and wait for the autopilot's auto-disarm."""
+        ap = self._ap
+        land = ap.custom_mode(ap.LAND_MODE)
+        if self._allowed_modes is not None:
+            self._allowed_modes = self._allowed_modes | {land}
+        if self.flavour == "px4":
+            self._command("land", MAV_CMD_NAV_LAND, px4.land_params(self.link), confirmed=self._mode_is("LAND"))
+        else:
+            self._set_mode(ap.LAND_MODE)
         self.active = False
+        self._allowed_modes = None  # watched here: the disarm that ends a landing is no takeover
+        t = self.telemetry
+
+        def landed() -> bool:
+            if not t.armed:
+                return True
+            if t.custom_mode != land:
+                self._allowed_modes = frozenset((land,))
+                self._vehicle_left()
+            return False
+
+        self._wait(landed, timeout_s, "landing and auto-disarm")
+        self.in_control = False
+
+    def hand_back(self, why: str) -> dict:
+        """Stop offboard control: Hold (or Land), confirmed by the vehicle, and say why. Never
+        overrides a mode the bridge did not set. Returns (and keeps) what was done."""
+        ap = self._ap
+        t = self.telemetry
+        self.active = False
+        allowed, self._allowed_modes = self._allowed_modes, None
+        want = ap.LAND_MODE if self.safety.on_abort == "land" else ap.HOLD_MODE
+        result = {"mode": None, "confirmed": False, "why": why}
+        self.hand_back_result = result
         try:
-            if action == "LAND":
-                self._run_lockstep(self._ap.land, wait_disarm=False)
-            elif self.flavour == "ardupilot":
-                self._run_lockstep(ardupilot.set_mode, "BRAKE")
+            if allowed is not None and t.custom_mode not in allowed:
+                result["why"] = why + f" (the vehicle is in {ap.mode_name(t.custom_mode)}, not the bridge's mode: " \
+                                      "nothing sent)"
+                log.warning("not handing back: %s", result["why"])
+                result["confirmed"] = True
+                return result
+            if not t.armed:
+                result.update(mode="DISARMED", confirmed=True)
+                return result
+            if t.landed_state == MAV_LANDED_STATE_ON_GROUND and t.custom_mode != ap.custom_mode(ap.OFFBOARD_MODE):
+                log.warning("handing control back (on the ground: disarming): %s", why)
+                result["mode"] = "DISARM"
+                self._command("disarming", MAV_CMD_COMPONENT_ARM_DISARM, (0,), confirmed=lambda: not t.armed)
+                result["confirmed"] = True
+                return result
+            if t.custom_mode == ap.custom_mode(want) or (want == ap.HOLD_MODE
+                                                          and t.custom_mode == ap.custom_mode(ap.LAND_MODE)):
+                result.update(mode=ap.mode_name(t.custom_mode), confirmed=True)  # already flying itself
+                log.warning("handing control back (%s, already set): %s", result["mode"], why)
+                return result
+            log.warning("handing control back to the autopilot (%s): %s", want, why)
+            result["mode"] = want
+            if want == ap.LAND_MODE and self.flavour == "px4":
+                self._command("land", MAV_CMD_NAV_LAND, px4.land_params(self.link), confirmed=self._mode_is("LAND"))
             else:
-                self._run_lockstep(px4.set_mode, "HOLD")
-        except LinkError as e:
-            log.error("the autopilot did not confirm %s: %s", action, e)
+                self._set_mode(want)
+            result["confirmed"] = True
+            self.in_control = False
+        except (LinkError, VehicleTakeover) as e:
+            result["error"] = str(e)
+            fs = ("PX4's offboard-loss failsafe (COM_OF_LOSS_T, then COM_OBL_RC_ACT)" if self.flavour == "px4"
+                  else "ArduPilot's GUID_TIMEOUT / its failsafes")
+            log.error("could NOT confirm the hand-back (%s): %s — the vehicle is left to %s", want, e, fs)
+        return result
 
     # ------------------------------------------------------------------ offboard control
     def start(self, controller, interface: str = "attitude") -> None:
-        """Stream the controller's setpoints, then switch to OFFBOARD (PX4 needs the stream first)."""
+        """Stream the controller's setpoints, then switch to OFFBOARD (PX4 needs the stream first)
+        while the stream goes on; GUIDED (ArduPilot) is already the mode since take-off."""
         if interface not in getattr(controller, "interfaces", ()):
             raise ValueError(f"controller {getattr(controller, 'name', controller)!r} does not support interface "
                              f"{interface!r} (it supports {', '.join(controller.interfaces)})")
@@ -278,10 +650,6 @@ class Offboard:
                             "but the vehicle's telemetry gives none (acceleration comes from HIGHRES_IMU, angular "
                             "acceleration from successive body rates)")
         self.controller, self.interface = controller, interface
-        if self.trim_streams and self.lockstep and "acceleration" not in getattr(controller, "telemetry_needs", ()):
-            # nothing reads the IMU from here on: one stream fewer to pack, parse and log
-            if self._run_lockstep(lambda link: link.command(511, HIGHRES_IMU, -1)) == 0:
-                self.telemetry.specific_force_frd = None  # no stale acceleration in the State
         state = self.telemetry.state(0.0)
         self.origin_enu = state.position_m
         self.t0_s = None
@@ -289,36 +657,68 @@ class Offboard:
         here = self.state()
         controller.reset(here, 0.0)
         self._hold_ref = Reference((0.0, 0.0, 0.0), yaw_rad=here.euler_rad[2])
-        self.step(self._hold_ref)
+        self._reference = None
+        ap = self._ap
+        offboard = ap.custom_mode(ap.OFFBOARD_MODE)
+        self._next_tick = None
         self.active = True
-        if self.flavour == "ardupilot":
-            if ardupilot.current_mode(self.link) != "GUIDED":
-                self._run_lockstep(ardupilot.set_mode, "GUIDED")
-        else:
-            self._run_lockstep(px4.set_mode, "OFFBOARD")
+        if self.telemetry.custom_mode == offboard:  # ArduPilot: GUIDED since take-off
+            self._allowed_modes = frozenset((offboard,))
+            self.step(self._hold_ref)
+            return
+        hold = self.telemetry.custom_mode
+        self._allowed_modes = frozenset((hold, offboard))
+        on_step, self.on_step = self.on_step, None  # proof of life, not yet the mission: not recorded
+        try:
+            self._wait_for_time(self._clock() + PRESTREAM_S)
+            self._command(f"mode {ap.OFFBOARD_MODE}", MAV_CMD_DO_SET_MODE,
+                          ap.set_mode_params(self.link, ap.OFFBOARD_MODE), confirmed=self._mode_is(ap.OFFBOARD_MODE),
+                          retry_not_now_s=3.0)
+        finally:
+            self.on_step = on_step
+        self._allowed_modes = frozenset((offboard,))
+        # The mission begins where and when the vehicle is known to fly the bridge's setpoints (it
+        # held the offboard origin since the switch): time, origin and controller start from here.
+        self.origin_enu = self.telemetry.state(0.0).position_m
+        self.t0_s = None
+        self.t0_s = self.now_s()
+        here = self.state()
+        controller.reset(here, 0.0)
+        self._hold_ref = Reference((0.0, 0.0, 0.0), yaw_rad=here.euler_rad[2])
+        self._next_tick = None
 
     def state(self) -> State:
         return self.link.telemetry.state(self.now_s(), self.origin_enu or (0.0, 0.0, 0.0))
 
     def step(self, reference: Reference) -> AttitudeTarget:
-        """One control step: read telemetry, check safety, compute, limit, send."""
+        """One control step: read telemetry, watch the vehicle, check safety, compute, limit, send."""
+        link, t = self.link, self.link.telemetry
         if not self.lockstep:
-            link, t = self.link, self.link.telemetry
             link.poll(0.0)
-            if time.monotonic() - t.last_state_wall_s > self.safety.telemetry_timeout_s:
-                raise SafetyAbort(f"no telemetry for more than {self.safety.telemetry_timeout_s:g} s")
+            stale = time.monotonic() - t.last_state_wall_s
+        else:
+            stale = (t.odometry_time_us - t.state_time_us) * 1e-6
+        allowed = self._allowed_modes
+        if allowed is not None and (t.custom_mode not in allowed or not t.base_mode & 128):
+            self._vehicle_left()
+        if stale > self.safety.telemetry_timeout_s:
+            if t.dropped_total:
+                raise SafetyAbort(f"non-finite telemetry: no valid state for {stale:.2f} s ("
+                                  + ", ".join(f"{n} {k}" for k, n in sorted(t.dropped.items()))
+                                  + " messages with non-finite or out-of-range fields dropped)")
+            raise SafetyAbort(f"no telemetry for more than {self.safety.telemetry_timeout_s:g} s")
         state = self.state()
         fence = self.safety.geofence_m
         x, y, z = state.position_m
-        if abs(x) > fence or abs(y) > fence or abs(z) > fence:
+        if not (abs(x) <= fence and abs(y) <= fence and abs(z) <= fence):  # NaN fails too
             raise SafetyAbort(f"geofence: {tuple(round(v, 2) for v in state.position_m)} m is outside the "
                               f"{fence:g} m box around the offboard origin")
         limits = self._limits()
         phi, theta, _ = state.euler_rad
         cos_tilt = math.cos(phi) * math.cos(theta)
-        if not cos_tilt > limits[3]:  # not far inside the limit: the exact rule decides
+        if not cos_tilt > limits[3]:  # not far inside the limit (or NaN): the exact rule decides
             tilt_deg = math.degrees(math.acos(max(-1.0, min(1.0, cos_tilt))))
-            if tilt_deg > self.safety.max_attitude_deg:
+            if not tilt_deg <= self.safety.max_attitude_deg:
                 raise SafetyAbort(f"loss of control: the vehicle is tilted {tilt_deg:.1f}°, beyond "
                                   f"{self.safety.max_attitude_deg:g}° (as PX4's failure detector FD_FAIL_R/P)")
         target = self.controller.position_loop(state.t_s, state, reference)
@@ -331,7 +731,7 @@ class Offboard:
         try:
             f = attitude_setpoint(target, limits[6], self.hover_thrust_norm, self.interface)
         except SetpointError as e:
-            raise SafetyAbort(f"the controller produced an invalid setpoint: {e}") from e
+            raise SafetyAbort(f"the controller produced an invalid setpoint from a valid state: {e}") from e
         self._send_attitude(f.type_mask, f.q, f.body_rates_frd, f.thrust)
         if self.lockstep:
             self._wait_step()
@@ -379,23 +779,14 @@ class Offboard:
         """Fly ``reference`` for ``duration_s`` (or until ``until(state)``); returns the last state."""
         if not self.active:
             raise RuntimeError("offboard control is not active: call start() first")
-        period = 1.0 / self.rate_hz
+        self._reference = reference  # what the stream keeps flying while a command is waited for
         end = self.now_s() + duration_s
-        next_tick = time.monotonic()
         while self.now_s() < end:
             self.step(reference)
             state = self.state()
             if until is not None and until(state):
                 return state
-            if not self.lockstep:
-                next_tick += period
-                if next_tick < time.monotonic() - period:
-                    next_tick = time.monotonic()  # fell behind by more than a period: do not burst
-                while True:  # read telemetry until the tick (poll returns early once it has read)
-                    delay = next_tick - time.monotonic()
-                    if delay <= 0:
-                        break
-                    self.link.poll(delay - 0.0015 if delay > 0.0025 else 0.0)  # sleep, then spin the last 1.5 ms
+            self._pace()
         return self.state()
 
     def fly_to(self, position_m, hold_s: float = 0.0, acceptance_radius_m: float = 0.1, yaw_rad: float = 0.0,

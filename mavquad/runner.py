@@ -74,7 +74,24 @@ def fly_mission(mission: Mission, ob: Offboard, tlog=None, progress=None, progre
                 if tlog is not None:
                     tlog.log_named_value(name, float(v), ms)
 
+    def record():
+        r = _record(rows, mission, params)
+        if internals_of is not None:
+            r.meta["internals"] = internals
+        return r
+
     ob.on_step = on_step
+    try:
+        _fly(mission, ob, controller)
+    except BaseException as e:
+        # what flew until then, for the caller's summary (a takeover or an abort keeps its record)
+        e.record = record() if rows else None
+        raise
+    return record()
+
+
+def _fly(mission: Mission, ob: Offboard, controller) -> None:
+    ob.require_telemetry(controller)  # before arming: a vehicle that cannot feed the controller is not flown
     ob.arm()
     if mission.start.mode == "takeoff":
         ob.takeoff(mission.start.altitude_m if mission.start.altitude_m is not None else 2.5)
@@ -98,10 +115,6 @@ def fly_mission(mission: Mission, ob: Offboard, tlog=None, progress=None, progre
                 ob.run(ref, min(wp.hold_s, max(0.0, end - ob.now_s())))
     ob.hold()
     ob.land()
-    record = _record(rows, mission, params)
-    if internals_of is not None:
-        record.meta["internals"] = internals
-    return record
 
 
 def _record(rows: list, mission: Mission, params) -> FlightRecord:

@@ -9,10 +9,13 @@ Differences from PX4 that matter to a thesis controller:
 * newtons map to 0..1 through MOT_THST_HOVER (PX4: MPC_THR_HOVER);
 * arming is refused for the first ~40 s after boot ("Need Position Estimate"): we retry,
   reading STATUSTEXT, within a bound;
-* targets expire after GUID_TIMEOUT (3 s): the streamer runs far faster than that.
+* targets expire after GUID_TIMEOUT (3 s): the streamer runs far faster than that;
+* it streams nothing until asked (SRx_* = 0): ``TELEMETRY_STREAMS`` is what the bridge asks
+  for with SET_MESSAGE_INTERVAL, checked against what arrives;
+* a NaN in an unused COMMAND_LONG parameter kills its SITL (floating point exception):
+  every parameter sent here is a number (``Connection.send_command`` pads with 0).
 
-Not yet exercised against a real ArduCopter from this code (the facts were measured with
-pymavlink directly); the built-in SITL emulates PX4 only.
+Flown against a real ArduCopter 4.7.0-dev SITL by ``tests/test_real_arducopter.py``.
 """
 
 from __future__ import annotations
@@ -22,23 +25,53 @@ import time
 
 from mavquad.link.connection import Connection, LinkError
 
-MODES = {"STABILIZE": 0, "GUIDED": 4, "LOITER": 5, "RTL": 6, "LAND": 9, "BRAKE": 17}
+MODES = {"STABILIZE": 0, "ACRO": 1, "ALT_HOLD": 2, "AUTO": 3, "GUIDED": 4, "LOITER": 5, "RTL": 6, "CIRCLE": 7,
+         "LAND": 9, "DRIFT": 11, "SPORT": 13, "FLIP": 14, "AUTOTUNE": 15, "POSHOLD": 16, "BRAKE": 17,
+         "THROW": 18, "SMART_RTL": 21, "GUIDED_NOGPS": 20}
+OFFBOARD_MODE = "GUIDED"
+HOLD_MODE = "BRAKE"  # holds position with no pilot input (LOITER would follow the throttle stick)
+LAND_MODE = "LAND"
+TAKEOFF_MODES = ("GUIDED",)
+#: message id -> rate [Hz] the bridge asks for: the state (ATTITUDE_QUATERNION,
+#: LOCAL_POSITION_NED), home and height above home, landed state, motor outputs, the
+#: autopilot's own thrust (hover measurement). HIGHRES_IMU (105) only when a controller needs
+#: the acceleration (``EXTRA_STREAMS``).
+TELEMETRY_STREAMS = {31: 100.0, 32: 100.0, 242: 1.0, 33: 10.0, 245: 5.0, 36: 10.0, 83: 10.0, 1: 2.0}
+EXTRA_STREAMS = {"acceleration": {105: 100.0}}
+#: what the bridge cannot fly without: it waits for these, and names any that never come
+REQUIRED_STREAMS = {31: "ATTITUDE_QUATERNION", 32: "LOCAL_POSITION_NED"}
 GUID_OPTIONS_THRUST_AS_THRUST = 8
 MAV_CMD_DO_SET_MODE = 176
 MAV_CMD_COMPONENT_ARM_DISARM = 400
 MAV_CMD_NAV_TAKEOFF = 22
 
 
+_NAMES = {n: name for name, n in MODES.items()}
+
+
+def custom_mode(name: str) -> int:
+    return MODES[name]
+
+
+def mode_name(custom: int) -> str:
+    return _NAMES.get(custom, f"mode {custom}")
+
+
 def current_mode(link: Connection) -> str:
-    for name, n in MODES.items():
-        if link.telemetry.custom_mode == n:
-            return name
-    return f"mode {link.telemetry.custom_mode}"
+    return mode_name(link.telemetry.custom_mode)
+
+
+def set_mode_params(link: Connection, name: str) -> tuple:
+    return (1, MODES[name])  # MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, ArduCopter's mode number
+
+
+def takeoff_params(link: Connection, altitude_m: float) -> tuple:
+    return (0.0,) * 6 + (altitude_m,)  # GUIDED take-off: param7 is the height above home
 
 
 def set_mode(link: Connection, name: str, timeout_s: float = 3.0) -> None:
     number = MODES[name]
-    link.require(MAV_CMD_DO_SET_MODE, 1, number, what=f"mode {name}")
+    link.require(MAV_CMD_DO_SET_MODE, *set_mode_params(link, name), what=f"mode {name}")
     link.wait_for(lambda: link.telemetry.custom_mode == number, timeout_s, f"the heartbeat to show {name}")
 
 
@@ -78,10 +111,10 @@ def arm(link: Connection, timeout_s: float = 90.0, clock=time.monotonic) -> None
 
 def takeoff(link: Connection, altitude_m: float, timeout_s: float = 60.0) -> None:
     set_mode(link, "GUIDED")
-    link.require(MAV_CMD_NAV_TAKEOFF, *([math.nan] * 6), altitude_m, what="takeoff")
+    link.require(MAV_CMD_NAV_TAKEOFF, *takeoff_params(link, altitude_m), what="takeoff")
     t = link.telemetry
-    link.wait_for(lambda: t.position_ned is not None and -t.position_ned[2] > altitude_m - 0.3, timeout_s,
-                  f"the takeoff to {altitude_m:g} m")
+    link.wait_for(lambda: (t.height_above_home_m() or 0.0) > altitude_m - 0.3, timeout_s,
+                  f"the takeoff to {altitude_m:g} m above home")
 
 
 def land(link: Connection, timeout_s: float = 90.0, wait_disarm: bool = True) -> None:

@@ -3,9 +3,18 @@
 ``Connection(url)`` opens what pymavlink opens (``udpin:0.0.0.0:14540``, ``udpout:…``,
 ``tcp:host:port``, ``/dev/ttyACM0,921600``); ``Connection(transport=…)`` speaks through an
 object with ``send(bytes)`` / ``recv() -> bytes`` (the embedded SITL's loopback link). It
-heartbeats as an onboard computer, keeps :class:`VehicleTelemetry` up to date, logs every
-packet both ways to a tlog when given a writer, and runs commands with PX4/MAVSDK's
-retry rule (0.5 s timeout, 3 retries) and a clear error naming what the autopilot said.
+heartbeats as MAVSDK does (MAV_TYPE_GCS: PX4 sends STATUSTEXT only to links where it saw a GCS
+heartbeat, so only then does the user learn why the autopilot refused something), keeps
+:class:`VehicleTelemetry` up to date, logs every packet both ways to a tlog when given a
+writer, and runs commands with PX4/MAVSDK's retry rule (0.5 s timeout, 3 retries) and a clear
+error naming what the autopilot said.
+
+A link that dies — a TCP peer gone (EOF), a serial device unplugged, no vehicle HEARTBEAT for
+``heartbeat_timeout_s`` — raises :class:`LinkLost` from :meth:`Connection.poll` at once,
+instead of reading a closed socket in a tight loop.
+
+Unused COMMAND_LONG parameters are sent as 0: a NaN there kills ArduPilot's SITL (floating
+point exception); callers pass NaN explicitly only where PX4 documents it as "unchanged".
 """
 
 from __future__ import annotations
@@ -20,8 +29,9 @@ from mavquad.link.messages import stamp
 from mavquad.link.param_encoding import int32_to_wire
 from mavquad.link.telemetry import VehicleTelemetry
 
-MAV_TYPE_ONBOARD_CONTROLLER = 18
+MAV_TYPE_GCS = 6
 MAV_AUTOPILOT_INVALID = 8
+MAV_STATE_ACTIVE = 4
 MAV_COMP_ID_ONBOARD_COMPUTER = 191
 
 RESULT_NAMES = {0: "ACCEPTED", 1: "TEMPORARILY_REJECTED", 2: "DENIED", 3: "UNSUPPORTED", 4: "FAILED",
@@ -32,16 +42,23 @@ class LinkError(RuntimeError):
     """The vehicle did not do what was asked; the message says what it said."""
 
 
+class LinkLost(LinkError):
+    """The link itself is gone (peer closed, device removed, heartbeats stopped)."""
+
+
 class Connection:
     def __init__(self, url: Optional[str] = None, *, transport=None, source_system: int = 245,
                  source_component: int = MAV_COMP_ID_ONBOARD_COMPUTER, tlog=None,
-                 clock: Callable[[], float] = time.monotonic) -> None:
+                 clock: Callable[[], float] = time.monotonic, heartbeat_timeout_s: Optional[float] = 3.0) -> None:
         if (url is None) == (transport is None):
             raise ValueError("give a connection URL or a transport, not both")
         self.url = url or "loopback"
         self.clock = clock
         self.tlog = tlog
         self.telemetry = VehicleTelemetry()
+        #: No vehicle HEARTBEAT for this long (once one came) is a lost link; None: never (lockstep,
+        #: where the vehicle's clock only moves when stepped and the stepping has its own bound).
+        self.heartbeat_timeout_s = heartbeat_timeout_s
         self._transport = transport
         # An in-process transport that takes message objects (mavquad.link.messages): no bytes.
         self._messages = bool(getattr(transport, "messages", False))
@@ -66,9 +83,17 @@ class Connection:
                 raise LinkError(f"cannot open {url!r}: {e}") from e
             self.mav = self._master.mav
             self.mav.set_send_callback(self._on_send)
+            # pymavlink prints "EOF on TCP socket" and tries to reconnect, returning nothing, so a
+            # reader of a closed TCP link spins forever: make the end of the link an error instead.
+            if hasattr(self._master, "handle_eof"):
+                self._master.handle_eof = self._peer_closed
+                self._master.handle_disconnect = self._peer_closed
         self._next_heartbeat = -math.inf
 
     # ------------------------------------------------------------------ bytes
+    def _peer_closed(self) -> None:
+        raise LinkLost(f"the link to the vehicle was closed ({self.url}: the other end went away)")
+
     def write(self, buf: bytes) -> None:  # the loopback MAVLink object writes here
         self._transport.send(buf)
         if self.tlog is not None:
@@ -87,7 +112,12 @@ class Connection:
     def _receive_batch(self):
         """What has arrived, as a sequence of messages (empty if nothing)."""
         if self._master is not None:
-            msg = self._master.recv_msg()
+            try:
+                msg = self._master.recv_msg()
+            except LinkLost:
+                raise
+            except OSError as e:  # a serial device unplugged, a socket error (pyserial's errors are OSErrors)
+                raise LinkLost(f"the link to the vehicle failed ({self.url}): {e}") from e
             return () if msg is None else (msg,)
         if self._messages:
             return self._transport.recv_messages()
@@ -123,6 +153,10 @@ class Connection:
                 if out:
                     return out
                 now = clock()
+                if (self.heartbeat_timeout_s is not None and telemetry.heartbeats
+                        and now - telemetry.last_heartbeat_wall_s > self.heartbeat_timeout_s):
+                    raise LinkLost(f"no HEARTBEAT from the vehicle for {now - telemetry.last_heartbeat_wall_s:.1f} s "
+                                   f"on {self.url}: the link is lost")
                 if now >= deadline:
                     return out
                 self.heartbeat_if_due(now)  # while waiting: the vehicle's link timeout counts on it
@@ -146,7 +180,7 @@ class Connection:
         if now >= self._next_heartbeat:
             self._next_heartbeat = now + 1.0
             if self._master is None or self._can_send():
-                self.send(self.mav.heartbeat_encode(MAV_TYPE_ONBOARD_CONTROLLER, MAV_AUTOPILOT_INVALID, 0, 0, 0))
+                self.send(self.mav.heartbeat_encode(MAV_TYPE_GCS, MAV_AUTOPILOT_INVALID, 0, 0, MAV_STATE_ACTIVE))
 
     def _can_send(self) -> bool:
         # a udpin connection knows no peer before the vehicle spoke
@@ -169,20 +203,21 @@ class Connection:
         self.wait_for(lambda: self.telemetry.heartbeats > 0, timeout_s, f"a vehicle HEARTBEAT on {self.url}")
         return self.telemetry
 
-    def _last_words(self) -> str:
-        texts = [t for _, t in self.telemetry.statustexts[-3:]]
+    def _last_words(self, since: int = 0) -> str:
+        texts = [t for _, t in self.telemetry.statustexts[max(since, len(self.telemetry.statustexts) - 3):]]
         return f" (vehicle said: {' | '.join(texts)})" if texts else ""
+
+    last_words = _last_words
 
     # ------------------------------------------------------------------ commands
     def command(self, command: int, *params: float, timeout_s: float = 0.5, retries: int = 3,
                 accept_in_progress: bool = False) -> int:
-        """COMMAND_LONG with retries; returns the MAV_RESULT. Raises LinkError on no answer."""
-        p = [float(v) for v in params] + [math.nan] * (7 - len(params))
+        """COMMAND_LONG with retries; returns the MAV_RESULT. Raises LinkError on no answer.
+        Parameters not given are 0 (see the module docstring: never NaN unless asked for)."""
         t = self.telemetry
-        target = t.system_id if t.system_id is not None else 1
         for attempt in range(retries + 1):
             t.acks.pop(command, None)
-            self.send(self.mav.command_long_encode(target, 1, command, attempt, *p))
+            self.send_command(command, *params, confirmation=attempt)
             try:
                 self.wait_for(lambda: command in t.acks, timeout_s, f"COMMAND_ACK of command {command}")
             except LinkError:
@@ -194,6 +229,15 @@ class Connection:
                 result = t.acks[command][0]
             return result
         raise LinkError(f"no COMMAND_ACK for command {command} after {retries + 1} tries{self._last_words()}")
+
+    def send_command(self, command: int, *params: float, confirmation: int = 0) -> None:
+        """One COMMAND_LONG, not waited for (the answer lands in ``telemetry.acks``)."""
+        if len(params) > 7:
+            raise ValueError("COMMAND_LONG has 7 parameters")
+        p = [float(v) for v in params] + [0.0] * (7 - len(params))
+        t = self.telemetry
+        target = t.system_id if t.system_id is not None else 1
+        self.send(self.mav.command_long_encode(target, 1, command, confirmation, *p))
 
     def param_get(self, name: str, timeout_s: float = 1.0, retries: int = 2) -> float:
         """PARAM_REQUEST_READ by name; LinkError if the autopilot does not answer."""

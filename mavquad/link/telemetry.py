@@ -4,10 +4,17 @@
 (LOCAL_NED, body FRD); ``state()`` gives the controllers' ``State`` in the thesis frame
 (ENU / FLU) through ``mavquad.frames``, with the linear acceleration from HIGHRES_IMU's
 specific force when the vehicle sends it.
+
+Bad telemetry is named as such, here, once: a message whose fields are non-finite or out of
+physical range (``_BOUNDS``) is dropped and counted in ``dropped`` (by message type), never
+half-applied; the bridge then sees a state that stops updating and says "non-finite telemetry".
+ODOMETRY is read per its frame_id / child_frame_id (MAVLink's MAV_FRAME): pose in LOCAL_NED,
+velocity in LOCAL_NED (PX4 v1.15) or BODY_FRD; any other frame pair is ignored with one warning.
 """
 
 from __future__ import annotations
 
+import logging
 import math
 from dataclasses import dataclass, field
 from typing import Optional
@@ -26,6 +33,22 @@ ANGULAR_ACCEL_CUTOFF_HZ = 30.0
 _ANGULAR_ACCEL_TAU_S = 1.0 / (2.0 * math.pi * ANGULAR_ACCEL_CUTOFF_HZ)
 MAV_AUTOPILOT_PX4 = 12
 MAV_AUTOPILOT_ARDUPILOTMEGA = 3
+MAV_FRAME_LOCAL_NED = 1
+MAV_FRAME_BODY_FRD = 12
+
+log = logging.getLogger("mavquad.telemetry")
+
+#: Plausibility bounds of what a multirotor's autopilot reports; beyond them a field is corrupt.
+POSITION_BOUND_M = 1e6
+VELOCITY_BOUND_M_S = 1e3
+RATE_BOUND_RAD_S = 100.0  # PX4's and ArduPilot's gyros saturate near 35 rad/s (2000 deg/s)
+ACCEL_BOUND_M_S2 = 2e3
+
+
+def _finite(*values) -> bool:
+    # one subtraction for the lot: any NaN or inf makes the sum's difference with itself NaN
+    s = sum(values)
+    return s - s == 0.0
 
 
 @dataclass
@@ -41,6 +64,7 @@ class VehicleTelemetry:
     landed_state: int = 0
     time_boot_ms: int = 0
     odometry_time_us: int = 0  # lockstep: the step's last message is ODOMETRY at the new time
+    state_time_us: int = 0  # the vehicle time of the last ODOMETRY that was valid
     position_ned: Optional[tuple] = None
     velocity_ned: Optional[tuple] = None
     q_ned_frd: Optional[tuple] = None
@@ -52,6 +76,14 @@ class VehicleTelemetry:
     _state_cache: Optional[tuple] = None
     _rates_t_s: Optional[float] = None
     home: Optional[tuple] = None  # (lat_deg, lon_deg, alt_m)
+    home_count: int = 0  # HOME_POSITION messages taken (a fresh one after arming: PX4 resets home then)
+    home_local_ned: Optional[tuple] = None  # HOME_POSITION x, y, z: home in the local frame [m]
+    relative_alt_m: Optional[float] = None  # GLOBAL_POSITION_INT.relative_alt: height above home
+    relative_alt_wall_s: float = -math.inf
+    attitude_target_thrust: Optional[float] = None  # ATTITUDE_TARGET.thrust: what the autopilot commands
+    attitude_target_samples: int = 0
+    dropped: dict = field(default_factory=dict)  # message type -> messages dropped as non-finite/out of range
+    _warned_frames: set = field(default_factory=set)
     statustexts: list = field(default_factory=list)
     acks: dict = field(default_factory=dict)  # command -> (result, time)
     params: dict = field(default_factory=dict)  # name -> (wire value, MAV_PARAM_TYPE) from PARAM_VALUE
@@ -84,31 +116,61 @@ class VehicleTelemetry:
         if handler is not None:
             handler(self, msg, wall_s)
 
+    def _drop(self, mtype: str) -> None:
+        self.dropped[mtype] = self.dropped.get(mtype, 0) + 1
+
+    @property
+    def dropped_total(self) -> int:
+        return sum(self.dropped.values())
+
     def _odometry(self, msg, wall_s):
-        if msg.frame_id != 1 or msg.child_frame_id != 12:  # LOCAL_NED pose, BODY_FRD twist (as PX4)
+        child = msg.child_frame_id
+        if msg.frame_id != MAV_FRAME_LOCAL_NED or child not in (MAV_FRAME_LOCAL_NED, MAV_FRAME_BODY_FRD):
+            pair = (msg.frame_id, child)
+            if pair not in self._warned_frames:
+                self._warned_frames.add(pair)
+                log.warning("ignoring ODOMETRY with frame_id %d, child_frame_id %d (read: LOCAL_NED pose with "
+                            "LOCAL_NED or BODY_FRD velocity)", *pair)
+            return
+        # lockstep: the step's last message is ODOMETRY at the new time, usable or not
+        self.odometry_time_us = msg.time_usec
+        self.time_boot_ms = msg.time_usec // 1000
+        x, y, z, vx, vy, vz = msg.x, msg.y, msg.z, msg.vx, msg.vy, msg.vz
+        p, q_, r = msg.rollspeed, msg.pitchspeed, msg.yawspeed
+        if not (_finite(x, y, z, vx, vy, vz, p, q_, r) and abs(x) + abs(y) + abs(z) < POSITION_BOUND_M
+                and abs(vx) + abs(vy) + abs(vz) < VELOCITY_BOUND_M_S and abs(p) + abs(q_) + abs(r) < RATE_BOUND_RAD_S):
+            self._drop("ODOMETRY")
             return
         q = quaternion_normalize(*msg.q)
         if q is None:
+            self._drop("ODOMETRY")
             return
-        self.position_ned = (msg.x, msg.y, msg.z)
+        self.position_ned = (x, y, z)
         self.q_ned_frd = q
-        self.velocity_ned = quaternion_rotate(*q, msg.vx, msg.vy, msg.vz)
-        self._new_rates((msg.rollspeed, msg.pitchspeed, msg.yawspeed), msg.time_usec * 1e-6)
-        self.time_boot_ms = msg.time_usec // 1000
-        self.odometry_time_us = msg.time_usec
+        self.velocity_ned = (vx, vy, vz) if child == MAV_FRAME_LOCAL_NED else quaternion_rotate(*q, vx, vy, vz)
+        self._new_rates((p, q_, r), msg.time_usec * 1e-6)
+        self.state_time_us = msg.time_usec
         self.last_state_wall_s = wall_s
 
     def _local_position(self, msg, wall_s):
+        if not (_finite(msg.x, msg.y, msg.z, msg.vx, msg.vy, msg.vz)
+                and abs(msg.x) + abs(msg.y) + abs(msg.z) < POSITION_BOUND_M
+                and abs(msg.vx) + abs(msg.vy) + abs(msg.vz) < VELOCITY_BOUND_M_S):
+            self._drop("LOCAL_POSITION_NED")
+            return
         self.position_ned = (msg.x, msg.y, msg.z)
         self.velocity_ned = (msg.vx, msg.vy, msg.vz)
         self.time_boot_ms = msg.time_boot_ms
         self.last_state_wall_s = wall_s
 
     def _attitude_quaternion(self, msg, wall_s):
+        p, q_, r = msg.rollspeed, msg.pitchspeed, msg.yawspeed
         q = quaternion_normalize(msg.q1, msg.q2, msg.q3, msg.q4)
-        if q is not None:
-            self.q_ned_frd = q
-            self._new_rates((msg.rollspeed, msg.pitchspeed, msg.yawspeed), msg.time_boot_ms * 1e-3)
+        if q is None or not (_finite(p, q_, r) and abs(p) + abs(q_) + abs(r) < RATE_BOUND_RAD_S):
+            self._drop("ATTITUDE_QUATERNION")
+            return
+        self.q_ned_frd = q
+        self._new_rates((p, q_, r), msg.time_boot_ms * 1e-3)
 
     def _new_rates(self, rates: tuple, t_s: float) -> None:
         """Body rates at the vehicle's time ``t_s``; updates the angular-acceleration estimate."""
@@ -129,7 +191,11 @@ class VehicleTelemetry:
         self.angular_accel_frd = (a0 + alpha * (r0 - a0), a1 + alpha * (r1 - a1), a2 + alpha * (r2 - a2))
 
     def _highres_imu(self, msg, wall_s):
-        self.specific_force_frd = (msg.xacc, msg.yacc, msg.zacc)
+        ax, ay, az = msg.xacc, msg.yacc, msg.zacc
+        if not (_finite(ax, ay, az) and abs(ax) + abs(ay) + abs(az) < ACCEL_BOUND_M_S2):
+            self._drop("HIGHRES_IMU")
+            return
+        self.specific_force_frd = (ax, ay, az)
 
     def _servo_output_raw(self, msg, wall_s):
         if msg.port == 0:  # outputs 1-8: the motors of a quadrotor
@@ -139,7 +205,21 @@ class VehicleTelemetry:
         self.landed_state = msg.landed_state
 
     def _home(self, msg, wall_s):
+        if not (_finite(msg.x, msg.y, msg.z) and abs(msg.x) + abs(msg.y) + abs(msg.z) < POSITION_BOUND_M):
+            self._drop("HOME_POSITION")
+            return
         self.home = (msg.latitude * 1e-7, msg.longitude * 1e-7, msg.altitude * 1e-3)
+        self.home_local_ned = (msg.x, msg.y, msg.z)
+        self.home_count += 1
+
+    def _global_position(self, msg, wall_s):
+        self.relative_alt_m = msg.relative_alt * 1e-3
+        self.relative_alt_wall_s = wall_s
+
+    def _attitude_target(self, msg, wall_s):
+        if _finite(msg.thrust) and 0.0 <= msg.thrust <= 1.0:
+            self.attitude_target_thrust = msg.thrust
+            self.attitude_target_samples += 1
 
     def _statustext(self, msg, wall_s):
         self.statustexts.append((msg.severity, msg.text))
@@ -159,6 +239,15 @@ class VehicleTelemetry:
         if self.autopilot == MAV_AUTOPILOT_PX4 and ptype == 6:  # MAV_PARAM_TYPE_INT32
             return float(wire_to_int32(wire))
         return float(wire)
+
+    def height_above_home_m(self) -> Optional[float]:
+        """Height above home, as the autopilot's take-off counts it: the local position against
+        HOME_POSITION's local z (PX4's local origin is not home: HOME_POSITION.z is about +1.2 m
+        on SIH), else GLOBAL_POSITION_INT.relative_alt; None before either is known."""
+        pos, home = self.position_ned, self.home_local_ned
+        if pos is not None and home is not None:
+            return home[2] - pos[2]
+        return self.relative_alt_m
 
     @property
     def has_state(self) -> bool:
@@ -220,6 +309,8 @@ _DECODERS = {
     "EXTENDED_SYS_STATE": VehicleTelemetry._extended_sys_state,
     "SERVO_OUTPUT_RAW": VehicleTelemetry._servo_output_raw,
     "HOME_POSITION": VehicleTelemetry._home,
+    "GLOBAL_POSITION_INT": VehicleTelemetry._global_position,
+    "ATTITUDE_TARGET": VehicleTelemetry._attitude_target,
     "STATUSTEXT": VehicleTelemetry._statustext,
     "COMMAND_ACK": VehicleTelemetry._ack,
     "PARAM_VALUE": VehicleTelemetry._param_value,
