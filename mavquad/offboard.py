@@ -187,6 +187,8 @@ class Offboard:
         t = self.link.wait_vehicle(timeout_s)
         if t.autopilot == 12:
             self.flavour = "px4"
+            if not self.lockstep:
+                self._request_streams(px4.TELEMETRY_STREAMS)
         elif t.autopilot == 3:
             self.flavour = "ardupilot"
             ardupilot.check_thrust_semantics(self.link, self.allow_param_change)
@@ -433,9 +435,9 @@ class Offboard:
         """Before arming: ask for what ``controller.telemetry_needs`` adds to the basic state, and
         refuse (LinkError, nothing armed) if the vehicle does not give it."""
         needs = set(getattr(controller, "telemetry_needs", ())) - {"position", "velocity", "attitude", "body_rates"}
-        if self.flavour == "ardupilot":
+        if not self.lockstep:
             for need in sorted(needs):
-                self._request_streams(ardupilot.EXTRA_STREAMS.get(need, {}))
+                self._request_streams(self._ap.EXTRA_STREAMS.get(need, {}))
         if self.trim_streams and self.lockstep and "acceleration" not in needs:
             # nothing reads the IMU from here on: one stream fewer to pack, parse and log
             if self._run_lockstep(lambda link: link.command(MAV_CMD_SET_MESSAGE_INTERVAL, HIGHRES_IMU, -1)) == 0:
@@ -469,7 +471,7 @@ class Offboard:
         reasons: list = []
 
         def refused(result, reason):
-            text = reason or " (the autopilot gave no reason)"
+            text = reason or f" (no STATUSTEXT; the vehicle reports: {self.telemetry.readiness()})"
             if not reasons or reasons[-1] != text:
                 reasons.append(text)
                 log.warning("the autopilot refuses to arm yet (%s)%s; waiting up to %g s for it to be ready",

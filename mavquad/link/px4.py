@@ -37,6 +37,11 @@ OFFBOARD_MODE = "OFFBOARD"
 HOLD_MODE = "HOLD"
 LAND_MODE = "LAND"
 TAKEOFF_MODES = ("TAKEOFF", "HOLD")  # AUTO.TAKEOFF, then PX4 switches to Hold by itself
+#: message id -> rate [Hz] asked for on a real (wall-clock) link: PX4's onboard stream set gives
+#: ODOMETRY at 30 Hz and ATTITUDE_QUATERNION at 50; asked for 250 Hz, v1.15.2 SIH sent ODOMETRY at
+#: 124 Hz (its estimator's output rate) and ATTITUDE_QUATERNION at 247 Hz (measured).
+TELEMETRY_STREAMS = {331: 250.0, 31: 250.0}
+EXTRA_STREAMS: dict = {}  # HIGHRES_IMU is in the onboard set (50 Hz)
 
 
 def custom_mode(name: str) -> int:

@@ -82,6 +82,7 @@ class VehicleTelemetry:
     relative_alt_wall_s: float = -math.inf
     attitude_target_thrust: Optional[float] = None  # ATTITUDE_TARGET.thrust: what the autopilot commands
     attitude_target_samples: int = 0
+    estimator_flags: Optional[int] = None  # ESTIMATOR_STATUS.flags (ESTIMATOR_STATUS_FLAGS)
     dropped: dict = field(default_factory=dict)  # message type -> messages dropped as non-finite/out of range
     _warned_frames: set = field(default_factory=set)
     statustexts: list = field(default_factory=list)
@@ -216,6 +217,20 @@ class VehicleTelemetry:
         self.relative_alt_m = msg.relative_alt * 1e-3
         self.relative_alt_wall_s = wall_s
 
+    def _estimator_status(self, msg, wall_s):
+        self.estimator_flags = msg.flags
+
+    def readiness(self) -> str:
+        """What the vehicle's own status messages say about its readiness, for a user waiting on an
+        autopilot that refuses to arm without a STATUSTEXT (PX4 sends its reasons as EVENTs)."""
+        parts = [f"system status {_SYSTEM_STATUS.get(self.system_status, self.system_status)}"]
+        if self.estimator_flags is not None:
+            missing = [name for bit, name in _ESTIMATOR_NEEDS if not self.estimator_flags & bit]
+            parts.append("estimator lacks " + ", ".join(missing) if missing else "estimator has position and attitude")
+        if self.home is None:
+            parts.append("no home position yet")
+        return "; ".join(parts)
+
     def _attitude_target(self, msg, wall_s):
         if _finite(msg.thrust) and 0.0 <= msg.thrust <= 1.0:
             self.attitude_target_thrust = msg.thrust
@@ -301,7 +316,14 @@ class VehicleTelemetry:
         return out
 
 
+_SYSTEM_STATUS = {0: "UNINIT", 1: "BOOT", 2: "CALIBRATING", 3: "STANDBY", 4: "ACTIVE", 5: "CRITICAL",
+                  6: "EMERGENCY", 7: "POWEROFF", 8: "FLIGHT_TERMINATION"}
+#: ESTIMATOR_STATUS_FLAGS an offboard position controller needs
+_ESTIMATOR_NEEDS = ((1, "attitude"), (2, "horizontal velocity"), (4, "vertical velocity"),
+                    (8, "relative horizontal position"), (32, "absolute vertical position"))
+
 _DECODERS = {
+    "ESTIMATOR_STATUS": VehicleTelemetry._estimator_status,
     "ODOMETRY": VehicleTelemetry._odometry,
     "LOCAL_POSITION_NED": VehicleTelemetry._local_position,
     "ATTITUDE_QUATERNION": VehicleTelemetry._attitude_quaternion,
