@@ -319,6 +319,7 @@ def _link_summary(ob, record) -> dict:
     if ob is not None:
         t = ob.link.telemetry
         out["dropped_telemetry"] = dict(t.dropped)
+        out["stream_rates_hz"] = dict(ob.stream_rates_hz)
         quality = getattr(ob.link, "quality", None)
         if quality is not None and hasattr(quality, "summary"):
             out.update(quality.summary())

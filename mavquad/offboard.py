@@ -156,6 +156,9 @@ class Offboard:
         self.hand_back_result: Optional[dict] = None
         self._hold_ref = None
         self._next_tick = None
+        #: message id -> rate [Hz] asked for, and what arrived (``check_streams``)
+        self.requested_streams: dict = {}
+        self.stream_rates_hz: dict = {}
         self._last_state_time_ms = None
 
     # ------------------------------------------------------------------ lifecycle
@@ -213,6 +216,7 @@ class Offboard:
             self.hover_thrust_source = f"parameter {name}"
 
     def _request_streams(self, streams: dict) -> None:
+        self.requested_streams.update(streams)
         for msg_id, rate_hz in streams.items():
             result = self._run_lockstep(lambda link: link.command(MAV_CMD_SET_MESSAGE_INTERVAL, msg_id, 1e6 / rate_hz))
             if result != 0:
@@ -443,6 +447,8 @@ class Offboard:
             if self._run_lockstep(lambda link: link.command(MAV_CMD_SET_MESSAGE_INTERVAL, HIGHRES_IMU, -1)) == 0:
                 self.telemetry.specific_force_frd = None  # no stale acceleration in the State
         name = getattr(controller, "name", controller)
+        if self.requested_streams and not self.lockstep:
+            self.check_streams()
         try:
             self._wait(lambda: not (needs - self.telemetry.available()), timeout_s, "the controller's telemetry")
         except LinkError:
@@ -450,6 +456,26 @@ class Offboard:
             raise LinkError(f"controller {name!r} needs {', '.join(sorted(missing))} but the vehicle's telemetry "
                             "gives none (acceleration comes from HIGHRES_IMU, angular acceleration from successive "
                             "body rates); nothing was armed") from None
+
+    def check_streams(self, window_s: float = 1.0) -> dict:
+        """What arrives of the streams asked for, over ``window_s``: name -> rate [Hz] (kept in
+        ``stream_rates_hz``); a stream below 40 % of its asked rate is warned about."""
+        from pymavlink.dialects.v20 import common as mavlink
+
+        counts = self.telemetry.counts
+        names = {i: mavlink.mavlink_map[i].msgname for i in self.requested_streams if i in mavlink.mavlink_map}
+        before = {n: counts.get(n, 0) for n in names.values()}
+        start = self._clock()
+        self._wait_for_time(start + window_s)
+        span = self._clock() - start
+        for msg_id, name in names.items():
+            rate = (counts.get(name, 0) - before[name]) / span
+            self.stream_rates_hz[name] = round(rate, 1)
+            asked = self.requested_streams[msg_id]
+            if rate < 0.4 * asked:  # PX4 sends ODOMETRY at its estimator rate (~124 Hz) when asked for 250
+                log.warning("%s arrives at %.1f Hz (asked for %g Hz)", name, rate, asked)
+        log.info("telemetry rates: %s", self.stream_rates_hz)
+        return self.stream_rates_hz
 
     def wait_ready(self) -> None:
         """Wait (``ready_timeout_s``) for the state, home and — ArduPilot — the streams it was asked for."""

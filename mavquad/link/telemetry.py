@@ -83,6 +83,7 @@ class VehicleTelemetry:
     attitude_target_thrust: Optional[float] = None  # ATTITUDE_TARGET.thrust: what the autopilot commands
     attitude_target_samples: int = 0
     estimator_flags: Optional[int] = None  # ESTIMATOR_STATUS.flags (ESTIMATOR_STATUS_FLAGS)
+    counts: dict = field(default_factory=dict)  # message type -> messages received from the vehicle
     dropped: dict = field(default_factory=dict)  # message type -> messages dropped as non-finite/out of range
     _warned_frames: set = field(default_factory=set)
     statustexts: list = field(default_factory=list)
@@ -113,6 +114,8 @@ class VehicleTelemetry:
             return
         if self.system_id is not None and msg.get_srcSystem() != self.system_id:
             return
+        counts = self.counts
+        counts[mtype] = counts.get(mtype, 0) + 1
         handler = _DECODERS.get(mtype)
         if handler is not None:
             handler(self, msg, wall_s)
