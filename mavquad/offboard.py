@@ -75,6 +75,8 @@ MAV_LANDED_STATE_ON_GROUND = 1
 PRESTREAM_S = 0.3
 #: How long the autopilot's own thrust is watched in Hold after take-off to measure the hover thrust.
 HOVER_MEASURE_S = 2.0
+HOVER_SETTLE_S = 5.0  # waited for at most, after the take-off, for the vehicle to hover still
+HOVER_STILL_M_S = 0.05  # |vz| below this (and the horizontal speed below twice it): hovering still
 _COMMAND_RETRY_S = 0.5  # PX4 / MAVSDK: an ACK not in 0.5 s is re-sent
 _COMMAND_RETRIES = 3
 _REJECTED_RETRY_S = 1.0  # a "not now" (TEMPORARILY_REJECTED, FAILED) is asked again after this
@@ -547,20 +549,23 @@ class Offboard:
         samples: list = []
         seen = [t.attitude_target_samples]
 
-        def collect() -> bool:
-            if t.attitude_target_samples != seen[0]:
-                seen[0] = t.attitude_target_samples
-                v = t.velocity_ned
-                q = t.q_ned_frd
-                if v is not None and q is not None and abs(v[2]) < 0.15 and abs(v[0]) + abs(v[1]) < 0.3:
-                    w, x, y, z = q
-                    cos_tilt = 1.0 - 2.0 * (x * x + y * y)
-                    samples.append(t.attitude_target_thrust * cos_tilt)
-            return False
+        def still() -> bool:  # the thrust of a vehicle still settling after the climb is not its hover thrust
+            v = t.velocity_ned
+            return v is not None and abs(v[2]) < HOVER_STILL_M_S and abs(v[0]) + abs(v[1]) < 2 * HOVER_STILL_M_S
 
+        try:
+            self._wait(still, HOVER_SETTLE_S, "the vehicle to hover still")
+        except LinkError:
+            log.warning("the vehicle did not settle within %g s after take-off: measuring the hover thrust anyway",
+                        HOVER_SETTLE_S)
         end = self._clock() + duration_s
         while self._clock() < end:
-            collect()
+            if t.attitude_target_samples != seen[0]:
+                seen[0] = t.attitude_target_samples
+                q = t.q_ned_frd
+                if q is not None and still():
+                    w, x, y, z = q
+                    samples.append(t.attitude_target_thrust * (1.0 - 2.0 * (x * x + y * y)))  # x cos(tilt)
             self._tick()
         restore = -1 if self.trim_streams and self.lockstep else 0
         self._run_lockstep(lambda link: link.command(MAV_CMD_SET_MESSAGE_INTERVAL, ATTITUDE_TARGET, restore))
