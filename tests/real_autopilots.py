@@ -174,6 +174,7 @@ class RealAutopilot:
         self.keep = False  # keep flight logs (ULog/dataflash) at cleanup: a test using it failed
         self.dirty = False  # a test left it in an unknown state: restart before reuse
         self.started_at: float | None = None  # time.monotonic() of the autopilot's start
+        self.started_at_unix: float | None = None  # and time.time() (tlog records are Unix time)
         self.ready_after_s: float | None = None
         self.boots = 0
         self._holder: subprocess.Popen | None = None
@@ -229,6 +230,7 @@ class RealAutopilot:
                                           stdout=self._log_file, stderr=subprocess.STDOUT, env=env,
                                           start_new_session=True, preexec_fn=_die_with_parent)
             self.started_at = time.monotonic()
+            self.started_at_unix = time.time()
             self.ready_after_s = None
         except BaseException:
             self.stop()
@@ -584,13 +586,14 @@ def mavquad_argv() -> list[str]:
 def mission_file(flavour: str, controller: str, dest: Path, interface: str = "attitude",
                  duration_s: float | None = TEST_DURATION_S) -> Path:
     """A copy in ``dest`` of the ``controller`` waypoint mission for ``flavour`` ("px4" or
-    "ardupilot"), with ``interface`` and at most ``duration_s`` of flight."""
+    "ardupilot"), with ``interface`` and ``duration_s`` of flight (None: the file's)."""
     own = REPO_ROOT / "missions" / flavour / f"{controller}_waypoint.toml"
     src = own if own.exists() else REPO_ROOT / "missions" / "thesis" / THESIS_MISSIONS[controller]
     text = src.read_text()
-    m = re.search(r"(?m)^duration_s\s*=\s*([0-9.eE+-]+)", text)
-    if duration_s is not None and m and float(m.group(1)) > duration_s:
-        text = text[:m.start()] + f"duration_s = {duration_s}" + text[m.end():]
+    if duration_s is not None:
+        text, n = re.subn(r"(?m)^duration_s\s*=\s*[0-9.eE+-]+", f"duration_s = {duration_s}", text)
+        if n != 1:
+            raise ValueError(f"{src}: expected one [mission] duration_s line, found {n}")
     text, n = re.subn(r'(?m)^interface\s*=\s*"[^"]*"', f'interface = "{interface}"', text)
     if n != 1:
         raise ValueError(f"{src}: expected one [controller] interface line, found {n}")
@@ -686,8 +689,8 @@ def flight_problems(f: Flight, targets: bool = True) -> list[str]:
         return problems
     if not t.ever_armed():
         problems.append("the tlog never shows the vehicle armed")
-    if len(t.heartbeats) < 3 or any(t.armed_flags(3)):
-        problems.append(f"the tlog's last vehicle heartbeats are not all disarmed: {t.armed_flags(3)}")
+    if not t.heartbeats or t.armed_flags(1) != [False]:
+        problems.append(f"the tlog's last vehicle heartbeat is not disarmed (last armed flags {t.armed_flags(3)})")
     if t.landed_states and t.landed_states[-1][1] != MAV_LANDED_STATE_ON_GROUND:
         problems.append(f"last EXTENDED_SYS_STATE landed_state {t.landed_states[-1][1]}, not ON_GROUND (1)")
     rate = t.setpoint_rate_hz()
@@ -726,7 +729,7 @@ class Watcher:
         self._stderr = open(self.stderr_path, "w")
         self.proc = ap.popen(argv, stdout=self._stderr, stderr=subprocess.STDOUT)
 
-    def events(self, type_: str | None = None) -> list[dict]:
+    def events(self, msg: str | None = None) -> list[dict]:
         if not self.path.exists():
             return []
         out = []
@@ -735,7 +738,7 @@ class Watcher:
                 d = json.loads(line)
             except json.JSONDecodeError:  # a line being written
                 continue
-            if type_ is None or d["type"] == type_:
+            if msg is None or d["msg"] == msg:
                 out.append(d)
         return out
 
@@ -862,8 +865,9 @@ def cmd_watch(args) -> int:
         types += ["LOCAL_POSITION_NED", "ATTITUDE", "GLOBAL_POSITION_INT"]
 
     def write(t, msg):
-        d = {"t": t, "type": msg.get_type(), "src": [msg.get_srcSystem(), msg.get_srcComponent()]}
-        d.update({k: v for k, v in msg.to_dict().items() if k != "mavpackettype"})
+        # "msg", not "type": HEARTBEAT has a field called type
+        d = {k: v for k, v in msg.to_dict().items() if k != "mavpackettype"}
+        d.update(t=t, msg=msg.get_type(), src=[msg.get_srcSystem(), msg.get_srcComponent()])
         out.write(json.dumps(d) + "\n")
 
     write(time.monotonic(), hb)

@@ -35,10 +35,12 @@ def _reasons_in_log(px4) -> list[str]:
     return texts
 
 
-def _arm_commands(tlog) -> tuple[int, int]:
-    """(COMPONENT_ARM_DISARM(1) commands the bridge sent, TEMPORARILY_REJECTED ACKs it got)."""
+def _arm_commands(tlog) -> tuple[int, int, float | None, float | None]:
+    """(COMPONENT_ARM_DISARM(1) commands the bridge sent, TEMPORARILY_REJECTED ACKs it got, the
+    Unix times of the first refusal and of the acceptance) from the tlog."""
     mavutil = ra.mavutil_v2()
     sent = rejected = 0
+    first_refused = accepted = None
     log = mavutil.mavlink_connection(str(tlog.path))
     try:
         while (m := log.recv_match(type=["COMMAND_LONG", "COMMAND_ACK"])) is not None:
@@ -46,47 +48,69 @@ def _arm_commands(tlog) -> tuple[int, int]:
                 sent += 1
             elif m.get_type() == "COMMAND_ACK" and m.command == 400 and m.result == 1:
                 rejected += 1
+                first_refused = first_refused or m._timestamp
+            elif m.get_type() == "COMMAND_ACK" and m.command == 400 and m.result == 0 and accepted is None:
+                accepted = m._timestamp
     finally:
         log.close()
-    return sent, rejected
+    return sent, rejected, first_refused, accepted
 
 
 def test_fresh_boot_arming_refused_with_reason_then_bridge_waits_and_flies_pid(px4_fresh, tmp_path):
     """From a PX4 booting now: (1) with a short --ready-timeout the bridge shows PX4's reason,
     says it waits, gives up without arming (exit 1); (2) started before PX4 is ready, the PID
-    attitude mission waits for readiness by itself and flies to the targets, landed, disarmed."""
+    attitude mission waits for readiness by itself and flies to the targets, landed, disarmed.
+    Every finding is collected, so one run reports them all."""
     px4 = px4_fresh
+    problems = []
     mission = ra.mission_file("px4", "pid", tmp_path, "attitude")
     early = ra.fly(px4, mission, tmp_path / "early", "--ready-timeout", "8", timeout_s=60)
     booted_s = time.monotonic() - px4.started_at
     err = ra._progress_free(early.stderr)
-    reasons = _reasons_in_log(px4)
-    assert early.returncode == 1, "not ready: the bridge must give up with exit 1" + early.describe()
-    assert "Traceback" not in early.stderr, early.describe()
+    reasons = sorted(set(_reasons_in_log(px4)))
     assert ra.PX4_READY_LINE not in px4.log(), f"PX4 became ready within {booted_s:.0f} s: nothing was tested"
     assert reasons, f"PX4 printed no arming refusal in {booted_s:.0f} s:\n{px4.tail()}"
-    shown = [r for r in reasons if r[:30].lower() in err.lower()]
-    assert shown, f"none of PX4's reasons {sorted(set(reasons))} reached the user" + early.describe()
-    assert re.search(r"\bwait", err, re.I), "the user is not told that the bridge waits" + early.describe()
-    assert early.wall_s >= 8.0, f"gave up after {early.wall_s:.1f} s, before --ready-timeout 8" + early.describe()
+    if early.returncode != 1:
+        problems.append(f"not ready: exit {early.returncode}, not 1")
+    if "Traceback" in early.stderr:
+        problems.append("a traceback")
+    if not [r for r in reasons if r[:30].lower() in err.lower()]:
+        problems.append(f"none of PX4's own reasons {reasons} reached the user")
+    if not re.search(r"\bwait", err, re.I):
+        problems.append("the user is not told that the bridge waits")
+    if early.wall_s < 8.0:
+        problems.append(f"gave up after {early.wall_s:.1f} s, before --ready-timeout 8")
     if early.tlog is not None:
-        assert not early.tlog.ever_armed(), "armed although PX4 was not ready?"
-        sent, rejected = _arm_commands(early.tlog)
-        assert rejected >= 1, f"no TEMPORARILY_REJECTED arming in the tlog ({sent} arm commands sent)"
-    if early.summary is not None:
-        assert early.summary.get("outcome") == "aborted", early.describe()
+        sent, rejected, _, _ = _arm_commands(early.tlog)
+        if early.tlog.ever_armed():
+            problems.append("armed although PX4 was not ready")
+        if rejected < 1:
+            problems.append(f"no TEMPORARILY_REJECTED arming in the tlog ({sent} arm commands sent)")
+    if early.summary is None or early.summary.get("outcome") != "aborted":
+        problems.append(f"summary.json outcome {early.summary and early.summary.get('outcome')!r}, not 'aborted'")
+    if problems:
+        problems.append("[early attempt]" + early.describe())
 
     started_s = time.monotonic() - px4.started_at
     assert ra.PX4_READY_LINE not in px4.log(), "PX4 was ready before the flight: its readiness wait is untested"
     flight = ra.fly(px4, mission, tmp_path / "flight")
-    ready_s = px4.wait_log(ra.PX4_READY_LINE, 1.0)
     figures = ra.flight_figures(flight)
-    figures.update(started_after_boot_s=round(started_s, 1), px4_ready_after_boot_s=round(ready_s, 1),
-                   refused_early=sorted(set(reasons)), early_gave_up_after_s=round(early.wall_s, 1))
+    if flight.tlog is not None:
+        sent, rejected, refused_t, accepted_t = _arm_commands(flight.tlog)
+        figures.update(arm_commands=sent, arm_refusals=rejected,
+                       arm_accepted_after_boot_s=accepted_t and round(accepted_t - px4.started_at_unix, 1))
+        if not rejected:
+            problems.append("the flight's first arming was not refused: its readiness wait is untested")
+    figures.update(started_after_boot_s=round(started_s, 1),
+                   px4_refusals=reasons, early_exit=early.returncode, early_gave_up_after_s=round(early.wall_s, 1),
+                   early_stderr=[line for line in err.splitlines() if line.strip()][-4:])
     ra.record_figures("px4 fresh boot: pid attitude", figures)
-    assert re.search(r"\bwait", ra._progress_free(flight.stderr), re.I), \
-        "the bridge did not say it waits for PX4's readiness" + flight.describe()
-    ra.assert_flight_ok(flight)
+    if not re.search(r"\bwait", ra._progress_free(flight.stderr), re.I):
+        problems.append("the flight did not say it waits for PX4's readiness")
+    flight_problems = ra.flight_problems(flight)
+    if flight_problems:
+        problems += flight_problems + ["[flight]" + flight.describe()]
+    assert not problems, "\n".join(problems)
 
 
 @pytest.mark.parametrize("controller,interface", [("pid", "rates"), ("hosmc", "attitude"), ("hosmc", "rates")])
@@ -149,7 +173,7 @@ def test_offboard_loss_px4_failsafe_after_bridge_killed(px4, tmp_path):
     stderr = open(tmp_path / "bridge.stderr", "w")
     bridge = px4.popen(ra.fly_argv(px4, mission, out), cwd=REPO_ROOT, stdout=subprocess.DEVNULL, stderr=stderr)
     try:
-        on = watch.wait_for(lambda d: d["type"] == "HEARTBEAT" and d["src"] == [1, 1]
+        on = watch.wait_for(lambda d: d["msg"] == "HEARTBEAT" and d["src"] == [1, 1]
                             and ra.px4_main_mode(d["custom_mode"]) == ra.PX4_MAIN_MODE_OFFBOARD
                             and d["base_mode"] & ra.MAV_MODE_FLAG_SAFETY_ARMED, 150, "armed OFFBOARD heartbeat")
         time.sleep(max(0.0, on["t"] + 3.0 - time.monotonic()))  # mid-flight, on the way to the waypoint
@@ -157,7 +181,7 @@ def test_offboard_loss_px4_failsafe_after_bridge_killed(px4, tmp_path):
         t_kill, t_kill_unix = time.monotonic(), time.time()
         os.kill(bridge.pid, signal.SIGKILL)
         bridge.wait(5)
-        left = watch.wait_for(lambda d: d["type"] == "HEARTBEAT" and d["src"] == [1, 1] and d["t"] > t_kill
+        left = watch.wait_for(lambda d: d["msg"] == "HEARTBEAT" and d["src"] == [1, 1] and d["t"] > t_kill
                               and ra.px4_main_mode(d["custom_mode"]) != ra.PX4_MAIN_MODE_OFFBOARD,
                               loss_t + 10, "heartbeat out of OFFBOARD after the bridge died")
         time.sleep(1.5)  # the heartbeats after
@@ -196,7 +220,7 @@ def test_link_lost_mid_flight_bridge_stops_at_once(px4_fresh, tmp_path):
     with open(err_path, "w") as stderr:
         bridge = px4.popen(ra.fly_argv(px4, mission, out), cwd=REPO_ROOT, stdout=subprocess.DEVNULL, stderr=stderr)
         try:
-            on = watch.wait_for(lambda d: d["type"] == "HEARTBEAT" and d["src"] == [1, 1]
+            on = watch.wait_for(lambda d: d["msg"] == "HEARTBEAT" and d["src"] == [1, 1]
                                 and ra.px4_main_mode(d["custom_mode"]) == ra.PX4_MAIN_MODE_OFFBOARD, 200,
                                 "OFFBOARD heartbeat")
             time.sleep(max(0.0, on["t"] + 2.0 - time.monotonic()))
