@@ -582,9 +582,10 @@ def pytest_runtest_makereport(item, call):
         return
     if rep.failed and rep.when in ("setup", "call"):
         item.stash[_REAL_FAILED] = True
+        sound = call.excinfo is not None and call.excinfo.errisinstance(_ra.TargetMissed)
         for ap in aps:
             ap.keep = True
-            ap.dirty = True
+            ap.dirty = ap.dirty or not sound  # a missed target leaves the vehicle landed and disarmed
             ap.preserve_flight_logs()
             rep.sections.append((f"{ap.kind} log, last lines (directory kept: {ap.workdir})", ap.tail(60)))
     elif rep.when == "teardown" and not item.stash.get(_REAL_FAILED, False):

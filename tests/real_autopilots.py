@@ -693,9 +693,11 @@ def flight_problems(f: Flight, targets: bool = True) -> list[str]:
         problems.append(f"the tlog's last vehicle heartbeat is not disarmed (last armed flags {t.armed_flags(3)})")
     if t.landed_states and t.landed_states[-1][1] != MAV_LANDED_STATE_ON_GROUND:
         problems.append(f"last EXTENDED_SYS_STATE landed_state {t.landed_states[-1][1]}, not ON_GROUND (1)")
-    rate = t.setpoint_rate_hz()
-    if rate < TARGET_SETPOINT_RATE_HZ:
-        problems.append(f"SET_ATTITUDE_TARGET at {rate:.1f} Hz over the link, target >= {TARGET_SETPOINT_RATE_HZ:g}")
+    if targets:
+        rate = t.setpoint_rate_hz()
+        if rate < TARGET_SETPOINT_RATE_HZ:
+            problems.append(f"SET_ATTITUDE_TARGET at {rate:.1f} Hz over the link, target >= "
+                            f"{TARGET_SETPOINT_RATE_HZ:g} (load average {os.getloadavg()[0]:.1f})")
     if targets and s is not None:
         fe, md = s.get("final_error_m"), s.get("max_deviation_m")
         if fe is None or not fe <= TARGET_FINAL_ERROR_M:
@@ -705,9 +707,37 @@ def flight_problems(f: Flight, targets: bool = True) -> list[str]:
     return problems
 
 
+class TargetMissed(AssertionError):
+    """The flight was sound (completed, landed, disarmed) but missed a performance target: the
+    autopilot is in a known state and can be reused."""
+
+
 def assert_flight_ok(f: Flight, targets: bool = True) -> None:
-    problems = flight_problems(f, targets)
+    problems = flight_problems(f, targets=False)
     assert not problems, "; ".join(problems) + f.describe()
+    if targets:
+        missed = flight_problems(f, targets=True)
+        if missed:
+            raise TargetMissed("; ".join(missed) + f.describe())
+
+
+def progress_s(stderr_text: str) -> float:
+    """The latest mission time in ``mavquad fly``'s progress line (-1 before offboard control)."""
+    times = re.findall(r"t =\s*([0-9.]+) /", stderr_text)
+    return float(times[-1]) if times else -1.0
+
+
+def wait_progress(err_path: Path, t_s: float, timeout_s: float, proc: subprocess.Popen) -> None:
+    """Wait until the bridge writing its stderr to ``err_path`` is ``t_s`` into offboard control."""
+    deadline = time.monotonic() + timeout_s
+    while progress_s(Path(err_path).read_text(errors="replace")) < t_s:
+        if proc.poll() is not None:
+            raise AssertionError(f"the bridge exited ({proc.returncode}) before {t_s:g} s of offboard control:\n"
+                                 f"{_tail_text(_progress_free(Path(err_path).read_text(errors='replace')))}")
+        if time.monotonic() > deadline:
+            raise AssertionError(f"the bridge not {t_s:g} s into offboard control after {timeout_s:g} s:\n"
+                                 f"{_tail_text(_progress_free(Path(err_path).read_text(errors='replace')))}")
+        time.sleep(0.1)
 
 
 # -------------------------------------------------------------------------------------------------
