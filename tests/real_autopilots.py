@@ -651,7 +651,7 @@ def flight_figures(f: Flight) -> dict:
         "autopilot": f.ap.kind, "mission": s.get("mission"), "controller": s.get("controller"),
         "interface": s.get("interface"), "exit": f.returncode, "outcome": s.get("outcome"),
         "final_error_m": s.get("final_error_m"), "max_deviation_m": s.get("max_deviation_m"),
-        "max_deviation_axis_m": [s.get(f"max_deviation_{a}_m") for a in "xyz"],
+        "max_deviation_axis_m": s.get("max_deviation_axis_m"), "final_error_axis_m": s.get("final_error_axis_m"),
         "rms_error_m": s.get("rms_error_m"), "max_tilt_deg": s.get("max_tilt_deg"),
         "hover_thrust_norm": s.get("hover_thrust_norm"), "hover_thrust_source": s.get("hover_thrust_source"),
         "setpoint_rate_hz": round(t.setpoint_rate_hz(), 1) if t else None,
