@@ -77,6 +77,16 @@ POSITION_CONTROL_DECIMATION = 5
 AUTO_ACCEPTANCE_M = 0.3  # a carrot leg is complete within this distance
 TAKEOFF_ACCEPTANCE_M = 0.3
 
+#: Readiness as a real PX4 v1.15.2 SIH boot shows it (measured, docs/sitl_vs_px4.md): COMMAND_ACK
+#: TEMPORARILY_REJECTED with this STATUSTEXT (to GCS links) for every arming attempt before
+#: ready, plus the failing check as "Preflight Fail: ..." when it changes.
+NOT_READY_TEXT = "Arming denied: Resolve system health failures first"
+PREFLIGHT_FAIL_EARLY = "Preflight Fail: vertical velocity unstable"
+PREFLIGHT_FAIL_LATE = "Preflight Fail: horizontal velocity unstable"
+#: ATTITUDE / ATTITUDE_QUATERNION / GLOBAL_POSITION_INT start at this fraction of the delay
+#: (real PX4: 34.9 s of 36.6 s)
+ATTITUDE_VALID_FRACTION = 0.9
+
 
 class NavState(str, Enum):
     """Navigation states this SITL runs, with their PX4 (main, sub) custom mode."""
@@ -133,8 +143,16 @@ class Autopilot:
         self.allocator = self.inner_loop.allocator
         self.land_detector = self.inner_loop.land_detector
         self.statustexts: list[tuple[int, str]] = []
-        self.mode_changed = False  # set on every mode/arming change: the server heartbeats at once
         self.home_alt_m = 0.0  # home altitude AMSL [m] (NAV_TAKEOFF param7 is AMSL)
+        # Home in the local NED frame [m]: PX4's local origin is where the estimator started, not
+        # the ground (HOME_POSITION.z +1.1..1.4 m on a real v1.15.2 SIH): every altitude the
+        # autopilot flies (take-off, return, land detection) is relative to this, never to z = 0.
+        self.home_ned = (0.0, 0.0, 0.0)
+        # Readiness: PX4 refuses to arm until its estimator has converged (~40 s after a cold SIH
+        # boot); until then HEARTBEAT system_status is UNINIT. ``boot_s`` is when the autopilot
+        # (re)booted, on the simulation clock.
+        self.ready_delay_s = 0.0
+        self.boot_s = 0.0
         self._takeoff_alt_amsl = None
         self.reset()
 
@@ -172,9 +190,13 @@ class Autopilot:
         self.last_q_sp = (1.0, 0.0, 0.0, 0.0)
         self.last_rates_sp = (0.0, 0.0, 0.0)
         self.counters = {"setpoints_accepted": 0, "setpoints_rejected": 0}
+        self._preflight_reported = None
 
-    def say(self, severity: int, text: str) -> None:
-        self.statustexts.append((severity, text[:50]))
+    def say(self, severity: int, text: str, event: bool = True) -> None:
+        """Queue a STATUSTEXT. PX4 ends a text that also goes out as an EVENT with a tab (QGC's
+        cue to show only one of the two): its commander texts do, its health reports do not.
+        Long texts are split into chunks by the server, as PX4 does."""
+        self.statustexts.append((severity, text + "\t" if event else text))
 
     @property
     def custom_mode(self) -> int:
@@ -195,10 +217,26 @@ class Autopilot:
             mode |= _AUTO | _STAB | _GUIDED
         return mode
 
+    def ready(self, t_s: float) -> bool:
+        """Past the readiness delay: the estimator has converged, arming checks may pass."""
+        return t_s >= self.boot_s + self.ready_delay_s
+
+    def attitude_valid_at_s(self) -> float:
+        """When the attitude estimate becomes valid (ATTITUDE streams from then on)."""
+        return self.boot_s + ATTITUDE_VALID_FRACTION * self.ready_delay_s
+
+    def preflight_text(self, t_s: float) -> Optional[str]:
+        """The failing health check PX4 reports while not ready (its "Preflight Fail: ...")."""
+        if self.ready(t_s):
+            return None
+        return PREFLIGHT_FAIL_EARLY if t_s < self.attitude_valid_at_s() else PREFLIGHT_FAIL_LATE
+
     @property
     def system_status(self) -> int:
         if not self.armed:
-            return mavlink.MAV_STATE_STANDBY
+            # PX4 shows UNINIT until the vehicle may arm (measured: 0 until ~36 s, then STANDBY)
+            # and in a mode it cannot arm in (measured: OFFBOARD without setpoints, LAND disarmed)
+            return mavlink.MAV_STATE_STANDBY if self.arming_check(self.t_s) is None else mavlink.MAV_STATE_UNINIT
         return mavlink.MAV_STATE_CRITICAL if self.failsafe else mavlink.MAV_STATE_ACTIVE
 
     @property
@@ -221,6 +259,8 @@ class Autopilot:
 
     def arming_check(self, t_s: float) -> Optional[str]:
         """Pre-arm checks; None if the vehicle may arm, else PX4's reason."""
+        if t_s < self.boot_s + self.ready_delay_s:
+            return NOT_READY_TEXT  # PX4 then also reports the failing check (see preflight_text)
         if self.estimate is None:
             return "Arming denied: no position estimate"
         if not self.landed:
@@ -265,6 +305,11 @@ class Autopilot:
             why = None if force else self.arming_check(t_s)
             if why:
                 self.say(mavlink.MAV_SEVERITY_CRITICAL, why)
+                failing = self.preflight_text(t_s)
+                if failing is not None and failing != self._preflight_reported:
+                    # PX4 reports a failing health check when it changes, after the denial
+                    self._preflight_reported = failing
+                    self.say(mavlink.MAV_SEVERITY_CRITICAL, failing, event=False)
                 return TEMPORARILY_REJECTED
             self.arm(t_s)
             return ACCEPTED
@@ -282,7 +327,6 @@ class Autopilot:
         self._landed_since_s = t_s
         self.rate_control.reset()
         self.position_control.reset()
-        self.mode_changed = True
         self.say(mavlink.MAV_SEVERITY_INFO, "Armed by external command")
         if self.nav_state is NavState.AUTO_LOITER and self.estimate is not None:
             self._enter(NavState.AUTO_LOITER, t_s, announce=False)
@@ -290,7 +334,6 @@ class Autopilot:
     def disarm(self, why: str) -> None:
         self.armed = False
         self.failsafe = False
-        self.mode_changed = True
         self.say(mavlink.MAV_SEVERITY_INFO, why)
 
     def _cmd_set_mode(self, t_s: float, p: tuple) -> int:
@@ -321,12 +364,15 @@ class Autopilot:
                 return TEMPORARILY_REJECTED
         elif main == MAIN_OFFBOARD:
             target = NavState.OFFBOARD
-            if not self.offboard_available(t_s):
-                self.say(mavlink.MAV_SEVERITY_CRITICAL, "Switching to Offboard is currently not possible")
+            # PX4 (UserModeIntention::change): any mode change is allowed while disarmed; armed,
+            # the mode must be able to run (measured on v1.15.2: disarmed without setpoints
+            # ACCEPTED, armed in the air TEMPORARILY_REJECTED with this text)
+            if self.armed and not self.offboard_available(t_s):
+                self.say(mavlink.MAV_SEVERITY_CRITICAL, "Switching to Offboard is currently not available")
                 return TEMPORARILY_REJECTED
         elif main == MAIN_POSCTL:
             target = NavState.POSCTL
-            if not self.manual_available(t_s):
+            if self.armed and not self.manual_available(t_s):
                 self.say(mavlink.MAV_SEVERITY_CRITICAL, "Switching to Position is not possible: no manual control")
                 return TEMPORARILY_REJECTED
         elif main in (MAIN_MANUAL, MAIN_ALTCTL, MAIN_ACRO, MAIN_STABILIZED):
@@ -500,8 +546,6 @@ class Autopilot:
 
     def _enter(self, state: NavState, t_s: float, announce: bool = True) -> None:
         self._pos_out = None
-        if state is not self.nav_state:
-            self.mode_changed = True
         self.nav_state = state
         if self.failsafe and announce:
             self.failsafe = False
@@ -513,8 +557,9 @@ class Autopilot:
         self._phase = None
         if state is NavState.AUTO_TAKEOFF:
             alt = self._takeoff_alt_amsl
-            self._takeoff_target_d = (-(alt - self.home_alt_m) if alt is not None
-                                      else -self.params["MIS_TAKEOFF_ALT"])
+            # MIS_TAKEOFF_ALT (or param7, AMSL) above home, in the local frame
+            self._takeoff_target_d = self.home_ned[2] - ((alt - self.home_alt_m) if alt is not None
+                                                         else self.params["MIS_TAKEOFF_ALT"])
             self._takeoff_alt_amsl = None
         if state is NavState.AUTO_RTL:
             self._phase = "climb"
@@ -522,19 +567,19 @@ class Autopilot:
     def _failsafe_action(self, t_s: float, reason: str) -> None:
         action = int(self.params["COM_OBL_RC_ACT"])
         if action == 3:
-            target, name = NavState.AUTO_RTL, "Return"
+            target = NavState.AUTO_RTL
         elif action == 4:
-            target, name = NavState.AUTO_LAND, "Land"
+            target = NavState.AUTO_LAND
         elif action in (6, 7):
-            self.say(mavlink.MAV_SEVERITY_CRITICAL, f"Failsafe activated: {reason}, disarming")
+            self.say(mavlink.MAV_SEVERITY_CRITICAL, "Failsafe activated")  # PX4's words (v1.15.2)
             self.disarm("Disarmed by failsafe")
             self._enter(NavState.AUTO_LOITER, t_s, announce=False)
             return
         else:
-            target, name = NavState.AUTO_LOITER, "Hold"
+            target = NavState.AUTO_LOITER
         self._enter(target, t_s, announce=False)
         self.failsafe = True
-        self.say(mavlink.MAV_SEVERITY_CRITICAL, f"Failsafe activated: {reason}, {name}")
+        self.say(mavlink.MAV_SEVERITY_CRITICAL, "Failsafe activated")  # PX4's words: the action shows in the mode
 
     # ------------------------------------------------------------------ control step
 
@@ -549,19 +594,20 @@ class Autopilot:
         self.estimate = est
         if first:
             self._enter(self.nav_state, t_s, announce=False)
-            self.mode_changed = False
 
-        # Failsafes (Commander, checked every cycle)
+        # Failsafes (Commander, checked every cycle; only armed: a disarmed PX4 stays in OFFBOARD
+        # without setpoints, its heartbeat showing UNINIT, i.e. not armable)
         nav = self.nav_state
-        if nav is _OFFBOARD and not self.offboard_available(t_s):
-            self._failsafe_action(t_s, "no offboard signal")
-        elif nav is _POSCTL and not self.manual_available(t_s):
-            self._failsafe_action(t_s, "manual control lost")
+        if self.armed:
+            if nav is _OFFBOARD and not self.offboard_available(t_s):
+                self._failsafe_action(t_s, "no offboard signal")
+            elif nav is _POSCTL and not self.manual_available(t_s):
+                self._failsafe_action(t_s, "manual control lost")
 
         if not self.armed:
             self._idle()
             self.landed = self.land_detector.update(dt, False, 0.0, est.velocity_ned, est.rates_frd,
-                                                    -est.position_ned[2])
+                                                    self.home_ned[2] - est.position_ned[2])
             return self.last_motor_forces
 
         q_sp, thrust_frd, rates_sp = self._setpoints(dt, est)
@@ -578,11 +624,10 @@ class Autopilot:
         vz_sp = self.position_control.vel_sp[2] if self._pos_out is not None else NAN
         self.last_motor_forces, self.landed, self.last_rates_sp = self.inner_loop.step(
             dt, est.q_ned_frd, est.rates_frd, q_sp, self._yawspeed_ff, rates_sp, thrust_norm, was_landed,
-            est.velocity_ned, -est.position_ned[2], vz_sp)
+            est.velocity_ned, self.home_ned[2] - est.position_ned[2], vz_sp)
         self.last_thrust_norm = thrust_norm
 
         if self.landed != was_landed:
-            self.mode_changed = True
             if self.landed:
                 self._landed_since_s = t_s
                 self.say(mavlink.MAV_SEVERITY_INFO, "Landing detected")
@@ -594,7 +639,7 @@ class Autopilot:
             ever_flew = self._landed_since_s > self._armed_at_s
             limit = t_land if ever_flew else t_preflight
             if limit > 0 and t_s - max(self._landed_since_s, self._armed_at_s) >= limit:
-                self.disarm("Disarmed by auto-disarm on land" if ever_flew else "Disarmed by auto preflight disarming")
+                self.disarm("Disarmed by landing" if ever_flew else "Disarmed by auto preflight disarming")
                 self._idle()
         return self.last_motor_forces
 
@@ -714,16 +759,17 @@ class Autopilot:
         """Return: climb to RTL_RETURN_ALT, fly home at MPC_XY_CRUISE, land."""
         if self._phase == "climb":
             # PX4: climb to RTL_RETURN_ALT, or stay at the current altitude if higher
-            target = (self._carrot[0], self._carrot[1], min(self._hold[0][2], -self.params["RTL_RETURN_ALT"]))
+            target = (self._carrot[0], self._carrot[1],
+                      min(self._hold[0][2], self.home_ned[2] - self.params["RTL_RETURN_ALT"]))
             if self._move_carrot(dt, target, self.params["MPC_Z_VEL_MAX_UP"]) and self._near(est, target, 1.0):
                 self._phase = "return"
             return tuple(self._carrot), (NAN, NAN, NAN), yaw, NAN
         if self._phase == "return":
-            target = (0.0, 0.0, self._carrot[2])
+            target = (self.home_ned[0], self.home_ned[1], self._carrot[2])
             if self._move_carrot(dt, target, self.params["MPC_XY_CRUISE"]) and self._near(est, target, 1.0):
                 self._phase = "land"
             return tuple(self._carrot), (NAN, NAN, NAN), yaw, NAN
-        return (0.0, 0.0, NAN), (NAN, NAN, self.params["MPC_LAND_SPEED"]), yaw, NAN
+        return (self.home_ned[0], self.home_ned[1], NAN), (NAN, NAN, self.params["MPC_LAND_SPEED"]), yaw, NAN
 
 
 _BITS = {POS_X | POS_Y | POS_Z: (POS_X, POS_Y, POS_Z), POS_VX | POS_VY | POS_VZ: (POS_VX, POS_VY, POS_VZ),

@@ -87,6 +87,12 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     w = p.add_argument_group("world")
     w.add_argument("--home", nargs=3, type=_finite, metavar=("LAT", "LON", "ALT"), default=None,
                    help="home position [deg, deg, m AMSL] (default PX4's 47.397742 8.545594 488)")
+    w.add_argument("--home-local-ned", nargs=3, type=_finite, metavar=("N", "E", "D"), default=None,
+                   help="home in the local NED frame the vehicle reports [m] (default 0 0 1.3: as on a real "
+                        "PX4, the local origin lies above the ground, so the ground reads z = +1.3)")
+    w.add_argument("--ready-delay", type=_nonneg, default=None, metavar="S",
+                   help="vehicle seconds from boot until arming is accepted (default 5; a real PX4 SIH "
+                        "boot takes ~37 s). Before: arming TEMPORARILY_REJECTED with PX4's reason")
     w.add_argument("--wind", choices=("none", "case1", "case2", "constant", "gust"), default="none",
                    help="disturbance model (thesis cases I/II, constant or step gust force)")
     w.add_argument("--wind-force", nargs=3, type=_finite, metavar=("FX", "FY", "FZ"), default=None,
@@ -157,11 +163,17 @@ def build(args):
     home = tuple(args.home) if args.home else DEFAULT_HOME
     if not (-90 <= home[0] <= 90 and -180 <= home[1] <= 180):
         raise ValueError(f"--home latitude/longitude out of range: {home[0]}, {home[1]}")
-    sim = SitlVehicle(vehicle, params, wind=wind, noise=noise, home=home)
+    boot = {}
+    if args.ready_delay is not None:
+        boot["ready_delay_s"] = args.ready_delay
+    if args.home_local_ned is not None:
+        boot["home_local_ned_m"] = tuple(args.home_local_ned)
     config = SitlConfig(links=links, system_id=int(params["MAV_SYS_ID"]),
                         clock="lockstep" if args.lockstep else "realtime", speedup=args.speedup,
                         lockstep_step_s=args.lockstep_step_ms / 1000.0, latency_s=args.latency_ms / 1000.0,
-                        signing_key=args.signing_key)
+                        signing_key=args.signing_key, **boot)
+    sim = SitlVehicle(vehicle, params, wind=wind, noise=noise, home=home, home_local_ned=config.home_local_ned_m,
+                      ready_delay_s=config.ready_delay_s)
     return sim, config
 
 
@@ -179,7 +191,9 @@ def run(args) -> int:
     names = ", ".join(f"{lc.name} {lc.kind} {lc.local[0]}:{lc.local[1]}"
                       + (f" -> {lc.remote[0]}:{lc.remote[1]}" if lc.remote else "") for lc in config.links)
     clock = "lockstep" if config.clock == "lockstep" else f"realtime x{config.speedup:g}"
-    print(f"mavquad SITL: PX4-like quadrotor, system {config.system_id}, {clock}; {names}", flush=True)
+    hx, hy, hz = config.home_local_ned_m
+    print(f"mavquad SITL: PX4-like quadrotor, system {config.system_id}, {clock}; {names}; arming accepted "
+          f"{config.ready_delay_s:g} s after boot; home at local NED ({hx:g}, {hy:g}, {hz:g}) m", flush=True)
 
     done = threading.Event()
 

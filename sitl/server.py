@@ -30,12 +30,12 @@ from typing import Optional
 
 from pymavlink.dialects.v20 import common as mavlink
 
-from mavquad.frames import euler_from_quaternion, ned_from_geodetic, quaternion_rotate
+from mavquad.frames import euler_from_quaternion, geodetic_from_ned, ned_from_geodetic
 from mavquad.link.messages import stamp
 from mavquad.vehicle import PWM_DISARMED_US, pwm_from_motor_force
 from sitl import autopilot as ap
 from sitl.params import decode as param_decode
-from sitl.sim import SitlVehicle, Telemetry
+from sitl.sim import DEFAULT_HOME_LOCAL_NED, DEFAULT_READY_DELAY_S, SitlVehicle, Telemetry
 
 log = logging.getLogger("sitl")
 
@@ -49,7 +49,9 @@ CAPABILITIES = (mavlink.MAV_PROTOCOL_CAPABILITY_MISSION_FLOAT | mavlink.MAV_PROT
 FLIGHT_SW_VERSION = (1 << 24) | (15 << 16) | (0 << 8) | 255  # "1.15.0 release"
 
 # PX4 default stream rates [Hz] (mavlink_main.cpp, MAVLINK_MODE_ONBOARD / NORMAL), for the
-# messages this SITL produces. HEARTBEAT is separate (1 Hz, and at once on a mode change).
+# messages this SITL produces; onboard rates checked against a real v1.15.2 SIH
+# (tests/test_differential_px4.py, docs/sitl_vs_px4.md). HEARTBEAT is separate: strictly 1 Hz,
+# nothing extra on a mode change (a mode switch shows up to 1 s late, as on PX4).
 M = mavlink
 ONBOARD_STREAMS = {
     M.MAVLINK_MSG_ID_ATTITUDE: 100.0, M.MAVLINK_MSG_ID_ATTITUDE_QUATERNION: 50.0,
@@ -58,8 +60,8 @@ ONBOARD_STREAMS = {
     M.MAVLINK_MSG_ID_ATTITUDE_TARGET: 10.0, M.MAVLINK_MSG_ID_POSITION_TARGET_LOCAL_NED: 10.0,
     M.MAVLINK_MSG_ID_EXTENDED_SYS_STATE: 5.0, M.MAVLINK_MSG_ID_SYS_STATUS: 5.0,
     M.MAVLINK_MSG_ID_BATTERY_STATUS: 0.5, M.MAVLINK_MSG_ID_HOME_POSITION: 0.5, M.MAVLINK_MSG_ID_SYSTEM_TIME: 1.0,
-    M.MAVLINK_MSG_ID_VFR_HUD: 10.0, M.MAVLINK_MSG_ID_GPS_RAW_INT: 10.0,
-    M.MAVLINK_MSG_ID_GPS_GLOBAL_ORIGIN: 1.0, M.MAVLINK_MSG_ID_SCALED_PRESSURE: 1.0,
+    M.MAVLINK_MSG_ID_VFR_HUD: 10.0, M.MAVLINK_MSG_ID_GPS_RAW_INT: 8.0,  # measured 7.95 (SIH's GPS rate)
+    M.MAVLINK_MSG_ID_GPS_GLOBAL_ORIGIN: 0.0, M.MAVLINK_MSG_ID_SCALED_PRESSURE: 1.0,
     M.MAVLINK_MSG_ID_SERVO_OUTPUT_RAW: 10.0,
 }
 NORMAL_STREAMS = {
@@ -69,9 +71,14 @@ NORMAL_STREAMS = {
     M.MAVLINK_MSG_ID_POSITION_TARGET_LOCAL_NED: 1.5, M.MAVLINK_MSG_ID_EXTENDED_SYS_STATE: 1.0,
     M.MAVLINK_MSG_ID_SYS_STATUS: 1.0, M.MAVLINK_MSG_ID_BATTERY_STATUS: 0.5, M.MAVLINK_MSG_ID_HOME_POSITION: 0.5,
     M.MAVLINK_MSG_ID_SYSTEM_TIME: 1.0, M.MAVLINK_MSG_ID_VFR_HUD: 4.0, M.MAVLINK_MSG_ID_GPS_RAW_INT: 1.0,
-    M.MAVLINK_MSG_ID_GPS_GLOBAL_ORIGIN: 0.1, M.MAVLINK_MSG_ID_SCALED_PRESSURE: 1.0,
+    M.MAVLINK_MSG_ID_GPS_GLOBAL_ORIGIN: 0.0, M.MAVLINK_MSG_ID_SCALED_PRESSURE: 1.0,
 }
 STREAM_SETS = {"onboard": ONBOARD_STREAMS, "normal": NORMAL_STREAMS}
+# Rate 0 above: sent once per link (PX4 sends GPS_GLOBAL_ORIGIN when the origin is set, not as a
+# stream: one per boot measured). Until the attitude estimate is valid (a fraction of the
+# readiness delay) PX4 sends no ATTITUDE, ATTITUDE_QUATERNION or GLOBAL_POSITION_INT.
+NEED_ATTITUDE = frozenset({M.MAVLINK_MSG_ID_ATTITUDE, M.MAVLINK_MSG_ID_ATTITUDE_QUATERNION,
+                           M.MAVLINK_MSG_ID_GLOBAL_POSITION_INT})
 
 # Messages PX4 accepts unsigned even with signing on (mavlink_sign_control.cpp).
 UNSIGNED_ALLOWED = frozenset({M.MAVLINK_MSG_ID_RADIO_STATUS, M.MAVLINK_MSG_ID_ADSB_VEHICLE,
@@ -84,8 +91,9 @@ TARGET_SYSTEM_ZERO_OK = {M.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES, M.MAV_CMD_REQ
 
 _ZERO3 = (0.0, 0.0, 0.0)
 _NAV_OFFBOARD = ap.NavState.OFFBOARD  # read at every lockstep step: a global, not an Enum lookup
-STATUSTEXT_REJECT_INTERVAL_S = 5.0
-LOCKSTEP_SPIN_S = 0.5  # lockstep: keep busy-polling this long after the last packet  # at most one "setpoint rejected" STATUSTEXT per link per 5 s
+STATUSTEXT_REJECT_INTERVAL_S = 5.0  # at most one "setpoint rejected" STATUSTEXT per link per 5 s
+STATUSTEXT_CHUNK = 50  # STATUSTEXT.text is char[50]: PX4 sends longer texts in chunks (same id, chunk_seq)
+LOCKSTEP_SPIN_S = 0.5  # lockstep: keep busy-polling this long after the last packet
 
 
 @dataclass(frozen=True)
@@ -122,6 +130,12 @@ class SitlConfig:
     lockstep_idle_step_s: Optional[float] = None
     latency_s: float = 0.0  # added to everything the vehicle sends (simulation time)
     signing_key: Optional[bytes] = None  # 32 bytes: sign everything sent, reject unsigned input
+    # Vehicle seconds from boot until arming is accepted (PX4's estimator converging; a real SIH
+    # boot takes ~37 s). Before: arming TEMPORARILY_REJECTED with PX4's reason, HEARTBEAT
+    # system_status UNINIT, no ATTITUDE yet. Vehicle time, so lockstep stays deterministic.
+    ready_delay_s: float = DEFAULT_READY_DELAY_S
+    # Home in the local NED frame [m]: PX4's local origin is not the ground (real: z +1.1..1.5)
+    home_local_ned_m: tuple = DEFAULT_HOME_LOCAL_NED
 
     def __post_init__(self) -> None:
         if self.clock not in ("realtime", "lockstep"):
@@ -139,6 +153,14 @@ class SitlConfig:
             raise ValueError("a MAVLink 2 signing key is 32 bytes")
         if not 1 <= self.system_id <= 250:
             raise ValueError(f"system id must be 1..250, got {self.system_id}")
+        if not (isinstance(self.ready_delay_s, (int, float)) and math.isfinite(self.ready_delay_s)
+                and 0 <= self.ready_delay_s <= 600):
+            raise ValueError(f"readiness delay must be in [0, 600] s, got {self.ready_delay_s!r}")
+        home = tuple(self.home_local_ned_m)
+        if len(home) != 3 or not all(isinstance(v, (int, float)) and math.isfinite(v) and abs(v) <= 1000
+                                     for v in home):
+            raise ValueError(f"home in the local frame must be three finite metres (|v| <= 1000), got {home!r}")
+        self.home_local_ned_m = tuple(float(v) for v in home)
 
 
 class Link:
@@ -164,10 +186,14 @@ class Link:
             s.allow_unsigned_callback = lambda mav, msg_id: msg_id in UNSIGNED_ALLOWED
             s.link_id = len(server.links) & 0xFF
             s.timestamp = int((max(time.time(), SIGNING_EPOCH_S) - SIGNING_EPOCH_S) * 100_000)
-        self.intervals = dict(STREAM_SETS[config.mode])
-        self.intervals = {k: 1.0 / v for k, v in self.intervals.items()}
-        self.next_due = {k: 0.0 for k in self.intervals}
+        self.intervals = {k: (1.0 / v if v > 0 else math.inf) for k, v in STREAM_SETS[config.mode].items()}
+        valid_at = server.autopilot.attitude_valid_at_s()
+        self.next_due = {k: (valid_at if k in NEED_ATTITUDE else 0.0) for k in self.intervals}
         self.next_any_due = 0.0  # earliest next_due: most steps send nothing and exit early
+        # PX4 sends STATUSTEXT only on a link where a MAV_TYPE_GCS heartbeat was seen (MAVSDK
+        # heartbeats as a GCS; an onboard-controller client gets none)
+        self.gcs_seen = False
+        self.statustext_id = 0  # PX4 numbers every STATUSTEXT (its chunks share the id)
         self.delayed: deque = deque()  # (due sim time, bytes) when latency is on
         self.last_reject_text_s = -math.inf
         self.param_queue: deque = deque()
@@ -288,6 +314,7 @@ class SitlServer:
     def __init__(self, vehicle: SitlVehicle, config: Optional[SitlConfig] = None) -> None:
         self.vehicle = vehicle
         self.config = config or SitlConfig()
+        vehicle.boot(self.config.home_local_ned_m, self.config.ready_delay_s)
         self.autopilot = vehicle.autopilot
         self.links: list[Link] = []
         self._listeners: list[tuple[LinkConfig, socket.socket]] = []
@@ -388,8 +415,10 @@ class SitlServer:
         link = Link(self, lc, conn, None)
         conn.link = link
         self.links.append(link)
-        self._send_heartbeat(link)
-        self._emit_due(self.vehicle.t_s)
+        t = self.vehicle.t_s
+        if t + 1e-9 < self._next_heartbeat_s:  # a first heartbeat now, unless the 1 Hz one is due
+            self._send_heartbeat(link)
+        self._emit_due(t)
         return conn
 
     def __enter__(self) -> "SitlServer":
@@ -617,7 +646,7 @@ class SitlServer:
         if msg.get_srcSystem() == cfg.system_id and msg.get_srcComponent() == cfg.component_id:
             return  # our own packets echoed back
         if handler is None:
-            if mtype not in ("HEARTBEAT", "SYSTEM_TIME", "REQUEST_DATA_STREAM", "RADIO_STATUS"):
+            if mtype not in ("SYSTEM_TIME", "REQUEST_DATA_STREAM", "RADIO_STATUS"):
                 self.stats["unhandled"] += 1
             return
         handler(self, link, msg)
@@ -669,24 +698,25 @@ class SitlServer:
                 alt = alt + home[2]
         if command == M.MAV_CMD_NAV_TAKEOFF:
             return p[:6] + (alt,)
+        hx, hy, hz = self.vehicle.home_local_ned  # into the local frame, where home is not the origin
         north = east = math.nan
         if math.isfinite(lat) and math.isfinite(lon) and (lat != 0.0 or lon != 0.0):
             north, east = ned_from_geodetic(lat, lon, home[0], home[1])
-        down = -(alt - home[2]) if math.isfinite(alt) else math.nan
+            north, east = north + hx, east + hy
+        down = hz - (alt - home[2]) if math.isfinite(alt) else math.nan
         return p[:4] + (north, east, down)
 
     def _ack(self, link: Link, msg, command: int, result: int) -> None:
         link.send(link.mav.command_ack_encode(command, result, 0, 0, msg.get_srcSystem(), msg.get_srcComponent()))
 
     def _after_autopilot(self) -> None:
+        """Send what the autopilot said. No heartbeat here: PX4 heartbeats strictly at 1 Hz, a
+        mode change shows in the next one."""
         a = self.autopilot
         if a.statustexts:
             for sev, text in a.statustexts:
                 self.send_statustext(sev, text)
             a.statustexts.clear()
-        if a.mode_changed:
-            a.mode_changed = False
-            self._send_heartbeat_all()
 
     # commands answered by the MAVLink module (return the result, or None if already acked)
 
@@ -725,8 +755,9 @@ class SitlServer:
                 link.intervals[msg_id] = 1.0 / default
         else:
             link.intervals[msg_id] = max(interval_us * 1e-6, 1e-3)
-        link.next_due[msg_id] = self.vehicle.t_s
-        link.next_any_due = self.vehicle.t_s
+        t = self.vehicle.t_s
+        link.next_due[msg_id] = max(t, self.autopilot.attitude_valid_at_s()) if msg_id in NEED_ATTITUDE else t
+        link.next_any_due = t
         return ap.ACCEPTED
 
     def _cmd_get_message_interval(self, link: Link, msg, p: tuple):
@@ -749,7 +780,7 @@ class SitlServer:
             return ap.DENIED
         self._ack(link, msg, M.MAV_CMD_PREFLIGHT_REBOOT_SHUTDOWN, ap.ACCEPTED)
         self.vehicle.autopilot.reset()
-        self.autopilot.mode_changed = True
+        self.autopilot.boot_s = self.vehicle.t_s  # readiness starts over
         self.send_statustext(M.MAV_SEVERITY_INFO, "Rebooting: autopilot state reset")
         self._after_autopilot()
         return None
@@ -798,9 +829,13 @@ class SitlServer:
     def _warn_limited(self, link: Link, text: str) -> None:
         """A warning STATUSTEXT to ``link``, at most one per STATUSTEXT_REJECT_INTERVAL_S."""
         t = self.vehicle.t_s
-        if t - link.last_reject_text_s >= STATUSTEXT_REJECT_INTERVAL_S:
+        if link.gcs_seen and t - link.last_reject_text_s >= STATUSTEXT_REJECT_INTERVAL_S:
             link.last_reject_text_s = t
-            link.send(link.mav.statustext_encode(M.MAV_SEVERITY_WARNING, text[:50].encode()))
+            self._statustext(link, M.MAV_SEVERITY_WARNING, text)
+
+    def _on_heartbeat(self, link: Link, msg) -> None:
+        if msg.type == M.MAV_TYPE_GCS:
+            link.gcs_seen = True
 
     def _on_set_mode(self, link: Link, msg) -> None:
         """SET_MODE (11): PX4 turns it into DO_SET_MODE and answers with COMMAND_ACK(176)."""
@@ -875,8 +910,19 @@ class SitlServer:
         return int(self._boot_unix_s * 1e6) + self.vehicle.t_us
 
     def send_statustext(self, severity: int, text: str) -> None:
+        """A STATUSTEXT to every link on which a GCS heartbeat was seen (as PX4)."""
         for link in self.links:
-            link.send(link.mav.statustext_encode(severity, text[:50].encode()))
+            if link.gcs_seen:
+                self._statustext(link, severity, text)
+
+    @staticmethod
+    def _statustext(link: Link, severity: int, text: str) -> None:
+        """One text on ``link`` as PX4 sends it: numbered, in 50-character chunks sharing the number."""
+        data = text.encode()
+        msg_id = link.statustext_id
+        link.statustext_id = (msg_id + 1) & 0xFFFF
+        for seq, start in enumerate(range(0, max(len(data), 1), STATUSTEXT_CHUNK)):
+            link.send(link.mav.statustext_encode(severity, data[start:start + STATUSTEXT_CHUNK], msg_id, seq))
 
     def _send_heartbeat(self, link: Link) -> None:
         link.send(_build_heartbeat(self, link, None))
@@ -888,7 +934,7 @@ class SitlServer:
     def _emit_due(self, t: float, marker_link: Optional[Link] = None) -> None:
         """Send everything due at simulation time ``t``: autopilot output, heartbeat, streams."""
         a = self.autopilot
-        if a.statustexts or a.mode_changed:
+        if a.statustexts:
             self._after_autopilot()
         t_eps = t + 1e-9
         if t_eps >= self._next_heartbeat_s:
@@ -964,8 +1010,14 @@ def _build_global_position_int(srv, link, tel: Telemetry):
     vn, ve, vd = tel.velocity_ned
     return link.mav.global_position_int_encode(
         _ms(srv), int(round(tel.lat_deg * 1e7)), int(round(tel.lon_deg * 1e7)), int(round(tel.alt_amsl_m * 1000)),
-        int(round(-tel.position_ned[2] * 1000)), _clip16(vn * 100), _clip16(ve * 100), _clip16(vd * 100),
+        int(round(_height_above_home(srv, tel) * 1000)), _clip16(vn * 100), _clip16(ve * 100), _clip16(vd * 100),
         _heading_cdeg(tel))
+
+
+def _height_above_home(srv, tel) -> float:
+    """GLOBAL_POSITION_INT.relative_alt / ALTITUDE.altitude_relative: above home, not above the
+    local origin (which lies above the ground, see SitlConfig.home_local_ned_m)."""
+    return srv.vehicle.home_local_ned[2] - tel.position_ned[2]
 
 
 def _clip16(v: float) -> int:
@@ -992,9 +1044,12 @@ def _build_scaled_pressure(srv, link, tel: Telemetry):
 
 
 def _build_gps_global_origin(srv, link, tel):
-    lat, lon, alt = srv.vehicle.home  # the EKF origin is where it booted, the home
-    return link.mav.gps_global_origin_encode(int(round(lat * 1e7)), int(round(lon * 1e7)), int(round(alt * 1000)),
-                                             _us(srv))
+    """The local frame's origin: home moved by minus home's local position (z down: above home)."""
+    v = srv.vehicle
+    hx, hy, hz = v.home_local_ned
+    lat, lon = geodetic_from_ned(-hx, -hy, v.home[0], v.home[1])
+    return link.mav.gps_global_origin_encode(int(round(lat * 1e7)), int(round(lon * 1e7)),
+                                             int(round((v.home[2] + hz) * 1000)), _us(srv))
 
 
 def _build_highres_imu(srv, link, tel: Telemetry):
@@ -1008,7 +1063,8 @@ _UNKNOWN_COVARIANCE = [math.nan] + [0.0] * 20  # MAVLink: first element NaN = co
 
 
 def _build_odometry(srv, link, tel: Telemetry):
-    """ODOMETRY as PX4 streams it: LOCAL_NED pose, velocity in the body frame (child BODY_FRD)."""
+    """ODOMETRY as PX4 v1.15 streams it: pose in LOCAL_NED (frame_id 1), and the twist in LOCAL_NED
+    too (child_frame_id 1: velocity in local NED, not body FRD; rates are body FRD as always)."""
     return _odometry(srv, link, tel.position_ned, tel.velocity_ned, tel.q_ned_frd, tel.rates_frd)
 
 
@@ -1017,26 +1073,23 @@ def _odometry(srv, link, position_ned, velocity_ned, q, rates_frd):
 
     On a bytes link the message object is reused: every caller sends it at once, pymavlink
     packs it then, and nothing keeps it (a link of message objects gets a new one each time)."""
-    qw, qx, qy, qz = q
-    vbx, vby, vbz = quaternion_rotate(qw, -qx, -qy, -qz, *velocity_ned)  # NED -> body FRD (q conjugated)
     msg = link.odometry_message
     if msg is None:
         msg = link.mav.odometry_encode(
-            srv.vehicle.t_us, _FRAME_LOCAL_NED, _FRAME_BODY_FRD, *position_ned, [qw, qx, qy, qz],
-            vbx, vby, vbz, *rates_frd, _UNKNOWN_COVARIANCE, _UNKNOWN_COVARIANCE, 0, _ESTIMATOR_NAIVE, 100)
+            srv.vehicle.t_us, _FRAME_LOCAL_NED, _FRAME_LOCAL_NED, *position_ned, list(q),
+            *velocity_ned, *rates_frd, _UNKNOWN_COVARIANCE, _UNKNOWN_COVARIANCE, 0, _ESTIMATOR_NAIVE, 100)
         if not link._messages:
             link.odometry_message = msg
         return msg
     msg.time_usec = srv.vehicle.t_us
     msg.x, msg.y, msg.z = position_ned
-    msg.q = [qw, qx, qy, qz]
-    msg.vx, msg.vy, msg.vz = vbx, vby, vbz
+    msg.q = list(q)
+    msg.vx, msg.vy, msg.vz = velocity_ned
     msg.rollspeed, msg.pitchspeed, msg.yawspeed = rates_frd
     return msg
 
 
-_FRAME_LOCAL_NED, _FRAME_BODY_FRD, _ESTIMATOR_NAIVE = M.MAV_FRAME_LOCAL_NED, M.MAV_FRAME_BODY_FRD, \
-    M.MAV_ESTIMATOR_TYPE_NAIVE
+_FRAME_LOCAL_NED, _ESTIMATOR_NAIVE = M.MAV_FRAME_LOCAL_NED, M.MAV_ESTIMATOR_TYPE_NAIVE
 
 
 def _build_servo_output_raw(srv, link, tel: Telemetry):
@@ -1051,8 +1104,9 @@ def _build_servo_output_raw(srv, link, tel: Telemetry):
 
 
 def _build_altitude(srv, link, tel: Telemetry):
-    rel = -tel.position_ned[2]
-    return link.mav.altitude_encode(_us(srv), tel.alt_amsl_m, tel.alt_amsl_m, rel, rel, math.nan, rel)
+    rel = _height_above_home(srv, tel)
+    return link.mav.altitude_encode(_us(srv), tel.alt_amsl_m, tel.alt_amsl_m, -tel.position_ned[2], rel,
+                                    math.nan, rel)
 
 
 def _build_attitude_target(srv, link, tel):
@@ -1101,9 +1155,13 @@ def _build_battery_status(srv, link, tel):
 
 
 def _build_home_position(srv, link, tel):
-    lat, lon, alt = srv.vehicle.home
+    """HOME_POSITION: home geodetic and in the local frame. Until the estimate is valid PX4 sends
+    it with x = y = z = 0 (measured): a client must not take the local frame from it then."""
+    v = srv.vehicle
+    lat, lon, alt = v.home
+    x, y, z = v.home_local_ned if v.t_s >= srv.autopilot.attitude_valid_at_s() else _ZERO3
     return link.mav.home_position_encode(int(round(lat * 1e7)), int(round(lon * 1e7)), int(round(alt * 1000)),
-                                         0.0, 0.0, 0.0, [1.0, 0.0, 0.0, 0.0], 0.0, 0.0, 0.0, _us(srv))
+                                         x, y, z, [1.0, 0.0, 0.0, 0.0], 0.0, 0.0, 0.0, _us(srv))
 
 
 def _build_system_time(srv, link, tel):
@@ -1157,6 +1215,7 @@ _MAVLINK_COMMANDS = {
 }
 
 _HANDLERS = {
+    "HEARTBEAT": SitlServer._on_heartbeat,
     "COMMAND_LONG": SitlServer._on_command_long,
     "COMMAND_INT": SitlServer._on_command_int,
     "SET_ATTITUDE_TARGET": SitlServer._on_set_attitude_target,

@@ -36,6 +36,13 @@ SITL_QUADROTOR = dataclasses.replace(THESIS_QUADROTOR, motor_time_constant_s=0.0
 #: PX4 SITL's default home (Zurich, as PX4's gazebo worlds and jMAVSim).
 DEFAULT_HOME = (47.397742, 8.545594, 488.0)
 
+#: Home in the local NED frame [m] by default: PX4's local origin is where its estimator started,
+#: above the ground (a real v1.15.2 SIH boot: HOME_POSITION.z = +1.1..1.5 m), so "altitude = -z"
+#: is wrong there and must be wrong here too.
+DEFAULT_HOME_LOCAL_NED = (0.0, 0.0, 1.3)
+#: Vehicle seconds after boot before arming is accepted (a real SIH boot: about 37 s).
+DEFAULT_READY_DELAY_S = 5.0
+
 G_M_S2 = 9.80665
 
 
@@ -89,10 +96,15 @@ class SitlVehicle:
     def __init__(self, vehicle: QuadrotorParams = SITL_QUADROTOR, params: Optional[ParamStore] = None,
                  wind=None, noise: SensorNoise = SensorNoise(), home=DEFAULT_HOME,
                  physics_dt_s: float = 1e-3, control_period_steps: int = 4, ground: bool = True,
-                 wind_from_offboard: bool = False) -> None:
+                 wind_from_offboard: bool = False, home_local_ned=DEFAULT_HOME_LOCAL_NED,
+                 ready_delay_s: float = DEFAULT_READY_DELAY_S) -> None:
         """``wind_from_offboard``: no wind until the autopilot first enters OFFBOARD, then the
         wind's clock starts there (a thesis scenario's t = 0 is where its controller takes over;
-        ``mavquad fly`` sets it). Otherwise the wind's clock is the simulation's."""
+        ``mavquad fly`` sets it). Otherwise the wind's clock is the simulation's.
+
+        ``home_local_ned``: where home (the vehicle's start on the ground) lies in the local NED
+        frame the autopilot and MAVLink use [m]; ``ready_delay_s``: vehicle time from boot until
+        arming is accepted (see :meth:`boot`)."""
         self.vehicle = vehicle
         self.wind_from_offboard = bool(wind_from_offboard)
         self.params = params if params is not None else default_store()
@@ -107,6 +119,8 @@ class SitlVehicle:
         self.control_period_steps = int(control_period_steps)
         self.autopilot = Autopilot(vehicle, self.params)
         self.autopilot.home_alt_m = self.home[2]
+        self.home_local_ned = (0.0, 0.0, 0.0)
+        self._set_boot(home_local_ned, ready_delay_s)
         self._rng = random.Random(noise.seed)
         self._constant_ext = None
         if isinstance(self.wind, (NoWind, ConstantWind)):
@@ -121,6 +135,29 @@ class SitlVehicle:
         self.physics.step_one_n(scratch, 0.0, 0.0, 0.0, 0.0, self._ext, 1)
         self.physics.step_one(scratch, 0.0, 0.0, 0.0, 0.0, self._ext)
         self.physics.step_one_series(scratch, 0.0, 0.0, 0.0, 0.0, np.zeros((7, 1)), 0, 1)
+        self.reset()
+
+    def _set_boot(self, home_local_ned, ready_delay_s: float) -> None:
+        home_local_ned = tuple(float(v) for v in home_local_ned)
+        if len(home_local_ned) != 3 or not all(math.isfinite(v) and abs(v) <= 1000.0 for v in home_local_ned):
+            raise ValueError(f"home in the local frame must be three finite metres (|v| <= 1000), got {home_local_ned!r}")
+        if not (isinstance(ready_delay_s, (int, float)) and math.isfinite(ready_delay_s) and 0 <= ready_delay_s <= 600):
+            raise ValueError(f"readiness delay must be in [0, 600] s, got {ready_delay_s!r}")
+        self.home_local_ned = home_local_ned
+        self.autopilot.home_ned = home_local_ned
+        self.autopilot.ready_delay_s = float(ready_delay_s)
+
+    def boot(self, home_local_ned=None, ready_delay_s: Optional[float] = None) -> None:
+        """Set the boot configuration (what the server's SitlConfig says) before the vehicle runs:
+        home in the local frame and the readiness delay; the vehicle is reset to its boot state."""
+        home_local_ned = self.home_local_ned if home_local_ned is None else home_local_ned
+        ready_delay_s = self.autopilot.ready_delay_s if ready_delay_s is None else ready_delay_s
+        if tuple(home_local_ned) == self.home_local_ned and ready_delay_s == self.autopilot.ready_delay_s:
+            return
+        if self.steps:
+            raise ValueError("the boot configuration (home in the local frame, readiness delay) is set "
+                             "before the vehicle runs")
+        self._set_boot(home_local_ned, ready_delay_s)
         self.reset()
 
     def reset(self) -> None:
@@ -206,7 +243,9 @@ class SitlVehicle:
 
     def _estimate(self) -> Estimate:
         s = self.state.ravel().tolist()  # (17, 1), C-contiguous: its one column
-        pos = position_enu_to_ned(s[0], s[1], s[2])
+        px, py, pz = position_enu_to_ned(s[0], s[1], s[2])  # the physics' origin is home, on the ground
+        hx, hy, hz = self.home_local_ned
+        pos = (px + hx, py + hy, pz + hz)  # the local NED frame
         vel = velocity_enu_to_ned(s[3], s[4], s[5])
         q = quaternion_enu_flu_to_ned_frd(s[6], s[7], s[8], s[9])
         rates = body_rates_flu_to_frd(s[10], s[11], s[12])
@@ -263,7 +302,7 @@ class _TelemetryView:
         self.velocity_ned = est.velocity_ned
         self.q_ned_frd = est.q_ned_frd
         self.rates_frd = est.rates_frd
-        self.alt_amsl_m = vehicle.home[2] - est.position_ned[2]
+        self.alt_amsl_m = vehicle.home[2] + vehicle.home_local_ned[2] - est.position_ned[2]
         self._accel = None
         self._geo = None
 
@@ -283,8 +322,9 @@ class _TelemetryView:
 
     def _geodetic(self) -> tuple:
         if self._geo is None:
-            home = self._vehicle.home
-            self._geo = geodetic_from_ned(self.position_ned[0], self.position_ned[1], home[0], home[1])
+            v = self._vehicle
+            home, (hx, hy, _) = v.home, v.home_local_ned
+            self._geo = geodetic_from_ned(self.position_ned[0] - hx, self.position_ned[1] - hy, home[0], home[1])
         return self._geo
 
     @property

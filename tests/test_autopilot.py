@@ -1,5 +1,9 @@
 """The PX4-like vehicle logic, without sockets: modes, arming, offboard rules, failsafe,
-setpoint semantics, auto modes, land detection — on the simulated vehicle (sitl.sim)."""
+setpoint semantics, auto modes, land detection — on the simulated vehicle (sitl.sim).
+
+The vehicles here skip the readiness delay (``ready_delay_s=0``, tested on its own below) but
+keep the default local frame, whose origin lies above home (as PX4's): heights are taken
+relative to home (:func:`up`), positions through :func:`local`."""
 
 from __future__ import annotations
 
@@ -39,12 +43,23 @@ def level_attitude(a, t, thrust=0.5, roll_deg=0.0, yaw_deg=0.0):
 
 
 def up(v: SitlVehicle) -> float:
-    return -v.estimate.position_ned[2]
+    """Height above home [m] (the local origin is not the ground)."""
+    return v.home_local_ned[2] - v.estimate.position_ned[2]
+
+
+def local(v: SitlVehicle, north: float, east: float, up_m: float) -> tuple:
+    """The local NED position ``north``, ``east`` of home and ``up_m`` above it."""
+    hx, hy, hz = v.home_local_ned
+    return (hx + north, hy + east, hz - up_m)
+
+
+def ready_vehicle(**kw) -> SitlVehicle:
+    return SitlVehicle(ready_delay_s=0.0, **kw)
 
 
 @pytest.fixture
 def vehicle():
-    v = SitlVehicle()
+    v = ready_vehicle()
     v.advance_to(0.5)
     return v
 
@@ -98,13 +113,48 @@ def test_takeoff_param7_is_amsl(vehicle):
     assert abs(up(vehicle) - 3.5) < 0.1
 
 
-def test_offboard_refused_without_setpoints_then_accepted_with_one(vehicle):
+def test_offboard_without_setpoints_accepted_disarmed_refused_armed(vehicle):
+    """PX4 v1.15.2 (measured): any mode change is allowed while disarmed, OFFBOARD without setpoints
+    too (the vehicle then stays in OFFBOARD, not armable, no failsafe); armed, it is refused."""
     a = vehicle.autopilot
-    assert cmd(vehicle, M.MAV_CMD_DO_SET_MODE, 1, 6, 0) == ap.TEMPORARILY_REJECTED
-    assert any("Offboard" in text for _, text in a.statustexts)
+    assert cmd(vehicle, M.MAV_CMD_DO_SET_MODE, 1, 6, 0) == ap.ACCEPTED
+    run(vehicle, 2.0)
+    assert a.nav_state is ap.NavState.OFFBOARD and not a.failsafe
+    assert a.system_status == M.MAV_STATE_UNINIT  # cannot arm here
+    assert cmd(vehicle, M.MAV_CMD_COMPONENT_ARM_DISARM, 1) == ap.TEMPORARILY_REJECTED
+    assert cmd(vehicle, M.MAV_CMD_DO_SET_MODE, 1, 4, 3) == ap.ACCEPTED
+    assert a.system_status == M.MAV_STATE_STANDBY
+    airborne(vehicle)
+    a.statustexts.clear()
+    assert cmd(vehicle, M.MAV_CMD_DO_SET_MODE, 129, 6, 0) == ap.TEMPORARILY_REJECTED
+    assert (M.MAV_SEVERITY_CRITICAL, "Switching to Offboard is currently not available\t") in a.statustexts
     level_attitude(a, vehicle.t_s)
-    assert cmd(vehicle, M.MAV_CMD_DO_SET_MODE, 1, 6, 0) == ap.ACCEPTED  # one setpoint is proof of life
+    assert cmd(vehicle, M.MAV_CMD_DO_SET_MODE, 129, 6, 0) == ap.ACCEPTED  # one setpoint is proof of life
     assert a.nav_state is ap.NavState.OFFBOARD
+
+
+def test_arming_refused_until_ready_with_px4s_reasons():
+    """Before the readiness delay (vehicle time): TEMPORARILY_REJECTED, PX4's denial every time, its
+    failing check once per change; HEARTBEAT system_status UNINIT, SYS_STATUS without PREARM_CHECK."""
+    v = SitlVehicle(ready_delay_s=3.0)
+    a = v.autopilot
+    v.advance_to(0.5)
+    assert a.system_status == M.MAV_STATE_UNINIT and not a.sensors_health(v.t_s) & ap.PREARM_CHECK
+    assert cmd(v, M.MAV_CMD_COMPONENT_ARM_DISARM, 1) == ap.TEMPORARILY_REJECTED
+    assert cmd(v, M.MAV_CMD_COMPONENT_ARM_DISARM, 1) == ap.TEMPORARILY_REJECTED
+    denied = (M.MAV_SEVERITY_CRITICAL, "Arming denied: Resolve system health failures first\t")
+    early = (M.MAV_SEVERITY_CRITICAL, "Preflight Fail: vertical velocity unstable")
+    assert a.statustexts == [denied, early, denied]
+    a.statustexts.clear()
+    v.advance_to(a.attitude_valid_at_s() + 0.01)
+    assert cmd(v, M.MAV_CMD_COMPONENT_ARM_DISARM, 1) == ap.TEMPORARILY_REJECTED
+    assert a.statustexts == [denied, (M.MAV_SEVERITY_CRITICAL, "Preflight Fail: horizontal velocity unstable")]
+    assert not a.armed
+    v.advance_to(2.999)
+    assert cmd(v, M.MAV_CMD_COMPONENT_ARM_DISARM, 1) == ap.TEMPORARILY_REJECTED
+    v.advance_to(3.0)
+    assert a.system_status == M.MAV_STATE_STANDBY and a.sensors_health(v.t_s) & ap.PREARM_CHECK
+    assert cmd(v, M.MAV_CMD_COMPONENT_ARM_DISARM, 1) == ap.ACCEPTED and a.armed
 
 
 def test_offboard_loss_failsafe_hold_after_com_of_loss_t(vehicle):
@@ -120,7 +170,7 @@ def test_offboard_loss_failsafe_hold_after_com_of_loss_t(vehicle):
     assert a.nav_state is ap.NavState.AUTO_LOITER
     assert 0.95 <= vehicle.t_s - t_last <= 1.05  # COM_OF_LOSS_T = 1.0 s
     assert a.failsafe and a.system_status == M.MAV_STATE_CRITICAL
-    assert any("Failsafe" in text and "Hold" in text for _, text in a.statustexts)
+    assert (M.MAV_SEVERITY_CRITICAL, "Failsafe activated\t") in a.statustexts  # PX4's words; Hold is in the mode
     # Hold means hold: no fall
     h = up(vehicle)
     run(vehicle, 3.0)
@@ -175,7 +225,9 @@ def test_position_setpoint_local_ned_and_body_ned_velocity(vehicle):
     run(vehicle, 0.1, goto)
     cmd(vehicle, M.MAV_CMD_DO_SET_MODE, 129, 6, 0)
     run(vehicle, 8.0, goto)
+    # LOCAL_NED setpoints are in the local frame, whose origin is above home: z = -3 is 4.3 m up
     assert math.dist(vehicle.estimate.position_ned, (2.0, 1.0, -3.0)) < 0.1
+    assert abs(up(vehicle) - (vehicle.home_local_ned[2] + 3.0)) < 0.1
     assert abs(math.degrees(euler_from_quaternion(*vehicle.estimate.q_ned_frd)[2]) - 90) < 2
 
     # Facing east, a BODY_NED forward velocity flies east (rotated by yaw only).
@@ -237,7 +289,9 @@ def test_arming_rules(vehicle):
     level_attitude(a, vehicle.t_s, thrust=0.0)
     cmd(vehicle, M.MAV_CMD_DO_SET_MODE, 1, 6, 0)
     run(vehicle, 1.5)
-    assert a.nav_state is ap.NavState.AUTO_LOITER  # lost the stream while disarmed: failsafe to Hold
+    assert a.nav_state is ap.NavState.OFFBOARD  # lost the stream while disarmed: no failsafe (PX4)
+    assert cmd(vehicle, M.MAV_CMD_COMPONENT_ARM_DISARM, 1) == ap.TEMPORARILY_REJECTED
+    assert any("no offboard signal" in text for _, text in a.statustexts)
     assert cmd(vehicle, M.MAV_CMD_DO_SET_MODE, 1, 4, 6) == ap.ACCEPTED  # AUTO.LAND
     assert cmd(vehicle, M.MAV_CMD_COMPONENT_ARM_DISARM, 1) == ap.TEMPORARILY_REJECTED
     assert any("not allowed in current mode" in text for _, text in a.statustexts)
@@ -262,7 +316,7 @@ def test_land_detects_touchdown_and_auto_disarms(vehicle):
     assert not a.armed, "never auto-disarmed"
     assert up(vehicle) < 0.01
     texts = [text for _, text in a.statustexts]
-    assert "Landing detected" in texts and any("auto-disarm" in t for t in texts)
+    assert "Landing detected\t" in texts and "Disarmed by landing\t" in texts  # PX4 v1.15.2's words
     # descent at MPC_LAND_SPEED (0.7 m/s) from 2.5 m, landing detection and COM_DISARM_LAND = 2 s
     assert 2.5 / 0.7 + 2.0 < vehicle.t_s - t0 < 2.5 / 0.7 + 2.0 + 3.0, vehicle.t_s - t0
 
@@ -286,6 +340,7 @@ def test_return_climbs_flies_home_and_lands(vehicle):
     run(vehicle, 0.1, away)
     cmd(vehicle, M.MAV_CMD_DO_SET_MODE, 129, 6, 0)
     run(vehicle, 6.0, away)
+    assert math.dist(vehicle.estimate.position_ned[:2], (6.0, -4.0)) < 0.5
     assert cmd(vehicle, M.MAV_CMD_NAV_RETURN_TO_LAUNCH) == ap.ACCEPTED
     peak = 0.0
     t0 = vehicle.t_s
@@ -293,19 +348,23 @@ def test_return_climbs_flies_home_and_lands(vehicle):
         run(vehicle, 0.1)
         peak = max(peak, up(vehicle))
     assert not a.armed
-    assert peak > 4.7
-    assert math.hypot(*vehicle.estimate.position_ned[:2]) < 0.3
+    assert peak > 4.7  # RTL_RETURN_ALT above home
+    assert math.dist(vehicle.estimate.position_ned, local(vehicle, 0.0, 0.0, 0.0)) < 0.3  # home, on the ground
 
 
 def test_set_mode_decoding(vehicle):
     a = vehicle.autopilot
     assert cmd(vehicle, M.MAV_CMD_DO_SET_MODE, 1, 4, 0) == ap.TEMPORARILY_REJECTED  # AUTO sub 0 = mission
     assert cmd(vehicle, M.MAV_CMD_DO_SET_MODE, 1, 4, 99) == ap.TEMPORARILY_REJECTED
-    assert "Unsupported auto mode" in [t for _, t in a.statustexts]
-    assert cmd(vehicle, M.MAV_CMD_DO_SET_MODE, 1, 3, 0) == ap.TEMPORARILY_REJECTED  # POSCTL without sticks
-    a.manual_control(vehicle.t_s, 0, 0, 500, 0)
-    assert cmd(vehicle, M.MAV_CMD_DO_SET_MODE, 1, 3, 0) == ap.ACCEPTED
+    assert "Unsupported auto mode\t" in [t for _, t in a.statustexts]
+    assert cmd(vehicle, M.MAV_CMD_DO_SET_MODE, 1, 3, 0) == ap.ACCEPTED  # disarmed: any mode (PX4)
     assert a.base_mode == 1 | 64 | 16
+    assert cmd(vehicle, M.MAV_CMD_DO_SET_MODE, 1, 4, 3) == ap.ACCEPTED
+    airborne(vehicle)
+    assert cmd(vehicle, M.MAV_CMD_DO_SET_MODE, 129, 3, 0) == ap.TEMPORARILY_REJECTED  # armed: POSCTL needs sticks
+    a.manual_control(vehicle.t_s, 0, 0, 500, 0)
+    assert cmd(vehicle, M.MAV_CMD_DO_SET_MODE, 129, 3, 0) == ap.ACCEPTED
+    assert a.base_mode == 1 | 64 | 16 | 128
     assert cmd(vehicle, M.MAV_CMD_DO_SET_MODE, 1, 1, 0) == ap.TEMPORARILY_REJECTED  # MANUAL needs RC
     assert cmd(vehicle, 31999) == ap.UNSUPPORTED
 
@@ -349,10 +408,10 @@ def test_wind_is_rejected_by_hold_and_noise_is_seeded():
     from sitl.sim import SensorNoise
     from sitl.wind import make_wind
 
-    v = SitlVehicle(wind=make_wind("constant", force=(1.0, 0.5, 0.0)))
+    v = ready_vehicle(wind=make_wind("constant", force=(1.0, 0.5, 0.0)))
     v.advance_to(0.5)
     airborne(v)
-    hold = (0.0, 0.0, -2.5)  # where the takeoff ended
+    hold = local(v, 0.0, 0.0, 2.5)  # where the takeoff ended
     pushed = max(math.dist(v.estimate.position_ned[:2], hold[:2]) for _ in range(20) if run(v, 0.1) is None)
     run(v, 20.0)
     held = math.dist(v.estimate.position_ned, hold)
@@ -360,18 +419,18 @@ def test_wind_is_rejected_by_hold_and_noise_is_seeded():
     assert held < 0.15, f"Hold's velocity integrator must bring it back (still {held:.2f} m off)"
 
     noise = SensorNoise(position_m=0.05, attitude_rad=0.01, gyro_rad_s=0.01, seed=7)
-    a, b = SitlVehicle(noise=noise), SitlVehicle(noise=noise)
-    c = SitlVehicle(noise=SensorNoise(position_m=0.05, attitude_rad=0.01, gyro_rad_s=0.01, seed=8))
+    a, b = ready_vehicle(noise=noise), ready_vehicle(noise=noise)
+    c = ready_vehicle(noise=SensorNoise(position_m=0.05, attitude_rad=0.01, gyro_rad_s=0.01, seed=8))
     for w in (a, b, c):
         w.advance_to(1.0)
     assert a.estimate == b.estimate != c.estimate
-    assert 0.0 < abs(a.estimate.position_ned[0]) < 0.3
+    assert 0.0 < abs(a.estimate.position_ned[0] - a.home_local_ned[0]) < 0.3
 
 
 def test_latency_delays_what_the_vehicle_sends():
     from sitl.server import SitlConfig, SitlServer
 
-    srv = SitlServer(SitlVehicle(), SitlConfig(links=[], clock="lockstep", latency_s=0.05))
+    srv = SitlServer(SitlVehicle(), SitlConfig(links=[], clock="lockstep", latency_s=0.05, ready_delay_s=0.0))
     loop = srv.open_loopback()
     mav = M.MAVLink(None, 245, 190)
     parser = M.MAVLink(None, 245, 190)
@@ -394,7 +453,7 @@ def test_wind_clock_starts_at_offboard_when_asked(from_offboard):
     updraft lifts the disarmed vehicle off the ground at once only on the simulation's clock."""
     from sitl.wind import StepGust
 
-    v = SitlVehicle(wind=StepGust((0.0, 0.0, 50.0), start_s=0.0, duration_s=1e6), wind_from_offboard=from_offboard)
+    v = ready_vehicle(wind=StepGust((0.0, 0.0, 50.0), start_s=0.0, duration_s=1e6), wind_from_offboard=from_offboard)
     run(v, 0.5)
     assert (up(v) > 0.05) is not from_offboard
     if from_offboard:

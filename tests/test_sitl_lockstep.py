@@ -70,34 +70,50 @@ class Client:
                 return ack.result
         raise AssertionError(f"no COMMAND_ACK for {command}")
 
+    def arm_when_ready(self, retry_s: float = 0.5, limit_s: float = 30.0) -> tuple:
+        """Arm, retrying every ``retry_s`` of vehicle time until accepted; (vehicle time [s], results)."""
+        results = []
+        while self.t_us < limit_s * 1e6:
+            results.append(self.command(M.MAV_CMD_COMPONENT_ARM_DISARM, 1))
+            if results[-1] == M.MAV_RESULT_ACCEPTED:
+                return self.t_us * 1e-6, results
+            t_next = self.t_us + retry_s * 1e6
+            while self.t_us < t_next:
+                self.step(thrust=0.0)
+        raise AssertionError(f"arming never accepted: {results}")
 
-def fly_embedded() -> list:
+
+def fly_embedded() -> tuple:
     srv = SitlServer(SitlVehicle(), SitlConfig(links=[], clock="lockstep"))
     loop = srv.open_loopback()
     c = Client(loop.send, loop.recv)
     assert c.next_message().get_type() == "HEARTBEAT"
-    assert c.command(M.MAV_CMD_COMPONENT_ARM_DISARM, 1) == M.MAV_RESULT_ACCEPTED
+    armed_at_s, results = c.arm_when_ready()  # the readiness delay runs on the vehicle's clock
     assert c.command(M.MAV_CMD_DO_SET_MODE, 129, 6, 0) == M.MAV_RESULT_ACCEPTED
     track = []
     for k in range(500):  # 2 s: climb, then roll
         m = c.step(thrust=0.6, roll_rad=0.1 if k > 250 else 0.0)
         track.append((m.time_usec, m.x, m.y, m.z, *m.q))
-    return track
+    return track, armed_at_s, results
 
 
 def test_embedded_lockstep_is_deterministic_and_steps_4_ms():
-    a, b = fly_embedded(), fly_embedded()
-    assert a == b  # bit for bit
+    (a, armed_a, results_a), (b, armed_b, results_b) = fly_embedded(), fly_embedded()
+    assert a == b and armed_a == armed_b and results_a == results_b  # bit for bit
+    # arming refused until SitlConfig.ready_delay_s (5 s) of vehicle time, then accepted
+    assert results_a[:-1] and set(results_a[:-1]) == {M.MAV_RESULT_TEMPORARILY_REJECTED}
+    assert 5.0 <= armed_a <= 5.0 + 0.5 + 0.1
     times = [row[0] for row in a]
     assert all(t1 - t0 == 4000 for t0, t1 in zip(times, times[1:]))
-    assert a[-1][3] < -0.2  # it climbed (NED z up-negative)
+    assert a[-1][3] < a[0][3] - 0.2  # it climbed (NED z up-negative; the ground is at z = +1.3)
     assert abs(a[-1][2]) > 0.05  # and the roll moved it sideways
 
 
 def test_lockstep_idle_step_applies_outside_offboard_only():
     # SitlConfig.lockstep_idle_step_s (the embedded SITL: 20 ms) while the autopilot flies by
     # itself; in OFFBOARD one control period per setpoint, as without it
-    srv = SitlServer(SitlVehicle(), SitlConfig(links=[], clock="lockstep", lockstep_idle_step_s=0.02))
+    srv = SitlServer(SitlVehicle(), SitlConfig(links=[], clock="lockstep", lockstep_idle_step_s=0.02,
+                                               ready_delay_s=0.0))
     loop = srv.open_loopback()
     c = Client(loop.send, loop.recv)
     assert c.next_message().get_type() == "HEARTBEAT"
