@@ -641,6 +641,10 @@ class Autopilot:
             if limit > 0 and t_s - max(self._landed_since_s, self._armed_at_s) >= limit:
                 self.disarm("Disarmed by landing" if ever_flew else "Disarmed by auto preflight disarming")
                 self._idle()
+                if self.nav_state in (NavState.AUTO_LAND, NavState.AUTO_RTL):
+                    # PX4 v1.15.2 (measured): landed and disarmed after LAND, the heartbeat shows
+                    # AUTO.LOITER (Hold) and STANDBY, ready to arm again
+                    self._enter(NavState.AUTO_LOITER, t_s, announce=False)
         return self.last_motor_forces
 
     def _idle(self) -> None:

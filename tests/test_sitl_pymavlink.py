@@ -8,6 +8,11 @@ id 1+N), never 0 (the MAVSDK tests' ports):
 * 4: a fresh SITL per flight (the offboard flow, parameters that change the flight);
 * 5: the offboard-loss failsafe at speedup 1, and the signing tests;
 * 7: the example mission script ``missions/examples/pymavlink_offboard.py``.
+
+As on a real PX4 v1.15.2 (docs/sitl_vs_px4.md), the vehicle accepts arming only after its
+readiness delay (5 s by default), sends STATUSTEXT only to a client that heartbeats as a GCS
+(:func:`connect` does), and its local NED origin lies above home (the ground reads z = +1.3):
+heights are taken relative to HOME_POSITION.z (:func:`height`).
 """
 
 from __future__ import annotations
@@ -66,11 +71,34 @@ def free_tcp_port() -> int:
         return s.getsockname()[1]
 
 
-def connect(mav_client, sitl, **kw):
-    """A pymavlink client on the SITL's offboard link, once it hears the vehicle."""
+def connect(mav_client, sitl, ready: bool = True, heartbeat: bool = True, **kw):
+    """A pymavlink client on the SITL's offboard link, once it hears the vehicle; it heartbeats as
+    a GCS (as MAVSDK, so it gets STATUSTEXT) and, with ``ready``, waits until the vehicle may arm
+    (HEARTBEAT system_status STANDBY, after the readiness delay)."""
     c = mav_client(sitl.url, target_system=sitl.system_id, **kw)
     c.wait(None, lambda m: m.get_srcSystem() == sitl.system_id, timeout=10, what="the vehicle")
+    if heartbeat:
+        c.send_heartbeat()
+    if ready:
+        wait_ready(c)
     return c
+
+
+def wait_ready(client, timeout: float = 15.0):
+    """The vehicle's HEARTBEAT once it shows STANDBY (armable): PX4 shows UNINIT before."""
+    return client.wait_heartbeat(lambda m: m.system_status == M.MAV_STATE_STANDBY, timeout, "readiness (STANDBY)")
+
+
+def home_z(client) -> float:
+    """HOME_POSITION.z: where home (the ground at the start) lies in the local NED frame."""
+    if getattr(client, "home_z", None) is None:
+        client.home_z = client.wait("HOME_POSITION", timeout=3).z
+    return client.home_z
+
+
+def height(client, m) -> float:
+    """Height above home [m] of a LOCAL_POSITION_NED (the local origin is not the ground)."""
+    return home_z(client) - m.z
 
 
 def rate_hz(client, mtype: str, duration: float = 2.0) -> float:
@@ -86,8 +114,10 @@ def rate_hz(client, mtype: str, duration: float = 2.0) -> float:
 
 
 def altitude_steady(client, target_m: float, tol_m: float = 0.3, hold_s: float = 0.5, timeout: float = 15.0):
-    return client.wait_steady("LOCAL_POSITION_NED", lambda m: abs(-m.z - target_m) < tol_m and abs(m.vz) < 0.3,
-                              hold_s, timeout, f"altitude {target_m} m")
+    home_z(client)
+    return client.wait_steady("LOCAL_POSITION_NED",
+                              lambda m: abs(height(client, m) - target_m) < tol_m and abs(m.vz) < 0.3,
+                              hold_s, timeout, f"altitude {target_m} m above home")
 
 
 def takeoff(client, altitude_m: float, timeout: float = 20.0) -> None:
@@ -128,6 +158,88 @@ def ground_sitl(module_sitl_process):
 def ground(ground_sitl, mav_client):
     assert ground_sitl.alive, ground_sitl.stderr()
     return connect(mav_client, ground_sitl)
+
+
+# =================================================================================================
+# Readiness and STATUSTEXT (instance 6: a fresh SITL)
+# =================================================================================================
+
+READY = 6
+
+
+def statustexts(client, since: int = 0) -> list:
+    """The texts received since index ``since``, PX4's chunks joined (same id, chunk_seq 0, 1, ...)."""
+    out, parts = [], {}
+    for m in client.chunks[since:]:
+        parts.setdefault(m.id, []).append(m)
+        if len(m.text) < 50:
+            out.append("".join(p.text for p in sorted(parts.pop(m.id), key=lambda p: p.chunk_seq)))
+    return out
+
+
+def test_arming_before_ready_rejected_with_px4s_reason_then_accepted(sitl_process, mav_client):
+    """As a real PX4 after boot: arming TEMPORARILY_REJECTED with its reason (STATUSTEXT only to a
+    client that heartbeats as a GCS), HEARTBEAT system_status UNINIT, no ATTITUDE until the
+    attitude is valid; after --ready-delay seconds STANDBY and arming accepted."""
+    sitl = sitl_process(READY, "--ready-delay", 3)
+    c = connect(mav_client, sitl, ready=False, source_system=200)
+    c.chunks = []
+    record = c.recv
+
+    def recv(timeout: float = 0.1):
+        m = record(timeout)
+        if m is not None and m.get_type() == "STATUSTEXT":
+            c.chunks.append(m)
+        return m
+
+    c.recv = recv
+    hb = c.wait_heartbeat()
+    assert hb.system_status == M.MAV_STATE_UNINIT
+    assert "ATTITUDE" not in c.last and "LOCAL_POSITION_NED" in c.last and "ODOMETRY" in c.last
+    assert c.command_result(M.MAV_CMD_COMPONENT_ARM_DISARM, 1) == TEMPORARILY_REJECTED
+    c.poll(0.3)
+    assert statustexts(c) == ["Arming denied: Resolve system health failures first\t",
+                              "Preflight Fail: vertical velocity unstable"]
+    assert all(m.severity == M.MAV_SEVERITY_CRITICAL for m in c.chunks)
+    assert not c.armed
+
+    n = len(c.chunks)
+    results = []
+    while True:
+        results.append(c.command_result(M.MAV_CMD_COMPONENT_ARM_DISARM, 1))
+        if results[-1] == ACCEPTED:
+            break
+        assert len(results) < 40, results
+        c.poll(0.25)
+    t_armed = c.last["LOCAL_POSITION_NED"].time_boot_ms / 1000.0  # the vehicle's clock at the ACK
+    assert 3.0 <= t_armed <= 3.0 + 0.6, t_armed
+    assert set(results[:-1]) == {TEMPORARILY_REJECTED}
+    assert "ATTITUDE" in c.last  # streaming by now
+    c.poll(0.3)
+    texts = statustexts(c, n)
+    assert "Armed by external command\t" in texts, texts
+    assert texts.count("Arming denied: Resolve system health failures first\t") == len(results) - 1
+    hb = c.wait_armed(True)
+    assert hb.system_status == M.MAV_STATE_ACTIVE
+    assert c.command_result(M.MAV_CMD_COMPONENT_ARM_DISARM, 0) == ACCEPTED
+
+
+def test_statustext_only_to_a_link_that_heartbeats_as_gcs(sitl_server, mav_client):
+    srv = sitl_server(READY, ready_delay_s=0.0)
+    c = mav_client(f"udpin:127.0.0.1:{14540 + READY}", target_system=1 + READY)
+    c.wait_heartbeat(timeout=5)
+    c.send(c.mav.heartbeat_encode(M.MAV_TYPE_ONBOARD_CONTROLLER, M.MAV_AUTOPILOT_INVALID, 0, 0, 0))
+    c.poll(0.3)
+    assert c.command_result(M.MAV_CMD_COMPONENT_ARM_DISARM, 1) == ACCEPTED  # "Armed by external command"
+    assert c.command_result(M.MAV_CMD_COMPONENT_ARM_DISARM, 0) == ACCEPTED
+    c.poll(0.5)
+    assert c.statustexts == [] and srv.stats["tx_packets"] > 0
+    c.send_heartbeat()  # MAV_TYPE_GCS, as MAVSDK
+    c.poll(0.3)
+    assert c.command_result(M.MAV_CMD_COMPONENT_ARM_DISARM, 1) == ACCEPTED
+    c.poll(0.3)
+    assert [text for _, _, text in c.statustexts] == ["Armed by external command\t"]
+    assert c.command_result(M.MAV_CMD_COMPONENT_ARM_DISARM, 0) == ACCEPTED
 
 
 def test_identity_heartbeat(ground, ground_sitl):
@@ -181,14 +293,28 @@ def test_identity_request_message(ground):
     assert ground.command_result(M.MAV_CMD_REQUEST_MESSAGE, 9999) == DENIED
 
 
-def test_offboard_refused_without_setpoints(ground):
-    # Must run before any test that streams setpoints to this SITL (file order): no proof of life.
-    n = len(ground.statustexts)
-    assert ground.set_mode(6, 0) == TEMPORARILY_REJECTED
-    ground.poll(0.3)
-    assert any("ffboard" in text for _, _, text in ground.statustexts[n:]), ground.statustexts[n:]
-    hb = ground.wait_heartbeat()
-    assert hb.custom_mode == PX4_CUSTOM_MODE["LOITER"]
+def test_offboard_without_setpoints_accepted_while_disarmed_as_px4(ground):
+    """PX4 v1.15.2 (measured): DO_SET_MODE OFFBOARD disarmed with no setpoint stream is ACCEPTED, the
+    heartbeat shows OFFBOARD (at its next 1 Hz beat: no extra heartbeat on a mode change) with
+    system_status UNINIT (not armable there); arming is refused. Must run before any test that
+    streams setpoints to this SITL (file order): no proof of life."""
+    ground.wait_heartbeat()
+    beats = [ground.heartbeat_time]
+    assert ground.set_mode(6, 0) == ACCEPTED
+    t_ack = time.monotonic()
+    hb = ground.wait_mode("OFFBOARD", timeout=1.3)
+    beats.append(ground.heartbeat_time)
+    assert ground.heartbeat_time - t_ack <= 1.1
+    assert hb.system_status == M.MAV_STATE_UNINIT
+    assert ground.command_result(M.MAV_CMD_COMPONENT_ARM_DISARM, 1) == TEMPORARILY_REJECTED
+    assert ground.set_mode(4, 3) == ACCEPTED
+    hb = ground.wait_mode("LOITER", timeout=1.3)
+    beats.append(ground.heartbeat_time)
+    assert hb.system_status == M.MAV_STATE_STANDBY
+    ground.wait_heartbeat()
+    beats.append(ground.heartbeat_time)
+    gaps = [b - a for a, b in zip(beats, beats[1:])]
+    assert all(0.75 < g < 1.25 for g in gaps), gaps  # strictly 1 Hz through both mode changes
 
 
 def test_command_ack_codes(ground):
@@ -337,13 +463,15 @@ def test_arm_then_disarm_on_the_ground(ground):
         assert ground.command_result(M.MAV_CMD_COMPONENT_ARM_DISARM, 0) == ACCEPTED
         ground.wait_armed(False, timeout=2)
 
-        assert ground.param_set("COM_DISARM_PRFLT", 1.0).param_value == 1.0
+        # 1.5 s: longer than a heartbeat period, or the 1 Hz heartbeat may never show it armed
+        assert ground.param_set("COM_DISARM_PRFLT", 1.5).param_value == 1.5
+        n = len(ground.statustexts)
         assert ground.command_result(M.MAV_CMD_COMPONENT_ARM_DISARM, 1) == ACCEPTED
         t0 = time.monotonic()
         ground.wait_armed(True)
         ground.wait_armed(False, timeout=3)
-        assert 0.8 < time.monotonic() - t0 < 2.0
-        assert any("reflight" in text for _, _, text in ground.statustexts), ground.statustexts
+        said = [t for t, _, text in ground.statustexts[n:] if text == "Disarmed by auto preflight disarming\t"]
+        assert said and 1.3 < said[0] - t0 < 1.8, (ground.statustexts[n:], t0)
     finally:
         ground.param_set("COM_DISARM_PRFLT", 10.0)
         if ground.armed:
@@ -414,10 +542,12 @@ def test_offboard_flow(sitl_process, mav_client):
     c.note("rates done")
 
     # --- position setpoint, LOCAL_NED, mask 0x9F8, yaw 90 deg (east)
-    target = (2.0, 1.0, -3.0)
+    target = (2.0, 1.0, -3.0)  # LOCAL_NED: the local frame, whose origin is 1.3 m above home
     stream.set(lambda: c.position_target_local_ned(target, yaw=math.pi / 2, type_mask=MASK_POSITION))
-    c.wait_steady("LOCAL_POSITION_NED", lambda m: math.dist((m.x, m.y, m.z), target) < 0.25, hold_s=0.5,
-                  timeout=15, what=f"arrival at {target}")
+    m = c.wait_steady("LOCAL_POSITION_NED", lambda m: math.dist((m.x, m.y, m.z), target) < 0.25, hold_s=0.5,
+                      timeout=15, what=f"arrival at {target}")
+    assert abs(height(c, m) - (home_z(c) + 3.0)) < 0.3
+    assert abs(c.wait("GLOBAL_POSITION_INT", timeout=1).relative_alt / 1000.0 - height(c, m)) < 0.3
     c.note("position reached")
     att = c.wait("ATTITUDE", timeout=1)
     assert abs(math.remainder(att.yaw - math.pi / 2, 2 * math.pi)) < math.radians(5)
@@ -443,7 +573,7 @@ def test_offboard_flow(sitl_process, mav_client):
     assert any("Disarmed" in text for _, _, text in c.statustexts), c.statustexts
     assert c.wait("EXTENDED_SYS_STATE", timeout=1).landed_state == M.MAV_LANDED_STATE_ON_GROUND
     m = c.wait("LOCAL_POSITION_NED", timeout=1)
-    assert abs(m.z) < 0.1 and m.y > target[1]  # landed where it was, not back home
+    assert abs(height(c, m)) < 0.1 and m.y > target[1]  # landed where it was, not back home
 
 
 def test_params_change_the_flight(sitl_process, mav_client):
@@ -478,15 +608,18 @@ def test_offboard_loss_failsafe(sitl_process, mav_client, action):
     c.poll(0.5)
     n = len(c.statustexts)
     last_sent = stream.stop()
-    hb = c.wait_heartbeat(lambda m: c.flightmode(m) != "OFFBOARD", timeout=loss_t + 2.0)
+    hb = c.wait_heartbeat(lambda m: c.flightmode(m) != "OFFBOARD", timeout=loss_t + 2.5)
     elapsed = time.monotonic() - last_sent
-    assert loss_t - 0.1 <= elapsed <= loss_t + 0.5, elapsed
+    # the heartbeat is strictly 1 Hz: it shows the failsafe up to 1 s after it happened (PX4 v1.15.2
+    # measured 2.06 s with COM_OF_LOSS_T = 1); the failsafe itself is announced at once
+    assert loss_t - 0.1 <= elapsed <= loss_t + 1.0 + 0.4, elapsed
     expected = {"hold": "LOITER", "land": "LAND"}[action]
     assert c.flightmode(hb) == expected
     assert hb.base_mode & M.MAV_MODE_FLAG_SAFETY_ARMED
     c.poll(0.2)
-    texts = [text for _, _, text in c.statustexts[n:]]
-    assert any("ailsafe" in t or "ffboard" in t for t in texts), texts
+    said = [(t, text) for t, _, text in c.statustexts[n:] if text == "Failsafe activated\t"]  # PX4's words
+    assert said, c.statustexts[n:]
+    assert loss_t - 0.1 <= said[0][0] - last_sent <= loss_t + 0.4, said[0][0] - last_sent
     if action == "land":
         c.wait("LOCAL_POSITION_NED", lambda m: m.vz > 0.3, timeout=3)  # descending
     else:
@@ -524,7 +657,7 @@ def test_signing_in_process(sitl_server, mav_client):
     wrong.close()
 
     signed = mav_client(url, target_system=1 + FAILSAFE, signing_key=KEY)
-    signed.wait_heartbeat(timeout=5)
+    wait_ready(signed, timeout=10)
     assert signed.command_result(M.MAV_CMD_REQUEST_MESSAGE, 148) == ACCEPTED
     signed.wait("AUTOPILOT_VERSION", timeout=1)
     assert signed.command_result(M.MAV_CMD_COMPONENT_ARM_DISARM, 1) == ACCEPTED
@@ -536,7 +669,7 @@ def test_signing_in_process(sitl_server, mav_client):
 def test_signing_cli_passphrase(sitl_process, mav_client):
     sitl = sitl_process(FAILSAFE, "--signing-key", "correct horse battery staple")
     key = hashlib.sha256(b"correct horse battery staple").digest()  # as MAVProxy's "signing setup"
-    unsigned = connect(mav_client, sitl)
+    unsigned = connect(mav_client, sitl, ready=False, heartbeat=False)
     assert unsigned.command(M.MAV_CMD_REQUEST_MESSAGE, 148, timeout=0.7) is None
     unsigned.close()
     signed = connect(mav_client, sitl, signing_key=key)
@@ -552,7 +685,9 @@ def test_signing_cli_passphrase(sitl_process, mav_client):
 
 
 def test_example_script_pymavlink_offboard(sitl_process):
-    sitl = sitl_process(SCRIPT, "--speedup", 3, "--param", "COM_OF_LOSS_T=2")  # (see test_offboard_flow)
+    # (speedup, COM_OF_LOSS_T: see test_offboard_flow); the script arms once, without waiting for
+    # readiness: the SITL starts ready here
+    sitl = sitl_process(SCRIPT, "--speedup", 3, "--param", "COM_OF_LOSS_T=2", "--ready-delay", 0)
     script = REPO_ROOT / "missions" / "examples" / "pymavlink_offboard.py"
     p = subprocess.run([sys.executable, str(script), "--url", f"udpin:127.0.0.1:{14540 + SCRIPT}",
                         "--timeout", "60"], capture_output=True, text=True, timeout=90, cwd=REPO_ROOT)
