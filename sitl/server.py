@@ -193,7 +193,9 @@ class Link:
         # PX4 sends STATUSTEXT only on a link where a MAV_TYPE_GCS heartbeat was seen (MAVSDK
         # heartbeats as a GCS; an onboard-controller client gets none)
         self.gcs_seen = False
-        self.statustext_id = 0  # PX4 numbers every STATUSTEXT (its chunks share the id)
+        # PX4 numbers every STATUSTEXT, its chunks sharing the number; 0 means "the only chunk"
+        # (MAVLink), and PX4's id 0 goes to its boot-time logger text, so ours start at 1
+        self.statustext_id = 1
         self.delayed: deque = deque()  # (due sim time, bytes) when latency is on
         self.last_reject_text_s = -math.inf
         self.param_queue: deque = deque()
@@ -920,7 +922,7 @@ class SitlServer:
         """One text on ``link`` as PX4 sends it: numbered, in 50-character chunks sharing the number."""
         data = text.encode()
         msg_id = link.statustext_id
-        link.statustext_id = (msg_id + 1) & 0xFFFF
+        link.statustext_id = msg_id % 0xFFFF + 1  # 1..65535
         for seq, start in enumerate(range(0, max(len(data), 1), STATUSTEXT_CHUNK)):
             link.send(link.mav.statustext_encode(severity, data[start:start + STATUSTEXT_CHUNK], msg_id, seq))
 

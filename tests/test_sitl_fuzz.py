@@ -206,8 +206,9 @@ class Barrage:
 
 @pytest.fixture
 def target(sitl_server, mav_client):
-    # speedup 3; COM_OF_LOSS_T 3 s: the in-process server shares the GIL with the test's threads
-    srv = sitl_server(INSTANCE, speedup=3.0, params={"COM_OF_LOSS_T": 3.0})
+    # speedup 3; COM_OF_LOSS_T 3 s: the in-process server shares the GIL with the test's threads;
+    # ready at once (readiness is tested in test_sitl_pymavlink / test_sitl_mavsdk, not here)
+    srv = sitl_server(INSTANCE, speedup=3.0, params={"COM_OF_LOSS_T": 3.0}, ready_delay_s=0.0)
     client = mav_client(URL, target_system=SYSID)
     client.wait_heartbeat(timeout=5)
     return srv, client
@@ -220,7 +221,9 @@ def _fly_normal_sequence(c) -> None:
     c.wait_armed(True)
     assert c.command_result(M.MAV_CMD_NAV_TAKEOFF, *(NAN,) * 7) == ACCEPTED
     c.wait_mode("LOITER", timeout=10)
-    c.wait_steady("LOCAL_POSITION_NED", lambda m: abs(m.z + 2.5) < 0.3 and abs(m.vz) < 0.3, 0.3, 10, "hover at 2.5 m")
+    home_z = c.wait("HOME_POSITION", timeout=3).z  # the local origin lies above home
+    c.wait_steady("LOCAL_POSITION_NED", lambda m: abs(home_z - m.z - 2.5) < 0.3 and abs(m.vz) < 0.3, 0.3, 10,
+                  "hover 2.5 m above home")
     level = euler_to_quaternion(0, 0, 0)
     stream = c.stream(lambda: c.attitude_target(level, 0.5), 50)
     time.sleep(0.1)

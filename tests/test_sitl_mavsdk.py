@@ -5,6 +5,10 @@ to 127.0.0.1:14540); MAVSDK connects with ``udpin://0.0.0.0:14540`` from this pr
 example script ``missions/examples/mavsdk_offboard.py`` run as a subprocess. Only one SITL runs at a
 time (the ports are fixed); the flights get a freshly started SITL each.
 
+As on a real PX4 v1.15.2 (docs/sitl_vs_px4.md) the vehicle accepts arming only after its readiness
+delay (5 s of vehicle time by default), and its local NED origin lies above home: heights are
+MAVSDK's ``position().relative_altitude_m`` (GLOBAL_POSITION_INT.relative_alt), not ``-down_m``.
+
 S (``MAVQUAD_MAVSDK_SPEEDUP``, default 2) stays small because MAVSDK's timeouts are wall-clock
 (3 s heartbeat, 0.5 s command, 3 s offboard mode watchdog); timed phases and rates are measured on
 the vehicle's clock (ATTITUDE time_boot_ms), so the numbers do not depend on S.
@@ -33,7 +37,7 @@ except ImportError as e:  # not installed, or its native library does not load h
 try:
     from mavsdk.asyncio import Autopilot, ComponentType, Configuration, Mavsdk
     from mavsdk.asyncio import Vehicle as VehicleType
-    from mavsdk.asyncio.plugins.action import ActionAsync
+    from mavsdk.asyncio.plugins.action import ActionAsync, ActionError
     from mavsdk.asyncio.plugins.info import InfoAsync, InfoError
     from mavsdk.asyncio.plugins.offboard import Attitude, AttitudeRate, OffboardAsync, PositionNedYaw
     from mavsdk.asyncio.plugins.param import ParamAsync
@@ -204,7 +208,8 @@ class Drone:
 
     @property
     def alt(self) -> float:
-        return -self.ned[2]
+        """Height above home [m] (the local origin is not the ground)."""
+        return self.latest["position"].relative_altitude_m
 
     def get(self, name):
         return self.latest.get(name)
@@ -225,7 +230,9 @@ class Drone:
         return (f"[t={self.t:.2f} s armed={self.get('armed')} mode={name(self.get('flight_mode'))} "
                 f"landed={name(self.get('landed_state'))} {pv}; statustexts={self.texts[-6:]}]")
 
-    async def start(self) -> None:
+    async def start(self, needs=("attitude", "pv", "position", "armed", "flight_mode", "landed_state",
+                                 "health")) -> None:
+        """Subscribe, and wait for the first of each telemetry in ``needs``."""
         tel = self.telemetry
 
         async def attitude():
@@ -244,14 +251,13 @@ class Drone:
                 self.texts.append(s.text)
 
         coros = [attitude(), keep("pv", tel.subscribe_position_velocity_ned()),
+                 keep("position", tel.subscribe_position()),
                  keep("quaternion", tel.subscribe_attitude_quaternion()), keep("health", tel.subscribe_health()),
                  keep("armed", tel.subscribe_armed(), True), keep("flight_mode", tel.subscribe_flight_mode(), True),
                  keep("landed_state", tel.subscribe_landed_state(), True),
                  keep("in_air", tel.subscribe_in_air(), True), texts()]
         self._tasks = [asyncio.create_task(c) for c in coros]
-        await self.until(lambda: all(k in self.latest for k in ("attitude", "pv", "armed", "flight_mode",
-                                                                  "landed_state", "health")),
-                         "first telemetry", 10.0)
+        await self.until(lambda: all(k in self.latest for k in needs), "first telemetry", 10.0)
 
     async def stop(self) -> None:
         for task in self._tasks:
@@ -280,14 +286,14 @@ class Drone:
 
 
 @contextlib.asynccontextmanager
-async def connect(timeout_s: float = 15.0):
+async def connect(timeout_s: float = 15.0, needs=None):
     config = Configuration.create_with_component_type(ComponentType.GROUND_STATION)
     async with Mavsdk(config) as sdk:
         await sdk.add_any_connection(URL)
         system = await sdk.first_autopilot(timeout_s=timeout_s)
         assert system is not None, f"MAVSDK {MAVSDK_VERSION} found no autopilot on {URL} within {timeout_s:g} s"
         drone = Drone(system)
-        await drone.start()
+        await (drone.start() if needs is None else drone.start(needs))
         try:
             yield drone
         finally:
@@ -341,7 +347,9 @@ def test_telemetry_on_the_ground(sitl):
             assert await d.telemetry.health_all_ok()
 
             pv = d.get("pv")
-            assert math.dist(d.ned, (0.0, 0.0, 0.0)) < 0.05 and d.speed < 0.05, pv
+            # at rest at home; PX4's local origin lies above the ground (real v1.15.2: +1.1..1.5 m)
+            assert math.hypot(d.ned[0], d.ned[1]) < 0.05 and d.ned[2] > 0.5 and d.speed < 0.05, pv
+            assert abs(d.alt) < 0.05, d.get("position")
             a = d.get("attitude")
             assert abs(a.roll_deg) < 1.0 and abs(a.pitch_deg) < 1.0 and math.isfinite(a.yaw_deg), a
             q = d.get("quaternion")
@@ -408,7 +416,7 @@ def test_full_offboard_flight(sitl):
     async def body():
         async with connect() as d:
             await d.until(lambda: d.get("health").is_home_position_ok and d.get("health").is_armable
-                          and d.get("health").is_global_position_ok, "health OK", 5.0)
+                          and d.get("health").is_global_position_ok, "health OK", 8.0)
             assert d.get("flight_mode") == FlightMode.HOLD and d.get("landed_state") == LandedState.ON_GROUND
 
             # MAVSDK asks for EXTENDED_SYS_STATE at 1 Hz at connect; 10 Hz times touchdown -> disarm
@@ -488,7 +496,7 @@ def test_full_offboard_flight(sitl):
                 f"yaw rate {rate:.2f} deg/s measured over {ts[-1] - ts[0]:.2f} s, commanded {rate_cmd}"
             assert tilt < 3.0, f"roll/pitch up to {tilt:.2f} deg while yawing with zero roll/pitch rates"
 
-            # -- set_position_ned: 2 m north, 1 m east, 3 m up, yaw 45 deg
+            # -- set_position_ned: 2 m north, 1 m east, z = -3 m in the local frame (4.3 m above home), yaw 45
             target = (2.0, 1.0, -3.0)
             start = d.ned
             overshoot = 0.0
@@ -538,10 +546,51 @@ def test_full_offboard_flight(sitl):
             delay = t_disarm - t_ground
             print(f"land: on ground {t_ground - t_land:.2f} s after land(), disarmed {delay:.2f} s later; "
                   f"statustexts {d.texts}")
-            assert 1.6 <= delay <= 2.6, f"auto-disarm {delay:.2f} s after touchdown (PX4 COM_DISARM_LAND = 2 s)"
+            # armed comes from the HEARTBEAT, strictly 1 Hz (as PX4): seen up to 1 s after it happened
+            assert 1.6 <= delay <= 2.0 + 1.0 + 0.2, \
+                f"auto-disarm {delay:.2f} s after touchdown (PX4 COM_DISARM_LAND = 2 s)"
             assert d.get("in_air") is False and d.get("flight_mode") in (FlightMode.LAND, FlightMode.HOLD)
 
     run(body(), timeout=120.0)
+
+
+def test_arming_before_ready_refused_with_px4s_reason_then_accepted(sitl):
+    """A MAVSDK user arming at once after boot: refused (TEMPORARILY_REJECTED) with PX4's reason as a
+    STATUSTEXT, not armable in the health; arming again succeeds after --ready-delay (vehicle time)."""
+    sitl.start("--ready-delay", "6").dirty = True
+
+    async def body():
+        # no ATTITUDE before the attitude estimate is valid (as PX4): do not wait for it
+        async with connect(needs=("pv", "armed", "flight_mode", "landed_state", "health")) as d:
+            assert "attitude" not in d.latest and not d.get("health").is_armable, d.get("health")
+            refusals = []
+            wall0 = time.monotonic()
+            while True:
+                try:
+                    await d.action.arm()
+                    break
+                except ActionError as e:
+                    refusals.append(getattr(e.result, "name", str(e.result)))
+                    assert time.monotonic() - wall0 < 6.0 / SPEEDUP + 5.0, f"still refused: {refusals}; {d.describe()}"
+                    await asyncio.sleep(0.25)
+            await d.until(lambda: d.get("armed"), "armed", 2.0)
+            t_armed = d.first_time("armed", True)
+            print(f"refused {len(refusals)}x ({set(refusals)}); armed seen at t = {t_armed:.2f} s; "
+                  f"statustexts {d.texts}")
+            assert len(refusals) >= 2 and set(refusals) == {"COMMAND_DENIED"}, refusals  # TEMPORARILY_REJECTED
+            assert 6.0 <= t_armed <= 6.0 + 1.5, t_armed  # vehicle time; armed shows in the 1 Hz heartbeat
+            # PX4's 52-character reason comes in two STATUSTEXT chunks, which MAVSDK joins; the very first
+            # refusal may come before the vehicle heard MAVSDK's GCS heartbeat, and then says nothing
+            # (real PX4 too: STATUSTEXT only to GCS links)
+            denied = d.texts.count("Arming denied: Resolve system health failures first\t")
+            assert len(refusals) - 1 <= denied <= len(refusals), d.texts
+            # and the failing check, once it changed (to "horizontal" once the attitude is valid)
+            assert "Preflight Fail: horizontal velocity unstable" in d.texts, d.texts
+            assert d.get("health").is_armable
+            await d.action.disarm()
+            await d.until(lambda: d.get("armed") is False, "disarmed", 2.0)
+
+    run(body())
 
 
 def test_example_script(sitl):
@@ -579,7 +628,7 @@ def test_armed_on_ground_stays_landed_then_preflight_disarm(sitl):
 
     async def body():
         async with connect() as d:
-            await d.until(lambda: d.get("health").is_armable, "armable", 5.0)
+            await d.until(lambda: d.get("health").is_armable, "armable", 8.0)
             await d.action.arm()
             await d.until(lambda: d.get("armed"), "armed", 2.0)
             t_arm = d.first_time("armed", True)
@@ -592,7 +641,8 @@ def test_armed_on_ground_stays_landed_then_preflight_disarm(sitl):
             delay = d.first_time("armed", False, after=t_arm) - t_arm
             print(f"armed on the ground: stayed {d.get('landed_state').name}, disarmed {delay:.2f} s after arming; "
                   f"statustexts {d.texts}")
-            assert 2.5 <= delay <= 4.0, f"disarmed {delay:.2f} s after arming, COM_DISARM_PRFLT = 3 s"
+            # both seen in the 1 Hz HEARTBEAT (as PX4): each up to 1 s late
+            assert 2.0 <= delay <= 4.0, f"disarmed {delay:.2f} s after arming, COM_DISARM_PRFLT = 3 s"
 
             # and a plain disarm on the ground is accepted (raises ActionError if not)
             await d.action.arm()
