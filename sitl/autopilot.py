@@ -17,7 +17,10 @@ Simplifications, each deliberate and documented:
 * No RC. POSCTL runs from MANUAL_CONTROL messages (what a joystick client such as MAVSDK's
   ManualControl sends) and is refused without them; the stick-only modes MANUAL,
   STABILIZED, ALTCTL and ACRO are refused with a STATUSTEXT.
-* Offboard-loss actions that need RC (COM_OBL_RC_ACT 0, 1, 2) fall back to Hold.
+* Offboard loss with COM_OBL_RC_ACT 0 (Position) and no sticks does what a real PX4 v1.15.2
+  SIH did: the heartbeat shows POSCTL and the vehicle descends at MPC_LAND_SPEED, lands and
+  disarms. The other actions that need RC (1 Altitude, 2 Manual) fall back to Hold, and so does
+  the loss of MANUAL_CONTROL in POSCTL.
 * No missions: AUTO.MISSION is refused. Auto modes fly straight-line "carrot" setpoints at
   PX4's speed parameters instead of PX4's jerk-limited trajectories.
 """
@@ -373,7 +376,7 @@ class Autopilot:
         elif main == MAIN_POSCTL:
             target = NavState.POSCTL
             if self.armed and not self.manual_available(t_s):
-                self.say(mavlink.MAV_SEVERITY_CRITICAL, "Switching to Position is not possible: no manual control")
+                self.say(mavlink.MAV_SEVERITY_CRITICAL, "Switching to Position is currently not available")
                 return TEMPORARILY_REJECTED
         elif main in (MAIN_MANUAL, MAIN_ALTCTL, MAIN_ACRO, MAIN_STABILIZED):
             self.say(mavlink.MAV_SEVERITY_CRITICAL, "Mode not available in this SITL (needs RC)")
@@ -563,9 +566,18 @@ class Autopilot:
             self._takeoff_alt_amsl = None
         if state is NavState.AUTO_RTL:
             self._phase = "climb"
+        self._descend = False
 
     def _failsafe_action(self, t_s: float, reason: str) -> None:
-        action = int(self.params["COM_OBL_RC_ACT"])
+        action = int(self.params["COM_OBL_RC_ACT"]) if reason == "no offboard signal" else 5  # RC loss: Hold
+        if action == 0:
+            # Position mode; without sticks PX4 v1.15.2 (measured) shows POSCTL and descends at
+            # ~0.7 m/s to the ground, lands and disarms
+            self._enter(NavState.POSCTL, t_s, announce=False)
+            self._descend = not self.manual_available(t_s)
+            self.failsafe = True
+            self.say(mavlink.MAV_SEVERITY_CRITICAL, "Failsafe activated")
+            return
         if action == 3:
             target = NavState.AUTO_RTL
         elif action == 4:
@@ -601,7 +613,7 @@ class Autopilot:
         if self.armed:
             if nav is _OFFBOARD and not self.offboard_available(t_s):
                 self._failsafe_action(t_s, "no offboard signal")
-            elif nav is _POSCTL and not self.manual_available(t_s):
+            elif nav is _POSCTL and not self._descend and not self.manual_available(t_s):
                 self._failsafe_action(t_s, "manual control lost")
 
         if not self.armed:
@@ -656,6 +668,7 @@ class Autopilot:
         self.last_thrust_norm = 0.0
 
     _yawspeed_ff = 0.0
+    _descend = False
     _pos_out = None
     _pos_dt = 0.0
     _pos_count = 0
@@ -744,6 +757,8 @@ class Autopilot:
         if state is NavState.AUTO_RTL:
             return self._rtl_setpoint(dt, est, hold_yaw)
         if state is NavState.POSCTL:
+            if self._descend:  # the offboard-loss failsafe without sticks (see _failsafe_action)
+                return (hold_pos[0], hold_pos[1], NAN), (NAN, NAN, self.params["MPC_LAND_SPEED"]), hold_yaw, NAN
             x, y, z, r = self.manual
             _, _, heading = euler_from_quaternion(*est.q_ned_frd)
             c, s = math.cos(heading), math.sin(heading)

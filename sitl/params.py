@@ -42,7 +42,7 @@ AUTOPILOT_PARAMS = (
     ParamDef("COM_OF_LOSS_T", 1.0, "float", "Time-out for detecting offboard signal loss [s]", 0.0, 60.0),
     ParamDef("COM_OBL_RC_ACT", 0, "int",
              "Offboard loss action: 0 Position, 1 Altitude, 2 Manual, 3 Return, 4 Land, 5 Hold, "
-             "6 Terminate, 7 Disarm (0-2 need RC; without RC this SITL holds)", 0, 7),
+             "6 Terminate, 7 Disarm (without RC: 0 descends in POSCTL as PX4 does, 1-2 hold)", 0, 7),
     ParamDef("COM_DISARM_LAND", 2.0, "float", "Time-out for auto disarm after landing [s] (<=0 off)", -1.0, 20.0),
     ParamDef("COM_DISARM_PRFLT", 10.0, "float", "Time-out for auto disarm if not taking off [s] (<=0 off)",
              -1.0, 20.0),

@@ -157,7 +157,34 @@ def test_arming_refused_until_ready_with_px4s_reasons():
     assert cmd(v, M.MAV_CMD_COMPONENT_ARM_DISARM, 1) == ap.ACCEPTED and a.armed
 
 
+def test_offboard_loss_default_action_descends_in_posctl_as_px4(vehicle):
+    """COM_OBL_RC_ACT 0 (Position) without sticks, as a real PX4 v1.15.2 SIH (measured): failsafe
+    after COM_OF_LOSS_T, the mode shows POSCTL, the vehicle descends at ~0.7 m/s, lands, disarms."""
+    airborne(vehicle)
+    a = vehicle.autopilot
+    run(vehicle, 0.5, level_attitude)
+    assert cmd(vehicle, M.MAV_CMD_DO_SET_MODE, 129, 6, 0) == ap.ACCEPTED
+    run(vehicle, 1.0, level_attitude)
+    t_last = vehicle.t_s
+    a.statustexts.clear()
+    while a.nav_state is ap.NavState.OFFBOARD and vehicle.t_s < t_last + 3:
+        vehicle.advance_to(vehicle.t_s + 0.004)
+    assert a.nav_state is ap.NavState.POSCTL and a.custom_mode == 0x00030000
+    assert 0.95 <= vehicle.t_s - t_last <= 1.05  # COM_OF_LOSS_T = 1.0 s
+    assert a.failsafe and (M.MAV_SEVERITY_CRITICAL, "Failsafe activated\t") in a.statustexts
+    run(vehicle, 1.0)
+    h0 = up(vehicle)
+    run(vehicle, 1.0)
+    assert abs((h0 - up(vehicle)) - vehicle.params["MPC_LAND_SPEED"]) < 0.15  # descending at MPC_LAND_SPEED
+    t0 = vehicle.t_s
+    while a.armed and vehicle.t_s < t0 + 10:
+        run(vehicle, 0.1)
+    assert not a.armed and up(vehicle) < 0.05
+    assert "Disarmed by landing\t" in [text for _, text in a.statustexts]
+
+
 def test_offboard_loss_failsafe_hold_after_com_of_loss_t(vehicle):
+    vehicle.params.set("COM_OBL_RC_ACT", 5)  # Hold
     airborne(vehicle)
     a = vehicle.autopilot
     run(vehicle, 0.5, level_attitude)

@@ -596,9 +596,12 @@ def test_params_change_the_flight(sitl_process, mav_client):
 # =================================================================================================
 
 
-@pytest.mark.parametrize("action", ["hold", "land"])
+@pytest.mark.parametrize("action", ["position", "hold", "land"])
 def test_offboard_loss_failsafe(sitl_process, mav_client, action):
-    args = ["--param", "MIS_TAKEOFF_ALT=1.5"] + (["--param", "COM_OBL_RC_ACT=4"] if action == "land" else [])
+    """COM_OBL_RC_ACT 0 (default, Position; no sticks: descends in POSCTL, as a real PX4 v1.15.2),
+    5 (Hold), 4 (Land)."""
+    rc_act = {"position": [], "hold": ["--param", "COM_OBL_RC_ACT=5"], "land": ["--param", "COM_OBL_RC_ACT=4"]}
+    args = ["--param", "MIS_TAKEOFF_ALT=1.5"] + rc_act[action]
     sitl = sitl_process(FAILSAFE, *args)
     c = connect(mav_client, sitl)
     loss_t = c.param_get("COM_OF_LOSS_T").param_value
@@ -613,14 +616,14 @@ def test_offboard_loss_failsafe(sitl_process, mav_client, action):
     # the heartbeat is strictly 1 Hz: it shows the failsafe up to 1 s after it happened (PX4 v1.15.2
     # measured 2.06 s with COM_OF_LOSS_T = 1); the failsafe itself is announced at once
     assert loss_t - 0.1 <= elapsed <= loss_t + 1.0 + 0.4, elapsed
-    expected = {"hold": "LOITER", "land": "LAND"}[action]
+    expected = {"position": "POSCTL", "hold": "LOITER", "land": "LAND"}[action]
     assert c.flightmode(hb) == expected
     assert hb.base_mode & M.MAV_MODE_FLAG_SAFETY_ARMED
     c.poll(0.2)
     said = [(t, text) for t, _, text in c.statustexts[n:] if text == "Failsafe activated\t"]  # PX4's words
     assert said, c.statustexts[n:]
     assert loss_t - 0.1 <= said[0][0] - last_sent <= loss_t + 0.4, said[0][0] - last_sent
-    if action == "land":
+    if action in ("land", "position"):
         c.wait("LOCAL_POSITION_NED", lambda m: m.vz > 0.3, timeout=3)  # descending
     else:
         altitude_steady(c, 1.5, hold_s=0.5, timeout=5)
