@@ -87,8 +87,8 @@ NOT_READY_TEXT = "Arming denied: Resolve system health failures first"
 PREFLIGHT_FAIL_EARLY = "Preflight Fail: vertical velocity unstable"
 PREFLIGHT_FAIL_LATE = "Preflight Fail: horizontal velocity unstable"
 #: ATTITUDE / ATTITUDE_QUATERNION / GLOBAL_POSITION_INT start at this fraction of the delay
-#: (real PX4: 34.9 s of 36.6 s)
-ATTITUDE_VALID_FRACTION = 0.9
+#: (real PX4 v1.15.2 SIH: 35.06 s of 36.72 s, 34.92 s of 36.6 s)
+ATTITUDE_VALID_FRACTION = 0.95
 
 
 class NavState(str, Enum):

@@ -92,6 +92,7 @@ TARGET_SYSTEM_ZERO_OK = {M.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES, M.MAV_CMD_REQ
 _ZERO3 = (0.0, 0.0, 0.0)
 _NAV_OFFBOARD = ap.NavState.OFFBOARD  # read at every lockstep step: a global, not an Enum lookup
 STATUSTEXT_REJECT_INTERVAL_S = 5.0  # at most one "setpoint rejected" STATUSTEXT per link per 5 s
+STATUSTEXT_QUEUE = 8  # texts kept for a link until it heartbeats as a GCS
 STATUSTEXT_CHUNK = 50  # STATUSTEXT.text is char[50]: PX4 sends longer texts in chunks (same id, chunk_seq)
 LOCKSTEP_SPIN_S = 0.5  # lockstep: keep busy-polling this long after the last packet
 
@@ -193,6 +194,9 @@ class Link:
         # PX4 sends STATUSTEXT only on a link where a MAV_TYPE_GCS heartbeat was seen (MAVSDK
         # heartbeats as a GCS; an onboard-controller client gets none)
         self.gcs_seen = False
+        # what was said before that: PX4 keeps its last few texts (a uORB queue) and sends them once
+        # a GCS heartbeat arrives (measured: the boot-time logger text came at the first one)
+        self.pending_texts: deque = deque(maxlen=STATUSTEXT_QUEUE)
         # PX4 numbers every STATUSTEXT, its chunks sharing the number; 0 means "the only chunk"
         # (MAVLink), and PX4's id 0 goes to its boot-time logger text, so ours start at 1
         self.statustext_id = 1
@@ -727,18 +731,20 @@ class SitlServer:
         builder = _BUILDERS.get(msg_id)
         if builder is None:
             return ap.DENIED
-        self._ack(link, msg, M.MAV_CMD_REQUEST_MESSAGE, ap.ACCEPTED)
+        # the message, then the ACK: PX4's receiver sends it while handling the command (measured:
+        # AUTOPILOT_VERSION arrives before the COMMAND_ACK)
         link.send(builder(self, link, self.vehicle.telemetry()))
+        self._ack(link, msg, M.MAV_CMD_REQUEST_MESSAGE, ap.ACCEPTED)
         return None
 
     def _cmd_autopilot_capabilities(self, link: Link, msg, p: tuple):
-        self._ack(link, msg, M.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES, ap.ACCEPTED)
         link.send(_build_autopilot_version(self, link, None))
+        self._ack(link, msg, M.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES, ap.ACCEPTED)
         return None
 
     def _cmd_home(self, link: Link, msg, p: tuple):
-        self._ack(link, msg, M.MAV_CMD_GET_HOME_POSITION, ap.ACCEPTED)
         link.send(_build_home_position(self, link, None))
+        self._ack(link, msg, M.MAV_CMD_GET_HOME_POSITION, ap.ACCEPTED)
         return None
 
     def _cmd_set_message_interval(self, link: Link, msg, p: tuple):
@@ -767,9 +773,9 @@ class SitlServer:
         if msg_id not in _BUILDERS:
             return ap.DENIED
         interval = link.intervals.get(msg_id)
-        self._ack(link, msg, M.MAV_CMD_GET_MESSAGE_INTERVAL, ap.ACCEPTED)
         us = 1_000_000 if msg_id == M.MAVLINK_MSG_ID_HEARTBEAT else (-1 if interval is None else int(interval * 1e6))
         link.send(link.mav.message_interval_encode(msg_id, us))
+        self._ack(link, msg, M.MAV_CMD_GET_MESSAGE_INTERVAL, ap.ACCEPTED)
         return None
 
     def _cmd_reboot(self, link: Link, msg, p: tuple):
@@ -836,8 +842,10 @@ class SitlServer:
             self._statustext(link, M.MAV_SEVERITY_WARNING, text)
 
     def _on_heartbeat(self, link: Link, msg) -> None:
-        if msg.type == M.MAV_TYPE_GCS:
+        if msg.type == M.MAV_TYPE_GCS and not link.gcs_seen:
             link.gcs_seen = True
+            while link.pending_texts:
+                self._statustext(link, *link.pending_texts.popleft())
 
     def _on_set_mode(self, link: Link, msg) -> None:
         """SET_MODE (11): PX4 turns it into DO_SET_MODE and answers with COMMAND_ACK(176)."""
@@ -916,6 +924,8 @@ class SitlServer:
         for link in self.links:
             if link.gcs_seen:
                 self._statustext(link, severity, text)
+            else:
+                link.pending_texts.append((severity, text))
 
     @staticmethod
     def _statustext(link: Link, severity: int, text: str) -> None:

@@ -234,11 +234,12 @@ def test_statustext_only_to_a_link_that_heartbeats_as_gcs(sitl_server, mav_clien
     assert c.command_result(M.MAV_CMD_COMPONENT_ARM_DISARM, 0) == ACCEPTED
     c.poll(0.5)
     assert c.statustexts == [] and srv.stats["tx_packets"] > 0
-    c.send_heartbeat()  # MAV_TYPE_GCS, as MAVSDK
+    c.send_heartbeat()  # MAV_TYPE_GCS, as MAVSDK: what was said meanwhile comes now (PX4 queues a few)
     c.poll(0.3)
+    assert [text for _, _, text in c.statustexts] == ["Armed by external command\t", "Disarmed by external command\t"]
     assert c.command_result(M.MAV_CMD_COMPONENT_ARM_DISARM, 1) == ACCEPTED
     c.poll(0.3)
-    assert [text for _, _, text in c.statustexts] == ["Armed by external command\t"]
+    assert [text for _, _, text in c.statustexts][2:] == ["Armed by external command\t"]
     assert c.command_result(M.MAV_CMD_COMPONENT_ARM_DISARM, 0) == ACCEPTED
 
 

@@ -1,0 +1,368 @@
+"""The built-in SITL against a real PX4 v1.15.2 SIH: one scripted pymavlink session, run on both.
+
+``px4_session.session(url, gcs_url)`` (tests/px4_session.py) boots-to-landing in one go: arming
+tried once a second until accepted (readiness), commands on the ground, take-off, OFFBOARD with
+and without setpoints, offboard loss, LAND; a type-18 client on the GCS port counts the
+STATUSTEXTs it gets. The transcript of the emulator (a ``mavquad sitl`` process, realtime) is
+checked on its own (``test_emulator_session_*``, no real autopilot needed) and compared with the
+real PX4's (``test_emulator_matches_real_px4``, skipped with the reason where the archive or
+``unshare`` is missing). Every difference is either fixed in the emulator or listed in
+:data:`KNOWN` with the figures measured, as in docs/sitl_vs_px4.md.
+
+Real-time cost: PX4 boots in ~37 s (the readiness part of the session), the rest ~45 s; the
+emulator's session ~50 s (its readiness delay is 5 s).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import pytest
+
+import px4_session
+
+REPO_ROOT = Path(__file__).resolve().parents[1]
+SESSION = Path(px4_session.__file__).resolve()
+SESSION_TIMEOUT_S = 240.0
+
+#: The emulator runs as PX4 instance 23 on the host (system id forced to 1, as a real PX4).
+EMULATOR_INSTANCE = 23
+EMULATOR_GCS_PORT = 24573  # the GCS link's remote (PX4: 14550), off the ports other tests use
+
+#: Messages a real PX4 v1.15.2 streams on the onboard link that the emulator does not (none of them
+#: used by the bridge), with the rate measured [Hz]. Anything else PX4 streams must be in the
+#: emulator's streams at the same rate (+-20 %).
+KNOWN_NOT_EMULATED = {
+    "TIMESYNC": 10.0, "DISTANCE_SENSOR": 10.0, "ESTIMATOR_STATUS": 1.0, "MISSION_CURRENT": 1.0,
+    "OPEN_DRONE_ID_LOCATION": 1.0, "OPEN_DRONE_ID_SYSTEM": 1.0, "PING": 1.0, "VIBRATION": 0.5,
+    "CURRENT_MODE": 0.5, "POSITION_TARGET_GLOBAL_INT": 5.9,  # the last only in auto modes
+}
+#: Replies and texts, not streams: their "rates" follow the script.
+NOT_STREAMS = {"COMMAND_ACK", "COMMAND_LONG", "PARAM_VALUE", "STATUSTEXT", "AUTOPILOT_VERSION",
+               "GPS_GLOBAL_ORIGIN", "BAD_DATA"}
+RATE_TOLERANCE = 0.20
+
+
+PX4_ARCHIVE = "px4-v1.15.2-sitl.tar.xz"
+#: The failing checks real PX4 v1.15.2 SIH reported before ready (to a GCS link), on some boots.
+PREFLIGHT_TEXTS = ("Preflight Fail: vertical velocity unstable", "Preflight Fail: horizontal velocity unstable")
+
+
+# ----------------------------------------------------------------------------------------- helpers
+
+
+def joined_texts(texts) -> list:
+    """STATUSTEXTs (t, severity, text, id, chunk_seq) with PX4's chunks joined (same id)."""
+    out, parts = [], {}
+    for t, sev, text, msg_id, seq in texts:
+        if msg_id == 0:
+            out.append((t, sev, text))
+            continue
+        parts.setdefault(msg_id, []).append((seq, text))
+        if len(text) < 50:
+            out.append((t, sev, "".join(x for _, x in sorted(parts.pop(msg_id)))))
+    return out
+
+
+def status_changes(heartbeats) -> list:
+    """(t, system_status) each time it changed."""
+    out, last = [], None
+    for t, status, *_ in heartbeats:
+        if status != last:
+            out.append((t, status))
+            last = status
+    return out
+
+
+def streamed(rates: dict) -> dict:
+    return {k: v for k, v in rates.items() if k not in NOT_STREAMS and not k.startswith("UNKNOWN")}
+
+
+def run_session_subprocess(argv_prefix, url: str, gcs_url: str, timeout_s: float, run=None) -> dict:
+    """The session as a script (``run(argv, timeout_s)`` runs it where the vehicle is: inside the
+    real PX4's network namespace); its JSON transcript."""
+    argv = [*argv_prefix, sys.executable, str(SESSION), url, gcs_url]
+    if run is not None:
+        p = run(argv, timeout_s)
+    else:
+        p = subprocess.run(argv, capture_output=True, text=True, timeout=timeout_s, cwd=REPO_ROOT)
+    assert p.returncode == 0, f"the session failed ({p.returncode}):\n{p.stdout[-2000:]}\n{p.stderr[-3000:]}"
+    return json.loads(p.stdout.strip().splitlines()[-1])
+
+
+# ------------------------------------------------------------------------------ the emulator side
+
+
+def mavquad_sitl_argv() -> list:
+    exe = Path(sys.executable).with_name("mavquad")
+    return [str(exe), "sitl"] if exe.exists() else [sys.executable, "-m", "sitl"]
+
+
+@pytest.fixture(scope="module")
+def emulator_transcript(tmp_path_factory):
+    """The session against ``mavquad sitl`` (realtime, its defaults: readiness 5 s, home at local z +1.3)."""
+    log = tmp_path_factory.mktemp("emulator") / "sitl.log"
+    n = EMULATOR_INSTANCE
+    argv = [*mavquad_sitl_argv(), "--instance", str(n), "--sysid", "1",
+            "--gcs-remote", f"127.0.0.1:{EMULATOR_GCS_PORT}"]
+    # the session first (as the real PX4's: its client listens before PX4 sends anything), so that
+    # it sees what is sent once at boot
+    session = subprocess.Popen([sys.executable, str(SESSION), f"udpin:127.0.0.1:{14540 + n}",
+                                f"udpin:127.0.0.1:{EMULATOR_GCS_PORT}"], cwd=REPO_ROOT, stdout=subprocess.PIPE,
+                               stderr=subprocess.PIPE, text=True)
+    time.sleep(1.0)  # python + pymavlink start-up, then the sockets are bound
+    with open(log, "w") as out:
+        proc = subprocess.Popen(argv, cwd=REPO_ROOT, stdin=subprocess.DEVNULL, stdout=out, stderr=subprocess.STDOUT)
+    try:
+        stdout, stderr = session.communicate(timeout=SESSION_TIMEOUT_S)
+        assert session.returncode == 0, f"the session failed ({session.returncode}):\n{stdout[-2000:]}\n" \
+                                        f"{stderr[-3000:]}\n{log.read_text()}"
+        transcript = json.loads(stdout.strip().splitlines()[-1])
+    finally:
+        if session.poll() is None:
+            session.kill()
+            session.communicate()
+        proc.terminate()
+        try:
+            proc.wait(10)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait(10)
+    return transcript
+
+
+# ------------------------------------------------------------------------------ the real PX4 side
+
+try:  # the shared real-autopilot fixtures (tests/real_autopilots.py, registered in conftest.py)
+    import real_autopilots  # noqa: F401
+    HAVE_SHARED_FIXTURES = True
+except ImportError:
+    HAVE_SHARED_FIXTURES = False
+
+
+class _OwnPx4:
+    """A minimal stand-in for the shared ``px4_fresh`` fixture (same contract: ``.url``, ``.gcs_url``,
+    ``.run(argv, timeout_s)`` inside the autopilot's private network namespace, ``.log()``,
+    ``.stop()``), used while tests/real_autopilots.py is not there."""
+
+    url = "udpin:0.0.0.0:14540"
+    gcs_url = "udpin:0.0.0.0:14550"
+
+    def __init__(self, archive: Path, workdir: Path) -> None:
+        self.workdir = workdir
+        subprocess.run(["tar", "xJf", str(archive), "-C", str(workdir)], check=True, timeout=120)
+        self.rootfs = workdir / "rootfs"
+        self.rootfs.mkdir()
+        dist = workdir / "px4-v1.15.2-sitl"
+        # the namespace: a holder process in a fresh `unshare -n` with loopback up
+        self.holder = subprocess.Popen(["unshare", "-n", "sh", "-c", "ip link set lo up && exec sleep 100000"],
+                                       stdin=subprocess.DEVNULL, start_new_session=True)
+        time.sleep(0.3)
+        if self.holder.poll() is not None:
+            raise RuntimeError(f"unshare -n failed ({self.holder.returncode})")
+        self._log = open(self.rootfs / "px4.log", "w")
+        env = dict(os.environ, PX4_SIM_MODEL="sihsim_quadx", PX4_SIMULATOR="sihsim")
+        self.proc = subprocess.Popen(self._enter([str(dist / "bin" / "px4"), "-d", str(dist / "etc")]),
+                                     cwd=self.rootfs, env=env, stdin=subprocess.DEVNULL, stdout=self._log,
+                                     stderr=subprocess.STDOUT, start_new_session=True)
+
+    def _enter(self, argv) -> list:
+        return ["nsenter", "-t", str(self.holder.pid), "-n", *argv]
+
+    def run(self, argv, timeout_s: float, **kw) -> subprocess.CompletedProcess:
+        return subprocess.run(self._enter(argv), capture_output=True, text=True, timeout=timeout_s, **kw)
+
+    def log(self) -> str:
+        self._log.flush()
+        return (self.rootfs / "px4.log").read_text(errors="replace")
+
+    def stop(self) -> None:
+        for p in (self.proc, self.holder):
+            if p.poll() is None:
+                os.killpg(p.pid, signal.SIGKILL)
+                p.wait(10)
+        self._log.close()
+
+
+def _own_unavailable_reason() -> str | None:
+    archive = Path(os.environ.get("MAVQUAD_AUTOPILOTS", REPO_ROOT.parent / "shared" / "autopilots")) / PX4_ARCHIVE
+    if not archive.exists():
+        return f"real PX4 archive not found: {archive} (set MAVQUAD_AUTOPILOTS)"
+    for tool in ("unshare", "nsenter", "ip", "tar"):
+        if shutil.which(tool) is None:
+            return f"{tool} not found: the real PX4 runs in a private network namespace"
+    p = subprocess.run(["unshare", "-n", "true"], capture_output=True, text=True)
+    if p.returncode != 0:
+        return f"no permission for a private network namespace (unshare -n: {p.stderr.strip()})"
+    return None
+
+
+if not HAVE_SHARED_FIXTURES:
+    @pytest.fixture
+    def px4_fresh(tmp_path):
+        why = _own_unavailable_reason()
+        if why:
+            pytest.skip(why)
+        archive = Path(os.environ.get("MAVQUAD_AUTOPILOTS", REPO_ROOT.parent / "shared" / "autopilots")) / PX4_ARCHIVE
+        workdir = Path(tempfile.mkdtemp(prefix="px4-", dir=tmp_path))
+        ap = _OwnPx4(archive, workdir)
+        try:
+            yield ap
+        finally:
+            ap.stop()
+
+
+# ------------------------------------------------------------------------- the emulator on its own
+
+
+def test_emulator_session_readiness(emulator_transcript):
+    e = emulator_transcript
+    attempts = e["arm_attempts"]
+    assert [r for _, r in attempts[:-1]] and {r for _, r in attempts[:-1]} == {1}, attempts  # TEMPORARILY_REJECTED
+    assert attempts[-1][1] == 0 and 5.0 <= e["ready_boot_s"] <= 5.0 + 1.1, (attempts, e["ready_boot_s"])
+    texts = [text for _, _, text in joined_texts(e["texts_before_ready"])]
+    assert texts.count("Arming denied: Resolve system health failures first\t") == len(attempts) - 1, texts
+    assert PREFLIGHT_TEXTS[0] in texts, texts  # the failing check, once
+    assert [s for _, s in status_changes(e["heartbeats"])][:2] == [0, 3]  # UNINIT, then STANDBY
+    boot = e["first_seen_boot_s"]  # the vehicle's clock
+    assert boot["LOCAL_POSITION_NED"] < 0.5 and "ODOMETRY" in e["first_seen_s"]  # from boot
+    assert boot["ATTITUDE"] == pytest.approx(0.95 * 5.0, abs=0.02), boot  # only once attitude is valid
+    assert e["counts"]["GPS_GLOBAL_ORIGIN"] == 1  # once, not streamed
+
+
+def test_emulator_session_frames_and_modes(emulator_transcript):
+    e = emulator_transcript
+    g = e["ground"]
+    assert g["odometry"][3:] == [1.0, 1.0]  # frame_id, child_frame_id: MAV_FRAME_LOCAL_NED
+    assert abs(g["home_xyz"][2] - 1.3) < 0.01 and abs(g["local_ned"][2] - 1.3) < 0.05  # origin above home
+    assert abs(g["relative_alt_m"]) < 0.05
+    assert e["acks"] == {"set_message_interval": 0, "request_message_autopilot_version": 0,
+                         "request_message_home_position": 0, "arm_ready": 0, "nav_takeoff": 0}
+    assert e["autopilot_version_received"]
+    m = e["modes"]
+    assert m["offboard_disarmed_no_setpoints"]["result"] == 0 and m["offboard_armed_no_setpoints"]["result"] == 1
+    for name, change in m.items():
+        if isinstance(change, dict) and change["result"] == 0:
+            assert change["heartbeat_s"] is not None and change["heartbeat_s"] <= 1.1, (name, change)
+    tk = e["takeoff"]
+    assert abs(tk["relative_alt_m"] - e["params"]["MIS_TAKEOFF_ALT"]) < 0.3, tk
+    assert abs(tk["home_z"] - tk["local_ned"][2] - tk["relative_alt_m"]) < 0.05, tk
+    err = [a - b for a, b in zip(e["offboard_reached"], e["offboard_target"])]
+    assert max(abs(v) for v in err) < 0.2, (e["offboard_reached"], e["offboard_target"])
+    loss_t = e["params"]["COM_OF_LOSS_T"]
+    assert loss_t - 0.1 <= e["offboard_loss"]["after_s"] <= loss_t + 1.3, e["offboard_loss"]  # 1 Hz heartbeat
+    assert e["offboard_loss"]["mode"] == [3, 0]  # COM_OBL_RC_ACT 0 without sticks: POSCTL (descending)
+    assert e["land"]["disarmed_after_s"] is not None
+    assert e["type18_link"]["statustexts"] == 0 and e["type18_link"]["heartbeats"] > 10
+    assert 0.95 <= e["rates_hz"]["HEARTBEAT"] <= 1.05  # strictly 1 Hz, nothing extra on mode changes
+
+
+# ----------------------------------------------------------------------------- against real PX4
+
+
+def compare(real: dict, emu: dict) -> list:
+    """Every difference between the two transcripts that is neither fixed nor known, as text."""
+    bad = []
+
+    def check(ok: bool, what: str) -> None:
+        if not ok:
+            bad.append(what)
+
+    # readiness: refused (TEMPORARILY_REJECTED) with the same words, then accepted
+    for name, t in (("real", real), ("emulator", emu)):
+        check(t["ready_s"] is not None and t["arm_attempts"][-1][1] == 0, f"{name}: never ready")
+        check({r for _, r in t["arm_attempts"][:-1]} == {1}, f"{name}: early arming results {t['arm_attempts']}")
+    rt = {x for _, _, x in joined_texts(real["texts_before_ready"])}
+    et = {x for _, _, x in joined_texts(emu["texts_before_ready"])}
+    denied = "Arming denied: Resolve system health failures first\t"
+    check(denied in rt and denied in et, f"denial text: real {sorted(rt)}, emulator {sorted(et)}")
+    # real PX4 sends its failing check ("Preflight Fail: ...") on some boots only (2 of 4 measured);
+    # the emulator sends the ones it did send, and nothing else
+    allowed = {denied, *PREFLIGHT_TEXTS}
+    check(et <= allowed and not {x for x in rt if not x.startswith("[logger]")} - allowed,
+          f"texts before ready: real {sorted(rt)}, emulator {sorted(et)}")
+    check([s for _, s in status_changes(real["heartbeats"])][:2] == [s for _, s in status_changes(emu["heartbeats"])][:2]
+          == [0, 3], "system_status UNINIT then STANDBY")
+    for name, t in (("real", real), ("emulator", emu)):
+        boot = t["first_seen_boot_s"]
+        check(boot["LOCAL_POSITION_NED"] < 3.0 and "ODOMETRY" in t["first_seen_s"], f"{name}: position from boot {boot}")
+        frac = boot["ATTITUDE"] / t["ready_boot_s"]  # the vehicle's clock
+        check(0.85 <= frac <= 1.0, f"{name}: ATTITUDE first at {boot['ATTITUDE']} s of ready {t['ready_boot_s']} s")
+        check(t["counts"].get("GPS_GLOBAL_ORIGIN") == 1, f"{name}: GPS_GLOBAL_ORIGIN {t['counts'].get('GPS_GLOBAL_ORIGIN')}x")
+
+    # the message set and rates on the onboard link
+    r, e = streamed(real["rates_hz"]), streamed(emu["rates_hz"])
+    for msg, hz in sorted(r.items()):
+        if msg in KNOWN_NOT_EMULATED:
+            check(msg not in e, f"{msg} is emulated now: take it out of KNOWN_NOT_EMULATED")
+            continue
+        check(msg in e, f"{msg}: real PX4 streams it at {hz} Hz, the emulator not")
+        if msg in e:
+            check(abs(e[msg] - hz) <= RATE_TOLERANCE * hz, f"{msg}: real {hz} Hz, emulator {e[msg]} Hz")
+    for msg in sorted(set(e) - set(r)):
+        bad.append(f"{msg}: the emulator streams it at {e[msg]} Hz, real PX4 not")
+
+    # COMMAND_ACK results, mode numbers, timing of mode changes
+    check(real["acks"] == emu["acks"], f"ACKs: real {real['acks']}, emulator {emu['acks']}")
+    check(real["autopilot_version_received"] and emu["autopilot_version_received"], "AUTOPILOT_VERSION on request")
+    check(real["request_message_order"] == emu["request_message_order"],
+          f"REQUEST_MESSAGE: real {real['request_message_order']}, emulator {emu['request_message_order']}")
+    for name, rm in real["modes"].items():
+        em = emu["modes"].get(name)
+        if not isinstance(rm, dict):
+            check(em is not None and (rm is None) == (em is None) and (rm is None or abs(rm - em) <= 1.1),
+                  f"{name}: real {rm}, emulator {em}")
+            continue
+        check(rm["result"] == em["result"], f"{name}: ACK real {rm['result']}, emulator {em['result']}")
+        if rm["result"] == 0:  # the next 1 Hz heartbeat shows it, on both
+            check(rm["heartbeat_s"] is not None and em["heartbeat_s"] is not None
+                  and rm["heartbeat_s"] <= 1.1 and em["heartbeat_s"] <= 1.1,
+                  f"{name}: heartbeat shows it after real {rm['heartbeat_s']} s, emulator {em['heartbeat_s']} s")
+    check(real["heartbeat_mode_on_ground"] == emu["heartbeat_mode_on_ground"] == [4, 3], "boot mode AUTO.LOITER")
+    modes_seen = {tuple(h[2:4]) for h in real["heartbeats"]}, {tuple(h[2:4]) for h in emu["heartbeats"]}
+    check(modes_seen[0] == modes_seen[1],
+          f"modes in the heartbeat: real {sorted(modes_seen[0])}, emulator {sorted(modes_seen[1])}")
+    for name, t in (("real", real), ("emulator", emu)):
+        check(0.95 <= t["rates_hz"]["HEARTBEAT"] <= 1.05, f"{name}: HEARTBEAT at {t['rates_hz']['HEARTBEAT']} Hz")
+
+    # offboard loss: failsafe after COM_OF_LOSS_T, seen in the next heartbeat
+    for name, t in (("real", real), ("emulator", emu)):
+        loss_t, after = t["params"]["COM_OF_LOSS_T"], t["offboard_loss"]["after_s"]
+        check(after is not None and loss_t - 0.1 <= after <= loss_t + 1.3, f"{name}: left OFFBOARD {after} s after "
+                                                                      f"the last setpoint (COM_OF_LOSS_T {loss_t})")
+    check(real["offboard_loss"]["mode"] == emu["offboard_loss"]["mode"] == [3, 0],  # COM_OBL_RC_ACT 0: POSCTL
+          f"offboard-loss mode: real {real['offboard_loss']['mode']}, emulator {emu['offboard_loss']['mode']}")
+
+    # the local frame: origin above home, heights relative to home, LOCAL_NED setpoints in it
+    for name, t in (("real", real), ("emulator", emu)):
+        g, tk = t["ground"], t["takeoff"]
+        check(g["odometry"][3:] == [1.0, 1.0], f"{name}: ODOMETRY frames {g['odometry'][3:]}")
+        # the origin's height varies per real boot (home z measured -0.1 .. +1.5 m): only consistency
+        check(abs(g["local_ned"][2] - g["home_xyz"][2]) < 0.5,
+              f"{name}: on the ground local z {g['local_ned'][2]}, home z {g['home_xyz'][2]}")
+        check(abs(g["relative_alt_m"]) < 0.6, f"{name}: relative_alt on the ground {g['relative_alt_m']}")
+        check(abs(tk["relative_alt_m"] - t["params"]["MIS_TAKEOFF_ALT"]) < 0.6,
+              f"{name}: {tk['relative_alt_m']} m above home after the take-off")
+        check(abs(tk["home_z"] - tk["local_ned"][2] - tk["relative_alt_m"]) < 0.5, f"{name}: take-off frames {tk}")
+        err = max(abs(a - b) for a, b in zip(t["offboard_reached"], t["offboard_target"]))
+        check(err < 0.6, f"{name}: LOCAL_NED setpoint {t['offboard_target']} reached {t['offboard_reached']}")
+        check(t["land"]["disarmed_after_s"] is not None, f"{name}: not disarmed after LAND")
+        check(t["type18_link"]["statustexts"] == 0 and t["type18_link"]["heartbeats"] > 10,
+              f"{name}: type-18 link got {t['type18_link']}")
+    return bad
+
+
+def test_emulator_matches_real_px4(px4_fresh, emulator_transcript):
+    real = run_session_subprocess([], px4_fresh.url, px4_fresh.gcs_url, SESSION_TIMEOUT_S, run=px4_fresh.run)
+    print("real PX4 transcript:", json.dumps(real))
+    print("emulator transcript:", json.dumps(emulator_transcript))
+    bad = compare(real, emulator_transcript)
+    assert not bad, "the emulator differs from real PX4 v1.15.2:\n  " + "\n  ".join(bad)
