@@ -148,7 +148,7 @@ class Autopilot:
         self.statustexts: list[tuple[int, str]] = []
         self.home_alt_m = 0.0  # home altitude AMSL [m] (NAV_TAKEOFF param7 is AMSL)
         # Home in the local NED frame [m]: PX4's local origin is where the estimator started, not
-        # the ground (HOME_POSITION.z +1.1..1.4 m on a real v1.15.2 SIH): every altitude the
+        # the ground (HOME_POSITION.z -0.5..+1.5 m over five real v1.15.2 SIH boots): every altitude the
         # autopilot flies (take-off, return, land detection) is relative to this, never to z = 0.
         self.home_ned = (0.0, 0.0, 0.0)
         # Readiness: PX4 refuses to arm until its estimator has converged (~40 s after a cold SIH

@@ -135,7 +135,7 @@ class SitlConfig:
     # boot takes ~37 s). Before: arming TEMPORARILY_REJECTED with PX4's reason, HEARTBEAT
     # system_status UNINIT, no ATTITUDE yet. Vehicle time, so lockstep stays deterministic.
     ready_delay_s: float = DEFAULT_READY_DELAY_S
-    # Home in the local NED frame [m]: PX4's local origin is not the ground (real: z +1.1..1.5)
+    # Home in the local NED frame [m]: PX4's local origin is not the ground (real: z -0.5..+1.5)
     home_local_ned_m: tuple = DEFAULT_HOME_LOCAL_NED
 
     def __post_init__(self) -> None:

@@ -36,8 +36,8 @@ SITL_QUADROTOR = dataclasses.replace(THESIS_QUADROTOR, motor_time_constant_s=0.0
 #: PX4 SITL's default home (Zurich, as PX4's gazebo worlds and jMAVSim).
 DEFAULT_HOME = (47.397742, 8.545594, 488.0)
 
-#: Home in the local NED frame [m] by default: PX4's local origin is where its estimator started,
-#: above the ground (a real v1.15.2 SIH boot: HOME_POSITION.z = +1.1..1.5 m), so "altitude = -z"
+#: Home in the local NED frame [m] by default. PX4's local origin is where its estimator started,
+#: not the ground (real v1.15.2 SIH boots: HOME_POSITION.z from -0.5 to +1.5 m), so "height = -z"
 #: is wrong there and must be wrong here too.
 DEFAULT_HOME_LOCAL_NED = (0.0, 0.0, 1.3)
 #: Vehicle seconds after boot before arming is accepted (a real SIH boot: about 37 s).

@@ -258,8 +258,6 @@ def _script(s: Session, out: dict) -> dict:
     ground["home_xyz"] = s.mean("HOME_POSITION", ("x", "y", "z"), 2.2)
     ground["relative_alt_m"] = (lambda v: None if v is None else round(v / 1000.0, 3))(
         s.mean("GLOBAL_POSITION_INT", ("relative_alt",), 1.0)[0])
-    home = s.last.get("HOME_POSITION")
-    home_alt_m = home.altitude / 1000.0 if home else math.nan
     modes = out["modes"] = {}
     modes["offboard_disarmed_no_setpoints"] = s.set_mode(OFFBOARD)
     modes["land_disarmed"] = s.set_mode(LAND)
@@ -268,9 +266,10 @@ def _script(s: Session, out: dict) -> dict:
 
     # --- take off
     acks["arm_ready"] = s.command(M.MAV_CMD_COMPONENT_ARM_DISARM, 1)[0]
-    alt = out["params"]["MIS_TAKEOFF_ALT"] or 2.5
     t_takeoff = s.t()
-    acks["nav_takeoff"] = s.command(M.MAV_CMD_NAV_TAKEOFF, *([math.nan] * 6), home_alt_m + alt)[0]
+    # all NaN: MIS_TAKEOFF_ALT above home, where PX4 puts home when arming (it moved 0.2-0.75 m in z
+    # at arming on real boots, so an AMSL altitude from the home seen before arming is not that)
+    acks["nav_takeoff"] = s.command(M.MAV_CMD_NAV_TAKEOFF, *([math.nan] * 7))[0]
     modes["takeoff_shown_s"] = s.wait_mode(TAKEOFF, 1.6)
     done = s.wait(lambda m: m.get_type() == "HEARTBEAT" and m.get_srcComponent() == 1 and _mode(m) == HOLD, 25.0)
     takeoff = out["takeoff"] = {"hold_after_s": None if done is None else round(s.t() - t_takeoff, 3)}

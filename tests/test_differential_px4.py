@@ -322,9 +322,10 @@ def compare(real: dict, emu: dict) -> list:
                   f"{name}: real {rm}, emulator {em}")
             continue
         check(rm["result"] == em["result"], f"{name}: ACK real {rm['result']}, emulator {em['result']}")
-        if rm["result"] == 0:  # the next 1 Hz heartbeat shows it, on both
+        if rm["result"] == 0:  # the next 1 Hz heartbeat shows it, on both (real PX4's beat jitters
+            # on a busy machine: 1.18 s seen)
             check(rm["heartbeat_s"] is not None and em["heartbeat_s"] is not None
-                  and rm["heartbeat_s"] <= 1.1 and em["heartbeat_s"] <= 1.1,
+                  and rm["heartbeat_s"] <= 1.3 and em["heartbeat_s"] <= 1.1,
                   f"{name}: heartbeat shows it after real {rm['heartbeat_s']} s, emulator {em['heartbeat_s']} s")
     check(real["heartbeat_mode_on_ground"] == emu["heartbeat_mode_on_ground"] == [4, 3], "boot mode AUTO.LOITER")
     modes_seen = {tuple(h[2:4]) for h in real["heartbeats"]}, {tuple(h[2:4]) for h in emu["heartbeats"]}

@@ -347,7 +347,7 @@ def test_telemetry_on_the_ground(sitl):
             assert await d.telemetry.health_all_ok()
 
             pv = d.get("pv")
-            # at rest at home; PX4's local origin lies above the ground (real v1.15.2: +1.1..1.5 m)
+            # at rest at home; the local origin is not the ground (default: 1.3 m above it, as on real PX4 boots)
             assert math.hypot(d.ned[0], d.ned[1]) < 0.05 and d.ned[2] > 0.5 and d.speed < 0.05, pv
             assert abs(d.alt) < 0.05, d.get("position")
             a = d.get("attitude")
