@@ -75,6 +75,8 @@ MAV_LANDED_STATE_ON_GROUND = 1
 PRESTREAM_S = 0.3
 #: How long the autopilot's own thrust is watched in Hold after take-off to measure the hover thrust.
 HOVER_MEASURE_S = 2.0
+HOVER_SETTLE_S = 5.0  # waited for at most, after the take-off, for the vehicle to hover still
+HOVER_STILL_M_S = 0.05  # |vz| below this (and the horizontal speed below twice it): hovering still
 _COMMAND_RETRY_S = 0.5  # PX4 / MAVSDK: an ACK not in 0.5 s is re-sent
 _COMMAND_RETRIES = 3
 _REJECTED_RETRY_S = 1.0  # a "not now" (TEMPORARILY_REJECTED, FAILED) is asked again after this
@@ -156,6 +158,9 @@ class Offboard:
         self.hand_back_result: Optional[dict] = None
         self._hold_ref = None
         self._next_tick = None
+        #: message id -> rate [Hz] asked for, and what arrived (``check_streams``)
+        self.requested_streams: dict = {}
+        self.stream_rates_hz: dict = {}
         self._last_state_time_ms = None
 
     # ------------------------------------------------------------------ lifecycle
@@ -213,6 +218,7 @@ class Offboard:
             self.hover_thrust_source = f"parameter {name}"
 
     def _request_streams(self, streams: dict) -> None:
+        self.requested_streams.update(streams)
         for msg_id, rate_hz in streams.items():
             result = self._run_lockstep(lambda link: link.command(MAV_CMD_SET_MESSAGE_INTERVAL, msg_id, 1e6 / rate_hz))
             if result != 0:
@@ -443,6 +449,8 @@ class Offboard:
             if self._run_lockstep(lambda link: link.command(MAV_CMD_SET_MESSAGE_INTERVAL, HIGHRES_IMU, -1)) == 0:
                 self.telemetry.specific_force_frd = None  # no stale acceleration in the State
         name = getattr(controller, "name", controller)
+        if self.requested_streams and not self.lockstep:
+            self.check_streams()
         try:
             self._wait(lambda: not (needs - self.telemetry.available()), timeout_s, "the controller's telemetry")
         except LinkError:
@@ -450,6 +458,26 @@ class Offboard:
             raise LinkError(f"controller {name!r} needs {', '.join(sorted(missing))} but the vehicle's telemetry "
                             "gives none (acceleration comes from HIGHRES_IMU, angular acceleration from successive "
                             "body rates); nothing was armed") from None
+
+    def check_streams(self, window_s: float = 1.0) -> dict:
+        """What arrives of the streams asked for, over ``window_s``: name -> rate [Hz] (kept in
+        ``stream_rates_hz``); a stream below 40 % of its asked rate is warned about."""
+        from pymavlink.dialects.v20 import common as mavlink
+
+        counts = self.telemetry.counts
+        names = {i: mavlink.mavlink_map[i].msgname for i in self.requested_streams if i in mavlink.mavlink_map}
+        before = {n: counts.get(n, 0) for n in names.values()}
+        start = self._clock()
+        self._wait_for_time(start + window_s)
+        span = self._clock() - start
+        for msg_id, name in names.items():
+            rate = (counts.get(name, 0) - before[name]) / span
+            self.stream_rates_hz[name] = round(rate, 1)
+            asked = self.requested_streams[msg_id]
+            if rate < 0.4 * asked:  # PX4 sends ODOMETRY at its estimator rate (~124 Hz) when asked for 250
+                log.warning("%s arrives at %.1f Hz (asked for %g Hz)", name, rate, asked)
+        log.info("telemetry rates: %s", self.stream_rates_hz)
+        return self.stream_rates_hz
 
     def wait_ready(self) -> None:
         """Wait (``ready_timeout_s``) for the state, home and — ArduPilot — the streams it was asked for."""
@@ -521,20 +549,23 @@ class Offboard:
         samples: list = []
         seen = [t.attitude_target_samples]
 
-        def collect() -> bool:
-            if t.attitude_target_samples != seen[0]:
-                seen[0] = t.attitude_target_samples
-                v = t.velocity_ned
-                q = t.q_ned_frd
-                if v is not None and q is not None and abs(v[2]) < 0.15 and abs(v[0]) + abs(v[1]) < 0.3:
-                    w, x, y, z = q
-                    cos_tilt = 1.0 - 2.0 * (x * x + y * y)
-                    samples.append(t.attitude_target_thrust * cos_tilt)
-            return False
+        def still() -> bool:  # the thrust of a vehicle still settling after the climb is not its hover thrust
+            v = t.velocity_ned
+            return v is not None and abs(v[2]) < HOVER_STILL_M_S and abs(v[0]) + abs(v[1]) < 2 * HOVER_STILL_M_S
 
+        try:
+            self._wait(still, HOVER_SETTLE_S, "the vehicle to hover still")
+        except LinkError:
+            log.warning("the vehicle did not settle within %g s after take-off: measuring the hover thrust anyway",
+                        HOVER_SETTLE_S)
         end = self._clock() + duration_s
         while self._clock() < end:
-            collect()
+            if t.attitude_target_samples != seen[0]:
+                seen[0] = t.attitude_target_samples
+                q = t.q_ned_frd
+                if q is not None and still():
+                    w, x, y, z = q
+                    samples.append(t.attitude_target_thrust * (1.0 - 2.0 * (x * x + y * y)))  # x cos(tilt)
             self._tick()
         restore = -1 if self.trim_streams and self.lockstep else 0
         self._run_lockstep(lambda link: link.command(MAV_CMD_SET_MESSAGE_INTERVAL, ATTITUDE_TARGET, restore))
