@@ -169,7 +169,7 @@ def test_mavlink_lockstep_matches_the_same_flight_in_process(tmp_path, capsys, i
 
     v = SitlVehicle()
     a = v.autopilot
-    v.advance_to(0.1)
+    v.advance_to(a.ready_delay_s + 0.1)  # arming is accepted after the readiness delay (as on PX4)
     assert a.command(v.t_s, M.MAV_CMD_COMPONENT_ARM_DISARM, (1,) + (math.nan,) * 6) == 0
     assert a.command(v.t_s, M.MAV_CMD_NAV_TAKEOFF, (math.nan,) * 7) == 0
     while a.nav_state.value != "AUTO.LOITER":
