@@ -19,17 +19,24 @@ serial/TCP base class does), so the project writes tlogs itself, for both direct
 
 from __future__ import annotations
 
+import logging
 import math
 import mmap
 import os
+import shutil
 import struct
 import threading
 import time
+from dataclasses import dataclass
 from pathlib import Path
-from typing import Iterable, Iterator
+from typing import Iterable, Iterator, Optional
 
 __all__ = [
     "TlogWriter",
+    "TlogError",
+    "SpaceCheck",
+    "estimate_tlog_bytes",
+    "free_space_ok",
     "TlogRecord",
     "iter_tlog_records",
     "read_tlog",
@@ -38,6 +45,8 @@ __all__ = [
     "OFFBOARD_SYSTEM_ID",
     "OFFBOARD_COMPONENT_ID",
 ]
+
+log = logging.getLogger("mavquad.tlog")
 
 #: MAVSDK's default own system id (``mavsdk_server --sysid`` default 245).
 OFFBOARD_SYSTEM_ID = 245
@@ -142,6 +151,23 @@ def _float32(value, what: str) -> float:
     return v
 
 
+@dataclass(frozen=True)
+class TlogError:
+    """Why a :class:`TlogWriter` stopped logging: the OS's error (``errno``, its text) and how much
+    of the log is on disk, whole records only (``records``, ``bytes``)."""
+
+    errno: Optional[int]
+    strerror: str
+    records: int
+    bytes: int
+    path: str
+
+    def __str__(self) -> str:
+        code = f"[Errno {self.errno}] " if self.errno is not None else ""
+        return (f"tlog write failed after {self.records} records ({self.bytes} bytes): {code}{self.strerror} "
+                f"({self.path})")
+
+
 class TlogWriter:
     """Writes a ``.tlog`` record by record.
 
@@ -159,6 +185,15 @@ class TlogWriter:
     ``source_system`` / ``source_component`` identify the frames this writer packs itself
     (:meth:`log_named_value`, :meth:`log_debug_array`): by default MAVSDK's system id 245 and
     MAV_COMP_ID_ONBOARD_COMPUTER 191, i.e. "the offboard controller".
+
+    A log must never endanger the flight it records: a write that fails (``ENOSPC`` on a full
+    disk, ``EIO``, the file closed under the writer) stops logging instead of raising into the
+    bridge's control path. :attr:`error` then says why (a :class:`TlogError`, with the number of
+    whole records on disk), one ``logging.error`` line says so, the file is cut back to its last
+    whole record, and every later record is dropped and counted in :attr:`dropped`. Records
+    written after :meth:`close` are dropped and counted the same way (a hand-back that outlives
+    the log must still be sent). Only invalid *input* (a malformed packet, a name too long)
+    raises ValueError, and writes nothing.
     """
 
     def __init__(self, path, *, clock=time.time, source_system: int = OFFBOARD_SYSTEM_ID,
@@ -168,7 +203,13 @@ class TlogWriter:
         self.path = Path(path)
         self.clock = clock
         self.records = 0
+        #: Why logging stopped (a :class:`TlogError`), or None while the log is whole.
+        self.error: Optional[TlogError] = None
+        #: Records not logged: after a write error, or after close().
+        self.dropped = 0
         self.fsync = bool(fsync)
+        self._on_disk = [0, 0]  # whole records and bytes the OS has taken
+        self._closed_by_us = False
         self._lock = threading.Lock()
         self._mavlink = mavlink
         self._mav = mavlink.MAVLink(None, srcSystem=_uint(source_system, 8, "source_system"),
@@ -222,29 +263,66 @@ class TlogWriter:
         self._emit_locked(_TS.pack(usec) + packet)
 
     def _emit_locked(self, record: bytes, hold: bool = False) -> None:
-        f = self._f
-        if f.closed:
-            raise ValueError(f"TlogWriter for {self.path} is closed")
+        if self.error is not None or self._f.closed:
+            self._drop_locked(1)
+            return
         self.records += 1
         held = self._held
         if held is None:
             if hold:
                 self._held = record
                 return
+            self._write_out(record, (len(record),))
         else:
-            record = held + record
             self._held = None
-        self._write_out(record)
+            self._write_out(held + record, (len(held), len(record)))
 
-    def _write_out(self, data: bytes) -> None:
+    def _drop_locked(self, n: int) -> None:
+        """A record that will not be logged: after an error, or written after close()."""
+        if self.error is None and self._f.closed and not self._closed_by_us:
+            self._fail(None, "the file was closed under the writer", 0)
+        if self.dropped == 0 and self.error is None:
+            log.warning("tlog %s is closed: records from now on are not logged", self.path)
+        self.dropped += n
+
+    def _write_out(self, data: bytes, lengths: tuple) -> None:
+        """Hand ``data`` (records of ``lengths`` bytes, back to back) to the OS in one write."""
         f = self._f
-        n = f.write(data)  # whole records, one write(); a regular file takes them whole
-        if n != len(data):  # loop anyway (signals, odd filesystems)
-            view = memoryview(data)[n:]
-            while view:
-                view = view[f.write(view):]
-        if self.fsync:
-            os.fsync(f.fileno())
+        done = 0
+        try:
+            done = f.write(data) or 0  # whole records, one write(); a regular file takes them whole
+            while done < len(data):  # loop anyway (signals, odd filesystems, a disk filling up)
+                done += f.write(memoryview(data)[done:]) or 0
+            if self.fsync:
+                os.fsync(f.fileno())
+        except (OSError, ValueError) as e:  # ENOSPC, EIO, ...; ValueError: the file closed under us
+            if self.fsync:
+                done = 0  # not synced: nothing of this write is known to be on disk
+            whole, size = 0, 0
+            for n in lengths:  # records of this write the OS took whole
+                if size + n > done:
+                    break
+                whole, size = whole + 1, size + n
+            self._on_disk[0] += whole
+            self._on_disk[1] += size
+            self._fail(getattr(e, "errno", None), getattr(e, "strerror", None) or str(e), len(lengths) - whole)
+            return
+        self._on_disk[0] += len(lengths)
+        self._on_disk[1] += len(data)
+
+    def _fail(self, errno, strerror: str, n_records: int) -> None:
+        """Stop logging: keep the file readable to its last whole record, say so once."""
+        records, size = self._on_disk
+        f = self._f
+        if not f.closed:
+            try:  # a write cut short leaves part of a record: cut it off (this frees space, too)
+                os.ftruncate(f.fileno(), size)
+            except OSError:
+                pass  # readers skip a truncated tail anyway
+        self.error = TlogError(errno, strerror, records, size, str(self.path))
+        self.records = records
+        self.dropped += n_records
+        log.error("%s; logging stopped, the flight goes on", self.error)
 
     def write_message(self, msg, t_unix_s: float | None = None, link_id: int = 0) -> None:
         """Log a pymavlink message as it was on the wire (``msg.get_msgbuf()``: the bytes it was
@@ -264,8 +342,9 @@ class TlogWriter:
             self._pack_locked(msg, usec)
 
     def _pack_locked(self, msg, usec: int) -> None:
-        if self._f.closed:
-            raise ValueError(f"TlogWriter for {self.path} is closed")
+        if self.error is not None or self._f.closed:
+            self._drop_locked(1)  # nothing will be written: not even worth packing
+            return
         buf = msg.pack(self._mav)  # pymavlink's frame: whole by construction
         self._write_locked(usec, bytes(buf))
         self._mav.seq = (self._mav.seq + 1) % 256
@@ -310,11 +389,19 @@ class TlogWriter:
 
     def close(self) -> None:
         with self._lock:
+            self._closed_by_us = True
             if not self._f.closed:
                 if self._held is not None:
                     held, self._held = self._held, None
-                    self._write_out(held)
-                self._f.close()
+                    if self.error is None:
+                        self._write_out(held, (len(held),))
+                    else:
+                        self.dropped += 1
+                try:
+                    self._f.close()
+                except OSError as e:  # raw FileIO has nothing buffered; a network filesystem may still fail
+                    if self.error is None:
+                        self._fail(e.errno, e.strerror or str(e), 0)
 
     def __enter__(self) -> "TlogWriter":
         return self
@@ -324,7 +411,85 @@ class TlogWriter:
 
     def __repr__(self) -> str:
         state = "closed" if self._f.closed else "open"
-        return f"TlogWriter({str(self.path)!r}, records={self.records}, {state})"
+        failed = f", failed: {self.error}" if self.error is not None else ""
+        return f"TlogWriter({str(self.path)!r}, records={self.records}, {state}{failed})"
+
+
+# ===========================================================================================
+# Free space before a flight
+# ===========================================================================================
+
+#: What the vehicle's side of a tlog costs per second. Measured: the built-in SITL's PX4
+#: onboard stream set logs 22.6 kB/s (``mavquad fly --connect``, 29.8 s, 674 kB from system 32);
+#: a real PX4 with more streams sends more, so the estimate takes twice that.
+TELEMETRY_BYTES_PER_S = 45_000
+#: One logged SET_ATTITUDE_TARGET: 8-byte timestamp + the MAVLink 2 frame (measured 61.7 B on
+#: average with the bridge's heartbeats and reference values).
+SETPOINT_RECORD_BYTES = 64
+#: Before and after offboard control: waiting for arming (``--ready-timeout``'s default 120 s),
+#: take-off, Hold and landing, all logged at the telemetry rate.
+FLIGHT_OVERHEAD_S = 180.0
+#: The estimate is a bound, not a forecast: what is left on the disk must cover it this many times.
+SPACE_MARGIN = 1.5
+
+
+def estimate_tlog_bytes(flight_s: float, setpoint_rate_hz: float, *,
+                        telemetry_bytes_per_s: float = TELEMETRY_BYTES_PER_S,
+                        overhead_s: float = FLIGHT_OVERHEAD_S) -> int:
+    """Upper estimate of a flight's tlog size [bytes]: the vehicle's telemetry for the whole
+    session (``flight_s`` of offboard control plus ``overhead_s`` around it) and one setpoint per
+    control step, times :data:`SPACE_MARGIN`."""
+    for name, v in (("flight_s", flight_s), ("setpoint_rate_hz", setpoint_rate_hz),
+                    ("telemetry_bytes_per_s", telemetry_bytes_per_s), ("overhead_s", overhead_s)):
+        if not (isinstance(v, (int, float)) and math.isfinite(v) and v >= 0):
+            raise ValueError(f"{name} must be a finite number >= 0, got {v!r}")
+    per_s = telemetry_bytes_per_s + setpoint_rate_hz * SETPOINT_RECORD_BYTES
+    return int(math.ceil(SPACE_MARGIN * (per_s * (flight_s + overhead_s))))
+
+
+@dataclass(frozen=True)
+class SpaceCheck:
+    """Result of :func:`free_space_ok`; ``message`` says it in a user's words either way."""
+
+    ok: bool
+    free_bytes: int
+    need_bytes: int
+    directory: str
+    message: str
+
+    def __bool__(self) -> bool:
+        return self.ok
+
+
+def _mb(n: int) -> str:
+    if n >= 10**9:
+        return f"{n / 1e9:.1f} GB"
+    return f"{n / 1e6:.1f} MB" if n >= 100_000 else f"{n / 1e3:.1f} kB"
+
+
+def free_space_ok(path, need_bytes: int) -> SpaceCheck:
+    """Whether the filesystem that will hold ``path`` (a tlog file or its directory; the nearest
+    existing parent is asked if it does not exist yet) has ``need_bytes`` free for an unprivileged
+    writer. Call it before arming, with :func:`estimate_tlog_bytes`: a tlog that fills the disk
+    stops logging (see :class:`TlogWriter`) but a flight without its log is a flight nobody can
+    review. A directory that cannot be asked (permission, no such device) is reported not ok."""
+    p = Path(path).absolute()
+    d = p
+    while not d.exists() and d != d.parent:
+        d = d.parent
+    if not d.is_dir():
+        d = d.parent
+    try:
+        free = shutil.disk_usage(d).free  # statvfs f_bavail: what a non-root writer may use
+    except OSError as e:
+        return SpaceCheck(False, 0, int(need_bytes), str(d),
+                          f"cannot tell the free space for the tlog in {d}: {e.strerror or e}")
+    need = int(need_bytes)
+    if free >= need:
+        return SpaceCheck(True, free, need, str(d), f"{_mb(free)} free in {d}; the tlog needs about {_mb(need)}")
+    return SpaceCheck(False, free, need, str(d),
+                      f"not enough free space for the tlog: {_mb(free)} free in {d}, the flight needs about "
+                      f"{_mb(need)}; free some space or give --out on another disk")
 
 
 # ===========================================================================================

@@ -343,8 +343,9 @@ def test_invalid_packets_raise_and_write_nothing(tmp_path):
         assert w.records == 0 and p.stat().st_size == 0
         w.write_bytes(v1, T0)
         w.write_bytes(v2, T0)
-    with pytest.raises(ValueError):
-        w.write_bytes(v2, T0)  # closed
+    w.write_bytes(v2, T0)  # closed: dropped and counted, never raised (a hand-back may outlive the log)
+    w.log_named_value("late", 1.0, 0)
+    assert w.dropped == 2 and w.records == 2 and w.error is None
     assert [m.get_type() for _, m in read_tlog(p)] == ["HEARTBEAT", "ATTITUDE"]
     assert tlog_summary(p)["mavlink1"] == 1
 
@@ -472,3 +473,165 @@ def test_write_frame_hold_waits_for_the_next_record_and_close_writes_it(tmp_path
         assert [m.get_type() for _, m in read_tlog(p)][-2:] == ["SET_ATTITUDE_TARGET", "NAMED_VALUE_FLOAT"]
         w.write_frame(sat.get_msgbuf(), hold=True)
     assert w.records == 7 and len(list(read_tlog(p))) == 7 and tlog_summary(p)["bad_records"] == 0
+
+
+# --------------------------------------------------------------------------------------------
+# a failing disk never reaches the caller (issue 14, part 4)
+# --------------------------------------------------------------------------------------------
+
+class _FailingFile:
+    """Stands in for the writer's raw file: takes ``room`` bytes, then writes what still fits
+    and raises OSError(``errno``) as a full disk does (a short write first, then the error)."""
+
+    def __init__(self, f, room: int, errno_: int = 28) -> None:
+        self._f, self.room, self.errno = f, room, errno_
+
+    def write(self, data):
+        if self.room <= 0:
+            raise OSError(self.errno, os.strerror(self.errno))
+        n = self._f.write(bytes(data[:self.room]))
+        self.room -= n
+        return n
+
+    def fileno(self):
+        return self._f.fileno()
+
+    @property
+    def closed(self):
+        return self._f.closed
+
+    def close(self):
+        self._f.close()
+
+
+def _read_back_with_pymavlink(path) -> list:
+    mavutil = _mavutil_v2()
+    log = mavutil.mavlink_connection(str(path))
+    out = []
+    while True:
+        m = log.recv_match()
+        if m is None:
+            return out
+        out.append(m)
+
+
+def test_a_full_disk_stops_logging_without_raising_and_keeps_whole_records(tmp_path, caplog):
+    p = tmp_path / "full.tlog"
+    veh = _Sender(1, 1)
+    att = bytes(veh.pack(M.MAVLink_attitude_message(1, 0.5, 0, 0, 0, 0, 0)).get_msgbuf())
+    record_len = 8 + len(att)
+    nvf_len = 8 + len(M.MAVLink_named_value_float_message(0, b"i", 0.0).pack(M.MAVLink(None)))
+    lengths = [record_len, nvf_len, record_len] * 30  # the order written below
+    room = sum(lengths[:10]) + lengths[10] // 2  # the 11th record fits by half
+    w = TlogWriter(p, clock=lambda: T0)
+    w._f = _FailingFile(w._f, room=room)
+    with caplog.at_level("ERROR", logger="mavquad.tlog"):
+        for i in range(30):
+            w.write_frame(att)  # never raises
+            w.log_named_value("i", float(i), i)
+            w.write_frame(att, hold=True)  # held: goes out with the next record, in one write
+    assert w.error is not None and w.error.errno == 28
+    assert w.error.records == 10 and w.error.bytes == sum(lengths[:10])
+    assert w.records == 10 and w.dropped == 90 - 10
+    assert "No space left on device" in str(w.error) and "after 10 records" in str(w.error)
+    errors = [r for r in caplog.records if r.levelname == "ERROR"]
+    assert len(errors) == 1 and "logging stopped" in errors[0].getMessage()
+    w.close()
+    # cut back to its last whole record: pymavlink itself reads every record, nothing half
+    assert p.stat().st_size == sum(lengths[:10])
+    assert tlog_summary(p)["truncated_bytes"] == 0 and tlog_summary(p)["records"] == 10
+    assert [m.get_type() for m in _read_back_with_pymavlink(p)] == ["ATTITUDE", "NAMED_VALUE_FLOAT",
+                                                                      "ATTITUDE"] * 3 + ["ATTITUDE"]
+
+
+@pytest.mark.parametrize("how", ["eio_on_fsync", "closed_under_the_writer"])
+def test_other_write_errors_stop_logging_the_same_way(tmp_path, how, monkeypatch):
+    p = tmp_path / f"{how}.tlog"
+    veh = _Sender(1, 1)
+    att = bytes(veh.pack(M.MAVLink_attitude_message(1, 0.5, 0, 0, 0, 0, 0)).get_msgbuf())
+    w = TlogWriter(p, clock=lambda: T0, fsync=how == "eio_on_fsync")
+    w.write_frame(att)
+    if how == "eio_on_fsync":
+        def eio(fd):
+            raise OSError(5, os.strerror(5))
+        monkeypatch.setattr(os, "fsync", eio)
+    else:
+        w._f.close()
+    w.write_frame(att)
+    w.log_named_value("x", 1.0, 0)
+    assert w.error is not None
+    if how == "eio_on_fsync":
+        assert w.error.errno == 5 and "Input/output error" in str(w.error)
+        assert w.error.records == 1 and p.stat().st_size == 8 + len(att)  # the unsynced record cut off
+    else:
+        assert "closed" in str(w.error) and w.error.records == 1
+    assert w.dropped == 2
+    w.close()
+    assert len(list(read_tlog(p))) == 1
+
+
+def test_free_space_check_and_the_flight_estimate(tmp_path):
+    from mavquad.tlog import estimate_tlog_bytes, free_space_ok
+
+    need = estimate_tlog_bytes(15.0, 250.0)
+    # 15 s at 250 Hz + 180 s around it: a few MB, above what the measured 30 s flight wrote (905 kB)
+    assert 5e6 < need < 5e7
+    assert estimate_tlog_bytes(600.0, 250.0) > need
+    ok = free_space_ok(tmp_path / "not" / "yet" / "flight.tlog", 1000)
+    assert ok and ok.ok and ok.directory == str(tmp_path)
+    bad = free_space_ok(tmp_path / "flight.tlog", 10**18)
+    assert not bad and "not enough free space for the tlog" in bad.message and str(tmp_path) in bad.message
+    assert "--out" in bad.message
+    with pytest.raises(ValueError):
+        estimate_tlog_bytes(math.nan, 250.0)
+
+
+@pytest.fixture
+def tiny_disk(tmp_path):
+    """A 200 kB tmpfs (root only): a disk that fills during a flight."""
+    d = tmp_path / "tiny"
+    d.mkdir()
+    r = subprocess.run(["mount", "-t", "tmpfs", "-o", "size=200k", "tmpfs", str(d)], capture_output=True, text=True)
+    if r.returncode != 0:
+        pytest.skip(f"cannot mount a tmpfs (needs root): {r.stderr.strip()}")
+    try:
+        yield d
+    finally:
+        subprocess.run(["umount", "-l", str(d)], capture_output=True)
+
+
+def test_full_disk_during_a_flight_of_the_embedded_sitl(tiny_disk):
+    """A real ENOSPC mid-flight (a 200 kB tmpfs, the flight writes ~2 MB): the flight flies to its
+    end, the error is recorded with the number of records on disk, and the tlog up to it reads
+    back in pymavlink."""
+    from mavquad.mission import load_mission
+    from mavquad.tlog import free_space_ok
+    from sitl.embedded import fly_embedded
+
+    mission = load_mission(REPO_ROOT / "missions/thesis/pid_waypoint.toml")
+    path = tiny_disk / "flight.tlog"
+    assert not free_space_ok(path, 2_000_000)  # the pre-arm check would have said so
+    with TlogWriter(path) as tlog:
+        record, server = fly_embedded(mission, tlog=tlog)
+    assert tlog.error is not None and tlog.error.errno == 28, tlog
+    assert tlog.dropped > 1000 and tlog.records == tlog.error.records > 100
+    # the flight was not disturbed: it reached the waypoint as a flight with a log does (< 2 cm)
+    assert record.t_s[-1] > 14.9
+    final = record.position_m[-1] - record.reference_position_m[-1]
+    assert math.sqrt(sum(v * v for v in final)) < 0.02
+    msgs = _read_back_with_pymavlink(path)
+    assert len(msgs) == tlog.records and path.stat().st_size == tlog.error.bytes
+    assert {"HEARTBEAT", "COMMAND_LONG", "COMMAND_ACK"} <= {m.get_type() for m in msgs}
+
+
+def test_fly_with_a_full_disk_reports_it_and_hands_back_cleanly(tiny_disk):
+    """`mavquad fly --out` on a disk that fills mid-flight: no traceback, the tlog failure named,
+    the flight ends as a flight does (completed, or handed back with the reason)."""
+    out = tiny_disk / "run"
+    r = subprocess.run([sys.executable, "-m", "mavquad", "fly", "missions/thesis/pid_waypoint.toml", "--out",
+                        str(out)], cwd=REPO_ROOT, capture_output=True, text=True, timeout=300)
+    text = r.stdout + r.stderr
+    assert "Traceback" not in text, text
+    assert "tlog write failed" in r.stderr and "No space left on device" in r.stderr, text
+    assert r.returncode in (0, 1), text
+    assert len(_read_back_with_pymavlink(out / "flight.tlog")) > 100
