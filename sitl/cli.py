@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import hashlib
 import logging
 import math
 import signal
@@ -43,16 +42,14 @@ def _param(text: str) -> tuple:
 
 def signing_key(text: str) -> bytes:
     """64 hex digits are the key itself; anything else is a passphrase hashed with SHA-256
-    (as MAVProxy's ``signing setup`` does)."""
-    t = text.strip()
-    if len(t) == 64:
-        try:
-            return bytes.fromhex(t)
-        except ValueError:
-            pass
-    if not t:
-        raise argparse.ArgumentTypeError("empty signing key")
-    return hashlib.sha256(t.encode()).digest()
+    (as MAVProxy's ``signing setup`` does): ``mavquad.link.signing``, shared with ``mavquad fly
+    --signing-key-file``."""
+    from mavquad.link.signing import parse_signing_key
+
+    try:
+        return parse_signing_key(text)
+    except ValueError as e:
+        raise argparse.ArgumentTypeError(str(e)) from None
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
