@@ -11,6 +11,7 @@ retry rule (0.5 s timeout, 3 retries) and a clear error naming what the autopilo
 from __future__ import annotations
 
 import math
+import os
 import time
 from typing import Callable, Optional
 
@@ -18,6 +19,8 @@ from pymavlink.dialects.v20 import common as mavlink
 
 from mavquad.link.messages import stamp
 from mavquad.link.param_encoding import int32_to_wire
+from mavquad.link.quality import LinkQuality
+from mavquad.link.signing import UNSIGNED_ALLOWED, silence_hint
 from mavquad.link.telemetry import VehicleTelemetry
 
 MAV_TYPE_ONBOARD_CONTROLLER = 18
@@ -35,7 +38,7 @@ class LinkError(RuntimeError):
 class Connection:
     def __init__(self, url: Optional[str] = None, *, transport=None, source_system: int = 245,
                  source_component: int = MAV_COMP_ID_ONBOARD_COMPUTER, tlog=None,
-                 clock: Callable[[], float] = time.monotonic) -> None:
+                 clock: Callable[[], float] = time.monotonic, signing_key: Optional[bytes] = None) -> None:
         if (url is None) == (transport is None):
             raise ValueError("give a connection URL or a transport, not both")
         self.url = url or "loopback"
@@ -58,6 +61,9 @@ class Connection:
         else:
             from pymavlink import mavutil
 
+            # MAVLink 2 from the first byte: mavutil picks its v1 dialect unless MAVLINK20 is set,
+            # and a v1 frame cannot be signed (nor carry the newer fields)
+            os.environ.setdefault("MAVLINK20", "1")
             try:
                 self._master = mavutil.mavlink_connection(url, source_system=source_system,
                                                           source_component=source_component, dialect="common",
@@ -67,6 +73,29 @@ class Connection:
             self.mav = self._master.mav
             self.mav.set_send_callback(self._on_send)
         self._next_heartbeat = -math.inf
+        #: Round-trip time, loss, setpoint rate (mavquad.link.quality), fed by poll() and send().
+        self.quality = LinkQuality()
+        self.signing = signing_key is not None
+        if signing_key is not None:
+            self._setup_signing(signing_key)
+
+    def _setup_signing(self, key: bytes) -> None:
+        """MAVLink 2 signing, pymavlink's own: sign everything sent, drop unsigned input (but
+        what PX4 also takes unsigned: radio status, ADS-B)."""
+        if not isinstance(key, (bytes, bytearray)) or len(key) != 32:
+            raise ValueError("a MAVLink 2 signing key is 32 bytes (mavquad.link.signing.parse_signing_key)")
+        if self._messages:
+            raise ValueError("a message-object transport has no bytes to sign")
+        if self._master is not None:
+            self._master.setup_signing(bytes(key), sign_outgoing=True, link_id=0,
+                                       allow_unsigned_callback=lambda mav, msg_id: msg_id in UNSIGNED_ALLOWED)
+            return
+        s = self.mav.signing  # what mavutil's setup_signing fills, for the in-process transport
+        s.secret_key = bytes(key)
+        s.sign_outgoing = True
+        s.link_id = 0
+        s.allow_unsigned_callback = lambda mav, msg_id: msg_id in UNSIGNED_ALLOWED
+        s.timestamp = int((max(time.time(), 1420070400) - 1420070400) * 100_000)  # 10 µs since 2015
 
     # ------------------------------------------------------------------ bytes
     def write(self, buf: bytes) -> None:  # the loopback MAVLink object writes here
@@ -79,6 +108,8 @@ class Connection:
             self.tlog.write_frame(msg.get_msgbuf())
 
     def send(self, msg) -> None:
+        if msg.id in (82, 84):  # SET_ATTITUDE_TARGET, SET_POSITION_TARGET_LOCAL_NED: the achieved rate
+            self.quality.setpoint_sent(self.clock())
         if self._messages:
             self._transport.send_message(stamp(msg, self.mav))
             return
@@ -117,6 +148,8 @@ class Connection:
         now = clock()
         deadline = now + timeout_s
         self.heartbeat_if_due(now)
+        self._timesync_if_due(now)
+        quality = self.quality
         while True:
             batch = self._receive_batch()
             if not batch:
@@ -136,7 +169,10 @@ class Connection:
                 if tlog is not None:
                     tlog.write_frame(msg.get_msgbuf())  # the frame pymavlink decoded it from
                 telemetry.update(msg, now)
+                quality.observe(msg, now)
                 out.append(msg)
+            if quality.vehicle is None and telemetry.system_id is not None:
+                quality.vehicle = (telemetry.system_id, 1)
             if out and self._transport is not None:
                 return out  # an in-process transport hands over all it has at once: no second look
 
@@ -147,6 +183,11 @@ class Connection:
             self._next_heartbeat = now + 1.0
             if self._master is None or self._can_send():
                 self.send(self.mav.heartbeat_encode(MAV_TYPE_ONBOARD_CONTROLLER, MAV_AUTOPILOT_INVALID, 0, 0, 0))
+
+    def _timesync_if_due(self, now: float) -> None:
+        """About once a second, a TIMESYNC request: its answer gives the round-trip time."""
+        if self.quality.timesync_due(now) and self.telemetry.heartbeats > 0:
+            self.send(self.mav.timesync_encode(0, self.quality.timesync_request(now)))
 
     def _can_send(self) -> bool:
         # a udpin connection knows no peer before the vehicle spoke
@@ -171,7 +212,15 @@ class Connection:
 
     def _last_words(self) -> str:
         texts = [t for _, t in self.telemetry.statustexts[-3:]]
-        return f" (vehicle said: {' | '.join(texts)})" if texts else ""
+        said = f" (vehicle said: {' | '.join(texts)})" if texts else ""
+        hint = self.silence_hint()
+        return f"{said}: {hint}" if hint else said
+
+    def silence_hint(self) -> str:
+        """Why the vehicle may be ignoring us, if signing explains it ("" otherwise)."""
+        frames, signed = self.quality.vehicle_signed()
+        s = self.mav.signing
+        return silence_hint(self.signing, frames, signed, s.reject_count, s.badsig_count)
 
     # ------------------------------------------------------------------ commands
     def command(self, command: int, *params: float, timeout_s: float = 0.5, retries: int = 3,
