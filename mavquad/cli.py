@@ -98,6 +98,12 @@ def build_parser() -> argparse.ArgumentParser:
                      help="metrics window starts here, from the start of offboard control [s] (default 10)")
     fly.add_argument("--connect-timeout", type=_positive, default=20.0, metavar="S",
                      help="give up if no vehicle heartbeat within this time [s] (default 20)")
+    fly.add_argument("--signing-key-file", type=Path, default=None, metavar="FILE",
+                     help="MAVLink 2 signing: the key in FILE (64 hex digits, or a passphrase hashed with SHA-256 "
+                          "as MAVProxy's 'signing setup' and 'mavquad sitl --signing-key' take it)")
+    fly.add_argument("--max-latency-ms", type=_positive, default=None, metavar="MS",
+                     help="hand control back when the link's round trip (TIMESYNC) exceeds this [ms] "
+                          "(default: no limit; the progress line says when the link is poor)")
     fly.add_argument("--allow-param-change", action="store_true",
                      help="ArduPilot: let mavquad set GUID_OPTIONS bit 3 (thrust as thrust) if it is not set")
     fly.add_argument("--json", action="store_true", help="print the metrics as one JSON object")
@@ -201,9 +207,17 @@ def cmd_fly(args: argparse.Namespace) -> int:
 
     mission = load_mission(args.mission)
     mission.check_autopilot()
+    signing_key = None
+    if args.signing_key_file is not None:
+        from mavquad.link.signing import read_signing_key_file
+
+        if args.connect is None:
+            raise ValueError("--signing-key-file needs --connect (the built-in lockstep SITL does not sign)")
+        signing_key = read_signing_key_file(args.signing_key_file)  # ValueError: rc 2, nothing connected
     out: Path = args.out if args.out is not None else Path("runs") / mission.name
     out.mkdir(parents=True, exist_ok=True)
-    safety = Safety(geofence_m=args.geofence, on_abort=args.on_abort, max_attitude_deg=args.max_attitude)
+    safety = Safety(geofence_m=args.geofence, on_abort=args.on_abort, max_attitude_deg=args.max_attitude,
+                    max_latency_ms=args.max_latency_ms)
     rate = mission.controller.rate_hz
     tlog = TlogWriter(out / "flight.tlog")
     try:
@@ -218,7 +232,7 @@ def cmd_fly(args: argparse.Namespace) -> int:
         else:
             notices = mission.notices_for_real_autopilot()
             ob = Offboard(args.connect, tlog=tlog, vehicle=mission.vehicle_params(), rate_hz=rate, safety=safety,
-                          allow_param_change=args.allow_param_change)
+                          allow_param_change=args.allow_param_change, signing_key=signing_key)
             where = args.connect
         for text in notices:
             print(f"mavquad: notice: {text}", file=sys.stderr)
@@ -226,8 +240,9 @@ def cmd_fly(args: argparse.Namespace) -> int:
         def progress(t, state, reference):
             err = math.dist(state.position_m, reference.position_m)
             x, y, z = state.position_m
+            poor = ob.link.quality.poor(ob.link.clock())
             print(f"\rmavquad fly: t = {t:5.1f} / {mission.duration_s:g} s  position ({x:+.2f}, {y:+.2f}, {z:+.2f}) m  "
-                  f"error {err:.3f} m", end="", file=sys.stderr, flush=True)
+                  f"error {err:.3f} m{'  ' + poor if poor else '':<48}", end="", file=sys.stderr, flush=True)
 
         ob.connect_timeout_s = args.connect_timeout
         with ob:
@@ -247,7 +262,7 @@ def cmd_fly(args: argparse.Namespace) -> int:
     metrics.update(mission=mission.name, mission_file=str(args.mission), connect=args.connect or "built-in SITL",
                    controller=mission.controller.name, interface=mission.controller.interface,
                    waypoint_m=list(mission.waypoints[-1].position_m), tlog=str(out / "flight.tlog"),
-                   tlog_records=tlog.records)
+                   tlog_records=tlog.records, link=ob.link.quality.summary())
     record.save_csv(out / "record.csv")
     (out / "summary.json").write_text(json.dumps(metrics, indent=2) + "\n")
     write_figures(record, out / "figures")

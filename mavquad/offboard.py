@@ -66,6 +66,9 @@ class Safety:
     # hand back rather than fly a flipped or crashed vehicle to the end of the mission.
     max_attitude_deg: float = 60.0
     on_abort: str = "hold"  # "hold" or "land"
+    # Hand back when the link's TIMESYNC round trip exceeds this [ms] (None: no limit), see
+    # mavquad.link.quality.LinkQuality.latency_exceeded: a controller steering on old state.
+    max_latency_ms: Optional[float] = None
 
     def __post_init__(self) -> None:
         if self.on_abort not in ("hold", "land"):
@@ -74,6 +77,8 @@ class Safety:
             v = getattr(self, name)
             if not (math.isfinite(v) and v > 0):
                 raise ValueError(f"safety {name} must be a positive number, got {v!r}")
+        if self.max_latency_ms is not None and not (math.isfinite(self.max_latency_ms) and self.max_latency_ms > 0):
+            raise ValueError(f"safety max_latency_ms must be a positive number, got {self.max_latency_ms!r}")
 
 
 class Offboard:
@@ -81,10 +86,11 @@ class Offboard:
                  vehicle: QuadrotorParams = THESIS_QUADROTOR, rate_hz: float = 250.0, safety: Safety = Safety(),
                  hover_thrust_norm: Optional[float] = None, allow_param_change: bool = False,
                  trim_streams: bool = False, servo_output_hz: Optional[float] = None,
-                 on_step: Optional[Callable] = None) -> None:
+                 on_step: Optional[Callable] = None, signing_key: Optional[bytes] = None) -> None:
         if not (math.isfinite(rate_hz) and 0 < rate_hz <= 1000):
             raise ValueError(f"rate_hz must be in (0, 1000], got {rate_hz!r}")
-        self.link = Connection(url, transport=transport, tlog=tlog)
+        self.link = Connection(url, transport=transport, tlog=tlog, signing_key=signing_key)
+        self.link.quality.expected_setpoint_hz = rate_hz
         self.lockstep = lockstep
         self.vehicle = vehicle
         self.rate_hz = rate_hz
@@ -307,6 +313,10 @@ class Offboard:
             link.poll(0.0)
             if time.monotonic() - t.last_state_wall_s > self.safety.telemetry_timeout_s:
                 raise SafetyAbort(f"no telemetry for more than {self.safety.telemetry_timeout_s:g} s")
+            if self.safety.max_latency_ms is not None:
+                why = link.quality.latency_exceeded(self.safety.max_latency_ms)
+                if why:
+                    raise SafetyAbort(why)
         state = self.state()
         fence = self.safety.geofence_m
         x, y, z = state.position_m
