@@ -454,3 +454,46 @@ def mav_client():
     yield connect
     for c in clients:
         c.close()
+
+
+# ===================================================================================================
+# Fault injection (issue 14): a realtime SITL process behind tests/faultproxy.py's FaultProxy.
+#
+# ``fault_link(*sitl_args, up=Impairment(..), down=Impairment(..), seed=0, gcs=False)`` starts
+# ``python -m sitl`` (= ``mavquad sitl``) on free loopback ports with its offboard link sending to
+# the proxy, and the proxy forwarding to a free port for the client: ``link.url`` is what
+# ``mavquad fly --connect`` takes. With ``gcs=True`` the SITL also has a GCS link sending to
+# ``link.gcs_url`` (a second pymavlink client: the pilot). Everything is stopped at teardown.
+# ===================================================================================================
+
+class FaultLink:
+    def __init__(self, sitl: "SitlProcess", proxy, client_port: int, gcs_port: int | None) -> None:
+        self.sitl = sitl
+        self.proxy = proxy
+        self.url = f"udpin:127.0.0.1:{client_port}"
+        self.gcs_url = f"udpin:127.0.0.1:{gcs_port}" if gcs_port else None
+        self.system_id = 1
+
+
+@pytest.fixture
+def fault_link(tmp_path):
+    from faultproxy import FaultProxy, free_udp_port
+
+    made: list = []
+
+    def start(*sitl_args, up=None, down=None, seed: int = 0, gcs: bool = False) -> FaultLink:
+        sitl_port, client_port = free_udp_port(), free_udp_port()
+        proxy = FaultProxy(sitl_port, client_port, up=up, down=down, seed=seed).start()
+        made.append(proxy)
+        args = ["--offboard-port", sitl_port, "--offboard-remote", f"127.0.0.1:{proxy.vehicle_side_port}"]
+        gcs_port = None
+        if gcs:
+            gcs_port = free_udp_port()
+            args += ["--gcs-port", free_udp_port(), "--gcs-remote", f"127.0.0.1:{gcs_port}"]
+        sitl = SitlProcess(0, [*args, *sitl_args], tmp_path, gcs=gcs)
+        made.append(sitl)
+        return FaultLink(sitl, proxy, client_port, gcs_port)
+
+    yield start
+    for thing in reversed(made):
+        thing.stop()
