@@ -296,11 +296,18 @@ def cmd_fly(args: argparse.Namespace) -> int:
     tlog_error = getattr(tlog, "error", None)
     if tlog_error:
         summary["tlog_error"] = str(tlog_error)
-    if record is not None:
-        record.save_csv(out / "record.csv")
-    (out / "summary.json").write_text(json.dumps(_json_safe_dict(summary), indent=2) + "\n")
-    if record is not None and outcome == "completed":
-        write_figures(record, out / "figures")
+    if tlog_error:
+        print(f"\nmavquad fly: {tlog_error}; the flight went on without it", file=sys.stderr)
+    # The flight is over: a disk that cannot take its outputs (full, read-only) is said, and the
+    # exit code stays the flight's own (2 would claim that nothing was connected).
+    try:
+        if record is not None:
+            record.save_csv(out / "record.csv")
+        (out / "summary.json").write_text(json.dumps(_json_safe_dict(summary), indent=2) + "\n")
+        if record is not None and outcome == "completed":
+            write_figures(record, out / "figures")
+    except OSError as e:
+        print(f"mavquad fly: could not write the flight's outputs to {out}: {e.strerror or e}", file=sys.stderr)
     if args.json:
         print(json.dumps(_json_safe_dict(summary)))
     if outcome != "completed":
