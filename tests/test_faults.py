@@ -1,0 +1,319 @@
+"""Issue 14's fault table, reproduced row by row against a realtime `mavquad sitl` process and
+`mavquad fly --connect`, through tests/faultproxy.py (loopback only) where the link is at fault,
+with a second pymavlink client on the SITL's GCS port as the pilot. Each test asserts what the
+user sees (exit code, stderr, summary.json) and what went over the wire (the tlog, read back).
+
+Rows covered elsewhere: full disk (tests/test_tlog.py), signed autopilot (tests/test_signing.py).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import pytest
+
+from faultproxy import Impairment, drop_messages, rewrite_fields
+
+REPO_ROOT = Path(__file__).resolve().parents[1]
+
+MISSION = """
+[mission]
+name = "faults"
+duration_s = {duration}
+[vehicle]
+preset = "thesis"
+[controller]
+name = "pid"
+interface = "attitude"
+rate_hz = 250.0
+[start]
+mode = "takeoff"
+altitude_m = 2.0
+[[waypoints]]
+position_m = [1.0, 1.0, 1.0]
+"""
+
+DO_SET_MODE, NAV_LAND, NAV_TAKEOFF = 176, 21, 22
+
+
+class Fly:
+    """`mavquad fly MISSION --connect URL --out DIR ARGS` as a subprocess; stderr read as it comes
+    (the progress line), so a test can act at a mission time."""
+
+    def __init__(self, tmp_path: Path, url: str, *args, duration: float = 8.0, name: str = "out") -> None:
+        self.mission = tmp_path / f"{name}.toml"
+        self.mission.write_text(MISSION.format(duration=duration))
+        self.out = tmp_path / name
+        self.proc = subprocess.Popen([sys.executable, "-m", "mavquad", "fly", str(self.mission), "--connect", url,
+                                      "--out", str(self.out), *map(str, args)], cwd=REPO_ROOT,
+                                     stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                                     env=dict(os.environ, PYTHONUNBUFFERED="1"))
+        self.err = ""
+        self._lock = threading.Lock()
+        self._reader = threading.Thread(target=self._read, daemon=True)
+        self._reader.start()
+
+    def _read(self) -> None:
+        while True:
+            c = self.proc.stderr.read(1)
+            if not c:
+                return
+            with self._lock:
+                self.err += c
+
+    def wait_progress(self, t_s: float, timeout_s: float = 90.0) -> None:
+        """Until the progress line shows mission time ``t_s`` (whole seconds)."""
+        mark = f"t = {t_s:5.1f}"
+        deadline = time.monotonic() + timeout_s
+        while mark not in self.err:
+            if time.monotonic() > deadline or self.proc.poll() is not None:
+                self.wait(5)
+                raise AssertionError(f"mavquad fly did not reach {mark!r}: rc {self.proc.returncode}\n{self.err}")
+            time.sleep(0.02)
+
+    def wait(self, timeout_s: float = 120.0) -> int:
+        try:
+            self.stdout, _ = self.proc.communicate(timeout=timeout_s)
+        except subprocess.TimeoutExpired:
+            self.proc.kill()
+            self.stdout, _ = self.proc.communicate()
+            raise AssertionError(f"mavquad fly did not end in {timeout_s} s:\n{self.err}")
+        self._reader.join(5)
+        assert "Traceback" not in self.err, self.err
+        return self.proc.returncode
+
+    @property
+    def summary(self) -> dict:
+        return json.loads((self.out / "summary.json").read_text())
+
+    def tlog(self, types=None) -> list:
+        from mavquad.tlog import read_tlog
+
+        return list(read_tlog(self.out / "flight.tlog", types=types))
+
+    def kill(self) -> None:
+        if self.proc.poll() is None:
+            self.proc.kill()
+            self.proc.communicate()
+
+
+@pytest.fixture
+def fly(tmp_path):
+    made = []
+
+    def start(url, *args, **kw) -> Fly:
+        f = Fly(tmp_path, url, *args, **kw)
+        made.append(f)
+        return f
+
+    yield start
+    for f in made:
+        f.kill()
+
+
+def _bridge_commands_after(f: Fly, t_unix: float) -> list:
+    return [(t, m.command) for t, m in f.tlog({"COMMAND_LONG", "COMMAND_INT"})
+            if m.get_srcSystem() == 245 and t > t_unix]
+
+
+def _last_setpoint_t(f: Fly) -> float:
+    return max(t for t, m in f.tlog("SET_ATTITUDE_TARGET") if m.get_srcSystem() == 245)
+
+
+# ------------------------------------------------------------------------------------------------
+# row 1: the pilot switches mode from a GCS mid-flight
+# ------------------------------------------------------------------------------------------------
+
+@pytest.mark.parametrize("pilot_mode", ["LOITER", "POSCTL"])
+def test_pilot_takeover_from_a_gcs_is_noticed_and_never_overridden(fault_link, mav_client, fly, pilot_mode):
+    link = fault_link(gcs=True)
+    pilot = mav_client(link.gcs_url, target_system=1)
+    pilot.wait_heartbeat(timeout=20)
+    f = fly(link.url, duration=15.0)
+    pilot.wait_mode("OFFBOARD", timeout=90)
+    f.wait_progress(3.0)
+    m = pilot.mavlink
+    if pilot_mode == "POSCTL":  # a pilot on sticks: POSCTL needs MANUAL_CONTROL (centred sticks, hover)
+        pilot.stream(lambda: pilot.mav.manual_control_encode(1, 0, 0, 500, 0, 0), 20.0)
+        time.sleep(0.3)
+        main, sub = 3, 0
+    else:
+        main, sub = 4, 3  # AUTO.LOITER (Hold)
+    pilot.send_heartbeat()
+    t_takeover = time.time()
+    base = m.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED | m.MAV_MODE_FLAG_SAFETY_ARMED
+    ack = pilot.command(m.MAV_CMD_DO_SET_MODE, base, main, sub)
+    assert ack is not None and ack.result == 0, ack
+    rc = f.wait(60)
+    # the bridge said what happened, exited 3, and the summary says taken_over
+    assert rc == 3, f.err
+    assert "vehicle left OFFBOARD" in f.err and "(pilot or failsafe)" in f.err, f.err
+    s = f.summary
+    assert s["outcome"] == "taken_over" and "vehicle left OFFBOARD" in s["reason"], s
+    assert not (s["hand_back"] or {}).get("mode"), s["hand_back"]
+    # it stopped streaming within 1.5 s and sent no mode command (nor LAND) afterwards
+    stopped_s = _last_setpoint_t(f) - t_takeover
+    print(f"\n{pilot_mode}: last setpoint {stopped_s:.3f} s after the pilot's DO_SET_MODE")
+    assert stopped_s <= 1.5
+    assert not [c for _, c in _bridge_commands_after(f, t_takeover) if c in (DO_SET_MODE, NAV_LAND)]
+    # the vehicle is still in the pilot's mode after the bridge is gone
+    pilot.poll(1.5)
+    want = "LOITER" if pilot_mode == "LOITER" else "POSCTL"
+    assert pilot.flightmode() == want and pilot.armed
+
+
+# ------------------------------------------------------------------------------------------------
+# row 3: the SITL's own offboard-loss failsafe fires
+# ------------------------------------------------------------------------------------------------
+
+def test_the_sitls_offboard_loss_failsafe_is_reported_not_completed(fault_link, fly):
+    """Everything the bridge sends is lost for 2 s (COM_OF_LOSS_T 1 s): the SITL's failsafe
+    switches to Hold. The bridge still hears the vehicle: it sees the mode, says so, exits 3."""
+    link = fault_link()
+    f = fly(link.url, duration=12.0)
+    f.wait_progress(3.0)
+    link.proxy.set("up", loss=1.0)
+    t_cut = time.time()
+    time.sleep(2.0)
+    link.proxy.set("up", loss=0.0)
+    rc = f.wait(60)
+    assert rc == 3, f.err
+    assert "vehicle left OFFBOARD: now HOLD (pilot or failsafe)" in f.err, f.err
+    assert f.summary["outcome"] == "taken_over"
+    # nothing the bridge sent after the failsafe tried to take the vehicle back
+    assert not [c for _, c in _bridge_commands_after(f, t_cut) if c in (DO_SET_MODE, NAV_LAND)]
+
+
+# ------------------------------------------------------------------------------------------------
+# row 5: the take-off command's ACK is lost
+# ------------------------------------------------------------------------------------------------
+
+def test_a_lost_takeoff_ack_is_confirmed_by_the_heartbeat(fault_link, fly):
+    """Every COMMAND_ACK of NAV_TAKEOFF is dropped on the way back: the vehicle did take off (its
+    heartbeat says TAKEOFF, then HOLD); the bridge takes that as the answer and flies the mission."""
+    link = fault_link(down=Impairment(rewrite=drop_messages(
+        lambda m: m.get_type() == "COMMAND_ACK" and m.command == NAV_TAKEOFF)))
+    f = fly(link.url, duration=6.0)
+    rc = f.wait(120)
+    assert link.proxy.stats()["down"]["rewritten_away"] >= 1  # the ACK really was lost
+    assert rc == 0, f.err
+    assert f.summary["outcome"] == "completed"
+
+
+# ------------------------------------------------------------------------------------------------
+# row 6: NaN in ODOMETRY
+# ------------------------------------------------------------------------------------------------
+
+def _nan_after(event: threading.Event, *types):
+    hooks = [rewrite_fields(t, when=event.is_set, x=math.nan) for t in types]
+
+    def hook(data):
+        for h in hooks:
+            data = h(data)
+        return data
+
+    return hook
+
+
+def test_nan_position_in_every_state_message_aborts_naming_the_telemetry(fault_link, fly):
+    bad = threading.Event()
+    link = fault_link(down=Impairment(rewrite=_nan_after(bad, "ODOMETRY", "LOCAL_POSITION_NED")))
+    f = fly(link.url, duration=10.0)
+    f.wait_progress(2.0)
+    bad.set()
+    rc = f.wait(60)
+    assert rc == 1, f.err
+    assert "non-finite telemetry" in f.err and "invalid setpoint" not in f.err, f.err
+    s = f.summary
+    assert s["outcome"] == "aborted" and "non-finite telemetry" in s["reason"]
+    assert s["hand_back"]["mode"] == "HOLD" and s["hand_back"]["confirmed"], s["hand_back"]
+    # no NaN ever went out as a setpoint
+    for _, m in f.tlog("SET_ATTITUDE_TARGET"):
+        assert all(math.isfinite(v) for v in (*m.q, m.thrust, m.body_roll_rate, m.body_pitch_rate, m.body_yaw_rate))
+
+
+def test_nan_in_odometry_alone_is_dropped_and_counted_the_flight_goes_on(fault_link, fly):
+    bad = threading.Event()
+    link = fault_link(down=Impairment(rewrite=_nan_after(bad, "ODOMETRY")))
+    f = fly(link.url, duration=6.0)
+    f.wait_progress(1.0)
+    bad.set()
+    rc = f.wait(60)
+    assert rc == 0, f.err
+    dropped = f.summary["link"]["dropped_telemetry"]
+    assert dropped.get("ODOMETRY", 0) > 50, dropped
+    for _, m in f.tlog("SET_ATTITUDE_TARGET"):
+        assert math.isfinite(m.thrust) and all(math.isfinite(v) for v in m.q)
+
+
+# ------------------------------------------------------------------------------------------------
+# row 12: a slow link (100 ms one way)
+# ------------------------------------------------------------------------------------------------
+
+def test_a_100_ms_link_is_measured_shown_and_reported(fault_link, fly):
+    link = fault_link(down=Impairment(delay_s=0.1))
+    f = fly(link.url, duration=6.0)
+    rc = f.wait(120)
+    assert rc == 0, f.err
+    assert "link poor: round trip" in f.err, f.err
+    rtt = f.summary["link"]["rtt_ms"]
+    print(f"\n100 ms one-way delay: TIMESYNC round trip median {rtt['median']:.1f} ms, p95 {rtt['p95']:.1f} ms "
+          f"({rtt['samples']} samples); final error {f.summary.get('final_error_m')}")
+    assert rtt["samples"] >= 5 and 95 <= rtt["median"] <= 200, rtt
+
+
+def test_max_latency_hands_back_when_exceeded(fault_link, fly):
+    link = fault_link(down=Impairment(delay_s=0.1))
+    f = fly(link.url, "--max-latency-ms", 60, duration=10.0)
+    rc = f.wait(120)
+    assert rc == 1, f.err
+    assert "link latency: round trip" in f.err and "--max-latency-ms" in f.err, f.err
+    s = f.summary
+    assert s["outcome"] == "aborted" and s["hand_back"]["confirmed"], s
+
+
+# ------------------------------------------------------------------------------------------------
+# rows 9-11: missions that cannot be flown are rejected before connecting (rc 2, file, key)
+# ------------------------------------------------------------------------------------------------
+
+BASE = MISSION.format(duration=5.0)
+
+
+def _bad_missions(tmp_path):
+    nested = "[" * 5000 + "]" * 5000
+    return {
+        "dotdot_name": (BASE.replace('name = "faults"', 'name = "../../etc/x"'), "name"),
+        "absolute_name": (BASE.replace('name = "faults"', f'name = "{tmp_path}/abs_target"'), "name"),
+        "deep_nesting": (BASE + f"\n[extra]\ndeep = {nested}\n", ""),
+        "tiny_mass": (BASE.replace('preset = "thesis"', 'preset = "thesis"\nmass_kg = 1e-300'), "mass_kg"),
+        "weak_motors": (BASE.replace('preset = "thesis"', 'preset = "thesis"\nthrust_to_weight = 0.5'),
+                        "thrust_to_weight"),
+        "huge_gain": (BASE.replace('rate_hz = 250.0', 'rate_hz = 250.0\n[controller.gains]\nkp_pos = 1e308'),
+                      "kp_pos"),
+    }
+
+
+@pytest.mark.parametrize("case", ["dotdot_name", "absolute_name", "deep_nesting", "tiny_mass", "weak_motors",
+                                  "huge_gain"])
+def test_missions_that_cannot_be_flown_are_rc_2_before_connecting(tmp_path, case):
+    text, key = _bad_missions(tmp_path)[case]
+    work = tmp_path / "work" / "a" / "b"
+    work.mkdir(parents=True)
+    mission = work / f"{case}.toml"
+    mission.write_text(text)
+    before = set(tmp_path.rglob("*"))
+    # a port nobody answers: if the mission got through, this would wait the connect timeout
+    r = subprocess.run([sys.executable, "-m", "mavquad", "fly", str(mission), "--connect", "udpin:127.0.0.1:9",
+                        "--connect-timeout", "1"], cwd=work, capture_output=True, text=True, timeout=60)
+    assert r.returncode == 2, (r.returncode, r.stderr)
+    assert "Traceback" not in r.stderr and str(mission.name) in r.stderr, r.stderr
+    assert key in r.stderr, r.stderr
+    created = set(tmp_path.rglob("*")) - before
+    assert not created, created  # no runs/ directory, no tlog, nothing outside either
