@@ -39,6 +39,7 @@ hands back — or says plainly that it could not.
 
 from __future__ import annotations
 
+import gc
 import logging
 import math
 import statistics
@@ -221,6 +222,14 @@ class Offboard:
             self.hover_thrust_norm = self._run_lockstep(
                 lambda link: link.param_get(name) if self.flavour == "px4" else ardupilot.hover_thrust_norm(link))
             self.hover_thrust_source = f"parameter {name}"
+        if not self.lockstep:
+            # A full garbage collection scans every live object, pymavlink's dialect tables too:
+            # 0.1-0.7 s measured mid-flight (gen-2 passes as the record grows), a hole in the
+            # 250 Hz setpoint stream that a loaded machine stretches towards COM_OF_LOSS_T.
+            # Collect once now, while nothing streams, and freeze what lives: the flight's own
+            # collections then scan only what the flight makes.
+            gc.collect()
+            gc.freeze()
 
     def _request_streams(self, streams: dict) -> None:
         self.requested_streams.update(streams)

@@ -586,14 +586,29 @@ def test_free_space_check_and_the_flight_estimate(tmp_path):
         estimate_tlog_bytes(math.nan, 250.0)
 
 
+def _mount_tmpfs(d: Path, size: str) -> None:
+    d.mkdir()
+    r = subprocess.run(["mount", "-t", "tmpfs", "-o", f"size={size}", "tmpfs", str(d)], capture_output=True, text=True)
+    if r.returncode != 0:
+        pytest.skip(f"cannot mount a tmpfs (needs root): {r.stderr.strip()}")
+
+
 @pytest.fixture
 def tiny_disk(tmp_path):
     """A 200 kB tmpfs (root only): a disk that fills during a flight."""
     d = tmp_path / "tiny"
-    d.mkdir()
-    r = subprocess.run(["mount", "-t", "tmpfs", "-o", "size=200k", "tmpfs", str(d)], capture_output=True, text=True)
-    if r.returncode != 0:
-        pytest.skip(f"cannot mount a tmpfs (needs root): {r.stderr.strip()}")
+    _mount_tmpfs(d, "200k")
+    try:
+        yield d
+    finally:
+        subprocess.run(["umount", "-l", str(d)], capture_output=True)
+
+
+@pytest.fixture
+def small_disk(tmp_path):
+    """A 24 MB tmpfs: room for a 15 s flight's tlog by the pre-arm estimate, until something fills it."""
+    d = tmp_path / "small"
+    _mount_tmpfs(d, "24m")
     try:
         yield d
     finally:
@@ -624,14 +639,49 @@ def test_full_disk_during_a_flight_of_the_embedded_sitl(tiny_disk):
     assert {"HEARTBEAT", "COMMAND_LONG", "COMMAND_ACK"} <= {m.get_type() for m in msgs}
 
 
-def test_fly_with_a_full_disk_reports_it_and_hands_back_cleanly(tiny_disk):
-    """`mavquad fly --out` on a disk that fills mid-flight: no traceback, the tlog failure named,
-    the flight ends as a flight does (completed, or handed back with the reason)."""
+def test_fly_with_a_disk_filling_mid_flight_reports_it_and_flies_on(small_disk):
+    """`mavquad fly --out` on a disk that another process fills mid-flight (a 24 MB tmpfs filled at
+    t = 2 s): no traceback, the tlog failure named, the flight flies to its end; the tlog up to the
+    error reads back in pymavlink."""
+    out = small_disk / "run"
+    proc = subprocess.Popen([sys.executable, "-m", "mavquad", "fly", "missions/thesis/pid_waypoint.toml", "--out",
+                             str(out)], cwd=REPO_ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    err = ""
+    try:
+        while "t =   2.0" not in err:
+            c = proc.stderr.read(1)
+            assert c, err
+            err += c
+        with open(small_disk / "filler", "wb") as f:  # someone else fills the disk
+            try:
+                while True:
+                    f.write(b"\0" * (1 << 20))
+            except OSError:
+                pass
+        stdout, rest = proc.communicate(timeout=300)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.communicate()
+    err += rest
+    text = stdout + err
+    assert "Traceback" not in text, text
+    assert "tlog write failed" in err and "No space left on device" in err, text
+    assert proc.returncode == 0, text  # the flight itself completed
+    assert "completed" in stdout
+    assert len(_read_back_with_pymavlink(out / "flight.tlog")) > 1000
+
+
+def test_fly_refuses_to_arm_when_the_disk_cannot_hold_the_tlog(tiny_disk):
+    """Free space is checked before arming (mavquad.tlog.free_space_ok with estimate_tlog_bytes):
+    200 kB free for a 15 s flight is refused with the reason, and nothing was armed."""
     out = tiny_disk / "run"
     r = subprocess.run([sys.executable, "-m", "mavquad", "fly", "missions/thesis/pid_waypoint.toml", "--out",
                         str(out)], cwd=REPO_ROOT, capture_output=True, text=True, timeout=300)
-    text = r.stdout + r.stderr
-    assert "Traceback" not in text, text
-    assert "tlog write failed" in r.stderr and "No space left on device" in r.stderr, text
-    assert r.returncode in (0, 1), text
-    assert len(_read_back_with_pymavlink(out / "flight.tlog")) > 100
+    assert "Traceback" not in r.stderr, r.stderr
+    assert r.returncode in (1, 2), r.stderr
+    assert "not enough free space for the tlog" in r.stderr, r.stderr
+    tlog = out / "flight.tlog"
+    if tlog.exists():
+        arms = [m for _, m in read_tlog(tlog, types="COMMAND_LONG") if m.command == 400 and m.param1 == 1]
+        assert not arms
