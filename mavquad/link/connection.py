@@ -134,7 +134,7 @@ class Connection:
             self.tlog.write_frame(msg.get_msgbuf())
 
     def send(self, msg) -> None:
-        if msg.id in (82, 84):  # SET_ATTITUDE_TARGET, SET_POSITION_TARGET_LOCAL_NED: the achieved rate
+        if self._master is not None and msg.id in (82, 84):  # a real link's setpoints: the achieved rate
             self.quality.setpoint_sent(self.clock())
         if self._messages:
             self._transport.send_message(stamp(msg, self.mav))
@@ -179,8 +179,11 @@ class Connection:
         now = clock()
         deadline = now + timeout_s
         self.heartbeat_if_due(now)
-        self._timesync_if_due(now)
-        quality = self.quality
+        # link quality is a real link's (a URL): the in-process loopback loses nothing, and
+        # its lockstep runs are as fast as the work done per message
+        quality = self.quality if self._master is not None else None
+        if quality is not None:
+            self._timesync_if_due(now)
         while True:
             batch = self._receive_batch()
             if not batch:
@@ -204,9 +207,10 @@ class Connection:
                 if tlog is not None:
                     tlog.write_frame(msg.get_msgbuf())  # the frame pymavlink decoded it from
                 telemetry.update(msg, now)
-                quality.observe(msg, now)
+                if quality is not None:
+                    quality.observe(msg, now)
                 out.append(msg)
-            if quality.vehicle is None and telemetry.system_id is not None:
+            if quality is not None and quality.vehicle is None and telemetry.system_id is not None:
                 quality.vehicle = (telemetry.system_id, 1)
             if out and self._transport is not None:
                 return out  # an in-process transport hands over all it has at once: no second look

@@ -122,10 +122,16 @@ class LinkQuality:
         header = msg._header
         key = (header.srcSystem, header.srcComponent)
         s = self.streams.get(key)
+        seq = header.seq
         if s is None:
-            self.streams[key] = _Stream(header.seq, t)
+            self.streams[key] = _Stream(seq, t)
+        elif (seq - s.last_seq) & 0xFF == 1 and t - s.last_t <= STREAM_RESTART_S:  # the next one: most frames
+            s.seen = ((s.seen << 1) | 1) & _MASK
+            s.last_seq = seq
+            s.received += 1
+            s.last_t = t
         else:
-            s.update(header.seq, t)
+            s.update(seq, t)
         if header.incompat_flags & 1:
             self.signed_frames[key] = self.signed_frames.get(key, 0) + 1
         if msg.id == 111:  # TIMESYNC
