@@ -98,6 +98,12 @@ def build_parser() -> argparse.ArgumentParser:
                      help="metrics window starts here, from the start of offboard control [s] (default 10)")
     fly.add_argument("--connect-timeout", type=_positive, default=20.0, metavar="S",
                      help="give up if no vehicle heartbeat within this time [s] (default 20)")
+    fly.add_argument("--signing-key-file", type=Path, default=None, metavar="FILE",
+                     help="MAVLink 2 signing: the key in FILE (64 hex digits, or a passphrase hashed with SHA-256 "
+                          "as MAVProxy's 'signing setup' and 'mavquad sitl --signing-key' take it)")
+    fly.add_argument("--max-latency-ms", type=_positive, default=None, metavar="MS",
+                     help="hand control back when the link's round trip (TIMESYNC) exceeds this [ms] "
+                          "(default: no limit; the progress line says when the link is poor)")
     fly.add_argument("--ready-timeout", type=_positive, default=120.0, metavar="S",
                      help="wait up to this long for the autopilot to accept arming (PX4 refuses for ~40 s after "
                           "boot, ArduPilot until its EKF uses GPS), showing its reason [s] (default 120)")
@@ -208,9 +214,17 @@ def cmd_fly(args: argparse.Namespace) -> int:
 
     mission = load_mission(args.mission)
     mission.check_autopilot()
+    signing_key = None
+    if args.signing_key_file is not None:
+        from mavquad.link.signing import read_signing_key_file
+
+        if args.connect is None:
+            raise ValueError("--signing-key-file needs --connect (the built-in lockstep SITL does not sign)")
+        signing_key = read_signing_key_file(args.signing_key_file)  # ValueError: rc 2, nothing connected
     out: Path = args.out if args.out is not None else Path("runs") / mission.name
     out.mkdir(parents=True, exist_ok=True)
-    safety = Safety(geofence_m=args.geofence, on_abort=args.on_abort, max_attitude_deg=args.max_attitude)
+    safety = Safety(geofence_m=args.geofence, on_abort=args.on_abort, max_attitude_deg=args.max_attitude,
+                    max_latency_ms=args.max_latency_ms)
     rate = mission.controller.rate_hz
     tlog = TlogWriter(out / "flight.tlog")
     ob = None
@@ -230,7 +244,8 @@ def cmd_fly(args: argparse.Namespace) -> int:
             else:
                 notices = mission.notices_for_real_autopilot()
                 ob = Offboard(args.connect, tlog=tlog, vehicle=mission.vehicle_params(), rate_hz=rate, safety=safety,
-                              allow_param_change=args.allow_param_change, ready_timeout_s=args.ready_timeout)
+                              allow_param_change=args.allow_param_change, ready_timeout_s=args.ready_timeout,
+                              signing_key=signing_key)
             for text in notices:
                 print(f"mavquad: notice: {text}", file=sys.stderr)
             log.info("flying %s on %s", mission.name, where)
@@ -238,8 +253,10 @@ def cmd_fly(args: argparse.Namespace) -> int:
             def progress(t, state, reference):
                 err = math.dist(state.position_m, reference.position_m)
                 x, y, z = state.position_m
+                poor = ob.link.quality.poor(ob.link.clock())
                 print(f"\rmavquad fly: t = {t:5.1f} / {mission.duration_s:g} s  position ({x:+.2f}, {y:+.2f}, "
-                      f"{z:+.2f}) m  error {err:.3f} m", end="", file=sys.stderr, flush=True)
+                      f"{z:+.2f}) m  error {err:.3f} m{'  ' + poor if poor else '':<48}", end="", file=sys.stderr,
+                      flush=True)
 
             ob.connect_timeout_s = args.connect_timeout
             with ob:
@@ -279,11 +296,18 @@ def cmd_fly(args: argparse.Namespace) -> int:
     tlog_error = getattr(tlog, "error", None)
     if tlog_error:
         summary["tlog_error"] = str(tlog_error)
-    if record is not None:
-        record.save_csv(out / "record.csv")
-    (out / "summary.json").write_text(json.dumps(_json_safe_dict(summary), indent=2) + "\n")
-    if record is not None and outcome == "completed":
-        write_figures(record, out / "figures")
+    if tlog_error:
+        print(f"\nmavquad fly: {tlog_error}; the flight went on without it", file=sys.stderr)
+    # The flight is over: a disk that cannot take its outputs (full, read-only) is said, and the
+    # exit code stays the flight's own (2 would claim that nothing was connected).
+    try:
+        if record is not None:
+            record.save_csv(out / "record.csv")
+        (out / "summary.json").write_text(json.dumps(_json_safe_dict(summary), indent=2) + "\n")
+        if record is not None and outcome == "completed":
+            write_figures(record, out / "figures")
+    except OSError as e:
+        print(f"mavquad fly: could not write the flight's outputs to {out}: {e.strerror or e}", file=sys.stderr)
     if args.json:
         print(json.dumps(_json_safe_dict(summary)))
     if outcome != "completed":

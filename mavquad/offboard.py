@@ -39,6 +39,7 @@ hands back — or says plainly that it could not.
 
 from __future__ import annotations
 
+import gc
 import logging
 import math
 import statistics
@@ -101,6 +102,9 @@ class Safety:
     # hand back rather than fly a flipped or crashed vehicle to the end of the mission.
     max_attitude_deg: float = 60.0
     on_abort: str = "hold"  # "hold" or "land"
+    # Hand back when the link's TIMESYNC round trip exceeds this [ms] (None: no limit), see
+    # mavquad.link.quality.LinkQuality.latency_exceeded: a controller steering on old state.
+    max_latency_ms: Optional[float] = None
 
     def __post_init__(self) -> None:
         if self.on_abort not in ("hold", "land"):
@@ -109,6 +113,8 @@ class Safety:
             v = getattr(self, name)
             if not (math.isfinite(v) and v > 0):
                 raise ValueError(f"safety {name} must be a positive number, got {v!r}")
+        if self.max_latency_ms is not None and not (math.isfinite(self.max_latency_ms) and self.max_latency_ms > 0):
+            raise ValueError(f"safety max_latency_ms must be a positive number, got {self.max_latency_ms!r}")
 
 
 class Offboard:
@@ -117,13 +123,15 @@ class Offboard:
                  hover_thrust_norm: Optional[float] = None, allow_param_change: bool = False,
                  trim_streams: bool = False, servo_output_hz: Optional[float] = None,
                  on_step: Optional[Callable] = None, ready_timeout_s: float = 120.0,
-                 measure_hover: bool = True) -> None:
+                 measure_hover: bool = True, signing_key: Optional[bytes] = None) -> None:
         if not (math.isfinite(rate_hz) and 0 < rate_hz <= 1000):
             raise ValueError(f"rate_hz must be in (0, 1000], got {rate_hz!r}")
         if not (math.isfinite(ready_timeout_s) and ready_timeout_s > 0):
             raise ValueError(f"ready_timeout_s must be a positive number, got {ready_timeout_s!r}")
         # lockstep: the vehicle's clock moves only when stepped, and _wait_step bounds that itself
-        self.link = Connection(url, transport=transport, tlog=tlog, heartbeat_timeout_s=None if lockstep else 3.0)
+        self.link = Connection(url, transport=transport, tlog=tlog, heartbeat_timeout_s=None if lockstep else 3.0,
+                               signing_key=signing_key)
+        self.link.quality.expected_setpoint_hz = rate_hz
         self.lockstep = lockstep
         self.vehicle = vehicle
         self.rate_hz = rate_hz
@@ -216,6 +224,14 @@ class Offboard:
             self.hover_thrust_norm = self._run_lockstep(
                 lambda link: link.param_get(name) if self.flavour == "px4" else ardupilot.hover_thrust_norm(link))
             self.hover_thrust_source = f"parameter {name}"
+        if not self.lockstep:
+            # A full garbage collection scans every live object, pymavlink's dialect tables too:
+            # 0.1-0.7 s measured mid-flight (gen-2 passes as the record grows), a hole in the
+            # 250 Hz setpoint stream that a loaded machine stretches towards COM_OF_LOSS_T.
+            # Collect once now, while nothing streams, and freeze what lives: the flight's own
+            # collections then scan only what the flight makes.
+            gc.collect()
+            gc.freeze()
 
     def _request_streams(self, streams: dict) -> None:
         self.requested_streams.update(streams)
@@ -729,6 +745,10 @@ class Offboard:
         if not self.lockstep:
             link.poll(0.0)
             stale = time.monotonic() - t.last_state_wall_s
+            if self.safety.max_latency_ms is not None:
+                why = link.quality.latency_exceeded(self.safety.max_latency_ms)
+                if why:
+                    raise SafetyAbort(why)
         else:
             stale = (t.odometry_time_us - t.state_time_us) * 1e-6
         allowed = self._allowed_modes
