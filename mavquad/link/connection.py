@@ -229,8 +229,16 @@ class Connection:
             self.send(self.mav.timesync_encode(0, self.quality.timesync_request(now)))
 
     def _can_send(self) -> bool:
-        # a udpin connection knows no peer before the vehicle spoke
-        return getattr(self._master, "last_address", True) is not None
+        """Whether a packet sent now has somewhere to go. A udpin connection knows no peer before
+        the vehicle spoke: pymavlink's server mode collects its peers in ``clients`` (it never
+        sets ``last_address``, which only its broadcast mode fills); a udpout or TCP/serial link
+        always has its peer."""
+        m = self._master
+        if getattr(m, "udp_server", False):
+            return bool(m.clients)
+        if getattr(m, "broadcast", False):
+            return m.last_address is not None
+        return True
 
     def close(self) -> None:
         if self._master is not None:
