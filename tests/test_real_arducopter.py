@@ -118,11 +118,12 @@ def test_guided_timeout_after_bridge_killed(arducopter, tmp_path):
         f"not level after GUID_TIMEOUT: {figures}"
 
 
-def test_link_closed_mid_flight_bridge_stops_at_once(arducopter_fresh, tmp_path):
+def test_link_closed_mid_flight_bridge_stops_at_once(arducopter, tmp_path):
     """ArduCopter dies mid-flight (SIGKILL, the TCP link closes): the bridge exits 1 with a clear
     message within about a second, without spinning on the CPU (pymavlink alone reads "EOF on
-    TCP socket" in a tight loop)."""
-    ac = arducopter_fresh
+    TCP socket" in a tight loop). (The shared ArduCopter, last: marked dirty, a later user gets
+    a fresh start.)"""
+    ac = arducopter
     mission = ra.mission_file("ardupilot", "pid", tmp_path, "attitude", duration_s=60.0)
     out = tmp_path / "out"
     err_path = tmp_path / "bridge.stderr"
@@ -131,6 +132,7 @@ def test_link_closed_mid_flight_bridge_stops_at_once(arducopter_fresh, tmp_path)
         ra.wait_progress(err_path, 3.0, 200.0, bridge)
         cpu0 = ra.cpu_seconds(bridge.pid)
         t_stop = time.monotonic()
+        ac.dirty = True
         ac.stop_autopilot(signal.SIGKILL)
         t_dead = time.monotonic()
         waited, code, cpu_total = ra.wait_with_rusage(bridge, 20.0)

@@ -209,10 +209,10 @@ def test_offboard_loss_px4_failsafe_after_bridge_killed(px4, tmp_path):
     assert landed.returncode == 0, f"PX4 did not land and disarm after the failsafe: {landed.stdout[-2000:]}"
 
 
-def test_link_lost_mid_flight_bridge_stops_at_once(px4_fresh, tmp_path):
+def test_link_lost_mid_flight_bridge_stops_at_once(px4, tmp_path):
     """PX4 dies mid-flight (SIGKILL): the bridge notices the silent link (no heartbeat for 3 s),
-    exits 1 with a clear message, without spinning on the CPU meanwhile."""
-    px4 = px4_fresh
+    exits 1 with a clear message, without spinning on the CPU meanwhile. (The shared PX4, last:
+    a later user gets a fresh boot, it is marked dirty.)"""
     watch = ra.Watcher(px4, px4.gcs_url, tmp_path / "gcs.jsonl")
     mission = ra.mission_file("px4", "pid", tmp_path, "attitude", duration_s=60.0)
     out = tmp_path / "out"
@@ -229,6 +229,7 @@ def test_link_lost_mid_flight_bridge_stops_at_once(px4_fresh, tmp_path):
         assert bridge.poll() is None, f"the bridge ended early: {err_path.read_text()[-2000:]}"
         cpu0 = ra.cpu_seconds(bridge.pid)
         t_stop = time.monotonic()
+        px4.dirty = True
         px4.stop_autopilot(signal.SIGKILL)
         t_dead = time.monotonic()
         waited, code, cpu_total = ra.wait_with_rusage(bridge, 20.0)
