@@ -368,8 +368,10 @@ def test_message_interval(ground):
             assert ground.command_result(M.MAV_CMD_SET_MESSAGE_INTERVAL, attitude, 1e6 / hz) == ACCEPTED
             measured = rate_hz(ground, "ATTITUDE", 2.0)
             assert measured == pytest.approx(hz, rel=0.15), (hz, measured)
-            ground.command(M.MAV_CMD_GET_MESSAGE_INTERVAL, attitude)
-            mi = ground.wait("MESSAGE_INTERVAL", lambda m: m.message_id == attitude, timeout=1)
+            ground.last.pop("MESSAGE_INTERVAL", None)
+            ground.command(M.MAV_CMD_GET_MESSAGE_INTERVAL, attitude)  # as PX4: MESSAGE_INTERVAL, then the ACK
+            mi = ground.last.get("MESSAGE_INTERVAL") or ground.wait("MESSAGE_INTERVAL", timeout=1)
+            assert mi.message_id == attitude
             assert mi.interval_us == pytest.approx(1e6 / hz, rel=0.01)
         # -1 disables the stream
         assert ground.command_result(M.MAV_CMD_SET_MESSAGE_INTERVAL, attitude, -1) == ACCEPTED
@@ -663,7 +665,7 @@ def test_signing_in_process(sitl_server, mav_client):
     signed = mav_client(url, target_system=1 + FAILSAFE, signing_key=KEY)
     wait_ready(signed, timeout=10)
     assert signed.command_result(M.MAV_CMD_REQUEST_MESSAGE, 148) == ACCEPTED
-    signed.wait("AUTOPILOT_VERSION", timeout=1)
+    assert signed.last.get("AUTOPILOT_VERSION") or signed.wait("AUTOPILOT_VERSION", timeout=1)
     assert signed.command_result(M.MAV_CMD_COMPONENT_ARM_DISARM, 1) == ACCEPTED
     assert signed.wait_armed(True).get_signed()
     assert signed.command_result(M.MAV_CMD_COMPONENT_ARM_DISARM, 0) == ACCEPTED
