@@ -27,7 +27,10 @@ def embedded_sitl(mission) -> SitlServer:
     """The built-in SITL for ``mission`` in lockstep, one control period per setpoint in OFFBOARD
     (``IDLE_STEP_S`` per setpoint while the autopilot flies by itself): the mission's vehicle
     (with the SITL's motor lag if it gives none), sensor noise and seed, and its wind from the
-    moment offboard control begins (the scenario's t = 0, as in a direct run)."""
+    moment offboard control begins (the scenario's t = 0, as in a direct run). Readiness and the
+    local frame are SitlConfig's defaults, as on a real PX4: arming is refused for the first 5 s of
+    vehicle time, and home lies 1.3 m below the local origin (the bridge must measure heights
+    from home)."""
     params = mission.vehicle_params()
     if params.motor_time_constant_s == 0:  # the SITL's motors are physical: default lag
         params = dataclasses.replace(params, motor_time_constant_s=SITL_QUADROTOR.motor_time_constant_s)

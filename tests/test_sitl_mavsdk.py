@@ -579,13 +579,11 @@ def test_arming_before_ready_refused_with_px4s_reason_then_accepted(sitl):
                   f"statustexts {d.texts}")
             assert len(refusals) >= 2 and set(refusals) == {"COMMAND_DENIED"}, refusals  # TEMPORARILY_REJECTED
             assert 6.0 <= t_armed <= 6.0 + 1.5, t_armed  # vehicle time; armed shows in the 1 Hz heartbeat
-            # PX4's 52-character reason comes in two STATUSTEXT chunks, which MAVSDK joins; the very first
-            # refusal may come before the vehicle heard MAVSDK's GCS heartbeat, and then says nothing
-            # (real PX4 too: STATUSTEXT only to GCS links)
-            denied = d.texts.count("Arming denied: Resolve system health failures first\t")
-            assert len(refusals) - 1 <= denied <= len(refusals), d.texts
-            # and the failing check, once it changed (to "horizontal" once the attitude is valid)
-            assert "Preflight Fail: horizontal velocity unstable" in d.texts, d.texts
+            # PX4's 52-character reason comes in two STATUSTEXT chunks, which MAVSDK joins; one per refusal
+            # (what was said before the vehicle heard MAVSDK's GCS heartbeat comes with it, as on PX4)
+            assert d.texts.count("Arming denied: Resolve system health failures first\t") == len(refusals), d.texts
+            # and the failing check, once (at the first refusal, before the attitude is valid)
+            assert d.texts.count("Preflight Fail: vertical velocity unstable") == 1, d.texts
             assert d.get("health").is_armable
             await d.action.disarm()
             await d.until(lambda: d.get("armed") is False, "disarmed", 2.0)
