@@ -389,6 +389,8 @@ class Autopilot:
     def _cmd_takeoff(self, t_s: float, p: tuple) -> int:
         alt_amsl = p[6]
         self._takeoff_alt_amsl = alt_amsl if math.isfinite(alt_amsl) else None
+        if self._takeoff_alt_amsl is None:  # PX4 v1.15.2's words (measured)
+            self.say(mavlink.MAV_SEVERITY_INFO, f"Using default takeoff altitude: {self.params['MIS_TAKEOFF_ALT']:.1f} m")
         self._enter(NavState.AUTO_TAKEOFF, t_s)
         return ACCEPTED
 
