@@ -210,7 +210,7 @@ def cmd_fly(args: argparse.Namespace) -> int:
     from mavquad.offboard import Offboard, Safety, SafetyAbort, VehicleTakeover
     from mavquad.plots import write_figures
     from mavquad.runner import fly_mission
-    from mavquad.tlog import TlogWriter
+    from mavquad.tlog import TlogWriter, estimate_tlog_bytes, free_space_ok
 
     mission = load_mission(args.mission)
     mission.check_autopilot()
@@ -226,6 +226,11 @@ def cmd_fly(args: argparse.Namespace) -> int:
     safety = Safety(geofence_m=args.geofence, on_abort=args.on_abort, max_attitude_deg=args.max_attitude,
                     max_latency_ms=args.max_latency_ms)
     rate = mission.controller.rate_hz
+    # before anything is armed: a flight whose log cannot be written is a flight nobody can review
+    space = free_space_ok(out / "flight.tlog", estimate_tlog_bytes(mission.duration_s, rate))
+    if not space:
+        print(f"mavquad fly: {space.message}; nothing was connected or armed", file=sys.stderr)
+        return EXIT_ABORTED
     tlog = TlogWriter(out / "flight.tlog")
     ob = None
     record = None
