@@ -196,7 +196,9 @@ def fly_lockstep_embedded(duration_s: float, trim_streams: bool = False, step_ms
     from sitl.server import SitlConfig, SitlServer
     from sitl.sim import SitlVehicle
 
-    srv = SitlServer(SitlVehicle(), SitlConfig(links=[], clock="lockstep", lockstep_step_s=step_ms / 1000.0))
+    # ready at once: the readiness delay (5 s of idle steps) is not what this measures
+    srv = SitlServer(SitlVehicle(), SitlConfig(links=[], clock="lockstep", lockstep_step_s=step_ms / 1000.0,
+                                               ready_delay_s=0.0))
     c = LockstepClient(0, step_ms, loopback=srv.open_loopback())
     c.wait_heartbeat()
     return _fly(c, duration_s, trim_streams)
@@ -205,7 +207,7 @@ def fly_lockstep_embedded(duration_s: float, trim_streams: bool = False, step_ms
 def fly_lockstep(duration_s: float, trim_streams: bool = False, step_ms: int = 4) -> dict:
     log = open(os.path.join(os.path.dirname(os.path.abspath(__file__)), "bench_sitl.log"), "w")
     proc = subprocess.Popen([sys.executable, "-m", "sitl", "--lockstep", "--instance", str(INSTANCE), "--no-gcs",
-                             "--lockstep-step-ms", str(step_ms)],
+                             "--lockstep-step-ms", str(step_ms), "--ready-delay", "0"],
                             stdout=subprocess.DEVNULL, stderr=log)
     try:
         c = LockstepClient(14540 + INSTANCE, step_ms)
@@ -222,7 +224,7 @@ def vehicle_only(duration_s: float) -> float:
     from pymavlink.dialects.v20 import common as m
     from sitl.sim import SitlVehicle
 
-    v = SitlVehicle()
+    v = SitlVehicle(ready_delay_s=0.0)
     a = v.autopilot
     v.advance_to(0.1)
     a.command(v.t_s, m.MAV_CMD_COMPONENT_ARM_DISARM, (1, 0, 0, 0, 0, 0, 0))
