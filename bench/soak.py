@@ -26,6 +26,7 @@ import json
 import math
 import os
 import random
+import re
 import signal
 import socket
 import subprocess
@@ -342,10 +343,21 @@ def takeover_flight(work: Path, i: int) -> dict:
         pilot.wait_heartbeat(timeout=20)
 
         def act():
+            try:
+                act_once()
+            except (AssertionError, OSError) as e:  # the flight ended first: reported as "pilot did not act"
+                state["actor_error"] = repr(e)
+
+        def act_once():
             pilot.wait_mode("OFFBOARD", timeout=120)
             deadline = time.monotonic() + 60
-            while "t =   3.0" not in state.get("err", "") and time.monotonic() < deadline:
+            while time.monotonic() < deadline and not state.get("done"):  # until the progress line shows t >= 3 s
+                times = re.findall(r"t = +([0-9.]+) /", state.get("err", "")[-2000:])
+                if times and float(times[-1]) >= 3.0:
+                    break
                 pilot.poll(0.05)
+            if state.get("done"):
+                return  # the flight ended before the pilot could act: reported as "not acted"
             m = pilot.mavlink
             pilot.send_heartbeat()
             state["t_takeover"] = time.time()
@@ -356,7 +368,8 @@ def takeover_flight(work: Path, i: int) -> dict:
         actor = threading.Thread(target=act, daemon=True)
         actor.start()
         r = fly(f"udpin:127.0.0.1:{client}", work / f"takeover_{i}", on_line=lambda buf: state.__setitem__("err", buf))
-        actor.join(10)
+        state["done"] = True
+        actor.join(70)
         pilot.poll(1.0)
         mode_after = pilot.flightmode() if pilot.heartbeat else None
     finally:

@@ -11,6 +11,7 @@ from __future__ import annotations
 import json
 import math
 import os
+import re
 import subprocess
 import sys
 import threading
@@ -41,6 +42,7 @@ position_m = [1.0, 1.0, 1.0]
 """
 
 DO_SET_MODE, NAV_LAND, NAV_TAKEOFF = 176, 21, 22
+_PROGRESS = re.compile(r"t = +([0-9.]+) /")
 
 
 class Fly:
@@ -68,14 +70,20 @@ class Fly:
             with self._lock:
                 self.err += c
 
+    def mission_time_s(self) -> float:
+        """The latest mission time the progress line showed (-1 before the first)."""
+        with self._lock:
+            times = _PROGRESS.findall(self.err[-4000:])
+        return float(times[-1]) if times else -1.0
+
     def wait_progress(self, t_s: float, timeout_s: float = 90.0) -> None:
-        """Until the progress line shows mission time ``t_s`` (whole seconds)."""
-        mark = f"t = {t_s:5.1f}"
+        """Until the progress line shows mission time ``t_s`` or later (once a second; a stalled
+        machine may skip a value)."""
         deadline = time.monotonic() + timeout_s
-        while mark not in self.err:
+        while self.mission_time_s() < t_s:
             if time.monotonic() > deadline or self.proc.poll() is not None:
                 self.wait(5)
-                raise AssertionError(f"mavquad fly did not reach {mark!r}: rc {self.proc.returncode}\n{self.err}")
+                raise AssertionError(f"mavquad fly did not reach t = {t_s}: rc {self.proc.returncode}\n{self.err}")
             time.sleep(0.02)
 
     def wait(self, timeout_s: float = 120.0) -> int:
@@ -167,6 +175,28 @@ def test_pilot_takeover_from_a_gcs_is_noticed_and_never_overridden(fault_link, m
     pilot.poll(1.5)
     want = "LOITER" if pilot_mode == "LOITER" else "POSCTL"
     assert pilot.flightmode() == want and pilot.armed
+
+
+@pytest.mark.parametrize("mode", ["LOITER", "POSCTL"])
+def test_a_vehicle_whose_heartbeat_reports_another_mode_is_a_takeover(fault_link, fly, mode):
+    """Row 2, a hostile autopilot: the vehicle's HEARTBEAT claims LOITER / POSCTL mid-flight (the
+    proxy rewrites it through pymavlink). The bridge believes the vehicle: it stops, sends no mode
+    command, exits 3."""
+    lie = threading.Event()
+    custom = {"LOITER": (4 << 16) | (3 << 24), "POSCTL": 3 << 16}[mode]
+    link = fault_link(down=Impairment(rewrite=rewrite_fields(
+        "HEARTBEAT", when=lambda: lie.is_set(), custom_mode=lambda m: custom if m.get_srcComponent() == 1
+        else m.custom_mode)))
+    f = fly(link.url, duration=12.0)
+    f.wait_progress(3.0)
+    lie.set()
+    t_lie = time.time()
+    rc = f.wait(60)
+    assert rc == 3, f.err
+    assert "vehicle left OFFBOARD" in f.err, f.err
+    assert f.summary["outcome"] == "taken_over"
+    assert _last_setpoint_t(f) - t_lie <= 1.5 + 0.1  # PX4 heartbeats at 1 Hz: noticed at the next one
+    assert not [c for _, c in _bridge_commands_after(f, t_lie) if c in (DO_SET_MODE, NAV_LAND)]
 
 
 # ------------------------------------------------------------------------------------------------
