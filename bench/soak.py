@@ -114,12 +114,15 @@ def fly(url: str, out: Path, *args, mission: Path = MISSION, timeout_s: float = 
 
     reader = threading.Thread(target=read, daemon=True)
     reader.start()
-    try:
-        stdout, _ = proc.communicate(timeout=timeout_s)
+    try:  # not communicate(): it would read stderr too, and steal from the reader thread
+        proc.wait(timeout_s)
     except subprocess.TimeoutExpired:
         proc.kill()
-        stdout, _ = proc.communicate()
+        proc.wait()
+    stdout = proc.stdout.read()
+    proc.stdout.close()
     reader.join(5)
+    proc.stderr.close()
     stderr = err[0] if err else ""
     res = {"rc": proc.returncode, "wall_s": time.monotonic() - t0, "stderr": stderr,
            "traceback": "Traceback" in stderr or "Traceback" in stdout}

@@ -87,12 +87,14 @@ class Fly:
             time.sleep(0.02)
 
     def wait(self, timeout_s: float = 120.0) -> int:
+        # not communicate(): it would read stderr too, and steal from the reader thread
         try:
-            self.stdout, _ = self.proc.communicate(timeout=timeout_s)
+            self.proc.wait(timeout_s)
         except subprocess.TimeoutExpired:
             self.proc.kill()
-            self.stdout, _ = self.proc.communicate()
+            self.proc.wait()
             raise AssertionError(f"mavquad fly did not end in {timeout_s} s:\n{self.err}")
+        self.stdout = self.proc.stdout.read()
         self._reader.join(5)
         assert "Traceback" not in self.err, self.err
         return self.proc.returncode
@@ -109,7 +111,12 @@ class Fly:
     def kill(self) -> None:
         if self.proc.poll() is None:
             self.proc.kill()
-            self.proc.communicate()
+            self.proc.wait()
+        for pipe in (self.proc.stdout, self.proc.stderr):
+            try:
+                pipe.close()
+            except OSError:
+                pass
 
 
 @pytest.fixture
@@ -205,7 +212,7 @@ def test_a_vehicle_whose_heartbeat_reports_another_mode_is_a_takeover(fault_link
 
 def test_the_sitls_offboard_loss_failsafe_is_reported_not_completed(fault_link, fly):
     """Everything the bridge sends is lost for 2 s (COM_OF_LOSS_T 1 s): the SITL's failsafe
-    switches to Hold. The bridge still hears the vehicle: it sees the mode, says so, exits 3."""
+    switches to POSCTL (COM_OBL_RC_ACT 0, no sticks: descend and land, as PX4 v1.15.2). The bridge still hears the vehicle: it sees the mode, says so, exits 3."""
     link = fault_link()
     f = fly(link.url, duration=12.0)
     f.wait_progress(3.0)
@@ -215,7 +222,8 @@ def test_the_sitls_offboard_loss_failsafe_is_reported_not_completed(fault_link, 
     link.proxy.set("up", loss=0.0)
     rc = f.wait(60)
     assert rc == 3, f.err
-    assert "vehicle left OFFBOARD: now HOLD (pilot or failsafe)" in f.err, f.err
+    # PX4 v1.15.2's COM_OBL_RC_ACT 0 without sticks: POSCTL, descending (the SITL does the same)
+    assert "vehicle left OFFBOARD: now POSCTL (pilot or failsafe)" in f.err, f.err
     assert f.summary["outcome"] == "taken_over"
     # nothing the bridge sent after the failsafe tried to take the vehicle back
     assert not [c for _, c in _bridge_commands_after(f, t_cut) if c in (DO_SET_MODE, NAV_LAND)]
