@@ -26,6 +26,7 @@ import json
 import math
 import os
 import random
+import re
 import signal
 import socket
 import subprocess
@@ -113,12 +114,15 @@ def fly(url: str, out: Path, *args, mission: Path = MISSION, timeout_s: float = 
 
     reader = threading.Thread(target=read, daemon=True)
     reader.start()
-    try:
-        stdout, _ = proc.communicate(timeout=timeout_s)
+    try:  # not communicate(): it would read stderr too, and steal from the reader thread
+        proc.wait(timeout_s)
     except subprocess.TimeoutExpired:
         proc.kill()
-        stdout, _ = proc.communicate()
+        proc.wait()
+    stdout = proc.stdout.read()
+    proc.stdout.close()
     reader.join(5)
+    proc.stderr.close()
     stderr = err[0] if err else ""
     res = {"rc": proc.returncode, "wall_s": time.monotonic() - t0, "stderr": stderr,
            "traceback": "Traceback" in stderr or "Traceback" in stdout}
@@ -342,10 +346,21 @@ def takeover_flight(work: Path, i: int) -> dict:
         pilot.wait_heartbeat(timeout=20)
 
         def act():
+            try:
+                act_once()
+            except (AssertionError, OSError) as e:  # the flight ended first: reported as "pilot did not act"
+                state["actor_error"] = repr(e)
+
+        def act_once():
             pilot.wait_mode("OFFBOARD", timeout=120)
             deadline = time.monotonic() + 60
-            while "t =   3.0" not in state.get("err", "") and time.monotonic() < deadline:
+            while time.monotonic() < deadline and not state.get("done"):  # until the progress line shows t >= 3 s
+                times = re.findall(r"t = +([0-9.]+) /", state.get("err", "")[-2000:])
+                if times and float(times[-1]) >= 3.0:
+                    break
                 pilot.poll(0.05)
+            if state.get("done"):
+                return  # the flight ended before the pilot could act: reported as "not acted"
             m = pilot.mavlink
             pilot.send_heartbeat()
             state["t_takeover"] = time.time()
@@ -356,7 +371,8 @@ def takeover_flight(work: Path, i: int) -> dict:
         actor = threading.Thread(target=act, daemon=True)
         actor.start()
         r = fly(f"udpin:127.0.0.1:{client}", work / f"takeover_{i}", on_line=lambda buf: state.__setitem__("err", buf))
-        actor.join(10)
+        state["done"] = True
+        actor.join(70)
         pilot.poll(1.0)
         mode_after = pilot.flightmode() if pilot.heartbeat else None
     finally:
