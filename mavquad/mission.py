@@ -13,30 +13,39 @@ is a number), finiteness and ranges. This module imports nothing from ``sitl``.
 The format (thesis frame: world x east, y north, z up; SI units; times in seconds)::
 
     [mission]
-    name = "pid_waypoint"        # required, string
-    description = "..."          # optional, string
-    duration_s = 15.0            # required, in (0, 3600]: flight time from the start of
+    name = "pid_waypoint"        # required: a safe file name, it becomes runs/<name>/: 1 to
+                                 # 64 of A-Z a-z 0-9 . _ -, starting with a letter or digit,
+                                 # no "..", no path separator
+    description = "..."          # optional, string of at most 2000 characters
+    duration_s = 15.0            # required, in [0.1, 3600]: flight time from the start of
                                  # offboard control (direct runs: the whole run)
 
     [vehicle]
-    preset = "thesis"            # required; only "thesis" (THESIS_QUADROTOR) for now
-    # optional overrides of QuadrotorParams fields (all > 0, motor_time_constant_s >= 0):
-    # mass_kg, arm_length_m, Ixx_kg_m2, Iyy_kg_m2, Izz_kg_m2, kf_N_s2, km_N_m_s2, g_m_s2,
-    # thrust_to_weight, motor_time_constant_s
+    preset = "thesis"            # required: one of VEHICLE_PRESETS (mavquad/vehicle.py):
+                                 # "thesis" (THESIS_QUADROTOR), "px4_sih_quadx" (PX4 v1.15.2
+                                 # SIH), "ardupilot_sitl_quad_plus" (ArduPilot SITL '+')
+    # optional overrides of QuadrotorParams fields, each within its physical range
+    # (vehicle.PARAM_BOUNDS: any real multirotor from 20 g to 30 kg fits):
+    # mass_kg [0.01, 100], arm_length_m [0.01, 5], Ixx_kg_m2, Iyy_kg_m2, Izz_kg_m2 [1e-7, 100]
+    # (each at most the sum of the other two), kf_N_s2 [1e-12, 1], km_N_m_s2 [1e-15, 1]
+    # (km / kf in [1e-4, 1] m), g_m_s2 [1, 30], thrust_to_weight (1, 50] (strictly above 1:
+    # a vehicle that cannot hover cannot fly), motor_time_constant_s [0, 1]
 
     [controller]
     name = "pid"                 # required; one of CONTROLLERS: "pid", "smc", "hosmc",
                                  # "adaptive_pd" (Design II), "autotune_pd" (Design III)
     interface = "attitude"       # required; "direct" | "attitude" | "rates", and one the
                                  # controller supports (PIDController.interfaces)
-    rate_hz = 250.0              # required, in (0, 1000]: setpoint / control rate
-    adaptation_freeze_s = 30.0   # optional, >= 0: adaptive controllers freeze their
+    rate_hz = 250.0              # required, in [10, 1000]: setpoint / control rate
+    adaptation_freeze_s = 30.0   # optional, in [0, 3600]: adaptive controllers freeze their
                                  # coefficients from then on; others ignore it (a notice)
 
     [controller.gains]           # optional; keys: fields of the controller's gain dataclass
     # kp_pos = [4.0, 4.0, 4.0]   # (PIDGains for "pid"); a per-axis field takes one number
                                  # or an array of as many numbers as its default has; a
-                                 # field that takes one or four (gamma_x) either
+                                 # field that takes one or four (gamma_x) either. Every
+                                 # number finite and within [-1e6, 1e6] (MAX_GAIN_ABS), and
+                                 # within the gain dataclass's own ranges (e.g. max_tilt_deg)
 
     [start]
     mode = "takeoff"             # required: "takeoff" (the autopilot takes off to altitude_m
@@ -45,14 +54,14 @@ The format (thesis frame: world x east, y north, z up; SI units; times in second
                                  # "hover" (the thesis: start hovering at the origin; direct
                                  # runs only). Direct runs start hovering at the origin for
                                  # "takeoff" too, as the thesis does.
-    altitude_m = 2.5             # required for "takeoff" (and only there), in (0, 100]
+    altitude_m = 2.5             # required for "takeoff" (and only there), in [0.5, 100]
 
     [[waypoints]]                # at least one; positions relative to where offboard
     position_m = [1.0, 1.0, 1.0] # control begins (|each| <= 1000 m; not below the ground)
     yaw_rad = 0.0                # optional, default 0, within [-2 pi, 2 pi]
-    hold_s = 10.0                # optional, >= 0: hold after reaching it (default: until
-                                 # the next waypoint's start_s, or the end)
-    acceptance_radius_m = 0.1    # optional, default 0.1, > 0 (used by the bridge only)
+    hold_s = 10.0                # optional, in [0, 3600]: hold after reaching it (default:
+                                 # until the next waypoint's start_s, or the end)
+    acceptance_radius_m = 0.1    # optional, default 0.1, in (0, 1000] (the bridge only)
     start_s = 0.0                # optional, >= 0: switch to this waypoint at this time. If
                                  # absent, the bridge switches after reaching the previous
                                  # waypoint and holding its hold_s; direct runs (no "reached"
@@ -63,18 +72,25 @@ The format (thesis frame: world x east, y north, z up; SI units; times in second
 
     [sitl]                       # optional; SITL-only: ignored, with a notice, against a
     wind = "none"                # real autopilot. wind: one of WIND_NAMES
-    wind_force_N = [0.5, 0, 0]   # required for "constant" / "gust" (and only there), world ENU
-    wind_start_s = 0.0           # "case1", "case2", "gust": wind clock start, >= 0 (default 0),
-                                 # from the start of the run (direct) or of offboard control
-                                 # (mavquad fly: the built-in SITL is calm until OFFBOARD)
-    gust_duration_s = 1.0        # "gust" only, > 0 (default 1)
+    wind_force_N = [0.5, 0, 0]   # required for "constant" / "gust" (and only there), world
+                                 # ENU, each within [-1000, 1000] N
+    wind_start_s = 0.0           # "case1", "case2", "gust": wind clock start, in [0, 3600]
+                                 # (default 0), from the start of the run (direct) or of
+                                 # offboard control (mavquad fly: the built-in SITL is calm
+                                 # until OFFBOARD)
+    gust_duration_s = 1.0        # "gust" only, in (0, 3600] (default 1)
     noise = { position_m = 0.0, velocity_m_s = 0.0, attitude_deg = 0.0, gyro_deg_s = 0.0,
-              accel_m_s2 = 0.0 } # sensor noise sigmas, >= 0 (default 0); the SITL only:
+              accel_m_s2 = 0.0 } # sensor noise sigmas, >= 0 (default 0), at most 10 m,
+                                 # 10 m/s, 45 deg, 1000 deg/s, 100 m/s^2; the SITL only:
                                  # direct runs give the controller the true state
-    seed = 0                     # noise seed, integer >= 0
+    seed = 0                     # noise seed, integer in [0, 2^63 - 1]
     ideal_actuators = true       # direct runs: the thesis's ideal actuators (true, default)
                                  # or saturated motors (false); the SITL is always saturated
     ground = false               # direct runs: ground plane (forced on by start.mode "ground")
+
+A file is at most 1 MiB of UTF-8 text (a byte-order mark is allowed), nested at most 16
+levels deep (MAX_NESTING); anything else, and every value outside the ranges above, is a
+MissionError naming the file, the key and the problem, before anything is connected.
 
 Direct runs fly the controller's direct form (its torques straight to the physics, as the
 thesis); ``interface`` is what ``mavquad fly`` sends. A motor lag
@@ -96,18 +112,37 @@ from mavquad.control.autotune_pd import AutotunePDController, AutotunePDGains
 from mavquad.control.hosmc import HOSMCController, HOSMCGains
 from mavquad.control.pid import PIDController, PIDGains
 from mavquad.control.smc import SMCController, SMCGains
-from mavquad.vehicle import THESIS_QUADROTOR, QuadrotorParams
+from mavquad.vehicle import _STRICT_LOWER, PARAM_BOUNDS, VEHICLE_PRESETS, QuadrotorParams
 
 #: Wind models of ``sitl.wind`` (kept equal to ``sitl.wind.WIND_NAMES`` by a test).
 WIND_NAMES = ("none", "case1", "case2", "constant", "gust")
 INTERFACES = ("direct", "attitude", "rates")
 START_MODES = ("takeoff", "ground", "hover")
-VEHICLE_PRESETS: Mapping[str, QuadrotorParams] = {"thesis": THESIS_QUADROTOR}
 MAX_RATE_HZ = 1000.0
+#: Below this an offboard stream is too slow to fly (PX4 drops offboard after COM_OF_LOSS_T
+#: without setpoints; a position loop at a few Hz is unstable on any of these vehicles).
+MIN_RATE_HZ = 10.0
 MAX_DURATION_S = 3600.0
+MIN_DURATION_S = 0.1
 MAX_COORDINATE_M = 1000.0
 MAX_TAKEOFF_ALTITUDE_M = 100.0
+MIN_TAKEOFF_ALTITUDE_M = 0.5
 DEFAULT_ACCEPTANCE_RADIUS_M = 0.1
+#: Every number in [controller.gains]: no real loop gain is near it (the largest shipped is
+#: Cdot_max = 1e6, which the Design II missions use to mean "no bound").
+MAX_GAIN_ABS = 1e6
+MAX_WIND_FORCE_N = 1000.0
+#: Sensor-noise sigmas beyond these are not a sensor (file units: degrees for attitude, gyro).
+MAX_NOISE = {"position_m": 10.0, "velocity_m_s": 10.0, "attitude_deg": 45.0, "gyro_deg_s": 1000.0,
+             "accel_m_s2": 100.0}
+MAX_SEED = 2**63 - 1
+#: The mission's name becomes the directory runs/<name>/: a plain file name only.
+NAME_PATTERN = re.compile(r"[A-Za-z0-9][A-Za-z0-9._-]{0,63}")
+MAX_DESCRIPTION_CHARS = 2000
+MAX_FILE_BYTES = 1 << 20
+#: Tables and arrays nested deeper than this are no mission (the deepest valid key,
+#: waypoints[i].position_m[k], is 4 levels down).
+MAX_NESTING = 16
 
 
 class MissionError(ValueError):
@@ -363,15 +398,25 @@ _SITL_KEYS = ("wind", "wind_force_N", "wind_start_s", "gust_duration_s", "noise"
 _NOISE_KEYS = tuple(f.name for f in fields(NoiseSpec))
 
 
+def _short(text: str, limit: int = 60) -> str:
+    """A value as an error message shows it: long ones cut (a message is one readable line)."""
+    return text if len(text) <= limit else f"{text[:limit - 3]}..."
+
+
+def _int_text(v: int) -> str:
+    digits = len(str(abs(v))) if abs(v) < 10**100 else None
+    return str(v) if digits is not None and digits <= 30 else "of more than 30 digits"
+
+
 def _type_name(v) -> str:
     if isinstance(v, bool):
         return f"boolean {'true' if v else 'false'}"
     if isinstance(v, int):
-        return f"integer {v}"
+        return f"integer {_int_text(v)}"
     if isinstance(v, float):
         return f"float {v!r}"
     if isinstance(v, str):
-        return f"string {v!r}"
+        return f"string {_short(repr(v))}"
     if isinstance(v, (list, tuple)):
         return f"array of {len(v)}"
     if isinstance(v, Mapping):
@@ -395,7 +440,8 @@ class _Table:
                                    f"unknown key{hint}; valid {what}: {', '.join(valid)}")
 
     def key(self, k: str) -> str:
-        return f"{self.path}.{k}" if self.path else str(k)
+        k = _short(str(k))
+        return f"{self.path}.{k}" if self.path else k
 
     def error(self, k: str, problem: str) -> MissionError:
         return MissionError(self.source, self.key(k), problem)
@@ -435,7 +481,7 @@ class _Table:
             return default
         return _check_number(v, lambda problem: self.error(k, problem), **bounds)
 
-    def integer(self, k: str, default: int, minimum: int) -> int:
+    def integer(self, k: str, default: int, minimum: int, maximum: Optional[int] = None) -> int:
         v = self.raw(k, False)
         if v is None:
             return default
@@ -443,6 +489,8 @@ class _Table:
             raise self.error(k, f"expected an integer, got {_type_name(v)}")
         if v < minimum:
             raise self.error(k, f"must be >= {minimum}, got {v}")
+        if maximum is not None and v > maximum:
+            raise self.error(k, f"must be <= {maximum}, got {_int_text(v)}")
         return v
 
     def vector(self, k: str, n: int, required: bool = True, **bounds) -> Optional[tuple]:
@@ -464,7 +512,7 @@ def _check_number(v, err, gt: Optional[float] = None, ge: Optional[float] = None
     try:
         x = float(v)
     except OverflowError:
-        raise err(f"number too large: {v}") from None
+        raise err(f"number too large: {_int_text(v)}") from None
     if not math.isfinite(x):
         raise err(f"must be a finite number, got {x!r}")
     if gt is not None and not x > gt:
@@ -482,6 +530,8 @@ _TOML_POS = re.compile(r"^(.*?)\s*\(at line (\d+), column (\d+)\)\s*$", re.S)
 
 
 def _parse_toml(text: str, source: str) -> dict:
+    if text.startswith("\ufeff"):  # a byte-order mark (some editors write one): not part of the TOML
+        text = text[1:]
     try:
         return tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
@@ -491,15 +541,25 @@ def _parse_toml(text: str, source: str) -> dict:
             raise MissionError(source, f"line {m.group(2)}, column {m.group(3)}",
                                f"TOML syntax error: {m.group(1)}") from None
         raise MissionError(source, "", f"TOML syntax error: {msg}") from None
+    except RecursionError:
+        raise MissionError(source, "", f"TOML nested too deeply to parse (tables or arrays nested thousands of "
+                                       f"levels; a mission needs at most {MAX_NESTING})") from None
+    except (ValueError, OverflowError) as exc:  # e.g. an integer of more digits than Python converts
+        why = "an integer of thousands of digits" if "integer string conversion" in str(exc) else _short(str(exc), 120)
+        raise MissionError(source, "", f"TOML value cannot be read: {why}") from None
 
 
 def load_mission(path: Union[str, Path]) -> Mission:
     """Read and validate a mission file; MissionError (naming the file) on any problem."""
     source = str(path)
     try:
-        data = Path(path).read_bytes()
+        with open(path, "rb") as f:
+            data = f.read(MAX_FILE_BYTES + 1)
     except OSError as exc:
         raise MissionError(source, "", f"cannot read the mission file: {exc.strerror or exc}") from None
+    if len(data) > MAX_FILE_BYTES:
+        raise MissionError(source, "", f"more than {MAX_FILE_BYTES} bytes: not a mission file (a mission is a "
+                                       "few kB of TOML)")
     try:
         text = data.decode("utf-8")
     except UnicodeDecodeError as exc:
@@ -509,7 +569,46 @@ def load_mission(path: Union[str, Path]) -> Mission:
 
 def parse_mission(text_or_dict: Union[str, Mapping], source: str = "<string>") -> Mission:
     """Validate a mission given as TOML text or as an already parsed dict."""
-    data = _parse_toml(text_or_dict, source) if isinstance(text_or_dict, str) else text_or_dict
+    if isinstance(text_or_dict, str):
+        if len(text_or_dict) > MAX_FILE_BYTES:
+            raise MissionError(source, "", f"{len(text_or_dict)} characters, more than the {MAX_FILE_BYTES} "
+                                           "a mission may have (a mission is a few kB of TOML)")
+        data = _parse_toml(text_or_dict, source)
+    else:
+        data = text_or_dict
+    _check_nesting(data, source)
+    try:
+        return _parse_mission(data, source)
+    except RecursionError:  # a structure this module has not foreseen: still a clean error
+        raise MissionError(source, "", "structure nested too deeply to validate") from None
+
+
+def _check_nesting(data, source: str) -> None:
+    """Refuse tables and arrays nested deeper than MAX_NESTING, naming where (iterative: a
+    deep structure cannot exhaust the stack here)."""
+    stack = [(data, "", 0)]
+    while stack:
+        node, path, depth = stack.pop()
+        if isinstance(node, Mapping):
+            items = [(f"{path}.{k}" if path else str(k), v) for k, v in node.items()]
+        elif isinstance(node, (list, tuple)):
+            items = [(f"{path}[{i}]", v) for i, v in enumerate(node)]
+        else:
+            continue
+        if depth >= MAX_NESTING:
+            raise MissionError(source, path or "<top level>",
+                               f"tables or arrays nested more than {MAX_NESTING} levels deep: no mission key is")
+        stack.extend((v, p, depth + 1) for p, v in items)
+
+
+def _check_name(m: "_Table", name: str) -> None:
+    if ".." in name or "/" in name or "\\" in name or not NAME_PATTERN.fullmatch(name):
+        shown = name if len(name) <= 80 else name[:77] + "..."
+        raise m.error("name", f"{shown!r} is not a safe file name (it becomes the directory runs/<name>/): use 1 to "
+                              "64 of A-Z a-z 0-9 . _ -, starting with a letter or digit, without '..'")
+
+
+def _parse_mission(data, source: str) -> Mission:
     top = _Table(source, "", data, _TOP_KEYS, "top-level keys")
     for k in ("mission", "vehicle", "controller", "start"):
         if not top.has(k):
@@ -519,8 +618,11 @@ def parse_mission(text_or_dict: Union[str, Mapping], source: str = "<string>") -
     name = m.string("name")
     if not name.strip():
         raise m.error("name", "must not be empty")
+    _check_name(m, name)
     description = m.string("description", required=False, default="")
-    duration = m.number("duration_s", required=True, gt=0.0, le=MAX_DURATION_S)
+    if len(description) > MAX_DESCRIPTION_CHARS:
+        raise m.error("description", f"{len(description)} characters, more than {MAX_DESCRIPTION_CHARS}")
+    duration = m.number("duration_s", required=True, ge=MIN_DURATION_S, le=MAX_DURATION_S)
 
     vehicle = _parse_vehicle(_Table(source, "vehicle", data["vehicle"], ("preset",) + _VEHICLE_FIELDS))
     controller = _parse_controller(_Table(source, "controller", data["controller"], _CONTROLLER_KEYS))
@@ -546,15 +648,19 @@ def _parse_vehicle(t: _Table) -> VehicleSpec:
     for k in t.data:
         if k == "preset":
             continue
-        if k == "motor_time_constant_s":
-            overrides.append((k, t.number(k, ge=0.0)))
-        else:
-            overrides.append((k, t.number(k, gt=0.0)))
+        lo, hi = PARAM_BOUNDS[k]
+        v = t.number(k, le=hi, **({} if k in _STRICT_LOWER else {"ge": lo}))
+        if k in _STRICT_LOWER and not v > lo:
+            why = " (all four motors at full thrust must lift more than the weight: a vehicle that cannot hover " \
+                  "cannot fly)" if k == "thrust_to_weight" else ""
+            raise t.error(k, f"must be > {lo:g}, got {v:g}{why}")
+        overrides.append((k, v))
     spec = VehicleSpec(preset, tuple(overrides))
     try:
         spec.params()
-    except ValueError as exc:  # the parameter object's own checks, should the above miss one
-        raise MissionError(t.source, "vehicle", str(exc)) from None
+    except ValueError as exc:  # the parameter object's cross checks (inertia, km / kf): name a key the file set
+        named = [k for k, _ in overrides if re.search(rf"\b{re.escape(k)}\b", str(exc))]
+        raise MissionError(t.source, f"vehicle.{named[-1]}" if named else "vehicle.preset", str(exc)) from None
     return spec
 
 
@@ -565,8 +671,8 @@ def _parse_controller(t: _Table) -> ControllerSpec:
     if interface not in entry.interfaces:
         raise t.error("interface", f"controller {name!r} does not support interface {interface!r}; "
                                    f"it supports: {', '.join(entry.interfaces)}")
-    rate = t.number("rate_hz", required=True, gt=0.0, le=MAX_RATE_HZ)
-    freeze = t.number("adaptation_freeze_s", ge=0.0)
+    rate = t.number("rate_hz", required=True, ge=MIN_RATE_HZ, le=MAX_RATE_HZ)
+    freeze = t.number("adaptation_freeze_s", ge=0.0, le=MAX_DURATION_S)
     gains, given = _parse_gains(t, entry)
     return ControllerSpec(name, interface, rate, gains, freeze, given)
 
@@ -581,6 +687,7 @@ def _parse_gains(t: _Table, entry: ControllerEntry):
                f"gains of controller {entry.name!r} ({cls.__name__})")
     kw = {}
     one_or_more = {f.name for f in fields(cls) if f.type in ("object", object)}  # a number, or one per element
+    bound = {"abs_le": MAX_GAIN_ABS, "hint": " (every gain is bounded to +-1e6)"}
     for k, v in g.data.items():
         default = getattr(defaults, k)
         if isinstance(default, bool):
@@ -588,19 +695,21 @@ def _parse_gains(t: _Table, entry: ControllerEntry):
         elif isinstance(default, str):
             kw[k] = g.string(k)
         elif k in one_or_more and isinstance(v, list):
-            kw[k] = g.vector(k, len(v))
+            if not v:
+                raise g.error(k, "expected one number or an array of numbers, got an empty array")
+            kw[k] = g.vector(k, len(v), **bound)
         elif isinstance(default, tuple):
             n = len(default)
             if isinstance(v, (list, tuple)):
-                kw[k] = g.vector(k, n)
+                kw[k] = g.vector(k, n, **bound)
             else:
-                x = _check_number(v, lambda p, k=k: g.error(k, f"{p} (or an array of {n} numbers)"))
+                x = _check_number(v, lambda p, k=k: g.error(k, f"{p} (or an array of {n} numbers)"), **bound)
                 kw[k] = (x,) * n
         else:
-            kw[k] = g.number(k)
+            kw[k] = g.number(k, **bound)
     try:
         gains = cls(**kw)
-    except ValueError as exc:  # the gain dataclass's own checks: name the gain when the message does
+    except (ValueError, TypeError) as exc:  # the gain dataclass's own checks: name the gain when the message does
         named = [k for k in kw if re.search(rf"\b{re.escape(k)}\b", str(exc))]
         raise MissionError(t.source, f"controller.gains.{named[0]}" if len(named) == 1 else "controller.gains",
                            str(exc)) from None
@@ -610,7 +719,7 @@ def _parse_gains(t: _Table, entry: ControllerEntry):
 def _parse_start(t: _Table) -> StartSpec:
     mode = t.string("mode", choices=START_MODES)
     if mode == "takeoff":
-        alt = t.number("altitude_m", required=True, gt=0.0, le=MAX_TAKEOFF_ALTITUDE_M)
+        alt = t.number("altitude_m", required=True, ge=MIN_TAKEOFF_ALTITUDE_M, le=MAX_TAKEOFF_ALTITUDE_M)
     else:
         if t.has("altitude_m"):
             raise t.error("altitude_m", f"only for mode 'takeoff', not {mode!r}")
@@ -635,9 +744,9 @@ def _parse_waypoints(source: str, raw, start: StartSpec) -> tuple:
             raise t.error("position_m", f"z = {pos[2]:g} m is below {where}: z is relative to where "
                                         "offboard control begins, up")
         yaw = t.number("yaw_rad", default=0.0, abs_le=2 * math.pi, hint=" (radians, not degrees; 2 pi = 6.283)")
-        hold = t.number("hold_s", ge=0.0)
-        radius = t.number("acceptance_radius_m", default=DEFAULT_ACCEPTANCE_RADIUS_M, gt=0.0)
-        start_s = t.number("start_s", ge=0.0)
+        hold = t.number("hold_s", ge=0.0, le=MAX_DURATION_S)
+        radius = t.number("acceptance_radius_m", default=DEFAULT_ACCEPTANCE_RADIUS_M, gt=0.0, le=MAX_COORDINATE_M)
+        start_s = t.number("start_s", ge=0.0, le=MAX_DURATION_S)
         out.append(WaypointSpec(pos, yaw, hold, radius, start_s))
     return tuple(out)
 
@@ -676,7 +785,7 @@ def _parse_sitl(t: _Table) -> SitlSpec:
     uses_force = wind in ("constant", "gust")
     uses_start = wind in ("case1", "case2", "gust")
     if uses_force:
-        force = t.vector("wind_force_N", 3, required=False)
+        force = t.vector("wind_force_N", 3, required=False, abs_le=MAX_WIND_FORCE_N)
         if force is None:
             raise t.error("wind_force_N", f"missing: wind {wind!r} needs wind_force_N = [fx, fy, fz] (N, world ENU)")
     else:
@@ -687,13 +796,13 @@ def _parse_sitl(t: _Table) -> SitlSpec:
         raise t.error("wind_start_s", f"only for wind 'case1', 'case2' or 'gust', not {wind!r}")
     if wind != "gust" and t.has("gust_duration_s"):
         raise t.error("gust_duration_s", f"only for wind 'gust', not {wind!r}")
-    start_s = t.number("wind_start_s", default=0.0, ge=0.0)
-    gust = t.number("gust_duration_s", default=1.0, gt=0.0)
+    start_s = t.number("wind_start_s", default=0.0, ge=0.0, le=MAX_DURATION_S)
+    gust = t.number("gust_duration_s", default=1.0, gt=0.0, le=MAX_DURATION_S)
     noise = NoiseSpec()
     if t.has("noise"):
         n = _Table(t.source, "sitl.noise", t.data["noise"], _NOISE_KEYS)
-        noise = NoiseSpec(**{k: n.number(k, default=0.0, ge=0.0) for k in _NOISE_KEYS})
-    seed = t.integer("seed", 0, 0)
+        noise = NoiseSpec(**{k: n.number(k, default=0.0, ge=0.0, le=MAX_NOISE[k]) for k in _NOISE_KEYS})
+    seed = t.integer("seed", 0, 0, MAX_SEED)
     ideal = t.boolean("ideal_actuators", True)
     ground = t.boolean("ground", False)
     return SitlSpec(wind, force, start_s, gust, noise, seed, ideal, ground, tuple(t.data))

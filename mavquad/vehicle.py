@@ -3,12 +3,44 @@
 Motor layout (spec §2.1, A-2): motor 1 on the +x_B arm, motor 2 on −y_B, motor 3 on −x_B,
 motor 4 on +y_B; motors 2 and 4 spin clockwise seen from above, 1 and 3 counter-clockwise.
 Every function here works on Python floats or on numpy arrays of shape ``(N,)`` alike.
+
+``VEHICLE_PRESETS`` names the vehicles a mission can fly (``[vehicle] preset``): the thesis
+quadrotor, PX4 v1.15.2's SIH quadrotor and ArduPilot's SITL '+' quadrotor, each as this '+'
+model with the numbers of its source (cited field by field). ``PARAM_BOUNDS`` are the
+physical ranges every ``QuadrotorParams`` is checked against: wide enough for any real
+multirotor from a 20 g micro quad to a 30 kg heavy lifter, narrow enough that a typo
+(``mass_kg = 1e-300``) or a vehicle that cannot hover (``thrust_to_weight <= 1``) is refused.
 """
 
 from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field, replace
+
+
+#: Physical range of every vehicle parameter ``(low, high)``, SI units; inclusive except the
+#: lower bounds in ``_STRICT_LOWER``. Real multirotors span about 20 g (micro quads: Ixx
+#: ~1e-5 kg m^2, 3 cm arms) to 30 kg (heavy lifters: Izz ~5 kg m^2, 1 m arms); the bounds
+#: leave a margin around that, and admit the thesis, PX4 SIH and ArduPilot SITL presets.
+PARAM_BOUNDS = {
+    "mass_kg": (0.01, 100.0),
+    "arm_length_m": (0.01, 5.0),
+    "Ixx_kg_m2": (1e-7, 100.0),
+    "Iyy_kg_m2": (1e-7, 100.0),
+    "Izz_kg_m2": (1e-7, 100.0),
+    "kf_N_s2": (1e-12, 1.0),
+    "km_N_m_s2": (1e-15, 1.0),
+    "g_m_s2": (1.0, 30.0),
+    # A vehicle that cannot hover cannot fly: the motors together must lift more than its weight.
+    "thrust_to_weight": (1.0, 50.0),
+    "motor_time_constant_s": (0.0, 1.0),  # 0 = ideal motors (the thesis)
+}
+_STRICT_LOWER = frozenset({"thrust_to_weight"})
+_BOUND_REASONS = {"thrust_to_weight": " (all four motors at full thrust must lift more than the weight: "
+                                      "a vehicle that cannot hover cannot fly)"}
+#: c = km / kf [m], the yaw torque per newton of rotor thrust (eq (5)): real propellers give
+#: about 0.005 to 0.06 m.
+YAW_MOMENT_RATIO_BOUNDS_M = (1e-4, 1.0)
 
 
 @dataclass(frozen=True)
@@ -33,14 +65,28 @@ class QuadrotorParams:
     name: str = field(default="thesis", compare=False)
 
     def __post_init__(self) -> None:
-        for f in ("mass_kg", "arm_length_m", "Ixx_kg_m2", "Iyy_kg_m2", "Izz_kg_m2",
-                  "kf_N_s2", "km_N_m_s2", "g_m_s2", "thrust_to_weight"):
+        for f, (lo, hi) in PARAM_BOUNDS.items():
             v = getattr(self, f)
-            if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
-                raise ValueError(f"vehicle parameter {f} must be a positive finite number, got {v!r}")
-        t = self.motor_time_constant_s
-        if not (isinstance(t, (int, float)) and math.isfinite(t) and t >= 0):
-            raise ValueError(f"vehicle parameter motor_time_constant_s must be >= 0, got {t!r}")
+            if isinstance(v, bool) or not (isinstance(v, (int, float)) and math.isfinite(v)):
+                raise ValueError(f"vehicle parameter {f} must be a finite number, got {v!r}")
+            low_ok = v > lo if f in _STRICT_LOWER else v >= lo
+            if not (low_ok and v <= hi):
+                left = "(" if f in _STRICT_LOWER else "["
+                why = _BOUND_REASONS.get(f, "") if v <= lo else ""
+                raise ValueError(f"vehicle parameter {f} must be in {left}{lo:g}, {hi:g}], got {v!r}{why}")
+        c = self.km_N_m_s2 / self.kf_N_s2
+        lo, hi = YAW_MOMENT_RATIO_BOUNDS_M
+        if not lo <= c <= hi:
+            raise ValueError(f"vehicle parameters km_N_m_s2 / kf_N_s2 (the yaw-moment ratio c, eq (5)) must be in "
+                             f"[{lo:g}, {hi:g}] m, got {c:g} m (km = {self.km_N_m_s2:g}, kf = {self.kf_N_s2:g})")
+        # A rigid body's principal moments obey the triangle inequality (each <= the sum of the
+        # other two; equality for a flat body). Rounding of a flat body's numbers is allowed.
+        i = (self.Ixx_kg_m2, self.Iyy_kg_m2, self.Izz_kg_m2)
+        for k, name in enumerate(("Ixx_kg_m2", "Iyy_kg_m2", "Izz_kg_m2")):
+            others = sum(i) - i[k]
+            if i[k] > others * (1.0 + 1e-9):
+                raise ValueError(f"vehicle parameter {name} = {i[k]:g} exceeds the sum of the other two principal "
+                                 f"moments of inertia ({others:g} kg m^2): no rigid body has such an inertia")
 
     # Derived quantities (computed, never stored, so they cannot disagree with the fields).
     @property
@@ -84,6 +130,72 @@ class QuadrotorParams:
 
 
 THESIS_QUADROTOR = QuadrotorParams()
+
+#: PX4 v1.15.2's SIH quadrotor (airframe 10040 ``sihsim_quadx``, the one in
+#: ../shared/autopilots), as this '+' model. Numbers: the SIH_* parameter defaults of
+#: src/modules/simulation/simulator_sih/sih_params.c, read back from the running v1.15.2
+#: binary with ``px4-param show SIH_*`` (SIH_MASS 1.0, SIH_IXX 0.025, SIH_IYY 0.025,
+#: SIH_IZZ 0.030, SIH_T_MAX 5.0, SIH_Q_MAX 0.1, SIH_L_ROLL 0.2, SIH_L_PITCH 0.2, SIH_T_TAU
+#: 0.05; also SIH_KDV 1.0 N/(m/s) and SIH_KDW 0.025 N m/(rad/s) of linear drag, which this
+#: model has not), and sih.cpp's force model: thrust ``SIH_T_MAX * u`` per motor (linear in
+#: the command u, THR_MDL_FAC 0), roll torque ``SIH_L_ROLL * SIH_T_MAX * (-u0 + u1 + u2 - u3)``.
+PX4_SIH_QUADX = QuadrotorParams(
+    mass_kg=1.0,  # SIH_MASS
+    # SIH is an X quad: each of its 4 motors acts on roll with lever SIH_L_ROLL = 0.2 m. The
+    # '+' mixer (eq (3)) rolls with 2 motors at lever l: l = 2 * SIH_L_ROLL = 0.4 m gives the
+    # same torque per unit of differential thrust (pitch likewise, SIH_L_PITCH = 0.2 m). The
+    # geometric arm of the X (centre to motor) would be 0.2 * sqrt(2) = 0.28 m.
+    arm_length_m=2 * 0.2,
+    Ixx_kg_m2=0.025,  # SIH_IXX
+    Iyy_kg_m2=0.025,  # SIH_IYY
+    Izz_kg_m2=0.030,  # SIH_IZZ (SIH_IXY = SIH_IXZ = SIH_IYZ = 0)
+    # SIH models thrust, not rotor speed: kf only sets the rotor speeds this project reports
+    # (the thesis value is kept, so SIH_T_MAX = 5 N is at 150.8 rad/s). km keeps SIH's yaw
+    # torque per newton of thrust, SIH_Q_MAX / SIH_T_MAX = 0.1 / 5 = 0.02 m.
+    kf_N_s2=2.2e-4,
+    km_N_m_s2=2.2e-4 * 0.1 / 5.0,
+    g_m_s2=9.80665,  # CONSTANTS_ONE_G, SIH's gravity
+    thrust_to_weight=4 * 5.0 / (1.0 * 9.80665),  # 4 SIH_T_MAX / (SIH_MASS g) = 2.039 (MPC_THR_HOVER 0.5)
+    motor_time_constant_s=0.05,  # SIH_T_TAU: first-order lag of each motor command
+    name="px4_sih_quadx")
+
+#: ArduPilot's SITL '+' quadrotor (``arducopter --model +``, the 4.7.0-dev build in
+#: ../shared/autopilots, commit 90700977c5), as this model. Its libraries/SITL/SIM_Frame.h
+#: ``default_model`` was read out of that binary's data (mass 3.0, diagonal_size 0.35,
+#: hoverThrOut 0.39, propExpo 0.65, slew_max 150, moment_of_inertia 0 = estimated);
+#: SIM_Frame.cpp and SIM_Motor.cpp (upstream, 2024-25) give the geometry, inertia and torques.
+ARDUPILOT_SITL_QUAD_PLUS = QuadrotorParams(
+    mass_kg=3.0,  # SIM_Frame.h default_model.mass
+    # SIM_Motor::setup_params puts each motor at diagonal_size * (cos a, sin a) from the
+    # centre, a = 90, -90, 0, 180 deg for '+' (quad_plus_motors): arm = diagonal_size.
+    arm_length_m=0.35,
+    # SIM_Frame::init with no moment_of_inertia given: "50% of mass on ring around center",
+    # Ixx = Iyy = m * 0.25 * (diagonal_size / 2)^2, Izz = m * 0.5 * (diagonal_size / 2)^2.
+    Ixx_kg_m2=3.0 * 0.25 * (0.35 / 2) ** 2,  # 0.02297
+    Iyy_kg_m2=3.0 * 0.25 * (0.35 / 2) ** 2,
+    Izz_kg_m2=3.0 * 0.5 * (0.35 / 2) ** 2,  # 0.04594
+    # No rotor speed in the model (thrust from a momentum-disc outflow velocity): kf only sets
+    # the reported rotor speeds (thesis value). SIM_Motor's rotor torque is
+    # 0.05 * diagonal_size * thrust * command: 0.0096 m of thrust at the hover command 0.55.
+    kf_N_s2=2.2e-4,
+    km_N_m_s2=2.2e-4 * 0.05 * 0.35 * 0.55,
+    g_m_s2=9.80665,  # GRAVITY_MSS
+    # Normalized thrust 1 over the thrust that hovers: the vehicle holds 0.366 throttle in a
+    # hover (dataflash CTUN.ThO, measured: ../shared/autopilots/README.md), so 1 / 0.366.
+    # (The model's own hoverThrOut 0.39 is at refVoltage 12.09 V; the simulated battery is
+    # at 12.6 V, and thrust grows with the voltage squared.)
+    thrust_to_weight=1.0 / 0.366,
+    # SIM_Motor has no first-order lag, only a slew limit of 150 /s on the command (full
+    # range in 6.7 ms): ideal here, and the built-in SITL then uses its own default lag.
+    motor_time_constant_s=0.0,
+    name="ardupilot_sitl_quad_plus")
+
+#: The vehicles a mission names with ``[vehicle] preset`` (mavquad/mission.py).
+VEHICLE_PRESETS = {
+    "thesis": THESIS_QUADROTOR,
+    "px4_sih_quadx": PX4_SIH_QUADX,
+    "ardupilot_sitl_quad_plus": ARDUPILOT_SITL_QUAD_PLUS,
+}
 
 
 def wrench_from_motor_forces(params: QuadrotorParams, f1, f2, f3, f4):

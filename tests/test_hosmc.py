@@ -317,3 +317,105 @@ def test_euler_rates_used_in_the_surfaces():
     phidot, _, _ = euler_rates_from_body_rates(phi, th, 0.0, 0.0, 1.0)
     assert phidot == pytest.approx(math.cos(phi) * math.tan(th), rel=1e-12)
     assert c.internals()["S_phi"] == pytest.approx(-phidot, rel=1e-9)
+
+
+# --- the acceleration signal of dS/dt (gains.accel_signal) ----------------------------------
+
+def test_accel_signal_defaults_to_the_measured_acceleration():
+    # The thesis (A-7): the State's acceleration as it comes (test_x_law_18_acceleration_feedback
+    # pins the law with it); an explicit "measured" is the same controller.
+    assert HOSMCGains().accel_signal == "measured" and HOSMCGains().accel_cutoff_hz == 30.0
+    a, b = fresh(), fresh(replace(HOSMCGains(), accel_signal="measured"))
+    for c in (a, b):
+        for k in range(3):
+            c.update(0.004 * k, state(vel=(0.1, 0.0, 0.0), euler=(0.02, 0.05, 0.3), acc=(0.5, -0.2, 0.3 * k)),
+                     Reference((1.0, 1.0, 1.0)))
+    assert a.internals() == b.internals()
+    assert set(a.telemetry_needs) == set(b.telemetry_needs) >= {"acceleration", "angular_acceleration"}
+
+
+def test_accel_signal_lowpass_by_hand():
+    # First call: the filter starts at the sample, 0.5 m/s² (= "measured"). Second call 4 ms later
+    # with 1.5 m/s²: k = 1 - exp(-2 pi 30 * 0.004) = 0.529510, y = 0.5 + k * 1.0 = 1.029510.
+    # On the waypoint, at rest, level, T = m g (Tdot = 0): thetadot_des = (K3 sat(-y) + K4 (-y)) / g.
+    c = fresh(replace(HOSMCGains(), accel_signal="lowpass"))
+    c.update(0.0, state(acc=(0.5, 0.0, 0.0)), Reference((0.0, 0.0, 0.0)))
+    assert c.thetadot_des == pytest.approx((0.5 * sat(-0.5) + 6.0 * -0.5) / G, rel=1e-14)
+    c.update(0.004, state(acc=(1.5, 0.0, 0.0), t=0.004), Reference((0.0, 0.0, 0.0)))
+    k = 1.0 - math.exp(-2.0 * math.pi * 30.0 * 0.004)
+    assert k == pytest.approx(0.529510, abs=1e-6)
+    y = 0.5 + k * 1.0
+    assert c.internals()["Sd_x"] == pytest.approx(-y, rel=1e-14)
+    assert c.thetadot_des == pytest.approx((0.5 * sat(-y) + 6.0 * -y) / G, rel=1e-12)
+    assert c.thetadot_des == pytest.approx(-0.678278, rel=1e-6)  # -(0.5 * 0.953683 + 6.17706) / 9.81
+    # A lower cut-off filters more: 5 Hz, k = 1 - exp(-2 pi 5 * 0.004) = 0.118089.
+    c5 = fresh(replace(HOSMCGains(), accel_signal="lowpass", accel_cutoff_hz=5.0))
+    c5.update(0.0, state(acc=(0.5, 0.0, 0.0)), Reference((0.0, 0.0, 0.0)))
+    c5.update(0.004, state(acc=(1.5, 0.0, 0.0), t=0.004), Reference((0.0, 0.0, 0.0)))
+    assert c5.internals()["Sd_x"] == pytest.approx(-(0.5 + 0.118089), abs=1e-6)
+
+
+def test_accel_signal_lowpass_white_noise_sigma():
+    # White noise held for 5 steps of 4 ms (a 50 Hz HIGHRES_IMU read at 250 Hz), sigma 1 m/s²:
+    # the filter's output sigma drops with the cut-off, its mean stays. Per 20 ms sample the
+    # filter is y' = a y + (1 - a) u with a = exp(-2 pi fc 0.02), sigma_y^2 = (1 - a) / (1 + a):
+    # 30 Hz: a = 0.023, sigma ~0.98 at the sample ends (less between); 5 Hz: a = 0.533, ~0.55.
+    rng = np.random.default_rng(1)
+    samples = np.repeat(rng.normal(0.0, 1.0, 4000), 5) + 2.0
+    out = {}
+    for fc in (30.0, 5.0):
+        c = fresh(replace(HOSMCGains(), accel_signal="lowpass", accel_cutoff_hz=fc))
+        ys = []
+        for i, a in enumerate(samples):
+            c.update(0.004 * i, state(acc=(float(a), 0.0, 0.0), t=0.004 * i), Reference((0.0, 0.0, 0.0)))
+            ys.append(-c.internals()["Sd_x"])
+        ys = np.array(ys[200:])
+        out[fc] = (ys.mean(), ys.std())
+    assert out[30.0][0] == pytest.approx(2.0, abs=0.1) and out[5.0][0] == pytest.approx(2.0, abs=0.1)
+    assert 0.8 < out[30.0][1] < 1.0 and 0.45 < out[5.0][1] < 0.6
+
+
+def test_accel_signal_model_by_hand():
+    # "model": a = R e3 T / m - g e3 from the thrust state (T = m g at reset) and the measured
+    # attitude; the measured acceleration (here absurd) is not read. Pitched 0.1 rad, yawed 0.5:
+    # world a = g sin 0.1 (cos 0.5, sin 0.5, .) and a_z = g (cos 0.1 - 1); in the frame of the
+    # heading (A-11) a_x = g sin 0.1, a_y = 0. On the waypoint, at rest: dS/dt = -a.
+    c = fresh(replace(HOSMCGains(), accel_signal="model"))
+    c.update(0.0, state(euler=(0.0, 0.1, 0.5), acc=(50.0, -50.0, 50.0)), Reference((0.0, 0.0, 0.0), yaw_rad=0.5))
+    s = c.internals()
+    assert s["Sd_x"] == pytest.approx(-G * math.sin(0.1), rel=1e-12)
+    assert s["Sd_y"] == pytest.approx(0.0, abs=1e-12)
+    assert s["Sd_z"] == pytest.approx(-G * (math.cos(0.1) - 1.0), rel=1e-9)
+    assert s["Sd_x"] == pytest.approx(-0.979366, rel=1e-6)
+    # Rolled 0.2 rad (level pitch): a_y = -g sin 0.2 (y left, roll right-wing-down moves -y).
+    c = fresh(replace(HOSMCGains(), accel_signal="model"))
+    c.update(0.0, state(euler=(0.2, 0.0, 0.0)), Reference((0.0, 0.0, 0.0)))
+    assert c.internals()["Sd_y"] == pytest.approx(G * math.sin(0.2), rel=1e-12)
+
+
+def test_accel_signal_model_needs_no_imu():
+    c = fresh(replace(HOSMCGains(), accel_signal="model"))
+    assert "acceleration" not in c.telemetry_needs and "angular_acceleration" in c.telemetry_needs
+    assert "acceleration" in HOSMCController.telemetry_needs  # the class (and "measured") still do
+    no_imu = State(0.0, (0.0,) * 3, (0.0,) * 3, (1.0, 0.0, 0.0, 0.0), (0.0,) * 3, (0.0,) * 3, None, (0.0,) * 3)
+    c.update(0.0, no_imu, Reference((0.0, 0.0, 1.0)))
+    assert c.Tdot == pytest.approx(1.08 * (40.0 + 1.0 / 1.05), rel=1e-14)  # as with the true a = 0
+    with pytest.raises(ValueError, match="accel_signal = 'model'"):
+        fresh(replace(HOSMCGains(), accel_signal="lowpass")).update(0.0, no_imu, Reference((0.0, 0.0, 1.0)))
+
+
+@pytest.mark.parametrize("signal", ["lowpass", "model"])
+def test_accel_signal_closed_loop_d1_0(signal):
+    # The thesis step (D1-0, direct, ideal actuators): each signal reaches the waypoint.
+    c = HOSMCController(P, replace(HOSMCGains(), accel_signal=signal))
+    res = fly(c, Scenario(duration_s=15.0))
+    err = np.linalg.norm(res.record.position_m[-1] - np.array([1.0, 1.0, 1.0]))
+    assert not res.diverged and err < 0.02, (signal, err)
+
+
+def test_accel_signal_validation():
+    with pytest.raises(ValueError, match="accel_signal"):
+        HOSMCGains(accel_signal="imu")
+    for bad in (0.0, -1.0, float("nan"), 2000.0, True):
+        with pytest.raises(ValueError, match="accel_cutoff_hz"):
+            HOSMCGains(accel_cutoff_hz=bad)

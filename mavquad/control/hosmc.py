@@ -11,6 +11,14 @@ switching terms act before an integrator, so the applied inputs chatter much les
 Signal choices (spec §4.6, A-7 to A-10): ``dS/dt`` uses the measured acceleration (the
 State's ``acceleration_m_s2``, world, and ``angular_acceleration_rad_s2``, body); the
 ``lambda (ddot_des - ddot)`` terms use the model acceleration without disturbance;
+the linear acceleration in the position surfaces' ``dS/dt`` is ``accel_signal`` [ADD]:
+"measured" (the thesis, the default: the State's acceleration as it comes), "lowpass"
+(a first-order low-pass of it at ``accel_cutoff_hz``, ``y += (1 - exp(-2 pi fc dt)) (u - y)``
+with the controller's own time step, as PX4 filters its IMU at IMU_ACCEL_CUTOFF = 30 Hz) or
+"model" (the model's own acceleration from the controller's thrust state and the measured
+attitude, ``a = R e3 T / m - g e3``: no IMU needed, and no disturbance seen through dS/dt);
+a real IMU's noise (PX4 SIH: sigma 0.4-1.1 m/s^2) fed straight into dS/dt makes the desired
+attitude chatter (docs/real_vehicles.md);
 trigonometric and rate terms use the measured angles and Euler rates (6) and the state T;
 desired second and third derivatives of the attitude references are 0. The x/y laws are
 derived for psi = 0 (spec A-11): x and y are taken in the frame of the measured heading,
@@ -39,13 +47,13 @@ Pure: no I/O, no clocks.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, fields
 from typing import Optional
 
 import numpy as np
 
 from mavquad._xp import backend
-from mavquad.control.smc import check_gains, switch, torque_bounds, triple
+from mavquad.control.smc import switch, torque_bounds, triple
 from mavquad.control.types import AttitudeTarget, Reference, State, Wrench
 from mavquad.frames import (body_rates_from_euler_rates, euler_from_quaternion, euler_rates_from_body_rates,
                             quaternion_from_euler)
@@ -83,15 +91,34 @@ class HOSMCGains:
     max_attitude_rate_deg_s: float = 60.0  # |phidot_des|, |thetadot_des| bound
     thrust_reserve_fraction: float = 0.1
     yaw_margin_fraction: float = 0.2  # share of the motors' margin the yaw torque may use
+    # The linear acceleration in dS/dt of the position surfaces (module docstring) [ADD]:
+    accel_signal: str = "measured"  # "measured" (thesis) | "lowpass" | "model"
+    accel_cutoff_hz: float = 30.0  # "lowpass" only: first-order cut-off (PX4's IMU_ACCEL_CUTOFF default)
 
     def __post_init__(self) -> None:
-        check_gains(self, "HOSMC")
+        if self.accel_signal not in ACCEL_SIGNALS:
+            raise ValueError(f"accel_signal must be one of {', '.join(map(repr, ACCEL_SIGNALS))}, got "
+                             f"{self.accel_signal!r}")
+        c = self.accel_cutoff_hz
+        if isinstance(c, bool) or not (isinstance(c, (int, float)) and math.isfinite(c) and 0 < c <= 1000):
+            raise ValueError(f"accel_cutoff_hz must be in (0, 1000] Hz, got {c!r}")
+        for f in fields(self):  # every other field: non-negative finite number(s), 1 or 3 (smc.check_gains)
+            v = getattr(self, f.name)
+            vals = v if isinstance(v, tuple) else (v,)
+            if f.name != "accel_signal" and (len(vals) not in (1, 3) or not all(
+                    isinstance(a, (int, float)) and not isinstance(a, bool) and math.isfinite(a) and a >= 0
+                    for a in vals)):
+                raise ValueError(f"HOSMC gain {f.name} must be non-negative finite number(s), got {v!r}")
         if not 0 < self.max_tilt_deg < 90:
             raise ValueError(f"max_tilt_deg must be in (0, 90), got {self.max_tilt_deg}")
         if not 0 <= self.thrust_reserve_fraction < 0.5:
             raise ValueError(f"thrust_reserve_fraction must be in [0, 0.5), got {self.thrust_reserve_fraction}")
         if not 0 <= self.yaw_margin_fraction <= 1:
             raise ValueError(f"yaw_margin_fraction must be in [0, 1], got {self.yaw_margin_fraction}")
+
+
+#: The choices of ``HOSMCGains.accel_signal``.
+ACCEL_SIGNALS = ("measured", "lowpass", "model")
 
 
 #: Lead of the attitude setpoint over the desired attitude, per rad/s of desired angle rate [s]:
@@ -123,6 +150,10 @@ class HOSMCController:
         self.gains = gains
         self.thrust_max_N = thrust_max_N
         g = gains
+        self._accel_signal = g.accel_signal
+        self._accel_omega = 2.0 * math.pi * g.accel_cutoff_hz  # lowpass cut-off [rad/s]
+        if g.accel_signal == "model":  # the model's acceleration needs no IMU
+            self.telemetry_needs = tuple(n for n in HOSMCController.telemetry_needs if n != "acceleration")
         self._pos = tuple(triple(v) for v in (g.lambda_pos, g.k_S_pos, g.k_sgnS_pos, g.k_sgnSd_pos, g.k_Sd_pos,
                                               g.eta_S_pos, g.eta_Sd_pos))
         self._att = tuple(triple(v) for v in (g.lambda_att, g.k_S_att, g.k_sgnS_att, g.k_Sd_att, g.k_sgnSd_att,
@@ -145,6 +176,7 @@ class HOSMCController:
         self.Tdot = self.phidot_des = self.thetadot_des = zero
         self.taudot_phi = self.taudot_theta = self.taudot_psi = zero
         self._t_prev_pos = self._t_prev_att = t
+        self._acc_lp = None  # "lowpass": the filter's state (world acceleration), set by the first sample
         self._surf = dict.fromkeys(("S_x", "Sd_x", "S_y", "Sd_y", "S_z", "Sd_z",
                                     "S_phi", "Sd_phi", "S_theta", "Sd_theta", "S_psi", "Sd_psi"), zero)
 
@@ -176,9 +208,11 @@ class HOSMCController:
         (lam_x, lam_y, lam_z), (kx1, ky1, kz1), (kx2, ky2, kz2), (kx3, ky3, kz3), (kx4, ky4, kz4), \
             (nsx, nsy, nsz), (ndx, ndy, ndz) = self._pos
         m, g = self.params.mass_kg, self.params.g_m_s2
+        signal = self._accel_signal
         acc = state.acceleration_m_s2
-        if acc is None:
-            raise ValueError("the HOSMC needs the measured acceleration (State.acceleration_m_s2)")
+        if acc is None and signal != "model":
+            raise ValueError("the HOSMC needs the measured acceleration (State.acceleration_m_s2; or "
+                             "gains.accel_signal = 'model')")
         limits = self.thrust_max_N is not None
         if limits:
             t_lo, t_hi = self._t_bounds
@@ -204,7 +238,14 @@ class HOSMCController:
         T = self.T
         x, y, z = state.position_m
         vx, vy, vz = state.velocity_m_s
-        ax, ay, az = acc
+        if signal == "measured":
+            ax, ay, az = acc
+        elif signal == "lowpass":
+            ax, ay, az = self._lowpass(acc, dt, xp)
+        else:  # "model": a = R e3 T / m - g e3 with the measured attitude (body FLU -> world ENU)
+            qw, qx, qy, qz = state.attitude_q
+            t2m = 2.0 * T / m
+            ax, ay, az = (qx * qz + qw * qy) * t2m, (qy * qz - qw * qx) * t2m, (0.5 - (qx * qx + qy * qy)) * t2m - g
         rx, ry, rz = ref.position_m
         rvx, rvy, rvz = ref.velocity_m_s
         rax, ray, raz = ref.acceleration_m_s2
@@ -257,6 +298,16 @@ class HOSMCController:
         s = self._surf
         s["S_x"], s["Sd_x"], s["S_y"], s["Sd_y"], s["S_z"], s["Sd_z"] = S_x, Sd_x, S_y, Sd_y, S_z, Sd_z
         return T, self.phi_des, self.theta_des, ref.yaw_rad, phidot_des, thetadot_des
+
+    def _lowpass(self, acc, dt, xp):
+        """First-order low-pass of the measured acceleration, exact for a sample held over dt:
+        ``y += (1 - exp(-omega dt)) (u - y)``; the first sample initialises it."""
+        if self._acc_lp is None:
+            self._acc_lp = tuple(a + 0.0 for a in acc)
+        elif dt > 0.0:
+            k = 1.0 - math.exp(-self._accel_omega * dt)
+            self._acc_lp = tuple(y + k * (u - y) for y, u in zip(self._acc_lp, acc))
+        return self._acc_lp
 
     # -- attitude part: (21)-(26) --------------------------------------------------------
     def _torque_bounds(self, T, tau_psi, xp):
