@@ -571,8 +571,8 @@ def parse_mission(text_or_dict: Union[str, Mapping], source: str = "<string>") -
     """Validate a mission given as TOML text or as an already parsed dict."""
     if isinstance(text_or_dict, str):
         if len(text_or_dict) > MAX_FILE_BYTES:
-            raise MissionError(source, "", f"{len(text_or_dict)} characters, more than the {MAX_FILE_BYTES} "
-                                           "a mission may have (a mission is a few kB of TOML)")
+            raise MissionError(source, "", f"more than {MAX_FILE_BYTES} characters: not a mission (a mission is a "
+                                           "few kB of TOML)")
         data = _parse_toml(text_or_dict, source)
     else:
         data = text_or_dict

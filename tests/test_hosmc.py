@@ -404,7 +404,26 @@ def test_accel_signal_model_needs_no_imu():
         fresh(replace(HOSMCGains(), accel_signal="lowpass")).update(0.0, no_imu, Reference((0.0, 0.0, 1.0)))
 
 
-@pytest.mark.parametrize("signal", ["lowpass", "model"])
+def test_accel_signal_complementary_by_hand():
+    # The model's acceleration plus the low-passed (measured - model). Level, T = m g: model a = 0.
+    # First call: the filter starts at measured - model = 0.5, so a = 0.5 (= "measured"). 4 ms later
+    # with 1.5 m/s² at 0.3 Hz: k = 1 - exp(-2 pi 0.3 * 0.004) = 0.0075118, a = 0.5 + k * 1.0.
+    c = fresh(replace(HOSMCGains(), accel_signal="complementary", accel_cutoff_hz=0.3))
+    assert "acceleration" in c.telemetry_needs
+    c.update(0.0, state(acc=(0.5, 0.0, 0.0)), Reference((0.0, 0.0, 0.0)))
+    assert c.internals()["Sd_x"] == pytest.approx(-0.5, rel=1e-14)
+    c.update(0.004, state(acc=(1.5, 0.0, 0.0), t=0.004), Reference((0.0, 0.0, 0.0)))
+    k = 1.0 - math.exp(-2.0 * math.pi * 0.3 * 0.004)
+    assert k == pytest.approx(0.0075118, rel=1e-4)
+    assert c.internals()["Sd_x"] == pytest.approx(-(0.5 + k), rel=1e-13)
+    # A constant offset between IMU and model (a thrust-model error) is taken up by the filter:
+    # after 20 s of 1.5 m/s² measured against a = 0, dS/dt = -1.5 (to 1e-6).
+    for i in range(2, 5001):
+        c.update(0.004 * i, state(acc=(1.5, 0.0, 0.0), t=0.004 * i), Reference((0.0, 0.0, 0.0)))
+    assert c.internals()["Sd_x"] == pytest.approx(-1.5 + 1.0 * math.exp(-2 * math.pi * 0.3 * 0.004 * 4999), abs=1e-9)
+
+
+@pytest.mark.parametrize("signal", ["lowpass", "model", "complementary"])
 def test_accel_signal_closed_loop_d1_0(signal):
     # The thesis step (D1-0, direct, ideal actuators): each signal reaches the waypoint.
     c = HOSMCController(P, replace(HOSMCGains(), accel_signal=signal))

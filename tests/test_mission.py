@@ -429,3 +429,261 @@ def test_adaptive_gains_one_or_four():
         m = parse_mission(text.replace("[controller.gains]\n", f"[controller.gains]\ngamma_x = {value}\n"), "m.toml")
         assert m.controller.gains.gamma_x == want
         assert m.controller.entry.adaptive and m.controller.name == "autotune_pd"
+
+
+# ----------------------------------------------------------------------------- missions that cannot be flown
+# Issue 14 part 6: every one is refused before anything is connected, through the user's path
+# (`mavquad fly FILE` as a subprocess): exit code 2, one line naming the file, the key and the
+# problem, no traceback, and nothing written (no runs/<name>/).
+
+PX4_PID = REPO / "missions/px4/pid_waypoint.toml"
+
+
+def _in(section: str, line: str):
+    """Add ``line`` at the top of ``[section]``."""
+    return _sub(f"[{section}]\n", f"[{section}]\n{line}\n")
+
+
+def _deep_arrays(s: str) -> str:
+    return s.replace('name = "t"', 'name = "t"\nextra = ' + "[" * 5000 + "]" * 5000, 1)
+
+
+def _deep_tables(s: str) -> str:
+    return s.replace('name = "t"', 'name = "t"\nextra = ' + "{ a = " * 5000 + "1" + " }" * 5000, 1)
+
+
+def _deep_table_headers(s: str) -> str:
+    return s + "\n[" + ".".join(["a"] * 3000) + "]\nb = 1\n"
+
+
+def _nested_value(s: str) -> str:
+    return s.replace("position_m = [1.0, 1.0, 1.0]", "position_m = " + "[" * 40 + "1.0" + "]" * 40, 1)
+
+
+UNFLYABLE = [
+    # (id, edit of BASE -> str or bytes, key (None: file-level), words of the problem)
+    ("name-traversal", _sub('name = "t"', 'name = "../../etc/x"'), "mission.name", "not a safe file name"),
+    ("name-absolute", _sub('name = "t"', 'name = "/etc/x"'), "mission.name", "not a safe file name"),
+    ("name-dotdot", _sub('name = "t"', 'name = "a..b"'), "mission.name", "without '..'"),
+    ("name-backslash", _sub('name = "t"', 'name = "a\\\\b"'), "mission.name", "not a safe file name"),
+    ("name-too-long", _sub('name = "t"', f'name = "{"a" * 65}"'), "mission.name", "1 to 64"),
+    ("name-hidden", _sub('name = "t"', 'name = ".x"'), "mission.name", "starting with a letter or digit"),
+    ("name-space", _sub('name = "t"', 'name = "my mission"'), "mission.name", "not a safe file name"),
+    ("deep-arrays", _deep_arrays, None, "nested too deeply"),
+    ("deep-inline-tables", _deep_tables, None, "nested too deeply"),
+    ("deep-table-headers", _deep_table_headers, "a.a.a.a.a.a.a.a.a.a.a.a.a.a.a.a", "nested more than 16 levels"),
+    ("nested-value", _nested_value, "waypoints[0].position_m[0]", "nested more than 16 levels"),
+    ("huge-file", lambda s: s + "# " + "x" * (2 << 20) + "\n", None, "more than 1048576"),
+    ("nul-byte", _sub('name = "t"', 'name = "t\x00"'), "line 2, column", "Illegal character"),
+    ("non-utf8", lambda s: s.encode().replace(b'name = "t"', b'name = "t\xe9"'), None, "not UTF-8 text"),
+    ("huge-integer", _sub("rate_hz = 250.0", "rate_hz = " + "9" * 5000), None, "integer of thousands of digits"),
+    ("mass-1e-300", _in("vehicle", "mass_kg = 1e-300"), "vehicle.mass_kg", "must be >= 0.01, got 1e-300"),
+    ("mass-1e300", _in("vehicle", "mass_kg = 1e300"), "vehicle.mass_kg", "must be <= 100"),
+    ("thrust-to-weight-0.5", _in("vehicle", "thrust_to_weight = 0.5"), "vehicle.thrust_to_weight",
+     "cannot hover cannot fly"),
+    ("thrust-to-weight-1", _in("vehicle", "thrust_to_weight = 1.0"), "vehicle.thrust_to_weight", "must be > 1"),
+    ("inertia-tiny", _in("vehicle", "Ixx_kg_m2 = 1e-12"), "vehicle.Ixx_kg_m2", "must be >= 1e-07"),
+    ("inertia-not-a-body", _in("vehicle", "Izz_kg_m2 = 1.0"), "vehicle.Izz_kg_m2",
+     "exceeds the sum of the other two"),
+    ("arm-1km", _in("vehicle", "arm_length_m = 1000.0"), "vehicle.arm_length_m", "must be <= 5"),
+    ("kf-zero", _in("vehicle", "kf_N_s2 = 0.0"), "vehicle.kf_N_s2", "must be >= 1e-12"),
+    ("yaw-ratio", _in("vehicle", "km_N_m_s2 = 0.1"), "vehicle.km_N_m_s2", "yaw-moment ratio"),
+    ("gravity", _in("vehicle", "g_m_s2 = 1e-9"), "vehicle.g_m_s2", "must be >= 1"),
+    ("motor-lag-1e6", _in("vehicle", "motor_time_constant_s = 1e6"), "vehicle.motor_time_constant_s",
+     "must be <= 1"),
+    ("gain-1e308", _sub("kp_att = 400.0", "kp_att = 1e308"), "controller.gains.kp_att", "bounded to +-1e6"),
+    ("gain-array-1e308", _sub("kp_att = 400.0", "kp_pos = [1.0, 1e308, 1.0]"), "controller.gains.kp_pos[1]",
+     "bounded to +-1e6"),
+    ("gain-huge-int", _sub("kp_att = 400.0", "kp_att = 10000000000000000000000"), "controller.gains.kp_att",
+     "bounded"),
+    ("rate-1e-300", _sub("rate_hz = 250.0", "rate_hz = 1e-300"), "controller.rate_hz", "must be >= 10"),
+    ("duration-1e-300", _sub("duration_s = 5.0", "duration_s = 1e-300"), "mission.duration_s", "must be >= 0.1"),
+    ("altitude-1e-300", _sub("altitude_m = 2.5", "altitude_m = 1e-300"), "start.altitude_m", "must be >= 0.5"),
+    ("wind-1e308", _sub('wind = "none"', 'wind = "constant"\nwind_force_N = [1e308, 0, 0]'),
+     "sitl.wind_force_N[0]", "within [-1000, 1000]"),
+    ("noise-1e308", _sub('wind = "none"', "noise = { accel_m_s2 = 1e308 }"), "sitl.noise.accel_m_s2",
+     "must be <= 100"),
+    ("seed-2^64", _sub('wind = "none"', f"seed = {2**64}"), "sitl.seed", "must be <="),
+    ("hold-1e308", _sub("position_m = [1.0, 1.0, 1.0]", "position_m = [1.0, 1.0, 1.0]\nhold_s = 1e308"),
+     "waypoints[0].hold_s", "must be <= 3600"),
+    ("description-1MB", _sub('name = "t"', 'name = "t"\ndescription = "' + "d" * 100_000 + '"'),
+     "mission.description", "more than 2000"),
+    ("hosmc-accel-signal", lambda s: s.replace('name = "pid"', 'name = "hosmc"').replace(
+        "kp_att = 400.0", 'accel_signal = "imu"'), "controller.gains.accel_signal", "must be one of"),
+]
+
+
+def _write(tmp_path: Path, content) -> Path:
+    path = tmp_path / "m.toml"
+    if isinstance(content, bytes):
+        path.write_bytes(content)
+    else:
+        path.write_text(content)
+    return path
+
+
+@pytest.mark.parametrize("edit, key, words", [c[1:] for c in UNFLYABLE], ids=[c[0] for c in UNFLYABLE])
+def test_unflyable_mission_is_refused_by_fly_before_connecting(tmp_path, edit, key, words):
+    path = _write(tmp_path, edit(BASE))
+    p = subprocess.run([sys.executable, "-m", "mavquad", "fly", str(path), "--connect", "udpin:127.0.0.1:9"],
+                       capture_output=True, text=True, timeout=120, cwd=tmp_path)
+    assert p.returncode == 2, p.stderr[-2000:]
+    assert "Traceback" not in p.stderr and p.stdout == ""
+    lines = p.stderr.strip().splitlines()
+    assert len(lines) == 1, lines[:3]
+    prefix = f"mavquad: error: {path}: " + (key or "")
+    assert lines[0].startswith(prefix), lines[0][:300]
+    assert words in lines[0], lines[0][:300]
+    assert len(lines[0]) < 600  # a readable line, whatever the size of the input
+    assert not (tmp_path / "runs").exists()  # nothing written, nothing connected
+
+
+def test_unflyable_cases_through_the_api():
+    # The same inputs through load_mission/parse_mission: MissionError (a ValueError) with the key.
+    for name, edit, key, words in UNFLYABLE:
+        text = edit(BASE)
+        if isinstance(text, bytes):
+            continue  # bytes only through files (test above)
+        with pytest.raises(MissionError) as e:
+            parse_mission(text, "api.toml")
+        assert e.value.key == "" if key is None else e.value.key.startswith(key), (name, e.value.key)
+        assert words in e.value.problem, (name, e.value.problem[:200])
+
+
+def test_safe_names_and_the_bom_are_accepted():
+    for name in ("t", "px4_pid_waypoint", "a.b-c_1", "A" * 64, "0x"):
+        assert parse_mission(BASE.replace('name = "t"', f'name = "{name}"')).name == name
+    assert parse_mission("\ufeff" + BASE).name == "t"  # some editors write a byte-order mark
+
+
+def test_bounds_admit_every_shipped_mission_and_real_multirotors():
+    for path in sorted((REPO / "missions").rglob("*.toml")):
+        m = load_mission(path)
+        m.build_controller(m.vehicle_params(), m.vehicle_params().thrust_max_N)
+    # A 20 g micro quad (Crazyflie-class: 3 cm arm, Ixx 1.4e-5) and a 30 kg heavy lifter.
+    for line in ("mass_kg = 0.02\narm_length_m = 0.03\nIxx_kg_m2 = 1.4e-5\nIyy_kg_m2 = 1.4e-5\nIzz_kg_m2 = 2.2e-5\n"
+                 "kf_N_s2 = 3e-8\nkm_N_m_s2 = 2e-10\nthrust_to_weight = 2.5",
+                 "mass_kg = 30.0\narm_length_m = 1.0\nIxx_kg_m2 = 2.5\nIyy_kg_m2 = 2.5\nIzz_kg_m2 = 4.8\n"
+                 "kf_N_s2 = 3e-4\nkm_N_m_s2 = 6e-6\nthrust_to_weight = 1.8"):
+        assert parse_mission(_in("vehicle", line)(BASE)).vehicle_params().mass_kg in (0.02, 30.0)
+
+
+# ----------------------------------------------------------------------------- fuzz: mutated valid missions
+
+from hypothesis import HealthCheck, given, settings, strategies as st  # noqa: E402
+
+SHIPPED_TEXTS = [(p.relative_to(REPO).as_posix(), p.read_text()) for p in sorted((REPO / "missions").rglob("*.toml"))]
+
+_NUMBER_TEXTS = ["0", "-0", "1", "-1", "0.5", "1e308", "-1e308", "1e-300", "1e999", "nan", "inf", "-inf", "1e6",
+                 "1000001", str(2**64), "9" * 40, "0x7fffffff", "1_000", "true", '"1"', "[]", "[1, 2]", "{}"]
+_TEXT_PIECES = ["[", "]", "{", "}", "=", '"', "'", "\n", ",", ".", "#", "[[", "]]", "\x00", "\ufeff", "..", "/",
+                "\\", "é", "a = 1\n", "[mission]\n", "[[waypoints]]\n", "name = \"../x\"\n"]
+
+
+def _mutate_text(text: str, data) -> str:
+    kind = data.draw(st.sampled_from(["insert", "delete", "number", "duplicate"]))
+    if kind == "number":
+        import re
+
+        spots = [m.span() for m in re.finditer(r"(?<![\w.])-?\d+(\.\d+)?(e-?\d+)?(?![\w.])", text)]
+        if spots:
+            a, b = data.draw(st.sampled_from(spots))
+            return text[:a] + data.draw(st.sampled_from(_NUMBER_TEXTS)) + text[b:]
+        kind = "insert"
+    i = data.draw(st.integers(0, len(text)))
+    if kind == "insert":
+        piece = data.draw(st.one_of(st.sampled_from(_TEXT_PIECES), st.text(max_size=8)))
+        return text[:i] + piece + text[i:]
+    if kind == "delete":
+        j = data.draw(st.integers(i, min(len(text), i + 40)))
+        return text[:i] + text[j:]
+    lines = text.splitlines(keepends=True)
+    k = data.draw(st.integers(0, max(0, len(lines) - 1)))
+    return "".join(lines[:k + 1] + lines[k:])
+
+
+_LEAF = st.one_of(st.none(), st.booleans(), st.integers(-2**70, 2**70),
+                  st.floats(allow_nan=True, allow_infinity=True), st.text(max_size=20),
+                  st.sampled_from(["../../x", "/abs", "thesis", "px4_sih_quadx", "pid", "hosmc", "attitude", "model"]))
+_VALUE = st.recursive(_LEAF, lambda inner: st.one_of(st.lists(inner, max_size=4),
+                                                     st.dictionaries(st.text(max_size=6), inner, max_size=3)),
+                      max_leaves=12)
+
+
+def _paths(node, prefix=()):
+    yield prefix
+    if isinstance(node, dict):
+        for k, v in node.items():
+            yield from _paths(v, prefix + (k,))
+    elif isinstance(node, list):
+        for i, v in enumerate(node):
+            yield from _paths(v, prefix + (i,))
+
+
+def _check_outcome(run, source: str) -> None:
+    """A valid mission (that builds its controller), or a one-line MissionError naming the source."""
+    try:
+        m = run()
+    except MissionError as e:
+        msg = str(e)
+        assert msg.startswith(f"{source}: ") and "\n" not in msg and len(msg) < 1000, msg[:300]
+        return
+    p = m.vehicle_params()
+    assert 0.01 <= p.mass_kg <= 100 and 1.0 < p.thrust_to_weight <= 50
+    assert mission_mod.NAME_PATTERN.fullmatch(m.name) and ".." not in m.name
+    m.build_controller(p, p.thrust_max_N)
+    try:
+        m.check_autopilot()
+    except MissionError:
+        pass
+
+
+@settings(max_examples=300, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(st.data())
+def test_fuzz_text_mutations_of_shipped_missions(data):
+    source, text = data.draw(st.sampled_from(SHIPPED_TEXTS))
+    for _ in range(data.draw(st.integers(1, 3))):
+        text = _mutate_text(text, data)
+    _check_outcome(lambda: parse_mission(text, source), source)
+
+
+@settings(max_examples=300, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(st.data())
+def test_fuzz_value_mutations_of_shipped_missions(data):
+    import copy
+    import tomllib
+
+    source, text = data.draw(st.sampled_from(SHIPPED_TEXTS))
+    d = tomllib.loads(text)
+    for _ in range(data.draw(st.integers(1, 3))):
+        path = data.draw(st.sampled_from(list(_paths(d))[1:]))
+        node = d
+        for k in path[:-1]:
+            node = node[k]
+        if data.draw(st.booleans()) or not isinstance(node, dict):
+            node[path[-1]] = data.draw(_VALUE)
+        else:
+            del node[path[-1]]
+    _check_outcome(lambda: parse_mission(copy.deepcopy(d), source), source)
+
+
+def test_fuzzed_files_through_the_cli(tmp_path):
+    # A sample of mutated files through the user's path: exit 2 with one clean line, or a valid
+    # mission that the command then tries to fly (refused here by a port nobody listens on, exit 1).
+    import random
+
+    rng = random.Random(14)
+    for n in range(8):
+        source, text = SHIPPED_TEXTS[rng.randrange(len(SHIPPED_TEXTS))]
+        i = rng.randrange(len(text))
+        text = text[:i] + rng.choice(_TEXT_PIECES + _NUMBER_TEXTS) + text[i + rng.randrange(4):]
+        path = tmp_path / f"f{n}.toml"
+        path.write_text(text)
+        p = subprocess.run([sys.executable, "-m", "mavquad", "fly", str(path), "--connect", "udpin:127.0.0.1:9",
+                            "--connect-timeout", "0.5", "--out", str(tmp_path / f"out{n}")],
+                           capture_output=True, text=True, timeout=120, cwd=tmp_path)
+        assert "Traceback" not in p.stderr, p.stderr[-2000:]
+        if p.returncode == 2:
+            assert p.stderr.strip().startswith(f"mavquad: error: {path}: ") and len(p.stderr.strip().splitlines()) == 1
+        else:
+            assert p.returncode == 1 and "heartbeat" in p.stderr.lower(), (p.returncode, p.stderr[-500:])

@@ -16,7 +16,12 @@ the linear acceleration in the position surfaces' ``dS/dt`` is ``accel_signal`` 
 (a first-order low-pass of it at ``accel_cutoff_hz``, ``y += (1 - exp(-2 pi fc dt)) (u - y)``
 with the controller's own time step, as PX4 filters its IMU at IMU_ACCEL_CUTOFF = 30 Hz) or
 "model" (the model's own acceleration from the controller's thrust state and the measured
-attitude, ``a = R e3 T / m - g e3``: no IMU needed, and no disturbance seen through dS/dt);
+attitude, ``a = R e3 T / m - g e3``: no IMU needed, and no disturbance seen through dS/dt;
+an error in the thrust the vehicle really makes, e.g. its hover thrust, becomes a steady
+position offset) or "complementary" (the model's acceleration plus the low-passed difference
+measured - model at ``accel_cutoff_hz``: the model above the cut-off, the IMU below it, so
+the IMU's noise is filtered while its mean corrects the model's thrust error and a slow
+disturbance is still seen);
 a real IMU's noise (PX4 SIH: sigma 0.4-1.1 m/s^2) fed straight into dS/dt makes the desired
 attitude chatter (docs/real_vehicles.md);
 trigonometric and rate terms use the measured angles and Euler rates (6) and the state T;
@@ -92,8 +97,9 @@ class HOSMCGains:
     thrust_reserve_fraction: float = 0.1
     yaw_margin_fraction: float = 0.2  # share of the motors' margin the yaw torque may use
     # The linear acceleration in dS/dt of the position surfaces (module docstring) [ADD]:
-    accel_signal: str = "measured"  # "measured" (thesis) | "lowpass" | "model"
-    accel_cutoff_hz: float = 30.0  # "lowpass" only: first-order cut-off (PX4's IMU_ACCEL_CUTOFF default)
+    accel_signal: str = "measured"  # "measured" (thesis) | "lowpass" | "model" | "complementary"
+    # "lowpass", "complementary": first-order cut-off (30 Hz: PX4's IMU_ACCEL_CUTOFF default)
+    accel_cutoff_hz: float = 30.0
 
     def __post_init__(self) -> None:
         if self.accel_signal not in ACCEL_SIGNALS:
@@ -118,7 +124,7 @@ class HOSMCGains:
 
 
 #: The choices of ``HOSMCGains.accel_signal``.
-ACCEL_SIGNALS = ("measured", "lowpass", "model")
+ACCEL_SIGNALS = ("measured", "lowpass", "model", "complementary")
 
 
 #: Lead of the attitude setpoint over the desired attitude, per rad/s of desired angle rate [s]:
@@ -152,7 +158,7 @@ class HOSMCController:
         g = gains
         self._accel_signal = g.accel_signal
         self._accel_omega = 2.0 * math.pi * g.accel_cutoff_hz  # lowpass cut-off [rad/s]
-        if g.accel_signal == "model":  # the model's acceleration needs no IMU
+        if g.accel_signal == "model":  # the model's acceleration alone needs no IMU
             self.telemetry_needs = tuple(n for n in HOSMCController.telemetry_needs if n != "acceleration")
         self._pos = tuple(triple(v) for v in (g.lambda_pos, g.k_S_pos, g.k_sgnS_pos, g.k_sgnSd_pos, g.k_Sd_pos,
                                               g.eta_S_pos, g.eta_Sd_pos))
@@ -246,6 +252,9 @@ class HOSMCController:
             qw, qx, qy, qz = state.attitude_q
             t2m = 2.0 * T / m
             ax, ay, az = (qx * qz + qw * qy) * t2m, (qy * qz - qw * qx) * t2m, (0.5 - (qx * qx + qy * qy)) * t2m - g
+            if signal == "complementary":  # + the low-passed (measured - model)
+                bx, by, bz = self._lowpass((acc[0] - ax, acc[1] - ay, acc[2] - az), dt, xp)
+                ax, ay, az = ax + bx, ay + by, az + bz
         rx, ry, rz = ref.position_m
         rvx, rvy, rvz = ref.velocity_m_s
         rax, ray, raz = ref.acceleration_m_s2
