@@ -454,7 +454,10 @@ class _Table:
             if required:
                 raise self.error(k, "missing required key")
             return None
-        return self.data[k]
+        v = self.data[k]
+        if v is None:  # TOML has no null; a dict given to parse_mission may
+            raise self.error(k, "expected a value, got None")
+        return v
 
     def string(self, k: str, required: bool = True, choices: Optional[tuple] = None,
                default: Optional[str] = None) -> Optional[str]:
