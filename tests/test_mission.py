@@ -687,3 +687,22 @@ def test_fuzzed_files_through_the_cli(tmp_path):
             assert p.stderr.strip().startswith(f"mavquad: error: {path}: ") and len(p.stderr.strip().splitlines()) == 1
         else:
             assert p.returncode == 1 and "heartbeat" in p.stderr.lower(), (p.returncode, p.stderr[-500:])
+
+
+@pytest.mark.parametrize("autopilot, preset", [("px4", "px4_sih_quadx"), ("ardupilot", "ardupilot_sitl_quad_plus")])
+def test_real_vehicle_missions(autopilot, preset):
+    from mavquad.vehicle import VEHICLE_PRESETS
+
+    for controller in ("pid", "hosmc"):
+        m = load_mission(REPO / f"missions/{autopilot}/{controller}_waypoint.toml")
+        assert m.name == f"{autopilot}_{controller}_waypoint" and m.controller.name == controller
+        assert m.vehicle.preset == preset and m.vehicle_params() == VEHICLE_PRESETS[preset] and not m.vehicle.overrides
+        assert (m.controller.interface, m.controller.rate_hz) == ("attitude", 250.0)
+        assert (m.start.mode, m.start.altitude_m, m.duration_s) == ("takeoff", 2.5, 20.0)
+        assert [w.position_m for w in m.waypoints] == [(1.0, 1.0, 1.0)]
+        m.check_autopilot()
+        notes = m.notices_for_real_autopilot()  # only the SITL's saturated motors, said once
+        assert all("sitl.ideal_actuators" in n for n in notes)
+        if controller == "hosmc":
+            assert m.controller.gains.accel_signal == "complementary"
+            assert "acceleration" in m.build_controller().telemetry_needs

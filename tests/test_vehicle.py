@@ -260,3 +260,69 @@ def test_pwm_mapping_is_px4s_range_and_round_trips():
     for f in (0.3, p.weight_N / 4, 0.9 * p.motor_force_max_N):
         # 1 µs of PWM is F_max / 1000: the wire's resolution
         assert motor_force_from_pwm(p, pwm_from_motor_force(p, f)) == pytest.approx(f, abs=p.motor_force_max_N / 1999)
+
+
+# ---------------------------------------------------------------------------------------
+# Presets of the real vehicles, and the physical bounds
+# ---------------------------------------------------------------------------------------
+
+def test_preset_registry_is_the_one_missions_use():
+    from mavquad import mission
+    from mavquad.vehicle import ARDUPILOT_SITL_QUAD_PLUS, PX4_SIH_QUADX, VEHICLE_PRESETS
+
+    assert mission.VEHICLE_PRESETS is VEHICLE_PRESETS
+    assert VEHICLE_PRESETS == {"thesis": THESIS_QUADROTOR, "px4_sih_quadx": PX4_SIH_QUADX,
+                               "ardupilot_sitl_quad_plus": ARDUPILOT_SITL_QUAD_PLUS}
+    assert all(p.name == k for k, p in VEHICLE_PRESETS.items())
+
+
+def test_px4_sih_preset_is_sihs_defaults():
+    # v1.15.2 `px4-param show SIH_*`: MASS 1.0, IXX 0.025, IYY 0.025, IZZ 0.030, T_MAX 5.0,
+    # Q_MAX 0.1, L_ROLL 0.2, T_TAU 0.05; thrust = T_MAX u per motor.
+    from mavquad.vehicle import PX4_SIH_QUADX as S
+
+    assert (S.mass_kg, S.Ixx_kg_m2, S.Iyy_kg_m2, S.Izz_kg_m2) == (1.0, 0.025, 0.025, 0.030)
+    assert S.motor_force_max_N == pytest.approx(5.0, rel=1e-15)  # SIH_T_MAX
+    assert S.yaw_moment_ratio_m == pytest.approx(0.1 / 5.0, rel=1e-15)  # SIH_Q_MAX / SIH_T_MAX
+    assert S.motor_time_constant_s == 0.05 and S.g_m_s2 == 9.80665
+    assert S.hover_thrust_norm == pytest.approx(9.80665 / 20.0, rel=1e-15)  # 0.4903 (MPC_THR_HOVER reads 0.5)
+    # SIH's X rolls with 4 motors at 0.2 m: +/- d on each pair gives 4 * 0.2 d; the '+' model, 2 motors
+    # at l = 0.4 m: 2 * 0.4 d. Same torque for the same differential thrust.
+    d = 1.0
+    t, u_phi, u_theta, _ = wrench_from_motor_forces(S, 2.5, 2.5 - d, 2.5, 2.5 + d)
+    assert u_phi == pytest.approx(4 * 0.2 * d, rel=1e-15) and t == 10.0
+
+
+def test_ardupilot_plus_preset_is_sim_frames_defaults():
+    # SIM_Frame.h default_model (read out of the 4.7.0-dev binary): mass 3.0, diagonal_size 0.35;
+    # inertia of SIM_Frame::init: m/4 (d/2)^2 and m/2 (d/2)^2; hover at 0.366 (measured).
+    from mavquad.vehicle import ARDUPILOT_SITL_QUAD_PLUS as A
+
+    assert A.mass_kg == 3.0 and A.arm_length_m == 0.35
+    assert A.Ixx_kg_m2 == A.Iyy_kg_m2 == pytest.approx(0.0229688, rel=1e-5)
+    assert A.Izz_kg_m2 == pytest.approx(0.0459375, rel=1e-5)
+    assert A.hover_thrust_norm == pytest.approx(0.366, rel=1e-12)
+    assert A.motor_time_constant_s == 0.0
+
+
+@pytest.mark.parametrize("field, bad", [
+    ("mass_kg", 1e-300), ("mass_kg", 1e300), ("thrust_to_weight", 0.5), ("thrust_to_weight", 1.0),
+    ("arm_length_m", 1e3), ("Ixx_kg_m2", 1e-12), ("kf_N_s2", 2.0), ("g_m_s2", 0.1), ("motor_time_constant_s", 5.0)])
+def test_out_of_range_params_raise_naming_the_field(field, bad):
+    with pytest.raises(ValueError, match=field):
+        QuadrotorParams(**{field: bad})
+
+
+def test_inertia_must_be_a_rigid_body_and_yaw_ratio_plausible():
+    with pytest.raises(ValueError, match="sum of the other two"):
+        QuadrotorParams(Izz_kg_m2=0.1)  # > 0.0311 + 0.0311
+    assert QuadrotorParams(Izz_kg_m2=0.0622).Izz_kg_m2 == 0.0622  # a flat body: Izz = Ixx + Iyy
+    with pytest.raises(ValueError, match="yaw-moment ratio"):
+        QuadrotorParams(km_N_m_s2=1e-3)  # c = 4.5 m
+
+
+def test_bounds_admit_real_multirotors_from_20_g_to_30_kg():
+    QuadrotorParams(mass_kg=0.02, arm_length_m=0.03, Ixx_kg_m2=1.4e-5, Iyy_kg_m2=1.4e-5, Izz_kg_m2=2.2e-5,
+                    kf_N_s2=3e-8, km_N_m_s2=2e-10, thrust_to_weight=2.5)  # Crazyflie class
+    QuadrotorParams(mass_kg=30.0, arm_length_m=1.0, Ixx_kg_m2=2.5, Iyy_kg_m2=2.5, Izz_kg_m2=4.8,
+                    kf_N_s2=3e-4, km_N_m_s2=6e-6, thrust_to_weight=1.8)  # heavy lifter
