@@ -704,5 +704,6 @@ def test_real_vehicle_missions(autopilot, preset):
         notes = m.notices_for_real_autopilot()  # only the SITL's saturated motors, said once
         assert all("sitl.ideal_actuators" in n for n in notes)
         if controller == "hosmc":
-            assert m.controller.gains.accel_signal == "model"  # docs/real_vehicles.md
-            assert "acceleration" not in m.build_controller().telemetry_needs
+            assert m.controller.gains.accel_signal == "complementary"  # docs/real_vehicles.md
+            assert m.controller.gains.accel_cutoff_hz == 0.3
+            assert "acceleration" in m.build_controller().telemetry_needs
