@@ -75,6 +75,10 @@ The format (thesis frame: world x east, y north, z up; SI units; times in second
     ideal_actuators = true       # direct runs: the thesis's ideal actuators (true, default)
                                  # or saturated motors (false); the SITL is always saturated
     ground = false               # direct runs: ground plane (forced on by start.mode "ground")
+    integration = "sampled"      # direct runs: "sampled" (the controller at rate_hz, its output
+                                 # held, its states stepped by Euler: a flight computer; default)
+                                 # or "continuous" (the controller at every RK4 stage, its
+                                 # states integrated with the plant: the thesis's simulation)
 
 Direct runs fly the controller's direct form (its torques straight to the physics, as the
 thesis); ``interface`` is what ``mavquad fly`` sends. A motor lag
@@ -100,6 +104,8 @@ from mavquad.vehicle import THESIS_QUADROTOR, QuadrotorParams
 
 #: Wind models of ``sitl.wind`` (kept equal to ``sitl.wind.WIND_NAMES`` by a test).
 WIND_NAMES = ("none", "case1", "case2", "constant", "gust")
+#: Direct-run integration modes (kept equal to ``sitl.direct.INTEGRATIONS`` by a test).
+INTEGRATIONS = ("sampled", "continuous")
 INTERFACES = ("direct", "attitude", "rates")
 START_MODES = ("takeoff", "ground", "hover")
 VEHICLE_PRESETS: Mapping[str, QuadrotorParams] = {"thesis": THESIS_QUADROTOR}
@@ -246,6 +252,7 @@ class SitlSpec:
     ideal_actuators: bool = True
     ground: bool = False
     given: tuple = ()  # the [sitl] keys the file set, in file order
+    integration: str = "sampled"  # direct runs only: INTEGRATIONS
 
     def wind_kwargs(self) -> dict:
         """Keyword arguments of ``sitl.wind.make_wind(self.wind, params, **kw)``."""
@@ -311,6 +318,9 @@ class Mission:
             out.append(f"{self.source}: sitl.ideal_actuators: ignored: the SITL's motors are always saturated")
         if "ground" in self.sitl.given and not self.sitl.ground:
             out.append(f"{self.source}: sitl.ground: ignored: the SITL always has a ground")
+        if self.sitl.integration != "sampled":
+            out.append(f"{self.source}: sitl.integration: ignored: the SITL runs the controller sampled "
+                       "at rate_hz, as a flight computer")
         return out
 
     def notices_for_real_autopilot(self) -> list:
@@ -359,7 +369,7 @@ _CONTROLLER_KEYS = ("name", "interface", "rate_hz", "adaptation_freeze_s", "gain
 _START_KEYS = ("mode", "altitude_m")
 _WAYPOINT_KEYS = ("position_m", "yaw_rad", "hold_s", "acceptance_radius_m", "start_s")
 _SITL_KEYS = ("wind", "wind_force_N", "wind_start_s", "gust_duration_s", "noise", "seed",
-              "ideal_actuators", "ground")
+              "ideal_actuators", "ground", "integration")
 _NOISE_KEYS = tuple(f.name for f in fields(NoiseSpec))
 
 
@@ -696,4 +706,5 @@ def _parse_sitl(t: _Table) -> SitlSpec:
     seed = t.integer("seed", 0, 0)
     ideal = t.boolean("ideal_actuators", True)
     ground = t.boolean("ground", False)
-    return SitlSpec(wind, force, start_s, gust, noise, seed, ideal, ground, tuple(t.data))
+    integration = t.string("integration", required=False, choices=INTEGRATIONS, default="sampled")
+    return SitlSpec(wind, force, start_s, gust, noise, seed, ideal, ground, tuple(t.data), integration)
