@@ -35,7 +35,8 @@ def build_parser() -> argparse.ArgumentParser:
         description="Fly a controller on the thesis quadrotor in-process. Thesis defaults: start "
                     "hovering at the origin, ideal actuators, no ground, RK4 at 1 kHz, step waypoint. "
                     "With --mission FILE the scenario comes from a mission file (mavquad/mission.py); "
-                    "--waypoint, --duration, --wind, --control-rate, --limits, --motor-lag and --ground, "
+                    "--waypoint, --duration, --wind, --control-rate, --limits, --motor-lag, --ground and "
+                    "--integration, "
                     "when given, override the mission's values.")
     sim.add_argument("--mission", type=Path, default=None, metavar="FILE",
                      help="mission file (TOML): vehicle, controller and gains, start, waypoints, SITL settings; "
@@ -55,6 +56,11 @@ def build_parser() -> argparse.ArgumentParser:
     sim.add_argument("--motor-lag", type=_finite, default=None, metavar="TAU_S",
                      help="motor time constant [s] (needs --limits); default 0 = ideal")
     sim.add_argument("--ground", action="store_true", help="add a ground plane at z = 0")
+    sim.add_argument("--integration", choices=("sampled", "continuous"), default=None,
+                     help="sampled (default; a mission: its sitl.integration): the controller at its rate, its "
+                          "output held, its states stepped by Euler, as a flight computer. continuous: the "
+                          "controller at every RK4 stage, its states integrated with the plant, as the thesis "
+                          "simulated it (ideal or saturating motors without lag, no ground)")
     sim.add_argument("--settle-time", type=_finite, default=10.0, metavar="S",
                      help="metrics window starts here [s] (default 10, as the thesis spec)")
     sim.add_argument("--out", type=Path, default=None, metavar="DIR",
@@ -419,9 +425,13 @@ def _sim_setup(args: argparse.Namespace):
         wind_name, wind_kw = "none", {}
     wind = None if wind_name == "none" else make_wind(wind_name, params, **wind_kw)
 
+    integration = args.integration or (mission.sitl.integration if mission else "sampled")
+    if integration == "continuous" and args.control_rate is not None:
+        raise ValueError("--control-rate has no meaning with --integration continuous (the controller is "
+                         "evaluated at every RK4 stage)")
     scenario = Scenario(waypoints=waypoints, duration_s=duration, params=params, dt_s=args.dt,
                         control_period_steps=control_period, saturate=saturate, ground=ground, wind=wind,
-                        initial_state=rest_state(params) if on_ground else None)
+                        initial_state=rest_state(params) if on_ground else None, integration=integration)
     thrust_max = params.thrust_max_N if saturate else None
     if mission is not None:
         name = mission.controller.name
@@ -434,7 +444,7 @@ def _sim_setup(args: argparse.Namespace):
 
 
 _DIRECT_ONLY_SIM_OPTIONS = ("controller", "waypoint", "duration", "wind", "control_rate", "limits", "motor_lag",
-                            "ground")
+                            "ground", "integration")
 
 
 def _sim_through_autopilot(args: argparse.Namespace) -> int:
@@ -514,6 +524,7 @@ def cmd_sim(args: argparse.Namespace) -> int:
     metrics["wind"] = wind_name
     metrics["waypoint_m"] = final_wp
     metrics["dt_s"] = args.dt
+    metrics["integration"] = scenario.integration
     if mission is not None:
         metrics["mission"] = mission.name
         metrics["mission_file"] = mission.source
@@ -550,10 +561,10 @@ def _add_study_parser(sub) -> None:
     studies = study.add_subparsers(dest="study", required=True, metavar="STUDY")
     basin = studies.add_parser(
         "basin", help="basin of attraction: random initial coefficient sets, with and without adaptation",
-        description="Draw N initial coefficient sets (Cx, Cy) (|C_i| log-uniform on [0.25, 4]; C1 and C2 each "
-                    "with the wrong sign with probability 0.25), fly each with the design's adaptation and "
-                    "with it frozen at 0 (the fixed PD of the initial set) on the batch simulator, and report "
-                    "the fractions that converge, oscillate or diverge (docs/design2_3.md).")
+        description="Draw N initial coefficient sets (Cx, Cy) from --distribution, fly each with the design's "
+                    "adaptation and with it frozen at 0 (the fixed PD of the initial set) on the batch simulator, "
+                    "and report, per class of initial set (initially Hurwitz, correct signs but not Hurwitz, "
+                    "wrong signs) and in total, how many converge, oscillate or diverge (docs/design2_3.md).")
     basin.add_argument("--design", type=int, required=True, metavar="2|3", help="Design II or Design III")
     basin.add_argument("--samples", type=int, required=True, metavar="N", help="number of coefficient sets")
     basin.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
@@ -561,6 +572,13 @@ def _add_study_parser(sub) -> None:
                        help="flight time [s] (default: the thesis's, 60)")
     basin.add_argument("--settle-window", type=_positive, default=10.0, metavar="S",
                        help="converged = within 2 cm over the last S seconds (default 10)")
+    basin.add_argument("--distribution", choices=("thesis", "wide"), default="thesis",
+                       help="thesis (default): sets like the thesis's own (|C_i| in 0.3..3, 1 in 6 with wrong signs, "
+                            "gamma drawn around spec §10); wide: |C_i| in 0.25..4, C1 and C2 each wrong with "
+                            "probability 0.25, gamma fixed (docs/design2_3.md)")
+    basin.add_argument("--integration", choices=("both", "continuous", "sampled"), default="both",
+                       help="both (default): continuous (the controller at every RK4 stage, as the thesis simulated "
+                            "it) and sampled (every 1 ms, zero-order hold); or one of them")
     basin.add_argument("--out", type=Path, default=None, metavar="DIR", help="write basin.json and basin.png here")
     basin.add_argument("--json", action="store_true", help="print the result as one JSON object")
     basin.set_defaults(func=cmd_study)
@@ -576,7 +594,8 @@ def cmd_study(args: argparse.Namespace) -> int:
     if args.samples <= 0:
         raise ValueError(f"--samples must be >= 1, got {args.samples}")
     result = basin_study(args.design, args.samples, seed=args.seed, duration_s=args.duration,
-                         settle_window_s=args.settle_window)
+                         settle_window_s=args.settle_window, distribution=args.distribution,
+                         integration=args.integration)
     if args.out is not None:
         write_outputs(result, args.out)
     if args.json:

@@ -29,6 +29,12 @@ from sitl.physics import NO_EXTERNAL, STATE_SIZE, External, Physics, hover_state
 
 #: Divergence criteria (issue #2): tilt beyond 90°, a non-finite state, or an error over 100 m.
 DIVERGENCE_ERROR_M = 100.0
+#: How the controller and the plant are integrated together (``Scenario.integration``):
+#: "sampled" (the controller at its own rate, its output held over the physics steps, its
+#: states advanced by explicit Euler between calls: a flight computer) or "continuous" (the
+#: controller evaluated at every RK4 stage, its states integrated with the plant: the thesis's
+#: simulation, spec §2.9; sitl/continuous.py).
+INTEGRATIONS = ("sampled", "continuous")
 
 
 class ExitStatus(str, Enum):
@@ -59,6 +65,7 @@ class Scenario:
     wind: Optional[object] = None  # a sitl.wind model: external(t, state) -> External
     initial_state: Optional[tuple] = None  # default: hovering at the origin
     record_every: int = 1
+    integration: str = "sampled"  # INTEGRATIONS; "continuous" ignores control_period_steps
 
     def __post_init__(self) -> None:
         if not (math.isfinite(self.duration_s) and self.duration_s > 0):
@@ -76,6 +83,8 @@ class Scenario:
                 raise ValueError(f"waypoint position must be 3 finite numbers, got {w.position_m!r}")
         if int(self.control_period_steps) < 1 or int(self.record_every) < 1:
             raise ValueError("control_period_steps and record_every must be >= 1")
+        if self.integration not in INTEGRATIONS:
+            raise ValueError(f"integration must be one of {', '.join(INTEGRATIONS)}, got {self.integration!r}")
 
     def physics(self) -> Physics:
         return Physics(self.params, self.dt_s, saturate=self.saturate, ground=self.ground)
@@ -146,8 +155,26 @@ def _reference_schedule(scenario: Scenario):
     return out
 
 
+def _divergence(s, rx, ry, rz, t_end: float, lim2: float) -> str:
+    """The divergence reason of state ``s`` at time ``t_end`` ("" while sound)."""
+    ex, ey, ez = s[0] - rx, s[1] - ry, s[2] - rz
+    # NaN fails every comparison, so "not (e2 < lim2)" also catches it;
+    # qx^2 + qy^2 > 1/2 is R_BW[2][2] < 0, i.e. a tilt beyond 90°.
+    if ex * ex + ey * ey + ez * ez < lim2 and not s[7] * s[7] + s[8] * s[8] > 0.5:
+        return ""
+    if not all(math.isfinite(v) for v in s):
+        return f"non-finite state at t = {t_end:.3f} s"
+    if s[7] * s[7] + s[8] * s[8] > 0.5:
+        return f"tilt beyond 90 deg at t = {t_end:.3f} s"
+    return f"position error beyond {DIVERGENCE_ERROR_M:.0f} m at t = {t_end:.3f} s"
+
+
 def fly(controller, scenario: Scenario = Scenario()) -> Result:
-    """Fly one vehicle for ``scenario.duration_s``; stops early (DIVERGED) on divergence."""
+    """Fly one vehicle for ``scenario.duration_s``; stops early (DIVERGED) on divergence.
+
+    ``scenario.integration``: "sampled" (default) or "continuous" (sitl/continuous.py)."""
+    if scenario.integration == "continuous":
+        return _fly_continuous(controller, scenario)
     physics = scenario.physics()
     params = scenario.params
     dt = scenario.dt_s
@@ -218,17 +245,19 @@ def fly(controller, scenario: Scenario = Scenario()) -> Result:
             # qx^2 + qy^2 > 1/2 is R_BW[2][2] < 0, i.e. a tilt beyond 90°.
             if not (ex * ex + ey * ey + ez * ez < lim2) or s[7] * s[7] + s[8] * s[8] > 0.5:
                 status = ExitStatus.DIVERGED
-                if not all(math.isfinite(v) for v in s):
-                    reason = f"non-finite state at t = {t + dt:.3f} s"
-                elif s[7] * s[7] + s[8] * s[8] > 0.5:
-                    reason = f"tilt beyond 90 deg at t = {t + dt:.3f} s"
-                else:
-                    reason = f"position error beyond {DIVERGENCE_ERROR_M:.0f} m at t = {t + dt:.3f} s"
+                reason = _divergence(s, rx, ry, rz, t + dt, lim2)
                 n_done = k + 1
                 break
     finally:
         if gc_was_enabled:
             gc.enable()
+    return _result(controller, scenario, states, exts, refs, s, ext, ref, n_done, status, reason)
+
+
+def _result(controller, scenario, states, exts, refs, s, ext, ref, n_done, status, reason) -> Result:
+    """The record (and Result) of a single-vehicle run from its sampled lists."""
+    params, dt, wind = scenario.params, scenario.dt_s, scenario.wind
+    rec_every, ctrl_every = int(scenario.record_every), int(scenario.control_period_steps)
     off_grid = n_done % rec_every != 0
     if off_grid:
         # The last state (final or diverged) is always in the record, even off the grid.
@@ -251,10 +280,67 @@ def fly(controller, scenario: Scenario = Scenario()) -> Result:
     record.meta.update({
         "controller": getattr(controller, "name", type(controller).__name__),
         "wind": getattr(wind, "name", "none") if wind is not None else "none",
-        "dt_s": dt, "control_period_s": dt * ctrl_every, "saturate": scenario.saturate,
+        "dt_s": dt, "control_period_s": dt * ctrl_every if scenario.integration == "sampled" else 0.0,
+        "integration": scenario.integration, "saturate": scenario.saturate,
         "ground": scenario.ground, "status": status.value, "reason": reason,
     })
     return Result(record, status, reason, tuple(s))
+
+
+def _fly_continuous(controller, scenario: Scenario) -> Result:
+    """``fly`` with the controller evaluated at every RK4 stage (sitl/continuous.py)."""
+    from sitl.continuous import ClosedLoop, check_continuous
+
+    check_continuous(controller, scenario)
+    params, dt = scenario.params, scenario.dt_s
+    n_steps = int(round(scenario.duration_s / dt))
+    s = [float(v) for v in (scenario.initial_state or hover_state(params))]
+    if len(s) != STATE_SIZE:
+        raise ValueError(f"initial_state must have {STATE_SIZE} values")
+    schedule = _reference_schedule(scenario)
+    rec_every = int(scenario.record_every)
+    needs_acc = needs_derivatives(controller)
+    if needs_acc and not hasattr(controller, "state_output"):
+        raise ValueError(f"controller {controller.name!r} reads the acceleration but has no state_output()")
+    loop = ClosedLoop(controller, params, scenario.wind, scenario.saturate, needs_acc)
+    controller.reset(state_for_controller(0.0, s, params if needs_acc else None), 0.0)
+    xc = tuple(controller.internal_state())
+    lim2 = DIVERGENCE_ERROR_M * DIVERGENCE_ERROR_M
+    next_switch = 1
+    ref = schedule[0][1]
+    while next_switch < len(schedule) and schedule[next_switch][0] <= 0:
+        ref = schedule[next_switch][1]
+        next_switch += 1
+    rx, ry, rz = ref.position_m
+    states, exts, refs = [s], [NO_EXTERNAL], [ref.position_m]
+    ext = NO_EXTERNAL
+    status, reason, n_done = ExitStatus.COMPLETED, "", n_steps
+    gc_was_enabled = gc.isenabled()
+    gc.disable()
+    try:
+        with np.errstate(all="ignore"):
+            for k in range(n_steps):
+                t = k * dt
+                s13, xc, forces, ext = loop.step(t, dt, s[:13], xc, ref)
+                # The record's motor forces: those applied at the step's start (as the sampled
+                # runner records the forces held over the step).
+                s = list(s13) + list(forces)
+                while next_switch < len(schedule) and k + 1 >= schedule[next_switch][0]:
+                    ref = schedule[next_switch][1]
+                    rx, ry, rz = ref.position_m
+                    next_switch += 1
+                if (k + 1) % rec_every == 0:
+                    states.append(s)
+                    exts.append(ext)
+                    refs.append(ref.position_m)
+                reason = _divergence(s, rx, ry, rz, t + dt, lim2)
+                if reason:
+                    status, n_done = ExitStatus.DIVERGED, k + 1
+                    break
+    finally:
+        if gc_was_enabled:
+            gc.enable()
+    return _result(controller, scenario, states, exts, refs, s, ext, ref, n_done, status, reason)
 
 
 def make_record(params: QuadrotorParams, t_s, states, exts, refs) -> FlightRecord:
@@ -290,6 +376,7 @@ def fly_batch(controller, waypoints_m: np.ndarray, scenario: Scenario = Scenario
     The controller must be built for the batch (its arithmetic on arrays of shape (N,));
     the physics is the same code as ``fly``. A vehicle that diverges is frozen where it
     diverged (its state stops changing) and reported; the others fly on.
+    ``scenario.integration``: "sampled" (default) or "continuous" (sitl/continuous.py).
     """
     wp = np.asarray(waypoints_m, dtype=float)
     if wp.ndim != 2 or wp.shape[1] != 3:
@@ -317,6 +404,8 @@ def fly_batch(controller, waypoints_m: np.ndarray, scenario: Scenario = Scenario
     E = np.zeros((len(External._fields), n))
     lim2 = DIVERGENCE_ERROR_M * DIVERGENCE_ERROR_M
     last_good = S.copy()
+    if scenario.integration == "continuous":
+        return _fly_batch_continuous(controller, scenario, S, ref, n_steps, acc_params is not None)
     with np.errstate(invalid="ignore", over="ignore", divide="ignore"):
         for k in range(n_steps):
             t = k * dt
@@ -346,7 +435,52 @@ def fly_batch(controller, waypoints_m: np.ndarray, scenario: Scenario = Scenario
     return BatchResult(s, diverged, diverged_at, err)
 
 
-def scenario_from_mission(mission, dt_s: float = 1e-3, saturate: Optional[bool] = None):
+def _fly_batch_continuous(controller, scenario: Scenario, S: np.ndarray, ref: Reference, n_steps: int,
+                          needs_acc: bool) -> BatchResult:
+    """``fly_batch`` with the controller evaluated at every RK4 stage (sitl/continuous.py); the
+    same divergence rule (checked every 10 steps; a diverged vehicle frozen where it was last
+    sound, its controller states too)."""
+    from sitl.continuous import ClosedLoop, check_continuous
+
+    check_continuous(controller, scenario)
+    n = S.shape[1]
+    dt = scenario.dt_s
+    rx, ry, rz = ref.position_m
+    loop = ClosedLoop(controller, scenario.params, scenario.wind, scenario.saturate, needs_acc)
+    s = [S[i].copy() for i in range(13)]
+    forces = [S[i].copy() for i in range(13, STATE_SIZE)]
+    xc = tuple(np.broadcast_to(np.asarray(v, dtype=float), (n,)).copy() for v in controller.internal_state())
+    diverged = np.zeros(n, dtype=bool)
+    diverged_at = np.full(n, np.nan)
+    lim2 = DIVERGENCE_ERROR_M * DIVERGENCE_ERROR_M
+    good_s, good_xc = [v.copy() for v in s], [v.copy() for v in xc]
+    with np.errstate(invalid="ignore", over="ignore", divide="ignore"):
+        for k in range(n_steps):
+            t = k * dt
+            s, xc, f, _ = loop.step(t, dt, s, xc, ref)
+            forces = list(f)
+            if k % 10 == 9 or k == n_steps - 1:
+                e2 = (s[0] - rx) ** 2 + (s[1] - ry) ** 2 + (s[2] - rz) ** 2
+                bad = ~(e2 < lim2) | (s[7] * s[7] + s[8] * s[8] > 0.5)
+                newly = bad & ~diverged
+                if newly.any():
+                    diverged_at[newly] = t + dt
+                    diverged |= newly
+                if diverged.any():
+                    s = [np.where(diverged, g, v) for g, v in zip(good_s, s)]
+                    xc = tuple(np.where(diverged, g, v) for g, v in zip(good_xc, xc))
+                    forces = [np.where(diverged, 0.0, v) for v in forces]
+                good_s = [np.where(diverged, g, v) for g, v in zip(good_s, s)]
+                good_xc = [np.where(diverged, g, v) for g, v in zip(good_xc, xc)]
+    controller.set_internal_state(xc)
+    final = tuple(np.asarray(v, dtype=float).copy() for v in list(s) + list(forces))
+    err = np.sqrt((final[0] - rx) ** 2 + (final[1] - ry) ** 2 + (final[2] - rz) ** 2)
+    err[diverged] = np.nan
+    return BatchResult(final, diverged, diverged_at, err)
+
+
+def scenario_from_mission(mission, dt_s: float = 1e-3, saturate: Optional[bool] = None,
+                          integration: Optional[str] = None):
     """``(Scenario, controller)`` of a :class:`mavquad.mission.Mission` for a direct run.
 
     The conversion ``mavquad sim --mission FILE`` makes when no option overrides the file:
@@ -354,7 +488,8 @@ def scenario_from_mission(mission, dt_s: float = 1e-3, saturate: Optional[bool] 
     (``rate_hz`` -> a whole number of physics steps), actuators and ground; start hovering
     at the origin (start modes "hover" and "takeoff", as the thesis) or at rest on the
     ground ("ground"). ``saturate`` overrides ``sitl.ideal_actuators`` when given; with
-    saturated motors the controller gets ``thrust_max_N`` (its anti-windup).
+    saturated motors the controller gets ``thrust_max_N`` (its anti-windup). ``integration``
+    overrides ``sitl.integration`` ("sampled" | "continuous") when given.
     """
     from sitl.physics import rest_state
     from sitl.wind import make_wind
@@ -370,6 +505,7 @@ def scenario_from_mission(mission, dt_s: float = 1e-3, saturate: Optional[bool] 
     scenario = Scenario(waypoints=waypoints, duration_s=mission.duration_s, params=params, dt_s=dt_s,
                         control_period_steps=control_period, saturate=saturate,
                         ground=on_ground or mission.sitl.ground, wind=wind,
-                        initial_state=rest_state(params) if on_ground else None)
+                        initial_state=rest_state(params) if on_ground else None,
+                        integration=integration or mission.sitl.integration)
     controller = mission.build_controller(params, params.thrust_max_N if saturate else None)
     return scenario, controller

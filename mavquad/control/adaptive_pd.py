@@ -229,12 +229,13 @@ class SlidingPDBase:
             return np.where(C4 >= 0.0, np.maximum(C4, m), np.minimum(C4, -m))
         return (C4 if C4 > m else m) if C4 >= 0.0 else (C4 if C4 < -m else -m)
 
-    def _step(self, t: float, state: State, ref: Reference):
-        """One sample: advance the adaptation to ``t``, then the surfaces (34)–(37), (45) and the
-        laws (42), (43), (49), (54) at the current C, then the adaptation rates at this sample."""
+    def _step(self, t: float, state: State, ref: Reference, advance: bool = True):
+        """One sample: advance the adaptation to ``t`` (``advance``; continuous time integrates
+        it outside instead), then the surfaces (34)–(37), (45) and the laws (42), (43), (49),
+        (54) at the current C, then the adaptation rates at this sample."""
         freeze = self.adaptation_freeze_s
         t_adapt_end = t if freeze is None or t < freeze else freeze
-        if t_adapt_end > self._t_prev:
+        if advance and t_adapt_end > self._t_prev:
             self._advance(t_adapt_end - self._t_prev)
             self._t_prev = t_adapt_end
         self.t_s = t
@@ -300,6 +301,13 @@ class SlidingPDBase:
     def update(self, t: float, state: State, reference: Reference) -> Wrench:
         """Direct mode: thrust U1 [N] and torques (U2, U3, U4) = (U_phi, U_theta, U_psi) [N m]."""
         U1, torque, _ = self._step(t, state, reference)
+        return Wrench(U1, torque)
+
+    # -- continuous time (sitl.continuous): the same law, the adaptive states integrated outside --
+    def evaluate(self, t: float, state: State, reference: Reference) -> Wrench:
+        """The law at the current coefficients, without advancing them (``update`` minus its
+        explicit-Euler step); ``internal_derivative`` then gives the adaptation's rates."""
+        U1, torque, _ = self._step(t, state, reference, advance=False)
         return Wrench(U1, torque)
 
     def position_loop(self, t: float, state: State, reference: Reference) -> AttitudeTarget:
@@ -473,6 +481,17 @@ class AdaptivePDController(SlidingPDBase):
 
     def _freeze(self) -> None:
         self._reset_adaptation(0.0 * self.Cx[0])
+
+    def internal_state(self) -> tuple:
+        """The adaptive coefficients (Cx1..4, Cy1..4)."""
+        return tuple(self.Cx) + tuple(self.Cy)
+
+    def set_internal_state(self, x) -> None:
+        self.Cx, self.Cy = list(x[0:4]), list(x[4:8])
+
+    def internal_derivative(self) -> tuple:
+        """(50)–(53), (55)–(58) at the last ``evaluate`` (0 once frozen)."""
+        return tuple(self.dCx) + tuple(self.dCy)
 
     def _rates(self, gammas, derivs, S, C4):
         """(50)–(53) / (55)–(58) at one sample, with (A5), (A6) and the optional projection."""

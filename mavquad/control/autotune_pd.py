@@ -85,6 +85,18 @@ class AutotunePDController(SlidingPDBase):
     def _freeze(self) -> None:
         self._reset_adaptation(0.0 * self.Cx[0])
 
+    def internal_state(self) -> tuple:
+        """The adaptive states: (Cx1..4, Cy1..4, dCx1..4, dCy1..4)."""
+        return tuple(self.Cx) + tuple(self.Cy) + tuple(self.dCx) + tuple(self.dCy)
+
+    def set_internal_state(self, x) -> None:
+        self.Cx, self.Cy, self.dCx, self.dCy = list(x[0:4]), list(x[4:8]), list(x[8:12]), list(x[12:16])
+
+    def internal_derivative(self) -> tuple:
+        """d/dt of ``internal_state()``: (dC/dt, the states themselves; (86)–(89), (91)–(94)) at
+        the last ``evaluate`` (all 0 once frozen)."""
+        return tuple(self.dCx) + tuple(self.dCy) + tuple(self.ddCx) + tuple(self.ddCy)
+
     def _adapt(self, ex, dex, ey, dey) -> None:
         Sx, Sy = self.Sx, self.Sy
         # (86)-(89) with C-11; (91)-(94) with C-11, C-12

@@ -172,7 +172,7 @@ class HOSMCController:
         return out
 
     # -- position part: (9)-(20) ---------------------------------------------------------
-    def _position(self, t: float, state: State, ref: Reference, xp):
+    def _position(self, t: float, state: State, ref: Reference, xp, integrate: bool = True):
         (lam_x, lam_y, lam_z), (kx1, ky1, kz1), (kx2, ky2, kz2), (kx3, ky3, kz3), (kx4, ky4, kz4), \
             (nsx, nsy, nsz), (ndx, ndy, ndz) = self._pos
         m, g = self.params.mass_kg, self.params.g_m_s2
@@ -186,7 +186,7 @@ class HOSMCController:
         # Integrate the position-part states with the derivatives of the previous call (Fig. 2).
         dt = t - self._t_prev_pos
         self._t_prev_pos = t
-        if dt > 0.0:
+        if integrate and dt > 0.0:
             self.T = self.T + dt * self.Tdot
             self.phi_des = self.phi_des + dt * self.phidot_des
             self.theta_des = self.theta_des + dt * self.thetadot_des
@@ -196,7 +196,7 @@ class HOSMCController:
             # limit and to a band around the achieved attitude (tracking anti-windup of the
             # cascade: the desired attitude cannot run away from a torque-limited vehicle).
             lead = self._lead_max
-            self.T = xp.clip(self.T, t_lo, t_hi)
+            self.T = self._clamped_T(xp)
             self._phi_lo, self._phi_hi = xp.clip(phi - lead, -tilt, tilt), xp.clip(phi + lead, -tilt, tilt)
             self._theta_lo, self._theta_hi = xp.clip(theta - lead, -tilt, tilt), xp.clip(theta + lead, -tilt, tilt)
             self.phi_des = xp.clip(self.phi_des, self._phi_lo, self._phi_hi)
@@ -263,7 +263,19 @@ class HOSMCController:
         """Largest |tau| per axis keeping every force (M3) in [0, F_max] at thrust T [ADD]."""
         return torque_bounds(self.params, T, tau_psi, self.gains.yaw_margin_fraction, xp)
 
-    def _attitude(self, t: float, state: State, T, phi_des, theta_des, psi_des, phidot_des, thetadot_des, xp):
+    def _clamped_T(self, xp):
+        """The integrated T within its range (anti-windup, saturating motors only)."""
+        t_lo, t_hi = self._t_bounds
+        return xp.clip(self.T, t_lo, t_hi)
+
+    def _clamped_tau(self, T, xp):
+        """((bounds), (tau_phi, tau_theta, tau_psi) within them) at thrust T (saturating motors only)."""
+        bf, bt, bp = self._torque_bounds(T, self.tau_psi, xp)
+        return (bf, bt, bp), (xp.clip(self.tau_phi, -bf, bf), xp.clip(self.tau_theta, -bt, bt),
+                              xp.clip(self.tau_psi, -bp, bp))
+
+    def _attitude(self, t: float, state: State, T, phi_des, theta_des, psi_des, phidot_des, thetadot_des, xp,
+                  integrate: bool = True):
         (lam_phi, lam_theta, lam_psi), (k1f, k1t, k1p), (k2f, k2t, k2p), (k3f, k3t, k3p), (k4f, k4t, k4p), \
             (nsf, nst, nsp), (ndf, ndt, ndp) = self._att
         p_ = self.params
@@ -274,15 +286,12 @@ class HOSMCController:
             raise ValueError("the HOSMC needs the measured angular acceleration (State.angular_acceleration_rad_s2)")
         dt = t - self._t_prev_att
         self._t_prev_att = t
-        if dt > 0.0:
+        if integrate and dt > 0.0:
             self.tau_phi = self.tau_phi + dt * self.taudot_phi
             self.tau_theta = self.tau_theta + dt * self.taudot_theta
             self.tau_psi = self.tau_psi + dt * self.taudot_psi
         if limits:
-            bf, bt, bp = self._torque_bounds(T, self.tau_psi, xp)
-            self.tau_psi = xp.clip(self.tau_psi, -bp, bp)
-            self.tau_phi = xp.clip(self.tau_phi, -bf, bf)
-            self.tau_theta = xp.clip(self.tau_theta, -bt, bt)
+            (bf, bt, bp), (self.tau_phi, self.tau_theta, self.tau_psi) = self._clamped_tau(T, xp)
         tau_phi, tau_theta, tau_psi = self.tau_phi, self.tau_theta, self.tau_psi
         pdot, qdot, rdot = alpha
         phi, theta, psi = state.euler_rad
@@ -328,6 +337,36 @@ class HOSMCController:
         xp = backend(state.position_m[0])
         T, phi_d, theta_d, psi_d, phidot_d, thetadot_d = self._position(t, state, reference, xp)
         return Wrench(T, self._attitude(t, state, T, phi_d, theta_d, psi_d, phidot_d, thetadot_d, xp))
+
+    # -- continuous time (sitl.continuous): the same laws, the states integrated outside ----
+    def internal_state(self) -> tuple:
+        """The integrator states of Fig. 2: (T, phi_des, theta_des, tau_phi, tau_theta, tau_psi)."""
+        return (self.T, self.phi_des, self.theta_des, self.tau_phi, self.tau_theta, self.tau_psi)
+
+    def set_internal_state(self, x) -> None:
+        self.T, self.phi_des, self.theta_des, self.tau_phi, self.tau_theta, self.tau_psi = x
+
+    def state_output(self) -> Wrench:
+        """The applied inputs, which are states (spec §4.6 step 1: no algebraic loop): what
+        ``evaluate`` will return at the current states, known before it runs, so that the
+        acceleration it reads can be computed from them."""
+        xp = backend(self.T)
+        if self.thrust_max_N is None:
+            return Wrench(self.T, (self.tau_phi, self.tau_theta, self.tau_psi))
+        T = self._clamped_T(xp)
+        return Wrench(T, self._clamped_tau(T, xp)[1])
+
+    def evaluate(self, t: float, state: State, reference: Reference) -> Wrench:
+        """The laws at the current states, without integrating them: ``update`` minus its
+        explicit-Euler step; ``internal_derivative`` then gives their rates (15)–(26)."""
+        xp = backend(state.position_m[0])
+        T, phi_d, theta_d, psi_d, phidot_d, thetadot_d = self._position(t, state, reference, xp, integrate=False)
+        return Wrench(T, self._attitude(t, state, T, phi_d, theta_d, psi_d, phidot_d, thetadot_d, xp,
+                                        integrate=False))
+
+    def internal_derivative(self) -> tuple:
+        """(Tdot, phidot_des, thetadot_des, taudot_phi, taudot_theta, taudot_psi) at the last ``evaluate``."""
+        return (self.Tdot, self.phidot_des, self.thetadot_des, self.taudot_phi, self.taudot_theta, self.taudot_psi)
 
     def position_loop(self, t: float, state: State, reference: Reference) -> AttitudeTarget:
         """Offboard ``attitude`` interface: T and the integrated desired attitude, with the

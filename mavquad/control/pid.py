@@ -96,7 +96,7 @@ class PIDController:
         return {"i_x": self._ix, "i_y": self._iy, "i_z": self._iz, "i_phi": self._iphi, "i_theta": self._itheta}
 
     # -- position part: (P1)-(P4) -------------------------------------------------------
-    def _position(self, t: float, state: State, ref: Reference, xp):
+    def _position(self, t: float, state: State, ref: Reference, xp, integrate: bool = True):
         (kpx, kpy, kpz), (kix, kiy, kiz), (kdx, kdy, kdz), (imx, imy, imz), tilt_max = self._pos_gains
         x, y, z = state.position_m
         vx, vy, vz = state.velocity_m_s
@@ -130,17 +130,23 @@ class PIDController:
             limited = limited | (capped != thrust)
             thrust = capped
         # Conditional integration (anti-windup): integrate only while no limit is active.
+        # d/dt of the integrators: the error, 0 while a limit is active, 0 at a clamp it
+        # pushes past (the one law both integration modes use).
+        zero = 0.0 * ex
+        rate = [xp.where(limited, zero, e) for e in (ex, ey, ez)]
+        self._dI = tuple(xp.where(((i >= lim) & (r > 0.0)) | ((i <= -lim) & (r < 0.0)), zero, r)
+                         for i, r, lim in zip((self._ix, self._iy, self._iz), rate, (imx, imy, imz)))
         dt = t - self._t_prev
-        if dt > 0.0:
-            keep = xp.where(limited, 0.0, dt)
-            self._ix = xp.clip(self._ix + keep * ex, -imx, imx)
-            self._iy = xp.clip(self._iy + keep * ey, -imy, imy)
-            self._iz = xp.clip(self._iz + keep * ez, -imz, imz)
+        if integrate and dt > 0.0:
+            # Sampled: explicit Euler over the time since the last call, with this call's error.
+            self._ix = xp.clip(self._ix + dt * rate[0], -imx, imx)
+            self._iy = xp.clip(self._iy + dt * rate[1], -imy, imy)
+            self._iz = xp.clip(self._iz + dt * rate[2], -imz, imz)
         self.limited = limited
         return thrust, phi_c, theta_c, psi_d
 
     # -- attitude part: (P5) ------------------------------------------------------------
-    def _attitude(self, t: float, state: State, phi_d, theta_d, psi_d, xp):
+    def _attitude(self, t: float, state: State, phi_d, theta_d, psi_d, xp, integrate: bool = True):
         kp_r, ki_r, kd_r, kp_p, ki_p, kd_p, kp_y, kd_y, ilim = self._att_gains
         phi, theta, psi = state.euler_rad
         # Euler rates from body rates, eq (6), for the derivative terms.
@@ -150,7 +156,12 @@ class PIDController:
         e_psi = xp.wrap_pi(psi_d - psi)
         dt = t - self._t_prev_att
         self._t_prev_att = t
-        if dt > 0.0 and ilim > 0.0:
+        zero = 0.0 * e_phi
+        self._dI_att = ((xp.where(((self._iphi >= ilim) & (e_phi > 0.0)) | ((self._iphi <= -ilim) & (e_phi < 0.0)),
+                                  zero, e_phi),
+                         xp.where(((self._itheta >= ilim) & (e_theta > 0.0)) | ((self._itheta <= -ilim) & (e_theta < 0.0)),
+                                  zero, e_theta)) if ilim > 0.0 else (zero, zero))
+        if integrate and dt > 0.0 and ilim > 0.0:
             self._iphi = xp.clip(self._iphi + dt * e_phi, -ilim, ilim)
             self._itheta = xp.clip(self._itheta + dt * e_theta, -ilim, ilim)
         # Gains are pre-multiplied by the inertia: U = I (Kp e + Ki integral - Kd rate).
@@ -166,6 +177,26 @@ class PIDController:
         thrust, phi_d, theta_d, psi_d = self._position(t, state, reference, xp)
         self._t_prev = t
         return Wrench(thrust, self._attitude(t, state, phi_d, theta_d, psi_d, xp))
+
+    # -- continuous time (sitl.continuous): the same laws, the integrators integrated outside --
+    def internal_state(self) -> tuple:
+        """The integrators (x, y, z position; roll, pitch attitude) [m s, rad s]."""
+        return (self._ix, self._iy, self._iz, self._iphi, self._itheta)
+
+    def set_internal_state(self, x) -> None:
+        self._ix, self._iy, self._iz, self._iphi, self._itheta = x
+
+    def evaluate(self, t: float, state: State, reference: Reference) -> Wrench:
+        """The law at the current integrator states, without integrating them: ``update``
+        minus its explicit-Euler step; ``internal_derivative`` then gives their rates."""
+        xp = backend(state.position_m[0])
+        thrust, phi_d, theta_d, psi_d = self._position(t, state, reference, xp, integrate=False)
+        self._t_prev = t
+        return Wrench(thrust, self._attitude(t, state, phi_d, theta_d, psi_d, xp, integrate=False))
+
+    def internal_derivative(self) -> tuple:
+        """d/dt of ``internal_state()`` at the last ``evaluate`` (conditional integration)."""
+        return self._dI + self._dI_att
 
     def position_loop(self, t: float, state: State, reference: Reference) -> AttitudeTarget:
         """Offboard ``attitude`` interface: the position part alone (P1)–(P4)."""

@@ -194,7 +194,7 @@ class SMCController:
         return thrust, phi_d, theta_d, psi_d
 
     # -- attitude part: (C4)-(C6), (C9) --------------------------------------------------
-    def _attitude(self, t: float, state: State, phi_r, theta_r, psi_r, thrust, xp):
+    def _attitude(self, t: float, state: State, phi_r, theta_r, psi_r, thrust, xp, integrate: bool = True):
         (l6, l5, l4), (k6, k5, k4), (n6, n5, n4) = self._lam_att, self._k_att, self._eta_att
         p_ = self.params
         # Desired-angle rates: first-order dirty derivative (time constant tau_ref_rate_s),
@@ -207,7 +207,10 @@ class SMCController:
         tau_f = self.gains.tau_ref_rate_s
         phidot_r = (phi_r - self._phi_f) / tau_f
         thetadot_r = (theta_r - self._theta_f) / tau_f
-        if dt > 0.0:
+        # The filter's state equation d(phi_f)/dt = (phi_r - phi_f) / tau_f is the rate itself.
+        self._dfilter = (phidot_r, thetadot_r)
+        if integrate and dt > 0.0:
+            # Sampled: the filter discretised exactly for a desired angle held over dt.
             a = 1.0 - math.exp(-dt / tau_f)
             self._phi_f = self._phi_f + a * (phi_r - self._phi_f)
             self._theta_f = self._theta_f + a * (theta_r - self._theta_f)
@@ -242,6 +245,25 @@ class SMCController:
         xp = backend(state.position_m[0])
         thrust, phi_d, theta_d, psi_d = self._position(state, reference, xp)
         return Wrench(thrust, self._attitude(t, state, phi_d, theta_d, psi_d, thrust, xp))
+
+    # -- continuous time (sitl.continuous): the same laws, the filter integrated outside -----
+    def internal_state(self) -> tuple:
+        """The dirty-derivative filter states (phi_f, theta_f) [rad]."""
+        return (self._phi_f, self._theta_f)
+
+    def set_internal_state(self, x) -> None:
+        self._phi_f, self._theta_f = x
+
+    def evaluate(self, t: float, state: State, reference: Reference) -> Wrench:
+        """The law at the current filter states, without advancing them (``update`` minus its
+        exact filter step); the first call starts the filter at the desired angles."""
+        xp = backend(state.position_m[0])
+        thrust, phi_d, theta_d, psi_d = self._position(state, reference, xp)
+        return Wrench(thrust, self._attitude(t, state, phi_d, theta_d, psi_d, thrust, xp, integrate=False))
+
+    def internal_derivative(self) -> tuple:
+        """d/dt of ``internal_state()`` at the last ``evaluate``: the desired-angle rates."""
+        return self._dfilter
 
     def position_loop(self, t: float, state: State, reference: Reference) -> AttitudeTarget:
         """Offboard ``attitude`` interface: the position part alone, (C1)–(C3) and (C10)."""
