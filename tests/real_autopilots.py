@@ -918,7 +918,8 @@ def cmd_watch(args) -> int:
 
 
 def cmd_land(args) -> int:
-    """Land (PX4: NAV_LAND; ArduCopter: mode LAND) and wait for the disarm. Exit 0 once disarmed."""
+    """Land (PX4: NAV_LAND; ArduCopter: mode LAND) and wait for the disarm, leaving PX4 out of
+    OFFBOARD (Hold). Exit 0 once disarmed."""
     mavutil, m, hb = _connect(args.url, 10.0)
     M = mavutil.mavlink
     ardupilot = hb.autopilot == M.MAV_AUTOPILOT_ARDUPILOTMEGA
@@ -941,6 +942,13 @@ def cmd_land(args) -> int:
         if msg.get_type() == "HEARTBEAT" and (msg.get_srcSystem(), msg.get_srcComponent()) == (m.target_system, 1):
             last = msg
             if not msg.base_mode & MAV_MODE_FLAG_SAFETY_ARMED:
+                if not ardupilot and px4_main_mode(msg.custom_mode) == PX4_MAIN_MODE_OFFBOARD:
+                    # PX4 returns to the last mode a user chose once it disarms after a landing:
+                    # after an offboard session that is OFFBOARD, which refuses the next arming
+                    # without setpoints. Leave it in Hold, as a pilot would.
+                    m.mav.command_long_send(m.target_system, 1, M.MAV_CMD_DO_SET_MODE, 0,
+                                            M.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, 4, 3, 0, 0, 0, 0)
+                    continue
                 print(json.dumps({"disarmed": True, "custom_mode": msg.custom_mode}), flush=True)
                 return 0
         elif msg.get_type() != "HEARTBEAT":

@@ -207,6 +207,8 @@ def test_offboard_loss_px4_failsafe_after_bridge_killed(px4, tmp_path):
     assert last_off - t_kill <= loss_t + 0.5, figures
     landed = px4.run([sys.executable, ra.__file__, "land", px4.url, "--timeout", "90"], 120)
     assert landed.returncode == 0, f"PX4 did not land and disarm after the failsafe: {landed.stdout[-2000:]}"
+    final = json.loads(landed.stdout.strip().splitlines()[-1])
+    assert ra.px4_main_mode(final["custom_mode"]) != ra.PX4_MAIN_MODE_OFFBOARD, final
 
 
 def test_link_lost_mid_flight_bridge_stops_at_once(px4, tmp_path):
@@ -221,8 +223,8 @@ def test_link_lost_mid_flight_bridge_stops_at_once(px4, tmp_path):
         bridge = px4.popen(ra.fly_argv(px4, mission, out), cwd=REPO_ROOT, stdout=subprocess.DEVNULL, stderr=stderr)
         try:
             on = watch.wait_for(lambda d: d["msg"] == "HEARTBEAT" and d["src"] == [1, 1]
-                                and ra.px4_main_mode(d["custom_mode"]) == ra.PX4_MAIN_MODE_OFFBOARD, 200,
-                                "OFFBOARD heartbeat")
+                                and ra.px4_main_mode(d["custom_mode"]) == ra.PX4_MAIN_MODE_OFFBOARD
+                                and d["base_mode"] & ra.MAV_MODE_FLAG_SAFETY_ARMED, 200, "armed OFFBOARD heartbeat")
             time.sleep(max(0.0, on["t"] + 2.0 - time.monotonic()))
         finally:
             watch.stop()
