@@ -89,10 +89,12 @@ def test_pid_flies_the_sitl_over_mavlink(sitl):
         assert t.autopilot == 12 and t.system_id == 1 + INSTANCE
         link.wait_for(lambda: t.has_state and t.home is not None, 5, "state and home")
         assert link.command(31999) == M.MAV_RESULT_UNSUPPORTED
-        with pytest.raises(LinkError, match="TEMPORARILY_REJECTED"):
-            px4.set_mode(link, "OFFBOARD")  # no setpoints yet
+        # as a real PX4: arming only once ready (HEARTBEAT system_status STANDBY, after the SITL's 5 s)
+        link.wait_for(lambda: t.system_status == M.MAV_STATE_STANDBY, 15, "readiness (STANDBY)")
         px4.arm(link)
         px4.takeoff(link, 2.5)
+        with pytest.raises(LinkError, match="TEMPORARILY_REJECTED"):
+            px4.set_mode(link, "OFFBOARD")  # armed, no setpoints yet (disarmed PX4 would accept it)
 
         start = t.state(0.0)
         origin = start.position_m
