@@ -705,3 +705,50 @@ def test_example_script_pymavlink_offboard(sitl_process):
     assert summary["final_error_m"] < 0.3
     assert 20 <= summary["setpoint_rate_hz"] <= 50
     assert sitl.alive
+
+
+# =================================================================================================
+# The local frame and the boot options (instance 8)
+# =================================================================================================
+
+LOCAL = 8
+
+
+def test_home_in_the_local_frame_is_what_every_message_says(sitl_server, mav_client):
+    """SitlConfig.home_local_ned_m (--home-local-ned): LOCAL_POSITION_NED / ODOMETRY read home's
+    local position on the ground, HOME_POSITION says it, GLOBAL_POSITION_INT is at home with
+    relative_alt 0, GPS_GLOBAL_ORIGIN is the local origin (home moved by minus that)."""
+    from mavquad.frames import ned_from_geodetic
+
+    srv = sitl_server(LOCAL, ready_delay_s=0.0, home_local_ned_m=(1.0, -2.0, 0.5))
+    c = mav_client(f"udpin:127.0.0.1:{14540 + LOCAL}", target_system=1 + LOCAL)
+    c.wait_heartbeat(timeout=5)
+    home = c.wait("HOME_POSITION", timeout=3)
+    assert (home.x, home.y, home.z) == (1.0, -2.0, 0.5)
+    lpos = c.wait("LOCAL_POSITION_NED", timeout=1)
+    assert (lpos.x, lpos.y, lpos.z) == pytest.approx((1.0, -2.0, 0.5), abs=1e-6)
+    odo = c.wait("ODOMETRY", timeout=1)
+    assert (odo.x, odo.y, odo.z, odo.frame_id, odo.child_frame_id) == pytest.approx((1.0, -2.0, 0.5, 1, 1), abs=1e-6)
+    g = c.wait("GLOBAL_POSITION_INT", timeout=1)
+    assert (g.lat, g.lon, g.alt, g.relative_alt) == (home.latitude, home.longitude, home.altitude, 0)
+    assert c.command_result(M.MAV_CMD_REQUEST_MESSAGE, M.MAVLINK_MSG_ID_GPS_GLOBAL_ORIGIN) == ACCEPTED
+    origin = c.last.get("GPS_GLOBAL_ORIGIN") or c.wait("GPS_GLOBAL_ORIGIN", timeout=1)
+    n, e = ned_from_geodetic(home.latitude * 1e-7, home.longitude * 1e-7, origin.latitude * 1e-7,
+                             origin.longitude * 1e-7)
+    assert (n, e) == pytest.approx((1.0, -2.0), abs=0.02)  # home lies at (1, -2) from the origin
+    assert origin.altitude == home.altitude + 500  # 0.5 m above home (z down)
+    # take-off: MIS_TAKEOFF_ALT above home, whatever the frame
+    takeoff(c, 2.5)
+    m = c.wait("LOCAL_POSITION_NED", timeout=1)
+    assert m.z == pytest.approx(0.5 - 2.5, abs=0.3)
+    assert c.wait("GLOBAL_POSITION_INT", timeout=1).relative_alt == pytest.approx(2500, abs=300)
+    assert srv.stats["unhandled"] == 0
+
+
+def test_boot_options_are_checked():
+    for args, why in ((["--ready-delay", "700"], "readiness delay must be in [0, 600] s"),
+                      (["--home-local-ned", "0", "0", "2000"], "home in the local frame"),
+                      (["--home-local-ned", "0", "0", "nan"], "must be finite")):
+        p = subprocess.run([sys.executable, "-m", "sitl", "--instance", str(LOCAL), *args], capture_output=True,
+                           text=True, timeout=60, cwd=REPO_ROOT)
+        assert p.returncode == 2 and why in p.stderr and "Traceback" not in p.stderr, (args, p.stderr)
