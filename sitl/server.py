@@ -321,10 +321,6 @@ class SitlServer:
         self.vehicle = vehicle
         self.config = config or SitlConfig()
         vehicle.boot(self.config.home_local_ned_m, self.config.ready_delay_s)
-        # A thesis scenario's t = 0 is where its controller takes over: for a client, when the 1 Hz
-        # heartbeat first shows OFFBOARD (the bridge starts its mission clock there), not the
-        # instant the autopilot switched, up to a second earlier
-        vehicle.wind_clock_at_heartbeat = vehicle.wind_from_offboard
         self.autopilot = vehicle.autopilot
         self.links: list[Link] = []
         self._listeners: list[tuple[LinkConfig, socket.socket]] = []
@@ -946,9 +942,6 @@ class SitlServer:
     def _send_heartbeat_all(self) -> None:
         for link in self.links:
             self._send_heartbeat(link)
-        v = self.vehicle
-        if v.wind_clock_at_heartbeat and self.autopilot.nav_state is _NAV_OFFBOARD:
-            v.start_wind_clock()
 
     def _emit_due(self, t: float, marker_link: Optional[Link] = None) -> None:
         """Send everything due at simulation time ``t``: autopilot output, heartbeat, streams."""

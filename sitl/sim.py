@@ -100,16 +100,13 @@ class SitlVehicle:
                  ready_delay_s: float = DEFAULT_READY_DELAY_S) -> None:
         """``wind_from_offboard``: no wind until the autopilot first enters OFFBOARD, then the
         wind's clock starts there (a thesis scenario's t = 0 is where its controller takes over;
-        ``mavquad fly`` sets it). Otherwise the wind's clock is the simulation's. A server sets
-        :attr:`wind_clock_at_heartbeat`: the clock then starts at the first HEARTBEAT that shows
-        OFFBOARD (:meth:`start_wind_clock`), where a client learns that its controller flies.
+        ``mavquad fly`` sets it). Otherwise the wind's clock is the simulation's.
 
         ``home_local_ned``: where home (the vehicle's start on the ground) lies in the local NED
         frame the autopilot and MAVLink use [m]; ``ready_delay_s``: vehicle time from boot until
         arming is accepted (see :meth:`boot`)."""
         self.vehicle = vehicle
         self.wind_from_offboard = bool(wind_from_offboard)
-        self.wind_clock_at_heartbeat = False
         self.params = params if params is not None else default_store()
         self.wind = wind if wind is not None else NoWind()
         self.noise = noise
@@ -216,14 +213,8 @@ class SitlVehicle:
             if steps % k == 0:
                 est = self.estimate = self._estimate()
                 self._motor_cmd = self.autopilot.update(steps * dt, est)
-                if self._wind_origin_steps is None and self.autopilot.nav_state is NavState.OFFBOARD \
-                        and not self.wind_clock_at_heartbeat:
+                if self._wind_origin_steps is None and self.autopilot.nav_state is NavState.OFFBOARD:
                     self._wind_origin_steps = steps
-
-    def start_wind_clock(self) -> None:
-        """The wind's t = 0 is now (``wind_from_offboard``), unless it already started."""
-        if self._wind_origin_steps is None:
-            self._wind_origin_steps = self.steps
 
     @property
     def _accel_world(self) -> tuple:
