@@ -6,22 +6,20 @@ and without setpoints, offboard loss, LAND; a type-18 client on the GCS port cou
 STATUSTEXTs it gets. The transcript of the emulator (a ``mavquad sitl`` process, realtime) is
 checked on its own (``test_emulator_session_*``, no real autopilot needed) and compared with the
 real PX4's (``test_emulator_matches_real_px4``, skipped with the reason where the archive or
-``unshare`` is missing). Every difference is either fixed in the emulator or listed in
-:data:`KNOWN` with the figures measured, as in docs/sitl_vs_px4.md.
+``unshare`` is missing). Every difference is either fixed in the emulator or known — the streams
+in :data:`KNOWN_NOT_EMULATED`, and what :func:`compare` allows for (readiness 5 s instead of ~36 s,
+the origin's height that differs per real boot, PX4's "Preflight Fail" reports on some boots only)
+— with the figures measured in docs/sitl_vs_px4.md.
 
-Real-time cost: PX4 boots in ~37 s (the readiness part of the session), the rest ~45 s; the
-emulator's session ~50 s (its readiness delay is 5 s).
+Real-time cost: the real PX4's session ~85 s (36 s of it the boot), the emulator's ~45 s; the
+module ~135 s.
 """
 
 from __future__ import annotations
 
 import json
-import os
-import shutil
-import signal
 import subprocess
 import sys
-import tempfile
 import time
 from pathlib import Path
 
@@ -51,7 +49,6 @@ NOT_STREAMS = {"COMMAND_ACK", "COMMAND_LONG", "PARAM_VALUE", "STATUSTEXT", "AUTO
 RATE_TOLERANCE = 0.20
 
 
-PX4_ARCHIVE = "px4-v1.15.2-sitl.tar.xz"
 #: The failing checks real PX4 v1.15.2 SIH reported before ready (to a GCS link), on some boots.
 PREFLIGHT_TEXTS = ("Preflight Fail: vertical velocity unstable", "Preflight Fail: horizontal velocity unstable")
 
@@ -141,83 +138,10 @@ def emulator_transcript(tmp_path_factory):
 
 # ------------------------------------------------------------------------------ the real PX4 side
 
-try:  # the shared real-autopilot fixtures (tests/real_autopilots.py, registered in conftest.py)
-    import real_autopilots  # noqa: F401
-    HAVE_SHARED_FIXTURES = True
-except ImportError:
-    HAVE_SHARED_FIXTURES = False
-
-
-class _OwnPx4:
-    """A minimal stand-in for the shared ``px4_fresh`` fixture (same contract: ``.url``, ``.gcs_url``,
-    ``.run(argv, timeout_s)`` inside the autopilot's private network namespace, ``.log()``,
-    ``.stop()``), used while tests/real_autopilots.py is not there."""
-
-    url = "udpin:0.0.0.0:14540"
-    gcs_url = "udpin:0.0.0.0:14550"
-
-    def __init__(self, archive: Path, workdir: Path) -> None:
-        self.workdir = workdir
-        subprocess.run(["tar", "xJf", str(archive), "-C", str(workdir)], check=True, timeout=120)
-        self.rootfs = workdir / "rootfs"
-        self.rootfs.mkdir()
-        dist = workdir / "px4-v1.15.2-sitl"
-        # the namespace: a holder process in a fresh `unshare -n` with loopback up
-        self.holder = subprocess.Popen(["unshare", "-n", "sh", "-c", "ip link set lo up && exec sleep 100000"],
-                                       stdin=subprocess.DEVNULL, start_new_session=True)
-        time.sleep(0.3)
-        if self.holder.poll() is not None:
-            raise RuntimeError(f"unshare -n failed ({self.holder.returncode})")
-        self._log = open(self.rootfs / "px4.log", "w")
-        env = dict(os.environ, PX4_SIM_MODEL="sihsim_quadx", PX4_SIMULATOR="sihsim")
-        self.proc = subprocess.Popen(self._enter([str(dist / "bin" / "px4"), "-d", str(dist / "etc")]),
-                                     cwd=self.rootfs, env=env, stdin=subprocess.DEVNULL, stdout=self._log,
-                                     stderr=subprocess.STDOUT, start_new_session=True)
-
-    def _enter(self, argv) -> list:
-        return ["nsenter", "-t", str(self.holder.pid), "-n", *argv]
-
-    def run(self, argv, timeout_s: float, **kw) -> subprocess.CompletedProcess:
-        return subprocess.run(self._enter(argv), capture_output=True, text=True, timeout=timeout_s, **kw)
-
-    def log(self) -> str:
-        self._log.flush()
-        return (self.rootfs / "px4.log").read_text(errors="replace")
-
-    def stop(self) -> None:
-        for p in (self.proc, self.holder):
-            if p.poll() is None:
-                os.killpg(p.pid, signal.SIGKILL)
-                p.wait(10)
-        self._log.close()
-
-
-def _own_unavailable_reason() -> str | None:
-    archive = Path(os.environ.get("MAVQUAD_AUTOPILOTS", REPO_ROOT.parent / "shared" / "autopilots")) / PX4_ARCHIVE
-    if not archive.exists():
-        return f"real PX4 archive not found: {archive} (set MAVQUAD_AUTOPILOTS)"
-    for tool in ("unshare", "nsenter", "ip", "tar"):
-        if shutil.which(tool) is None:
-            return f"{tool} not found: the real PX4 runs in a private network namespace"
-    p = subprocess.run(["unshare", "-n", "true"], capture_output=True, text=True)
-    if p.returncode != 0:
-        return f"no permission for a private network namespace (unshare -n: {p.stderr.strip()})"
-    return None
-
-
-if not HAVE_SHARED_FIXTURES:
-    @pytest.fixture
-    def px4_fresh(tmp_path):
-        why = _own_unavailable_reason()
-        if why:
-            pytest.skip(why)
-        archive = Path(os.environ.get("MAVQUAD_AUTOPILOTS", REPO_ROOT.parent / "shared" / "autopilots")) / PX4_ARCHIVE
-        workdir = Path(tempfile.mkdtemp(prefix="px4-", dir=tmp_path))
-        ap = _OwnPx4(archive, workdir)
-        try:
-            yield ap
-        finally:
-            ap.stop()
+# The real PX4: the shared fixture ``px4_fresh`` (tests/real_autopilots.py, registered in
+# tests/conftest.py): a fresh boot, not waited for readiness (the session measures it), ``.run``
+# runs the session inside its private network namespace; skipped with the reason where the
+# archive or ``unshare`` is missing.
 
 
 # ------------------------------------------------------------------------- the emulator on its own
