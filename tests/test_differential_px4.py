@@ -18,6 +18,9 @@ module ~135 s.
 from __future__ import annotations
 
 import json
+import os
+import shutil
+import signal
 import subprocess
 import sys
 import time
@@ -31,7 +34,8 @@ REPO_ROOT = Path(__file__).resolve().parents[1]
 SESSION = Path(px4_session.__file__).resolve()
 SESSION_TIMEOUT_S = 240.0
 
-#: The emulator runs as PX4 instance 23 on the host (system id forced to 1, as a real PX4).
+#: Without a private network namespace the emulator runs as PX4 instance 23 on the host (system id
+#: forced to 1, as a real PX4).
 EMULATOR_INSTANCE = 23
 EMULATOR_GCS_PORT = 24573  # the GCS link's remote (PX4: 14550), off the ports other tests use
 
@@ -103,21 +107,44 @@ def mavquad_sitl_argv() -> list:
     return [str(exe), "sitl"] if exe.exists() else [sys.executable, "-m", "sitl"]
 
 
+def _private_namespace():
+    """A holder process in a fresh ``unshare -n`` (loopback up), or None where that is not allowed:
+    there the emulator gets PX4's own ports and no other test's SITL (or another worktree running
+    this test) can answer in its place."""
+    if shutil.which("unshare") is None or shutil.which("nsenter") is None:
+        return None
+    holder = subprocess.Popen(["unshare", "-n", "sh", "-c", "ip link set lo up && exec sleep 100000"],
+                              stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+                              start_new_session=True)
+    time.sleep(0.3)
+    if holder.poll() is not None:
+        return None
+    return holder
+
+
 @pytest.fixture(scope="module")
 def emulator_transcript(tmp_path_factory):
-    """The session against ``mavquad sitl`` (realtime, its defaults: readiness 5 s, home at local z +1.3)."""
+    """The session against ``mavquad sitl`` (realtime, its defaults: readiness 5 s, home at local z +1.3),
+    in a private network namespace on PX4's ports where possible, else as PX4 instance 23 on the host."""
     log = tmp_path_factory.mktemp("emulator") / "sitl.log"
-    n = EMULATOR_INSTANCE
-    argv = [*mavquad_sitl_argv(), "--instance", str(n), "--sysid", "1",
-            "--gcs-remote", f"127.0.0.1:{EMULATOR_GCS_PORT}"]
+    holder = _private_namespace()
+    if holder is not None:
+        enter = ["nsenter", "-t", str(holder.pid), "-n"]
+        argv, url, gcs_url = mavquad_sitl_argv(), "udpin:127.0.0.1:14540", "udpin:127.0.0.1:14550"
+    else:
+        n = EMULATOR_INSTANCE
+        enter = []
+        argv = [*mavquad_sitl_argv(), "--instance", str(n), "--sysid", "1", "--gcs-remote",
+                f"127.0.0.1:{EMULATOR_GCS_PORT}"]
+        url, gcs_url = f"udpin:127.0.0.1:{14540 + n}", f"udpin:127.0.0.1:{EMULATOR_GCS_PORT}"
     # the session first (as the real PX4's: its client listens before PX4 sends anything), so that
     # it sees what is sent once at boot
-    session = subprocess.Popen([sys.executable, str(SESSION), f"udpin:127.0.0.1:{14540 + n}",
-                                f"udpin:127.0.0.1:{EMULATOR_GCS_PORT}"], cwd=REPO_ROOT, stdout=subprocess.PIPE,
-                               stderr=subprocess.PIPE, text=True)
+    session = subprocess.Popen([*enter, sys.executable, str(SESSION), url, gcs_url], cwd=REPO_ROOT,
+                               stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     time.sleep(1.0)  # python + pymavlink start-up, then the sockets are bound
     with open(log, "w") as out:
-        proc = subprocess.Popen(argv, cwd=REPO_ROOT, stdin=subprocess.DEVNULL, stdout=out, stderr=subprocess.STDOUT)
+        proc = subprocess.Popen([*enter, *argv], cwd=REPO_ROOT, stdin=subprocess.DEVNULL, stdout=out,
+                                stderr=subprocess.STDOUT)
     try:
         stdout, stderr = session.communicate(timeout=SESSION_TIMEOUT_S)
         assert session.returncode == 0, f"the session failed ({session.returncode}):\n{stdout[-2000:]}\n" \
@@ -133,6 +160,9 @@ def emulator_transcript(tmp_path_factory):
         except subprocess.TimeoutExpired:
             proc.kill()
             proc.wait(10)
+        if holder is not None:
+            os.killpg(holder.pid, signal.SIGKILL)
+            holder.wait(10)
     return transcript
 
 
