@@ -59,7 +59,8 @@ from sitl.direct import Scenario, Waypoint, fly_batch
 OUTCOMES = ("converged", "oscillating", "diverged")
 MODES = ("fixed", "adaptive")
 
-#: The sampling distribution of the initial coefficients (see the module docstring).
+#: The "wide" sampling distribution of the initial coefficients (see the module docstring): the
+#: study's first one, kept as it was (DISTRIBUTIONS["wide"]).
 DISTRIBUTION = {
     "magnitude": "log-uniform",
     "magnitude_range": (0.25, 4.0),
@@ -70,8 +71,34 @@ DISTRIBUTION = {
     "description": ("|C_i| log-uniform on [0.25, 4] for i = 1..4 on each axis; signs from the spec §8 stable "
                     "pattern (x: + + + +, y: - - + +) with C1 and C2 each flipped (wrong sign) with "
                     "probability 0.25, independently; C3, C4 keep their signs (C4 > 0 without loss of "
-                    "generality); Cx and Cy independent"),
+                    "generality); Cx and Cy independent; gamma fixed at spec §10"),
+    "gamma": "spec",
 }
+
+#: The "thesis" distribution: coefficient sets that look like the thesis's own (spec §6.6, §7.3:
+#: Design II Cases I-III, Design III Cases 1-3). Their magnitudes are 0.3..3; one case in six
+#: (Design II Case III) has wrong signs, one per axis (Cx2, Cy1); and the thesis tuned gamma per
+#: case ("highly sensitive"), so gamma is drawn too, x = y as the thesis sets it, log-uniform over
+#: a decade centred on the spec §10 value (II: 0.1, III: 0.01; eta = beta = 0.1 kept).
+THESIS_DISTRIBUTION = {
+    "magnitude": "log-uniform",
+    "magnitude_range": (0.3, 3.0),
+    "stable_signs_x": (1, 1, 1, 1),
+    "stable_signs_y": (-1, -1, 1, 1),
+    "wrong_sign_sample_probability": 1.0 / 6.0,  # then one of C1, C2 flipped on each axis
+    "axes": "Cx and Cy magnitudes independent; the wrong-sign draw per sample",
+    "gamma": "drawn",
+    "gamma_range": {2: (0.1 / math.sqrt(10.0), 0.1 * math.sqrt(10.0)), 3: (0.01 / math.sqrt(10.0), 0.01 * math.sqrt(10.0))},
+    "description": ("|C_i| log-uniform on [0.3, 3] on each axis (the thesis's sets use 0.3..3); signs the spec §8 "
+                    "stable pattern, except with probability 1/6 per sample (the thesis: 1 case of 6), where one "
+                    "of C1, C2 (uniformly) is flipped on each axis (as Design II Case III: Cx2, Cy1); gamma_x = "
+                    "gamma_y drawn per sample log-uniform on [0.0316, 0.316] (Design II, around spec §10.4's 0.1) "
+                    "or [0.00316, 0.0316] (Design III, around §10.5's 0.01)"),
+}
+DISTRIBUTIONS = {"wide": DISTRIBUTION, "thesis": THESIS_DISTRIBUTION}
+#: The classes of an initial set the headline is split by (distribution-free: given the class).
+CLASSES = ("initially_hurwitz", "correct_signs_not_hurwitz", "wrong_signs")
+INTEGRATIONS = ("continuous", "sampled")
 
 #: Per design: the thesis's waypoint and duration (spec §6.6, §7.3), controller and gains.
 DESIGNS = {
@@ -82,8 +109,12 @@ DESIGNS = {
 }
 
 
-def draw_coefficients(samples: int, seed: int = 0) -> tuple:
-    """``(Cx, Cy)``, each an array of shape (samples, 4), from :data:`DISTRIBUTION`."""
+def draw_coefficients(samples: int, seed: int = 0, distribution: str = "wide") -> tuple:
+    """``(Cx, Cy)``, each an array of shape (samples, 4), from ``DISTRIBUTIONS[distribution]``."""
+    if distribution == "thesis":
+        return _draw_thesis(samples, seed)[:2]
+    if distribution != "wide":
+        raise ValueError(f"distribution must be one of {', '.join(DISTRIBUTIONS)}, got {distribution!r}")
     rng = np.random.default_rng(seed)
     lo, hi = DISTRIBUTION["magnitude_range"]
     flip_p = np.asarray(DISTRIBUTION["wrong_sign_probability"], dtype=float)
@@ -93,6 +124,32 @@ def draw_coefficients(samples: int, seed: int = 0) -> tuple:
         wrong = rng.random(size=(samples, 4)) < flip_p
         out.append(mag * np.asarray(signs, dtype=float) * np.where(wrong, -1.0, 1.0))
     return out[0], out[1]
+
+
+def _draw_thesis(samples: int, seed: int, design: int = 2) -> tuple:
+    """(Cx, Cy, gamma) from :data:`THESIS_DISTRIBUTION` (gamma for ``design``)."""
+    d = THESIS_DISTRIBUTION
+    rng = np.random.default_rng(seed)
+    lo, hi = d["magnitude_range"]
+    wrong = rng.random(samples) < d["wrong_sign_sample_probability"]
+    out = []
+    for signs in (d["stable_signs_x"], d["stable_signs_y"]):
+        mag = np.exp(rng.uniform(math.log(lo), math.log(hi), size=(samples, 4)))
+        which = rng.integers(0, 2, size=samples)  # C1 or C2
+        flip = np.ones((samples, 4))
+        flip[np.arange(samples), which] = np.where(wrong, -1.0, 1.0)
+        out.append(mag * np.asarray(signs, dtype=float) * flip)
+    glo, ghi = d["gamma_range"][design]
+    gamma = np.exp(rng.uniform(math.log(glo), math.log(ghi), size=samples))
+    return out[0], out[1], gamma
+
+
+def coefficient_class(Cx: np.ndarray, Cy: np.ndarray, hurwitz: np.ndarray) -> np.ndarray:
+    """Index into :data:`CLASSES` per set: Hurwitz on both axes; all signs the spec §8 pattern but
+    not Hurwitz; at least one coefficient with the wrong sign."""
+    right = (np.all(np.sign(Cx) == np.asarray(DISTRIBUTION["stable_signs_x"]), axis=1)
+             & np.all(np.sign(Cy) == np.asarray(DISTRIBUTION["stable_signs_y"]), axis=1))
+    return np.where(hurwitz, 0, np.where(right, 1, 2))
 
 
 class _WindowTracker:
@@ -111,14 +168,35 @@ class _WindowTracker:
         self.inner.reset(state, t)
         self.max_err2 = np.zeros(np.shape(state.position_m[0])) if state is not None else None
 
-    def update(self, t, state, ref):
+    def _track(self, t, state, ref):
         if t >= self.t_from:
             x, y, z = state.position_m
             rx, ry, rz = ref.position_m
             e2 = (x - rx) ** 2 + (y - ry) ** 2 + (z - rz) ** 2
             # fmax would hide a NaN; a NaN error must show as NaN (diverged).
             self.max_err2 = np.where(np.isnan(e2), np.nan, np.maximum(self.max_err2, e2))
+
+    def update(self, t, state, ref):
+        self._track(t, state, ref)
         return self.inner.update(t, state, ref)
+
+    # Continuous time (sitl/continuous.py): tracked where the runner reads the states back, once
+    # per step, after evaluating the step's start (the accepted state, not a trial stage).
+    def evaluate(self, t, state, ref):
+        self._last = (t, state, ref)
+        return self.inner.evaluate(t, state, ref)
+
+    def internal_state(self):
+        if getattr(self, "_last", None) is not None:
+            self._track(*self._last)
+            self._last = None
+        return self.inner.internal_state()
+
+    def set_internal_state(self, x):
+        self.inner.set_internal_state(x)
+
+    def internal_derivative(self):
+        return self.inner.internal_derivative()
 
 
 def _classify(diverged: np.ndarray, final_err: np.ndarray, window_max: np.ndarray, tol_m: float) -> np.ndarray:
@@ -139,11 +217,13 @@ def _gains_dict(gains) -> dict:
 
 
 def _fly_mode(design: int, gains, Cx: np.ndarray, Cy: np.ndarray, scenario: Scenario, waypoint,
-              window_s: float, tol_m: float, adaptive: bool) -> dict:
+              window_s: float, tol_m: float, adaptive: bool, gamma: Optional[np.ndarray] = None) -> dict:
     spec = DESIGNS[design]
     n = Cx.shape[0]
     g = dataclasses.replace(gains, Cx=tuple(Cx[:, i].copy() for i in range(4)),
                             Cy=tuple(Cy[:, i].copy() for i in range(4)))
+    if gamma is not None:
+        g = dataclasses.replace(g, gamma_x=gamma.copy(), gamma_y=gamma.copy())
     ctrl = spec["controller"](scenario.params, g, adaptation_freeze_s=None if adaptive else 0.0)
     tracker = _WindowTracker(ctrl, scenario.duration_s - window_s)
     t0 = time.perf_counter()
@@ -188,7 +268,8 @@ def _list(a) -> list:
 
 def basin_study(design: int, samples: Optional[int], seed: int = 0, duration_s: Optional[float] = None,
                 waypoint: Optional[tuple] = None, gains=None, coefficients: Optional[tuple] = None,
-                settle_window_s: float = 10.0, tol_m: float = 0.02, dt_s: float = 1e-3) -> dict:
+                settle_window_s: float = 10.0, tol_m: float = 0.02, dt_s: float = 1e-3,
+                distribution: str = "wide", integration: str = "sampled") -> dict:
     """Run the basin-of-attraction study of Design ``design`` (2 or 3); returns a JSON-ready dict.
 
     ``samples`` coefficient sets are drawn from :data:`DISTRIBUTION` with ``seed``, unless
@@ -196,6 +277,12 @@ def basin_study(design: int, samples: Optional[int], seed: int = 0, duration_s: 
     be N). ``duration_s`` and ``waypoint`` default to the thesis's for the design (spec §6.6:
     (0.5, 0.5, 0.5), §7.3: (1, 1, 1); 60 s). ``gains``: an ``AdaptivePDGains`` /
     ``AutotunePDGains`` (its Cx, Cy are replaced by the samples); default §10.4 / §10.5.
+
+    ``distribution``: "wide" (:data:`DISTRIBUTION`, gamma fixed) or "thesis"
+    (:data:`THESIS_DISTRIBUTION`, gamma drawn per sample). ``integration``: "sampled" (the
+    controller every 1 ms step, zero-order hold, Euler coefficients), "continuous" (at every
+    RK4 stage, sitl/continuous.py) or "both" (continuous at the top level, the sampled result
+    under ``"sampled"``, the same keys).
 
     Result keys: ``fractions`` and ``counts`` per mode (``fixed``, ``adaptive``),
     ``by_initial_stability`` (initially Hurwitz or not × outcome, per mode), ``transitions``
@@ -216,11 +303,20 @@ def basin_study(design: int, samples: Optional[int], seed: int = 0, duration_s: 
             raise ValueError(f"samples = {samples} but {Cx.shape[0]} coefficient sets were given")
         samples = Cx.shape[0]
         source = "given"
+        gamma = None
     else:
         if isinstance(samples, bool) or not isinstance(samples, (int, np.integer)) or samples <= 0:
             raise ValueError(f"samples must be a positive integer, got {samples!r}")
-        Cx, Cy = draw_coefficients(int(samples), seed)
+        if distribution not in DISTRIBUTIONS:
+            raise ValueError(f"distribution must be one of {', '.join(DISTRIBUTIONS)}, got {distribution!r}")
+        if distribution == "thesis":
+            Cx, Cy, gamma = _draw_thesis(int(samples), seed, design)
+        else:
+            Cx, Cy = draw_coefficients(int(samples), seed)
+            gamma = None
         source = "drawn"
+    if integration not in INTEGRATIONS + ("both",):
+        raise ValueError(f"integration must be one of continuous, sampled, both, got {integration!r}")
     samples = int(samples)
     duration_s = float(spec["duration_s"] if duration_s is None else duration_s)
     waypoint = tuple(float(v) for v in (spec["waypoint"] if waypoint is None else waypoint))
@@ -234,39 +330,31 @@ def basin_study(design: int, samples: Optional[int], seed: int = 0, duration_s: 
     if not isinstance(gains, spec["gains"]):
         raise ValueError(f"design {design} needs {spec['gains'].__name__} gains, got {type(gains).__name__}")
     params = THESIS_QUADROTOR
-    scenario = Scenario(waypoints=(Waypoint(waypoint),), duration_s=duration_s, params=params, dt_s=dt_s)
-
-    t0 = time.perf_counter()
     with np.errstate(all="ignore"):
         ok0, margin0 = coefficients_stable(tuple(Cx.T), tuple(Cy.T), gains.Kx, gains.Ky, params.g_m_s2)
     ok0 = np.asarray(ok0, dtype=bool)
-    runs = {m: _fly_mode(design, gains, Cx, Cy, scenario, waypoint, settle_window_s, tol_m, m == "adaptive")
-            for m in MODES}
-    runtime = time.perf_counter() - t0
-
-    counts = {m: _counts(runs[m]["outcome"]) for m in MODES}
-    by_initial = {m: {"hurwitz": _counts(runs[m]["outcome"], ok0), "not_hurwitz": _counts(runs[m]["outcome"], ~ok0)}
-                  for m in MODES}
-    fo, ao = runs["fixed"]["outcome"], runs["adaptive"]["outcome"]
-    transitions = {f: {a: int(np.count_nonzero((fo == i) & (ao == j))) for j, a in enumerate(OUTCOMES)}
-                   for i, f in enumerate(OUTCOMES)}
-    fh = runs["adaptive"]["final_hurwitz"]
-    final_hurwitz = {o: {"hurwitz": int(np.count_nonzero((ao == i) & fh)),
-                         "not_hurwitz": int(np.count_nonzero((ao == i) & ~fh))}
-                     for i, o in enumerate(OUTCOMES) if o != "diverged"}
+    cls = coefficient_class(Cx, Cy, ok0)
+    hows = INTEGRATIONS if integration == "both" else (integration,)
+    per = {}
+    for how in hows:
+        scenario = Scenario(waypoints=(Waypoint(waypoint),), duration_s=duration_s, params=params, dt_s=dt_s,
+                            integration=how)
+        per[how] = _study_one(design, gains, Cx, Cy, gamma, scenario, waypoint, settle_window_s, tol_m, ok0, cls)
+    out = per[hows[0]]
+    out["integration"] = hows[0]
+    if integration == "both":
+        out["sampled"] = per["sampled"]
+        out["sampled"]["integration"] = "sampled"
     per_sample = {
         "Cx0": _list(Cx), "Cy0": _list(Cy), "initial_hurwitz": _list(ok0), "initial_margin_1_s": _list(margin0),
+        "class": [CLASSES[i] for i in cls],
     }
-    for m in MODES:
-        r = runs[m]
-        per_sample[m] = {"outcome": [OUTCOMES[i] for i in r["outcome"]], "final_error_m": _list(r["final_error_m"]),
-                         "window_max_error_m": _list(r["window_max_error_m"]),
-                         "diverged_at_s": _list(r["diverged_at_s"])}
-    per_sample["adaptive"].update({"Cx_final": _list(runs["adaptive"]["Cx_final"]),
-                                   "Cy_final": _list(runs["adaptive"]["Cy_final"]),
-                                   "final_hurwitz": _list(fh),
-                                   "final_margin_1_s": _list(runs["adaptive"]["final_margin_1_s"])})
-    return {
+    if gamma is not None:
+        per_sample["gamma"] = _list(gamma)
+    for how, r in per.items():
+        (per_sample if how == hows[0] else per_sample.setdefault("sampled", {})).update(r.pop("_per_sample"))
+    dist = DISTRIBUTIONS[distribution] if source == "drawn" else {"description": "coefficient sets given by the caller"}
+    out.update({
         "study": "basin",
         "design": design,
         "controller": spec["controller"].name,
@@ -274,8 +362,8 @@ def basin_study(design: int, samples: Optional[int], seed: int = 0, duration_s: 
         "samples": samples,
         "seed": int(seed) if source == "drawn" else None,
         "coefficients": source,
-        "distribution": {k: (list(v) if isinstance(v, tuple) else v) for k, v in DISTRIBUTION.items()}
-        if source == "drawn" else {"description": "coefficient sets given by the caller"},
+        "distribution_name": distribution if source == "drawn" else "given",
+        "distribution": _jsonable(dist),
         "criteria": {
             "diverged": "sitl.direct.fly_batch divergence flag (tilt > 90 deg, error > 100 m or non-finite state, "
                         "checked every 10 ms), or a non-finite final/window error",
@@ -286,19 +374,67 @@ def basin_study(design: int, samples: Optional[int], seed: int = 0, duration_s: 
                        "-max Re(closed-loop poles), the smaller of the two axes",
             "modes": "fixed = adaptation_freeze_s 0 (the fixed PD of the initial coefficients); "
                      "adaptive = the design's adaptation on for the whole flight",
+            "classes": "initially_hurwitz: both axes Hurwitz (spec §8); correct_signs_not_hurwitz: every sign the "
+                       "§8 stable pattern, not Hurwitz; wrong_signs: at least one coefficient of the wrong sign",
+            "integration": "continuous: the controller at every RK4 stage, the coefficients integrated with the "
+                           "plant (the thesis's simulation); sampled: the controller every 1 ms step, zero-order "
+                           "hold, coefficients by explicit Euler",
         },
         "scenario": {"waypoint_m": list(waypoint), "duration_s": duration_s, "dt_s": dt_s,
                      "settle_window_s": settle_window_s, "tol_m": tol_m,
                      "start": "hovering at the origin", "actuators": "ideal", "ground": False},
         "gains": _gains_dict(gains),
         "initial_hurwitz": {"count": int(np.count_nonzero(ok0)), "fraction": float(np.mean(ok0))},
+        "class_counts": {c: int(np.count_nonzero(cls == i)) for i, c in enumerate(CLASSES)},
+        "per_sample": per_sample,
+    })
+    if "sampled" in out:
+        out["runtime_s"]["sampled"] = out["sampled"]["runtime_s"]["total"]
+    return out
+
+
+def _jsonable(d: dict) -> dict:
+    return {str(k): (list(v) if isinstance(v, tuple) else _jsonable(v) if isinstance(v, dict) else v)
+            for k, v in d.items()}
+
+
+def _study_one(design, gains, Cx, Cy, gamma, scenario, waypoint, settle_window_s, tol_m, ok0, cls) -> dict:
+    """Both modes of one integration: the counts, the splits and the per-sample data."""
+    t0 = time.perf_counter()
+    runs = {m: _fly_mode(design, gains, Cx, Cy, scenario, waypoint, settle_window_s, tol_m, m == "adaptive", gamma)
+            for m in MODES}
+    runtime = time.perf_counter() - t0
+
+    counts = {m: _counts(runs[m]["outcome"]) for m in MODES}
+    by_initial = {m: {"hurwitz": _counts(runs[m]["outcome"], ok0), "not_hurwitz": _counts(runs[m]["outcome"], ~ok0)}
+                  for m in MODES}
+    by_class = {m: {c: _counts(runs[m]["outcome"], cls == i) for i, c in enumerate(CLASSES)} for m in MODES}
+    fo, ao = runs["fixed"]["outcome"], runs["adaptive"]["outcome"]
+    transitions = {f: {a: int(np.count_nonzero((fo == i) & (ao == j))) for j, a in enumerate(OUTCOMES)}
+                   for i, f in enumerate(OUTCOMES)}
+    fh = runs["adaptive"]["final_hurwitz"]
+    final_hurwitz = {o: {"hurwitz": int(np.count_nonzero((ao == i) & fh)),
+                         "not_hurwitz": int(np.count_nonzero((ao == i) & ~fh))}
+                     for i, o in enumerate(OUTCOMES) if o != "diverged"}
+    per_sample = {}
+    for m in MODES:
+        r = runs[m]
+        per_sample[m] = {"outcome": [OUTCOMES[i] for i in r["outcome"]], "final_error_m": _list(r["final_error_m"]),
+                         "window_max_error_m": _list(r["window_max_error_m"]),
+                         "diverged_at_s": _list(r["diverged_at_s"])}
+    per_sample["adaptive"].update({"Cx_final": _list(runs["adaptive"]["Cx_final"]),
+                                   "Cy_final": _list(runs["adaptive"]["Cy_final"]),
+                                   "final_hurwitz": _list(fh),
+                                   "final_margin_1_s": _list(runs["adaptive"]["final_margin_1_s"])})
+    return {
         "counts": counts,
         "fractions": {m: _fractions(counts[m]) for m in MODES},
+        "by_class": by_class,
         "by_initial_stability": by_initial,
         "transitions": transitions,
         "final_hurwitz": final_hurwitz,
         "runtime_s": {"total": runtime, **{m: runs[m]["runtime_s"] for m in MODES}},
-        "per_sample": per_sample,
+        "_per_sample": per_sample,
     }
 
 
@@ -352,21 +488,30 @@ def plot_basin(result: dict, path) -> Path:
 
 
 def summary_text(result: dict) -> str:
-    """A short human-readable report of a :func:`basin_study` result."""
+    """A short human-readable report of a :func:`basin_study` result: the per-class split first
+    (the headline: it holds given the class, whatever the distribution), then the totals."""
     lines = [f"basin study: design {result['design']} ({result['controller']}), {result['samples']} sets, "
-             f"seed {result['seed']}, {result['scenario']['duration_s']:g} s to "
-             f"{tuple(result['scenario']['waypoint_m'])}",
+             f"distribution {result.get('distribution_name')}, seed {result['seed']}, "
+             f"{result['scenario']['duration_s']:g} s to {tuple(result['scenario']['waypoint_m'])}",
              f"  initially Hurwitz: {result['initial_hurwitz']['count']} "
-             f"({result['initial_hurwitz']['fraction'] * 100:.1f} %)",
-             f"  {'mode':<10}" + "".join(f"{o:>13}" for o in OUTCOMES)]
-    for m in MODES:
-        f, c = result["fractions"][m], result["counts"][m]
-        lines.append(f"  {m:<10}" + "".join(f"{c[o]:>5} {f[o] * 100:5.1f} %" for o in OUTCOMES))
-    for m in MODES:
-        for k in ("hurwitz", "not_hurwitz"):
-            c = result["by_initial_stability"][m][k]
-            lines.append(f"  {m:<8} initially {k.replace('_', ' '):<11}" + "".join(f"{c[o]:>6}" for o in OUTCOMES))
-    lines.append(f"  runtime {result['runtime_s']['total']:.1f} s")
+             f"({result['initial_hurwitz']['fraction'] * 100:.1f} %); classes: "
+             + ", ".join(f"{c.replace('_', ' ')} {n}" for c, n in result["class_counts"].items())]
+    views = [(result["integration"], result)] + ([("sampled", result["sampled"])] if "sampled" in result else [])
+    for how, r in views:
+        lines.append(f"  [{how}] per class: converged / oscillating / diverged")
+        for m in MODES:
+            cells = []
+            for c in CLASSES:
+                k = r["by_class"][m][c]
+                cells.append(f"{c.replace('_', ' ')} {k['converged']}/{k['oscillating']}/{k['diverged']}")
+            lines.append(f"    {m:<9} " + "; ".join(cells))
+    for how, r in views:
+        lines.append(f"  [{how}] {'mode':<10}" + "".join(f"{o:>13}" for o in OUTCOMES))
+        for m in MODES:
+            f, c = r["fractions"][m], r["counts"][m]
+            lines.append(f"  [{how}] {m:<10}" + "".join(f"{c[o]:>5} {f[o] * 100:5.1f} %" for o in OUTCOMES))
+    lines.append(f"  runtime {result['runtime_s']['total']:.1f} s"
+                 + (f" (+ sampled {result['runtime_s']['sampled']:.1f} s)" if "sampled" in result else ""))
     return "\n".join(lines)
 
 

@@ -95,6 +95,17 @@ class ClosedLoop:
         self.saturate = saturate
         self.f_max = params.motor_force_max_N
         self.needs_acc = needs_acc
+        self._ext_t, self._ext = None, NO_EXTERNAL
+
+    def _external(self, t, s):
+        """The disturbance at time ``t``; every wind model depends on time only, so the two RK4
+        stages at t + h/2 and the last stage and the next step's first (t + h) share one call."""
+        if self.wind is None:
+            return NO_EXTERNAL
+        if t == self._ext_t:
+            return self._ext
+        self._ext_t, self._ext = t, self.wind.external(t, s)
+        return self._ext
 
     def forces(self, w):
         """The motor forces (M3) of wrench ``w``, clipped to [0, F_max] with saturating motors."""
@@ -118,7 +129,7 @@ class ClosedLoop:
         """(d/dt of the 13 plant states, d/dt of the controller states, the controller's wrench, ext)."""
         c = self.c
         c.set_internal_state(xc)
-        ext = self.wind.external(t, s) if self.wind is not None else NO_EXTERNAL
+        ext = self._external(t, s)
         qw, qx, qy, qz = s[6], s[7], s[8], s[9]
         if self.needs_acc:
             # The input applied at this stage is the controller's state: its acceleration is the plant's.

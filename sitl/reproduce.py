@@ -47,15 +47,25 @@ class Run:
     mission: str  # file name in the missions directory
     saturate: Optional[bool] = None  # override sitl.ideal_actuators (None: the mission's)
     spec10_gains: bool = False  # fly the gains dataclass defaults (spec §10) instead of the file's
+    overrides: tuple = ()  # ((gain field, value), ...) applied last (e.g. eta = 0 for sign())
 
     @property
     def key(self) -> tuple:
-        return (self.mission, self.saturate, self.spec10_gains)
+        return (self.mission, self.saturate, self.spec10_gains, self.overrides)
 
 
 def _trio(stem: str, **kw) -> tuple:
     return (Run("hosmc", f"hosmc_{stem}.toml", **kw), Run("smc", f"smc_{stem}.toml", **kw),
             Run("pid", f"pid_tuned_{stem}.toml", **kw))
+
+
+#: The spec §10 gains with sign() in every surface (D1-S with §10 gains: "the sign() variant
+#: uses the same gains", spec §10.1).
+_SIGN_HOSMC = (("eta_S_pos", (0.0, 0.0, 0.0)), ("eta_Sd_pos", (0.0, 0.0, 0.0)),
+               ("eta_S_att", (0.0, 0.0, 0.0)), ("eta_Sd_att", (0.0, 0.0, 0.0)))
+_SIGN_SMC = (("eta_pos", (0.0, 0.0, 0.0)), ("eta_att", (0.0, 0.0, 0.0)))
+#: D1-I-lambda with the spec §10 gains: lambda_z 1 -> 3 (spec §9), x and y at §10's 1.
+_LAMBDA_Z3 = (("lambda_pos", (1.0, 1.0, 3.0)),)
 
 
 #: Spec §9 rows D1-* (and two [ADD] rows): id -> (what it is, its runs).
@@ -74,7 +84,23 @@ SCENARIOS: dict = {
                     _trio("wind_case1", spec10_gains=True)),
     "D1-II-spec10": ("[ADD] D1-II with the spec §10 gains (the dataclass defaults) instead of the tuned ones",
                      _trio("wind_case2", spec10_gains=True)),
+    # Spec §9 specifies the §10 gains for every D1 row; the rows above without "-spec10" fly the
+    # missions' tuned gains (docs/design1.md). These are the remaining rows as written.
+    "D1-0-spec10": ("D1-0 with the spec §10 gains (spec §9 as written)", _trio("waypoint", spec10_gains=True)),
+    "D1-S-spec10": ("D1-S with the spec §10 gains and every eta = 0 (spec §9 as written; control at 1 kHz)",
+                    (Run("hosmc", "hosmc_sign_wind_case2.toml", spec10_gains=True, overrides=_SIGN_HOSMC),
+                     Run("smc", "smc_sign_wind_case2.toml", spec10_gains=True, overrides=_SIGN_SMC))),
+    "D1-I-m-spec10": ("D1-I-m with the spec §10 gains (same run as D1-I-spec10)",
+                      (Run("hosmc", "hosmc_wind_case1.toml", spec10_gains=True),)),
+    "D1-I-lambda-spec10": ("D1-I-lambda with the spec §10 gains: lambda_z 1 -> 3 (spec §9 as written)",
+                           (Run("hosmc", "hosmc_wind_case1.toml", spec10_gains=True),
+                            Run("hosmc_lz3", "hosmc_wind_case1.toml", spec10_gains=True, overrides=_LAMBDA_Z3))),
 }
+#: How each row is integrated: "continuous" (the controller at every RK4 stage, its states
+#: with the plant: the thesis's simulation, spec §2.9) is the row's verdict; "sampled" (the
+#: controller at the mission's rate_hz, zero-order hold, Euler states: a flight computer) is
+#: reported beside it (docs/design1.md).
+INTEGRATIONS = ("continuous", "sampled")
 
 #: Thesis figure -> (scenario, run label, kind). kinds: pose (position + orientation),
 #: motor_forces, motor_speeds, wind.
@@ -106,10 +132,13 @@ def load_run_mission(run: Run, missions_dir: Path = MISSIONS_DIR):
     if run.spec10_gains:
         c = mission.controller
         mission = replace(mission, controller=replace(c, gains=c.entry.gains_type(), gains_given=()))
+    if run.overrides:
+        c = mission.controller
+        mission = replace(mission, controller=replace(c, gains=replace(c.gains, **dict(run.overrides))))
     return mission
 
 
-def run_mission(mission, via: str = "direct", saturate: Optional[bool] = None):
+def run_mission(mission, via: str = "direct", saturate: Optional[bool] = None, integration: Optional[str] = None):
     """Fly one mission; returns ``(FlightRecord, status, reason)``.
 
     ``via``: ``"direct"`` flies the mission's controller in-process on the thesis physics
@@ -118,7 +147,7 @@ def run_mission(mission, via: str = "direct", saturate: Optional[bool] = None):
     ``"mavlink"`` flies it as ``mavquad fly`` does: the bridge, MAVLink bytes over the loopback
     link, the embedded SITL in lockstep (takeoff under the autopilot, the mission relative to
     where offboard control begins, the SITL's saturating, lagging motors whatever ``saturate``
-    says), in the mission's interface, with SERVO_OUTPUT_RAW at the control rate so that the
+    says; always sampled at the mission's rate, whatever ``integration`` says), in the mission's interface, with SERVO_OUTPUT_RAW at the control rate so that the
     motor forces (chattering, effort) are measured at every step. A safety abort (geofence,
     tilt, link) is a status "aborted" with no record.
     """
@@ -136,7 +165,7 @@ def run_mission(mission, via: str = "direct", saturate: Optional[bool] = None):
         return record, "completed", ""
     from sitl.direct import fly, scenario_from_mission
 
-    scenario, controller = scenario_from_mission(mission, saturate=saturate)
+    scenario, controller = scenario_from_mission(mission, saturate=saturate, integration=integration)
     result = fly(controller, scenario)
     return result.record, result.status.value, result.reason
 
@@ -194,6 +223,7 @@ def run_metrics(record, status: str, reason: str, mission) -> dict:
     out["interface"] = mission.controller.interface
     meta = record.meta if record is not None else {}
     out["dt_s"] = meta.get("dt_s")
+    out["integration"] = meta.get("integration")
     out["saturate"] = meta.get("saturate")
     out["gains"] = {k: (list(v) if isinstance(v, tuple) else v) for k, v in asdict(mission.controller.gains).items()}
     if mission.sitl.wind == "case1" and record is not None:
@@ -251,19 +281,22 @@ def _write_figure(record, kind: str, path: Path, title: str) -> Path:
 
 
 def _job(args) -> tuple:
-    """Worker: fly one run, compute its metrics, write its figures. Returns (key, metrics)."""
+    """Worker: fly one run, compute its metrics, write its figures. Returns (key, metrics).
+
+    ``via``: "direct:continuous", "direct:sampled" or "mavlink:INTERFACE"."""
     run, via, missions_dir, out_dir, figures = args
     mission = load_run_mission(run, missions_dir)
-    via, _, interface = via.partition(":")  # "mavlink:rates": that interface instead of the mission's
-    if interface:
-        mission = replace(mission, controller=replace(mission.controller, interface=interface))
-    record, status, reason = run_mission(mission, via=via, saturate=run.saturate)
+    via, _, how = via.partition(":")
+    if via == "mavlink":  # "mavlink:rates": that interface instead of the mission's
+        mission = replace(mission, controller=replace(mission.controller, interface=how))
+    record, status, reason = run_mission(mission, via=via, saturate=run.saturate,
+                                         integration=how if via == "direct" else None)
     metrics = run_metrics(record, status, reason, mission)
     metrics["via"] = via
     if out_dir is not None and record is not None:
         for name, kind, title in figures:
             _write_figure(record, kind, Path(out_dir) / "figures" / name, title)
-    return (_mavlink_key(run), f"{via}:{interface}") if interface else (run.key, via), metrics
+    return (_mavlink_key(run), f"{via}:{how}") if via == "mavlink" else (run.key, f"{via}:{how}"), metrics
 
 
 # ---------------------------------------------------------------------------------------------
@@ -294,8 +327,10 @@ def reproduce_design1(out_dir: Optional[Path] = None, via: str = "direct", jobs:
     # Longest first, so the pool's tail is short. Direct runs always (the thesis's setting,
     # and the checks); with via "mavlink" each run also through the bridge in every interface
     # its controller supports, MAVLink figures left out (the direct ones are the thesis's).
+    # The figures are the continuous runs' (the thesis's simulation).
     order = sorted(runs, key=lambda k: -_duration(runs[k], missions_dir))
-    args = [(runs[k], "direct", Path(missions_dir), out_dir, figs[k]) for k in order]
+    args = [(runs[k], f"direct:{how}", Path(missions_dir), out_dir if how == "continuous" else None,
+             figs[k] if how == "continuous" else []) for k in order for how in INTEGRATIONS]
     if via == "mavlink":
         mavlink_runs = {_mavlink_key(r): r for r in runs.values()}  # saturate: the SITL's own
         for k in sorted(mavlink_runs, key=lambda k: -_duration(mavlink_runs[k], missions_dir)):
@@ -303,7 +338,9 @@ def reproduce_design1(out_dir: Optional[Path] = None, via: str = "direct", jobs:
             for itf in _interfaces(r, missions_dir):
                 args.insert(0, (r, f"mavlink:{itf}", Path(missions_dir), None, []))
     results = run_jobs(_job, args, jobs)
-    scen = {sid: {r.label: dict(results[(r.key, "direct")]) for r in rs} for sid, (_, rs) in chosen.items()}
+    # Each run: the continuous metrics at the top level (the verdict), the sampled ones beside.
+    scen = {sid: {r.label: dict(results[(r.key, "direct:continuous")], sampled=results[(r.key, "direct:sampled")])
+                  for r in rs} for sid, (_, rs) in chosen.items()}
     if via == "mavlink":
         for sid, (_, rs) in chosen.items():
             for r in rs:
@@ -313,6 +350,10 @@ def reproduce_design1(out_dir: Optional[Path] = None, via: str = "direct", jobs:
     out = {"scenarios": scen, "descriptions": {sid: d for sid, (d, _) in chosen.items()},
            "via": via, "settle_time_s": SETTLE_TIME_S}
     out["checks"] = design1_checks(scen)
+    sampled = design1_checks({sid: {k: m["sampled"] for k, m in runs.items()} for sid, runs in scen.items()})
+    for row, c in out["checks"].items():
+        c["sampled"] = {k: v for k, v in sampled[row].items() if k != "check"}
+    out["integration"] = {"verdict": "continuous", "beside": "sampled"}
     out["runtime_s"] = time.perf_counter() - t0
     return out
 
@@ -354,53 +395,47 @@ def design1_checks(scen: dict) -> dict:
     def add(row, check, passed, **measured):
         out[row] = {"check": check, "passed": bool(passed), "measured": measured}
 
-    s = scen.get("D1-0")
-    if s:
-        fe = {k: m["final_error_m"] for k, m in s.items()}
-        add("D1-0", "final error < 2 cm for all three; no NaN",
-            all(m["status"] == "completed" and m["all_finite"] and m["final_error_m"] is not None
-                and m["final_error_m"] < 0.02 for m in s.values()), final_error_m=fe)
-    s = scen.get("D1-0-sat")
-    if s:
-        h = s.get("hosmc", {})
-        add("D1-0-sat", "[ADD] with saturating motors the HOSMC (anti-windup on) does not diverge; final error < 2 cm",
-            h.get("status") == "completed" and h.get("final_error_m") is not None and h["final_error_m"] < 0.02,
-            status={k: m["status"] for k, m in s.items()}, final_error_m={k: m["final_error_m"] for k, m in s.items()})
-    s = scen.get("D1-S")
-    if s and {"hosmc", "smc"} <= set(s):
-        h, c = s["hosmc"], s["smc"]
-        tv_ratio = h["chattering_10_30_n_per_s"] / c["chattering_10_30_n_per_s"]
-        md_h, md_c = _axes(h), _axes(c)
-        add("D1-S", "motor-force total variation over 10-30 s: HOSMC <= 1/10 of SMC; HOSMC max dev < SMC max dev",
-            tv_ratio <= 0.1 and h["max_deviation_m"] < c["max_deviation_m"],
-            tv_ratio=tv_ratio, tv_hosmc_n_per_s=h["chattering_10_30_n_per_s"], tv_smc_n_per_s=c["chattering_10_30_n_per_s"],
-            max_dev_hosmc_m=h["max_deviation_m"], max_dev_smc_m=c["max_deviation_m"],
-            per_axis_hosmc_below_smc=[a < b for a, b in zip(md_h, md_c)])
-    for row in ("D1-I", "D1-I-spec10"):
-        s = scen.get(row)
-        if not (s and "hosmc" in s):
-            continue
-        h = _axes(s["hosmc"])
-        others = {k: _axes(m)[2] for k, m in s.items() if k != "hosmc"}
-        add(row, "HOSMC x, y max dev < 1 cm and z max dev < 10 cm; HOSMC z max dev < SMC's and < PID's",
-            h[0] < 0.01 and h[1] < 0.01 and h[2] < 0.10 and all(h[2] < v for v in others.values()),
-            hosmc_max_dev_m=h, z_max_dev_others_m=others)
-    s = scen.get("D1-I-m")
-    if s and s["hosmc"].get("motor_speed_windows"):
-        w = s["hosmc"]["motor_speed_windows"]
-        base = w["10-30"]
-        larger = {k: (w[k]["dev_rms_rad_s"] > base["dev_rms_rad_s"] and w[k]["rate_rms_rad_s2"] > base["rate_rms_rad_s2"])
-                  for k in ("40-43", "50-60")}
-        add("D1-I-m", "motor-speed deviation from its local trend, and its rate, larger in 40-43 s and 50-60 s "
-            "than in 10-30 s", all(larger.values()), windows=w, larger=larger)
-    s = scen.get("D1-I-lambda")
-    if s and len(s) >= 2:
-        pts = sorted((m["gains"]["lambda_pos"][2], _axes(m)[2]) for m in s.values())
-        add("D1-I-lambda", "z max dev grows with lambda_z", all(b[1] > a[1] for a, b in zip(pts, pts[1:])),
-            lambda_z_vs_z_max_dev_m=pts)
-    for row in ("D1-II", "D1-II-spec10"):
-        s = scen.get(row)
-        if s and set(CONTROLLER_ORDER) <= set(s):
+    for row, s in scen.items():
+        base = row[:-len("-spec10")] if row.endswith("-spec10") else row
+        if base == "D1-0":
+            fe = {k: m["final_error_m"] for k, m in s.items()}
+            add(row, "final error < 2 cm for all three; no NaN",
+                all(m["status"] == "completed" and m["all_finite"] and m["final_error_m"] is not None
+                    and m["final_error_m"] < 0.02 for m in s.values()), final_error_m=fe)
+        elif base == "D1-0-sat":
+            h = s.get("hosmc", {})
+            add(row, "[ADD] with saturating motors the HOSMC (anti-windup on) does not diverge; final error < 2 cm",
+                h.get("status") == "completed" and h.get("final_error_m") is not None and h["final_error_m"] < 0.02,
+                status={k: m["status"] for k, m in s.items()},
+                final_error_m={k: m["final_error_m"] for k, m in s.items()})
+        elif base == "D1-S" and {"hosmc", "smc"} <= set(s):
+            h, c = s["hosmc"], s["smc"]
+            tv_ratio = h["chattering_10_30_n_per_s"] / c["chattering_10_30_n_per_s"]
+            md_h, md_c = _axes(h), _axes(c)
+            add(row, "motor-force total variation over 10-30 s: HOSMC <= 1/10 of SMC; HOSMC max dev < SMC max dev",
+                tv_ratio <= 0.1 and h["max_deviation_m"] < c["max_deviation_m"],
+                tv_ratio=tv_ratio, tv_hosmc_n_per_s=h["chattering_10_30_n_per_s"],
+                tv_smc_n_per_s=c["chattering_10_30_n_per_s"],
+                max_dev_hosmc_m=h["max_deviation_m"], max_dev_smc_m=c["max_deviation_m"],
+                per_axis_hosmc_below_smc=[a < b for a, b in zip(md_h, md_c)])
+        elif base == "D1-I" and "hosmc" in s:
+            h = _axes(s["hosmc"])
+            others = {k: _axes(m)[2] for k, m in s.items() if k != "hosmc"}
+            add(row, "HOSMC x, y max dev < 1 cm and z max dev < 10 cm; HOSMC z max dev < SMC's and < PID's",
+                h[0] < 0.01 and h[1] < 0.01 and h[2] < 0.10 and all(h[2] < v for v in others.values()),
+                hosmc_max_dev_m=h, z_max_dev_others_m=others)
+        elif base == "D1-I-m" and s["hosmc"].get("motor_speed_windows"):
+            w = s["hosmc"]["motor_speed_windows"]
+            b = w["10-30"]
+            larger = {k: (w[k]["dev_rms_rad_s"] > b["dev_rms_rad_s"] and w[k]["rate_rms_rad_s2"] > b["rate_rms_rad_s2"])
+                      for k in ("40-43", "50-60")}
+            add(row, "motor-speed deviation from its local trend, and its rate, larger in 40-43 s and 50-60 s "
+                "than in 10-30 s", all(larger.values()), windows=w, larger=larger)
+        elif base == "D1-I-lambda" and len(s) >= 2:
+            pts = sorted((m["gains"]["lambda_pos"][2], _axes(m)[2]) for m in s.values())
+            add(row, "z max dev grows with lambda_z", all(b[1] > a[1] for a, b in zip(pts, pts[1:])),
+                lambda_z_vs_z_max_dev_m=pts)
+        elif base == "D1-II" and set(CONTROLLER_ORDER) <= set(s):
             h, c, p = (_axes(s[k]) for k in CONTROLLER_ORDER)
             rank = [a < b < d for a, b, d in zip(h, c, p)]
             smc_rms = _axes(s["smc"], "rms_error_axis_m")
@@ -424,6 +459,8 @@ def _num(v, nd: int = 2) -> str:
 
 def markdown_table(result: dict) -> str:
     lines = ["# Design I reproduction (spec §9 rows D1-*)", "",
+             "Each run twice: continuous (the controller at every RK4 stage, its states integrated with the plant, "
+             "as the thesis simulated it: the verdict) and sampled at the mission's control rate (zero-order hold). ",
              f"via `{result['via']}`; metrics over t >= {result['settle_time_s']:g} s (max dev, RMS, chattering = "
              "total variation of the motor forces per second); control effort = integral of sum F_i^2 over the run.",
              ""]
@@ -432,18 +469,26 @@ def markdown_table(result: dict) -> str:
                   "| controller | status | max dev x / y / z [cm] | RMS x / y / z [cm] | chattering [N/s] | "
                   "TV 10–30 s [N/s] | effort [N² s] | max tilt [deg] | mission |",
                   "|---|---|---|---|---|---|---|---|---|"]
-        for label, m in runs.items():
-            md = " / ".join(_cm(v) for v in m["max_deviation_axis_m"])
-            rms = " / ".join(_cm(v) for v in m["rms_error_axis_m"])
-            lines.append(f"| {label} | {m['status']} | {md} | {rms} | {_num(m['chattering_n_per_s'])} | "
-                         f"{_num(m['chattering_10_30_n_per_s'])} | {_num(m['control_effort_N2s'], 0)} | "
-                         f"{_num(m['max_tilt_deg'], 1)} | `{m['mission']}` |")
+        for label, m0 in runs.items():
+            for m, how in ((m0, "continuous"), (m0.get("sampled"), f"sampled {m0.get('rate_hz') or 0:g} Hz")):
+                if m is None:
+                    continue
+                md = " / ".join(_cm(v) for v in m["max_deviation_axis_m"])
+                rms = " / ".join(_cm(v) for v in m["rms_error_axis_m"])
+                lines.append(f"| {label}, {how} | {m['status']} | {md} | {rms} | {_num(m['chattering_n_per_s'])} | "
+                             f"{_num(m['chattering_10_30_n_per_s'])} | {_num(m['control_effort_N2s'], 0)} | "
+                             f"{_num(m['max_tilt_deg'], 1)} | `{m['mission']}` |")
         lines.append("")
         if any("mavlink" in m for m in runs.values()):
             lines += _mavlink_columns(runs)
-    lines += ["## Spec §9 proposed checks", "", "| row | check | result |", "|---|---|---|"]
+    lines += ["## Spec §9 proposed checks", "",
+              "Verdict: the continuous runs (the thesis's simulation); sampled: the controller at the mission's "
+              "rate, zero-order hold, as a flight computer.", "",
+              "| row | check | continuous (verdict) | sampled |", "|---|---|---|---|"]
     for row, c in result["checks"].items():
-        lines.append(f"| {row} | {c['check']} | {'pass' if c['passed'] else 'FAIL'} |")
+        smp = c.get("sampled")
+        lines.append(f"| {row} | {c['check']} | {'pass' if c['passed'] else 'FAIL'} | "
+                     f"{'–' if smp is None else ('pass' if smp['passed'] else 'FAIL')} |")
     lines += ["", f"runtime {result['runtime_s']:.1f} s", ""]
     return "\n".join(lines)
 

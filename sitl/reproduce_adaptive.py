@@ -43,6 +43,11 @@ TOL_M = 0.02  # "converged": within 2 cm of the waypoint ...
 SETTLE_WINDOW_S = 10.0  # ... over the whole last 10 s (as sitl/basin.py)
 INTERNALS_PERIOD_S = 0.1  # as mavquad.runner.INTERNALS_LOG_PERIOD_S
 RECORD_EVERY = 10  # direct record at 100 Hz (physics and control at 1 kHz)
+#: Each row twice: "continuous" (the controller at every RK4 stage, the coefficients integrated
+#: with the plant: the thesis's simulation, spec §2.9) is the row's verdict; "sampled" (the
+#: controller at the mission's rate_hz, zero-order hold, the coefficients by explicit Euler: a
+#: flight computer) is reported beside it, under the scenario's "sampled" key.
+INTEGRATIONS = ("continuous", "sampled")
 
 
 @dataclass(frozen=True)
@@ -107,22 +112,44 @@ class InternalsSampler:
     def reset(self, state, t):
         self.inner.reset(state, t)
 
-    def update(self, t, state, ref):
-        w = self.inner.update(t, state, ref)
+    def _sample(self, t):
         if t >= self._next - 1e-9:
             self._next = t + self.period_s
             self.series["t_s"].append(t)
             for k, v in self.inner.internals().items():
                 self.series.setdefault(k, []).append(float(v))
+
+    def update(self, t, state, ref):
+        w = self.inner.update(t, state, ref)
+        self._sample(t)
         return w
 
+    # Continuous time (sitl/continuous.py): the runner evaluates every RK4 stage, and reads the
+    # states back exactly once per step, after evaluating the step's start: sampled there.
+    def evaluate(self, t, state, ref):
+        self._t_eval = t
+        return self.inner.evaluate(t, state, ref)
 
-def fly_direct(mission):
+    def internal_state(self):
+        x = self.inner.internal_state()
+        if hasattr(self, "_t_eval"):
+            self._sample(self._t_eval)
+        return x
+
+    def set_internal_state(self, x):
+        self.inner.set_internal_state(x)
+
+    def internal_derivative(self):
+        return self.inner.internal_derivative()
+
+
+def fly_direct(mission, integration: Optional[str] = None):
     """``(record, status, reason, final internals)`` of a direct run, with
-    ``record.meta["internals"]`` sampled at 10 Hz."""
+    ``record.meta["internals"]`` sampled at 10 Hz; ``integration``: "continuous" | "sampled"
+    (default: the mission's)."""
     from sitl.direct import fly, scenario_from_mission
 
-    scenario, controller = scenario_from_mission(mission)
+    scenario, controller = scenario_from_mission(mission, integration=integration)
     wrapped = InternalsSampler(controller)
     result = fly(wrapped, replace(scenario, record_every=RECORD_EVERY))
     result.record.meta["internals"] = wrapped.series
@@ -196,7 +223,7 @@ def summarise(record, status: str, reason: str, mission, final_internals: Option
     out["diverged_at_s"] = None
     keys = ("converged", "final_error_m", "time_to_converge_s", "amplitude_20_60_m", "amplitude_40_60_m",
             "error_at_45_m", "error_at_59_9_m", "final_coefficients", "final_hurwitz", "final_margin_1_s",
-            "coefficient_ptp_last_10s", "min_Cx2", "min_Cy2", "max_abs_dC_final", "frozen",
+            "coefficient_ptp_last_10s", "min_Cx2", "min_Cy2", "min_C4", "max_abs_dC_final", "frozen",
             "overshoot_second_leg_m", "reference_switch_time_s", "t_end_s")
     out.update({k: None for k in keys})
     if record is None:  # an aborted MAVLink run: the controller's state at the abort, if known
@@ -246,6 +273,10 @@ def summarise(record, status: str, reason: str, mission, final_internals: Option
         out["coefficient_ptp_last_10s"] = max(float(np.ptp(np.asarray(internals[n])[last])) for n in names)
         out["min_Cx2"] = float(np.min(internals["Cx2"]))
         out["min_Cy2"] = float(np.min(internals["Cy2"]))
+        c4 = [v for n in ("Cx4", "Cy4") for v in internals[n]]
+        if final_internals:
+            c4 += [final_internals.get("Cx4", math.inf), final_internals.get("Cy4", math.inf)]
+        out["min_C4"] = float(np.min(c4))
     freeze = c.adaptation_freeze_s
     out["frozen"] = bool(freeze is not None and t[-1] >= freeze)
     if len(mission.waypoints) > 1 and not diverged:
@@ -286,18 +317,21 @@ def _job(args) -> tuple:
     mission = load_mission(Path(missions_dir) / scen.mission)
     if duration_s is not None:
         mission = replace(mission, duration_s=duration_s)
+    via, _, how = via.partition(":")  # "direct:continuous", "direct:sampled", "mavlink"
     if via == "mavlink":
         record, status, reason, abort = fly_mavlink(mission)
         final_internals = None if record is not None else abort["internals"]
     else:
-        record, status, reason, final_internals = fly_direct(mission)
+        record, status, reason, final_internals = fly_direct(mission, how)
     out = summarise(record, status, reason, mission, final_internals)
     if via == "mavlink" and record is None:
         out["diverged_at_s"] = abort["t_s"]  # the last control step before the abort
     out["via"] = via
+    out["integration"] = how or "sampled"
+    out["control_rate_hz"] = mission.controller.rate_hz if out["integration"] == "sampled" else None
     out["metrics"] = run_metrics(record, status, reason, mission)
     out["figures"] = []
-    if out_dir is not None and record is not None and via == "direct":
+    if out_dir is not None and record is not None and via == "direct" and how == "continuous":
         for name, kind, num in scen.figures:
             title = f"{mission.controller.name}, {scen.sid}" + (f" (thesis Fig. {num})" if num else "")
             path = Path(out_dir) / "figures" / name
@@ -306,7 +340,7 @@ def _job(args) -> tuple:
             else:
                 _write_figure(record, "pose", path, title)
             out["figures"].append(f"figures/{name}")
-    return (scen.sid, via), out
+    return (scen.sid, f"{via}:{how}" if how else via), out
 
 
 # ---------------------------------------------------------------------------------------------
@@ -338,9 +372,12 @@ def _check_row(sid: str, s: dict, scen: dict) -> tuple:
         text = "error < 1 cm after 20 s; final C Hurwitz (margin > 0.1); C constant over the last 10 s"
         if sid == "D2-I-found":
             return text, passed, None, None
-        return (text, passed, "diverges at 5-15 s; final C not Hurwitz; Cx2 changes sign",
+        # Sampled, Cx2 changes sign; continuous, the adaptation drives a C4 through 0 (where the
+        # ODE's solution ends: docs/design2_3.md) and the integrator's step decides what follows.
+        return (text, passed, "diverges at 5-15 s; final C not Hurwitz; Cx2 or a C4 changes sign",
                 bool(_diverged_within(s, 15.0) and (s["diverged_at_s"] is None or s["diverged_at_s"] > 5.0)
-                     and hz is not True and (s["min_Cx2"] is None or s["min_Cx2"] < 0.0)))
+                     and hz is not True and (s["min_Cx2"] is None or s["min_Cx2"] < 0.0
+                                             or (s["min_C4"] is not None and s["min_C4"] <= 0.0))))
     if sid in ("D2-II-0", "D2-III-0"):
         return ("diverges within 10 s", _diverged_within(s, 10.0), None, None)
     if sid in ("D3-2-0", "D3-3-0"):
@@ -420,17 +457,21 @@ def reproduce_adaptive(design: str, out_dir: Optional[Path] = None, via: str = "
     from mavquad.mission import load_mission
 
     dur = {s.sid: load_mission(Path(missions_dir) / s.mission).duration_s for s in chosen}
-    args = [(s, "direct", Path(missions_dir), out_dir, None) for s in chosen]
+    args = [(s, f"direct:{how}", Path(missions_dir), out_dir, None) for s in chosen for how in INTEGRATIONS]
     if via == "mavlink":
         md = mavlink_duration_s or {}
         args += [(s, "mavlink", Path(missions_dir), None, md.get(s.sid)) for s in chosen]
     # MAVLink (about 0.5 s of wall time per flight second) first, longest first
     args.sort(key=lambda a: (a[1] != "mavlink", -(a[4] or dur[a[0].sid])))
     results = run_jobs(_job, args, jobs)
-    scen = {s.sid: results[(s.sid, "direct")] for s in chosen}
-    checks = adaptive_checks(scen)
-    for sid, c in checks.items():
+    # The continuous run is the row (its flags at the top level: the verdict); the sampled one beside.
+    scen = {s.sid: results[(s.sid, "direct:continuous")] for s in chosen}
+    sampled = {s.sid: results[(s.sid, "direct:sampled")] for s in chosen}
+    for sid, c in adaptive_checks(scen).items():
         scen[sid]["check"] = c
+    for sid, c in adaptive_checks(sampled).items():
+        sampled[sid]["check"] = c
+        scen[sid]["sampled"] = sampled[sid]
     if via == "mavlink":
         ml = {s.sid: results[(s.sid, "mavlink")] for s in chosen}
         for sid, c in adaptive_checks(ml).items():
@@ -504,21 +545,27 @@ def markdown_table(result: dict) -> str:
              "design3": "Design III (PD auto-tuner), spec §9 rows D3-*"}[design]
     lines = [f"# {title}", "",
              f"via `{result['via']}`; this table: the direct runs (the thesis setting: hover start at the origin, "
-             "ideal actuators, RK4 at 1 ms, control at 1 kHz). Converged: within {100 * result['converged_tolerance_m']:g} cm of the waypoint "
+             "ideal actuators, RK4 at 1 ms), each twice: continuous (the controller at every RK4 stage, the "
+             "coefficients integrated with the plant, as the thesis simulated it: the row's verdict) and sampled "
+             "(the controller at the mission's rate, zero-order hold, the coefficients by explicit Euler: a flight "
+             "computer; the last two columns). Converged: within " f"{100 * result['converged_tolerance_m']:g} cm of the waypoint "
              f"over the whole last {result['settle_window_s']:g} s; time to converge: from when the error stays "
              "below that to the end. Hurwitz: spec §8 verdict on the final coefficients (margin in 1/s). "
              "Verdict: the spec §9 check; where it fails, whether the measured behaviour of docs/design2_3.md held.",
              "",
-             "| row | outcome | final error [cm] (– diverged) | final Cx | final Cy | Hurwitz (margin) | check | verdict |",
-             "|---|---|---|---|---|---|---|---|"]
+             "| row | outcome | final error [cm] (– diverged) | final Cx | final Cy | Hurwitz (margin) | check | verdict "
+             "| sampled: outcome | sampled: check |",
+             "|---|---|---|---|---|---|---|---|---|---|"]
     for sid, s in result["scenarios"].items():
         c = s["check"]
         fc = s["final_coefficients"] or {}
         verdict = c["verdict"]
         if not c["passed"] and c["measured_behaviour"]:
             verdict += f"; measured ({c['measured_behaviour']}): {'held' if c['measured_held'] else 'NOT held'}"
+        smp = s.get("sampled")
+        smp_cells = (f"{outcome(smp)} ({smp['control_rate_hz']:g} Hz) | {_short(smp['check'])}" if smp else "– | –")
         lines.append(f"| {sid} | {outcome(s)} | {_err(s)} | {_vec(fc.get('Cx'))} | "
-                     f"{_vec(fc.get('Cy'))} | {_hurwitz(s)} | {c['check']} | {verdict} |")
+                     f"{_vec(fc.get('Cy'))} | {_hurwitz(s)} | {c['check']} | {verdict} | {smp_cells} |")
     lines.append("")
     if any("mavlink" in s for s in result["scenarios"].values()):
         lines += ["## Direct vs through MAVLink", "",

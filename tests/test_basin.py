@@ -130,3 +130,37 @@ def test_cli_bad_input_exit_2(capsys, argv):
     _, err = capsys.readouterr()
     assert code == 2
     assert err.startswith("mavquad: error: ")
+
+
+def test_thesis_distribution_resembles_the_thesis_sets():
+    from sitl.basin import THESIS_DISTRIBUTION, _draw_thesis, coefficient_class
+
+    Cx, Cy, gamma = _draw_thesis(20000, seed=2, design=2)
+    lo, hi = THESIS_DISTRIBUTION["magnitude_range"]
+    assert np.all((np.abs(Cx) >= lo) & (np.abs(Cx) <= hi)) and np.all((np.abs(Cy) >= lo) & (np.abs(Cy) <= hi))
+    wrong_x = np.any(np.sign(Cx) != np.array([1, 1, 1, 1]), axis=1)
+    wrong_y = np.any(np.sign(Cy) != np.array([-1, -1, 1, 1]), axis=1)
+    assert np.array_equal(wrong_x, wrong_y)  # a wrong-sign sample has one wrong C1/C2 on each axis
+    assert np.mean(wrong_x) == pytest.approx(1 / 6, abs=0.01)
+    assert np.all(np.sum(np.sign(Cx) != np.array([1, 1, 1, 1]), axis=1) <= 1)
+    assert gamma.min() >= 0.1 / 10 ** 0.5 and gamma.max() <= 0.1 * 10 ** 0.5
+    ok, _ = coefficients_stable(tuple(Cx.T), tuple(Cy.T))
+    cls = coefficient_class(Cx, Cy, np.asarray(ok))
+    assert np.array_equal(cls == 2, wrong_x)
+
+
+def test_both_integrations_per_class_split():
+    r = basin_study(2, 12, seed=4, duration_s=2.0, settle_window_s=1.0, distribution="thesis", integration="both")
+    assert r["integration"] == "continuous" and r["sampled"]["integration"] == "sampled"
+    assert r["distribution_name"] == "thesis" and len(r["per_sample"]["gamma"]) == 12
+    for view in (r, r["sampled"]):
+        for mode in ("fixed", "adaptive"):
+            total = {o: sum(view["by_class"][mode][c][o] for c in view["by_class"][mode]) for o in OUTCOMES}
+            assert total == view["counts"][mode]
+    assert sum(r["class_counts"].values()) == 12
+    assert len(r["per_sample"]["sampled"]["adaptive"]["outcome"]) == 12
+    json.dumps(r, allow_nan=False)
+    with pytest.raises(ValueError):
+        basin_study(2, 4, distribution="narrow", **SHORT)
+    with pytest.raises(ValueError):
+        basin_study(2, 4, integration="exact", **SHORT)

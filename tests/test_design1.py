@@ -168,6 +168,11 @@ def test_cli_reproduce_json_and_files(tmp_path, monkeypatch, capsys):
     assert set(out["scenarios"]["D1-0"]) == {"hosmc", "smc", "pid"}
     assert out["scenarios"]["D1-0"]["hosmc"]["max_deviation_axis_m"][0] < 0.02
     assert out["checks"]["D1-0"]["passed"]
+    # Each run both ways: the continuous one at the top level (the verdict), the sampled one beside.
+    h = out["scenarios"]["D1-0"]["hosmc"]
+    assert h["integration"] == "continuous" and h["sampled"]["integration"] == "sampled"
+    assert h["sampled"]["rate_hz"] == 250.0 and h["sampled"]["max_deviation_axis_m"][0] < 0.02
+    assert out["checks"]["D1-0"]["sampled"]["passed"]
     assert (tmp_path / "design1.md").read_text().startswith("# Design I")
     assert json.loads((tmp_path / "design1.json").read_text())["scenarios"].keys() == {"D1-0"}
     assert (tmp_path / "figures" / "fig_test_pose.png").stat().st_size > 1000
