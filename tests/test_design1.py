@@ -184,3 +184,34 @@ def test_cli_reproduce_rejects_unknown_via(capsys):
         main(["reproduce", "design1", "--via", "carrier-pigeon"])
     with pytest.raises(ValueError, match="via"):
         rep.run_mission(load_mission(rep.MISSIONS_DIR / "hosmc_waypoint.toml"), via="pigeon")
+
+
+def test_spec9_rows_with_the_spec10_gains(result, scen):
+    # Spec §9 as written: every D1 row with the §10 gains. Measured (continuous; sampled alike):
+    # D1-0 final errors HOSMC/SMC 0.0, PID 5.7 mm; D1-S TV 37.8 vs 38,732 N/s, per axis HOSMC
+    # 3.00 / 3.51 / 1.42 vs SMC 215 / 3.40 / 0.04 cm (spec §12: 3.0/3.5/1.4, 215/3.5/0) — the check
+    # as proposed holds, the per-axis ranking does not (z, and y continuous); D1-I-m holds;
+    # D1-I-lambda 6.72 -> 7.09 cm for lambda_z 1 -> 3 (spec §12: 6.7 -> 7.1).
+    for row in ("D1-0-spec10", "D1-S-spec10", "D1-I-m-spec10", "D1-I-lambda-spec10"):
+        assert result["checks"][row]["passed"], row
+        assert result["checks"][row]["sampled"]["passed"], row
+    h, c = scen["D1-S-spec10"]["hosmc"], scen["D1-S-spec10"]["smc"]
+    assert axes(c)[2] < axes(h)[2] < 0.02 and axes(h)[0] < 0.05 < 2.0 < axes(c)[0]
+    lz = scen["D1-I-lambda-spec10"]
+    assert tuple(lz["hosmc"]["gains"]["lambda_pos"]) == (1.0, 1.0, 1.0)
+    assert tuple(lz["hosmc_lz3"]["gains"]["lambda_pos"]) == (1.0, 1.0, 3.0)
+    assert 0.06 < axes(lz["hosmc"])[2] < axes(lz["hosmc_lz3"])[2] < 0.075
+
+
+def test_continuous_and_sampled_agree_on_every_sat_row(result, scen):
+    # Sat rows: continuous and sampled within 1.5 mm per axis (largest: D1-I §10 z, 6.72 vs 6.63 cm),
+    # and every D1 check has the same verdict both ways.
+    for sid, runs in scen.items():
+        for label, m in runs.items():
+            assert m["integration"] == "continuous" and m["sampled"]["integration"] == "sampled"
+            if sid.startswith("D1-S") or sid == "D1-0-sat":
+                continue
+            for a, b in zip(axes(m), axes(m["sampled"])):
+                assert abs(a - b) < 1.5e-3, (sid, label)
+    for row, c in result["checks"].items():
+        assert c["passed"] == c["sampled"]["passed"], row
