@@ -179,6 +179,11 @@ def random_frame(rng: random.Random, M, classes: list, sysid: int) -> bytes | No
             msg.target_system = sysid  # half of them aimed at the vehicle itself
         if getattr(msg, "command", None) in IMPLEMENTED and cls.__name__.startswith("MAVLink_command"):
             msg.command = 31000 + rng.randrange(100)  # an unknown command instead: answered UNSUPPORTED
+        if cls.id == M.MAVLINK_MSG_ID_SET_MODE and getattr(msg, "target_system", None) == sysid:
+            # a valid mode change is a GCS's right, not a fuzz: a random one leaves the vehicle in
+            # POSCTL, where PX4 refuses to arm without sticks (found by this soak: the flight after
+            # waited 120 s for "arming refused: TEMPORARILY_REJECTED")
+            msg.target_system = (sysid + 1 + rng.randrange(254)) % 256
         mav = M.MAVLink(None, srcSystem=rng.randrange(256), srcComponent=rng.randrange(256))
         mav.seq = rng.randrange(256)
         if rng.random() < 0.1:  # signed with a key the vehicle does not hold
