@@ -236,7 +236,14 @@ class Offboard:
     def _request_streams(self, streams: dict) -> None:
         self.requested_streams.update(streams)
         for msg_id, rate_hz in streams.items():
-            result = self._run_lockstep(lambda link: link.command(MAV_CMD_SET_MESSAGE_INTERVAL, msg_id, 1e6 / rate_hz))
+            try:
+                result = self._run_lockstep(
+                    lambda link: link.command(MAV_CMD_SET_MESSAGE_INTERVAL, msg_id, 1e6 / rate_hz, retries=5))
+            except LinkLost:
+                raise
+            except LinkError as e:  # a lost ACK on a lossy link: what arrives is checked anyway (check_streams)
+                log.warning("no answer to the request for message %d at %g Hz: %s", msg_id, rate_hz, e)
+                continue
             if result != 0:
                 log.warning("the autopilot refused message %d at %g Hz (MAV_RESULT %s)", msg_id, rate_hz,
                             RESULT_NAMES.get(result, result))
@@ -515,7 +522,8 @@ class Offboard:
         reasons: list = []
 
         def refused(result, reason):
-            text = reason or f" (no STATUSTEXT; the vehicle reports: {self.telemetry.readiness()})"
+            mode = self._ap.mode_name(self.telemetry.custom_mode)
+            text = reason or f" (no STATUSTEXT; the vehicle reports: mode {mode}; {self.telemetry.readiness()})"
             if not reasons or reasons[-1] != text:
                 reasons.append(text)
                 log.warning("the autopilot refuses to arm yet (%s)%s; waiting up to %g s for it to be ready",

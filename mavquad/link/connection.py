@@ -41,6 +41,10 @@ RESULT_NAMES = {0: "ACCEPTED", 1: "TEMPORARILY_REJECTED", 2: "DENIED", 3: "UNSUP
                 5: "IN_PROGRESS", 6: "CANCELLED"}
 
 
+#: One poll reads for at most this long once its wait is over (one 250 Hz control period).
+POLL_BUDGET_S = 0.004
+
+
 class LinkError(RuntimeError):
     """The vehicle did not do what was asked; the message says what it said."""
 
@@ -96,6 +100,7 @@ class Connection:
                 self._master.handle_eof = self._peer_closed
                 self._master.handle_disconnect = self._peer_closed
         self._next_heartbeat = -math.inf
+        self._last_rx = -math.inf
         #: Round-trip time, loss, setpoint rate (mavquad.link.quality), fed by poll() and send().
         self.quality = LinkQuality()
         self.signing = signing_key is not None
@@ -176,7 +181,7 @@ class Connection:
         """Receive every message available (waiting up to ``timeout_s`` for the first)."""
         out = []
         clock, tlog, telemetry = self.clock, self.tlog, self.telemetry
-        now = clock()
+        now = start = clock()
         deadline = now + timeout_s
         self.heartbeat_if_due(now)
         # link quality is a real link's (a URL): the in-process loopback loses nothing, and
@@ -190,10 +195,16 @@ class Connection:
                 if out:
                     return out
                 now = clock()
-                if (self.heartbeat_timeout_s is not None and telemetry.heartbeats
-                        and now - telemetry.last_heartbeat_wall_s > self.heartbeat_timeout_s):
-                    raise LinkLost(f"no HEARTBEAT from the vehicle for {now - telemetry.last_heartbeat_wall_s:.1f} s "
-                                   f"on {self.url}: the link is lost")
+                if self.heartbeat_timeout_s is not None and telemetry.heartbeats:
+                    silent = now - telemetry.last_heartbeat_wall_s
+                    # No heartbeat for the timeout and nothing else for a second: dead. A lossy link
+                    # that still carries telemetry loses 3 heartbeats in a row now and then (30 %
+                    # loss: 2.7 % of 3 s windows); it is lost only at twice the timeout, since
+                    # without heartbeats the vehicle's mode cannot be watched.
+                    if silent > self.heartbeat_timeout_s and (now - self._last_rx > 1.0
+                                                              or silent > 2 * self.heartbeat_timeout_s):
+                        raise LinkLost(f"no HEARTBEAT from the vehicle for {silent:.1f} s on {self.url}: "
+                                       "the link is lost")
                 if now >= deadline:
                     return out
                 self.heartbeat_if_due(now)  # while waiting: the vehicle's link timeout counts on it
@@ -201,6 +212,7 @@ class Connection:
                     self._master.select(min(0.01, max(0.0, deadline - now)))
                 continue
             now = clock()  # arrived together: one receive time
+            self._last_rx = now
             for msg in batch:
                 if msg.get_type() == "BAD_DATA":
                     continue
@@ -214,6 +226,8 @@ class Connection:
                 quality.vehicle = (telemetry.system_id, 1)
             if out and self._transport is not None:
                 return out  # an in-process transport hands over all it has at once: no second look
+            if now - start > POLL_BUDGET_S and now >= deadline:
+                return out  # a flood of telemetry must not hold the setpoint stream: the rest next call
 
     def heartbeat_if_due(self, now: Optional[float] = None) -> None:
         if now is None:
@@ -301,7 +315,7 @@ class Connection:
         target = t.system_id if t.system_id is not None else 1
         self.send(self.mav.command_long_encode(target, 1, command, confirmation, *p))
 
-    def param_get(self, name: str, timeout_s: float = 1.0, retries: int = 2) -> float:
+    def param_get(self, name: str, timeout_s: float = 1.0, retries: int = 5) -> float:
         """PARAM_REQUEST_READ by name; LinkError if the autopilot does not answer."""
         t = self.telemetry
         for _ in range(retries + 1):
