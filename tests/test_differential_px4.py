@@ -6,11 +6,13 @@ and without setpoints, offboard loss, LAND; a type-18 client on the GCS port cou
 STATUSTEXTs it gets. The transcript of the emulator (a ``mavquad sitl`` process, realtime) is
 checked on its own (``test_emulator_session_*``, no real autopilot needed) and compared with the
 real PX4's (``test_emulator_matches_real_px4``, skipped with the reason where the archive or
-``unshare`` is missing). Every difference is either fixed in the emulator or listed in
-:data:`KNOWN` with the figures measured, as in docs/sitl_vs_px4.md.
+``unshare`` is missing). Every difference is either fixed in the emulator or known — the streams
+in :data:`KNOWN_NOT_EMULATED`, and what :func:`compare` allows for (readiness 5 s instead of ~36 s,
+the origin's height that differs per real boot, PX4's "Preflight Fail" reports on some boots only)
+— with the figures measured in docs/sitl_vs_px4.md.
 
-Real-time cost: PX4 boots in ~37 s (the readiness part of the session), the rest ~45 s; the
-emulator's session ~50 s (its readiness delay is 5 s).
+Real-time cost: the real PX4's session ~85 s (36 s of it the boot), the emulator's ~45 s; the
+module ~135 s.
 """
 
 from __future__ import annotations
@@ -21,7 +23,6 @@ import shutil
 import signal
 import subprocess
 import sys
-import tempfile
 import time
 from pathlib import Path
 
@@ -33,7 +34,8 @@ REPO_ROOT = Path(__file__).resolve().parents[1]
 SESSION = Path(px4_session.__file__).resolve()
 SESSION_TIMEOUT_S = 240.0
 
-#: The emulator runs as PX4 instance 23 on the host (system id forced to 1, as a real PX4).
+#: Without a private network namespace the emulator runs as PX4 instance 23 on the host (system id
+#: forced to 1, as a real PX4).
 EMULATOR_INSTANCE = 23
 EMULATOR_GCS_PORT = 24573  # the GCS link's remote (PX4: 14550), off the ports other tests use
 
@@ -51,7 +53,6 @@ NOT_STREAMS = {"COMMAND_ACK", "COMMAND_LONG", "PARAM_VALUE", "STATUSTEXT", "AUTO
 RATE_TOLERANCE = 0.20
 
 
-PX4_ARCHIVE = "px4-v1.15.2-sitl.tar.xz"
 #: The failing checks real PX4 v1.15.2 SIH reported before ready (to a GCS link), on some boots.
 PREFLIGHT_TEXTS = ("Preflight Fail: vertical velocity unstable", "Preflight Fail: horizontal velocity unstable")
 
@@ -106,21 +107,44 @@ def mavquad_sitl_argv() -> list:
     return [str(exe), "sitl"] if exe.exists() else [sys.executable, "-m", "sitl"]
 
 
+def _private_namespace():
+    """A holder process in a fresh ``unshare -n`` (loopback up), or None where that is not allowed:
+    there the emulator gets PX4's own ports and no other test's SITL (or another worktree running
+    this test) can answer in its place."""
+    if shutil.which("unshare") is None or shutil.which("nsenter") is None:
+        return None
+    holder = subprocess.Popen(["unshare", "-n", "sh", "-c", "ip link set lo up && exec sleep 100000"],
+                              stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+                              start_new_session=True)
+    time.sleep(0.3)
+    if holder.poll() is not None:
+        return None
+    return holder
+
+
 @pytest.fixture(scope="module")
 def emulator_transcript(tmp_path_factory):
-    """The session against ``mavquad sitl`` (realtime, its defaults: readiness 5 s, home at local z +1.3)."""
+    """The session against ``mavquad sitl`` (realtime, its defaults: readiness 5 s, home at local z +1.3),
+    in a private network namespace on PX4's ports where possible, else as PX4 instance 23 on the host."""
     log = tmp_path_factory.mktemp("emulator") / "sitl.log"
-    n = EMULATOR_INSTANCE
-    argv = [*mavquad_sitl_argv(), "--instance", str(n), "--sysid", "1",
-            "--gcs-remote", f"127.0.0.1:{EMULATOR_GCS_PORT}"]
+    holder = _private_namespace()
+    if holder is not None:
+        enter = ["nsenter", "-t", str(holder.pid), "-n"]
+        argv, url, gcs_url = mavquad_sitl_argv(), "udpin:127.0.0.1:14540", "udpin:127.0.0.1:14550"
+    else:
+        n = EMULATOR_INSTANCE
+        enter = []
+        argv = [*mavquad_sitl_argv(), "--instance", str(n), "--sysid", "1", "--gcs-remote",
+                f"127.0.0.1:{EMULATOR_GCS_PORT}"]
+        url, gcs_url = f"udpin:127.0.0.1:{14540 + n}", f"udpin:127.0.0.1:{EMULATOR_GCS_PORT}"
     # the session first (as the real PX4's: its client listens before PX4 sends anything), so that
     # it sees what is sent once at boot
-    session = subprocess.Popen([sys.executable, str(SESSION), f"udpin:127.0.0.1:{14540 + n}",
-                                f"udpin:127.0.0.1:{EMULATOR_GCS_PORT}"], cwd=REPO_ROOT, stdout=subprocess.PIPE,
-                               stderr=subprocess.PIPE, text=True)
+    session = subprocess.Popen([*enter, sys.executable, str(SESSION), url, gcs_url], cwd=REPO_ROOT,
+                               stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     time.sleep(1.0)  # python + pymavlink start-up, then the sockets are bound
     with open(log, "w") as out:
-        proc = subprocess.Popen(argv, cwd=REPO_ROOT, stdin=subprocess.DEVNULL, stdout=out, stderr=subprocess.STDOUT)
+        proc = subprocess.Popen([*enter, *argv], cwd=REPO_ROOT, stdin=subprocess.DEVNULL, stdout=out,
+                                stderr=subprocess.STDOUT)
     try:
         stdout, stderr = session.communicate(timeout=SESSION_TIMEOUT_S)
         assert session.returncode == 0, f"the session failed ({session.returncode}):\n{stdout[-2000:]}\n" \
@@ -136,88 +160,18 @@ def emulator_transcript(tmp_path_factory):
         except subprocess.TimeoutExpired:
             proc.kill()
             proc.wait(10)
+        if holder is not None:
+            os.killpg(holder.pid, signal.SIGKILL)
+            holder.wait(10)
     return transcript
 
 
 # ------------------------------------------------------------------------------ the real PX4 side
 
-try:  # the shared real-autopilot fixtures (tests/real_autopilots.py, registered in conftest.py)
-    import real_autopilots  # noqa: F401
-    HAVE_SHARED_FIXTURES = True
-except ImportError:
-    HAVE_SHARED_FIXTURES = False
-
-
-class _OwnPx4:
-    """A minimal stand-in for the shared ``px4_fresh`` fixture (same contract: ``.url``, ``.gcs_url``,
-    ``.run(argv, timeout_s)`` inside the autopilot's private network namespace, ``.log()``,
-    ``.stop()``), used while tests/real_autopilots.py is not there."""
-
-    url = "udpin:0.0.0.0:14540"
-    gcs_url = "udpin:0.0.0.0:14550"
-
-    def __init__(self, archive: Path, workdir: Path) -> None:
-        self.workdir = workdir
-        subprocess.run(["tar", "xJf", str(archive), "-C", str(workdir)], check=True, timeout=120)
-        self.rootfs = workdir / "rootfs"
-        self.rootfs.mkdir()
-        dist = workdir / "px4-v1.15.2-sitl"
-        # the namespace: a holder process in a fresh `unshare -n` with loopback up
-        self.holder = subprocess.Popen(["unshare", "-n", "sh", "-c", "ip link set lo up && exec sleep 100000"],
-                                       stdin=subprocess.DEVNULL, start_new_session=True)
-        time.sleep(0.3)
-        if self.holder.poll() is not None:
-            raise RuntimeError(f"unshare -n failed ({self.holder.returncode})")
-        self._log = open(self.rootfs / "px4.log", "w")
-        env = dict(os.environ, PX4_SIM_MODEL="sihsim_quadx", PX4_SIMULATOR="sihsim")
-        self.proc = subprocess.Popen(self._enter([str(dist / "bin" / "px4"), "-d", str(dist / "etc")]),
-                                     cwd=self.rootfs, env=env, stdin=subprocess.DEVNULL, stdout=self._log,
-                                     stderr=subprocess.STDOUT, start_new_session=True)
-
-    def _enter(self, argv) -> list:
-        return ["nsenter", "-t", str(self.holder.pid), "-n", *argv]
-
-    def run(self, argv, timeout_s: float, **kw) -> subprocess.CompletedProcess:
-        return subprocess.run(self._enter(argv), capture_output=True, text=True, timeout=timeout_s, **kw)
-
-    def log(self) -> str:
-        self._log.flush()
-        return (self.rootfs / "px4.log").read_text(errors="replace")
-
-    def stop(self) -> None:
-        for p in (self.proc, self.holder):
-            if p.poll() is None:
-                os.killpg(p.pid, signal.SIGKILL)
-                p.wait(10)
-        self._log.close()
-
-
-def _own_unavailable_reason() -> str | None:
-    archive = Path(os.environ.get("MAVQUAD_AUTOPILOTS", REPO_ROOT.parent / "shared" / "autopilots")) / PX4_ARCHIVE
-    if not archive.exists():
-        return f"real PX4 archive not found: {archive} (set MAVQUAD_AUTOPILOTS)"
-    for tool in ("unshare", "nsenter", "ip", "tar"):
-        if shutil.which(tool) is None:
-            return f"{tool} not found: the real PX4 runs in a private network namespace"
-    p = subprocess.run(["unshare", "-n", "true"], capture_output=True, text=True)
-    if p.returncode != 0:
-        return f"no permission for a private network namespace (unshare -n: {p.stderr.strip()})"
-    return None
-
-
-if not HAVE_SHARED_FIXTURES:
-    @pytest.fixture
-    def px4_fresh(tmp_path):
-        why = _own_unavailable_reason()
-        if why:
-            pytest.skip(why)
-        archive = Path(os.environ.get("MAVQUAD_AUTOPILOTS", REPO_ROOT.parent / "shared" / "autopilots")) / PX4_ARCHIVE
-        workdir = Path(tempfile.mkdtemp(prefix="px4-", dir=tmp_path))
-        ap = _OwnPx4(archive, workdir)
-        try:
-            yield ap
-        finally:
-            ap.stop()
+# The real PX4: the shared fixture ``px4_fresh`` (tests/real_autopilots.py, registered in
+# tests/conftest.py): a fresh boot, not waited for readiness (the session measures it), ``.run``
+# runs the session inside its private network namespace; skipped with the reason where the
+# archive or ``unshare`` is missing.
 
 
 # ------------------------------------------------------------------------- the emulator on its own
