@@ -2,7 +2,10 @@
 
 The vehicle's messages are decoded by ``VehicleTelemetry`` (the one decoder); a sample is
 taken at every ODOMETRY (or LOCAL_POSITION_NED when the vehicle sends no ODOMETRY), on the
-vehicle's clock, from the first HEARTBEAT showing OFFBOARD to the first that no longer does.
+vehicle's clock, from the switch to OFFBOARD — the COMMAND_ACK accepting a DO_SET_MODE to
+OFFBOARD (PX4 switches before it ACKs, its 1 Hz heartbeat shows it up to a second later), or
+the first HEARTBEAT showing OFFBOARD if no such ACK is logged — to the ACK of the switch out of
+it, or the first HEARTBEAT that no longer shows it.
 Positions and time are relative to where offboard control began, as in ``mavquad fly``'s
 own record (which starts at the first setpoint, a few steps earlier); the reference comes
 from the NAMED_VALUE_FLOAT ``ref_x/ref_y/ref_z`` records mavquad logs from the offboard
@@ -23,7 +26,9 @@ from mavquad.record import FlightRecord
 from mavquad.tlog import read_tlog, tlog_summary
 from mavquad.vehicle import THESIS_QUADROTOR, QuadrotorParams, rotor_speed_from_force
 
-OFFBOARD_CUSTOM_MODE = 6 << 16
+OFFBOARD_MAIN_MODE = 6
+OFFBOARD_CUSTOM_MODE = OFFBOARD_MAIN_MODE << 16
+MAV_CMD_DO_SET_MODE = 176
 _NAN4 = (float("nan"),) * 4
 
 
@@ -33,6 +38,7 @@ def record_from_tlog(path, vehicle_system: int | None = None, params: QuadrotorP
     rows = []
     internals: dict = {}  # name -> (t_s list, value list), NAMED_VALUE_FLOAT other than ref_*
     origin = t0 = None
+    asked_offboard = seen_offboard = False
     sample_on = "ODOMETRY" if tlog_summary(Path(path))["counts"].get("ODOMETRY") else "LOCAL_POSITION_NED"
     for _, msg in read_tlog(Path(path)):
         mtype = msg.get_type()
@@ -44,15 +50,28 @@ def record_from_tlog(path, vehicle_system: int | None = None, params: QuadrotorP
                 series[0].append(msg.time_boot_ms / 1000.0 - t0)
                 series[1].append(msg.value)
             continue
+        if mtype == "COMMAND_LONG" and msg.command == MAV_CMD_DO_SET_MODE:
+            asked_offboard = int(msg.param2) == OFFBOARD_MAIN_MODE  # the offboard side asks for OFFBOARD
+            continue
         if msg.get_srcComponent() != 1 and mtype != "HEARTBEAT":
             continue
         tel.update(msg)
+        if mtype == "COMMAND_ACK" and msg.command == MAV_CMD_DO_SET_MODE and msg.result == 0:
+            if asked_offboard and origin is None and tel.has_state:
+                s = tel.state(0.0)
+                origin, t0 = s.position_m, tel.time_boot_ms / 1000.0
+                seen_offboard = False
+            elif not asked_offboard and origin is not None:
+                break  # the offboard side switched out of OFFBOARD (Hold at the mission's end)
         if mtype == "HEARTBEAT" and msg.get_srcSystem() == tel.system_id and msg.get_srcComponent() == 1:
             offboard = tel.custom_mode & 0x00FF0000 == OFFBOARD_CUSTOM_MODE
             if origin is None and offboard and tel.has_state:
                 s = tel.state(0.0)
                 origin, t0 = s.position_m, tel.time_boot_ms / 1000.0
-            elif origin is not None and not offboard:
+                seen_offboard = True
+            elif origin is not None and offboard:
+                seen_offboard = True
+            elif origin is not None and not offboard and seen_offboard:
                 break  # offboard control ended (Hold, Land, a failsafe): the flight of interest is over
         if origin is None or not tel.has_state or mtype != sample_on:
             continue

@@ -77,7 +77,8 @@ PRESTREAM_S = 0.3
 #: How long the autopilot's own thrust is watched in Hold after take-off to measure the hover thrust.
 HOVER_MEASURE_S = 2.0
 HOVER_SETTLE_S = 5.0  # waited for at most, after the take-off, for the vehicle to hover still
-HOVER_STILL_M_S = 0.05  # |vz| below this (and the horizontal speed below twice it): hovering still
+HOVER_STILL_M_S = 0.1  # |vz| below this (and the horizontal speed below twice it): hovering still
+HEARTBEAT_CONFIRM_S = 3.0  # an ACCEPTED mode change must show in the (1 Hz) heartbeat within this
 _COMMAND_RETRY_S = 0.5  # PX4 / MAVSDK: an ACK not in 0.5 s is re-sent
 _COMMAND_RETRIES = 3
 _REJECTED_RETRY_S = 1.0  # a "not now" (TEMPORARILY_REJECTED, FAILED) is asked again after this
@@ -293,7 +294,8 @@ class Offboard:
             self._tick()
 
     def _command(self, what: str, command: int, params: tuple, confirmed: Optional[Callable[[], bool]] = None,
-                 timeout_s: float = 3.0, retry_not_now_s: float = 0.0, on_refusal: Optional[Callable] = None) -> None:
+                 timeout_s: float = 3.0, retry_not_now_s: float = 0.0, on_refusal: Optional[Callable] = None,
+                 done_when_accepted: bool = False) -> str:
         """Send ``command`` and tick until it took effect.
 
         Done when ``confirmed()`` holds (whatever became of the ACK: a lost ACK is answered by the
@@ -301,29 +303,34 @@ class Offboard:
         times, as PX4/MAVSDK). TEMPORARILY_REJECTED / FAILED ("not now") are asked again every
         second for ``retry_not_now_s`` (``on_refusal(result, reason)`` is told each time); any other
         refusal, or "not now" after that, raises LinkError with the autopilot's own words.
+        ``done_when_accepted``: ACCEPTED ends the wait too (the caller watches for the heartbeat).
+        Returns how it ended: "confirmed" or "accepted".
         """
         t, link = self.telemetry, self.link
         start = self._clock()
         texts_before = len(t.statustexts)
         sends = 0
+        unanswered = 0  # sends in a row that got no ACK at all
         accepted = False
         while True:
             t.acks.pop(command, None)
             link.send_command(command, *params, confirmation=min(sends, 255))
             sends += 1
+            unanswered += 1
             sent = self._clock()
             resend_at = sent + _COMMAND_RETRY_S
             while True:
                 if confirmed is not None and confirmed():
-                    return
+                    return "confirmed"
                 ack = t.acks.get(command)
                 now = self._clock()
                 if ack is not None and ack[0] != 5:  # 5: IN_PROGRESS, the final ACK follows
                     result = ack[0]
+                    unanswered = 0
                     t.acks.pop(command, None)
                     if result == 0:
-                        if confirmed is None:
-                            return
+                        if confirmed is None or done_when_accepted:
+                            return "accepted"
                         accepted = True
                         resend_at = math.inf  # accepted: only the confirmation is missing
                     elif result in (1, 4) and now - start < retry_not_now_s:
@@ -339,7 +346,7 @@ class Offboard:
                     raise LinkError(f"{what}: accepted, but the vehicle did not show it within {timeout_s:g} s"
                                     f"{link.last_words(texts_before)}")
                 if now >= resend_at:
-                    if sends > _COMMAND_RETRIES:
+                    if unanswered > _COMMAND_RETRIES:
                         signed = " (is the link signed? the bridge's commands get no answer)" \
                             if getattr(t, "signed_heartbeats", 0) else ""
                         raise LinkError(f"no answer to {what} after {sends} tries{signed}"
@@ -377,6 +384,19 @@ class Offboard:
         self.taken_over = why + self.link.last_words()
         log.warning("%s; the bridge stopped streaming and sent no mode command", self.taken_over)
         raise VehicleTakeover(self.taken_over)
+
+    _confirm_mode = None
+
+    def _confirm_heartbeat(self) -> None:
+        """After an ACCEPTED mode switch: narrow the allowed modes once the heartbeat shows it."""
+        mode, deadline = self._confirm_mode
+        if self.telemetry.custom_mode == mode:
+            self._allowed_modes = frozenset((mode,))
+            self._confirm_mode = None
+        elif self._clock() > deadline:
+            self._confirm_mode = None
+            raise LinkError(f"the autopilot accepted {self._ap.mode_name(mode)} but its heartbeat did not show it "
+                            f"within {HEARTBEAT_CONFIRM_S:g} s (it shows {self._ap.mode_name(self.telemetry.custom_mode)})")
 
     def _step_idle(self) -> None:
         """One lockstep step with a proof-of-life setpoint that PX4 ignores outside OFFBOARD."""
@@ -472,8 +492,6 @@ class Offboard:
             if self._run_lockstep(lambda link: link.command(MAV_CMD_SET_MESSAGE_INTERVAL, HIGHRES_IMU, -1)) == 0:
                 self.telemetry.specific_force_frd = None  # no stale acceleration in the State
         name = getattr(controller, "name", controller)
-        if self.requested_streams and not self.lockstep:
-            self.check_streams()
         try:
             self._wait(lambda: not (needs - self.telemetry.available()), timeout_s, "the controller's telemetry")
         except LinkError:
@@ -519,6 +537,10 @@ class Offboard:
         self.wait_ready()
         if self.flavour == "ardupilot":
             self._set_mode("GUIDED")  # setpoints fly in GUIDED; take off from it
+        elif not self.telemetry.armed and self.telemetry.custom_mode != px4.custom_mode("HOLD"):
+            # PX4 returns to the last mode asked for after a landing: OFFBOARD after an offboard
+            # flight, where it refuses to arm without setpoints. A disarmed vehicle's mode is ours to set.
+            self._set_mode("HOLD")
         reasons: list = []
 
         def refused(result, reason):
@@ -614,8 +636,13 @@ class Offboard:
         the vehicle shows the mode)."""
         ap = self._ap
         offboard, hold = ap.custom_mode(ap.OFFBOARD_MODE), ap.custom_mode(ap.HOLD_MODE)
+        self._confirm_mode = None
         self._allowed_modes = frozenset((offboard, hold))
-        self._set_mode(ap.HOLD_MODE)
+        on_step, self.on_step = self.on_step, None  # the mission is over: the hand-over is not recorded
+        try:
+            self._set_mode(ap.HOLD_MODE)
+        finally:
+            self.on_step = on_step
         self.active = False
         self._allowed_modes = frozenset((hold,))
 
@@ -718,6 +745,8 @@ class Offboard:
         ap = self._ap
         offboard = ap.custom_mode(ap.OFFBOARD_MODE)
         self._next_tick = None
+        if self.requested_streams and not self.lockstep:
+            self.check_streams()  # the vehicle is ready now (PX4 streams no attitude before)
         self.active = True
         if self.telemetry.custom_mode == offboard:  # ArduPilot: GUIDED since take-off
             self._allowed_modes = frozenset((offboard,))
@@ -728,14 +757,20 @@ class Offboard:
         on_step, self.on_step = self.on_step, None  # proof of life, not yet the mission: not recorded
         try:
             self._wait_for_time(self._clock() + PRESTREAM_S)
-            self._command(f"mode {ap.OFFBOARD_MODE}", MAV_CMD_DO_SET_MODE,
-                          ap.set_mode_params(self.link, ap.OFFBOARD_MODE), confirmed=self._mode_is(ap.OFFBOARD_MODE),
-                          retry_not_now_s=3.0)
+            how = self._command(f"mode {ap.OFFBOARD_MODE}", MAV_CMD_DO_SET_MODE,
+                                ap.set_mode_params(self.link, ap.OFFBOARD_MODE),
+                                confirmed=self._mode_is(ap.OFFBOARD_MODE), retry_not_now_s=3.0,
+                                done_when_accepted=True)
         finally:
             self.on_step = on_step
-        self._allowed_modes = frozenset((offboard,))
-        # The mission begins where and when the vehicle is known to fly the bridge's setpoints (it
-        # held the offboard origin since the switch): time, origin and controller start from here.
+        if how == "confirmed":
+            self._allowed_modes = frozenset((offboard,))
+        else:
+            # PX4 switches before it ACKs; its 1 Hz heartbeat shows OFFBOARD up to a second later:
+            # until then the old mode is still allowed, after HEARTBEAT_CONFIRM_S it is not.
+            self._confirm_mode = (offboard, self._clock() + HEARTBEAT_CONFIRM_S)
+        # The mission begins when the vehicle flies the bridge's setpoints (it switched at the ACK,
+        # or the heartbeat showed it): time, origin and controller start from here.
         self.origin_enu = self.telemetry.state(0.0).position_m
         self.t0_s = None
         self.t0_s = self.now_s()
@@ -762,6 +797,8 @@ class Offboard:
         allowed = self._allowed_modes
         if allowed is not None and (t.custom_mode not in allowed or not t.base_mode & 128):
             self._vehicle_left()
+        if self._confirm_mode is not None:
+            self._confirm_heartbeat()
         if stale > self.safety.telemetry_timeout_s:
             if t.dropped_total:
                 raise SafetyAbort(f"non-finite telemetry: no valid state for {stale:.2f} s ("

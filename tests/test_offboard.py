@@ -30,7 +30,8 @@ def test_pid_mission_in_lockstep_over_loopback():
     with embedded() as ob:
         ob.arm()
         ob.takeoff(2.5)
-        ob.start(pid(), interface="attitude")
+        ob.start(pid(), interface="attitude")  # returns at PX4's ACK: the 1 Hz heartbeat follows
+        ob.run(ob._hold_ref, 1.1)
         assert px4.current_mode(ob.link) == "OFFBOARD"
         t_start = ob.now_s()
         state = ob.fly_to((1.0, 1.0, 1.0), hold_s=10.0, acceptance_radius_m=0.1)  # PID settles in ~9 s
@@ -80,10 +81,17 @@ def test_unsupported_interface_is_a_clear_error():
 def test_arming_denied_names_what_the_autopilot_said():
     from mavquad.link.connection import LinkError
 
-    with embedded() as ob:
-        ob._run_lockstep(px4.set_mode, "LAND")  # PX4 refuses to arm in Land
-        with pytest.raises(LinkError, match="arming refused: TEMPORARILY_REJECTED.*not allowed in current mode"):
+    # the SITL, as PX4, refuses to arm until its estimator is ready (5 s after boot): waited for
+    # at most 1 s here, the refusal names PX4's own words
+    with embedded(ready_timeout_s=1.0) as ob:
+        with pytest.raises(LinkError, match="arming refused: TEMPORARILY_REJECTED.*Arming denied"):
             ob.arm()
+    # a disarmed vehicle left in a mode PX4 will not arm in (Land; OFFBOARD after a landing) is
+    # switched to Hold first, then armed
+    with embedded() as ob:
+        ob._run_lockstep(px4.set_mode, "LAND")
+        ob.arm()
+        assert ob.telemetry.armed and px4.current_mode(ob.link) == "HOLD"
 
 
 def test_no_heartbeat_is_a_clear_timeout(capsys, tmp_path):

@@ -87,6 +87,7 @@ class VehicleTelemetry:
     dropped: dict = field(default_factory=dict)  # message type -> messages dropped as non-finite/out of range
     _warned_frames: set = field(default_factory=set)
     statustexts: list = field(default_factory=list)
+    _text_id: int = 0
     acks: dict = field(default_factory=dict)  # command -> (result, time)
     params: dict = field(default_factory=dict)  # name -> (wire value, MAV_PARAM_TYPE) from PARAM_VALUE
     heartbeats: int = 0
@@ -240,7 +241,16 @@ class VehicleTelemetry:
             self.attitude_target_samples += 1
 
     def _statustext(self, msg, wall_s):
-        self.statustexts.append((msg.severity, msg.text))
+        # a text over 50 characters comes in chunks sharing an id (MAVLink 2); PX4 ends the texts it
+        # also sends as EVENTs with a tab
+        text = msg.text
+        chunk_id = getattr(msg, "id", 0)
+        if chunk_id and chunk_id == self._text_id and self.statustexts:
+            severity, before = self.statustexts[-1]
+            self.statustexts[-1] = (severity, (before + text).rstrip("\t"))
+        else:
+            self.statustexts.append((msg.severity, text.rstrip("\t")))
+        self._text_id = chunk_id
 
     def _ack(self, msg, wall_s):
         self.acks[msg.command] = (msg.result, wall_s)
