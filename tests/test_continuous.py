@@ -63,7 +63,7 @@ def test_d1_ii_continuous_rk4_within_1_mm_of_dop853_over_60_s():
     sol = solve_ivp(f, (0.0, 60.0), y0, method="DOP853", rtol=RTOL, atol=ATOL, t_eval=t)
     assert sol.status == 0, sol.message
     err = np.abs(sol.y[:3].T - pos).max()
-    print(f"D1-II: continuous RK4 at 1 ms vs DOP853, max position difference {err * 1e3:.4f} mm")
+    print(f"D1-II: continuous RK4 at 1 ms vs DOP853, max position difference {err * 1e3:.3e} mm")
     assert err < 1e-3, f"continuous RK4 at 1 ms is {err * 1e3:.3f} mm from DOP853"
 
 
@@ -78,7 +78,7 @@ def test_d2_i_continuous_rk4_within_1_mm_of_dop853_until_the_c4_singularity():
     sol = solve_ivp(f, (0.0, 5.0), y0, method="DOP853", rtol=RTOL, atol=ATOL, t_eval=t)
     assert sol.status == 0, sol.message
     err = np.abs(sol.y[:3].T - pos).max()
-    print(f"D2-I: continuous RK4 at 1 ms vs DOP853 over 0-5 s, max position difference {err * 1e3:.4f} mm")
+    print(f"D2-I: continuous RK4 at 1 ms vs DOP853 over 0-5 s, max position difference {err * 1e3:.3e} mm")
     assert err < 1e-3, f"continuous RK4 at 1 ms is {err * 1e3:.3f} mm from DOP853 over 0-5 s"
     # Past 5 s: DOP853 gets stuck at Cy4 = 0 (steps of ~1e-8 s) before 5.4 s.
     solver = DOP853(f, 5.0, sol.y[:, -1], 8.0, rtol=1e-7, atol=1e-9)
