@@ -156,7 +156,9 @@ class MissionError(ValueError):
 
     def __init__(self, source: str, key: str, problem: str) -> None:
         self.source, self.key, self.problem = source, key, problem
-        super().__init__(f"{source}: {key}: {problem}" if key else f"{source}: {problem}")
+        # one line whatever a key holds: control characters (a newline in a quoted key) escaped
+        shown = key.encode("unicode_escape").decode("ascii") if key and not key.isprintable() else key
+        super().__init__(f"{source}: {shown}: {problem}" if key else f"{source}: {problem}")
 
 
 # ---------------------------------------------------------------------------------------------
