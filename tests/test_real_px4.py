@@ -107,10 +107,11 @@ def test_fresh_boot_arming_refused_with_reason_then_bridge_waits_and_flies_pid(p
     ra.record_figures("px4 fresh boot: pid attitude", figures)
     if not re.search(r"\bwait", ra._progress_free(flight.stderr), re.I):
         problems.append("the flight did not say it waits for PX4's readiness")
-    flight_problems = ra.flight_problems(flight)
+    flight_problems = ra.flight_problems(flight, targets=False)
     if flight_problems:
         problems += flight_problems + ["[flight]" + flight.describe()]
     assert not problems, "\n".join(problems)
+    ra.assert_flight_ok(flight)  # the targets: warned about, or failed beyond the regression bounds
 
 
 @pytest.mark.parametrize("controller,interface", [("pid", "rates"), ("hosmc", "attitude"), ("hosmc", "rates")])
