@@ -116,12 +116,15 @@ def test_pid_flies_the_sitl_over_mavlink(sitl):
             link.send(link.mav.set_attitude_target_encode(int((now - t0) * 1000), t.system_id, 1, f.type_mask,
                                                           list(f.q), *f.body_rates_frd, f.thrust))
             if not switched:
-                px4.set_mode(link, "OFFBOARD")
+                # the switch is asked for and the stream goes on: PX4's heartbeat shows the mode up to
+                # 1 s later, and a client that stops streaming to wait for it trips COM_OF_LOSS_T
+                link.send_command(px4.MAV_CMD_DO_SET_MODE, *px4.set_mode_params(link, "OFFBOARD"))
                 switched = True
             link.poll(0.02)  # ~50 Hz
         final = t.state(0.0, origin)
         err = math.dist(final.position_m, goal.position_m)
         print(f"PID over MAVLink: {err:.3f} m from the goal after 12 s; longest loop gap {worst_gap * 1e3:.0f} ms")
+        assert px4.current_mode(link) == "OFFBOARD"
         assert err < 0.15, f"PID over MAVLink ended {err:.3f} m from (1, 1, 1) relative to the offboard start"
         px4.set_mode(link, "HOLD")
         px4.land(link, timeout_s=30)

@@ -96,11 +96,6 @@ def takeoff(link: Connection, altitude_m: float, timeout_s: float = 30.0) -> Non
     """NAV_TAKEOFF to ``altitude_m`` above home, then wait for Hold at that height above home."""
     t = link.telemetry
     link.wait_for(lambda: t.home is not None, 5.0, "HOME_POSITION")
-    # PX4 sets home again when it arms (and reports it in the local frame only once its estimate
-    # is valid): the AMSL take-off altitude must come from a HOME_POSITION sent after arming
-    homes = t.home_count
-    if link.command(MAV_CMD_REQUEST_MESSAGE, 242) == 0:
-        link.wait_for(lambda: t.home_count > homes, 2.0, "HOME_POSITION after arming")
     link.require(MAV_CMD_NAV_TAKEOFF, *takeoff_params(link, altitude_m), what="takeoff")
     link.wait_for(lambda: (t.height_above_home_m() or 0.0) > altitude_m - 0.3 and current_mode(link) == "HOLD",
                   timeout_s, f"the takeoff to {altitude_m:g} m above home")
