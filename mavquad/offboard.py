@@ -581,7 +581,10 @@ class Offboard:
                       confirmed=lambda: climbing() or (t.height_above_home_m() or 0.0) > 0.5)
         self._allowed_modes = frozenset(takeoff_modes)
         done_mode = takeoff_modes[-1]
-        self._wait(lambda: (t.height_above_home_m() or 0.0) > altitude_m - 0.3 and t.custom_mode == done_mode,
+        # real PX4 declares its take-off done at ~85 % of the height (2.1 of 2.5 m) and creeps up
+        # after, and moves home by up to 0.75 m at arming: done in Hold within 20 % of the height
+        reached = altitude_m - max(0.3, 0.2 * altitude_m)
+        self._wait(lambda: (t.height_above_home_m() or 0.0) > reached and t.custom_mode == done_mode,
                    timeout_s, f"the takeoff to {altitude_m:g} m above home")
         if self.measure_hover:
             self.measure_hover_thrust()
