@@ -78,6 +78,7 @@ PRESTREAM_S = 0.3
 HOVER_MEASURE_S = 2.0
 HOVER_SETTLE_S = 5.0  # waited for at most, after the take-off, for the vehicle to hover still
 HOVER_STILL_M_S = 0.1  # |vz| below this (and the horizontal speed below twice it): hovering still
+TAKEOFF_HOLD_SETTLED_S = 3.0  # PX4 in Hold, still, short of the take-off height this long: its take-off stands
 HEARTBEAT_CONFIRM_S = 3.0  # an ACCEPTED mode change must show in the (1 Hz) heartbeat within this
 _COMMAND_RETRY_S = 0.5  # PX4 / MAVSDK: an ACK not in 0.5 s is re-sent
 _COMMAND_RETRIES = 3
@@ -283,12 +284,13 @@ class Offboard:
 
     _reference = None
 
-    def _wait(self, predicate, timeout_s: float, what: str) -> None:
-        """Tick until ``predicate()``; LinkError naming ``what`` after ``timeout_s`` (the vehicle's
-        clock in lockstep)."""
+    def _wait(self, predicate, timeout_s: float, what) -> None:
+        """Tick until ``predicate()``; LinkError naming ``what`` (a text, or a function giving it
+        as things stand at the timeout) after ``timeout_s`` (the vehicle's clock in lockstep)."""
         deadline = self._clock() + timeout_s
         while not predicate():
             if self._clock() > deadline:
+                what = what() if callable(what) else what
                 raise LinkError(f"timed out after {timeout_s:g} s{' (vehicle time)' if self.lockstep else ''} "
                                 f"waiting for {what}{self.link.last_words()}")
             self._tick()
@@ -584,8 +586,36 @@ class Offboard:
         # real PX4 declares its take-off done at ~85 % of the height (2.1 of 2.5 m) and creeps up
         # after, and moves home by up to 0.75 m at arming: done in Hold within 20 % of the height
         reached = altitude_m - max(0.3, 0.2 * altitude_m)
-        self._wait(lambda: (t.height_above_home_m() or 0.0) > reached and t.custom_mode == done_mode,
-                   timeout_s, f"the takeoff to {altitude_m:g} m above home")
+        # Soon after a boot PX4's altitude estimate still wanders (HOME_POSITION.altitude moved by
+        # 1.4 m between readings before arming), so the AMSL target it reached may sit lower in the
+        # local frame: once the autopilot itself ended the take-off (Hold) and the vehicle has held
+        # still there for HOLD_SETTLED_S above half the height, its judgement stands, with a warning.
+        held_since = [None]
+
+        def done() -> bool:
+            h = t.height_above_home_m() or 0.0
+            if t.custom_mode != done_mode or self.flavour != "px4":
+                held_since[0] = None
+                return t.custom_mode == done_mode and h > reached
+            if h > reached:
+                return True
+            v = t.velocity_ned
+            if h < 0.5 * altitude_m or v is None or abs(v[2]) > HOVER_STILL_M_S:
+                held_since[0] = None
+                return False
+            held_since[0] = held_since[0] if held_since[0] is not None else self._clock()
+            return self._clock() - held_since[0] >= TAKEOFF_HOLD_SETTLED_S
+
+        def where() -> str:
+            h = t.height_above_home_m()
+            return (f"the takeoff to {altitude_m:g} m above home (now "
+                    f"{'unknown' if h is None else f'{h:.2f} m'} above home, mode {ap.current_mode(self.link)})")
+
+        self._wait(done, timeout_s, where)
+        h = t.height_above_home_m() or 0.0
+        if h <= reached:
+            log.warning("the autopilot ended its take-off at %.2f m above home, not %g m (its altitude estimate "
+                        "moved since home was set): the mission starts from there", h, altitude_m)
         if self.measure_hover:
             self.measure_hover_thrust()
 

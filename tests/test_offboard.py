@@ -216,3 +216,41 @@ def test_setpoint_tilt_limit_is_the_euler_rule_with_a_shortcut_far_inside():
         assert out.thrust_N == thrust_max
     phi, theta, _ = euler_from_quaternion(*ob._limit(AttitudeTarget(1.0, quaternion_from_euler(0.9, 0.0, 0.0))).attitude_q)
     assert math.degrees(phi) == pytest.approx(35.0) and theta == pytest.approx(0.0)
+
+
+def test_px4_takeoff_ended_short_of_the_height_stands_with_a_warning(caplog):
+    """Soon after a boot real PX4's altitude estimate wanders: the AMSL take-off target it reached
+    can read 0.9 m short of the height above home. Once PX4 itself ended the take-off (Hold) and
+    the vehicle holds still, the bridge goes on from there and says so (it timed out before)."""
+    srv = SitlServer(SitlVehicle(), SitlConfig(links=[], clock="lockstep"))
+    with Offboard(transport=srv.open_loopback(), lockstep=True) as ob:
+        ob.arm()
+        tick, moved = ob._tick, []
+
+        def tick_moving_home():
+            if not moved and px4.current_mode(ob.link) == "TAKEOFF":
+                hx, hy, hz = srv.vehicle.home_local_ned  # home (as the vehicle reports it) 0.9 m higher
+                srv.vehicle.home_local_ned = (hx, hy, hz - 0.9)
+                ob.telemetry.home_local_ned = srv.vehicle.home_local_ned
+                moved.append(ob.now_s())
+            tick()
+
+        ob._tick = tick_moving_home
+        with caplog.at_level("WARNING", logger="mavquad.offboard"):
+            ob.takeoff(2.5, timeout_s=30.0)
+        ob._tick = tick
+        assert moved
+        h = ob.telemetry.height_above_home_m()
+        assert 1.4 < h < 2.0, h
+        assert px4.current_mode(ob.link) == "HOLD"
+        assert "ended its take-off at" in caplog.text
+        ob.land()
+        assert not ob.telemetry.armed
+
+
+def test_takeoff_timeout_says_where_the_vehicle_is():
+    srv = SitlServer(SitlVehicle(), SitlConfig(links=[], clock="lockstep"))
+    with Offboard(transport=srv.open_loopback(), lockstep=True) as ob:
+        ob.arm()
+        with pytest.raises(Exception, match=r"waiting for the takeoff to 2\.5 m above home \(now -?\d+\.\d\d m above home, mode "):
+            ob.takeoff(2.5, timeout_s=0.5)
