@@ -27,8 +27,8 @@ INSTANCE = 15
 
 SITL_SCRIPT = r'''
 import json, sys, time
-from sitl.server import SitlServer, SitlConfig, px4_links
-from sitl.sim import SitlVehicle
+from sitl.mavlink.main import SitlServer, SitlConfig, px4_links
+from sitl.vehicle import SitlVehicle
 out, seconds = sys.argv[1], float(sys.argv[2])
 vehicle = SitlVehicle()
 server = SitlServer(vehicle, SitlConfig(links=px4_links(%d, gcs=False), system_id=%d))
@@ -39,7 +39,7 @@ k = vehicle.control_period_steps
 def on_sat(link, msg):
     received.append((msg.get_seq(), time.time(), vehicle.steps // k))
     original_on(link, msg)
-import sitl.server as s
+import sitl.mavlink.main as s
 s._HANDLERS["SET_ATTITUDE_TARGET"] = lambda srv, link, msg: on_sat(link, msg)
 original_step = server._step
 def step(t):

@@ -17,7 +17,7 @@ import numpy as np
 
 from mavquad.control.pid import PIDController
 from mavquad.vehicle import THESIS_QUADROTOR
-from sitl.direct import Scenario, Waypoint, fly, fly_batch
+from studies.direct import Scenario, Waypoint, fly, fly_batch
 
 
 def single(duration_s: float, control_period_steps: int, repeats: int) -> float:

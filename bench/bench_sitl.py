@@ -193,8 +193,8 @@ def _fly(c: "LockstepClient", duration_s: float, trim_streams: bool) -> dict:
 
 def fly_lockstep_embedded(duration_s: float, trim_streams: bool = False, step_ms: int = 4) -> dict:
     """The embedded SITL in this process, over its loopback link: no socket, no second process."""
-    from sitl.server import SitlConfig, SitlServer
-    from sitl.sim import SitlVehicle
+    from sitl.mavlink.main import SitlConfig, SitlServer
+    from sitl.vehicle import SitlVehicle
 
     # ready at once: the readiness delay (5 s of idle steps) is not what this measures
     srv = SitlServer(SitlVehicle(), SitlConfig(links=[], clock="lockstep", lockstep_step_s=step_ms / 1000.0,
@@ -222,7 +222,7 @@ def fly_lockstep(duration_s: float, trim_streams: bool = False, step_ms: int = 4
 
 def vehicle_only(duration_s: float) -> float:
     from pymavlink.dialects.v20 import common as m
-    from sitl.sim import SitlVehicle
+    from sitl.vehicle import SitlVehicle
 
     v = SitlVehicle(ready_delay_s=0.0)
     a = v.autopilot
@@ -235,8 +235,8 @@ def vehicle_only(duration_s: float) -> float:
 
 
 def realtime_sustained(speedup: float, wall_s: float) -> float:
-    from sitl.server import SitlConfig, SitlServer, px4_links
-    from sitl.sim import SitlVehicle
+    from sitl.mavlink.main import SitlConfig, SitlServer, px4_links
+    from sitl.vehicle import SitlVehicle
 
     v = SitlVehicle()
     srv = SitlServer(v, SitlConfig(links=px4_links(INSTANCE + 1, gcs=False), speedup=speedup)).start()

@@ -158,8 +158,8 @@ def _add_reproduce_parser(sub) -> None:
 
 
 def cmd_reproduce(args: argparse.Namespace) -> int:
-    from sitl import reproduce as rep
-    from sitl.reproduce import _json_safe
+    from studies import reproduce as rep
+    from studies.reproduce import _json_safe
 
     if args.jobs is not None and args.jobs < 1:
         raise ValueError("--jobs must be >= 1")
@@ -167,8 +167,8 @@ def cmd_reproduce(args: argparse.Namespace) -> int:
         args.out = Path("runs") / args.design
     if args.design == "design1":
         result = rep.reproduce_design1(args.out, via=args.via, jobs=args.jobs)
-    else:  # designs II and III: sitl/reproduce_adaptive.py
-        from sitl import reproduce_adaptive as rep
+    else:  # designs II and III: studies/reproduce_adaptive.py
+        from studies import reproduce_adaptive as rep
 
         result = rep.reproduce_adaptive(args.design, args.out, via=args.via, jobs=args.jobs)
     rep.write_report(result, args.out)
@@ -403,9 +403,9 @@ def _sim_setup(args: argparse.Namespace):
     from dataclasses import replace
 
     from mavquad.vehicle import THESIS_QUADROTOR
-    from sitl.direct import Scenario, Waypoint
-    from sitl.physics import rest_state
-    from sitl.wind import make_wind
+    from studies.direct import Scenario, Waypoint
+    from sitl.world.physics import rest_state
+    from sitl.world.wind import make_wind
 
     mission = None
     if args.mission is not None:
@@ -536,7 +536,7 @@ def _write_sim_outputs(args: argparse.Namespace, record, metrics: dict) -> None:
 
 def cmd_sim(args: argparse.Namespace) -> int:
     from mavquad.metrics import flight_metrics
-    from sitl.direct import fly
+    from studies.direct import fly
 
     if args.interface != "direct":
         return _sim_through_autopilot(args)
@@ -586,7 +586,7 @@ def _print_summary(m: dict, out: Optional[Path]) -> None:
 def _add_study_parser(sub) -> None:
     study = sub.add_parser(
         "study", help="studies of the thesis designs (basin: Designs II/III from random coefficient sets)",
-        description="Studies of the thesis designs on the batch simulator (sitl/basin.py).")
+        description="Studies of the thesis designs on the batch simulator (studies/basin.py).")
     studies = study.add_subparsers(dest="study", required=True, metavar="STUDY")
     basin = studies.add_parser(
         "basin", help="basin of attraction: random initial coefficient sets, with and without adaptation",
@@ -614,7 +614,7 @@ def _add_study_parser(sub) -> None:
 
 
 def cmd_study(args: argparse.Namespace) -> int:
-    from sitl.basin import basin_study, summary_text, write_outputs
+    from studies.basin import basin_study, summary_text, write_outputs
 
     if args.study != "basin":
         raise ValueError(f"unknown study {args.study!r}")

@@ -118,9 +118,9 @@ from mavquad.control.pid import PIDController, PIDGains
 from mavquad.control.smc import SMCController, SMCGains
 from mavquad.vehicle import _STRICT_LOWER, PARAM_BOUNDS, VEHICLE_PRESETS, QuadrotorParams
 
-#: Wind models of ``sitl.wind`` (kept equal to ``sitl.wind.WIND_NAMES`` by a test).
+#: Wind models of ``sitl.world.wind`` (kept equal to ``sitl.world.wind.WIND_NAMES`` by a test).
 WIND_NAMES = ("none", "case1", "case2", "constant", "gust")
-#: Direct-run integration modes (kept equal to ``sitl.direct.INTEGRATIONS`` by a test).
+#: Direct-run integration modes (kept equal to ``studies.direct.INTEGRATIONS`` by a test).
 INTEGRATIONS = ("sampled", "continuous")
 INTERFACES = ("direct", "attitude", "rates")
 START_MODES = ("takeoff", "ground", "hover")
@@ -292,7 +292,7 @@ class SitlSpec:
     integration: str = "sampled"  # direct runs only: INTEGRATIONS
 
     def wind_kwargs(self) -> dict:
-        """Keyword arguments of ``sitl.wind.make_wind(self.wind, params, **kw)``."""
+        """Keyword arguments of ``sitl.world.wind.make_wind(self.wind, params, **kw)``."""
         kw: dict = {}
         if self.wind in ("constant", "gust"):
             kw["force"] = self.wind_force_N

@@ -113,10 +113,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 def build(args):
     """(SitlVehicle, SitlConfig) from parsed arguments; ValueError with a clear message on bad input."""
-    from sitl.params import default_store
-    from sitl.server import LinkConfig, SitlConfig
-    from sitl.sim import DEFAULT_HOME, SITL_QUADROTOR, SensorNoise, SitlVehicle
-    from sitl.wind import make_wind
+    from sitl.px4.parameters import default_store
+    from sitl.mavlink.main import LinkConfig, SitlConfig
+    from sitl.vehicle import DEFAULT_HOME, SITL_QUADROTOR, SensorNoise, SitlVehicle
+    from sitl.world.wind import make_wind
 
     n = args.instance
     if not 0 <= n <= 200:
@@ -176,7 +176,7 @@ def build(args):
 
 def run(args) -> int:
     """Run the SITL in the foreground until Ctrl-C / SIGTERM / --duration; returns an exit code."""
-    from sitl.server import SitlServer
+    from sitl.mavlink.main import SitlServer
 
     try:
         sim, config = build(args)

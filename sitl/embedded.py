@@ -12,9 +12,9 @@ import dataclasses
 import math
 from typing import Optional
 
-from sitl.server import SitlConfig, SitlServer
-from sitl.sim import SITL_QUADROTOR, SensorNoise, SitlVehicle
-from sitl.wind import make_wind
+from sitl.mavlink.main import SitlConfig, SitlServer
+from sitl.vehicle import SITL_QUADROTOR, SensorNoise, SitlVehicle
+from sitl.world.wind import make_wind
 
 
 #: Outside OFFBOARD (take-off, hold, landing) the client only watches the autopilot fly: one

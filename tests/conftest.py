@@ -419,13 +419,13 @@ def module_sitl_process(tmp_path_factory):
 @pytest.fixture
 def sitl_server():
     """Factory: ``sitl_server(N, speedup=.., params={..}, **SitlConfig kwargs)`` -> a started
-    in-process :class:`sitl.server.SitlServer` on PX4 instance N's ports (no GCS link).
+    in-process :class:`sitl.mavlink.main.SitlServer` on PX4 instance N's ports (no GCS link).
     Stopped at teardown; a failure inside the server thread fails the test there."""
     servers = []
 
     def start(instance: int, params: dict | None = None, tcp_port: int | None = None, **config):
-        from sitl.server import SitlConfig, SitlServer, px4_links
-        from sitl.sim import SitlVehicle
+        from sitl.mavlink.main import SitlConfig, SitlServer, px4_links
+        from sitl.vehicle import SitlVehicle
 
         vehicle = SitlVehicle()
         for name, value in (params or {}).items():

@@ -1,5 +1,5 @@
 """The PX4-like vehicle logic, without sockets: modes, arming, offboard rules, failsafe,
-setpoint semantics, auto modes, land detection — on the simulated vehicle (sitl.sim).
+setpoint semantics, auto modes, land detection — on the simulated vehicle (sitl.vehicle).
 
 The vehicles here skip the readiness delay (``ready_delay_s=0``, tested on its own below) but
 keep the default local frame, whose origin lies above home (as PX4's): heights are taken
@@ -13,9 +13,9 @@ import pytest
 from pymavlink.dialects.v20 import common as M
 
 from mavquad.frames import quaternion_from_euler, euler_from_quaternion
-from sitl import autopilot as ap
-from sitl.params import MAV_PARAM_TYPE_INT32, MAV_PARAM_TYPE_REAL32, decode, default_store, encode
-from sitl.sim import SitlVehicle
+from sitl.px4 import commander as ap
+from sitl.px4.parameters import MAV_PARAM_TYPE_INT32, MAV_PARAM_TYPE_REAL32, decode, default_store, encode
+from sitl.vehicle import SitlVehicle
 
 NAN = math.nan
 NO_PARAMS = (NAN,) * 7
@@ -432,8 +432,8 @@ def test_params_bytewise_int_encoding_and_validation():
 
 
 def test_wind_is_rejected_by_hold_and_noise_is_seeded():
-    from sitl.sim import SensorNoise
-    from sitl.wind import make_wind
+    from sitl.vehicle import SensorNoise
+    from sitl.world.wind import make_wind
 
     v = ready_vehicle(wind=make_wind("constant", force=(1.0, 0.5, 0.0)))
     v.advance_to(0.5)
@@ -455,7 +455,7 @@ def test_wind_is_rejected_by_hold_and_noise_is_seeded():
 
 
 def test_latency_delays_what_the_vehicle_sends():
-    from sitl.server import SitlConfig, SitlServer
+    from sitl.mavlink.main import SitlConfig, SitlServer
 
     srv = SitlServer(SitlVehicle(), SitlConfig(links=[], clock="lockstep", latency_s=0.05, ready_delay_s=0.0))
     loop = srv.open_loopback()
@@ -478,7 +478,7 @@ def test_latency_delays_what_the_vehicle_sends():
 def test_wind_clock_starts_at_offboard_when_asked(from_offboard):
     """`mavquad fly`'s SITL holds the wind off until OFFBOARD (the scenario's t = 0): a 50 N
     updraft lifts the disarmed vehicle off the ground at once only on the simulation's clock."""
-    from sitl.wind import StepGust
+    from sitl.world.wind import StepGust
 
     v = ready_vehicle(wind=StepGust((0.0, 0.0, 50.0), start_s=0.0, duration_s=1e6), wind_from_offboard=from_offboard)
     run(v, 0.5)

@@ -1,4 +1,4 @@
-"""The basin-of-attraction study (sitl/basin.py, ``mavquad study basin``), at small N and short
+"""The basin-of-attraction study (studies/basin.py, ``mavquad study basin``), at small N and short
 flights so the file runs in seconds. The 1000-sample numbers are in docs/design2_3.md."""
 
 from __future__ import annotations
@@ -10,7 +10,7 @@ import pytest
 
 from mavquad.cli import main
 from mavquad.control.stability import coefficients_stable
-from sitl.basin import DISTRIBUTION, OUTCOMES, basin_study, draw_coefficients
+from studies.basin import DISTRIBUTION, OUTCOMES, basin_study, draw_coefficients
 
 SHORT = dict(duration_s=3.0, settle_window_s=1.0)
 
@@ -133,7 +133,7 @@ def test_cli_bad_input_exit_2(capsys, argv):
 
 
 def test_thesis_distribution_resembles_the_thesis_sets():
-    from sitl.basin import THESIS_DISTRIBUTION, _draw_thesis, coefficient_class
+    from studies.basin import THESIS_DISTRIBUTION, _draw_thesis, coefficient_class
 
     Cx, Cy, gamma = _draw_thesis(20000, seed=2, design=2)
     lo, hi = THESIS_DISTRIBUTION["magnitude_range"]

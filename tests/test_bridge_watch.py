@@ -20,8 +20,8 @@ from mavquad.link.connection import Connection, LinkLost
 from mavquad.link.telemetry import VehicleTelemetry
 from mavquad.offboard import Offboard, SafetyAbort, VehicleTakeover
 from mavquad.vehicle import THESIS_QUADROTOR
-from sitl.server import SitlConfig, SitlServer
-from sitl.sim import SitlVehicle
+from sitl.mavlink.main import SitlConfig, SitlServer
+from sitl.vehicle import SitlVehicle
 
 
 def embedded():

@@ -1,4 +1,4 @@
-"""Continuous-time integration (sitl/continuous.py): the controller at every RK4 stage, its
+"""Continuous-time integration (studies/continuous.py): the controller at every RK4 stage, its
 states integrated with the plant, cross-checked against scipy's DOP853 at tight tolerances on
 the same right-hand side (issue 15: "continuous RK4 at 1 ms within 1 mm of it over 60 s")."""
 
@@ -14,10 +14,10 @@ from scipy.integrate import DOP853, solve_ivp
 from mavquad.cli import main
 from mavquad.control.types import Reference
 from mavquad.mission import INTEGRATIONS as MISSION_INTEGRATIONS, load_mission, parse_mission
-from sitl.continuous import ClosedLoop
-from sitl.direct import INTEGRATIONS, fly, scenario_from_mission, state_for_controller
-from sitl.physics import hover_state
-from sitl.reproduce import MISSIONS_DIR
+from studies.continuous import ClosedLoop
+from studies.direct import INTEGRATIONS, fly, scenario_from_mission, state_for_controller
+from sitl.world.physics import hover_state
+from studies.reproduce import MISSIONS_DIR
 
 RTOL, ATOL = 1e-9, 1e-11  # DOP853 "tight": far below the 1 mm being checked
 
@@ -43,7 +43,7 @@ def _ivp_setup(mission_name: str):
 
 
 def _rk4_positions(mission, scenario, t_end: float):
-    """Continuous RK4 at 1 ms (``sitl.direct.fly``), positions every 10 ms up to ``t_end``."""
+    """Continuous RK4 at 1 ms (``studies.direct.fly``), positions every 10 ms up to ``t_end``."""
     from dataclasses import replace
 
     _, ctrl = scenario_from_mission(mission, integration="continuous")
@@ -140,7 +140,7 @@ def test_batch_continuous_matches_single_flights():
     from dataclasses import replace
 
     from mavquad.control.autotune_pd import AutotunePDController, AutotunePDGains
-    from sitl.direct import Scenario, Waypoint, fly_batch
+    from studies.direct import Scenario, Waypoint, fly_batch
 
     Cx = (np.array([1.0, 1.0]), np.array([1.0, 1.0]), np.array([1.0, 0.4]), np.array([1.0, 1.0]))
     Cy = (np.array([-1.0, -2.0]), np.array([-1.0, -0.5]), np.array([1.0, 1.0]), np.array([1.0, 1.0]))

@@ -1,5 +1,5 @@
 """Design I reproduction (spec §9, rows D1-*): the "Proposed check" of every row, on the runs
-of ``mavquad reproduce design1`` (sitl/reproduce.py), flown from missions/thesis/.
+of ``mavquad reproduce design1`` (studies/reproduce.py), flown from missions/thesis/.
 
 The D1 missions carry gains tuned by one procedure for all three controllers
 (docs/design1.md); the rows marked "-spec10" fly the spec §10 gains. Where a thesis claim
@@ -16,8 +16,8 @@ import pytest
 
 from mavquad.cli import _sim_setup, build_parser, main
 from mavquad.mission import load_mission
-import sitl.reproduce as rep
-from sitl.direct import scenario_from_mission
+import studies.reproduce as rep
+from studies.direct import scenario_from_mission
 
 
 @pytest.fixture(scope="module")

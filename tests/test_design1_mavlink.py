@@ -160,8 +160,8 @@ SITL_TUNED = ("hosmc", "smc", "pid")
 
 def test_sitl_tuned_missions_are_d1_missions_with_other_gains():
     # The same scenario as the D1 missions (attitude interface, takeoff to 2.5 m, the same waypoint
-    # and wind), only the principal position gains from `python -m sitl.reproduce tune --via sitl`.
-    from sitl.reproduce import _TUNING_BASES
+    # and wind), only the principal position gains from `python -m studies.reproduce tune --via sitl`.
+    from studies.reproduce import _TUNING_BASES
 
     tuned = {"hosmc": {"lambda_pos": (0.5, 0.5, 0.7071), "k_sgnS_pos": (4.0, 4.0, 11.31)},
              "smc": {"lambda_pos": (1.414, 1.414, 22.63), "k_pos": (4.0, 4.0, 8.0)},
@@ -213,7 +213,7 @@ def test_sitl_tuned_case2_ranking():
 
 
 def test_tuning_score_sitl_constraints():
-    from sitl.reproduce import TUNING_LIMITS_SITL, tuning_score_sitl
+    from studies.reproduce import TUNING_LIMITS_SITL, tuning_score_sitl
 
     w = {"status": "completed", "final_error_m": 0.01, "max_tilt_deg": 30.0}
     c = {"status": "completed", "max_tilt_deg": 30.0, "chattering_n_per_s": 20.0,

@@ -1,4 +1,4 @@
-"""Spec §9 scenario checks of Designs II and III (D2-*, D3-*), flown with sitl.direct.fly.
+"""Spec §9 scenario checks of Designs II and III (D2-*, D3-*), flown with studies.direct.fly.
 
 Thesis conditions (spec §9): hover start at the origin, step waypoint, ideal actuators, no
 ground, RK4 physics at dt = 1 ms with the controller at 1 kHz (zero-order hold between calls).
@@ -19,7 +19,7 @@ from mavquad.control.autotune_pd import AutotunePDController, AutotunePDGains
 from mavquad.control.stability import coefficients_stable
 from mavquad.metrics import flight_metrics
 from mavquad.vehicle import THESIS_QUADROTOR as P
-from sitl.direct import Scenario, Waypoint, fly
+from studies.direct import Scenario, Waypoint, fly
 
 WP2 = (Waypoint((0.5, 0.5, 0.5)),)
 WP3 = (Waypoint((1.0, 1.0, 1.0)),)

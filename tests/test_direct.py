@@ -1,4 +1,4 @@
-"""sitl.direct: the in-process runner (``fly``, ``fly_batch``) as a user runs it."""
+"""studies.direct: the in-process runner (``fly``, ``fly_batch``) as a user runs it."""
 
 from __future__ import annotations
 
@@ -10,9 +10,9 @@ from mavquad.control.pid import PIDController
 from mavquad.control.types import Wrench
 from mavquad.metrics import flight_metrics
 from mavquad.vehicle import THESIS_QUADROTOR as P
-from sitl.direct import ExitStatus, Scenario, Waypoint, fly, fly_batch
-from sitl.physics import rest_state
-from sitl.wind import make_wind
+from studies.direct import ExitStatus, Scenario, Waypoint, fly, fly_batch
+from sitl.world.physics import rest_state
+from sitl.world.wind import make_wind
 
 MG = P.mass_kg * P.g_m_s2
 

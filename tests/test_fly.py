@@ -157,7 +157,7 @@ def test_mavlink_lockstep_matches_the_same_flight_in_process(tmp_path, capsys, i
                                 quaternion_ned_frd_to_enu_flu, velocity_ned_to_enu)
     from mavquad.link.setpoints import attitude_setpoint
     from mavquad.vehicle import THESIS_QUADROTOR
-    from sitl.sim import SitlVehicle
+    from sitl.vehicle import SitlVehicle
 
     mission = tmp_path / "m.toml"
     mission.write_text(open("missions/thesis/pid_waypoint.toml").read().replace(

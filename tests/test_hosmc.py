@@ -19,7 +19,7 @@ from mavquad.control.hosmc import HOSMCController, HOSMCGains
 from mavquad.control.types import AttitudeTarget, Reference, State
 from mavquad.frames import euler_rates_from_body_rates, quaternion_from_euler
 from mavquad.vehicle import THESIS_QUADROTOR as P
-from sitl.direct import Scenario, fly
+from studies.direct import Scenario, fly
 
 M, G = P.mass_kg, P.g_m_s2
 IXX, IYY, IZZ = P.Ixx_kg_m2, P.Iyy_kg_m2, P.Izz_kg_m2
@@ -279,7 +279,7 @@ def test_anti_windup_d1_0_with_saturating_motors(mission_gains):
     gains = HOSMCGains()
     if mission_gains:
         from mavquad.mission import load_mission
-        from sitl.reproduce import MISSIONS_DIR
+        from studies.reproduce import MISSIONS_DIR
 
         gains = load_mission(MISSIONS_DIR / "hosmc_waypoint.toml").controller.gains
     c = _BoundsLog(P, gains, thrust_max_N=P.thrust_max_N)

@@ -12,8 +12,8 @@ from mavquad.control.pid import PIDController
 from mavquad.link import px4
 from mavquad.offboard import Offboard, Safety, SafetyAbort
 from mavquad.vehicle import THESIS_QUADROTOR
-from sitl.server import SitlConfig, SitlServer
-from sitl.sim import SitlVehicle
+from sitl.mavlink.main import SitlConfig, SitlServer
+from sitl.vehicle import SitlVehicle
 
 
 def embedded(**kw) -> Offboard:

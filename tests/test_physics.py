@@ -1,8 +1,8 @@
-"""Pin the maths of sitl.physics: the thesis quadrotor, eqs (1), (2), (6), RK4, ZOH inputs.
+"""Pin the maths of sitl.world.physics: the thesis quadrotor, eqs (1), (2), (6), RK4, ZOH inputs.
 
 Frames: world ENU (z up), body FLU; motor 1 at +x_B, 2 at -y_B, 3 at -x_B, 4 at +y_B.
 The reference solutions below are written out independently of the implementation
-(Euler angles, rotation matrices), never by calling into sitl.physics internals.
+(Euler angles, rotation matrices), never by calling into sitl.world.physics internals.
 """
 
 from __future__ import annotations
@@ -16,7 +16,7 @@ from scipy.integrate import solve_ivp
 
 from mavquad.frames import euler_from_quaternion, quaternion_from_euler, rotation_matrix_from_quaternion
 from mavquad.vehicle import THESIS_QUADROTOR, QuadrotorParams, motor_forces_from_wrench
-from sitl.physics import (
+from sitl.world.physics import (
     IDX,
     STATE_FIELDS,
     STATE_SIZE,

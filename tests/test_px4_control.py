@@ -1,4 +1,4 @@
-"""The PX4-like flight-control core (sitl/px4_control.py), closed on the real physics.
+"""The PX4-like flight-control core (sitl/px4/mc_pos_control.py), closed on the real physics.
 
 Loop as in the SITL: physics at 1 kHz (ENU/FLU), attitude + rate control + allocation + land
 detector at 250 Hz, position control at 50 Hz, the state converted to NED/FRD with
@@ -20,9 +20,9 @@ from mavquad.frames import (body_rates_flu_to_frd, euler_from_quaternion, positi
                             quaternion_enu_flu_to_ned_frd, quaternion_multiply, quaternion_rotate,
                             velocity_enu_to_ned)
 from mavquad.vehicle import THESIS_QUADROTOR, mixer_wrench
-from sitl import px4_control
-from sitl.physics import STATE_FIELDS, External, Physics, hover_state, rest_state
-from sitl.px4_control import (CONTROL_PARAMS, AttitudeControl, ControlAllocator, LandDetector, PositionControl,
+from sitl.px4 import mc_pos_control as px4_control
+from sitl.world.physics import STATE_FIELDS, External, Physics, hover_state, rest_state
+from sitl.px4.mc_pos_control import (CONTROL_PARAMS, AttitudeControl, ControlAllocator, LandDetector, PositionControl,
                               RateControl, bodyz_to_attitude, constrain_xy, default_params, limit_tilt)
 
 VEHICLE = dataclasses.replace(THESIS_QUADROTOR, motor_time_constant_s=0.02)

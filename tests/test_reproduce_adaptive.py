@@ -1,4 +1,4 @@
-"""``mavquad reproduce design2|design3`` (sitl/reproduce_adaptive.py) on a subset of the rows.
+"""``mavquad reproduce design2|design3`` (studies/reproduce_adaptive.py) on a subset of the rows.
 
 The full runs (every D2/D3 row, direct and over MAVLink) are measured in docs/design2_3.md,
 "Reproduction and MAVLink"; here: the JSON shape and the checks on short rows (D2-I and
@@ -15,9 +15,9 @@ import json
 
 import pytest
 
-import sitl.reproduce_adaptive as ra
+import studies.reproduce_adaptive as ra
 from mavquad.cli import main
-from sitl.reproduce import _json_safe
+from studies.reproduce import _json_safe
 
 SUMMARY_KEYS = {"status", "converged", "diverged", "diverged_at_s", "final_error_m", "final_coefficients",
                 "final_hurwitz", "final_margin_1_s", "time_to_converge_s", "check", "metrics", "mission"}

@@ -6,7 +6,7 @@ import json
 
 import pytest
 
-import sitl.reproduce as rep
+import studies.reproduce as rep
 from mavquad.cli import main
 
 

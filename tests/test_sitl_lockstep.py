@@ -13,8 +13,8 @@ from pathlib import Path
 
 from pymavlink.dialects.v20 import common as M
 
-from sitl.server import SitlConfig, SitlServer
-from sitl.sim import SitlVehicle
+from sitl.mavlink.main import SitlConfig, SitlServer
+from sitl.vehicle import SitlVehicle
 
 INSTANCE = 9
 REPO = Path(__file__).resolve().parents[1]
@@ -189,7 +189,7 @@ def test_lockstep_over_udp_advances_only_per_setpoint(tmp_path):
 
 def test_telemetry_view_equals_the_snapshot():
     # the streams read a lazy view (fields computed on first use); it must say what telemetry() says
-    from sitl.sim import Telemetry
+    from sitl.vehicle import Telemetry
 
     v = SitlVehicle()
     v.state[2, 0], v.state[3, 0], v.state[4, 0] = 10.0, 1.5, -0.7  # falling, drifting: every field moves

@@ -1,4 +1,4 @@
-"""sitl.wind: disturbance models, hand-checked values, make_wind."""
+"""sitl.world.wind: disturbance models, hand-checked values, make_wind."""
 
 from __future__ import annotations
 
@@ -9,9 +9,9 @@ import pytest
 
 from mavquad.frames import quaternion_from_euler, rotation_matrix_from_quaternion
 from mavquad.vehicle import QuadrotorParams
-from sitl import physics
-from sitl.physics import External, Physics, batch, hover_state
-from sitl.wind import (ConstantWind, NoWind, StepGust, ThesisCaseII, ThesisCaseIReconstructed, WIND_NAMES,
+from sitl.world import physics
+from sitl.world.physics import External, Physics, batch, hover_state
+from sitl.world.wind import (ConstantWind, NoWind, StepGust, ThesisCaseII, ThesisCaseIReconstructed, WIND_NAMES,
                        make_wind, recon_case1_profile, thesis_case2_force_N)
 
 P = QuadrotorParams()  # arm_length_m = 0.12

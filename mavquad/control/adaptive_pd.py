@@ -26,7 +26,7 @@ The law, in the thesis frame (ENU world, FLU body, SI units), with errors ``e = 
 (Case IV); ``adaptation_freeze_s = 0`` flies the fixed-coefficient PD of the initial set.
 
 **Integration.** The coefficients are controller states integrated by explicit Euler between
-calls: ``C(t) = C(t_prev) + (t − t_prev) dC/dt(t_prev)`` (at 1 kHz in ``sitl.direct``); the
+calls: ``C(t) = C(t_prev) + (t − t_prev) dC/dt(t_prev)`` (at 1 kHz in ``studies.direct``); the
 plant is RK4 (spec §2.9 integrates both together; the difference is O(dt)).
 
 **Interfaces.** ``("direct", "rates")``. The x–θ law (49) is one torque from the position,
@@ -45,7 +45,7 @@ at the same time ``t``.
 reference heading psi_des (A-11), an identity at psi_des = 0.
 
 Batches: every gain, initial coefficient and the state may be numpy arrays of shape (N,)
-(``sitl.direct.fly_batch``); the arithmetic is the same code through ``mavquad._xp``.
+(``studies.direct.fly_batch``); the arithmetic is the same code through ``mavquad._xp``.
 """
 
 from __future__ import annotations
@@ -303,7 +303,7 @@ class SlidingPDBase:
         U1, torque, _ = self._step(t, state, reference)
         return Wrench(U1, torque)
 
-    # -- continuous time (sitl.continuous): the same law, the adaptive states integrated outside --
+    # -- continuous time (studies.continuous): the same law, the adaptive states integrated outside --
     def evaluate(self, t: float, state: State, reference: Reference) -> Wrench:
         """The law at the current coefficients, without advancing them (``update`` minus its
         explicit-Euler step); ``internal_derivative`` then gives the adaptation's rates."""

@@ -398,7 +398,7 @@ class HOSMCController:
         T, phi_d, theta_d, psi_d, phidot_d, thetadot_d = self._position(t, state, reference, xp)
         return Wrench(T, self._attitude(t, state, T, phi_d, theta_d, psi_d, phidot_d, thetadot_d, xp))
 
-    # -- continuous time (sitl.continuous): the same laws, the states integrated outside ----
+    # -- continuous time (studies.continuous): the same laws, the states integrated outside ----
     def internal_state(self) -> tuple:
         """The integrator states of Fig. 2: (T, phi_des, theta_des, tau_phi, tau_theta, tau_psi)."""
         return (self.T, self.phi_des, self.theta_des, self.tau_phi, self.tau_theta, self.tau_psi)

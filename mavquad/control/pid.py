@@ -178,7 +178,7 @@ class PIDController:
         self._t_prev = t
         return Wrench(thrust, self._attitude(t, state, phi_d, theta_d, psi_d, xp))
 
-    # -- continuous time (sitl.continuous): the same laws, the integrators integrated outside --
+    # -- continuous time (studies.continuous): the same laws, the integrators integrated outside --
     def internal_state(self) -> tuple:
         """The integrators (x, y, z position; roll, pitch attitude) [m s, rad s]."""
         return (self._ix, self._iy, self._iz, self._iphi, self._itheta)

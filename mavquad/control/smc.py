@@ -246,7 +246,7 @@ class SMCController:
         thrust, phi_d, theta_d, psi_d = self._position(state, reference, xp)
         return Wrench(thrust, self._attitude(t, state, phi_d, theta_d, psi_d, thrust, xp))
 
-    # -- continuous time (sitl.continuous): the same laws, the filter integrated outside -----
+    # -- continuous time (studies.continuous): the same laws, the filter integrated outside -----
     def internal_state(self) -> tuple:
         """The dirty-derivative filter states (phi_f, theta_f) [rad]."""
         return (self._phi_f, self._theta_f)

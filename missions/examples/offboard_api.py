@@ -30,8 +30,8 @@ def main() -> int:
     p.add_argument("--side", type=float, default=1.0, help="square side [m]")
     args = p.parse_args()
     if args.url is None:
-        from sitl.server import SitlConfig, SitlServer
-        from sitl.sim import SitlVehicle
+        from sitl.mavlink.main import SitlConfig, SitlServer
+        from sitl.vehicle import SitlVehicle
 
         server = SitlServer(SitlVehicle(), SitlConfig(links=[], clock="lockstep"))
         connect = dict(transport=server.open_loopback(), lockstep=True)

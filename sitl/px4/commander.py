@@ -1,8 +1,8 @@
 """PX4-like vehicle logic: arming, modes, offboard rules, failsafes, auto modes, inner loops.
 
-Pure: no sockets, no clocks, no files. The server (``sitl/server.py``) decodes MAVLink and
+Pure: no sockets, no clocks, no files. The server (``sitl/mavlink/main.py``) decodes MAVLink and
 calls the handlers here with plain numbers and the simulation time; the simulation
-(``sitl/sim.py``) calls :meth:`Autopilot.update` with the state estimate at the control rate
+(``sitl/vehicle.py``) calls :meth:`Autopilot.update` with the state estimate at the control rate
 and applies the motor forces it returns. What the autopilot wants to say (STATUSTEXT) is
 queued in :attr:`Autopilot.statustexts` for the server to send.
 
@@ -11,7 +11,7 @@ mavlink_receiver, failsafe and navigator): custom-mode encoding, COMMAND_ACK res
 offboard proof of life (``offboard_control_mode``), offboard-loss failsafe after
 COM_OF_LOSS_T, SET_ATTITUDE_TARGET / SET_POSITION_TARGET_LOCAL_NED semantics, land detection
 and auto-disarm. Everything is in PX4's frames (LOCAL_NED, body FRD); the conversion from the
-physics' ENU/FLU happens in ``sitl/sim.py`` through ``mavquad/frames.py``.
+physics' ENU/FLU happens in ``sitl/vehicle.py`` through ``mavquad/frames.py``.
 
 Simplifications, each deliberate and documented:
 * No RC. POSCTL runs from MANUAL_CONTROL messages (what a joystick client such as MAVSDK's
@@ -35,8 +35,8 @@ from pymavlink.dialects.v20 import common as mavlink
 
 from mavquad.frames import euler_from_quaternion, quaternion_rotate
 from mavquad.vehicle import QuadrotorParams
-from sitl.params import ParamStore
-from sitl.px4_control import InnerLoop, PositionControl
+from sitl.px4.parameters import ParamStore
+from sitl.px4.mc_pos_control import InnerLoop, PositionControl
 
 NAN = float("nan")
 FORCE_MAGIC = 21196  # COMPONENT_ARM_DISARM param2: force arm/disarm (skip checks)

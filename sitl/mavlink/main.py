@@ -1,8 +1,8 @@
 """The SITL's MAVLink endpoint: links, telemetry streams, commands, parameters, clocks.
 
 Every byte goes through pymavlink (MAVLink 2, ``common`` dialect): one ``MAVLink`` object
-per link packs what we send and parses what we receive. The vehicle (``sitl/sim.py``) and
-its logic (``sitl/autopilot.py``) are pure; this module is the shell around them.
+per link packs what we send and parses what we receive. The vehicle (``sitl/vehicle.py``) and
+its logic (``sitl/px4/commander.py``) are pure; this module is the shell around them.
 
 Defaults mirror PX4 SITL (``ROMFS/.../px4-rc.mavlink``): the offboard/API link binds
 127.0.0.1:14580+i and sends to 14540+i with the "onboard" stream set; the GCS link binds
@@ -33,9 +33,9 @@ from pymavlink.dialects.v20 import common as mavlink
 from mavquad.frames import euler_from_quaternion, geodetic_from_ned, ned_from_geodetic
 from mavquad.link.messages import stamp
 from mavquad.vehicle import PWM_DISARMED_US, pwm_from_motor_force
-from sitl import autopilot as ap
-from sitl.params import decode as param_decode
-from sitl.sim import DEFAULT_HOME_LOCAL_NED, DEFAULT_READY_DELAY_S, SitlVehicle, Telemetry
+from sitl.px4 import commander as ap
+from sitl.px4.parameters import decode as param_decode
+from sitl.vehicle import DEFAULT_HOME_LOCAL_NED, DEFAULT_READY_DELAY_S, SitlVehicle, Telemetry
 
 log = logging.getLogger("sitl")
 

@@ -3,7 +3,7 @@
 The thesis simulated its controllers in MATLAB with the plant and every controller state —
 integrators, desired-angle integrators, adaptive coefficients — integrated together, and
 spec §2.9 asks for exactly that: "fixed-step RK4, dt = 1e-3 s, with the plant and all
-controller internal states integrated together". ``sitl.direct.fly`` in its default
+controller internal states integrated together". ``studies.direct.fly`` in its default
 ``sampled`` mode does what a flight computer does instead: the controller runs at its own
 rate, its output is held over the physics steps (zero-order hold) and its states advance
 by explicit Euler between calls. Both are legitimate; they are different experiments
@@ -42,7 +42,7 @@ import numpy as np
 from mavquad.control.types import State
 from mavquad.frames import euler_from_quaternion
 from mavquad.vehicle import mixer_wrench, motor_forces_from_wrench
-from sitl.physics import NO_EXTERNAL
+from sitl.world.physics import NO_EXTERNAL
 
 CONTINUOUS_METHODS = ("internal_state", "set_internal_state", "evaluate", "internal_derivative")
 
@@ -64,7 +64,7 @@ def plant_rhs(params, s, wrench, ext) -> tuple:
     """d/dt of the 13 rigid-body states (position, velocity, quaternion, body rates) under the
     applied ``wrench`` = (T, (U_phi, U_theta, U_psi)) and the disturbance ``ext``: eqs (1), (2)
     and the quaternion kinematics, written as the physics kernel writes them
-    (``sitl.physics._rk4``; ``sitl.direct.plant_derivatives`` is the same (1), (2))."""
+    (``sitl.world.physics._rk4``; ``studies.direct.plant_derivatives`` is the same (1), (2))."""
     thrust, (u_phi, u_theta, u_psi) = wrench
     qw, qx, qy, qz, p, q, r = s[6], s[7], s[8], s[9], s[10], s[11], s[12]
     inv_m = 1.0 / params.mass_kg

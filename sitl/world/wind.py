@@ -1,4 +1,4 @@
-"""Disturbances (spec wind cases) as ``External`` inputs for ``sitl.physics.Physics.step``.
+"""Disturbances (spec wind cases) as ``External`` inputs for ``sitl.world.physics.Physics.step``.
 
 Each model has ``external(t_s, state) -> External`` (called once per 1 ms physics step, so
 plain ``math`` on floats) and ``force_world_N(t_s, state) -> (fx, fy, fz)`` for plots (body
@@ -16,7 +16,7 @@ import numpy as np
 
 from mavquad.frames import rotation_matrix_from_quaternion
 from mavquad.vehicle import QuadrotorParams
-from sitl.physics import IDX, NO_EXTERNAL, External
+from sitl.world.physics import IDX, NO_EXTERNAL, External
 
 _QW = IDX["qw"]
 

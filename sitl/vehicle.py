@@ -1,7 +1,7 @@
 """The simulated vehicle behind the SITL: physics + wind + sensors + the PX4-like autopilot.
 
 Pure of I/O: no sockets, no clocks. ``SitlVehicle.advance_to(t)`` integrates the physics at
-1 kHz (``sitl/physics.py``), runs the autopilot every ``control_period_steps`` physics steps
+1 kHz (``sitl/world/physics.py``), runs the autopilot every ``control_period_steps`` physics steps
 (250 Hz by default, the rate of PX4's SITL IMU and rate loop) on a state estimate made from
 the true state plus seeded sensor noise, and holds its motor commands in between. The
 server decides how simulation time relates to the wall clock.
@@ -24,10 +24,10 @@ from mavquad.frames import (body_rates_flu_to_frd, body_flu_to_frd, geodetic_fro
                             quaternion_enu_flu_to_ned_frd, quaternion_from_euler, quaternion_multiply,
                             quaternion_normalize, quaternion_rotate, quaternion_conjugate, velocity_enu_to_ned)
 from mavquad.vehicle import THESIS_QUADROTOR, QuadrotorParams
-from sitl.autopilot import Autopilot, Estimate, NavState
-from sitl.params import ParamStore, default_store
-from sitl.physics import Physics, rest_state
-from sitl.wind import NoWind, ConstantWind
+from sitl.px4.commander import Autopilot, Estimate, NavState
+from sitl.px4.parameters import ParamStore, default_store
+from sitl.world.physics import Physics, rest_state
+from sitl.world.wind import NoWind, ConstantWind
 
 #: The SITL's default vehicle: the thesis quadrotor with a 20 ms rotor-speed lag (a real ESC
 #: and motor; the thesis's ideal actuators are the direct runner's default, not the SITL's).
@@ -181,7 +181,7 @@ class SitlVehicle:
         return self.steps * self._dt_us
 
     def truth(self) -> tuple:
-        """The true state in the physics' layout (ENU / FLU; see sitl.physics.STATE_FIELDS)."""
+        """The true state in the physics' layout (ENU / FLU; see sitl.world.physics.STATE_FIELDS)."""
         return tuple(self.state[:, 0].tolist())
 
     def advance_to(self, t_s: float) -> None:
@@ -229,7 +229,7 @@ class SitlVehicle:
 
     def _tabulate_wind(self, n: int) -> None:
         """The wind of the next WIND_TABLE_STEPS physics steps (at least ``n``), computed at once:
-        every wind model depends on time only (sitl.wind), and one vectorised call per
+        every wind model depends on time only (sitl.world.wind), and one vectorised call per
         simulated second costs less than one Python call per 1 ms step."""
         count = max(n, WIND_TABLE_STEPS)
         series = getattr(self.wind, "external_series", None)

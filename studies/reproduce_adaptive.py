@@ -1,18 +1,18 @@
 """``mavquad reproduce design2`` / ``design3``: the thesis's Chapters 5.5 and 6.3 (spec §9 rows
 D2-*, D3-*), Designs II (self-adapting PD) and III (PD auto-tuner).
 
-The same shape as ``sitl/reproduce.py`` (Design I): every scenario is one mission file of
-``missions/thesis/`` (:data:`SCENARIOS`), flown by :func:`sitl.reproduce.run_mission`
+The same shape as ``studies/reproduce.py`` (Design I): every scenario is one mission file of
+``missions/thesis/`` (:data:`SCENARIOS`), flown by :func:`studies.reproduce.run_mission`
 (``via="direct"``, the thesis setting, or ``"mavlink"``, the bridge and the embedded SITL in
 lockstep as ``mavquad fly``), in a process pool; each worker computes the design1 metrics
-(:func:`sitl.reproduce.run_metrics`), the adaptive summary (:func:`summarise`: converged,
+(:func:`studies.reproduce.run_metrics`), the adaptive summary (:func:`summarise`: converged,
 diverged, final error, final coefficients and their spec §8 Hurwitz verdict, time to
 converge) and writes its figures (thesis Figures 16–24 and 26–32: positions and attitude,
 and the coefficient histories). :func:`adaptive_checks` evaluates each row's spec §9 check
 with the criteria of ``tests/test_design2_3.py``: where the thesis claim does not reproduce,
 the row also reports whether the measured ("not reproduced") behaviour held.
 
-Direct runs: ``sitl.direct.fly`` on ``scenario_from_mission`` (hover at the origin, ideal
+Direct runs: ``studies.direct.fly`` on ``scenario_from_mission`` (hover at the origin, ideal
 actuators, RK4 at 1 ms, the controller every step, record every 10 ms), the controller
 wrapped by :class:`InternalsSampler`, which samples ``internals()`` at 10 Hz into
 ``record.meta["internals"]`` as ``mavquad.runner.fly_mission`` does over MAVLink.
@@ -35,12 +35,12 @@ from typing import Optional
 
 import numpy as np
 
-from sitl.reproduce import MISSIONS_DIR, _json_safe, _write_figure, run_jobs, run_metrics, run_mission
+from studies.reproduce import MISSIONS_DIR, _json_safe, _write_figure, run_jobs, run_metrics, run_mission
 
 DESIGNS = ("design2", "design3")
 VIAS = ("direct", "mavlink")
 TOL_M = 0.02  # "converged": within 2 cm of the waypoint ...
-SETTLE_WINDOW_S = 10.0  # ... over the whole last 10 s (as sitl/basin.py)
+SETTLE_WINDOW_S = 10.0  # ... over the whole last 10 s (as studies/basin.py)
 INTERNALS_PERIOD_S = 0.1  # as mavquad.runner.INTERNALS_LOG_PERIOD_S
 RECORD_EVERY = 10  # direct record at 100 Hz (physics and control at 1 kHz)
 #: Each row twice: "continuous" (the controller at every RK4 stage, the coefficients integrated
@@ -99,7 +99,7 @@ SCENARIOS = {
 # ---------------------------------------------------------------------------------------------
 
 class InternalsSampler:
-    """Wraps a controller for ``sitl.direct.fly``: ``internals()`` at 10 Hz, in the runner's
+    """Wraps a controller for ``studies.direct.fly``: ``internals()`` at 10 Hz, in the runner's
     shape ``{"t_s": [...], name: [...]}``."""
 
     def __init__(self, inner, period_s: float = INTERNALS_PERIOD_S) -> None:
@@ -124,7 +124,7 @@ class InternalsSampler:
         self._sample(t)
         return w
 
-    # Continuous time (sitl/continuous.py): the runner evaluates every RK4 stage, and reads the
+    # Continuous time (studies/continuous.py): the runner evaluates every RK4 stage, and reads the
     # states back exactly once per step, after evaluating the step's start: sampled there.
     def evaluate(self, t, state, ref):
         self._t_eval = t
@@ -147,7 +147,7 @@ def fly_direct(mission, integration: Optional[str] = None):
     """``(record, status, reason, final internals)`` of a direct run, with
     ``record.meta["internals"]`` sampled at 10 Hz; ``integration``: "continuous" | "sampled"
     (default: the mission's)."""
-    from sitl.direct import fly, scenario_from_mission
+    from studies.direct import fly, scenario_from_mission
 
     scenario, controller = scenario_from_mission(mission, integration=integration)
     wrapped = InternalsSampler(controller)
@@ -157,7 +157,7 @@ def fly_direct(mission, integration: Optional[str] = None):
 
 
 def fly_mavlink(mission):
-    """``(record, status, reason, at_abort)``: :func:`sitl.reproduce.run_mission` via MAVLink,
+    """``(record, status, reason, at_abort)``: :func:`studies.reproduce.run_mission` via MAVLink,
     with the controller the runner builds tracked, so that an aborted run (no record) still
     says when (``at_abort["t_s"]``, the last control step's mission time) and with which
     coefficients (``at_abort["internals"]``) it lost control."""

@@ -2,7 +2,7 @@
 
 The thesis claims that with the adaptation "a random set of coefficients" needs no manual
 tuning. This study measures it: draw N initial coefficient sets (Cx, Cy) from the documented
-distribution below, fly every set twice with :func:`sitl.direct.fly_batch` (one batch of N
+distribution below, fly every set twice with :func:`studies.direct.fly_batch` (one batch of N
 vehicles per mode), and classify each flight.
 
 **Modes.** ``adaptive``: the design's adaptation on (Design II (50)–(58), Design III
@@ -54,7 +54,7 @@ from mavquad.control.adaptive_pd import AdaptivePDController, AdaptivePDGains
 from mavquad.control.autotune_pd import AutotunePDController, AutotunePDGains
 from mavquad.control.stability import coefficients_stable
 from mavquad.vehicle import THESIS_QUADROTOR
-from sitl.direct import Scenario, Waypoint, fly_batch
+from studies.direct import Scenario, Waypoint, fly_batch
 
 OUTCOMES = ("converged", "oscillating", "diverged")
 MODES = ("fixed", "adaptive")
@@ -180,7 +180,7 @@ class _WindowTracker:
         self._track(t, state, ref)
         return self.inner.update(t, state, ref)
 
-    # Continuous time (sitl/continuous.py): tracked where the runner reads the states back, once
+    # Continuous time (studies/continuous.py): tracked where the runner reads the states back, once
     # per step, after evaluating the step's start (the accepted state, not a trial stage).
     def evaluate(self, t, state, ref):
         self._last = (t, state, ref)
@@ -281,7 +281,7 @@ def basin_study(design: int, samples: Optional[int], seed: int = 0, duration_s: 
     ``distribution``: "wide" (:data:`DISTRIBUTION`, gamma fixed) or "thesis"
     (:data:`THESIS_DISTRIBUTION`, gamma drawn per sample). ``integration``: "sampled" (the
     controller every 1 ms step, zero-order hold, Euler coefficients), "continuous" (at every
-    RK4 stage, sitl/continuous.py) or "both" (continuous at the top level, the sampled result
+    RK4 stage, studies/continuous.py) or "both" (continuous at the top level, the sampled result
     under ``"sampled"``, the same keys).
 
     Result keys: ``fractions`` and ``counts`` per mode (``fixed``, ``adaptive``),
@@ -365,7 +365,7 @@ def basin_study(design: int, samples: Optional[int], seed: int = 0, duration_s: 
         "distribution_name": distribution if source == "drawn" else "given",
         "distribution": _jsonable(dist),
         "criteria": {
-            "diverged": "sitl.direct.fly_batch divergence flag (tilt > 90 deg, error > 100 m or non-finite state, "
+            "diverged": "studies.direct.fly_batch divergence flag (tilt > 90 deg, error > 100 m or non-finite state, "
                         "checked every 10 ms), or a non-finite final/window error",
             "converged": f"not diverged and distance to the waypoint < {tol_m} m over the whole last "
                          f"{settle_window_s} s (every controller call, and at the end)",

@@ -27,16 +27,16 @@ torque handed to the thesis mixer, through :func:`mavquad.frames.body_frd_to_flu
 
 Parameters are read from the ``params`` mapping given at construction *at every update*, so a
 PARAM_SET takes effect at the next control step (the compiled controllers keep the values of a
-:class:`sitl.params.ParamStore` in an array until its change counter moves; any other mapping is
+:class:`sitl.px4.parameters.ParamStore` in an array until its change counter moves; any other mapping is
 read at every call). :data:`CONTROL_PARAMS` lists every parameter
-read here (plus the two take-off/landing speeds the flight-task layer in ``sitl/autopilot.py``
+read here (plus the two take-off/landing speeds the flight-task layer in ``sitl/px4/commander.py``
 reads) with defaults tuned for the thesis vehicle, as a PX4 airframe file would tune them.
 
 The per-step code is scalar ``math`` on floats (no allocation beyond small tuples): it runs at
 250 Hz inside a simulator that must run many times faster than real time. The attitude and rate
 controllers, the allocator and the land detector are module-level kernels on plain numbers and
 small float arrays (their state; ``_attitude_rate_sp``, ``_rate_control``, ``_allocate``,
-``_land_detect``) that numba compiles as it does the physics (``sitl/physics.py``;
+``_land_detect``) that numba compiles as it does the physics (``sitl/world/physics.py``;
 ``MAVQUAD_NO_JIT=1`` runs them as Python, with bit-identical results). :class:`InnerLoop` runs
 the four of them in one compiled call per control step: a call into numba costs about a
 microsecond of argument boxing, as much as a controller's body.
@@ -318,7 +318,7 @@ class _ParamVector:
     """Some parameters' values as a float array, in a fixed order, for the compiled kernels.
 
     Reading ~25 names from the mapping at every control step costs more than the control
-    law, so a :class:`sitl.params.ParamStore` (which counts its changes in ``version``) is
+    law, so a :class:`sitl.px4.parameters.ParamStore` (which counts its changes in ``version``) is
     read again only after a PARAM_SET; a plain mapping is read at every call, so a change
     made to it directly still takes effect at the next step. ``tail``: constants appended.
     """
@@ -1142,7 +1142,7 @@ def _inner_loop(st, par, dt_s, qw, qx, qy, qz, r0, r1, r2, use_att, dw, dx, dy, 
 # ---------------------------------------------------------------------------------------------
 # Compiled kernels
 # ---------------------------------------------------------------------------------------------
-# As sitl/physics.py: the scalar kernels above are compiled by numba unless MAVQUAD_NO_JIT=1
+# As sitl/world/physics.py: the scalar kernels above are compiled by numba unless MAVQUAD_NO_JIT=1
 # asks for plain Python. IEEE arithmetic without fast-math, and the same libm: a flight is the
 # same to the bit either way.
 

@@ -1,7 +1,7 @@
 """``mavquad reproduce design1``: the thesis's Chapter 4 comparison (spec §9, rows D1-*).
 
 Every (scenario, controller) run is built FROM a mission file of ``missions/thesis/``
-(``mavquad.mission.load_mission`` and ``sitl.direct.scenario_from_mission``, the conversion
+(``mavquad.mission.load_mission`` and ``studies.direct.scenario_from_mission``, the conversion
 ``mavquad sim --mission`` makes) and goes through :func:`run_mission`, whose ``via``
 argument selects how it is flown: ``"direct"`` (the in-process runner, the thesis's ideal
 setting) or ``"mavlink"`` (the bridge and the embedded SITL in lockstep, as ``mavquad fly``;
@@ -12,8 +12,8 @@ Figures 3–14); :func:`design1_checks` evaluates the spec §9 "Proposed check" 
 row on the metrics; :func:`write_report` writes ``design1.md`` and ``design1.json``.
 
 :func:`tune_design1` is the tuning procedure the D1 missions' gains come from (docs/design1.md):
-``python -m sitl.reproduce tune``; :func:`tune_design1_sitl` is the same procedure with every
-candidate flown through MAVLink on the embedded SITL: ``python -m sitl.reproduce tune --via sitl``.
+``python -m studies.reproduce tune``; :func:`tune_design1_sitl` is the same procedure with every
+candidate flown through MAVLink on the embedded SITL: ``python -m studies.reproduce tune --via sitl``.
 """
 
 from __future__ import annotations
@@ -142,7 +142,7 @@ def run_mission(mission, via: str = "direct", saturate: Optional[bool] = None, i
     """Fly one mission; returns ``(FlightRecord, status, reason)``.
 
     ``via``: ``"direct"`` flies the mission's controller in-process on the thesis physics
-    (``sitl.direct.fly`` on ``scenario_from_mission``: start hovering at the origin, the
+    (``studies.direct.fly`` on ``scenario_from_mission``: start hovering at the origin, the
     mission's actuators unless ``saturate`` overrides them).
     ``"mavlink"`` flies it as ``mavquad fly`` does: the bridge, MAVLink bytes over the loopback
     link, the embedded SITL in lockstep (takeoff under the autopilot, the mission relative to
@@ -163,7 +163,7 @@ def run_mission(mission, via: str = "direct", saturate: Optional[bool] = None, i
         except (LinkError, SafetyAbort) as e:
             return None, "aborted", str(e)
         return record, "completed", ""
-    from sitl.direct import fly, scenario_from_mission
+    from studies.direct import fly, scenario_from_mission
 
     scenario, controller = scenario_from_mission(mission, saturate=saturate, integration=integration)
     result = fly(controller, scenario)

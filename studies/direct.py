@@ -25,7 +25,7 @@ from mavquad.frames import euler_from_quaternion, rotation_matrix_from_quaternio
 from mavquad.record import FlightRecord
 from mavquad.vehicle import (THESIS_QUADROTOR, QuadrotorParams, mixer_wrench, motor_forces_from_wrench,
                              rotor_speed_from_force)
-from sitl.physics import NO_EXTERNAL, STATE_SIZE, External, Physics, hover_state
+from sitl.world.physics import NO_EXTERNAL, STATE_SIZE, External, Physics, hover_state
 
 #: Divergence criteria (issue #2): tilt beyond 90°, a non-finite state, or an error over 100 m.
 DIVERGENCE_ERROR_M = 100.0
@@ -33,7 +33,7 @@ DIVERGENCE_ERROR_M = 100.0
 #: "sampled" (the controller at its own rate, its output held over the physics steps, its
 #: states advanced by explicit Euler between calls: a flight computer) or "continuous" (the
 #: controller evaluated at every RK4 stage, its states integrated with the plant: the thesis's
-#: simulation, spec §2.9; sitl/continuous.py).
+#: simulation, spec §2.9; studies/continuous.py).
 INTEGRATIONS = ("sampled", "continuous")
 
 
@@ -62,7 +62,7 @@ class Scenario:
     control_period_steps: int = 1  # the controller runs every k physics steps (ZOH between)
     saturate: bool = False  # thesis: ideal actuators
     ground: bool = False  # thesis: no ground
-    wind: Optional[object] = None  # a sitl.wind model: external(t, state) -> External
+    wind: Optional[object] = None  # a sitl.world.wind model: external(t, state) -> External
     initial_state: Optional[tuple] = None  # default: hovering at the origin
     record_every: int = 1
     integration: str = "sampled"  # INTEGRATIONS; "continuous" ignores control_period_steps
@@ -172,7 +172,7 @@ def _divergence(s, rx, ry, rz, t_end: float, lim2: float) -> str:
 def fly(controller, scenario: Scenario = Scenario()) -> Result:
     """Fly one vehicle for ``scenario.duration_s``; stops early (DIVERGED) on divergence.
 
-    ``scenario.integration``: "sampled" (default) or "continuous" (sitl/continuous.py)."""
+    ``scenario.integration``: "sampled" (default) or "continuous" (studies/continuous.py)."""
     if scenario.integration == "continuous":
         return _fly_continuous(controller, scenario)
     physics = scenario.physics()
@@ -288,8 +288,8 @@ def _result(controller, scenario, states, exts, refs, s, ext, ref, n_done, statu
 
 
 def _fly_continuous(controller, scenario: Scenario) -> Result:
-    """``fly`` with the controller evaluated at every RK4 stage (sitl/continuous.py)."""
-    from sitl.continuous import ClosedLoop, check_continuous
+    """``fly`` with the controller evaluated at every RK4 stage (studies/continuous.py)."""
+    from studies.continuous import ClosedLoop, check_continuous
 
     check_continuous(controller, scenario)
     params, dt = scenario.params, scenario.dt_s
@@ -376,7 +376,7 @@ def fly_batch(controller, waypoints_m: np.ndarray, scenario: Scenario = Scenario
     The controller must be built for the batch (its arithmetic on arrays of shape (N,));
     the physics is the same code as ``fly``. A vehicle that diverges is frozen where it
     diverged (its state stops changing) and reported; the others fly on.
-    ``scenario.integration``: "sampled" (default) or "continuous" (sitl/continuous.py).
+    ``scenario.integration``: "sampled" (default) or "continuous" (studies/continuous.py).
     """
     wp = np.asarray(waypoints_m, dtype=float)
     if wp.ndim != 2 or wp.shape[1] != 3:
@@ -437,10 +437,10 @@ def fly_batch(controller, waypoints_m: np.ndarray, scenario: Scenario = Scenario
 
 def _fly_batch_continuous(controller, scenario: Scenario, S: np.ndarray, ref: Reference, n_steps: int,
                           needs_acc: bool) -> BatchResult:
-    """``fly_batch`` with the controller evaluated at every RK4 stage (sitl/continuous.py); the
+    """``fly_batch`` with the controller evaluated at every RK4 stage (studies/continuous.py); the
     same divergence rule (checked every 10 steps; a diverged vehicle frozen where it was last
     sound, its controller states too)."""
-    from sitl.continuous import ClosedLoop, check_continuous
+    from studies.continuous import ClosedLoop, check_continuous
 
     check_continuous(controller, scenario)
     n = S.shape[1]
@@ -491,8 +491,8 @@ def scenario_from_mission(mission, dt_s: float = 1e-3, saturate: Optional[bool] 
     saturated motors the controller gets ``thrust_max_N`` (its anti-windup). ``integration``
     overrides ``sitl.integration`` ("sampled" | "continuous") when given.
     """
-    from sitl.physics import rest_state
-    from sitl.wind import make_wind
+    from sitl.world.physics import rest_state
+    from sitl.world.wind import make_wind
 
     params = mission.vehicle_params()
     if saturate is None:

@@ -3,7 +3,7 @@
 Every parameter here changes behaviour when set (the autopilot and the flight-control core
 read them at each update). Names, types and units are PX4's; defaults are PX4's except the
 flight-control gains, which are tuned for the thesis vehicle as a PX4 airframe file would
-(see ``sitl/px4_control.py``).
+(see ``sitl/px4/mc_pos_control.py``).
 
 PX4 sends int32 parameters *byte-wise* (``MAV_PROTOCOL_CAPABILITY_PARAM_ENCODE_BYTEWISE``):
 the int's four bytes are reinterpreted as the float ``param_value`` of PARAM_VALUE and
@@ -148,7 +148,7 @@ CONTROL_PARAM_RANGES = {
 
 def default_store(extra_defs=()) -> ParamStore:
     """The SITL's parameter set: autopilot parameters plus the flight-control core's."""
-    from sitl.px4_control import CONTROL_PARAMS
+    from sitl.px4.mc_pos_control import CONTROL_PARAMS
 
     defs = list(AUTOPILOT_PARAMS)
     names = {d.name for d in defs}
