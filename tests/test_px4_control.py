@@ -1,4 +1,5 @@
-"""The PX4-like flight-control core (sitl/px4/mc_pos_control.py), closed on the real physics.
+"""The PX4-like flight-control modules (sitl/px4/: mc_pos_control, mc_att_control, mc_rate_control,
+control_allocator, land_detector), closed on the real physics.
 
 Loop as in the SITL: physics at 1 kHz (ENU/FLU), attitude + rate control + allocation + land
 detector at 250 Hz, position control at 50 Hz, the state converted to NED/FRD with
@@ -20,10 +21,20 @@ from mavquad.frames import (body_rates_flu_to_frd, euler_from_quaternion, positi
                             quaternion_enu_flu_to_ned_frd, quaternion_multiply, quaternion_rotate,
                             velocity_enu_to_ned)
 from mavquad.vehicle import THESIS_QUADROTOR, mixer_wrench
-from sitl.px4 import mc_pos_control as px4_control
+from sitl.px4 import control_allocator, control_math, inner_loop, land_detector, mc_att_control, mc_rate_control
+from sitl.px4.control_allocator import ControlAllocator
+from sitl.px4.control_math import bodyz_to_attitude, constrain_xy, limit_tilt
+from sitl.px4.land_detector import LandDetector
+from sitl.px4.mc_att_control import AttitudeControl
+from sitl.px4 import mc_pos_control
+from sitl.px4.mc_pos_control import PositionControl
+from sitl.px4.mc_rate_control import RateControl
+from sitl.px4.parameters import CONTROL_PARAMS, default_params
 from sitl.world.physics import STATE_FIELDS, External, Physics, hover_state, rest_state
-from sitl.px4.mc_pos_control import (CONTROL_PARAMS, AttitudeControl, ControlAllocator, LandDetector, PositionControl,
-                              RateControl, bodyz_to_attitude, constrain_xy, default_params, limit_tilt)
+
+#: the flight-control modules whose parameter reads CONTROL_PARAMS must cover
+CONTROL_MODULES = (mc_pos_control, mc_att_control, mc_rate_control, control_allocator, land_detector, control_math,
+                   inner_loop)
 
 VEHICLE = dataclasses.replace(THESIS_QUADROTOR, motor_time_constant_s=0.02)
 NAN = float("nan")
@@ -137,7 +148,7 @@ def test_control_params_table():
             assert default == int(default)
     assert CONTROL_PARAMS["MPC_THR_HOVER"][0] == pytest.approx(VEHICLE.hover_thrust_norm)
     # every parameter the module reads is listed
-    src = Path(px4_control.__file__).read_text()
+    src = "".join(Path(m.__file__).read_text() for m in CONTROL_MODULES)
     read = set(re.findall(r'p\["([A-Z0-9_]+)"\]', src)) | set(re.findall(r'params\.get\("([A-Z0-9_]+)"', src))
     assert read and read <= set(CONTROL_PARAMS), read - set(CONTROL_PARAMS)
 
@@ -285,7 +296,7 @@ def test_position_control_nan_handling_and_failsafe():
     # acceleration only (feed-forward as the command): level thrust scaled by hover/g
     pc.reset()
     q, thr, vec = pc.update(0.02, (0.0, 0.0, -3.0), (0.0, 0.0, 0.0), NAN3, NAN3, (0.0, 0.0, -2.0), 0.0)
-    assert vec == pytest.approx((0.0, 0.0, -p["MPC_THR_HOVER"] * (1.0 + 2.0 / px4_control.CONSTANTS_ONE_G)))
+    assert vec == pytest.approx((0.0, 0.0, -p["MPC_THR_HOVER"] * (1.0 + 2.0 / mc_pos_control.CONSTANTS_ONE_G)))
     # tilt limit and thrust limits
     q, thr, vec = pc.update(0.02, (0.0, 0.0, -3.0), (0.0, 0.0, 0.0), NAN3, NAN3, (50.0, 0.0, 0.0), 0.0)
     assert tilt_deg(q) == pytest.approx(p["MPC_TILTMAX_AIR"]) and thr <= p["MPC_THR_MAX"] + 1e-12

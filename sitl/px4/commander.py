@@ -1,7 +1,9 @@
-"""PX4-like vehicle logic: arming, modes, offboard rules, failsafes, auto modes, inner loops.
+"""PX4's commander, with the parts of navigator and flight_mode_manager it drives: arming,
+modes, offboard rules, failsafes, auto modes (carrot setpoints), and the call into the control
+modules (``mc_pos_control``, then ``inner_loop``: attitude, rate, allocation, land detection).
 
-Pure: no sockets, no clocks, no files. The server (``sitl/mavlink/main.py``) decodes MAVLink and
-calls the handlers here with plain numbers and the simulation time; the simulation
+Pure: no sockets, no clocks, no files. The MAVLink endpoint (``sitl/mavlink/``) decodes MAVLink
+and calls the handlers here with plain numbers and the simulation time; the simulation
 (``sitl/vehicle.py``) calls :meth:`Autopilot.update` with the state estimate at the control rate
 and applies the motor forces it returns. What the autopilot wants to say (STATUSTEXT) is
 queued in :attr:`Autopilot.statustexts` for the server to send.
@@ -36,7 +38,8 @@ from pymavlink.dialects.v20 import common as mavlink
 from mavquad.frames import euler_from_quaternion, quaternion_rotate
 from mavquad.vehicle import QuadrotorParams
 from sitl.px4.parameters import ParamStore
-from sitl.px4.mc_pos_control import InnerLoop, PositionControl
+from sitl.px4.inner_loop import InnerLoop
+from sitl.px4.mc_pos_control import PositionControl
 
 NAN = float("nan")
 FORCE_MAGIC = 21196  # COMPONENT_ARM_DISARM param2: force arm/disarm (skip checks)
@@ -60,11 +63,21 @@ _GUIDED = mavlink.MAV_MODE_FLAG_GUIDED_ENABLED
 _AUTO = mavlink.MAV_MODE_FLAG_AUTO_ENABLED
 
 # SET_ATTITUDE_TARGET type_mask (ATTITUDE_TARGET_TYPEMASK)
-ATT_ROLL_RATE_IGNORE, ATT_PITCH_RATE_IGNORE, ATT_YAW_RATE_IGNORE = 1, 2, 4
-ATT_THRUST_BODY_SET, ATT_THROTTLE_IGNORE, ATT_ATTITUDE_IGNORE = 32, 64, 128
+ATT_ROLL_RATE_IGNORE = mavlink.ATTITUDE_TARGET_TYPEMASK_BODY_ROLL_RATE_IGNORE
+ATT_PITCH_RATE_IGNORE = mavlink.ATTITUDE_TARGET_TYPEMASK_BODY_PITCH_RATE_IGNORE
+ATT_YAW_RATE_IGNORE = mavlink.ATTITUDE_TARGET_TYPEMASK_BODY_YAW_RATE_IGNORE
+ATT_THRUST_BODY_SET = 32  # ATTITUDE_TARGET_TYPEMASK_THRUST_BODY_SET: newer than this pymavlink's common.xml
+ATT_THROTTLE_IGNORE = mavlink.ATTITUDE_TARGET_TYPEMASK_THROTTLE_IGNORE
+ATT_ATTITUDE_IGNORE = mavlink.ATTITUDE_TARGET_TYPEMASK_ATTITUDE_IGNORE
 # SET_POSITION_TARGET_LOCAL_NED type_mask (POSITION_TARGET_TYPEMASK)
-POS_X, POS_Y, POS_Z, POS_VX, POS_VY, POS_VZ, POS_AX, POS_AY, POS_AZ = 1, 2, 4, 8, 16, 32, 64, 128, 256
-POS_FORCE_SET, POS_YAW, POS_YAW_RATE = 512, 1024, 2048
+POS_X, POS_Y, POS_Z = (mavlink.POSITION_TARGET_TYPEMASK_X_IGNORE, mavlink.POSITION_TARGET_TYPEMASK_Y_IGNORE,
+                       mavlink.POSITION_TARGET_TYPEMASK_Z_IGNORE)
+POS_VX, POS_VY, POS_VZ = (mavlink.POSITION_TARGET_TYPEMASK_VX_IGNORE, mavlink.POSITION_TARGET_TYPEMASK_VY_IGNORE,
+                          mavlink.POSITION_TARGET_TYPEMASK_VZ_IGNORE)
+POS_AX, POS_AY, POS_AZ = (mavlink.POSITION_TARGET_TYPEMASK_AX_IGNORE, mavlink.POSITION_TARGET_TYPEMASK_AY_IGNORE,
+                          mavlink.POSITION_TARGET_TYPEMASK_AZ_IGNORE)
+POS_FORCE_SET = mavlink.POSITION_TARGET_TYPEMASK_FORCE_SET
+POS_YAW, POS_YAW_RATE = mavlink.POSITION_TARGET_TYPEMASK_YAW_IGNORE, mavlink.POSITION_TARGET_TYPEMASK_YAW_RATE_IGNORE
 
 #: SYS_STATUS sensor bits the SITL simulates (gyro, accel, mag, baro, GPS, AHRS, battery),
 #: all present, enabled and healthy; PREARM_CHECK is added when the vehicle can arm.
