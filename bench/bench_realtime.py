@@ -39,7 +39,7 @@ k = vehicle.control_period_steps
 def on_sat(link, msg):
     received.append((msg.get_seq(), time.time(), vehicle.steps // k))
     original_on(link, msg)
-import sitl.mavlink.main as s
+import sitl.mavlink.receiver as s
 s._HANDLERS["SET_ATTITUDE_TARGET"] = lambda srv, link, msg: on_sat(link, msg)
 original_step = server._step
 def step(t):

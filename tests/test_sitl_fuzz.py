@@ -34,7 +34,7 @@ SEED = int(os.environ.get("SITL_FUZZ_SEED", "20240613"))
 NAN, INF = math.nan, math.inf
 ACCEPTED, TEMPORARILY_REJECTED, DENIED, UNSUPPORTED, FAILED = 0, 1, 2, 3, 4
 
-#: Commands the SITL implements (sitl/px4/commander.py, sitl/mavlink/main.py): fuzzed with NaN/inf
+#: Commands the SITL implements (sitl/px4/commander.py, sitl/mavlink/receiver.py): fuzzed with NaN/inf
 #: parameters only, random ids avoid them (a random valid ARM + TAKEOFF would be a flight).
 IMPLEMENTED = {400, 176, 22, 21, 20, 17, 185, 192, 512, 520, 519, 410, 511, 510, 246}
 #: Frames SET_POSITION_TARGET_LOCAL_NED does not support in PX4 (only LOCAL_NED 1, BODY_NED 8).
