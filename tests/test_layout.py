@@ -1,0 +1,150 @@
+"""The direction of imports (docs/architecture.md), checked on the source with ``ast``.
+
+Layers, each importing only from itself and the layers before it:
+
+    flight software (mavquad, but its CLI)  <-  simulator (sitl)  <-  studies  <-  command line
+
+and inside the simulator, rooms that do not see each other: the world (physics, wind) and the
+emulated PX4 know nothing of one another or of MAVLink; the vehicle joins them; the MAVLink
+endpoint wraps the vehicle. The controllers import nothing but their own types and the maths
+(frames, vehicle, the array backend): no link, no simulator, no I/O.
+
+Every import counts, including the ones inside functions (a lazy import is still a dependency).
+"""
+
+from __future__ import annotations
+
+import ast
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+PACKAGES = ("mavquad", "sitl", "studies")
+COMMAND_LINE = {"mavquad.cli", "mavquad.__main__", "sitl.cli", "sitl.__main__"}
+LAYERS = ("flight software", "simulator", "studies", "command line")
+
+#: Inside the simulator: what each room may import from ``sitl`` (besides the lower layers).
+SITL_ROOMS = {
+    "sitl.world": {"sitl.world"},
+    "sitl.px4": {"sitl.px4"},
+    "sitl.vehicle": {"sitl.vehicle", "sitl.world", "sitl.px4"},
+    "sitl.mavlink": {"sitl.mavlink", "sitl.vehicle", "sitl.px4"},
+    "sitl.embedded": {"sitl.embedded", "sitl.mavlink", "sitl.vehicle", "sitl.world"},
+}
+#: The controllers: pure, testable alone (mavquad/control/README.md).
+CONTROL_MAY_IMPORT = {"mavquad.control", "mavquad.frames", "mavquad.vehicle", "mavquad._xp"}
+
+
+def layer(module: str) -> int:
+    """Rank of a project module: 0 flight software, 1 simulator, 2 studies, 3 command line."""
+    if module in COMMAND_LINE:
+        return 3
+    return {"mavquad": 0, "sitl": 1, "studies": 2}[module.split(".")[0]]
+
+
+def room(module: str, rooms) -> str | None:
+    """The longest key of ``rooms`` that ``module`` is, or lies under."""
+    best = None
+    for r in rooms:
+        if (module == r or module.startswith(r + ".")) and (best is None or len(r) > len(best)):
+            best = r
+    return best
+
+
+def module_name(path: Path) -> str:
+    parts = list(path.relative_to(ROOT).with_suffix("").parts)
+    if parts[-1] == "__init__":
+        parts.pop()
+    return ".".join(parts)
+
+
+def imports(source: str, module: str, is_package: bool = False):
+    """``(line, imported module)`` for every import of a project module in ``source``.
+
+    ``from a import b`` yields ``a.b`` when that names a module of the project and ``a`` when it
+    names an attribute; relative imports are resolved against ``module``.
+    """
+    out = []
+    for node in ast.walk(ast.parse(source)):
+        if isinstance(node, ast.Import):
+            out.extend((node.lineno, a.name) for a in node.names)
+        elif isinstance(node, ast.ImportFrom):
+            base = node.module or ""
+            if node.level:
+                pkg = module.split(".") if is_package else module.split(".")[:-1]
+                pkg = pkg[:len(pkg) - (node.level - 1)]
+                base = ".".join(pkg + ([base] if base else []))
+            for a in node.names:
+                sub = f"{base}.{a.name}"
+                out.append((node.lineno, sub if _is_module(sub) else base))
+    return [(line, m) for line, m in out if m.split(".")[0] in PACKAGES]
+
+
+def _is_module(dotted: str) -> bool:
+    p = ROOT.joinpath(*dotted.split("."))
+    return p.with_suffix(".py").is_file() or (p / "__init__.py").is_file()
+
+
+def violations(module: str, source: str, is_package: bool = False) -> list[str]:
+    """Every import in ``source`` (the text of ``module``) against the direction, as text."""
+    found = []
+    own = layer(module)
+    for line, target in imports(source, module, is_package):
+        where = f"{module}:{line} imports {target}"
+        if layer(target) > own:
+            found.append(f"{where}: {LAYERS[own]} must not import {LAYERS[layer(target)]}")
+            continue
+        r = room(module, SITL_ROOMS)
+        if r is not None and target.startswith("sitl.") and room(target, SITL_ROOMS) not in SITL_ROOMS[r]:
+            found.append(f"{where}: {r} may import only {sorted(SITL_ROOMS[r])} from sitl")
+        if (module.startswith("mavquad.control.") and target.startswith("mavquad.")
+                and room(target, CONTROL_MAY_IMPORT) is None):
+            found.append(f"{where}: controllers may import only {sorted(CONTROL_MAY_IMPORT)}")
+    return found
+
+
+def project_modules():
+    for pkg in PACKAGES:
+        for path in sorted((ROOT / pkg).rglob("*.py")):
+            yield module_name(path), path
+
+
+def test_every_project_module_is_in_a_layer():
+    names = [name for name, _ in project_modules()]
+    assert "sitl.px4.commander" in names and "studies.reproduce" in names and "mavquad.cli" in names
+    for name in names:
+        layer(name)
+        if name.startswith("sitl.") and name not in COMMAND_LINE:
+            assert room(name, SITL_ROOMS) is not None, f"{name}: add it to a room of SITL_ROOMS"
+
+
+def test_imports_follow_the_direction():
+    found = []
+    for name, path in project_modules():
+        found += violations(name, path.read_text(), path.name == "__init__.py")
+    assert not found, "imports against the direction (docs/architecture.md):\n" + "\n".join(found)
+
+
+@pytest.mark.parametrize("module, source", [
+    ("mavquad.mission", "from sitl.world.physics import rest_state"),       # flight software -> simulator
+    ("mavquad.offboard", "def f():\n    import studies.direct"),            # a lazy import counts too
+    ("sitl.embedded", "from studies import reproduce"),                     # simulator -> studies
+    ("studies.basin", "from mavquad.cli import main"),                      # studies -> command line
+    ("sitl.px4.commander", "from sitl.world import physics"),               # autopilot -> world
+    ("sitl.world.wind", "from sitl.px4.parameters import ParamStore"),      # world -> autopilot
+    ("sitl.px4.mc_att_control", "from ..mavlink import main"),              # relative, autopilot -> MAVLink
+    ("mavquad.control.hosmc", "from mavquad.link import telemetry"),        # controller -> link
+])
+def test_the_checker_catches(module, source):
+    assert violations(module, source), (module, source)
+
+
+@pytest.mark.parametrize("module, source", [
+    ("mavquad.cli", "from studies import reproduce\nfrom sitl.cli import run"),
+    ("studies.direct", "from sitl.world.physics import Physics\nfrom mavquad.record import FlightRecord"),
+    ("sitl.vehicle", "from sitl.px4.commander import Autopilot\nfrom sitl.world.physics import Physics"),
+    ("sitl.mavlink.main", "from .receiver import MavlinkReceiver"),
+])
+def test_the_checker_lets_pass(module, source):
+    assert violations(module, source) == []
