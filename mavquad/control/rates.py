@@ -7,7 +7,7 @@ alpha = I⁻¹ (tau − w × I w) (eq 2), the setpoint is therefore w_sp = w + a
 ``rate_loop_bandwidth_rad_s`` is that model's constant, one number or one per axis (roll,
 pitch, yaw); set it for the autopilot flown.
 
-The default is the built-in SITL's rate loop on the thesis vehicle (sitl/px4/mc_pos_control.py):
+The default is the built-in SITL's rate loop on the thesis vehicle (sitl/px4/mc_rate_control.py):
 PX4's ``torque = P e − D dw/dt`` in normalised torque (1 = ``l F_max`` N m for roll and
 pitch, ``2 c F_max`` for yaw) gives ``alpha = P s e − D s alpha`` with ``s = l F_max / I``
 (20.4 /s² per unit for roll and pitch), i.e. ``alpha = P s / (1 + D s) e``: roll and pitch
