@@ -57,7 +57,7 @@ def test_thesis_missions_content():
     assert a.duration_s == 15.0 and a.sitl.wind == "none" and a.notices_for_real_autopilot() == []
     assert b.duration_s == 60.0 and b.sitl.wind == "case2" and b.sitl.wind_kwargs() == {"start_s": 0.0}
     notes = b.notices_for_real_autopilot()
-    assert len(notes) == 1 and "sitl.world.wind" in notes[0] and "case2" in notes[0] and str(PID_CASE2) in notes[0]
+    assert len(notes) == 1 and "sitl.wind" in notes[0] and "case2" in notes[0] and str(PID_CASE2) in notes[0]
 
 
 def test_hold_square_schedule():
@@ -197,7 +197,7 @@ def test_autopilot_checks_and_notices():
                          "s.toml")
     assert sitl.sitl.wind_kwargs() == {"force": (1.0, 0.0, 0.0), "start_s": 0.0, "duration_s": 2.0}
     notes = sitl.notices_for_real_autopilot()
-    assert [n.split(":")[1].strip() for n in notes] == ["sitl.world.wind = \"gust\"", "sitl.wind_force_N = [1, 0, 0]",
+    assert [n.split(":")[1].strip() for n in notes] == ["sitl.wind = \"gust\"", "sitl.wind_force_N = [1, 0, 0]",
                                                        "sitl.gust_duration_s = 2", "sitl.seed = 3",
                                                        "sitl.ground = true"]
     assert all(n.startswith("s.toml: ") and "ignored" in n for n in notes)
@@ -290,7 +290,7 @@ BROKEN = [
     ("empty-waypoints", _drop_waypoints, "waypoints", "at least one waypoint is required"),
     ("two-element-position", _sub("[1.0, 1.0, 1.0]", "[1.0, 1.0]"), "waypoints[0].position_m",
      "expected 3 numbers, got 2"),
-    ("bad-wind", _sub('wind = "none"', 'wind = "hurricane"'), "sitl.world.wind",
+    ("bad-wind", _sub('wind = "none"', 'wind = "hurricane"'), "sitl.wind",
      "'hurricane' is not one of: none, case1, case2, constant, gust"),
     ("constant-without-force", _sub('wind = "none"', 'wind = "constant"'), "sitl.wind_force_N",
      "missing: wind 'constant' needs wind_force_N"),
