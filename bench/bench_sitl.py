@@ -33,6 +33,8 @@ os.environ.setdefault("MAVLINK20", "1")
 from pymavlink import mavutil  # noqa: E402
 
 MASK_POSITION = 0x9F8  # position + yaw (MAVSDK's set_position_ned)
+ACCEPTED = mavutil.mavlink.MAV_RESULT_ACCEPTED
+PX4_MAIN_MODE_OFFBOARD = mavutil.PX4_CUSTOM_MAIN_MODE_OFFBOARD
 INSTANCE = 11
 
 
@@ -163,7 +165,10 @@ class LockstepClient:
         return mavutil.interpret_px4_mode(hb.base_mode, hb.custom_mode) if hb else "?"
 
 
-TRIMMED_STREAMS = (30, 31, 32, 33, 105, 141, 83, 85, 245, 1, 147, 242, 2, 74, 24)
+TRIMMED_STREAMS = tuple(getattr(mavutil.mavlink, f"MAVLINK_MSG_ID_{name}") for name in (
+    "ATTITUDE", "ATTITUDE_QUATERNION", "LOCAL_POSITION_NED", "GLOBAL_POSITION_INT", "HIGHRES_IMU", "ALTITUDE",
+    "ATTITUDE_TARGET", "POSITION_TARGET_LOCAL_NED", "EXTENDED_SYS_STATE", "SYS_STATUS", "BATTERY_STATUS",
+    "HOME_POSITION", "SYSTEM_TIME", "VFR_HUD", "GPS_RAW_INT"))
 
 
 def _fly(c: "LockstepClient", duration_s: float, trim_streams: bool) -> dict:
@@ -175,9 +180,11 @@ def _fly(c: "LockstepClient", duration_s: float, trim_streams: bool) -> dict:
     if trim_streams:
         # The bridge needs only the per-step ODOMETRY, HEARTBEAT and ACKs: switch the rest off.
         for msg_id in TRIMMED_STREAMS:
-            assert c.command(511, msg_id, -1) == 0, f"SET_MESSAGE_INTERVAL {msg_id} refused"
-    assert c.command(400, 1) == 0, "arm refused"
-    assert c.command(176, 1 | 128, 6, 0) == 0, "offboard refused"
+            assert c.command(mavutil.mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, msg_id, -1) == ACCEPTED, \
+                f"SET_MESSAGE_INTERVAL {msg_id} refused"
+    assert c.command(mavutil.mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 1) == ACCEPTED, "arm refused"
+    base_mode = mavutil.mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED | mavutil.mavlink.MAV_MODE_FLAG_SAFETY_ARMED
+    assert c.command(mavutil.mavlink.MAV_CMD_DO_SET_MODE, base_mode, PX4_MAIN_MODE_OFFBOARD, 0) == ACCEPTED, "offboard refused"
     square = [(0.0, 0.0), (3.0, 0.0), (3.0, 3.0), (0.0, 3.0)]
     steps = int(duration_s * 1000 / c.step_ms)
     for k in range(steps):

@@ -36,6 +36,8 @@ import threading
 import time
 from pathlib import Path
 
+from pymavlink.dialects.v20 import common as _common
+
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO / "tests"))
 sys.path.insert(0, str(REPO))
@@ -161,7 +163,11 @@ def _random_value(rng: random.Random, ftype: str):
 
 
 #: Commands the SITL implements: a random ARM + TAKEOFF would be a flight, not a fuzz.
-IMPLEMENTED = {400, 176, 22, 21, 20, 17, 185, 192, 512, 520, 519, 410, 511, 510, 246}
+IMPLEMENTED = {getattr(_common, f"MAV_CMD_{name}") for name in (
+    "COMPONENT_ARM_DISARM", "DO_SET_MODE", "NAV_TAKEOFF", "NAV_LAND", "NAV_RETURN_TO_LAUNCH", "NAV_LOITER_UNLIM",
+    "DO_FLIGHTTERMINATION", "DO_REPOSITION", "REQUEST_MESSAGE", "REQUEST_AUTOPILOT_CAPABILITIES",
+    "REQUEST_PROTOCOL_VERSION", "GET_HOME_POSITION", "SET_MESSAGE_INTERVAL", "GET_MESSAGE_INTERVAL",
+    "PREFLIGHT_REBOOT_SHUTDOWN")}
 
 
 def random_frame(rng: random.Random, M, classes: list, sysid: int) -> bytes | None:
@@ -392,7 +398,7 @@ def takeover_flight(work: Path, i: int) -> dict:
             if m.get_srcSystem() == 245 and t0 is not None and t > t0]
     b = _brief(r)
     b.update(ack=state.get("ack"), stopped_after_s=(last_sp - t0) if (last_sp and t0) else None,
-             mode_commands_after=[c for c in cmds if c in (176, 21)], mode_after=mode_after)
+             mode_commands_after=[c for c in cmds if c in (_common.MAV_CMD_DO_SET_MODE, _common.MAV_CMD_NAV_LAND)], mode_after=mode_after)
     return b
 
 

@@ -20,15 +20,17 @@ from __future__ import annotations
 from pathlib import Path
 
 import numpy as np
+from pymavlink.dialects.v20 import common as mavlink
 
+from mavquad.link import px4
 from mavquad.link.telemetry import VehicleTelemetry
 from mavquad.record import FlightRecord
 from mavquad.tlog import read_tlog, tlog_summary
 from mavquad.vehicle import THESIS_QUADROTOR, QuadrotorParams, rotor_speed_from_force
 
-OFFBOARD_MAIN_MODE = 6
+OFFBOARD_MAIN_MODE = px4.MODES[px4.OFFBOARD_MODE][0]
 OFFBOARD_CUSTOM_MODE = OFFBOARD_MAIN_MODE << 16
-MAV_CMD_DO_SET_MODE = 176
+MAV_CMD_DO_SET_MODE = mavlink.MAV_CMD_DO_SET_MODE
 _NAN4 = (float("nan"),) * 4
 
 
@@ -53,17 +55,18 @@ def record_from_tlog(path, vehicle_system: int | None = None, params: QuadrotorP
         if mtype == "COMMAND_LONG" and msg.command == MAV_CMD_DO_SET_MODE:
             asked_offboard = int(msg.param2) == OFFBOARD_MAIN_MODE  # the offboard side asks for OFFBOARD
             continue
-        if msg.get_srcComponent() != 1 and mtype != "HEARTBEAT":
+        if msg.get_srcComponent() != mavlink.MAV_COMP_ID_AUTOPILOT1 and mtype != "HEARTBEAT":
             continue
         tel.update(msg)
-        if mtype == "COMMAND_ACK" and msg.command == MAV_CMD_DO_SET_MODE and msg.result == 0:
+        if mtype == "COMMAND_ACK" and msg.command == MAV_CMD_DO_SET_MODE and msg.result == mavlink.MAV_RESULT_ACCEPTED:
             if asked_offboard and origin is None and tel.has_state:
                 s = tel.state(0.0)
                 origin, t0 = s.position_m, tel.time_boot_ms / 1000.0
                 seen_offboard = False
             elif not asked_offboard and origin is not None:
                 break  # the offboard side switched out of OFFBOARD (Hold at the mission's end)
-        if mtype == "HEARTBEAT" and msg.get_srcSystem() == tel.system_id and msg.get_srcComponent() == 1:
+        if (mtype == "HEARTBEAT" and msg.get_srcSystem() == tel.system_id
+                and msg.get_srcComponent() == mavlink.MAV_COMP_ID_AUTOPILOT1):
             offboard = tel.custom_mode & 0x00FF0000 == OFFBOARD_CUSTOM_MODE
             if origin is None and offboard and tel.has_state:
                 s = tel.state(0.0)

@@ -52,8 +52,9 @@ from mavquad.control.types import AttitudeTarget, Reference, State
 from mavquad.frames import euler_from_quaternion, quaternion_from_euler
 from mavquad.link import ardupilot, px4
 from mavquad.link.connection import RESULT_NAMES, Connection, LinkError, LinkLost
-from mavquad.link.setpoints import SetpointError, attitude_setpoint
+from mavquad.link.setpoints import ATTITUDE_MASK, SetpointError, attitude_setpoint
 from mavquad.vehicle import THESIS_QUADROTOR, QuadrotorParams
+from pymavlink.dialects.v20 import common as mavlink
 
 log = logging.getLogger("mavquad.offboard")
 
@@ -62,16 +63,29 @@ log = logging.getLogger("mavquad.offboard")
 #: EXTENDED_SYS_STATE, acceleration from HIGHRES_IMU stay): ATTITUDE, ATTITUDE_QUATERNION,
 #: LOCAL_POSITION_NED, GLOBAL_POSITION_INT, GPS_RAW_INT, ALTITUDE, ATTITUDE_TARGET,
 #: POSITION_TARGET_LOCAL_NED, VFR_HUD, SYSTEM_TIME, GPS_GLOBAL_ORIGIN, SCALED_PRESSURE.
-TRIMMED_STREAMS = (30, 31, 32, 33, 24, 141, 83, 85, 74, 2, 49, 29)
+TRIMMED_STREAMS = tuple(getattr(mavlink, f"MAVLINK_MSG_ID_{name}") for name in (
+    "ATTITUDE", "ATTITUDE_QUATERNION", "LOCAL_POSITION_NED", "GLOBAL_POSITION_INT", "GPS_RAW_INT", "ALTITUDE",
+    "ATTITUDE_TARGET", "POSITION_TARGET_LOCAL_NED", "VFR_HUD", "SYSTEM_TIME", "GPS_GLOBAL_ORIGIN",
+    "SCALED_PRESSURE"))
 #: Trimmed too before arming when the controller does not need the acceleration (telemetry_needs).
-HIGHRES_IMU = 105
-ATTITUDE_TARGET = 83
-MAV_CMD_SET_MESSAGE_INTERVAL = 511
-MAV_CMD_COMPONENT_ARM_DISARM = 400
-MAV_CMD_DO_SET_MODE = 176
-MAV_CMD_NAV_TAKEOFF = 22
-MAV_CMD_NAV_LAND = 21
-MAV_LANDED_STATE_ON_GROUND = 1
+HIGHRES_IMU = mavlink.MAVLINK_MSG_ID_HIGHRES_IMU
+ATTITUDE_TARGET = mavlink.MAVLINK_MSG_ID_ATTITUDE_TARGET
+SERVO_OUTPUT_RAW = mavlink.MAVLINK_MSG_ID_SERVO_OUTPUT_RAW
+HOME_POSITION = mavlink.MAVLINK_MSG_ID_HOME_POSITION
+MAV_CMD_SET_MESSAGE_INTERVAL = mavlink.MAV_CMD_SET_MESSAGE_INTERVAL
+MAV_CMD_REQUEST_MESSAGE = mavlink.MAV_CMD_REQUEST_MESSAGE
+MAV_CMD_COMPONENT_ARM_DISARM = mavlink.MAV_CMD_COMPONENT_ARM_DISARM
+MAV_CMD_DO_SET_MODE = mavlink.MAV_CMD_DO_SET_MODE
+MAV_CMD_NAV_TAKEOFF = mavlink.MAV_CMD_NAV_TAKEOFF
+MAV_CMD_NAV_LAND = mavlink.MAV_CMD_NAV_LAND
+MAV_LANDED_STATE_ON_GROUND = mavlink.MAV_LANDED_STATE_ON_GROUND
+MAV_AUTOPILOT_PX4 = mavlink.MAV_AUTOPILOT_PX4
+MAV_AUTOPILOT_ARDUPILOTMEGA = mavlink.MAV_AUTOPILOT_ARDUPILOTMEGA
+MAV_RESULT_ACCEPTED = mavlink.MAV_RESULT_ACCEPTED
+MAV_RESULT_IN_PROGRESS = mavlink.MAV_RESULT_IN_PROGRESS
+MAV_RESULT_TEMPORARILY_REJECTED = mavlink.MAV_RESULT_TEMPORARILY_REJECTED
+MAV_RESULT_FAILED = mavlink.MAV_RESULT_FAILED
+_RESULTS_NOT_NOW = (MAV_RESULT_TEMPORARILY_REJECTED, MAV_RESULT_FAILED)  # refusals worth retrying
 #: Setpoints stream this long before OFFBOARD is asked for (PX4 accepts it only with a stream).
 PRESTREAM_S = 0.3
 #: How long the autopilot's own thrust is watched in Hold after take-off to measure the hover thrust.
@@ -200,16 +214,17 @@ class Offboard:
         """Wait for the vehicle, detect its flavour (PX4 or ArduPilot), ask for its telemetry,
         read its hover thrust parameter (a first guess; ``measure_hover_thrust`` measures it)."""
         t = self.link.wait_vehicle(timeout_s)
-        if t.autopilot == 12:
+        if t.autopilot == MAV_AUTOPILOT_PX4:
             self.flavour = "px4"
             if not self.lockstep:
                 self._request_streams(px4.TELEMETRY_STREAMS)
-        elif t.autopilot == 3:
+        elif t.autopilot == MAV_AUTOPILOT_ARDUPILOTMEGA:
             self.flavour = "ardupilot"
             ardupilot.check_thrust_semantics(self.link, self.allow_param_change)
             self._request_streams(ardupilot.TELEMETRY_STREAMS)
         else:
-            raise LinkError(f"autopilot type {t.autopilot} is neither PX4 (12) nor ArduPilot (3)")
+            raise LinkError(f"autopilot type {t.autopilot} is neither PX4 ({MAV_AUTOPILOT_PX4}) nor ArduPilot "
+                            f"({MAV_AUTOPILOT_ARDUPILOTMEGA})")
         if self.trim_streams and self.lockstep:
             # The state comes from the per-step ODOMETRY: switch off the streams that repeat it
             # (a lockstep run is as fast as the messages it has to parse).
@@ -217,8 +232,8 @@ class Offboard:
                 self._run_lockstep(lambda link, m=msg_id: link.command(MAV_CMD_SET_MESSAGE_INTERVAL, m, -1))
         if self.servo_output_hz is not None:
             result = self._run_lockstep(
-                lambda link: link.command(MAV_CMD_SET_MESSAGE_INTERVAL, 36, 1e6 / self.servo_output_hz))
-            if result != 0:
+                lambda link: link.command(MAV_CMD_SET_MESSAGE_INTERVAL, SERVO_OUTPUT_RAW, 1e6 / self.servo_output_hz))
+            if result != MAV_RESULT_ACCEPTED:
                 log.warning("the autopilot refused SERVO_OUTPUT_RAW at %g Hz (MAV_RESULT %s)", self.servo_output_hz,
                             result)
         if self.hover_thrust_norm is None:
@@ -246,7 +261,7 @@ class Offboard:
             except LinkError as e:  # a lost ACK on a lossy link: what arrives is checked anyway (check_streams)
                 log.warning("no answer to the request for message %d at %g Hz: %s", msg_id, rate_hz, e)
                 continue
-            if result != 0:
+            if result != MAV_RESULT_ACCEPTED:
                 log.warning("the autopilot refused message %d at %g Hz (MAV_RESULT %s)", msg_id, rate_hz,
                             RESULT_NAMES.get(result, result))
 
@@ -326,16 +341,16 @@ class Offboard:
                     return "confirmed"
                 ack = t.acks.get(command)
                 now = self._clock()
-                if ack is not None and ack[0] != 5:  # 5: IN_PROGRESS, the final ACK follows
+                if ack is not None and ack[0] != MAV_RESULT_IN_PROGRESS:  # the final ACK follows
                     result = ack[0]
                     unanswered = 0
                     t.acks.pop(command, None)
-                    if result == 0:
+                    if result == MAV_RESULT_ACCEPTED:
                         if confirmed is None or done_when_accepted:
                             return "accepted"
                         accepted = True
                         resend_at = math.inf  # accepted: only the confirmation is missing
-                    elif result in (1, 4) and now - start < retry_not_now_s:
+                    elif result in _RESULTS_NOT_NOW and now - start < retry_not_now_s:
                         if on_refusal is not None:
                             on_refusal(result, link.last_words(texts_before))
                         texts_before = len(t.statustexts)
@@ -404,7 +419,7 @@ class Offboard:
         """One lockstep step with a proof-of-life setpoint that PX4 ignores outside OFFBOARD."""
         t = self.telemetry
         q = t.q_ned_frd or (1.0, 0.0, 0.0, 0.0)
-        self._send_attitude(7, q, (0.0, 0.0, 0.0), 0.0)
+        self._send_attitude(ATTITUDE_MASK, q, (0.0, 0.0, 0.0), 0.0)
         self._wait_step()
 
     def _wait_step(self) -> None:
@@ -491,7 +506,8 @@ class Offboard:
                 self._request_streams(self._ap.EXTRA_STREAMS.get(need, {}))
         if self.trim_streams and self.lockstep and "acceleration" not in needs:
             # nothing reads the IMU from here on: one stream fewer to pack, parse and log
-            if self._run_lockstep(lambda link: link.command(MAV_CMD_SET_MESSAGE_INTERVAL, HIGHRES_IMU, -1)) == 0:
+            imu_off = self._run_lockstep(lambda link: link.command(MAV_CMD_SET_MESSAGE_INTERVAL, HIGHRES_IMU, -1))
+            if imu_off == MAV_RESULT_ACCEPTED:
                 self.telemetry.specific_force_frd = None  # no stale acceleration in the State
         name = getattr(controller, "name", controller)
         try:
@@ -570,7 +586,7 @@ class Offboard:
         if self.flavour == "px4":
             # home is set again at arming: the take-off altitude (AMSL) must come from the new one
             homes = t.home_count
-            self._run_lockstep(lambda link: link.command(512, 242))  # REQUEST_MESSAGE HOME_POSITION
+            self._run_lockstep(lambda link: link.command(MAV_CMD_REQUEST_MESSAGE, HOME_POSITION))
             try:
                 self._wait(lambda: t.home_count > homes, 2.0, "HOME_POSITION after arming")
             except LinkError:

@@ -23,6 +23,7 @@ from __future__ import annotations
 import math
 import time
 
+from pymavlink.dialects.v20 import common as mavlink
 from mavquad.link.connection import Connection, LinkError
 
 MODES = {"STABILIZE": 0, "ACRO": 1, "ALT_HOLD": 2, "AUTO": 3, "GUIDED": 4, "LOITER": 5, "RTL": 6, "CIRCLE": 7,
@@ -34,16 +35,21 @@ LAND_MODE = "LAND"
 TAKEOFF_MODES = ("GUIDED",)
 #: message id -> rate [Hz] the bridge asks for: the state (ATTITUDE_QUATERNION,
 #: LOCAL_POSITION_NED), home and height above home, landed state, motor outputs, the
-#: autopilot's own thrust (hover measurement). HIGHRES_IMU (105) only when a controller needs
+#: autopilot's own thrust (hover measurement). HIGHRES_IMU only when a controller needs
 #: the acceleration (``EXTRA_STREAMS``).
-TELEMETRY_STREAMS = {31: 100.0, 32: 100.0, 242: 1.0, 33: 10.0, 245: 5.0, 36: 10.0, 83: 10.0, 1: 2.0}
-EXTRA_STREAMS = {"acceleration": {105: 100.0}}
+TELEMETRY_STREAMS = {mavlink.MAVLINK_MSG_ID_ATTITUDE_QUATERNION: 100.0,
+                     mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED: 100.0,
+                     mavlink.MAVLINK_MSG_ID_HOME_POSITION: 1.0, mavlink.MAVLINK_MSG_ID_GLOBAL_POSITION_INT: 10.0,
+                     mavlink.MAVLINK_MSG_ID_EXTENDED_SYS_STATE: 5.0, mavlink.MAVLINK_MSG_ID_SERVO_OUTPUT_RAW: 10.0,
+                     mavlink.MAVLINK_MSG_ID_ATTITUDE_TARGET: 10.0, mavlink.MAVLINK_MSG_ID_SYS_STATUS: 2.0}
+EXTRA_STREAMS = {"acceleration": {mavlink.MAVLINK_MSG_ID_HIGHRES_IMU: 100.0}}
 #: what the bridge cannot fly without: it waits for these, and names any that never come
-REQUIRED_STREAMS = {31: "ATTITUDE_QUATERNION", 32: "LOCAL_POSITION_NED"}
+REQUIRED_STREAMS = {mavlink.MAVLINK_MSG_ID_ATTITUDE_QUATERNION: "ATTITUDE_QUATERNION",
+                    mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED: "LOCAL_POSITION_NED"}
 GUID_OPTIONS_THRUST_AS_THRUST = 8
-MAV_CMD_DO_SET_MODE = 176
-MAV_CMD_COMPONENT_ARM_DISARM = 400
-MAV_CMD_NAV_TAKEOFF = 22
+MAV_CMD_DO_SET_MODE = mavlink.MAV_CMD_DO_SET_MODE
+MAV_CMD_COMPONENT_ARM_DISARM = mavlink.MAV_CMD_COMPONENT_ARM_DISARM
+MAV_CMD_NAV_TAKEOFF = mavlink.MAV_CMD_NAV_TAKEOFF
 
 
 _NAMES = {n: name for name, n in MODES.items()}
@@ -101,7 +107,7 @@ def arm(link: Connection, timeout_s: float = 90.0, clock=time.monotonic) -> None
     deadline = clock() + timeout_s
     while True:
         result = link.command(MAV_CMD_COMPONENT_ARM_DISARM, 1)
-        if result == 0:
+        if result == mavlink.MAV_RESULT_ACCEPTED:
             link.wait_for(lambda: link.telemetry.armed, 3.0, "the heartbeat to show armed")
             return
         if clock() > deadline:

@@ -32,10 +32,11 @@ from mavquad.link.quality import LinkQuality
 from mavquad.link.signing import UNSIGNED_ALLOWED, silence_hint
 from mavquad.link.telemetry import VehicleTelemetry
 
-MAV_TYPE_GCS = 6
-MAV_AUTOPILOT_INVALID = 8
-MAV_STATE_ACTIVE = 4
-MAV_COMP_ID_ONBOARD_COMPUTER = 191
+MAV_TYPE_GCS = mavlink.MAV_TYPE_GCS
+MAV_AUTOPILOT_INVALID = mavlink.MAV_AUTOPILOT_INVALID
+MAV_STATE_ACTIVE = mavlink.MAV_STATE_ACTIVE
+MAV_COMP_ID_ONBOARD_COMPUTER = mavlink.MAV_COMP_ID_ONBOARD_COMPUTER
+_SETPOINT_IDS = (mavlink.MAVLINK_MSG_ID_SET_ATTITUDE_TARGET, mavlink.MAVLINK_MSG_ID_SET_POSITION_TARGET_LOCAL_NED)
 
 RESULT_NAMES = {0: "ACCEPTED", 1: "TEMPORARILY_REJECTED", 2: "DENIED", 3: "UNSUPPORTED", 4: "FAILED",
                 5: "IN_PROGRESS", 6: "CANCELLED"}
@@ -139,7 +140,7 @@ class Connection:
             self.tlog.write_frame(msg.get_msgbuf())
 
     def send(self, msg) -> None:
-        if self._master is not None and msg.id in (82, 84):  # a real link's setpoints: the achieved rate
+        if self._master is not None and msg.id in _SETPOINT_IDS:  # a real link's setpoints: the achieved rate
             self.quality.setpoint_sent(self.clock())
         if self._messages:
             self._transport.send_message(stamp(msg, self.mav))
@@ -299,7 +300,7 @@ class Connection:
             except LinkError:
                 continue
             result = t.acks[command][0]
-            if result == 5 and not accept_in_progress:  # IN_PROGRESS: wait for the final ACK
+            if result == mavlink.MAV_RESULT_IN_PROGRESS and not accept_in_progress:  # wait for the final ACK
                 t.acks.pop(command, None)
                 self.wait_for(lambda: command in t.acks, 3.0, f"the final COMMAND_ACK of command {command}")
                 result = t.acks[command][0]
@@ -335,7 +336,7 @@ class Connection:
             self.param_get(name)
         _, ptype = t.params[name]
         wire = float(value)
-        if t.autopilot == 12 and ptype == 6:
+        if t.autopilot == mavlink.MAV_AUTOPILOT_PX4 and ptype == mavlink.MAV_PARAM_TYPE_INT32:
             wire = int32_to_wire(value)
         t.params.pop(name, None)
         self.send(self.mav.param_set_encode(t.system_id or 1, 1, name.encode(), wire, ptype))
@@ -344,5 +345,5 @@ class Connection:
 
     def require(self, command: int, *params: float, what: str) -> None:
         result = self.command(command, *params)
-        if result != 0:
+        if result != mavlink.MAV_RESULT_ACCEPTED:
             raise LinkError(f"{what} refused: {RESULT_NAMES.get(result, result)}{self._last_words()}")

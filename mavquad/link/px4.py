@@ -18,17 +18,19 @@ from __future__ import annotations
 
 import math
 
+from pymavlink.dialects.v20 import common as mavlink
 from mavquad.link.connection import Connection, LinkError
 
-MAV_CMD_COMPONENT_ARM_DISARM = 400
-MAV_CMD_DO_SET_MODE = 176
-MAV_CMD_NAV_TAKEOFF = 22
-MAV_CMD_NAV_LAND = 21
-MAV_CMD_REQUEST_MESSAGE = 512
-CUSTOM_MODE_ENABLED = 1
-SAFETY_ARMED = 128
+MAV_CMD_COMPONENT_ARM_DISARM = mavlink.MAV_CMD_COMPONENT_ARM_DISARM
+MAV_CMD_DO_SET_MODE = mavlink.MAV_CMD_DO_SET_MODE
+MAV_CMD_NAV_TAKEOFF = mavlink.MAV_CMD_NAV_TAKEOFF
+MAV_CMD_NAV_LAND = mavlink.MAV_CMD_NAV_LAND
+MAV_CMD_REQUEST_MESSAGE = mavlink.MAV_CMD_REQUEST_MESSAGE
+CUSTOM_MODE_ENABLED = mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED
+SAFETY_ARMED = mavlink.MAV_MODE_FLAG_SAFETY_ARMED
 
-#: name -> (main_mode, sub_mode); the first names are the ones the bridge commands
+#: name -> (main_mode, sub_mode): PX4's own enums (px4_custom_mode.h, not MAVLink's); the first names
+#: are the ones the bridge commands
 MODES = {"POSCTL": (3, 0), "OFFBOARD": (6, 0), "TAKEOFF": (4, 2), "HOLD": (4, 3), "RTL": (4, 5), "LAND": (4, 6),
          "MANUAL": (1, 0), "ALTCTL": (2, 0), "ACRO": (5, 0), "STABILIZED": (7, 0), "RATTITUDE": (8, 0),
          "AUTO.READY": (4, 1), "MISSION": (4, 4), "FOLLOW_TARGET": (4, 8), "PRECLAND": (4, 9),
@@ -41,7 +43,7 @@ TAKEOFF_MODES = ("TAKEOFF", "HOLD")  # AUTO.TAKEOFF, then PX4 switches to Hold b
 #: message id -> rate [Hz] asked for on a real (wall-clock) link: PX4's onboard stream set gives
 #: ODOMETRY at 30 Hz and ATTITUDE_QUATERNION at 50; asked for 250 Hz, v1.15.2 SIH sent ODOMETRY at
 #: 124 Hz (its estimator's output rate) and ATTITUDE_QUATERNION at 247 Hz (measured).
-TELEMETRY_STREAMS = {331: 250.0, 31: 250.0}
+TELEMETRY_STREAMS = {mavlink.MAVLINK_MSG_ID_ODOMETRY: 250.0, mavlink.MAVLINK_MSG_ID_ATTITUDE_QUATERNION: 250.0}
 EXTRA_STREAMS: dict = {}  # HIGHRES_IMU is in the onboard set (50 Hz)
 
 

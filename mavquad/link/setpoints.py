@@ -14,11 +14,16 @@ from __future__ import annotations
 import math
 from typing import NamedTuple
 
+from pymavlink.dialects.v20 import common as mavlink
 from mavquad.control.types import AttitudeTarget
 from mavquad.frames import body_rates_flu_to_frd, quaternion_enu_flu_to_ned_frd, quaternion_normalize
 
-ATTITUDE_MASK = 1 | 2 | 4  # body rates ignored: attitude + thrust (MAVSDK's set_attitude)
-RATES_MASK = 128  # attitude ignored: body rates + thrust (MAVSDK's set_attitude_rate)
+#: body rates ignored (7): attitude + thrust (MAVSDK's set_attitude)
+ATTITUDE_MASK = (mavlink.ATTITUDE_TARGET_TYPEMASK_BODY_ROLL_RATE_IGNORE
+                 | mavlink.ATTITUDE_TARGET_TYPEMASK_BODY_PITCH_RATE_IGNORE
+                 | mavlink.ATTITUDE_TARGET_TYPEMASK_BODY_YAW_RATE_IGNORE)
+#: attitude ignored (128): body rates + thrust (MAVSDK's set_attitude_rate)
+RATES_MASK = mavlink.ATTITUDE_TARGET_TYPEMASK_ATTITUDE_IGNORE
 
 
 _isfinite = math.isfinite

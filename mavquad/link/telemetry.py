@@ -19,6 +19,7 @@ import math
 from dataclasses import dataclass, field
 from typing import Optional
 
+from pymavlink.dialects.v20 import common as mavlink
 from mavquad.control.types import State
 from mavquad.link.param_encoding import wire_to_int32
 from mavquad.frames import (body_frd_to_flu, body_rates_frd_to_flu, euler_from_quaternion, position_ned_to_enu,
@@ -31,10 +32,10 @@ G_M_S2 = 9.80665
 #: (first order, this cut-off), as PX4 derives its own rate derivative (IMU_DGYRO_CUTOFF, 30 Hz).
 ANGULAR_ACCEL_CUTOFF_HZ = 30.0
 _ANGULAR_ACCEL_TAU_S = 1.0 / (2.0 * math.pi * ANGULAR_ACCEL_CUTOFF_HZ)
-MAV_AUTOPILOT_PX4 = 12
-MAV_AUTOPILOT_ARDUPILOTMEGA = 3
-MAV_FRAME_LOCAL_NED = 1
-MAV_FRAME_BODY_FRD = 12
+MAV_AUTOPILOT_PX4 = mavlink.MAV_AUTOPILOT_PX4
+MAV_AUTOPILOT_ARDUPILOTMEGA = mavlink.MAV_AUTOPILOT_ARDUPILOTMEGA
+MAV_FRAME_LOCAL_NED = mavlink.MAV_FRAME_LOCAL_NED
+MAV_FRAME_BODY_FRD = mavlink.MAV_FRAME_BODY_FRD
 
 log = logging.getLogger("mavquad.telemetry")
 
@@ -96,17 +97,17 @@ class VehicleTelemetry:
 
     @property
     def armed(self) -> bool:
-        return bool(self.base_mode & 128)
+        return bool(self.base_mode & mavlink.MAV_MODE_FLAG_SAFETY_ARMED)
 
     def update(self, msg, wall_s: float = 0.0) -> None:
         """Take one received message (anything not from the autopilot is ignored)."""
         mtype = msg.get_type()
         if mtype == "HEARTBEAT":
-            if msg.autopilot == 8 or msg.type == 6:  # a GCS or another companion, not the vehicle
-                return
+            if msg.autopilot == mavlink.MAV_AUTOPILOT_INVALID or msg.type == mavlink.MAV_TYPE_GCS:
+                return  # a GCS or another companion, not the vehicle
             if self.system_id is None:
                 self.system_id = msg.get_srcSystem()
-            if msg.get_srcSystem() != self.system_id or msg.get_srcComponent() != 1:
+            if msg.get_srcSystem() != self.system_id or msg.get_srcComponent() != mavlink.MAV_COMP_ID_AUTOPILOT1:
                 return
             self.autopilot, self.vehicle_type = msg.autopilot, msg.type
             self.base_mode, self.custom_mode, self.system_status = msg.base_mode, msg.custom_mode, msg.system_status
@@ -264,7 +265,7 @@ class VehicleTelemetry:
         if name not in self.params:
             return None
         wire, ptype = self.params[name]
-        if self.autopilot == MAV_AUTOPILOT_PX4 and ptype == 6:  # MAV_PARAM_TYPE_INT32
+        if self.autopilot == MAV_AUTOPILOT_PX4 and ptype == mavlink.MAV_PARAM_TYPE_INT32:
             return float(wire_to_int32(wire))
         return float(wire)
 
