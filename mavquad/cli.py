@@ -118,10 +118,18 @@ def build_parser() -> argparse.ArgumentParser:
     fly.add_argument("--json", action="store_true", help="print the metrics as one JSON object")
     fly.set_defaults(func=cmd_fly)
 
-    plot = sub.add_parser("plot", help="metrics and thesis-style figures from a tlog (a mavquad fly or a real flight)",
+    plot = sub.add_parser("plot", help="metrics and thesis-style figures from a tlog or a PX4 ULog",
                           description="Read a tlog (mavquad fly's flight.tlog, or any PX4 flight logged with the "
-                                      "offboard reference) and write metrics.json, record.csv and the figures.")
-    plot.add_argument("tlog", type=Path)
+                                      "offboard reference) and write metrics_from_tlog.json, record_from_tlog.csv "
+                                      "and the figures; or a PX4 ULog (FLIGHT.ulg: the autopilot's own log) and "
+                                      "write the same from the autopilot's side (_from_ulog, ulog_*.png). With "
+                                      "--ulog, a tlog is also overlaid with the ULog of the same flight: what the "
+                                      "bridge sent, PX4's setpoint and attitude, and the latency between them "
+                                      "(overlay.json, attitude_overlay.png).")
+    plot.add_argument("tlog", type=Path, metavar="LOG", help="a tlog, or a PX4 ULog (.ulg)")
+    plot.add_argument("--ulog", type=Path, default=None, metavar="FLIGHT.ulg",
+                      help="PX4's ULog of the same flight: overlay the bridge's setpoints on what PX4 did, with "
+                           "the latency (the tlog's clock aligned to PX4's: mavquad/overlay.py)")
     plot.add_argument("--out", type=Path, default=None, metavar="DIR", help="default: the tlog's directory")
     plot.add_argument("--settle-time", type=_finite, default=10.0, metavar="S")
     plot.add_argument("--json", action="store_true")
@@ -185,13 +193,32 @@ def cmd_plot(args: argparse.Namespace) -> int:
     from mavquad.metrics import flight_metrics
     from mavquad.plots import write_figures
 
-    if not args.tlog.is_file():
-        raise ValueError(f"{args.tlog}: no such file")
-    record = record_from_tlog(args.tlog)
+    from mavquad.ulog import is_ulog
+
+    for path in (args.tlog, args.ulog):
+        if path is not None and not path.is_file():
+            raise ValueError(f"{path}: no such file")
     out: Path = args.out if args.out is not None else args.tlog.parent
+    if is_ulog(args.tlog):
+        if args.ulog is not None:
+            raise ValueError("--ulog goes with a tlog: mavquad plot flight.tlog --ulog FLIGHT.ulg")
+        return _plot_ulog(args, out)
+    if args.ulog is not None and not is_ulog(args.ulog):
+        raise ValueError(f"{args.ulog}: not a ULog (no ULog header)")
+    record = record_from_tlog(args.tlog)
     out.mkdir(parents=True, exist_ok=True)
     metrics = {k: _json_safe(v) for k, v in flight_metrics(record, settle_time_s=args.settle_time).items()}
     metrics["tlog"] = str(args.tlog)
+    overlay = None
+    if args.ulog is not None:
+        from mavquad.overlay import build_overlay
+        from mavquad.plots import plot_attitude_overlay
+
+        overlay = build_overlay(args.tlog, args.ulog)
+        overlay.summary.update(tlog=str(args.tlog), ulog=str(args.ulog))
+        (out / "overlay.json").write_text(json.dumps(_json_safe_dict(overlay.summary), indent=2) + "\n")
+        plot_attitude_overlay(overlay, out / "attitude_overlay.png")
+        metrics["ulog_overlay"] = _json_safe_dict(overlay.summary)
     record.save_csv(out / "record_from_tlog.csv")
     (out / "metrics_from_tlog.json").write_text(json.dumps(metrics, indent=2) + "\n")
     figures = write_figures(record, out, prefix="tlog_")
@@ -201,7 +228,54 @@ def cmd_plot(args: argparse.Namespace) -> int:
         print(f"{args.tlog}: {len(record)} samples over {record.t_s[-1]:.1f} s of offboard flight")
         print(f"  final error      {_fmt(metrics.get('final_error_m'), ' m', nd=4)}")
         print(f"  max deviation    {_fmt(metrics.get('max_deviation_m'), ' m', nd=4)}")
-        print(f"  wrote {out}/ (metrics_from_tlog.json, record_from_tlog.csv, {len(figures)} figures tlog_*.png)")
+        if overlay is not None:
+            _print_overlay(overlay.summary)
+        print(f"  wrote {out}/ (metrics_from_tlog.json, record_from_tlog.csv, {len(figures)} figures tlog_*.png"
+              + (", overlay.json, attitude_overlay.png" if overlay is not None else "") + ")")
+    return 0
+
+
+def _print_overlay(s: dict) -> None:
+    lat = s["latency"]
+    if lat.get("matched"):
+        print(f"  bridge -> PX4    median {lat['median_ms']:.1f} ms, p95 {lat['p95_ms']:.1f} ms, max "
+              f"{lat['max_ms']:.1f} ms ({lat['matched']} of {s['px4_setpoint_samples']} PX4 setpoints matched to "
+              f"the {s['interface']} setpoint sent)")
+    else:
+        print(f"  bridge -> PX4    no PX4 setpoint matched a sent one ({s['px4_setpoint_samples']} logged)")
+    lag = s.get("attitude_response_lag_ms")
+    print(f"  attitude lag     {_fmt(None if lag is None else lag, ' ms', nd=0)} behind PX4's setpoint")
+    c = s["clock"]
+    print(f"  clock alignment  {c['pairs']} time_boot_ms pairs, PX4's clock {c['px4_clock_slower_than_wall_percent']:.2f} "
+          f"% slower than the wall clock")
+
+
+def _plot_ulog(args: argparse.Namespace, out: Path) -> int:
+    """``mavquad plot FLIGHT.ulg``: the tlog's metrics and figures, from PX4's own log."""
+    from mavquad.metrics import flight_metrics
+    from mavquad.plots import plot_attitude_overlay, write_figures
+    from mavquad.ulog import read_topics, record_from_ulog, setpoint_series
+
+    topics = read_topics(args.tlog)
+    record = record_from_ulog(args.tlog, topics=topics)
+    out.mkdir(parents=True, exist_ok=True)
+    metrics = {k: _json_safe(v) for k, v in flight_metrics(record, settle_time_s=args.settle_time).items()}
+    metrics.update(ulog=str(args.tlog), segment=record.meta["segment"], segment_start_boot_s=record.meta["t0_boot_s"])
+    record.save_csv(out / "record_from_ulog.csv")
+    (out / "metrics_from_ulog.json").write_text(json.dumps(metrics, indent=2) + "\n")
+    figures = write_figures(record, out, prefix="ulog_")
+    t0 = record.meta["t0_boot_s"]
+    figures.append(plot_attitude_overlay({"px4": setpoint_series(topics, t0, t0 + float(record.t_s[-1])),
+                                          "t0_boot_s": t0}, out / "ulog_attitude_setpoint.png"))
+    if args.json:
+        print(json.dumps(metrics))
+    else:
+        print(f"{args.tlog}: {len(record)} samples over {record.t_s[-1]:.1f} s of the {record.meta['segment']} "
+              f"segment (PX4's own log)")
+        print(f"  max tilt         {_fmt(metrics.get('max_tilt_deg'), ' deg', nd=1)}")
+        print(f"  chattering       {_fmt(metrics.get('chattering_n_per_s'), ' N/s', nd=2)}")
+        print("  tracking error   n/a: a ULog has no offboard reference (mavquad plot flight.tlog --ulog FLIGHT.ulg)")
+        print(f"  wrote {out}/ (metrics_from_ulog.json, record_from_ulog.csv, {len(figures)} figures ulog_*.png)")
     return 0
 
 

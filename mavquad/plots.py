@@ -120,3 +120,48 @@ def write_figures(record: FlightRecord, out_dir, prefix: str = "") -> list[Path]
     out_dir.mkdir(parents=True, exist_ok=True)
     funcs = (plot_position, plot_orientation, plot_motor_forces, plot_motor_speeds, plot_wind)
     return [f(record, out_dir / f"{prefix}{name}") for f, name in zip(funcs, FIGURE_NAMES)]
+
+
+def plot_attitude_overlay(overlay, path) -> Path:
+    """Roll, pitch, yaw [deg] and thrust vs time since the segment's start (PX4's clock): what the
+    bridge sent (SET_ATTITUDE_TARGET, from the tlog; when given), PX4's attitude setpoint and its
+    attitude (from the ULog). ``overlay``: a :class:`mavquad.overlay.Overlay`, or the ULog's own
+    ``{"px4": setpoint_series, "t0_boot_s": t0}`` for a ULog alone (no bridge trace)."""
+    from mavquad.ulog import euler_thesis
+
+    px4 = overlay.px4 if hasattr(overlay, "px4") else overlay["px4"]
+    t0 = overlay.t0_boot_s if hasattr(overlay, "t0_boot_s") else overlay["t0_boot_s"]
+    sent = getattr(overlay, "sent", None)
+    fig = Figure(figsize=(8.0, 8.0), layout="constrained")
+    axes = fig.subplots(4, 1, sharex=True)
+    t1 = max((px4[k][0][-1] for k in px4 if len(px4[k][0])), default=t0)
+    if sent is not None and overlay.interface == "attitude":
+        sel = (sent.t_px4_s >= t0) & (sent.t_px4_s <= t1)
+        ts, es = sent.t_px4_s[sel] - t0, np.degrees(euler_thesis(sent.q[sel]))
+        for i in range(3):
+            axes[i].plot(ts, es[:, i], lw=1.0, color="tab:gray", label="sent by the bridge")
+        axes[3].plot(ts, sent.thrust[sel], lw=1.0, color="tab:gray", label="sent by the bridge")
+    if "setpoint" in px4:
+        t, e, thrust, _ = px4["setpoint"]
+        for i in range(3):
+            axes[i].plot(t - t0, np.degrees(e[:, i]), "--", lw=1.2, color="tab:red", label="PX4 setpoint")
+        axes[3].plot(t - t0, thrust, "--", lw=1.2, color="tab:red", label="PX4 setpoint")
+    if "attitude" in px4:
+        t, e, _ = px4["attitude"]
+        for i in range(3):
+            axes[i].plot(t - t0, np.degrees(e[:, i]), lw=1.2, color="tab:blue", label="PX4 attitude")
+    for ax, lab in zip(axes, ("phi [deg]", "theta [deg]", "psi [deg]", "thrust [0..1]")):
+        ax.set_ylabel(lab)
+        ax.grid(True, alpha=0.3)
+    axes[0].legend(loc="best", fontsize=8)
+    axes[-1].set_xlabel("time since the segment's start, PX4's clock [s]")
+    title = "Attitude: setpoint and response (thesis Euler angles)"
+    summary = getattr(overlay, "summary", None)
+    if summary:
+        lat = summary.get("latency", {})
+        if lat.get("matched"):
+            title += f"\nbridge -> PX4 latency median {lat['median_ms']:.1f} ms, p95 {lat['p95_ms']:.1f} ms"
+        if summary.get("attitude_response_lag_ms") is not None:
+            title += f"; attitude lags its setpoint by {summary['attitude_response_lag_ms']:.0f} ms"
+    fig.suptitle(title)
+    return _save(fig, path)

@@ -455,9 +455,12 @@ class RealAutopilot:
         self._preserved_logs.update(self.flight_logs())
 
     def delete_flight_logs(self) -> None:
-        """ULogs are ~10 MB a flight minute: delete those no failed test needs."""
-        for p in self.flight_logs():
-            if p in self._preserved_logs:
+        """ULogs are ~10 MB a flight minute: delete those no failed test needs, except the newest
+        (tests/test_ulog.py reads the session's last flight instead of flying one of its own)."""
+        logs = self.flight_logs()
+        newest = max(logs, key=lambda p: p.stat().st_mtime, default=None)
+        for p in logs:
+            if p in self._preserved_logs or p == newest:
                 continue
             try:
                 p.unlink()

@@ -1,0 +1,161 @@
+"""A PX4 ULog read as a ``FlightRecord``: the same metrics and figures, from the autopilot's side.
+
+PX4 logs its own uORB topics (``pyulog`` reads them); the one decoder of the format is here, as
+``mavquad.flightlog`` is the one of a tlog. A sample is taken at every ``vehicle_local_position``
+(PX4's estimate, NED) within the OFFBOARD segment (``vehicle_status.nav_state`` =
+NAVIGATION_STATE_OFFBOARD), or the armed segment when the flight never was in OFFBOARD; the
+other topics are held at their latest value (zero-order hold): ``vehicle_attitude`` (q, body
+FRD -> NED), ``vehicle_angular_velocity`` (FRD), ``actuator_outputs`` (PWM, through
+``mavquad.vehicle.motor_force_from_pwm`` as SERVO_OUTPUT_RAW is in a tlog: it is the same
+output). Converted to the thesis frame by ``mavquad.frames``; positions and time relative to the
+segment's start, as ``record_from_tlog`` does. ULog timestamps are PX4's boot clock
+(hrt_absolute_time, microseconds): the clock of ``time_boot_ms`` in its MAVLink messages.
+
+The ULog knows nothing of the bridge's waypoints: ``reference_position_m`` is NaN (the tracking
+metrics None) unless a reference is passed (``mavquad plot flight.tlog --ulog`` passes the tlog's).
+``setpoint_series`` gives PX4's attitude setpoint beside its attitude, for the overlay figure.
+"""
+
+from __future__ import annotations
+
+import struct
+from pathlib import Path
+
+import numpy as np
+
+from mavquad.frames import (body_rates_frd_to_flu, euler_from_quaternion, position_ned_to_enu,
+                            quaternion_ned_frd_to_enu_flu)
+from mavquad.record import FlightRecord
+from mavquad.vehicle import THESIS_QUADROTOR, QuadrotorParams, motor_force_from_pwm, rotor_speed_from_force
+
+#: vehicle_status.nav_state of OFFBOARD, and vehicle_status.arming_state of ARMED (PX4 v1.15 msg/)
+NAVIGATION_STATE_OFFBOARD = 14
+ARMING_STATE_ARMED = 2
+TOPICS = ("vehicle_status", "vehicle_local_position", "vehicle_attitude", "vehicle_angular_velocity",
+          "actuator_outputs", "vehicle_attitude_setpoint", "vehicle_rates_setpoint")
+
+
+def read_topics(path, topics=TOPICS) -> dict:
+    """``{topic: {field: array}}`` for the first instance (multi id 0) of each topic in the ULog
+    at ``path`` that has data; fields named as pyulog names them (``q[0]``, ``output[3]``)."""
+    try:
+        from pyulog import ULog
+    except ImportError as e:  # a dependency of mavquad: only a broken install gets here
+        raise ValueError(f"reading a ULog needs pyulog ({e}); pip install pyulog") from None
+    try:
+        ulog = ULog(str(path), list(topics), parse_header_only=False)
+    except (OSError, ValueError, IndexError, KeyError, TypeError, UnicodeDecodeError, struct.error) as e:
+        raise ValueError(f"{path}: not a readable ULog ({type(e).__name__}: {e})") from None
+    out: dict = {}
+    for d in ulog.data_list:
+        if d.multi_id == 0 and len(d.data.get("timestamp", ())):
+            out[d.name] = {k: np.asarray(v) for k, v in d.data.items()}
+    return out
+
+
+def segment_us(status: dict) -> tuple[int, int, str]:
+    """(start, end, what) [us, PX4 boot clock] of the OFFBOARD segment, else of the armed one."""
+    t = status["timestamp"].astype(np.int64)
+    for what, on in (("offboard", status["nav_state"] == NAVIGATION_STATE_OFFBOARD),
+                     ("armed", status["arming_state"] == ARMING_STATE_ARMED)):
+        if on.any():
+            first = int(on.argmax())
+            rest = ~on[first:]
+            end = int(t[first + int(rest.argmax())]) if rest.any() else np.iinfo(np.int64).max
+            return int(t[first]), end, what
+    raise ValueError("the vehicle was never armed in this ULog (vehicle_status)")
+
+
+def _held(t_src: np.ndarray, values: np.ndarray, t: np.ndarray) -> np.ndarray:
+    """``values`` at the latest ``t_src <= t`` (NaN before the first sample)."""
+    idx = np.searchsorted(t_src, t, side="right") - 1
+    out = values[np.clip(idx, 0, None)].astype(float)
+    out[idx < 0] = np.nan
+    return out
+
+
+def _columns(d: dict, names) -> np.ndarray:
+    return np.column_stack([np.asarray(d[n], dtype=float) for n in names])
+
+
+def quaternions_enu_flu(q_ned_frd: np.ndarray) -> np.ndarray:
+    """(K, 4) PX4 quaternions (w, x, y, z; body FRD -> NED) -> thesis (ENU/FLU), row by row."""
+    return np.column_stack(quaternion_ned_frd_to_enu_flu(*q_ned_frd.T))
+
+
+def euler_thesis(q_ned_frd: np.ndarray) -> np.ndarray:
+    """(K, 4) PX4 quaternions -> (K, 3) thesis ZYX Euler angles (phi, theta, psi) [rad]."""
+    return np.column_stack(euler_from_quaternion(*quaternions_enu_flu(q_ned_frd).T))
+
+
+def record_from_ulog(path, params: QuadrotorParams = THESIS_QUADROTOR, topics: dict | None = None,
+                     reference=None) -> FlightRecord:
+    """The flight in the ULog at ``path`` as a FlightRecord (module docstring). ``topics``: what
+    ``read_topics`` returned, if already read. ``reference``: a callable ``t_boot_s -> (K, 3)``
+    reference positions (ENU, relative to the segment's start) or None (NaN)."""
+    topics = read_topics(path) if topics is None else topics
+    for need in ("vehicle_status", "vehicle_local_position", "vehicle_attitude"):
+        if need not in topics:
+            raise ValueError(f"{path}: no {need} in this ULog (mavquad plot needs it)")
+    t0_us, t1_us, what = segment_us(topics["vehicle_status"])
+    lp = topics["vehicle_local_position"]
+    t_us = lp["timestamp"].astype(np.int64)
+    sel = (t_us >= t0_us) & (t_us <= t1_us)
+    if sel.sum() < 2:
+        raise ValueError(f"{path}: fewer than two vehicle_local_position samples in the {what} segment")
+    t_us = t_us[sel]
+    ned = _columns(lp, ("x", "y", "z"))[sel]
+    enu = np.column_stack(position_ned_to_enu(*ned.T))
+    origin = enu[0].copy()
+    vel = np.column_stack(position_ned_to_enu(*_columns(lp, ("vx", "vy", "vz"))[sel].T))
+
+    att = topics["vehicle_attitude"]
+    q = _held(att["timestamp"], _columns(att, [f"q[{i}]" for i in range(4)]), t_us)
+    euler = euler_thesis(q)
+    k = len(t_us)
+    rates = np.full((k, 3), np.nan)
+    av = topics.get("vehicle_angular_velocity")
+    if av is not None:
+        rates = np.column_stack(body_rates_frd_to_flu(*_held(av["timestamp"],
+                                                             _columns(av, ("xyz[0]", "xyz[1]", "xyz[2]")), t_us).T))
+    forces = np.full((k, 4), np.nan)
+    ao = topics.get("actuator_outputs")
+    if ao is not None:
+        pwm = _held(ao["timestamp"], _columns(ao, [f"output[{i}]" for i in range(4)]), t_us)
+        forces = np.vectorize(lambda u: motor_force_from_pwm(params, u) if np.isfinite(u) else np.nan)(pwm)
+    t_s = (t_us - t0_us) * 1e-6
+    ref = np.full((k, 3), np.nan) if reference is None else np.asarray(reference(t_us * 1e-6), dtype=float)
+    return FlightRecord(
+        t_s=t_s, position_m=enu - origin, velocity_m_s=vel, euler_rad=euler, body_rates_rad_s=rates,
+        reference_position_m=ref, motor_forces_N=forces,
+        motor_speeds_rad_s=rotor_speed_from_force(params, forces, np), wind_force_N=np.zeros((k, 3)),
+        meta={"source": str(path), "controller": "from ULog", "segment": what,
+              "t0_boot_s": t0_us * 1e-6, "origin_enu_m": origin.tolist()})
+
+
+def setpoint_series(topics: dict, t0_boot_s: float, t1_boot_s: float) -> dict:
+    """PX4's attitude setpoint and attitude (thesis Euler [rad]) and its thrust setpoint in
+    ``[t0, t1]`` of the boot clock: ``{"setpoint": (t_boot_s, euler, thrust), "attitude": (t_boot_s,
+    euler)}``; "setpoint" is absent when the ULog has no vehicle_attitude_setpoint."""
+    out: dict = {}
+    for name, key in (("vehicle_attitude_setpoint", "q_d"), ("vehicle_attitude", "q")):
+        d = topics.get(name)
+        if d is None:
+            continue
+        t = d["timestamp"] * 1e-6
+        sel = (t >= t0_boot_s) & (t <= t1_boot_s)
+        q = _columns(d, [f"{key}[{i}]" for i in range(4)])[sel]
+        if name == "vehicle_attitude_setpoint":
+            out["setpoint"] = (t[sel], euler_thesis(q), -np.asarray(d["thrust_body[2]"], dtype=float)[sel], q)
+        else:
+            out["attitude"] = (t[sel], euler_thesis(q), q)
+    return out
+
+
+def is_ulog(path) -> bool:
+    """A ULog by its magic bytes (whatever its name)."""
+    try:
+        with open(Path(path), "rb") as fh:
+            return fh.read(7) == b"ULog\x01\x12\x35"
+    except OSError:
+        return False
