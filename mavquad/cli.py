@@ -27,7 +27,8 @@ def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="mavquad",
         description="Sliding-mode quadrotor controllers (Sudakar 2020) over MAVLink, with a built-in SITL.")
-    parser.add_argument("-v", "--verbose", action="store_true", help="log progress to stderr")
+    parser.add_argument("--version", action="version", version=f"%(prog)s {_version()}")
+    _add_global_options(parser, False)
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
 
     sim = sub.add_parser(
@@ -136,7 +137,44 @@ def build_parser() -> argparse.ArgumentParser:
     plot.set_defaults(func=cmd_plot)
     _add_reproduce_parser(sub)
     _add_study_parser(sub)
+    _global_options_everywhere(parser)
     return parser
+
+
+#: (flags, help) of the options every command takes, before or after its name
+GLOBAL_OPTIONS = ((("-v", "--verbose"), "log progress to stderr"),
+                  (("-q", "--quiet"), "no progress bar or progress line, log messages below ERROR off; "
+                                      "results still go to stdout"))
+
+
+def _version() -> str:
+    from importlib.metadata import PackageNotFoundError, version
+
+    try:
+        return version("mavquad")
+    except PackageNotFoundError:  # a source tree that was never installed
+        return "unknown (not installed)"
+
+
+def _add_global_options(parser: argparse.ArgumentParser, default) -> None:
+    for flags, text in GLOBAL_OPTIONS:
+        parser.add_argument(*flags, action="store_true", default=default, help=text)
+
+
+def _global_options_everywhere(parser: argparse.ArgumentParser) -> None:
+    """``mavquad fly MISSION -v`` as ``mavquad -v fly MISSION``: every subcommand (and theirs) takes
+    the global options too, with a SUPPRESS default so that leaving them out there does not undo
+    them given before the command's name."""
+    for action in parser._actions:
+        if isinstance(action, argparse._SubParsersAction):
+            for sub in set(action.choices.values()):
+                taken = {s for a in sub._actions for s in a.option_strings}
+                for flags, text in GLOBAL_OPTIONS:
+                    free = [f for f in flags if f not in taken]
+                    if free:
+                        sub.add_argument(*free, dest=flags[-1].lstrip("-"), action="store_true",
+                                         default=argparse.SUPPRESS, help=text)
+                _global_options_everywhere(sub)
 
 
 def _add_reproduce_parser(sub) -> None:
@@ -346,9 +384,10 @@ def cmd_fly(args: argparse.Namespace) -> int:
             ob.connect_timeout_s = args.connect_timeout
             with ob:
                 try:
-                    record = fly_mission(mission, ob, tlog, progress=None if args.json else progress)
+                    quiet_line = args.json or args.quiet
+                    record = fly_mission(mission, ob, tlog, progress=None if quiet_line else progress)
                 finally:
-                    if not args.json:
+                    if not quiet_line:
                         print(file=sys.stderr)
         except VehicleTakeover as e:
             outcome, reason, code = "taken_over", str(e), EXIT_TAKEN_OVER
@@ -713,8 +752,13 @@ def cmd_study(args: argparse.Namespace) -> int:
 def main(argv: Optional[Sequence[str]] = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
-    logging.basicConfig(level=logging.INFO if args.verbose else logging.WARNING,
-                        format="%(levelname)s %(name)s: %(message)s")
+    if args.verbose and args.quiet:
+        parser.error("--verbose and --quiet exclude each other")
+    from mavquad.progress import set_quiet
+
+    set_quiet(args.quiet)
+    level = logging.INFO if args.verbose else logging.ERROR if args.quiet else logging.WARNING
+    logging.basicConfig(level=level, format="%(levelname)s %(name)s: %(message)s")
     try:
         return args.func(args)
     except (ValueError, OSError) as exc:

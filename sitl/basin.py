@@ -336,7 +336,9 @@ def basin_study(design: int, samples: Optional[int], seed: int = 0, duration_s: 
     cls = coefficient_class(Cx, Cy, ok0)
     hows = INTEGRATIONS if integration == "both" else (integration,)
     per = {}
-    for how in hows:
+    from mavquad.progress import bar  # stderr, a terminal only
+
+    for how in bar(hows, total=len(hows), desc=f"basin ({samples} sets)", unit="integration"):
         scenario = Scenario(waypoints=(Waypoint(waypoint),), duration_s=duration_s, params=params, dt_s=dt_s,
                             integration=how)
         per[how] = _study_one(design, gains, Cx, Cy, gamma, scenario, waypoint, settle_window_s, tol_m, ok0, cls)

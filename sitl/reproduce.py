@@ -520,10 +520,12 @@ def run_jobs(job, args: list, jobs: Optional[int] = None) -> dict:
     """``dict(map(job, args))``, over ``jobs`` worker processes (default: up to 4, one per core);
     ``job`` returns ``(key, value)`` and must be a module-level function (it is pickled)."""
     n_jobs = jobs if jobs is not None else min(4, os.cpu_count() or 1)
+    from mavquad.progress import bar  # stderr, a terminal only: stdout stays the table or JSON
+
     if n_jobs <= 1:
-        return dict(map(job, args))
+        return dict(bar(map(job, args), total=len(args), desc="runs", unit="run"))
     with ProcessPoolExecutor(max_workers=n_jobs) as pool:
-        return dict(pool.map(job, args))
+        return dict(bar(pool.map(job, args), total=len(args), desc="runs", unit="run"))
 
 
 def _json_safe(v):
