@@ -284,8 +284,9 @@ def _print_overlay(s: dict) -> None:
     lag = s.get("attitude_response_lag_ms")
     print(f"  attitude lag     {_fmt(None if lag is None else lag, ' ms', nd=0)} behind PX4's setpoint")
     c = s["clock"]
-    print(f"  clock alignment  {c['pairs']} time_boot_ms pairs, PX4's clock {c['px4_clock_slower_than_wall_percent']:.2f} "
-          f"% slower than the wall clock")
+    step = f", PX4's clock in {c['px4_clock_step_ms']:g} ms steps" if c.get("px4_clock_step_ms") else ""
+    print(f"  clock alignment  {c['pairs']} time_boot_ms pairs, PX4's clock "
+          f"{c['px4_clock_slower_than_wall_percent']:.2f} % slower than the wall clock{step}")
 
 
 def _plot_ulog(args: argparse.Namespace, out: Path) -> int:

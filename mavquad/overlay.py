@@ -20,6 +20,12 @@ quaternion (float32, equal to ``tol``) and the latency is the difference of the 
 PX4's clock: sent by the bridge -> taken by PX4. ``response_lag_s`` is a second figure, what PX4
 *did* with it: the delay that best lines up PX4's attitude with its attitude setpoint
 (cross-correlation of roll and pitch).
+
+**Resolution.** In SITL PX4's clock advances in the simulator's steps (SIH: 4 ms; every ULog
+timestamp is then a multiple of it, reported as ``px4_clock_step_ms``): a setpoint is stamped
+with the step it arrived in, up to one step early against the continuous wall clock, so the
+latency is measured to within one step and sits at -step..0 when the link is faster than that
+(as on a loopback). On hardware the clock runs in microseconds and this term vanishes.
 """
 
 from __future__ import annotations
@@ -240,13 +246,19 @@ def build_overlay(tlog_path, ulog_path, topics: dict | None = None) -> Overlay:
     if "setpoint" in series and "attitude" in series:
         (ts, es, _, _), (ta, ea, _) = series["setpoint"], series["attitude"]
         lag = response_lag_s(ts, es[:, :2], ta, ea[:, :2])
+    att_ts = topics.get("vehicle_attitude", {}).get("timestamp")
+    step_us = int(np.gcd.reduce(att_ts.astype(np.int64))) if att_ts is not None and len(att_ts) else 0
     summary = {
         "interface": "rates" if rates_if else "attitude", "segment": what,
         "segment_boot_s": [t0, t1 if t1 < 1e12 else None],
         "clock": {"method": "lower envelope of tlog receive time - PX4 time_boot_ms, 0.5 s windows",
                   "pairs": clock.pairs, "envelope_points": len(clock.wall_s),
                   "median_delay_above_envelope_ms": clock.spread_ms,
-                  "px4_clock_slower_than_wall_percent": 100.0 * clock.drift()},
+                  "px4_clock_slower_than_wall_percent": 100.0 * clock.drift(),
+                  # SITL: PX4's clock advances in simulator steps (SIH: 4 ms), every timestamp a
+                  # multiple: a setpoint is stamped with the step it arrived in, so latencies
+                  # down to minus one step mean "within one step"
+                  "px4_clock_step_ms": step_us / 1e3 if step_us >= 100 else None},
         "setpoints_sent_in_segment": int(np.count_nonzero((sent.t_px4_s >= t0) & (sent.t_px4_s <= t1))),
         "px4_setpoint_samples": int(len(pt)),
         "latency": _stats_ms(lat),

@@ -134,9 +134,10 @@ def record_from_ulog(path, params: QuadrotorParams = THESIS_QUADROTOR, topics: d
 
 
 def setpoint_series(topics: dict, t0_boot_s: float, t1_boot_s: float) -> dict:
-    """PX4's attitude setpoint and attitude (thesis Euler [rad]) and its thrust setpoint in
-    ``[t0, t1]`` of the boot clock: ``{"setpoint": (t_boot_s, euler, thrust), "attitude": (t_boot_s,
-    euler)}``; "setpoint" is absent when the ULog has no vehicle_attitude_setpoint."""
+    """PX4's attitude setpoint and attitude in ``[t0, t1]`` of the boot clock:
+    ``{"setpoint": (t_boot_s, euler, thrust, q_d), "attitude": (t_boot_s, euler, q)}`` with
+    ``euler`` thesis ZYX angles [rad], ``thrust`` normalized (0..1, -thrust_body[2]) and the
+    quaternions as PX4 logged them (body FRD -> NED); a key is absent when its topic is."""
     out: dict = {}
     for name, key in (("vehicle_attitude_setpoint", "q_d"), ("vehicle_attitude", "q")):
         d = topics.get(name)

@@ -112,6 +112,7 @@ def test_overlay_of_the_fixture_matches_every_px4_setpoint():
     assert s["latency"]["max_ms"] < 400.0
     assert 20.0 < s["attitude_response_lag_ms"] < 400.0
     assert 0.0 < s["clock"]["px4_clock_slower_than_wall_percent"] < 5.0
+    assert s["clock"]["px4_clock_step_ms"] == 4.0  # SIH's lockstep clock
 
 
 # ------------------------------------------------------------------ the command line
@@ -241,7 +242,9 @@ def test_real_px4_ulog_plotted_and_overlaid_on_its_tlog(px4_flight_logs, tmp_pat
     lat = s["latency"]
     # PX4 logs its setpoint at ~20 Hz; each logged one is a quaternion the bridge sent
     assert lat["matched"] >= 0.8 * s["px4_setpoint_samples"] > 20, s
-    assert -10.0 < lat["median_ms"] < 50.0, s
+    # on the loopback the link is faster than PX4's SITL clock step (SIH: 4 ms): -step..0
+    step = s["clock"]["px4_clock_step_ms"] or 1.0
+    assert -2 * step < lat["median_ms"] < 50.0, s
     assert s["attitude_response_lag_ms"] is not None
     assert (tmp_path / "overlay" / "attitude_overlay.png").exists()
     ra.record_figures("ulog_overlay", {
