@@ -51,14 +51,17 @@ def codec_floor_s_per_step(steps: int = 5000) -> float:
     ODOMETRY each way, and HIGHRES_IMU at 50 Hz (one step in five at 250 Hz)."""
     from pymavlink.dialects.v20 import common as mavlink
 
+    from mavquad.link.setpoints import ATTITUDE_MASK
+
     client, vehicle = mavlink.MAVLink(None, 245, 191), mavlink.MAVLink(None, 1, 1)
     nan21 = [math.nan] * 21
     t0 = time.perf_counter()
     for k in range(steps):
-        sat = client.set_attitude_target_encode(k, 1, 1, 7, [1.0, 0.0, 0.0, 0.0], 0.0, 0.0, 0.0, 0.5)
+        sat = client.set_attitude_target_encode(k, 1, 1, ATTITUDE_MASK, [1.0, 0.0, 0.0, 0.0], 0.0, 0.0, 0.0, 0.5)
         vehicle.decode(bytearray(sat.pack(client)))
-        odo = vehicle.odometry_encode(k * 4000, 1, 12, 0.1, 0.2, -2.5, [1.0, 0.0, 0.0, 0.0], 0.01, 0.02, 0.03,
-                                      0.001, 0.002, 0.003, nan21, nan21, 0, 0, 0)
+        odo = vehicle.odometry_encode(k * 4000, mavlink.MAV_FRAME_LOCAL_NED, mavlink.MAV_FRAME_BODY_FRD, 0.1, 0.2,
+                                      -2.5, [1.0, 0.0, 0.0, 0.0], 0.01, 0.02, 0.03, 0.001, 0.002, 0.003, nan21,
+                                      nan21, 0, 0, 0)
         client.decode(bytearray(odo.pack(vehicle)))
         if k % 5 == 0:
             imu = vehicle.highres_imu_encode(k * 4000, *([0.1] * 13), 0)

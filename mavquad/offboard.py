@@ -80,6 +80,7 @@ MAV_CMD_NAV_TAKEOFF = mavlink.MAV_CMD_NAV_TAKEOFF
 MAV_CMD_NAV_LAND = mavlink.MAV_CMD_NAV_LAND
 MAV_LANDED_STATE_ON_GROUND = mavlink.MAV_LANDED_STATE_ON_GROUND
 MAV_AUTOPILOT_PX4 = mavlink.MAV_AUTOPILOT_PX4
+SAFETY_ARMED = mavlink.MAV_MODE_FLAG_SAFETY_ARMED
 MAV_AUTOPILOT_ARDUPILOTMEGA = mavlink.MAV_AUTOPILOT_ARDUPILOTMEGA
 MAV_RESULT_ACCEPTED = mavlink.MAV_RESULT_ACCEPTED
 MAV_RESULT_IN_PROGRESS = mavlink.MAV_RESULT_IN_PROGRESS
@@ -381,7 +382,7 @@ class Offboard:
         if allowed is None:
             return
         t = self.telemetry
-        if t.custom_mode not in allowed or not t.base_mode & 128:
+        if t.custom_mode not in allowed or not t.base_mode & SAFETY_ARMED:
             self._vehicle_left()
 
     def _vehicle_left(self) -> None:
@@ -844,7 +845,7 @@ class Offboard:
         else:
             stale = (t.odometry_time_us - t.state_time_us) * 1e-6
         allowed = self._allowed_modes
-        if allowed is not None and (t.custom_mode not in allowed or not t.base_mode & 128):
+        if allowed is not None and (t.custom_mode not in allowed or not t.base_mode & SAFETY_ARMED):
             self._vehicle_left()
         if self._confirm_mode is not None:
             self._confirm_heartbeat()

@@ -25,6 +25,8 @@ import math
 from collections import deque
 from typing import Optional
 
+from pymavlink.dialects.v20 import common as mavlink
+
 TIMESYNC_PERIOD_S = 1.0
 TIMESYNC_TIMEOUT_S = 3.0
 STREAM_RESTART_S = 2.0
@@ -132,9 +134,9 @@ class LinkQuality:
             s.last_t = t
         else:
             s.update(seq, t)
-        if header.incompat_flags & 1:
+        if header.incompat_flags & mavlink.MAVLINK_IFLAG_SIGNED:
             self.signed_frames[key] = self.signed_frames.get(key, 0) + 1
-        if msg.id == 111:  # TIMESYNC
+        if msg.id == mavlink.MAVLINK_MSG_ID_TIMESYNC:
             self._timesync(msg, t)
         if t >= self._next_mark and self.vehicle is not None:
             self._next_mark = t + 1.0
