@@ -252,8 +252,21 @@ def cmd_plot(args: argparse.Namespace) -> int:
         from mavquad.overlay import build_overlay
         from mavquad.plots import plot_attitude_overlay
 
-        overlay = build_overlay(args.tlog, args.ulog)
+        from mavquad.overlay import reference_from_tlog
+        from mavquad.ulog import read_topics, record_from_ulog
+
+        topics = read_topics(args.ulog)
+        overlay = build_overlay(args.tlog, args.ulog, topics=topics)
         overlay.summary.update(tlog=str(args.tlog), ulog=str(args.ulog))
+        # PX4's own side of the same flight, with the bridge's reference (on PX4's clock already)
+        px4_record = record_from_ulog(args.ulog, topics=topics, reference=reference_from_tlog(args.tlog))
+        px4_metrics = {k: _json_safe(v) for k, v in flight_metrics(px4_record, settle_time_s=args.settle_time).items()}
+        px4_metrics.update(ulog=str(args.ulog), segment=px4_record.meta["segment"], reference="from the tlog")
+        px4_record.save_csv(out / "record_from_ulog.csv")
+        (out / "metrics_from_ulog.json").write_text(json.dumps(px4_metrics, indent=2) + "\n")
+        write_figures(px4_record, out, prefix="ulog_")
+        overlay.summary["px4_side"] = {k: px4_metrics.get(k) for k in ("final_error_m", "max_deviation_m",
+                                                                        "rms_error_m", "max_tilt_deg")}
         (out / "overlay.json").write_text(json.dumps(_json_safe_dict(overlay.summary), indent=2) + "\n")
         plot_attitude_overlay(overlay, out / "attitude_overlay.png")
         metrics["ulog_overlay"] = _json_safe_dict(overlay.summary)
@@ -269,14 +282,18 @@ def cmd_plot(args: argparse.Namespace) -> int:
         if overlay is not None:
             _print_overlay(overlay.summary)
         print(f"  wrote {out}/ (metrics_from_tlog.json, record_from_tlog.csv, {len(figures)} figures tlog_*.png"
-              + (", overlay.json, attitude_overlay.png" if overlay is not None else "") + ")")
+              + (", overlay.json, attitude_overlay.png, the same _from_ulog / ulog_*.png from PX4's log"
+                 if overlay is not None else "") + ")")
     return 0
 
 
 def _print_overlay(s: dict) -> None:
+    px4 = s.get("px4_side") or {}
+    print(f"  in PX4's log     final error {_fmt(px4.get('final_error_m'), ' m', nd=4)}, max deviation "
+          f"{_fmt(px4.get('max_deviation_m'), ' m', nd=4)} (its own estimate, the bridge's reference)")
     lat = s["latency"]
     if lat.get("matched"):
-        print(f"  bridge -> PX4    median {lat['median_ms']:.1f} ms, p95 {lat['p95_ms']:.1f} ms, max "
+        print(f"  bridge -> PX4    at most median {lat['median_ms']:.1f} ms, p95 {lat['p95_ms']:.1f} ms, max "
               f"{lat['max_ms']:.1f} ms ({lat['matched']} of {s['px4_setpoint_samples']} PX4 setpoints matched to "
               f"the {s['interface']} setpoint sent)")
     else:

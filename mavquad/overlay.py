@@ -1,25 +1,29 @@
 """What the bridge sent (its tlog) beside what PX4 did (its ULog), on one clock, with the latency.
 
-**The shared clock.** Every ULog timestamp, and the ``time_boot_ms`` / ``time_usec`` of PX4's
-MAVLink messages, is PX4's boot clock (hrt_absolute_time). The tlog stamps each record with the
-bridge's wall clock when it is written (sent or received). So a vehicle message in the tlog gives
-one pair (wall time of receipt, PX4 time of the sample), and ``wall - px4 = offset + delay``
-with delay >= 0 (transport, scheduling). The smallest value over a short window is the offset
-plus the smallest delay of the window, which on a loopback or a good link is well under a
-millisecond: ``ClockMap`` takes that lower envelope over windows of ``window_s`` (0.5 s) of
-ATTITUDE / ATTITUDE_QUATERNION / LOCAL_POSITION_NED (``time_boot_ms``) and interpolates it
-linearly. One constant offset is not enough: PX4 SITL's clock runs slower than the wall clock
-when the machine is loaded (1.1 % measured with SIH on a loaded 2-core machine, 0.46 s over a
-40 s log), so the envelope follows the drift. A bridge message (SET_ATTITUDE_TARGET) written at
-wall time ``w`` was sent at PX4 time ``w - envelope(w)``, to within that smallest delay.
+**The shared clock.** Every ULog timestamp, and the ``time_boot_ms`` of PX4's MAVLink messages,
+is PX4's boot clock (hrt_absolute_time). The tlog stamps each record with the bridge's wall
+clock when it is written (sent or received). So a vehicle message in the tlog gives one pair
+(wall time of receipt, PX4 time of the sample) with ``wall - px4 = offset + delay``, delay >= 0.
+``ClockMap`` takes the smallest ``wall - px4`` of each 0.5 s window of ATTITUDE /
+ATTITUDE_QUATERNION / LOCAL_POSITION_NED (the window's fastest delivery) and interpolates
+between windows: an upper bound of the offset, equal to it within the fastest delivery's delay,
+well under a millisecond on a loopback whenever the link back has a quiet moment in the window.
+One constant offset is not enough: PX4 SITL's clock runs slower than the wall clock on a loaded
+machine (1.1 % measured with SIH, 0.46 s over a 40 s log) and now and then pauses, so the
+envelope follows it window by window. A bridge message written at wall time ``w`` was sent at
+PX4 time ``w - envelope(w)``.
 
 **The latency.** PX4 copies a SET_ATTITUDE_TARGET's quaternion into ``vehicle_attitude_setpoint``
-(``q_d``) when it receives it (body rates into ``vehicle_rates_setpoint`` for the rates interface),
-stamped with its receipt time. Each logged setpoint is matched to the sent message with the same
-quaternion (float32, equal to ``tol``) and the latency is the difference of the two times on
-PX4's clock: sent by the bridge -> taken by PX4. ``response_lag_s`` is a second figure, what PX4
-*did* with it: the delay that best lines up PX4's attitude with its attitude setpoint
-(cross-correlation of roll and pitch).
+(``q_d``) when it receives it (body rates into ``vehicle_rates_setpoint`` for the rates
+interface), stamped with its receipt time. Each logged setpoint is matched to the sent message
+with the same quaternion (float32: equal within ``tol``) and the latency is the difference of the
+two times on PX4's clock, sent by the bridge -> taken by PX4. Since the envelope is an upper bound
+of the offset, so is this of the latency: it is the setpoint's way there plus the fastest
+telemetry's way back in the same half second. On a quiet link that second term is nil and the
+figure is the one-way latency; where every telemetry message of a window was queued (a backlog
+at PX4's sender or the bridge's receiver), it includes the backlog, and the round trip is what was
+measured. ``response_lag_s`` is a second figure, what PX4 *did* with it: the delay that best lines
+up PX4's attitude with its attitude setpoint (cross-correlation of roll and pitch).
 
 **Resolution.** In SITL PX4's clock advances in the simulator's steps (SIH: 4 ms; every ULog
 timestamp is then a multiple of it, reported as ``px4_clock_step_ms``): a setpoint is stamped
@@ -65,8 +69,7 @@ class ClockMap:
             j = seg[np.argmin(off[seg])]
             pts_w.append(wall_s[j])
             pts_o.append(off[j])
-        pts_w, pts_o = _drop_spikes(np.asarray(pts_w), np.asarray(pts_o))
-        m = cls(pts_w, pts_o, pairs=len(wall_s))
+        m = cls(np.asarray(pts_w), np.asarray(pts_o), pairs=len(wall_s))
         m.spread_ms = float(np.median(off - m.offset_at(wall_s)) * 1e3)
         return m
 
@@ -100,24 +103,6 @@ class ClockMap:
         dw = w[j] - w[i]
         ok = dw > 0
         return float(np.median((o[j] - o[i])[ok] / dw[ok])) if ok.any() else 0.0
-
-
-#: an envelope point this far above the line through its neighbours is a window whose fastest
-#: delivery was still late (few samples, all delayed): dropped
-SPIKE_S = 0.02
-
-
-def _drop_spikes(w: np.ndarray, o: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    if len(w) < 3:
-        return w, o
-    keep = np.ones(len(w), dtype=bool)
-    pred = np.empty(len(w) - 2)
-    for k in range(1, len(w) - 1):
-        pred[k - 1] = o[k - 1] + (o[k + 1] - o[k - 1]) * (w[k] - w[k - 1]) / (w[k + 1] - w[k - 1])
-    keep[1:-1] = o[1:-1] - pred <= SPIKE_S
-    keep[0] = o[0] - o[1] <= SPIKE_S
-    keep[-1] = o[-1] - o[-2] <= SPIKE_S
-    return w[keep], o[keep]
 
 
 @dataclass
@@ -251,7 +236,8 @@ def build_overlay(tlog_path, ulog_path, topics: dict | None = None) -> Overlay:
     summary = {
         "interface": "rates" if rates_if else "attitude", "segment": what,
         "segment_boot_s": [t0, t1 if t1 < 1e12 else None],
-        "clock": {"method": "lower envelope of tlog receive time - PX4 time_boot_ms, 0.5 s windows",
+        "clock": {"method": "lower envelope of tlog receive time - PX4 time_boot_ms, 0.5 s windows (an upper "
+                            "bound of the offset, so the latency is one too: mavquad/overlay.py)",
                   "pairs": clock.pairs, "envelope_points": len(clock.wall_s),
                   "median_delay_above_envelope_ms": clock.spread_ms,
                   "px4_clock_slower_than_wall_percent": 100.0 * clock.drift(),
@@ -265,3 +251,29 @@ def build_overlay(tlog_path, ulog_path, topics: dict | None = None) -> Overlay:
         "attitude_response_lag_ms": None if lag is None else lag * 1e3,
     }
     return Overlay(clock, sent, series, t0, lat, pt, summary["interface"], lag, summary)
+
+
+def reference_from_tlog(path):
+    """The bridge's reference (NAMED_VALUE_FLOAT ``ref_x/ref_y/ref_z``, ENU, relative to where
+    offboard control began) as a function of PX4's boot time: mavquad stamps those records with
+    the vehicle's ``time_boot_ms``, so they need no alignment. ``f(t_boot_s) -> (K, 3)``, the
+    reference in force at each time (NaN before the first); None when the tlog has none."""
+    rows: dict = {"ref_x": [], "ref_y": [], "ref_z": []}
+    for _, msg in read_tlog(Path(path), types="NAMED_VALUE_FLOAT"):
+        if msg.name in rows:
+            rows[msg.name].append((msg.time_boot_ms * 1e-3, msg.value))
+    if not all(rows.values()):
+        return None
+    series = [np.asarray(sorted(rows[k]), dtype=float) for k in ("ref_x", "ref_y", "ref_z")]
+
+    def reference(t_boot_s):
+        t = np.asarray(t_boot_s, dtype=float)
+        cols = []
+        for s in series:
+            i = np.searchsorted(s[:, 0], t, side="right") - 1
+            col = s[np.clip(i, 0, None), 1].copy()
+            col[i < 0] = np.nan
+            cols.append(col)
+        return np.column_stack(cols)
+
+    return reference

@@ -160,7 +160,7 @@ def plot_attitude_overlay(overlay, path) -> Path:
     if summary:
         lat = summary.get("latency", {})
         if lat.get("matched"):
-            title += f"\nbridge -> PX4 latency median {lat['median_ms']:.1f} ms, p95 {lat['p95_ms']:.1f} ms"
+            title += f"\nbridge -> PX4 latency at most: median {lat['median_ms']:.1f} ms, p95 {lat['p95_ms']:.1f} ms"
         if summary.get("attitude_response_lag_ms") is not None:
             title += f"; attitude lags its setpoint by {summary['attitude_response_lag_ms']:.0f} ms"
     fig.suptitle(title)

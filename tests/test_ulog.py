@@ -107,7 +107,7 @@ def test_overlay_of_the_fixture_matches_every_px4_setpoint():
     assert s["interface"] == "attitude"
     assert s["latency"]["matched"] == s["px4_setpoint_samples"] > 100
     # sent -> taken by PX4: a few ms apart on PX4's clock (its SIH clock steps by 4 ms), except
-    # the stall of this loaded-machine flight, where PX4 took setpoints up to ~0.2 s late
+    # in the ~1.5 s of this loaded-machine flight when the telemetry queued (the bound is then loose)
     assert abs(s["latency"]["median_ms"]) < 10.0
     assert s["latency"]["max_ms"] < 400.0
     assert 20.0 < s["attitude_response_lag_ms"] < 400.0
@@ -133,12 +133,17 @@ def test_cli_plot_ulog_writes_metrics_and_figures(tmp_path, capsys):
 def test_cli_plot_tlog_with_ulog_overlays_and_says_the_latency(tmp_path, capsys):
     assert main(["plot", str(TLOG), "--ulog", str(ULG), "--out", str(tmp_path)]) == 0
     out = capsys.readouterr().out
-    assert "bridge -> PX4    median" in out and "attitude lag" in out, out
+    assert "bridge -> PX4    at most median" in out and "attitude lag" in out and "in PX4's log" in out, out
     s = json.loads((tmp_path / "overlay.json").read_text())
     assert s["latency"]["matched"] > 100 and s["ulog"] == str(ULG)
     assert (tmp_path / "attitude_overlay.png").stat().st_size > 20_000
     m = json.loads((tmp_path / "metrics_from_tlog.json").read_text())
     assert m["ulog_overlay"]["latency"]["matched"] == s["latency"]["matched"]
+    # PX4's side of the same flight, with the bridge's reference: the same tracking within a few cm
+    u = json.loads((tmp_path / "metrics_from_ulog.json").read_text())
+    assert u["reference"] == "from the tlog"
+    assert u["final_error_m"] == pytest.approx(m["final_error_m"], abs=0.05)
+    assert (tmp_path / "ulog_position.png").exists()
 
 
 @pytest.mark.parametrize("argv, needle", [
