@@ -6,7 +6,8 @@ Two kinds of test:
   interface, 8 s of OFFBOARD) cut down by ``tests/data/trim_flight_logs.py``: the reader, the clock
   alignment and the latency, everywhere, with no autopilot;
 * on the session's real PX4 (fixture ``px4``): the newest ULog it wrote, which after
-  ``tests/test_real_px4.py`` is one of its flights, with that flight's tlog. Only when the session
+  ``tests/test_real_px4.py`` is one of its flights (``RealAutopilot.delete_flight_logs`` keeps
+  the newest), with that flight's tlog from the session's tmp directories. Only when the session
   has none (this file run alone) is one short mission flown here. Skipped, with the reason, where
   the autopilot archives are absent.
 """
@@ -196,10 +197,9 @@ def _newest_pair(px4, search_dirs) -> tuple[Path, Path] | None:
     return None if best is None else (ulog, best[1])
 
 
-@pytest.fixture(scope="module")
-def px4_flight_logs(px4, tmp_path_factory):
-    """(ULog, tlog) of one flight of the session's PX4: the newest it logged; a flight of our own
-    (8 s of the PID mission) only if the session flew none with a tlog."""
+def _session_flight(px4, tmp_path_factory) -> tuple[Path, Path, bool]:
+    """(ULog, tlog, flown here) of one flight of the session's PX4: the newest it logged; a flight
+    of our own (8 s of the PID mission) only if the session flew none with a tlog."""
     import real_autopilots as ra
 
     pair = _newest_pair(px4, [tmp_path_factory.getbasetemp()])
@@ -208,18 +208,17 @@ def px4_flight_logs(px4, tmp_path_factory):
             build_overlay(pair[1], pair[0])
         except ValueError:
             pair = None  # not the same flight (a reboot between them)
-    own = False
-    if pair is None:
-        out = tmp_path_factory.mktemp("ulog_flight")
-        mission = ra.mission_file("px4", "pid", out, "attitude", duration_s=8.0)
-        flight = ra.fly(px4, mission, out / "out")
-        ra.assert_flight_ok(flight, targets=False)
-        deadline = time.monotonic() + 10  # PX4 closes the ULog at disarm
-        while (pair := _newest_pair(px4, [out])) is None and time.monotonic() < deadline:
-            time.sleep(0.5)
-        assert pair is not None, f"no ULog in {px4.workdir} after the flight{flight.describe()}"
-        own = True
-    return pair[0], pair[1], own
+    if pair is not None:
+        return pair[0], pair[1], False
+    out = tmp_path_factory.mktemp("ulog_flight")
+    mission = ra.mission_file("px4", "pid", out, "attitude", duration_s=8.0)
+    flight = ra.fly(px4, mission, out / "out")
+    ra.assert_flight_ok(flight, targets=False)
+    deadline = time.monotonic() + 10  # PX4 closes the ULog at disarm
+    while (pair := _newest_pair(px4, [out])) is None and time.monotonic() < deadline:
+        time.sleep(0.5)
+    assert pair is not None, f"no ULog in {px4.workdir} after the flight{flight.describe()}"
+    return pair[0], pair[1], True
 
 
 def _mavquad(*args, timeout_s: float = 120.0) -> subprocess.CompletedProcess:
@@ -229,10 +228,12 @@ def _mavquad(*args, timeout_s: float = 120.0) -> subprocess.CompletedProcess:
                           timeout=timeout_s)
 
 
-def test_real_px4_ulog_plotted_and_overlaid_on_its_tlog(px4_flight_logs, tmp_path):
+def test_real_px4_ulog_plotted_and_overlaid_on_its_tlog(px4, tmp_path, tmp_path_factory):
+    # only the fixtures conftest's background runner gives (px4, tmp_path, tmp_path_factory): this
+    # test joins the px4 chain there, after tests/test_real_px4.py, whose last flight it reads
     import real_autopilots as ra
 
-    ulog, tlog, own = px4_flight_logs
+    ulog, tlog, own = _session_flight(px4, tmp_path_factory)
     r = _mavquad("plot", ulog, "--out", tmp_path / "ulog", "--json")
     assert r.returncode == 0, r.stderr
     m = json.loads(r.stdout)
