@@ -5,13 +5,16 @@ Add fixtures here; do not remove or change the ones other test modules use.
 
 from __future__ import annotations
 
+import inspect
 import os
+import re
 import shutil
 import struct
 import subprocess
 import sys
 import threading
 import time
+import warnings
 from pathlib import Path
 
 import pytest
@@ -544,6 +547,7 @@ def pytest_collection_finish(session):
                 _start_shared(kind)
             except Exception as e:  # reported by the fixture, in the tests that need it
                 _SHARED_START_ERRORS[kind] = repr(e)
+    _start_background(session)
 
 
 def _shared_fixture(kind: str):
@@ -579,15 +583,19 @@ def arducopter():
     _finish_shared(ap)
 
 
+def _reboot_if_dirty(ap) -> None:
+    if ap is not None and ap.dirty:
+        ap.restart()
+        ap.begin_ready_wait()
+        ap.wait_ready(150.0)
+
+
 @pytest.fixture(autouse=True)
 def _reboot_dirty_shared_autopilot(request):
     """A shared autopilot a failed test may have left flying is rebooted before its next use."""
     for kind in ("px4", "arducopter"):
-        ap = _SHARED_AUTOPILOTS.get(kind)
-        if kind in request.fixturenames and ap is not None and ap.dirty:
-            ap.restart()
-            ap.begin_ready_wait()
-            ap.wait_ready(150.0)
+        if kind in request.fixturenames:
+            _reboot_if_dirty(_SHARED_AUTOPILOTS.get(kind))
     yield
 
 
@@ -616,26 +624,197 @@ def arducopter_fresh(tmp_path):
     yield from _fresh_fixture("arducopter", tmp_path)
 
 
+def _after_real_test(aps, failed: bool, sound: bool) -> list:
+    """A failed test keeps the autopilots' logs and (unless it only missed a target: the vehicle is
+    landed and disarmed) marks them dirty; returns the report sections (their logs' tails). A
+    passed one deletes the flight logs (~10 MB a minute)."""
+    sections = []
+    for ap in aps:
+        if failed:
+            ap.keep = True
+            ap.dirty = ap.dirty or not sound
+            ap.preserve_flight_logs()
+            sections.append((f"{ap.kind} log, last lines (directory kept: {ap.workdir})", ap.tail(60)))
+        else:
+            ap.delete_flight_logs()
+    return sections
+
+
 @pytest.hookimpl(hookwrapper=True)
 def pytest_runtest_makereport(item, call):
     outcome = yield
     rep = outcome.get_result()
+    done = _BACKGROUND.results.get(item.nodeid) if _BACKGROUND is not None else None
+    if done is not None:  # flown in the background: its autopilots were seen to there
+        if rep.failed and rep.when == "call":
+            rep.sections.extend(done.sections)
+        return
     aps = [v for v in getattr(item, "funcargs", {}).values() if isinstance(v, _ra.RealAutopilot)]
     if not aps:
         return
     if rep.failed and rep.when in ("setup", "call"):
         item.stash[_REAL_FAILED] = True
         sound = call.excinfo is not None and call.excinfo.errisinstance(_ra.TargetMissed)
-        for ap in aps:
-            ap.keep = True
-            ap.dirty = ap.dirty or not sound  # a missed target leaves the vehicle landed and disarmed
-            ap.preserve_flight_logs()
-            rep.sections.append((f"{ap.kind} log, last lines (directory kept: {ap.workdir})", ap.tail(60)))
+        rep.sections.extend(_after_real_test(aps, True, sound))
     elif rep.when == "teardown" and not item.stash.get(_REAL_FAILED, False):
-        for ap in aps:
-            ap.delete_flight_logs()
+        _after_real_test(aps, False, False)
 
+
+# ---------------------------------------------------------------------------------------------------
+# Real flights in the background
+#
+# A real autopilot runs in real time only: its flights wait on the clock, not on the CPU (~15 min
+# of them in tests/test_real_*.py and tests/test_differential_px4.py). So from the end of
+# collection the bodies of those tests run in background threads, while the other tests run in
+# the main thread: one chain per autopilot instance (the shared ``px4``, the shared
+# ``arducopter``, the fresh boots of each kind), in collection order, at most MAVQUAD_REAL_JOBS
+# (default 3) flights at a time. Each such test, when pytest reaches it, waits for its body and
+# reports what it did in its usual place: its traceback, skip, output and warnings (replayed).
+# MAVQUAD_REAL_JOBS=0 runs them in the foreground as plain tests. A test whose fixtures the
+# background cannot give (only these: the four autopilot fixtures, tmp_path, tmp_path_factory,
+# parameters) runs in the foreground, and so do all the tests sharing its autopilot.
+# ---------------------------------------------------------------------------------------------------
+
+_AUTOPILOT_FIXTURES = {"px4": "px4", "arducopter": "arducopter", "px4_fresh": "px4", "arducopter_fresh": "arducopter"}
+_BACKGROUND_ARGS = set(_AUTOPILOT_FIXTURES) | {"tmp_path", "tmp_path_factory"}
+_BACKGROUND_WAIT_S = 45 * 60.0  # no test body ends later than this after collection (each wait is bounded)
+
+
+class _BackgroundTest:
+    def __init__(self) -> None:
+        self.done = threading.Event()
+        self.exc: BaseException | None = None
+        self.lines: list = []
+        self.warnings: list = []
+        self.sections: list = []
+        self.wall_s = 0.0
+
+
+class _RealFlights:
+    def __init__(self, session, items) -> None:
+        self.config = session.config
+        self.slots = threading.Semaphore(max(1, int(os.environ.get("MAVQUAD_REAL_JOBS", "3"))))
+        self.stopping = threading.Event()
+        self.started = time.monotonic()
+        self.results = {item.nodeid: _BackgroundTest() for item in items}
+        chains: dict = {}
+        for item in items:
+            names = set(item._fixtureinfo.argnames)
+            shared = [n for n in names if n in ("px4", "arducopter")]
+            chains.setdefault(shared[0] if shared else "fresh " + _AUTOPILOT_FIXTURES[
+                next(n for n in names if n in _AUTOPILOT_FIXTURES)], []).append(item)
+            item.setup = lambda: None  # no fixtures in the main thread: the background holds them
+            item.runtest = (lambda it: lambda: self.report(it))(item)
+        self.threads = [threading.Thread(target=self._chain, args=(key, chain), name=f"real flights: {key}",
+                                         daemon=True) for key, chain in chains.items()]
+        for t in self.threads:
+            t.start()
+
+    @staticmethod
+    def eligible(items) -> list:
+        if int(os.environ.get("MAVQUAD_REAL_JOBS", "3")) <= 0:
+            return []
+        from _pytest.skipping import evaluate_skip_marks  # a test pytest will skip is not flown
+
+        real = [it for it in items if isinstance(it, pytest.Function)
+                and any(n in _AUTOPILOT_FIXTURES for n in it.fixturenames) and evaluate_skip_marks(it) is None]
+        ok = [it for it in real if set(it._fixtureinfo.argnames) - set(getattr(
+            getattr(it, "callspec", None), "params", {})) <= _BACKGROUND_ARGS
+            and not inspect.iscoroutinefunction(it.obj)]
+        # a foreground test on a shared autopilot would fly it beside the background: keep all its users here
+        foreground_shared = {n for it in real if it not in ok for n in it.fixturenames if n in ("px4", "arducopter")}
+        return [it for it in ok if not foreground_shared & set(it.fixturenames)]
+
+    def _chain(self, key: str, chain: list) -> None:
+        shared = None
+        try:
+            for item in chain:
+                if self.stopping.is_set():
+                    self.results[item.nodeid].exc = pytest.skip.Exception("the test session ended first")
+                    self.results[item.nodeid].done.set()
+                    continue
+                with self.slots:
+                    shared = self._run(item) or shared
+        finally:
+            if shared is not None:
+                _finish_shared(shared)
+
+    def _run(self, item):
+        res = self.results[item.nodeid]
+        factory = self.config._tmp_path_factory
+        closers, aps, shared = [], [], None
+        _ra.background.lines, _ra.background.warnings = res.lines, res.warnings
+        t0 = time.monotonic()
+        try:
+            kwargs = {}
+            params = getattr(getattr(item, "callspec", None), "params", {})
+            for name in item._fixtureinfo.argnames:
+                if name in params:
+                    kwargs[name] = params[name]
+                elif name == "tmp_path_factory":
+                    kwargs[name] = factory
+                elif name == "tmp_path":
+                    kwargs[name] = _own_tmp_path(item, factory)
+                elif name in ("px4", "arducopter"):
+                    ap = _shared_fixture(name)
+                    _reboot_if_dirty(ap)
+                    kwargs[name] = shared = ap
+                    aps.append(ap)
+                else:
+                    fresh = _fresh_fixture(_AUTOPILOT_FIXTURES[name], _own_tmp_path(item, factory))
+                    kwargs[name] = next(fresh)
+                    closers.append(fresh.close)
+                    aps.append(kwargs[name])
+            item.obj(**kwargs)
+            res.sections = _after_real_test(aps, False, False)
+        except BaseException as e:  # noqa: BLE001 - given back to pytest in the main thread
+            res.exc = e
+            if not isinstance(e, pytest.skip.Exception):
+                res.sections = _after_real_test(aps, True, isinstance(e, _ra.TargetMissed))
+        finally:
+            for close in reversed(closers):
+                try:
+                    close()
+                except Exception as e:  # noqa: BLE001
+                    res.exc = res.exc or e
+            _ra.background.lines = _ra.background.warnings = None
+            res.wall_s = time.monotonic() - t0
+            res.done.set()
+        return shared
+
+    def report(self, item) -> None:
+        res = self.results[item.nodeid]
+        if not res.done.wait(max(1.0, self.started + _BACKGROUND_WAIT_S - time.monotonic())):
+            raise AssertionError(f"flown in the background, it did not end within {_BACKGROUND_WAIT_S:g} s "
+                                 f"of the collection ({threading.enumerate()})")
+        print(f"(flown in the background: {res.wall_s:.1f} s)")
+        for line in res.lines:
+            print(line)
+        for w in res.warnings:  # where the test is, not here
+            warnings.warn_explicit(w, type(w), str(item.path), (item.location[1] or 0) + 1)
+        if res.exc is not None:
+            raise res.exc
+
+    def stop(self) -> None:
+        self.stopping.set()
+
+
+def _own_tmp_path(item, factory) -> Path:
+    """What pytest's tmp_path fixture would give the test (its name, numbered)."""
+    return factory.mktemp(re.sub(r"[\W]", "_", item.name)[:30], numbered=True)
+
+
+_BACKGROUND: _RealFlights | None = None
+
+
+def _start_background(session) -> None:
+    global _BACKGROUND
+    items = _RealFlights.eligible(session.items)
+    if items:
+        _BACKGROUND = _RealFlights(session, items)
 
 
 def pytest_unconfigure(config):
+    if _BACKGROUND is not None:
+        _BACKGROUND.stop()
     _ra.stop_all()

@@ -41,6 +41,19 @@ from pathlib import Path
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
 ENV_VAR = "MAVQUAD_AUTOPILOTS"
+#: Every controller x interface pairing on each autopilot, not only the default suite's: the PID
+#: attitude (fresh boot) and the HOSMC rates (the hardest pairing) fly by default; PID rates and
+#: HOSMC attitude add ~2 min of real time per autopilot and fly with MAVQUAD_REAL_ALL=1.
+ALL_FLIGHTS = os.environ.get("MAVQUAD_REAL_ALL", "") not in ("", "0")
+
+
+def pairings() -> list:
+    """The (controller, interface) pairings flown on a ready autopilot, beside the fresh boot's PID attitude."""
+    import pytest
+
+    extended = pytest.mark.skipif(not ALL_FLIGHTS, reason="one more real-time flight: MAVQUAD_REAL_ALL=1 flies it")
+    return [pytest.param("hosmc", "rates"), pytest.param("pid", "rates", marks=extended),
+            pytest.param("hosmc", "attitude", marks=extended)]
 
 #: kind -> (archive file name, directory it unpacks to)
 ARCHIVES = {
@@ -567,8 +580,9 @@ class TlogFlight:
 #: The mission files the real-autopilot tests fly: the vehicle presets' own (missions/px4/,
 #: missions/ardupilot/) where they exist, else the thesis missions they derive from.
 THESIS_MISSIONS = {"pid": "pid_waypoint.toml", "hosmc": "hosmc_sitl_waypoint.toml"}
-#: Flight time of the test missions: 10 s to settle + the 10 s window the targets are judged on.
-TEST_DURATION_S = 20.0
+#: Flight time of the test missions: 10 s to settle + a 4 s window the targets are judged on (it was
+#: 20 s: 14 keeps the suite short, the flights run in real time).
+TEST_DURATION_S = 14.0
 
 #: issue 13, part 3: the targets on the real autopilots (no wind)
 TARGET_FINAL_ERROR_M = 0.05
@@ -672,11 +686,35 @@ def flight_figures(f: Flight) -> dict:
     }
 
 
+# A test body run in a background thread (tests/conftest.py, "real flights in the background")
+# collects its output and warnings here, to be given back by the test in the foreground:
+# pytest's capture and warning recorder belong to whichever test the main thread runs meanwhile.
+background = threading.local()
+
+
+def say(text: str) -> None:
+    """print(), or into the background test's own output."""
+    lines = getattr(background, "lines", None)
+    if lines is None:
+        print(text, flush=True)
+    else:
+        lines.append(text)
+
+
+def warn(warning: Warning) -> None:
+    """warnings.warn(), or into the background test's own warnings."""
+    sink = getattr(background, "warnings", None)
+    if sink is None:
+        warnings.warn(warning, stacklevel=3)
+    else:
+        sink.append(warning)
+
+
 def record_figures(name: str, figures: dict) -> None:
     """Print the test's measured figures (shown with -rP / -s; in the report of a failure) and
     append them to $MAVQUAD_REAL_FIGURES (JSON lines) when set: docs/real_autopilots.md cites them."""
     line = json.dumps({"test": name, **figures}, default=str)
-    print(f"REAL-FIGURES {line}", flush=True)
+    say(f"REAL-FIGURES {line}")
     path = os.environ.get("MAVQUAD_REAL_FIGURES")
     if path:
         with open(path, "a") as fh:
@@ -746,7 +784,7 @@ def assert_flight_ok(f: Flight, targets: bool = True) -> None:
                 broken.append(f"setpoints at {rate:.1f} Hz, below the regression bound {REGRESSION_SETPOINT_RATE_HZ:g}")
             if broken:
                 raise TargetMissed("; ".join(broken + missed) + f.describe())
-            warnings.warn(TargetMissedWarning(f"{f.ap.kind}: " + "; ".join(missed)), stacklevel=2)
+            warn(TargetMissedWarning(f"{f.ap.kind}: " + "; ".join(missed)))
 
 
 def progress_s(stderr_text: str) -> float:

@@ -23,12 +23,14 @@ import shutil
 import signal
 import subprocess
 import sys
+import threading
 import time
 from pathlib import Path
 
 import pytest
 
 import px4_session
+import real_autopilots as ra
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
 SESSION = Path(px4_session.__file__).resolve()
@@ -122,8 +124,25 @@ def _private_namespace():
     return holder
 
 
+_EMULATOR = {}
+_EMULATOR_LOCK = threading.Lock()
+
+
 @pytest.fixture(scope="module")
 def emulator_transcript(tmp_path_factory):
+    return emulator_transcript_once(tmp_path_factory)
+
+
+def emulator_transcript_once(tmp_path_factory):
+    """:func:`emulator_transcript_of_a_session`, once per test session (the real-PX4 comparison
+    asks for it from a background thread, tests/conftest.py: hence a lock, not only a fixture)."""
+    with _EMULATOR_LOCK:
+        if "transcript" not in _EMULATOR:
+            _EMULATOR["transcript"] = emulator_transcript_of_a_session(tmp_path_factory)
+        return _EMULATOR["transcript"]
+
+
+def emulator_transcript_of_a_session(tmp_path_factory):
     """The session against ``mavquad sitl`` (realtime, its defaults: readiness 5 s, home at local z +1.3),
     in a private network namespace on PX4's ports where possible, else as PX4 instance 23 on the host."""
     log = tmp_path_factory.mktemp("emulator") / "sitl.log"
@@ -315,9 +334,10 @@ def compare(real: dict, emu: dict) -> list:
     return bad
 
 
-def test_emulator_matches_real_px4(px4_fresh, emulator_transcript):
+def test_emulator_matches_real_px4(px4_fresh, tmp_path_factory):
     real = run_session_subprocess([], px4_fresh.url, px4_fresh.gcs_url, SESSION_TIMEOUT_S, run=px4_fresh.run)
-    print("real PX4 transcript:", json.dumps(real))
-    print("emulator transcript:", json.dumps(emulator_transcript))
+    emulator_transcript = emulator_transcript_once(tmp_path_factory)
+    ra.say("real PX4 transcript: " + json.dumps(real))
+    ra.say("emulator transcript: " + json.dumps(emulator_transcript))
     bad = compare(real, emulator_transcript)
     assert not bad, "the emulator differs from real PX4 v1.15.2:\n  " + "\n  ".join(bad)
