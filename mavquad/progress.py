@@ -2,12 +2,11 @@
 
 stdout stays the command's result (a table, JSON) whatever happens here: bars are written to
 stderr, and only when stderr is a terminal (tqdm's ``disable=None``), never under ``--quiet``.
-The library code reports through ``tick``/``bar``; the command line turns it on with ``enabled``.
+Library code wraps its long loops in ``bar``; the command line's ``--quiet`` calls ``set_quiet``.
 """
 
 from __future__ import annotations
 
-import contextlib
 import sys
 from typing import Iterable, Iterator, Optional
 
@@ -28,21 +27,3 @@ def bar(iterable: Iterable, total: Optional[int] = None, desc: str = "", unit: s
 
     return iter(tqdm(iterable, total=total, desc=desc, unit=unit, file=sys.stderr, disable=None, leave=False,
                      dynamic_ncols=True))
-
-
-@contextlib.contextmanager
-def manual(total: float, desc: str = "", unit: str = "it"):
-    """A bar advanced by hand (``.update(n)``); a no-op object when quiet or not a terminal."""
-    if _quiet:
-        yield _NoBar()
-        return
-    from tqdm import tqdm
-
-    with tqdm(total=total, desc=desc, unit=unit, file=sys.stderr, disable=None, leave=False,
-              dynamic_ncols=True) as b:
-        yield b
-
-
-class _NoBar:
-    def update(self, n: float = 1) -> None:
-        pass
