@@ -490,6 +490,8 @@ def fault_link(tmp_path):
         proxy = FaultProxy(sitl_port, client_port, up=up, down=down, seed=seed).start()
         made.append(proxy)
         args = ["--offboard-port", sitl_port, "--offboard-remote", f"127.0.0.1:{proxy.vehicle_side_port}"]
+        if "--ready-delay" not in map(str, sitl_args):
+            args += ["--ready-delay", 0]  # the faults are the subject: PX4's boot wait is tested elsewhere
         gcs_port = None
         if gcs:
             gcs_port = free_udp_port()

@@ -83,7 +83,7 @@ def test_fly_with_a_bad_key_file_is_rc_2_before_connecting(tmp_path, content):
 
 
 def _signing_sitl(sitl_process, instance):
-    return sitl_process(instance, "--signing-key", PASSPHRASE)
+    return sitl_process(instance, "--signing-key", PASSPHRASE, "--ready-delay", 0)  # signing is the subject
 
 
 def test_fly_signed_against_a_signing_sitl_and_every_unsigned_packet_is_rejected(tmp_path, sitl_process):
