@@ -65,20 +65,50 @@ def plant_rhs(params, s, wrench, ext) -> tuple:
     applied ``wrench`` = (T, (U_phi, U_theta, U_psi)) and the disturbance ``ext``: eqs (1), (2)
     and the quaternion kinematics, written as the physics kernel writes them
     (``sitl.physics._rk4``; ``sitl.direct.plant_derivatives`` is the same (1), (2))."""
-    thrust, (u_phi, u_theta, u_psi) = wrench
-    qw, qx, qy, qz, p, q, r = s[6], s[7], s[8], s[9], s[10], s[11], s[12]
+    return make_plant_rhs(params)(s, wrench, ext)
+
+
+def make_plant_rhs(params):
+    """:func:`plant_rhs` for one vehicle's ``params``, its constants computed once: the
+    closed loop calls it at every RK4 stage. The same operations in the same order (so the
+    same bits): ``(iyy - izz) / ixx * q * r`` is ``((iyy - izz) / ixx) * q * r``."""
     inv_m = 1.0 / params.mass_kg
-    t2m = 2.0 * (thrust + ext[3]) * inv_m  # 2 T / m, for R_BW e3 T / m
+    g = params.g_m_s2
     ixx, iyy, izz = params.Ixx_kg_m2, params.Iyy_kg_m2, params.Izz_kg_m2
-    return (s[3], s[4], s[5],
-            (qx * qz + qw * qy) * t2m + ext[0] * inv_m,  # (1)
-            (qy * qz - qw * qx) * t2m + ext[1] * inv_m,
-            (0.5 - (qx * qx + qy * qy)) * t2m + ext[2] * inv_m - params.g_m_s2,
-            -0.5 * (qx * p + qy * q + qz * r), 0.5 * (qw * p + qy * r - qz * q),  # 2 qdot = q (x) (0, w)
-            0.5 * (qw * q - qx * r + qz * p), 0.5 * (qw * r + qx * q - qy * p),
-            (u_phi + ext[4]) / ixx + (iyy - izz) / ixx * q * r,  # (2)
-            (u_theta + ext[5]) / iyy + (izz - ixx) / iyy * r * p,
-            (u_psi + ext[6]) / izz + (ixx - iyy) / izz * p * q)
+    a_p, a_q, a_r = (iyy - izz) / ixx, (izz - ixx) / iyy, (ixx - iyy) / izz
+
+    def rhs(s, wrench, ext) -> tuple:
+        thrust, (u_phi, u_theta, u_psi) = wrench
+        qw, qx, qy, qz, p, q, r = s[6], s[7], s[8], s[9], s[10], s[11], s[12]
+        t2m = 2.0 * (thrust + ext[3]) * inv_m  # 2 T / m, for R_BW e3 T / m
+        return (s[3], s[4], s[5],
+                (qx * qz + qw * qy) * t2m + ext[0] * inv_m,  # (1)
+                (qy * qz - qw * qx) * t2m + ext[1] * inv_m,
+                (0.5 - (qx * qx + qy * qy)) * t2m + ext[2] * inv_m - g,
+                -0.5 * (qx * p + qy * q + qz * r), 0.5 * (qw * p + qy * r - qz * q),  # 2 qdot = q (x) (0, w)
+                0.5 * (qw * q - qx * r + qz * p), 0.5 * (qw * r + qx * q - qy * p),
+                (u_phi + ext[4]) / ixx + a_p * q * r,  # (2)
+                (u_theta + ext[5]) / iyy + a_q * r * p,
+                (u_psi + ext[6]) / izz + a_r * p * q)
+
+    return rhs
+
+
+_new_state = tuple.__new__  # State(...) without its Python-level __new__ (a stage builds one)
+
+
+def _stage(s, h, k) -> list:
+    """The RK4 stage state ``s + h k`` of the 13 plant states (written out: the closed loop's
+    hot path; the same ``a + h * b`` per element as a comprehension would compute)."""
+    s0, s1, s2, s3, s4, s5, s6, s7, s8, s9, s10, s11, s12 = s
+    k0, k1, k2, k3, k4, k5, k6, k7, k8, k9, k10, k11, k12 = k
+    return [s0 + h * k0, s1 + h * k1, s2 + h * k2, s3 + h * k3, s4 + h * k4, s5 + h * k5, s6 + h * k6,
+            s7 + h * k7, s8 + h * k8, s9 + h * k9, s10 + h * k10, s11 + h * k11, s12 + h * k12]
+
+
+def _rk4_sum(s, h6, k1, k2, k3, k4) -> list:
+    """``s + h/6 (k1 + 2 (k2 + k3) + k4)`` of the 13 plant states, element by element."""
+    return [a + h6 * (b1 + 2.0 * (b2 + b3) + b4) for a, b1, b2, b3, b4 in zip(s, k1, k2, k3, k4)]
 
 
 class ClosedLoop:
@@ -96,6 +126,7 @@ class ClosedLoop:
         self.f_max = params.motor_force_max_N
         self.needs_acc = needs_acc
         self._ext_t, self._ext = None, NO_EXTERNAL
+        self._plant = make_plant_rhs(params)
 
     def _external(self, t, s):
         """The disturbance at time ``t``; every wind model depends on time only, so the two RK4
@@ -129,31 +160,33 @@ class ClosedLoop:
         """(d/dt of the 13 plant states, d/dt of the controller states, the controller's wrench, ext)."""
         c = self.c
         c.set_internal_state(xc)
-        ext = self._external(t, s)
+        ext = self._external(t, s) if self.wind is not None else NO_EXTERNAL
         qw, qx, qy, qz = s[6], s[7], s[8], s[9]
+        euler = euler_from_quaternion(qw, qx, qy, qz)
         if self.needs_acc:
             # The input applied at this stage is the controller's state: its acceleration is the plant's.
-            ds = plant_rhs(self.params, s, self.applied(c.state_output()), ext)
-            st = State(t, (s[0], s[1], s[2]), (s[3], s[4], s[5]), (qw, qx, qy, qz),
-                       euler_from_quaternion(qw, qx, qy, qz), (s[10], s[11], s[12]), ds[3:6], ds[10:13])
+            ds = self._plant(s, self.applied(c.state_output()), ext)
+            st = _new_state(State, (t, (s[0], s[1], s[2]), (s[3], s[4], s[5]), (qw, qx, qy, qz), euler,
+                                    (s[10], s[11], s[12]), ds[3:6], ds[10:13]))
             w = c.evaluate(t, st, ref)
         else:
-            st = State(t, (s[0], s[1], s[2]), (s[3], s[4], s[5]), (qw, qx, qy, qz),
-                       euler_from_quaternion(qw, qx, qy, qz), (s[10], s[11], s[12]))
+            st = _new_state(State, (t, (s[0], s[1], s[2]), (s[3], s[4], s[5]), (qw, qx, qy, qz), euler,
+                                    (s[10], s[11], s[12]), None, None))
             w = c.evaluate(t, st, ref)
-            ds = plant_rhs(self.params, s, self.applied(w), ext)
+            ds = self._plant(s, self.applied(w), ext)
         return ds, c.internal_derivative(), w, ext
 
     def step(self, t, h, s, xc, ref):
-        k1, d1, w0, e0 = self.rhs(t, s, xc, ref)
+        rhs = self.rhs
+        k1, d1, w0, e0 = rhs(t, s, xc, ref)
         xc = self.c.internal_state()  # read back: what the law did to its states at the step's start
         h2 = 0.5 * h
-        k2, d2, _, _ = self.rhs(t + h2, [a + h2 * b for a, b in zip(s, k1)], [a + h2 * b for a, b in zip(xc, d1)], ref)
-        k3, d3, _, _ = self.rhs(t + h2, [a + h2 * b for a, b in zip(s, k2)], [a + h2 * b for a, b in zip(xc, d2)], ref)
-        k4, d4, _, _ = self.rhs(t + h, [a + h * b for a, b in zip(s, k3)], [a + h * b for a, b in zip(xc, d3)], ref)
+        k2, d2, _, _ = rhs(t + h2, _stage(s, h2, k1), [a + h2 * b for a, b in zip(xc, d1)], ref)
+        k3, d3, _, _ = rhs(t + h2, _stage(s, h2, k2), [a + h2 * b for a, b in zip(xc, d2)], ref)
+        k4, d4, _, _ = rhs(t + h, _stage(s, h, k3), [a + h * b for a, b in zip(xc, d3)], ref)
         h6 = h / 6.0
-        s_new = [a + h6 * (b1 + 2.0 * (b2 + b3) + b4) for a, b1, b2, b3, b4 in zip(s, k1, k2, k3, k4)]
-        xc_new = tuple(a + h6 * (b1 + 2.0 * (b2 + b3) + b4) for a, b1, b2, b3, b4 in zip(xc, d1, d2, d3, d4))
+        s_new = _rk4_sum(s, h6, k1, k2, k3, k4)
+        xc_new = tuple([a + h6 * (b1 + 2.0 * (b2 + b3) + b4) for a, b1, b2, b3, b4 in zip(xc, d1, d2, d3, d4)])
         # RK4 keeps |q| = 1 only to O(h^5); project back onto the unit sphere (as the physics does).
         qw, qx, qy, qz = s_new[6:10]
         sq = qw * qw + qx * qx + qy * qy + qz * qz

@@ -333,9 +333,10 @@ def _fly_continuous(controller, scenario: Scenario) -> Result:
                     states.append(s)
                     exts.append(ext)
                     refs.append(ref.position_m)
-                reason = _divergence(s, rx, ry, rz, t + dt, lim2)
-                if reason:
+                ex, ey, ez = s[0] - rx, s[1] - ry, s[2] - rz
+                if not (ex * ex + ey * ey + ez * ez < lim2) or s[7] * s[7] + s[8] * s[8] > 0.5:  # as _divergence
                     status, n_done = ExitStatus.DIVERGED, k + 1
+                    reason = _divergence(s, rx, ry, rz, t + dt, lim2)
                     break
     finally:
         if gc_was_enabled:

@@ -245,7 +245,10 @@ def _pose_figure(record, path: Path, title: str) -> Path:
 
     t = np.asarray(record.t_s)
     pos, ref, eul = np.asarray(record.position_m), np.asarray(record.reference_position_m), np.asarray(record.euler_rad)
-    fig = Figure(figsize=(10.0, 6.5), layout="constrained")
+    # Fixed margins, not layout="constrained": the constraint solver took half of the
+    # figure's time (measured: 1.9 s -> 0.9 s a figure), for the same six panels.
+    fig = Figure(figsize=(10.0, 6.5))
+    fig.subplots_adjust(left=0.07, right=0.985, bottom=0.08, top=0.92, wspace=0.18, hspace=0.12)
     axes = fig.subplots(3, 2, sharex=True)
     for i, n in enumerate("xyz"):
         ax = axes[i, 0]

@@ -293,7 +293,8 @@ def _coefficients_figure(record, path: Path, title: str) -> Path:
 
     s = record.meta.get("internals") or {}
     t = np.asarray(s.get("t_s", ()), dtype=float)
-    fig = Figure(figsize=(10.0, 5.5), layout="constrained")
+    fig = Figure(figsize=(10.0, 5.5))  # fixed margins: see sitl.reproduce._pose_figure
+    fig.subplots_adjust(left=0.07, right=0.985, bottom=0.1, top=0.91, wspace=0.2)
     axes = fig.subplots(1, 2, sharex=True)
     for ax, a in zip(axes, "xy"):
         for i in range(1, 5):

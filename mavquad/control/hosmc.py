@@ -210,7 +210,7 @@ class HOSMCController:
         return out
 
     # -- position part: (9)-(20) ---------------------------------------------------------
-    def _position(self, t: float, state: State, ref: Reference, xp, integrate: bool = True):
+    def _position(self, t: float, state: State, ref: Reference, xp, integrate: bool = True, rates=None):
         (lam_x, lam_y, lam_z), (kx1, ky1, kz1), (kx2, ky2, kz2), (kx3, ky3, kz3), (kx4, ky4, kz4), \
             (nsx, nsy, nsz), (ndx, ndy, ndz) = self._pos
         m, g = self.params.mass_kg, self.params.g_m_s2
@@ -258,7 +258,7 @@ class HOSMCController:
         rx, ry, rz = ref.position_m
         rvx, rvy, rvz = ref.velocity_m_s
         rax, ray, raz = ref.acceleration_m_s2
-        phidot, thetadot, _ = euler_rates_from_body_rates(phi, theta, *state.body_rates_rad_s)  # (6)
+        phidot, thetadot, _ = rates or euler_rates_from_body_rates(phi, theta, *state.body_rates_rad_s)  # (6)
         c_phi, s_phi = xp.cos(phi), xp.sin(phi)
         c_th, s_th = xp.cos(theta), xp.sin(theta)
         # x, y in the frame of the measured heading (A-11): (M2) holds there exactly.
@@ -335,7 +335,7 @@ class HOSMCController:
                               xp.clip(self.tau_psi, -bp, bp))
 
     def _attitude(self, t: float, state: State, T, phi_des, theta_des, psi_des, phidot_des, thetadot_des, xp,
-                  integrate: bool = True):
+                  integrate: bool = True, rates=None):
         (lam_phi, lam_theta, lam_psi), (k1f, k1t, k1p), (k2f, k2t, k2p), (k3f, k3t, k3p), (k4f, k4t, k4p), \
             (nsf, nst, nsp), (ndf, ndt, ndp) = self._att
         p_ = self.params
@@ -356,7 +356,7 @@ class HOSMCController:
         pdot, qdot, rdot = alpha
         phi, theta, psi = state.euler_rad
         p, q, r = state.body_rates_rad_s
-        phidot, thetadot, psidot = euler_rates_from_body_rates(phi, theta, p, q, r)  # (6)
+        phidot, thetadot, psidot = rates or euler_rates_from_body_rates(phi, theta, p, q, r)  # (6)
         # Model angular accelerations, eq (2) without disturbance (A-8), also in the gyroscopic terms.
         pdot_m = tau_phi / ixx + (iyy - izz) / ixx * q * r
         qdot_m = tau_theta / iyy + (izz - ixx) / iyy * r * p
@@ -395,8 +395,9 @@ class HOSMCController:
     def update(self, t: float, state: State, reference: Reference) -> Wrench:
         """Direct mode: the integrated T [N] and torques tau [N m] (U_phi = tau_phi, ...)."""
         xp = backend(state.position_m[0])
-        T, phi_d, theta_d, psi_d, phidot_d, thetadot_d = self._position(t, state, reference, xp)
-        return Wrench(T, self._attitude(t, state, T, phi_d, theta_d, psi_d, phidot_d, thetadot_d, xp))
+        rates = euler_rates_from_body_rates(state.euler_rad[0], state.euler_rad[1], *state.body_rates_rad_s)  # (6)
+        T, phi_d, theta_d, psi_d, phidot_d, thetadot_d = self._position(t, state, reference, xp, rates=rates)
+        return Wrench(T, self._attitude(t, state, T, phi_d, theta_d, psi_d, phidot_d, thetadot_d, xp, rates=rates))
 
     # -- continuous time (sitl.continuous): the same laws, the states integrated outside ----
     def internal_state(self) -> tuple:
@@ -420,9 +421,11 @@ class HOSMCController:
         """The laws at the current states, without integrating them: ``update`` minus its
         explicit-Euler step; ``internal_derivative`` then gives their rates (15)–(26)."""
         xp = backend(state.position_m[0])
-        T, phi_d, theta_d, psi_d, phidot_d, thetadot_d = self._position(t, state, reference, xp, integrate=False)
+        rates = euler_rates_from_body_rates(state.euler_rad[0], state.euler_rad[1], *state.body_rates_rad_s)  # (6)
+        T, phi_d, theta_d, psi_d, phidot_d, thetadot_d = self._position(t, state, reference, xp, integrate=False,
+                                                                        rates=rates)
         return Wrench(T, self._attitude(t, state, T, phi_d, theta_d, psi_d, phidot_d, thetadot_d, xp,
-                                        integrate=False))
+                                        integrate=False, rates=rates))
 
     def internal_derivative(self) -> tuple:
         """(Tdot, phidot_des, thetadot_des, taudot_phi, taudot_theta, taudot_psi) at the last ``evaluate``."""
