@@ -22,9 +22,15 @@ from sitl.reproduce import MISSIONS_DIR
 RTOL, ATOL = 1e-9, 1e-11  # DOP853 "tight": far below the 1 mm being checked
 
 
-def _ivp_setup(mission_name: str):
-    """The mission's continuous closed loop as an ODE y' = f(t, y), y = (13 plant states, controller states)."""
+def _ivp_setup(mission_name: str, **gains):
+    """The mission's continuous closed loop as an ODE y' = f(t, y), y = (13 plant states, controller
+    states); ``gains``: fields of the mission's gains to override."""
+    from dataclasses import replace
+
     mission = load_mission(MISSIONS_DIR / mission_name)
+    if gains:
+        c = mission.controller
+        mission = replace(mission, controller=replace(c, gains=replace(c.gains, **gains)))
     scenario, ctrl = scenario_from_mission(mission, integration="continuous")
     params = scenario.params
     s0 = list(hover_state(params))
@@ -92,6 +98,23 @@ def test_d2_i_continuous_rk4_within_1_mm_of_dop853_until_the_c4_singularity():
     print(f"D2-I: DOP853 stuck at t = {solver.t:.4f} s (step {solver.step_size:.1e} s), Cy4 = {cy4:.2e}, "
           f"Cx4 = {solver.y[13 + 3]:.4f}")
     assert abs(cy4) < 1e-3, f"Cy4 = {cy4}"
+
+
+def test_d2_i_with_the_c4_projection_continuous_rk4_within_1_mm_of_dop853_over_60_s():
+    """D2-I with (A7)'s C4 projection (dC4/dt := 0 while |C4| <= C4_min and pointing toward 0),
+    the well-posed form of the law (docs/design2_3.md): C4 cannot reach the jump of the floor,
+    the ODE has a solution for the whole 60 s, and RK4 at 1 ms follows DOP853 to < 1 mm over
+    all of it (measured 2026-12-17: 0.035 mm, largest at 6.3 s), to the converged set."""
+    mission, scenario, y0, f = _ivp_setup("adaptive_pd_case1.toml", C4_projection=True)
+    res, t, pos = _rk4_positions(mission, scenario, 60.0)
+    assert not res.diverged
+    sol = solve_ivp(f, (0.0, 60.0), y0, method="DOP853", rtol=RTOL, atol=ATOL, t_eval=t)
+    assert sol.status == 0, sol.message
+    err = np.abs(sol.y[:3].T - pos).max()
+    print(f"D2-I with the C4 projection: continuous RK4 at 1 ms vs DOP853 over 60 s, max position "
+          f"difference {err * 1e3:.3e} mm")
+    assert err < 1e-3, f"continuous RK4 at 1 ms is {err * 1e3:.3f} mm from DOP853"
+    assert np.abs(sol.y[:3, -1] - np.asarray(mission.waypoints[0].position_m)).max() < 1e-3  # converged
 
 
 def test_continuous_runs_do_not_depend_on_the_control_rate_and_match_the_sampled_physics():
