@@ -340,16 +340,18 @@ EXIT_COMPLETED, EXIT_ABORTED, EXIT_INVALID_INPUT, EXIT_TAKEN_OVER, EXIT_INTERRUP
 
 
 def cmd_fly(args: argparse.Namespace) -> int:
+    from mavquad.mission import load_mission
+
+    mission = load_mission(args.mission)  # a bad file is refused before the flight's imports (~1 s)
+    mission.check_autopilot()
+
     from mavquad.link.connection import LinkError
     from mavquad.metrics import flight_metrics
-    from mavquad.mission import load_mission
     from mavquad.offboard import Offboard, Safety, SafetyAbort, VehicleTakeover
     from mavquad.plots import write_figures
     from mavquad.runner import fly_mission
     from mavquad.tlog import TlogWriter, estimate_tlog_bytes, free_space_ok
 
-    mission = load_mission(args.mission)
-    mission.check_autopilot()
     signing_key = None
     if args.signing_key_file is not None:
         from mavquad.link.signing import read_signing_key_file
