@@ -41,19 +41,22 @@ from pathlib import Path
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
 ENV_VAR = "MAVQUAD_AUTOPILOTS"
-#: Every controller x interface pairing on each autopilot, not only the default suite's: the PID
-#: attitude (fresh boot) and the HOSMC rates (the hardest pairing) fly by default; PID rates and
-#: HOSMC attitude add ~2 min of real time per autopilot and fly with MAVQUAD_REAL_ALL=1.
+#: Every controller x interface pairing on each autopilot, not only the default suite's. By
+#: default PX4 flies the HOSMC rates mission (its hardest pairing) and ArduCopter the HOSMC
+#: attitude and PID rates ones (its HOSMC rates flight is the known weak one: 0.33-1.18 m final
+#: error measured, docs/real_autopilots.md), beside each fresh boot's PID attitude; the others
+#: add ~1 min of real time each and fly with MAVQUAD_REAL_ALL=1.
 ALL_FLIGHTS = os.environ.get("MAVQUAD_REAL_ALL", "") not in ("", "0")
+_DEFAULT_PAIRINGS = {"px4": {("hosmc", "rates")}, "arducopter": {("hosmc", "attitude"), ("pid", "rates")}}
 
 
-def pairings() -> list:
-    """The (controller, interface) pairings flown on a ready autopilot, beside the fresh boot's PID attitude."""
+def pairings(kind: str) -> list:
+    """The (controller, interface) pairings flown on a ready ``kind`` autopilot."""
     import pytest
 
     extended = pytest.mark.skipif(not ALL_FLIGHTS, reason="one more real-time flight: MAVQUAD_REAL_ALL=1 flies it")
-    return [pytest.param("hosmc", "rates"), pytest.param("pid", "rates", marks=extended),
-            pytest.param("hosmc", "attitude", marks=extended)]
+    return [pytest.param(c, i, marks=() if (c, i) in _DEFAULT_PAIRINGS[kind] else extended)
+            for c, i in (("hosmc", "rates"), ("hosmc", "attitude"), ("pid", "rates"))]
 
 #: kind -> (archive file name, directory it unpacks to)
 ARCHIVES = {

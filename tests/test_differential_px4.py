@@ -262,8 +262,11 @@ def compare(real: dict, emu: dict) -> list:
     allowed = {denied, *PREFLIGHT_TEXTS}
     check(et <= allowed and not {x for x in rt if not x.startswith("[logger]")} - allowed,
           f"texts before ready: real {sorted(rt)}, emulator {sorted(et)}")
-    check([s for _, s in status_changes(real["heartbeats"])][:2] == [s for _, s in status_changes(emu["heartbeats"])][:2]
-          == [0, 3], "system_status UNINIT then STANDBY")
+    # UNINIT until ready, then STANDBY; real PX4's 1 Hz heartbeat can miss the STANDBY second when
+    # the session's next arming attempt (one a second) is accepted within it: UNINIT, then ACTIVE
+    real_status = [s for _, s in status_changes(real["heartbeats"])][:2]
+    check(real_status in ([0, 3], [0, 4]) and [s for _, s in status_changes(emu["heartbeats"])][:2] == [0, 3],
+          f"system_status UNINIT then STANDBY (real {real_status})")
     for name, t in (("real", real), ("emulator", emu)):
         boot = t["first_seen_boot_s"]
         check(boot["LOCAL_POSITION_NED"] < 3.0 and "ODOMETRY" in t["first_seen_s"], f"{name}: position from boot {boot}")

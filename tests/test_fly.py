@@ -239,9 +239,12 @@ def test_ctrl_c_hands_control_back_and_exits_130(tmp_path):
     sitl = subprocess.Popen([sys.executable, "-m", "sitl", "--instance", str(instance), "--no-gcs"], cwd=repo,
                             stdout=log, stderr=subprocess.STDOUT)
     try:
+        # SIGINT as in a terminal, also when the test runner was started with it ignored (a
+        # background job of a non-interactive shell: Python then installs no KeyboardInterrupt)
         fly = subprocess.Popen([sys.executable, "-m", "mavquad", "fly", "missions/thesis/pid_waypoint.toml",
                                 "--connect", f"udpin:127.0.0.1:{14540 + instance}", "--out", str(tmp_path / "out")],
-                               cwd=repo, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+                               cwd=repo, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                               preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
         deadline = time.monotonic() + 60
         progress = ""
         while "t =   2" not in progress:  # wait until offboard has flown 2 s

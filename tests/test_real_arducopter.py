@@ -40,7 +40,7 @@ def test_fresh_boot_bridge_waits_for_ekf_and_flies_pid(arducopter_fresh, tmp_pat
     ra.assert_flight_ok(flight)
 
 
-@pytest.mark.parametrize("controller,interface", ra.pairings())
+@pytest.mark.parametrize("controller,interface", ra.pairings("arducopter"))
 def test_mission_on_ready_arducopter(arducopter, tmp_path, controller, interface):
     """The PID and the HOSMC waypoint missions, attitude and rates interfaces, on the shared ArduCopter."""
     mission = ra.mission_file("ardupilot", controller, tmp_path, interface)

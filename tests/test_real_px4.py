@@ -114,7 +114,7 @@ def test_fresh_boot_arming_refused_with_reason_then_bridge_waits_and_flies_pid(p
     ra.assert_flight_ok(flight)  # the targets: warned about, or failed beyond the regression bounds
 
 
-@pytest.mark.parametrize("controller,interface", ra.pairings())
+@pytest.mark.parametrize("controller,interface", ra.pairings("px4"))
 def test_mission_on_ready_px4(px4, tmp_path, controller, interface):
     """The PID and the HOSMC waypoint missions, attitude and rates interfaces, on the shared PX4."""
     mission = ra.mission_file("px4", controller, tmp_path, interface)
