@@ -670,7 +670,7 @@ def pytest_runtest_makereport(item, call):
 # collection the bodies of those tests run in background threads, while the other tests run in
 # the main thread: one chain per autopilot instance (the shared ``px4``, the shared
 # ``arducopter``, the fresh boots of each kind), in collection order, at most MAVQUAD_REAL_JOBS
-# (default 3) flights at a time. Each such test, when pytest reaches it, waits for its body and
+# (default 2) flights at a time. Each such test, when pytest reaches it, waits for its body and
 # reports what it did in its usual place: its traceback, skip, output and warnings (replayed).
 # MAVQUAD_REAL_JOBS=0 runs them in the foreground as plain tests. A test whose fixtures the
 # background cannot give (only these: the four autopilot fixtures, tmp_path, tmp_path_factory,
@@ -695,7 +695,7 @@ class _BackgroundTest:
 class _RealFlights:
     def __init__(self, session, items) -> None:
         self.config = session.config
-        self.slots = threading.Semaphore(max(1, int(os.environ.get("MAVQUAD_REAL_JOBS", "3"))))
+        self.slots = threading.Semaphore(max(1, int(os.environ.get("MAVQUAD_REAL_JOBS", "2"))))
         self.stopping = threading.Event()
         self.started = time.monotonic()
         self.results = {item.nodeid: _BackgroundTest() for item in items}
@@ -714,7 +714,7 @@ class _RealFlights:
 
     @staticmethod
     def eligible(items) -> list:
-        if int(os.environ.get("MAVQUAD_REAL_JOBS", "3")) <= 0:
+        if int(os.environ.get("MAVQUAD_REAL_JOBS", "2")) <= 0:
             return []
         from _pytest.skipping import evaluate_skip_marks  # a test pytest will skip is not flown
 
