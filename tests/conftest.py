@@ -21,6 +21,110 @@ import pytest
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
 
+# Property tests have no deadline: the suite runs on shared, loaded machines (a per-example time
+# limit is a timed assertion), and the properties are about values, not speed.
+from hypothesis import HealthCheck, settings  # noqa: E402
+
+settings.register_profile("mavquad", deadline=None, suppress_health_check=[HealthCheck.too_slow])
+settings.load_profile("mavquad")
+
+
+# ===================================================================================================
+# Parallel runs (pytest-xdist, ``-n N``; README's test command, `-n 3`)
+#
+# Most of the suite waits on the wall clock (SITL flights in real time, real autopilots), so the
+# tests run in several worker processes. The SITL tests use fixed PX4 ports (14540+N, 14580+N),
+# so each worker first moves into a network namespace of its own, with only its loopback up:
+# workers cannot see each other's ports (the workers talk to the controller over pipes, not the
+# network). Where a private namespace is refused (no CAP_SYS_ADMIN), every test goes to one
+# worker: the run is then serial, and says why. The tests of the real autopilots all go to one
+# worker (they share the booted instances, and their flights run in that worker's background:
+# "Real flights in the background" below).
+# ===================================================================================================
+
+_CLONE_NEWNET = 0x40000000
+_NAMESPACE_REFUSED = pytest.StashKey[str]()
+_REAL_GROUP = "real autopilots"
+
+
+def _is_xdist_worker(config) -> bool:
+    return hasattr(config, "workerinput")
+
+
+def _private_network() -> str | None:
+    """Move this process into a new network namespace and bring its loopback up; None, or why not.
+    (Linux unshare(2); os.unshare is Python 3.12+.)"""
+    import ctypes
+    import fcntl
+    import socket
+
+    try:
+        libc = ctypes.CDLL(None, use_errno=True)
+        if libc.unshare(_CLONE_NEWNET) != 0:
+            return f"unshare(CLONE_NEWNET): {os.strerror(ctypes.get_errno())}"
+    except (OSError, AttributeError) as e:
+        return f"unshare(CLONE_NEWNET): {e}"
+    siocgifflags, siocsifflags, iff_up = 0x8913, 0x8914, 0x1
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        ifr = fcntl.ioctl(s, siocgifflags, struct.pack("16sH22x", b"lo", 0))
+        flags = struct.unpack("16sH22x", ifr)[1]
+        fcntl.ioctl(s, siocsifflags, struct.pack("16sH22x", b"lo", flags | iff_up))
+    return None
+
+
+def pytest_configure(config):
+    config.addinivalue_line("markers", "xdist_group(name): tests that run in the same xdist worker")
+    if _is_xdist_worker(config):
+        reason = _private_network()
+        if reason:
+            config.stash[_NAMESPACE_REFUSED] = reason
+
+
+def pytest_collection_modifyitems(session, config, items):
+    if not _is_xdist_worker(config):
+        return
+    refused = config.stash.get(_NAMESPACE_REFUSED, None)
+    for item in items:
+        if refused:
+            item.add_marker(pytest.mark.xdist_group("serial: no private network namespace"))
+        elif _AUTOPILOT_FIXTURES.keys() & set(getattr(item, "fixturenames", ())):
+            item.add_marker(pytest.mark.xdist_group(_REAL_GROUP))
+
+
+# The tests that only compute (direct and lockstep simulations, the studies) yield the CPU to the
+# ones that wait on the wall clock: a SITL or a real autopilot flying in real time beside them must
+# not miss its telemetry (a 0.5 s gap aborts a flight). Each such test runs at nice 10 (the nice
+# value of its thread and of the processes it starts; Linux keeps it per thread).
+_CPU_BOUND_MODULES = frozenset({
+    "test_basin", "test_cluster", "test_compiled", "test_continuous", "test_design1", "test_design1_mavlink",
+    "test_design2_3", "test_direct", "test_missions_design2_3", "test_physics", "test_plots",
+    "test_reproduce_adaptive", "test_reproduce_mavlink", "test_sitl_lockstep", "test_stability", "test_tune"})
+_CPU_BOUND_NICE = 10
+
+
+def _set_thread_nice(value: int) -> None:
+    try:
+        os.setpriority(os.PRIO_PROCESS, 0, value)  # who=0: the calling thread (Linux/NPTL)
+    except (OSError, AttributeError):  # lowering it back needs CAP_SYS_NICE: then it stays
+        pass
+
+
+@pytest.hookimpl(hookwrapper=True)
+def pytest_runtest_protocol(item, nextitem):
+    cpu_bound = item.path.stem in _CPU_BOUND_MODULES
+    if cpu_bound:
+        _set_thread_nice(_CPU_BOUND_NICE)
+    try:
+        yield
+    finally:
+        if cpu_bound:
+            _set_thread_nice(0)
+
+
+def pytest_report_header(config):
+    if _is_xdist_worker(config) and config.stash.get(_NAMESPACE_REFUSED, None):
+        return [f"mavquad: the tests run in one worker (serial): {config.stash[_NAMESPACE_REFUSED]}"]
+
 
 # ===================================================================================================
 # SITL over raw MAVLink (pymavlink): tests/test_sitl_pymavlink.py, tests/test_sitl_fuzz.py
@@ -539,8 +643,12 @@ def _start_shared(kind: str):
 
 
 def pytest_collection_finish(session):
-    if session.config.option.collectonly:
-        return
+    if session.config.option.collectonly or _is_xdist_worker(session.config):
+        return  # an xdist worker starts them when it is given the real autopilots' tests
+    _start_real(session)
+
+
+def _start_real(session) -> None:
     wanted = {name for item in session.items for name in getattr(item, "fixturenames", ())
               if name in ("px4", "arducopter")}
     for kind in sorted(wanted):
@@ -814,6 +922,20 @@ def _start_background(session) -> None:
     items = _RealFlights.eligible(session.items)
     if items:
         _BACKGROUND = _RealFlights(session, items)
+
+
+@pytest.hookimpl(tryfirst=True)
+def pytest_runtest_setup(item):
+    """In an xdist worker: the first real-autopilot test given to it starts the autopilots and the
+    background flights (the whole group comes to this worker)."""
+    global _REAL_STARTED
+    if (not _REAL_STARTED and _is_xdist_worker(item.config)
+            and _AUTOPILOT_FIXTURES.keys() & set(getattr(item, "fixturenames", ()))):
+        _REAL_STARTED = True
+        _start_real(item.session)
+
+
+_REAL_STARTED = False
 
 
 def pytest_unconfigure(config):
