@@ -195,7 +195,9 @@ def _add_reproduce_parser(sub) -> None:
                           "the controller supports (attitude, rates; design2/3: rates only), side by side with "
                           "direct (a few minutes)")
     rep.add_argument("--jobs", type=int, default=None, metavar="N",
-                     help="worker processes (default: the CPU count, at most 4)")
+                     help="local worker processes (default: the CPU count, at most 4, with dask[distributed] "
+                          "installed; 1 runs in this process)")
+    _add_scheduler_option(rep, "--jobs")
     rep.add_argument("--json", action="store_true",
                      help='print {"scenarios": {id: {controller: metrics}}, "checks": ...} as one JSON object '
                           '(design2/3: {"scenarios": {id: {converged, diverged, final_error_m, final_coefficients, '
@@ -209,14 +211,17 @@ def cmd_reproduce(args: argparse.Namespace) -> int:
 
     if args.jobs is not None and args.jobs < 1:
         raise ValueError("--jobs must be >= 1")
+    if args.jobs is not None and args.scheduler is not None:
+        raise ValueError("--jobs and --scheduler exclude each other (the cluster has its own workers)")
     if args.out is None:
         args.out = Path("runs") / args.design
     if args.design == "design1":
-        result = rep.reproduce_design1(args.out, via=args.via, jobs=args.jobs)
+        result = rep.reproduce_design1(args.out, via=args.via, jobs=args.jobs, scheduler=args.scheduler)
     else:  # designs II and III: studies/reproduce_adaptive.py
         from studies import reproduce_adaptive as rep
 
-        result = rep.reproduce_adaptive(args.design, args.out, via=args.via, jobs=args.jobs)
+        result = rep.reproduce_adaptive(args.design, args.out, via=args.via, jobs=args.jobs,
+                                        scheduler=args.scheduler)
     rep.write_report(result, args.out)
     if args.json:
         print(json.dumps(_json_safe(result)))
@@ -743,7 +748,19 @@ def _add_study_parser(sub) -> None:
                             "it) and sampled (every 1 ms, zero-order hold); or one of them")
     basin.add_argument("--out", type=Path, default=None, metavar="DIR", help="write basin.json and basin.png here")
     basin.add_argument("--json", action="store_true", help="print the result as one JSON object")
+    basin.add_argument("--workers", type=int, default=None, metavar="N",
+                       help="local worker processes (needs dask[distributed]; default: in this process)")
+    _add_scheduler_option(basin, "--workers")
+    basin.add_argument("--batch-size", type=int, default=None, metavar="N",
+                       help="samples per task (default 1000); the result does not depend on it")
     basin.set_defaults(func=cmd_study)
+
+
+def _add_scheduler_option(parser: argparse.ArgumentParser, local_option: str) -> None:
+    """``--scheduler``: the same command on an existing Dask cluster (studies/cluster.py)."""
+    parser.add_argument("--scheduler", default=None, metavar="tcp://HOST:PORT",
+                        help=f"run the tasks on the Dask cluster of this scheduler instead of here (excludes "
+                             f"{local_option}; its workers need mavquad installed; docs/scaling.md)")
 
 
 def cmd_study(args: argparse.Namespace) -> int:
@@ -755,9 +772,16 @@ def cmd_study(args: argparse.Namespace) -> int:
         raise ValueError(f"--design must be 2 or 3, got {args.design}")
     if args.samples <= 0:
         raise ValueError(f"--samples must be >= 1, got {args.samples}")
+    if args.workers is not None and args.workers < 1:
+        raise ValueError(f"--workers must be >= 1, got {args.workers}")
+    if args.batch_size is not None and args.batch_size < 1:
+        raise ValueError(f"--batch-size must be >= 1, got {args.batch_size}")
+    if args.workers is not None and args.scheduler is not None:
+        raise ValueError("--workers and --scheduler exclude each other (the cluster has its own workers)")
+    where = {} if args.batch_size is None else {"batch_size": args.batch_size}
     result = basin_study(args.design, args.samples, seed=args.seed, duration_s=args.duration,
                          settle_window_s=args.settle_window, distribution=args.distribution,
-                         integration=args.integration)
+                         integration=args.integration, workers=args.workers, scheduler=args.scheduler, **where)
     if args.out is not None:
         write_outputs(result, args.out)
     if args.json:

@@ -54,6 +54,7 @@ from mavquad.control.adaptive_pd import AdaptivePDController, AdaptivePDGains
 from mavquad.control.autotune_pd import AutotunePDController, AutotunePDGains
 from mavquad.control.stability import coefficients_stable
 from mavquad.vehicle import THESIS_QUADROTOR
+from studies.cluster import run_tasks
 from studies.direct import Scenario, Waypoint, fly_batch
 
 OUTCOMES = ("converged", "oscillating", "diverged")
@@ -99,6 +100,10 @@ DISTRIBUTIONS = {"wide": DISTRIBUTION, "thesis": THESIS_DISTRIBUTION}
 #: The classes of an initial set the headline is split by (distribution-free: given the class).
 CLASSES = ("initially_hurwitz", "correct_signs_not_hurwitz", "wrong_signs")
 INTEGRATIONS = ("continuous", "sampled")
+#: Samples per task (:func:`fly_task`): seconds of work on the batch path, few enough tasks that
+#: the scheduler's overhead is nothing, many enough to share 10^4 samples among workers. The
+#: result does not depend on it.
+BATCH_SIZE = 1000
 
 #: Per design: the thesis's waypoint and duration (spec §6.6, §7.3), controller and gains.
 DESIGNS = {
@@ -269,7 +274,8 @@ def _list(a) -> list:
 def basin_study(design: int, samples: Optional[int], seed: int = 0, duration_s: Optional[float] = None,
                 waypoint: Optional[tuple] = None, gains=None, coefficients: Optional[tuple] = None,
                 settle_window_s: float = 10.0, tol_m: float = 0.02, dt_s: float = 1e-3,
-                distribution: str = "wide", integration: str = "sampled") -> dict:
+                distribution: str = "wide", integration: str = "sampled", batch_size: int = BATCH_SIZE,
+                workers: Optional[int] = None, scheduler: Optional[str] = None) -> dict:
     """Run the basin-of-attraction study of Design ``design`` (2 or 3); returns a JSON-ready dict.
 
     ``samples`` coefficient sets are drawn from :data:`DISTRIBUTION` with ``seed``, unless
@@ -287,8 +293,15 @@ def basin_study(design: int, samples: Optional[int], seed: int = 0, duration_s: 
     Result keys: ``fractions`` and ``counts`` per mode (``fixed``, ``adaptive``),
     ``by_initial_stability`` (initially Hurwitz or not × outcome, per mode), ``transitions``
     (fixed outcome × adaptive outcome), ``final_hurwitz`` (adaptive mode, per outcome),
-    ``distribution``, ``criteria``, ``scenario``, ``gains``, ``seed``, ``runtime_s`` and the
-    per-sample data under ``per_sample``.
+    ``distribution``, ``criteria``, ``scenario``, ``gains``, ``seed``, ``runtime_s`` (``wall``:
+    the flights' wall time; ``total``, ``fixed``, ``adaptive``: flight seconds summed over the
+    tasks; ``tasks``: their number) and the per-sample data under ``per_sample``.
+
+    Where it runs (:func:`studies.cluster.run_tasks`): the flights are tasks of ``batch_size``
+    samples, one mode and one integration each (:func:`fly_task`); ``workers`` local worker
+    processes or the Dask cluster at ``scheduler``, in this process by default. The samples
+    are drawn here, each with its own fixed place in the draw, so the result (``runtime_s``
+    aside) is the same whatever the batch size, the workers or the cluster.
     """
     if isinstance(design, bool) or design not in DESIGNS:
         raise ValueError(f"design must be 2 or 3, got {design!r}")
@@ -326,6 +339,8 @@ def basin_study(design: int, samples: Optional[int], seed: int = 0, duration_s: 
         raise ValueError(f"settle_window_s must be in (0, duration_s], got {settle_window_s!r}")
     if not (math.isfinite(tol_m) and tol_m > 0):
         raise ValueError(f"tol_m must be > 0, got {tol_m!r}")
+    if isinstance(batch_size, bool) or not isinstance(batch_size, (int, np.integer)) or batch_size < 1:
+        raise ValueError(f"batch_size must be a positive integer, got {batch_size!r}")
     gains = spec["gains"]() if gains is None else gains
     if not isinstance(gains, spec["gains"]):
         raise ValueError(f"design {design} needs {spec['gains'].__name__} gains, got {type(gains).__name__}")
@@ -335,13 +350,22 @@ def basin_study(design: int, samples: Optional[int], seed: int = 0, duration_s: 
     ok0 = np.asarray(ok0, dtype=bool)
     cls = coefficient_class(Cx, Cy, ok0)
     hows = INTEGRATIONS if integration == "both" else (integration,)
-    per = {}
-    from mavquad.progress import bar  # stderr, a terminal only
-
-    for how in bar(hows, total=len(hows), desc=f"basin ({samples} sets)", unit="integration"):
-        scenario = Scenario(waypoints=(Waypoint(waypoint),), duration_s=duration_s, params=params, dt_s=dt_s,
-                            integration=how)
-        per[how] = _study_one(design, gains, Cx, Cy, gamma, scenario, waypoint, settle_window_s, tol_m, ok0, cls)
+    scenarios = {how: Scenario(waypoints=(Waypoint(waypoint),), duration_s=duration_s, params=params, dt_s=dt_s,
+                               integration=how) for how in hows}
+    keys, tasks = [], []
+    for how in hows:
+        for m in MODES:
+            for lo in range(0, samples, int(batch_size)):
+                sl = slice(lo, min(samples, lo + int(batch_size)))
+                keys.append((how, m))
+                tasks.append((design, gains, Cx[sl], Cy[sl], scenarios[how], waypoint, settle_window_s, tol_m,
+                              m == "adaptive", None if gamma is None else gamma[sl]))
+    t0 = time.perf_counter()
+    done = run_tasks(fly_task, tasks, scheduler=scheduler, workers=workers,
+                     progress=f"basin ({samples} sets, {len(tasks)} tasks)")
+    wall_s = time.perf_counter() - t0
+    per = {how: _study_one({m: _join([r for k, r in zip(keys, done) if k == (how, m)]) for m in MODES}, ok0, cls)
+           for how in hows}
     out = per[hows[0]]
     out["integration"] = hows[0]
     if integration == "both":
@@ -392,6 +416,8 @@ def basin_study(design: int, samples: Optional[int], seed: int = 0, duration_s: 
     })
     if "sampled" in out:
         out["runtime_s"]["sampled"] = out["sampled"]["runtime_s"]["total"]
+    out["runtime_s"]["wall"] = wall_s
+    out["runtime_s"]["tasks"] = len(tasks)
     return out
 
 
@@ -400,12 +426,32 @@ def _jsonable(d: dict) -> dict:
             for k, v in d.items()}
 
 
-def _study_one(design, gains, Cx, Cy, gamma, scenario, waypoint, settle_window_s, tol_m, ok0, cls) -> dict:
-    """Both modes of one integration: the counts, the splits and the per-sample data."""
-    t0 = time.perf_counter()
-    runs = {m: _fly_mode(design, gains, Cx, Cy, scenario, waypoint, settle_window_s, tol_m, m == "adaptive", gamma)
-            for m in MODES}
-    runtime = time.perf_counter() - t0
+def fly_task(task: tuple) -> dict:
+    """One task of the study (a worker runs it): one mode of one integration for a batch of
+    samples, ``task = (design, gains, Cx, Cy, scenario, waypoint, settle_window_s, tol_m, adaptive,
+    gamma)``. Returns the per-sample summaries only (numpy arrays, about 60 bytes a sample in
+    the fixed mode, 140 in the adaptive one), never the flight records."""
+    design, gains, Cx, Cy, scenario, waypoint, window_s, tol_m, adaptive, gamma = task
+    r = _fly_mode(design, gains, Cx, Cy, scenario, waypoint, window_s, tol_m, adaptive, gamma)
+    r["outcome"] = r["outcome"].astype(np.int8)
+    if not adaptive:  # the final coefficients of a frozen adaptation are the initial ones
+        for k in ("Cx_final", "Cy_final", "final_hurwitz", "final_margin_1_s"):
+            del r[k]
+    return r
+
+
+def _join(parts: list) -> dict:
+    """The tasks of one mode, in sample order, as one :func:`fly_task` result; ``runtime_s`` the
+    sum of theirs (flight seconds, not wall time)."""
+    out = {k: np.concatenate([p[k] for p in parts]) for k in parts[0] if k != "runtime_s"}
+    out["runtime_s"] = float(sum(p["runtime_s"] for p in parts))
+    return out
+
+
+def _study_one(runs: dict, ok0: np.ndarray, cls: np.ndarray) -> dict:
+    """Both modes of one integration (``runs[mode]``, :func:`_join`): the counts, the splits and
+    the per-sample data."""
+    runtime = sum(runs[m]["runtime_s"] for m in MODES)
 
     counts = {m: _counts(runs[m]["outcome"]) for m in MODES}
     by_initial = {m: {"hurwitz": _counts(runs[m]["outcome"], ok0), "not_hurwitz": _counts(runs[m]["outcome"], ~ok0)}
@@ -512,8 +558,9 @@ def summary_text(result: dict) -> str:
         for m in MODES:
             f, c = r["fractions"][m], r["counts"][m]
             lines.append(f"  [{how}] {m:<10}" + "".join(f"{c[o]:>5} {f[o] * 100:5.1f} %" for o in OUTCOMES))
-    lines.append(f"  runtime {result['runtime_s']['total']:.1f} s"
-                 + (f" (+ sampled {result['runtime_s']['sampled']:.1f} s)" if "sampled" in result else ""))
+    rt = result["runtime_s"]
+    lines.append(f"  runtime {rt['wall']:.1f} s wall, {rt['tasks']} tasks; flights {rt['total']:.1f} s"
+                 + (f" (+ sampled {rt['sampled']:.1f} s)" if "sampled" in result else "") + " summed over the tasks")
     return "\n".join(lines)
 
 

@@ -307,11 +307,13 @@ def _job(args) -> tuple:
 # ---------------------------------------------------------------------------------------------
 
 def reproduce_design1(out_dir: Optional[Path] = None, via: str = "direct", jobs: Optional[int] = None,
-                      missions_dir: Path = MISSIONS_DIR, scenarios: Optional[tuple] = None) -> dict:
+                      missions_dir: Path = MISSIONS_DIR, scenarios: Optional[tuple] = None,
+                      scheduler: Optional[str] = None) -> dict:
     """Run every D1 scenario; ``{"scenarios": {id: {label: metrics}}, "checks": ..., ...}``.
 
     ``out_dir``: where the figures go (``out_dir/figures/``); None writes nothing.
-    ``jobs``: worker processes (default: the CPU count, at most 4; 1 runs in-process).
+    ``jobs``: local worker processes (default: the CPU count, at most 4; 1 runs in-process);
+    ``scheduler``: a Dask cluster instead (:func:`run_jobs`).
     """
     if via not in VIAS:
         raise ValueError(f"via {via!r} is not available; choose from {', '.join(VIAS)}")
@@ -340,7 +342,7 @@ def reproduce_design1(out_dir: Optional[Path] = None, via: str = "direct", jobs:
             r = mavlink_runs[k]
             for itf in _interfaces(r, missions_dir):
                 args.insert(0, (r, f"mavlink:{itf}", Path(missions_dir), None, []))
-    results = run_jobs(_job, args, jobs)
+    results = run_jobs(_job, args, jobs, scheduler)
     # Each run: the continuous metrics at the top level (the verdict), the sampled ones beside.
     scen = {sid: {r.label: dict(results[(r.key, "direct:continuous")], sampled=results[(r.key, "direct:sampled")])
                   for r in rs} for sid, (_, rs) in chosen.items()}
@@ -519,16 +521,23 @@ def _mavlink_columns(runs: dict) -> list:
     return lines + [""]
 
 
-def run_jobs(job, args: list, jobs: Optional[int] = None) -> dict:
-    """``dict(map(job, args))``, over ``jobs`` worker processes (default: up to 4, one per core);
-    ``job`` returns ``(key, value)`` and must be a module-level function (it is pickled)."""
-    n_jobs = jobs if jobs is not None else min(4, os.cpu_count() or 1)
-    from mavquad.progress import bar  # stderr, a terminal only: stdout stays the table or JSON
+def run_jobs(job, args: list, jobs: Optional[int] = None, scheduler: Optional[str] = None) -> dict:
+    """``dict(map(job, args))`` through :func:`studies.cluster.run_tasks`: ``jobs`` local worker
+    processes (default: up to 4, one per core, when Dask is installed; 1 runs in-process), or the
+    Dask cluster at ``scheduler``. ``job`` returns ``(key, value)`` and must be a module-level
+    function (it is pickled). With ``scheduler``, the figures a job writes land on its worker's
+    file system: give an ``out_dir`` the workers share (docs/scaling.md)."""
+    from studies.cluster import INSTALL_HINT, dask_available, run_tasks
 
-    if n_jobs <= 1:
-        return dict(bar(map(job, args), total=len(args), desc="runs", unit="run"))
-    with ProcessPoolExecutor(max_workers=n_jobs) as pool:
-        return dict(bar(pool.map(job, args), total=len(args), desc="runs", unit="run"))
+    if scheduler is None and jobs is None:
+        jobs = min(4, os.cpu_count() or 1)
+        if jobs > 1 and not dask_available():
+            # The default, not a request: the plain install runs it in this process.
+            print(f"note: dask[distributed] is not installed, running in this process ({INSTALL_HINT} for "
+                  f"{jobs} workers)", file=sys.stderr)
+            jobs = 1
+    return dict(run_tasks(job, args, scheduler=scheduler, workers=None if scheduler is not None else jobs,
+                          progress="runs"))
 
 
 def _json_safe(v):

@@ -435,13 +435,15 @@ def adaptive_checks(scen: dict) -> dict:
 
 def reproduce_adaptive(design: str, out_dir: Optional[Path] = None, via: str = "direct",
                        jobs: Optional[int] = None, missions_dir: Path = MISSIONS_DIR,
-                       scenarios: Optional[tuple] = None, mavlink_duration_s: Optional[dict] = None) -> dict:
+                       scenarios: Optional[tuple] = None, mavlink_duration_s: Optional[dict] = None,
+                       scheduler: Optional[str] = None) -> dict:
     """Fly the D2 (``design="design2"``) or D3 scenarios; ``{"scenarios": {sid: summary}, ...}``.
 
     Each summary is the direct run's (:func:`summarise`, its ``check`` and its design1
     ``metrics``); with ``via="mavlink"`` it also has ``"mavlink"``: the same for the run through
     the bridge (and ``check`` evaluated on it). ``out_dir``: figures go to ``out_dir/figures/``
-    (None: none). ``jobs``: worker processes (default the CPU count, at most 4; 1: in-process).
+    (None: none). ``jobs``: local worker processes (default the CPU count, at most 4; 1:
+    in-process); ``scheduler``: a Dask cluster instead (:func:`studies.reproduce.run_jobs`).
     ``mavlink_duration_s``: {sid: seconds} to shorten MAVLink runs (tests).
     """
     if design not in DESIGNS:
@@ -464,7 +466,7 @@ def reproduce_adaptive(design: str, out_dir: Optional[Path] = None, via: str = "
         args += [(s, "mavlink", Path(missions_dir), None, md.get(s.sid)) for s in chosen]
     # MAVLink (about 0.5 s of wall time per flight second) first, longest first
     args.sort(key=lambda a: (a[1] != "mavlink", -(a[4] or dur[a[0].sid])))
-    results = run_jobs(_job, args, jobs)
+    results = run_jobs(_job, args, jobs, scheduler)
     # The continuous run is the row (its flags at the top level: the verdict); the sampled one beside.
     scen = {s.sid: results[(s.sid, "direct:continuous")] for s in chosen}
     sampled = {s.sid: results[(s.sid, "direct:sampled")] for s in chosen}
