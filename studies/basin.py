@@ -2,8 +2,9 @@
 
 The thesis claims that with the adaptation "a random set of coefficients" needs no manual
 tuning. This study measures it: draw N initial coefficient sets (Cx, Cy) from the documented
-distribution below, fly every set twice with :func:`studies.direct.fly_batch` (one batch of N
-vehicles per mode), and classify each flight.
+distribution below, fly every set twice with :func:`studies.direct.fly_batch` (batches of
+:data:`BATCH_SIZE` vehicles per mode, each a task of :mod:`studies.cluster`), and classify
+each flight.
 
 **Modes.** ``adaptive``: the design's adaptation on (Design II (50)–(58), Design III
 (86)–(94)). ``fixed``: ``adaptation_freeze_s = 0`` (A8), i.e. the fixed PD (A4) of the
@@ -429,8 +430,8 @@ def _jsonable(d: dict) -> dict:
 def fly_task(task: tuple) -> dict:
     """One task of the study (a worker runs it): one mode of one integration for a batch of
     samples, ``task = (design, gains, Cx, Cy, scenario, waypoint, settle_window_s, tol_m, adaptive,
-    gamma)``. Returns the per-sample summaries only (numpy arrays, about 60 bytes a sample in
-    the fixed mode, 140 in the adaptive one), never the flight records."""
+    gamma)``. Returns the per-sample summaries only (numpy arrays: 25 bytes a sample in the fixed
+    mode, 98 in the adaptive one, plus the pickle's fixed overhead), never the flight records."""
     design, gains, Cx, Cy, scenario, waypoint, window_s, tol_m, adaptive, gamma = task
     r = _fly_mode(design, gains, Cx, Cy, scenario, waypoint, window_s, tol_m, adaptive, gamma)
     r["outcome"] = r["outcome"].astype(np.int8)
