@@ -363,7 +363,7 @@ def basin_study(design: int, samples: Optional[int], seed: int = 0, duration_s: 
                               m == "adaptive", None if gamma is None else gamma[sl]))
     t0 = time.perf_counter()
     done = run_tasks(fly_task, tasks, scheduler=scheduler, workers=workers,
-                     progress=f"basin ({samples} sets, {len(tasks)} tasks)")
+                     progress=f"basin ({samples} sets)")
     wall_s = time.perf_counter() - t0
     per = {how: _study_one({m: _join([r for k, r in zip(keys, done) if k == (how, m)]) for m in MODES}, ok0, cls)
            for how in hows}

@@ -64,33 +64,37 @@ def run_tasks(fn: Callable, tasks: Iterable, *, scheduler: Optional[str] = None,
         raise ValueError("give either workers (a local cluster) or scheduler (an existing cluster), not both")
     if isinstance(retries, bool) or not isinstance(retries, int) or retries < 0:
         raise ValueError(f"retries must be an integer >= 0, got {retries!r}")
-    tick = _ticker(progress, len(tasks))
     if not tasks:
         return []
-    if scheduler is None and (workers is None or workers == 1):
-        out = []
-        for t in tasks:
-            out.append(fn(t))
-            tick()
-        return out
-    client, cluster = _connect(scheduler, workers, retries)
+    tick, close = _ticker(progress, len(tasks))
     try:
-        return _run_on(client, fn, tasks, retries, tick)
+        if scheduler is None and (workers is None or workers == 1):
+            out = []
+            for t in tasks:
+                out.append(fn(t))
+                tick()
+            return out
+        client, cluster = _connect(scheduler, workers, retries)
+        try:
+            return _run_on(client, fn, tasks, retries, tick)
+        finally:
+            client.close()
+            if cluster is not None:
+                cluster.close()
     finally:
-        client.close()
-        if cluster is not None:
-            cluster.close()
+        close()
 
 
-def _ticker(progress: Progress, total: int) -> Callable[[], None]:
-    """A function to call once per finished task, driving ``progress``."""
+def _ticker(progress: Progress, total: int) -> tuple:
+    """``(tick, close)``: call ``tick`` once per finished task, ``close`` at the end."""
     if progress is None:
-        return lambda: None
+        return (lambda: None), (lambda: None)
     if isinstance(progress, str):
         from mavquad.progress import bar
 
         it = bar(range(total), total=total, desc=progress, unit="task")
-        return lambda: next(it, None)
+        # Running the iterator to its end closes the bar (it leaves no line behind).
+        return (lambda: next(it, None)), (lambda: [None for _ in it])
     if not callable(progress):
         raise ValueError(f"progress must be None, a label or a callable(done, total), got {progress!r}")
     done = [0]
@@ -99,7 +103,7 @@ def _ticker(progress: Progress, total: int) -> Callable[[], None]:
         done[0] += 1
         progress(done[0], total)
 
-    return tick
+    return tick, (lambda: None)
 
 
 def _connect(scheduler: Optional[str], workers: Optional[int], retries: int):

@@ -119,7 +119,7 @@ def test_study_progress_bar_on_a_terminal_never_on_stdout():
     code, out, shown = _mavquad_stderr_on_a_terminal(*BASIN)
     assert code == 0, shown
     json.loads(out)  # stdout is the result alone: one JSON object
-    assert "basin (4 sets)" in shown and "integration" in shown, shown
+    assert "basin (4 sets)" in shown and "task" in shown, shown  # tqdm: "basin (4 sets): ... 0/4 [... task/s]"
 
 
 def test_no_progress_bar_when_stderr_is_not_a_terminal():
