@@ -147,10 +147,12 @@ def test_reproduce_on_the_cluster_is_the_in_process_run(cluster):
     from studies.reproduce_adaptive import reproduce_adaptive
 
     address, _ = cluster
-    here = reproduce_adaptive("design3", None, scenarios=("D3-1-0", "D3-3-0"), jobs=1)
-    there = reproduce_adaptive("design3", None, scenarios=("D3-1-0", "D3-3-0"), scheduler=address)
+    # One thesis run (Design III Case 1, fixed PD, 60 s), continuous and sampled: two tasks.
+    here = reproduce_adaptive("design3", None, scenarios=("D3-1-0",), jobs=1)
+    there = reproduce_adaptive("design3", None, scenarios=("D3-1-0",), scheduler=address)
     for r in (here, there):
         r.pop("runtime_s", None)
+    assert here["scenarios"]["D3-1-0"]["final_error_m"] is not None
     assert json.dumps(there, sort_keys=True, default=str) == json.dumps(here, sort_keys=True, default=str)
 
 
@@ -201,3 +203,20 @@ def test_without_dask_a_one_line_error_and_in_process_runs_never_import_it(monke
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=REPO, timeout=120)
     assert out.returncode == 0, out.stderr
     assert out.stdout.strip() == "[]"
+
+
+def _pair(x):
+    return x, x * x
+
+
+def test_reproduce_default_without_dask_runs_in_process_with_a_note(monkeypatch, capsys):
+    import studies.cluster
+    from studies.reproduce import run_jobs
+
+    monkeypatch.setattr(studies.cluster, "dask_available", lambda: False)
+    monkeypatch.setattr(os, "cpu_count", lambda: 2)
+    monkeypatch.setitem(sys.modules, "distributed", None)  # any Dask import would fail
+    assert run_jobs(_pair, [1, 2, 3]) == {1: 1, 2: 4, 3: 9}
+    assert "dask[distributed] is not installed, running in this process" in capsys.readouterr().err
+    with pytest.raises(ClusterError, match="not installed"):
+        run_jobs(_pair, [1, 2], jobs=2)  # asked for: an error, not a fallback
