@@ -159,5 +159,5 @@ def _run_on(client, fn: Callable, tasks: list, retries: int, tick: Callable[[], 
             tick()
     except KilledWorker as exc:
         raise ClusterError(f"workers kept dying under a task, giving up (more than "
-                           f"distributed.scheduler.allowed-failures): {exc}") from None
+                           f"distributed.scheduler.allowed-failures): {' '.join(str(exc).split())}") from None
     return out
