@@ -137,6 +137,7 @@ def build_parser() -> argparse.ArgumentParser:
     plot.set_defaults(func=cmd_plot)
     _add_reproduce_parser(sub)
     _add_study_parser(sub)
+    _add_tune_parser(sub)
     _global_options_everywhere(parser)
     return parser
 
@@ -766,6 +767,106 @@ def cmd_study(args: argparse.Namespace) -> int:
         print(summary_text(result))
         if args.out is not None:
             print(f"  wrote {args.out}/ (basin.json, basin.png)")
+    return 0
+
+
+def _add_tune_parser(sub) -> None:
+    tune = sub.add_parser(
+        "tune", help="tune a controller's position gains by Bayesian optimisation (Optuna; the [tune] extra)",
+        description="Search the mission's controller's principal position gains (x/y and z, log scale; "
+                    "studies/tune.py SEARCH_SPACES) with Optuna's seeded multivariate TPE: each trial flies the "
+                    "mission with the candidate gains on the scenarios (default D1-0 and D1-II) and minimises the "
+                    "sum of the per-axis max deviations in the wind scenario under the constraints of "
+                    "docs/design1.md (every run completes, no-wind final error < 2 cm, tilt <= 35 deg, a chattering "
+                    "bound; directly peak |F_i| <= 20 N). Writes DIR/best.toml (the mission with the best "
+                    "feasible gains), report.md, report.json, history.png and importance.png.")
+    tune.add_argument("mission", type=Path, help="mission file (TOML) whose controller (pid, smc, hosmc) is tuned, "
+                                                 "e.g. missions/thesis/hosmc_wind_case2.toml")
+    tune.add_argument("--trials", type=int, required=True, metavar="N",
+                      help="trials the study holds when done; with --storage a resumed study runs only the "
+                           "missing ones")
+    tune.add_argument("--out", type=Path, required=True, metavar="DIR", help="write best.toml and the report here")
+    tune.add_argument("--via", choices=("direct", "sitl"), default="direct",
+                      help="direct (default): in-process on the thesis physics (ideal actuators, as the mission "
+                           "says); sitl: every candidate through MAVLink on the built-in SITL in lockstep, as "
+                           "`mavquad fly` (the mission's interface, takeoff first)")
+    tune.add_argument("--scenario", action="append", default=None, metavar="WIND:SECONDS",
+                      help="a scenario each candidate flies: the mission with WIND (none, case1, case2) for "
+                           "SECONDS; repeat it. Default none:15 and case2:60 (D1-0, D1-II); --via sitl: none:15 "
+                           "and case2:20")
+    tune.add_argument("--settle-time", type=_finite, default=10.0, metavar="S",
+                      help="max deviation and chattering over t >= S [s] (default 10, as the thesis spec)")
+    tune.add_argument("--storage", default=None, metavar="URL",
+                      help="keep the study in this database and resume it: sqlite:///PATH (default: in memory)")
+    tune.add_argument("--study-name", default=None, metavar="NAME", help="default <mission name>-<via>")
+    tune.add_argument("--seed", type=int, default=0, help="the sampler's seed (default 0)")
+    tune.add_argument("--jobs", type=int, default=1, metavar="N",
+                      help="candidates flown in parallel worker processes (default 1: in this process)")
+    tune.add_argument("--batch", type=int, default=None, metavar="K",
+                      help="trials asked before their results are told (default: --jobs). The trials are a "
+                           "function of --seed, --batch and the scenarios, not of --jobs")
+    tune.add_argument("--json", action="store_true", help="print the report (report.json) as one JSON object")
+    tune.set_defaults(func=cmd_tune)
+
+
+def cmd_tune(args: argparse.Namespace) -> int:
+    from studies import tune
+
+    if args.trials < 1:
+        raise ValueError(f"--trials must be >= 1, got {args.trials}")
+    if args.jobs < 1:
+        raise ValueError(f"--jobs must be >= 1, got {args.jobs}")
+    batch = args.jobs if args.batch is None else args.batch
+    if batch < 1:
+        raise ValueError(f"--batch must be >= 1, got {batch}")
+    tune._require_optuna()
+    from mavquad.mission import load_mission
+    from mavquad.progress import bar
+
+    mission = load_mission(args.mission)  # a malformed mission: its one-line MissionError first
+    if mission.controller.name not in tune.SEARCH_SPACES:
+        raise ValueError(f"{args.mission}: controller {mission.controller.name!r} has no search space; "
+                         f"tune takes {', '.join(tune.SEARCH_SPACES)}")
+    scenarios = [tune.parse_scenario(s) for s in args.scenario] if args.scenario else None
+    tune.check_storage(args.storage)
+
+    def on_trial(trial, res):
+        obj = res["objective_m"]
+        log.info("trial %d: %s objective %s cm %s", trial.number, "feasible" if res["feasible"] else "infeasible",
+                 "–" if obj is None else f"{100 * obj:.3f}", {k: round(v, 3) for k, v in trial.params.items()})
+
+    def progress(it, total):
+        return bar(it, total=total, desc=f"tune {mission.name}", unit="trial")
+
+    pool = None
+    map_fn = map
+    if args.jobs > 1:
+        from concurrent.futures import ProcessPoolExecutor
+
+        pool = ProcessPoolExecutor(max_workers=args.jobs)
+        map_fn = pool.map
+    try:
+        study = tune.run_study(args.mission, args.trials, via=args.via, scenarios=scenarios, storage=args.storage,
+                               study_name=args.study_name, seed=args.seed, batch=batch, map_fn=map_fn,
+                               settle_time_s=args.settle_time, progress=progress, on_trial=on_trial)
+    finally:
+        if pool is not None:
+            pool.shutdown(cancel_futures=True)
+    s = tune.write_report(study, args.mission, args.out)
+    if args.json:
+        print(json.dumps(s))
+        return 0
+    b = s["best"]
+    print(f"{s['study_name']}: {s['trials']} trials, {s['feasible']} feasible")
+    if b is None:
+        print("  no feasible trial: best.toml not written")
+    else:
+        print(f"  best: trial {b['number']}, objective {100 * b['objective_m']:.3f} cm "
+              "(sum of the per-axis max deviations in the wind scenario)")
+        for k, v in b["gains"].items():
+            print(f"    {k} = [{', '.join(f'{x:.4g}' for x in v)}]")
+    print(f"  {s['importance_note']}")
+    print(f"  wrote {args.out}/ ({', '.join(Path(p).name for p in s['written'])})")
     return 0
 
 

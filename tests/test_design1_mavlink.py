@@ -160,8 +160,8 @@ SITL_TUNED = ("hosmc", "smc", "pid")
 
 def test_sitl_tuned_missions_are_d1_missions_with_other_gains():
     # The same scenario as the D1 missions (attitude interface, takeoff to 2.5 m, the same waypoint
-    # and wind), only the principal position gains from `python -m studies.reproduce tune --via sitl`.
-    from studies.reproduce import _TUNING_BASES
+    # and wind), only the principal position gains tuned through the SITL (docs/design1.md).
+    _TUNING_BASES = {"pid": "pid_tuned", "smc": "smc", "hosmc": "hosmc"}
 
     tuned = {"hosmc": {"lambda_pos": (0.5, 0.5, 0.7071), "k_sgnS_pos": (4.0, 4.0, 11.31)},
              "smc": {"lambda_pos": (1.414, 1.414, 22.63), "k_pos": (4.0, 4.0, 8.0)},
@@ -210,17 +210,3 @@ def test_sitl_tuned_case2_ranking():
     assert all(h[i] < min(c[i], p[i]) / 5 for i in (0, 1))
     assert c[2] < h[2] < p[2]
     assert [a < b < d for a, b, d in zip(h, c, p)] == [False, True, False]
-
-
-def test_tuning_score_sitl_constraints():
-    from studies.reproduce import TUNING_LIMITS_SITL, tuning_score_sitl
-
-    w = {"status": "completed", "final_error_m": 0.01, "max_tilt_deg": 30.0}
-    c = {"status": "completed", "max_tilt_deg": 30.0, "chattering_n_per_s": 20.0,
-         "max_deviation_axis_m": [0.03, 0.04, 0.01]}
-    assert tuning_score_sitl({"waypoint": w, "wind_case2": c}) == (True, 0.04)
-    assert tuning_score_sitl({"waypoint": w, "wind_case2": c}, axes=(2,)) == (True, 0.01)
-    for bad_w, bad_c in (({"final_error_m": 0.021}, {}), ({"max_tilt_deg": 35.2}, {}),
-                         ({}, {"chattering_n_per_s": TUNING_LIMITS_SITL["chattering_n_per_s"] + 1})):
-        assert not tuning_score_sitl({"waypoint": {**w, **bad_w}, "wind_case2": {**c, **bad_c}})[0]
-    assert tuning_score_sitl({"waypoint": {"status": "aborted", "reason": "tilt"}, "wind_case2": c}) == (False, math.inf)

@@ -1,0 +1,285 @@
+"""``mavquad tune`` (studies/tune.py): the Optuna study of a controller's position gains.
+
+Short seeded studies through the command line (scenarios of a few seconds, the metrics window
+from 1 s) so that each runs in seconds: reproducible from its seed, resumable from SQLite, the
+diverging candidate infeasible, best.toml a mission that flies what the trial flew, bad input a
+one-line error. The procedure itself (objective, constraints) is docs/design1.md's.
+"""
+
+from __future__ import annotations
+
+import io
+import json
+import math
+import sys
+
+import pytest
+
+optuna = pytest.importorskip("optuna")
+
+from mavquad.cli import main  # noqa: E402
+from mavquad.mission import load_mission, parse_mission  # noqa: E402
+from studies import tune  # noqa: E402
+
+SMC = "missions/thesis/smc_wind_case2.toml"
+HOSMC = "missions/thesis/hosmc_wind_case2.toml"
+SHORT = ["--scenario", "none:4", "--scenario", "case2:3", "--settle-time", "1"]
+#: Long enough for the step to settle (D1-0's 2 cm) before the metrics window: a feasible trial.
+SETTLED = ["--scenario", "none:8", "--scenario", "case2:10", "--settle-time", "8"]
+#: The grid search's SMC gains (the D1 missions before mavquad tune): feasible on SETTLED.
+SMC_GRID = {"lambda_pos_xy": 22.63, "k_pos_xy": 4.0, "lambda_pos_z": 22.63, "k_pos_z": 11.31}
+
+
+def _tune(capsys, *args) -> tuple:
+    code = main(["tune", *map(str, args), "--json"])
+    out, err = capsys.readouterr()
+    return code, (json.loads(out) if code == 0 else None), err
+
+
+def _params(report: dict) -> list:
+    return [t["params"] for t in sorted(report["top"], key=lambda t: t["number"])]
+
+
+def _stored_params(url: str, name: str) -> list:
+    study = optuna.load_study(study_name=name, storage=url)
+    return [t.params for t in sorted(study.trials, key=lambda t: t.number)]
+
+
+# ------------------------------------------------------------------ the search space
+
+def test_pid_gains_from_natural_frequency_and_damping():
+    g = tune.gains_from_params("pid", {"w_xy": 2.0, "zeta_xy": 2.0, "w_z": 5.657, "zeta_z": 2.828})
+    # kp = w^2, kd = 2 zeta w, ki = w^3 / 8 (spec §10.3's ratio), rounded to 4 digits
+    assert g == {"kp_pos": (4.0, 4.0, 32.0), "kd_pos": (8.0, 8.0, 32.0), "ki_pos": (1.0, 1.0, 22.63)}
+
+
+def test_search_spaces_cover_the_grid_search_and_are_log_scale():
+    for name, space in tune.SEARCH_SPACES.items():
+        assert [p.name.rsplit("_", 1)[1] for p in space] == ["xy", "xy", "z", "z"]
+        for p in space:
+            assert 0 < p.low < p.high
+    hosmc = {p.name: (p.low, p.high) for p in tune.SEARCH_SPACES["hosmc"]}
+    assert hosmc["lambda_pos_xy"] == pytest.approx((0.25 / math.sqrt(2), 2.0 * math.sqrt(2)))
+    assert hosmc["k_sgnS_pos_z"] == pytest.approx((0.25 / math.sqrt(2), 32.0 * math.sqrt(2)))
+
+
+def test_unknown_controller_has_no_search_space():
+    with pytest.raises(ValueError, match="no search space"):
+        tune.gains_from_params("adaptive_pd", {})
+
+
+# ------------------------------------------------------------------ objective and constraints
+
+def _run(wind, status="completed", dev=(0.01, 0.02, 0.005), final=0.001, tilt=20.0, peak=15.0, chat=0.5):
+    return {"scenario": f"{wind}:1", "wind": wind, "status": status, "reason": "", "max_deviation_axis_m": list(dev),
+            "final_error_m": final, "max_tilt_deg": tilt, "peak_motor_force_N": peak, "chattering_n_per_s": chat}
+
+
+def test_score_objective_is_the_sum_of_the_wind_runs_per_axis_max_deviations():
+    obj, c = tune.score([_run("none", dev=(0.5, 0.5, 0.5)), _run("case2")], "direct")
+    assert obj == pytest.approx(0.035)
+    assert all(v <= 0 for v in c.values()) and set(c) == {"completed", "final_error_m", "max_tilt_deg",
+                                                          "chattering_n_per_s", "peak_motor_force_N"}
+    assert c["final_error_m"] == pytest.approx(0.001 / 0.02 - 1)
+
+
+@pytest.mark.parametrize("bad, key", [
+    ({"final": 0.021}, "final_error_m"), ({"tilt": 35.5}, "max_tilt_deg"), ({"peak": 20.5}, "peak_motor_force_N")])
+def test_score_each_limit_binds(bad, key):
+    _, c = tune.score([_run("none", **bad), _run("case2")], "direct")
+    assert c[key] > 0 and all(v <= 0 for k, v in c.items() if k != key)
+
+
+def test_score_chattering_bound_per_via():
+    _, direct = tune.score([_run("none"), _run("case2", chat=20.0)], "direct")
+    _, sitl = tune.score([_run("none"), _run("case2", chat=20.0)], "sitl")
+    assert direct["chattering_n_per_s"] > 0 and sitl["chattering_n_per_s"] < 0
+    assert "peak_motor_force_N" not in sitl  # SERVO_OUTPUT_RAW cannot exceed F_max
+
+
+def test_score_a_run_that_did_not_complete_is_infeasible_with_no_objective():
+    obj, c = tune.score([_run("none", status="aborted"), _run("case2")], "sitl")
+    assert obj is None and c["completed"] == 1.0 and c["final_error_m"] == 1.0
+
+
+def test_a_diverging_candidate_is_infeasible():
+    # A corner of the HOSMC's search space (lambda and K2 at their upper bounds) tips over in
+    # half a second: both runs diverge, the candidate has no objective and is infeasible.
+    space = tune.SEARCH_SPACES["hosmc"]
+    corner = {p.name: p.high for p in space}
+    r = tune.evaluate("hosmc", tune.gains_from_params("hosmc", corner), HOSMC, ("none:3", "case2:3"),
+                      settle_time_s=1.0)
+    assert [x["status"] for x in r["runs"]] == ["diverged", "diverged"]
+    assert r["objective_m"] is None and not r["feasible"] and r["constraints"]["completed"] == 2.0
+
+
+# ------------------------------------------------------------------ the study through the CLI
+
+def test_same_seed_same_study_other_seed_other_study(capsys, tmp_path):
+    _, a, _ = _tune(capsys, SMC, "--trials", 4, "--seed", 3, *SHORT, "--out", tmp_path / "a")
+    _, b, _ = _tune(capsys, SMC, "--trials", 4, "--seed", 3, *SHORT, "--out", tmp_path / "b")
+    _, c, _ = _tune(capsys, SMC, "--trials", 4, "--seed", 4, *SHORT, "--out", tmp_path / "c")
+    ta, tb = (json.loads((tmp_path / d / "report.json").read_text()) for d in "ab")
+    assert a["trials"] == b["trials"] == c["trials"] == 4
+    assert ta == tb  # every trial, its gains, runs and constraints; the best trial
+    assert (tmp_path / "a" / "history.png").stat().st_size > 0
+    pa, pc = ([t["params"] for t in r["all"]] for r in (a, c))
+    assert len(pa) == 4 and all(x != y for x, y in zip(pa, pc))
+
+
+def test_resume_from_sqlite_continues_the_trial_count(capsys, tmp_path):
+    url = f"sqlite:///{tmp_path / 'study.db'}"
+    code, r3, _ = _tune(capsys, SMC, "--trials", 3, "--storage", url, *SHORT, "--out", tmp_path / "o")
+    assert code == 0 and r3["trials"] == 3
+    first = _stored_params(url, "smc_wind_case2-direct")
+    code, r5, _ = _tune(capsys, SMC, "--trials", 5, "--storage", url, *SHORT, "--out", tmp_path / "o")
+    assert code == 0 and r5["trials"] == 5
+    after = _stored_params(url, "smc_wind_case2-direct")
+    assert after[:3] == first and len(after) == 5
+    assert after[3] not in first and after[4] not in first  # continued, not the first draws again
+    code, again, _ = _tune(capsys, SMC, "--trials", 5, "--storage", url, *SHORT, "--out", tmp_path / "o")
+    assert code == 0 and again["trials"] == 5 and _stored_params(url, "smc_wind_case2-direct") == after
+
+
+def test_study_marks_an_infeasible_trial_by_its_constraint_and_best_ignores_it(capsys, tmp_path):
+    url = f"sqlite:///{tmp_path / 'study.db'}"
+    study = optuna.create_study(study_name="smc_wind_case2-direct", storage=url)
+    stiff = {p.name: p.high for p in tune.SEARCH_SPACES["smc"]}  # its step's force spike is far beyond 20 N
+    study.enqueue_trial(SMC_GRID)
+    study.enqueue_trial(stiff)
+    code, rep, _ = _tune(capsys, SMC, "--trials", 2, "--storage", url, *SETTLED, "--out", tmp_path / "o")
+    assert code == 0
+    trials = sorted(optuna.load_study(study_name="smc_wind_case2-direct", storage=url).trials, key=lambda t: t.number)
+    assert trials[0].params == pytest.approx(SMC_GRID)
+    assert trials[0].user_attrs["feasible"] is True
+    assert rep["best"]["number"] == 0 and rep["feasible"] == 1
+    # the stiff corner: infeasible by a named Optuna constraint (a positive violation), its measured
+    # objective told as it is
+    bad = trials[1]
+    assert bad.user_attrs["feasible"] is False and bad.value < tune.INFEASIBLE_OBJECTIVE_M
+    violations = {k: v for k, v in bad.system_attrs.items() if k.startswith("constraints:")}
+    assert violations["constraints:peak_motor_force_N"] > 0 and violations["constraints:completed"] == 0
+
+
+def test_best_toml_loads_and_flies_the_trial(capsys, tmp_path):
+    url = f"sqlite:///{tmp_path / 'study.db'}"
+    optuna.create_study(study_name="smc_wind_case2-direct", storage=url).enqueue_trial(SMC_GRID)
+    code, rep, _ = _tune(capsys, SMC, "--trials", 2, "--storage", url, *SETTLED, "--out", tmp_path / "o")
+    assert code == 0 and rep["best"] is not None
+    best = tmp_path / "o" / "best.toml"
+    m, base = load_mission(best), load_mission(SMC)
+    for k, v in rep["best"]["gains"].items():
+        assert tuple(getattr(m.controller.gains, k)) == tuple(v)
+    assert (m.name, m.duration_s, m.waypoints, m.sitl, m.controller.interface) == \
+        (base.name, base.duration_s, base.waypoints, base.sitl, base.controller.interface)
+    # it flies, and it flies what the trial flew: the wind run again from the file
+    code = main(["sim", "--mission", str(best), "--duration", "10", "--wind", "case2", "--settle-time", "8", "--json"])
+    assert code == 0
+    flown = json.loads(capsys.readouterr().out)
+    run = next(r for r in rep["best"]["runs"] if r["wind"] == "case2")
+    assert flown["max_deviation_axis_m"] == pytest.approx(run["max_deviation_axis_m"], rel=1e-9, abs=1e-12)
+
+
+def test_small_study_notes_that_importance_is_not_estimated(capsys, tmp_path):
+    code, rep, _ = _tune(capsys, SMC, "--trials", 2, *SHORT, "--out", tmp_path)
+    assert code == 0 and rep["importance"] is None
+    assert "not estimated" in rep["importance_note"]
+    assert not (tmp_path / "importance.png").exists()
+    assert "not estimated" in (tmp_path / "report.md").read_text()
+
+
+def test_progress_bar_counts_trials_on_a_terminal(capsys, monkeypatch, tmp_path):
+    from mavquad import progress
+
+    class Terminal(io.StringIO):
+        def isatty(self):
+            return True
+
+    term = Terminal()
+    monkeypatch.setattr(sys, "stderr", term)
+    monkeypatch.setattr(progress, "_quiet", False)
+    assert main(["tune", SMC, "--trials", "2", *SHORT, "--out", str(tmp_path)]) == 0
+    assert "tune smc_wind_case2" in term.getvalue() and "/2 " in term.getvalue()
+    assert "tune smc_wind_case2" not in capsys.readouterr().out
+
+
+# ------------------------------------------------------------------ the report pieces
+
+def _study_with(values: list) -> "optuna.Study":
+    space = tune.SEARCH_SPACES["smc"]
+    dist = {p.name: optuna.distributions.FloatDistribution(p.low, p.high, log=True) for p in space}
+    study = optuna.create_study()
+    study.set_user_attr("mavquad_tune", {"mission": "m", "controller": "smc", "via": "direct", "scenarios": [],
+                                         "settle_time_s": 10.0})
+    for i, (k_xy, value) in enumerate(values):
+        params = {"lambda_pos_xy": 2.0 + 0.1 * (i % 3), "k_pos_xy": k_xy, "lambda_pos_z": 4.0 + 0.2 * (i % 2),
+                  "k_pos_z": 3.0 + 0.01 * i}
+        study.add_trial(optuna.trial.create_trial(params=params, distributions=dist, value=value,
+                                                  user_attrs={"feasible": True, "gains": {}, "runs": []}))
+    return study
+
+
+def test_importance_finds_the_parameter_that_matters(tmp_path):
+    # objective driven by k_pos_xy alone: PED-ANOVA must rank it first
+    study = _study_with([(k, 0.01 * k) for k in (1.0, 1.5, 2.2, 3.3, 5.0, 7.5, 11.0, 16.0, 1.2, 2.7, 6.1, 13.0)])
+    imp, note = tune.param_importances(study)
+    assert imp is not None and max(imp, key=imp.get) == "k_pos_xy", (imp, note)
+    assert tune._importance_figure(imp, note, tmp_path / "i.png").stat().st_size > 0
+
+
+def test_mission_text_with_gains_keeps_the_file_and_adds_what_is_missing():
+    text = ('[mission]\nname = "m"\nduration_s = 5.0\n\n[vehicle]\npreset = "thesis"\n\n[controller]\nname = "smc"\n'
+            'interface = "direct"\nrate_hz = 250.0\n\n[controller.gains]\nlambda_pos = [1.0, 1.0, 1.0]  # why\n\n'
+            '[start]\nmode = "hover"\n\n[[waypoints]]\nposition_m = [1.0, 1.0, 1.0]\n')
+    new = tune.mission_text_with_gains(text, {"lambda_pos": (2.5, 2.5, 3.0), "k_pos": (4.0, 4.0, 8.0)}, "# hdr")
+    assert new.startswith("# hdr\n") and "lambda_pos = [2.5, 2.5, 3]  # why" in new
+    g = parse_mission(new).controller.gains
+    assert (g.lambda_pos, g.k_pos) == ((2.5, 2.5, 3.0), (4.0, 4.0, 8.0))
+    bare = text.replace("[controller.gains]\nlambda_pos = [1.0, 1.0, 1.0]  # why\n\n", "")
+    g = parse_mission(tune.mission_text_with_gains(bare, {"k_pos": (4.0, 4.0, 8.0)})).controller.gains
+    assert g.k_pos == (4.0, 4.0, 8.0)
+
+
+# ------------------------------------------------------------------ bad input: one line, exit 2
+
+@pytest.mark.parametrize("argv, says", [
+    (["--trials", "0"], "--trials must be >= 1"),
+    (["--storage", "postgresql://host/db"], "expected sqlite:///PATH"),
+    (["--storage", "sqlite:///no/such/dir/study.db"], "does not exist"),
+    (["--scenario", "case9:10"], "expected WIND:SECONDS"),
+    (["--scenario", "case2"], "expected WIND:SECONDS"),
+    (["--scenario", "none:15"], "at least one wind scenario"),
+    (["--scenario", "case2:5"], "no time after the settle time"),
+    (["--jobs", "0"], "--jobs must be >= 1"),
+])
+def test_bad_options_are_one_line_errors(capsys, tmp_path, argv, says):
+    base = ["--trials", "1"] if "--trials" not in argv else []
+    code = main(["tune", SMC, *base, *argv, "--out", str(tmp_path)])
+    err = capsys.readouterr().err
+    assert code == 2 and says in err, err
+    assert err.count("\n") == 1 and err.startswith("mavquad: error: ")
+
+
+def test_malformed_mission_and_unknown_controller_are_one_line_errors(capsys, tmp_path):
+    bad = tmp_path / "bad.toml"
+    bad.write_text("[mission\nname = 1\n")
+    for path, says in ((bad, "bad.toml"), ("missions/thesis/adaptive_pd_case1.toml", "no search space"),
+                       (tmp_path / "missing.toml", "missing.toml")):
+        code = main(["tune", str(path), "--trials", "1", "--out", str(tmp_path / "o")])
+        err = capsys.readouterr().err
+        assert code == 2 and says in err and err.count("\n") == 1, err
+
+
+def test_resuming_with_other_settings_is_refused(capsys, tmp_path):
+    url = f"sqlite:///{tmp_path / 'study.db'}"
+    assert _tune(capsys, SMC, "--trials", 1, "--storage", url, *SHORT, "--out", tmp_path / "o")[0] == 0
+    code, _, err = _tune(capsys, SMC, "--trials", 2, "--storage", url, "--scenario", "none:4", "--scenario",
+                         "case2:4", "--settle-time", "1", "--out", tmp_path / "o")
+    assert code == 2 and "other settings (scenarios" in err and err.count("\n") == 1, err
+
+
+def test_without_optuna_says_how_to_install_it(capsys, monkeypatch, tmp_path):
+    monkeypatch.setitem(sys.modules, "optuna", None)  # import optuna -> ImportError
+    code = main(["tune", SMC, "--trials", "1", "--out", str(tmp_path)])
+    err = capsys.readouterr().err
+    assert code == 2 and "pip install -e '.[tune]'" in err and err.count("\n") == 1, err
