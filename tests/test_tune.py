@@ -127,6 +127,13 @@ def test_same_seed_same_study_other_seed_other_study(capsys, tmp_path):
     assert len(pa) == 4 and all(x != y for x, y in zip(pa, pc))
 
 
+def test_the_study_does_not_depend_on_where_the_candidates_ran(capsys, tmp_path):
+    # batches of 2 told in order: flown in this process or by two worker processes, the same study
+    _, here, _ = _tune(capsys, SMC, "--trials", 4, "--batch", 2, *SHORT, "--out", tmp_path / "a")
+    _, pool, _ = _tune(capsys, SMC, "--trials", 4, "--jobs", 2, *SHORT, "--out", tmp_path / "b")
+    assert here["all"] == pool["all"] and len(here["all"]) == 4
+
+
 def test_resume_from_sqlite_continues_the_trial_count(capsys, tmp_path):
     url = f"sqlite:///{tmp_path / 'study.db'}"
     code, r3, _ = _tune(capsys, SMC, "--trials", 3, "--storage", url, *SHORT, "--out", tmp_path / "o")
@@ -178,6 +185,24 @@ def test_best_toml_loads_and_flies_the_trial(capsys, tmp_path):
     flown = json.loads(capsys.readouterr().out)
     run = next(r for r in rep["best"]["runs"] if r["wind"] == "case2")
     assert flown["max_deviation_axis_m"] == pytest.approx(run["max_deviation_axis_m"], rel=1e-9, abs=1e-12)
+
+
+def test_via_sitl_flies_each_candidate_through_mavlink(capsys, tmp_path):
+    # Through the bridge and the embedded SITL in lockstep (takeoff, offboard, PX4-like inner loop,
+    # saturating motors), the grid search's SITL gains enqueued so that both flights complete.
+    url = f"sqlite:///{tmp_path / 'study.db'}"
+    optuna.create_study(study_name="hosmc_sitl_wind_case2-sitl", storage=url).enqueue_trial(
+        {"lambda_pos_xy": 0.5, "k_sgnS_pos_xy": 4.0, "lambda_pos_z": 0.7071, "k_sgnS_pos_z": 11.31})
+    code, rep, _ = _tune(capsys, "missions/thesis/hosmc_sitl_wind_case2.toml", "--via", "sitl", "--trials", 1,
+                         "--storage", url, "--scenario", "none:3", "--scenario", "case2:4", "--settle-time", "2",
+                         "--out", tmp_path / "o")
+    assert code == 0
+    t = rep["all"][0]
+    assert [r["status"] for r in t["runs"]] == ["completed", "completed"], t["runs"]
+    assert "peak_motor_force_N" not in t["constraints"] and t["constraints"]["completed"] == 0
+    # the motor forces are SERVO_OUTPUT_RAW's, inside the SITL's [0, F_max = 5.3 N]
+    assert all(0.0 < r["peak_motor_force_N"] <= 5.31 for r in t["runs"])
+    assert all(r["chattering_n_per_s"] is not None for r in t["runs"] if r["wind"] == "case2")
 
 
 def test_small_study_notes_that_importance_is_not_estimated(capsys, tmp_path):
