@@ -326,9 +326,16 @@ def check_storage(url: Optional[str]) -> Optional[str]:
 
 def study_settings(mission, via: str, scenarios: tuple, settle_time_s: float) -> dict:
     """What a stored study was made for; resuming it with other settings is refused."""
-    return {"controller": mission.controller.name, "mission": mission.name, "via": via,
+    from dataclasses import asdict
+
+    c = mission.controller
+    space = SEARCH_SPACES[c.name]
+    searched = gains_from_params(c.name, {p.name: p.low for p in space})
+    fixed = {k: (list(v) if isinstance(v, tuple) else v) for k, v in asdict(c.gains).items() if k not in searched}
+    return {"controller": c.name, "mission": mission.name, "via": via,
             "scenarios": [s.label for s in scenarios], "settle_time_s": settle_time_s,
-            "search_space": [[p.name, p.low, p.high] for p in SEARCH_SPACES[mission.controller.name]]}
+            "search_space": [[p.name, p.low, p.high] for p in space],
+            "interface": c.interface, "rate_hz": c.rate_hz, "fixed_gains": fixed}
 
 
 def run_study(mission_path, trials: int, *, via: str = "direct", scenarios: Optional[Iterable] = None,
@@ -610,12 +617,13 @@ def report_markdown(s: dict) -> str:
     if s["top"]:
         names = list(s["top"][0]["params"])
         lines += [f"## The top {len(s['top'])} feasible trials", "",
-                  "| trial | objective [cm] | " + " | ".join(names) + " | binding constraint (violation) |",
+                  "| trial | objective [cm] | " + " | ".join(names) + " | closest limit (value / limit - 1) |",
                   "|---|---|" + "---|" * len(names) + "---|"]
         for t in s["top"]:
-            c = max(t["constraints"].items(), key=lambda kv: kv[1]) if t["constraints"] else ("–", 0.0)
+            limits = {k: v for k, v in t["constraints"].items() if k != "completed"}
+            c = max(limits.items(), key=lambda kv: kv[1]) if limits else ("–", 0.0)
             lines.append(f"| {t['number']} | {_cm(t['objective_m'])} | " +
-                         " | ".join(f"{t['params'][n]:.4g}" for n in names) + f" | {c[0]} ({c[1]:+.2f}) |")
+                         " | ".join(f"{t['params'][n]:.4g}" for n in names) + f" | {c[0]} ({c[1]:+.3f}) |")
         lines.append("")
     lines += ["## Figures", "", "![optimisation history](history.png)", ""]
     if s["importance"] is not None:

@@ -73,7 +73,9 @@ def test_every_d1_mission_flies_the_attitude_interface():
 
 def test_pid_tuned_reaches_the_waypoint():
     m = fly("pid_tuned_waypoint")
-    assert m["final_error_m"] < 0.01  # measured 0.30 cm (direct 0.25 cm)
+    # the tuning's D1-0 bound; measured 1.59 cm (direct 1.59 cm: the mavquad tune gains' slower z
+    # tail, docs/design1.md; the grid search's gains gave 0.30 cm)
+    assert m["final_error_m"] < 0.02
     assert m["max_tilt_deg"] < 25.0
 
 
