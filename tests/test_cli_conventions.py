@@ -75,6 +75,7 @@ def test_version_is_the_installed_package_version():
     ["study", "basin", "--design", "2", "--samples", "3", "--verbose"],
     ["study", "-v", "basin", "--design", "2", "--samples", "3"],
     ["fly", "m.toml", "-v"], ["sim", "--verbose"], ["sitl", "-v"], ["reproduce", "design1", "-v"],
+    ["tune", "m.toml", "--trials", "1", "--out", "o", "-v"], ["-v", "tune", "m.toml", "--trials", "1", "--out", "o"],
 ])
 def test_verbose_before_or_after_the_command(argv):
     args = build_parser().parse_args(argv)

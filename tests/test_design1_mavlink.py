@@ -81,12 +81,12 @@ def test_pid_tuned_reaches_the_waypoint():
 
 def test_pid_tuned_in_the_winds():
     c2 = fly("pid_tuned_wind_case2", 20.0)
-    # its own wind response, as directly (D1-II x / y / z: 64.8 / 55.6 / 4.1 cm over 10-30 s);
-    # measured here 60.5 / 35.4 / 3.7 cm over 10-20 s
+    # its own wind response, as directly (D1-II x / y / z: 40.3 / 37.2 / 6.4 cm over 10-60 s);
+    # measured here 35.8 / 22.0 / 5.7 cm over 10-20 s
     assert max(axes(c2)[:2]) < 0.70 and axes(c2)[2] < 0.06
     c1 = fly("pid_tuned_wind_case1", 20.0)
     assert c1["final_error_m"] < 0.02
-    assert max(axes(c1)) < 0.15  # measured 11.2 / 11.2 / 3.8 cm (the step's overshoot tail)
+    assert max(axes(c1)) < 0.15  # measured 4.4 / 4.4 / 0.8 cm (the step's overshoot tail)
 
 
 # --- HOSMC (tuned): bounded limit cycle, no safety abort -------------------------------------
@@ -98,8 +98,9 @@ def test_hosmc_tuned_holds_near_the_waypoint_without_aborting(name, duration):
     m = fly(name, duration)
     assert m["max_tilt_deg"] < 36.0  # the autopilot's tilt limit holds (no loss-of-control abort)
     assert m["final_error_m"] < 0.30
-    # a limit cycle of tens of cm, not the thesis's < 1 cm; its peak depends on the phase at which
-    # offboard begins (hosmc_wind_case2: 0.46 m when take-off is stepped at 20 ms, 0.44 at 4 ms)
+    # a limit cycle of up to tens of cm, not the thesis's < 1 cm; its peak depends on the phase at
+    # which offboard begins. Measured with the mavquad tune gains: largest axis 10.9 (D1-0), 15.0
+    # (Case II), 11.6 (Case I), 13.1 (lambda_z x3), 26.5 cm (sign()); tilt up to 33.4°
     assert max(axes(m)) < 0.5
 
 
