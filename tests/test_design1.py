@@ -53,9 +53,9 @@ def test_d1_0_all_reach_the_waypoint(result, scen):
 def test_d1_0_with_saturating_motors_anti_windup(result, scen):
     # [ADD] the brief's anti-windup check: with the rotor-speed limits on, the HOSMC (its
     # integrators clamped) does not diverge and reaches the waypoint; the PID (conditional
-    # integration) too. Measured: the classical SMC with the tuned gains (lambda = 22.6,
+    # integration) too. Measured: the classical SMC with the tuned gains (lambda = 23,
     # the attitude law bang-banging the saturated torques) does not trip the divergence
-    # criterion but does not reach the waypoint either (x error 2.6 m at 10-15 s); with the
+    # criterion but does not reach the waypoint either (x error up to 2.6 m at 10-15 s); with the
     # spec §10 gains it does (not a thesis claim; docs/design1.md).
     assert result["checks"]["D1-0-sat"]["passed"]
     s = scen["D1-0-sat"]
@@ -66,7 +66,7 @@ def test_d1_0_with_saturating_motors_anti_windup(result, scen):
 
 def test_d1_s_sign_function(result, scen):
     # Proposed check: motor-force total variation over 10-30 s HOSMC <= 1/10 of SMC; HOSMC max
-    # dev < SMC max dev. Holds (measured ratio 0.004, 670 vs 155000 N/s; max |e| 2.5 vs 4.2 cm).
+    # dev < SMC max dev. Holds (measured, sampled: ratio 0.006, 670 vs 104000 N/s; max |e| 2.6 vs 4.7 cm).
     assert result["checks"]["D1-S"]["passed"]
     h, c = scen["D1-S"]["hosmc"], scen["D1-S"]["smc"]
     # The acceptance: with sign() the HOSMC chattering index is at most a tenth of SMC's.
@@ -82,8 +82,8 @@ def test_d1_s_sign_function(result, scen):
 def test_d1_i_case_one_wind(result, scen):
     # Proposed check: HOSMC x, y max dev < 1 cm and z < 10 cm; HOSMC z max dev < SMC's and < PID's.
     # With the tuned gains the first part holds (x, y 0.70 cm: the tail of the slow lambda = 0.5
-    # approach, z 1.5 cm) and HOSMC z < PID z (3.8 cm), but the tuned classical SMC holds z
-    # better (0.29 cm): the thesis's ranking against the SMC does not survive a fair tuning.
+    # approach, z 1.5 cm) and HOSMC z < PID z (8.7 cm), but the tuned classical SMC holds z
+    # better (0.68 cm): the thesis's ranking against the SMC does not survive a fair tuning.
     s = scen["D1-I"]
     hx, hy, hz = axes(s["hosmc"])
     assert hx < 0.01 and hy < 0.01 and hz < 0.10
@@ -117,9 +117,9 @@ def test_d1_i_lambda(result, scen):
 def test_d1_ii_case_two_wind_tuned(result, scen):
     # Proposed check: per-axis ranking HOSMC < SMC < PID; HOSMC max dev < 10 cm; SMC rms in
     # 2-15 cm. The acceptance is the ranking on every axis.
-    # Measured with the tuned gains: x, y rank as the thesis says (HOSMC 1.34 / 1.44, SMC 2.68 /
-    # 2.29, PID 64.8 / 55.6 cm); on z the tuned SMC is better than the HOSMC (0.17 vs 0.39 cm,
-    # PID 4.1 cm), and the SMC's RMS error is below 2 cm on every axis (0.68 / 0.61 / 0.08):
+    # Measured with the tuned gains: x, y rank as the thesis says (HOSMC 1.34 / 1.45, SMC 2.27 /
+    # 2.00, PID 40.3 / 37.1 cm); on z the tuned SMC is better than the HOSMC (0.36 vs 0.40 cm,
+    # PID 6.4 cm), and the SMC's RMS error is below 2 cm on every axis (0.59 / 0.54 / 0.16):
     # the "SMC deviates 5-15 cm" of the thesis is a property of its gains, not of the SMC.
     s = scen["D1-II"]
     h, c, p = (axes(s[k]) for k in ("hosmc", "smc", "pid"))

@@ -98,9 +98,8 @@ def test_hosmc_tuned_holds_near_the_waypoint_without_aborting(name, duration):
     m = fly(name, duration)
     assert m["max_tilt_deg"] < 36.0  # the autopilot's tilt limit holds (no loss-of-control abort)
     assert m["final_error_m"] < 0.30
-    # a limit cycle of up to tens of cm, not the thesis's < 1 cm; its peak depends on the phase at
-    # which offboard begins. Measured with the mavquad tune gains: largest axis 10.9 (D1-0), 15.0
-    # (Case II), 11.6 (Case I), 13.1 (lambda_z x3), 26.5 cm (sign()); tilt up to 33.4°
+    # a limit cycle of tens of cm, not the thesis's < 1 cm; its peak depends on the phase at which
+    # offboard begins (hosmc_wind_case2: 0.46 m when take-off is stepped at 20 ms, 0.44 at 4 ms)
     assert max(axes(m)) < 0.5
 
 
