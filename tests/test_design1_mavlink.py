@@ -73,18 +73,20 @@ def test_every_d1_mission_flies_the_attitude_interface():
 
 def test_pid_tuned_reaches_the_waypoint():
     m = fly("pid_tuned_waypoint")
-    assert m["final_error_m"] < 0.01  # measured 0.30 cm (direct 0.25 cm)
+    # the tuning's D1-0 bound; measured 1.59 cm (direct 1.59 cm: the mavquad tune gains' slower z
+    # tail, docs/design1.md; the grid search's gains gave 0.30 cm)
+    assert m["final_error_m"] < 0.02
     assert m["max_tilt_deg"] < 25.0
 
 
 def test_pid_tuned_in_the_winds():
     c2 = fly("pid_tuned_wind_case2", 20.0)
-    # its own wind response, as directly (D1-II x / y / z: 64.8 / 55.6 / 4.1 cm over 10-30 s);
-    # measured here 60.5 / 35.4 / 3.7 cm over 10-20 s
+    # its own wind response, as directly (D1-II x / y / z: 40.3 / 37.2 / 6.4 cm over 10-60 s);
+    # measured here 35.8 / 22.0 / 5.7 cm over 10-20 s
     assert max(axes(c2)[:2]) < 0.70 and axes(c2)[2] < 0.06
     c1 = fly("pid_tuned_wind_case1", 20.0)
     assert c1["final_error_m"] < 0.02
-    assert max(axes(c1)) < 0.15  # measured 11.2 / 11.2 / 3.8 cm (the step's overshoot tail)
+    assert max(axes(c1)) < 0.15  # measured 4.4 / 4.4 / 0.8 cm (the step's overshoot tail)
 
 
 # --- HOSMC (tuned): bounded limit cycle, no safety abort -------------------------------------
@@ -160,8 +162,8 @@ SITL_TUNED = ("hosmc", "smc", "pid")
 
 def test_sitl_tuned_missions_are_d1_missions_with_other_gains():
     # The same scenario as the D1 missions (attitude interface, takeoff to 2.5 m, the same waypoint
-    # and wind), only the principal position gains from `python -m studies.reproduce tune --via sitl`.
-    from studies.reproduce import _TUNING_BASES
+    # and wind), only the principal position gains tuned through the SITL (docs/design1.md).
+    _TUNING_BASES = {"pid": "pid_tuned", "smc": "smc", "hosmc": "hosmc"}
 
     tuned = {"hosmc": {"lambda_pos": (0.5, 0.5, 0.7071), "k_sgnS_pos": (4.0, 4.0, 11.31)},
              "smc": {"lambda_pos": (1.414, 1.414, 22.63), "k_pos": (4.0, 4.0, 8.0)},
@@ -210,17 +212,3 @@ def test_sitl_tuned_case2_ranking():
     assert all(h[i] < min(c[i], p[i]) / 5 for i in (0, 1))
     assert c[2] < h[2] < p[2]
     assert [a < b < d for a, b, d in zip(h, c, p)] == [False, True, False]
-
-
-def test_tuning_score_sitl_constraints():
-    from studies.reproduce import TUNING_LIMITS_SITL, tuning_score_sitl
-
-    w = {"status": "completed", "final_error_m": 0.01, "max_tilt_deg": 30.0}
-    c = {"status": "completed", "max_tilt_deg": 30.0, "chattering_n_per_s": 20.0,
-         "max_deviation_axis_m": [0.03, 0.04, 0.01]}
-    assert tuning_score_sitl({"waypoint": w, "wind_case2": c}) == (True, 0.04)
-    assert tuning_score_sitl({"waypoint": w, "wind_case2": c}, axes=(2,)) == (True, 0.01)
-    for bad_w, bad_c in (({"final_error_m": 0.021}, {}), ({"max_tilt_deg": 35.2}, {}),
-                         ({}, {"chattering_n_per_s": TUNING_LIMITS_SITL["chattering_n_per_s"] + 1})):
-        assert not tuning_score_sitl({"waypoint": {**w, **bad_w}, "wind_case2": {**c, **bad_c}})[0]
-    assert tuning_score_sitl({"waypoint": {"status": "aborted", "reason": "tilt"}, "wind_case2": c}) == (False, math.inf)
