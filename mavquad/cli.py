@@ -825,7 +825,9 @@ def _add_tune_parser(sub) -> None:
     tune.add_argument("--study-name", default=None, metavar="NAME", help="default <mission name>-<via>")
     tune.add_argument("--seed", type=int, default=0, help="the sampler's seed (default 0)")
     tune.add_argument("--jobs", type=int, default=1, metavar="N",
-                      help="candidates flown in parallel worker processes (default 1: in this process)")
+                      help="candidates flown in parallel on a local Dask cluster of N worker processes "
+                           "(default 1: in this process; the [cluster] extra)")
+    _add_scheduler_option(tune, "--jobs")
     tune.add_argument("--batch", type=int, default=None, metavar="K",
                       help="trials asked before their results are told (default: --jobs). The trials are a "
                            "function of --seed, --batch and the scenarios, not of --jobs")
@@ -840,6 +842,8 @@ def cmd_tune(args: argparse.Namespace) -> int:
         raise ValueError(f"--trials must be >= 1, got {args.trials}")
     if args.jobs < 1:
         raise ValueError(f"--jobs must be >= 1, got {args.jobs}")
+    if args.jobs > 1 and args.scheduler is not None:
+        raise ValueError("--jobs and --scheduler exclude each other (the cluster has its own workers)")
     batch = args.jobs if args.batch is None else args.batch
     if batch < 1:
         raise ValueError(f"--batch must be >= 1, got {batch}")
@@ -862,20 +866,12 @@ def cmd_tune(args: argparse.Namespace) -> int:
     def progress(it, total):
         return bar(it, total=total, desc=f"tune {mission.name}", unit="trial")
 
-    pool = None
-    map_fn = map
-    if args.jobs > 1:
-        from concurrent.futures import ProcessPoolExecutor
+    from studies.cluster import task_map
 
-        pool = ProcessPoolExecutor(max_workers=args.jobs)
-        map_fn = pool.map
-    try:
+    with task_map(scheduler=args.scheduler, workers=None if args.scheduler else args.jobs) as map_fn:
         study = tune.run_study(args.mission, args.trials, via=args.via, scenarios=scenarios, storage=args.storage,
                                study_name=args.study_name, seed=args.seed, batch=batch, map_fn=map_fn,
                                settle_time_s=args.settle_time, progress=progress, on_trial=on_trial)
-    finally:
-        if pool is not None:
-            pool.shutdown(cancel_futures=True)
     s = tune.write_report(study, args.mission, args.out)
     if args.json:
         print(json.dumps(s))

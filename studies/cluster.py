@@ -25,6 +25,7 @@ LocalCluster sets that to ``retries``; an existing cluster's scheduler keeps its
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import logging
 from typing import Callable, Iterable, Optional, Union
 
@@ -56,14 +57,7 @@ def run_tasks(fn: Callable, tasks: Iterable, *, scheduler: Optional[str] = None,
     ``ValueError`` on bad arguments; a task's own exception propagates.
     """
     tasks = list(tasks)
-    if scheduler is not None and (not isinstance(scheduler, str) or not scheduler.strip()):
-        raise ValueError(f"scheduler must be an address such as tcp://HOST:PORT, got {scheduler!r}")
-    if workers is not None and (isinstance(workers, bool) or not isinstance(workers, int) or workers < 1):
-        raise ValueError(f"workers must be a positive integer, got {workers!r}")
-    if scheduler is not None and workers is not None:
-        raise ValueError("give either workers (a local cluster) or scheduler (an existing cluster), not both")
-    if isinstance(retries, bool) or not isinstance(retries, int) or retries < 0:
-        raise ValueError(f"retries must be an integer >= 0, got {retries!r}")
+    _check_where(scheduler, workers, retries)
     if not tasks:
         return []
     tick, close = _ticker(progress, len(tasks))
@@ -83,6 +77,37 @@ def run_tasks(fn: Callable, tasks: Iterable, *, scheduler: Optional[str] = None,
                 cluster.close()
     finally:
         close()
+
+
+def _check_where(scheduler: Optional[str], workers: Optional[int], retries: int) -> None:
+    if scheduler is not None and (not isinstance(scheduler, str) or not scheduler.strip()):
+        raise ValueError(f"scheduler must be an address such as tcp://HOST:PORT, got {scheduler!r}")
+    if workers is not None and (isinstance(workers, bool) or not isinstance(workers, int) or workers < 1):
+        raise ValueError(f"workers must be a positive integer, got {workers!r}")
+    if scheduler is not None and workers is not None:
+        raise ValueError("give either workers (a local cluster) or scheduler (an existing cluster), not both")
+    if isinstance(retries, bool) or not isinstance(retries, int) or retries < 0:
+        raise ValueError(f"retries must be an integer >= 0, got {retries!r}")
+
+
+@contextlib.contextmanager
+def task_map(*, scheduler: Optional[str] = None, workers: Optional[int] = None, retries: int = 2):
+    """A ``map_fn(fn, tasks) -> list`` over one connection kept for the whole ``with`` block, for a
+    caller that hands out work in many rounds (``mavquad tune``: a batch of trials per round,
+    each round waiting on the previous one's results). Where it runs: as :func:`run_tasks`
+    (``scheduler=None`` and ``workers`` None or 1: the built-in map, in this process). The
+    LocalCluster of ``workers=N`` is started once, not once per round."""
+    _check_where(scheduler, workers, retries)
+    if scheduler is None and (workers is None or workers == 1):
+        yield lambda fn, tasks: [fn(t) for t in tasks]
+        return
+    client, cluster = _connect(scheduler, workers, retries)
+    try:
+        yield lambda fn, tasks: _run_on(client, fn, list(tasks), retries, lambda: None) if tasks else []
+    finally:
+        client.close()
+        if cluster is not None:
+            cluster.close()
 
 
 def _ticker(progress: Progress, total: int) -> tuple:

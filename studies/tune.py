@@ -28,8 +28,8 @@ controllers of Chapter 4 (PID, classical SMC, Design I's HOSMC):
 
 :func:`run_study` asks trials from a seeded multivariate TPE sampler in batches of ``batch``,
 evaluates a batch through an injectable ``map_fn`` (default: the built-in ``map``, in this
-process; ``mavquad tune --jobs N``: a process pool; a Dask cluster later, as
-``studies.cluster.run_tasks`` would) and tells the results back in order, so a study is a
+process; ``mavquad tune --jobs N`` / ``--scheduler URL``: a local or an existing Dask cluster,
+``studies.cluster.task_map``) and tells the results back in order, so a study is a
 function of (seed, batch size, scenarios) whatever runs the candidates. ``evaluate`` is a plain
 module-level function of picklable arguments for that reason. With a storage URL
 (``sqlite:///study.db``) the study is resumed where it stopped. :func:`write_report` writes the

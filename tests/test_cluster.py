@@ -156,6 +156,24 @@ def test_reproduce_on_the_cluster_is_the_in_process_run(cluster):
     assert json.dumps(there, sort_keys=True, default=str) == json.dumps(here, sort_keys=True, default=str)
 
 
+def test_tune_on_the_cluster_is_the_in_process_study(cluster, capsys, tmp_path):
+    """``mavquad tune --scheduler``: the trials of each batch flown by the cluster's workers over one
+    connection for the whole study; the same study as flown here (batches of 2 told in order)."""
+    pytest.importorskip("optuna")
+    from mavquad.cli import main
+
+    address, _ = cluster
+    short = ["--scenario", "none:3", "--scenario", "case2:2", "--settle-time", "1"]
+    reports = []
+    for where in (["--batch", "2"], ["--batch", "2", "--scheduler", address]):
+        out = tmp_path / str(len(reports))
+        assert main(["tune", "missions/thesis/smc_wind_case2.toml", "--trials", "4", *short, *where,
+                     "--out", str(out), "--json"]) == 0
+        capsys.readouterr()
+        reports.append(json.loads((out / "report.json").read_text()))
+    assert reports[0]["all"] == reports[1]["all"] and len(reports[0]["all"]) == 4
+
+
 def test_run_tasks_keeps_the_order_and_raises_the_tasks_error(cluster):
     address, _ = cluster
     assert run_tasks(abs, [-3, 2, -1, 0], scheduler=address) == [3, 2, 1, 0]
