@@ -30,6 +30,11 @@ def _fwrap_pi(a: float) -> float:
     return (a + math.pi) % (2.0 * math.pi) - math.pi
 
 
+def _fsign(a: float) -> float:
+    """sign(a) as a float, ``(a > 0) - (a < 0)`` (0 at 0 and for NaN)."""
+    return (a > 0.0) - (a < 0.0) + 0.0
+
+
 def _awrap_pi(a: np.ndarray) -> np.ndarray:
     return np.remainder(a + math.pi, 2.0 * math.pi) - math.pi
 
@@ -48,6 +53,7 @@ FLOAT = SimpleNamespace(
     maximum=max,
     wrap_pi=_fwrap_pi,
     isfinite=math.isfinite,
+    sign=_fsign,
 )
 
 ARRAY = SimpleNamespace(
@@ -64,6 +70,7 @@ ARRAY = SimpleNamespace(
     maximum=np.maximum,
     wrap_pi=_awrap_pi,
     isfinite=np.isfinite,
+    sign=np.sign,
 )
 
 

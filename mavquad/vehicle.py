@@ -223,8 +223,12 @@ def motor_forces_from_wrench(params: QuadrotorParams, thrust, u_phi, u_theta, u_
 
     Unclipped: with ideal actuators a force may come out negative (the thesis allows it).
     """
-    l = params.arm_length_m
-    c = params.km_N_m_s2 / params.kf_N_s2
+    return motor_forces(params.arm_length_m, params.km_N_m_s2 / params.kf_N_s2, thrust, u_phi, u_theta, u_psi)
+
+
+def motor_forces(l, c, thrust, u_phi, u_theta, u_psi):
+    """:func:`motor_forces_from_wrench` on plain numbers (arm length ``l`` [m], yaw moment
+    ratio ``c`` = km / kf [m]), for the compiled kernels."""
     t4 = thrust * 0.25
     a_theta = u_theta / (2.0 * l)
     a_phi = u_phi / (2.0 * l)

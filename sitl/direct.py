@@ -20,6 +20,7 @@ from typing import Optional, Sequence
 
 import numpy as np
 
+from mavquad._jit import jitable
 from mavquad.control.types import Reference, State
 from mavquad.frames import euler_from_quaternion, rotation_matrix_from_quaternion
 from mavquad.record import FlightRecord
@@ -110,15 +111,27 @@ def plant_derivatives(params: QuadrotorParams, s, ext=NO_EXTERNAL) -> tuple:
     """Exact accelerations of the physics at state ``s``: ``(world acceleration, body angular
     acceleration)``, eqs (1) and (2), with the state's motor forces ``s[13:17]`` (the forces
     being applied) and the disturbance ``ext`` (an ``External``). Floats or (N,) arrays."""
+    return plant_accelerations(derivative_constants(params), s, ext)
+
+
+def derivative_constants(params: QuadrotorParams) -> tuple:
+    """The vehicle constants :func:`plant_accelerations` reads, plain floats."""
+    return (float(params.arm_length_m), float(params.yaw_moment_ratio_m), float(params.mass_kg),
+            float(params.g_m_s2), float(params.Ixx_kg_m2), float(params.Iyy_kg_m2), float(params.Izz_kg_m2))
+
+
+@jitable
+def plant_accelerations(k, s, ext) -> tuple:
+    """:func:`plant_derivatives` with the vehicle as ``k`` = :func:`derivative_constants`
+    (what the compiled kernels call)."""
+    arm, cyaw, mass, g, ixx, iyy, izz = k
     qw, qx, qy, qz, p, q, r = s[6], s[7], s[8], s[9], s[10], s[11], s[12]
-    thrust, u_phi, u_theta, u_psi = mixer_wrench(params.arm_length_m, params.yaw_moment_ratio_m,
-                                                 s[13], s[14], s[15], s[16])
-    inv_m = 1.0 / params.mass_kg
+    thrust, u_phi, u_theta, u_psi = mixer_wrench(arm, cyaw, s[13], s[14], s[15], s[16])
+    inv_m = 1.0 / mass
     t2m = 2.0 * (thrust + ext[3]) * inv_m  # 2 T / m, for R_BW e3 T / m
     acc = ((qx * qz + qw * qy) * t2m + ext[0] * inv_m,  # (1)
            (qy * qz - qw * qx) * t2m + ext[1] * inv_m,
-           (0.5 - (qx * qx + qy * qy)) * t2m + ext[2] * inv_m - params.g_m_s2)
-    ixx, iyy, izz = params.Ixx_kg_m2, params.Iyy_kg_m2, params.Izz_kg_m2
+           (0.5 - (qx * qx + qy * qy)) * t2m + ext[2] * inv_m - g)
     alpha = ((u_phi + ext[4]) / ixx + (iyy - izz) / ixx * q * r,  # (2)
              (u_theta + ext[5]) / iyy + (izz - ixx) / iyy * r * p,
              (u_psi + ext[6]) / izz + (ixx - iyy) / izz * p * q)
@@ -136,10 +149,16 @@ def state_for_controller(t: float, s, params: Optional[QuadrotorParams] = None, 
     With ``params``: also the exact world acceleration and body angular acceleration
     (``plant_derivatives``, disturbance ``ext`` included), for jerk-level controllers.
     """
+    if params is None:
+        return controller_state(t, s, None, None)
+    acc, alpha = plant_derivatives(params, s, ext)
+    return controller_state(t, s, acc, alpha)
+
+
+@jitable
+def controller_state(t: float, s, acc, alpha) -> State:
+    """The State of physics state ``s`` at ``t`` with the given accelerations (or None)."""
     qw, qx, qy, qz = s[6], s[7], s[8], s[9]
-    acc = alpha = None
-    if params is not None:
-        acc, alpha = plant_derivatives(params, s, ext)
     return State(t, (s[0], s[1], s[2]), (s[3], s[4], s[5]), (qw, qx, qy, qz),
                  euler_from_quaternion(qw, qx, qy, qz), (s[10], s[11], s[12]), acc, alpha)
 
@@ -257,7 +276,7 @@ def fly(controller, scenario: Scenario = Scenario()) -> Result:
 def _result(controller, scenario, states, exts, refs, s, ext, ref, n_done, status, reason) -> Result:
     """The record (and Result) of a single-vehicle run from its sampled lists."""
     params, dt, wind = scenario.params, scenario.dt_s, scenario.wind
-    rec_every, ctrl_every = int(scenario.record_every), int(scenario.control_period_steps)
+    rec_every = int(scenario.record_every)
     off_grid = n_done % rec_every != 0
     if off_grid:
         # The last state (final or diverged) is always in the record, even off the grid.
@@ -277,14 +296,21 @@ def _result(controller, scenario, states, exts, refs, s, ext, ref, n_done, statu
     refs_a = np.fromiter(chain.from_iterable(refs), dtype=np.float64, count=n_rec * 3)
     record = make_record(params, t_s, states_a.reshape(n_rec, STATE_SIZE),
                          exts_a.reshape(n_rec, len(External._fields)), refs_a.reshape(n_rec, 3))
-    record.meta.update({
+    record.meta.update(record_meta(controller, scenario, status, reason))
+    return Result(record, status, reason, tuple(s))
+
+
+def record_meta(controller, scenario: Scenario, status: ExitStatus, reason: str) -> dict:
+    """The ``meta`` of a single-vehicle run's record."""
+    dt, wind = scenario.dt_s, scenario.wind
+    return {
         "controller": getattr(controller, "name", type(controller).__name__),
         "wind": getattr(wind, "name", "none") if wind is not None else "none",
-        "dt_s": dt, "control_period_s": dt * ctrl_every if scenario.integration == "sampled" else 0.0,
+        "dt_s": dt, "control_period_s": dt * int(scenario.control_period_steps)
+        if scenario.integration == "sampled" else 0.0,
         "integration": scenario.integration, "saturate": scenario.saturate,
         "ground": scenario.ground, "status": status.value, "reason": reason,
-    })
-    return Result(record, status, reason, tuple(s))
+    }
 
 
 def _fly_continuous(controller, scenario: Scenario) -> Result:

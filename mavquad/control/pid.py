@@ -4,6 +4,11 @@ Position part, eqs (P1)–(P4): a PID on the world position error gives a desire
 acceleration, mapped by the exact inversion (C10) to thrust and desired roll/pitch.
 Attitude part, eq (P5): a PID on the Euler-angle error gives body torques. Gains default
 to spec §10.3. Works on one vehicle (floats) or a batch (numpy arrays of shape (N,)).
+
+The laws are the module functions :func:`pid_position`, :func:`pid_attitude` and
+:func:`pid_update` on plain numbers; :class:`PIDController` keeps their memory and is the
+readable interface, and the compiled kernels (mavquad._jit, sitl/compiled.py) run the same
+functions.
 """
 
 from __future__ import annotations
@@ -12,6 +17,7 @@ import math
 from dataclasses import dataclass, fields
 from typing import Optional
 
+from mavquad._jit import jitable
 from mavquad._xp import backend
 from mavquad.control.types import AttitudeTarget, Reference, State, Wrench
 from mavquad.frames import euler_from_quaternion, euler_rates_from_body_rates, quaternion_from_euler
@@ -57,6 +63,113 @@ def _triple(v) -> tuple:
     return (float(v),) * 3
 
 
+
+# -- the laws, on plain numbers (floats, or (N,) arrays): the one source of the PID ---------
+@jitable
+def pid_position(k, ix, iy, iz, dt, state: State, ref: Reference, integrate):
+    """(P1)–(P4): ``(thrust, phi_c, theta_c, psi_d, (ix, iy, iz), dI, limited)``.
+
+    ``k``: (kp x y z, ki x y z, kd x y z, integrator clamps x y z, tilt limit [rad], g, m,
+    thrust limit flag (1.0 / 0.0), thrust limit [N]); ``ix, iy, iz``: the integrators [m s];
+    ``dt``: time since the last call [s] (explicit Euler with this call's error when
+    ``integrate``); ``dI``: d/dt of the integrators (conditional integration).
+    """
+    kpx, kpy, kpz, kix, kiy, kiz, kdx, kdy, kdz, imx, imy, imz, tilt_max, g, mass, has_tmax, tmax = k
+    x, y, z = state.position_m
+    xp = backend(x)
+    vx, vy, vz = state.velocity_m_s
+    rx, ry, rz = ref.position_m
+    rvx, rvy, rvz = ref.velocity_m_s
+    rax, ray, raz = ref.acceleration_m_s2
+    ex, ey, ez = rx - x, ry - y, rz - z  # (P1)
+    # (P2), derivative on the velocity error (zero reference velocity for a step).
+    ux = kpx * ex + kix * ix + kdx * (rvx - vx) + rax
+    uy = kpy * ey + kiy * iy + kdy * (rvy - vy) + ray
+    gz_cmd = kpz * ez + kiz * iz + kdz * (rvz - vz) + raz + g
+    # Rotors only push up: a descent asking for more than free fall (az + g < 0) would
+    # flip atan2 to a 180° pitch. Floor the vertical specific force at 5% of g instead.
+    gz = xp.maximum(gz_cmd, _MIN_VERTICAL_FRACTION * g)
+    # (C10) with heading psi_des: exact inversion of (M1) for the desired attitude (P3).
+    psi_d = ref.yaw_rad
+    cpsi, spsi = xp.cos(psi_d), xp.sin(psi_d)
+    t_norm = xp.sqrt(ux * ux + uy * uy + gz * gz)
+    phi_d = xp.asin(xp.clip((ux * spsi - uy * cpsi) / xp.maximum(t_norm, 1e-9), -1.0, 1.0))
+    theta_d = xp.atan2(ux * cpsi + uy * spsi, gz)
+    phi_c = xp.clip(phi_d, -tilt_max, tilt_max)
+    theta_c = xp.clip(theta_d, -tilt_max, tilt_max)
+    # (P4) thrust with the measured attitude; the cosine is floored so that a large
+    # tilt cannot ask for unbounded thrust.
+    phi, theta, _ = state.euler_rad
+    tilt_cos = xp.maximum(xp.cos(phi) * xp.cos(theta), 0.2)
+    thrust = xp.maximum(mass * gz / tilt_cos, 0.0)
+    limited = (phi_c != phi_d) | (theta_c != theta_d) | (gz != gz_cmd)
+    if has_tmax > 0.0:
+        capped = xp.minimum(thrust, tmax)
+        limited = limited | (capped != thrust)
+        thrust = capped
+    # Conditional integration (anti-windup): integrate only while no limit is active.
+    # d/dt of the integrators: the error, 0 while a limit is active, 0 at a clamp it
+    # pushes past (the one law both integration modes use).
+    zero = 0.0 * ex
+    rx_, ry_, rz_ = xp.where(limited, zero, ex), xp.where(limited, zero, ey), xp.where(limited, zero, ez)
+    dI = (xp.where(((ix >= imx) & (rx_ > 0.0)) | ((ix <= -imx) & (rx_ < 0.0)), zero, rx_),
+          xp.where(((iy >= imy) & (ry_ > 0.0)) | ((iy <= -imy) & (ry_ < 0.0)), zero, ry_),
+          xp.where(((iz >= imz) & (rz_ > 0.0)) | ((iz <= -imz) & (rz_ < 0.0)), zero, rz_))
+    if integrate and dt > 0.0:
+        # Sampled: explicit Euler over the time since the last call, with this call's error.
+        ix = xp.clip(ix + dt * rx_, -imx, imx)
+        iy = xp.clip(iy + dt * ry_, -imy, imy)
+        iz = xp.clip(iz + dt * rz_, -imz, imz)
+    return thrust, phi_c, theta_c, psi_d, (ix, iy, iz), dI, limited
+
+
+@jitable
+def pid_attitude(k, iphi, itheta, dt, state: State, phi_d, theta_d, psi_d, integrate):
+    """(P5): ``(u_phi, u_theta, u_psi, (iphi, itheta), dI_att)``.
+
+    ``k``: the attitude gains pre-multiplied by the inertia (kp, ki, kd roll; kp, ki, kd
+    pitch; kp, kd yaw) and the integrator clamp [rad s] (0: no attitude integrator).
+    """
+    kp_r, ki_r, kd_r, kp_p, ki_p, kd_p, kp_y, kd_y, ilim = k
+    phi, theta, psi = state.euler_rad
+    p, q, r = state.body_rates_rad_s
+    xp = backend(phi)
+    # Euler rates from body rates, eq (6), for the derivative terms.
+    phidot, thetadot, psidot = euler_rates_from_body_rates(phi, theta, p, q, r)
+    e_phi = phi_d - phi
+    e_theta = theta_d - theta
+    e_psi = xp.wrap_pi(psi_d - psi)
+    zero = 0.0 * e_phi
+    if ilim > 0.0:
+        dI = (xp.where(((iphi >= ilim) & (e_phi > 0.0)) | ((iphi <= -ilim) & (e_phi < 0.0)), zero, e_phi),
+              xp.where(((itheta >= ilim) & (e_theta > 0.0)) | ((itheta <= -ilim) & (e_theta < 0.0)), zero, e_theta))
+    else:
+        dI = (zero, zero)
+    if integrate and dt > 0.0 and ilim > 0.0:
+        iphi = xp.clip(iphi + dt * e_phi, -ilim, ilim)
+        itheta = xp.clip(itheta + dt * e_theta, -ilim, ilim)
+    # Gains are pre-multiplied by the inertia: U = I (Kp e + Ki integral - Kd rate).
+    u_phi = kp_r * e_phi + ki_r * iphi - kd_r * phidot
+    u_theta = kp_p * e_theta + ki_p * itheta - kd_p * thetadot
+    u_psi = kp_y * e_psi - kd_y * psidot
+    return u_phi, u_theta, u_psi, (iphi, itheta), dI
+
+
+@jitable
+def pid_update(k, mem, t, state: State, ref: Reference):
+    """Direct mode, one sampled call: ``(thrust, u_phi, u_theta, u_psi, mem, limited)``.
+
+    ``k`` = (position gains, attitude gains) of :func:`pid_position`, :func:`pid_attitude`;
+    ``mem`` = (ix, iy, iz, iphi, itheta, t_prev, t_prev_att), the controller's memory.
+    """
+    kpos, katt = k
+    ix, iy, iz, iphi, itheta, t_prev, t_prev_att = mem
+    thrust, phi_d, theta_d, psi_d, ipos, _, limited = pid_position(kpos, ix, iy, iz, t - t_prev, state, ref, True)
+    u_phi, u_theta, u_psi, iatt, _ = pid_attitude(katt, iphi, itheta, t - t_prev_att, state, phi_d, theta_d,
+                                                  psi_d, True)
+    return thrust, u_phi, u_theta, u_psi, (ipos[0], ipos[1], ipos[2], iatt[0], iatt[1], t, t), limited
+
+
 class PIDController:
     """Cascaded PID (spec §3.2): ``update`` returns a Wrench; the two parts are separable.
 
@@ -67,6 +180,8 @@ class PIDController:
     name = "pid"
     interfaces = ("direct", "attitude", "rates")
     telemetry_needs = ("position", "velocity", "attitude", "body_rates")
+    #: The law of one sampled call (what the compiled kernels run).
+    law = staticmethod(pid_update)
 
     def __init__(self, params: QuadrotorParams, gains: PIDGains = PIDGains(),
                  thrust_max_N: Optional[float] = None) -> None:
@@ -77,7 +192,9 @@ class PIDController:
         kp, ki, kd = (_triple(v) for v in (g.kp_pos, g.ki_pos, g.kd_pos))
         # Integrator clamps (anti-windup): |Ki * integral| <= integral_limit_m_s2.
         imax = tuple(g.integral_limit_m_s2 / k if k > 0 else 0.0 for k in ki)
-        self._pos_gains = (kp, ki, kd, imax, math.radians(g.max_tilt_deg))
+        self._pos_gains = kp + ki + kd + imax + (
+            math.radians(g.max_tilt_deg), float(params.g_m_s2), float(params.mass_kg),
+            0.0 if thrust_max_N is None else 1.0, 0.0 if thrust_max_N is None else float(thrust_max_N))
         self._att_gains = (params.Ixx_kg_m2 * g.kp_att, params.Ixx_kg_m2 * g.ki_att, params.Ixx_kg_m2 * g.kd_att,
                            params.Iyy_kg_m2 * g.kp_att, params.Iyy_kg_m2 * g.ki_att, params.Iyy_kg_m2 * g.kd_att,
                            params.Izz_kg_m2 * g.kp_yaw, params.Izz_kg_m2 * g.kd_yaw,
@@ -95,88 +212,40 @@ class PIDController:
         """The integrator states [m s, rad s] (names <= 10 chars, for NAMED_VALUE_FLOAT logging)."""
         return {"i_x": self._ix, "i_y": self._iy, "i_z": self._iz, "i_phi": self._iphi, "i_theta": self._itheta}
 
+    # -- the compiled kernels' view (sitl/compiled.py) -----------------------------------
+    def kernel_constants(self) -> tuple:
+        """``k`` of :func:`pid_update`: the gains, plain floats."""
+        return (tuple(float(v) for v in self._pos_gains), tuple(float(v) for v in self._att_gains))
+
+    def kernel_memory(self) -> tuple:
+        """``mem`` of :func:`pid_update`: the integrators and the times of the last calls."""
+        return (self._ix, self._iy, self._iz, self._iphi, self._itheta, self._t_prev, self._t_prev_att)
+
+    def set_kernel_memory(self, mem) -> None:
+        self._ix, self._iy, self._iz, self._iphi, self._itheta, self._t_prev, self._t_prev_att = mem
+
     # -- position part: (P1)-(P4) -------------------------------------------------------
-    def _position(self, t: float, state: State, ref: Reference, xp, integrate: bool = True):
-        (kpx, kpy, kpz), (kix, kiy, kiz), (kdx, kdy, kdz), (imx, imy, imz), tilt_max = self._pos_gains
-        x, y, z = state.position_m
-        vx, vy, vz = state.velocity_m_s
-        rx, ry, rz = ref.position_m
-        rvx, rvy, rvz = ref.velocity_m_s
-        rax, ray, raz = ref.acceleration_m_s2
-        ex, ey, ez = rx - x, ry - y, rz - z  # (P1)
-        # (P2), derivative on the velocity error (zero reference velocity for a step).
-        ux = kpx * ex + kix * self._ix + kdx * (rvx - vx) + rax
-        uy = kpy * ey + kiy * self._iy + kdy * (rvy - vy) + ray
-        gz_cmd = kpz * ez + kiz * self._iz + kdz * (rvz - vz) + raz + self.params.g_m_s2
-        # Rotors only push up: a descent asking for more than free fall (az + g < 0) would
-        # flip atan2 to a 180° pitch. Floor the vertical specific force at 5% of g instead.
-        gz = xp.maximum(gz_cmd, _MIN_VERTICAL_FRACTION * self.params.g_m_s2)
-        # (C10) with heading psi_des: exact inversion of (M1) for the desired attitude (P3).
-        psi_d = ref.yaw_rad
-        cpsi, spsi = xp.cos(psi_d), xp.sin(psi_d)
-        t_norm = xp.sqrt(ux * ux + uy * uy + gz * gz)
-        phi_d = xp.asin(xp.clip((ux * spsi - uy * cpsi) / xp.maximum(t_norm, 1e-9), -1.0, 1.0))
-        theta_d = xp.atan2(ux * cpsi + uy * spsi, gz)
-        phi_c = xp.clip(phi_d, -tilt_max, tilt_max)
-        theta_c = xp.clip(theta_d, -tilt_max, tilt_max)
-        # (P4) thrust with the measured attitude; the cosine is floored so that a large
-        # tilt cannot ask for unbounded thrust.
-        phi, theta, _ = state.euler_rad
-        tilt_cos = xp.maximum(xp.cos(phi) * xp.cos(theta), 0.2)
-        thrust = xp.maximum(self.params.mass_kg * gz / tilt_cos, 0.0)
-        limited = (phi_c != phi_d) | (theta_c != theta_d) | (gz != gz_cmd)
-        if self.thrust_max_N is not None:
-            capped = xp.minimum(thrust, self.thrust_max_N)
-            limited = limited | (capped != thrust)
-            thrust = capped
-        # Conditional integration (anti-windup): integrate only while no limit is active.
-        # d/dt of the integrators: the error, 0 while a limit is active, 0 at a clamp it
-        # pushes past (the one law both integration modes use).
-        zero = 0.0 * ex
-        rate = [xp.where(limited, zero, e) for e in (ex, ey, ez)]
-        self._dI = tuple(xp.where(((i >= lim) & (r > 0.0)) | ((i <= -lim) & (r < 0.0)), zero, r)
-                         for i, r, lim in zip((self._ix, self._iy, self._iz), rate, (imx, imy, imz)))
-        dt = t - self._t_prev
-        if integrate and dt > 0.0:
-            # Sampled: explicit Euler over the time since the last call, with this call's error.
-            self._ix = xp.clip(self._ix + dt * rate[0], -imx, imx)
-            self._iy = xp.clip(self._iy + dt * rate[1], -imy, imy)
-            self._iz = xp.clip(self._iz + dt * rate[2], -imz, imz)
-        self.limited = limited
+    def _position(self, t: float, state: State, ref: Reference, integrate: bool = True):
+        thrust, phi_c, theta_c, psi_d, ipos, self._dI, self.limited = pid_position(
+            self._pos_gains, self._ix, self._iy, self._iz, t - self._t_prev, state, ref, integrate)
+        self._ix, self._iy, self._iz = ipos
         return thrust, phi_c, theta_c, psi_d
 
     # -- attitude part: (P5) ------------------------------------------------------------
-    def _attitude(self, t: float, state: State, phi_d, theta_d, psi_d, xp, integrate: bool = True):
-        kp_r, ki_r, kd_r, kp_p, ki_p, kd_p, kp_y, kd_y, ilim = self._att_gains
-        phi, theta, psi = state.euler_rad
-        # Euler rates from body rates, eq (6), for the derivative terms.
-        phidot, thetadot, psidot = euler_rates_from_body_rates(phi, theta, *state.body_rates_rad_s)
-        e_phi = phi_d - phi
-        e_theta = theta_d - theta
-        e_psi = xp.wrap_pi(psi_d - psi)
-        dt = t - self._t_prev_att
+    def _attitude(self, t: float, state: State, phi_d, theta_d, psi_d, integrate: bool = True):
+        u_phi, u_theta, u_psi, iatt, self._dI_att = pid_attitude(
+            self._att_gains, self._iphi, self._itheta, t - self._t_prev_att, state, phi_d, theta_d, psi_d, integrate)
         self._t_prev_att = t
-        zero = 0.0 * e_phi
-        self._dI_att = ((xp.where(((self._iphi >= ilim) & (e_phi > 0.0)) | ((self._iphi <= -ilim) & (e_phi < 0.0)),
-                                  zero, e_phi),
-                         xp.where(((self._itheta >= ilim) & (e_theta > 0.0)) | ((self._itheta <= -ilim) & (e_theta < 0.0)),
-                                  zero, e_theta)) if ilim > 0.0 else (zero, zero))
-        if integrate and dt > 0.0 and ilim > 0.0:
-            self._iphi = xp.clip(self._iphi + dt * e_phi, -ilim, ilim)
-            self._itheta = xp.clip(self._itheta + dt * e_theta, -ilim, ilim)
-        # Gains are pre-multiplied by the inertia: U = I (Kp e + Ki integral - Kd rate).
-        u_phi = kp_r * e_phi + ki_r * self._iphi - kd_r * phidot
-        u_theta = kp_p * e_theta + ki_p * self._itheta - kd_p * thetadot
-        u_psi = kp_y * e_psi - kd_y * psidot
+        self._iphi, self._itheta = iatt
         return u_phi, u_theta, u_psi
 
     # -- the contract -------------------------------------------------------------------
     def update(self, t: float, state: State, reference: Reference) -> Wrench:
-        """Direct mode: thrust [N] and body torques [N m] for the physics."""
-        xp = backend(state.position_m[0])
-        thrust, phi_d, theta_d, psi_d = self._position(t, state, reference, xp)
-        self._t_prev = t
-        return Wrench(thrust, self._attitude(t, state, phi_d, theta_d, psi_d, xp))
+        """Direct mode: thrust [N] and body torques [N m] for the physics (:func:`pid_update`)."""
+        thrust, u_phi, u_theta, u_psi, mem, self.limited = pid_update(
+            (self._pos_gains, self._att_gains), self.kernel_memory(), t, state, reference)
+        self.set_kernel_memory(mem)
+        return Wrench(thrust, (u_phi, u_theta, u_psi))
 
     # -- continuous time (sitl.continuous): the same laws, the integrators integrated outside --
     def internal_state(self) -> tuple:
@@ -189,10 +258,9 @@ class PIDController:
     def evaluate(self, t: float, state: State, reference: Reference) -> Wrench:
         """The law at the current integrator states, without integrating them: ``update``
         minus its explicit-Euler step; ``internal_derivative`` then gives their rates."""
-        xp = backend(state.position_m[0])
-        thrust, phi_d, theta_d, psi_d = self._position(t, state, reference, xp, integrate=False)
+        thrust, phi_d, theta_d, psi_d = self._position(t, state, reference, integrate=False)
         self._t_prev = t
-        return Wrench(thrust, self._attitude(t, state, phi_d, theta_d, psi_d, xp, integrate=False))
+        return Wrench(thrust, self._attitude(t, state, phi_d, theta_d, psi_d, integrate=False))
 
     def internal_derivative(self) -> tuple:
         """d/dt of ``internal_state()`` at the last ``evaluate`` (conditional integration)."""
@@ -200,12 +268,12 @@ class PIDController:
 
     def position_loop(self, t: float, state: State, reference: Reference) -> AttitudeTarget:
         """Offboard ``attitude`` interface: the position part alone (P1)–(P4)."""
-        thrust, phi_d, theta_d, psi_d = self._position(t, state, reference, backend(state.position_m[0]))
+        thrust, phi_d, theta_d, psi_d = self._position(t, state, reference)
         self._t_prev = t
         return AttitudeTarget(thrust, quaternion_from_euler(phi_d, theta_d, psi_d))
 
     def attitude_loop(self, t: float, state: State, target: AttitudeTarget) -> Wrench:
         """The attitude part alone (P5): torques that track ``target``."""
         phi_d, theta_d, psi_d = euler_from_quaternion(*target.attitude_q)
-        torque = self._attitude(t, state, phi_d, theta_d, psi_d, backend(state.position_m[0]))
+        torque = self._attitude(t, state, phi_d, theta_d, psi_d)
         return Wrench(target.thrust_N, torque)

@@ -30,9 +30,8 @@ import math
 from dataclasses import dataclass, fields
 from typing import Optional
 
-import numpy as np
 
-from mavquad._xp import ARRAY, backend
+from mavquad._xp import backend
 from mavquad.control.types import AttitudeTarget, Reference, State, Wrench
 from mavquad.frames import euler_from_quaternion, euler_rates_from_body_rates, quaternion_from_euler
 from mavquad.vehicle import QuadrotorParams
@@ -59,9 +58,7 @@ def switch(s, eta: float, xp):
     """The switching function: ``sat(s) = s / (|s| + eta)`` (spec §4.7), ``sign(s)`` for eta = 0."""
     if eta > 0.0:
         return s / (xp.fabs(s) + eta)
-    if xp is ARRAY:
-        return np.sign(s)
-    return (s > 0.0) - (s < 0.0) + 0.0
+    return xp.sign(s)
 
 
 @dataclass(frozen=True)

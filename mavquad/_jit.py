@@ -1,0 +1,67 @@
+"""Compiled controller laws: numba on the very source the readable classes run.
+
+The controllers are written once, with arithmetic and the functions of a backend namespace
+``xp = backend(x)`` (:mod:`mavquad._xp`): ``math`` on floats, numpy on (N,) arrays. Inside
+numba-compiled code ``backend`` resolves to :data:`JIT`, a module of the same functions on
+floats (the ``FLOAT`` namespace's own helpers, compiled), so a law function marked
+:func:`jitable` runs unchanged three ways: plain Python on floats (the reference), numpy on
+arrays (the batch reference), and compiled on floats (the kernels of sitl/compiled.py).
+There is no second copy of any law.
+
+``MAVQUAD_NO_JIT=1`` (as for the physics) switches numba off: :data:`ENABLED` is False,
+:func:`jitable` is the identity and the kernels run as plain Python.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import types
+
+from mavquad import _xp
+
+#: Whether the kernels are compiled (numba there and MAVQUAD_NO_JIT unset or 0).
+ENABLED = os.environ.get("MAVQUAD_NO_JIT", "") in ("", "0")
+
+if ENABLED:
+    import numba
+    from numba.extending import overload, register_jitable
+
+    def jitable(fn):
+        """``fn`` unchanged for Python, and callable from compiled code (compiled on first use)."""
+        return register_jitable(fn)
+
+    def njit(fn):
+        """``fn`` compiled (cached on disk: numba ``cache=True``)."""
+        return numba.njit(cache=True)(fn)
+
+    #: The float backend inside compiled code (the names of ``_xp.FLOAT``).
+    JIT = types.ModuleType("mavquad._jit.JIT")
+    JIT.sqrt, JIT.sin, JIT.cos, JIT.tan = math.sqrt, math.sin, math.cos, math.tan
+    JIT.asin, JIT.atan2, JIT.fabs, JIT.isfinite = math.asin, math.atan2, abs, math.isfinite
+    JIT.minimum, JIT.maximum = min, max
+    JIT.clip = numba.njit(cache=True)(_xp._fclip)
+    JIT.where = numba.njit(cache=True)(_xp._fwhere)
+    JIT.wrap_pi = numba.njit(cache=True)(_xp._fwrap_pi)
+    JIT.sign = numba.njit(cache=True)(_xp._fsign)
+
+    @overload(_xp.backend, inline="always")
+    def _backend_compiled(x):
+        return lambda x: JIT
+
+    # The frame conversions the laws call (mavquad.frames, written on the same backend).
+    from mavquad import frames as _frames
+
+    for _name in ("euler_from_quaternion", "euler_rates_from_body_rates", "body_rates_from_euler_rates",
+                  "quaternion_from_euler"):
+        register_jitable(getattr(_frames, _name))
+    from mavquad import vehicle as _vehicle
+
+    register_jitable(_vehicle.mixer_wrench)
+    register_jitable(_vehicle.motor_forces)
+else:
+    def jitable(fn):
+        return fn
+
+    def njit(fn):
+        return fn

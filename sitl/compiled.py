@@ -1,0 +1,331 @@
+"""Compiled direct runs: the controller's law, the mixer and the physics in one numba loop.
+
+``sitl.direct.fly`` / ``fly_batch`` with a controller in Python cost ~15 µs per step (the
+State, the law, the mixer as Python objects around a ~1 µs compiled physics step). Here the
+whole closed loop of a sampled run is compiled: the physics' own kernel
+(``sitl.physics._vehicle_step_ex``), the controller's law function (``controller.law``,
+e.g. :func:`mavquad.control.pid.pid_update`: the very function the readable class calls, so
+there is one source of each law; mavquad/_jit.py compiles it), the exact inverse mixer, the
+State the controller sees (``sitl.direct.controller_state``, ``plant_accelerations``), the
+waypoint schedule, the record and the divergence rule of the reference runners.
+
+Same operations in the same order as the reference path, IEEE arithmetic without fast-math:
+a flight is bit-identical or within an ulp of the transcendental functions (tests/
+test_compiled.py holds it to 1e-9 m on the thesis scenarios).
+
+Scope: the "sampled" integration (the controller at its own rate, its output held, its
+states advanced by explicit Euler between calls) and winds that depend on time only (every
+model of sitl/wind.py: tabulated ahead with ``external_series``). The "continuous"
+integration (controller inside the RK4 stages, sitl/continuous.py) stays on the reference
+path; :func:`supported` says why a run cannot go here. ``MAVQUAD_NO_JIT=1`` runs this same
+loop as plain Python (slow; for debugging and coverage).
+
+A batch is N independent single-vehicle loops, split over threads (the kernel releases the
+GIL), each vehicle the same code as ``fly``'s loop: its result does not depend on the batch
+around it or on the split.
+"""
+
+from __future__ import annotations
+
+import os
+import time
+import types
+import warnings
+from concurrent.futures import ThreadPoolExecutor
+from typing import Optional, Sequence
+
+import numpy as np
+
+from mavquad import _jit
+from mavquad.control.types import Reference
+from mavquad.vehicle import motor_forces
+from sitl import physics
+from sitl.direct import (DIVERGENCE_ERROR_M, BatchResult, ExitStatus, Result, Scenario, _divergence,
+                         _reference_schedule, controller_state, derivative_constants, make_record,
+                         needs_derivatives, plant_accelerations, record_meta, state_for_controller)
+from sitl.physics import STATE_SIZE, External, hover_state
+
+if _jit.ENABLED:
+    import numba
+    from numba.np.unsafe.ndarray import to_fixed_tuple
+else:
+    def to_fixed_tuple(a, n):
+        return tuple(a[j] for j in range(n))
+
+N_EXT = len(External._fields)
+#: A compile longer than this is reported (once per kernel; numba caches it on disk after).
+SLOW_COMPILE_S = 10.0
+
+
+def supported(controller, scenario: Scenario) -> str:
+    """Why the compiled path cannot fly this run ("" when it can)."""
+    if scenario.integration != "sampled":
+        return f"integration {scenario.integration!r} (the compiled kernels cover 'sampled')"
+    for attr in ("law", "kernel_constants", "kernel_memory", "set_kernel_memory"):
+        if not hasattr(controller, attr):
+            return f"controller {getattr(controller, 'name', type(controller).__name__)!r} has no kernel"
+    if scenario.wind is not None and not hasattr(scenario.wind, "external_series"):
+        return "a wind model without external_series (not tabulable ahead)"
+    return ""
+
+
+# -- the controller's view of the physics state ------------------------------------------
+def _view_plain(t, s, dk, ex):
+    return controller_state(t, s, None, None)
+
+
+def _view_acc(t, s, dk, ex):
+    acc, alpha = plant_accelerations(dk, s, ex)
+    return controller_state(t, s, acc, alpha)
+
+
+if _jit.ENABLED:
+    _view_plain = numba.njit(cache=True)(_view_plain)
+    _view_acc = numba.njit(cache=True)(_view_acc)
+
+
+# -- the loops (templates: LAW, VIEW, NMEM are bound per controller, see _kernel) -----------
+LAW = VIEW = None
+NMEM = 0
+
+
+def _fly_one(K, M, c, mk, dk, S, n_steps, dt, ctrl_every, rec_every, sched_k, sched_p, E, has_wind, lim2,
+             rec_s, rec_e, rec_r):
+    """One vehicle, ``sitl.direct.fly``'s loop. ``S`` (17, 1) stepped in place; ``sched_k``,
+    ``sched_p`` (W,), (W, 4): the waypoints' start steps and (x, y, z, yaw); ``E`` (7, n_steps)
+    the wind when ``has_wind``; ``rec_*`` the record rows (row 0, the start, filled by the
+    caller). Returns (steps flown, diverged, record rows, memory, x, y, z of the reference)."""
+    cmd = np.zeros((4, 1))
+    nsw = sched_k.shape[0]
+    j = 0
+    nxt = 1
+    while nxt < nsw and sched_k[nxt] <= 0:
+        j = nxt
+        nxt += 1
+    rx, ry, rz, yaw = sched_p[j, 0], sched_p[j, 1], sched_p[j, 2], sched_p[j, 3]
+    zero3 = (0.0, 0.0, 0.0)
+    ex = (0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
+    n_rec = 1
+    for k in range(n_steps):
+        t = k * dt
+        if has_wind:
+            ex = (E[0, k], E[1, k], E[2, k], E[3, k], E[4, k], E[5, k], E[6, k])
+        if k % ctrl_every == 0:
+            out = LAW(K, M, t, VIEW(t, S[:, 0], dk, ex), Reference((rx, ry, rz), zero3, zero3, yaw))
+            M = out[4]
+            f1, f2, f3, f4 = motor_forces(mk[0], mk[1], out[0], out[1], out[2], out[3])
+            cmd[0, 0] = f1
+            cmd[1, 0] = f2
+            cmd[2, 0] = f3
+            cmd[3, 0] = f4
+        physics._vehicle_step_ex(c, S, cmd, 0, ex)
+        while nxt < nsw and k + 1 >= sched_k[nxt]:
+            rx, ry, rz, yaw = sched_p[nxt, 0], sched_p[nxt, 1], sched_p[nxt, 2], sched_p[nxt, 3]
+            nxt += 1
+        if (k + 1) % rec_every == 0:
+            for i in range(17):
+                rec_s[n_rec, i] = S[i, 0]
+            for i in range(7):
+                rec_e[n_rec, i] = ex[i]
+            rec_r[n_rec, 0] = rx
+            rec_r[n_rec, 1] = ry
+            rec_r[n_rec, 2] = rz
+            n_rec += 1
+        ex_, ey_, ez_ = S[0, 0] - rx, S[1, 0] - ry, S[2, 0] - rz
+        if not (ex_ * ex_ + ey_ * ey_ + ez_ * ez_ < lim2) or S[7, 0] * S[7, 0] + S[8, 0] * S[8, 0] > 0.5:
+            return k + 1, True, n_rec, M, rx, ry, rz
+    return n_steps, False, n_rec, M, rx, ry, rz
+
+
+def _fly_many(K, M0, c, mk, dk, S, n_steps, dt, ctrl_every, wp, E, has_wind, lim2, diverged_at, Mout, cmd,
+              i0, i1):
+    """Vehicles ``i0 <= i < i1`` of a batch, ``sitl.direct.fly_batch``'s rule: vehicle i flies
+    to ``wp[i]`` from its column of ``S`` (17, N, stepped in place) with its memory column of
+    ``M0`` (NMEM, N); the divergence check every 10 steps puts a diverged vehicle back where
+    it was last sound and stops it (``diverged_at[i]`` = the time). ``Mout`` gets the final
+    memories; ``cmd`` (4, N) is scratch. Threads may fly disjoint ranges at once (no GIL)."""
+    zero3 = (0.0, 0.0, 0.0)
+    for i in range(i0, i1):
+        M = to_fixed_tuple(M0[:, i], NMEM)
+        good = S[:, i].copy()
+        rx, ry, rz = wp[i, 0], wp[i, 1], wp[i, 2]
+        ref = Reference((rx, ry, rz), zero3, zero3, 0.0)
+        ex = (0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
+        for k in range(n_steps):
+            t = k * dt
+            if has_wind:
+                ex = (E[0, k], E[1, k], E[2, k], E[3, k], E[4, k], E[5, k], E[6, k])
+            if k % ctrl_every == 0:
+                out = LAW(K, M, t, VIEW(t, S[:, i], dk, ex), ref)
+                M = out[4]
+                f1, f2, f3, f4 = motor_forces(mk[0], mk[1], out[0], out[1], out[2], out[3])
+                cmd[0, i] = f1
+                cmd[1, i] = f2
+                cmd[2, i] = f3
+                cmd[3, i] = f4
+            physics._vehicle_step_ex(c, S, cmd, i, ex)
+            if k % 10 == 9 or k == n_steps - 1:
+                e2 = (S[0, i] - rx) ** 2 + (S[1, i] - ry) ** 2 + (S[2, i] - rz) ** 2
+                if not (e2 < lim2) or S[7, i] * S[7, i] + S[8, i] * S[8, i] > 0.5:
+                    diverged_at[i] = t + dt
+                    for m in range(17):
+                        S[m, i] = good[m]
+                    break
+                for m in range(17):
+                    good[m] = S[m, i]
+        for m in range(NMEM):
+            Mout[m, i] = M[m]
+
+
+_KERNELS: dict = {}
+_SAID_SLOW: set = set()
+
+
+def _kernel(template, controller, nmem: int):
+    """``template`` with the controller's law bound in (compiled once per law; on disk)."""
+    law = controller.law
+    view = _view_acc if needs_derivatives(controller) else _view_plain
+    key = (template.__name__, law, view, nmem)
+    fn = _KERNELS.get(key)
+    if fn is None:
+        g = dict(template.__globals__, LAW=law, VIEW=view, NMEM=nmem)
+        fn = types.FunctionType(template.__code__, g, template.__name__)
+        name = getattr(law, "__name__", "law")
+        # The qualname names numba's cache file: one per (loop, law, view, memory size).
+        fn.__qualname__ = f"{template.__name__}__{name}__{'acc' if view is _view_acc else 'plain'}__{nmem}"
+        if _jit.ENABLED:
+            fn = numba.njit(cache=True, nogil=True)(fn)
+        _KERNELS[key] = fn
+    return fn
+
+
+def _call(fn, *args):
+    """Call a kernel; a first call that compiles for longer than SLOW_COMPILE_S says so once."""
+    first = _jit.ENABLED and not getattr(fn, "signatures", None)
+    t0 = time.perf_counter()
+    out = fn(*args)
+    took = time.perf_counter() - t0
+    if first and took > SLOW_COMPILE_S and fn.__qualname__ not in _SAID_SLOW:
+        _SAID_SLOW.add(fn.__qualname__)
+        warnings.warn(f"compiling the {fn.__qualname__.split('__')[1]} kernel took {took:.0f} s; "
+                      "numba caches it on disk (cache=True), later runs start at once", stacklevel=3)
+    return out
+
+
+def _common(controller, scenario: Scenario):
+    reason = supported(controller, scenario)
+    if reason:
+        raise ValueError(f"the compiled path cannot fly this run: {reason}")
+    params = scenario.params
+    phys = scenario.physics()
+    mk = (float(params.arm_length_m), float(params.km_N_m_s2 / params.kf_N_s2))
+    return params, phys._consts, mk, derivative_constants(params)
+
+
+def _memory(controller) -> tuple:
+    return tuple(controller.kernel_memory())
+
+
+def fly(controller, scenario: Scenario = Scenario()) -> Result:
+    """``sitl.direct.fly`` on the compiled path (same Result, same record)."""
+    params, c, mk, dk = _common(controller, scenario)
+    dt = float(scenario.dt_s)
+    n_steps = int(round(scenario.duration_s / dt))
+    initial = [float(v) for v in (scenario.initial_state or hover_state(params))]
+    if len(initial) != STATE_SIZE:
+        raise ValueError(f"initial_state must have {STATE_SIZE} values")
+    schedule = _reference_schedule(scenario)
+    sched_k = np.array([k for k, _ in schedule], dtype=np.int64)
+    sched_p = np.array([tuple(r.position_m) + (r.yaw_rad,) for _, r in schedule], dtype=np.float64)
+    ctrl_every, rec_every = int(scenario.control_period_steps), int(scenario.record_every)
+    wind = scenario.wind
+    E = (np.ascontiguousarray(wind.external_series(0, dt, n_steps), dtype=np.float64) if wind is not None
+         else np.zeros((N_EXT, 1)))
+    acc_params = params if needs_derivatives(controller) else None
+    controller.reset(state_for_controller(0.0, initial, acc_params), 0.0)
+    M = tuple(float(v) for v in _memory(controller))
+    S = np.array(initial, dtype=np.float64).reshape(STATE_SIZE, 1)
+    n_rec_max = n_steps // rec_every + 2
+    rec_s, rec_e, rec_r = np.empty((n_rec_max, STATE_SIZE)), np.zeros((n_rec_max, N_EXT)), np.empty((n_rec_max, 3))
+    rec_s[0] = initial
+    # The record's first reference: the waypoint in force at t = 0.
+    j = 0
+    while j + 1 < len(schedule) and schedule[j + 1][0] <= 0:
+        j += 1
+    rec_r[0] = schedule[j][1].position_m
+    lim2 = DIVERGENCE_ERROR_M * DIVERGENCE_ERROR_M
+    kernel = _kernel(_fly_one, controller, len(M))
+    with np.errstate(all="ignore"):
+        n_done, diverged, n_rec, M, rx, ry, rz = _call(
+            kernel, controller.kernel_constants(), M, c, mk, dk, S, n_steps, dt, ctrl_every, rec_every, sched_k,
+            sched_p, E, wind is not None, lim2, rec_s, rec_e, rec_r)
+    controller.set_kernel_memory(tuple(M))
+    s = S[:, 0].tolist()
+    status, reason = ExitStatus.COMPLETED, ""
+    if diverged:
+        status = ExitStatus.DIVERGED
+        reason = _divergence(s, rx, ry, rz, (n_done - 1) * dt + dt, lim2)
+    t_s = np.arange(n_rec + 1, dtype=float) * (dt * rec_every)
+    if n_done % rec_every != 0:  # the last state is always in the record, even off the grid
+        rec_s[n_rec] = s
+        rec_e[n_rec] = E[:, n_done - 1] if wind is not None else 0.0
+        rec_r[n_rec] = (rx, ry, rz)
+        t_s[n_rec] = n_done * dt
+        n_rec += 1
+    record = make_record(params, t_s[:n_rec], rec_s[:n_rec], rec_e[:n_rec], rec_r[:n_rec])
+    record.meta.update(record_meta(controller, scenario, status, reason))
+    return Result(record, status, reason, tuple(s))
+
+
+def fly_batch(controller, waypoints_m: np.ndarray, scenario: Scenario = Scenario(),
+              initial_states: Optional[Sequence] = None, threads: Optional[int] = None) -> BatchResult:
+    """``sitl.direct.fly_batch`` on the compiled path (same BatchResult). The controller is
+    built as for the reference batch. ``threads``: how many threads fly the vehicles (default:
+    one per CPU); each vehicle's result is the same whatever the split."""
+    params, c, mk, dk = _common(controller, scenario)
+    wp = np.ascontiguousarray(np.asarray(waypoints_m, dtype=float))
+    if wp.ndim != 2 or wp.shape[1] != 3:
+        raise ValueError(f"waypoints_m must have shape (N, 3), got {wp.shape}")
+    n = wp.shape[0]
+    dt = float(scenario.dt_s)
+    n_steps = int(round(scenario.duration_s / dt))
+    if initial_states is None:
+        initial_states = [scenario.initial_state or hover_state(params)] * n
+    S = np.ascontiguousarray(np.asarray(initial_states, dtype=np.float64).T)
+    if S.shape != (STATE_SIZE, n):
+        raise ValueError(f"initial_states must be N = {n} states of {STATE_SIZE} values")
+    wind = scenario.wind
+    E = (np.ascontiguousarray(wind.external_series(0, dt, n_steps), dtype=np.float64) if wind is not None
+         else np.zeros((N_EXT, 1)))
+    acc_params = params if needs_derivatives(controller) else None
+    controller.reset(state_for_controller(0.0, tuple(S), acc_params), 0.0)
+    mem0 = _memory(controller)
+    M0 = np.ascontiguousarray(np.vstack([np.broadcast_to(np.asarray(v, dtype=np.float64), (n,)) for v in mem0]))
+    Mout = np.empty_like(M0)
+    diverged_at = np.full(n, np.nan)
+    cmd = np.zeros((4, n))
+    lim2 = DIVERGENCE_ERROR_M * DIVERGENCE_ERROR_M
+    kernel = _kernel(_fly_many, controller, len(mem0))
+    args = (controller.kernel_constants(), M0, c, mk, dk, S, n_steps, dt, int(scenario.control_period_steps),
+            wp, E, wind is not None, lim2, diverged_at, Mout, cmd)
+    jobs = max(1, min(int(threads or os.cpu_count() or 1), n)) if _jit.ENABLED else 1
+    with np.errstate(all="ignore"):
+        # The first slice compiles (if not cached) before the others start.
+        cuts = np.linspace(0, n, jobs + 1).astype(int)
+        first = min(n, max(1, int(cuts[1]) // 16))
+        _call(kernel, *args, 0, first)
+        if jobs == 1:
+            kernel(*args, first, n)
+        else:
+            cuts[0] = first
+            with ThreadPoolExecutor(jobs) as pool:
+                list(pool.map(lambda ab: kernel(*args, ab[0], ab[1]),
+                              [(int(a), int(b)) for a, b in zip(cuts[:-1], cuts[1:]) if b > a]))
+    controller.set_kernel_memory(tuple(Mout[j].copy() if isinstance(v, np.ndarray) else float(Mout[j, 0])
+                                       for j, v in enumerate(mem0)))
+    diverged = ~np.isnan(diverged_at)
+    s = tuple(S[i].copy() for i in range(STATE_SIZE))
+    rx, ry, rz = wp[:, 0], wp[:, 1], wp[:, 2]
+    err = np.sqrt((s[0] - rx) ** 2 + (s[1] - ry) ** 2 + (s[2] - rz) ** 2)
+    err[diverged] = np.nan
+    return BatchResult(s, diverged, diverged_at, err)
