@@ -30,7 +30,10 @@ import math
 from dataclasses import dataclass, fields
 from typing import Optional
 
+import numpy as np
 
+
+from mavquad._jit import jitable
 from mavquad._xp import backend
 from mavquad.control.types import AttitudeTarget, Reference, State, Wrench
 from mavquad.frames import euler_from_quaternion, euler_rates_from_body_rates, quaternion_from_euler
@@ -54,6 +57,7 @@ def triple(v) -> tuple:
     return (float(v),) * 3
 
 
+@jitable
 def switch(s, eta: float, xp):
     """The switching function: ``sat(s) = s / (|s| + eta)`` (spec §4.7), ``sign(s)`` for eta = 0."""
     if eta > 0.0:
@@ -103,7 +107,15 @@ def torque_bounds(params: QuadrotorParams, T, tau_psi, yaw_margin_fraction: floa
     """Largest ``|tau|`` per axis (roll, pitch, yaw) [N m] keeping every motor force (M3) in
     ``[0, F_max]`` at collective thrust ``T`` with the yaw torque ``tau_psi`` (clipped first,
     to ``yaw_margin_fraction`` of the margin) [ADD]."""
-    f_max, l, c = params.motor_force_max_N, params.arm_length_m, params.yaw_moment_ratio_m
+    return motor_torque_limits(params.motor_force_max_N, params.arm_length_m, params.yaw_moment_ratio_m, T, tau_psi,
+                               yaw_margin_fraction)
+
+
+@jitable
+def motor_torque_limits(f_max, l, c, T, tau_psi, yaw_margin_fraction) -> tuple:
+    """:func:`torque_bounds` on plain numbers: ``f_max`` [N] per motor, arm ``l`` [m], yaw
+    moment ratio ``c`` [m]."""
+    xp = backend(tau_psi)
     a = 0.25 * T
     margin = xp.maximum(xp.minimum(a, f_max - a), 0.0)
     psi_max = 4.0 * c * yaw_margin_fraction * margin
@@ -117,6 +129,114 @@ _MIN_VERTICAL_FRACTION = 0.05  # as the PID: az + g floored at 5% of g (rotors o
 _MIN_TILT_COS = 0.2
 
 
+# -- the laws, on plain numbers (floats, or (N,) arrays): the one source of the SMC ---------
+@jitable
+def smc_position(k, state: State, ref: Reference):
+    """(C1)–(C3), (C7), (C8), (C10): ``(thrust, phi_d, theta_d, psi_d, (S_x, S_y, S_z))``.
+
+    ``k``: (lambda1..3, k1..3, eta1..3, m, g, tilt limit [rad], thrust limit flag (1.0 / 0.0),
+    thrust limit [N], thrust reserve fraction).
+    """
+    l1, l2, l3, k1, k2, k3, n1, n2, n3, m, g, tilt, has_tmax, tmax, reserve = k
+    x, y, z = state.position_m
+    xp = backend(x)
+    vx, vy, vz = state.velocity_m_s
+    rx, ry, rz = ref.position_m
+    rvx, rvy, rvz = ref.velocity_m_s
+    rax, ray, raz = ref.acceleration_m_s2
+    # (C7): errors, reference minus actual.
+    e1, e2 = rx - x, rvx - vx
+    e3, e4 = ry - y, rvy - vy
+    e5, e6 = rz - z, rvz - vz
+    # (C8): S = -(e_even + lambda e_odd), the "actual minus reference" orientation.
+    s_x = -(e2 + l1 * e1)
+    s_y = -(e4 + l2 * e3)
+    s_z = -(e6 + l3 * e5)
+    ux = -k1 * switch(s_x, n1, xp) + rax + l1 * e2  # (C1)
+    uy = -k2 * switch(s_y, n2, xp) + ray + l2 * e4  # (C2)
+    az = -k3 * switch(s_z, n3, xp) + raz + l3 * e6  # bracket of (C3), minus g
+    gz = xp.maximum(az + g, _MIN_VERTICAL_FRACTION * g)
+    # (C10): exact inversion of (M1) for the desired attitude, heading psi_des.
+    psi_d = ref.yaw_rad
+    cpsi, spsi = xp.cos(psi_d), xp.sin(psi_d)
+    t_norm = xp.sqrt(ux * ux + uy * uy + gz * gz)
+    phi_d = xp.asin(xp.clip((ux * spsi - uy * cpsi) / t_norm, -1.0, 1.0))
+    theta_d = xp.atan2(ux * cpsi + uy * spsi, gz)
+    phi_d = xp.clip(phi_d, -tilt, tilt)
+    theta_d = xp.clip(theta_d, -tilt, tilt)
+    # (C3): u = m / (cos(theta) cos(phi)) (-k3 sign(S_z) + zddot_r + g + lambda3 e6), with the
+    # measured angles; the cosine is floored so a large tilt cannot ask for unbounded thrust.
+    phi, theta, _ = state.euler_rad
+    thrust = m * gz / xp.maximum(xp.cos(phi) * xp.cos(theta), _MIN_TILT_COS)
+    if has_tmax > 0.0:
+        thrust = xp.clip(thrust, reserve * tmax, (1.0 - reserve) * tmax)
+    return thrust, phi_d, theta_d, psi_d, (s_x, s_y, s_z)
+
+
+@jitable
+def smc_attitude(k, phi_f, theta_f, ready, dt, state: State, phi_r, theta_r, psi_r, thrust, integrate):
+    """(C4)–(C6), (C9) and the dirty derivative of the desired angles:
+    ``(u_phi, u_theta, u_psi, (phi_f, theta_f), (phidot_r, thetadot_r), (S_phi, S_theta, S_psi))``.
+
+    ``k``: (lambda6, 5, 4, k6, 5, 4, eta6, 5, 4, tau_f [s], Ixx, Iyy, Izz, thrust limit flag,
+    yaw margin fraction, F_max, arm, yaw moment ratio); ``phi_f, theta_f``: the filter states,
+    started at the desired angles when ``ready`` is 0; ``dt``: time since the last call.
+    """
+    l6, l5, l4, k6, k5, k4, n6, n5, n4, tau_f, ixx, iyy, izz, has_tmax, yaw_margin, f_max, arm, cyaw = k
+    phi, theta, psi = state.euler_rad
+    p, q, r = state.body_rates_rad_s
+    xp = backend(phi)
+    # Desired-angle rates: first-order dirty derivative (time constant tau_ref_rate_s),
+    # discretised exactly; started at the first desired angle (no spike at t = 0).
+    if not ready > 0.0:
+        phi_f, theta_f = phi_r + 0.0 * phi_r, theta_r + 0.0 * theta_r
+    phidot_r = (phi_r - phi_f) / tau_f
+    thetadot_r = (theta_r - theta_f) / tau_f
+    # The filter's state equation d(phi_f)/dt = (phi_r - phi_f) / tau_f is the rate itself.
+    if integrate and dt > 0.0:
+        # Sampled: the filter discretised exactly for a desired angle held over dt.
+        a = 1.0 - math.exp(-dt / tau_f)
+        phi_f = phi_f + a * (phi_r - phi_f)
+        theta_f = theta_f + a * (theta_r - theta_f)
+    phidot, thetadot, psidot = euler_rates_from_body_rates(phi, theta, p, q, r)  # (6)
+    # (C7): e7..e12 (psidot_r = 0, desired angular accelerations 0).
+    e7, e8 = xp.wrap_pi(psi_r - psi), -psidot
+    e9, e10 = theta_r - theta, thetadot_r - thetadot
+    e11, e12 = phi_r - phi, phidot_r - phidot
+    s_psi = -(e8 + l4 * e7)  # (C8)
+    s_theta = -(e10 + l5 * e9)
+    s_phi = -(e12 + l6 * e11)
+    tau_psi = -k4 * switch(s_psi, n4, xp) + l4 * e8  # (C4)
+    tau_theta = -k5 * switch(s_theta, n5, xp) + l5 * e10  # (C5) [CORR C-5: k5]
+    tau_phi = -k6 * switch(s_phi, n6, xp) + l6 * e12  # (C6) [CORR C-5: k6]
+    u_phi = ixx * tau_phi - (iyy - izz) * q * r  # (C9)
+    u_theta = iyy * tau_theta - (izz - ixx) * r * p
+    u_psi = izz * tau_psi - (ixx - iyy) * p * q
+    if has_tmax > 0.0:  # [ADD] what the motors can give at this thrust
+        bf, bt, bp = motor_torque_limits(f_max, arm, cyaw, thrust, u_psi, yaw_margin)
+        u_psi = xp.clip(u_psi, -bp, bp)
+        u_phi = xp.clip(u_phi, -bf, bf)
+        u_theta = xp.clip(u_theta, -bt, bt)
+    return u_phi, u_theta, u_psi, (phi_f, theta_f), (phidot_r, thetadot_r), (s_phi, s_theta, s_psi)
+
+
+@jitable
+def smc_update(k, mem, t, state: State, ref: Reference):
+    """Direct mode, one sampled call: ``(thrust, u_phi, u_theta, u_psi, mem, info)``.
+
+    ``k`` = (position, attitude constants) of :func:`smc_position`, :func:`smc_attitude`;
+    ``mem`` = (phi_f, theta_f, filter ready 1.0 / 0.0, t_prev_att); ``info``: the surfaces
+    (S_x, S_y, S_z, S_phi, S_theta, S_psi) and (phi_des, theta_des, phidot_des, thetadot_des).
+    """
+    kpos, katt = k
+    phi_f, theta_f, ready, t_prev = mem
+    thrust, phi_d, theta_d, psi_d, spos = smc_position(kpos, state, ref)
+    u_phi, u_theta, u_psi, filt, rates, satt = smc_attitude(katt, phi_f, theta_f, ready, t - t_prev, state,
+                                                            phi_d, theta_d, psi_d, thrust, True)
+    info = (spos[0], spos[1], spos[2], satt[0], satt[1], satt[2], phi_d, theta_d, rates[0], rates[1])
+    return thrust, u_phi, u_theta, u_psi, (filt[0], filt[1], 1.0, t), info
+
+
 class SMCController:
     """Classical SMC (spec §3.1): ``update`` returns a Wrench; the two parts are separable.
 
@@ -127,6 +247,8 @@ class SMCController:
     name = "smc"
     interfaces = ("direct", "attitude", "rates")
     telemetry_needs = ("position", "velocity", "attitude", "body_rates")
+    #: The law of one sampled call (what the compiled kernels run).
+    law = staticmethod(smc_update)
 
     def __init__(self, params: QuadrotorParams, gains: SMCGains = SMCGains(),
                  thrust_max_N: Optional[float] = None) -> None:
@@ -136,6 +258,15 @@ class SMCController:
         self._lam_pos, self._k_pos, self._eta_pos = (triple(v) for v in (gains.lambda_pos, gains.k_pos, gains.eta_pos))
         self._lam_att, self._k_att, self._eta_att = (triple(v) for v in (gains.lambda_att, gains.k_att, gains.eta_att))
         self._tilt_max = math.radians(gains.max_tilt_deg)
+        has_tmax = 0.0 if thrust_max_N is None else 1.0
+        tmax = 0.0 if thrust_max_N is None else float(thrust_max_N)
+        self._kpos = self._lam_pos + self._k_pos + self._eta_pos + (
+            float(params.mass_kg), float(params.g_m_s2), self._tilt_max, has_tmax, tmax,
+            float(gains.thrust_reserve_fraction))
+        self._katt = self._lam_att + self._k_att + self._eta_att + (
+            float(gains.tau_ref_rate_s), float(params.Ixx_kg_m2), float(params.Iyy_kg_m2), float(params.Izz_kg_m2),
+            has_tmax, float(gains.yaw_margin_fraction), float(params.motor_force_max_N), float(params.arm_length_m),
+            float(params.yaw_moment_ratio_m))
         self.reset(None, 0.0)
 
     def reset(self, state: Optional[State], t: float) -> None:
@@ -150,98 +281,46 @@ class SMCController:
         """Sliding surfaces (C8) and desired angles of the last update (names <= 10 chars)."""
         return dict(self._s)
 
+    # -- the compiled kernels' view (sitl/compiled.py) -----------------------------------
+    def kernel_constants(self) -> tuple:
+        """``k`` of :func:`smc_update`: the gains and vehicle constants, plain floats."""
+        return (tuple(float(v) for v in self._kpos), tuple(float(v) for v in self._katt))
+
+    def kernel_memory(self) -> tuple:
+        """``mem`` of :func:`smc_update`: the filter states, whether started, the last call's time."""
+        return (self._phi_f, self._theta_f, 1.0 if self._filter_ready else 0.0, self._t_prev_att)
+
+    def set_kernel_memory(self, mem) -> None:
+        self._phi_f, self._theta_f, ready, self._t_prev_att = mem
+        self._filter_ready = bool(np.all(np.asarray(ready) > 0.0))
+
     # -- position part: (C1)-(C3), (C10) -------------------------------------------------
-    def _position(self, state: State, ref: Reference, xp):
-        (l1, l2, l3), (k1, k2, k3), (n1, n2, n3) = self._lam_pos, self._k_pos, self._eta_pos
-        m, g = self.params.mass_kg, self.params.g_m_s2
-        x, y, z = state.position_m
-        vx, vy, vz = state.velocity_m_s
-        rx, ry, rz = ref.position_m
-        rvx, rvy, rvz = ref.velocity_m_s
-        rax, ray, raz = ref.acceleration_m_s2
-        # (C7): errors, reference minus actual.
-        e1, e2 = rx - x, rvx - vx
-        e3, e4 = ry - y, rvy - vy
-        e5, e6 = rz - z, rvz - vz
-        # (C8): S = -(e_even + lambda e_odd), the "actual minus reference" orientation.
-        s_x = -(e2 + l1 * e1)
-        s_y = -(e4 + l2 * e3)
-        s_z = -(e6 + l3 * e5)
-        ux = -k1 * switch(s_x, n1, xp) + rax + l1 * e2  # (C1)
-        uy = -k2 * switch(s_y, n2, xp) + ray + l2 * e4  # (C2)
-        az = -k3 * switch(s_z, n3, xp) + raz + l3 * e6  # bracket of (C3), minus g
-        gz = xp.maximum(az + g, _MIN_VERTICAL_FRACTION * g)
-        # (C10): exact inversion of (M1) for the desired attitude, heading psi_des.
-        psi_d = ref.yaw_rad
-        cpsi, spsi = xp.cos(psi_d), xp.sin(psi_d)
-        t_norm = xp.sqrt(ux * ux + uy * uy + gz * gz)
-        phi_d = xp.asin(xp.clip((ux * spsi - uy * cpsi) / t_norm, -1.0, 1.0))
-        theta_d = xp.atan2(ux * cpsi + uy * spsi, gz)
-        tilt = self._tilt_max
-        phi_d = xp.clip(phi_d, -tilt, tilt)
-        theta_d = xp.clip(theta_d, -tilt, tilt)
-        # (C3): u = m / (cos(theta) cos(phi)) (-k3 sign(S_z) + zddot_r + g + lambda3 e6), with the
-        # measured angles; the cosine is floored so a large tilt cannot ask for unbounded thrust.
-        phi, theta, _ = state.euler_rad
-        thrust = m * gz / xp.maximum(xp.cos(phi) * xp.cos(theta), _MIN_TILT_COS)
-        if self.thrust_max_N is not None:
-            r = self.gains.thrust_reserve_fraction
-            thrust = xp.clip(thrust, r * self.thrust_max_N, (1.0 - r) * self.thrust_max_N)
+    def _position(self, state: State, ref: Reference):
+        thrust, phi_d, theta_d, psi_d, (s_x, s_y, s_z) = smc_position(self._kpos, state, ref)
         self._s.update(S_x=s_x, S_y=s_y, S_z=s_z, phi_des=phi_d, theta_des=theta_d)
         return thrust, phi_d, theta_d, psi_d
 
     # -- attitude part: (C4)-(C6), (C9) --------------------------------------------------
-    def _attitude(self, t: float, state: State, phi_r, theta_r, psi_r, thrust, xp, integrate: bool = True):
-        (l6, l5, l4), (k6, k5, k4), (n6, n5, n4) = self._lam_att, self._k_att, self._eta_att
-        p_ = self.params
-        # Desired-angle rates: first-order dirty derivative (time constant tau_ref_rate_s),
-        # discretised exactly; started at the first desired angle (no spike at t = 0).
-        dt = t - self._t_prev_att
+    def _attitude(self, t: float, state: State, phi_r, theta_r, psi_r, thrust, integrate: bool = True):
+        u_phi, u_theta, u_psi, (self._phi_f, self._theta_f), self._dfilter, (s_phi, s_theta, s_psi) = smc_attitude(
+            self._katt, self._phi_f, self._theta_f, 1.0 if self._filter_ready else 0.0, t - self._t_prev_att,
+            state, phi_r, theta_r, psi_r, thrust, integrate)
         self._t_prev_att = t
-        if not self._filter_ready:
-            self._phi_f, self._theta_f = phi_r + 0.0 * phi_r, theta_r + 0.0 * theta_r
-            self._filter_ready = True
-        tau_f = self.gains.tau_ref_rate_s
-        phidot_r = (phi_r - self._phi_f) / tau_f
-        thetadot_r = (theta_r - self._theta_f) / tau_f
-        # The filter's state equation d(phi_f)/dt = (phi_r - phi_f) / tau_f is the rate itself.
-        self._dfilter = (phidot_r, thetadot_r)
-        if integrate and dt > 0.0:
-            # Sampled: the filter discretised exactly for a desired angle held over dt.
-            a = 1.0 - math.exp(-dt / tau_f)
-            self._phi_f = self._phi_f + a * (phi_r - self._phi_f)
-            self._theta_f = self._theta_f + a * (theta_r - self._theta_f)
-        phi, theta, psi = state.euler_rad
-        p, q, r = state.body_rates_rad_s
-        phidot, thetadot, psidot = euler_rates_from_body_rates(phi, theta, p, q, r)  # (6)
-        # (C7): e7..e12 (psidot_r = 0, desired angular accelerations 0).
-        e7, e8 = xp.wrap_pi(psi_r - psi), -psidot
-        e9, e10 = theta_r - theta, thetadot_r - thetadot
-        e11, e12 = phi_r - phi, phidot_r - phidot
-        s_psi = -(e8 + l4 * e7)  # (C8)
-        s_theta = -(e10 + l5 * e9)
-        s_phi = -(e12 + l6 * e11)
-        tau_psi = -k4 * switch(s_psi, n4, xp) + l4 * e8  # (C4)
-        tau_theta = -k5 * switch(s_theta, n5, xp) + l5 * e10  # (C5) [CORR C-5: k5]
-        tau_phi = -k6 * switch(s_phi, n6, xp) + l6 * e12  # (C6) [CORR C-5: k6]
-        ixx, iyy, izz = p_.Ixx_kg_m2, p_.Iyy_kg_m2, p_.Izz_kg_m2
-        u_phi = ixx * tau_phi - (iyy - izz) * q * r  # (C9)
-        u_theta = iyy * tau_theta - (izz - ixx) * r * p
-        u_psi = izz * tau_psi - (ixx - iyy) * p * q
-        if self.thrust_max_N is not None:  # [ADD] what the motors can give at this thrust
-            bf, bt, bp = torque_bounds(p_, thrust, u_psi, self.gains.yaw_margin_fraction, xp)
-            u_psi = xp.clip(u_psi, -bp, bp)
-            u_phi = xp.clip(u_phi, -bf, bf)
-            u_theta = xp.clip(u_theta, -bt, bt)
+        self._filter_ready = True
+        phidot_r, thetadot_r = self._dfilter
         self._s.update(S_phi=s_phi, S_theta=s_theta, S_psi=s_psi, phidot_des=phidot_r, thetadot_d=thetadot_r)
         return u_phi, u_theta, u_psi
 
     # -- the contract -------------------------------------------------------------------
     def update(self, t: float, state: State, reference: Reference) -> Wrench:
         """Direct mode: thrust [N] (C3) and body torques [N m] (C9) for the physics."""
-        xp = backend(state.position_m[0])
-        thrust, phi_d, theta_d, psi_d = self._position(state, reference, xp)
-        return Wrench(thrust, self._attitude(t, state, phi_d, theta_d, psi_d, thrust, xp))
+        thrust, u_phi, u_theta, u_psi, mem, info = smc_update((self._kpos, self._katt), self.kernel_memory(), t,
+                                                              state, reference)
+        self.set_kernel_memory(mem)
+        self._s.update(zip(("S_x", "S_y", "S_z", "S_phi", "S_theta", "S_psi", "phi_des", "theta_des", "phidot_des",
+                            "thetadot_d"), info))
+        self._dfilter = info[8:10]
+        return Wrench(thrust, (u_phi, u_theta, u_psi))
 
     # -- continuous time (sitl.continuous): the same laws, the filter integrated outside -----
     def internal_state(self) -> tuple:
@@ -254,9 +333,8 @@ class SMCController:
     def evaluate(self, t: float, state: State, reference: Reference) -> Wrench:
         """The law at the current filter states, without advancing them (``update`` minus its
         exact filter step); the first call starts the filter at the desired angles."""
-        xp = backend(state.position_m[0])
-        thrust, phi_d, theta_d, psi_d = self._position(state, reference, xp)
-        return Wrench(thrust, self._attitude(t, state, phi_d, theta_d, psi_d, thrust, xp, integrate=False))
+        thrust, phi_d, theta_d, psi_d = self._position(state, reference)
+        return Wrench(thrust, self._attitude(t, state, phi_d, theta_d, psi_d, thrust, integrate=False))
 
     def internal_derivative(self) -> tuple:
         """d/dt of ``internal_state()`` at the last ``evaluate``: the desired-angle rates."""
@@ -264,11 +342,11 @@ class SMCController:
 
     def position_loop(self, t: float, state: State, reference: Reference) -> AttitudeTarget:
         """Offboard ``attitude`` interface: the position part alone, (C1)–(C3) and (C10)."""
-        thrust, phi_d, theta_d, psi_d = self._position(state, reference, backend(state.position_m[0]))
+        thrust, phi_d, theta_d, psi_d = self._position(state, reference)
         return AttitudeTarget(thrust, quaternion_from_euler(phi_d, theta_d, psi_d))
 
     def attitude_loop(self, t: float, state: State, target: AttitudeTarget) -> Wrench:
         """The attitude part alone, (C4)–(C6) and (C9): torques that track ``target``."""
         phi_d, theta_d, psi_d = euler_from_quaternion(*target.attitude_q)
-        torque = self._attitude(t, state, phi_d, theta_d, psi_d, target.thrust_N, backend(state.position_m[0]))
+        torque = self._attitude(t, state, phi_d, theta_d, psi_d, target.thrust_N)
         return Wrench(target.thrust_N, torque)
