@@ -57,8 +57,9 @@ from typing import Optional
 
 import numpy as np
 
+from mavquad._jit import jitable
 from mavquad._xp import backend
-from mavquad.control.smc import switch, torque_bounds, triple
+from mavquad.control.smc import motor_torque_limits, switch, torque_bounds, triple
 from mavquad.control.types import AttitudeTarget, Reference, State, Wrench
 from mavquad.frames import (body_rates_from_euler_rates, euler_from_quaternion, euler_rates_from_body_rates,
                             quaternion_from_euler)
@@ -133,9 +134,214 @@ ACCEL_SIGNALS = ("measured", "lowpass", "model", "complementary")
 ATTITUDE_SETPOINT_LEAD_S = 1.0 / 6.5
 
 
+@jitable
 def _hold(x, xdot, lo, hi, xp):
     """Conditional integration: zero a derivative that pushes a state further past a bound."""
     return xp.where(((x >= hi) & (xdot > 0.0)) | ((x <= lo) & (xdot < 0.0)), 0.0 * xdot, xdot)
+
+
+#: ``HOSMCGains.accel_signal`` as the number the laws take.
+_SIGNAL_CODES = {"measured": 0, "lowpass": 1, "model": 2, "complementary": 3}
+
+
+@jitable
+def _lowpass(lp, u, dt, omega):
+    """First-order low-pass of the 3-vector ``u``, exact for a sample held over dt:
+    ``y += (1 - exp(-omega dt)) (u - y)``; ``lp`` = (started 1.0 / 0.0, y); the first
+    sample initialises it. Returns the new ``lp``."""
+    ready, y0, y1, y2 = lp
+    if not ready > 0.0:
+        y0, y1, y2 = u[0] + 0.0, u[1] + 0.0, u[2] + 0.0
+    elif dt > 0.0:
+        k = 1.0 - math.exp(-omega * dt)
+        y0, y1, y2 = y0 + k * (u[0] - y0), y1 + k * (u[1] - y1), y2 + k * (u[2] - y2)
+    return (1.0, y0, y1, y2)
+
+
+# -- the laws, on plain numbers (floats, or (N,) arrays): the one source of the HOSMC ---------
+@jitable
+def hosmc_position(k, T, phi_des, theta_des, Tdot, phidot_des, thetadot_des, lp, dt, state: State,
+                   ref: Reference, integrate):
+    """(9)–(20): ``(T, phi_des, theta_des, psi_des, Tdot, phidot_des, thetadot_des, lp, surfaces)``.
+
+    ``k``: lambda x y z, k_S, k_sgnS, k_sgnSd, k_Sd (x y z each), eta_S, eta_Sd (x y z each),
+    m, g, the accel-signal code (:data:`_SIGNAL_CODES`), the low-pass cut-off [rad/s], the
+    limits flag (1.0 / 0.0), T bounds [N], tilt, lead [rad], rate bound [rad/s]. States
+    ``T, phi_des, theta_des`` are advanced over ``dt`` with the derivatives of the previous
+    call when ``integrate`` (Fig. 2); ``lp``: the low-pass state of :func:`_lowpass`.
+    """
+    (lam_x, lam_y, lam_z, kx1, ky1, kz1, kx2, ky2, kz2, kx3, ky3, kz3, kx4, ky4, kz4, nsx, nsy, nsz, ndx, ndy, ndz,
+     m, g, signal, omega, has_lim, t_lo, t_hi, tilt, lead, rate) = k
+    acc = state.acceleration_m_s2
+    if acc is None and signal != 2.0:
+        raise ValueError("the HOSMC needs the measured acceleration (State.acceleration_m_s2; or "
+                         "gains.accel_signal = 'model')")
+    phi, theta, psi = state.euler_rad
+    xp = backend(phi)
+    # Integrate the position-part states with the derivatives of the previous call (Fig. 2).
+    if integrate and dt > 0.0:
+        T = T + dt * Tdot
+        phi_des = phi_des + dt * phidot_des
+        theta_des = theta_des + dt * thetadot_des
+    phi_lo = phi_hi = theta_lo = theta_hi = phi
+    if has_lim > 0.0:
+        # Clamp the integrated inputs: T to its range, the desired angles to the tilt
+        # limit and to a band around the achieved attitude (tracking anti-windup of the
+        # cascade: the desired attitude cannot run away from a torque-limited vehicle).
+        T = xp.clip(T, t_lo, t_hi)
+        phi_lo, phi_hi = xp.clip(phi - lead, -tilt, tilt), xp.clip(phi + lead, -tilt, tilt)
+        theta_lo, theta_hi = xp.clip(theta - lead, -tilt, tilt), xp.clip(theta + lead, -tilt, tilt)
+        phi_des = xp.clip(phi_des, phi_lo, phi_hi)
+        theta_des = xp.clip(theta_des, theta_lo, theta_hi)
+    x, y, z = state.position_m
+    vx, vy, vz = state.velocity_m_s
+    if signal == 0.0:
+        ax, ay, az = acc
+    elif signal == 1.0:
+        lp = _lowpass(lp, acc, dt, omega)
+        ax, ay, az = lp[1], lp[2], lp[3]
+    else:  # "model": a = R e3 T / m - g e3 with the measured attitude (body FLU -> world ENU)
+        qw, qx, qy, qz = state.attitude_q
+        t2m = 2.0 * T / m
+        ax, ay, az = (qx * qz + qw * qy) * t2m, (qy * qz - qw * qx) * t2m, (0.5 - (qx * qx + qy * qy)) * t2m - g
+        if signal == 3.0:  # + the low-passed (measured - model)
+            lp = _lowpass(lp, (acc[0] - ax, acc[1] - ay, acc[2] - az), dt, omega)
+            ax, ay, az = ax + lp[1], ay + lp[2], az + lp[3]
+    rx, ry, rz = ref.position_m
+    rvx, rvy, rvz = ref.velocity_m_s
+    rax, ray, raz = ref.acceleration_m_s2
+    p, q, r = state.body_rates_rad_s
+    phidot, thetadot, _ = euler_rates_from_body_rates(phi, theta, p, q, r)  # (6)
+    c_phi, s_phi = xp.cos(phi), xp.sin(phi)
+    c_th, s_th = xp.cos(theta), xp.sin(theta)
+    # x, y in the frame of the measured heading (A-11): (M2) holds there exactly.
+    c_psi, s_psi = xp.cos(psi), xp.sin(psi)
+    ex, ey = c_psi * (rx - x) + s_psi * (ry - y), -s_psi * (rx - x) + c_psi * (ry - y)
+    evx = c_psi * (rvx - vx) + s_psi * (rvy - vy)
+    evy = -s_psi * (rvx - vx) + c_psi * (rvy - vy)
+    eax = c_psi * (rax - ax) + s_psi * (ray - ay)
+    eay = -s_psi * (rax - ax) + c_psi * (ray - ay)
+    rax_h, ray_h = c_psi * rax + s_psi * ray, -s_psi * rax + c_psi * ray
+    T_div = xp.maximum(T, 1e-3 * m * g)  # (18), (20) divide by T (kept > 0, spec A-13)
+
+    # Altitude channel.
+    S_z = (rvz - vz) + lam_z * (rz - z)  # (9)
+    Sd_z = (raz - az) + lam_z * (rvz - vz)  # (10), measured Vzdot (A-7)
+    zddot_model = -g + (T / m) * c_th * c_phi  # model acceleration in (15) (A-8)
+    Tdot = m / (c_phi * c_th) * (T * thetadot * s_th * c_phi / m + T * phidot * c_th * s_phi / m  # (15) [CORR C-1]
+                                 + lam_z * (raz - zddot_model)
+                                 + kz1 * S_z + kz2 * switch(S_z, nsz, xp) + kz3 * switch(Sd_z, ndz, xp)
+                                 + kz4 * Sd_z)  # (Vzddot_des = 0)
+    if has_lim > 0.0:
+        Tdot = _hold(T, Tdot, t_lo, t_hi, xp)
+
+    # x channel (pitch).
+    S_x = evx + lam_x * ex  # (17)
+    Sd_x = eax + lam_x * evx  # (17), dS_x/dt with the measured acceleration
+    xddot_model = (T / m) * c_phi * s_th
+    thetadot_des = m / (T_div * c_phi * c_th) * (  # (18)
+        -Tdot * c_phi * s_th / m - T * (-s_phi) * phidot * s_th / m
+        + lam_x * (rax_h - xddot_model)
+        + kx1 * S_x + kx2 * switch(S_x, nsx, xp) + kx3 * switch(Sd_x, ndx, xp) + kx4 * Sd_x)
+
+    # y channel (roll).
+    S_y = evy + lam_y * ey  # (19)
+    Sd_y = eay + lam_y * evy  # (19), dS_y/dt with the measured acceleration
+    yddot_model = -(T / m) * s_phi
+    phidot_des = m / (T_div * c_phi) * (  # (20)
+        -Tdot * s_phi / m - lam_y * (ray_h - yddot_model) - ky1 * S_y
+        - ky2 * switch(S_y, nsy, xp) - ky3 * switch(Sd_y, ndy, xp) - ky4 * Sd_y)
+    if has_lim > 0.0:
+        thetadot_des = _hold(theta_des, xp.clip(thetadot_des, -rate, rate), theta_lo, theta_hi, xp)
+        phidot_des = _hold(phi_des, xp.clip(phidot_des, -rate, rate), phi_lo, phi_hi, xp)
+    return (T, phi_des, theta_des, ref.yaw_rad, Tdot, phidot_des, thetadot_des, lp,
+            (S_x, Sd_x, S_y, Sd_y, S_z, Sd_z))
+
+
+@jitable
+def hosmc_attitude(k, tau_phi, tau_theta, tau_psi, taudot_phi, taudot_theta, taudot_psi, dt, state: State, T,
+                   phi_des, theta_des, psi_des, phidot_des, thetadot_des, integrate):
+    """(21)–(26): ``(tau_phi, tau_theta, tau_psi, taudot_phi, taudot_theta, taudot_psi, surfaces)``.
+
+    ``k``: lambda phi theta psi, k_S, k_sgnS, k_Sd, k_sgnSd, eta_S, eta_Sd (phi theta psi
+    each), Ixx, Iyy, Izz, the limits flag, yaw margin fraction, F_max, arm, yaw moment ratio.
+    The torques are advanced over ``dt`` with the previous call's rates when ``integrate``.
+    """
+    (lam_phi, lam_theta, lam_psi, k1f, k1t, k1p, k2f, k2t, k2p, k3f, k3t, k3p, k4f, k4t, k4p,
+     nsf, nst, nsp, ndf, ndt, ndp, ixx, iyy, izz, has_lim, yaw_margin, f_max, arm, cyaw) = k
+    alpha = state.angular_acceleration_rad_s2
+    if alpha is None:
+        raise ValueError("the HOSMC needs the measured angular acceleration (State.angular_acceleration_rad_s2)")
+    phi, theta, psi = state.euler_rad
+    xp = backend(phi)
+    if integrate and dt > 0.0:
+        tau_phi = tau_phi + dt * taudot_phi
+        tau_theta = tau_theta + dt * taudot_theta
+        tau_psi = tau_psi + dt * taudot_psi
+    bf = bt = bp = T
+    if has_lim > 0.0:
+        bf, bt, bp = motor_torque_limits(f_max, arm, cyaw, T, tau_psi, yaw_margin)
+        tau_phi, tau_theta, tau_psi = xp.clip(tau_phi, -bf, bf), xp.clip(tau_theta, -bt, bt), xp.clip(tau_psi, -bp, bp)
+    pdot, qdot, rdot = alpha
+    p, q, r = state.body_rates_rad_s
+    phidot, thetadot, psidot = euler_rates_from_body_rates(phi, theta, p, q, r)  # (6)
+    # Model angular accelerations, eq (2) without disturbance (A-8), also in the gyroscopic terms.
+    pdot_m = tau_phi / ixx + (iyy - izz) / ixx * q * r
+    qdot_m = tau_theta / iyy + (izz - ixx) / iyy * r * p
+    rdot_m = tau_psi / izz + (ixx - iyy) / izz * p * q
+    # Roll.
+    S_phi = (phidot_des - phidot) + lam_phi * (phi_des - phi)  # (21)
+    Sd_phi = (0.0 - pdot) + lam_phi * (phidot_des - phidot)  # dS_phi/dt, phiddot ~ pdot (measured)
+    taudot_phi = ixx * (-(qdot_m * r + q * rdot_m) * (iyy - izz) / ixx  # (22), phidddot_des = 0
+                        + lam_phi * (0.0 - pdot_m)  # (phiddot_des = 0)
+                        + k1f * S_phi + k2f * switch(S_phi, nsf, xp) + k3f * Sd_phi + k4f * switch(Sd_phi, ndf, xp))
+    # Pitch.
+    S_theta = (thetadot_des - thetadot) + lam_theta * (theta_des - theta)  # (23)
+    Sd_theta = (0.0 - qdot) + lam_theta * (thetadot_des - thetadot)
+    taudot_theta = iyy * (-(rdot_m * p + r * pdot_m) * (izz - ixx) / iyy  # (24)
+                          + lam_theta * (0.0 - qdot_m)
+                          + k1t * S_theta + k2t * switch(S_theta, nst, xp) + k3t * Sd_theta
+                          + k4t * switch(Sd_theta, ndt, xp))
+    # Yaw (psidot_des = 0).
+    e_psi = xp.wrap_pi(psi_des - psi)
+    S_psi = (0.0 - psidot) + lam_psi * e_psi  # (25)
+    Sd_psi = (0.0 - rdot) + lam_psi * (0.0 - psidot)
+    taudot_psi = izz * (-(pdot_m * q + p * qdot_m) * (ixx - iyy) / izz  # (26) [CORR C-2: K_psi2, K_psi4]
+                        + lam_psi * (0.0 - rdot_m)
+                        + k1p * S_psi + k2p * switch(S_psi, nsp, xp) + k3p * Sd_psi + k4p * switch(Sd_psi, ndp, xp))
+    if has_lim > 0.0:
+        taudot_phi = _hold(tau_phi, taudot_phi, -bf, bf, xp)
+        taudot_theta = _hold(tau_theta, taudot_theta, -bt, bt, xp)
+        taudot_psi = _hold(tau_psi, taudot_psi, -bp, bp, xp)
+    return (tau_phi, tau_theta, tau_psi, taudot_phi, taudot_theta, taudot_psi,
+            (S_phi, Sd_phi, S_theta, Sd_theta, S_psi, Sd_psi))
+
+
+@jitable
+def hosmc_update(k, mem, t, state: State, ref: Reference):
+    """Direct mode, one sampled call: ``(T, tau_phi, tau_theta, tau_psi, mem, surfaces)``.
+
+    ``k`` = (position, attitude constants) of :func:`hosmc_position`, :func:`hosmc_attitude`;
+    ``mem`` = (T, phi_des, theta_des, tau_phi, tau_theta, tau_psi, Tdot, phidot_des,
+    thetadot_des, taudot_phi, taudot_theta, taudot_psi, t_prev_pos, t_prev_att, the low-pass
+    state (4)); surfaces: (S_x, Sd_x, S_y, Sd_y, S_z, Sd_z, S_phi, Sd_phi, S_theta, Sd_theta,
+    S_psi, Sd_psi).
+    """
+    kpos, katt = k
+    (T, phi_des, theta_des, tau_phi, tau_theta, tau_psi, Tdot, phidot_des, thetadot_des, taudot_phi, taudot_theta,
+     taudot_psi, t_pos, t_att, lp0, lp1, lp2, lp3) = mem
+    T, phi_des, theta_des, psi_des, Tdot, phidot_des, thetadot_des, lp, sp = hosmc_position(
+        kpos, T, phi_des, theta_des, Tdot, phidot_des, thetadot_des, (lp0, lp1, lp2, lp3), t - t_pos, state, ref, True)
+    tau_phi, tau_theta, tau_psi, taudot_phi, taudot_theta, taudot_psi, sa = hosmc_attitude(
+        katt, tau_phi, tau_theta, tau_psi, taudot_phi, taudot_theta, taudot_psi, t - t_att, state, T, phi_des,
+        theta_des, psi_des, phidot_des, thetadot_des, True)
+    mem = (T, phi_des, theta_des, tau_phi, tau_theta, tau_psi, Tdot, phidot_des, thetadot_des, taudot_phi,
+           taudot_theta, taudot_psi, t, t, lp[0], lp[1], lp[2], lp[3])
+    return T, tau_phi, tau_theta, tau_psi, mem, sp + sa
+
+
+_SURFACES = ("S_x", "Sd_x", "S_y", "Sd_y", "S_z", "Sd_z", "S_phi", "Sd_phi", "S_theta", "Sd_theta", "S_psi",
+             "Sd_psi")
 
 
 class HOSMCController:
@@ -149,6 +355,8 @@ class HOSMCController:
     name = "hosmc"
     interfaces = ("direct", "attitude", "rates")
     telemetry_needs = ("position", "velocity", "attitude", "body_rates", "acceleration", "angular_acceleration")
+    #: The law of one sampled call (what the compiled kernels run).
+    law = staticmethod(hosmc_update)
 
     def __init__(self, params: QuadrotorParams, gains: HOSMCGains = HOSMCGains(),
                  thrust_max_N: Optional[float] = None) -> None:
@@ -170,6 +378,15 @@ class HOSMCController:
         if thrust_max_N is not None:
             r = g.thrust_reserve_fraction
             self._t_bounds = (r * thrust_max_N, (1.0 - r) * thrust_max_N)
+        t_lo, t_hi = self._t_bounds if thrust_max_N is not None else (0.0, 0.0)
+        lim = 0.0 if thrust_max_N is None else 1.0
+        self._kpos = sum(self._pos, ()) + (
+            float(params.mass_kg), float(params.g_m_s2), float(_SIGNAL_CODES[g.accel_signal]), self._accel_omega, lim,
+            t_lo, t_hi, self._tilt_max, self._lead_max, self._rate_max)
+        self._katt = sum(self._att, ()) + (
+            float(params.Ixx_kg_m2), float(params.Iyy_kg_m2), float(params.Izz_kg_m2), lim,
+            float(g.yaw_margin_fraction), float(params.motor_force_max_N), float(params.arm_length_m),
+            float(params.yaw_moment_ratio_m))
         self.reset(None, 0.0)
 
     def reset(self, state: Optional[State], t: float) -> None:
@@ -182,9 +399,9 @@ class HOSMCController:
         self.Tdot = self.phidot_des = self.thetadot_des = zero
         self.taudot_phi = self.taudot_theta = self.taudot_psi = zero
         self._t_prev_pos = self._t_prev_att = t
-        self._acc_lp = None  # "lowpass": the filter's state (world acceleration), set by the first sample
-        self._surf = dict.fromkeys(("S_x", "Sd_x", "S_y", "Sd_y", "S_z", "Sd_z",
-                                    "S_phi", "Sd_phi", "S_theta", "Sd_theta", "S_psi", "Sd_psi"), zero)
+        # "lowpass", "complementary": the filter's state (started?, world acceleration), set by the first sample
+        self._lp = (0.0, zero, zero, zero)
+        self._surf = dict.fromkeys(_SURFACES, zero)
 
     # -- logging --------------------------------------------------------------------------
     def lyapunov_z(self):
@@ -209,114 +426,32 @@ class HOSMCController:
                    thetadot_d=self.thetadot_des, L_z=self.lyapunov_z())
         return out
 
+    # -- the compiled kernels' view (sitl/compiled.py) -----------------------------------
+    def kernel_constants(self) -> tuple:
+        """``k`` of :func:`hosmc_update`: the gains and vehicle constants, plain floats."""
+        return (tuple(float(v) for v in self._kpos), tuple(float(v) for v in self._katt))
+
+    def kernel_memory(self) -> tuple:
+        """``mem`` of :func:`hosmc_update`: the states of Fig. 2, their rates, the times of the
+        last calls and the low-pass state."""
+        return (self.T, self.phi_des, self.theta_des, self.tau_phi, self.tau_theta, self.tau_psi, self.Tdot,
+                self.phidot_des, self.thetadot_des, self.taudot_phi, self.taudot_theta, self.taudot_psi,
+                self._t_prev_pos, self._t_prev_att) + tuple(self._lp)
+
+    def set_kernel_memory(self, mem) -> None:
+        (self.T, self.phi_des, self.theta_des, self.tau_phi, self.tau_theta, self.tau_psi, self.Tdot,
+         self.phidot_des, self.thetadot_des, self.taudot_phi, self.taudot_theta, self.taudot_psi,
+         self._t_prev_pos, self._t_prev_att) = mem[:14]
+        self._lp = tuple(mem[14:18])
+
     # -- position part: (9)-(20) ---------------------------------------------------------
-    def _position(self, t: float, state: State, ref: Reference, xp, integrate: bool = True):
-        (lam_x, lam_y, lam_z), (kx1, ky1, kz1), (kx2, ky2, kz2), (kx3, ky3, kz3), (kx4, ky4, kz4), \
-            (nsx, nsy, nsz), (ndx, ndy, ndz) = self._pos
-        m, g = self.params.mass_kg, self.params.g_m_s2
-        signal = self._accel_signal
-        acc = state.acceleration_m_s2
-        if acc is None and signal != "model":
-            raise ValueError("the HOSMC needs the measured acceleration (State.acceleration_m_s2; or "
-                             "gains.accel_signal = 'model')")
-        limits = self.thrust_max_N is not None
-        if limits:
-            t_lo, t_hi = self._t_bounds
-            tilt = self._tilt_max
-        # Integrate the position-part states with the derivatives of the previous call (Fig. 2).
-        dt = t - self._t_prev_pos
+    def _position(self, t: float, state: State, ref: Reference, integrate: bool = True):
+        (self.T, self.phi_des, self.theta_des, psi_des, self.Tdot, self.phidot_des, self.thetadot_des, self._lp,
+         surf) = hosmc_position(self._kpos, self.T, self.phi_des, self.theta_des, self.Tdot, self.phidot_des,
+                                self.thetadot_des, self._lp, t - self._t_prev_pos, state, ref, integrate)
         self._t_prev_pos = t
-        if integrate and dt > 0.0:
-            self.T = self.T + dt * self.Tdot
-            self.phi_des = self.phi_des + dt * self.phidot_des
-            self.theta_des = self.theta_des + dt * self.thetadot_des
-        phi, theta, psi = state.euler_rad
-        if limits:
-            # Clamp the integrated inputs: T to its range, the desired angles to the tilt
-            # limit and to a band around the achieved attitude (tracking anti-windup of the
-            # cascade: the desired attitude cannot run away from a torque-limited vehicle).
-            lead = self._lead_max
-            self.T = self._clamped_T(xp)
-            self._phi_lo, self._phi_hi = xp.clip(phi - lead, -tilt, tilt), xp.clip(phi + lead, -tilt, tilt)
-            self._theta_lo, self._theta_hi = xp.clip(theta - lead, -tilt, tilt), xp.clip(theta + lead, -tilt, tilt)
-            self.phi_des = xp.clip(self.phi_des, self._phi_lo, self._phi_hi)
-            self.theta_des = xp.clip(self.theta_des, self._theta_lo, self._theta_hi)
-        T = self.T
-        x, y, z = state.position_m
-        vx, vy, vz = state.velocity_m_s
-        if signal == "measured":
-            ax, ay, az = acc
-        elif signal == "lowpass":
-            ax, ay, az = self._lowpass(acc, dt, xp)
-        else:  # "model": a = R e3 T / m - g e3 with the measured attitude (body FLU -> world ENU)
-            qw, qx, qy, qz = state.attitude_q
-            t2m = 2.0 * T / m
-            ax, ay, az = (qx * qz + qw * qy) * t2m, (qy * qz - qw * qx) * t2m, (0.5 - (qx * qx + qy * qy)) * t2m - g
-            if signal == "complementary":  # + the low-passed (measured - model)
-                bx, by, bz = self._lowpass((acc[0] - ax, acc[1] - ay, acc[2] - az), dt, xp)
-                ax, ay, az = ax + bx, ay + by, az + bz
-        rx, ry, rz = ref.position_m
-        rvx, rvy, rvz = ref.velocity_m_s
-        rax, ray, raz = ref.acceleration_m_s2
-        phidot, thetadot, _ = euler_rates_from_body_rates(phi, theta, *state.body_rates_rad_s)  # (6)
-        c_phi, s_phi = xp.cos(phi), xp.sin(phi)
-        c_th, s_th = xp.cos(theta), xp.sin(theta)
-        # x, y in the frame of the measured heading (A-11): (M2) holds there exactly.
-        c_psi, s_psi = xp.cos(psi), xp.sin(psi)
-        ex, ey = c_psi * (rx - x) + s_psi * (ry - y), -s_psi * (rx - x) + c_psi * (ry - y)
-        evx = c_psi * (rvx - vx) + s_psi * (rvy - vy)
-        evy = -s_psi * (rvx - vx) + c_psi * (rvy - vy)
-        eax = c_psi * (rax - ax) + s_psi * (ray - ay)
-        eay = -s_psi * (rax - ax) + c_psi * (ray - ay)
-        rax_h, ray_h = c_psi * rax + s_psi * ray, -s_psi * rax + c_psi * ray
-        T_div = xp.maximum(T, 1e-3 * m * g)  # (18), (20) divide by T (kept > 0, spec A-13)
-
-        # Altitude channel.
-        S_z = (rvz - vz) + lam_z * (rz - z)  # (9)
-        Sd_z = (raz - az) + lam_z * (rvz - vz)  # (10), measured Vzdot (A-7)
-        zddot_model = -g + (T / m) * c_th * c_phi  # model acceleration in (15) (A-8)
-        Tdot = m / (c_phi * c_th) * (T * thetadot * s_th * c_phi / m + T * phidot * c_th * s_phi / m  # (15) [CORR C-1]
-                                     + lam_z * (raz - zddot_model)
-                                     + kz1 * S_z + kz2 * switch(S_z, nsz, xp) + kz3 * switch(Sd_z, ndz, xp)
-                                     + kz4 * Sd_z)  # (Vzddot_des = 0)
-        if limits:
-            Tdot = _hold(T, Tdot, t_lo, t_hi, xp)
-
-        # x channel (pitch).
-        S_x = evx + lam_x * ex  # (17)
-        Sd_x = eax + lam_x * evx  # (17), dS_x/dt with the measured acceleration
-        xddot_model = (T / m) * c_phi * s_th
-        thetadot_des = m / (T_div * c_phi * c_th) * (  # (18)
-            -Tdot * c_phi * s_th / m - T * (-s_phi) * phidot * s_th / m
-            + lam_x * (rax_h - xddot_model)
-            + kx1 * S_x + kx2 * switch(S_x, nsx, xp) + kx3 * switch(Sd_x, ndx, xp) + kx4 * Sd_x)
-
-        # y channel (roll).
-        S_y = evy + lam_y * ey  # (19)
-        Sd_y = eay + lam_y * evy  # (19), dS_y/dt with the measured acceleration
-        yddot_model = -(T / m) * s_phi
-        phidot_des = m / (T_div * c_phi) * (  # (20)
-            -Tdot * s_phi / m - lam_y * (ray_h - yddot_model) - ky1 * S_y
-            - ky2 * switch(S_y, nsy, xp) - ky3 * switch(Sd_y, ndy, xp) - ky4 * Sd_y)
-        if limits:
-            rate = self._rate_max
-            thetadot_des = _hold(self.theta_des, xp.clip(thetadot_des, -rate, rate), self._theta_lo, self._theta_hi, xp)
-            phidot_des = _hold(self.phi_des, xp.clip(phidot_des, -rate, rate), self._phi_lo, self._phi_hi, xp)
-
-        self.Tdot, self.thetadot_des, self.phidot_des = Tdot, thetadot_des, phidot_des
-        s = self._surf
-        s["S_x"], s["Sd_x"], s["S_y"], s["Sd_y"], s["S_z"], s["Sd_z"] = S_x, Sd_x, S_y, Sd_y, S_z, Sd_z
-        return T, self.phi_des, self.theta_des, ref.yaw_rad, phidot_des, thetadot_des
-
-    def _lowpass(self, acc, dt, xp):
-        """First-order low-pass of the measured acceleration, exact for a sample held over dt:
-        ``y += (1 - exp(-omega dt)) (u - y)``; the first sample initialises it."""
-        if self._acc_lp is None:
-            self._acc_lp = tuple(a + 0.0 for a in acc)
-        elif dt > 0.0:
-            k = 1.0 - math.exp(-self._accel_omega * dt)
-            self._acc_lp = tuple(y + k * (u - y) for y, u in zip(self._acc_lp, acc))
-        return self._acc_lp
+        self._surf.update(zip(_SURFACES[:6], surf))
+        return self.T, self.phi_des, self.theta_des, psi_des, self.phidot_des, self.thetadot_des
 
     # -- attitude part: (21)-(26) --------------------------------------------------------
     def _torque_bounds(self, T, tau_psi, xp):
@@ -334,69 +469,24 @@ class HOSMCController:
         return (bf, bt, bp), (xp.clip(self.tau_phi, -bf, bf), xp.clip(self.tau_theta, -bt, bt),
                               xp.clip(self.tau_psi, -bp, bp))
 
-    def _attitude(self, t: float, state: State, T, phi_des, theta_des, psi_des, phidot_des, thetadot_des, xp,
+    def _attitude(self, t: float, state: State, T, phi_des, theta_des, psi_des, phidot_des, thetadot_des,
                   integrate: bool = True):
-        (lam_phi, lam_theta, lam_psi), (k1f, k1t, k1p), (k2f, k2t, k2p), (k3f, k3t, k3p), (k4f, k4t, k4p), \
-            (nsf, nst, nsp), (ndf, ndt, ndp) = self._att
-        p_ = self.params
-        ixx, iyy, izz = p_.Ixx_kg_m2, p_.Iyy_kg_m2, p_.Izz_kg_m2
-        limits = self.thrust_max_N is not None
-        alpha = state.angular_acceleration_rad_s2
-        if alpha is None:
-            raise ValueError("the HOSMC needs the measured angular acceleration (State.angular_acceleration_rad_s2)")
-        dt = t - self._t_prev_att
+        (self.tau_phi, self.tau_theta, self.tau_psi, self.taudot_phi, self.taudot_theta, self.taudot_psi,
+         surf) = hosmc_attitude(self._katt, self.tau_phi, self.tau_theta, self.tau_psi, self.taudot_phi,
+                                self.taudot_theta, self.taudot_psi, t - self._t_prev_att, state, T, phi_des,
+                                theta_des, psi_des, phidot_des, thetadot_des, integrate)
         self._t_prev_att = t
-        if integrate and dt > 0.0:
-            self.tau_phi = self.tau_phi + dt * self.taudot_phi
-            self.tau_theta = self.tau_theta + dt * self.taudot_theta
-            self.tau_psi = self.tau_psi + dt * self.taudot_psi
-        if limits:
-            (bf, bt, bp), (self.tau_phi, self.tau_theta, self.tau_psi) = self._clamped_tau(T, xp)
-        tau_phi, tau_theta, tau_psi = self.tau_phi, self.tau_theta, self.tau_psi
-        pdot, qdot, rdot = alpha
-        phi, theta, psi = state.euler_rad
-        p, q, r = state.body_rates_rad_s
-        phidot, thetadot, psidot = euler_rates_from_body_rates(phi, theta, p, q, r)  # (6)
-        # Model angular accelerations, eq (2) without disturbance (A-8), also in the gyroscopic terms.
-        pdot_m = tau_phi / ixx + (iyy - izz) / ixx * q * r
-        qdot_m = tau_theta / iyy + (izz - ixx) / iyy * r * p
-        rdot_m = tau_psi / izz + (ixx - iyy) / izz * p * q
-        # Roll.
-        S_phi = (phidot_des - phidot) + lam_phi * (phi_des - phi)  # (21)
-        Sd_phi = (0.0 - pdot) + lam_phi * (phidot_des - phidot)  # dS_phi/dt, phiddot ~ pdot (measured)
-        taudot_phi = ixx * (-(qdot_m * r + q * rdot_m) * (iyy - izz) / ixx  # (22), phidddot_des = 0
-                            + lam_phi * (0.0 - pdot_m)  # (phiddot_des = 0)
-                            + k1f * S_phi + k2f * switch(S_phi, nsf, xp) + k3f * Sd_phi + k4f * switch(Sd_phi, ndf, xp))
-        # Pitch.
-        S_theta = (thetadot_des - thetadot) + lam_theta * (theta_des - theta)  # (23)
-        Sd_theta = (0.0 - qdot) + lam_theta * (thetadot_des - thetadot)
-        taudot_theta = iyy * (-(rdot_m * p + r * pdot_m) * (izz - ixx) / iyy  # (24)
-                              + lam_theta * (0.0 - qdot_m)
-                              + k1t * S_theta + k2t * switch(S_theta, nst, xp) + k3t * Sd_theta
-                              + k4t * switch(Sd_theta, ndt, xp))
-        # Yaw (psidot_des = 0).
-        e_psi = xp.wrap_pi(psi_des - psi)
-        S_psi = (0.0 - psidot) + lam_psi * e_psi  # (25)
-        Sd_psi = (0.0 - rdot) + lam_psi * (0.0 - psidot)
-        taudot_psi = izz * (-(pdot_m * q + p * qdot_m) * (ixx - iyy) / izz  # (26) [CORR C-2: K_psi2, K_psi4]
-                            + lam_psi * (0.0 - rdot_m)
-                            + k1p * S_psi + k2p * switch(S_psi, nsp, xp) + k3p * Sd_psi + k4p * switch(Sd_psi, ndp, xp))
-        if limits:
-            taudot_phi = _hold(tau_phi, taudot_phi, -bf, bf, xp)
-            taudot_theta = _hold(tau_theta, taudot_theta, -bt, bt, xp)
-            taudot_psi = _hold(tau_psi, taudot_psi, -bp, bp, xp)
-        self.taudot_phi, self.taudot_theta, self.taudot_psi = taudot_phi, taudot_theta, taudot_psi
-        s = self._surf
-        s["S_phi"], s["Sd_phi"], s["S_theta"], s["Sd_theta"], s["S_psi"], s["Sd_psi"] = \
-            S_phi, Sd_phi, S_theta, Sd_theta, S_psi, Sd_psi
-        return tau_phi, tau_theta, tau_psi
+        self._surf.update(zip(_SURFACES[6:], surf))
+        return self.tau_phi, self.tau_theta, self.tau_psi
 
     # -- the contract -------------------------------------------------------------------
     def update(self, t: float, state: State, reference: Reference) -> Wrench:
         """Direct mode: the integrated T [N] and torques tau [N m] (U_phi = tau_phi, ...)."""
-        xp = backend(state.position_m[0])
-        T, phi_d, theta_d, psi_d, phidot_d, thetadot_d = self._position(t, state, reference, xp)
-        return Wrench(T, self._attitude(t, state, T, phi_d, theta_d, psi_d, phidot_d, thetadot_d, xp))
+        T, tau_phi, tau_theta, tau_psi, mem, surf = hosmc_update((self._kpos, self._katt), self.kernel_memory(), t,
+                                                                 state, reference)
+        self.set_kernel_memory(mem)
+        self._surf.update(zip(_SURFACES, surf))
+        return Wrench(T, (tau_phi, tau_theta, tau_psi))
 
     # -- continuous time (sitl.continuous): the same laws, the states integrated outside ----
     def internal_state(self) -> tuple:
@@ -419,10 +509,8 @@ class HOSMCController:
     def evaluate(self, t: float, state: State, reference: Reference) -> Wrench:
         """The laws at the current states, without integrating them: ``update`` minus its
         explicit-Euler step; ``internal_derivative`` then gives their rates (15)–(26)."""
-        xp = backend(state.position_m[0])
-        T, phi_d, theta_d, psi_d, phidot_d, thetadot_d = self._position(t, state, reference, xp, integrate=False)
-        return Wrench(T, self._attitude(t, state, T, phi_d, theta_d, psi_d, phidot_d, thetadot_d, xp,
-                                        integrate=False))
+        T, phi_d, theta_d, psi_d, phidot_d, thetadot_d = self._position(t, state, reference, integrate=False)
+        return Wrench(T, self._attitude(t, state, T, phi_d, theta_d, psi_d, phidot_d, thetadot_d, integrate=False))
 
     def internal_derivative(self) -> tuple:
         """(Tdot, phidot_des, thetadot_des, taudot_phi, taudot_theta, taudot_psi) at the last ``evaluate``."""
@@ -441,8 +529,7 @@ class HOSMCController:
         (measured: docs/design1.md, "Through MAVLink"). ``attitude_loop`` removes the lead
         again, so the ``rates`` interface tracks ``phi_des, theta_des`` themselves.
         """
-        xp = backend(state.position_m[0])
-        T, phi_d, theta_d, psi_d, phidot_d, thetadot_d = self._position(t, state, reference, xp)
+        T, phi_d, theta_d, psi_d, phidot_d, thetadot_d = self._position(t, state, reference)
         lead = ATTITUDE_SETPOINT_LEAD_S
         phi_q, theta_q = phi_d + lead * phidot_d, theta_d + lead * thetadot_d
         rates = body_rates_from_euler_rates(phi_q, theta_q, phidot_d, thetadot_d, 0.0 * phidot_d)
@@ -452,10 +539,9 @@ class HOSMCController:
         """The attitude part alone, (21)–(26): integrated torques that track ``target`` (its
         body-rate feed-forward carries the desired angle rates; the attitude lead of
         ``position_loop`` is taken off again)."""
-        xp = backend(state.position_m[0])
         phi_q, theta_q, psi_d = euler_from_quaternion(*target.attitude_q)
         phidot_d, thetadot_d, _ = euler_rates_from_body_rates(phi_q, theta_q, *target.body_rates_ff_rad_s)
         lead = ATTITUDE_SETPOINT_LEAD_S
         phi_d, theta_d = phi_q - lead * phidot_d, theta_q - lead * thetadot_d
-        torque = self._attitude(t, state, target.thrust_N, phi_d, theta_d, psi_d, phidot_d, thetadot_d, xp)
+        torque = self._attitude(t, state, target.thrust_N, phi_d, theta_d, psi_d, phidot_d, thetadot_d)
         return Wrench(target.thrust_N, torque)
