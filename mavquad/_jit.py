@@ -49,6 +49,14 @@ if ENABLED:
     def _backend_compiled(x):
         return lambda x: JIT
 
+    @overload(_xp.is_array, inline="always")
+    def _is_array_compiled(x):
+        return lambda x: False  # compiled code runs on floats only
+
+    @overload(_xp.array_divide)
+    def _array_divide_compiled(a, b):
+        return lambda a, b: a / b  # never reached: the laws call it for arrays only
+
     # The frame conversions the laws call (mavquad.frames, written on the same backend).
     from mavquad import frames as _frames
 

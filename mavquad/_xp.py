@@ -74,6 +74,17 @@ ARRAY = SimpleNamespace(
 )
 
 
+def is_array(x) -> bool:
+    """Whether ``x`` is a numpy array (a batch value); always False in compiled code."""
+    return isinstance(x, np.ndarray)
+
+
+def array_divide(a, b):
+    """``a / b`` on arrays, a division by zero giving ±inf / NaN without a warning."""
+    with np.errstate(divide="ignore", invalid="ignore"):
+        return a / b
+
+
 def backend(x) -> SimpleNamespace:
     """The namespace that fits ``x``: ``ARRAY`` for numpy arrays, ``FLOAT`` otherwise."""
     return ARRAY if isinstance(x, np.ndarray) else FLOAT

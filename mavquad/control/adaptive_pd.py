@@ -57,7 +57,8 @@ from typing import Optional
 
 import numpy as np
 
-from mavquad._xp import FLOAT, backend
+from mavquad._jit import jitable
+from mavquad._xp import array_divide, backend, is_array
 from mavquad.control.types import AttitudeTarget, Reference, State, Wrench
 from mavquad.frames import quaternion_from_euler
 from mavquad.vehicle import QuadrotorParams
@@ -157,14 +158,147 @@ def _num(v):
     return np.asarray(v, dtype=float) if isinstance(v, (np.ndarray, list)) else float(v)
 
 
+@jitable
 def _div(a, b):
     """a / b; for floats a division by an exact zero gives ±inf or NaN, as numpy does."""
-    if isinstance(b, np.ndarray) or isinstance(a, np.ndarray):
-        with np.errstate(divide="ignore", invalid="ignore"):
-            return a / b
+    if is_array(b) or is_array(a):
+        return array_divide(a, b)
     if b != 0.0:
         return a / b
     return math.nan if a == 0.0 or a != a else math.copysign(math.inf, a) * math.copysign(1.0, b)
+
+
+@jitable
+def c4_floor(C4, m):
+    """(A7): ``sign(C4) max(|C4|, m)``, the C4 that (49)/(54) divide by (sign(0) = +)."""
+    if m == 0.0:
+        return C4
+    if is_array(C4):
+        xp = backend(C4)
+        return xp.where(C4 >= 0.0, xp.maximum(C4, m), xp.minimum(C4, -m))
+    return (C4 if C4 > m else m) if C4 >= 0.0 else (C4 if C4 < -m else -m)
+
+
+# -- the laws, on plain numbers (floats, or (N,) arrays): the one source of Designs II, III ----
+@jitable
+def sliding_pd_outputs(k, pv, Cx, Cy, state: State, ref: Reference):
+    """The surfaces (34)–(37), (45) and the laws (42), (43), (49), (54) at the coefficients
+    ``Cx``, ``Cy`` (4 each): ``(U1, U2, U3, U4, psi_des, (S_x, S_y, S_z, S_psi), e_x, de_x, e_y, de_y)``
+    with the errors ``e_x = (e_x, eV_x, e_th, e_q)`` and their rates (A2), ``e_y``, ``de_y`` (A3).
+
+    ``k`` = (g, m, Ixx, Iyy, Izz, C4_min of (A7) (0: exact 1/C4), tilt compensation 1.0 / 0.0,
+    thrust limit flag, thrust limit [N]); ``pv`` = (Kx, Ky, Kz, Kpsi, Cz1, Cz2, Cpsi1, Cpsi2),
+    which may be per-vehicle.
+    """
+    g, mass, ixx, iyy, izz, c4_min, tilt_comp, has_tmax, tmax = k
+    Kx, Ky, Kz, Kpsi, cz1, cz2, cp1, cp2 = pv
+    x, y, z = state.position_m
+    xp = backend(x)
+    vx, vy, vz = state.velocity_m_s
+    rx, ry, rz = ref.position_m
+    rvx, rvy, rvz = ref.velocity_m_s
+    rax, ray, raz = ref.acceleration_m_s2
+    phi, theta, psi = state.euler_rad
+    p, q, r = state.body_rates_rad_s
+    psi_d = ref.yaw_rad
+    # Errors desired - actual, horizontal ones in the reference-heading frame (A-11).
+    ex, ey, ez = rx - x, ry - y, rz - z
+    evx, evy, evz = rvx - vx, rvy - vy, rvz - vz
+    if is_array(psi_d) or psi_d != 0.0:  # psi_d = 0 (thesis): identity
+        c, s = xp.cos(psi_d), xp.sin(psi_d)
+        ex, ey = c * ex + s * ey, c * ey - s * ex
+        evx, evy = c * evx + s * evy, c * evy - s * evx
+        rax, ray = c * rax + s * ray, c * ray - s * rax
+    eth, eq = -theta, -q  # theta_des = q_des = 0 (27), (28); e_q = -q (A-20)
+    ephi, ep = -phi, -p
+    # (A2), (A3): de_x/dt = eV_x, deV_x/dt = g e_th (+ a_des), de_th/dt = e_q; y with -g.
+    dvx = rax + g * eth
+    dvy = ray - g * ephi
+    cx1, cx2, cx3, cx4 = Cx
+    cy1, cy2, cy3, cy4 = Cy
+    Sx = cx1 * ex + cx2 * evx + cx3 * eth + cx4 * eq  # (45)
+    Sy = cy1 * ey + cy2 * evy + cy3 * ephi + cy4 * ep  # (35)
+    Sz = cz1 * ez + cz2 * evz  # (34), (39)
+    er = -r
+    Spsi = cp1 * xp.wrap_pi(psi_d - psi) + cp2 * er  # (37)
+    # (49): U3 = (Iyy/Cx4) [Cx1 de_x/dt + Cx2 deV_x/dt + Cx3 de_th/dt + Kx S_x]; (54) for U2.
+    nx = cx1 * evx + cx2 * dvx + cx3 * eq + Kx * Sx
+    ny = cy1 * evy + cy2 * dvy + cy3 * ep + Ky * Sy
+    if c4_min > 0.0:
+        U3 = iyy * nx / c4_floor(cx4, c4_min)
+        U2 = ixx * ny / c4_floor(cy4, c4_min)
+    else:  # exact: 1/C4 may be 1/0
+        U3 = iyy * _div(nx, cx4)
+        U2 = ixx * _div(ny, cy4)
+    # (42): U1 = m (g + Vzdot_des + (1/Cz2)(Cz1 de_z/dt + Kz S_z)), de_z/dt = eV_z
+    U1 = mass * (g + raz + (cz1 * evz + Kz * Sz) / cz2)
+    if tilt_comp > 0.0:
+        U1 = U1 / xp.maximum(xp.cos(phi) * xp.cos(theta), 0.2)
+    if has_tmax > 0.0:
+        U1 = xp.clip(U1, 0.0, tmax)
+    # (43): U4 = Izz (rdot_des + (1/Cpsi2)(Cpsi1 de_psi/dt + Kpsi S_psi)), de_psi/dt ~ e_r
+    U4 = izz * (cp1 * er + Kpsi * Spsi) / cp2
+    return (U1, U2, U3, U4, psi_d, (Sx, Sy, Sz, Spsi), (ex, evx, eth, eq), (evx, dvx, eq, -U3 / iyy),
+            (ey, evy, ephi, ep), (evy, dvy, ep, -U2 / ixx))
+
+
+@jitable
+def adaptive_rates(gammas, derivs, S, C4, safe, eps2, cmax, projection, c4_min):
+    """(50)–(53) / (55)–(58) at one sample, ``dC_i/dt = -gamma_i (de_i/dt) / S``, with (A5),
+    (A6) and the optional C4 projection when ``safe`` (1.0 / 0.0; exact 1/S otherwise)."""
+    d1, d2, d3, d4 = derivs
+    g1, g2, g3, g4 = gammas
+    if safe > 0.0:
+        inv = S / (S * S + eps2)  # (A5)
+    else:
+        inv = _div(1.0, S)
+    r1, r2, r3, r4 = -g1 * d1 * inv, -g2 * d2 * inv, -g3 * d3 * inv, -g4 * d4 * inv
+    if safe > 0.0:
+        if is_array(cmax) or cmax != math.inf:  # (A6)
+            xp = backend(r1)
+            r1, r2, r3, r4 = (xp.clip(r1, -cmax, cmax), xp.clip(r2, -cmax, cmax), xp.clip(r3, -cmax, cmax),
+                              xp.clip(r4, -cmax, cmax))
+        if projection > 0.0:  # no dC4/dt pushing |C4| further below C4_min
+            xp = backend(r4)
+            toward_zero = (xp.fabs(C4) <= c4_min) & (r4 * C4 < 0.0)
+            r4 = xp.where(toward_zero, 0.0 * r4, r4)
+    return (r1, r2, r3, r4)
+
+
+@jitable
+def adaptive_pd_step(k, mem, t, state: State, ref: Reference, advance):
+    """Design II, one sample: ``(U1, U2, U3, U4, mem, (S_x, S_y, S_z, S_psi, psi_des))``.
+
+    Advances the coefficients to ``t`` by explicit Euler with the stored rates (``advance``;
+    up to the freeze time), evaluates the laws, then the rates at this sample (0 once frozen).
+    ``k`` = (the constants of :func:`sliding_pd_outputs`, freeze time [s] (inf: never), safe,
+    C4 projection); ``mem`` = (Cx 4, Cy 4, dCx 4, dCy 4, t_prev, then the per-vehicle
+    parameters: the ``pv`` of :func:`sliding_pd_outputs`, gamma_x 4, gamma_y 4, eps_S^2, Cdot_max).
+    """
+    kb, freeze, safe, projection = k
+    Cx, Cy, dCx, dCy, t_prev = mem[0:4], mem[4:8], mem[8:12], mem[12:16], mem[16]
+    pv, gx, gy, eps2, cmax = mem[17:25], mem[25:29], mem[29:33], mem[33], mem[34]
+    t_adapt_end = t if t < freeze else freeze
+    if advance and t_adapt_end > t_prev:
+        dt = t_adapt_end - t_prev
+        Cx = (Cx[0] + dt * dCx[0], Cx[1] + dt * dCx[1], Cx[2] + dt * dCx[2], Cx[3] + dt * dCx[3])
+        Cy = (Cy[0] + dt * dCy[0], Cy[1] + dt * dCy[1], Cy[2] + dt * dCy[2], Cy[3] + dt * dCy[3])
+        t_prev = t_adapt_end
+    U1, U2, U3, U4, psi_d, surf, ex, dex, ey, dey = sliding_pd_outputs(kb, pv, Cx, Cy, state, ref)
+    if t >= freeze:
+        zero = 0.0 * Cx[0]
+        dCx = (zero, zero, zero, zero)
+        dCy = (zero, zero, zero, zero)
+    else:
+        dCx = adaptive_rates(gx, dex, surf[0], Cx[3], safe, eps2, cmax, projection, kb[5])
+        dCy = adaptive_rates(gy, dey, surf[1], Cy[3], safe, eps2, cmax, projection, kb[5])
+    return U1, U2, U3, U4, Cx + Cy + dCx + dCy + (t_prev,) + mem[17:], surf + (psi_d,)
+
+
+@jitable
+def adaptive_pd_update(k, mem, t, state: State, ref: Reference):
+    """Design II, direct mode, one sampled call (:func:`adaptive_pd_step` advancing)."""
+    return adaptive_pd_step(k, mem, t, state, ref, True)
 
 
 class SlidingPDBase:
@@ -201,19 +335,6 @@ class SlidingPDBase:
     def _reset_adaptation(self, zero) -> None:
         raise NotImplementedError
 
-    def _advance(self, dt: float) -> None:
-        """Integrate the adaptive states over ``dt`` with the stored derivatives."""
-        raise NotImplementedError
-
-    def _adapt(self, ex, dex, ey, dey) -> None:
-        """Store the adaptation's derivatives at the current sample, from the errors
-        ``ex = (e_x, eV_x, e_th, e_q)``, their rates ``dex`` (A2), and ``ey``, ``dey`` (A3)."""
-        raise NotImplementedError
-
-    def _freeze(self) -> None:
-        """Stop the adaptation for good (A8)."""
-        raise NotImplementedError
-
     def frozen(self, t: Optional[float] = None) -> bool:
         """Whether the adaptation is stopped at time ``t`` (default: the last update)."""
         t = self.t_s if t is None else t
@@ -222,79 +343,45 @@ class SlidingPDBase:
     # -- the law ---------------------------------------------------------------------------
     def c4_used(self, C4):
         """(A7): ``sign(C4) max(|C4|, C4_min)``, the C4 that (49)/(54) divide by (sign(0) = +)."""
-        m = self._C4_MIN
-        if m == 0.0:
-            return C4
-        if isinstance(C4, np.ndarray):
-            return np.where(C4 >= 0.0, np.maximum(C4, m), np.minimum(C4, -m))
-        return (C4 if C4 > m else m) if C4 >= 0.0 else (C4 if C4 < -m else -m)
+        return c4_floor(C4, self._C4_MIN)
+
+    def _base_constants(self) -> tuple:
+        """``k`` of :func:`sliding_pd_outputs` (shared by a batch)."""
+        P = self.params
+        return (float(P.g_m_s2), float(P.mass_kg), float(P.Ixx_kg_m2), float(P.Iyy_kg_m2), float(P.Izz_kg_m2),
+                float(self._C4_MIN), 1.0 if self.gains.tilt_compensation else 0.0,
+                0.0 if self.thrust_max_N is None else 1.0,
+                0.0 if self.thrust_max_N is None else float(self.thrust_max_N))
+
+    def _base_per_vehicle(self) -> tuple:
+        """``pv`` of :func:`sliding_pd_outputs` (floats or (N,) arrays)."""
+        g = self.gains
+        return (g.Kx, g.Ky, g.Kz, g.Kpsi) + tuple(g.Cz) + tuple(g.Cpsi)
+
+    def _freeze_time(self) -> float:
+        return math.inf if self.adaptation_freeze_s is None else float(self.adaptation_freeze_s)
+
+    def kernel_constants(self) -> tuple:
+        """``k`` of the law (``law``): constants shared by a batch, plain floats."""
+        raise NotImplementedError
+
+    def kernel_memory(self) -> tuple:
+        """``mem`` of the law: the adaptive states, the time they were last advanced to, and the
+        per-vehicle parameters (floats, or (N,) arrays for a batch)."""
+        raise NotImplementedError
+
+    def set_kernel_memory(self, mem) -> None:
+        raise NotImplementedError
 
     def _step(self, t: float, state: State, ref: Reference, advance: bool = True):
         """One sample: advance the adaptation to ``t`` (``advance``; continuous time integrates
         it outside instead), then the surfaces (34)–(37), (45) and the laws (42), (43), (49),
-        (54) at the current C, then the adaptation rates at this sample."""
-        freeze = self.adaptation_freeze_s
-        t_adapt_end = t if freeze is None or t < freeze else freeze
-        if advance and t_adapt_end > self._t_prev:
-            self._advance(t_adapt_end - self._t_prev)
-            self._t_prev = t_adapt_end
+        (54) at the current C, then the adaptation rates at this sample (the law ``_law_step``)."""
+        U1, U2, U3, U4, mem, info = self._law_step(self.kernel_constants(), self.kernel_memory(), t, state, ref,
+                                                   advance)
+        self.set_kernel_memory(mem)
         self.t_s = t
-        P, gn = self.params, self.gains
-        g = P.g_m_s2
-        x, y, z = state.position_m
-        xp = backend(x)
-        vx, vy, vz = state.velocity_m_s
-        rx, ry, rz = ref.position_m
-        rvx, rvy, rvz = ref.velocity_m_s
-        rax, ray, raz = ref.acceleration_m_s2
-        phi, theta, psi = state.euler_rad
-        p, q, r = state.body_rates_rad_s
-        psi_d = ref.yaw_rad
-        # Errors desired - actual, horizontal ones in the reference-heading frame (A-11).
-        ex, ey, ez = rx - x, ry - y, rz - z
-        evx, evy, evz = rvx - vx, rvy - vy, rvz - vz
-        if not (isinstance(psi_d, float) and psi_d == 0.0):  # psi_d = 0 (thesis): identity
-            c, s = xp.cos(psi_d), xp.sin(psi_d)
-            ex, ey = c * ex + s * ey, c * ey - s * ex
-            evx, evy = c * evx + s * evy, c * evy - s * evx
-            rax, ray = c * rax + s * ray, c * ray - s * rax
-        eth, eq = -theta, -q  # theta_des = q_des = 0 (27), (28); e_q = -q (A-20)
-        ephi, ep = -phi, -p
-        # (A2), (A3): de_x/dt = eV_x, deV_x/dt = g e_th (+ a_des), de_th/dt = e_q; y with -g.
-        dvx = rax + g * eth
-        dvy = ray - g * ephi
-        cx1, cx2, cx3, cx4 = self.Cx
-        cy1, cy2, cy3, cy4 = self.Cy
-        Sx = cx1 * ex + cx2 * evx + cx3 * eth + cx4 * eq  # (45)
-        Sy = cy1 * ey + cy2 * evy + cy3 * ephi + cy4 * ep  # (35)
-        cz1, cz2 = gn.Cz
-        cp1, cp2 = gn.Cpsi
-        Sz = cz1 * ez + cz2 * evz  # (34), (39)
-        er = -r
-        Spsi = cp1 * xp.wrap_pi(psi_d - psi) + cp2 * er  # (37)
-        # (49): U3 = (Iyy/Cx4) [Cx1 de_x/dt + Cx2 deV_x/dt + Cx3 de_th/dt + Kx S_x]; (54) for U2.
-        nx = cx1 * evx + cx2 * dvx + cx3 * eq + gn.Kx * Sx
-        ny = cy1 * evy + cy2 * dvy + cy3 * ep + gn.Ky * Sy
-        if self._C4_MIN > 0.0:
-            U3 = P.Iyy_kg_m2 * nx / self.c4_used(cx4)
-            U2 = P.Ixx_kg_m2 * ny / self.c4_used(cy4)
-        else:  # exact: 1/C4 may be 1/0
-            U3 = P.Iyy_kg_m2 * _div(nx, cx4)
-            U2 = P.Ixx_kg_m2 * _div(ny, cy4)
-        # (42): U1 = m (g + Vzdot_des + (1/Cz2)(Cz1 de_z/dt + Kz S_z)), de_z/dt = eV_z
-        U1 = P.mass_kg * (g + raz + (cz1 * evz + gn.Kz * Sz) / cz2)
-        if gn.tilt_compensation:
-            U1 = U1 / xp.maximum(xp.cos(phi) * xp.cos(theta), 0.2)
-        if self.thrust_max_N is not None:
-            U1 = xp.clip(U1, 0.0, self.thrust_max_N)
-        # (43): U4 = Izz (rdot_des + (1/Cpsi2)(Cpsi1 de_psi/dt + Kpsi S_psi)), de_psi/dt ~ e_r
-        U4 = P.Izz_kg_m2 * (cp1 * er + gn.Kpsi * Spsi) / cp2
-        self.Sx, self.Sy, self.Sz, self.Spsi = Sx, Sy, Sz, Spsi
-        if freeze is not None and t >= freeze:
-            self._freeze()
-        else:
-            self._adapt((ex, evx, eth, eq), (evx, dvx, eq, -U3 / P.Iyy_kg_m2),
-                        (ey, evy, ephi, ep), (evy, dvy, ep, -U2 / P.Ixx_kg_m2))
+        self.Sx, self.Sy, self.Sz, self.Spsi, psi_d = info
         return U1, (U2, U3, U4), psi_d
 
     # -- the contract -----------------------------------------------------------------------
@@ -460,6 +547,9 @@ class AdaptivePDController(SlidingPDBase):
     """
 
     name = "adaptive_pd"
+    #: The law of one sampled call (what the compiled kernels run), and of one sample.
+    law = staticmethod(adaptive_pd_update)
+    _law_step = staticmethod(adaptive_pd_step)
 
     def __init__(self, params: QuadrotorParams, gains: AdaptivePDGains = AdaptivePDGains(),
                  thrust_max_N: Optional[float] = None, adaptation_freeze_s: Optional[float] = None) -> None:
@@ -475,13 +565,6 @@ class AdaptivePDController(SlidingPDBase):
         self.dCx = [zero] * 4
         self.dCy = [zero] * 4
 
-    def _advance(self, dt: float) -> None:
-        self.Cx = [c + dt * d for c, d in zip(self.Cx, self.dCx)]
-        self.Cy = [c + dt * d for c, d in zip(self.Cy, self.dCy)]
-
-    def _freeze(self) -> None:
-        self._reset_adaptation(0.0 * self.Cx[0])
-
     def internal_state(self) -> tuple:
         """The adaptive coefficients (Cx1..4, Cy1..4)."""
         return tuple(self.Cx) + tuple(self.Cy)
@@ -493,30 +576,17 @@ class AdaptivePDController(SlidingPDBase):
         """(50)–(53), (55)–(58) at the last ``evaluate`` (0 once frozen)."""
         return tuple(self.dCx) + tuple(self.dCy)
 
-    def _rates(self, gammas, derivs, S, C4):
-        """(50)–(53) / (55)–(58) at one sample, with (A5), (A6) and the optional projection."""
-        d1, d2, d3, d4 = derivs
-        g1, g2, g3, g4 = gammas
-        if self._safe:
-            inv = S / (S * S + self._eps2)  # (A5)
-        else:
-            inv = _div(1.0, S)
-        r1, r2, r3, r4 = -g1 * d1 * inv, -g2 * d2 * inv, -g3 * d3 * inv, -g4 * d4 * inv
-        if self._safe:
-            cmax = self._cmax
-            if isinstance(cmax, np.ndarray) or cmax != math.inf:  # (A6)
-                clip = np.clip if isinstance(r1, np.ndarray) else FLOAT.clip
-                r1, r2, r3, r4 = (clip(r1, -cmax, cmax), clip(r2, -cmax, cmax), clip(r3, -cmax, cmax),
-                                  clip(r4, -cmax, cmax))
-            if self.gains.C4_projection:  # no dC4/dt pushing |C4| further below C4_min
-                xp = backend(r4)
-                toward_zero = (xp.fabs(C4) <= self._C4_MIN) & (r4 * C4 < 0.0)
-                r4 = xp.where(toward_zero, 0.0 * r4, r4)
-        return [r1, r2, r3, r4]
+    def kernel_constants(self) -> tuple:
+        return (self._base_constants(), self._freeze_time(), 1.0 if self._safe else 0.0,
+                1.0 if self.gains.C4_projection else 0.0)
 
-    def _adapt(self, ex, dex, ey, dey) -> None:
-        self.dCx = self._rates(self._gx, dex, self.Sx, self.Cx[3])
-        self.dCy = self._rates(self._gy, dey, self.Sy, self.Cy[3])
+    def kernel_memory(self) -> tuple:
+        return (tuple(self.Cx) + tuple(self.Cy) + tuple(self.dCx) + tuple(self.dCy) + (self._t_prev,)
+                + self._base_per_vehicle() + tuple(self._gx) + tuple(self._gy) + (self._eps2, self._cmax))
+
+    def set_kernel_memory(self, mem) -> None:
+        self.Cx, self.Cy, self.dCx, self.dCy = list(mem[0:4]), list(mem[4:8]), list(mem[8:12]), list(mem[12:16])
+        self._t_prev = mem[16]
 
     def internals(self) -> dict:
         out = super().internals()

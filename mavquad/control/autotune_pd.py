@@ -26,8 +26,54 @@ from typing import Optional
 
 import numpy as np
 
-from mavquad.control.adaptive_pd import SlidingPDBase, SlidingPDGains, _finite, _four
+from mavquad._jit import jitable
+from mavquad.control.adaptive_pd import SlidingPDBase, SlidingPDGains, _finite, _four, sliding_pd_outputs
+from mavquad.control.types import Reference, State
 from mavquad.vehicle import QuadrotorParams
+
+
+# -- the law, on plain numbers (floats, or (N,) arrays): the one source of Design III ---------
+@jitable
+def autotune_pd_step(k, mem, t, state: State, ref: Reference, advance):
+    """Design III, one sample: ``(U1, U2, U3, U4, mem, (S_x, S_y, S_z, S_psi, psi_des))``.
+
+    Advances C and dC/dt to ``t`` by explicit Euler (``advance``; up to the freeze time),
+    evaluates the laws (81) = (49), (90) = (54), (70)–(75), then (86)–(89), (91)–(94) at
+    this sample (all rates 0 once frozen). ``k`` = (the constants of
+    :func:`mavquad.control.adaptive_pd.sliding_pd_outputs`, freeze time [s] (inf: never));
+    ``mem`` = (Cx 4, Cy 4, dCx 4, dCy 4, ddCx 4, ddCy 4, t_prev, then the per-vehicle
+    parameters: ``pv`` of sliding_pd_outputs, 1/gx 4, 1/gy 4, eta 4, beta 4).
+    """
+    kb, freeze = k
+    Cx, Cy, dCx, dCy, ddCx, ddCy = mem[0:4], mem[4:8], mem[8:12], mem[12:16], mem[16:20], mem[20:24]
+    t_prev = mem[24]
+    pv, igx, igy, eta, beta = mem[25:33], mem[33:37], mem[37:41], mem[41:45], mem[45:49]
+    t_adapt_end = t if t < freeze else freeze
+    if advance and t_adapt_end > t_prev:
+        dt = t_adapt_end - t_prev
+        Cx = (Cx[0] + dt * dCx[0], Cx[1] + dt * dCx[1], Cx[2] + dt * dCx[2], Cx[3] + dt * dCx[3])
+        Cy = (Cy[0] + dt * dCy[0], Cy[1] + dt * dCy[1], Cy[2] + dt * dCy[2], Cy[3] + dt * dCy[3])
+        dCx = (dCx[0] + dt * ddCx[0], dCx[1] + dt * ddCx[1], dCx[2] + dt * ddCx[2], dCx[3] + dt * ddCx[3])
+        dCy = (dCy[0] + dt * ddCy[0], dCy[1] + dt * ddCy[1], dCy[2] + dt * ddCy[2], dCy[3] + dt * ddCy[3])
+        t_prev = t_adapt_end
+    U1, U2, U3, U4, psi_d, surf, ex, dex, ey, dey = sliding_pd_outputs(kb, pv, Cx, Cy, state, ref)
+    if t >= freeze:
+        zero = 0.0 * Cx[0]
+        dCx = dCy = ddCx = ddCy = (zero, zero, zero, zero)
+    else:
+        Sx, Sy = surf[0], surf[1]
+        # (86)-(89) with C-11; (91)-(94) with C-11, C-12
+        ddCx = (-igx[0] * (ex[0] * Sx + eta[0] * dCx[0]), -igx[1] * (ex[1] * Sx + eta[1] * dCx[1]),
+                -igx[2] * (ex[2] * Sx + eta[2] * dCx[2]), -igx[3] * (ex[3] * Sx + eta[3] * dCx[3]))
+        ddCy = (-igy[0] * (ey[0] * Sy + beta[0] * dCy[0]), -igy[1] * (ey[1] * Sy + beta[1] * dCy[1]),
+                -igy[2] * (ey[2] * Sy + beta[2] * dCy[2]), -igy[3] * (ey[3] * Sy + beta[3] * dCy[3]))
+    return U1, U2, U3, U4, Cx + Cy + dCx + dCy + ddCx + ddCy + (t_prev,) + mem[25:], surf + (psi_d,)
+
+
+@jitable
+def autotune_pd_update(k, mem, t, state: State, ref: Reference):
+    """Design III, direct mode, one sampled call (:func:`autotune_pd_step` advancing)."""
+    return autotune_pd_step(k, mem, t, state, ref, True)
 
 
 @dataclass(frozen=True)
@@ -58,6 +104,9 @@ class AutotunePDController(SlidingPDBase):
     ``ddCx``, ``ddCy``: their derivatives (86)–(89), (91)–(94) at the last sample."""
 
     name = "autotune_pd"
+    #: The law of one sampled call (what the compiled kernels run), and of one sample.
+    law = staticmethod(autotune_pd_update)
+    _law_step = staticmethod(autotune_pd_step)
 
     def __init__(self, params: QuadrotorParams, gains: AutotunePDGains = AutotunePDGains(),
                  thrust_max_N: Optional[float] = None, adaptation_freeze_s: Optional[float] = None) -> None:
@@ -76,14 +125,18 @@ class AutotunePDController(SlidingPDBase):
         self.ddCx = [zero] * 4
         self.ddCy = [zero] * 4
 
-    def _advance(self, dt: float) -> None:
-        self.Cx = [c + dt * d for c, d in zip(self.Cx, self.dCx)]
-        self.Cy = [c + dt * d for c, d in zip(self.Cy, self.dCy)]
-        self.dCx = [d + dt * dd for d, dd in zip(self.dCx, self.ddCx)]
-        self.dCy = [d + dt * dd for d, dd in zip(self.dCy, self.ddCy)]
+    def kernel_constants(self) -> tuple:
+        return (self._base_constants(), self._freeze_time())
 
-    def _freeze(self) -> None:
-        self._reset_adaptation(0.0 * self.Cx[0])
+    def kernel_memory(self) -> tuple:
+        return (tuple(self.Cx) + tuple(self.Cy) + tuple(self.dCx) + tuple(self.dCy) + tuple(self.ddCx)
+                + tuple(self.ddCy) + (self._t_prev,) + self._base_per_vehicle() + tuple(self._inv_gx)
+                + tuple(self._inv_gy) + tuple(self._eta) + tuple(self._beta))
+
+    def set_kernel_memory(self, mem) -> None:
+        self.Cx, self.Cy, self.dCx, self.dCy = list(mem[0:4]), list(mem[4:8]), list(mem[8:12]), list(mem[12:16])
+        self.ddCx, self.ddCy = list(mem[16:20]), list(mem[20:24])
+        self._t_prev = mem[24]
 
     def internal_state(self) -> tuple:
         """The adaptive states: (Cx1..4, Cy1..4, dCx1..4, dCy1..4)."""
@@ -96,12 +149,6 @@ class AutotunePDController(SlidingPDBase):
         """d/dt of ``internal_state()``: (dC/dt, the states themselves; (86)–(89), (91)–(94)) at
         the last ``evaluate`` (all 0 once frozen)."""
         return tuple(self.dCx) + tuple(self.dCy) + tuple(self.ddCx) + tuple(self.ddCy)
-
-    def _adapt(self, ex, dex, ey, dey) -> None:
-        Sx, Sy = self.Sx, self.Sy
-        # (86)-(89) with C-11; (91)-(94) with C-11, C-12
-        self.ddCx = [-ig * (ei * Sx + eta * d) for ig, ei, eta, d in zip(self._inv_gx, ex, self._eta, self.dCx)]
-        self.ddCy = [-ig * (ei * Sy + b * d) for ig, ei, b, d in zip(self._inv_gy, ey, self._beta, self.dCy)]
 
     def internals(self) -> dict:
         out = super().internals()
