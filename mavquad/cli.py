@@ -61,6 +61,9 @@ def build_parser() -> argparse.ArgumentParser:
                           "output held, its states stepped by Euler, as a flight computer. continuous: the "
                           "controller at every RK4 stage, its states integrated with the plant, as the thesis "
                           "simulated it (ideal or saturating motors without lag, no ground)")
+    sim.add_argument("--reference", action="store_true",
+                     help="fly the plain-Python reference loop instead of the compiled kernels (the same "
+                          "results, ~50x slower; for debugging and checking)")
     sim.add_argument("--settle-time", type=_finite, default=10.0, metavar="S",
                      help="metrics window starts here [s] (default 10, as the thesis spec)")
     sim.add_argument("--out", type=Path, default=None, metavar="DIR",
@@ -543,7 +546,7 @@ def cmd_sim(args: argparse.Namespace) -> int:
 
     scenario, controller, controller_name, wind_name, final_wp, mission = _sim_setup(args)
     log.info("flying %s to %s for %.1f s (wind %s)", controller_name, final_wp, scenario.duration_s, wind_name)
-    result = fly(controller, scenario)
+    result = fly(controller, scenario, path="reference" if getattr(args, "reference", False) else None)
     metrics = flight_metrics(result.record, settle_time_s=args.settle_time)
     metrics["diverged"] = result.diverged
     metrics["status"] = result.status.value

@@ -61,11 +61,19 @@ def supported(controller, scenario: Scenario) -> str:
     """Why the compiled path cannot fly this run ("" when it can)."""
     if scenario.integration != "sampled":
         return f"integration {scenario.integration!r} (the compiled kernels cover 'sampled')"
-    for attr in ("law", "kernel_constants", "kernel_memory", "set_kernel_memory"):
-        if not hasattr(controller, attr):
-            return f"controller {getattr(controller, 'name', type(controller).__name__)!r} has no kernel"
-    if scenario.wind is not None and not hasattr(scenario.wind, "external_series"):
-        return "a wind model without external_series (not tabulable ahead)"
+    name = getattr(controller, "name", type(controller).__name__)
+    cls = type(controller)
+    owner = next((c for c in cls.__mro__ if "law" in vars(c)), None)
+    if owner is None:
+        return f"controller {name!r} has no kernel"
+    # A subclass or an instance that overrides the law's methods flies its own code, not the kernel.
+    for attr in ("update", "reset", "_step", "_position", "_attitude", "kernel_constants", "kernel_memory",
+                 "set_kernel_memory", "law", "_law_step"):
+        if attr in vars(controller) or getattr(cls, attr, None) is not getattr(owner, attr, None):
+            return f"controller {name!r} overrides {attr} (its own code, not the compiled law)"
+    wind = scenario.wind
+    if wind is not None and type(wind).__module__ != "sitl.wind":
+        return "a wind model from outside sitl.wind (only those are known to depend on time alone)"
     return ""
 
 

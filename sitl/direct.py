@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import gc
 import math
+import os
 from itertools import chain
 from dataclasses import dataclass, field
 from enum import Enum
@@ -20,7 +21,7 @@ from typing import Optional, Sequence
 
 import numpy as np
 
-from mavquad._jit import jitable
+from mavquad._jit import ENABLED as jit_enabled_at_import, jitable
 from mavquad.control.types import Reference, State
 from mavquad.frames import euler_from_quaternion, rotation_matrix_from_quaternion
 from mavquad.record import FlightRecord
@@ -36,6 +37,11 @@ DIVERGENCE_ERROR_M = 100.0
 #: controller evaluated at every RK4 stage, its states integrated with the plant: the thesis's
 #: simulation, spec §2.9; sitl/continuous.py).
 INTEGRATIONS = ("sampled", "continuous")
+#: Which loop flies a run: "compiled" (the default where it applies: a sampled run of a thesis
+#: controller, law, mixer and physics in one compiled loop, sitl/compiled.py; same results) or
+#: "reference" (the Python loops below, always). ``MAVQUAD_DIRECT_PATH`` sets the default;
+#: ``fly(..., path=...)`` / ``fly_batch(..., path=...)`` choose per run.
+PATHS = ("compiled", "reference")
 
 
 class ExitStatus(str, Enum):
@@ -105,6 +111,11 @@ class Result:
 
 #: State fields beyond position, velocity, attitude and rates that the runners can provide.
 DERIVATIVE_NEEDS = ("acceleration", "angular_acceleration")
+
+
+def jit_enabled() -> bool:
+    """Whether numba compiles the kernels (MAVQUAD_NO_JIT unset at import)."""
+    return jit_enabled_at_import
 
 
 def plant_derivatives(params: QuadrotorParams, s, ext=NO_EXTERNAL) -> tuple:
@@ -188,10 +199,28 @@ def _divergence(s, rx, ry, rz, t_end: float, lim2: float) -> str:
     return f"position error beyond {DIVERGENCE_ERROR_M:.0f} m at t = {t_end:.3f} s"
 
 
-def fly(controller, scenario: Scenario = Scenario()) -> Result:
+def use_compiled(controller, scenario: Scenario, path: Optional[str] = None) -> bool:
+    """Whether a run goes through the compiled kernels (``PATHS``; numba on, and
+    ``sitl.compiled.supported``: a sampled run of a thesis controller, a time-only wind)."""
+    path = path or os.environ.get("MAVQUAD_DIRECT_PATH", "") or "compiled"
+    if path not in PATHS:
+        raise ValueError(f"path must be one of {', '.join(PATHS)}, got {path!r}")
+    if path == "reference" or not jit_enabled():
+        return False
+    from sitl.compiled import supported
+
+    return not supported(controller, scenario)
+
+
+def fly(controller, scenario: Scenario = Scenario(), path: Optional[str] = None) -> Result:
     """Fly one vehicle for ``scenario.duration_s``; stops early (DIVERGED) on divergence.
 
-    ``scenario.integration``: "sampled" (default) or "continuous" (sitl/continuous.py)."""
+    ``scenario.integration``: "sampled" (default) or "continuous" (sitl/continuous.py).
+    ``path``: "compiled" (default where it applies) or "reference" (``PATHS``)."""
+    if use_compiled(controller, scenario, path):
+        from sitl import compiled
+
+        return compiled.fly(controller, scenario)
     if scenario.integration == "continuous":
         return _fly_continuous(controller, scenario)
     physics = scenario.physics()
@@ -396,14 +425,19 @@ class BatchResult:
 
 
 def fly_batch(controller, waypoints_m: np.ndarray, scenario: Scenario = Scenario(),
-              initial_states: Optional[Sequence] = None) -> BatchResult:
+              initial_states: Optional[Sequence] = None, path: Optional[str] = None) -> BatchResult:
     """Fly N vehicles at once, each to its own waypoint ``waypoints_m[i]`` (shape (N, 3)).
 
     The controller must be built for the batch (its arithmetic on arrays of shape (N,));
     the physics is the same code as ``fly``. A vehicle that diverges is frozen where it
     diverged (its state stops changing) and reported; the others fly on.
     ``scenario.integration``: "sampled" (default) or "continuous" (sitl/continuous.py).
+    ``path``: "compiled" (default where it applies) or "reference" (``PATHS``).
     """
+    if use_compiled(controller, scenario, path):
+        from sitl import compiled
+
+        return compiled.fly_batch(controller, waypoints_m, scenario, initial_states)
     wp = np.asarray(waypoints_m, dtype=float)
     if wp.ndim != 2 or wp.shape[1] != 3:
         raise ValueError(f"waypoints_m must have shape (N, 3), got {wp.shape}")
