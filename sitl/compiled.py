@@ -329,7 +329,9 @@ def fly_batch(controller, waypoints_m: np.ndarray, scenario: Scenario = Scenario
             with ThreadPoolExecutor(jobs) as pool:
                 list(pool.map(lambda ab: kernel(*args, ab[0], ab[1]),
                               [(int(a), int(b)) for a, b in zip(cuts[:-1], cuts[1:]) if b > a]))
-    controller.set_kernel_memory(tuple(Mout[j].copy() if isinstance(v, np.ndarray) else float(Mout[j, 0])
+    # Shared (scalar) memory entries are the times of the last calls: the batch's latest (a
+    # diverged vehicle stopped early; the reference batch keeps calling its controller).
+    controller.set_kernel_memory(tuple(Mout[j].copy() if isinstance(v, np.ndarray) else float(np.max(Mout[j]))
                                        for j, v in enumerate(mem0)))
     diverged = ~np.isnan(diverged_at)
     s = tuple(S[i].copy() for i in range(STATE_SIZE))

@@ -1,0 +1,221 @@
+"""The compiled controller kernels (sitl/compiled.py, mavquad/_jit.py) against the readable
+classes on the reference loops of sitl/direct.py.
+
+The kernels run the classes' own law functions, so every comparison here is expected to be
+bit-identical; the assertions allow 1e-9 m (the issue's bound) and report the largest
+difference. No timing is asserted (bench/bench_sim.py measures speed).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from mavquad.control.adaptive_pd import AdaptivePDController, AdaptivePDGains
+from mavquad.control.autotune_pd import AutotunePDController, AutotunePDGains
+from mavquad.control.hosmc import HOSMCController, HOSMCGains
+from mavquad.control.pid import PIDController
+from mavquad.control.smc import SMCController, SMCGains
+from mavquad.mission import load_mission
+from mavquad.vehicle import THESIS_QUADROTOR
+from sitl import compiled, direct
+from sitl.direct import Scenario, Waypoint, fly, fly_batch, scenario_from_mission
+from sitl.physics import rest_state
+from sitl.wind import make_wind
+
+pytestmark = pytest.mark.skipif(not direct.jit_enabled(), reason="MAVQUAD_NO_JIT=1: nothing is compiled")
+
+ROOT = Path(__file__).resolve().parents[1]
+THESIS_MISSIONS = sorted((ROOT / "missions" / "thesis").glob("*.toml"))
+P = THESIS_QUADROTOR
+TOL_M = 1e-9
+
+
+def _same_flight(ref, fast, tol=TOL_M) -> float:
+    """Assert two Results are the same flight; returns the largest position difference [m]."""
+    assert ref.status == fast.status and ref.reason == fast.reason
+    a, b = ref.record, fast.record
+    assert a.t_s.shape == b.t_s.shape
+    np.testing.assert_array_equal(a.t_s, b.t_s)
+    np.testing.assert_array_equal(a.reference_position_m, b.reference_position_m)
+    np.testing.assert_array_equal(a.wind_force_N, b.wind_force_N)
+    diff = float(np.max(np.abs(a.position_m - b.position_m))) if a.position_m.size else 0.0
+    finite = np.isfinite(a.position_m)
+    assert np.array_equal(finite, np.isfinite(b.position_m))
+    np.testing.assert_allclose(b.position_m[finite], a.position_m[finite], rtol=0, atol=tol)
+    for field in ("velocity_m_s", "euler_rad", "body_rates_rad_s", "motor_forces_N"):
+        x, y = getattr(a, field), getattr(b, field)
+        ok = np.isfinite(x)
+        np.testing.assert_allclose(y[ok], x[ok], rtol=0, atol=1e-6, err_msg=field)
+    assert a.meta == b.meta
+    return diff
+
+
+@pytest.mark.parametrize("path", THESIS_MISSIONS, ids=lambda p: p.stem)
+def test_thesis_mission_same_flight(path):
+    """Every thesis mission (spec §9 scenarios, missions/thesis/) flown direct: the compiled
+    path and the reference path give the same trajectory."""
+    mission = load_mission(path)
+    scenario, controller = scenario_from_mission(mission)
+    assert compiled.supported(controller, scenario) == ""
+    ref = fly(controller, scenario, path="reference")
+    scenario, controller = scenario_from_mission(mission)
+    fast = fly(controller, scenario)
+    assert fast.record.meta == ref.record.meta
+    assert _same_flight(ref, fast) <= TOL_M
+
+
+def _hosmc(signal="measured", **kw):
+    return lambda tmax: HOSMCController(P, HOSMCGains(accel_signal=signal), thrust_max_N=tmax)
+
+
+VARIANTS = {
+    "pid": lambda tmax: PIDController(P, thrust_max_N=tmax),
+    "smc": lambda tmax: SMCController(P, thrust_max_N=tmax),
+    "smc_sign": lambda tmax: SMCController(P, SMCGains(eta_pos=0.0, eta_att=0.0), thrust_max_N=tmax),
+    "hosmc": _hosmc(),
+    "hosmc_lowpass": _hosmc("lowpass"),
+    "hosmc_model": _hosmc("model"),
+    "hosmc_complementary": _hosmc("complementary"),
+    "adaptive_pd": lambda tmax: AdaptivePDController(P, thrust_max_N=tmax),
+    "adaptive_pd_exact": lambda tmax: AdaptivePDController(P, AdaptivePDGains(regularisation="exact"),
+                                                          thrust_max_N=tmax),
+    "adaptive_pd_projection": lambda tmax: AdaptivePDController(
+        P, AdaptivePDGains(C4_projection=True, Cx=(1.0, 0.5, 1.0, 0.06)), thrust_max_N=tmax,
+        adaptation_freeze_s=1.5),
+    "autotune_pd": lambda tmax: AutotunePDController(P, AutotunePDGains(tilt_compensation=True), thrust_max_N=tmax,
+                                                     adaptation_freeze_s=2.0),
+}
+
+
+@pytest.mark.parametrize("name", sorted(VARIANTS))
+def test_variants_limits_ground_rates_schedule(name):
+    """Options the missions may not exercise: sign() switching, the HOSMC's acceleration
+    signals, exact and projected Design II regularisation, a freeze, the tilt compensation;
+    saturated motors with a lag, the ground, a controller slower than the physics, a
+    sparse record, a yawed and switching waypoint schedule, a wind."""
+    params = dataclasses.replace(P, motor_time_constant_s=0.02)
+    scen = Scenario(waypoints=(Waypoint((0.5, -0.3, 1.0)), Waypoint((1.0, 0.5, 1.5), 1.0005, 0.4)),
+                    duration_s=3.0, params=params, control_period_steps=4, saturate=True, ground=True,
+                    wind=make_wind("case2", params), initial_state=rest_state(params), record_every=7)
+    ref = fly(VARIANTS[name](params.thrust_max_N), scen, path="reference")
+    fast = fly(VARIANTS[name](params.thrust_max_N), scen)
+    assert _same_flight(ref, fast) <= TOL_M
+    # Ideal actuators, hovering start, every step (the thesis's settings) with a case I wind.
+    scen = Scenario(waypoints=(Waypoint((1.0, 1.0, 1.0), 0.0, -0.2),), duration_s=2.0, wind=make_wind("case1", P))
+    ref = fly(VARIANTS[name](None), scen, path="reference")
+    fast = fly(VARIANTS[name](None), scen)
+    assert _same_flight(ref, fast) <= TOL_M
+
+
+def test_diverging_flight_same_end():
+    """A diverging run (D2-II-0's coefficients, no adaptation) stops at the same step with the
+    same reason on both paths."""
+    gains = AdaptivePDGains(Cx=(1.0, 0.5, 1.0, 2.0), Cy=(-2.0, -1.0, 0.3, 1.0))
+    scen = Scenario(waypoints=(Waypoint((0.5, 0.5, 0.5)),), duration_s=30.0, record_every=3)
+    ref = fly(AdaptivePDController(P, gains, adaptation_freeze_s=0.0), scen, path="reference")
+    fast = fly(AdaptivePDController(P, gains, adaptation_freeze_s=0.0), scen)
+    assert ref.diverged and fast.diverged
+    _same_flight(ref, fast)
+    np.testing.assert_array_equal(np.asarray(ref.final_state), np.asarray(fast.final_state))
+
+
+def _basin_like(cls, gains_cls, n=24, seed=3):
+    """A batch controller with per-vehicle initial coefficients (as sitl/basin.py builds it)."""
+    rng = np.random.default_rng(seed)
+    Cx = np.column_stack([rng.uniform(0.2, 2, n), rng.uniform(-1, 2, n), rng.uniform(0.2, 2, n), rng.uniform(0.2, 3, n)])
+    Cy = np.column_stack([rng.uniform(-2, 1, n), rng.uniform(-2, 0, n), rng.uniform(0.2, 2, n), rng.uniform(0.2, 3, n)])
+    gains = gains_cls(Cx=tuple(Cx.T), Cy=tuple(Cy.T), gamma_x=rng.uniform(0.005, 0.05, n))
+    return lambda: cls(P, gains)
+
+
+@pytest.mark.parametrize("make", [
+    lambda: PIDController(P), lambda: SMCController(P), lambda: HOSMCController(P),
+    _basin_like(AdaptivePDController, AdaptivePDGains), _basin_like(AutotunePDController, AutotunePDGains)],
+    ids=["pid", "smc", "hosmc", "adaptive_pd", "autotune_pd"])
+def test_batch_same_as_reference(make):
+    """fly_batch: final states, divergence flags and times, and the controller's memory after
+    the run (e.g. the adapted coefficients) equal the reference batch's."""
+    n = 24
+    rng = np.random.default_rng(0)
+    wp = np.column_stack([rng.uniform(-2, 2, n), rng.uniform(-2, 2, n), rng.uniform(0.5, 2, n)])
+    scen = Scenario(duration_s=4.0, wind=make_wind("case2", P))
+    c_ref, c_fast = make(), make()
+    ref = fly_batch(c_ref, wp, scen, path="reference")
+    fast = fly_batch(c_fast, wp, scen)
+    np.testing.assert_array_equal(ref.diverged, fast.diverged)
+    np.testing.assert_array_equal(ref.diverged_at_s, fast.diverged_at_s)
+    for a, b in zip(ref.final_state, fast.final_state):
+        np.testing.assert_allclose(b, a, rtol=0, atol=TOL_M)
+    np.testing.assert_allclose(fast.final_error_m, ref.final_error_m, rtol=0, atol=TOL_M)
+    ok = ~ref.diverged
+    for a, b in zip(c_ref.kernel_memory(), c_fast.kernel_memory()):
+        np.testing.assert_allclose(np.broadcast_to(b, (n,))[ok], np.broadcast_to(a, (n,))[ok], rtol=0, atol=1e-9)
+
+
+def test_batch_split_and_single_vehicle_agree():
+    """A vehicle's result depends neither on the thread split nor on the batch around it."""
+    n = 7
+    wp = np.column_stack([np.linspace(-1, 1, n), np.linspace(1, -1, n), np.linspace(0.5, 2, n)])
+    scen = Scenario(duration_s=2.0)
+    one = compiled.fly_batch(HOSMCController(P), wp, scen, threads=1)
+    two = compiled.fly_batch(HOSMCController(P), wp, scen, threads=2)
+    for a, b in zip(one.final_state, two.final_state):
+        np.testing.assert_array_equal(a, b)
+    for i in (0, 3, 6):
+        single = compiled.fly(HOSMCController(P), dataclasses.replace(scen, waypoints=(Waypoint(tuple(wp[i])),)))
+        np.testing.assert_array_equal(np.array(single.final_state), np.array([s[i] for s in one.final_state]))
+
+
+def test_reference_path_where_the_kernel_does_not_apply():
+    """Continuous integration, a subclass that overrides the law, and a wind from outside
+    sitl.wind fly the reference loop (and say why)."""
+    assert "integration" in compiled.supported(PIDController(P), Scenario(integration="continuous"))
+
+    class Spy(PIDController):
+        calls = 0
+
+        def update(self, t, state, reference):
+            Spy.calls += 1
+            return super().update(t, state, reference)
+
+    assert "overrides update" in compiled.supported(Spy(P), Scenario())
+    fly(Spy(P), Scenario(duration_s=0.01))
+    assert Spy.calls == 10
+
+    class MyWind:
+        name = "mine"
+
+        def external(self, t, s):
+            return (0.0,) * 7
+
+        def external_series(self, step0, dt, n):
+            return np.zeros((7, n))
+
+    assert "outside sitl.wind" in compiled.supported(PIDController(P), Scenario(wind=MyWind()))
+    assert not direct.use_compiled(PIDController(P), Scenario(), path="reference")
+    with pytest.raises(ValueError):
+        direct.use_compiled(PIDController(P), Scenario(), path="fast")
+
+
+def test_kernel_loop_as_plain_python():
+    """MAVQUAD_NO_JIT=1: the same kernel loop runs as plain Python with the same result."""
+    code = ("import numpy as np\n"
+            "from mavquad.control.hosmc import HOSMCController\n"
+            "from mavquad.vehicle import THESIS_QUADROTOR as P\n"
+            "from sitl import compiled, direct\n"
+            "s = direct.Scenario(duration_s=0.3, control_period_steps=2)\n"
+            "a = compiled.fly(HOSMCController(P), s)\n"
+            "b = direct.fly(HOSMCController(P), s)\n"
+            "assert not direct.use_compiled(HOSMCController(P), s)\n"
+            "print(float(np.max(np.abs(a.record.position_m - b.record.position_m))))\n")
+    env = dict(os.environ, MAVQUAD_NO_JIT="1")
+    out = subprocess.run([sys.executable, "-c", code], env=env, cwd=ROOT, capture_output=True, text=True, timeout=300)
+    assert out.returncode == 0, out.stderr
+    assert float(out.stdout.strip()) <= TOL_M
