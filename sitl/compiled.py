@@ -32,6 +32,7 @@ import time
 import types
 import warnings
 from concurrent.futures import ThreadPoolExecutor
+from pathlib import Path
 from typing import Optional, Sequence
 
 import numpy as np
@@ -187,6 +188,25 @@ def _fly_many(K, M0, c, mk, dk, S, n_steps, dt, ctrl_every, wp, E, has_wind, lim
 
 _KERNELS: dict = {}
 _SAID_SLOW: set = set()
+_STAMP: list = []
+
+
+def _source_stamp() -> str:
+    """A hash of the sources the kernels compile: numba's disk cache checks only the file of
+    the compiled function itself (this one), not the laws it calls; the stamp in the kernel's
+    name makes an edited law compile afresh instead of loading a stale kernel."""
+    if not _STAMP:
+        import hashlib
+
+        root = Path(__file__).resolve().parents[1]
+        files = sorted((root / "mavquad" / "control").glob("*.py")) + [
+            root / "mavquad" / n for n in ("_jit.py", "_xp.py", "frames.py", "vehicle.py")] + [
+            root / "sitl" / n for n in ("direct.py", "physics.py")]
+        h = hashlib.sha1()
+        for f in files:
+            h.update(f.read_bytes())
+        _STAMP.append(h.hexdigest()[:12])
+    return _STAMP[0]
 
 
 def _kernel(template, controller, nmem: int):
@@ -200,7 +220,8 @@ def _kernel(template, controller, nmem: int):
         fn = types.FunctionType(template.__code__, g, template.__name__)
         name = getattr(law, "__name__", "law")
         # The qualname names numba's cache file: one per (loop, law, view, memory size).
-        fn.__qualname__ = f"{template.__name__}__{name}__{'acc' if view is _view_acc else 'plain'}__{nmem}"
+        fn.__qualname__ = (f"{template.__name__}__{name}__{'acc' if view is _view_acc else 'plain'}__{nmem}__"
+                           f"{_source_stamp()}")
         if _jit.ENABLED:
             fn = numba.njit(cache=True, nogil=True)(fn)
         _KERNELS[key] = fn

@@ -151,10 +151,10 @@ def _lowpass(lp, u, dt, omega):
     sample initialises it. Returns the new ``lp``."""
     ready, y0, y1, y2 = lp
     if not ready > 0.0:
-        y0, y1, y2 = u[0] + 0.0, u[1] + 0.0, u[2] + 0.0
-    elif dt > 0.0:
+        return (1.0, u[0] + 0.0, u[1] + 0.0, u[2] + 0.0)
+    if dt > 0.0:
         k = 1.0 - math.exp(-omega * dt)
-        y0, y1, y2 = y0 + k * (u[0] - y0), y1 + k * (u[1] - y1), y2 + k * (u[2] - y2)
+        return (1.0, y0 + k * (u[0] - y0), y1 + k * (u[1] - y1), y2 + k * (u[2] - y2))
     return (1.0, y0, y1, y2)
 
 
