@@ -146,17 +146,21 @@ def _fly_one(K, M, c, mk, dk, S, n_steps, dt, ctrl_every, rec_every, sched_k, sc
     return n_steps, False, n_rec, M, rx, ry, rz
 
 
-def _fly_many(K, M0, c, mk, dk, S, n_steps, dt, ctrl_every, wp, E, has_wind, lim2, diverged_at, Mout, cmd,
-              i0, i1):
+def _fly_many(K, M0, c, mk, dk, S, n_steps, dt, ctrl_every, wp, E, has_wind, lim2, diverged_at, Mout, i0, i1):
     """Vehicles ``i0 <= i < i1`` of a batch, ``sitl.direct.fly_batch``'s rule: vehicle i flies
     to ``wp[i]`` from its column of ``S`` (17, N, stepped in place) with its memory column of
     ``M0`` (NMEM, N); the divergence check every 10 steps puts a diverged vehicle back where
     it was last sound and stops it (``diverged_at[i]`` = the time). ``Mout`` gets the final
-    memories; ``cmd`` (4, N) is scratch. Threads may fly disjoint ranges at once (no GIL)."""
+    memories. Threads may fly disjoint ranges at once (no GIL)."""
     zero3 = (0.0, 0.0, 0.0)
+    col = np.empty((17, 1))  # the vehicle's state, contiguous while it flies
+    good = np.empty(17)
+    u = np.zeros((4, 1))
     for i in range(i0, i1):
         M = to_fixed_tuple(M0[:, i], NMEM)
-        good = S[:, i].copy()
+        for m in range(17):
+            col[m, 0] = S[m, i]
+            good[m] = S[m, i]
         rx, ry, rz = wp[i, 0], wp[i, 1], wp[i, 2]
         ref = Reference((rx, ry, rz), zero3, zero3, 0.0)
         ex = (0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
@@ -165,23 +169,25 @@ def _fly_many(K, M0, c, mk, dk, S, n_steps, dt, ctrl_every, wp, E, has_wind, lim
             if has_wind:
                 ex = (E[0, k], E[1, k], E[2, k], E[3, k], E[4, k], E[5, k], E[6, k])
             if k % ctrl_every == 0:
-                out = LAW(K, M, t, VIEW(t, S[:, i], dk, ex), ref)
+                out = LAW(K, M, t, VIEW(t, col[:, 0], dk, ex), ref)
                 M = out[4]
                 f1, f2, f3, f4 = motor_forces(mk[0], mk[1], out[0], out[1], out[2], out[3])
-                cmd[0, i] = f1
-                cmd[1, i] = f2
-                cmd[2, i] = f3
-                cmd[3, i] = f4
-            physics._vehicle_step_ex(c, S, cmd, i, ex)
+                u[0, 0] = f1
+                u[1, 0] = f2
+                u[2, 0] = f3
+                u[3, 0] = f4
+            physics._vehicle_step_ex(c, col, u, 0, ex)
             if k % 10 == 9 or k == n_steps - 1:
-                e2 = (S[0, i] - rx) ** 2 + (S[1, i] - ry) ** 2 + (S[2, i] - rz) ** 2
-                if not (e2 < lim2) or S[7, i] * S[7, i] + S[8, i] * S[8, i] > 0.5:
+                e2 = (col[0, 0] - rx) ** 2 + (col[1, 0] - ry) ** 2 + (col[2, 0] - rz) ** 2
+                if not (e2 < lim2) or col[7, 0] * col[7, 0] + col[8, 0] * col[8, 0] > 0.5:
                     diverged_at[i] = t + dt
                     for m in range(17):
-                        S[m, i] = good[m]
+                        col[m, 0] = good[m]
                     break
                 for m in range(17):
-                    good[m] = S[m, i]
+                    good[m] = col[m, 0]
+        for m in range(17):
+            S[m, i] = col[m, 0]
         for m in range(NMEM):
             Mout[m, i] = M[m]
 
@@ -332,11 +338,10 @@ def fly_batch(controller, waypoints_m: np.ndarray, scenario: Scenario = Scenario
     M0 = np.ascontiguousarray(np.vstack([np.broadcast_to(np.asarray(v, dtype=np.float64), (n,)) for v in mem0]))
     Mout = np.empty_like(M0)
     diverged_at = np.full(n, np.nan)
-    cmd = np.zeros((4, n))
     lim2 = DIVERGENCE_ERROR_M * DIVERGENCE_ERROR_M
     kernel = _kernel(_fly_many, controller, len(mem0))
     args = (controller.kernel_constants(), M0, c, mk, dk, S, n_steps, dt, int(scenario.control_period_steps),
-            wp, E, wind is not None, lim2, diverged_at, Mout, cmd)
+            wp, E, wind is not None, lim2, diverged_at, Mout)
     jobs = max(1, min(int(threads or os.cpu_count() or 1), n)) if _jit.ENABLED else 1
     with np.errstate(all="ignore"):
         # The first slice compiles (if not cached) before the others start.
