@@ -27,7 +27,8 @@ def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="mavquad",
         description="Sliding-mode quadrotor controllers (Sudakar 2020) over MAVLink, with a built-in SITL.")
-    parser.add_argument("-v", "--verbose", action="store_true", help="log progress to stderr")
+    parser.add_argument("--version", action="version", version=f"%(prog)s {_version()}")
+    _add_global_options(parser, False)
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
 
     sim = sub.add_parser(
@@ -121,17 +122,62 @@ def build_parser() -> argparse.ArgumentParser:
     fly.add_argument("--json", action="store_true", help="print the metrics as one JSON object")
     fly.set_defaults(func=cmd_fly)
 
-    plot = sub.add_parser("plot", help="metrics and thesis-style figures from a tlog (a mavquad fly or a real flight)",
+    plot = sub.add_parser("plot", help="metrics and thesis-style figures from a tlog or a PX4 ULog",
                           description="Read a tlog (mavquad fly's flight.tlog, or any PX4 flight logged with the "
-                                      "offboard reference) and write metrics.json, record.csv and the figures.")
-    plot.add_argument("tlog", type=Path)
+                                      "offboard reference) and write metrics_from_tlog.json, record_from_tlog.csv "
+                                      "and the figures; or a PX4 ULog (FLIGHT.ulg: the autopilot's own log) and "
+                                      "write the same from the autopilot's side (_from_ulog, ulog_*.png). With "
+                                      "--ulog, a tlog is also overlaid with the ULog of the same flight: what the "
+                                      "bridge sent, PX4's setpoint and attitude, and the latency between them "
+                                      "(overlay.json, attitude_overlay.png).")
+    plot.add_argument("tlog", type=Path, metavar="LOG", help="a tlog, or a PX4 ULog (.ulg)")
+    plot.add_argument("--ulog", type=Path, default=None, metavar="FLIGHT.ulg",
+                      help="PX4's ULog of the same flight: overlay the bridge's setpoints on what PX4 did, with "
+                           "the latency (the tlog's clock aligned to PX4's: mavquad/overlay.py)")
     plot.add_argument("--out", type=Path, default=None, metavar="DIR", help="default: the tlog's directory")
     plot.add_argument("--settle-time", type=_finite, default=10.0, metavar="S")
     plot.add_argument("--json", action="store_true")
     plot.set_defaults(func=cmd_plot)
     _add_reproduce_parser(sub)
     _add_study_parser(sub)
+    _global_options_everywhere(parser)
     return parser
+
+
+#: (flags, help) of the options every command takes, before or after its name
+GLOBAL_OPTIONS = ((("-v", "--verbose"), "log progress to stderr"),
+                  (("-q", "--quiet"), "no progress bar or progress line, log messages below ERROR off; "
+                                      "results still go to stdout"))
+
+
+def _version() -> str:
+    from importlib.metadata import PackageNotFoundError, version
+
+    try:
+        return version("mavquad")
+    except PackageNotFoundError:  # a source tree that was never installed
+        return "unknown (not installed)"
+
+
+def _add_global_options(parser: argparse.ArgumentParser, default) -> None:
+    for flags, text in GLOBAL_OPTIONS:
+        parser.add_argument(*flags, action="store_true", default=default, help=text)
+
+
+def _global_options_everywhere(parser: argparse.ArgumentParser) -> None:
+    """``mavquad fly MISSION -v`` as ``mavquad -v fly MISSION``: every subcommand (and theirs) takes
+    the global options too, with a SUPPRESS default so that leaving them out there does not undo
+    them given before the command's name."""
+    for action in parser._actions:
+        if isinstance(action, argparse._SubParsersAction):
+            for sub in set(action.choices.values()):
+                taken = {s for a in sub._actions for s in a.option_strings}
+                for flags, text in GLOBAL_OPTIONS:
+                    free = [f for f in flags if f not in taken]
+                    if free:
+                        sub.add_argument(*free, dest=flags[-1].lstrip("-"), action="store_true",
+                                         default=argparse.SUPPRESS, help=text)
+                _global_options_everywhere(sub)
 
 
 def _add_reproduce_parser(sub) -> None:
@@ -188,13 +234,45 @@ def cmd_plot(args: argparse.Namespace) -> int:
     from mavquad.metrics import flight_metrics
     from mavquad.plots import write_figures
 
-    if not args.tlog.is_file():
-        raise ValueError(f"{args.tlog}: no such file")
-    record = record_from_tlog(args.tlog)
+    from mavquad.ulog import is_ulog
+
+    for path in (args.tlog, args.ulog):
+        if path is not None and not path.is_file():
+            raise ValueError(f"{path}: no such file")
     out: Path = args.out if args.out is not None else args.tlog.parent
+    if is_ulog(args.tlog):
+        if args.ulog is not None:
+            raise ValueError("--ulog goes with a tlog: mavquad plot flight.tlog --ulog FLIGHT.ulg")
+        return _plot_ulog(args, out)
+    if args.ulog is not None and not is_ulog(args.ulog):
+        raise ValueError(f"{args.ulog}: not a ULog (no ULog header)")
+    record = record_from_tlog(args.tlog)
     out.mkdir(parents=True, exist_ok=True)
     metrics = {k: _json_safe(v) for k, v in flight_metrics(record, settle_time_s=args.settle_time).items()}
     metrics["tlog"] = str(args.tlog)
+    overlay = None
+    if args.ulog is not None:
+        from mavquad.overlay import build_overlay
+        from mavquad.plots import plot_attitude_overlay
+
+        from mavquad.overlay import reference_from_tlog
+        from mavquad.ulog import read_topics, record_from_ulog
+
+        topics = read_topics(args.ulog)
+        overlay = build_overlay(args.tlog, args.ulog, topics=topics)
+        overlay.summary.update(tlog=str(args.tlog), ulog=str(args.ulog))
+        # PX4's own side of the same flight, with the bridge's reference (on PX4's clock already)
+        px4_record = record_from_ulog(args.ulog, topics=topics, reference=reference_from_tlog(args.tlog))
+        px4_metrics = {k: _json_safe(v) for k, v in flight_metrics(px4_record, settle_time_s=args.settle_time).items()}
+        px4_metrics.update(ulog=str(args.ulog), segment=px4_record.meta["segment"], reference="from the tlog")
+        px4_record.save_csv(out / "record_from_ulog.csv")
+        (out / "metrics_from_ulog.json").write_text(json.dumps(px4_metrics, indent=2) + "\n")
+        write_figures(px4_record, out, prefix="ulog_")
+        overlay.summary["px4_side"] = {k: px4_metrics.get(k) for k in ("final_error_m", "max_deviation_m",
+                                                                        "rms_error_m", "max_tilt_deg")}
+        (out / "overlay.json").write_text(json.dumps(_json_safe_dict(overlay.summary), indent=2) + "\n")
+        plot_attitude_overlay(overlay, out / "attitude_overlay.png")
+        metrics["ulog_overlay"] = _json_safe_dict(overlay.summary)
     record.save_csv(out / "record_from_tlog.csv")
     (out / "metrics_from_tlog.json").write_text(json.dumps(metrics, indent=2) + "\n")
     figures = write_figures(record, out, prefix="tlog_")
@@ -204,7 +282,59 @@ def cmd_plot(args: argparse.Namespace) -> int:
         print(f"{args.tlog}: {len(record)} samples over {record.t_s[-1]:.1f} s of offboard flight")
         print(f"  final error      {_fmt(metrics.get('final_error_m'), ' m', nd=4)}")
         print(f"  max deviation    {_fmt(metrics.get('max_deviation_m'), ' m', nd=4)}")
-        print(f"  wrote {out}/ (metrics_from_tlog.json, record_from_tlog.csv, {len(figures)} figures tlog_*.png)")
+        if overlay is not None:
+            _print_overlay(overlay.summary)
+        print(f"  wrote {out}/ (metrics_from_tlog.json, record_from_tlog.csv, {len(figures)} figures tlog_*.png"
+              + (", overlay.json, attitude_overlay.png, the same _from_ulog / ulog_*.png from PX4's log"
+                 if overlay is not None else "") + ")")
+    return 0
+
+
+def _print_overlay(s: dict) -> None:
+    px4 = s.get("px4_side") or {}
+    print(f"  in PX4's log     final error {_fmt(px4.get('final_error_m'), ' m', nd=4)}, max deviation "
+          f"{_fmt(px4.get('max_deviation_m'), ' m', nd=4)} (its own estimate, the bridge's reference)")
+    lat = s["latency"]
+    if lat.get("matched"):
+        print(f"  bridge -> PX4    at most median {lat['median_ms']:.1f} ms, p95 {lat['p95_ms']:.1f} ms, max "
+              f"{lat['max_ms']:.1f} ms ({lat['matched']} of {s['px4_setpoint_samples']} PX4 setpoints matched to "
+              f"the {s['interface']} setpoint sent)")
+    else:
+        print(f"  bridge -> PX4    no PX4 setpoint matched a sent one ({s['px4_setpoint_samples']} logged)")
+    lag = s.get("attitude_response_lag_ms")
+    print(f"  attitude lag     {_fmt(None if lag is None else lag, ' ms', nd=0)} behind PX4's setpoint")
+    c = s["clock"]
+    step = f", PX4's clock in {c['px4_clock_step_ms']:g} ms steps" if c.get("px4_clock_step_ms") else ""
+    print(f"  clock alignment  {c['pairs']} time_boot_ms pairs, PX4's clock "
+          f"{c['px4_clock_slower_than_wall_percent']:.2f} % slower than the wall clock{step}")
+
+
+def _plot_ulog(args: argparse.Namespace, out: Path) -> int:
+    """``mavquad plot FLIGHT.ulg``: the tlog's metrics and figures, from PX4's own log."""
+    from mavquad.metrics import flight_metrics
+    from mavquad.plots import plot_attitude_overlay, write_figures
+    from mavquad.ulog import read_topics, record_from_ulog, setpoint_series
+
+    topics = read_topics(args.tlog)
+    record = record_from_ulog(args.tlog, topics=topics)
+    out.mkdir(parents=True, exist_ok=True)
+    metrics = {k: _json_safe(v) for k, v in flight_metrics(record, settle_time_s=args.settle_time).items()}
+    metrics.update(ulog=str(args.tlog), segment=record.meta["segment"], segment_start_boot_s=record.meta["t0_boot_s"])
+    record.save_csv(out / "record_from_ulog.csv")
+    (out / "metrics_from_ulog.json").write_text(json.dumps(metrics, indent=2) + "\n")
+    figures = write_figures(record, out, prefix="ulog_")
+    t0 = record.meta["t0_boot_s"]
+    figures.append(plot_attitude_overlay({"px4": setpoint_series(topics, t0, t0 + float(record.t_s[-1])),
+                                          "t0_boot_s": t0}, out / "ulog_attitude_setpoint.png"))
+    if args.json:
+        print(json.dumps(metrics))
+    else:
+        print(f"{args.tlog}: {len(record)} samples over {record.t_s[-1]:.1f} s of the {record.meta['segment']} "
+              f"segment (PX4's own log)")
+        print(f"  max tilt         {_fmt(metrics.get('max_tilt_deg'), ' deg', nd=1)}")
+        print(f"  chattering       {_fmt(metrics.get('chattering_n_per_s'), ' N/s', nd=2)}")
+        print("  tracking error   n/a: a ULog has no offboard reference (mavquad plot flight.tlog --ulog FLIGHT.ulg)")
+        print(f"  wrote {out}/ (metrics_from_ulog.json, record_from_ulog.csv, {len(figures)} figures ulog_*.png)")
     return 0
 
 
@@ -213,16 +343,18 @@ EXIT_COMPLETED, EXIT_ABORTED, EXIT_INVALID_INPUT, EXIT_TAKEN_OVER, EXIT_INTERRUP
 
 
 def cmd_fly(args: argparse.Namespace) -> int:
+    from mavquad.mission import load_mission
+
+    mission = load_mission(args.mission)  # a bad file is refused before the flight's imports (~1 s)
+    mission.check_autopilot()
+
     from mavquad.link.connection import LinkError
     from mavquad.metrics import flight_metrics
-    from mavquad.mission import load_mission
     from mavquad.offboard import Offboard, Safety, SafetyAbort, VehicleTakeover
     from mavquad.plots import write_figures
     from mavquad.runner import fly_mission
     from mavquad.tlog import TlogWriter, estimate_tlog_bytes, free_space_ok
 
-    mission = load_mission(args.mission)
-    mission.check_autopilot()
     signing_key = None
     if args.signing_key_file is not None:
         from mavquad.link.signing import read_signing_key_file
@@ -275,9 +407,10 @@ def cmd_fly(args: argparse.Namespace) -> int:
             ob.connect_timeout_s = args.connect_timeout
             with ob:
                 try:
-                    record = fly_mission(mission, ob, tlog, progress=None if args.json else progress)
+                    quiet_line = args.json or args.quiet
+                    record = fly_mission(mission, ob, tlog, progress=None if quiet_line else progress)
                 finally:
-                    if not args.json:
+                    if not quiet_line:
                         print(file=sys.stderr)
         except VehicleTakeover as e:
             outcome, reason, code = "taken_over", str(e), EXIT_TAKEN_OVER
@@ -642,8 +775,13 @@ def cmd_study(args: argparse.Namespace) -> int:
 def main(argv: Optional[Sequence[str]] = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
-    logging.basicConfig(level=logging.INFO if args.verbose else logging.WARNING,
-                        format="%(levelname)s %(name)s: %(message)s")
+    if args.verbose and args.quiet:
+        parser.error("--verbose and --quiet exclude each other")
+    from mavquad.progress import set_quiet
+
+    set_quiet(args.quiet)
+    level = logging.INFO if args.verbose else logging.ERROR if args.quiet else logging.WARNING
+    logging.basicConfig(level=level, format="%(levelname)s %(name)s: %(message)s")
     try:
         return args.func(args)
     except (ValueError, OSError) as exc:

@@ -245,7 +245,10 @@ def _pose_figure(record, path: Path, title: str) -> Path:
 
     t = np.asarray(record.t_s)
     pos, ref, eul = np.asarray(record.position_m), np.asarray(record.reference_position_m), np.asarray(record.euler_rad)
-    fig = Figure(figsize=(10.0, 6.5), layout="constrained")
+    # Fixed margins, not layout="constrained": the constraint solver took half of the
+    # figure's time (measured: 1.9 s -> 0.9 s a figure), for the same six panels.
+    fig = Figure(figsize=(10.0, 6.5))
+    fig.subplots_adjust(left=0.07, right=0.985, bottom=0.08, top=0.92, wspace=0.18, hspace=0.12)
     axes = fig.subplots(3, 2, sharex=True)
     for i, n in enumerate("xyz"):
         ax = axes[i, 0]
@@ -520,10 +523,12 @@ def run_jobs(job, args: list, jobs: Optional[int] = None) -> dict:
     """``dict(map(job, args))``, over ``jobs`` worker processes (default: up to 4, one per core);
     ``job`` returns ``(key, value)`` and must be a module-level function (it is pickled)."""
     n_jobs = jobs if jobs is not None else min(4, os.cpu_count() or 1)
+    from mavquad.progress import bar  # stderr, a terminal only: stdout stays the table or JSON
+
     if n_jobs <= 1:
-        return dict(map(job, args))
+        return dict(bar(map(job, args), total=len(args), desc="runs", unit="run"))
     with ProcessPoolExecutor(max_workers=n_jobs) as pool:
-        return dict(pool.map(job, args))
+        return dict(bar(pool.map(job, args), total=len(args), desc="runs", unit="run"))
 
 
 def _json_safe(v):

@@ -161,14 +161,15 @@ def _lowpass(lp, u, dt, omega):
 # -- the laws, on plain numbers (floats, or (N,) arrays): the one source of the HOSMC ---------
 @jitable
 def hosmc_position(k, T, phi_des, theta_des, Tdot, phidot_des, thetadot_des, lp, dt, state: State,
-                   ref: Reference, integrate):
+                   ref: Reference, integrate, rates):
     """(9)–(20): ``(T, phi_des, theta_des, psi_des, Tdot, phidot_des, thetadot_des, lp, surfaces)``.
 
     ``k``: lambda x y z, k_S, k_sgnS, k_sgnSd, k_Sd (x y z each), eta_S, eta_Sd (x y z each),
     m, g, the accel-signal code (:data:`_SIGNAL_CODES`), the low-pass cut-off [rad/s], the
     limits flag (1.0 / 0.0), T bounds [N], tilt, lead [rad], rate bound [rad/s]. States
     ``T, phi_des, theta_des`` are advanced over ``dt`` with the derivatives of the previous
-    call when ``integrate`` (Fig. 2); ``lp``: the low-pass state of :func:`_lowpass`.
+    call when ``integrate`` (Fig. 2); ``lp``: the low-pass state of :func:`_lowpass`;
+    ``rates``: the measured Euler rates (6) (:func:`hosmc_update` computes them once for both parts).
     """
     (lam_x, lam_y, lam_z, kx1, ky1, kz1, kx2, ky2, kz2, kx3, ky3, kz3, kx4, ky4, kz4, nsx, nsy, nsz, ndx, ndy, ndz,
      m, g, signal, omega, has_lim, t_lo, t_hi, tilt, lead, rate) = k
@@ -210,8 +211,7 @@ def hosmc_position(k, T, phi_des, theta_des, Tdot, phidot_des, thetadot_des, lp,
     rx, ry, rz = ref.position_m
     rvx, rvy, rvz = ref.velocity_m_s
     rax, ray, raz = ref.acceleration_m_s2
-    p, q, r = state.body_rates_rad_s
-    phidot, thetadot, _ = euler_rates_from_body_rates(phi, theta, p, q, r)  # (6)
+    phidot, thetadot, _ = rates  # (6)
     c_phi, s_phi = xp.cos(phi), xp.sin(phi)
     c_th, s_th = xp.cos(theta), xp.sin(theta)
     # x, y in the frame of the measured heading (A-11): (M2) holds there exactly.
@@ -260,12 +260,13 @@ def hosmc_position(k, T, phi_des, theta_des, Tdot, phidot_des, thetadot_des, lp,
 
 @jitable
 def hosmc_attitude(k, tau_phi, tau_theta, tau_psi, taudot_phi, taudot_theta, taudot_psi, dt, state: State, T,
-                   phi_des, theta_des, psi_des, phidot_des, thetadot_des, integrate):
+                   phi_des, theta_des, psi_des, phidot_des, thetadot_des, integrate, rates):
     """(21)–(26): ``(tau_phi, tau_theta, tau_psi, taudot_phi, taudot_theta, taudot_psi, surfaces)``.
 
     ``k``: lambda phi theta psi, k_S, k_sgnS, k_Sd, k_sgnSd, eta_S, eta_Sd (phi theta psi
     each), Ixx, Iyy, Izz, the limits flag, yaw margin fraction, F_max, arm, yaw moment ratio.
-    The torques are advanced over ``dt`` with the previous call's rates when ``integrate``.
+    The torques are advanced over ``dt`` with the previous call's rates when ``integrate``;
+    ``rates``: the measured Euler rates (6).
     """
     (lam_phi, lam_theta, lam_psi, k1f, k1t, k1p, k2f, k2t, k2p, k3f, k3t, k3p, k4f, k4t, k4p,
      nsf, nst, nsp, ndf, ndt, ndp, ixx, iyy, izz, has_lim, yaw_margin, f_max, arm, cyaw) = k
@@ -284,7 +285,7 @@ def hosmc_attitude(k, tau_phi, tau_theta, tau_psi, taudot_phi, taudot_theta, tau
         tau_phi, tau_theta, tau_psi = xp.clip(tau_phi, -bf, bf), xp.clip(tau_theta, -bt, bt), xp.clip(tau_psi, -bp, bp)
     pdot, qdot, rdot = alpha
     p, q, r = state.body_rates_rad_s
-    phidot, thetadot, psidot = euler_rates_from_body_rates(phi, theta, p, q, r)  # (6)
+    phidot, thetadot, psidot = rates  # (6)
     # Model angular accelerations, eq (2) without disturbance (A-8), also in the gyroscopic terms.
     pdot_m = tau_phi / ixx + (iyy - izz) / ixx * q * r
     qdot_m = tau_theta / iyy + (izz - ixx) / iyy * r * p
@@ -330,14 +331,23 @@ def hosmc_update(k, mem, t, state: State, ref: Reference):
     kpos, katt = k
     (T, phi_des, theta_des, tau_phi, tau_theta, tau_psi, Tdot, phidot_des, thetadot_des, taudot_phi, taudot_theta,
      taudot_psi, t_pos, t_att, lp0, lp1, lp2, lp3) = mem
+    phi, theta, _ = state.euler_rad
+    p, q, r = state.body_rates_rad_s
+    rates = euler_rates_from_body_rates(phi, theta, p, q, r)  # (6), once for both parts
     T, phi_des, theta_des, psi_des, Tdot, phidot_des, thetadot_des, lp, sp = hosmc_position(
-        kpos, T, phi_des, theta_des, Tdot, phidot_des, thetadot_des, (lp0, lp1, lp2, lp3), t - t_pos, state, ref, True)
+        kpos, T, phi_des, theta_des, Tdot, phidot_des, thetadot_des, (lp0, lp1, lp2, lp3), t - t_pos, state, ref, True,
+        rates)
     tau_phi, tau_theta, tau_psi, taudot_phi, taudot_theta, taudot_psi, sa = hosmc_attitude(
         katt, tau_phi, tau_theta, tau_psi, taudot_phi, taudot_theta, taudot_psi, t - t_att, state, T, phi_des,
-        theta_des, psi_des, phidot_des, thetadot_des, True)
+        theta_des, psi_des, phidot_des, thetadot_des, True, rates)
     mem = (T, phi_des, theta_des, tau_phi, tau_theta, tau_psi, Tdot, phidot_des, thetadot_des, taudot_phi,
            taudot_theta, taudot_psi, t, t, lp[0], lp[1], lp[2], lp[3])
     return T, tau_phi, tau_theta, tau_psi, mem, sp + sa
+
+
+def _euler_rates(state: State) -> tuple:
+    """The measured Euler rates (6) of ``state``."""
+    return euler_rates_from_body_rates(state.euler_rad[0], state.euler_rad[1], *state.body_rates_rad_s)
 
 
 _SURFACES = ("S_x", "Sd_x", "S_y", "Sd_y", "S_z", "Sd_z", "S_phi", "Sd_phi", "S_theta", "Sd_theta", "S_psi",
@@ -445,10 +455,11 @@ class HOSMCController:
         self._lp = tuple(mem[14:18])
 
     # -- position part: (9)-(20) ---------------------------------------------------------
-    def _position(self, t: float, state: State, ref: Reference, integrate: bool = True):
+    def _position(self, t: float, state: State, ref: Reference, integrate: bool = True, rates=None):
+        rates = rates or _euler_rates(state)
         (self.T, self.phi_des, self.theta_des, psi_des, self.Tdot, self.phidot_des, self.thetadot_des, self._lp,
          surf) = hosmc_position(self._kpos, self.T, self.phi_des, self.theta_des, self.Tdot, self.phidot_des,
-                                self.thetadot_des, self._lp, t - self._t_prev_pos, state, ref, integrate)
+                                self.thetadot_des, self._lp, t - self._t_prev_pos, state, ref, integrate, rates)
         self._t_prev_pos = t
         self._surf.update(zip(_SURFACES[:6], surf))
         return self.T, self.phi_des, self.theta_des, psi_des, self.phidot_des, self.thetadot_des
@@ -470,11 +481,12 @@ class HOSMCController:
                               xp.clip(self.tau_psi, -bp, bp))
 
     def _attitude(self, t: float, state: State, T, phi_des, theta_des, psi_des, phidot_des, thetadot_des,
-                  integrate: bool = True):
+                  integrate: bool = True, rates=None):
+        rates = rates or _euler_rates(state)
         (self.tau_phi, self.tau_theta, self.tau_psi, self.taudot_phi, self.taudot_theta, self.taudot_psi,
          surf) = hosmc_attitude(self._katt, self.tau_phi, self.tau_theta, self.tau_psi, self.taudot_phi,
                                 self.taudot_theta, self.taudot_psi, t - self._t_prev_att, state, T, phi_des,
-                                theta_des, psi_des, phidot_des, thetadot_des, integrate)
+                                theta_des, psi_des, phidot_des, thetadot_des, integrate, rates)
         self._t_prev_att = t
         self._surf.update(zip(_SURFACES[6:], surf))
         return self.tau_phi, self.tau_theta, self.tau_psi
@@ -509,8 +521,11 @@ class HOSMCController:
     def evaluate(self, t: float, state: State, reference: Reference) -> Wrench:
         """The laws at the current states, without integrating them: ``update`` minus its
         explicit-Euler step; ``internal_derivative`` then gives their rates (15)–(26)."""
-        T, phi_d, theta_d, psi_d, phidot_d, thetadot_d = self._position(t, state, reference, integrate=False)
-        return Wrench(T, self._attitude(t, state, T, phi_d, theta_d, psi_d, phidot_d, thetadot_d, integrate=False))
+        rates = _euler_rates(state)  # (6), once for both parts
+        T, phi_d, theta_d, psi_d, phidot_d, thetadot_d = self._position(t, state, reference, integrate=False,
+                                                                        rates=rates)
+        return Wrench(T, self._attitude(t, state, T, phi_d, theta_d, psi_d, phidot_d, thetadot_d, integrate=False,
+                                        rates=rates))
 
     def internal_derivative(self) -> tuple:
         """(Tdot, phidot_des, thetadot_des, taudot_phi, taudot_theta, taudot_psi) at the last ``evaluate``."""
