@@ -2,8 +2,8 @@
 
     python bench/bench_sim.py [--quick] [--controllers pid,smc,...] [--threads N]
 
-Prints one line per figure, each compiled figure (sitl/compiled.py) with its ratio to the
-plain-Python reference loop (sitl/direct.py, ``path="reference"``) measured in the same run.
+Prints one line per figure, each compiled figure (studies/compiled.py) with its ratio to the
+plain-Python reference loop (studies/direct.py, ``path="reference"``) measured in the same run.
 Targets (issue #16, 2-core machine): one vehicle, any thesis controller at 1 kHz, >= 300x real
 time; batch N = 10,000 at 1 kHz RK4 >= 5,000 vehicle-s/s with the PID and >= 3,000 with the
 HOSMC; peak RSS of a compiled batch of N = 10,000 under 500 MB (measured in a fresh child
@@ -33,8 +33,8 @@ from mavquad.control.hosmc import HOSMCController  # noqa: E402
 from mavquad.control.pid import PIDController  # noqa: E402
 from mavquad.control.smc import SMCController  # noqa: E402
 from mavquad.vehicle import THESIS_QUADROTOR  # noqa: E402
-from sitl import compiled  # noqa: E402
-from sitl.direct import Scenario, Waypoint, fly, fly_batch  # noqa: E402
+from studies import compiled  # noqa: E402
+from studies.direct import Scenario, Waypoint, fly, fly_batch  # noqa: E402
 
 CONTROLLERS = {"pid": PIDController, "smc": SMCController, "hosmc": HOSMCController,
                "adaptive_pd": AdaptivePDController, "autotune_pd": AutotunePDController}

@@ -5,7 +5,7 @@ The controllers are written once, with arithmetic and the functions of a backend
 numba-compiled code ``backend`` resolves to :data:`JIT`, a module of the same functions on
 floats (the ``FLOAT`` namespace's own helpers, compiled), so a law function marked
 :func:`jitable` runs unchanged three ways: plain Python on floats (the reference), numpy on
-arrays (the batch reference), and compiled on floats (the kernels of sitl/compiled.py).
+arrays (the batch reference), and compiled on floats (the kernels of studies/compiled.py).
 There is no second copy of any law.
 
 ``MAVQUAD_NO_JIT=1`` (as for the physics) switches numba off: :data:`ENABLED` is False,

@@ -139,7 +139,7 @@ def test_quiet_turns_the_bar_off_even_on_a_terminal():
 def test_reproduce_runs_are_counted_by_the_bar(monkeypatch):
     # reproduce's scenarios all go through run_jobs: the bar counts them on a terminal's stderr
     from mavquad import progress
-    from sitl.reproduce import run_jobs
+    from studies.reproduce import run_jobs
 
     class Terminal(io.StringIO):
         def isatty(self):

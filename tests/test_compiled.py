@@ -1,5 +1,5 @@
-"""The compiled controller kernels (sitl/compiled.py, mavquad/_jit.py) against the readable
-classes on the reference loops of sitl/direct.py.
+"""The compiled controller kernels (studies/compiled.py, mavquad/_jit.py) against the readable
+classes on the reference loops of studies/direct.py.
 
 The kernels run the classes' own law functions, so every comparison here is expected to be
 bit-identical; the assertions allow 1e-9 m (the issue's bound) and report the largest
@@ -24,10 +24,10 @@ from mavquad.control.pid import PIDController
 from mavquad.control.smc import SMCController, SMCGains
 from mavquad.mission import load_mission
 from mavquad.vehicle import THESIS_QUADROTOR
-from sitl import compiled, direct
-from sitl.direct import Scenario, Waypoint, fly, fly_batch, scenario_from_mission
-from sitl.physics import rest_state
-from sitl.wind import make_wind
+from studies import compiled, direct
+from studies.direct import Scenario, Waypoint, fly, fly_batch, scenario_from_mission
+from sitl.world.physics import rest_state
+from sitl.world.wind import make_wind
 
 pytestmark = pytest.mark.skipif(not direct.jit_enabled(), reason="MAVQUAD_NO_JIT=1: nothing is compiled")
 
@@ -127,7 +127,7 @@ def test_diverging_flight_same_end():
 
 
 def _basin_like(cls, gains_cls, n=24, seed=3):
-    """A batch controller with per-vehicle initial coefficients (as sitl/basin.py builds it)."""
+    """A batch controller with per-vehicle initial coefficients (as studies/basin.py builds it)."""
     rng = np.random.default_rng(seed)
     Cx = np.column_stack([rng.uniform(0.2, 2, n), rng.uniform(-1, 2, n), rng.uniform(0.2, 2, n), rng.uniform(0.2, 3, n)])
     Cy = np.column_stack([rng.uniform(-2, 1, n), rng.uniform(-2, 0, n), rng.uniform(0.2, 2, n), rng.uniform(0.2, 3, n)])
@@ -175,7 +175,7 @@ def test_batch_split_and_single_vehicle_agree():
 
 def test_reference_path_where_the_kernel_does_not_apply():
     """Continuous integration, a subclass that overrides the law, and a wind from outside
-    sitl.wind fly the reference loop (and say why)."""
+    sitl.world.wind fly the reference loop (and say why)."""
     assert "integration" in compiled.supported(PIDController(P), Scenario(integration="continuous"))
 
     class Spy(PIDController):
@@ -198,7 +198,7 @@ def test_reference_path_where_the_kernel_does_not_apply():
         def external_series(self, step0, dt, n):
             return np.zeros((7, n))
 
-    assert "outside sitl.wind" in compiled.supported(PIDController(P), Scenario(wind=MyWind()))
+    assert "outside sitl.world.wind" in compiled.supported(PIDController(P), Scenario(wind=MyWind()))
     assert not direct.use_compiled(PIDController(P), Scenario(), path="reference")
     with pytest.raises(ValueError):
         direct.use_compiled(PIDController(P), Scenario(), path="fast")
@@ -209,7 +209,7 @@ def test_kernel_loop_as_plain_python():
     code = ("import numpy as np\n"
             "from mavquad.control.hosmc import HOSMCController\n"
             "from mavquad.vehicle import THESIS_QUADROTOR as P\n"
-            "from sitl import compiled, direct\n"
+            "from studies import compiled, direct\n"
             "s = direct.Scenario(duration_s=0.3, control_period_steps=2)\n"
             "a = compiled.fly(HOSMCController(P), s)\n"
             "b = direct.fly(HOSMCController(P), s)\n"

@@ -85,7 +85,7 @@ def test_format_is_documented_in_module_and_shipped_files():
 
 
 def test_wind_names_match_sitl():
-    from sitl.wind import WIND_NAMES
+    from sitl.world.wind import WIND_NAMES
 
     assert mission_mod.WIND_NAMES == WIND_NAMES
 
@@ -171,7 +171,7 @@ def test_sim_ground_start_gains_and_notices(tmp_path, capsys):
     assert res["diverged"] is False and res["min_motor_force_N"] >= 0.0  # saturated motors
     # The scenario the command builds: at rest on the ground, ground plane, saturated motors.
     from mavquad.cli import _sim_setup, build_parser
-    from sitl.direct import fly
+    from studies.direct import fly
 
     scenario, controller, *_ = _sim_setup(build_parser().parse_args(["sim", "--mission", str(path)]))
     capsys.readouterr()

@@ -436,7 +436,7 @@ class HOSMCController:
                    thetadot_d=self.thetadot_des, L_z=self.lyapunov_z())
         return out
 
-    # -- the compiled kernels' view (sitl/compiled.py) -----------------------------------
+    # -- the compiled kernels' view (studies/compiled.py) -----------------------------------
     def kernel_constants(self) -> tuple:
         """``k`` of :func:`hosmc_update`: the gains and vehicle constants, plain floats."""
         return (tuple(float(v) for v in self._kpos), tuple(float(v) for v in self._katt))
@@ -500,7 +500,7 @@ class HOSMCController:
         self._surf.update(zip(_SURFACES, surf))
         return Wrench(T, (tau_phi, tau_theta, tau_psi))
 
-    # -- continuous time (sitl.continuous): the same laws, the states integrated outside ----
+    # -- continuous time (studies.continuous): the same laws, the states integrated outside ----
     def internal_state(self) -> tuple:
         """The integrator states of Fig. 2: (T, phi_des, theta_des, tau_phi, tau_theta, tau_psi)."""
         return (self.T, self.phi_des, self.theta_des, self.tau_phi, self.tau_theta, self.tau_psi)

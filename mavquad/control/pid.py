@@ -7,7 +7,7 @@ to spec §10.3. Works on one vehicle (floats) or a batch (numpy arrays of shape 
 
 The laws are the module functions :func:`pid_position`, :func:`pid_attitude` and
 :func:`pid_update` on plain numbers; :class:`PIDController` keeps their memory and is the
-readable interface, and the compiled kernels (mavquad._jit, sitl/compiled.py) run the same
+readable interface, and the compiled kernels (mavquad._jit, studies/compiled.py) run the same
 functions.
 """
 
@@ -212,7 +212,7 @@ class PIDController:
         """The integrator states [m s, rad s] (names <= 10 chars, for NAMED_VALUE_FLOAT logging)."""
         return {"i_x": self._ix, "i_y": self._iy, "i_z": self._iz, "i_phi": self._iphi, "i_theta": self._itheta}
 
-    # -- the compiled kernels' view (sitl/compiled.py) -----------------------------------
+    # -- the compiled kernels' view (studies/compiled.py) -----------------------------------
     def kernel_constants(self) -> tuple:
         """``k`` of :func:`pid_update`: the gains, plain floats."""
         return (tuple(float(v) for v in self._pos_gains), tuple(float(v) for v in self._att_gains))
@@ -247,7 +247,7 @@ class PIDController:
         self.set_kernel_memory(mem)
         return Wrench(thrust, (u_phi, u_theta, u_psi))
 
-    # -- continuous time (sitl.continuous): the same laws, the integrators integrated outside --
+    # -- continuous time (studies.continuous): the same laws, the integrators integrated outside --
     def internal_state(self) -> tuple:
         """The integrators (x, y, z position; roll, pitch attitude) [m s, rad s]."""
         return (self._ix, self._iy, self._iz, self._iphi, self._itheta)

@@ -281,7 +281,7 @@ class SMCController:
         """Sliding surfaces (C8) and desired angles of the last update (names <= 10 chars)."""
         return dict(self._s)
 
-    # -- the compiled kernels' view (sitl/compiled.py) -----------------------------------
+    # -- the compiled kernels' view (studies/compiled.py) -----------------------------------
     def kernel_constants(self) -> tuple:
         """``k`` of :func:`smc_update`: the gains and vehicle constants, plain floats."""
         return (tuple(float(v) for v in self._kpos), tuple(float(v) for v in self._katt))
@@ -322,7 +322,7 @@ class SMCController:
         self._dfilter = info[8:10]
         return Wrench(thrust, (u_phi, u_theta, u_psi))
 
-    # -- continuous time (sitl.continuous): the same laws, the filter integrated outside -----
+    # -- continuous time (studies.continuous): the same laws, the filter integrated outside -----
     def internal_state(self) -> tuple:
         """The dirty-derivative filter states (phi_f, theta_f) [rad]."""
         return (self._phi_f, self._theta_f)

@@ -1,12 +1,12 @@
 """Compiled direct runs: the controller's law, the mixer and the physics in one numba loop.
 
-``sitl.direct.fly`` / ``fly_batch`` with a controller in Python cost ~15 µs per step (the
+``studies.direct.fly`` / ``fly_batch`` with a controller in Python cost ~15 µs per step (the
 State, the law, the mixer as Python objects around a ~1 µs compiled physics step). Here the
 whole closed loop of a sampled run is compiled: the physics' own kernel
-(``sitl.physics._vehicle_step_ex``), the controller's law function (``controller.law``,
+(``sitl.world.physics._vehicle_step_ex``), the controller's law function (``controller.law``,
 e.g. :func:`mavquad.control.pid.pid_update`: the very function the readable class calls, so
 there is one source of each law; mavquad/_jit.py compiles it), the exact inverse mixer, the
-State the controller sees (``sitl.direct.controller_state``, ``plant_accelerations``), the
+State the controller sees (``studies.direct.controller_state``, ``plant_accelerations``), the
 waypoint schedule, the record and the divergence rule of the reference runners.
 
 Same operations in the same order as the reference path, IEEE arithmetic without fast-math:
@@ -15,8 +15,8 @@ test_compiled.py holds it to 1e-9 m on the thesis scenarios).
 
 Scope: the "sampled" integration (the controller at its own rate, its output held, its
 states advanced by explicit Euler between calls) and winds that depend on time only (every
-model of sitl/wind.py: tabulated ahead with ``external_series``). The "continuous"
-integration (controller inside the RK4 stages, sitl/continuous.py) stays on the reference
+model of sitl/world/wind.py: tabulated ahead with ``external_series``). The "continuous"
+integration (controller inside the RK4 stages, studies/continuous.py) stays on the reference
 path; :func:`supported` says why a run cannot go here. ``MAVQUAD_NO_JIT=1`` runs this same
 loop as plain Python (slow; for debugging and coverage).
 
@@ -40,11 +40,11 @@ import numpy as np
 from mavquad import _jit
 from mavquad.control.types import Reference
 from mavquad.vehicle import motor_forces
-from sitl import physics
-from sitl.direct import (DIVERGENCE_ERROR_M, BatchResult, ExitStatus, Result, Scenario, _divergence,
+from sitl.world import physics
+from studies.direct import (DIVERGENCE_ERROR_M, BatchResult, ExitStatus, Result, Scenario, _divergence,
                          _reference_schedule, controller_state, derivative_constants, make_record,
                          needs_derivatives, plant_accelerations, record_meta, state_for_controller)
-from sitl.physics import STATE_SIZE, External, hover_state
+from sitl.world.physics import STATE_SIZE, External, hover_state
 
 if _jit.ENABLED:
     import numba
@@ -73,8 +73,8 @@ def supported(controller, scenario: Scenario) -> str:
         if attr in vars(controller) or getattr(cls, attr, None) is not getattr(owner, attr, None):
             return f"controller {name!r} overrides {attr} (its own code, not the compiled law)"
     wind = scenario.wind
-    if wind is not None and type(wind).__module__ != "sitl.wind":
-        return "a wind model from outside sitl.wind (only those are known to depend on time alone)"
+    if wind is not None and type(wind).__module__ != "sitl.world.wind":
+        return "a wind model from outside sitl.world.wind (only those are known to depend on time alone)"
     return ""
 
 
@@ -100,7 +100,7 @@ NMEM = 0
 
 def _fly_one(K, M, c, mk, dk, S, n_steps, dt, ctrl_every, rec_every, sched_k, sched_p, E, has_wind, lim2,
              rec_s, rec_e, rec_r):
-    """One vehicle, ``sitl.direct.fly``'s loop. ``S`` (17, 1) stepped in place; ``sched_k``,
+    """One vehicle, ``studies.direct.fly``'s loop. ``S`` (17, 1) stepped in place; ``sched_k``,
     ``sched_p`` (W,), (W, 4): the waypoints' start steps and (x, y, z, yaw); ``E`` (7, n_steps)
     the wind when ``has_wind``; ``rec_*`` the record rows (row 0, the start, filled by the
     caller). Returns (steps flown, diverged, record rows, memory, x, y, z of the reference)."""
@@ -147,7 +147,7 @@ def _fly_one(K, M, c, mk, dk, S, n_steps, dt, ctrl_every, rec_every, sched_k, sc
 
 
 def _fly_many(K, M0, c, mk, dk, S, n_steps, dt, ctrl_every, wp, E, has_wind, lim2, diverged_at, Mout, i0, i1):
-    """Vehicles ``i0 <= i < i1`` of a batch, ``sitl.direct.fly_batch``'s rule: vehicle i flies
+    """Vehicles ``i0 <= i < i1`` of a batch, ``studies.direct.fly_batch``'s rule: vehicle i flies
     to ``wp[i]`` from its column of ``S`` (17, N, stepped in place) with its memory column of
     ``M0`` (NMEM, N); the divergence check every 10 steps puts a diverged vehicle back where
     it was last sound and stops it (``diverged_at[i]`` = the time). ``Mout`` gets the final
@@ -207,7 +207,7 @@ def _source_stamp() -> str:
         root = Path(__file__).resolve().parents[1]
         files = sorted((root / "mavquad" / "control").glob("*.py")) + [
             root / "mavquad" / n for n in ("_jit.py", "_xp.py", "frames.py", "vehicle.py")] + [
-            root / "sitl" / n for n in ("direct.py", "physics.py")]
+            root / "studies" / "direct.py", root / "sitl" / "world" / "physics.py"]
         h = hashlib.sha1()
         for f in files:
             h.update(f.read_bytes())
@@ -262,7 +262,7 @@ def _memory(controller) -> tuple:
 
 
 def fly(controller, scenario: Scenario = Scenario()) -> Result:
-    """``sitl.direct.fly`` on the compiled path (same Result, same record)."""
+    """``studies.direct.fly`` on the compiled path (same Result, same record)."""
     params, c, mk, dk = _common(controller, scenario)
     dt = float(scenario.dt_s)
     n_steps = int(round(scenario.duration_s / dt))
@@ -314,7 +314,7 @@ def fly(controller, scenario: Scenario = Scenario()) -> Result:
 
 def fly_batch(controller, waypoints_m: np.ndarray, scenario: Scenario = Scenario(),
               initial_states: Optional[Sequence] = None, threads: Optional[int] = None) -> BatchResult:
-    """``sitl.direct.fly_batch`` on the compiled path (same BatchResult). The controller is
+    """``studies.direct.fly_batch`` on the compiled path (same BatchResult). The controller is
     built as for the reference batch. ``threads``: how many threads fly the vehicles (default:
     one per CPU); each vehicle's result is the same whatever the split."""
     params, c, mk, dk = _common(controller, scenario)
