@@ -1,7 +1,7 @@
 """Compiled direct runs: the controller's law, the mixer and the physics in one numba loop.
 
 ``studies.direct.fly`` / ``fly_batch`` with a controller in Python cost ~15 µs per step (the
-State, the law, the mixer as Python objects around a ~1 µs compiled physics step). Here the
+State, the law, the mixer as Python objects around a compiled physics step). Here the
 whole closed loop of a sampled run is compiled: the physics' own kernel
 (``sitl.world.physics._vehicle_step_ex``), the controller's law function (``controller.law``,
 e.g. :func:`mavquad.control.pid.pid_update`: the very function the readable class calls, so
@@ -41,10 +41,10 @@ from mavquad import _jit
 from mavquad.control.types import Reference
 from mavquad.vehicle import motor_forces
 from sitl.world import physics
-from studies.direct import (DIVERGENCE_ERROR_M, BatchResult, ExitStatus, Result, Scenario, _divergence,
-                         _reference_schedule, controller_state, derivative_constants, make_record,
-                         needs_derivatives, plant_accelerations, record_meta, state_for_controller)
 from sitl.world.physics import STATE_SIZE, External, hover_state
+from studies.direct import (DIVERGENCE_ERROR_M, BatchResult, ExitStatus, Result, Scenario, _divergence,
+                            _reference_schedule, controller_state, derivative_constants, make_record,
+                            needs_derivatives, plant_accelerations, record_meta, state_for_controller)
 
 if _jit.ENABLED:
     import numba
