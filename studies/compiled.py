@@ -27,6 +27,7 @@ around it or on the split.
 
 from __future__ import annotations
 
+import math
 import os
 import time
 import types
@@ -38,10 +39,12 @@ from typing import Optional, Sequence
 import numpy as np
 
 from mavquad import _jit
-from mavquad.control.types import Reference
-from mavquad.vehicle import motor_forces
+from mavquad.control.types import Reference, State
+from mavquad.frames import euler_from_quaternion
+from mavquad.vehicle import mixer_wrench, motor_forces
 from sitl.world import physics
 from sitl.world.physics import STATE_SIZE, External, hover_state
+from studies.continuous import check_continuous, plant_constants, plant_rhs_k
 from studies.direct import (DIVERGENCE_ERROR_M, BatchResult, ExitStatus, Result, Scenario, _divergence,
                             _reference_schedule, controller_state, derivative_constants, make_record,
                             needs_derivatives, plant_accelerations, record_meta, state_for_controller)
@@ -60,6 +63,8 @@ SLOW_COMPILE_S = 10.0
 
 def supported(controller, scenario: Scenario) -> str:
     """Why the compiled path cannot fly this run ("" when it can)."""
+    if scenario.integration == "continuous":
+        return supported_continuous(controller, scenario)
     if scenario.integration != "sampled":
         return f"integration {scenario.integration!r} (the compiled kernels cover 'sampled')"
     name = getattr(controller, "name", type(controller).__name__)
@@ -72,6 +77,34 @@ def supported(controller, scenario: Scenario) -> str:
                  "set_kernel_memory", "law", "_law_step"):
         if attr in vars(controller) or getattr(cls, attr, None) is not getattr(owner, attr, None):
             return f"controller {name!r} overrides {attr} (its own code, not the compiled law)"
+    wind = scenario.wind
+    if wind is not None and type(wind).__module__ != "sitl.world.wind":
+        return "a wind model from outside sitl.world.wind (only those are known to depend on time alone)"
+    return ""
+
+
+#: What a controller flown by the compiled continuous loop must not override (its own code).
+CONTINUOUS_LAW_METHODS = ("reset", "evaluate", "internal_state", "set_internal_state", "internal_derivative",
+                          "state_output", "continuous_law", "continuous_output", "kernel_constants", "kernel_memory",
+                          "set_kernel_memory", "set_kernel_info")
+
+
+def supported_continuous(controller, scenario: Scenario) -> str:
+    """Why the compiled continuous loop cannot fly this run ("" when it can)."""
+    name = getattr(controller, "name", type(controller).__name__)
+    cls = type(controller)
+    owner = next((c for c in cls.__mro__ if "continuous_law" in vars(c)), None)
+    if owner is None:
+        return f"controller {name!r} has no continuous-time kernel"
+    for attr in CONTINUOUS_LAW_METHODS:
+        if attr in vars(controller) or getattr(cls, attr, None) is not getattr(owner, attr, None):
+            return f"controller {name!r} overrides {attr} (its own code, not the compiled law)"
+    if needs_derivatives(controller) and getattr(controller, "continuous_output", None) is None:
+        return f"controller {name!r} reads the acceleration but has no continuous_output"
+    try:
+        check_continuous(controller, scenario)
+    except ValueError as e:
+        return str(e)
     wind = scenario.wind
     if wind is not None and type(wind).__module__ != "sitl.world.wind":
         return "a wind model from outside sitl.world.wind (only those are known to depend on time alone)"
@@ -266,6 +299,8 @@ def _memory(controller) -> tuple:
 
 def fly(controller, scenario: Scenario = Scenario()) -> Result:
     """``studies.direct.fly`` on the compiled path (same Result, same record)."""
+    if scenario.integration == "continuous":
+        return fly_continuous(controller, scenario)
     params, c, mk, dk = _common(controller, scenario)
     dt = float(scenario.dt_s)
     n_steps = int(round(scenario.duration_s / dt))
@@ -368,3 +403,330 @@ def fly_batch(controller, waypoints_m: np.ndarray, scenario: Scenario = Scenario
     err = np.sqrt((s[0] - rx) ** 2 + (s[1] - ry) ** 2 + (s[2] - rz) ** 2)
     err[diverged] = np.nan
     return BatchResult(s, diverged, diverged_at, err)
+
+
+# -- continuous integration: studies/continuous.py's ClosedLoop as one compiled loop ---------
+# The templates below are bound per controller (_continuous_kernel): CLAW is its
+# ``continuous_law``, OUTPUT its ``continuous_output`` (the applied inputs when they are states,
+# the HOSMC's), STAGE one of the two stage evaluations, NX the size of its internal state (the
+# first NX entries of its kernel memory, ``internal_state()``), NMEM the memory's size.
+CLAW = OUTPUT = STAGE = None
+NX = 0
+
+
+def _applied(mk, sat, f_max, T, u_phi, u_theta, u_psi):
+    """``ClosedLoop.forces`` and ``ClosedLoop.applied``: the motor forces (M3) of a wrench,
+    clipped to [0, F_max] with saturating motors (Python's ``min(max(f, 0), F_max)``, NaN
+    included), and the wrench the plant receives. ``mk`` = (arm, km/kf, arm, yaw moment ratio)."""
+    f1, f2, f3, f4 = motor_forces(mk[0], mk[1], T, u_phi, u_theta, u_psi)
+    if sat:
+        f1 = 0.0 if 0.0 > f1 else f1
+        f1 = f_max if f_max < f1 else f1
+        f2 = 0.0 if 0.0 > f2 else f2
+        f2 = f_max if f_max < f2 else f2
+        f3 = 0.0 if 0.0 > f3 else f3
+        f3 = f_max if f_max < f3 else f3
+        f4 = 0.0 if 0.0 > f4 else f4
+        f4 = f_max if f_max < f4 else f4
+        T, u_phi, u_theta, u_psi = mixer_wrench(mk[2], mk[3], f1, f2, f3, f4)
+    return (f1, f2, f3, f4), (T, u_phi, u_theta, u_psi)
+
+
+if _jit.ENABLED:
+    _applied = numba.njit(cache=True)(_applied)
+
+
+def _stage_plain(K, M, t, s, ref, ext, pk, mk, sat, f_max):
+    """``ClosedLoop.rhs`` of a controller that does not read the acceleration: the law at
+    stage (t, s), then the plant under its wrench. Returns (d/dt of the 13 plant states, the
+    memory after the law, its info, d/dt of its internal states, the motor forces)."""
+    qw, qx, qy, qz = s[6], s[7], s[8], s[9]
+    st = State(t, (s[0], s[1], s[2]), (s[3], s[4], s[5]), (qw, qx, qy, qz), euler_from_quaternion(qw, qx, qy, qz),
+               (s[10], s[11], s[12]), None, None)
+    out = CLAW(K, M, t, st, ref)
+    f, w = _applied(mk, sat, f_max, out[0], out[1], out[2], out[3])
+    return plant_rhs_k(pk, s, w[0], w[1], w[2], w[3], ext), out[4], out[5], out[6], f
+
+
+def _stage_acc(K, M, t, s, ref, ext, pk, mk, sat, f_max):
+    """``ClosedLoop.rhs`` of a controller that reads the acceleration: the plant under the
+    applied inputs, which are the controller's states (OUTPUT), then the law with the
+    plant's accelerations (spec §4.6 step 1)."""
+    y = OUTPUT(K, M)
+    _, w = _applied(mk, sat, f_max, y[0], y[1], y[2], y[3])
+    ds = plant_rhs_k(pk, s, w[0], w[1], w[2], w[3], ext)
+    qw, qx, qy, qz = s[6], s[7], s[8], s[9]
+    st = State(t, (s[0], s[1], s[2]), (s[3], s[4], s[5]), (qw, qx, qy, qz), euler_from_quaternion(qw, qx, qy, qz),
+               (s[10], s[11], s[12]), (ds[3], ds[4], ds[5]), (ds[10], ds[11], ds[12]))
+    out = CLAW(K, M, t, st, ref)
+    f, _ = _applied(mk, sat, f_max, out[0], out[1], out[2], out[3])
+    return ds, out[4], out[5], out[6], f
+
+
+def _as_row(info):
+    """A law's info as a tuple (the PID's is one flag)."""
+    return info if isinstance(info, tuple) else (info,)
+
+
+def _row_size(info) -> int:
+    """The length of a law's info tuple, -1 for a single flag (:func:`_as_row`)."""
+    return len(info) if isinstance(info, tuple) else -1
+
+
+def _info_from_row(row, size: int):
+    """The inverse of :func:`_as_row` on a recorded row: the info a ``set_kernel_info`` takes."""
+    return tuple(float(v) for v in row[:size]) if size >= 0 else bool(row[0])
+
+
+if _jit.ENABLED:
+    from numba.core import types as _nbtypes
+    from numba.extending import overload
+
+    @overload(_as_row)
+    def _as_row_compiled(info):
+        if isinstance(info, _nbtypes.BaseTuple):
+            return lambda info: info
+        return lambda info: (info,)
+
+    @overload(_row_size)
+    def _row_size_compiled(info):
+        if isinstance(info, _nbtypes.BaseTuple):
+            n = len(info)
+            return lambda info: n
+        return lambda info: -1
+
+
+def _fly_one_continuous(K, M0, pk, mk, sat, f_max, S, n_steps, dt, rec_every, sched_k, sched_p, E1, E2, E4,
+                        has_wind, lim2, rec_s, rec_e, rec_r, smp_period, smp_t, smp_m, smp_i, last_i):
+    """One vehicle, ``studies.direct._fly_continuous``'s loop (``ClosedLoop.step``): the
+    controller at every RK4 stage, its internal states ``M[:NX]`` integrated with the plant's
+    13 by the same RK4 step, read back after the step's first stage. ``S`` (17,) the start,
+    stepped in place; ``M0`` (NMEM,) the memory after reset, updated in place; ``E1``, ``E2``,
+    ``E4`` (7, n_steps) the wind at t, t + h/2 and t + h of every step (when ``has_wind``);
+    ``rec_*`` the record rows (row 0 filled by the caller). With ``smp_period`` > 0 the
+    memory and the info after each read-back at a time ``t >= next - 1e-9`` go to
+    ``smp_t``, ``smp_m``, ``smp_i`` (``InternalsSampler``'s rule); ``last_i`` gets the last
+    law call's info. Returns (steps flown, diverged, record rows, samples, the last law
+    call's time, the info's size (:func:`_row_size`), x, y, z of the reference)."""
+    nsw = sched_k.shape[0]
+    j = 0
+    nxt = 1
+    while nxt < nsw and sched_k[nxt] <= 0:
+        j = nxt
+        nxt += 1
+    rx, ry, rz, yaw = sched_p[j, 0], sched_p[j, 1], sched_p[j, 2], sched_p[j, 3]
+    zero3 = (0.0, 0.0, 0.0)
+    e1 = e2 = e4 = (0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
+    s = np.empty(13)
+    for i in range(13):
+        s[i] = S[i]
+    ss = np.empty(13)
+    xc = np.empty(NX)
+    for i in range(NX):
+        xc[i] = M0[i]
+    h = dt
+    h2 = 0.5 * h
+    h6 = h / 6.0
+    n_rec = 1
+    n_smp = 0
+    nxt_smp = 0.0
+    t_last = 0.0
+    n_info = 0
+    for k in range(n_steps):
+        t = k * dt
+        if has_wind:
+            e1 = (E1[0, k], E1[1, k], E1[2, k], E1[3, k], E1[4, k], E1[5, k], E1[6, k])
+            e2 = (E2[0, k], E2[1, k], E2[2, k], E2[3, k], E2[4, k], E2[5, k], E2[6, k])
+            e4 = (E4[0, k], E4[1, k], E4[2, k], E4[3, k], E4[4, k], E4[5, k], E4[6, k])
+        ref = Reference((rx, ry, rz), zero3, zero3, yaw)
+        for i in range(NX):  # set_internal_state(xc)
+            M0[i] = xc[i]
+        k1, mem, info, d1, f = STAGE(K, to_fixed_tuple(M0, NMEM), t, s, ref, e1, pk, mk, sat, f_max)
+        for i in range(NMEM):
+            M0[i] = mem[i]
+        for i in range(NX):  # read back: what the law did to its states at the step's start
+            xc[i] = M0[i]
+        if smp_period > 0.0 and t >= nxt_smp - 1e-9:
+            nxt_smp = t + smp_period
+            smp_t[n_smp] = t
+            for i in range(NMEM):
+                smp_m[n_smp, i] = M0[i]
+            row = _as_row(info)
+            for i in range(len(row)):
+                smp_i[n_smp, i] = row[i]
+            n_smp += 1
+        for i in range(13):
+            ss[i] = s[i] + h2 * k1[i]
+        for i in range(NX):
+            M0[i] = xc[i] + h2 * d1[i]
+        k2, mem, info, d2, _ = STAGE(K, to_fixed_tuple(M0, NMEM), t + h2, ss, ref, e2, pk, mk, sat, f_max)
+        for i in range(NMEM):
+            M0[i] = mem[i]
+        for i in range(13):
+            ss[i] = s[i] + h2 * k2[i]
+        for i in range(NX):
+            M0[i] = xc[i] + h2 * d2[i]
+        k3, mem, info, d3, _ = STAGE(K, to_fixed_tuple(M0, NMEM), t + h2, ss, ref, e2, pk, mk, sat, f_max)
+        for i in range(NMEM):
+            M0[i] = mem[i]
+        for i in range(13):
+            ss[i] = s[i] + h * k3[i]
+        for i in range(NX):
+            M0[i] = xc[i] + h * d3[i]
+        t_last = t + h
+        k4, mem, info, d4, _ = STAGE(K, to_fixed_tuple(M0, NMEM), t_last, ss, ref, e4, pk, mk, sat, f_max)
+        for i in range(NMEM):
+            M0[i] = mem[i]
+        row = _as_row(info)
+        n_info = _row_size(info)
+        for i in range(len(row)):
+            last_i[i] = row[i]
+        for i in range(13):
+            s[i] = s[i] + h6 * (k1[i] + 2.0 * (k2[i] + k3[i]) + k4[i])
+        for i in range(NX):
+            xc[i] = xc[i] + h6 * (d1[i] + 2.0 * (d2[i] + d3[i]) + d4[i])
+        # RK4 keeps |q| = 1 only to O(h^5); project back onto the unit sphere (as the physics does).
+        qw, qx, qy, qz = s[6], s[7], s[8], s[9]
+        n = 1.0 / math.sqrt(qw * qw + qx * qx + qy * qy + qz * qz)
+        s[6], s[7], s[8], s[9] = qw * n, qx * n, qy * n, qz * n
+        for i in range(13):
+            S[i] = s[i]
+        S[13], S[14], S[15], S[16] = f[0], f[1], f[2], f[3]  # the forces at the step's start
+        while nxt < nsw and k + 1 >= sched_k[nxt]:
+            rx, ry, rz, yaw = sched_p[nxt, 0], sched_p[nxt, 1], sched_p[nxt, 2], sched_p[nxt, 3]
+            nxt += 1
+        if (k + 1) % rec_every == 0:
+            for i in range(17):
+                rec_s[n_rec, i] = S[i]
+            for i in range(7):
+                rec_e[n_rec, i] = e1[i]
+            rec_r[n_rec, 0] = rx
+            rec_r[n_rec, 1] = ry
+            rec_r[n_rec, 2] = rz
+            n_rec += 1
+        ex_, ey_, ez_ = S[0] - rx, S[1] - ry, S[2] - rz
+        if not (ex_ * ex_ + ey_ * ey_ + ez_ * ez_ < lim2) or S[7] * S[7] + S[8] * S[8] > 0.5:
+            for i in range(NX):
+                M0[i] = xc[i]
+            return k + 1, True, n_rec, n_smp, t_last, n_info, rx, ry, rz
+    for i in range(NX):  # set_internal_state(xc) of the last step
+        M0[i] = xc[i]
+    return n_steps, False, n_rec, n_smp, t_last, n_info, rx, ry, rz
+
+
+_STAGES = {"plain": _stage_plain, "acc": _stage_acc}
+
+
+def _bind(template, qualname: str, **names):
+    """``template`` with ``names`` bound as its globals, compiled (on disk, under ``qualname``)."""
+    g = dict(template.__globals__, **names)
+    fn = types.FunctionType(template.__code__, g, template.__name__)
+    fn.__qualname__ = qualname
+    return numba.njit(cache=True, nogil=True)(fn) if _jit.ENABLED else fn
+
+
+def _continuous_kernel(controller, nx: int, nmem: int):
+    """:func:`_fly_one_continuous` with the controller's continuous law bound in (compiled once
+    per law; on disk). The stage evaluation is a function of its own, called four times per
+    step, so the law is compiled (inlined) once, not four times."""
+    law = controller.continuous_law
+    kind = "acc" if needs_derivatives(controller) else "plain"
+    output = getattr(controller, "continuous_output", None) if kind == "acc" else None
+    key = ("continuous", law, output, kind, nx, nmem)
+    fn = _KERNELS.get(key)
+    if fn is None:
+        name = getattr(law, "__name__", "law")
+        tag = f"{name}__{kind}__{nx}__{nmem}__{_source_stamp()}"
+        stage = _bind(_STAGES[kind], f"_stage_{kind}__{tag}", CLAW=law, OUTPUT=output)
+        fn = _bind(_fly_one_continuous, f"_fly_one_continuous__{tag}", STAGE=stage, NX=nx, NMEM=nmem)
+        _KERNELS[key] = fn
+    return fn
+
+
+def _stage_winds(wind, dt: float, n_steps: int):
+    """The wind at the RK4 stage times of every step: (E1, E2, E4) at t = k dt, t + dt/2, t + dt
+    (the same floating-point times ``ClosedLoop.step`` evaluates it at)."""
+    if wind is None:
+        z = np.zeros((N_EXT, 1))
+        return z, z, z
+    t = np.arange(n_steps) * dt
+    return tuple(np.ascontiguousarray(wind.external_at(ts), dtype=np.float64)
+                 for ts in (t, t + 0.5 * dt, t + dt))
+
+
+def fly_continuous(controller, scenario: Scenario, internals_period_s: Optional[float] = None) -> Result:
+    """``studies.direct.fly`` of a continuous scenario on the compiled path (same Result, same
+    record). ``internals_period_s``: also ``record.meta["internals"]``, the controller's
+    ``internals()`` sampled as :class:`studies.direct.InternalsSampler` samples them."""
+    reason = supported_continuous(controller, scenario)
+    if reason:
+        raise ValueError(f"the compiled path cannot fly this run: {reason}")
+    params = scenario.params
+    dt = float(scenario.dt_s)
+    n_steps = int(round(scenario.duration_s / dt))
+    initial = [float(v) for v in (scenario.initial_state or hover_state(params))]
+    if len(initial) != STATE_SIZE:
+        raise ValueError(f"initial_state must have {STATE_SIZE} values")
+    schedule = _reference_schedule(scenario)
+    sched_k = np.array([k for k, _ in schedule], dtype=np.int64)
+    sched_p = np.array([tuple(r.position_m) + (r.yaw_rad,) for _, r in schedule], dtype=np.float64)
+    rec_every = int(scenario.record_every)
+    wind = scenario.wind
+    E1, E2, E4 = _stage_winds(wind, dt, n_steps)
+    needs_acc = needs_derivatives(controller)
+    controller.reset(state_for_controller(0.0, initial, params if needs_acc else None), 0.0)
+    mem = tuple(float(v) for v in controller.kernel_memory())
+    nx = len(controller.internal_state())
+    if tuple(float(v) for v in controller.internal_state()) != mem[:nx]:
+        raise ValueError(f"controller {controller.name!r}: internal_state() is not the start of kernel_memory()")
+    M = np.array(mem, dtype=np.float64)
+    S = np.array(initial, dtype=np.float64)
+    n_rec_max = n_steps // rec_every + 2
+    rec_s, rec_e, rec_r = np.empty((n_rec_max, STATE_SIZE)), np.zeros((n_rec_max, N_EXT)), np.empty((n_rec_max, 3))
+    rec_s[0] = initial
+    j = 0
+    while j + 1 < len(schedule) and schedule[j + 1][0] <= 0:
+        j += 1
+    rec_r[0] = schedule[j][1].position_m
+    period = float(internals_period_s or 0.0)
+    n_smp_max = int(n_steps * dt / period) + 2 if period > 0 else 1
+    smp_t, smp_m, smp_i = np.empty(n_smp_max), np.empty((n_smp_max, len(mem))), np.zeros((n_smp_max, 64))
+    last_i = np.zeros(64)
+    pk = plant_constants(params)
+    mk = (float(params.arm_length_m), float(params.km_N_m_s2 / params.kf_N_s2), float(params.arm_length_m),
+          float(params.yaw_moment_ratio_m))
+    lim2 = DIVERGENCE_ERROR_M * DIVERGENCE_ERROR_M
+    kernel = _continuous_kernel(controller, nx, len(mem))
+    with np.errstate(all="ignore"):
+        n_done, diverged, n_rec, n_smp, t_last, n_info, rx, ry, rz = _call(
+            kernel, controller.kernel_constants(), M, pk, mk, bool(scenario.saturate),
+            float(params.motor_force_max_N), S, n_steps, dt, rec_every, sched_k, sched_p, E1, E2, E4,
+            wind is not None, lim2, rec_s, rec_e, rec_r, period, smp_t, smp_m, smp_i, last_i)
+    series = None
+    if period > 0:  # the controller's internals() at each sample: its memory and info there
+        series = {"t_s": []}
+        for i in range(n_smp):
+            controller.set_kernel_memory(tuple(smp_m[i].tolist()))
+            controller.set_kernel_info(float(smp_t[i]), _info_from_row(smp_i[i], n_info))
+            series["t_s"].append(float(smp_t[i]))
+            for k, v in controller.internals().items():
+                series.setdefault(k, []).append(float(v))
+    controller.set_kernel_memory(tuple(M.tolist()))
+    controller.set_kernel_info(float(t_last), _info_from_row(last_i, n_info))
+    s = S.tolist()
+    status, reason = ExitStatus.COMPLETED, ""
+    if diverged:
+        status = ExitStatus.DIVERGED
+        reason = _divergence(s, rx, ry, rz, (n_done - 1) * dt + dt, lim2)
+    t_s = np.arange(n_rec + 1, dtype=float) * (dt * rec_every)
+    if n_done % rec_every != 0:  # the last state is always in the record, even off the grid
+        rec_s[n_rec] = s
+        rec_e[n_rec] = E1[:, n_done - 1] if wind is not None else 0.0
+        rec_r[n_rec] = (rx, ry, rz)
+        t_s[n_rec] = n_done * dt
+        n_rec += 1
+    record = make_record(params, t_s[:n_rec], rec_s[:n_rec], rec_e[:n_rec], rec_r[:n_rec])
+    record.meta.update(record_meta(controller, scenario, status, reason))
+    if series is not None:
+        record.meta["internals"] = series
+    return Result(record, status, reason, tuple(s))

@@ -39,6 +39,7 @@ import math
 
 import numpy as np
 
+from mavquad._jit import jitable
 from mavquad.control.types import State
 from mavquad.frames import euler_from_quaternion
 from mavquad.vehicle import mixer_wrench, motor_forces_from_wrench
@@ -68,28 +69,42 @@ def plant_rhs(params, s, wrench, ext) -> tuple:
     return make_plant_rhs(params)(s, wrench, ext)
 
 
+def plant_constants(params) -> tuple:
+    """The vehicle constants :func:`plant_rhs_k` reads, plain floats: (1/m, g, Ixx, Iyy, Izz,
+    (Iyy - Izz)/Ixx, (Izz - Ixx)/Iyy, (Ixx - Iyy)/Izz)."""
+    ixx, iyy, izz = float(params.Ixx_kg_m2), float(params.Iyy_kg_m2), float(params.Izz_kg_m2)
+    return (1.0 / params.mass_kg, float(params.g_m_s2), ixx, iyy, izz, (iyy - izz) / ixx, (izz - ixx) / iyy,
+            (ixx - iyy) / izz)
+
+
+@jitable
+def plant_rhs_k(pk, s, thrust, u_phi, u_theta, u_psi, ext) -> tuple:
+    """:func:`plant_rhs` with the vehicle as ``pk`` = :func:`plant_constants` and the wrench
+    as four numbers (what the compiled continuous loop calls). The same operations in the
+    same order as the physics kernel (so the same bits): ``(iyy - izz) / ixx * q * r`` is
+    ``((iyy - izz) / ixx) * q * r``."""
+    inv_m, g, ixx, iyy, izz, a_p, a_q, a_r = pk
+    qw, qx, qy, qz, p, q, r = s[6], s[7], s[8], s[9], s[10], s[11], s[12]
+    t2m = 2.0 * (thrust + ext[3]) * inv_m  # 2 T / m, for R_BW e3 T / m
+    return (s[3], s[4], s[5],
+            (qx * qz + qw * qy) * t2m + ext[0] * inv_m,  # (1)
+            (qy * qz - qw * qx) * t2m + ext[1] * inv_m,
+            (0.5 - (qx * qx + qy * qy)) * t2m + ext[2] * inv_m - g,
+            -0.5 * (qx * p + qy * q + qz * r), 0.5 * (qw * p + qy * r - qz * q),  # 2 qdot = q (x) (0, w)
+            0.5 * (qw * q - qx * r + qz * p), 0.5 * (qw * r + qx * q - qy * p),
+            (u_phi + ext[4]) / ixx + a_p * q * r,  # (2)
+            (u_theta + ext[5]) / iyy + a_q * r * p,
+            (u_psi + ext[6]) / izz + a_r * p * q)
+
+
 def make_plant_rhs(params):
     """:func:`plant_rhs` for one vehicle's ``params``, its constants computed once: the
-    closed loop calls it at every RK4 stage. The same operations in the same order (so the
-    same bits): ``(iyy - izz) / ixx * q * r`` is ``((iyy - izz) / ixx) * q * r``."""
-    inv_m = 1.0 / params.mass_kg
-    g = params.g_m_s2
-    ixx, iyy, izz = params.Ixx_kg_m2, params.Iyy_kg_m2, params.Izz_kg_m2
-    a_p, a_q, a_r = (iyy - izz) / ixx, (izz - ixx) / iyy, (ixx - iyy) / izz
+    closed loop calls it at every RK4 stage (:func:`plant_rhs_k`)."""
+    pk = plant_constants(params)
 
     def rhs(s, wrench, ext) -> tuple:
         thrust, (u_phi, u_theta, u_psi) = wrench
-        qw, qx, qy, qz, p, q, r = s[6], s[7], s[8], s[9], s[10], s[11], s[12]
-        t2m = 2.0 * (thrust + ext[3]) * inv_m  # 2 T / m, for R_BW e3 T / m
-        return (s[3], s[4], s[5],
-                (qx * qz + qw * qy) * t2m + ext[0] * inv_m,  # (1)
-                (qy * qz - qw * qx) * t2m + ext[1] * inv_m,
-                (0.5 - (qx * qx + qy * qy)) * t2m + ext[2] * inv_m - g,
-                -0.5 * (qx * p + qy * q + qz * r), 0.5 * (qw * p + qy * r - qz * q),  # 2 qdot = q (x) (0, w)
-                0.5 * (qw * q - qx * r + qz * p), 0.5 * (qw * r + qx * q - qy * p),
-                (u_phi + ext[4]) / ixx + a_p * q * r,  # (2)
-                (u_theta + ext[5]) / iyy + a_q * r * p,
-                (u_psi + ext[6]) / izz + a_r * p * q)
+        return plant_rhs_k(pk, s, thrust, u_phi, u_theta, u_psi, ext)
 
     return rhs
 

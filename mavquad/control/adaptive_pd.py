@@ -303,6 +303,15 @@ def adaptive_pd_update(k, mem, t, state: State, ref: Reference):
     return adaptive_pd_step(k, mem, t, state, ref, True)
 
 
+@jitable
+def adaptive_pd_continuous(k, mem, t, state: State, ref: Reference):
+    """Design II in continuous time, one evaluation (studies/continuous.py: at every RK4 stage):
+    :func:`adaptive_pd_step` without advancing, and ``dx`` = d/dt of the coefficients
+    ``mem[0:8]``, the rates (50)–(53), (55)–(58) it computed (0 once frozen)."""
+    U1, U2, U3, U4, mem, info = adaptive_pd_step(k, mem, t, state, ref, False)
+    return U1, U2, U3, U4, mem, info, mem[8:16]
+
+
 class SlidingPDBase:
     """The common part of Designs II and III: errors, surfaces (34)–(37), laws (42), (43),
     (49), (54), the freeze, internals and the PD export. Subclasses add the adaptation."""
@@ -382,9 +391,14 @@ class SlidingPDBase:
         U1, U2, U3, U4, mem, info = self._law_step(self.kernel_constants(), self.kernel_memory(), t, state, ref,
                                                    advance)
         self.set_kernel_memory(mem)
+        self.set_kernel_info(t, info)
+        return U1, (U2, U3, U4), info[4]
+
+    def set_kernel_info(self, t: float, info) -> None:
+        """What a law call at ``t`` reports besides its memory: the surfaces (S_x, S_y, S_z,
+        S_psi, psi_des); ``t`` is the time of the last update (``t_s``)."""
         self.t_s = t
-        self.Sx, self.Sy, self.Sz, self.Spsi, psi_d = info
-        return U1, (U2, U3, U4), psi_d
+        self.Sx, self.Sy, self.Sz, self.Spsi, _ = info
 
     # -- the contract -----------------------------------------------------------------------
     def update(self, t: float, state: State, reference: Reference) -> Wrench:
@@ -395,9 +409,17 @@ class SlidingPDBase:
     # -- continuous time (studies.continuous): the same law, the adaptive states integrated outside --
     def evaluate(self, t: float, state: State, reference: Reference) -> Wrench:
         """The law at the current coefficients, without advancing them (``update`` minus its
-        explicit-Euler step); ``internal_derivative`` then gives the adaptation's rates."""
-        U1, torque, _ = self._step(t, state, reference, advance=False)
-        return Wrench(U1, torque)
+        explicit-Euler step: the law ``continuous_law``); ``internal_derivative`` then gives
+        the adaptation's rates."""
+        U1, U2, U3, U4, mem, info, self._dx = self.continuous_law(self.kernel_constants(), self.kernel_memory(), t,
+                                                                  state, reference)
+        self.set_kernel_memory(mem)
+        self.set_kernel_info(t, info)
+        return Wrench(U1, (U2, U3, U4))
+
+    def internal_derivative(self) -> tuple:
+        """d/dt of ``internal_state()`` at the last ``evaluate`` (the law's; 0 once frozen)."""
+        return self._dx
 
     def position_loop(self, t: float, state: State, reference: Reference) -> AttitudeTarget:
         """``rates`` interface, first half: the whole law runs here (see the module docstring);
@@ -552,6 +574,8 @@ class AdaptivePDController(SlidingPDBase):
     #: The law of one sampled call (what the compiled kernels run), and of one sample.
     law = staticmethod(adaptive_pd_update)
     _law_step = staticmethod(adaptive_pd_step)
+    #: The law of one continuous-time evaluation (``evaluate``; the compiled continuous loop).
+    continuous_law = staticmethod(adaptive_pd_continuous)
 
     def __init__(self, params: QuadrotorParams, gains: AdaptivePDGains = AdaptivePDGains(),
                  thrust_max_N: Optional[float] = None, adaptation_freeze_s: Optional[float] = None) -> None:
@@ -573,10 +597,6 @@ class AdaptivePDController(SlidingPDBase):
 
     def set_internal_state(self, x) -> None:
         self.Cx, self.Cy = list(x[0:4]), list(x[4:8])
-
-    def internal_derivative(self) -> tuple:
-        """(50)–(53), (55)–(58) at the last ``evaluate`` (0 once frozen)."""
-        return tuple(self.dCx) + tuple(self.dCy)
 
     def kernel_constants(self) -> tuple:
         return (self._base_constants(), self._freeze_time(), 1.0 if self._safe else 0.0,

@@ -76,6 +76,15 @@ def autotune_pd_update(k, mem, t, state: State, ref: Reference):
     return autotune_pd_step(k, mem, t, state, ref, True)
 
 
+@jitable
+def autotune_pd_continuous(k, mem, t, state: State, ref: Reference):
+    """Design III in continuous time, one evaluation (studies/continuous.py: at every RK4
+    stage): :func:`autotune_pd_step` without advancing, and ``dx`` = d/dt of the adaptive
+    states ``mem[0:16]`` = (C, dC/dt): (dC/dt, (86)–(89), (91)–(94)) (0 once frozen)."""
+    U1, U2, U3, U4, mem, info = autotune_pd_step(k, mem, t, state, ref, False)
+    return U1, U2, U3, U4, mem, info, mem[8:24]
+
+
 @dataclass(frozen=True)
 class AutotunePDGains(SlidingPDGains):
     """Design III settings (spec §10.5): ``gamma_x``, ``gamma_y`` (the gx_i, gy_i of (78)) and
@@ -107,6 +116,8 @@ class AutotunePDController(SlidingPDBase):
     #: The law of one sampled call (what the compiled kernels run), and of one sample.
     law = staticmethod(autotune_pd_update)
     _law_step = staticmethod(autotune_pd_step)
+    #: The law of one continuous-time evaluation (``evaluate``; the compiled continuous loop).
+    continuous_law = staticmethod(autotune_pd_continuous)
 
     def __init__(self, params: QuadrotorParams, gains: AutotunePDGains = AutotunePDGains(),
                  thrust_max_N: Optional[float] = None, adaptation_freeze_s: Optional[float] = None) -> None:
@@ -144,11 +155,6 @@ class AutotunePDController(SlidingPDBase):
 
     def set_internal_state(self, x) -> None:
         self.Cx, self.Cy, self.dCx, self.dCy = list(x[0:4]), list(x[4:8]), list(x[8:12]), list(x[12:16])
-
-    def internal_derivative(self) -> tuple:
-        """d/dt of ``internal_state()``: (dC/dt, the states themselves; (86)–(89), (91)–(94)) at
-        the last ``evaluate`` (all 0 once frozen)."""
-        return tuple(self.dCx) + tuple(self.dCy) + tuple(self.ddCx) + tuple(self.ddCy)
 
     def internals(self) -> dict:
         out = super().internals()

@@ -59,7 +59,7 @@ import numpy as np
 
 from mavquad._jit import jitable
 from mavquad._xp import backend
-from mavquad.control.smc import motor_torque_limits, switch, torque_bounds, triple
+from mavquad.control.smc import motor_torque_limits, switch, triple
 from mavquad.control.types import AttitudeTarget, Reference, State, Wrench
 from mavquad.frames import (body_rates_from_euler_rates, euler_from_quaternion, euler_rates_from_body_rates,
                             quaternion_from_euler)
@@ -345,6 +345,48 @@ def hosmc_update(k, mem, t, state: State, ref: Reference):
     return T, tau_phi, tau_theta, tau_psi, mem, sp + sa
 
 
+@jitable
+def hosmc_continuous(k, mem, t, state: State, ref: Reference):
+    """Continuous time, one evaluation (studies/continuous.py: at every RK4 stage):
+    ``(T, tau_phi, tau_theta, tau_psi, mem, surfaces, dx)``, the laws (9)–(26) at the states
+    of Fig. 2 ``mem[0:6]`` = (T, phi_des, theta_des, tau_phi, tau_theta, tau_psi) without
+    integrating them (the anti-windup clamps them, as in :func:`hosmc_update`), and ``dx``
+    their rates (Tdot, phidot_des, thetadot_des, taudot_phi, taudot_theta, taudot_psi).
+    ``k``, ``mem``, surfaces: as :func:`hosmc_update`'s."""
+    kpos, katt = k
+    (T, phi_des, theta_des, tau_phi, tau_theta, tau_psi, Tdot, phidot_des, thetadot_des, taudot_phi, taudot_theta,
+     taudot_psi, t_pos, t_att, lp0, lp1, lp2, lp3) = mem
+    phi, theta, _ = state.euler_rad
+    p, q, r = state.body_rates_rad_s
+    rates = euler_rates_from_body_rates(phi, theta, p, q, r)  # (6), once for both parts
+    T, phi_des, theta_des, psi_des, Tdot, phidot_des, thetadot_des, lp, sp = hosmc_position(
+        kpos, T, phi_des, theta_des, Tdot, phidot_des, thetadot_des, (lp0, lp1, lp2, lp3), t - t_pos, state, ref, False,
+        rates)
+    tau_phi, tau_theta, tau_psi, taudot_phi, taudot_theta, taudot_psi, sa = hosmc_attitude(
+        katt, tau_phi, tau_theta, tau_psi, taudot_phi, taudot_theta, taudot_psi, t - t_att, state, T, phi_des,
+        theta_des, psi_des, phidot_des, thetadot_des, False, rates)
+    mem = (T, phi_des, theta_des, tau_phi, tau_theta, tau_psi, Tdot, phidot_des, thetadot_des, taudot_phi,
+           taudot_theta, taudot_psi, t, t, lp[0], lp[1], lp[2], lp[3])
+    return (T, tau_phi, tau_theta, tau_psi, mem, sp + sa,
+            (Tdot, phidot_des, thetadot_des, taudot_phi, taudot_theta, taudot_psi))
+
+
+@jitable
+def hosmc_state_output(k, mem):
+    """The applied inputs at the states ``mem`` (spec §4.6 step 1, no algebraic loop):
+    ``(T, tau_phi, tau_theta, tau_psi)``, with saturating motors (the limits flag of ``k``)
+    T within its bounds and the torques within what the motors give at that T (the clamps
+    :func:`hosmc_position`, :func:`hosmc_attitude` apply). ``k``, ``mem``: as :func:`hosmc_update`'s."""
+    kpos, katt = k
+    T, tau_phi, tau_theta, tau_psi = mem[0], mem[3], mem[4], mem[5]
+    if kpos[25] > 0.0:  # the limits flag; then the T bounds (26, 27) and the motors (katt 25-28)
+        xp = backend(T)
+        T = xp.clip(T, kpos[26], kpos[27])
+        bf, bt, bp = motor_torque_limits(katt[26], katt[27], katt[28], T, tau_psi, katt[25])
+        tau_phi, tau_theta, tau_psi = xp.clip(tau_phi, -bf, bf), xp.clip(tau_theta, -bt, bt), xp.clip(tau_psi, -bp, bp)
+    return T, tau_phi, tau_theta, tau_psi
+
+
 def _euler_rates(state: State) -> tuple:
     """The measured Euler rates (6) of ``state``."""
     return euler_rates_from_body_rates(state.euler_rad[0], state.euler_rad[1], *state.body_rates_rad_s)
@@ -367,6 +409,10 @@ class HOSMCController:
     telemetry_needs = ("position", "velocity", "attitude", "body_rates", "acceleration", "angular_acceleration")
     #: The law of one sampled call (what the compiled kernels run).
     law = staticmethod(hosmc_update)
+    #: The law of one continuous-time evaluation and the applied inputs at the states before it
+    #: (``evaluate``, ``state_output``; the compiled continuous loop).
+    continuous_law = staticmethod(hosmc_continuous)
+    continuous_output = staticmethod(hosmc_state_output)
 
     def __init__(self, params: QuadrotorParams, gains: HOSMCGains = HOSMCGains(),
                  thrust_max_N: Optional[float] = None) -> None:
@@ -465,21 +511,6 @@ class HOSMCController:
         return self.T, self.phi_des, self.theta_des, psi_des, self.phidot_des, self.thetadot_des
 
     # -- attitude part: (21)-(26) --------------------------------------------------------
-    def _torque_bounds(self, T, tau_psi, xp):
-        """Largest |tau| per axis keeping every force (M3) in [0, F_max] at thrust T [ADD]."""
-        return torque_bounds(self.params, T, tau_psi, self.gains.yaw_margin_fraction, xp)
-
-    def _clamped_T(self, xp):
-        """The integrated T within its range (anti-windup, saturating motors only)."""
-        t_lo, t_hi = self._t_bounds
-        return xp.clip(self.T, t_lo, t_hi)
-
-    def _clamped_tau(self, T, xp):
-        """((bounds), (tau_phi, tau_theta, tau_psi) within them) at thrust T (saturating motors only)."""
-        bf, bt, bp = self._torque_bounds(T, self.tau_psi, xp)
-        return (bf, bt, bp), (xp.clip(self.tau_phi, -bf, bf), xp.clip(self.tau_theta, -bt, bt),
-                              xp.clip(self.tau_psi, -bp, bp))
-
     def _attitude(self, t: float, state: State, T, phi_des, theta_des, psi_des, phidot_des, thetadot_des,
                   integrate: bool = True, rates=None):
         rates = rates or _euler_rates(state)
@@ -497,8 +528,12 @@ class HOSMCController:
         T, tau_phi, tau_theta, tau_psi, mem, surf = hosmc_update((self._kpos, self._katt), self.kernel_memory(), t,
                                                                  state, reference)
         self.set_kernel_memory(mem)
-        self._surf.update(zip(_SURFACES, surf))
+        self.set_kernel_info(t, surf)
         return Wrench(T, (tau_phi, tau_theta, tau_psi))
+
+    def set_kernel_info(self, t: float, info) -> None:
+        """What a law call reports besides its memory: the sliding surfaces."""
+        self._surf.update(zip(_SURFACES, info))
 
     # -- continuous time (studies.continuous): the same laws, the states integrated outside ----
     def internal_state(self) -> tuple:
@@ -512,24 +547,22 @@ class HOSMCController:
         """The applied inputs, which are states (spec §4.6 step 1: no algebraic loop): what
         ``evaluate`` will return at the current states, known before it runs, so that the
         acceleration it reads can be computed from them."""
-        xp = backend(self.T)
-        if self.thrust_max_N is None:
-            return Wrench(self.T, (self.tau_phi, self.tau_theta, self.tau_psi))
-        T = self._clamped_T(xp)
-        return Wrench(T, self._clamped_tau(T, xp)[1])
+        T, tau_phi, tau_theta, tau_psi = hosmc_state_output((self._kpos, self._katt), self.internal_state())
+        return Wrench(T, (tau_phi, tau_theta, tau_psi))
 
     def evaluate(self, t: float, state: State, reference: Reference) -> Wrench:
         """The laws at the current states, without integrating them: ``update`` minus its
-        explicit-Euler step; ``internal_derivative`` then gives their rates (15)–(26)."""
-        rates = _euler_rates(state)  # (6), once for both parts
-        T, phi_d, theta_d, psi_d, phidot_d, thetadot_d = self._position(t, state, reference, integrate=False,
-                                                                        rates=rates)
-        return Wrench(T, self._attitude(t, state, T, phi_d, theta_d, psi_d, phidot_d, thetadot_d, integrate=False,
-                                        rates=rates))
+        explicit-Euler step (:func:`hosmc_continuous`); ``internal_derivative`` then gives
+        their rates (15)–(26)."""
+        T, tau_phi, tau_theta, tau_psi, mem, surf, self._dx = hosmc_continuous(
+            (self._kpos, self._katt), self.kernel_memory(), t, state, reference)
+        self.set_kernel_memory(mem)
+        self.set_kernel_info(t, surf)
+        return Wrench(T, (tau_phi, tau_theta, tau_psi))
 
     def internal_derivative(self) -> tuple:
         """(Tdot, phidot_des, thetadot_des, taudot_phi, taudot_theta, taudot_psi) at the last ``evaluate``."""
-        return (self.Tdot, self.phidot_des, self.thetadot_des, self.taudot_phi, self.taudot_theta, self.taudot_psi)
+        return self._dx
 
     def position_loop(self, t: float, state: State, reference: Reference) -> AttitudeTarget:
         """Offboard ``attitude`` interface: T and the integrated desired attitude, with the

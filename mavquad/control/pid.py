@@ -170,6 +170,22 @@ def pid_update(k, mem, t, state: State, ref: Reference):
     return thrust, u_phi, u_theta, u_psi, (ipos[0], ipos[1], ipos[2], iatt[0], iatt[1], t, t), limited
 
 
+@jitable
+def pid_continuous(k, mem, t, state: State, ref: Reference):
+    """Continuous time, one evaluation (studies/continuous.py: at every RK4 stage):
+    ``(thrust, u_phi, u_theta, u_psi, mem, limited, dx)``, the laws (P1)–(P5) at the
+    integrators ``mem[0:5]`` without integrating them, and ``dx`` their rates (the
+    conditional integration of :func:`pid_position`, :func:`pid_attitude`). ``k``, ``mem``:
+    as :func:`pid_update`'s."""
+    kpos, katt = k
+    ix, iy, iz, iphi, itheta, t_prev, t_prev_att = mem
+    thrust, phi_d, theta_d, psi_d, ipos, dI, limited = pid_position(kpos, ix, iy, iz, t - t_prev, state, ref, False)
+    u_phi, u_theta, u_psi, iatt, dIa = pid_attitude(katt, iphi, itheta, t - t_prev_att, state, phi_d, theta_d,
+                                                    psi_d, False)
+    return (thrust, u_phi, u_theta, u_psi, (ipos[0], ipos[1], ipos[2], iatt[0], iatt[1], t, t), limited,
+            (dI[0], dI[1], dI[2], dIa[0], dIa[1]))
+
+
 class PIDController:
     """Cascaded PID (spec §3.2): ``update`` returns a Wrench; the two parts are separable.
 
@@ -182,6 +198,8 @@ class PIDController:
     telemetry_needs = ("position", "velocity", "attitude", "body_rates")
     #: The law of one sampled call (what the compiled kernels run).
     law = staticmethod(pid_update)
+    #: The law of one continuous-time evaluation (``evaluate``; the compiled continuous loop).
+    continuous_law = staticmethod(pid_continuous)
 
     def __init__(self, params: QuadrotorParams, gains: PIDGains = PIDGains(),
                  thrust_max_N: Optional[float] = None) -> None:
@@ -226,14 +244,14 @@ class PIDController:
 
     # -- position part: (P1)-(P4) -------------------------------------------------------
     def _position(self, t: float, state: State, ref: Reference, integrate: bool = True):
-        thrust, phi_c, theta_c, psi_d, ipos, self._dI, self.limited = pid_position(
+        thrust, phi_c, theta_c, psi_d, ipos, _, self.limited = pid_position(
             self._pos_gains, self._ix, self._iy, self._iz, t - self._t_prev, state, ref, integrate)
         self._ix, self._iy, self._iz = ipos
         return thrust, phi_c, theta_c, psi_d
 
     # -- attitude part: (P5) ------------------------------------------------------------
     def _attitude(self, t: float, state: State, phi_d, theta_d, psi_d, integrate: bool = True):
-        u_phi, u_theta, u_psi, iatt, self._dI_att = pid_attitude(
+        u_phi, u_theta, u_psi, iatt, _ = pid_attitude(
             self._att_gains, self._iphi, self._itheta, t - self._t_prev_att, state, phi_d, theta_d, psi_d, integrate)
         self._t_prev_att = t
         self._iphi, self._itheta = iatt
@@ -242,9 +260,10 @@ class PIDController:
     # -- the contract -------------------------------------------------------------------
     def update(self, t: float, state: State, reference: Reference) -> Wrench:
         """Direct mode: thrust [N] and body torques [N m] for the physics (:func:`pid_update`)."""
-        thrust, u_phi, u_theta, u_psi, mem, self.limited = pid_update(
+        thrust, u_phi, u_theta, u_psi, mem, info = pid_update(
             (self._pos_gains, self._att_gains), self.kernel_memory(), t, state, reference)
         self.set_kernel_memory(mem)
+        self.set_kernel_info(t, info)
         return Wrench(thrust, (u_phi, u_theta, u_psi))
 
     # -- continuous time (studies.continuous): the same laws, the integrators integrated outside --
@@ -257,14 +276,21 @@ class PIDController:
 
     def evaluate(self, t: float, state: State, reference: Reference) -> Wrench:
         """The law at the current integrator states, without integrating them: ``update``
-        minus its explicit-Euler step; ``internal_derivative`` then gives their rates."""
-        thrust, phi_d, theta_d, psi_d = self._position(t, state, reference, integrate=False)
-        self._t_prev = t
-        return Wrench(thrust, self._attitude(t, state, phi_d, theta_d, psi_d, integrate=False))
+        minus its explicit-Euler step (:func:`pid_continuous`); ``internal_derivative`` then
+        gives their rates."""
+        thrust, u_phi, u_theta, u_psi, mem, info, self._dx = pid_continuous(
+            (self._pos_gains, self._att_gains), self.kernel_memory(), t, state, reference)
+        self.set_kernel_memory(mem)
+        self.set_kernel_info(t, info)
+        return Wrench(thrust, (u_phi, u_theta, u_psi))
+
+    def set_kernel_info(self, t: float, info) -> None:
+        """What a law call reports besides its memory (``limited``), as ``update`` keeps it."""
+        self.limited = info
 
     def internal_derivative(self) -> tuple:
         """d/dt of ``internal_state()`` at the last ``evaluate`` (conditional integration)."""
-        return self._dI + self._dI_att
+        return self._dx
 
     def position_loop(self, t: float, state: State, reference: Reference) -> AttitudeTarget:
         """Offboard ``attitude`` interface: the position part alone (P1)–(P4)."""

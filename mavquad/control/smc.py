@@ -237,6 +237,22 @@ def smc_update(k, mem, t, state: State, ref: Reference):
     return thrust, u_phi, u_theta, u_psi, (filt[0], filt[1], 1.0, t), info
 
 
+@jitable
+def smc_continuous(k, mem, t, state: State, ref: Reference):
+    """Continuous time, one evaluation (studies/continuous.py: at every RK4 stage):
+    ``(thrust, u_phi, u_theta, u_psi, mem, info, dx)``, the laws at the filter states
+    ``mem[0:2]`` without advancing them (the first call starts them at the desired angles),
+    and ``dx`` = d/dt of the filter states, the desired-angle rates. ``k``, ``mem``, ``info``:
+    as :func:`smc_update`'s."""
+    kpos, katt = k
+    phi_f, theta_f, ready, t_prev = mem
+    thrust, phi_d, theta_d, psi_d, spos = smc_position(kpos, state, ref)
+    u_phi, u_theta, u_psi, filt, rates, satt = smc_attitude(katt, phi_f, theta_f, ready, t - t_prev, state,
+                                                            phi_d, theta_d, psi_d, thrust, False)
+    info = (spos[0], spos[1], spos[2], satt[0], satt[1], satt[2], phi_d, theta_d, rates[0], rates[1])
+    return thrust, u_phi, u_theta, u_psi, (filt[0], filt[1], 1.0, t), info, rates
+
+
 class SMCController:
     """Classical SMC (spec §3.1): ``update`` returns a Wrench; the two parts are separable.
 
@@ -249,6 +265,8 @@ class SMCController:
     telemetry_needs = ("position", "velocity", "attitude", "body_rates")
     #: The law of one sampled call (what the compiled kernels run).
     law = staticmethod(smc_update)
+    #: The law of one continuous-time evaluation (``evaluate``; the compiled continuous loop).
+    continuous_law = staticmethod(smc_continuous)
 
     def __init__(self, params: QuadrotorParams, gains: SMCGains = SMCGains(),
                  thrust_max_N: Optional[float] = None) -> None:
@@ -317,10 +335,14 @@ class SMCController:
         thrust, u_phi, u_theta, u_psi, mem, info = smc_update((self._kpos, self._katt), self.kernel_memory(), t,
                                                               state, reference)
         self.set_kernel_memory(mem)
+        self.set_kernel_info(t, info)
+        return Wrench(thrust, (u_phi, u_theta, u_psi))
+
+    def set_kernel_info(self, t: float, info) -> None:
+        """What a law call reports besides its memory: the surfaces, desired angles and rates."""
         self._s.update(zip(("S_x", "S_y", "S_z", "S_phi", "S_theta", "S_psi", "phi_des", "theta_des", "phidot_des",
                             "thetadot_d"), info))
         self._dfilter = info[8:10]
-        return Wrench(thrust, (u_phi, u_theta, u_psi))
 
     # -- continuous time (studies.continuous): the same laws, the filter integrated outside -----
     def internal_state(self) -> tuple:
@@ -332,9 +354,13 @@ class SMCController:
 
     def evaluate(self, t: float, state: State, reference: Reference) -> Wrench:
         """The law at the current filter states, without advancing them (``update`` minus its
-        exact filter step); the first call starts the filter at the desired angles."""
-        thrust, phi_d, theta_d, psi_d = self._position(state, reference)
-        return Wrench(thrust, self._attitude(t, state, phi_d, theta_d, psi_d, thrust, integrate=False))
+        exact filter step, :func:`smc_continuous`); the first call starts the filter at the
+        desired angles."""
+        thrust, u_phi, u_theta, u_psi, mem, info, _ = smc_continuous((self._kpos, self._katt), self.kernel_memory(),
+                                                                     t, state, reference)
+        self.set_kernel_memory(mem)
+        self.set_kernel_info(t, info)
+        return Wrench(thrust, (u_phi, u_theta, u_psi))
 
     def internal_derivative(self) -> tuple:
         """d/dt of ``internal_state()`` at the last ``evaluate``: the desired-angle rates."""

@@ -33,9 +33,15 @@ class Wind:
         """``external`` at the times ``(step0 + k) * dt_s``, k < n, as a (7, n) C-contiguous
         array (the physics' ``step_one_series`` input). Every model here depends on time
         only, which is what lets a simulator tabulate the wind ahead of the physics."""
-        out = np.empty((7, n))
-        for k in range(n):
-            out[:, k] = self.external((step0 + k) * dt_s, None)
+        return self.external_at((step0 + np.arange(n)) * dt_s)
+
+    def external_at(self, t_s: np.ndarray) -> np.ndarray:
+        """``external`` at each of the times ``t_s`` (an array), as a (7, n) C-contiguous
+        array (the compiled continuous loop tabulates its RK4 stage times with it)."""
+        t_s = np.asarray(t_s, dtype=np.float64)
+        out = np.empty((7, t_s.size))
+        for k, t in enumerate(t_s.tolist()):
+            out[:, k] = self.external(t, None)
         return out
 
     def force_world_N(self, t_s: float, state) -> tuple:
@@ -112,9 +118,9 @@ class ThesisCaseII(Wind):
             return NO_EXTERNAL
         return External(*thesis_case2_force_N(t_s - self.start_s))
 
-    def external_series(self, step0: int, dt_s: float, n: int) -> np.ndarray:
-        t = (step0 + np.arange(n)) * dt_s
-        out = np.zeros((7, n))
+    def external_at(self, t_s: np.ndarray) -> np.ndarray:
+        t = np.asarray(t_s, dtype=np.float64)
+        out = np.zeros((7, t.size))
         on = t >= self.start_s
         fx, fy, fz = thesis_case2_force_N(t - self.start_s)
         out[0], out[1], out[2] = np.where(on, fx, 0.0), np.where(on, fy, 0.0), np.where(on, fz, 0.0)
