@@ -56,10 +56,11 @@ WAYPOINTS = {"adaptive_pd": (0.5, 0.5, 0.5)}
 MAX_FLIGHT_S = {"adaptive_pd": 8.0}
 
 
-def single(name: str, duration_s: float, control_period_steps: int, repeats: int, path: str) -> float:
+def single(name: str, duration_s: float, control_period_steps: int, repeats: int, path: str,
+           integration: str = "sampled") -> float:
     """Real-time factor of one vehicle flying to its thesis waypoint ((1, 1, 1); Design II (0.5, 0.5, 0.5))."""
     scenario = Scenario(waypoints=(Waypoint(WAYPOINTS.get(name, (1.0, 1.0, 1.0))),), duration_s=duration_s,
-                        control_period_steps=control_period_steps)
+                        control_period_steps=control_period_steps, integration=integration)
 
     def run():
         result = fly(CONTROLLERS[name](THESIS_QUADROTOR), scenario, path=path)
@@ -126,6 +127,12 @@ def main() -> None:
         ref = single(name, d / 4, 1, 1 if args.quick else 2, "reference")
         fast = single(name, d, 1, reps, "compiled")
         print(f"single vehicle, {name} at 1 kHz, 1 kHz RK4 physics, {d:.0f} s flight: "
+              f"{fast:,.0f}x real time compiled, {ref:.1f}x reference ({fast / ref:.0f}x)")
+    for name in names:  # the thesis's simulation: the controller at every RK4 stage (spec §2.9)
+        d = min(dur, 5.0)  # (D2-I continuous loses control at 5.7 s)
+        ref = single(name, d / 20, 1, 1, "reference", "continuous")
+        fast = single(name, d, 1, reps, "compiled", "continuous")
+        print(f"single vehicle, {name} continuous (at every RK4 stage, 1 ms), {d:.0f} s flight: "
               f"{fast:,.0f}x real time compiled, {ref:.1f}x reference ({fast / ref:.0f}x)")
     ref = single("pid", dur / 4, 4, 1 if args.quick else 2, "reference")
     fast = single("pid", dur, 4, reps, "compiled")

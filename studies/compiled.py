@@ -14,11 +14,17 @@ a flight is bit-identical or within an ulp of the transcendental functions (test
 test_compiled.py holds it to 1e-9 m on the thesis scenarios).
 
 Scope: the "sampled" integration (the controller at its own rate, its output held, its
-states advanced by explicit Euler between calls) and winds that depend on time only (every
-model of sitl/world/wind.py: tabulated ahead with ``external_series``). The "continuous"
-integration (controller inside the RK4 stages, studies/continuous.py) stays on the reference
-path; :func:`supported` says why a run cannot go here. ``MAVQUAD_NO_JIT=1`` runs this same
-loop as plain Python (slow; for debugging and coverage).
+states advanced by explicit Euler between calls), one vehicle or a batch, and the
+"continuous" integration (the controller at every RK4 stage, its internal states integrated
+with the plant: studies/continuous.py's ``ClosedLoop.step``), one vehicle: the controller's
+``continuous_law`` (e.g. :func:`mavquad.control.hosmc.hosmc_continuous`, what its
+``evaluate`` / ``internal_derivative`` call) and ``continuous_output`` (the HOSMC's
+``state_output``) in :func:`_fly_one_continuous`, with the plant's right-hand side
+(``studies.continuous.plant_rhs_k``) and the same RK4 stage arithmetic; continuous batches
+(the basin study) stay on the reference loop. Winds that depend on time only (every model of
+sitl/world/wind.py: tabulated ahead with ``external_series`` / ``external_at``, at the RK4
+stage times for continuous runs). :func:`supported` says why a run cannot go here.
+``MAVQUAD_NO_JIT=1`` runs these same loops as plain Python (slow; for debugging and coverage).
 
 A batch is N independent single-vehicle loops, split over threads (the kernel releases the
 GIL), each vehicle the same code as ``fly``'s loop: its result does not depend on the batch
@@ -240,7 +246,7 @@ def _source_stamp() -> str:
         root = Path(__file__).resolve().parents[1]
         files = sorted((root / "mavquad" / "control").glob("*.py")) + [
             root / "mavquad" / n for n in ("_jit.py", "_xp.py", "frames.py", "vehicle.py")] + [
-            root / "studies" / "direct.py", root / "sitl" / "world" / "physics.py"]
+            root / "studies" / "direct.py", root / "studies" / "continuous.py", root / "sitl" / "world" / "physics.py"]
         h = hashlib.sha1()
         for f in files:
             h.update(f.read_bytes())

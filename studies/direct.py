@@ -37,8 +37,9 @@ DIVERGENCE_ERROR_M = 100.0
 #: controller evaluated at every RK4 stage, its states integrated with the plant: the thesis's
 #: simulation, spec §2.9; studies/continuous.py).
 INTEGRATIONS = ("sampled", "continuous")
-#: Which loop flies a run: "compiled" (the default where it applies: a sampled run of a thesis
-#: controller, law, mixer and physics in one compiled loop, studies/compiled.py; same results) or
+#: Which loop flies a run: "compiled" (the default where it applies: a run of a thesis
+#: controller, law, mixer and physics in one compiled loop, studies/compiled.py; same results;
+#: continuous runs of one vehicle, sampled runs of one vehicle and of batches) or
 #: "reference" (the Python loops below, always). ``MAVQUAD_DIRECT_PATH`` sets the default;
 #: ``fly(..., path=...)`` / ``fly_batch(..., path=...)`` choose per run.
 PATHS = ("compiled", "reference")
@@ -212,11 +213,72 @@ def use_compiled(controller, scenario: Scenario, path: Optional[str] = None) -> 
     return not supported(controller, scenario)
 
 
-def fly(controller, scenario: Scenario = Scenario(), path: Optional[str] = None) -> Result:
+class InternalsSampler:
+    """Wraps a controller for :func:`fly`: ``internals()`` every ``period_s``, in the runner's
+    shape ``{"t_s": [...], name: [...]}`` (``series``), as ``mavquad.runner.fly_mission`` logs
+    them over MAVLink. Sampled runs: after each control call at a time ``t >= next - 1e-9``;
+    continuous runs: where the runner reads the states back, once per step after evaluating
+    the step's start. (The compiled continuous loop records the same samples itself.)"""
+
+    def __init__(self, inner, period_s: float) -> None:
+        self.inner, self.name, self.interfaces = inner, inner.name, inner.interfaces
+        self.telemetry_needs = getattr(inner, "telemetry_needs", ())
+        self.period_s = period_s
+        self.series: dict = {"t_s": []}
+        self._next = 0.0
+
+    def reset(self, state, t):
+        self.inner.reset(state, t)
+
+    def _sample(self, t):
+        if t >= self._next - 1e-9:
+            self._next = t + self.period_s
+            self.series["t_s"].append(t)
+            for k, v in self.inner.internals().items():
+                self.series.setdefault(k, []).append(float(v))
+
+    def update(self, t, state, ref):
+        w = self.inner.update(t, state, ref)
+        self._sample(t)
+        return w
+
+    def evaluate(self, t, state, ref):
+        self._t_eval = t
+        return self.inner.evaluate(t, state, ref)
+
+    def internal_state(self):
+        x = self.inner.internal_state()
+        if hasattr(self, "_t_eval"):
+            self._sample(self._t_eval)
+        return x
+
+    def set_internal_state(self, x):
+        self.inner.set_internal_state(x)
+
+    def internal_derivative(self):
+        return self.inner.internal_derivative()
+
+    def state_output(self):
+        return self.inner.state_output()
+
+
+def fly(controller, scenario: Scenario = Scenario(), path: Optional[str] = None,
+        internals_period_s: Optional[float] = None) -> Result:
     """Fly one vehicle for ``scenario.duration_s``; stops early (DIVERGED) on divergence.
 
     ``scenario.integration``: "sampled" (default) or "continuous" (studies/continuous.py).
-    ``path``: "compiled" (default where it applies) or "reference" (``PATHS``)."""
+    ``path``: "compiled" (default where it applies) or "reference" (``PATHS``).
+    ``internals_period_s``: also ``record.meta["internals"]``, the controller's ``internals()``
+    every that many seconds (:class:`InternalsSampler`)."""
+    if internals_period_s is not None:
+        if scenario.integration == "continuous" and use_compiled(controller, scenario, path):
+            from studies import compiled
+
+            return compiled.fly_continuous(controller, scenario, internals_period_s)
+        sampler = InternalsSampler(controller, internals_period_s)
+        result = fly(sampler, scenario, path)
+        result.record.meta["internals"] = sampler.series
+        return result
     if use_compiled(controller, scenario, path):
         from studies import compiled
 
@@ -435,8 +497,8 @@ def fly_batch(controller, waypoints_m: np.ndarray, scenario: Scenario = Scenario
     ``scenario.integration``: "sampled" (default) or "continuous" (studies/continuous.py).
     ``path``: "compiled" (default where it applies) or "reference" (``PATHS``).
     """
-    if use_compiled(controller, scenario, path):
-        from studies import compiled
+    if scenario.integration == "sampled" and use_compiled(controller, scenario, path):
+        from studies import compiled  # (the compiled continuous loop flies one vehicle)
 
         return compiled.fly_batch(controller, waypoints_m, scenario, initial_states)
     wp = np.asarray(waypoints_m, dtype=float)

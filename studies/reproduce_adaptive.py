@@ -13,9 +13,9 @@ with the criteria of ``tests/test_design2_3.py``: where the thesis claim does no
 the row also reports whether the measured ("not reproduced") behaviour held.
 
 Direct runs: ``studies.direct.fly`` on ``scenario_from_mission`` (hover at the origin, ideal
-actuators, RK4 at 1 ms, the controller every step, record every 10 ms), the controller
-wrapped by :class:`InternalsSampler`, which samples ``internals()`` at 10 Hz into
-``record.meta["internals"]`` as ``mavquad.runner.fly_mission`` does over MAVLink.
+actuators, RK4 at 1 ms, the controller every step, record every 10 ms), with
+``internals_period_s``: ``internals()`` sampled at 10 Hz into ``record.meta["internals"]``
+(:class:`studies.direct.InternalsSampler`) as ``mavquad.runner.fly_mission`` does over MAVLink.
 
 MAVLink runs fly the mission's "rates" interface: the only offboard interface these
 controllers have (their coupled x-theta / y-phi laws give torques, not an attitude setpoint,
@@ -98,51 +98,6 @@ SCENARIOS = {
 # One run
 # ---------------------------------------------------------------------------------------------
 
-class InternalsSampler:
-    """Wraps a controller for ``studies.direct.fly``: ``internals()`` at 10 Hz, in the runner's
-    shape ``{"t_s": [...], name: [...]}``."""
-
-    def __init__(self, inner, period_s: float = INTERNALS_PERIOD_S) -> None:
-        self.inner, self.name, self.interfaces = inner, inner.name, inner.interfaces
-        self.telemetry_needs = getattr(inner, "telemetry_needs", ())
-        self.period_s = period_s
-        self.series: dict = {"t_s": []}
-        self._next = 0.0
-
-    def reset(self, state, t):
-        self.inner.reset(state, t)
-
-    def _sample(self, t):
-        if t >= self._next - 1e-9:
-            self._next = t + self.period_s
-            self.series["t_s"].append(t)
-            for k, v in self.inner.internals().items():
-                self.series.setdefault(k, []).append(float(v))
-
-    def update(self, t, state, ref):
-        w = self.inner.update(t, state, ref)
-        self._sample(t)
-        return w
-
-    # Continuous time (studies/continuous.py): the runner evaluates every RK4 stage, and reads the
-    # states back exactly once per step, after evaluating the step's start: sampled there.
-    def evaluate(self, t, state, ref):
-        self._t_eval = t
-        return self.inner.evaluate(t, state, ref)
-
-    def internal_state(self):
-        x = self.inner.internal_state()
-        if hasattr(self, "_t_eval"):
-            self._sample(self._t_eval)
-        return x
-
-    def set_internal_state(self, x):
-        self.inner.set_internal_state(x)
-
-    def internal_derivative(self):
-        return self.inner.internal_derivative()
-
-
 def fly_direct(mission, integration: Optional[str] = None):
     """``(record, status, reason, final internals)`` of a direct run, with
     ``record.meta["internals"]`` sampled at 10 Hz; ``integration``: "continuous" | "sampled"
@@ -150,9 +105,7 @@ def fly_direct(mission, integration: Optional[str] = None):
     from studies.direct import fly, scenario_from_mission
 
     scenario, controller = scenario_from_mission(mission, integration=integration)
-    wrapped = InternalsSampler(controller)
-    result = fly(wrapped, replace(scenario, record_every=RECORD_EVERY))
-    result.record.meta["internals"] = wrapped.series
+    result = fly(controller, replace(scenario, record_every=RECORD_EVERY), internals_period_s=INTERNALS_PERIOD_S)
     return result.record, result.status.value, result.reason, {k: float(v) for k, v in controller.internals().items()}
 
 

@@ -174,9 +174,19 @@ def test_batch_split_and_single_vehicle_agree():
 
 
 def test_reference_path_where_the_kernel_does_not_apply():
-    """Continuous integration, a subclass that overrides the law, and a wind from outside
-    sitl.world.wind fly the reference loop (and say why)."""
-    assert "integration" in compiled.supported(PIDController(P), Scenario(integration="continuous"))
+    """A subclass that overrides the law, a wind from outside sitl.world.wind, and continuous
+    runs the continuous loop does not model (motor lag, ground; a batch) fly the reference
+    loop (and say why)."""
+    lag = dataclasses.replace(P, motor_time_constant_s=0.02)
+    assert "motor lag" in compiled.supported(PIDController(lag), Scenario(params=lag, integration="continuous"))
+    assert "ground" in compiled.supported(PIDController(P), Scenario(ground=True, integration="continuous"))
+    assert compiled.supported(PIDController(P), Scenario(integration="continuous")) == ""
+
+    class Mine(PIDController):
+        def evaluate(self, t, state, reference):
+            return super().evaluate(t, state, reference)
+
+    assert "overrides evaluate" in compiled.supported(Mine(P), Scenario(integration="continuous"))
 
     class Spy(PIDController):
         calls = 0
@@ -219,3 +229,116 @@ def test_kernel_loop_as_plain_python():
     out = subprocess.run([sys.executable, "-c", code], env=env, cwd=ROOT, capture_output=True, text=True, timeout=300)
     assert out.returncode == 0, out.stderr
     assert float(out.stdout.strip()) <= TOL_M
+
+
+# -- continuous integration (the controller at every RK4 stage): compiled == reference -------
+def _continuous_runs():
+    """Every direct continuous run of ``mavquad reproduce design1|2|3``: (id, mission, saturate,
+    with internals). Designs II and III sample ``internals()`` at 10 Hz and record every 10 ms."""
+    from studies import reproduce, reproduce_adaptive
+
+    runs = {}
+    for sid, (_, rs) in reproduce.SCENARIOS.items():
+        for r in rs:
+            runs.setdefault(r.key, (f"{sid}-{r.label}", reproduce.load_run_mission(r), r.saturate, False))
+    for design in reproduce_adaptive.DESIGNS:
+        for sc in reproduce_adaptive.SCENARIOS[design]:
+            runs[sc.sid] = (sc.sid, load_mission(ROOT / "missions" / "thesis" / sc.mission), None, True)
+    return list(runs.values())
+
+
+CONTINUOUS_RUNS = _continuous_runs()
+#: The reference continuous loop runs the laws in Python (~1 ms per 1 ms step): the runs are
+#: compared over their first seconds (divergences, wind onsets and waypoint steps included:
+#: D2-I diverges at 5.69 s); the whole runs are compared through the reports (docs/benchmarks.md).
+CONTINUOUS_COMPARED_S = 6.0
+
+
+def _fly_continuous_pair(mission, saturate, internals):
+    out = []
+    for path in ("reference", None):
+        scenario, controller = scenario_from_mission(mission, saturate=saturate, integration="continuous")
+        scenario = dataclasses.replace(scenario, duration_s=min(scenario.duration_s, CONTINUOUS_COMPARED_S),
+                                       record_every=10 if internals else scenario.record_every)
+        assert compiled.supported(controller, scenario) == ""
+        res = fly(controller, scenario, path=path, internals_period_s=0.1 if internals else None)
+        out.append((res, {k: float(v) for k, v in controller.internals().items()}))
+    return out
+
+
+@pytest.mark.parametrize("run", CONTINUOUS_RUNS, ids=[r[0] for r in CONTINUOUS_RUNS])
+def test_reproduced_continuous_runs_bit_identical(run):
+    """Every continuous run of the reproductions: the compiled loop and the reference loop give
+    the same record bit for bit (the same operations in the same order, IEEE arithmetic without
+    fast-math; the winds tabulated with the same functions at the same stage times), the same
+    end, the same controller state after it and, for Designs II and III, the same 10 Hz
+    internals samples."""
+    _, mission, saturate, internals = run
+    (ref, ref_int), (fast, fast_int) = _fly_continuous_pair(mission, saturate, internals)
+    assert ref.status == fast.status and ref.reason == fast.reason
+    for field in ("t_s", "position_m", "velocity_m_s", "euler_rad", "body_rates_rad_s", "motor_forces_N",
+                  "reference_position_m", "wind_force_N"):
+        np.testing.assert_array_equal(getattr(fast.record, field), getattr(ref.record, field), err_msg=field)
+    np.testing.assert_array_equal(np.asarray(fast.final_state), np.asarray(ref.final_state))
+    series, ref_series = fast.record.meta.pop("internals", None), ref.record.meta.pop("internals", None)
+    assert fast.record.meta == ref.record.meta
+    assert list(fast_int) == list(ref_int)
+    np.testing.assert_array_equal(np.array(list(fast_int.values())), np.array(list(ref_int.values())))
+    if internals:
+        assert list(series) == list(ref_series) and len(series["t_s"]) > 10
+        for k in series:  # NaN == NaN here (a diverging run's last samples)
+            np.testing.assert_array_equal(np.asarray(series[k]), np.asarray(ref_series[k]), err_msg=k)
+
+
+CONTINUOUS_SCENARIOS = {
+    # Saturating motors (no lag: the continuous loop's model), a wind, a yawed and switching
+    # waypoint schedule, a sparse record.
+    "saturated": dict(waypoints=(Waypoint((0.5, -0.3, 1.0)), Waypoint((1.0, 0.5, 1.5), 1.0005, 0.4)),
+                      duration_s=2.5, saturate=True, wind=make_wind("case2", P), record_every=7),
+    # Ideal actuators with a case I wind, yawed.
+    "ideal": dict(waypoints=(Waypoint((1.0, 1.0, 1.0), 0.0, -0.2),), duration_s=2.0, wind=make_wind("case1", P)),
+}
+
+
+@pytest.mark.parametrize("name", sorted(VARIANTS))
+@pytest.mark.parametrize("setting", sorted(CONTINUOUS_SCENARIOS))
+def test_continuous_variants_bit_identical(name, setting):
+    """The options the missions may not exercise (sign(), the HOSMC's acceleration signals and
+    anti-windup, exact and projected Design II regularisation, a freeze, the tilt
+    compensation), continuous: the same record and final state bit for bit."""
+    scen = Scenario(integration="continuous", **CONTINUOUS_SCENARIOS[setting])
+    tmax = P.thrust_max_N if scen.saturate else None
+    ref = fly(VARIANTS[name](tmax), scen, path="reference")
+    fast = fly(VARIANTS[name](tmax), scen)
+    assert ref.status == fast.status and ref.reason == fast.reason
+    for field in ("t_s", "position_m", "velocity_m_s", "euler_rad", "motor_forces_N", "reference_position_m",
+                  "wind_force_N"):
+        np.testing.assert_array_equal(getattr(fast.record, field), getattr(ref.record, field), err_msg=field)
+    np.testing.assert_array_equal(np.asarray(fast.final_state), np.asarray(ref.final_state))
+
+
+def test_continuous_internal_state_is_the_start_of_the_kernel_memory():
+    """The compiled continuous loop integrates ``kernel_memory()[:n]`` as ``internal_state()``."""
+    for make in VARIANTS.values():
+        c = make(None)
+        x, m = c.internal_state(), c.kernel_memory()
+        assert tuple(x) == tuple(m[:len(x)])
+        c.set_internal_state(tuple(v + 0.25 for v in x))
+        assert tuple(c.kernel_memory()[:len(x)]) == tuple(v + 0.25 for v in x)
+
+
+def test_continuous_kernel_loop_as_plain_python():
+    """MAVQUAD_NO_JIT=1: the compiled continuous loop runs as plain Python with the same result."""
+    code = ("import numpy as np\n"
+            "from mavquad.control.hosmc import HOSMCController\n"
+            "from mavquad.vehicle import THESIS_QUADROTOR as P\n"
+            "from studies import compiled, direct\n"
+            "s = direct.Scenario(duration_s=0.3, integration='continuous', saturate=True)\n"
+            "a = compiled.fly_continuous(HOSMCController(P, thrust_max_N=P.thrust_max_N), s)\n"
+            "b = direct.fly(HOSMCController(P, thrust_max_N=P.thrust_max_N), s)\n"
+            "assert not direct.use_compiled(HOSMCController(P), s)\n"
+            "print(float(np.max(np.abs(a.record.position_m - b.record.position_m))))\n")
+    env = dict(os.environ, MAVQUAD_NO_JIT="1")
+    out = subprocess.run([sys.executable, "-c", code], env=env, cwd=ROOT, capture_output=True, text=True, timeout=300)
+    assert out.returncode == 0, out.stderr
+    assert float(out.stdout.strip()) == 0.0
