@@ -28,11 +28,19 @@ if ENABLED:
     from numba.extending import overload, register_jitable
 
     def jitable(fn):
-        """``fn`` unchanged for Python, and callable from compiled code, where it is inlined
-        into its caller (numba IR inlining: the law's common subexpressions, e.g. the Euler
-        rates both parts of a controller compute, are then computed once; ~1.8x faster laws,
-        longer first compiles)."""
-        return register_jitable(inline="always")(fn)
+        """``fn`` unchanged for Python, and callable from compiled code.
+
+        Compiled once per argument types (numba's type inference and lowering run once, shared
+        by every kernel that calls it) and marked ``alwaysinline`` for LLVM (numba's
+        ``forceinline``), so LLVM inlines it into each kernel when it links the kernel's
+        module: the law's tuples are then not passed through a call, and the kernel optimises
+        as one function. Numba's own IR inlining (``inline="always"``) gives the same speed
+        but re-types every inlined body at every call site and in every kernel: first compiles
+        were 20-85 s per controller with it, 4-11 s with this (docs/benchmarks.md); without
+        any inlining LLVM keeps the large laws (HOSMC, SMC, Designs II, III) as calls and a
+        batch runs ~1.5x slower. IEEE arithmetic either way (no fast-math): the same results.
+        """
+        return register_jitable(forceinline=True)(fn)
 
     def njit(fn):
         """``fn`` compiled (cached on disk: numba ``cache=True``)."""
@@ -65,11 +73,11 @@ if ENABLED:
 
     for _name in ("euler_from_quaternion", "euler_rates_from_body_rates", "body_rates_from_euler_rates",
                   "quaternion_from_euler"):
-        register_jitable(inline="always")(getattr(_frames, _name))
+        jitable(getattr(_frames, _name))
     from mavquad import vehicle as _vehicle
 
-    register_jitable(inline="always")(_vehicle.mixer_wrench)
-    register_jitable(inline="always")(_vehicle.motor_forces)
+    jitable(_vehicle.mixer_wrench)
+    jitable(_vehicle.motor_forces)
 else:
     def jitable(fn):
         return fn

@@ -238,10 +238,7 @@ def _call(fn, *args):
     """Call a kernel; a first call that compiles for longer than SLOW_COMPILE_S says so once."""
     first = _jit.ENABLED and not getattr(fn, "signatures", None)
     t0 = time.perf_counter()
-    with warnings.catch_warnings():
-        if first:  # numba's inliner runs an internal "pedantic check" on branch-assigned names
-            warnings.simplefilter("ignore", numba.NumbaIRAssumptionWarning)
-        out = fn(*args)
+    out = fn(*args)
     took = time.perf_counter() - t0
     if first and took > SLOW_COMPILE_S and fn.__qualname__ not in _SAID_SLOW:
         _SAID_SLOW.add(fn.__qualname__)
