@@ -10,7 +10,8 @@ HOSMC; peak RSS of a compiled batch of N = 10,000 under 500 MB (measured in a fr
 process). Earlier targets (issue #2) for the reference loops: >= 100x real time single,
 >= 2,000 vehicle-s/s for a batch.
 The machines are shared: each figure is the best of a few repeats. The first call of each
-kernel in the run (numba compile, or a load from its on-disk cache) is timed separately.
+kernel in the run (numba compile, or a load from its on-disk cache) is timed separately, in
+wall and CPU seconds (``NUMBA_CACHE_DIR=$(mktemp -d)`` for a cold compile).
 """
 
 from __future__ import annotations
@@ -88,14 +89,17 @@ def batched(name: str, n: int, duration_s: float, repeats: int, path: str, threa
 
 
 def first_calls(names) -> dict:
-    """Wall time of the first call of each kernel in this process (compile or cache load) [s]."""
+    """(wall, CPU) time of the first call of each kernel in this process (compile or cache
+    load) [s]: ((single wall, single CPU), (batch wall, batch CPU)). The compile runs in this
+    thread, so the process's CPU time is its cost whatever else the machine runs; the first
+    single kernel also compiles what all kernels share (the physics step, the state views)."""
     out = {}
     for name in names:
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         fly(CONTROLLERS[name](THESIS_QUADROTOR), Scenario(duration_s=0.01))
-        t1 = time.perf_counter()
+        t1, c1 = time.perf_counter(), time.process_time()
         fly_batch(CONTROLLERS[name](THESIS_QUADROTOR), _waypoints(2), Scenario(duration_s=0.01))
-        out[name] = (t1 - t0, time.perf_counter() - t1)
+        out[name] = ((t1 - t0, c1 - c0), (time.perf_counter() - t1, time.process_time() - c1))
     return out
 
 
@@ -120,7 +124,7 @@ def main() -> None:
 
     for name, (one, many) in first_calls(names).items():
         print(f"first call of the {name} kernels (compile, or load from numba's disk cache): "
-              f"single {one:.1f} s, batch {many:.1f} s")
+              f"single {one[0]:.1f} s ({one[1]:.1f} s CPU), batch {many[0]:.1f} s ({many[1]:.1f} s CPU)")
     for name in names:
         d = min(dur, MAX_FLIGHT_S.get(name, dur))
         ref = single(name, d / 4, 1, 1 if args.quick else 2, "reference")

@@ -216,7 +216,12 @@ def _source_stamp() -> str:
 
 
 def _kernel(template, controller, nmem: int):
-    """``template`` with the controller's law bound in (compiled once per law; on disk)."""
+    """``template`` with the controller's law bound in (compiled once per law; on disk).
+
+    ``template`` is any loop of this module that calls ``LAW``, ``VIEW`` and reads ``NMEM``
+    (``_fly_one``, ``_fly_many``; a new loop joins the same way). The law and what it calls
+    are compiled once per process and argument types (mavquad._jit.jitable) and inlined by
+    LLVM into each kernel, so a further template costs only its own loop's compile."""
     law = controller.law
     view = _view_acc if needs_derivatives(controller) else _view_plain
     key = (template.__name__, law, view, nmem)
@@ -235,7 +240,8 @@ def _kernel(template, controller, nmem: int):
 
 
 def _call(fn, *args):
-    """Call a kernel; a first call that compiles for longer than SLOW_COMPILE_S says so once."""
+    """Call a kernel; a first call that compiles (or loads) for longer than SLOW_COMPILE_S
+    says so once per kernel and process (a UserWarning)."""
     first = _jit.ENABLED and not getattr(fn, "signatures", None)
     t0 = time.perf_counter()
     out = fn(*args)
