@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import gc
 import math
+import os
 from itertools import chain
 from dataclasses import dataclass, field
 from enum import Enum
@@ -20,6 +21,7 @@ from typing import Optional, Sequence
 
 import numpy as np
 
+from mavquad._jit import ENABLED as jit_enabled_at_import, jitable
 from mavquad.control.types import Reference, State
 from mavquad.frames import euler_from_quaternion, rotation_matrix_from_quaternion
 from mavquad.record import FlightRecord
@@ -35,6 +37,12 @@ DIVERGENCE_ERROR_M = 100.0
 #: controller evaluated at every RK4 stage, its states integrated with the plant: the thesis's
 #: simulation, spec §2.9; studies/continuous.py).
 INTEGRATIONS = ("sampled", "continuous")
+#: Which loop flies a run: "compiled" (the default where it applies: a run of a thesis
+#: controller, law, mixer and physics in one compiled loop, studies/compiled.py; same results;
+#: continuous runs of one vehicle, sampled runs of one vehicle and of batches) or
+#: "reference" (the Python loops below, always). ``MAVQUAD_DIRECT_PATH`` sets the default;
+#: ``fly(..., path=...)`` / ``fly_batch(..., path=...)`` choose per run.
+PATHS = ("compiled", "reference")
 
 
 class ExitStatus(str, Enum):
@@ -106,19 +114,36 @@ class Result:
 DERIVATIVE_NEEDS = ("acceleration", "angular_acceleration")
 
 
+def jit_enabled() -> bool:
+    """Whether numba compiles the kernels (MAVQUAD_NO_JIT unset at import)."""
+    return jit_enabled_at_import
+
+
 def plant_derivatives(params: QuadrotorParams, s, ext=NO_EXTERNAL) -> tuple:
     """Exact accelerations of the physics at state ``s``: ``(world acceleration, body angular
     acceleration)``, eqs (1) and (2), with the state's motor forces ``s[13:17]`` (the forces
     being applied) and the disturbance ``ext`` (an ``External``). Floats or (N,) arrays."""
+    return plant_accelerations(derivative_constants(params), s, ext)
+
+
+def derivative_constants(params: QuadrotorParams) -> tuple:
+    """The vehicle constants :func:`plant_accelerations` reads, plain floats."""
+    return (float(params.arm_length_m), float(params.yaw_moment_ratio_m), float(params.mass_kg),
+            float(params.g_m_s2), float(params.Ixx_kg_m2), float(params.Iyy_kg_m2), float(params.Izz_kg_m2))
+
+
+@jitable
+def plant_accelerations(k, s, ext) -> tuple:
+    """:func:`plant_derivatives` with the vehicle as ``k`` = :func:`derivative_constants`
+    (what the compiled kernels call)."""
+    arm, cyaw, mass, g, ixx, iyy, izz = k
     qw, qx, qy, qz, p, q, r = s[6], s[7], s[8], s[9], s[10], s[11], s[12]
-    thrust, u_phi, u_theta, u_psi = mixer_wrench(params.arm_length_m, params.yaw_moment_ratio_m,
-                                                 s[13], s[14], s[15], s[16])
-    inv_m = 1.0 / params.mass_kg
+    thrust, u_phi, u_theta, u_psi = mixer_wrench(arm, cyaw, s[13], s[14], s[15], s[16])
+    inv_m = 1.0 / mass
     t2m = 2.0 * (thrust + ext[3]) * inv_m  # 2 T / m, for R_BW e3 T / m
     acc = ((qx * qz + qw * qy) * t2m + ext[0] * inv_m,  # (1)
            (qy * qz - qw * qx) * t2m + ext[1] * inv_m,
-           (0.5 - (qx * qx + qy * qy)) * t2m + ext[2] * inv_m - params.g_m_s2)
-    ixx, iyy, izz = params.Ixx_kg_m2, params.Iyy_kg_m2, params.Izz_kg_m2
+           (0.5 - (qx * qx + qy * qy)) * t2m + ext[2] * inv_m - g)
     alpha = ((u_phi + ext[4]) / ixx + (iyy - izz) / ixx * q * r,  # (2)
              (u_theta + ext[5]) / iyy + (izz - ixx) / iyy * r * p,
              (u_psi + ext[6]) / izz + (ixx - iyy) / izz * p * q)
@@ -136,10 +161,16 @@ def state_for_controller(t: float, s, params: Optional[QuadrotorParams] = None, 
     With ``params``: also the exact world acceleration and body angular acceleration
     (``plant_derivatives``, disturbance ``ext`` included), for jerk-level controllers.
     """
+    if params is None:
+        return controller_state(t, s, None, None)
+    acc, alpha = plant_derivatives(params, s, ext)
+    return controller_state(t, s, acc, alpha)
+
+
+@jitable
+def controller_state(t: float, s, acc, alpha) -> State:
+    """The State of physics state ``s`` at ``t`` with the given accelerations (or None)."""
     qw, qx, qy, qz = s[6], s[7], s[8], s[9]
-    acc = alpha = None
-    if params is not None:
-        acc, alpha = plant_derivatives(params, s, ext)
     return State(t, (s[0], s[1], s[2]), (s[3], s[4], s[5]), (qw, qx, qy, qz),
                  euler_from_quaternion(qw, qx, qy, qz), (s[10], s[11], s[12]), acc, alpha)
 
@@ -169,10 +200,89 @@ def _divergence(s, rx, ry, rz, t_end: float, lim2: float) -> str:
     return f"position error beyond {DIVERGENCE_ERROR_M:.0f} m at t = {t_end:.3f} s"
 
 
-def fly(controller, scenario: Scenario = Scenario()) -> Result:
+def use_compiled(controller, scenario: Scenario, path: Optional[str] = None) -> bool:
+    """Whether a run goes through the compiled kernels (``PATHS``; numba on, and
+    ``studies.compiled.supported``: a sampled run of a thesis controller, a time-only wind)."""
+    path = path or os.environ.get("MAVQUAD_DIRECT_PATH", "") or "compiled"
+    if path not in PATHS:
+        raise ValueError(f"path must be one of {', '.join(PATHS)}, got {path!r}")
+    if path == "reference" or not jit_enabled():
+        return False
+    from studies.compiled import supported
+
+    return not supported(controller, scenario)
+
+
+class InternalsSampler:
+    """Wraps a controller for :func:`fly`: ``internals()`` every ``period_s``, in the runner's
+    shape ``{"t_s": [...], name: [...]}`` (``series``), as ``mavquad.runner.fly_mission`` logs
+    them over MAVLink. Sampled runs: after each control call at a time ``t >= next - 1e-9``;
+    continuous runs: where the runner reads the states back, once per step after evaluating
+    the step's start. (The compiled continuous loop records the same samples itself.)"""
+
+    def __init__(self, inner, period_s: float) -> None:
+        self.inner, self.name, self.interfaces = inner, inner.name, inner.interfaces
+        self.telemetry_needs = getattr(inner, "telemetry_needs", ())
+        self.period_s = period_s
+        self.series: dict = {"t_s": []}
+        self._next = 0.0
+
+    def reset(self, state, t):
+        self.inner.reset(state, t)
+
+    def _sample(self, t):
+        if t >= self._next - 1e-9:
+            self._next = t + self.period_s
+            self.series["t_s"].append(t)
+            for k, v in self.inner.internals().items():
+                self.series.setdefault(k, []).append(float(v))
+
+    def update(self, t, state, ref):
+        w = self.inner.update(t, state, ref)
+        self._sample(t)
+        return w
+
+    def evaluate(self, t, state, ref):
+        self._t_eval = t
+        return self.inner.evaluate(t, state, ref)
+
+    def internal_state(self):
+        x = self.inner.internal_state()
+        if hasattr(self, "_t_eval"):
+            self._sample(self._t_eval)
+        return x
+
+    def set_internal_state(self, x):
+        self.inner.set_internal_state(x)
+
+    def internal_derivative(self):
+        return self.inner.internal_derivative()
+
+    def state_output(self):
+        return self.inner.state_output()
+
+
+def fly(controller, scenario: Scenario = Scenario(), path: Optional[str] = None,
+        internals_period_s: Optional[float] = None) -> Result:
     """Fly one vehicle for ``scenario.duration_s``; stops early (DIVERGED) on divergence.
 
-    ``scenario.integration``: "sampled" (default) or "continuous" (studies/continuous.py)."""
+    ``scenario.integration``: "sampled" (default) or "continuous" (studies/continuous.py).
+    ``path``: "compiled" (default where it applies) or "reference" (``PATHS``).
+    ``internals_period_s``: also ``record.meta["internals"]``, the controller's ``internals()``
+    every that many seconds (:class:`InternalsSampler`)."""
+    if internals_period_s is not None:
+        if scenario.integration == "continuous" and use_compiled(controller, scenario, path):
+            from studies import compiled
+
+            return compiled.fly_continuous(controller, scenario, internals_period_s)
+        sampler = InternalsSampler(controller, internals_period_s)
+        result = fly(sampler, scenario, path)
+        result.record.meta["internals"] = sampler.series
+        return result
+    if use_compiled(controller, scenario, path):
+        from studies import compiled
+
+        return compiled.fly(controller, scenario)
     if scenario.integration == "continuous":
         return _fly_continuous(controller, scenario)
     physics = scenario.physics()
@@ -257,7 +367,7 @@ def fly(controller, scenario: Scenario = Scenario()) -> Result:
 def _result(controller, scenario, states, exts, refs, s, ext, ref, n_done, status, reason) -> Result:
     """The record (and Result) of a single-vehicle run from its sampled lists."""
     params, dt, wind = scenario.params, scenario.dt_s, scenario.wind
-    rec_every, ctrl_every = int(scenario.record_every), int(scenario.control_period_steps)
+    rec_every = int(scenario.record_every)
     off_grid = n_done % rec_every != 0
     if off_grid:
         # The last state (final or diverged) is always in the record, even off the grid.
@@ -277,14 +387,21 @@ def _result(controller, scenario, states, exts, refs, s, ext, ref, n_done, statu
     refs_a = np.fromiter(chain.from_iterable(refs), dtype=np.float64, count=n_rec * 3)
     record = make_record(params, t_s, states_a.reshape(n_rec, STATE_SIZE),
                          exts_a.reshape(n_rec, len(External._fields)), refs_a.reshape(n_rec, 3))
-    record.meta.update({
+    record.meta.update(record_meta(controller, scenario, status, reason))
+    return Result(record, status, reason, tuple(s))
+
+
+def record_meta(controller, scenario: Scenario, status: ExitStatus, reason: str) -> dict:
+    """The ``meta`` of a single-vehicle run's record."""
+    dt, wind = scenario.dt_s, scenario.wind
+    return {
         "controller": getattr(controller, "name", type(controller).__name__),
         "wind": getattr(wind, "name", "none") if wind is not None else "none",
-        "dt_s": dt, "control_period_s": dt * ctrl_every if scenario.integration == "sampled" else 0.0,
+        "dt_s": dt, "control_period_s": dt * int(scenario.control_period_steps)
+        if scenario.integration == "sampled" else 0.0,
         "integration": scenario.integration, "saturate": scenario.saturate,
         "ground": scenario.ground, "status": status.value, "reason": reason,
-    })
-    return Result(record, status, reason, tuple(s))
+    }
 
 
 def _fly_continuous(controller, scenario: Scenario) -> Result:
@@ -371,14 +488,19 @@ class BatchResult:
 
 
 def fly_batch(controller, waypoints_m: np.ndarray, scenario: Scenario = Scenario(),
-              initial_states: Optional[Sequence] = None) -> BatchResult:
+              initial_states: Optional[Sequence] = None, path: Optional[str] = None) -> BatchResult:
     """Fly N vehicles at once, each to its own waypoint ``waypoints_m[i]`` (shape (N, 3)).
 
     The controller must be built for the batch (its arithmetic on arrays of shape (N,));
     the physics is the same code as ``fly``. A vehicle that diverges is frozen where it
     diverged (its state stops changing) and reported; the others fly on.
     ``scenario.integration``: "sampled" (default) or "continuous" (studies/continuous.py).
+    ``path``: "compiled" (default where it applies) or "reference" (``PATHS``).
     """
+    if scenario.integration == "sampled" and use_compiled(controller, scenario, path):
+        from studies import compiled  # (the compiled continuous loop flies one vehicle)
+
+        return compiled.fly_batch(controller, waypoints_m, scenario, initial_states)
     wp = np.asarray(waypoints_m, dtype=float)
     if wp.ndim != 2 or wp.shape[1] != 3:
         raise ValueError(f"waypoints_m must have shape (N, 3), got {wp.shape}")

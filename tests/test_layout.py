@@ -33,7 +33,7 @@ SITL_ROOMS = {
     "sitl.embedded": {"sitl.embedded", "sitl.mavlink", "sitl.vehicle", "sitl.world"},
 }
 #: The controllers: pure, testable alone (mavquad/control/README.md).
-CONTROL_MAY_IMPORT = {"mavquad.control", "mavquad.frames", "mavquad.vehicle", "mavquad._xp"}
+CONTROL_MAY_IMPORT = {"mavquad.control", "mavquad.frames", "mavquad.vehicle", "mavquad._xp", "mavquad._jit"}
 
 
 def layer(module: str) -> int:
