@@ -258,9 +258,12 @@ def compare(real: dict, emu: dict) -> list:
     denied = "Arming denied: Resolve system health failures first\t"
     check(denied in rt and denied in et, f"denial text: real {sorted(rt)}, emulator {sorted(et)}")
     # real PX4 sends its failing check ("Preflight Fail: ...") on some boots only (2 of 4 measured);
-    # the emulator sends the ones it did send, and nothing else
+    # the emulator sends the ones it did send, and nothing else. What real PX4 says as the accepted
+    # arming happens ("Armed by external command", the logger's new ULog) can reach us before its
+    # COMMAND_ACK, whose arrival is "ready" (seen 2026-12-17 15:18 UTC): the arming, not a text before it.
     allowed = {denied, *PREFLIGHT_TEXTS}
-    check(et <= allowed and not {x for x in rt if not x.startswith("[logger]")} - allowed,
+    arming = ("[logger]", "Armed by external command")
+    check(et <= allowed and not {x for x in rt if not x.startswith(arming)} - allowed,
           f"texts before ready: real {sorted(rt)}, emulator {sorted(et)}")
     # UNINIT until ready, then STANDBY; real PX4's 1 Hz heartbeat can miss the STANDBY second when
     # the session's next arming attempt (one a second) is accepted within it: UNINIT, then ACTIVE
