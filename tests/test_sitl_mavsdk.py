@@ -339,6 +339,9 @@ def test_telemetry_on_the_ground(sitl):
     async def body():
         async with connect() as d:
             await d.until(lambda: d.get("health").is_home_position_ok, "home position", 5.0)
+            # armable once the emulated PX4's early preflight check clears (--ready-delay, on the
+            # vehicle's clock): after home on a quiet machine, not always under load (a -n 3 run)
+            await d.until(lambda: d.get("health").is_armable, "armable", 10.0)
             await d.sleep(1.0)
             h = d.get("health")
             assert (h.is_gyrometer_calibration_ok and h.is_accelerometer_calibration_ok
