@@ -343,20 +343,30 @@ def fly(controller, scenario: Scenario = Scenario()) -> Result:
             sched_p, E, wind is not None, lim2, rec_s, rec_e, rec_r)
     controller.set_kernel_memory(tuple(M))
     s = S[:, 0].tolist()
+    record, status, reason = _record(controller, scenario, params, s, diverged, n_done, n_rec, rec_s, rec_e, rec_r,
+                                     E if wind is not None else None, (rx, ry, rz), lim2)
+    return Result(record, status, reason, tuple(s))
+
+
+def _record(controller, scenario, params, s, diverged, n_done, n_rec, rec_s, rec_e, rec_r, E, ref, lim2):
+    """``(record, status, reason)`` of a compiled flight from its recorded rows; the last state
+    always in the record, even off the grid. ``E``: the disturbance series (None without wind)."""
+    dt, rec_every = float(scenario.dt_s), int(scenario.record_every)
+    rx, ry, rz = ref
     status, reason = ExitStatus.COMPLETED, ""
     if diverged:
         status = ExitStatus.DIVERGED
         reason = _divergence(s, rx, ry, rz, (n_done - 1) * dt + dt, lim2)
     t_s = np.arange(n_rec + 1, dtype=float) * (dt * rec_every)
-    if n_done % rec_every != 0:  # the last state is always in the record, even off the grid
+    if n_done % rec_every != 0:
         rec_s[n_rec] = s
-        rec_e[n_rec] = E[:, n_done - 1] if wind is not None else 0.0
+        rec_e[n_rec] = E[:, n_done - 1] if E is not None else 0.0
         rec_r[n_rec] = (rx, ry, rz)
         t_s[n_rec] = n_done * dt
         n_rec += 1
     record = make_record(params, t_s[:n_rec], rec_s[:n_rec], rec_e[:n_rec], rec_r[:n_rec])
     record.meta.update(record_meta(controller, scenario, status, reason))
-    return Result(record, status, reason, tuple(s))
+    return record, status, reason
 
 
 def fly_batch(controller, waypoints_m: np.ndarray, scenario: Scenario = Scenario(),
@@ -723,19 +733,8 @@ def fly_continuous(controller, scenario: Scenario, internals_period_s: Optional[
     controller.set_kernel_memory(tuple(M.tolist()))
     controller.set_kernel_info(float(t_last), _info_from_row(last_i, n_info))
     s = S.tolist()
-    status, reason = ExitStatus.COMPLETED, ""
-    if diverged:
-        status = ExitStatus.DIVERGED
-        reason = _divergence(s, rx, ry, rz, (n_done - 1) * dt + dt, lim2)
-    t_s = np.arange(n_rec + 1, dtype=float) * (dt * rec_every)
-    if n_done % rec_every != 0:  # the last state is always in the record, even off the grid
-        rec_s[n_rec] = s
-        rec_e[n_rec] = E1[:, n_done - 1] if wind is not None else 0.0
-        rec_r[n_rec] = (rx, ry, rz)
-        t_s[n_rec] = n_done * dt
-        n_rec += 1
-    record = make_record(params, t_s[:n_rec], rec_s[:n_rec], rec_e[:n_rec], rec_r[:n_rec])
-    record.meta.update(record_meta(controller, scenario, status, reason))
+    record, status, reason = _record(controller, scenario, params, s, diverged, n_done, n_rec, rec_s, rec_e, rec_r,
+                                     E1 if wind is not None else None, (rx, ry, rz), lim2)
     if series is not None:
         record.meta["internals"] = series
     return Result(record, status, reason, tuple(s))
