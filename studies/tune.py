@@ -18,8 +18,8 @@ controllers of Chapter 4 (PID, classical SMC, Design I's HOSMC):
 * **Constraints** (:data:`LIMITS`, per ``via``): every run completes (a safety abort, a link
   error or a diverged direct run makes the candidate infeasible), the final error of the
   no-wind scenario below 2 cm (the spec §9 D1-0 check), the tilt within 35°, the chattering
-  index of the wind scenario within a bound (direct 1 N/s, SITL 36 N/s: twice what the spec
-  §10 sets give there), and directly the peak |F_i| within 20 N. They are Optuna constraints
+  index of every scenario (over its settle window; at rest as well as in the wind) within a
+  bound (direct 1 N/s, SITL 36 N/s: twice what the spec §10 sets give in the wind), and directly the peak |F_i| within 20 N. They are Optuna constraints
   (``Trial.set_constraint``, one per limit, the normalised violation ``value / limit - 1``),
   not a penalty on the objective: TPE ranks infeasible trials by their total violation behind
   every feasible one, and the best trial is the best feasible one. A candidate whose runs do
@@ -263,7 +263,9 @@ def score(runs: list, via: str) -> tuple:
     if any(r["wind"] == "none" for r in runs):
         constraints["final_error_m"] = worst([r["final_error_m"] for r in steps], lim["final_error_m"])
     constraints["max_tilt_deg"] = worst([r["max_tilt_deg"] for r in done], lim["max_tilt_deg"])
-    constraints["chattering_n_per_s"] = worst([r["chattering_n_per_s"] for r in winds], lim["chattering_n_per_s"])
+    # Every scenario, not only the wind ones: a wind can hold a gain set off the limit cycle it
+    # falls into at rest (docs/design1.md: the first HOSMC study's best trial, 34 N/s in D1-0).
+    constraints["chattering_n_per_s"] = worst([r["chattering_n_per_s"] for r in done], lim["chattering_n_per_s"])
     if "peak_motor_force_N" in lim:
         constraints["peak_motor_force_N"] = worst([r["peak_motor_force_N"] for r in done], lim["peak_motor_force_N"])
     sums = [sum(r["max_deviation_axis_m"]) if all(v is not None for v in r["max_deviation_axis_m"]) else None

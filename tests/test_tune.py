@@ -97,6 +97,12 @@ def test_score_chattering_bound_per_via():
     assert "peak_motor_force_N" not in sitl  # SERVO_OUTPUT_RAW cannot exceed F_max
 
 
+def test_score_chattering_is_bounded_at_rest_too():
+    # A limit cycle at rest (D1-0) is infeasible even when the wind holds the gains off it.
+    _, c = tune.score([_run("none", chat=34.0), _run("case2", chat=0.5)], "direct")
+    assert c["chattering_n_per_s"] == pytest.approx(34.0 / 1.0 - 1)
+
+
 def test_score_a_run_that_did_not_complete_is_infeasible_with_no_objective():
     obj, c = tune.score([_run("none", status="aborted"), _run("case2")], "sitl")
     assert obj is None and c["completed"] == 1.0 and c["final_error_m"] == 1.0
