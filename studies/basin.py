@@ -27,14 +27,19 @@ about 7 % of draws (both axes need correct signs and ``|C2| C3 > |C1| C4``).
 * ``diverged``: the batch runner's divergence flag (tilt beyond 90°, an error over 100 m or a
   non-finite state, checked every 10 ms) or a non-finite final or window error;
 * ``converged``: not diverged and the distance to the waypoint stays below ``tol_m`` over the
-  whole window ``[T − settle_window_s, T]`` (sampled at every controller call and at T);
+  whole window ``[T − settle_window_s, T]`` (sampled at every controller call, or every
+  step's start in the continuous integration, and at T; ``fly_batch(window_from_s=)``);
 * ``oscillating``: neither (bounded in T but not settled inside ``tol_m``: a sustained or
   growing oscillation, a slow drift, or a convergence still under way).
 
 Also recorded per sample: whether the initial set is Hurwitz on both axes (spec §8,
 :func:`mavquad.control.stability.coefficients_stable`) with the smaller margin, and for the
-adaptive mode the same for the final coefficients (NaN margin / ``False`` for a diverged
-flight, whose coefficients are not meaningful after the vehicle was frozen).
+adaptive mode the same for the final coefficients (NaN coefficients and margin, ``False``,
+for a diverged flight, whose coefficients are not meaningful after the vehicle was stopped;
+its window and final errors are NaN too).
+
+The sampled flights run on the compiled batch (studies/compiled.py, where numba is on), the
+continuous ones on the reference batch loop; a sample's result is the same on either path.
 
 Deterministic for a given seed (the runtime fields aside). Conditions otherwise those of
 spec §9: hover start at the origin, step waypoint, ideal actuators, no ground, RK4 at 1 ms,
@@ -158,53 +163,6 @@ def coefficient_class(Cx: np.ndarray, Cy: np.ndarray, hurwitz: np.ndarray) -> np
     return np.where(hurwitz, 0, np.where(right, 1, 2))
 
 
-class _WindowTracker:
-    """Forwards to a batch controller and records, per vehicle, the largest distance to the
-    waypoint seen at the controller calls from ``t_from`` on (the settling window)."""
-
-    def __init__(self, inner, t_from: float) -> None:
-        self.inner = inner
-        self.name = inner.name
-        self.interfaces = inner.interfaces
-        self.telemetry_needs = inner.telemetry_needs
-        self.t_from = t_from
-        self.max_err2 = None
-
-    def reset(self, state, t):
-        self.inner.reset(state, t)
-        self.max_err2 = np.zeros(np.shape(state.position_m[0])) if state is not None else None
-
-    def _track(self, t, state, ref):
-        if t >= self.t_from:
-            x, y, z = state.position_m
-            rx, ry, rz = ref.position_m
-            e2 = (x - rx) ** 2 + (y - ry) ** 2 + (z - rz) ** 2
-            # fmax would hide a NaN; a NaN error must show as NaN (diverged).
-            self.max_err2 = np.where(np.isnan(e2), np.nan, np.maximum(self.max_err2, e2))
-
-    def update(self, t, state, ref):
-        self._track(t, state, ref)
-        return self.inner.update(t, state, ref)
-
-    # Continuous time (studies/continuous.py): tracked where the runner reads the states back, once
-    # per step, after evaluating the step's start (the accepted state, not a trial stage).
-    def evaluate(self, t, state, ref):
-        self._last = (t, state, ref)
-        return self.inner.evaluate(t, state, ref)
-
-    def internal_state(self):
-        if getattr(self, "_last", None) is not None:
-            self._track(*self._last)
-            self._last = None
-        return self.inner.internal_state()
-
-    def set_internal_state(self, x):
-        self.inner.set_internal_state(x)
-
-    def internal_derivative(self):
-        return self.inner.internal_derivative()
-
-
 def _classify(diverged: np.ndarray, final_err: np.ndarray, window_max: np.ndarray, tol_m: float) -> np.ndarray:
     """Outcome index into :data:`OUTCOMES` per vehicle (criteria in the module docstring)."""
     bad = diverged | ~np.isfinite(final_err) | ~np.isfinite(window_max)
@@ -231,14 +189,12 @@ def _fly_mode(design: int, gains, Cx: np.ndarray, Cy: np.ndarray, scenario: Scen
     if gamma is not None:
         g = dataclasses.replace(g, gamma_x=gamma.copy(), gamma_y=gamma.copy())
     ctrl = spec["controller"](scenario.params, g, adaptation_freeze_s=None if adaptive else 0.0)
-    tracker = _WindowTracker(ctrl, scenario.duration_s - window_s)
     t0 = time.perf_counter()
-    res = fly_batch(tracker, np.tile(np.asarray(waypoint, dtype=float), (n, 1)), scenario)
+    res = fly_batch(ctrl, np.tile(np.asarray(waypoint, dtype=float), (n, 1)), scenario,
+                    window_from_s=scenario.duration_s - window_s)
     runtime = time.perf_counter() - t0
     final_err = np.asarray(res.final_error_m, dtype=float)
-    with np.errstate(invalid="ignore"):
-        window_max = np.sqrt(tracker.max_err2)
-        window_max = np.where(np.isfinite(final_err), np.maximum(window_max, final_err), window_max)
+    window_max = res.window_max_error_m
     outcome = _classify(res.diverged, final_err, window_max, tol_m)
     Cx_f = np.column_stack([np.broadcast_to(np.asarray(c, dtype=float), (n,)) for c in ctrl.Cx])
     Cy_f = np.column_stack([np.broadcast_to(np.asarray(c, dtype=float), (n,)) for c in ctrl.Cy])
@@ -246,6 +202,10 @@ def _fly_mode(design: int, gains, Cx: np.ndarray, Cy: np.ndarray, scenario: Scen
         ok_f, margin_f = coefficients_stable(tuple(Cx_f.T), tuple(Cy_f.T), gains.Kx, gains.Ky,
                                              scenario.params.g_m_s2)
     dead = outcome == 2
+    # A diverged vehicle was stopped: its coefficients after that are not meaningful (and differ
+    # between the compiled batch, which stops its memory too, and the reference one).
+    Cx_f[dead] = np.nan
+    Cy_f[dead] = np.nan
     ok_f = np.where(dead, False, ok_f)
     margin_f = np.where(dead, np.nan, margin_f)
     return {"outcome": outcome, "final_error_m": final_err, "window_max_error_m": window_max,

@@ -52,8 +52,8 @@ from sitl.world import physics
 from sitl.world.physics import STATE_SIZE, External, hover_state
 from studies.continuous import check_continuous, plant_constants, plant_rhs_k
 from studies.direct import (DIVERGENCE_ERROR_M, BatchResult, ExitStatus, Result, Scenario, _divergence,
-                            _reference_schedule, controller_state, derivative_constants, make_record,
-                            needs_derivatives, plant_accelerations, record_meta, state_for_controller)
+                            _reference_schedule, _window_result, controller_state, derivative_constants,
+                            make_record, needs_derivatives, plant_accelerations, record_meta, state_for_controller)
 
 if _jit.ENABLED:
     import numba
@@ -185,12 +185,14 @@ def _fly_one(K, M, c, mk, dk, S, n_steps, dt, ctrl_every, rec_every, sched_k, sc
     return n_steps, False, n_rec, M, rx, ry, rz
 
 
-def _fly_many(K, M0, c, mk, dk, S, n_steps, dt, ctrl_every, wp, E, has_wind, lim2, diverged_at, Mout, i0, i1):
+def _fly_many(K, M0, c, mk, dk, S, n_steps, dt, ctrl_every, wp, E, has_wind, lim2, t_from, diverged_at, wmax2,
+              Mout, i0, i1):
     """Vehicles ``i0 <= i < i1`` of a batch, ``studies.direct.fly_batch``'s rule: vehicle i flies
     to ``wp[i]`` from its column of ``S`` (17, N, stepped in place) with its memory column of
     ``M0`` (NMEM, N); the divergence check every 10 steps puts a diverged vehicle back where
-    it was last sound and stops it (``diverged_at[i]`` = the time). ``Mout`` gets the final
-    memories. Threads may fly disjoint ranges at once (no GIL)."""
+    it was last sound and stops it (``diverged_at[i]`` = the time). ``wmax2[i]``: the largest
+    squared distance to the waypoint at the controller calls at ``t >= t_from``. ``Mout`` gets
+    the final memories. Threads may fly disjoint ranges at once (no GIL)."""
     zero3 = (0.0, 0.0, 0.0)
     col = np.empty((17, 1))  # the vehicle's state, contiguous while it flies
     good = np.empty(17)
@@ -203,11 +205,16 @@ def _fly_many(K, M0, c, mk, dk, S, n_steps, dt, ctrl_every, wp, E, has_wind, lim
         rx, ry, rz = wp[i, 0], wp[i, 1], wp[i, 2]
         ref = Reference((rx, ry, rz), zero3, zero3, 0.0)
         ex = (0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
+        w2 = 0.0
         for k in range(n_steps):
             t = k * dt
             if has_wind:
                 ex = (E[0, k], E[1, k], E[2, k], E[3, k], E[4, k], E[5, k], E[6, k])
             if k % ctrl_every == 0:
+                if t >= t_from:
+                    e2 = (col[0, 0] - rx) ** 2 + (col[1, 0] - ry) ** 2 + (col[2, 0] - rz) ** 2
+                    if e2 > w2:
+                        w2 = e2
                 out = LAW(K, M, t, VIEW(t, col[:, 0], dk, ex), ref)
                 M = out[4]
                 f1, f2, f3, f4 = motor_forces(mk[0], mk[1], out[0], out[1], out[2], out[3])
@@ -225,6 +232,7 @@ def _fly_many(K, M0, c, mk, dk, S, n_steps, dt, ctrl_every, wp, E, has_wind, lim
                     break
                 for m in range(17):
                     good[m] = col[m, 0]
+        wmax2[i] = w2
         for m in range(17):
             S[m, i] = col[m, 0]
         for m in range(NMEM):
@@ -370,10 +378,12 @@ def _record(controller, scenario, params, s, diverged, n_done, n_rec, rec_s, rec
 
 
 def fly_batch(controller, waypoints_m: np.ndarray, scenario: Scenario = Scenario(),
-              initial_states: Optional[Sequence] = None, threads: Optional[int] = None) -> BatchResult:
-    """``studies.direct.fly_batch`` on the compiled path (same BatchResult). The controller is
-    built as for the reference batch. ``threads``: how many threads fly the vehicles (default:
-    one per CPU); each vehicle's result is the same whatever the split."""
+              initial_states: Optional[Sequence] = None, threads: Optional[int] = None,
+              window_from_s: Optional[float] = None) -> BatchResult:
+    """``studies.direct.fly_batch`` on the compiled path (same BatchResult; ``window_from_s`` as
+    there). The controller is built as for the reference batch. ``threads``: how many threads
+    fly the vehicles (default: one per CPU); each vehicle's result is the same whatever the
+    split."""
     params, c, mk, dk = _common(controller, scenario)
     wp = np.ascontiguousarray(np.asarray(waypoints_m, dtype=float))
     if wp.ndim != 2 or wp.shape[1] != 3:
@@ -395,10 +405,12 @@ def fly_batch(controller, waypoints_m: np.ndarray, scenario: Scenario = Scenario
     M0 = np.ascontiguousarray(np.vstack([np.broadcast_to(np.asarray(v, dtype=np.float64), (n,)) for v in mem0]))
     Mout = np.empty_like(M0)
     diverged_at = np.full(n, np.nan)
+    wmax2 = np.zeros(n)
     lim2 = DIVERGENCE_ERROR_M * DIVERGENCE_ERROR_M
+    t_from = math.inf if window_from_s is None else float(window_from_s)
     kernel = _kernel(_fly_many, controller, len(mem0))
     args = (controller.kernel_constants(), M0, c, mk, dk, S, n_steps, dt, int(scenario.control_period_steps),
-            wp, E, wind is not None, lim2, diverged_at, Mout)
+            wp, E, wind is not None, lim2, t_from, diverged_at, wmax2, Mout)
     jobs = max(1, min(int(threads or os.cpu_count() or 1), n)) if _jit.ENABLED else 1
     with np.errstate(all="ignore"):
         # The first slice compiles (if not cached) before the others start.
@@ -421,7 +433,7 @@ def fly_batch(controller, waypoints_m: np.ndarray, scenario: Scenario = Scenario
     rx, ry, rz = wp[:, 0], wp[:, 1], wp[:, 2]
     err = np.sqrt((s[0] - rx) ** 2 + (s[1] - ry) ** 2 + (s[2] - rz) ** 2)
     err[diverged] = np.nan
-    return BatchResult(s, diverged, diverged_at, err)
+    return _window_result(BatchResult(s, diverged, diverged_at, err), wmax2, window_from_s)
 
 
 # -- continuous integration: studies/continuous.py's ClosedLoop as one compiled loop ---------

@@ -485,10 +485,14 @@ class BatchResult:
     diverged: np.ndarray  # (N,) bool
     diverged_at_s: np.ndarray  # (N,) time of divergence, NaN where none
     final_error_m: np.ndarray  # (N,) distance to the last waypoint, NaN where diverged
+    #: (N,) the largest distance to the waypoint over the window (``fly_batch(window_from_s=)``),
+    #: NaN where diverged; None when no window was asked.
+    window_max_error_m: Optional[np.ndarray] = None
 
 
 def fly_batch(controller, waypoints_m: np.ndarray, scenario: Scenario = Scenario(),
-              initial_states: Optional[Sequence] = None, path: Optional[str] = None) -> BatchResult:
+              initial_states: Optional[Sequence] = None, path: Optional[str] = None,
+              window_from_s: Optional[float] = None) -> BatchResult:
     """Fly N vehicles at once, each to its own waypoint ``waypoints_m[i]`` (shape (N, 3)).
 
     The controller must be built for the batch (its arithmetic on arrays of shape (N,));
@@ -496,11 +500,17 @@ def fly_batch(controller, waypoints_m: np.ndarray, scenario: Scenario = Scenario
     diverged (its state stops changing) and reported; the others fly on.
     ``scenario.integration``: "sampled" (default) or "continuous" (studies/continuous.py).
     ``path``: "compiled" (default where it applies) or "reference" (``PATHS``).
+    ``window_from_s``: also measure, per vehicle, the largest distance to its waypoint from
+    that time on (``BatchResult.window_max_error_m``; the basin study's settling window): at
+    every controller call (sampled) or every step's start (continuous) at ``t >= window_from_s``,
+    and at the end; NaN for a diverged vehicle (stopped, like its final error).
     """
+    if window_from_s is not None and not math.isfinite(window_from_s):
+        raise ValueError(f"window_from_s must be finite, got {window_from_s!r}")
     if scenario.integration == "sampled" and use_compiled(controller, scenario, path):
         from studies import compiled  # (the compiled continuous loop flies one vehicle)
 
-        return compiled.fly_batch(controller, waypoints_m, scenario, initial_states)
+        return compiled.fly_batch(controller, waypoints_m, scenario, initial_states, window_from_s=window_from_s)
     wp = np.asarray(waypoints_m, dtype=float)
     if wp.ndim != 2 or wp.shape[1] != 3:
         raise ValueError(f"waypoints_m must have shape (N, 3), got {wp.shape}")
@@ -527,8 +537,11 @@ def fly_batch(controller, waypoints_m: np.ndarray, scenario: Scenario = Scenario
     E = np.zeros((len(External._fields), n))
     lim2 = DIVERGENCE_ERROR_M * DIVERGENCE_ERROR_M
     last_good = S.copy()
+    t_from = math.inf if window_from_s is None else float(window_from_s)
+    wmax2 = np.zeros(n)
     if scenario.integration == "continuous":
-        return _fly_batch_continuous(controller, scenario, S, ref, n_steps, acc_params is not None)
+        return _window_result(_fly_batch_continuous(controller, scenario, S, ref, n_steps, acc_params is not None,
+                                                    t_from, wmax2), wmax2, window_from_s)
     with np.errstate(invalid="ignore", over="ignore", divide="ignore"):
         for k in range(n_steps):
             t = k * dt
@@ -536,6 +549,8 @@ def fly_batch(controller, waypoints_m: np.ndarray, scenario: Scenario = Scenario
                 for i, v in enumerate(wind.external(t, s)):
                     E[i] = v
             if k % ctrl_every == 0:
+                if t >= t_from:
+                    np.maximum(wmax2, (S[0] - rx) ** 2 + (S[1] - ry) ** 2 + (S[2] - rz) ** 2, out=wmax2)
                 w = controller.update(t, state_for_controller(t, s, acc_params, tuple(E)), ref)
                 for i, f in enumerate(motor_forces_from_wrench(params, w.thrust_N, *w.torque_Nm)):
                     cmd[i] = f
@@ -555,11 +570,24 @@ def fly_batch(controller, waypoints_m: np.ndarray, scenario: Scenario = Scenario
     s = tuple(S[i].copy() for i in range(STATE_SIZE))
     err = np.sqrt((s[0] - rx) ** 2 + (s[1] - ry) ** 2 + (s[2] - rz) ** 2)
     err[diverged] = np.nan
-    return BatchResult(s, diverged, diverged_at, err)
+    return _window_result(BatchResult(s, diverged, diverged_at, err), wmax2, window_from_s)
+
+
+def _window_result(res: BatchResult, wmax2: np.ndarray, window_from_s: Optional[float]) -> BatchResult:
+    """``res`` with ``window_max_error_m``: the window's largest distance, the final one
+    included; NaN where diverged."""
+    if window_from_s is None:
+        return res
+    with np.errstate(invalid="ignore"):
+        w = np.sqrt(wmax2)
+        w = np.where(res.diverged, np.nan, np.maximum(w, res.final_error_m))
+    res.window_max_error_m = w
+    return res
 
 
 def _fly_batch_continuous(controller, scenario: Scenario, S: np.ndarray, ref: Reference, n_steps: int,
-                          needs_acc: bool) -> BatchResult:
+                          needs_acc: bool, t_from: float = math.inf, wmax2: Optional[np.ndarray] = None
+                          ) -> BatchResult:
     """``fly_batch`` with the controller evaluated at every RK4 stage (studies/continuous.py); the
     same divergence rule (checked every 10 steps; a diverged vehicle frozen where it was last
     sound, its controller states too)."""
@@ -580,6 +608,8 @@ def _fly_batch_continuous(controller, scenario: Scenario, S: np.ndarray, ref: Re
     with np.errstate(invalid="ignore", over="ignore", divide="ignore"):
         for k in range(n_steps):
             t = k * dt
+            if t >= t_from:
+                np.maximum(wmax2, (s[0] - rx) ** 2 + (s[1] - ry) ** 2 + (s[2] - rz) ** 2, out=wmax2)
             s, xc, f, _ = loop.step(t, dt, s, xc, ref)
             forces = list(f)
             if k % 10 == 9 or k == n_steps - 1:

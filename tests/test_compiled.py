@@ -147,9 +147,13 @@ def test_batch_same_as_reference(make):
     wp = np.column_stack([rng.uniform(-2, 2, n), rng.uniform(-2, 2, n), rng.uniform(0.5, 2, n)])
     scen = Scenario(duration_s=4.0, wind=make_wind("case2", P))
     c_ref, c_fast = make(), make()
-    ref = fly_batch(c_ref, wp, scen, path="reference")
-    fast = fly_batch(c_fast, wp, scen)
+    ref = fly_batch(c_ref, wp, scen, path="reference", window_from_s=1.5)
+    fast = fly_batch(c_fast, wp, scen, window_from_s=1.5)
     np.testing.assert_array_equal(ref.diverged, fast.diverged)
+    # the settling window's largest error (the basin study's): the same, NaN where diverged
+    np.testing.assert_allclose(fast.window_max_error_m, ref.window_max_error_m, rtol=0, atol=TOL_M)
+    assert np.all(np.isnan(fast.window_max_error_m[fast.diverged]))
+    assert np.all(fast.window_max_error_m[~fast.diverged] >= fast.final_error_m[~fast.diverged])
     np.testing.assert_array_equal(ref.diverged_at_s, fast.diverged_at_s)
     for a, b in zip(ref.final_state, fast.final_state):
         np.testing.assert_allclose(b, a, rtol=0, atol=TOL_M)
