@@ -150,7 +150,11 @@ def _connect(scheduler: Optional[str], workers: Optional[int], retries: int):
             raise ClusterError(f"no Dask scheduler reachable at {scheduler}: {detail}") from None
         return distributed.Client(scheduler, set_as_default=False), None
     with dask.config.set({"distributed.scheduler.allowed-failures": retries}):
+        # Each worker's batches get its share of this machine's cores (studies.compiled
+        # default_threads), not all of them: N workers x all cores would oversubscribe.
+        share = max(1, _cores() // workers)
         cluster = distributed.LocalCluster(n_workers=workers, threads_per_worker=1, processes=True,
+                                           env={"MAVQUAD_THREADS": str(share)},
                                            host="127.0.0.1", scheduler_port=0, dashboard_address=None,
                                            # no dashboard, and its HTTP endpoint on a free loopback
                                            # port (the default is a fixed 8787)
@@ -161,6 +165,15 @@ def _connect(scheduler: Optional[str], workers: Optional[int], retries: int):
     except BaseException:
         cluster.close()
         raise
+
+
+def _cores() -> int:
+    import os
+
+    try:
+        return len(os.sched_getaffinity(0)) or 1
+    except (AttributeError, OSError):
+        return os.cpu_count() or 1
 
 
 async def _probe(address: str) -> None:

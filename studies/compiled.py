@@ -239,6 +239,28 @@ def _fly_many(K, M0, c, mk, dk, S, n_steps, dt, ctrl_every, wp, E, has_wind, lim
             Mout[m, i] = M[m]
 
 
+#: Vehicles per chunk of a threaded batch (:func:`fly_batch`).
+CHUNK_VEHICLES = 32
+
+
+def default_threads() -> int:
+    """Threads a batch flies on by default: ``MAVQUAD_THREADS`` if set (a local cluster gives
+    each worker its share of the cores this way), else the CPUs this process may run on."""
+    env = os.environ.get("MAVQUAD_THREADS", "").strip()
+    if env:
+        try:
+            v = int(env)
+        except ValueError:
+            v = 0
+        if v < 1:
+            raise ValueError(f"MAVQUAD_THREADS must be a positive integer, got {env!r}")
+        return v
+    try:
+        return len(os.sched_getaffinity(0)) or 1
+    except (AttributeError, OSError):
+        return os.cpu_count() or 1
+
+
 _KERNELS: dict = {}
 _SAID_SLOW: set = set()
 _STAMP: list = []
@@ -382,8 +404,8 @@ def fly_batch(controller, waypoints_m: np.ndarray, scenario: Scenario = Scenario
               window_from_s: Optional[float] = None) -> BatchResult:
     """``studies.direct.fly_batch`` on the compiled path (same BatchResult; ``window_from_s`` as
     there). The controller is built as for the reference batch. ``threads``: how many threads
-    fly the vehicles (default: one per CPU); each vehicle's result is the same whatever the
-    split."""
+    fly the vehicles (default :func:`default_threads`); each vehicle's result is the same
+    whatever the split."""
     params, c, mk, dk = _common(controller, scenario)
     wp = np.ascontiguousarray(np.asarray(waypoints_m, dtype=float))
     if wp.ndim != 2 or wp.shape[1] != 3:
@@ -411,19 +433,19 @@ def fly_batch(controller, waypoints_m: np.ndarray, scenario: Scenario = Scenario
     kernel = _kernel(_fly_many, controller, len(mem0))
     args = (controller.kernel_constants(), M0, c, mk, dk, S, n_steps, dt, int(scenario.control_period_steps),
             wp, E, wind is not None, lim2, t_from, diverged_at, wmax2, Mout)
-    jobs = max(1, min(int(threads or os.cpu_count() or 1), n)) if _jit.ENABLED else 1
+    jobs = max(1, min(int(threads or default_threads()), n)) if _jit.ENABLED else 1
     with np.errstate(all="ignore"):
         # The first slice compiles (if not cached) before the others start.
-        cuts = np.linspace(0, n, jobs + 1).astype(int)
-        first = min(n, max(1, int(cuts[1]) // 16))
+        first = min(n, max(1, n // (16 * jobs)))
         _call(kernel, *args, 0, first)
         if jobs == 1:
             kernel(*args, first, n)
         else:
-            cuts[0] = first
+            # Many more chunks than threads, taken as threads free up: flights end at different
+            # times (a diverged one stops), so equal halves would leave a core idle.
+            size = max(1, min(CHUNK_VEHICLES, -(-(n - first) // jobs)))
             with ThreadPoolExecutor(jobs) as pool:
-                list(pool.map(lambda ab: kernel(*args, ab[0], ab[1]),
-                              [(int(a), int(b)) for a, b in zip(cuts[:-1], cuts[1:]) if b > a]))
+                list(pool.map(lambda a: kernel(*args, a, min(n, a + size)), range(first, n, size)))
     # Shared (scalar) memory entries are the times of the last calls: the batch's latest (a
     # diverged vehicle stopped early; the reference batch keeps calling its controller).
     controller.set_kernel_memory(tuple(Mout[j].copy() if isinstance(v, np.ndarray) else float(np.max(Mout[j]))
