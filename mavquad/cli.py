@@ -821,6 +821,10 @@ def _add_tune_parser(sub) -> None:
                       help="a scenario each candidate flies: the mission with WIND (none, case1, case2) for "
                            "SECONDS; repeat it. Default none:15 and case2:60 (D1-0, D1-II); --via sitl: none:15 "
                            "and case2:20")
+    tune.add_argument("--integration", choices=("both", "sampled", "continuous"), default=None,
+                      help="direct candidates: fly each scenario sampled at the mission's rate, in continuous time "
+                           "(the thesis's simulation, reproduce's verdict) or both, every limit on every run "
+                           "(default both; --via sitl is always sampled)")
     tune.add_argument("--settle-time", type=_finite, default=10.0, metavar="S",
                       help="max deviation and chattering over t >= S [s] (default 10, as the thesis spec)")
     tune.add_argument("--storage", default=None, metavar="URL",
@@ -874,7 +878,8 @@ def cmd_tune(args: argparse.Namespace) -> int:
     with task_map(scheduler=args.scheduler, workers=None if args.scheduler else args.jobs) as map_fn:
         study = tune.run_study(args.mission, args.trials, via=args.via, scenarios=scenarios, storage=args.storage,
                                study_name=args.study_name, seed=args.seed, batch=batch, map_fn=map_fn,
-                               settle_time_s=args.settle_time, progress=progress, on_trial=on_trial)
+                               settle_time_s=args.settle_time, progress=progress, on_trial=on_trial,
+                               integration=args.integration)
     s = tune.write_report(study, args.mission, args.out)
     if args.json:
         print(json.dumps(s))

@@ -50,6 +50,11 @@ from pathlib import Path
 from typing import Callable, Iterable, Optional
 
 VIAS = ("direct", "sitl")
+#: Direct candidates fly in each of these integrations (``--integration``; studies/direct.py):
+#: "both" by default, so that the gains hold in the thesis's simulation (continuous: the verdict
+#: of ``mavquad reproduce``) and on a flight computer (sampled at the mission's rate). Through the
+#: SITL the controller is always sampled.
+INTEGRATION_CHOICES = {"sampled": ("sampled",), "continuous": ("continuous",), "both": ("sampled", "continuous")}
 WINDS = ("none", "case1", "case2")
 SETTLE_TIME_S = 10.0  # spec §9: "max dev" is over t >= 10 s
 #: Told as the objective of a candidate whose runs do not all complete (it is infeasible by
@@ -182,17 +187,18 @@ def check_scenarios(scenarios: Iterable[Scenario], settle_time_s: float) -> tupl
     if not winds:
         raise ValueError("the scenarios need at least one wind scenario (the objective is its max deviation), "
                          "e.g. --scenario case2:60")
-    for s in winds:
+    for s in scenarios:  # the wind ones' max deviation, and every one's chattering, are measured there
         if s.duration_s <= settle_time_s:
             raise ValueError(f"scenario {s.label}: no time after the settle time ({settle_time_s:g} s) to "
-                             "measure the max deviation; lengthen it or lower --settle-time")
+                             f"measure the {'max deviation' if s.wind != 'none' else 'chattering'}; "
+                             "lengthen it or lower --settle-time")
     return scenarios
 
 
-def _scenario_mission(mission, scenario: Scenario, gains: dict):
+def _scenario_mission(mission, scenario: Scenario, gains: dict, integration: str = "sampled"):
     c = mission.controller
     return replace(mission, duration_s=scenario.duration_s,
-                   sitl=replace(mission.sitl, wind=scenario.wind),
+                   sitl=replace(mission.sitl, wind=scenario.wind, integration=integration),
                    controller=replace(c, gains=replace(c.gains, **gains)))
 
 
@@ -231,10 +237,10 @@ def _finite(v) -> Optional[float]:
     return v if math.isfinite(v) else None
 
 
-def _run_summary(scenario: Scenario, m: dict) -> dict:
+def _run_summary(scenario: Scenario, m: dict, integration: str = "sampled") -> dict:
     lo, hi = _finite(m.get("min_motor_force_N")), _finite(m.get("max_motor_force_N"))
     axis = m.get("max_deviation_axis_m") or [None, None, None]
-    return {"scenario": scenario.label, "wind": scenario.wind, "status": m["status"],
+    return {"scenario": scenario.label, "wind": scenario.wind, "integration": integration, "status": m["status"],
             "reason": m.get("reason") or "",
             "max_deviation_axis_m": [_finite(v) for v in axis],
             "final_error_m": _finite(m.get("final_error_m")),
@@ -275,10 +281,12 @@ def score(runs: list, via: str) -> tuple:
 
 
 def evaluate(controller_name: str, gains: dict, mission_path: str, scenarios: tuple, via: str = "direct",
-             settle_time_s: float = SETTLE_TIME_S) -> dict:
+             settle_time_s: float = SETTLE_TIME_S, integrations: tuple = ("sampled",)) -> dict:
     """Fly one candidate: the mission at ``mission_path`` with its controller's ``gains``
     overridden (gain field -> value, e.g. :func:`gains_from_params`) on each of ``scenarios``
-    (Scenario or "WIND:SECONDS"), ``via`` "direct" or "sitl". Returns ``{"objective_m",
+    (Scenario or "WIND:SECONDS"), ``via`` "direct" (in each of ``integrations``: one run per
+    scenario and integration, the objective the largest over them, every constraint on every
+    run) or "sitl" (``integrations`` must be ("sampled",)). Returns ``{"objective_m",
     "constraints": {name: violation}, "feasible", "runs": [per-scenario summary]}``; plain data
     only, and a function of its arguments alone (a worker process or a cluster may run it)."""
     from mavquad.mission import load_mission
@@ -288,14 +296,32 @@ def evaluate(controller_name: str, gains: dict, mission_path: str, scenarios: tu
     mission = load_mission(mission_path)
     if mission.controller.name != controller_name:
         raise ValueError(f"{mission_path}: controller {mission.controller.name!r}, not {controller_name!r}")
+    integrations = check_integrations(integrations, via)
     fly = _fly_direct if via == "direct" else _fly_sitl
     runs = []
     for sc in scenarios:
         sc = sc if isinstance(sc, Scenario) else parse_scenario(sc)
-        runs.append(_run_summary(sc, fly(_scenario_mission(mission, sc, gains), settle_time_s)))
+        for how in integrations:
+            runs.append(_run_summary(sc, fly(_scenario_mission(mission, sc, gains, how), settle_time_s), how))
     objective, constraints = score(runs, via)
     return {"objective_m": objective, "constraints": constraints,
             "feasible": objective is not None and all(v <= 0.0 for v in constraints.values()), "runs": runs}
+
+
+def check_integrations(integrations, via: str) -> tuple:
+    """``integrations`` as a tuple of studies.direct integrations, checked against ``via``."""
+    if isinstance(integrations, str):
+        if integrations not in INTEGRATION_CHOICES:
+            raise ValueError(f"--integration {integrations!r}: choose from {', '.join(INTEGRATION_CHOICES)}")
+        integrations = INTEGRATION_CHOICES[integrations]
+    integrations = tuple(integrations)
+    if not integrations or any(i not in INTEGRATION_CHOICES["both"] for i in integrations) \
+            or len(set(integrations)) != len(integrations):
+        raise ValueError(f"integrations must be distinct values of sampled, continuous; got {integrations!r}")
+    if via == "sitl" and integrations != ("sampled",):
+        raise ValueError("--integration: through the SITL the controller is always sampled at its rate "
+                         "(continuous runs are direct only)")
+    return integrations
 
 
 def evaluate_task(task: dict) -> dict:
@@ -326,7 +352,8 @@ def check_storage(url: Optional[str]) -> Optional[str]:
     return url
 
 
-def study_settings(mission, via: str, scenarios: tuple, settle_time_s: float) -> dict:
+def study_settings(mission, via: str, scenarios: tuple, settle_time_s: float,
+                   integrations: tuple = ("sampled",)) -> dict:
     """What a stored study was made for; resuming it with other settings is refused."""
     from dataclasses import asdict
 
@@ -336,6 +363,7 @@ def study_settings(mission, via: str, scenarios: tuple, settle_time_s: float) ->
     fixed = {k: (list(v) if isinstance(v, tuple) else v) for k, v in asdict(c.gains).items() if k not in searched}
     return {"controller": c.name, "mission": mission.name, "via": via,
             "scenarios": [s.label for s in scenarios], "settle_time_s": settle_time_s,
+            "integrations": list(integrations),
             "search_space": [[p.name, p.low, p.high] for p in space],
             "interface": c.interface, "rate_hz": c.rate_hz, "fixed_gains": fixed}
 
@@ -343,7 +371,7 @@ def study_settings(mission, via: str, scenarios: tuple, settle_time_s: float) ->
 def run_study(mission_path, trials: int, *, via: str = "direct", scenarios: Optional[Iterable] = None,
               storage: Optional[str] = None, study_name: Optional[str] = None, seed: int = 0, batch: int = 1,
               map_fn: Callable = map, settle_time_s: float = SETTLE_TIME_S, progress: Optional[Callable] = None,
-              on_trial: Optional[Callable] = None):
+              on_trial: Optional[Callable] = None, integration=None):
     """Run (or resume) the study of the mission at ``mission_path`` until it holds ``trials``
     finished trials; returns the ``optuna.Study``.
 
@@ -353,7 +381,9 @@ def run_study(mission_path, trials: int, *, via: str = "direct", scenarios: Opti
     evaluated by ``map_fn(evaluate_task, tasks)`` (results in task order) and told in order.
     ``storage``: ``sqlite:///PATH``, the study ``study_name`` (default ``<mission>-<via>``)
     loaded if it exists; trials left running by an interrupted run are marked failed and do
-    not count. ``progress(iterable, total)`` wraps the per-trial loop (a progress bar);
+    not count. ``integration``: "sampled", "continuous" or "both" (:data:`INTEGRATION_CHOICES`;
+    default "both" directly, "sampled" through the SITL). ``progress(iterable, total)`` wraps the
+    per-trial loop (a progress bar);
     ``on_trial(trial, result)`` is called after each tell."""
     optuna = _require_optuna()
     from mavquad.mission import load_mission
@@ -375,8 +405,9 @@ def run_study(mission_path, trials: int, *, via: str = "direct", scenarios: Opti
     scenarios = check_scenarios((s if isinstance(s, Scenario) else parse_scenario(s)
                                  for s in (scenarios or DEFAULT_SCENARIOS[via])), settle_time_s)
     storage = check_storage(storage)
+    integrations = check_integrations(integration or ("both" if via == "direct" else "sampled"), via)
     study_name = study_name or f"{mission.name}-{via}"
-    settings = study_settings(mission, via, scenarios, settle_time_s)
+    settings = study_settings(mission, via, scenarios, settle_time_s, integrations)
 
     optuna.logging.set_verbosity(optuna.logging.WARNING)
     try:
@@ -408,7 +439,7 @@ def run_study(mission_path, trials: int, *, via: str = "direct", scenarios: Opti
                 params = {p.name: trial.suggest_float(p.name, p.low, p.high, log=True) for p in space}
                 tasks.append({"controller_name": name, "gains": gains_from_params(name, params),
                               "mission_path": str(mission_path), "scenarios": scenarios, "via": via,
-                              "settle_time_s": settle_time_s})
+                              "settle_time_s": settle_time_s, "integrations": integrations})
             try:
                 results = list(map_fn(evaluate_task, tasks))
             except BaseException:
@@ -567,7 +598,8 @@ def write_report(study, mission_path, out_dir, top: int = 10) -> dict:
     if best is not None:
         st = s["settings"]
         header = (f"# mavquad tune: the best feasible trial (#{best['number']} of {s['trials']}, study "
-                  f"{s['study_name']!r}, via {st['via']}, scenarios {' '.join(st['scenarios'])}): objective "
+                  f"{s['study_name']!r}, via {st['via']}, scenarios {' '.join(st['scenarios'])}, "
+                  f"{'+'.join(st.get('integrations', ['sampled']))}): objective "
                   f"{_cm(best['objective_m'])} cm\n# (the sum of the per-axis max deviations in the wind scenario; "
                   "docs/design1.md). Only the controller's position gains below differ from\n"
                   f"# {Path(mission_path).name}.")
@@ -595,7 +627,8 @@ def write_report(study, mission_path, out_dir, top: int = 10) -> dict:
 def report_markdown(s: dict) -> str:
     st = s["settings"] or {}
     lines = [f"# mavquad tune: {st.get('mission')} ({st.get('controller')}, via {st.get('via')})", "",
-             f"Study `{s['study_name']}`; scenarios {', '.join(st.get('scenarios', []))}; metrics over "
+             f"Study `{s['study_name']}`; scenarios {', '.join(st.get('scenarios', []))} "
+             f"({', '.join(st.get('integrations', ['sampled']))}); metrics over "
              f"t >= {st.get('settle_time_s')} s. {s['trials']} trials, {s['feasible']} feasible, "
              f"{s['not_completed']} with a run that did not complete (infeasible).", "",
              "Objective: the sum over x, y, z of the per-axis max deviation in the wind scenario. Constraints "
@@ -609,10 +642,10 @@ def report_markdown(s: dict) -> str:
         lines += [f"## Best: trial {b['number']}, objective {_cm(b['objective_m'])} cm", "",
                   "| gain | x | y | z |", "|---|---|---|---|"]
         lines += [f"| {k} | " + " | ".join(f"{x:.4g}" for x in v) + " |" for k, v in b["gains"].items()]
-        lines += ["", "| scenario | status | max dev x / y / z [cm] | final error [cm] | tilt [deg] | "
-                      "peak force [N] | chattering [N/s] |", "|---|---|---|---|---|---|---|"]
+        lines += ["", "| scenario | integration | status | max dev x / y / z [cm] | final error [cm] | tilt [deg] | "
+                      "peak force [N] | chattering [N/s] |", "|---|---|---|---|---|---|---|---|"]
         for r in b["runs"]:
-            lines.append(f"| {r['scenario']} | {r['status']} | {' / '.join(_cm(v) for v in r['max_deviation_axis_m'])} "
+            lines.append(f"| {r['scenario']} | {r.get('integration', 'sampled')} | {r['status']} | {' / '.join(_cm(v) for v in r['max_deviation_axis_m'])} "
                          f"| {_cm(r['final_error_m'])} | {_fmt(r['max_tilt_deg'], 1)} | "
                          f"{_fmt(r['peak_motor_force_N'], 1)} | {_fmt(r['chattering_n_per_s'], 3)} |")
         lines.append("")

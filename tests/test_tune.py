@@ -25,7 +25,7 @@ SMC = "missions/thesis/smc_wind_case2.toml"
 HOSMC = "missions/thesis/hosmc_wind_case2.toml"
 SHORT = ["--scenario", "none:4", "--scenario", "case2:3", "--settle-time", "1"]
 #: Long enough for the step to settle (D1-0's 2 cm) before the metrics window: a feasible trial.
-SETTLED = ["--scenario", "none:8", "--scenario", "case2:10", "--settle-time", "8"]
+SETTLED = ["--scenario", "none:9", "--scenario", "case2:10", "--settle-time", "8"]
 #: The grid search's SMC gains (the D1 missions before mavquad tune): feasible on SETTLED.
 SMC_GRID = {"lambda_pos_xy": 22.63, "k_pos_xy": 4.0, "lambda_pos_z": 22.63, "k_pos_z": 11.31}
 
@@ -281,6 +281,8 @@ def test_mission_text_with_gains_keeps_the_file_and_adds_what_is_missing():
     (["--scenario", "case2"], "expected WIND:SECONDS"),
     (["--scenario", "none:15"], "at least one wind scenario"),
     (["--scenario", "case2:5"], "no time after the settle time"),
+    (["--scenario", "none:5", "--scenario", "case2:20"], "to measure the chattering"),
+    (["--via", "sitl", "--integration", "continuous"], "always sampled"),
     (["--jobs", "0"], "--jobs must be >= 1"),
 ])
 def test_bad_options_are_one_line_errors(capsys, tmp_path, argv, says):
@@ -314,3 +316,18 @@ def test_without_optuna_says_how_to_install_it(capsys, monkeypatch, tmp_path):
     code = main(["tune", SMC, "--trials", "1", "--out", str(tmp_path)])
     err = capsys.readouterr().err
     assert code == 2 and "pip install -e '.[tune]'" in err and err.count("\n") == 1, err
+
+
+def test_direct_candidates_fly_both_integrations_and_every_run_is_bounded():
+    # The thesis's continuous simulation and the sampled flight computer: one run each per
+    # scenario; the objective is the worse of the two, the limits hold on all four runs.
+    g = tune.gains_from_params("smc", SMC_GRID)
+    both = tune.evaluate("smc", g, SMC, ("none:9", "case2:10"), settle_time_s=8.0, integrations=("sampled", "continuous"))
+    assert [(r["wind"], r["integration"]) for r in both["runs"]] == [
+        ("none", "sampled"), ("none", "continuous"), ("case2", "sampled"), ("case2", "continuous")]
+    sums = [sum(r["max_deviation_axis_m"]) for r in both["runs"] if r["wind"] == "case2"]
+    assert both["objective_m"] == pytest.approx(max(sums)) and sums[0] != sums[1]
+    one = tune.evaluate("smc", g, SMC, ("none:9", "case2:10"), settle_time_s=8.0)
+    assert one["objective_m"] == pytest.approx(sums[0])
+    with pytest.raises(ValueError, match="distinct values"):
+        tune.evaluate("smc", g, SMC, ("none:9", "case2:10"), integrations=("rk45",))
