@@ -244,8 +244,11 @@ CHUNK_VEHICLES = 32
 
 
 def default_threads() -> int:
-    """Threads a batch flies on by default: ``MAVQUAD_THREADS`` if set (a local cluster gives
-    each worker its share of the cores this way), else the CPUs this process may run on."""
+    """Threads a batch flies on by default: ``MAVQUAD_THREADS`` if set (our local cluster gives
+    each worker its share of the cores this way), else ``OMP_NUM_THREADS`` if set (the usual cap
+    on a numerical library's threads; Dask's nanny sets it to 1 in every worker it spawns, so
+    ``dask worker --nworkers $(nproc)`` gets one thread per worker), else the CPUs this process
+    may run on."""
     env = os.environ.get("MAVQUAD_THREADS", "").strip()
     if env:
         try:
@@ -255,6 +258,9 @@ def default_threads() -> int:
         if v < 1:
             raise ValueError(f"MAVQUAD_THREADS must be a positive integer, got {env!r}")
         return v
+    omp = os.environ.get("OMP_NUM_THREADS", "").split(",")[0].strip()  # OpenMP's "outer,inner" form
+    if omp.isdigit() and int(omp) >= 1:  # anything else is OpenMP's business, not a cap we read
+        return int(omp)
     try:
         return len(os.sched_getaffinity(0)) or 1
     except (AttributeError, OSError):

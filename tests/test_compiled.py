@@ -346,3 +346,18 @@ def test_continuous_kernel_loop_as_plain_python():
     out = subprocess.run([sys.executable, "-c", code], env=env, cwd=ROOT, capture_output=True, text=True, timeout=300)
     assert out.returncode == 0, out.stderr
     assert float(out.stdout.strip()) == 0.0
+
+
+def test_default_threads_follow_the_environment(monkeypatch):
+    """A batch's threads: MAVQUAD_THREADS, else OMP_NUM_THREADS (Dask's nanny sets it to 1 in
+    each worker), else the CPUs; a bad MAVQUAD_THREADS is an error, not a silent default."""
+    monkeypatch.delenv("MAVQUAD_THREADS", raising=False)
+    monkeypatch.delenv("OMP_NUM_THREADS", raising=False)
+    assert compiled.default_threads() >= 1
+    monkeypatch.setenv("OMP_NUM_THREADS", "3,1")
+    assert compiled.default_threads() == 3
+    monkeypatch.setenv("MAVQUAD_THREADS", "2")
+    assert compiled.default_threads() == 2
+    monkeypatch.setenv("MAVQUAD_THREADS", "zero")
+    with pytest.raises(ValueError, match="MAVQUAD_THREADS"):
+        compiled.default_threads()
