@@ -150,6 +150,40 @@ def gains_from_params(controller: str, params: dict) -> dict:
             for k in per_axis["xy"]}
 
 
+def params_from_gains(controller: str, gains) -> Optional[dict]:
+    """The point of ``controller``'s search space that flies ``gains`` (a gains object or dict of
+    x, y, z tuples), or None when there is none: x and y differ, a gain lies outside the bounds,
+    or (PID) ki is not the space's w^3 / 8. The inverse of :func:`gains_from_params` to its
+    rounding (a PID's ki may come back one unit off in its fourth digit)."""
+    space = SEARCH_SPACES[controller]
+    get = gains.get if isinstance(gains, dict) else (lambda k: getattr(gains, k, None))
+    try:
+        if controller == "pid":
+            kp, kd, ki = (tuple(float(v) for v in get(k)) for k in ("kp_pos", "kd_pos", "ki_pos"))
+            params = {}
+            for ax, i in (("xy", 0), ("z", 2)):
+                w = math.sqrt(kp[i])
+                params[f"w_{ax}"], params[f"zeta_{ax}"] = w, kd[i] / (2.0 * w)
+            ok = kp[0] == kp[1] and kd[0] == kd[1] and ki[0] == ki[1]
+        else:
+            a, b = space[0].name[:-3], space[1].name[:-3]
+            va, vb = tuple(float(v) for v in get(a)), tuple(float(v) for v in get(b))
+            params = {f"{a}_xy": va[0], f"{b}_xy": vb[0], f"{a}_z": va[2], f"{b}_z": vb[2]}
+            ok = va[0] == va[1] and vb[0] == vb[1]
+    except (TypeError, ValueError, ZeroDivisionError):
+        return None
+    tol = 10.0 ** (1 - GAIN_DIGITS)  # a rounded gain just past a bound is the bound
+    params = {p.name: min(max(params[p.name], p.low), p.high) if p.low * (1 - tol) <= params[p.name] <= p.high * (1 + tol)
+              else params[p.name] for p in space}
+    if not ok or not all(p.low <= params[p.name] <= p.high for p in space):
+        return None
+    back = gains_from_params(controller, params)
+    if not all(math.isclose(x, float(y), rel_tol=tol) for k, v in back.items()
+               for x, y in zip(v, get(k))):
+        return None  # (PID) the mission's ki is not the space's w^3 / 8: not a point of the space
+    return params
+
+
 # ---------------------------------------------------------------------------------------------
 # Scenarios and one candidate
 # ---------------------------------------------------------------------------------------------
@@ -429,6 +463,11 @@ def run_study(mission_path, trials: int, *, via: str = "direct", scenarios: Opti
     remaining = max(0, int(trials) - done)
     study.sampler = optuna.samplers.TPESampler(seed=int(seed) + done, multivariate=True, constant_liar=True)
     space = SEARCH_SPACES[name]
+    start = params_from_gains(name, mission.controller.gains)
+    if not study.trials and start is not None:
+        # Trial 0 flies the mission's own gains: the study's best is never worse than what the
+        # mission had (a point TPE's first random draws would otherwise have to stumble on).
+        study.enqueue_trial(start)
 
     def told():
         left = remaining

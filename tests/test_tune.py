@@ -130,7 +130,8 @@ def test_same_seed_same_study_other_seed_other_study(capsys, tmp_path):
     assert ta == tb  # every trial, its gains, runs and constraints; the best trial
     assert (tmp_path / "a" / "history.png").stat().st_size > 0
     pa, pc = ([t["params"] for t in r["all"]] for r in (a, c))
-    assert len(pa) == 4 and all(x != y for x, y in zip(pa, pc))
+    # trial 0 is the mission's own gains whatever the seed; the sampler's draws follow it
+    assert len(pa) == 4 and pa[0] == pc[0] and all(x != y for x, y in zip(pa[1:], pc[1:]))
 
 
 def test_the_study_does_not_depend_on_where_the_candidates_ran(capsys, tmp_path):
@@ -331,3 +332,26 @@ def test_direct_candidates_fly_both_integrations_and_every_run_is_bounded():
     assert one["objective_m"] == pytest.approx(sums[0])
     with pytest.raises(ValueError, match="distinct values"):
         tune.evaluate("smc", g, SMC, ("none:9", "case2:10"), integrations=("rk45",))
+
+
+def test_the_first_trial_flies_the_missions_own_gains(capsys, tmp_path):
+    # The study's best is never worse than what the mission had: trial 0 is its gains.
+    url = f"sqlite:///{tmp_path / 'study.db'}"
+    code, rep, _ = _tune(capsys, HOSMC, "--trials", 2, "--storage", url, *SHORT, "--out", tmp_path / "o")
+    assert code == 0
+    first = sorted(optuna.load_study(study_name="hosmc_wind_case2-direct", storage=url).trials,
+                   key=lambda t: t.number)[0]
+    mission = load_mission(HOSMC).controller.gains
+    assert first.user_attrs["gains"] == {"lambda_pos": list(mission.lambda_pos), "k_sgnS_pos": list(mission.k_sgnS_pos)}
+
+
+def test_params_from_gains_inverts_the_search_space():
+    for name, space in tune.SEARCH_SPACES.items():
+        mid = {p.name: math.sqrt(p.low * p.high) for p in space}
+        g = tune.gains_from_params(name, mid)
+        back = tune.params_from_gains(name, g)
+        again = tune.gains_from_params(name, back)
+        assert set(again) == set(g) and all(again[k] == pytest.approx(g[k], rel=1e-3) for k in g)
+    # not a point of the space: x and y differ, or a gain far outside the bounds
+    assert tune.params_from_gains("smc", {"lambda_pos": (1.0, 2.0, 1.0), "k_pos": (4.0, 4.0, 4.0)}) is None
+    assert tune.params_from_gains("hosmc", {"lambda_pos": (9.0, 9.0, 1.0), "k_sgnS_pos": (4.0, 4.0, 4.0)}) is None
