@@ -7,8 +7,9 @@ controllers of Chapter 4 (PID, classical SMC, Design I's HOSMC):
   the x/y axes and for the z axis separately (four parameters), each on a log scale; every
   other gain stays as the mission file has it (the attitude loops at spec §10).
 * **Candidate** (:func:`evaluate`): the mission's controller with the candidate's gains flown
-  on each scenario — by default D1-0 (the step to the waypoint, no wind, 15 s) and D1-II (the
-  same step in the Case II wind, 60 s) — directly (``via="direct"``: ``studies.reproduce.
+  on each scenario — by default D1-0 (the step to the waypoint, no wind, 15 s), D1-I and D1-II
+  (the same step in the Case I and Case II winds, 60 s; through the SITL D1-0 and the first
+  20 s of D1-II) — directly (``via="direct"``: ``studies.reproduce.
   run_mission``, the thesis's ideal actuators) or through MAVLink on the embedded SITL in
   lockstep (``via="sitl"``: ``sitl.embedded.fly_embedded``, as ``mavquad fly``).
 * **Objective**: the sum over x, y, z of the per-axis max deviation over t >= 10 s in the wind
@@ -68,8 +69,10 @@ GAIN_DIGITS = 4
 MIN_TRIALS_FOR_IMPORTANCE = 10
 
 #: The constraint limits of docs/design1.md, per ``via``. Direct: the peak |F_i| of 20 N is the
-#: envelope of the spec's own §10 sets at the step (-11…+18 N); the chattering index of 1 N/s
-#: about twice what every §10 set gives in Case II. SITL: the peak-force bound is dropped (the
+#: envelope of the spec's own §10 sets at the step (-11…+18 N); the chattering index, per wind,
+#: about twice what the §10 sets give there: Case II 1 N/s (they give < 0.5), Case I 3.2 N/s (1.26
+#: to 1.59: the RECON gusts move the forces whatever the gains), and 1 N/s at rest (they give
+#: 0.00). SITL: the peak-force bound is dropped (the
 #: SITL's motors saturate in [0, F_max] = [0, 5.3] N, so SERVO_OUTPUT_RAW never exceeds it); the
 #: chattering bound is re-measured on SERVO_OUTPUT_RAW (integer µs, one quantum F_max / 1000 =
 #: 5.3 mN: a 1-µs dither on the four motors at 250 Hz alone is 5.3 N/s) and set, as the direct
@@ -77,13 +80,18 @@ MIN_TRIALS_FOR_IMPORTANCE = 10
 #: HOSMC 18.0, SMC 7.7, PID 0.6 N/s) -> 36 N/s (the ideal-actuator HOSMC's limit cycle: 98 N/s).
 LIMITS = {
     "direct": {"final_error_m": 0.02, "peak_motor_force_N": 20.0, "max_tilt_deg": 35.0,
-               "chattering_n_per_s": 1.0},
-    "sitl": {"final_error_m": 0.02, "max_tilt_deg": 35.0, "chattering_n_per_s": 36.0},
+               "chattering_n_per_s": {"none": 1.0, "case1": 3.2, "case2": 1.0}},
+    # Case I through the SITL is not a default scenario and was not measured: the Case II bound.
+    "sitl": {"final_error_m": 0.02, "max_tilt_deg": 35.0,
+             "chattering_n_per_s": {"none": 36.0, "case1": 36.0, "case2": 36.0}},
 }
-#: D1-0 and D1-II (docs/design1.md). Through the SITL the wind scenario is shortened to its first
-#: 20 s (max deviation over 10-20 s), the budget of the earlier grid search there: it orders the
-#: leading candidates as the full 60 s does (docs/design1.md, "Tuned on the SITL").
-DEFAULT_SCENARIOS = {"direct": ("none:15", "case2:60"), "sitl": ("none:15", "case2:20")}
+#: Directly, the three D1 scenarios the tuned missions fly (docs/design1.md): D1-0, D1-I and
+#: D1-II; with D1-II alone, the first studies' best gains limit-cycled or crept in the others
+#: (the SMC's: 2053 N/s sampled in D1-I). Through the SITL, D1-0 and D1-II with the wind scenario
+#: shortened to its first 20 s (max deviation over 10-20 s), the budget of the earlier grid search
+#: there: it orders the leading candidates as the full 60 s does (docs/design1.md, "Tuned on the
+#: SITL").
+DEFAULT_SCENARIOS = {"direct": ("none:15", "case1:60", "case2:60"), "sitl": ("none:15", "case2:20")}
 
 
 @dataclass(frozen=True)
@@ -305,7 +313,9 @@ def score(runs: list, via: str) -> tuple:
     constraints["max_tilt_deg"] = worst([r["max_tilt_deg"] for r in done], lim["max_tilt_deg"])
     # Every scenario, not only the wind ones: a wind can hold a gain set off the limit cycle it
     # falls into at rest (docs/design1.md: the first HOSMC study's best trial, 34 N/s in D1-0).
-    constraints["chattering_n_per_s"] = worst([r["chattering_n_per_s"] for r in done], lim["chattering_n_per_s"])
+    chat = lim["chattering_n_per_s"]  # per wind: relative to its own limit
+    constraints["chattering_n_per_s"] = worst(
+        [None if r["chattering_n_per_s"] is None else r["chattering_n_per_s"] / chat[r["wind"]] for r in done], 1.0)
     if "peak_motor_force_N" in lim:
         constraints["peak_motor_force_N"] = worst([r["peak_motor_force_N"] for r in done], lim["peak_motor_force_N"])
     sums = [sum(r["max_deviation_axis_m"]) if all(v is not None for v in r["max_deviation_axis_m"]) else None
