@@ -20,7 +20,8 @@ controllers of Chapter 4 (PID, classical SMC, Design I's HOSMC):
   error or a diverged direct run makes the candidate infeasible), the final error of the
   no-wind scenario below 2 cm (the spec §9 D1-0 check), the tilt within 35°, the chattering
   index of every scenario (over its settle window; at rest as well as in the wind) within a
-  bound (direct 1 N/s, SITL 36 N/s: twice what the spec §10 sets give in the wind), and directly the peak |F_i| within 20 N. They are Optuna constraints
+  bound per wind (direct: 1 N/s at rest and in Case II, 3.2 N/s in Case I; SITL 36 N/s: about
+  twice what the spec §10 sets give there), and directly the peak |F_i| within 20 N. They are Optuna constraints
   (``Trial.set_constraint``, one per limit, the normalised violation ``value / limit - 1``),
   not a penalty on the objective: TPE ranks infeasible trials by their total violation behind
   every feasible one, and the best trial is the best feasible one. A candidate whose runs do
