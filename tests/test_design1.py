@@ -53,9 +53,9 @@ def test_d1_0_all_reach_the_waypoint(result, scen):
 def test_d1_0_with_saturating_motors_anti_windup(result, scen):
     # [ADD] the brief's anti-windup check: with the rotor-speed limits on, the HOSMC (its
     # integrators clamped) does not diverge and reaches the waypoint; the PID (conditional
-    # integration) too. Measured: the classical SMC with the tuned gains (lambda = 23,
+    # integration) too. Measured: the classical SMC with the tuned gains (lambda = 31,
     # the attitude law bang-banging the saturated torques) does not trip the divergence
-    # criterion but does not reach the waypoint either (x error up to 2.6 m at 10-15 s); with the
+    # criterion but does not reach the waypoint either (x error up to 1.0 m at 10-15 s); with the
     # spec §10 gains it does (not a thesis claim; docs/design1.md).
     assert result["checks"]["D1-0-sat"]["passed"]
     s = scen["D1-0-sat"]
@@ -81,15 +81,14 @@ def test_d1_s_sign_function(result, scen):
 
 def test_d1_i_case_one_wind(result, scen):
     # Proposed check: HOSMC x, y max dev < 1 cm and z < 10 cm; HOSMC z max dev < SMC's and < PID's.
-    # With the tuned gains the first part holds (x, y 0.70 cm: the tail of the slow lambda = 0.5
-    # approach, z 1.5 cm) and HOSMC z < PID z (8.7 cm), but the tuned classical SMC holds z
-    # better (0.68 cm): the thesis's ranking against the SMC does not survive a fair tuning.
+    # Holds with the tuned gains (tuned on D1-0, D1-I and D1-II together): HOSMC 0.97 / 0.97 /
+    # 1.08 cm (x, y: the tail of the slow lambda = 0.47 approach), SMC z 1.69, PID z 8.7 cm.
+    # (With gains tuned on D1-II alone it did not: the SMC held z better, 0.68 against 1.5 cm.)
     s = scen["D1-I"]
     hx, hy, hz = axes(s["hosmc"])
     assert hx < 0.01 and hy < 0.01 and hz < 0.10
-    assert hz < axes(s["pid"])[2]
-    assert axes(s["smc"])[2] < hz
-    assert not result["checks"]["D1-I"]["passed"]
+    assert hz < axes(s["smc"])[2] < axes(s["pid"])[2]
+    assert result["checks"]["D1-I"]["passed"]
     # With the spec §10 gains the whole proposed check holds (z: HOSMC 6.6 < SMC 21 < PID 39 cm).
     assert result["checks"]["D1-I-spec10"]["passed"]
 
@@ -107,7 +106,7 @@ def test_d1_i_m_motor_speeds(result, scen):
 
 def test_d1_i_lambda(result, scen):
     # Proposed check: z max dev grows with lambda_z. Holds, weakly, as in the spec's scratch
-    # model: 1.49 cm at lambda_z = 0.71, 1.66 cm at 2.12.
+    # model: 1.08 cm at lambda_z = 0.58, 1.17 cm at 1.73.
     assert result["checks"]["D1-I-lambda"]["passed"]
     s = scen["D1-I-lambda"]
     assert s["hosmc_lz3"]["gains"]["lambda_pos"][2] == pytest.approx(3 * s["hosmc"]["gains"]["lambda_pos"][2])
@@ -117,15 +116,16 @@ def test_d1_i_lambda(result, scen):
 def test_d1_ii_case_two_wind_tuned(result, scen):
     # Proposed check: per-axis ranking HOSMC < SMC < PID; HOSMC max dev < 10 cm; SMC rms in
     # 2-15 cm. The acceptance is the ranking on every axis.
-    # Measured with the tuned gains: x, y rank as the thesis says (HOSMC 1.34 / 1.45, SMC 2.27 /
-    # 2.00, PID 40.3 / 37.1 cm); on z the tuned SMC is better than the HOSMC (0.36 vs 0.40 cm,
-    # PID 6.4 cm), and the SMC's RMS error is below 2 cm on every axis (0.59 / 0.54 / 0.16):
-    # the "SMC deviates 5-15 cm" of the thesis is a property of its gains, not of the SMC.
+    # Measured with the tuned gains: z ranks as the thesis says (HOSMC 0.30, SMC 0.90, PID 6.4
+    # cm); on x and y the tuned SMC is better than the HOSMC (0.86 / 0.83 against 1.37 / 1.48 cm,
+    # PID 40.3 / 37.1 cm), and the SMC's RMS error is below 2 cm on every axis (0.25 / 0.25 /
+    # 0.41): the "SMC deviates 5-15 cm" of the thesis is a property of its gains, not of the SMC.
+    # (Tuned on D1-II alone, the ranking flipped the other way: x, y held, z did not.)
     s = scen["D1-II"]
     h, c, p = (axes(s[k]) for k in ("hosmc", "smc", "pid"))
     for i in (0, 1):
-        assert h[i] < c[i] < p[i]
-    assert c[2] < h[2] < p[2]
+        assert c[i] < h[i] < p[i]
+    assert h[2] < c[2] < p[2]
     assert max(h) < 0.10
     assert max(axes(s["smc"], "rms_error_axis_m")) < 0.02
     assert not result["checks"]["D1-II"]["passed"]
