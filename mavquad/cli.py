@@ -820,7 +820,7 @@ def _add_tune_parser(sub) -> None:
     tune.add_argument("--scenario", action="append", default=None, metavar="WIND:SECONDS",
                       help="a scenario each candidate flies: the mission with WIND (none, case1, case2) for "
                            "SECONDS; repeat it. Default none:15, case1:60 and case2:60 (D1-0, D1-I, D1-II); --via sitl: none:15 "
-                           "and case2:20")
+                           "and case2:60")
     tune.add_argument("--integration", choices=("both", "sampled", "continuous"), default=None,
                       help="direct candidates: fly each scenario sampled at the mission's rate, in continuous time "
                            "(the thesis's simulation, reproduce's verdict) or both, every limit on every run "

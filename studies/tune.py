@@ -8,8 +8,8 @@ controllers of Chapter 4 (PID, classical SMC, Design I's HOSMC):
   other gain stays as the mission file has it (the attitude loops at spec §10).
 * **Candidate** (:func:`evaluate`): the mission's controller with the candidate's gains flown
   on each scenario — by default D1-0 (the step to the waypoint, no wind, 15 s), D1-I and D1-II
-  (the same step in the Case I and Case II winds, 60 s; through the SITL D1-0 and the first
-  20 s of D1-II) — directly (``via="direct"``: ``studies.reproduce.
+  (the same step in the Case I and Case II winds, 60 s; through the SITL D1-0 and D1-II) —
+  directly (``via="direct"``: ``studies.reproduce.
   run_mission``, the thesis's ideal actuators) or through MAVLink on the embedded SITL in
   lockstep (``via="sitl"``: ``sitl.embedded.fly_embedded``, as ``mavquad fly``).
 * **Objective**: the sum over x, y, z of the per-axis max deviation over t >= 10 s in the wind
@@ -88,11 +88,11 @@ LIMITS = {
 }
 #: Directly, the three D1 scenarios the tuned missions fly (docs/design1.md): D1-0, D1-I and
 #: D1-II; with D1-II alone, the first studies' best gains limit-cycled or crept in the others
-#: (the SMC's: 2053 N/s sampled in D1-I). Through the SITL, D1-0 and D1-II with the wind scenario
-#: shortened to its first 20 s (max deviation over 10-20 s), the budget of the earlier grid search
-#: there: it orders the leading candidates as the full 60 s does (docs/design1.md, "Tuned on the
-#: SITL").
-DEFAULT_SCENARIOS = {"direct": ("none:15", "case1:60", "case2:60"), "sitl": ("none:15", "case2:20")}
+#: (the SMC's: 2053 N/s sampled in D1-I). Through the SITL, D1-0 and the whole D1-II: the
+#: earlier grid search's budget, D1-II's first 20 s, under-states the Case II wind, which grows
+#: after 20 s; the SMC tuned on it deviated 58.7 cm over the full 60 s against the grid's 40.2
+#: (docs/design1.md, "Tuned on the SITL").
+DEFAULT_SCENARIOS = {"direct": ("none:15", "case1:60", "case2:60"), "sitl": ("none:15", "case2:60")}
 
 
 @dataclass(frozen=True)
