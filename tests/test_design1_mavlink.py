@@ -165,9 +165,9 @@ def test_sitl_tuned_missions_are_d1_missions_with_other_gains():
     # and wind), only the principal position gains tuned through the SITL (docs/design1.md).
     _TUNING_BASES = {"pid": "pid_tuned", "smc": "smc", "hosmc": "hosmc"}
 
-    tuned = {"hosmc": {"lambda_pos": (0.5, 0.5, 0.7071), "k_sgnS_pos": (4.0, 4.0, 11.31)},
-             "smc": {"lambda_pos": (1.414, 1.414, 22.63), "k_pos": (4.0, 4.0, 8.0)},
-             "pid": {"kp_pos": (8.0, 8.0, 16.0), "kd_pos": (11.31, 11.31, 2.828), "ki_pos": (2.828, 2.828, 8.0)}}
+    tuned = {"hosmc": {"lambda_pos": (0.48, 0.48, 0.7458), "k_sgnS_pos": (4.682, 4.682, 11.94)},
+             "smc": {"lambda_pos": (9.029, 9.029, 8.668), "k_pos": (1.171, 1.171, 3.248)},
+             "pid": {"kp_pos": (13.72, 13.72, 12.17), "kd_pos": (11.02, 11.02, 15.25), "ki_pos": (6.352, 6.352, 5.308)}}
     for name in SITL_TUNED:
         for case in ("waypoint", "wind_case2"):
             m, d1 = mission(f"{name}_sitl_{case}"), mission(f"{_TUNING_BASES[name]}_{case}")
@@ -183,17 +183,17 @@ def test_sitl_tuned_missions_are_d1_missions_with_other_gains():
 @pytest.mark.parametrize("name", SITL_TUNED)
 def test_sitl_tuned_reach_the_waypoint(name):
     # The tuning's D1-0 constraint (final error < 2 cm, tilt within the 35° limit) on the full mission.
-    # Measured (mavquad fly): HOSMC 0.09, SMC 1.26, PID 1.07 cm; tilt 17.6 / 24.8 / 34.3°.
+    # Measured (mavquad fly): HOSMC 0.08, SMC 0.43, PID 0.18 cm; tilt 17.1 / 10.7 / 30.8°.
     m = fly(f"{name}_sitl_waypoint")
     assert m["final_error_m"] < 0.02
     assert m["max_tilt_deg"] <= 35.0
 
 
 #: Case II through MAVLink, max deviation x / y / z over 10-60 s (measured with mavquad fly):
-#: HOSMC 3.42 / 3.89 / 0.80, SMC 40.20 / 30.71 / 0.27, PID 34.87 / 33.95 / 8.18 cm.
+#: HOSMC 3.04 / 3.48 / 0.77, SMC 70.97 / 37.92 / 3.04, PID 18.85 / 20.84 / 12.87 cm.
 SITL_CASE2_BOUNDS = {"hosmc": ((0.0, 0.05), (0.0, 0.05), (0.0, 0.012)),
-                     "smc": ((0.30, 0.50), (0.22, 0.40), (0.0, 0.005)),
-                     "pid": ((0.28, 0.45), (0.27, 0.45), (0.06, 0.11))}
+                     "smc": ((0.55, 0.90), (0.28, 0.50), (0.02, 0.045)),
+                     "pid": ((0.14, 0.25), (0.15, 0.27), (0.09, 0.17))}
 
 
 @pytest.mark.parametrize("name", SITL_TUNED)
@@ -206,9 +206,10 @@ def test_sitl_tuned_in_case2(name):
 
 def test_sitl_tuned_case2_ranking():
     # The thesis ranking (D1-II: max dev HOSMC < SMC < PID on every axis) through MAVLink with gains
-    # fit for the SITL: the HOSMC is best in x and y by a factor of 8-10, the SMC best in z; the
-    # SMC's x is worse than the PID's (40.2 against 34.9 cm), so the ranking holds on y only.
+    # fit for the SITL: the HOSMC is best on every axis, by a factor of 6-23 in x and y; the SMC's
+    # x and y are worse than the PID's (71.0 / 37.9 against 18.9 / 20.8 cm: bounded at rest, its
+    # surfaces are too soft for the late Case II wind), so the ranking holds on z only.
     h, c, p = (axes(fly(f"{n}_sitl_wind_case2")) for n in SITL_TUNED)
     assert all(h[i] < min(c[i], p[i]) / 5 for i in (0, 1))
-    assert c[2] < h[2] < p[2]
-    assert [a < b < d for a, b, d in zip(h, c, p)] == [False, True, False]
+    assert h[2] < c[2] < p[2]
+    assert [a < b < d for a, b, d in zip(h, c, p)] == [False, False, True]
