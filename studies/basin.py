@@ -38,8 +38,8 @@ adaptive mode the same for the final coefficients (NaN coefficients and margin, 
 for a diverged flight, whose coefficients are not meaningful after the vehicle was stopped;
 its window and final errors are NaN too).
 
-The sampled flights run on the compiled batch (studies/compiled.py, where numba is on), the
-continuous ones on the reference batch loop; a sample's result is the same on either path.
+Both integrations fly on the compiled batch (studies/compiled.py, where numba is on); a
+sample's result is the same on the reference batch loop (``MAVQUAD_DIRECT_PATH=reference``).
 
 Deterministic for a given seed (the runtime fields aside). Conditions otherwise those of
 spec §9: hover start at the origin, step waypoint, ideal actuators, no ground, RK4 at 1 ms,

@@ -16,12 +16,12 @@ test_compiled.py holds it to 1e-9 m on the thesis scenarios).
 Scope: the "sampled" integration (the controller at its own rate, its output held, its
 states advanced by explicit Euler between calls), one vehicle or a batch, and the
 "continuous" integration (the controller at every RK4 stage, its internal states integrated
-with the plant: studies/continuous.py's ``ClosedLoop.step``), one vehicle: the controller's
+with the plant: studies/continuous.py's ``ClosedLoop.step``), one vehicle or a batch: the controller's
 ``continuous_law`` (e.g. :func:`mavquad.control.hosmc.hosmc_continuous`, what its
 ``evaluate`` / ``internal_derivative`` call) and ``continuous_output`` (the HOSMC's
 ``state_output``) in :func:`_fly_one_continuous`, with the plant's right-hand side
-(``studies.continuous.plant_rhs_k``) and the same RK4 stage arithmetic; continuous batches
-(the basin study) stay on the reference loop. Winds that depend on time only (every model of
+(``studies.continuous.plant_rhs_k``) and the same RK4 stage arithmetic, and continuous
+batches (:func:`_fly_many_continuous`, the basin study's "continuous" integration). Winds that depend on time only (every model of
 sitl/world/wind.py: tabulated ahead with ``external_series`` / ``external_at``, at the RK4
 stage times for continuous runs). :func:`supported` says why a run cannot go here.
 ``MAVQUAD_NO_JIT=1`` runs these same loops as plain Python (slow; for debugging and coverage).
@@ -425,8 +425,6 @@ def fly_batch(controller, waypoints_m: np.ndarray, scenario: Scenario = Scenario
     if S.shape != (STATE_SIZE, n):
         raise ValueError(f"initial_states must be N = {n} states of {STATE_SIZE} values")
     wind = scenario.wind
-    E = (np.ascontiguousarray(wind.external_series(0, dt, n_steps), dtype=np.float64) if wind is not None
-         else np.zeros((N_EXT, 1)))
     acc_params = params if needs_derivatives(controller) else None
     controller.reset(state_for_controller(0.0, tuple(S), acc_params), 0.0)
     mem0 = _memory(controller)
@@ -436,9 +434,24 @@ def fly_batch(controller, waypoints_m: np.ndarray, scenario: Scenario = Scenario
     wmax2 = np.zeros(n)
     lim2 = DIVERGENCE_ERROR_M * DIVERGENCE_ERROR_M
     t_from = math.inf if window_from_s is None else float(window_from_s)
-    kernel = _kernel(_fly_many, controller, len(mem0))
-    args = (controller.kernel_constants(), M0, c, mk, dk, S, n_steps, dt, int(scenario.control_period_steps),
-            wp, E, wind is not None, lim2, t_from, diverged_at, wmax2, Mout)
+    if scenario.integration == "continuous":
+        nx = len(controller.internal_state())
+        if not all(np.array_equal(np.broadcast_to(a, (n,)), np.broadcast_to(b, (n,)))
+                   for a, b in zip(controller.internal_state(), mem0[:nx])):
+            raise ValueError(f"controller {controller.name!r}: internal_state() is not the start of kernel_memory()")
+        E1, E2, E4 = _stage_winds(wind, dt, n_steps)
+        mk4 = (float(params.arm_length_m), float(params.km_N_m_s2 / params.kf_N_s2), float(params.arm_length_m),
+               float(params.yaw_moment_ratio_m))
+        kernel = _continuous_batch_kernel(controller, nx, len(mem0))
+        args = (controller.kernel_constants(), M0, plant_constants(params), mk4, bool(scenario.saturate),
+                float(params.motor_force_max_N), S, n_steps, dt, wp, E1, E2, E4, wind is not None, lim2, t_from,
+                diverged_at, wmax2, Mout)
+    else:
+        E = (np.ascontiguousarray(wind.external_series(0, dt, n_steps), dtype=np.float64) if wind is not None
+             else np.zeros((N_EXT, 1)))
+        kernel = _kernel(_fly_many, controller, len(mem0))
+        args = (controller.kernel_constants(), M0, c, mk, dk, S, n_steps, dt, int(scenario.control_period_steps),
+                wp, E, wind is not None, lim2, t_from, diverged_at, wmax2, Mout)
     jobs = max(1, min(int(threads or default_threads()), n)) if _jit.ENABLED else 1
     with np.errstate(all="ignore"):
         # The first slice compiles (if not cached) before the others start.
@@ -673,6 +686,108 @@ def _fly_one_continuous(K, M0, pk, mk, sat, f_max, S, n_steps, dt, rec_every, sc
     return n_steps, False, n_rec, n_smp, t_last, n_info, rx, ry, rz
 
 
+def _fly_many_continuous(K, M0, pk, mk, sat, f_max, S, n_steps, dt, wp, E1, E2, E4, has_wind, lim2, t_from,
+                         diverged_at, wmax2, Mout, i0, i1):
+    """Vehicles ``i0 <= i < i1`` of a continuous batch, ``studies.direct._fly_batch_continuous``'s
+    rule: each vehicle :func:`_fly_one_continuous`'s step to ``wp[i]`` (yaw 0), from its
+    column of ``S`` (17, N; stepped in place) with its memory column of ``M0`` (NMEM, N); the
+    divergence check every 10 steps puts a diverged vehicle back where it was last sound, its
+    controller states too, zeroes its forces and stops it (``diverged_at[i]`` = the time).
+    ``wmax2[i]``: the largest squared distance to the waypoint at the steps' starts at
+    ``t >= t_from``. ``Mout`` gets the final memories. Threads may fly disjoint ranges at once."""
+    zero3 = (0.0, 0.0, 0.0)
+    e1 = e2 = e4 = (0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
+    s = np.empty(13)
+    ss = np.empty(13)
+    good = np.empty(13)
+    xc = np.empty(NX)
+    good_xc = np.empty(NX)
+    m = np.empty(NMEM)
+    h = dt
+    h2 = 0.5 * h
+    h6 = h / 6.0
+    for v in range(i0, i1):
+        rx, ry, rz = wp[v, 0], wp[v, 1], wp[v, 2]
+        ref = Reference((rx, ry, rz), zero3, zero3, 0.0)
+        for i in range(13):
+            s[i] = S[i, v]
+            good[i] = s[i]
+        for i in range(NMEM):
+            m[i] = M0[i, v]
+        for i in range(NX):
+            xc[i] = m[i]
+            good_xc[i] = m[i]
+        f = (S[13, v], S[14, v], S[15, v], S[16, v])
+        w2 = 0.0
+        for k in range(n_steps):
+            t = k * dt
+            if t >= t_from:
+                e2_ = (s[0] - rx) ** 2 + (s[1] - ry) ** 2 + (s[2] - rz) ** 2
+                if e2_ > w2:
+                    w2 = e2_
+            if has_wind:
+                e1 = (E1[0, k], E1[1, k], E1[2, k], E1[3, k], E1[4, k], E1[5, k], E1[6, k])
+                e2 = (E2[0, k], E2[1, k], E2[2, k], E2[3, k], E2[4, k], E2[5, k], E2[6, k])
+                e4 = (E4[0, k], E4[1, k], E4[2, k], E4[3, k], E4[4, k], E4[5, k], E4[6, k])
+            for i in range(NX):  # set_internal_state(xc)
+                m[i] = xc[i]
+            k1, mem, info, d1, f = STAGE(K, to_fixed_tuple(m, NMEM), t, s, ref, e1, pk, mk, sat, f_max)
+            for i in range(NMEM):
+                m[i] = mem[i]
+            for i in range(NX):  # read back: what the law did to its states at the step's start
+                xc[i] = m[i]
+            for i in range(13):
+                ss[i] = s[i] + h2 * k1[i]
+            for i in range(NX):
+                m[i] = xc[i] + h2 * d1[i]
+            k2, mem, info, d2, _ = STAGE(K, to_fixed_tuple(m, NMEM), t + h2, ss, ref, e2, pk, mk, sat, f_max)
+            for i in range(NMEM):
+                m[i] = mem[i]
+            for i in range(13):
+                ss[i] = s[i] + h2 * k2[i]
+            for i in range(NX):
+                m[i] = xc[i] + h2 * d2[i]
+            k3, mem, info, d3, _ = STAGE(K, to_fixed_tuple(m, NMEM), t + h2, ss, ref, e2, pk, mk, sat, f_max)
+            for i in range(NMEM):
+                m[i] = mem[i]
+            for i in range(13):
+                ss[i] = s[i] + h * k3[i]
+            for i in range(NX):
+                m[i] = xc[i] + h * d3[i]
+            k4, mem, info, d4, _ = STAGE(K, to_fixed_tuple(m, NMEM), t + h, ss, ref, e4, pk, mk, sat, f_max)
+            for i in range(NMEM):
+                m[i] = mem[i]
+            for i in range(13):
+                s[i] = s[i] + h6 * (k1[i] + 2.0 * (k2[i] + k3[i]) + k4[i])
+            for i in range(NX):
+                xc[i] = xc[i] + h6 * (d1[i] + 2.0 * (d2[i] + d3[i]) + d4[i])
+            qw, qx, qy, qz = s[6], s[7], s[8], s[9]
+            n = 1.0 / math.sqrt(qw * qw + qx * qx + qy * qy + qz * qz)
+            s[6], s[7], s[8], s[9] = qw * n, qx * n, qy * n, qz * n
+            if k % 10 == 9 or k == n_steps - 1:
+                e2_ = (s[0] - rx) ** 2 + (s[1] - ry) ** 2 + (s[2] - rz) ** 2
+                if not (e2_ < lim2) or s[7] * s[7] + s[8] * s[8] > 0.5:
+                    diverged_at[v] = t + dt
+                    for i in range(13):
+                        s[i] = good[i]
+                    for i in range(NX):
+                        xc[i] = good_xc[i]
+                    f = (0.0, 0.0, 0.0, 0.0)
+                    break
+                for i in range(13):
+                    good[i] = s[i]
+                for i in range(NX):
+                    good_xc[i] = xc[i]
+        wmax2[v] = w2
+        for i in range(13):
+            S[i, v] = s[i]
+        S[13, v], S[14, v], S[15, v], S[16, v] = f[0], f[1], f[2], f[3]
+        for i in range(NX):  # set_internal_state(xc)
+            m[i] = xc[i]
+        for i in range(NMEM):
+            Mout[i, v] = m[i]
+
+
 _STAGES = {"plain": _stage_plain, "acc": _stage_acc}
 
 
@@ -698,6 +813,23 @@ def _continuous_kernel(controller, nx: int, nmem: int):
         tag = f"{name}__{kind}__{nx}__{nmem}__{_source_stamp()}"
         stage = _bind(_STAGES[kind], f"_stage_{kind}__{tag}", CLAW=law, OUTPUT=output)
         fn = _bind(_fly_one_continuous, f"_fly_one_continuous__{tag}", STAGE=stage, NX=nx, NMEM=nmem)
+        _KERNELS[key] = fn
+    return fn
+
+
+def _continuous_batch_kernel(controller, nx: int, nmem: int):
+    """:func:`_fly_many_continuous` with the controller's continuous law bound in (as
+    :func:`_continuous_kernel`)."""
+    law = controller.continuous_law
+    kind = "acc" if needs_derivatives(controller) else "plain"
+    output = getattr(controller, "continuous_output", None) if kind == "acc" else None
+    key = ("continuous batch", law, output, kind, nx, nmem)
+    fn = _KERNELS.get(key)
+    if fn is None:
+        name = getattr(law, "__name__", "law")
+        tag = f"{name}__{kind}__{nx}__{nmem}__{_source_stamp()}"
+        stage = _bind(_STAGES[kind], f"_stage_{kind}__{tag}", CLAW=law, OUTPUT=output)
+        fn = _bind(_fly_many_continuous, f"_fly_many_continuous__{tag}", STAGE=stage, NX=nx, NMEM=nmem)
         _KERNELS[key] = fn
     return fn
 

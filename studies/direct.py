@@ -507,8 +507,8 @@ def fly_batch(controller, waypoints_m: np.ndarray, scenario: Scenario = Scenario
     """
     if window_from_s is not None and not math.isfinite(window_from_s):
         raise ValueError(f"window_from_s must be finite, got {window_from_s!r}")
-    if scenario.integration == "sampled" and use_compiled(controller, scenario, path):
-        from studies import compiled  # (the compiled continuous loop flies one vehicle)
+    if use_compiled(controller, scenario, path):
+        from studies import compiled
 
         return compiled.fly_batch(controller, waypoints_m, scenario, initial_states, window_from_s=window_from_s)
     wp = np.asarray(waypoints_m, dtype=float)

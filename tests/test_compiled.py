@@ -163,6 +163,33 @@ def test_batch_same_as_reference(make):
         np.testing.assert_allclose(np.broadcast_to(b, (n,))[ok], np.broadcast_to(a, (n,))[ok], rtol=0, atol=1e-9)
 
 
+@pytest.mark.parametrize("make", [
+    lambda: PIDController(P), lambda: SMCController(P), lambda: HOSMCController(P),
+    _basin_like(AdaptivePDController, AdaptivePDGains), _basin_like(AutotunePDController, AutotunePDGains)],
+    ids=["pid", "smc", "hosmc", "adaptive_pd", "autotune_pd"])
+def test_continuous_batch_same_as_reference(make):
+    """fly_batch, continuous (the basin study's "continuous" integration): the same final states,
+    divergence flags and times, settling-window errors and memories as the reference batch (the
+    Design II batch has diverging vehicles: put back and stopped alike)."""
+    n = 24
+    rng = np.random.default_rng(0)
+    wp = np.column_stack([rng.uniform(-2, 2, n), rng.uniform(-2, 2, n), rng.uniform(0.5, 2, n)])
+    scen = Scenario(duration_s=2.0, wind=make_wind("case2", P), integration="continuous")
+    c_ref, c_fast = make(), make()
+    ref = fly_batch(c_ref, wp, scen, path="reference", window_from_s=0.5)
+    fast = fly_batch(c_fast, wp, scen, window_from_s=0.5)
+    np.testing.assert_array_equal(ref.diverged, fast.diverged)
+    np.testing.assert_array_equal(ref.diverged_at_s, fast.diverged_at_s)
+    for a, b in zip(ref.final_state, fast.final_state):
+        np.testing.assert_allclose(b, a, rtol=0, atol=TOL_M)
+    np.testing.assert_allclose(fast.window_max_error_m, ref.window_max_error_m, rtol=0, atol=TOL_M)
+    ok = ~ref.diverged
+    for a, b in zip(c_ref.kernel_memory(), c_fast.kernel_memory()):
+        np.testing.assert_allclose(np.broadcast_to(b, (n,))[ok], np.broadcast_to(a, (n,))[ok], rtol=0, atol=1e-9)
+    if isinstance(c_ref, AdaptivePDController) and not isinstance(c_ref, AutotunePDController):
+        assert ref.diverged.sum() >= 2
+
+
 def test_batch_split_and_single_vehicle_agree():
     """A vehicle's result depends neither on the thread split nor on the batch around it."""
     n = 7
