@@ -568,6 +568,35 @@ if _jit.ENABLED:
         return lambda info: -1
 
 
+def _axpy(a, h, b):
+    """The tuple ``a + h b``, element by element (a stage's internal states)."""
+    return tuple([x + h * y for x, y in zip(a, b)])
+
+
+def _rk4_sum(x, h6, d1, d2, d3, d4):
+    """The tuple ``x + h6 (d1 + 2 (d2 + d3) + d4)``, element by element (RK4's step)."""
+    return tuple([v + h6 * (a + 2.0 * (b + c) + d) for v, a, b, c, d in zip(x, d1, d2, d3, d4)])
+
+
+if _jit.ENABLED:
+    # Straight-line code for a tuple of any fixed size: the memory stays a tuple in registers.
+    # (to_fixed_tuple of a 49-entry array cost 1.5 us, four times a step.)
+    def _unrolled(name, args, expr, n):
+        body = ", ".join(expr.format(i=i) for i in range(n))
+        ns: dict = {}
+        exec(f"def {name}({args}):\n    return ({body}{',' if n == 1 else ''})\n", ns)  # noqa: S102
+        return ns[name]
+
+    @overload(_axpy)
+    def _axpy_compiled(a, h, b):
+        return _unrolled("axpy", "a, h, b", "a[{i}] + h * b[{i}]", len(a))
+
+    @overload(_rk4_sum)
+    def _rk4_sum_compiled(x, h6, d1, d2, d3, d4):
+        return _unrolled("rk4_sum", "x, h6, d1, d2, d3, d4",
+                         "x[{i}] + h6 * (d1[{i}] + 2.0 * (d2[{i}] + d3[{i}]) + d4[{i}])", len(x))
+
+
 def _fly_one_continuous(K, M0, pk, mk, sat, f_max, S, n_steps, dt, rec_every, sched_k, sched_p, E1, E2, E4,
                         has_wind, lim2, rec_s, rec_e, rec_r, smp_period, smp_t, smp_m, smp_i, last_i):
     """One vehicle, ``studies.direct._fly_continuous``'s loop (``ClosedLoop.step``): the
@@ -593,9 +622,8 @@ def _fly_one_continuous(K, M0, pk, mk, sat, f_max, S, n_steps, dt, rec_every, sc
     for i in range(13):
         s[i] = S[i]
     ss = np.empty(13)
-    xc = np.empty(NX)
-    for i in range(NX):
-        xc[i] = M0[i]
+    M = to_fixed_tuple(M0, NMEM)  # the memory, a tuple from here on
+    xc = M[:NX]
     h = dt
     h2 = 0.5 * h
     h6 = h / 6.0
@@ -611,52 +639,35 @@ def _fly_one_continuous(K, M0, pk, mk, sat, f_max, S, n_steps, dt, rec_every, sc
             e2 = (E2[0, k], E2[1, k], E2[2, k], E2[3, k], E2[4, k], E2[5, k], E2[6, k])
             e4 = (E4[0, k], E4[1, k], E4[2, k], E4[3, k], E4[4, k], E4[5, k], E4[6, k])
         ref = Reference((rx, ry, rz), zero3, zero3, yaw)
-        for i in range(NX):  # set_internal_state(xc)
-            M0[i] = xc[i]
-        k1, mem, info, d1, f = STAGE(K, to_fixed_tuple(M0, NMEM), t, s, ref, e1, pk, mk, sat, f_max)
-        for i in range(NMEM):
-            M0[i] = mem[i]
-        for i in range(NX):  # read back: what the law did to its states at the step's start
-            xc[i] = M0[i]
+        # set_internal_state(xc), the law at the step's start, then read back what it did to its states
+        k1, M, info, d1, f = STAGE(K, xc + M[NX:], t, s, ref, e1, pk, mk, sat, f_max)
+        xc = M[:NX]
         if smp_period > 0.0 and t >= nxt_smp - 1e-9:
             nxt_smp = t + smp_period
             smp_t[n_smp] = t
             for i in range(NMEM):
-                smp_m[n_smp, i] = M0[i]
+                smp_m[n_smp, i] = M[i]
             row = _as_row(info)
             for i in range(len(row)):
                 smp_i[n_smp, i] = row[i]
             n_smp += 1
         for i in range(13):
             ss[i] = s[i] + h2 * k1[i]
-        for i in range(NX):
-            M0[i] = xc[i] + h2 * d1[i]
-        k2, mem, info, d2, _ = STAGE(K, to_fixed_tuple(M0, NMEM), t + h2, ss, ref, e2, pk, mk, sat, f_max)
-        for i in range(NMEM):
-            M0[i] = mem[i]
+        k2, M, info, d2, _ = STAGE(K, _axpy(xc, h2, d1) + M[NX:], t + h2, ss, ref, e2, pk, mk, sat, f_max)
         for i in range(13):
             ss[i] = s[i] + h2 * k2[i]
-        for i in range(NX):
-            M0[i] = xc[i] + h2 * d2[i]
-        k3, mem, info, d3, _ = STAGE(K, to_fixed_tuple(M0, NMEM), t + h2, ss, ref, e2, pk, mk, sat, f_max)
-        for i in range(NMEM):
-            M0[i] = mem[i]
+        k3, M, info, d3, _ = STAGE(K, _axpy(xc, h2, d2) + M[NX:], t + h2, ss, ref, e2, pk, mk, sat, f_max)
         for i in range(13):
             ss[i] = s[i] + h * k3[i]
-        for i in range(NX):
-            M0[i] = xc[i] + h * d3[i]
         t_last = t + h
-        k4, mem, info, d4, _ = STAGE(K, to_fixed_tuple(M0, NMEM), t_last, ss, ref, e4, pk, mk, sat, f_max)
-        for i in range(NMEM):
-            M0[i] = mem[i]
+        k4, M, info, d4, _ = STAGE(K, _axpy(xc, h, d3) + M[NX:], t_last, ss, ref, e4, pk, mk, sat, f_max)
         row = _as_row(info)
         n_info = _row_size(info)
         for i in range(len(row)):
             last_i[i] = row[i]
         for i in range(13):
             s[i] = s[i] + h6 * (k1[i] + 2.0 * (k2[i] + k3[i]) + k4[i])
-        for i in range(NX):
-            xc[i] = xc[i] + h6 * (d1[i] + 2.0 * (d2[i] + d3[i]) + d4[i])
+        xc = _rk4_sum(xc, h6, d1, d2, d3, d4)
         # RK4 keeps |q| = 1 only to O(h^5); project back onto the unit sphere (as the physics does).
         qw, qx, qy, qz = s[6], s[7], s[8], s[9]
         n = 1.0 / math.sqrt(qw * qw + qx * qx + qy * qy + qz * qz)
@@ -678,11 +689,13 @@ def _fly_one_continuous(K, M0, pk, mk, sat, f_max, S, n_steps, dt, rec_every, sc
             n_rec += 1
         ex_, ey_, ez_ = S[0] - rx, S[1] - ry, S[2] - rz
         if not (ex_ * ex_ + ey_ * ey_ + ez_ * ez_ < lim2) or S[7] * S[7] + S[8] * S[8] > 0.5:
-            for i in range(NX):
-                M0[i] = xc[i]
+            M = xc + M[NX:]
+            for i in range(NMEM):
+                M0[i] = M[i]
             return k + 1, True, n_rec, n_smp, t_last, n_info, rx, ry, rz
-    for i in range(NX):  # set_internal_state(xc) of the last step
-        M0[i] = xc[i]
+    M = xc + M[NX:]  # set_internal_state(xc) of the last step
+    for i in range(NMEM):
+        M0[i] = M[i]
     return n_steps, False, n_rec, n_smp, t_last, n_info, rx, ry, rz
 
 
@@ -700,9 +713,6 @@ def _fly_many_continuous(K, M0, pk, mk, sat, f_max, S, n_steps, dt, wp, E1, E2, 
     s = np.empty(13)
     ss = np.empty(13)
     good = np.empty(13)
-    xc = np.empty(NX)
-    good_xc = np.empty(NX)
-    m = np.empty(NMEM)
     h = dt
     h2 = 0.5 * h
     h6 = h / 6.0
@@ -712,11 +722,9 @@ def _fly_many_continuous(K, M0, pk, mk, sat, f_max, S, n_steps, dt, wp, E1, E2, 
         for i in range(13):
             s[i] = S[i, v]
             good[i] = s[i]
-        for i in range(NMEM):
-            m[i] = M0[i, v]
-        for i in range(NX):
-            xc[i] = m[i]
-            good_xc[i] = m[i]
+        M = to_fixed_tuple(M0[:, v], NMEM)  # the memory, a tuple from here on
+        xc = M[:NX]
+        good_xc = xc
         f = (S[13, v], S[14, v], S[15, v], S[16, v])
         w2 = 0.0
         for k in range(n_steps):
@@ -729,38 +737,21 @@ def _fly_many_continuous(K, M0, pk, mk, sat, f_max, S, n_steps, dt, wp, E1, E2, 
                 e1 = (E1[0, k], E1[1, k], E1[2, k], E1[3, k], E1[4, k], E1[5, k], E1[6, k])
                 e2 = (E2[0, k], E2[1, k], E2[2, k], E2[3, k], E2[4, k], E2[5, k], E2[6, k])
                 e4 = (E4[0, k], E4[1, k], E4[2, k], E4[3, k], E4[4, k], E4[5, k], E4[6, k])
-            for i in range(NX):  # set_internal_state(xc)
-                m[i] = xc[i]
-            k1, mem, info, d1, f = STAGE(K, to_fixed_tuple(m, NMEM), t, s, ref, e1, pk, mk, sat, f_max)
-            for i in range(NMEM):
-                m[i] = mem[i]
-            for i in range(NX):  # read back: what the law did to its states at the step's start
-                xc[i] = m[i]
+            # set_internal_state(xc), the law at the step's start, then read back what it did to its states
+            k1, M, info, d1, f = STAGE(K, xc + M[NX:], t, s, ref, e1, pk, mk, sat, f_max)
+            xc = M[:NX]
             for i in range(13):
                 ss[i] = s[i] + h2 * k1[i]
-            for i in range(NX):
-                m[i] = xc[i] + h2 * d1[i]
-            k2, mem, info, d2, _ = STAGE(K, to_fixed_tuple(m, NMEM), t + h2, ss, ref, e2, pk, mk, sat, f_max)
-            for i in range(NMEM):
-                m[i] = mem[i]
+            k2, M, info, d2, _ = STAGE(K, _axpy(xc, h2, d1) + M[NX:], t + h2, ss, ref, e2, pk, mk, sat, f_max)
             for i in range(13):
                 ss[i] = s[i] + h2 * k2[i]
-            for i in range(NX):
-                m[i] = xc[i] + h2 * d2[i]
-            k3, mem, info, d3, _ = STAGE(K, to_fixed_tuple(m, NMEM), t + h2, ss, ref, e2, pk, mk, sat, f_max)
-            for i in range(NMEM):
-                m[i] = mem[i]
+            k3, M, info, d3, _ = STAGE(K, _axpy(xc, h2, d2) + M[NX:], t + h2, ss, ref, e2, pk, mk, sat, f_max)
             for i in range(13):
                 ss[i] = s[i] + h * k3[i]
-            for i in range(NX):
-                m[i] = xc[i] + h * d3[i]
-            k4, mem, info, d4, _ = STAGE(K, to_fixed_tuple(m, NMEM), t + h, ss, ref, e4, pk, mk, sat, f_max)
-            for i in range(NMEM):
-                m[i] = mem[i]
+            k4, M, info, d4, _ = STAGE(K, _axpy(xc, h, d3) + M[NX:], t + h, ss, ref, e4, pk, mk, sat, f_max)
             for i in range(13):
                 s[i] = s[i] + h6 * (k1[i] + 2.0 * (k2[i] + k3[i]) + k4[i])
-            for i in range(NX):
-                xc[i] = xc[i] + h6 * (d1[i] + 2.0 * (d2[i] + d3[i]) + d4[i])
+            xc = _rk4_sum(xc, h6, d1, d2, d3, d4)
             qw, qx, qy, qz = s[6], s[7], s[8], s[9]
             n = 1.0 / math.sqrt(qw * qw + qx * qx + qy * qy + qz * qz)
             s[6], s[7], s[8], s[9] = qw * n, qx * n, qy * n, qz * n
@@ -770,22 +761,19 @@ def _fly_many_continuous(K, M0, pk, mk, sat, f_max, S, n_steps, dt, wp, E1, E2, 
                     diverged_at[v] = t + dt
                     for i in range(13):
                         s[i] = good[i]
-                    for i in range(NX):
-                        xc[i] = good_xc[i]
+                    xc = good_xc
                     f = (0.0, 0.0, 0.0, 0.0)
                     break
                 for i in range(13):
                     good[i] = s[i]
-                for i in range(NX):
-                    good_xc[i] = xc[i]
+                good_xc = xc
         wmax2[v] = w2
         for i in range(13):
             S[i, v] = s[i]
         S[13, v], S[14, v], S[15, v], S[16, v] = f[0], f[1], f[2], f[3]
-        for i in range(NX):  # set_internal_state(xc)
-            m[i] = xc[i]
+        M = xc + M[NX:]  # set_internal_state(xc)
         for i in range(NMEM):
-            Mout[i, v] = m[i]
+            Mout[i, v] = M[i]
 
 
 _STAGES = {"plain": _stage_plain, "acc": _stage_acc}
