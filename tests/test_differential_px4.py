@@ -334,7 +334,19 @@ def compare(real: dict, emu: dict) -> list:
         check(abs(tk["home_z"] - tk["local_ned"][2] - tk["relative_alt_m"]) < 0.5, f"{name}: take-off frames {tk}")
         err = max(abs(a - b) for a, b in zip(t["offboard_reached"], t["offboard_target"]))
         check(err < 0.6, f"{name}: LOCAL_NED setpoint {t['offboard_target']} reached {t['offboard_reached']}")
-        check(t["land"]["disarmed_after_s"] is not None, f"{name}: not disarmed after LAND")
+        if t["land"]["disarmed_after_s"] is None and name == "real":
+            # A fresh SIH boot's altitude estimate can wander (docs/real_autopilots.md): PX4's land
+            # detector then never sees the ground, and PX4 itself, not the protocol, keeps it armed.
+            # Seen once (2026-12-17, a fresh clone's serial suite): 30 s after LAND its estimate
+            # still said 0.63 m above home. Only that case is a warning; any other is a difference.
+            above = tk["home_z"] - t["land"]["local_ned"][2]
+            if above > 0.3:
+                ra.warn(ra.TargetMissedWarning(f"real PX4 not disarmed 30 s after LAND: its own estimate still "
+                                               f"{above:.2f} m above home (the fresh boot's wandering altitude)"))
+            else:
+                check(False, f"{name}: not disarmed after LAND")
+        else:
+            check(t["land"]["disarmed_after_s"] is not None, f"{name}: not disarmed after LAND")
         check(t["type18_link"]["statustexts"] == 0 and t["type18_link"]["heartbeats"] > 10,
               f"{name}: type-18 link got {t['type18_link']}")
     return bad
