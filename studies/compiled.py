@@ -442,7 +442,7 @@ def fly_batch(controller, waypoints_m: np.ndarray, scenario: Scenario = Scenario
         E1, E2, E4 = _stage_winds(wind, dt, n_steps)
         mk4 = (float(params.arm_length_m), float(params.km_N_m_s2 / params.kf_N_s2), float(params.arm_length_m),
                float(params.yaw_moment_ratio_m))
-        kernel = _continuous_batch_kernel(controller, nx, len(mem0))
+        kernel = _continuous_kernel(_fly_many_continuous, controller, nx, len(mem0))
         args = (controller.kernel_constants(), M0, plant_constants(params), mk4, bool(scenario.saturate),
                 float(params.motor_force_max_N), S, n_steps, dt, wp, E1, E2, E4, wind is not None, lim2, t_from,
                 diverged_at, wmax2, Mout)
@@ -787,37 +787,21 @@ def _bind(template, qualname: str, **names):
     return numba.njit(cache=True, nogil=True)(fn) if _jit.ENABLED else fn
 
 
-def _continuous_kernel(controller, nx: int, nmem: int):
-    """:func:`_fly_one_continuous` with the controller's continuous law bound in (compiled once
-    per law; on disk). The stage evaluation is a function of its own, called four times per
-    step, so the law is compiled (inlined) once, not four times."""
+def _continuous_kernel(template, controller, nx: int, nmem: int):
+    """``template`` (:func:`_fly_one_continuous`, :func:`_fly_many_continuous`) with the
+    controller's continuous law bound in (compiled once per loop and law; on disk). The stage
+    evaluation is a function of its own, called four times per step, so the law is compiled
+    (inlined) once, not four times."""
     law = controller.continuous_law
     kind = "acc" if needs_derivatives(controller) else "plain"
     output = getattr(controller, "continuous_output", None) if kind == "acc" else None
-    key = ("continuous", law, output, kind, nx, nmem)
+    key = (template.__name__, law, output, kind, nx, nmem)
     fn = _KERNELS.get(key)
     if fn is None:
         name = getattr(law, "__name__", "law")
         tag = f"{name}__{kind}__{nx}__{nmem}__{_source_stamp()}"
         stage = _bind(_STAGES[kind], f"_stage_{kind}__{tag}", CLAW=law, OUTPUT=output)
-        fn = _bind(_fly_one_continuous, f"_fly_one_continuous__{tag}", STAGE=stage, NX=nx, NMEM=nmem)
-        _KERNELS[key] = fn
-    return fn
-
-
-def _continuous_batch_kernel(controller, nx: int, nmem: int):
-    """:func:`_fly_many_continuous` with the controller's continuous law bound in (as
-    :func:`_continuous_kernel`)."""
-    law = controller.continuous_law
-    kind = "acc" if needs_derivatives(controller) else "plain"
-    output = getattr(controller, "continuous_output", None) if kind == "acc" else None
-    key = ("continuous batch", law, output, kind, nx, nmem)
-    fn = _KERNELS.get(key)
-    if fn is None:
-        name = getattr(law, "__name__", "law")
-        tag = f"{name}__{kind}__{nx}__{nmem}__{_source_stamp()}"
-        stage = _bind(_STAGES[kind], f"_stage_{kind}__{tag}", CLAW=law, OUTPUT=output)
-        fn = _bind(_fly_many_continuous, f"_fly_many_continuous__{tag}", STAGE=stage, NX=nx, NMEM=nmem)
+        fn = _bind(template, f"{template.__name__}__{tag}", STAGE=stage, NX=nx, NMEM=nmem)
         _KERNELS[key] = fn
     return fn
 
@@ -875,7 +859,7 @@ def fly_continuous(controller, scenario: Scenario, internals_period_s: Optional[
     mk = (float(params.arm_length_m), float(params.km_N_m_s2 / params.kf_N_s2), float(params.arm_length_m),
           float(params.yaw_moment_ratio_m))
     lim2 = DIVERGENCE_ERROR_M * DIVERGENCE_ERROR_M
-    kernel = _continuous_kernel(controller, nx, len(mem))
+    kernel = _continuous_kernel(_fly_one_continuous, controller, nx, len(mem))
     with np.errstate(all="ignore"):
         n_done, diverged, n_rec, n_smp, t_last, n_info, rx, ry, rz = _call(
             kernel, controller.kernel_constants(), M, pk, mk, bool(scenario.saturate),
