@@ -69,9 +69,10 @@ def build_parser() -> argparse.ArgumentParser:
                      help="metrics window starts here [s] (default 10, as the thesis spec)")
     sim.add_argument("--out", type=Path, default=None, metavar="DIR",
                      help="write record.csv, record.npz, metrics.json and PNG figures here")
-    sim.add_argument("--interface", choices=("direct", "attitude", "rates"), default="direct",
+    sim.add_argument("--interface", choices=("direct", "attitude", "rates", "position"), default="direct",
                      help="direct (default): the controller's torques straight to the physics, as the thesis. "
-                          "attitude / rates (needs --mission): the mission flown as `mavquad fly` flies it — "
+                          "attitude / rates / position (needs --mission; position: controller 'autopilot', the "
+                          "emulated PX4's own position controller): the mission flown as `mavquad fly` flies it — "
                           "takeoff, offboard, land — through the built-in SITL's PX4 inner loop in lockstep, "
                           "with MAVLink messages handed over in process instead of bytes")
     sim.add_argument("--json", action="store_true", help="print the metrics as one JSON object")
@@ -397,7 +398,7 @@ def cmd_fly(args: argparse.Namespace) -> int:
                 notices = mission.notices_for_real_autopilot()
                 ob = Offboard(args.connect, tlog=tlog, vehicle=mission.vehicle_params(), rate_hz=rate, safety=safety,
                               allow_param_change=args.allow_param_change, ready_timeout_s=args.ready_timeout,
-                              signing_key=signing_key)
+                              signing_key=signing_key, position_only=mission.controller.interface == "position")
             for text in notices:
                 print(f"mavquad: notice: {text}", file=sys.stderr)
             log.info("flying %s on %s", mission.name, where)
@@ -499,7 +500,12 @@ def _link_summary(ob, record) -> dict:
         out["stream_rates_hz"] = dict(ob.stream_rates_hz)
         quality = getattr(ob.link, "quality", None)
         if quality is not None and hasattr(quality, "summary"):
+            from_record = out.get("setpoint_rate_hz")
             out.update(quality.summary())
+            if out.get("setpoint_rate_hz") is None:
+                # the link counts setpoints on real links only (wall time); in lockstep the record's
+                # count per vehicle second is what was sent (one setpoint per control step)
+                out["setpoint_rate_hz"] = from_record
     return out
 
 
@@ -557,6 +563,7 @@ def _sim_setup(args: argparse.Namespace):
             raise ValueError("--controller cannot be combined with --mission (the mission names its controller "
                              "and gains)")
         mission = load_mission(args.mission)
+        mission.check_direct()
         for notice in mission.notices_for_direct():
             print(f"mavquad: notice: {notice}", file=sys.stderr)
         if mission.start.mode == "takeoff":

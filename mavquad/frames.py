@@ -222,6 +222,12 @@ def euler_thesis_to_mavlink(phi, theta, psi):
     return phi, -theta, _wrap_pi(0.5 * math.pi - psi)
 
 
+def yaw_enu_to_ned(psi):
+    """Thesis heading psi (x forward from east, counter-clockwise) -> MAVLink yaw (from north,
+    clockwise), wrapped to (-pi, pi]: the yaw of :func:`euler_thesis_to_mavlink`."""
+    return _wrap_pi(0.5 * math.pi - psi)
+
+
 def euler_mavlink_to_thesis(roll, pitch, yaw):
     """MAVLink (roll, pitch, yaw) of FRD w.r.t. NED -> thesis (phi, theta, psi); psi in (-pi, pi]."""
     return roll, -pitch, _wrap_pi(0.5 * math.pi - yaw)

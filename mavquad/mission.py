@@ -33,9 +33,12 @@ The format (thesis frame: world x east, y north, z up; SI units; times in second
 
     [controller]
     name = "pid"                 # required; one of CONTROLLERS: "pid", "smc", "hosmc",
-                                 # "adaptive_pd" (Design II), "autotune_pd" (Design III)
-    interface = "attitude"       # required; "direct" | "attitude" | "rates", and one the
-                                 # controller supports (PIDController.interfaces)
+                                 # "adaptive_pd" (Design II), "autotune_pd" (Design III),
+                                 # "autopilot" (the autopilot's own position controller: the
+                                 # baseline; no gains, interface "position", mavquad fly only)
+    interface = "attitude"       # required; "direct" | "attitude" | "rates" | "position", and
+                                 # one the controller supports (PIDController.interfaces;
+                                 # "position" is the autopilot's controller's one)
     rate_hz = 250.0              # required, in [10, 1000]: setpoint / control rate
     adaptation_freeze_s = 30.0   # optional, in [0, 3600]: adaptive controllers freeze their
                                  # coefficients from then on; others ignore it (a notice)
@@ -112,6 +115,7 @@ from pathlib import Path
 from typing import Any, Callable, Mapping, Optional, Union
 
 from mavquad.control.adaptive_pd import AdaptivePDController, AdaptivePDGains
+from mavquad.control.autopilot import AutopilotController
 from mavquad.control.autotune_pd import AutotunePDController, AutotunePDGains
 from mavquad.control.hosmc import HOSMCController, HOSMCGains
 from mavquad.control.pid import PIDController, PIDGains
@@ -122,7 +126,7 @@ from mavquad.vehicle import _STRICT_LOWER, PARAM_BOUNDS, VEHICLE_PRESETS, Quadro
 WIND_NAMES = ("none", "case1", "case2", "constant", "gust")
 #: Direct-run integration modes (kept equal to ``studies.direct.INTEGRATIONS`` by a test).
 INTEGRATIONS = ("sampled", "continuous")
-INTERFACES = ("direct", "attitude", "rates")
+INTERFACES = ("direct", "attitude", "rates", "position")
 START_MODES = ("takeoff", "ground", "hover")
 MAX_RATE_HZ = 1000.0
 #: Below this an offboard stream is too slow to fly (PX4 drops offboard after COM_OF_LOSS_T
@@ -170,7 +174,8 @@ class ControllerEntry:
     """How a mission names and builds a controller.
 
     ``factory(params, gains, thrust_max_N, adaptation_freeze_s)`` returns the controller;
-    ``adaptive``: whether ``adaptation_freeze_s`` means anything to it.
+    ``adaptive``: whether ``adaptation_freeze_s`` means anything to it. ``gains_type`` None:
+    the controller has no gains of its own (the autopilot's: ``[controller.gains]`` is refused).
     """
 
     name: str
@@ -210,6 +215,9 @@ CONTROLLERS: dict = {
                                    _make_adaptive(AdaptivePDController), adaptive=True),
     "autotune_pd": ControllerEntry("autotune_pd", AutotunePDGains, tuple(AutotunePDController.interfaces),
                                    _make_adaptive(AutotunePDController), adaptive=True),
+    "autopilot": ControllerEntry("autopilot", None, tuple(AutopilotController.interfaces),
+                                 lambda params, gains, thrust_max_N=None, adaptation_freeze_s=None:
+                                 AutopilotController(params)),
 }
 
 
@@ -239,7 +247,7 @@ class ControllerSpec:
     name: str
     interface: str
     rate_hz: float
-    gains: Any  # an instance of the controller's gains dataclass (PIDGains for "pid")
+    gains: Any  # an instance of the controller's gains dataclass (PIDGains for "pid"); None: "autopilot"
     adaptation_freeze_s: Optional[float] = None
     gains_given: tuple = ()  # the gain keys the file set
 
@@ -382,6 +390,13 @@ class Mission:
         if self.controller.interface == "direct":
             raise MissionError(self.source, "controller.interface", "'direct' (torques to the physics) "
                                "is for direct runs only: use 'attitude' or 'rates' against an autopilot")
+
+    def check_direct(self) -> None:
+        """Raise MissionError if this mission has no direct (in-process, no autopilot) form."""
+        if "direct" not in self.controller.entry.interfaces:
+            raise MissionError(self.source, "controller.name", f"controller {self.controller.name!r} is the "
+                               "autopilot's own position controller: it needs an autopilot (mavquad fly, or "
+                               "mavquad sim --interface position --mission FILE on the emulated PX4)")
 
 
 def _toml_value(v) -> str:
@@ -684,6 +699,10 @@ def _parse_controller(t: _Table) -> ControllerSpec:
     entry = CONTROLLERS[name]
     interface = t.string("interface", choices=INTERFACES)
     if interface not in entry.interfaces:
+        if interface == "position":
+            raise t.error("interface", f"controller {name!r} does not support interface 'position' (the reference "
+                                       "sent to the autopilot's own position controller: that is controller "
+                                       f"'autopilot'); {name!r} supports: {', '.join(entry.interfaces)}")
         raise t.error("interface", f"controller {name!r} does not support interface {interface!r}; "
                                    f"it supports: {', '.join(entry.interfaces)}")
     rate = t.number("rate_hz", required=True, ge=MIN_RATE_HZ, le=MAX_RATE_HZ)
@@ -694,6 +713,13 @@ def _parse_controller(t: _Table) -> ControllerSpec:
 
 def _parse_gains(t: _Table, entry: ControllerEntry):
     cls = entry.gains_type
+    if cls is None:
+        if t.has("gains"):
+            keys = ", ".join(k for k in _CONTROLLER_KEYS if k != "gains")
+            raise t.error("gains", f"controller {entry.name!r} has no gains: it flies the autopilot's own position "
+                                   "controller, whose gains are the autopilot's parameters (PX4 MPC_*, ArduPilot "
+                                   f"PSC_*); valid keys of [controller] for it: {keys}")
+        return None, ()
     defaults = cls()
     valid = tuple(f.name for f in fields(cls))
     if not t.has("gains"):

@@ -52,7 +52,7 @@ from mavquad.control.types import AttitudeTarget, Reference, State
 from mavquad.frames import euler_from_quaternion, quaternion_from_euler
 from mavquad.link import ardupilot, px4
 from mavquad.link.connection import RESULT_NAMES, Connection, LinkError, LinkLost
-from mavquad.link.setpoints import ATTITUDE_MASK, SetpointError, attitude_setpoint
+from mavquad.link.setpoints import ATTITUDE_MASK, SetpointError, attitude_setpoint, position_setpoint
 from mavquad.vehicle import THESIS_QUADROTOR, QuadrotorParams
 from pymavlink.dialects.v20 import common as mavlink
 
@@ -140,7 +140,8 @@ class Offboard:
                  hover_thrust_norm: Optional[float] = None, allow_param_change: bool = False,
                  trim_streams: bool = False, servo_output_hz: Optional[float] = None,
                  on_step: Optional[Callable] = None, ready_timeout_s: float = 120.0,
-                 measure_hover: bool = True, signing_key: Optional[bytes] = None) -> None:
+                 measure_hover: bool = True, signing_key: Optional[bytes] = None,
+                 position_only: bool = False) -> None:
         if not (math.isfinite(rate_hz) and 0 < rate_hz <= 1000):
             raise ValueError(f"rate_hz must be in (0, 1000], got {rate_hz!r}")
         if not (math.isfinite(ready_timeout_s) and ready_timeout_s > 0):
@@ -159,6 +160,9 @@ class Offboard:
         self.hover_thrust_source = "given" if hover_thrust_norm is not None else None
         self.measure_hover = measure_hover and hover_thrust_norm is None
         self.allow_param_change = allow_param_change
+        # Only SET_POSITION_TARGET_LOCAL_NED will be flown (the autopilot's own controller): no
+        # thrust setpoint, so ArduPilot's GUID_OPTIONS thrust bit is neither demanded nor set.
+        self.position_only = position_only
         self.trim_streams = trim_streams
         self.ready_timeout_s = ready_timeout_s
         # SERVO_OUTPUT_RAW rate to ask for (PX4 streams 10 Hz on the onboard link): the motor
@@ -221,7 +225,8 @@ class Offboard:
                 self._request_streams(px4.TELEMETRY_STREAMS)
         elif t.autopilot == MAV_AUTOPILOT_ARDUPILOTMEGA:
             self.flavour = "ardupilot"
-            ardupilot.check_thrust_semantics(self.link, self.allow_param_change)
+            if not self.position_only:
+                ardupilot.check_thrust_semantics(self.link, self.allow_param_change)
             self._request_streams(ardupilot.TELEMETRY_STREAMS)
         else:
             raise LinkError(f"autopilot type {t.autopilot} is neither PX4 ({MAV_AUTOPILOT_PX4}) nor ArduPilot "
@@ -777,6 +782,9 @@ class Offboard:
         if interface == "direct":
             raise ValueError("the 'direct' interface is in-process only (mavquad sim); over MAVLink use "
                              "'attitude' or 'rates'")
+        if self.position_only and interface != "position":
+            raise ValueError(f"this Offboard was made with position_only=True (ArduPilot's thrust semantics were not "
+                             f"checked): it flies only the 'position' interface, not {interface!r}")
         needs = set(getattr(controller, "telemetry_needs", ())) - {"position", "velocity", "attitude", "body_rates"}
         missing = needs - self.telemetry.available()
         if missing:
@@ -869,6 +877,8 @@ class Offboard:
             if not tilt_deg <= self.safety.max_attitude_deg:
                 raise SafetyAbort(f"loss of control: the vehicle is tilted {tilt_deg:.1f}°, beyond "
                                   f"{self.safety.max_attitude_deg:g}° (as PX4's failure detector FD_FAIL_R/P)")
+        if self.interface == "position":
+            return self._step_position(state, reference)
         target = self.controller.position_loop(state.t_s, state, reference)
         target = self._limit(target, limits)
         if self.interface == "rates":
@@ -881,6 +891,26 @@ class Offboard:
         except SetpointError as e:
             raise SafetyAbort(f"the controller produced an invalid setpoint from a valid state: {e}") from e
         self._send_attitude(f.type_mask, f.q, f.body_rates_frd, f.thrust)
+        if self.lockstep:
+            self._wait_step()
+        if self.on_step is not None:
+            self.on_step(state.t_s, state, reference, target)
+        return target
+
+    def _step_position(self, state: State, reference: Reference) -> Reference:
+        """The position interface: the controller's output (the reference) as a
+        SET_POSITION_TARGET_LOCAL_NED for the autopilot's own position loop, which limits its
+        tilt and thrust itself (PX4 MPC_TILTMAX_AIR, ArduPilot ANGLE_MAX)."""
+        target = self.controller.position_loop(state.t_s, state, reference)
+        try:
+            f = position_setpoint(target, self.origin_enu)
+        except SetpointError as e:
+            raise SafetyAbort(f"the controller produced an invalid setpoint from a valid state: {e}") from e
+        link = self.link
+        t = link.telemetry
+        link.send(link.mav.set_position_target_local_ned_encode(
+            t.time_boot_ms & 0xFFFFFFFF, t.system_id or 1, 1, f.coordinate_frame, f.type_mask, *f.position_ned_m,
+            *f.velocity_ned_m_s, *f.acceleration_ned_m_s2, f.yaw_rad, f.yaw_rate_rad_s))
         if self.lockstep:
             self._wait_step()
         if self.on_step is not None:

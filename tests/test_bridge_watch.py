@@ -33,15 +33,27 @@ def pid() -> PIDController:
     return PIDController(THESIS_QUADROTOR, thrust_max_N=THESIS_QUADROTOR.thrust_max_N)
 
 
+def autopilot():
+    from mavquad.control.autopilot import AutopilotController
+
+    return AutopilotController(THESIS_QUADROTOR)
+
+
+#: (controller, interface, its setpoint message): the thesis controllers' and the autopilot's own
+INTERFACES = {"attitude": (pid, "SET_ATTITUDE_TARGET"), "position": (autopilot, "SET_POSITION_TARGET_LOCAL_NED")}
+
+
+@pytest.mark.parametrize("interface", sorted(INTERFACES))
 @pytest.mark.parametrize("mode", ["HOLD", "RTL", "LAND"])
-def test_a_mode_change_by_someone_else_stops_the_bridge_and_nothing_is_sent_after(mode):
+def test_a_mode_change_by_someone_else_stops_the_bridge_and_nothing_is_sent_after(mode, interface):
+    make, setpoint = INTERFACES[interface]
     srv, ob = embedded()
     sent = []
     with pytest.raises(VehicleTakeover) as e:
         with ob:
             ob.arm()
             ob.takeoff(2.5)
-            ob.start(pid())
+            ob.start(make(), interface)
             ob.run(Reference((1.0, 0.0, 0.0)), 2.0)
             # the pilot (another GCS) switches mode: the autopilot itself, as its command handler would
             main, sub = px4.MODES[mode]
@@ -54,8 +66,8 @@ def test_a_mode_change_by_someone_else_stops_the_bridge_and_nothing_is_sent_afte
     assert f"vehicle left OFFBOARD: now {mode} (pilot or failsafe)" in str(e.value)
     # seen within one heartbeat period (1 Hz) of the vehicle; after that: nothing but heartbeats
     assert ob.now_s() - t_switch <= 1.0 + 0.02
-    assert not [m for m in sent if m not in ("HEARTBEAT", "SET_ATTITUDE_TARGET")]
-    assert sent.count("SET_ATTITUDE_TARGET") <= 260  # the stream stopped at the heartbeat showing the mode
+    assert not [m for m in sent if m not in ("HEARTBEAT", setpoint)]
+    assert sent.count(setpoint) <= 260  # the stream stopped at the heartbeat showing the mode
     assert ob.hand_back_result is None  # no hand-back: a pilot's choice is never overridden
     assert ob.taken_over is not None
 

@@ -1,6 +1,7 @@
 """Setpoints for the wire: the controllers' outputs (thesis frame, newtons) -> MAVLink fields.
 
-The one place that decides what a SET_ATTITUDE_TARGET carries, and that guarantees it never
+The one place that decides what a SET_ATTITUDE_TARGET (and, for the autopilot's own position
+controller, a SET_POSITION_TARGET_LOCAL_NED) carries, and that guarantees it never
 carries a NaN, an unnormalised quaternion or a thrust outside 0..1 (issue #4): invalid input
 raises ``SetpointError`` so the caller can hand control back instead of sending garbage.
 
@@ -16,7 +17,8 @@ from typing import NamedTuple
 
 from pymavlink.dialects.v20 import common as mavlink
 from mavquad.control.types import AttitudeTarget
-from mavquad.frames import body_rates_flu_to_frd, quaternion_enu_flu_to_ned_frd, quaternion_normalize
+from mavquad.frames import (body_rates_flu_to_frd, position_enu_to_ned, quaternion_enu_flu_to_ned_frd,
+                            quaternion_normalize, vector_enu_to_ned, yaw_enu_to_ned)
 
 #: body rates ignored (7): attitude + thrust (MAVSDK's set_attitude)
 ATTITUDE_MASK = (mavlink.ATTITUDE_TARGET_TYPEMASK_BODY_ROLL_RATE_IGNORE
@@ -70,3 +72,61 @@ def attitude_setpoint(target: AttitudeTarget, hover_thrust_N: float, hover_thrus
     if q_ned[0] < 0:  # same rotation; w >= 0 keeps logs readable
         q_ned = (-q_ned[0], -q_ned[1], -q_ned[2], -q_ned[3])
     return AttitudeTargetFields(ATTITUDE_MASK, q_ned, rates, thrust)
+
+
+# ---------------------------------------------------------------------------------------------
+# SET_POSITION_TARGET_LOCAL_NED: the autopilot's own position controller (interface "position")
+# ---------------------------------------------------------------------------------------------
+
+#: POSITION_TARGET_TYPEMASK bits: yaw rate ignored (2048), everything else flown: position,
+#: velocity and acceleration feed-forward, yaw. PX4's PositionControl adds a NaN (ignored)
+#: feed-forward as zero (ControlMath::addIfNotNanVector3f), so sending the zeros of a waypoint
+#: flies the same as ignoring them; ArduCopter's GUIDED takes pos+vel+acc as one target.
+POSITION_MASK = mavlink.POSITION_TARGET_TYPEMASK_YAW_RATE_IGNORE
+VELOCITY_IGNORE = (mavlink.POSITION_TARGET_TYPEMASK_VX_IGNORE | mavlink.POSITION_TARGET_TYPEMASK_VY_IGNORE
+                   | mavlink.POSITION_TARGET_TYPEMASK_VZ_IGNORE)
+ACCELERATION_IGNORE = (mavlink.POSITION_TARGET_TYPEMASK_AX_IGNORE | mavlink.POSITION_TARGET_TYPEMASK_AY_IGNORE
+                       | mavlink.POSITION_TARGET_TYPEMASK_AZ_IGNORE)
+POSITION_FRAME = mavlink.MAV_FRAME_LOCAL_NED
+
+
+class PositionTargetFields(NamedTuple):
+    type_mask: int
+    coordinate_frame: int  # MAV_FRAME_LOCAL_NED
+    position_ned_m: tuple  # absolute LOCAL_NED (x north, y east, z down)
+    velocity_ned_m_s: tuple
+    acceleration_ned_m_s2: tuple
+    yaw_rad: float  # from north, clockwise
+    yaw_rate_rad_s: float  # ignored (POSITION_MASK): always 0.0 on the wire, never a NaN
+
+
+def position_setpoint(reference, origin_enu, ignore_zero_feedforward: bool = False) -> PositionTargetFields:
+    """The SET_POSITION_TARGET_LOCAL_NED fields (MAV_FRAME_LOCAL_NED) for a thesis-frame ``Reference``.
+
+    ``reference.position_m`` is relative to ``origin_enu``, the vehicle's local position (ENU,
+    the autopilot's LOCAL_NED origin) where offboard control began: the target is
+    ``position_enu_to_ned(origin_enu + position_m)``, velocity and acceleration feed-forward
+    converted as free vectors, the thesis heading as a MAVLink yaw. Type mask POSITION_MASK;
+    with ``ignore_zero_feedforward`` a velocity or acceleration that is exactly zero is marked
+    ignored instead of sent. Any non-finite input is a SetpointError: nothing with a NaN goes
+    on the wire (the mask, not a NaN, says what is ignored).
+    """
+    pos = tuple(reference.position_m)
+    vel = tuple(reference.velocity_m_s)
+    acc = tuple(reference.acceleration_m_s2)
+    origin = tuple(origin_enu)
+    yaw = reference.yaw_rad
+    for name, v in (("position_m", pos), ("velocity_m_s", vel), ("acceleration_m_s2", acc), ("origin_enu", origin)):
+        if len(v) != 3 or not all(_isfinite(x) for x in v):
+            raise SetpointError(f"position target {name} not three finite numbers: {v!r}")
+    if not _isfinite(yaw):
+        raise SetpointError(f"position target yaw_rad not finite: {yaw!r}")
+    mask = POSITION_MASK
+    if ignore_zero_feedforward:
+        if vel == (0.0, 0.0, 0.0):
+            mask |= VELOCITY_IGNORE
+        if acc == (0.0, 0.0, 0.0):
+            mask |= ACCELERATION_IGNORE
+    position_ned = position_enu_to_ned(origin[0] + pos[0], origin[1] + pos[1], origin[2] + pos[2])
+    return PositionTargetFields(mask, POSITION_FRAME, position_ned, vector_enu_to_ned(*vel), vector_enu_to_ned(*acc),
+                                yaw_enu_to_ned(yaw), 0.0)
