@@ -236,8 +236,8 @@ def cmd_reproduce(args: argparse.Namespace) -> int:
 
 
 def cmd_plot(args: argparse.Namespace) -> int:
-    from mavquad.flightlog import record_from_tlog
-    from mavquad.metrics import flight_metrics
+    from mavquad.flightlog import flight_records_from_tlog
+    from mavquad.metrics import estimate_error_metrics, flight_metrics, truth_metrics
     from mavquad.plots import write_figures
 
     from mavquad.ulog import is_ulog
@@ -252,10 +252,19 @@ def cmd_plot(args: argparse.Namespace) -> int:
         return _plot_ulog(args, out)
     if args.ulog is not None and not is_ulog(args.ulog):
         raise ValueError(f"{args.ulog}: not a ULog (no ULog header)")
-    record = record_from_tlog(args.tlog)
+    records = flight_records_from_tlog(args.tlog)
+    record = records.estimate
     out.mkdir(parents=True, exist_ok=True)
     metrics = {k: _json_safe(v) for k, v in flight_metrics(record, settle_time_s=args.settle_time).items()}
     metrics["tlog"] = str(args.tlog)
+    if records.truth is not None:
+        metrics["truth"] = {k: _json_safe(v) for k, v in truth_metrics(records.truth, args.settle_time).items()}
+        metrics["truth"]["source"] = records.truth_source
+        metrics["estimate_error"] = {k: _json_safe(v) for k, v in
+                                     estimate_error_metrics(record, records.truth, args.settle_time).items()}
+    else:
+        metrics.update(truth=None, estimate_error=None,
+                       truth_reason="no simulator ground truth in this tlog (HIL_STATE_QUATERNION / SIM_STATE)")
     overlay = None
     if args.ulog is not None:
         from mavquad.overlay import build_overlay
@@ -281,13 +290,14 @@ def cmd_plot(args: argparse.Namespace) -> int:
         metrics["ulog_overlay"] = _json_safe_dict(overlay.summary)
     record.save_csv(out / "record_from_tlog.csv")
     (out / "metrics_from_tlog.json").write_text(json.dumps(metrics, indent=2) + "\n")
-    figures = write_figures(record, out, prefix="tlog_")
+    figures = write_figures(record, out, prefix="tlog_", truth=records.truth)
     if args.json:
         print(json.dumps(metrics))
     else:
         print(f"{args.tlog}: {len(record)} samples over {record.t_s[-1]:.1f} s of offboard flight")
         print(f"  final error      {_fmt(metrics.get('final_error_m'), ' m', nd=4)}")
         print(f"  max deviation    {_fmt(metrics.get('max_deviation_m'), ' m', nd=4)}")
+        _print_truth(metrics)
         if overlay is not None:
             _print_overlay(overlay.summary)
         print(f"  wrote {out}/ (metrics_from_tlog.json, record_from_tlog.csv, {len(figures)} figures tlog_*.png"
@@ -446,6 +456,9 @@ def cmd_fly(args: argparse.Namespace) -> int:
                    controller=mission.controller.name, interface=mission.controller.interface,
                    waypoint_m=list(mission.waypoints[-1].position_m), tlog=str(out / "flight.tlog"),
                    tlog_records=tlog.records)
+    truth_record = None
+    if record is not None:
+        truth_record = _add_truth(summary, out / "flight.tlog", args.settle_time, ob)
     tlog_error = getattr(tlog, "error", None)
     if tlog_error:
         summary["tlog_error"] = str(tlog_error)
@@ -458,7 +471,7 @@ def cmd_fly(args: argparse.Namespace) -> int:
             record.save_csv(out / "record.csv")
         (out / "summary.json").write_text(json.dumps(_json_safe_dict(summary), indent=2) + "\n")
         if record is not None and outcome == "completed":
-            write_figures(record, out / "figures")
+            write_figures(record, out / "figures", truth=truth_record)
     except OSError as e:
         print(f"mavquad fly: could not write the flight's outputs to {out}: {e.strerror or e}", file=sys.stderr)
     if args.json:
@@ -476,8 +489,46 @@ def cmd_fly(args: argparse.Namespace) -> int:
         print(f"  final error      {_fmt(summary.get('final_error_m'), ' m', nd=4)}")
         print(f"  max deviation    {_fmt(summary.get('max_deviation_m'), ' m', nd=4)}")
         print(f"  rms error        {_fmt(summary.get('rms_error_m'), ' m', nd=4)}")
+        _print_truth(summary)
         print(f"  wrote {out}/ (flight.tlog: {tlog.records} records, summary.json, record.csv, figures/)")
     return EXIT_COMPLETED
+
+
+def _add_truth(summary: dict, tlog_path: Path, settle_time_s: float, ob=None):
+    """summary.json's ``truth`` (the tracking metrics against the simulator's true position, the
+    target carried into the true frame where offboard control began) and ``estimate_error`` (the
+    estimate minus the truth since then), both read back from the tlog; ``null`` with
+    ``truth_reason`` where the vehicle gave no truth. Returns the truth record (None without)."""
+    from mavquad.flightlog import flight_records_from_tlog
+    from mavquad.metrics import estimate_error_metrics, truth_metrics
+
+    try:
+        records = flight_records_from_tlog(tlog_path)
+    except (OSError, ValueError) as e:
+        summary.update(truth=None, estimate_error=None, truth_reason=f"the tlog could not be read back: {e}")
+        return None
+    if records.truth is None:
+        asked = getattr(ob, "truth_request", None)
+        summary.update(truth=None, estimate_error=None, truth_reason=(
+            "the vehicle streamed no simulator ground truth (HIL_STATE_QUATERNION from PX4 SIH, SIM_STATE from "
+            "ArduPilot SITL): a real vehicle has none" + (f"; the request was {asked}" if asked else "")))
+        return None
+    summary["truth"] = {k: _json_safe(v) for k, v in truth_metrics(records.truth, settle_time_s).items()}
+    summary["truth"]["source"] = records.truth_source
+    summary["estimate_error"] = {k: _json_safe(v) for k, v in
+                                 estimate_error_metrics(records.estimate, records.truth, settle_time_s).items()}
+    return records.truth
+
+
+def _print_truth(summary: dict) -> None:
+    truth, err = summary.get("truth"), summary.get("estimate_error")
+    if not truth:
+        return
+    print(f"  on the truth     final {_fmt(truth.get('final_error_m'), ' m', nd=4)}, max deviation "
+          f"{_fmt(truth.get('max_deviation_m'), ' m', nd=4)}, rms {_fmt(truth.get('rms_error_m'), ' m', nd=4)}")
+    if err and err.get("p2p_m") and None not in err["p2p_m"]:
+        p2p = ", ".join(f"{v:.3f}" for v in err["p2p_m"])
+        print(f"  estimate - truth max {_fmt(err.get('max_m'), ' m', nd=4)}, peak to peak x/y/z ({p2p}) m")
 
 
 def _hand_back_summary(ob) -> Optional[dict]:

@@ -13,15 +13,25 @@ component, and any other NAMED_VALUE_FLOAT (controller internals) goes to
 ``meta["internals"]`` as ``{name: {"t_s": [...], "values": [...]}}``. Motor forces are the last SERVO_OUTPUT_RAW's outputs 1-4 through PX4's PWM range
 (``mavquad.vehicle.motor_force_from_pwm`` with ``params``, the thesis vehicle unless given);
 NaN where the log has none.
+
+The simulator's ground truth (HIL_STATE_QUATERNION from PX4 SIH or the built-in SITL, SIM_STATE
+from ArduPilot SITL), where the log has it, becomes a second record (:func:`flight_records_from_tlog`)
+sampled at each truth message over the same window: true positions relative to the true position
+at the start of offboard control (interpolated between the truth samples around it), against the
+same reference — the target carried into the true frame where offboard control began.
+For an ArduPilot flight (no OFFBOARD mode: GUIDED from take-off) the window opens at the first
+``ref_*`` record, the bridge's first mission step.
 """
 
 from __future__ import annotations
 
 from pathlib import Path
+from typing import NamedTuple, Optional
 
 import numpy as np
 from pymavlink.dialects.v20 import common as mavlink
 
+from mavquad.frames import euler_from_quaternion, position_ned_to_enu, quaternion_ned_frd_to_enu_flu, body_rates_frd_to_flu, velocity_ned_to_enu
 from mavquad.link import px4
 from mavquad.link.telemetry import VehicleTelemetry
 from mavquad.record import FlightRecord
@@ -34,10 +44,29 @@ MAV_CMD_DO_SET_MODE = mavlink.MAV_CMD_DO_SET_MODE
 _NAN4 = (float("nan"),) * 4
 
 
+TRUTH_MESSAGES = ("HIL_STATE_QUATERNION", "SIM_STATE")
+
+
+class FlightRecords(NamedTuple):
+    """A tlog's offboard flight: what the autopilot estimated, and (where a simulator gave it) the truth."""
+
+    estimate: FlightRecord
+    truth: Optional[FlightRecord]
+    truth_source: Optional[str]  # the message the truth came from, None without truth
+
+
 def record_from_tlog(path, vehicle_system: int | None = None, params: QuadrotorParams = THESIS_QUADROTOR) -> FlightRecord:
+    return flight_records_from_tlog(path, vehicle_system, params).estimate
+
+
+def flight_records_from_tlog(path, vehicle_system: int | None = None,
+                             params: QuadrotorParams = THESIS_QUADROTOR) -> FlightRecords:
     tel = VehicleTelemetry(system_id=vehicle_system)
     ref = [np.nan, np.nan, np.nan]
     rows = []
+    truth_rows = []
+    truth_origin = None  # the true position (local NED of Truth) at the start of offboard control
+    truth_before = None  # the last truth sample before that start
     internals: dict = {}  # name -> (t_s list, value list), NAMED_VALUE_FLOAT other than ref_*
     origin = t0 = None
     asked_offboard = seen_offboard = False
@@ -47,6 +76,11 @@ def record_from_tlog(path, vehicle_system: int | None = None, params: QuadrotorP
         if mtype == "NAMED_VALUE_FLOAT":
             if msg.name in ("ref_x", "ref_y", "ref_z"):
                 ref["xyz".index(msg.name[-1])] = msg.value
+                if (origin is None and tel.autopilot not in (None, mavlink.MAV_AUTOPILOT_PX4) and tel.has_state
+                        and tel.armed):
+                    # ArduPilot: GUIDED since take-off; the bridge's first mission step opens the window
+                    s = tel.state(0.0)
+                    origin, t0 = s.position_m, msg.time_boot_ms / 1000.0
             elif origin is not None:  # a controller internal, on the vehicle's clock
                 series = internals.setdefault(msg.name, ([], []))
                 series[0].append(msg.time_boot_ms / 1000.0 - t0)
@@ -58,6 +92,21 @@ def record_from_tlog(path, vehicle_system: int | None = None, params: QuadrotorP
         if msg.get_srcComponent() != mavlink.MAV_COMP_ID_AUTOPILOT1 and mtype != "HEARTBEAT":
             continue
         tel.update(msg)
+        if mtype in TRUTH_MESSAGES and tel.truth is not None and tel.truth.source == mtype:
+            truth = tel.truth
+            if origin is None:
+                truth_before = truth
+                continue
+            t = truth.time_boot_ms / 1000.0 - t0
+            if truth_origin is None:
+                truth_origin = _truth_at(truth_before, truth, t0)
+            n, e, d = (truth.position_ned_m[i] - truth_origin[i] for i in range(3))
+            q = quaternion_ned_frd_to_enu_flu(*truth.q_ned_frd)
+            truth_rows.append((t, position_ned_to_enu(n, e, d), velocity_ned_to_enu(*truth.velocity_ned_m_s),
+                               euler_from_quaternion(*q),
+                               body_rates_frd_to_flu(*truth.rates_frd) if truth.rates_frd else (np.nan,) * 3,
+                               tuple(ref)))
+            continue
         if mtype == "COMMAND_ACK" and msg.command == MAV_CMD_DO_SET_MODE and msg.result == mavlink.MAV_RESULT_ACCEPTED:
             if asked_offboard and origin is None and tel.has_state:
                 s = tel.state(0.0)
@@ -67,7 +116,7 @@ def record_from_tlog(path, vehicle_system: int | None = None, params: QuadrotorP
                 break  # the offboard side switched out of OFFBOARD (Hold at the mission's end)
         if (mtype == "HEARTBEAT" and msg.get_srcSystem() == tel.system_id
                 and msg.get_srcComponent() == mavlink.MAV_COMP_ID_AUTOPILOT1):
-            offboard = tel.custom_mode & 0x00FF0000 == OFFBOARD_CUSTOM_MODE
+            offboard = tel.custom_mode & 0x00FF0000 == OFFBOARD_CUSTOM_MODE and tel.autopilot == mavlink.MAV_AUTOPILOT_PX4
             if origin is None and offboard and tel.has_state:
                 s = tel.state(0.0)
                 origin, t0 = s.position_m, tel.time_boot_ms / 1000.0
@@ -84,13 +133,32 @@ def record_from_tlog(path, vehicle_system: int | None = None, params: QuadrotorP
                      tel.motor_forces_N(params) or _NAN4))
     if not rows:
         raise ValueError(f"{path}: no offboard flight in this tlog (no HEARTBEAT showing OFFBOARD with telemetry)")
+    estimate = _flight_record(rows, params, [tuple(r[6]) for r in rows])
+    estimate.meta.update({"source": str(path), "controller": "from tlog",
+                          "internals": {k: {"t_s": t, "values": v} for k, (t, v) in internals.items()}})
+    truth_record = None
+    if len(truth_rows) >= 2:
+        truth_record = _flight_record(truth_rows, params, [_NAN4] * len(truth_rows))
+        truth_record.meta.update({"source": str(path), "controller": "from tlog (simulator truth)"})
+    return FlightRecords(estimate, truth_record, tel.truth.source if truth_record is not None else None)
+
+
+def _truth_at(before, after, t0_s: float) -> tuple:
+    """The true position at ``t0_s`` (vehicle seconds), linear between the samples around it."""
+    if before is None:
+        return after.position_ned_m
+    ta, tb = before.time_boot_ms / 1000.0, after.time_boot_ms / 1000.0
+    k = 0.0 if tb <= ta else min(1.0, max(0.0, (t0_s - ta) / (tb - ta)))
+    return tuple(a + k * (b - a) for a, b in zip(before.position_ned_m, after.position_ned_m))
+
+
+def _flight_record(rows: list, params, forces: list) -> FlightRecord:
     cols = list(zip(*rows))
     k = len(rows)
+    f = np.asarray(forces, dtype=float).reshape(k, 4)
     return FlightRecord(
-        t_s=np.asarray(cols[0]), position_m=np.asarray(cols[1]), velocity_m_s=np.asarray(cols[2]),
-        euler_rad=np.asarray(cols[3]), body_rates_rad_s=np.asarray(cols[4]),
-        reference_position_m=np.asarray(cols[5]), motor_forces_N=np.asarray(cols[6], dtype=float),
-        motor_speeds_rad_s=rotor_speed_from_force(params, np.asarray(cols[6], dtype=float), np),
-        wind_force_N=np.zeros((k, 3)),
-        meta={"source": str(path), "controller": "from tlog",
-              "internals": {k: {"t_s": t, "values": v} for k, (t, v) in internals.items()}})
+        t_s=np.asarray(cols[0], dtype=float), position_m=np.asarray(cols[1], dtype=float),
+        velocity_m_s=np.asarray(cols[2], dtype=float), euler_rad=np.asarray(cols[3], dtype=float),
+        body_rates_rad_s=np.asarray(cols[4], dtype=float), reference_position_m=np.asarray(cols[5], dtype=float),
+        motor_forces_N=f, motor_speeds_rad_s=rotor_speed_from_force(params, f, np), wind_force_N=np.zeros((k, 3)),
+        meta={})

@@ -213,3 +213,53 @@ def flight_metrics(record: FlightRecord, settle_time_s: float = 10.0,
     out["chattering_n_per_s"] = chattering_window(record, t0w, t1w) if t0w is not None else None
     out["chattering_total_n_per_s"] = chattering_window(record)
     return out
+
+
+def estimate_error_metrics(estimate: FlightRecord, truth: FlightRecord, settle_time_s: float = 10.0) -> dict:
+    """How far the autopilot's estimate was from the simulator's truth over the settle window.
+
+    Both records are relative to where offboard control began (the estimate to the estimated
+    position then, the truth to the true position then), so the difference
+    ``estimate(t) - truth(t)`` (the estimate interpolated at each truth sample's time) is the
+    estimator's drift since offboard control began: what separates the error a controller is
+    flown on from the true error (``e_estimate - e_truth``). Window as ``flight_metrics``'s
+    settle window, on the truth's samples.
+
+    Keys: ``rms_m`` (sqrt(mean |d|^2)), ``rms_axis_m``, ``p2p_m`` ([x, y, z] max - min),
+    ``max_m`` (max |d|), ``max_axis_m``, ``samples``, ``window_s``; None values where the records
+    do not overlap.
+    """
+    te = np.asarray(estimate.t_s, dtype=float)
+    pe = np.asarray(estimate.position_m, dtype=float)
+    tt = np.asarray(truth.t_s, dtype=float)
+    pt = np.asarray(truth.position_m, dtype=float)
+    ok_e = _rows_finite(te, pe)
+    te, pe = te[ok_e], pe[ok_e]
+    ok_t = _rows_finite(tt, pt)
+    tt, pt = tt[ok_t], pt[ok_t]
+    empty = {"rms_m": None, "rms_axis_m": [None] * 3, "p2p_m": [None] * 3, "max_m": None,
+             "max_axis_m": [None] * 3, "samples": 0, "window_s": [None, None]}
+    if len(te) < 2 or len(tt) == 0:
+        return empty
+    inside = (tt >= te[0]) & (tt <= te[-1])  # no extrapolation of the estimate
+    tt, pt = tt[inside], pt[inside]
+    w, _ = _settle_window(tt, settle_time_s)
+    if len(w) == 0:
+        return empty
+    tt, pt = tt[w], pt[w]
+    d = np.column_stack([np.interp(tt, te, pe[:, i]) for i in range(3)]) - pt
+    dn = np.linalg.norm(d, axis=1)
+    return {"rms_m": _f(np.sqrt(np.mean(dn ** 2))), "rms_axis_m": _fl(np.sqrt(np.mean(d ** 2, axis=0))),
+            "p2p_m": _fl(d.max(axis=0) - d.min(axis=0)), "max_m": _f(dn.max()), "max_axis_m": _fl(np.abs(d).max(axis=0)),
+            "samples": int(len(tt)), "window_s": [float(tt[0]), float(tt[-1])]}
+
+
+#: The keys of ``flight_metrics`` that summary.json's ``truth`` repeats against the true position.
+TRUTH_KEYS = ("final_error_m", "final_error_axis_m", "max_deviation_m", "max_deviation_axis_m", "rms_error_m",
+              "rms_error_axis_m", "settle_window_s", "settling_time_s", "overshoot_m", "max_tilt_deg", "samples")
+
+
+def truth_metrics(truth: FlightRecord, settle_time_s: float = 10.0) -> dict:
+    """``flight_metrics``'s tracking keys (``TRUTH_KEYS``) of a truth record (see flightlog)."""
+    m = flight_metrics(truth, settle_time_s=settle_time_s)
+    return {k: m[k] for k in TRUTH_KEYS}

@@ -140,7 +140,7 @@ class Offboard:
                  hover_thrust_norm: Optional[float] = None, allow_param_change: bool = False,
                  trim_streams: bool = False, servo_output_hz: Optional[float] = None,
                  on_step: Optional[Callable] = None, ready_timeout_s: float = 120.0,
-                 measure_hover: bool = True, signing_key: Optional[bytes] = None) -> None:
+                 measure_hover: bool = True, signing_key: Optional[bytes] = None, truth: bool = True) -> None:
         if not (math.isfinite(rate_hz) and 0 < rate_hz <= 1000):
             raise ValueError(f"rate_hz must be in (0, 1000], got {rate_hz!r}")
         if not (math.isfinite(ready_timeout_s) and ready_timeout_s > 0):
@@ -166,6 +166,10 @@ class Offboard:
         if servo_output_hz is not None and not (math.isfinite(servo_output_hz) and 0 < servo_output_hz <= 1000):
             raise ValueError(f"servo_output_hz must be in (0, 1000], got {servo_output_hz!r}")
         self.servo_output_hz = servo_output_hz
+        #: ask the vehicle for its simulator's ground truth (``px4.TRUTH_STREAMS`` /
+        #: ``ardupilot.TRUTH_STREAMS``): logged in the tlog, judged after the flight, never flown on
+        self.ask_truth = truth
+        self.truth_request: Optional[str] = None  # how the request went ("accepted", a refusal, ...)
         self.flavour = None
         self.on_step = on_step  # called with (t, state, reference, target) after each setpoint
         self.controller = None
@@ -231,6 +235,8 @@ class Offboard:
             # (a lockstep run is as fast as the messages it has to parse).
             for msg_id in TRIMMED_STREAMS:
                 self._run_lockstep(lambda link, m=msg_id: link.command(MAV_CMD_SET_MESSAGE_INTERVAL, m, -1))
+        if self.ask_truth:
+            self._request_truth()
         if self.servo_output_hz is not None:
             result = self._run_lockstep(
                 lambda link: link.command(MAV_CMD_SET_MESSAGE_INTERVAL, SERVO_OUTPUT_RAW, 1e6 / self.servo_output_hz))
@@ -265,6 +271,22 @@ class Offboard:
             if result != MAV_RESULT_ACCEPTED:
                 log.warning("the autopilot refused message %d at %g Hz (MAV_RESULT %s)", msg_id, rate_hz,
                             RESULT_NAMES.get(result, result))
+
+    def _request_truth(self) -> None:
+        """Ask a simulator for its ground truth. A real vehicle refuses or sends nothing: not an
+        error (``truth_request`` says how it went; the tlog shows whether any came)."""
+        for msg_id, rate_hz in self._ap.TRUTH_STREAMS.items():
+            try:
+                result = self._run_lockstep(
+                    lambda link: link.command(MAV_CMD_SET_MESSAGE_INTERVAL, msg_id, 1e6 / rate_hz, retries=3))
+            except LinkLost:
+                raise
+            except LinkError as e:
+                self.truth_request = f"no answer ({e})"
+                continue
+            self.truth_request = "accepted" if result == MAV_RESULT_ACCEPTED else \
+                f"refused ({RESULT_NAMES.get(result, result)})"
+            log.debug("simulator truth (message %d at %g Hz): %s", msg_id, rate_hz, self.truth_request)
 
     @property
     def telemetry(self):

@@ -43,14 +43,17 @@ def _save(fig: Figure, path) -> Path:
 
 
 def _stacked(record: FlightRecord, path, series: np.ndarray, labels, unit: str, what: str,
-             reference: np.ndarray | None = None) -> Path:
-    """One subplot per column of ``series``, shared time axis; optional dashed reference."""
+             reference: np.ndarray | None = None, second: tuple | None = None) -> Path:
+    """One subplot per column of ``series``, shared time axis; optional dashed reference, and an
+    optional ``second`` series ``(t, values, label)`` on its own times (the truth beside the estimate)."""
     t = np.asarray(record.t_s, dtype=float)
     n = series.shape[1]
     fig = Figure(figsize=FIGSIZE_STACK, layout="constrained")
     axes = fig.subplots(n, 1, sharex=True, squeeze=False)[:, 0]
     for i, ax in enumerate(axes):
-        ax.plot(t, series[:, i], lw=1.3, label=labels[i])
+        ax.plot(t, series[:, i], lw=1.3, label=labels[i] if second is None else f"{labels[i]} (estimate)")
+        if second is not None:
+            ax.plot(second[0], second[1][:, i], lw=1.0, color="tab:green", label=f"{labels[i]} ({second[2]})")
         if reference is not None:
             ax.plot(t, reference[:, i], "--", lw=1.1, color="tab:red", label=f"{labels[i]} ref")
             ax.legend(loc="best", fontsize=8)
@@ -77,11 +80,17 @@ def _overlay(record: FlightRecord, path, series: np.ndarray, labels, ylabel: str
     return _save(fig, path)
 
 
-def plot_position(record: FlightRecord, path) -> Path:
-    """x, y, z [m] vs time, one subplot each, reference (waypoint) dashed."""
+def plot_position(record: FlightRecord, path, truth: FlightRecord | None = None) -> Path:
+    """x, y, z [m] vs time, one subplot each, reference (waypoint) dashed; with ``truth`` (a
+    simulator's ground truth, relative to where it was when offboard control began) beside the
+    estimate the controller flew on."""
+    second = None
+    what = "Position (ENU)"
+    if truth is not None:
+        second = (np.asarray(truth.t_s, dtype=float), np.asarray(truth.position_m, dtype=float), "truth")
+        what = "Position (ENU): the autopilot's estimate and the simulator's truth"
     return _stacked(record, path, np.asarray(record.position_m, dtype=float), ("x", "y", "z"),
-                    "m", "Position (ENU)",
-                    reference=np.asarray(record.reference_position_m, dtype=float))
+                    "m", what, reference=np.asarray(record.reference_position_m, dtype=float), second=second)
 
 
 def plot_orientation(record: FlightRecord, path) -> Path:
@@ -110,16 +119,18 @@ def plot_wind(record: FlightRecord, path) -> Path:
     return _overlay(record, path, W, ("Wx", "Wy", "Wz"), "force [N]", what)
 
 
-def write_figures(record: FlightRecord, out_dir, prefix: str = "") -> list[Path]:
-    """Write the five figures into ``out_dir`` (created) as ``{prefix}{name}.png``.
+def write_figures(record: FlightRecord, out_dir, prefix: str = "", truth: FlightRecord | None = None) -> list[Path]:
+    """Write the five figures into ``out_dir`` (created) as ``{prefix}{name}.png``; the position
+    figure draws ``truth`` beside the estimate where given.
 
     Names: position.png, orientation.png, motor_forces.png, motor_speeds.png, wind.png.
     Returns the paths in that order.
     """
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
-    funcs = (plot_position, plot_orientation, plot_motor_forces, plot_motor_speeds, plot_wind)
-    return [f(record, out_dir / f"{prefix}{name}") for f, name in zip(funcs, FIGURE_NAMES)]
+    paths = [plot_position(record, out_dir / f"{prefix}{FIGURE_NAMES[0]}", truth=truth)]
+    funcs = (plot_orientation, plot_motor_forces, plot_motor_speeds, plot_wind)
+    return paths + [f(record, out_dir / f"{prefix}{name}") for f, name in zip(funcs, FIGURE_NAMES[1:])]
 
 
 def plot_attitude_overlay(overlay, path) -> Path:

@@ -42,6 +42,9 @@ TELEMETRY_STREAMS = {mavlink.MAVLINK_MSG_ID_ATTITUDE_QUATERNION: 100.0,
                      mavlink.MAVLINK_MSG_ID_HOME_POSITION: 1.0, mavlink.MAVLINK_MSG_ID_GLOBAL_POSITION_INT: 10.0,
                      mavlink.MAVLINK_MSG_ID_EXTENDED_SYS_STATE: 5.0, mavlink.MAVLINK_MSG_ID_SERVO_OUTPUT_RAW: 10.0,
                      mavlink.MAVLINK_MSG_ID_ATTITUDE_TARGET: 10.0, mavlink.MAVLINK_MSG_ID_SYS_STATUS: 2.0}
+#: The simulator's ground truth: ArduPilot SITL streams SIM_STATE when asked (~15 Hz measured for 20 Hz);
+#: a real vehicle has no simulator and sends none.
+TRUTH_STREAMS = {mavlink.MAVLINK_MSG_ID_SIM_STATE: 20.0}
 EXTRA_STREAMS = {"acceleration": {mavlink.MAVLINK_MSG_ID_HIGHRES_IMU: 100.0}}
 #: what the bridge cannot fly without: it waits for these, and names any that never come
 REQUIRED_STREAMS = {mavlink.MAVLINK_MSG_ID_ATTITUDE_QUATERNION: "ATTITUDE_QUATERNION",

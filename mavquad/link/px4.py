@@ -45,6 +45,9 @@ TAKEOFF_MODES = ("TAKEOFF", "HOLD")  # AUTO.TAKEOFF, then PX4 switches to Hold b
 #: 124 Hz (its estimator's output rate) and ATTITUDE_QUATERNION at 247 Hz (measured).
 TELEMETRY_STREAMS = {mavlink.MAVLINK_MSG_ID_ODOMETRY: 250.0, mavlink.MAVLINK_MSG_ID_ATTITUDE_QUATERNION: 250.0}
 EXTRA_STREAMS: dict = {}  # HIGHRES_IMU is in the onboard set (50 Hz)
+#: The simulator's ground truth: PX4 SIH streams HIL_STATE_QUATERNION (vehicle_*_groundtruth) at
+#: 50 Hz when asked (measured on v1.15.2: ACCEPTED); a vehicle with no groundtruth topics sends none.
+TRUTH_STREAMS = {mavlink.MAVLINK_MSG_ID_HIL_STATE_QUATERNION: 50.0}
 
 
 def custom_mode(name: str) -> int:

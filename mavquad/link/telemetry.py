@@ -10,6 +10,10 @@ physical range (``_BOUNDS``) is dropped and counted in ``dropped`` (by message t
 half-applied; the bridge then sees a state that stops updating and says "non-finite telemetry".
 ODOMETRY is read per its frame_id / child_frame_id (MAVLink's MAV_FRAME): pose in LOCAL_NED,
 velocity in LOCAL_NED (PX4 v1.15) or BODY_FRD; any other frame pair is ignored with one warning.
+
+A simulator's ground truth — PX4 SIH's HIL_STATE_QUATERNION, ArduPilot SITL's SIM_STATE, the
+built-in SITL's HIL_STATE_QUATERNION — is decoded into ``truth`` (a :class:`Truth`), never into
+the state a controller sees: it is what the flight is judged on, not what it is flown on.
 """
 
 from __future__ import annotations
@@ -17,12 +21,12 @@ from __future__ import annotations
 import logging
 import math
 from dataclasses import dataclass, field
-from typing import Optional
+from typing import NamedTuple, Optional
 
 from pymavlink.dialects.v20 import common as mavlink
 from mavquad.control.types import State
 from mavquad.link.param_encoding import wire_to_int32
-from mavquad.frames import (body_frd_to_flu, body_rates_frd_to_flu, euler_from_quaternion, position_ned_to_enu,
+from mavquad.frames import (ned_from_geodetic, body_frd_to_flu, body_rates_frd_to_flu, euler_from_quaternion, position_ned_to_enu,
                             quaternion_ned_frd_to_enu_flu, quaternion_normalize, quaternion_rotate,
                             velocity_ned_to_enu)
 from mavquad.vehicle import motor_force_from_pwm
@@ -44,6 +48,27 @@ POSITION_BOUND_M = 1e6
 VELOCITY_BOUND_M_S = 1e3
 RATE_BOUND_RAD_S = 100.0  # PX4's and ArduPilot's gyros saturate near 35 rad/s (2000 deg/s)
 ACCEL_BOUND_M_S2 = 2e3
+
+
+class Truth(NamedTuple):
+    """One ground-truth sample of a simulator (MAVLink frames: LOCAL NED, body FRD).
+
+    ``position_ned_m`` is about ``VehicleTelemetry.truth_origin`` (the first truth sample's
+    latitude, longitude and altitude, fixed for the link's life; PX4's azimuthal equidistant
+    projection, ``frames.ned_from_geodetic``), so it is a local frame of its own: compare it with
+    the estimate by differences since a common instant (the start of offboard control), not
+    absolutely. ``time_boot_ms`` is the vehicle's clock (HIL_STATE_QUATERNION.time_usec; SIM_STATE
+    has no time field: the vehicle time of the telemetry last received)."""
+
+    time_boot_ms: float
+    position_ned_m: tuple
+    velocity_ned_m_s: tuple
+    q_ned_frd: tuple
+    rates_frd: Optional[tuple]
+    lat_deg: float
+    lon_deg: float
+    alt_m: float
+    source: str  # the message it came from
 
 
 def _finite(*values) -> bool:
@@ -91,6 +116,9 @@ class VehicleTelemetry:
     _text_id: int = 0
     acks: dict = field(default_factory=dict)  # command -> (result, time)
     params: dict = field(default_factory=dict)  # name -> (wire value, MAV_PARAM_TYPE) from PARAM_VALUE
+    #: the latest simulator ground-truth sample (HIL_STATE_QUATERNION / SIM_STATE), None if none came
+    truth: Optional[Truth] = None
+    truth_origin: Optional[tuple] = None  # (lat_deg, lon_deg, alt_m) that Truth.position_ned_m is about
     heartbeats: int = 0
     last_heartbeat_wall_s: float = -math.inf
     last_state_wall_s: float = -math.inf
@@ -225,6 +253,39 @@ class VehicleTelemetry:
     def _estimator_status(self, msg, wall_s):
         self.estimator_flags = msg.flags
 
+    def _hil_state_quaternion(self, msg, wall_s):
+        # PX4 SIH (mavlink stream HIL_STATE_QUATERNION: vehicle_*_groundtruth), the built-in SITL
+        t_ms = msg.time_usec / 1000.0
+        if not abs(t_ms - self.time_boot_ms) < 10_000.0:  # not on the boot clock: take the latest vehicle time
+            t_ms = float(self.time_boot_ms)
+        self._truth(msg, t_ms, msg.lat * 1e-7, msg.lon * 1e-7, msg.alt * 1e-3,
+                    (msg.vx * 0.01, msg.vy * 0.01, msg.vz * 0.01), msg.attitude_quaternion,
+                    (msg.rollspeed, msg.pitchspeed, msg.yawspeed), "HIL_STATE_QUATERNION")
+
+    def _sim_state(self, msg, wall_s):
+        # ArduPilot SITL: lat_int / lon_int [degE7] (MAVLink 2 extension), else the deprecated float degrees
+        lat = msg.lat_int * 1e-7 if msg.lat_int else msg.lat
+        lon = msg.lon_int * 1e-7 if msg.lon_int else msg.lon
+        self._truth(msg, float(self.time_boot_ms), lat, lon, msg.alt, (msg.vn, msg.ve, msg.vd),
+                    (msg.q1, msg.q2, msg.q3, msg.q4), (msg.xgyro, msg.ygyro, msg.zgyro), "SIM_STATE")
+
+    def _truth(self, msg, t_ms, lat, lon, alt, vel, q, rates, source):
+        mtype = msg.get_type()
+        if not (_finite(lat, lon, alt, *vel, *rates) and abs(lat) <= 90.0 and abs(lon) <= 180.0
+                and abs(alt) < POSITION_BOUND_M and abs(vel[0]) + abs(vel[1]) + abs(vel[2]) < VELOCITY_BOUND_M_S
+                and (lat != 0.0 or lon != 0.0)):  # 0, 0: no truth yet (a simulator before its first step)
+            self._drop(mtype)
+            return
+        qn = quaternion_normalize(*q)
+        if qn is None:
+            self._drop(mtype)
+            return
+        if self.truth_origin is None:
+            self.truth_origin = (lat, lon, alt)
+        lat0, lon0, alt0 = self.truth_origin
+        north, east = ned_from_geodetic(lat, lon, lat0, lon0)
+        self.truth = Truth(t_ms, (north, east, alt0 - alt), tuple(vel), qn, tuple(rates), lat, lon, alt, source)
+
     def readiness(self) -> str:
         """What the vehicle's own status messages say about its readiness, for a user waiting on an
         autopilot that refuses to arm without a STATUSTEXT (PX4 sends its reasons as EVENTs)."""
@@ -350,4 +411,6 @@ _DECODERS = {
     "STATUSTEXT": VehicleTelemetry._statustext,
     "COMMAND_ACK": VehicleTelemetry._ack,
     "PARAM_VALUE": VehicleTelemetry._param_value,
+    "HIL_STATE_QUATERNION": VehicleTelemetry._hil_state_quaternion,
+    "SIM_STATE": VehicleTelemetry._sim_state,
 }

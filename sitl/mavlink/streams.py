@@ -10,7 +10,8 @@ from typing import TYPE_CHECKING, Optional
 
 from pymavlink.dialects.v20 import common as mavlink
 
-from mavquad.frames import euler_from_quaternion, geodetic_from_ned
+from mavquad.frames import (body_rates_flu_to_frd, euler_from_quaternion, geodetic_from_ned, position_enu_to_ned,
+                            quaternion_enu_flu_to_ned_frd, velocity_enu_to_ned)
 from mavquad.vehicle import PWM_DISARMED_US, pwm_from_motor_force
 from sitl.px4 import commander as ap
 from sitl.vehicle import Telemetry
@@ -348,6 +349,26 @@ def _build_autopilot_version(srv, link, tel):
                                              0, 0, 0x4D41565155414400 + sysid, [0] * 18)
 
 
+def _build_hil_state_quaternion(srv, link, tel):
+    """The simulator's ground truth, as PX4 SIH streams it on request (HIL_STATE_QUATERNION from
+    vehicle_attitude/angular_velocity/global_position/local_position _groundtruth): the physics'
+    own state, whatever the estimate (and its noise) says. Not in any default stream set (PX4
+    neither), sent only at the rate SET_MESSAGE_INTERVAL asks for."""
+    v = srv.vehicle
+    s = v.truth()
+    north, east, down = position_enu_to_ned(s[0], s[1], s[2])  # the physics' origin is home, on the ground
+    lat, lon = geodetic_from_ned(north, east, v.home[0], v.home[1])
+    vn, ve, vd = velocity_enu_to_ned(s[3], s[4], s[5])
+    q = quaternion_enu_flu_to_ned_frd(s[6], s[7], s[8], s[9])
+    p, q_, r = body_rates_flu_to_frd(s[10], s[11], s[12])
+    fx, fy, fz = v._specific_force_frd()
+    mg = 1000.0 / 9.80665
+    return link.mav.hil_state_quaternion_encode(
+        _us(srv), list(q), p, q_, r, int(round(lat * 1e7)), int(round(lon * 1e7)), int(round((v.home[2] - down) * 1000)),
+        _clip16(vn * 100), _clip16(ve * 100), _clip16(vd * 100), 0, 0,
+        _clip16(fx * mg), _clip16(fy * mg), _clip16(fz * mg))
+
+
 _BUILDERS = {
     M.MAVLINK_MSG_ID_HEARTBEAT: _build_heartbeat,
     M.MAVLINK_MSG_ID_ATTITUDE: _build_attitude,
@@ -368,6 +389,7 @@ _BUILDERS = {
     M.MAVLINK_MSG_ID_VFR_HUD: _build_vfr_hud,
     M.MAVLINK_MSG_ID_AUTOPILOT_VERSION: _build_autopilot_version,
     M.MAVLINK_MSG_ID_GPS_GLOBAL_ORIGIN: _build_gps_global_origin,
+    M.MAVLINK_MSG_ID_HIL_STATE_QUATERNION: _build_hil_state_quaternion,
     M.MAVLINK_MSG_ID_SCALED_PRESSURE: _build_scaled_pressure,
     M.MAVLINK_MSG_ID_SERVO_OUTPUT_RAW: _build_servo_output_raw,
 }
