@@ -513,7 +513,8 @@ def mavutil_v2():
 class TlogFlight:
     """What a ``mavquad fly`` tlog says, read with pymavlink as any log tool reads it.
 
-    ``setpoint_times`` are the record times (Unix s) of the bridge's SET_ATTITUDE_TARGETs;
+    ``setpoint_times`` are the record times (Unix s) of the bridge's setpoints: SET_ATTITUDE_TARGET,
+    or SET_POSITION_TARGET_LOCAL_NED for the autopilot's own controller (``setpoint_types`` counts each);
     ``heartbeats`` (t, base_mode, custom_mode) are the vehicle's (system 1, component 1);
     ``landed_states`` (t, EXTENDED_SYS_STATE.landed_state).
     """
@@ -523,6 +524,7 @@ class TlogFlight:
         self.path = Path(path)
         self.setpoint_times: list[float] = []
         self.setpoint_type_masks: set[int] = set()
+        self.setpoint_types: dict[str, int] = {}
         self.heartbeats: list[tuple] = []
         self.landed_states: list[tuple] = []
         self.statustexts: list[tuple] = []
@@ -536,9 +538,10 @@ class TlogFlight:
                 t = m.get_type()
                 self.types[t] = self.types.get(t, 0) + 1
                 src = (m.get_srcSystem(), m.get_srcComponent())
-                if t == "SET_ATTITUDE_TARGET":
+                if t in ("SET_ATTITUDE_TARGET", "SET_POSITION_TARGET_LOCAL_NED"):
                     self.setpoint_times.append(m._timestamp)
                     self.setpoint_type_masks.add(m.type_mask)
+                    self.setpoint_types[t] = self.setpoint_types.get(t, 0) + 1
                 elif t == "HEARTBEAT" and src == (vehicle_system, vehicle_component):
                     self.heartbeats.append((m._timestamp, m.base_mode, m.custom_mode))
                 elif t == "EXTENDED_SYS_STATE" and src[0] == vehicle_system:
@@ -549,7 +552,7 @@ class TlogFlight:
             log.close()
 
     def setpoint_rate_hz(self) -> float:
-        """Mean SET_ATTITUDE_TARGET rate from the first to the last one sent."""
+        """Mean setpoint rate from the first to the last one sent."""
         ts = self.setpoint_times
         return (len(ts) - 1) / (ts[-1] - ts[0]) if len(ts) > 1 and ts[-1] > ts[0] else 0.0
 
@@ -635,8 +638,9 @@ def mission_file(flavour: str, controller: str, dest: Path, interface: str = "at
 
 def fly_argv(ap: RealAutopilot, mission: Path, out: Path, *extra) -> list[str]:
     argv = mavquad_argv() + ["fly", str(mission), "--connect", ap.url, "--out", str(out)]
-    if ap.kind == "arducopter":
-        argv.append("--allow-param-change")  # GUID_OPTIONS bit 3: SET_ATTITUDE_TARGET thrust is thrust
+    if ap.kind == "arducopter" and not re.search(r'(?m)^interface\s*=\s*"position"', mission.read_text()):
+        # GUID_OPTIONS bit 3: SET_ATTITUDE_TARGET thrust is thrust (a position target has no thrust)
+        argv.append("--allow-param-change")
     return argv + [str(a) for a in extra]
 
 
@@ -671,7 +675,24 @@ def fly(ap: RealAutopilot, mission: Path, out: Path, *extra, timeout_s: float = 
     argv = fly_argv(ap, mission, out, *extra)
     t0 = time.monotonic()
     r = ap.run(argv, timeout_s, cwd=REPO_ROOT)
-    return Flight(ap, argv, out, r.returncode, r.stdout, r.stderr, time.monotonic() - t0)
+    flight = Flight(ap, argv, out, r.returncode, r.stdout, r.stderr, time.monotonic() - t0)
+    if flight.summary is not None and flight.summary.get("outcome") == "completed":
+        _BOOT_FLIGHTS.setdefault(_boot(ap), []).append(flight.summary)
+    return flight
+
+
+#: summary.json of every completed ``fly`` per autopilot boot: a comparison on one boot (the
+#: autopilot's own controller beside the thesis controllers: issue 22) reads what flew before it.
+_BOOT_FLIGHTS: dict = {}
+
+
+def _boot(ap: RealAutopilot) -> tuple:
+    return id(ap), ap.started_at
+
+
+def boot_flights(ap: RealAutopilot) -> list:
+    """The summaries of the missions completed on ``ap``'s current boot, in the order flown."""
+    return list(_BOOT_FLIGHTS.get(_boot(ap), ()))
 
 
 def flight_figures(f: Flight) -> dict:
@@ -750,7 +771,7 @@ def flight_problems(f: Flight, targets: bool = True) -> list[str]:
     if targets:
         rate = t.setpoint_rate_hz()
         if rate < TARGET_SETPOINT_RATE_HZ:
-            problems.append(f"SET_ATTITUDE_TARGET at {rate:.1f} Hz over the link, target >= "
+            problems.append(f"{'/'.join(sorted(t.setpoint_types))} at {rate:.1f} Hz over the link, target >= "
                             f"{TARGET_SETPOINT_RATE_HZ:g} (load average {os.getloadavg()[0]:.1f})")
     if targets and s is not None:
         fe, md = s.get("final_error_m"), s.get("max_deviation_m")
