@@ -647,6 +647,7 @@ def scenario_from_mission(mission, dt_s: float = 1e-3, saturate: Optional[bool] 
     from sitl.world.physics import rest_state
     from sitl.world.wind import make_wind
 
+    mission.check_direct()  # the autopilot's own controller has no torques to fly in process
     params = mission.vehicle_params()
     if saturate is None:
         saturate = not mission.sitl.ideal_actuators

@@ -32,7 +32,9 @@ from sitl.world.wind import make_wind
 pytestmark = pytest.mark.skipif(not direct.jit_enabled(), reason="MAVQUAD_NO_JIT=1: nothing is compiled")
 
 ROOT = Path(__file__).resolve().parents[1]
-THESIS_MISSIONS = sorted((ROOT / "missions" / "thesis").glob("*.toml"))
+# the missions with a direct form (not the autopilot's own position controller, which needs an autopilot)
+THESIS_MISSIONS = [p for p in sorted((ROOT / "missions" / "thesis").glob("*.toml"))
+                   if "direct" in load_mission(p).controller.entry.interfaces]
 P = THESIS_QUADROTOR
 TOL_M = 1e-9
 

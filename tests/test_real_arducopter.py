@@ -52,6 +52,52 @@ def test_mission_on_ready_arducopter(arducopter, tmp_path, controller, interface
             f"rates flight sent type_masks {flight.tlog.setpoint_type_masks}"
 
 
+#: issue 22: on one ArduCopter boot, the best thesis controller's max deviation from the TRUE
+#: position (summary.json truth.max_deviation_m, from SIM_STATE) is at most this factor of
+#: ArduCopter's own position controller's on the same mission.
+OWN_CONTROLLER_RATIO = 1.25
+
+
+def test_arducopter_own_position_controller_beside_the_thesis_controllers(arducopter, tmp_path):
+    """ArduCopter's own position controller flies the same waypoint mission (controller
+    "autopilot", interface "position": SET_POSITION_TARGET_LOCAL_NED in GUIDED) on the shared
+    boot, after the thesis controllers' flights above, WITHOUT --allow-param-change (a position
+    target has no thrust: GUID_OPTIONS is not needed): it completes, lands and disarms with only
+    position targets sent, within the issue's 5 cm final / 10 cm max deviation against the
+    estimate; and the best thesis controller of the boot deviates from the truth at most
+    OWN_CONTROLLER_RATIO times as much as ArduCopter itself."""
+    thesis = [s for s in ra.boot_flights(arducopter) if s.get("controller") != "autopilot"]
+    if not thesis:
+        pid = ra.fly(arducopter, ra.mission_file("ardupilot", "pid", tmp_path, "attitude"), tmp_path / "pid")
+        ra.record_figures("arducopter: pid attitude (beside ArduCopter's own controller)", ra.flight_figures(pid))
+        ra.assert_flight_ok(pid, targets=False)
+        thesis.append(pid.summary)
+    flight = ra.fly(arducopter, ra.mission_file("ardupilot", "autopilot", tmp_path, "position"), tmp_path / "own")
+    figures = ra.flight_figures(flight)
+    s = flight.summary or {}
+    own = (s.get("truth") or {}).get("max_deviation_m")
+    with_truth = [t for t in thesis if (t.get("truth") or {}).get("max_deviation_m") is not None]
+    best = min(with_truth, key=lambda t: t["truth"]["max_deviation_m"]) if with_truth else None
+    figures.update(argv_has_allow_param_change="--allow-param-change" in flight.argv,
+                   setpoint_types=flight.tlog and flight.tlog.setpoint_types, truth=s.get("truth"),
+                   truth_reason=s.get("truth_reason"),
+                   thesis_on_this_boot=[{"controller": t.get("controller"), "interface": t.get("interface"),
+                                         "final_error_m": t.get("final_error_m"),
+                                         "max_deviation_m": t.get("max_deviation_m"),
+                                         "truth_max_deviation_m": (t.get("truth") or {}).get("max_deviation_m")}
+                                        for t in thesis],
+                   best_thesis_on_truth=best and f"{best['controller']} {best['interface']}",
+                   ratio_best_thesis_to_own_truth=best and own and round(best["truth"]["max_deviation_m"] / own, 3))
+    ra.record_figures("arducopter: autopilot position (ArduCopter's own controller)", figures)
+    assert "--allow-param-change" not in flight.argv
+    ra.assert_flight_ok(flight, targets=False)  # completed, landed, disarmed (the setpoint rate: the tests above)
+    assert s["final_error_m"] <= ra.TARGET_FINAL_ERROR_M and s["max_deviation_m"] <= ra.TARGET_MAX_DEVIATION_M, figures
+    assert set(flight.tlog.setpoint_types) == {"SET_POSITION_TARGET_LOCAL_NED"}, figures
+    assert own is not None, f"no truth in summary.json: {s.get('truth_reason')}"
+    assert best is not None, f"no thesis flight on this boot has a truth block: {figures['thesis_on_this_boot']}"
+    assert best["truth"]["max_deviation_m"] <= OWN_CONTROLLER_RATIO * own, figures
+
+
 def _tilt_deg(d: dict) -> float:
     return math.degrees(math.acos(max(-1.0, min(1.0, math.cos(d["roll"]) * math.cos(d["pitch"])))))
 

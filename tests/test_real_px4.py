@@ -146,6 +146,42 @@ def test_mission_on_ready_px4(px4, tmp_path, controller, interface):
             f"rates flight sent type_masks {flight.tlog.setpoint_type_masks}"
 
 
+#: issue 22: on one PX4 boot, the best thesis controller's max deviation against PX4's estimate
+#: (summary.json max_deviation_m) is at most this factor of PX4's own position controller's on the
+#: same mission. PX4 SIH's GNSS estimate wanders by decimetres, so the 5 cm target cannot be met by
+#: any controller; "as well as PX4 flies itself" can.
+OWN_CONTROLLER_RATIO = 1.25
+
+
+def test_px4_own_position_controller_beside_the_thesis_controllers(px4, tmp_path):
+    """PX4's own position controller flies the same waypoint mission (controller "autopilot",
+    interface "position": SET_POSITION_TARGET_LOCAL_NED, PX4's mc_pos_control in OFFBOARD) on the
+    shared boot, after the thesis controllers' flights above (the PID attitude mission is flown
+    here first when none flew on this boot): it completes, lands and disarms with only position
+    targets sent, and the best thesis controller of the boot deviates at most
+    OWN_CONTROLLER_RATIO times as much as PX4 itself against PX4's estimate."""
+    thesis = [s for s in ra.boot_flights(px4) if s.get("controller") != "autopilot"]
+    if not any(s.get("controller") == "pid" for s in thesis):
+        pid = ra.fly(px4, ra.mission_file("px4", "pid", tmp_path, "attitude"), tmp_path / "pid")
+        ra.record_figures("px4: pid attitude (beside PX4's own controller)", ra.flight_figures(pid))
+        ra.assert_flight_ok(pid, targets=False)
+        thesis.append(pid.summary)
+    flight = ra.fly(px4, ra.mission_file("px4", "autopilot", tmp_path, "position"), tmp_path / "own")
+    figures = ra.flight_figures(flight)
+    own = (flight.summary or {}).get("max_deviation_m")
+    best = min(thesis, key=lambda s: s["max_deviation_m"])
+    figures.update(setpoint_types=flight.tlog and flight.tlog.setpoint_types,
+                   thesis_on_this_boot=[{k: s.get(k) for k in ("controller", "interface", "final_error_m",
+                                                               "max_deviation_m")} for s in thesis],
+                   best_thesis=f"{best['controller']} {best['interface']}",
+                   ratio_best_thesis_to_own=own and round(best["max_deviation_m"] / own, 3))
+    ra.record_figures("px4: autopilot position (PX4's own controller)", figures)
+    ra.assert_flight_ok(flight)
+    assert set(flight.tlog.setpoint_types) == {"SET_POSITION_TARGET_LOCAL_NED"}, figures
+    assert flight.tlog.setpoint_type_masks == {2048}, figures  # yaw rate ignored, nothing else
+    assert best["max_deviation_m"] <= OWN_CONTROLLER_RATIO * own, figures
+
+
 def _example(px4, script: str, tmp_path, timeout_s: float, *args) -> tuple[subprocess.CompletedProcess, dict]:
     r = px4.run([sys.executable, str(REPO_ROOT / "missions" / "examples" / script), *args], timeout_s, cwd=tmp_path)
     try:
