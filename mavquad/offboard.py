@@ -32,7 +32,10 @@ Safety (every step): telemetry older than ``telemetry_timeout_s`` (or only non-f
 position outside the geofence box around the offboard origin, a measured tilt beyond
 ``max_attitude_deg`` (loss of control), a lost link, or any exception → control handed back
 (Hold, or Land if ``on_abort="land"``), confirmed, and said so; setpoints are limited to
-``max_tilt_deg`` and ``max_thrust_norm`` before they are sent. From the moment the bridge arms
+``max_tilt_deg`` and ``max_thrust_norm`` before they are sent. The ``position``
+interface (controller ``autopilot``: the autopilot's own position controller as the baseline)
+sends the reference as SET_POSITION_TARGET_LOCAL_NED instead, with the same take-off, watch and
+hand-back; the autopilot limits its own tilt and thrust then. From the moment the bridge arms
 a vehicle until it has landed and disarmed, or handed back and confirmed, every exit path
 hands back — or says plainly that it could not.
 """

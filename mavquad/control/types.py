@@ -57,7 +57,7 @@ class Controller(Protocol):
     """The contract every controller in ``mavquad.control`` implements."""
 
     name: str
-    interfaces: Tuple[str, ...]  # which of "direct", "attitude", "rates" it supports
+    interfaces: Tuple[str, ...]  # which of "direct", "attitude", "rates", "position" it supports
     # Optional: State fields it reads beyond position, velocity, attitude and body rates
     # ("acceleration", "angular_acceleration"); the bridge refuses to start without them.
     telemetry_needs: Tuple[str, ...]
