@@ -84,6 +84,9 @@ The format (thesis frame: world x east, y north, z up; SI units; times in second
                                  # 10 m/s, 45 deg, 1000 deg/s, 100 m/s^2; the SITL only:
                                  # direct runs give the controller the true state
     seed = 0                     # noise seed, integer in [0, 2^63 - 1]
+    estimator_drift = "none"     # the SITL's estimate: "none" (the truth, default) or
+                                 # "px4_sih_gnss" (a GNSS-aided EKF's slow position wander,
+                                 # fitted to real PX4 SIH: sitl.vehicle.ESTIMATOR_DRIFTS)
     ideal_actuators = true       # direct runs: the thesis's ideal actuators (true, default)
                                  # or saturated motors (false); the SITL is always saturated
     ground = false               # direct runs: ground plane (forced on by start.mode "ground")
@@ -290,6 +293,7 @@ class SitlSpec:
     ground: bool = False
     given: tuple = ()  # the [sitl] keys the file set, in file order
     integration: str = "sampled"  # direct runs only: INTEGRATIONS
+    estimator_drift: str = "none"  # the SITL only: ESTIMATOR_DRIFT_NAMES
 
     def wind_kwargs(self) -> dict:
         """Keyword arguments of ``sitl.world.wind.make_wind(self.wind, params, **kw)``."""
@@ -342,10 +346,10 @@ class Mission:
         """Settings a direct run (``mavquad sim``) ignores."""
         out = self.notices()
         given = self.sitl.given
-        for key in ("noise", "seed"):
+        for key in ("noise", "seed", "estimator_drift"):
             if key in given:
                 out.append(f"{self.source}: sitl.{key}: ignored in direct runs: the controller sees the "
-                           "true state (sensor noise is simulated by the SITL)")
+                           "true state (sensor noise and the estimator's drift are simulated by the SITL)")
         return out
 
     def notices_for_sitl(self) -> list:
@@ -406,7 +410,9 @@ _CONTROLLER_KEYS = ("name", "interface", "rate_hz", "adaptation_freeze_s", "gain
 _START_KEYS = ("mode", "altitude_m")
 _WAYPOINT_KEYS = ("position_m", "yaw_rad", "hold_s", "acceptance_radius_m", "start_s")
 _SITL_KEYS = ("wind", "wind_force_N", "wind_start_s", "gust_duration_s", "noise", "seed",
-              "ideal_actuators", "ground", "integration")
+              "ideal_actuators", "ground", "integration", "estimator_drift")
+#: The SITL's estimator-error models by name (sitl.vehicle.ESTIMATOR_DRIFTS holds their numbers).
+ESTIMATOR_DRIFT_NAMES = ("none", "px4_sih_gnss")
 _NOISE_KEYS = tuple(f.name for f in fields(NoiseSpec))
 
 
@@ -821,4 +827,5 @@ def _parse_sitl(t: _Table) -> SitlSpec:
     ideal = t.boolean("ideal_actuators", True)
     ground = t.boolean("ground", False)
     integration = t.string("integration", required=False, choices=INTEGRATIONS, default="sampled")
-    return SitlSpec(wind, force, start_s, gust, noise, seed, ideal, ground, tuple(t.data), integration)
+    drift = t.string("estimator_drift", required=False, choices=ESTIMATOR_DRIFT_NAMES, default="none")
+    return SitlSpec(wind, force, start_s, gust, noise, seed, ideal, ground, tuple(t.data), integration, drift)

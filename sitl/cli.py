@@ -102,6 +102,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     w.add_argument("--noise-gyro", type=_nonneg, default=0.0, metavar="DEG/S", help="gyro noise sigma [deg/s]")
     w.add_argument("--noise-accel", type=_nonneg, default=0.0, metavar="M/S2", help="accelerometer noise sigma")
     w.add_argument("--seed", type=int, default=0, help="noise seed (default 0)")
+    w.add_argument("--estimator-drift", choices=("none", "px4_sih_gnss"), default="none",
+                   help="the estimate's slow position wander: none (the estimate is the truth, default) or "
+                        "px4_sih_gnss (a GNSS-aided EKF's, fitted to real PX4 SIH); HIL_STATE_QUATERNION gives the truth")
     w.add_argument("--latency-ms", type=_nonneg, default=0.0, help="delay of everything the vehicle sends [ms]")
     w.add_argument("--motor-time-constant", type=_nonneg, default=None, metavar="S",
                    help="rotor-speed lag [s] (default 0.02)")
@@ -115,7 +118,7 @@ def build(args):
     """(SitlVehicle, SitlConfig) from parsed arguments; ValueError with a clear message on bad input."""
     from sitl.px4.parameters import default_store
     from sitl.mavlink.main import LinkConfig, SitlConfig
-    from sitl.vehicle import DEFAULT_HOME, SITL_QUADROTOR, SensorNoise, SitlVehicle
+    from sitl.vehicle import DEFAULT_HOME, ESTIMATOR_DRIFTS, SITL_QUADROTOR, SensorNoise, SitlVehicle
     from sitl.world.wind import make_wind
 
     n = args.instance
@@ -169,8 +172,9 @@ def build(args):
                         clock="lockstep" if args.lockstep else "realtime", speedup=args.speedup,
                         lockstep_step_s=args.lockstep_step_ms / 1000.0, latency_s=args.latency_ms / 1000.0,
                         signing_key=args.signing_key, **boot)
+    drift = dataclasses.replace(ESTIMATOR_DRIFTS[args.estimator_drift], seed=args.seed)
     sim = SitlVehicle(vehicle, params, wind=wind, noise=noise, home=home, home_local_ned=config.home_local_ned_m,
-                      ready_delay_s=config.ready_delay_s)
+                      ready_delay_s=config.ready_delay_s, estimator_drift=drift)
     return sim, config
 
 

@@ -13,7 +13,7 @@ import math
 from typing import Optional
 
 from sitl.mavlink.main import SitlConfig, SitlServer
-from sitl.vehicle import SITL_QUADROTOR, SensorNoise, SitlVehicle
+from sitl.vehicle import ESTIMATOR_DRIFTS, SITL_QUADROTOR, SensorNoise, SitlVehicle
 from sitl.world.wind import make_wind
 
 
@@ -39,7 +39,8 @@ def embedded_sitl(mission) -> SitlServer:
                         n.accel_m_s2, mission.sitl.seed)
     wind = make_wind(mission.sitl.wind, params, **mission.sitl.wind_kwargs())
     step_s = 1.0 / mission.controller.rate_hz
-    return SitlServer(SitlVehicle(params, wind=wind, noise=noise, wind_from_offboard=True),
+    drift = dataclasses.replace(ESTIMATOR_DRIFTS[mission.sitl.estimator_drift], seed=mission.sitl.seed)
+    return SitlServer(SitlVehicle(params, wind=wind, noise=noise, wind_from_offboard=True, estimator_drift=drift),
                       SitlConfig(links=[], clock="lockstep", lockstep_step_s=step_s,
                                  lockstep_idle_step_s=max(step_s, IDLE_STEP_S)))
 

@@ -71,6 +71,46 @@ class SensorNoise:
         return self._any
 
 
+@dataclass(frozen=True)
+class EstimatorDrift:
+    """A GNSS-aided estimator's position error: per axis a first-order Gauss-Markov process
+    (stationary standard deviation ``*_m``, correlation time ``tau_*_s``), exactly discretised at
+    the control period, b[k+1] = a b[k] + sigma sqrt(1 - a^2) w[k], a = exp(-dt / tau), with w
+    seeded white noise. The estimate the autopilot flies on (and that telemetry reports) is the
+    truth plus b; the vehicle follows its estimate, so its true position wanders by -b. Off
+    (all zero) by default: the built-in SITL's estimate is the truth unless asked otherwise."""
+
+    horizontal_m: float = 0.0
+    vertical_m: float = 0.0
+    tau_horizontal_s: float = 2.0
+    tau_vertical_s: float = 6.0
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        for f in ("horizontal_m", "vertical_m"):
+            v = getattr(self, f)
+            if not (isinstance(v, (int, float)) and math.isfinite(v) and v >= 0):
+                raise ValueError(f"estimator drift {f} must be a finite number >= 0, got {v!r}")
+        for f in ("tau_horizontal_s", "tau_vertical_s"):
+            v = getattr(self, f)
+            if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
+                raise ValueError(f"estimator drift {f} must be a positive number, got {v!r}")
+
+    @property
+    def any(self) -> bool:
+        return self.horizontal_m > 0 or self.vertical_m > 0
+
+
+#: Fitted to real PX4 v1.15.2 SIH (EKF2 on its simulated GNSS, stock parameters), estimate minus
+#: HIL_STATE_QUATERNION's truth in a 20 s PID flight (2026-12-24, docs/results/estimator_drift.md):
+#: increments' standard deviation over 1 / 5 / 10 s lags 5 / 7-11 / 6-7 cm horizontally and
+#: 8 / 30 / 33 cm vertically, peak to peak 0.27 / 0.33 / 0.86 m (x / y / z) over the flight.
+ESTIMATOR_DRIFTS = {
+    "none": EstimatorDrift(),
+    "px4_sih_gnss": EstimatorDrift(horizontal_m=0.1, vertical_m=0.25, tau_horizontal_s=2.0, tau_vertical_s=5.0),
+}
+
+
 class Telemetry(NamedTuple):
     """A snapshot for the MAVLink streams, in MAVLink's frames and units."""
 
@@ -97,7 +137,8 @@ class SitlVehicle:
                  wind=None, noise: SensorNoise = SensorNoise(), home=DEFAULT_HOME,
                  physics_dt_s: float = 1e-3, control_period_steps: int = 4, ground: bool = True,
                  wind_from_offboard: bool = False, home_local_ned=DEFAULT_HOME_LOCAL_NED,
-                 ready_delay_s: float = DEFAULT_READY_DELAY_S) -> None:
+                 ready_delay_s: float = DEFAULT_READY_DELAY_S,
+                 estimator_drift: EstimatorDrift = EstimatorDrift()) -> None:
         """``wind_from_offboard``: no wind until the autopilot first enters OFFBOARD, then the
         wind's clock starts there (a thesis scenario's t = 0 is where its controller takes over;
         ``mavquad fly`` sets it). Otherwise the wind's clock is the simulation's.
@@ -122,6 +163,14 @@ class SitlVehicle:
         self.home_local_ned = (0.0, 0.0, 0.0)
         self._set_boot(home_local_ned, ready_delay_s)
         self._rng = random.Random(noise.seed)
+        self.estimator_drift = estimator_drift
+        self._drift_rng = random.Random(estimator_drift.seed)  # its own: the sensor noise's sequence stays
+        self._drift_ned = (0.0, 0.0, 0.0)
+        dt_c = physics_dt_s * self.control_period_steps
+        a_h = math.exp(-dt_c / estimator_drift.tau_horizontal_s)
+        a_v = math.exp(-dt_c / estimator_drift.tau_vertical_s)
+        self._drift_coeffs = (a_h, estimator_drift.horizontal_m * math.sqrt(1.0 - a_h * a_h),
+                              a_v, estimator_drift.vertical_m * math.sqrt(1.0 - a_v * a_v))
         self._constant_ext = None
         if isinstance(self.wind, (NoWind, ConstantWind)):
             e = self.wind.external(0.0, None)
@@ -249,6 +298,13 @@ class SitlVehicle:
         vel = velocity_enu_to_ned(s[3], s[4], s[5])
         q = quaternion_enu_flu_to_ned_frd(s[6], s[7], s[8], s[9])
         rates = body_rates_flu_to_frd(s[10], s[11], s[12])
+        if self.estimator_drift.any:
+            a_h, s_h, a_v, s_v = self._drift_coeffs
+            g = self._drift_rng.gauss
+            bn, be, bd = self._drift_ned
+            bn, be, bd = a_h * bn + s_h * g(0.0, 1.0), a_h * be + s_h * g(0.0, 1.0), a_v * bd + s_v * g(0.0, 1.0)
+            self._drift_ned = (bn, be, bd)
+            pos = (pos[0] + bn, pos[1] + be, pos[2] + bd)
         n = self.noise
         if n.any:
             g = self._rng.gauss
