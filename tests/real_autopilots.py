@@ -513,7 +513,9 @@ def mavutil_v2():
 class TlogFlight:
     """What a ``mavquad fly`` tlog says, read with pymavlink as any log tool reads it.
 
-    ``setpoint_times`` are the record times (Unix s) of the bridge's SET_ATTITUDE_TARGETs;
+    ``setpoint_times`` are the record times (Unix s) of the bridge's SET_ATTITUDE_TARGETs (or its
+    SET_POSITION_TARGET_LOCAL_NEDs, flying the autopilot's own controller); ``setpoint_type_masks``
+    the SET_ATTITUDE_TARGET type masks;
     ``heartbeats`` (t, base_mode, custom_mode) are the vehicle's (system 1, component 1);
     ``landed_states`` (t, EXTENDED_SYS_STATE.landed_state).
     """
@@ -539,6 +541,8 @@ class TlogFlight:
                 if t == "SET_ATTITUDE_TARGET":
                     self.setpoint_times.append(m._timestamp)
                     self.setpoint_type_masks.add(m.type_mask)
+                elif t == "SET_POSITION_TARGET_LOCAL_NED":  # the autopilot's own controller's setpoints
+                    self.setpoint_times.append(m._timestamp)
                 elif t == "HEARTBEAT" and src == (vehicle_system, vehicle_component):
                     self.heartbeats.append((m._timestamp, m.base_mode, m.custom_mode))
                 elif t == "EXTENDED_SYS_STATE" and src[0] == vehicle_system:
@@ -549,7 +553,7 @@ class TlogFlight:
             log.close()
 
     def setpoint_rate_hz(self) -> float:
-        """Mean SET_ATTITUDE_TARGET rate from the first to the last one sent."""
+        """Mean setpoint rate from the first to the last one sent."""
         ts = self.setpoint_times
         return (len(ts) - 1) / (ts[-1] - ts[0]) if len(ts) > 1 and ts[-1] > ts[0] else 0.0
 
@@ -590,19 +594,20 @@ THESIS_MISSIONS = {"pid": "pid_waypoint.toml", "hosmc": "hosmc_sitl_waypoint.tom
 #: 20 s: 14 keeps the suite short, the flights run in real time).
 TEST_DURATION_S = 14.0
 
-#: issue 13, part 3: the targets on the real autopilots (no wind)
+#: The yardstick (issue 22): what a controller can be blamed for is how it tracks the position it is
+#: given, not the estimator's drift. On ArduCopter SITL (its estimate within 2-3 cm of SIM_STATE's
+#: truth, measured) every flight is held to these against the estimate, and the best thesis controller
+#: to ArduCopter's own on the truth; on PX4 SIH with GNSS (its estimate wanders by decimetres from
+#: HIL_STATE_QUATERNION's truth within one flight) no controller can meet them, PX4's own position
+#: controller included, so there a flight is judged against PX4's own controller flown on the same
+#: boot (tests/test_real_px4.py), and the truth is logged and reported, not judged.
 TARGET_FINAL_ERROR_M = 0.05
 TARGET_MAX_DEVIATION_M = 0.10  # after 10 s (mavquad fly --settle-time default)
-TARGET_SETPOINT_RATE_HZ = 245.0
-#: The issue's targets above are measured and reported on every flight; a flight that misses
-#: them passes with a TargetMissedWarning (in pytest's summary) as long as it stays inside these
-#: bounds, which are what docs/real_autopilots.md measured the current controllers to do on this
-#: 2-core machine under load (PX4 SIH misses the targets by 3-10x, ArduCopter with the HOSMC in
-#: the rates interface by 5-15x; see the docs for why). Beyond
-#: them the flight is broken, not merely imprecise, and the test fails.
-REGRESSION_FINAL_ERROR_M = {"px4": 1.0, "arducopter": 0.6}  # PX4 HOSMC 0.61 m, ArduCopter HOSMC rates 0.36 m
-REGRESSION_MAX_DEVIATION_M = {"px4": 2.0, "arducopter": 2.0}  # PX4 HOSMC rates 1.8 m, ArduCopter 1.45 m
-REGRESSION_SETPOINT_RATE_HZ = 180.0
+ESTIMATE_TARGETS = {"arducopter": True, "px4": False}
+#: The setpoint stream every flight must sustain (mean over the flight, SET_ATTITUDE_TARGET or
+#: SET_POSITION_TARGET_LOCAL_NED as the tlog shows them): the controllers are designed for 250 Hz;
+#: 225-249 Hz measured on this 2-core machine with other engineers' tests beside it.
+TARGET_SETPOINT_RATE_HZ = 200.0
 
 MAV_LANDED_STATE_ON_GROUND = 1
 
@@ -687,6 +692,7 @@ def flight_figures(f: Flight) -> dict:
         "setpoint_rate_hz": round(t.setpoint_rate_hz(), 1) if t else None,
         "setpoint_rate_min_1s_hz": t.setpoint_rate_min_1s_hz() if t else None,
         "setpoint_max_gap_ms": round(1e3 * t.setpoint_max_gap_s(), 1) if t and t.setpoint_times else None,
+        "truth": s.get("truth"), "estimate_error": s.get("estimate_error"),
         "link": s.get("link"), "wall_s": round(f.wall_s, 1), "load": os.getloadavg()[0],
         "date": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()),
     }
@@ -728,7 +734,9 @@ def record_figures(name: str, figures: dict) -> None:
 
 
 def flight_problems(f: Flight, targets: bool = True) -> list[str]:
-    """Everything wrong with a flight that should have completed, landed and disarmed."""
+    """Everything wrong with a flight that should have completed, landed and disarmed; with
+    ``targets``, also the missed targets (the setpoint rate, the simulator's truth in summary.json,
+    and where the estimate is a fair yardstick, ``ESTIMATE_TARGETS``, the accuracy against it)."""
     problems = []
     if f.returncode != 0:
         problems.append(f"exit code {f.returncode}, not 0")
@@ -750,25 +758,32 @@ def flight_problems(f: Flight, targets: bool = True) -> list[str]:
     if targets:
         rate = t.setpoint_rate_hz()
         if rate < TARGET_SETPOINT_RATE_HZ:
-            problems.append(f"SET_ATTITUDE_TARGET at {rate:.1f} Hz over the link, target >= "
+            problems.append(f"setpoints at {rate:.1f} Hz over the link, target >= "
                             f"{TARGET_SETPOINT_RATE_HZ:g} (load average {os.getloadavg()[0]:.1f})")
     if targets and s is not None:
-        fe, md = s.get("final_error_m"), s.get("max_deviation_m")
-        if fe is None or not fe <= TARGET_FINAL_ERROR_M:
-            problems.append(f"final error {fe} m, target <= {TARGET_FINAL_ERROR_M} m")
-        if md is None or not md <= TARGET_MAX_DEVIATION_M:
-            problems.append(f"max deviation after 10 s {md} m, target <= {TARGET_MAX_DEVIATION_M} m")
+        truth = s.get("truth")
+        want = "HIL_STATE_QUATERNION" if f.ap.kind == "px4" else "SIM_STATE"
+        if not truth or truth.get("source") != want:
+            problems.append(f"summary.json truth {truth and truth.get('source')!r}, not the simulator's {want} "
+                            f"({s.get('truth_reason')})")
+        if ESTIMATE_TARGETS[f.ap.kind]:
+            fe, md = s.get("final_error_m"), s.get("max_deviation_m")
+            if fe is None or not fe <= TARGET_FINAL_ERROR_M:
+                problems.append(f"final error {fe} m against the estimate, target <= {TARGET_FINAL_ERROR_M} m")
+            if md is None or not md <= TARGET_MAX_DEVIATION_M:
+                problems.append(f"max deviation after 10 s {md} m against the estimate, target <= "
+                                f"{TARGET_MAX_DEVIATION_M} m")
     return problems
 
 
 class TargetMissed(AssertionError):
-    """The flight was sound (completed, landed, disarmed) but beyond the regression bounds: the
-    autopilot is in a known state and can be reused."""
+    """The flight was sound (completed, landed, disarmed) but missed a target: the test fails, and
+    the autopilot is in a known state and can be reused."""
 
 
 class TargetMissedWarning(UserWarning):
-    """A sound flight missed an issue-13 target (final error, deviation, setpoint rate) but stayed
-    within the documented regression bounds."""
+    """What PX4 or ArduPilot did by itself that is not under test (e.g. PX4's own take-off on a
+    fresh boot whose estimate still wanders); never a missed target of the bridge's."""
 
 
 def assert_flight_ok(f: Flight, targets: bool = True) -> None:
@@ -777,20 +792,7 @@ def assert_flight_ok(f: Flight, targets: bool = True) -> None:
     if targets:
         missed = flight_problems(f, targets=True)
         if missed:
-            s, t = f.summary or {}, f.tlog
-            fe, md = s.get("final_error_m"), s.get("max_deviation_m")
-            rate = t.setpoint_rate_hz() if t else 0.0
-            broken = []
-            if fe is None or not fe <= REGRESSION_FINAL_ERROR_M[f.ap.kind]:
-                broken.append(f"final error {fe} m beyond the regression bound {REGRESSION_FINAL_ERROR_M[f.ap.kind]} m")
-            if md is None or not md <= REGRESSION_MAX_DEVIATION_M[f.ap.kind]:
-                broken.append(f"max deviation {md} m beyond the regression bound "
-                              f"{REGRESSION_MAX_DEVIATION_M[f.ap.kind]} m")
-            if not rate >= REGRESSION_SETPOINT_RATE_HZ:
-                broken.append(f"setpoints at {rate:.1f} Hz, below the regression bound {REGRESSION_SETPOINT_RATE_HZ:g}")
-            if broken:
-                raise TargetMissed("; ".join(broken + missed) + f.describe())
-            warn(TargetMissedWarning(f"{f.ap.kind}: " + "; ".join(missed)))
+            raise TargetMissed("; ".join(missed) + f.describe())
 
 
 def progress_s(stderr_text: str) -> float:
