@@ -329,16 +329,26 @@ def _plot_ulog(args: argparse.Namespace, out: Path) -> int:
     """``mavquad plot FLIGHT.ulg``: the tlog's metrics and figures, from PX4's own log."""
     from mavquad.metrics import flight_metrics
     from mavquad.plots import plot_attitude_overlay, write_figures
-    from mavquad.ulog import read_topics, record_from_ulog, setpoint_series
+    from mavquad.ulog import read_topics, record_from_ulog, setpoint_series, truth_from_ulog
 
     topics = read_topics(args.tlog)
     record = record_from_ulog(args.tlog, topics=topics)
+    truth = truth_from_ulog(topics, record)
     out.mkdir(parents=True, exist_ok=True)
     metrics = {k: _json_safe(v) for k, v in flight_metrics(record, settle_time_s=args.settle_time).items()}
-    metrics.update(ulog=str(args.tlog), segment=record.meta["segment"], segment_start_boot_s=record.meta["t0_boot_s"])
+    metrics.update(ulog=str(args.tlog), segment=record.meta["segment"], segment_start_boot_s=record.meta["t0_boot_s"],
+                   sampled_on=record.meta["sampled_on"], missing_topics=record.meta["missing"])
+    if truth is not None:
+        from mavquad.metrics import estimate_error_metrics
+
+        metrics["estimate_error"] = {k: _json_safe(v) for k, v in
+                                     estimate_error_metrics(record, truth, args.settle_time).items()}
     record.save_csv(out / "record_from_ulog.csv")
     (out / "metrics_from_ulog.json").write_text(json.dumps(metrics, indent=2) + "\n")
-    figures = write_figures(record, out, prefix="ulog_")
+    for name in record.meta["missing"]:
+        print(f"mavquad plot: {args.tlog}: no {name} in this ULog: its columns are empty (NaN) and its figure "
+              "blank", file=sys.stderr)
+    figures = write_figures(record, out, prefix="ulog_", truth=truth)
     t0 = record.meta["t0_boot_s"]
     figures.append(plot_attitude_overlay({"px4": setpoint_series(topics, t0, t0 + float(record.t_s[-1])),
                                           "t0_boot_s": t0}, out / "ulog_attitude_setpoint.png"))

@@ -32,7 +32,13 @@ from mavquad.vehicle import THESIS_QUADROTOR, QuadrotorParams, motor_force_from_
 NAVIGATION_STATE_OFFBOARD = 14
 ARMING_STATE_ARMED = 2
 TOPICS = ("vehicle_status", "vehicle_local_position", "vehicle_attitude", "vehicle_angular_velocity",
-          "actuator_outputs", "vehicle_attitude_setpoint", "vehicle_rates_setpoint")
+          "actuator_outputs", "vehicle_attitude_setpoint", "vehicle_rates_setpoint",
+          "vehicle_local_position_groundtruth")
+#: What the record is sampled on, in order of preference: the first of these the log has.
+SAMPLE_TOPICS = ("vehicle_local_position", "vehicle_attitude", "vehicle_angular_velocity", "actuator_outputs")
+#: What a record's columns come from (a missing topic leaves its columns NaN and is named in meta["missing"]).
+RECORD_TOPICS = ("vehicle_status", "vehicle_local_position", "vehicle_attitude", "vehicle_angular_velocity",
+                 "actuator_outputs")
 
 
 def read_topics(path, topics=TOPICS) -> dict:
@@ -92,27 +98,44 @@ def record_from_ulog(path, params: QuadrotorParams = THESIS_QUADROTOR, topics: d
                      reference=None) -> FlightRecord:
     """The flight in the ULog at ``path`` as a FlightRecord (module docstring). ``topics``: what
     ``read_topics`` returned, if already read. ``reference``: a callable ``t_boot_s -> (K, 3)``
-    reference positions (ENU, relative to the segment's start) or None (NaN)."""
+    reference positions (ENU, relative to the segment's start) or None (NaN).
+
+    Whatever the log holds is used: without ``vehicle_status`` the segment is the whole log,
+    without ``vehicle_local_position`` the samples are the next topic of ``SAMPLE_TOPICS`` it has
+    (positions NaN), and so on; ``meta["missing"]`` names each topic of ``RECORD_TOPICS`` the log
+    lacks. Only a log with none of ``SAMPLE_TOPICS`` is refused. PX4 SIH's own truth over the same
+    segment: :func:`truth_from_ulog`."""
     topics = read_topics(path) if topics is None else topics
-    for need in ("vehicle_status", "vehicle_local_position", "vehicle_attitude"):
-        if need not in topics:
-            raise ValueError(f"{path}: no {need} in this ULog (mavquad plot needs it)")
-    t0_us, t1_us, what = segment_us(topics["vehicle_status"])
-    lp = topics["vehicle_local_position"]
-    t_us = lp["timestamp"].astype(np.int64)
+    missing = [name for name in RECORD_TOPICS if name not in topics]
+    clock = next((name for name in SAMPLE_TOPICS if name in topics), None)
+    if clock is None:
+        raise ValueError(f"{path}: none of {', '.join(SAMPLE_TOPICS)} in this ULog: nothing to plot")
+    if "vehicle_status" in topics:
+        t0_us, t1_us, what = segment_us(topics["vehicle_status"])
+    else:
+        t0_us, t1_us, what = int(topics[clock]["timestamp"][0]), int(topics[clock]["timestamp"][-1]), "whole log"
+    src = topics[clock]
+    t_us = src["timestamp"].astype(np.int64)
     sel = (t_us >= t0_us) & (t_us <= t1_us)
     if sel.sum() < 2:
-        raise ValueError(f"{path}: fewer than two vehicle_local_position samples in the {what} segment")
+        raise ValueError(f"{path}: fewer than two {clock} samples in the {what} segment")
     t_us = t_us[sel]
-    ned = _columns(lp, ("x", "y", "z"))[sel]
-    enu = np.column_stack(position_ned_to_enu(*ned.T))
-    origin = enu[0].copy()
-    vel = np.column_stack(position_ned_to_enu(*_columns(lp, ("vx", "vy", "vz"))[sel].T))
-
-    att = topics["vehicle_attitude"]
-    q = _held(att["timestamp"], _columns(att, [f"q[{i}]" for i in range(4)]), t_us)
-    euler = euler_thesis(q)
     k = len(t_us)
+    origin = np.full(3, np.nan)
+    enu = vel = np.full((k, 3), np.nan)
+    if clock == "vehicle_local_position":
+        lp = src
+        ned = _columns(lp, ("x", "y", "z"))[sel]
+        enu = np.column_stack(position_ned_to_enu(*ned.T))
+        origin = enu[0].copy()
+        vel = np.column_stack(position_ned_to_enu(*_columns(lp, ("vx", "vy", "vz"))[sel].T))
+    euler = np.full((k, 3), np.nan)
+    att = topics.get("vehicle_attitude")
+    if att is not None:
+        q = _held(att["timestamp"], _columns(att, [f"q[{i}]" for i in range(4)]), t_us)
+        ok = np.isfinite(q).all(axis=1)
+        if ok.any():
+            euler[ok] = euler_thesis(q[ok])
     rates = np.full((k, 3), np.nan)
     av = topics.get("vehicle_angular_velocity")
     if av is not None:
@@ -125,12 +148,37 @@ def record_from_ulog(path, params: QuadrotorParams = THESIS_QUADROTOR, topics: d
         forces = np.vectorize(lambda u: motor_force_from_pwm(params, u) if np.isfinite(u) else np.nan)(pwm)
     t_s = (t_us - t0_us) * 1e-6
     ref = np.full((k, 3), np.nan) if reference is None else np.asarray(reference(t_us * 1e-6), dtype=float)
+    meta = {"source": str(path), "controller": "from ULog", "segment": what, "sampled_on": clock,
+            "missing": missing, "t0_boot_s": t0_us * 1e-6, "t1_boot_s": min(t1_us, int(t_us[-1])) * 1e-6,
+            "origin_enu_m": origin.tolist()}
     return FlightRecord(
         t_s=t_s, position_m=enu - origin, velocity_m_s=vel, euler_rad=euler, body_rates_rad_s=rates,
         reference_position_m=ref, motor_forces_N=forces,
-        motor_speeds_rad_s=rotor_speed_from_force(params, forces, np), wind_force_N=np.zeros((k, 3)),
-        meta={"source": str(path), "controller": "from ULog", "segment": what,
-              "t0_boot_s": t0_us * 1e-6, "origin_enu_m": origin.tolist()})
+        motor_speeds_rad_s=rotor_speed_from_force(params, forces, np), wind_force_N=np.zeros((k, 3)), meta=meta)
+
+
+def truth_from_ulog(topics: dict, record: FlightRecord, reference=None) -> FlightRecord | None:
+    """PX4 SIH's ``vehicle_local_position_groundtruth`` over ``record``'s segment (a
+    :func:`record_from_ulog` of the same topics), relative to where it was at the segment's start
+    (the target carried into the true frame there); None where the log has no truth."""
+    gt = topics.get("vehicle_local_position_groundtruth")
+    if gt is None:
+        return None
+    t0_us, t1_us = int(round(record.meta["t0_boot_s"] * 1e6)), int(round(record.meta["t1_boot_s"] * 1e6))
+    t_us = gt["timestamp"].astype(np.int64)
+    sel = (t_us >= t0_us) & (t_us <= t1_us)
+    if sel.sum() < 2:
+        return None
+    t_us = t_us[sel]
+    k = len(t_us)
+    enu = np.column_stack(position_ned_to_enu(*_columns(gt, ("x", "y", "z"))[sel].T))
+    vel = np.column_stack(position_ned_to_enu(*_columns(gt, ("vx", "vy", "vz"))[sel].T))
+    ref = np.full((k, 3), np.nan) if reference is None else np.asarray(reference(t_us * 1e-6), dtype=float)
+    nan4 = np.full((k, 4), np.nan)
+    return FlightRecord(t_s=(t_us - t0_us) * 1e-6, position_m=enu - enu[0], velocity_m_s=vel,
+                        euler_rad=np.full((k, 3), np.nan), body_rates_rad_s=np.full((k, 3), np.nan),
+                        reference_position_m=ref, motor_forces_N=nan4, motor_speeds_rad_s=nan4,
+                        wind_force_N=np.zeros((k, 3)), meta={"controller": "from ULog (simulator truth)"})
 
 
 def setpoint_series(topics: dict, t0_boot_s: float, t1_boot_s: float) -> dict:

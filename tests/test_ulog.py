@@ -257,3 +257,24 @@ def test_real_px4_ulog_plotted_and_overlaid_on_its_tlog(px4, tmp_path, tmp_path_
         "ulog": ulog.name, "own_flight": own, "interface": s["interface"], "latency": lat,
         "attitude_response_lag_ms": s["attitude_response_lag_ms"], "clock": s["clock"],
         "load": os.getloadavg()[0], "date": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime())})
+
+
+def test_a_ulog_without_vehicle_attitude_is_plotted_with_what_it_has(tmp_path, monkeypatch, capsys):
+    # A log of a boot that never got an attitude estimate: plotted, and the missing topic named.
+    import mavquad.ulog as ulog_mod
+
+    full = read_topics(ULG)
+    partial = {k: v for k, v in full.items() if k != "vehicle_attitude"}
+    r = record_from_ulog(ULG, topics=partial)
+    assert r.meta["missing"] == ["vehicle_attitude"] and r.meta["sampled_on"] == "vehicle_local_position"
+    assert np.isnan(r.euler_rad).all() and np.isfinite(r.position_m).all()
+    monkeypatch.setattr(ulog_mod, "read_topics", lambda path, topics=ulog_mod.TOPICS: partial)
+    assert main(["plot", str(ULG), "--out", str(tmp_path)]) == 0
+    err = capsys.readouterr().err
+    assert "no vehicle_attitude in this ULog" in err and "Traceback" not in err
+    assert (tmp_path / "ulog_position.png").stat().st_size > 0
+    # with no position either, it is sampled on what is left
+    r = record_from_ulog(ULG, topics={k: v for k, v in partial.items() if k != "vehicle_local_position"})
+    assert r.meta["sampled_on"] == "vehicle_angular_velocity" and np.isnan(r.position_m).all()
+    with pytest.raises(ValueError, match="nothing to plot"):
+        record_from_ulog(ULG, topics={"vehicle_status": full["vehicle_status"]})
