@@ -56,12 +56,11 @@ def test_mission_on_ready_arducopter(arducopter, tmp_path, controller, interface
 #: TRUE position (summary.json truth.max_deviation_m, from SIM_STATE) at most this factor of
 #: ArduCopter's own position controller's on the same (14 s test) mission.
 OWN_CONTROLLER_RATIO = 1.25
-#: NOT met reliably (2026-12-24, load average ~9): best thesis / ArduCopter's own on the truth
-#: 2.04 (PID attitude 8.6 cm / 4.2 cm) and 2.62 (HOSMC attitude 8.2 cm / 3.1 cm); the thesis
-#: controllers were 3.4 / 2.9 cm off the truth on 20 s flights of another boot, where ArduCopter's
-#: own was 4.6 cm. A miss is a TargetMissedWarning with the numbers; beyond this bound (1.5 x the
-#: worst measured) the test fails.
-OWN_CONTROLLER_RATIO_REGRESSION = 4.0
+#: Measured NOT met on the 14 s test mission (2026-12-24, load average ~9): best thesis / ArduCopter's
+#: own on the truth 2.04 (PID attitude 8.6 cm / 4.2 cm) and 2.62 (HOSMC attitude 8.2 cm / 3.1 cm);
+#: on 20 s flights the thesis controllers were 3.4 / 2.9 cm off the truth, ArduCopter's own 4.6 cm
+#: (another boot). A missed target fails (tests/real_autopilots.py, the yardstick): this test
+#: fails until the thesis controllers track as well as ArduCopter's own in the test's 14 s.
 
 
 def test_arducopter_own_position_controller_beside_the_thesis_controllers(arducopter, tmp_path):
@@ -71,8 +70,7 @@ def test_arducopter_own_position_controller_beside_the_thesis_controllers(arduco
     target has no thrust: GUID_OPTIONS is not needed): it completes, lands and disarms with only
     position targets sent, within the issue's 5 cm final / 10 cm max deviation against the
     estimate; and the best thesis controller of the boot deviates from the truth at most
-    OWN_CONTROLLER_RATIO times as much as ArduCopter itself (warned when missed; failed beyond
-    OWN_CONTROLLER_RATIO_REGRESSION)."""
+    OWN_CONTROLLER_RATIO times as much as ArduCopter itself."""
     thesis = [s for s in ra.boot_flights(arducopter) if s.get("controller") != "autopilot"]
     if not any((s.get("controller"), s.get("interface")) == ("hosmc", "attitude") for s in thesis):
         # the best thesis controller on ArduCopter (the PID of the 14 s test mission has not settled
@@ -99,18 +97,15 @@ def test_arducopter_own_position_controller_beside_the_thesis_controllers(arduco
                    ratio_best_thesis_to_own_truth=best and own and round(best["truth"]["max_deviation_m"] / own, 3))
     ra.record_figures("arducopter: autopilot position (ArduCopter's own controller)", figures)
     assert "--allow-param-change" not in flight.argv
-    ra.assert_flight_ok(flight, targets=False)  # completed, landed, disarmed (the setpoint rate: the tests above)
-    assert s["final_error_m"] <= ra.TARGET_FINAL_ERROR_M and s["max_deviation_m"] <= ra.TARGET_MAX_DEVIATION_M, figures
+    # completed, landed, disarmed, the setpoint rate, SIM_STATE's truth, 5 cm / 10 cm against the estimate
+    ra.assert_flight_ok(flight)
     assert set(flight.tlog.setpoint_types) == {"SET_POSITION_TARGET_LOCAL_NED"}, figures
     assert own is not None, f"no truth in summary.json: {s.get('truth_reason')}"
     assert best is not None, f"no thesis flight on this boot has a truth block: {figures['thesis_on_this_boot']}"
-    ratio = best["truth"]["max_deviation_m"] / own
-    assert ratio <= OWN_CONTROLLER_RATIO_REGRESSION, figures
-    if ratio > OWN_CONTROLLER_RATIO:
-        ra.warn(ra.TargetMissedWarning(
-            f"arducopter: the best thesis controller ({figures['best_thesis_on_truth']}) deviated "
-            f"{best['truth']['max_deviation_m']:.3f} m from the truth, {ratio:.2f} x ArduCopter's own "
-            f"{own:.3f} m (target <= {OWN_CONTROLLER_RATIO:g} x)"))
+    assert best["truth"]["max_deviation_m"] <= OWN_CONTROLLER_RATIO * own, (
+        f"the best thesis controller ({figures['best_thesis_on_truth']}) deviated {best['truth']['max_deviation_m']:.3f} m "
+        f"from the truth, {figures['ratio_best_thesis_to_own_truth']} x ArduCopter's own {own:.3f} m (target <= "
+        f"{OWN_CONTROLLER_RATIO:g} x): {figures}")
 
 
 def _tilt_deg(d: dict) -> float:
