@@ -180,3 +180,31 @@ def test_fly_the_autopilot_mission_on_the_built_in_sitl(tmp_path, capsys):
     # the hand-back: OFFBOARD, then Hold (AUTO.LOITER 4/3), then Land (AUTO.LAND 4/6)
     i = modes.index((6, 0))
     assert modes[i + 1:i + 3] == [(4, 3), (4, 6)], modes
+
+
+# ------------------------------------------------------------------ the bridge's safety on the position interface
+
+def test_a_non_finite_reference_hands_back_and_nothing_non_finite_is_sent():
+    from mavquad.control.autopilot import AutopilotController
+    from mavquad.offboard import Offboard, SafetyAbort
+    from mavquad.vehicle import THESIS_QUADROTOR
+    from sitl.mavlink.main import SitlConfig, SitlServer
+    from sitl.vehicle import SitlVehicle
+
+    srv = SitlServer(SitlVehicle(), SitlConfig(links=[], clock="lockstep"))
+    ob = Offboard(transport=srv.open_loopback(), lockstep=True)
+    sent = []
+    with pytest.raises(SafetyAbort, match="invalid setpoint.*position_m not three finite numbers"):
+        with ob:
+            ob.arm()
+            ob.takeoff(2.5)
+            ob.start(AutopilotController(THESIS_QUADROTOR), "position")
+            ob.run(Reference((0.5, 0.0, 0.0)), 1.0)
+            link_send = ob.link.send
+            ob.link.send = lambda msg: (sent.append(msg), link_send(msg))
+            ob.run(Reference((math.nan, 0.0, 0.0)), 1.0)
+    targets = [m for m in sent if m.get_type() == "SET_POSITION_TARGET_LOCAL_NED"]
+    assert all(math.isfinite(v) for m in targets for v in (m.x, m.y, m.z, m.vx, m.vy, m.vz, m.afx, m.afy, m.afz,
+                                                              m.yaw, m.yaw_rate))
+    assert ob.hand_back_result["mode"] == "HOLD" and ob.hand_back_result["confirmed"], ob.hand_back_result
+    assert srv.vehicle.autopilot.nav_state.value == "AUTO.LOITER"
