@@ -48,6 +48,14 @@ def test_position_target_yaw_and_zero_origin():
         -math.pi / 2)  # facing west: yaw -90°, wrapped into (-pi, pi]
 
 
+@pytest.mark.parametrize("psi", [0.0, 0.3, math.pi / 2, math.pi, -math.pi, -2.5, 2 * math.pi, -2 * math.pi])
+def test_yaw_enu_to_ned_is_the_yaw_of_the_attitude_conversion(psi):
+    from mavquad.frames import euler_thesis_to_mavlink, yaw_enu_to_ned
+
+    assert yaw_enu_to_ned(psi) == euler_thesis_to_mavlink(0.0, 0.0, psi)[2]
+    assert -math.pi < yaw_enu_to_ned(psi) <= math.pi
+
+
 def test_zero_feedforward_can_be_marked_ignored():
     ref = Reference((1.0, 1.0, 1.0))
     f = position_setpoint(ref, (0.0, 0.0, 0.0), ignore_zero_feedforward=True)
