@@ -216,3 +216,28 @@ def test_a_non_finite_reference_hands_back_and_nothing_non_finite_is_sent():
                                                               m.yaw, m.yaw_rate))
     assert ob.hand_back_result["mode"] == "HOLD" and ob.hand_back_result["confirmed"], ob.hand_back_result
     assert srv.vehicle.autopilot.nav_state.value == "AUTO.LOITER"
+
+
+@pytest.mark.parametrize("position_only", [True, False])
+def test_arducopter_thrust_semantics_are_not_demanded_for_a_position_only_flight(position_only):
+    """GUID_OPTIONS bit 3 makes SET_ATTITUDE_TARGET's thrust a thrust; a flight that sends only
+    SET_POSITION_TARGET_LOCAL_NED has no thrust, so nothing is demanded or changed."""
+    from test_link_ardupilot import FakeArduCopter
+
+    from mavquad.link.connection import LinkError
+    from mavquad.offboard import Offboard
+
+    fake = FakeArduCopter(guid_options=0)
+    ob = Offboard(transport=fake, position_only=position_only)
+    try:
+        if position_only:
+            ob.connect(2.0)
+            assert ob.flavour == "ardupilot" and fake.params["GUID_OPTIONS"][0] == 0.0
+            with pytest.raises(ValueError, match="position_only=True.*only the 'position' interface"):
+                from mavquad.control.pid import PIDController
+                ob.start(PIDController(ob.vehicle), "attitude")
+        else:
+            with pytest.raises(LinkError, match="GUID_OPTIONS = 0"):
+                ob.connect(2.0)
+    finally:
+        ob.link.close()
