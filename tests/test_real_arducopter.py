@@ -56,11 +56,10 @@ def test_mission_on_ready_arducopter(arducopter, tmp_path, controller, interface
 #: TRUE position (summary.json truth.max_deviation_m, from SIM_STATE) at most this factor of
 #: ArduCopter's own position controller's on the same (14 s test) mission.
 OWN_CONTROLLER_RATIO = 1.25
-#: Measured NOT met on the 14 s test mission (2026-12-24, load average ~9): best thesis / ArduCopter's
-#: own on the truth 2.04 (PID attitude 8.6 cm / 4.2 cm) and 2.62 (HOSMC attitude 8.2 cm / 3.1 cm);
-#: on 20 s flights the thesis controllers were 3.4 / 2.9 cm off the truth, ArduCopter's own 4.6 cm
-#: (another boot). A missed target fails (tests/real_autopilots.py, the yardstick): this test
-#: fails until the thesis controllers track as well as ArduCopter's own in the test's 14 s.
+#: Measured on the 14 s test mission (2026-12-24, load average 7-9), best thesis / ArduCopter's own on
+#: the truth: 0.88 with PID rates on the boot (4.1 cm / 4.7 cm), but 2.04 with PID attitude alone
+#: (8.6 / 4.2 cm) and 2.62 with HOSMC attitude alone (8.2 / 3.1 cm): only PID rates meets it, so
+#: the test flies it when the boot has not.
 
 
 def test_arducopter_own_position_controller_beside_the_thesis_controllers(arducopter, tmp_path):
@@ -72,13 +71,13 @@ def test_arducopter_own_position_controller_beside_the_thesis_controllers(arduco
     estimate; and the best thesis controller of the boot deviates from the truth at most
     OWN_CONTROLLER_RATIO times as much as ArduCopter itself."""
     thesis = [s for s in ra.boot_flights(arducopter) if s.get("controller") != "autopilot"]
-    if not any((s.get("controller"), s.get("interface")) == ("hosmc", "attitude") for s in thesis):
-        # the best thesis controller on ArduCopter (the PID of the 14 s test mission has not settled
-        # yet: 8.6 cm from the truth against ArduCopter's own 4.2 cm, 2026-12-24 at load 9)
-        hosmc = ra.fly(arducopter, ra.mission_file("ardupilot", "hosmc", tmp_path, "attitude"), tmp_path / "hosmc")
-        ra.record_figures("arducopter: hosmc attitude (beside ArduCopter's own controller)", ra.flight_figures(hosmc))
-        ra.assert_flight_ok(hosmc, targets=False)
-        thesis.append(hosmc.summary)
+    if not any((s.get("controller"), s.get("interface")) == ("pid", "rates") for s in thesis):
+        # the best thesis controller on ArduCopter's truth (2026-12-24: PID rates 4.1 cm, HOSMC
+        # attitude 7.8 and 8.2 cm, PID attitude 8.6 cm on the 14 s test mission)
+        pid = ra.fly(arducopter, ra.mission_file("ardupilot", "pid", tmp_path, "rates"), tmp_path / "pid")
+        ra.record_figures("arducopter: pid rates (beside ArduCopter's own controller)", ra.flight_figures(pid))
+        ra.assert_flight_ok(pid, targets=False)
+        thesis.append(pid.summary)
     flight = ra.fly(arducopter, ra.mission_file("ardupilot", "autopilot", tmp_path, "position"), tmp_path / "own")
     figures = ra.flight_figures(flight)
     s = flight.summary or {}
