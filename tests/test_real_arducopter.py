@@ -56,10 +56,15 @@ def test_mission_on_ready_arducopter(arducopter, tmp_path, controller, interface
 #: TRUE position (summary.json truth.max_deviation_m, from SIM_STATE) at most this factor of
 #: ArduCopter's own position controller's on the same (14 s test) mission.
 OWN_CONTROLLER_RATIO = 1.25
-#: Measured on the 14 s test mission (2026-12-24, load average 7-9), best thesis / ArduCopter's own on
-#: the truth: 0.88 with PID rates on the boot (4.1 cm / 4.7 cm), but 2.04 with PID attitude alone
-#: (8.6 / 4.2 cm) and 2.62 with HOSMC attitude alone (8.2 / 3.1 cm): only PID rates meets it, so
-#: the test flies it when the boot has not.
+#: NOT met reliably (2026-12-24, load average 4-9; ArduCopter's own 2.6-7.7 cm from the truth):
+#: best thesis / own on the truth 0.88 (the suite's chain: PID rates 4.1 / 4.7 cm), 1.58 and 3.60
+#: (PID rates alone), 2.04 (PID attitude alone), 2.62 (HOSMC attitude alone) on the 14 s test
+#: mission; on the 20 s missions 0.44 (HOSMC 3.4 / 7.7 cm, ArduCopter's own the boot's first
+#: flight) and 2.1 (HOSMC 8.1 / 3.8 cm, the HOSMC first). The estimate itself is 2-4 cm off the
+#: truth, worst on a boot's first flights (ArduCopter SITL replays a boot's first flight to the
+#: millimetre), as large as the deviations compared: which controller flies first decides as
+#: much as which flies better. A missed target fails (tests/real_autopilots.py): this assertion
+#: fails on most runs until the comparison is made on equal estimator footing.
 
 
 def test_arducopter_own_position_controller_beside_the_thesis_controllers(arducopter, tmp_path):

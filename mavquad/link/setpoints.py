@@ -79,9 +79,11 @@ def attitude_setpoint(target: AttitudeTarget, hover_thrust_N: float, hover_thrus
 # ---------------------------------------------------------------------------------------------
 
 #: POSITION_TARGET_TYPEMASK bits: yaw rate ignored (2048), everything else flown: position,
-#: velocity and acceleration feed-forward, yaw. PX4's PositionControl adds a NaN (ignored)
-#: feed-forward as zero (ControlMath::addIfNotNanVector3f), so sending the zeros of a waypoint
-#: flies the same as ignoring them; ArduCopter's GUIDED takes pos+vel+acc as one target.
+#: velocity and acceleration feed-forward, yaw. In PX4's PositionControl (_positionControl,
+#: _velocityControl: _addIfNotNanVector) a NaN (ignored) feed-forward takes the loop's own term and
+#: a zero one adds nothing, so the zeros of a waypoint fly as ignoring them would; ArduCopter's
+#: GUIDED takes position + velocity + acceleration as one kinematic target (a position alone it
+#: flies as a waypoint of its own path planner).
 POSITION_MASK = mavlink.POSITION_TARGET_TYPEMASK_YAW_RATE_IGNORE
 VELOCITY_IGNORE = (mavlink.POSITION_TARGET_TYPEMASK_VX_IGNORE | mavlink.POSITION_TARGET_TYPEMASK_VY_IGNORE
                    | mavlink.POSITION_TARGET_TYPEMASK_VZ_IGNORE)
