@@ -60,10 +60,10 @@ OWN_CONTROLLER_RATIO = 1.25
 #: best thesis / own on the truth 0.88 (the suite's chain: PID rates 4.1 / 4.7 cm), 1.58 and 3.60
 #: (PID rates alone), 2.04 (PID attitude alone), 2.62 (HOSMC attitude alone) on the 14 s test
 #: mission; on the 20 s missions 0.44 (HOSMC 3.4 / 7.7 cm, ArduCopter's own the boot's first
-#: flight) and 2.1 (HOSMC 8.1 / 3.8 cm, the HOSMC first). The estimate itself is 2-4 cm off the
-#: truth, worst on a boot's first flights (ArduCopter SITL replays a boot's first flight to the
-#: millimetre), as large as the deviations compared: which controller flies first decides as
-#: much as which flies better. A missed target fails (tests/real_autopilots.py): this assertion
+#: flight), 2.1 and 1.68 (HOSMC 8.1 / 3.8 cm and 7.7 / 4.5 cm, the HOSMC first). The estimate
+#: itself is 2-4 cm off the truth, worst on a boot's first flights (ArduCopter SITL replays a
+#: boot's first flight to the millimetre), as large as the deviations compared: which controller
+#: flies first decides as much as which flies better. A missed target fails (tests/real_autopilots.py): this assertion
 #: fails on most runs until the comparison is made on equal estimator footing.
 
 
