@@ -12,6 +12,7 @@ import json
 import logging
 import math
 import sys
+import time
 from pathlib import Path
 from typing import Optional, Sequence
 
@@ -119,6 +120,8 @@ def build_parser() -> argparse.ArgumentParser:
                           "boot, ArduPilot until its EKF uses GPS), showing its reason [s] (default 120)")
     fly.add_argument("--allow-param-change", action="store_true",
                      help="ArduPilot: let mavquad set GUID_OPTIONS bit 3 (thrust as thrust) if it is not set")
+    fly.add_argument("--no-figures", action="store_true", help="write no figures/ (the tlog has everything to "
+                                                                "draw them later: mavquad plot)")
     fly.add_argument("--json", action="store_true", help="print the metrics as one JSON object")
     fly.set_defaults(func=cmd_fly)
 
@@ -141,6 +144,7 @@ def build_parser() -> argparse.ArgumentParser:
     _add_reproduce_parser(sub)
     _add_study_parser(sub)
     _add_tune_parser(sub)
+    _add_arena_parser(sub)
     _global_options_everywhere(parser)
     return parser
 
@@ -480,7 +484,7 @@ def cmd_fly(args: argparse.Namespace) -> int:
         if record is not None:
             record.save_csv(out / "record.csv")
         (out / "summary.json").write_text(json.dumps(_json_safe_dict(summary), indent=2) + "\n")
-        if record is not None and outcome == "completed":
+        if record is not None and outcome == "completed" and not args.no_figures:
             write_figures(record, out / "figures", truth=truth_record)
     except OSError as e:
         print(f"mavquad fly: could not write the flight's outputs to {out}: {e.strerror or e}", file=sys.stderr)
@@ -560,7 +564,10 @@ def _link_summary(ob, record) -> dict:
         out["stream_rates_hz"] = dict(ob.stream_rates_hz)
         quality = getattr(ob.link, "quality", None)
         if quality is not None and hasattr(quality, "summary"):
+            measured = out.get("setpoint_rate_hz")
             out.update(quality.summary())
+            if out.get("setpoint_rate_hz") is None:  # lockstep: the link measures no wall-clock rate
+                out["setpoint_rate_hz"] = measured
     return out
 
 
@@ -956,6 +963,73 @@ def cmd_tune(args: argparse.Namespace) -> int:
             print(f"    {k} = [{', '.join(f'{x:.4g}' for x in v)}]")
     print(f"  {s['importance_note']}")
     print(f"  wrote {args.out}/ ({', '.join(Path(p).name for p in s['written'])})")
+    return 0
+
+
+def _add_arena_parser(sub) -> None:
+    arena = sub.add_parser(
+        "arena", help="every controller against the autopilot's own on the same tasks, judged on the truth",
+        description="Fly an arena file's matrix of controllers x tasks one cell after the other (each a mavquad "
+                    "fly: take-off, the task, Hold, land), against the built-in SITL in lockstep (default) or one "
+                    "autopilot (--connect). A cell already flown in --out is not flown again. Writes arena.json, "
+                    "arena.md (one table: true RMS / max error, setpoint rate, outcome; the ratio of the best thesis "
+                    "controller to the autopilot's own per task), cells/CONTROLLER/TASK/ (tlog, summary.json, the "
+                    "cell's mission) and overlay_TASK.png. The format: studies/arena.py; shipped: missions/arena/.")
+    arena.add_argument("arena", type=Path, help="arena file (TOML), e.g. missions/arena/sitl_arena.toml")
+    arena.add_argument("--out", type=Path, default=None, metavar="DIR", help="default runs/arena-<name>")
+    arena.add_argument("--connect", metavar="URL", default=None,
+                       help="fly every cell on this autopilot (default: the built-in SITL, in lockstep)")
+    arena.add_argument("--allow-param-change", action="store_true",
+                       help="passed to every cell's mavquad fly (ArduPilot's GUID_OPTIONS, simulator wind, ...)")
+    arena.add_argument("--controllers", default=None, metavar="A,B", help="only these rows")
+    arena.add_argument("--tasks", default=None, metavar="X,Y", help="only these columns")
+    arena.add_argument("--json", action="store_true", help="print arena.json on stdout")
+    arena.set_defaults(func=cmd_arena)
+
+
+def cmd_arena(args: argparse.Namespace) -> int:
+    from studies.arena import load_arena, run_arena, write_outputs
+
+    from mavquad.progress import bar
+
+    arena = load_arena(args.arena)
+    out: Path = args.out if args.out is not None else Path("runs") / f"arena-{arena.name}"
+    extra = []
+    if args.connect:
+        extra += ["--connect", args.connect]
+    if args.allow_param_change:
+        extra.append("--allow-param-change")
+
+    def fly(mission: Path, cell_out: Path, fly_args: list) -> int:
+        # one mavquad fly in this process, quiet, no figures (the arena draws its own); what it
+        # prints goes to the cell's fly.log, so stdout stays the arena's
+        import contextlib
+
+        with open(cell_out / "fly.log", "w") as fh, contextlib.redirect_stdout(fh), contextlib.redirect_stderr(fh):
+            return main(["fly", str(mission), "--out", str(cell_out), "--quiet", "--no-figures", *fly_args])
+
+    split = (lambda v: [x for x in v.split(",") if x] if v else None)
+    cells_total = len(split(args.controllers) or arena.controllers) * len(split(args.tasks) or arena.tasks)
+    progress_bar = bar(range(cells_total), total=cells_total, desc=f"arena {arena.name}", unit="cell")
+
+    def progress(i, n, label):
+        next(progress_bar, None)
+        if not args.quiet and not args.json:
+            print(f"mavquad arena: cell {i + 1}/{n}: {label}", file=sys.stderr, flush=True)
+
+    started = time.monotonic()
+    result = run_arena(arena, out, fly, tuple(extra), controllers=split(args.controllers), tasks=split(args.tasks),
+                       progress=progress)
+    wall_s = time.monotonic() - started
+    header = f"`mavquad arena {args.arena}" + (f" --connect {args.connect}" if args.connect else "") + \
+        f"`, {time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())}: {len(result.cells)} cells, " \
+        f"{wall_s:.0f} s wall for the cells flown in this run."
+    write_outputs(result, out, header)
+    if args.json:
+        print(json.dumps(result.as_dict()))
+    else:
+        print((out / "arena.md").read_text())
+        print(f"wrote {out}/ (arena.json, arena.md, overlay_*.png, cells/)")
     return 0
 
 
