@@ -23,42 +23,75 @@ from mavquad import _xp
 #: Whether the kernels are compiled (numba there and MAVQUAD_NO_JIT unset or 0).
 ENABLED = os.environ.get("MAVQUAD_NO_JIT", "") in ("", "0")
 
-if ENABLED:
+#: Laws marked :func:`jitable` before numba was brought in (``activate``): registered then.
+_PENDING: list = []
+_ACTIVE = False
+#: The float backend inside compiled code (the names of ``_xp.FLOAT``), once activated.
+JIT = None
+
+
+def jitable(fn):
+    """``fn`` unchanged for Python, and callable from compiled code once :func:`activate` has run
+    (what compiles kernels calls it first: studies/compiled.py at import). numba is not imported
+    for this: a bridge flying a real vehicle (``mavquad fly --connect``) never compiles a law and
+    does without numba's ~60 MB.
+
+    Compiled once per argument types (numba's type inference and lowering run once, shared
+    by every kernel that calls it) and marked ``alwaysinline`` for LLVM (numba's
+    ``forceinline``), so LLVM inlines it into each kernel when it links the kernel's
+    module: the law's tuples are then not passed through a call, and the kernel optimises
+    as one function. Numba's own IR inlining (``inline="always"``) gives the same speed
+    but re-types every inlined body at every call site and in every kernel: first compiles
+    were 20-85 s per controller with it, 4-11 s with this (docs/benchmarks.md); without
+    any inlining LLVM keeps the large laws (HOSMC, SMC, Designs II, III) as calls and a
+    batch runs ~1.5x slower. IEEE arithmetic either way (no fast-math): the same results.
+    """
+    if ENABLED:
+        if _ACTIVE:
+            _register(fn)
+        else:
+            _PENDING.append(fn)
+    return fn
+
+
+def _register(fn) -> None:
+    from numba.extending import register_jitable
+
+    register_jitable(forceinline=True)(fn)
+
+
+def njit(fn):
+    """``fn`` compiled (cached on disk: numba ``cache=True``); ``fn`` itself without numba."""
+    if not ENABLED:
+        return fn
+    activate()
     import numba
-    from numba.extending import overload, register_jitable
 
-    def jitable(fn):
-        """``fn`` unchanged for Python, and callable from compiled code.
+    return numba.njit(cache=True)(fn)
 
-        Compiled once per argument types (numba's type inference and lowering run once, shared
-        by every kernel that calls it) and marked ``alwaysinline`` for LLVM (numba's
-        ``forceinline``), so LLVM inlines it into each kernel when it links the kernel's
-        module: the law's tuples are then not passed through a call, and the kernel optimises
-        as one function. Numba's own IR inlining (``inline="always"``) gives the same speed
-        but re-types every inlined body at every call site and in every kernel: first compiles
-        were 20-85 s per controller with it, 4-11 s with this (docs/benchmarks.md); without
-        any inlining LLVM keeps the large laws (HOSMC, SMC, Designs II, III) as calls and a
-        batch runs ~1.5x slower. IEEE arithmetic either way (no fast-math): the same results.
-        """
-        return register_jitable(forceinline=True)(fn)
 
-    def njit(fn):
-        """``fn`` compiled (cached on disk: numba ``cache=True``)."""
-        return numba.njit(cache=True)(fn)
+def activate() -> None:
+    """Bring numba in and make every :func:`jitable` law callable from compiled code (idempotent;
+    a no-op with MAVQUAD_NO_JIT=1)."""
+    global _ACTIVE, JIT
+    if not ENABLED or _ACTIVE:
+        return
+    import numba
+    from numba.extending import overload
 
-    #: The float backend inside compiled code (the names of ``_xp.FLOAT``).
-    JIT = types.ModuleType("mavquad._jit.JIT")
-    JIT.sqrt, JIT.sin, JIT.cos, JIT.tan = math.sqrt, math.sin, math.cos, math.tan
-    JIT.asin, JIT.atan2, JIT.fabs, JIT.isfinite = math.asin, math.atan2, abs, math.isfinite
-    JIT.minimum, JIT.maximum = min, max
-    JIT.clip = numba.njit(cache=True)(_xp._fclip)
-    JIT.where = numba.njit(cache=True)(_xp._fwhere)
-    JIT.wrap_pi = numba.njit(cache=True)(_xp._fwrap_pi)
-    JIT.sign = numba.njit(cache=True)(_xp._fsign)
+    jit = types.ModuleType("mavquad._jit.JIT")
+    jit.sqrt, jit.sin, jit.cos, jit.tan = math.sqrt, math.sin, math.cos, math.tan
+    jit.asin, jit.atan2, jit.fabs, jit.isfinite = math.asin, math.atan2, abs, math.isfinite
+    jit.minimum, jit.maximum = min, max
+    jit.clip = numba.njit(cache=True)(_xp._fclip)
+    jit.where = numba.njit(cache=True)(_xp._fwhere)
+    jit.wrap_pi = numba.njit(cache=True)(_xp._fwrap_pi)
+    jit.sign = numba.njit(cache=True)(_xp._fsign)
+    JIT = jit
 
     @overload(_xp.backend, inline="always")
     def _backend_compiled(x):
-        return lambda x: JIT
+        return lambda x: jit
 
     @overload(_xp.is_array, inline="always")
     def _is_array_compiled(x):
@@ -70,17 +103,14 @@ if ENABLED:
 
     # The frame conversions the laws call (mavquad.frames, written on the same backend).
     from mavquad import frames as _frames
-
-    for _name in ("euler_from_quaternion", "euler_rates_from_body_rates", "body_rates_from_euler_rates",
-                  "quaternion_from_euler"):
-        jitable(getattr(_frames, _name))
     from mavquad import vehicle as _vehicle
 
-    jitable(_vehicle.mixer_wrench)
-    jitable(_vehicle.motor_forces)
-else:
-    def jitable(fn):
-        return fn
-
-    def njit(fn):
-        return fn
+    _ACTIVE = True
+    for _name in ("euler_from_quaternion", "euler_rates_from_body_rates", "body_rates_from_euler_rates",
+                  "quaternion_from_euler"):
+        _register(getattr(_frames, _name))
+    _register(_vehicle.mixer_wrench)
+    _register(_vehicle.motor_forces)
+    pending, _PENDING[:] = list(_PENDING), []
+    for fn in pending:
+        _register(fn)

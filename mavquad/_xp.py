@@ -5,8 +5,13 @@ few functions below. Called with Python floats they run on the ``math`` module (
 numpy per-call overhead on 12-element states); called with ``numpy`` arrays of shape
 ``(N,)`` they run vectorised over N vehicles. ``+ - * /`` and ``sqrt`` are correctly
 rounded in both, so a vehicle's trajectory is bit-identical in either form wherever
-only those are used (the physics); transcendental functions may differ by an ulp
-between libm and numpy.
+only those are used (the physics). The transcendental functions of the array backend are
+libm's, element by element (``_libm``), not numpy's own loops: on a CPU with AVX-512 numpy
+computes sin, cos, tan, arcsin and arctan2 with its SIMD kernels, which differ from libm
+in the last ulp, and a near-divergent vehicle (the basin studies' random coefficient sets)
+amplifies one ulp to metres within seconds — the batch reference would then depend on the
+machine it runs on, and no longer equal the single-vehicle and compiled paths (numba calls
+libm). Element-wise libm costs ~0.1 µs per value: the reference path is for checking.
 """
 
 from __future__ import annotations
@@ -56,13 +61,37 @@ FLOAT = SimpleNamespace(
     sign=_fsign,
 )
 
+def _libm(fn, nargs: int):
+    """``fn`` (a ``math`` function) over arrays, element by element, as float64."""
+    ufunc = np.frompyfunc(fn, nargs, 1)
+
+    def apply(*args):
+        r = ufunc(*args)
+        return r.astype(float) if isinstance(r, np.ndarray) else np.float64(r)  # as numpy's own would
+
+    apply.__name__ = f"libm_{fn.__name__}"
+    return apply
+
+
+def _nan_safe(fn):
+    """``math`` raises on a domain error (asin(2)) where numpy gives NaN: give NaN, as numpy did."""
+    def f(*a):
+        try:
+            return fn(*a)
+        except (ValueError, OverflowError):
+            return math.nan
+
+    f.__name__ = fn.__name__
+    return f
+
+
 ARRAY = SimpleNamespace(
     sqrt=np.sqrt,
-    sin=np.sin,
-    cos=np.cos,
-    tan=np.tan,
-    asin=np.arcsin,
-    atan2=np.arctan2,
+    sin=_libm(_nan_safe(math.sin), 1),
+    cos=_libm(_nan_safe(math.cos), 1),
+    tan=_libm(_nan_safe(math.tan), 1),
+    asin=_libm(_nan_safe(math.asin), 1),
+    atan2=_libm(_nan_safe(math.atan2), 2),
     fabs=np.abs,
     clip=np.clip,
     where=np.where,

@@ -381,7 +381,6 @@ def cmd_fly(args: argparse.Namespace) -> int:
     from mavquad.link.connection import LinkError
     from mavquad.metrics import flight_metrics
     from mavquad.offboard import Offboard, Safety, SafetyAbort, VehicleTakeover
-    from mavquad.plots import write_figures
     from mavquad.runner import fly_mission
     from mavquad.tlog import TlogWriter, estimate_tlog_bytes, free_space_ok
 
@@ -485,6 +484,8 @@ def cmd_fly(args: argparse.Namespace) -> int:
             record.save_csv(out / "record.csv")
         (out / "summary.json").write_text(json.dumps(_json_safe_dict(summary), indent=2) + "\n")
         if record is not None and outcome == "completed" and not args.no_figures:
+            from mavquad.plots import write_figures  # matplotlib (~30 MB) only once the flight is over
+
             write_figures(record, out / "figures", truth=truth_record)
     except OSError as e:
         print(f"mavquad fly: could not write the flight's outputs to {out}: {e.strerror or e}", file=sys.stderr)

@@ -55,6 +55,7 @@ from studies.direct import (DIVERGENCE_ERROR_M, BatchResult, ExitStatus, Result,
                             _reference_schedule, _window_result, controller_state, derivative_constants,
                             make_record, needs_derivatives, plant_accelerations, record_meta, state_for_controller)
 
+_jit.activate()  # the laws callable from the kernels below (numba comes in here, not with the controllers)
 if _jit.ENABLED:
     import numba
     from numba.np.unsafe.ndarray import to_fixed_tuple
