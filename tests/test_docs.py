@@ -15,7 +15,7 @@ ROOT = Path(__file__).resolve().parents[1]
 PAGES = sorted([ROOT / "README.md", *(ROOT / "docs").rglob("*.md")])
 
 #: Pages linked to that other branches write (issue 25); drop a name once its page is on main.
-PENDING = {"docs/howto/trajectory.md", "docs/results/test_suite.md"}
+PENDING = {"docs/howto/trajectory.md", "docs/results/test_suite.md", "docs/arena.md"}
 
 LINK = re.compile(r"(?<!!)\[[^\]]*\]\(([^)\s]+)\)|!\[[^\]]*\]\(([^)\s]+)\)")
 FENCE = re.compile(r"^(```|~~~).*?^\1", re.M | re.S)
@@ -85,3 +85,15 @@ def test_cli_reference_names_every_command():
             for flag in action.option_strings:
                 if flag not in ("-h", "--help"):
                     assert f"{flag}" in text, f"mavquad {name} {flag} missing from docs/reference/cli.md"
+
+
+def test_howto_controller_example_flies(tmp_path):
+    """docs/howto/controller.md's worked example: a controller of one's own, registered and flown."""
+    example = ROOT / "docs" / "howto" / "examples"
+    done = subprocess.run([sys.executable, str(example / "pd_controller.py"), str(example / "pd_waypoint.toml"),
+                           "--out", str(tmp_path / "pd"), "--no-figures", "-q"],
+                          capture_output=True, text=True, timeout=300, cwd=ROOT)
+    assert done.returncode == 0, done.stdout + done.stderr
+    assert "pd_waypoint over MAVLink (the built-in SITL (lockstep)): completed" in done.stdout
+    final = float(re.search(r"final error\s+([\d.]+) m", done.stdout).group(1))
+    assert final < 0.05
