@@ -135,6 +135,15 @@ class Safety:
 
 
 class Offboard:
+    """One vehicle flown offboard over MAVLink: connect, arm, take off, start a controller, step it
+    at ``rate_hz``, hold, land.
+
+    ``url`` is a pymavlink connection string (``udpin:0.0.0.0:14540``, ``tcp:127.0.0.1:5760``), or
+    ``transport`` an in-process link (the built-in SITL, with ``lockstep``). As a context manager
+    it connects on entry and, on any exception while it has control, hands the vehicle back to
+    the autopilot (Hold, or Land per ``safety.on_abort``) before closing the link.
+    """
+
     def __init__(self, url: Optional[str] = None, *, transport=None, lockstep: bool = False, tlog=None,
                  vehicle: QuadrotorParams = THESIS_QUADROTOR, rate_hz: float = 250.0, safety: Safety = Safety(),
                  hover_thrust_norm: Optional[float] = None, allow_param_change: bool = False,

@@ -1,5 +1,6 @@
-"""The documentation cannot drift: every relative link in README.md and docs/ resolves, and the
-generated command-line reference (docs/reference/cli.md) matches the parsers it is made from."""
+"""The documentation cannot drift: every relative link in README.md and docs/ resolves, the
+generated references (docs/reference/cli.md from the parsers, docs/reference/api.md from the
+docstrings) match what they are made from, and the how-to's worked example flies."""
 
 from __future__ import annotations
 
@@ -60,11 +61,11 @@ def test_relative_links_resolve(page):
     assert not broken, f"{page.relative_to(ROOT)}:\n  " + "\n  ".join(broken)
 
 
-def test_cli_reference_is_up_to_date():
-    script = ROOT / "docs" / "gen_reference.py"
-    generated = runpy.run_path(str(script))["render"]()
-    committed = (ROOT / "docs" / "reference" / "cli.md").read_text(encoding="utf-8")
-    assert committed == generated, "docs/reference/cli.md is out of date: run python docs/gen_reference.py"
+@pytest.mark.parametrize("page, render", [("cli.md", "render"), ("api.md", "render_api")])
+def test_generated_reference_is_up_to_date(page, render):
+    generated = runpy.run_path(str(ROOT / "docs" / "gen_reference.py"))[render]()
+    committed = (ROOT / "docs" / "reference" / page).read_text(encoding="utf-8")
+    assert committed == generated, f"docs/reference/{page} is out of date: run python docs/gen_reference.py"
 
 
 def test_cli_reference_check_command():
