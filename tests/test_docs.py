@@ -1,5 +1,5 @@
-"""The documentation cannot drift: every relative link in README.md and docs/ resolves, the
-generated references (docs/reference/cli.md from the parsers, docs/reference/api.md from the
+"""The documentation cannot drift: every relative link in README.md, docs/ and the package
+READMEs resolves, the generated references (docs/reference/cli.md from the parsers, docs/reference/api.md from the
 docstrings) match what they are made from, and the how-to's worked example flies."""
 
 from __future__ import annotations
@@ -13,7 +13,9 @@ from pathlib import Path
 import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
-PAGES = sorted([ROOT / "README.md", *(ROOT / "docs").rglob("*.md")])
+PACKAGES = ("mavquad", "sitl", "studies", "missions", "tests", "bench")
+PAGES = sorted([ROOT / "README.md", *(ROOT / "docs").rglob("*.md"),
+                *(page for d in PACKAGES for page in (ROOT / d).rglob("*.md"))])
 
 #: Pages linked to that other branches write (issue 25); drop a name once its page is on main.
 PENDING = {"docs/howto/trajectory.md", "docs/results/test_suite.md", "docs/arena.md"}
