@@ -1,6 +1,7 @@
 """The documentation cannot drift: every relative link in README.md, docs/ and the package
-READMEs resolves, the generated references (docs/reference/cli.md from the parsers, docs/reference/api.md from the
-docstrings) match what they are made from, and the how-to's worked example flies."""
+READMEs resolves, the generated references (docs/reference/cli.md from the parsers,
+docs/reference/api.md from the docstrings) match what they are made from, and the how-to's
+worked example flies."""
 
 from __future__ import annotations
 
