@@ -145,6 +145,9 @@ class Offboard:
     ``transport`` an in-process link (the built-in SITL, with ``lockstep``). As a context manager
     it connects on entry and, on any exception while it has control, hands the vehicle back to
     the autopilot (Hold, or Land per ``safety.on_abort``) before closing the link.
+    ``position_only``: the flight sends only SET_POSITION_TARGET_LOCAL_NED (interface "position",
+    the autopilot's own position controller), so ArduPilot's GUID_OPTIONS thrust bit is neither
+    demanded nor set at connect, and ``start`` accepts no other interface.
     """
 
     def __init__(self, url: Optional[str] = None, *, transport=None, lockstep: bool = False, tlog=None,
