@@ -32,8 +32,8 @@ duration_s = {duration}
 [vehicle]
 preset = "thesis"
 [controller]
-name = "pid"
-interface = "attitude"
+name = "{controller}"
+interface = "{interface}"
 rate_hz = 250.0
 [start]
 mode = "takeoff"
@@ -50,9 +50,12 @@ class Fly:
     """`mavquad fly MISSION --connect URL --out DIR ARGS` as a subprocess; stderr read as it comes
     (the progress line), so a test can act at a mission time."""
 
-    def __init__(self, tmp_path: Path, url: str, *args, duration: float = 8.0, name: str = "out") -> None:
+    def __init__(self, tmp_path: Path, url: str, *args, duration: float = 8.0, name: str = "out",
+                 interface: str = "attitude") -> None:
         self.mission = tmp_path / f"{name}.toml"
-        self.mission.write_text(MISSION.format(duration=duration))
+        # "position": the autopilot's own position controller (SET_POSITION_TARGET_LOCAL_NED)
+        controller = "autopilot" if interface == "position" else "pid"
+        self.mission.write_text(MISSION.format(duration=duration, controller=controller, interface=interface))
         self.out = tmp_path / name
         self.proc = subprocess.Popen([sys.executable, "-m", "mavquad", "fly", str(self.mission), "--connect", url,
                                       "--out", str(self.out), *map(str, args)], cwd=REPO_ROOT,
@@ -140,19 +143,21 @@ def _bridge_commands_after(f: Fly, t_unix: float) -> list:
 
 
 def _last_setpoint_t(f: Fly) -> float:
-    return max(t for t, m in f.tlog("SET_ATTITUDE_TARGET") if m.get_srcSystem() == 245)
+    return max(t for t, m in f.tlog({"SET_ATTITUDE_TARGET", "SET_POSITION_TARGET_LOCAL_NED"})
+               if m.get_srcSystem() == 245)
 
 
 # ------------------------------------------------------------------------------------------------
 # row 1: the pilot switches mode from a GCS mid-flight
 # ------------------------------------------------------------------------------------------------
 
-@pytest.mark.parametrize("pilot_mode", ["LOITER", "POSCTL"])
-def test_pilot_takeover_from_a_gcs_is_noticed_and_never_overridden(fault_link, mav_client, fly, pilot_mode):
+@pytest.mark.parametrize("pilot_mode,interface", [("LOITER", "attitude"), ("POSCTL", "attitude"),
+                                                  ("LOITER", "position")])
+def test_pilot_takeover_from_a_gcs_is_noticed_and_never_overridden(fault_link, mav_client, fly, pilot_mode, interface):
     link = fault_link(gcs=True)
     pilot = mav_client(link.gcs_url, target_system=1)
     pilot.wait_heartbeat(timeout=20)
-    f = fly(link.url, duration=15.0)
+    f = fly(link.url, duration=15.0, interface=interface)
     pilot.wait_mode("OFFBOARD", timeout=90)
     f.wait_progress(3.0)
     m = pilot.mavlink
@@ -176,6 +181,8 @@ def test_pilot_takeover_from_a_gcs_is_noticed_and_never_overridden(fault_link, m
     assert not (s["hand_back"] or {}).get("mode"), s["hand_back"]
     # it stopped streaming within 1.5 s and sent no mode command (nor LAND) afterwards
     stopped_s = _last_setpoint_t(f) - t_takeover
+    setpoint = "SET_POSITION_TARGET_LOCAL_NED" if interface == "position" else "SET_ATTITUDE_TARGET"
+    assert any(m.get_srcSystem() == 245 for _, m in f.tlog(setpoint)), f"no {setpoint} in the tlog"
     print(f"\n{pilot_mode}: last setpoint {stopped_s:.3f} s after the pilot's DO_SET_MODE")
     assert stopped_s <= 1.5
     assert not [c for _, c in _bridge_commands_after(f, t_takeover) if c in (DO_SET_MODE, NAV_LAND)]
@@ -341,7 +348,7 @@ def test_max_latency_hands_back_when_exceeded(fault_link, fly):
 # rows 9-11: missions that cannot be flown are rejected before connecting (rc 2, file, key)
 # ------------------------------------------------------------------------------------------------
 
-BASE = MISSION.format(duration=5.0)
+BASE = MISSION.format(duration=5.0, controller="pid", interface="attitude")
 
 
 def _bad_missions(tmp_path):
