@@ -478,7 +478,10 @@ class Offboard:
             delay = nxt - time.monotonic()
             if delay <= 0:
                 break
-            self.link.poll(delay - 0.0015 if delay > 0.0025 else 0.0)  # sleep, then spin the last 1.5 ms
+            # select() to the tick itself: Linux wakes within its timer slack (50 us), so spinning
+            # the last 1.5 ms bought no precision and cost most of the bridge's CPU (415,935 polls
+            # for 3,877 setpoints: ~45 % of a 250 Hz flight's CPU time, cProfile)
+            self.link.poll(delay)
 
     def _send_attitude(self, mask, q, rates, thrust) -> None:
         """SET_ATTITUDE_TARGET; where the link packs at send, one message object refilled each step."""
