@@ -718,6 +718,7 @@ class Offboard:
     def hold(self) -> None:
         """Leave offboard control into the autopilot's own position hold (the stream goes on until
         the vehicle shows the mode)."""
+        self._note_cpu()
         ap = self._ap
         offboard, hold = ap.custom_mode(ap.OFFBOARD_MODE), ap.custom_mode(ap.HOLD_MODE)
         self._confirm_mode = None
@@ -832,6 +833,7 @@ class Offboard:
         if self.requested_streams and not self.lockstep:
             self.check_streams()  # the vehicle is ready now (PX4 streams no attitude before)
         self.active = True
+        self._cpu_start = (time.process_time(), time.monotonic())
         if self.telemetry.custom_mode == offboard:  # ArduPilot: GUIDED since take-off
             self._allowed_modes = frozenset((offboard,))
             self.step(self._hold_ref)
@@ -862,6 +864,18 @@ class Offboard:
         controller.reset(here, 0.0)
         self._hold_ref = Reference((0.0, 0.0, 0.0), yaw_rad=here.euler_rad[2])
         self._next_tick = None
+
+    _cpu_start = None
+    #: this process's CPU while it streamed setpoints (start to hold): {"cpu_s", "wall_s", "percent_of_core"}
+    streaming_cpu: Optional[dict] = None
+
+    def _note_cpu(self) -> None:
+        if self._cpu_start is None:
+            return
+        cpu0, wall0 = self._cpu_start
+        cpu, wall = time.process_time() - cpu0, time.monotonic() - wall0
+        self.streaming_cpu = {"cpu_s": cpu, "wall_s": wall, "percent_of_core": 100.0 * cpu / wall if wall > 0 else None}
+        self._cpu_start = None
 
     def state(self) -> State:
         return self.link.telemetry.state(self.now_s(), self.origin_enu or (0.0, 0.0, 0.0))
