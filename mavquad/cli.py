@@ -256,6 +256,12 @@ def cmd_plot(args: argparse.Namespace) -> int:
     out.mkdir(parents=True, exist_ok=True)
     metrics = {k: _json_safe(v) for k, v in flight_metrics(record, settle_time_s=args.settle_time).items()}
     metrics["tlog"] = str(args.tlog)
+    moving = record.meta.get("moving_reference_s")
+    if moving:  # a trajectory was flown: its metrics over the span the logged reference moved
+        from mavquad.metrics import trajectory_metrics
+
+        metrics["trajectory"] = {"start_s": moving[0], "end_s": moving[1], **{
+            k: _json_safe(v) for k, v in trajectory_metrics(record, moving[0], moving[1]).items()}}
     overlay = None
     if args.ulog is not None:
         from mavquad.overlay import build_overlay
@@ -442,6 +448,8 @@ def cmd_fly(args: argparse.Namespace) -> int:
     if record is not None:
         metrics = flight_metrics(record, settle_time_s=args.settle_time)
         summary.update({k: _json_safe(v) for k, v in metrics.items()})
+        if mission.trajectory is not None:
+            summary["trajectory"] = _trajectory_summary(record, mission)
     summary.update(mission=mission.name, mission_file=str(args.mission), connect=args.connect or "built-in SITL",
                    controller=mission.controller.name, interface=mission.controller.interface,
                    waypoint_m=list(mission.waypoints[-1].position_m), tlog=str(out / "flight.tlog"),
@@ -476,6 +484,10 @@ def cmd_fly(args: argparse.Namespace) -> int:
         print(f"  final error      {_fmt(summary.get('final_error_m'), ' m', nd=4)}")
         print(f"  max deviation    {_fmt(summary.get('max_deviation_m'), ' m', nd=4)}")
         print(f"  rms error        {_fmt(summary.get('rms_error_m'), ' m', nd=4)}")
+        tr = summary.get("trajectory")
+        if tr:
+            print(f"  {tr['kind']:<16} rms {_fmt(tr['rms_error_m'], ' m', nd=4)}, max "
+                  f"{_fmt(tr['max_error_m'], ' m', nd=4)}, lag {_fmt(tr['lag_s'], ' s', nd=3)}")
         print(f"  wrote {out}/ (flight.tlog: {tlog.records} records, summary.json, record.csv, figures/)")
     return EXIT_COMPLETED
 
@@ -597,12 +609,16 @@ def _sim_setup(args: argparse.Namespace):
     wind = None if wind_name == "none" else make_wind(wind_name, params, **wind_kw)
 
     integration = args.integration or (mission.sitl.integration if mission else "sampled")
+    trajectory = None  # a mission's trajectory, unless --waypoint replaces what is flown
+    if mission is not None and mission.trajectory is not None and args.waypoint is None:
+        trajectory = mission.trajectory.scheduled()
     if integration == "continuous" and args.control_rate is not None:
         raise ValueError("--control-rate has no meaning with --integration continuous (the controller is "
                          "evaluated at every RK4 stage)")
     scenario = Scenario(waypoints=waypoints, duration_s=duration, params=params, dt_s=args.dt,
                         control_period_steps=control_period, saturate=saturate, ground=ground, wind=wind,
-                        initial_state=rest_state(params) if on_ground else None, integration=integration)
+                        initial_state=rest_state(params) if on_ground else None, integration=integration,
+                        trajectory=trajectory)
     thrust_max = params.thrust_max_N if saturate else None
     if mission is not None:
         name = mission.controller.name
@@ -655,6 +671,8 @@ def _sim_through_autopilot(args: argparse.Namespace) -> int:
     metrics.update(diverged=False, status="completed", controller=mission.controller.name, interface=args.interface,
                    wind=mission.sitl.wind, waypoint_m=list(mission.waypoints[-1].position_m), mission=mission.name,
                    mission_file=mission.source, sim_time_s=server.vehicle.t_s)
+    if mission.trajectory is not None:
+        metrics["trajectory"] = _trajectory_summary(record, mission)
     _write_sim_outputs(args, record, metrics)
     return 0
 
@@ -699,9 +717,22 @@ def cmd_sim(args: argparse.Namespace) -> int:
     if mission is not None:
         metrics["mission"] = mission.name
         metrics["mission_file"] = mission.source
+    if scenario.trajectory is not None:
+        metrics["trajectory"] = _trajectory_summary(result.record, mission)
 
     _write_sim_outputs(args, result.record, metrics)
     return 0
+
+
+def _trajectory_summary(record, mission) -> dict:
+    """summary.json's / metrics.json's ``trajectory``: its kind and window, RMS / max error and lag
+    over it (``mavquad.metrics.trajectory_metrics``)."""
+    from mavquad.metrics import trajectory_metrics
+
+    sched = mission.trajectory.scheduled()
+    out = {"kind": mission.trajectory.kind, "start_s": sched.start_s, "end_s": sched.end_s}
+    out.update({k: _json_safe(v) for k, v in trajectory_metrics(record, sched.start_s, sched.end_s).items()})
+    return out
 
 
 def _fmt(v, unit: str = "", scale: float = 1.0, nd: int = 3) -> str:
@@ -718,6 +749,10 @@ def _print_summary(m: dict, out: Optional[Path]) -> None:
     if axis:
         print("    per axis       " + "  ".join(f"{n}={_fmt(v, ' m', nd=4)}" for n, v in zip("xyz", axis)))
     print(f"  rms error        {_fmt(m['rms_error_m'], ' m', nd=4)}")
+    tr = m.get("trajectory")
+    if tr:
+        print(f"  {tr['kind']:<16} rms {_fmt(tr['rms_error_m'], ' m', nd=4)}, max {_fmt(tr['max_error_m'], ' m', nd=4)}, "
+              f"lag {_fmt(tr['lag_s'], ' s', nd=3)} (t in [{tr['start_s']:g}, {tr['end_s']:g}] s)")
     print(f"  settling (5 cm)  {_fmt(m['settling_time_s'], ' s', nd=2)}")
     print(f"  max tilt         {_fmt(m['max_tilt_deg'], ' deg', nd=1)}")
     print(f"  chattering       {_fmt(m['chattering_n_per_s'], ' N/s', nd=2)}")

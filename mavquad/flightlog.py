@@ -9,8 +9,11 @@ it, or the first HEARTBEAT that no longer shows it.
 Positions and time are relative to where offboard control began, as in ``mavquad fly``'s
 own record (which starts at the first setpoint, a few steps earlier); the reference comes
 from the NAMED_VALUE_FLOAT ``ref_x/ref_y/ref_z`` records mavquad logs from the offboard
-component, and any other NAMED_VALUE_FLOAT (controller internals) goes to
-``meta["internals"]`` as ``{name: {"t_s": [...], "values": [...]}}``. Motor forces are the last SERVO_OUTPUT_RAW's outputs 1-4 through PX4's PWM range
+component (a moving reference also logs its velocity ``ref_vx/ref_vy/ref_vz``: between two
+records the reference is then extrapolated, r + v (t - t_record), second-order accurate at the
+50 Hz it is logged at), and any other NAMED_VALUE_FLOAT (controller internals) goes to
+``meta["internals"]`` as ``{name: {"t_s": [...], "values": [...]}}``; ``meta["moving_reference_s"]``
+is the [first, last] sample time the reference moved (None for waypoints alone). Motor forces are the last SERVO_OUTPUT_RAW's outputs 1-4 through PX4's PWM range
 (``mavquad.vehicle.motor_force_from_pwm`` with ``params``, the thesis vehicle unless given);
 NaN where the log has none.
 """
@@ -37,6 +40,9 @@ _NAN4 = (float("nan"),) * 4
 def record_from_tlog(path, vehicle_system: int | None = None, params: QuadrotorParams = THESIS_QUADROTOR) -> FlightRecord:
     tel = VehicleTelemetry(system_id=vehicle_system)
     ref = [np.nan, np.nan, np.nan]
+    ref_v = [0.0, 0.0, 0.0]  # the reference's velocity where logged (a trajectory), else 0
+    ref_ms = [0]  # time_boot_ms of the last reference record
+    moving = None  # [first, last] sample time with a moving reference (a trajectory)
     rows = []
     internals: dict = {}  # name -> (t_s list, value list), NAMED_VALUE_FLOAT other than ref_*
     origin = t0 = None
@@ -47,6 +53,11 @@ def record_from_tlog(path, vehicle_system: int | None = None, params: QuadrotorP
         if mtype == "NAMED_VALUE_FLOAT":
             if msg.name in ("ref_x", "ref_y", "ref_z"):
                 ref["xyz".index(msg.name[-1])] = msg.value
+                ref_ms[0] = msg.time_boot_ms
+                if msg.name == "ref_x":
+                    ref_v[:] = [0.0, 0.0, 0.0]  # a step unless its velocity follows
+            elif msg.name in ("ref_vx", "ref_vy", "ref_vz"):
+                ref_v["xyz".index(msg.name[-1])] = msg.value
             elif origin is not None:  # a controller internal, on the vehicle's clock
                 series = internals.setdefault(msg.name, ([], []))
                 series[0].append(msg.time_boot_ms / 1000.0 - t0)
@@ -80,7 +91,11 @@ def record_from_tlog(path, vehicle_system: int | None = None, params: QuadrotorP
             continue
         t = tel.time_boot_ms / 1000.0 - t0
         s = tel.state(t, origin)
-        rows.append((t, s.position_m, s.velocity_m_s, s.euler_rad, s.body_rates_rad_s, tuple(ref),
+        ahead_s = tel.time_boot_ms / 1000.0 - ref_ms[0] / 1000.0
+        r_now = tuple(ref) if ref_v == [0.0, 0.0, 0.0] else tuple(r + v * ahead_s for r, v in zip(ref, ref_v))
+        if ref_v != [0.0, 0.0, 0.0]:
+            moving = [t, t] if moving is None else [moving[0], t]
+        rows.append((t, s.position_m, s.velocity_m_s, s.euler_rad, s.body_rates_rad_s, r_now,
                      tel.motor_forces_N(params) or _NAN4))
     if not rows:
         raise ValueError(f"{path}: no offboard flight in this tlog (no HEARTBEAT showing OFFBOARD with telemetry)")
@@ -92,5 +107,5 @@ def record_from_tlog(path, vehicle_system: int | None = None, params: QuadrotorP
         reference_position_m=np.asarray(cols[5]), motor_forces_N=np.asarray(cols[6], dtype=float),
         motor_speeds_rad_s=rotor_speed_from_force(params, np.asarray(cols[6], dtype=float), np),
         wind_force_N=np.zeros((k, 3)),
-        meta={"source": str(path), "controller": "from tlog",
+        meta={"source": str(path), "controller": "from tlog", "moving_reference_s": moving,
               "internals": {k: {"t_s": t, "values": v} for k, (t, v) in internals.items()}})

@@ -213,3 +213,64 @@ def flight_metrics(record: FlightRecord, settle_time_s: float = 10.0,
     out["chattering_n_per_s"] = chattering_window(record, t0w, t1w) if t0w is not None else None
     out["chattering_total_n_per_s"] = chattering_window(record)
     return out
+
+
+#: Time shifts the lag search tries: from -0.5 s (the vehicle ahead) to +2 s (behind), in steps of
+#: LAG_STEP_S, refined by a parabola through the best three.
+LAG_RANGE_S = (-0.5, 2.0)
+LAG_STEP_S = 0.005
+
+
+def trajectory_metrics(record: FlightRecord, t0_s: float, t1_s: float,
+                       lag_range_s: tuple = LAG_RANGE_S) -> dict:
+    """Tracking of a moving reference over the trajectory window ``t0_s <= t <= t1_s``.
+
+    * ``rms_error_m`` -- sqrt(mean |p(t) - r(t)|^2), ``max_error_m`` -- max |p - r|, and
+      ``rms_error_axis_m`` over the window's finite samples.
+    * ``lag_s`` -- the time shift tau that best aligns the flown path with the reference:
+      argmin over tau of mean_t |p(t) - r(t - tau)|^2 (least squares; r linearly interpolated
+      in the record's own reference samples, only the t with t - tau inside the window), on a
+      grid of ``LAG_STEP_S`` over ``lag_range_s`` refined by the parabola through the minimum
+      and its neighbours; positive: the vehicle follows the reference late.
+    * ``rms_error_after_lag_m`` -- the RMS error at that shift: what is left once the delay is
+      taken out (the path's shape error).
+    * ``window_s`` [first, last] sample time, ``samples``.
+    None where the window holds fewer than two finite samples.
+    """
+    t_all = np.asarray(record.t_s, dtype=float)
+    ok = _rows_finite(t_all, record.position_m, record.reference_position_m) & (t_all >= t0_s) & (t_all <= t1_s)
+    t = t_all[ok]
+    p = np.asarray(record.position_m, dtype=float)[ok]
+    r = np.asarray(record.reference_position_m, dtype=float)[ok]
+    out: dict = {"window_s": [_f(t[0]) if len(t) else None, _f(t[-1]) if len(t) else None],
+                 "samples": int(len(t))}
+    if len(t) < 2:
+        out.update(rms_error_m=None, max_error_m=None, rms_error_axis_m=[None] * 3, lag_s=None,
+                   rms_error_after_lag_m=None)
+        return out
+    e = p - r
+    en = np.linalg.norm(e, axis=1)
+    out["rms_error_m"] = _f(np.sqrt(np.mean(en ** 2)))
+    out["max_error_m"] = _f(en.max())
+    out["rms_error_axis_m"] = _fl(np.sqrt(np.mean(e ** 2, axis=0)))
+
+    def cost(tau: float) -> float:
+        ts = t - tau
+        use = (ts >= t[0]) & (ts <= t[-1])
+        if use.sum() < 2:
+            return math.inf
+        rs = np.column_stack([np.interp(ts[use], t, r[:, i]) for i in range(3)])
+        return float(np.mean(np.sum((p[use] - rs) ** 2, axis=1)))
+
+    taus = np.arange(lag_range_s[0], lag_range_s[1] + LAG_STEP_S / 2, LAG_STEP_S)
+    costs = np.array([cost(float(x)) for x in taus])
+    k = int(np.argmin(costs))
+    lag = float(taus[k])
+    if 0 < k < len(taus) - 1 and all(math.isfinite(c) for c in costs[k - 1:k + 2]):
+        c0, c1, c2 = costs[k - 1:k + 2]
+        den = c0 - 2 * c1 + c2
+        if den > 0:
+            lag += 0.5 * LAG_STEP_S * (c0 - c2) / den
+    out["lag_s"] = _f(lag)
+    out["rms_error_after_lag_m"] = _f(math.sqrt(cost(lag)))
+    return out

@@ -111,11 +111,14 @@ from dataclasses import dataclass, field, fields, replace
 from pathlib import Path
 from typing import Any, Callable, Mapping, Optional, Union
 
+import numpy as np
+
 from mavquad.control.adaptive_pd import AdaptivePDController, AdaptivePDGains
 from mavquad.control.autotune_pd import AutotunePDController, AutotunePDGains
 from mavquad.control.hosmc import HOSMCController, HOSMCGains
 from mavquad.control.pid import PIDController, PIDGains
 from mavquad.control.smc import SMCController, SMCGains
+from mavquad.control.trajectory import Circle, FigureEight, MinimumJerk, Scheduled, peak_demand
 from mavquad.vehicle import _STRICT_LOWER, PARAM_BOUNDS, VEHICLE_PRESETS, QuadrotorParams
 
 #: Wind models of ``sitl.world.wind`` (kept equal to ``sitl.world.wind.WIND_NAMES`` by a test).
@@ -123,6 +126,12 @@ WIND_NAMES = ("none", "case1", "case2", "constant", "gust")
 #: Direct-run integration modes (kept equal to ``studies.direct.INTEGRATIONS`` by a test).
 INTEGRATIONS = ("sampled", "continuous")
 INTERFACES = ("direct", "attitude", "rates")
+#: ``[trajectory] kind``: mavquad/control/trajectory.py
+TRAJECTORY_KINDS = ("circle", "figure8", "minimum_jerk")
+#: The bridge's setpoint tilt limit (kept equal to ``mavquad.offboard.Safety().max_tilt_deg`` by a
+#: test; not imported: loading a mission must not import the MAVLink stack).
+BRIDGE_MAX_TILT_DEG = 35.0
+MAX_TRAJECTORY_POINTS = 1000
 START_MODES = ("takeoff", "ground", "hover")
 MAX_RATE_HZ = 1000.0
 #: Below this an offboard stream is too slow to fly (PX4 drops offboard after COM_OF_LOSS_T
@@ -304,6 +313,24 @@ class SitlSpec:
 
 
 @dataclass(frozen=True)
+class TrajectorySpec:
+    """``[trajectory]``: one of TRAJECTORY_KINDS from ``start_s`` (mission time) on."""
+
+    kind: str
+    start_s: float
+    params: tuple  # ((keyword of the trajectory class, value), ...)
+
+    def build(self):
+        """The trajectory object (mavquad/control/trajectory.py), t = 0 at its own start."""
+        cls = {"circle": Circle, "figure8": FigureEight, "minimum_jerk": MinimumJerk}[self.kind]
+        return cls(**dict(self.params))
+
+    def scheduled(self) -> Scheduled:
+        """The trajectory on the mission clock: ``reference(t)`` for t from the start of offboard control."""
+        return Scheduled(self.build(), self.start_s)
+
+
+@dataclass(frozen=True)
 class Mission:
     name: str
     duration_s: float
@@ -314,6 +341,7 @@ class Mission:
     sitl: SitlSpec = SitlSpec()
     description: str = ""
     source: str = field(default="<string>", compare=False)
+    trajectory: Optional[TrajectorySpec] = None  # flown from trajectory.start_s on, after the waypoints
 
     def vehicle_params(self) -> QuadrotorParams:
         return self.vehicle.params()
@@ -400,7 +428,12 @@ def _toml_value(v) -> str:
 # Loading and validation
 # ---------------------------------------------------------------------------------------------
 
-_TOP_KEYS = ("mission", "vehicle", "controller", "start", "waypoints", "sitl")
+_TOP_KEYS = ("mission", "vehicle", "controller", "start", "waypoints", "trajectory", "sitl")
+_TRAJECTORY_KEYS = {
+    "circle": ("kind", "start_s", "centre_m", "radius_m", "period_s", "turns", "ramp_s", "phase_rad", "yaw_rad"),
+    "figure8": ("kind", "start_s", "centre_m", "half_length_m", "period_s", "turns", "ramp_s", "yaw_rad"),
+    "minimum_jerk": ("kind", "start_s", "points_m", "times_s", "yaw_rad"),
+}
 _MISSION_KEYS = ("name", "description", "duration_s")
 _CONTROLLER_KEYS = ("name", "interface", "rate_hz", "adaptation_freeze_s", "gains")
 _START_KEYS = ("mode", "altitude_m")
@@ -642,10 +675,22 @@ def _parse_mission(data, source: str) -> Mission:
     vehicle = _parse_vehicle(_Table(source, "vehicle", data["vehicle"], ("preset",) + _VEHICLE_FIELDS))
     controller = _parse_controller(_Table(source, "controller", data["controller"], _CONTROLLER_KEYS))
     start = _parse_start(_Table(source, "start", data["start"], _START_KEYS))
-    waypoints = _parse_waypoints(source, data.get("waypoints"), start)
+    trajectory = None
+    if "trajectory" in data:
+        trajectory = _parse_trajectory(source, data["trajectory"], start, duration, data.get("waypoints"),
+                                       vehicle.params(), controller)
+    if trajectory is not None and data.get("waypoints") is None:
+        # no waypoints: hold the trajectory's start point until it begins
+        begin = trajectory.build()
+        waypoints = (WaypointSpec(tuple(begin.start_m), begin.yaw_rad, start_s=0.0),)
+    else:
+        waypoints = _parse_waypoints(source, data.get("waypoints"), start)
     sitl = _parse_sitl(_Table(source, "sitl", data.get("sitl", {}), _SITL_KEYS))
 
-    _direct_starts(waypoints, duration, source)  # timing is checked once, here
+    starts = _direct_starts(waypoints, duration, source)  # timing is checked once, here
+    if trajectory is not None and starts[-1] > trajectory.start_s:
+        raise MissionError(source, "trajectory.start_s", f"the trajectory starts at t = {trajectory.start_s:g} s, "
+                           f"before the last waypoint (t = {starts[-1]:g} s): it is flown after the waypoints")
     if sitl.ideal_actuators and vehicle.params().motor_time_constant_s > 0:
         key = "sitl.ideal_actuators" if "ideal_actuators" in sitl.given else "vehicle.motor_time_constant_s"
         raise MissionError(source, key, "a motor lag (vehicle.motor_time_constant_s > 0) needs saturated "
@@ -654,7 +699,7 @@ def _parse_mission(data, source: str) -> Mission:
         raise MissionError(source, "sitl.ground", "start.mode = 'ground' needs the ground plane: "
                            "remove sitl.ground or set it to true")
     return Mission(name=name, duration_s=duration, vehicle=vehicle, controller=controller, start=start,
-                   waypoints=waypoints, sitl=sitl, description=description, source=source)
+                   waypoints=waypoints, sitl=sitl, description=description, source=source, trajectory=trajectory)
 
 
 def _parse_vehicle(t: _Table) -> VehicleSpec:
@@ -822,3 +867,92 @@ def _parse_sitl(t: _Table) -> SitlSpec:
     ground = t.boolean("ground", False)
     integration = t.string("integration", required=False, choices=INTEGRATIONS, default="sampled")
     return SitlSpec(wind, force, start_s, gust, noise, seed, ideal, ground, tuple(t.data), integration)
+
+
+def _parse_trajectory(source: str, raw, start: StartSpec, duration_s: float, waypoints_raw, params: QuadrotorParams,
+                      controller: ControllerSpec) -> TrajectorySpec:
+    """``[trajectory]``: keys by kind, ranges, timing against the mission, and feasibility: the
+    peak tilt the trajectory needs within the controller's and the bridge's tilt limit, its
+    peak thrust within the vehicle's, never below the ground."""
+    if not isinstance(raw, Mapping):
+        raise MissionError(source, "trajectory", f"expected a table ([trajectory]), got {_type_name(raw)}")
+    kind = _Table(source, "trajectory", {k: v for k, v in raw.items() if k == "kind"}, ("kind",)).string(
+        "kind", choices=TRAJECTORY_KINDS)
+    t = _Table(source, "trajectory", raw, _TRAJECTORY_KEYS[kind], f"keys of a {kind!r} trajectory")
+    coord = {"abs_le": MAX_COORDINATE_M}
+    kw: list = []
+    if kind in ("circle", "figure8"):
+        kw.append(("centre_m", t.vector("centre_m", 3, **coord)))
+        if kind == "circle":
+            kw.append(("radius_m", t.number("radius_m", required=True, gt=0.0, le=MAX_COORDINATE_M)))
+            kw.append(("phase_rad", t.number("phase_rad", default=0.0, abs_le=2 * math.pi,
+                                             hint=" (radians, not degrees; 2 pi = 6.283)")))
+        else:
+            kw.append(("half_length_m", t.number("half_length_m", required=True, gt=0.0, le=MAX_COORDINATE_M)))
+        period = t.number("period_s", required=True, gt=0.0, le=MAX_DURATION_S)
+        turns = t.number("turns", default=1.0, gt=0.0, le=1000.0)
+        ramp = t.number("ramp_s", default=0.0, ge=0.0, le=MAX_DURATION_S)
+        if ramp > turns * period:
+            raise t.error("ramp_s", f"{ramp:g} s is longer than the {turns:g} turns of {period:g} s "
+                                    f"({turns * period:g} s): the ramp-in and ramp-out would overlap")
+        kw += [("period_s", period), ("turns", turns), ("ramp_s", ramp)]
+    else:
+        pts = t.raw("points_m", True)
+        if not isinstance(pts, list) or not 2 <= len(pts) <= MAX_TRAJECTORY_POINTS:
+            raise t.error("points_m", f"expected an array of 2 to {MAX_TRAJECTORY_POINTS} points [x, y, z], got "
+                                      f"{_type_name(pts)}")
+        points = tuple(_Table(source, "trajectory", {f"points_m[{i}]": p}, (f"points_m[{i}]",)).vector(
+            f"points_m[{i}]", 3, **coord) for i, p in enumerate(pts))
+        times = t.raw("times_s", True)
+        if not isinstance(times, list) or len(times) != len(points):
+            raise t.error("times_s", f"expected one time per point ({len(points)} numbers), got {_type_name(times)}")
+        times_s = tuple(_check_number(v, lambda p, i=i: t.error(f"times_s[{i}]", p), ge=0.0, le=MAX_DURATION_S)
+                        for i, v in enumerate(times))
+        if times_s[0] != 0.0:
+            raise t.error("times_s[0]", f"must be 0 (times count from the trajectory's start_s), got {times_s[0]:g}")
+        for i in range(1, len(times_s)):
+            if not times_s[i] > times_s[i - 1]:
+                raise t.error(f"times_s[{i}]", f"{times_s[i]:g} s is not after times_s[{i - 1}] = {times_s[i - 1]:g} s")
+        kw += [("points_m", points), ("times_s", times_s)]
+    kw.append(("yaw_rad", t.number("yaw_rad", default=0.0, abs_le=2 * math.pi,
+                                   hint=" (radians, not degrees; 2 pi = 6.283)")))
+    if waypoints_raw is None:
+        start_s = t.number("start_s", default=0.0, ge=0.0, le=MAX_DURATION_S)
+    else:
+        start_s = t.number("start_s", ge=0.0, le=MAX_DURATION_S)
+        if start_s is None:
+            raise t.error("start_s", "missing: with [[waypoints]] the trajectory needs start_s, the mission time "
+                                     "at which it takes over from the waypoints")
+    spec = TrajectorySpec(kind, start_s, tuple(kw))
+    traj = spec.build()
+    end = start_s + traj.duration_s
+    if end > duration_s + 1e-9:
+        raise t.error("start_s" if start_s else "period_s",
+                      f"the {kind} ends at t = {end:g} s ({start_s:g} s + {traj.duration_s:g} s), after the end of "
+                      f"the mission (mission.duration_s = {duration_s:g})")
+    floor = {"ground": 0.0, "takeoff": -start.altitude_m if start.altitude_m else 0.0}.get(start.mode)
+    demand = peak_demand(traj, params.g_m_s2)
+    if floor is not None:
+        zmin = float(traj.sample(np.linspace(0.0, traj.duration_s, 2001))[0][:, 2].min())
+        if zmin < floor:
+            where = "the ground" if start.mode == "ground" else f"the ground ({start.altitude_m:g} m below the start)"
+            raise MissionError(source, "trajectory", f"{kind}: z = {zmin:g} m is below {where}: z is relative to "
+                               "where offboard control begins, up")
+    tilt_limit, whose = BRIDGE_MAX_TILT_DEG, "the bridge's setpoint tilt limit"
+    ctl_tilt = getattr(controller.gains, "max_tilt_deg", None)
+    if ctl_tilt is not None and ctl_tilt < tilt_limit:
+        tilt_limit, whose = ctl_tilt, f"controller {controller.name!r}'s max_tilt_deg"
+    if demand["min_vertical_m_s2"] <= 0.0:
+        raise MissionError(source, "trajectory", f"{kind}: a downward acceleration of "
+                           f"{params.g_m_s2 - demand['min_vertical_m_s2']:.3g} m/s² exceeds gravity: the rotors "
+                           "cannot pull down")
+    if demand["peak_tilt_deg"] > tilt_limit:
+        raise MissionError(source, "trajectory", f"{kind}: peak acceleration {demand['peak_acceleration_m_s2']:.3g} "
+                           f"m/s² needs {demand['peak_tilt_deg']:.1f}° tilt, beyond {whose} ({tilt_limit:g}°): "
+                           "make it larger, slower (period_s) or ramp in (ramp_s)")
+    thrust_N = params.mass_kg * demand["peak_specific_thrust_m_s2"]
+    if thrust_N > params.thrust_max_N:
+        raise MissionError(source, "trajectory", f"{kind}: peak acceleration {demand['peak_acceleration_m_s2']:.3g} "
+                           f"m/s² needs {thrust_N:.3g} N of thrust, beyond the vehicle's {params.thrust_max_N:.3g} N "
+                           f"(thrust_to_weight {params.thrust_to_weight:g})")
+    return spec

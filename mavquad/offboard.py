@@ -832,8 +832,10 @@ class Offboard:
     def state(self) -> State:
         return self.link.telemetry.state(self.now_s(), self.origin_enu or (0.0, 0.0, 0.0))
 
-    def step(self, reference: Reference) -> AttitudeTarget:
-        """One control step: read telemetry, watch the vehicle, check safety, compute, limit, send."""
+    def step(self, reference) -> AttitudeTarget:
+        """One control step: read telemetry, watch the vehicle, check safety, compute, limit, send.
+        ``reference``: a Reference, or a function of mission time returning one (a trajectory's
+        ``reference``), sampled at this step's state time."""
         link, t = self.link, self.link.telemetry
         if not self.lockstep:
             link.poll(0.0)
@@ -869,6 +871,8 @@ class Offboard:
             if not tilt_deg <= self.safety.max_attitude_deg:
                 raise SafetyAbort(f"loss of control: the vehicle is tilted {tilt_deg:.1f}°, beyond "
                                   f"{self.safety.max_attitude_deg:g}° (as PX4's failure detector FD_FAIL_R/P)")
+        if not isinstance(reference, Reference):
+            reference = reference(state.t_s)
         target = self.controller.position_loop(state.t_s, state, reference)
         target = self._limit(target, limits)
         if self.interface == "rates":
@@ -923,8 +927,9 @@ class Offboard:
             return target
         return AttitudeTarget(min(target.thrust_N, thrust_max), q, target.body_rates_ff_rad_s)
 
-    def run(self, reference: Reference, duration_s: float, until: Optional[Callable[[State], bool]] = None) -> State:
-        """Fly ``reference`` for ``duration_s`` (or until ``until(state)``); returns the last state."""
+    def run(self, reference, duration_s: float, until: Optional[Callable[[State], bool]] = None) -> State:
+        """Fly ``reference`` (a Reference, or a function of mission time returning one) for
+        ``duration_s`` (or until ``until(state)``); returns the last state."""
         if not self.active:
             raise RuntimeError("offboard control is not active: call start() first")
         self._reference = reference  # what the stream keeps flying while a command is waited for

@@ -5,8 +5,9 @@ the mission's controller and interface, flies the waypoints — switching by ``s
 the mission gives one, else after reaching a waypoint within its acceptance radius and
 holding ``hold_s`` — until ``duration_s`` after offboard began, then Holds and lands. It
 returns a ``FlightRecord`` of what the controller saw (thesis frame, relative to the offboard
-origin) and logs the reference into the tlog as NAMED_VALUE_FLOAT (on change and once a second),
-so the tlog alone says what was flown; a controller with ``internals()`` has them logged the
+origin) and logs the reference into the tlog as NAMED_VALUE_FLOAT (on change and once a second;
+a moving one, a mission's ``[trajectory]`` flown from its ``start_s`` on, at 50 Hz with its
+velocity ref_vx/vy/vz), so the tlog alone says what was flown; a controller with ``internals()`` has them logged the
 same way at 10 Hz (and in ``record.meta["internals"]``). Motor forces are the last SERVO_OUTPUT_RAW's commands
 (PX4 streams it at 10 Hz on the onboard link; NaN until the first), speeds follow from them.
 """
@@ -31,8 +32,14 @@ log = logging.getLogger("mavquad.runner")
 # the periodic repeat only lets a log cut anywhere say what is flown. Once a second keeps that at
 # a tenth of the packing that 10 Hz cost (three NAMED_VALUE_FLOAT each time).
 REFERENCE_LOG_PERIOD_S = 1.0
+#: A moving reference (a trajectory) is logged at 50 Hz, not at every step (250 Hz would be five
+#: times the records for nothing): position and velocity (ref_vx/vy/vz), from which
+#: mavquad/flightlog.py rebuilds the reference between records to within a |a| dt^2 / 2 (0.3 mm
+#: at 1.5 m/s^2).
+MOVING_REFERENCE_LOG_PERIOD_S = 0.02
 INTERNALS_LOG_PERIOD_S = 0.1
 _NAN4 = (math.nan,) * 4
+_ZERO3 = (0.0, 0.0, 0.0)
 
 
 def fly_mission(mission: Mission, ob: Offboard, tlog=None, progress=None, progress_period_s: float = 1.0) -> FlightRecord:
@@ -43,7 +50,7 @@ def fly_mission(mission: Mission, ob: Offboard, tlog=None, progress=None, progre
     controller = mission.build_controller(params, thrust_max_N=params.thrust_max_N)
     rows: list = []
     next_progress = [0.0]
-    last_ref = [None, -1.0]
+    last_ref = [None, -1.0, False, False]  # position, time, moving, velocity logged last time
     internals_of = getattr(controller, "internals", None)
     internals: dict = {"t_s": []}
     next_internals = [0.0]
@@ -56,12 +63,24 @@ def fly_mission(mission: Mission, ob: Offboard, tlog=None, progress=None, progre
             progress(t, state, reference)
         rows.append((t, state.position_m, state.velocity_m_s, state.euler_rad, state.body_rates_rad_s,
                      reference.position_m, telemetry.motor_forces_N(params) or _NAN4))
-        if tlog is not None and (reference.position_m != last_ref[0] or t >= last_ref[1] + REFERENCE_LOG_PERIOD_S):
-            # on every change, and once a second so a log cut anywhere still says what is flown
-            last_ref[:] = [reference.position_m, t]
+        moving = reference.velocity_m_s != _ZERO3 or reference.acceleration_m_s2 != _ZERO3
+        if tlog is not None and (t >= last_ref[1] + (MOVING_REFERENCE_LOG_PERIOD_S - 1e-9 if moving
+                                                      else REFERENCE_LOG_PERIOD_S)
+                                 or (not moving and reference.position_m != last_ref[0]) or moving != last_ref[2]):
+            # a step on every change, a moving reference at 50 Hz with its velocity, and once a
+            # second so a log cut anywhere still says what is flown
+            last_ref[:3] = [reference.position_m, t, moving]
             ms = int(telemetry.time_boot_ms)
-            for name, v in zip(("ref_x", "ref_y", "ref_z"), reference.position_m):
+            pos = reference.position_m
+            if moving:  # sampled at the step's state time t, stamped now (lockstep: a step later)
+                age_s = ob.now_s() - t
+                pos = tuple(p + v * age_s for p, v in zip(pos, reference.velocity_m_s))
+            for name, v in zip(("ref_x", "ref_y", "ref_z"), pos):
                 tlog.log_named_value(name, v, ms)
+            if moving or last_ref[3]:
+                last_ref[3] = moving
+                for name, v in zip(("ref_vx", "ref_vy", "ref_vz"), reference.velocity_m_s):
+                    tlog.log_named_value(name, v, ms)
         if internals_of is not None and t >= next_internals[0]:
             # the controller's own states (sliding surfaces, adaptive coefficients, integrators)
             # at 10 Hz: in the record's meta, and in the tlog as NAMED_VALUE_FLOAT
@@ -97,6 +116,9 @@ def _fly(mission: Mission, ob: Offboard, controller) -> None:
         ob.takeoff(mission.start.altitude_m if mission.start.altitude_m is not None else 2.5)
     ob.start(controller, mission.controller.interface)
     end = mission.duration_s
+    traj = mission.trajectory.scheduled() if mission.trajectory is not None else None
+    if traj is not None:
+        end = traj.start_s  # the waypoints until the trajectory takes over
     wps = mission.waypoints
     for i, wp in enumerate(wps):
         ref = Reference(tuple(wp.position_m), yaw_rad=wp.yaw_rad)
@@ -113,6 +135,13 @@ def _fly(mission: Mission, ob: Offboard, controller) -> None:
                            <= wp.acceptance_radius_m)
             if math.dist(state.position_m, ref.position_m) <= wp.acceptance_radius_m and wp.hold_s:
                 ob.run(ref, min(wp.hold_s, max(0.0, end - ob.now_s())))
+    if traj is not None:
+        remaining = end - ob.now_s()
+        if remaining > 0:  # the last waypoint held until the trajectory begins
+            last = wps[-1]
+            ob.run(Reference(tuple(last.position_m), yaw_rad=last.yaw_rad), remaining)
+        # the trajectory's sample at each step's own time, then its end point held to the end
+        ob.run(traj.reference, max(0.0, mission.duration_s - ob.now_s()))
     ob.hold()
     ob.land()
 

@@ -69,6 +69,8 @@ SLOW_COMPILE_S = 10.0
 
 def supported(controller, scenario: Scenario) -> str:
     """Why the compiled path cannot fly this run ("" when it can)."""
+    if getattr(scenario, "trajectory", None) is not None:
+        return "a trajectory (the compiled loops fly waypoints; the reference loop samples the trajectory)"
     if scenario.integration == "continuous":
         return supported_continuous(controller, scenario)
     if scenario.integration != "sampled":

@@ -74,6 +74,10 @@ class Scenario:
     initial_state: Optional[tuple] = None  # default: hovering at the origin
     record_every: int = 1
     integration: str = "sampled"  # INTEGRATIONS; "continuous" ignores control_period_steps
+    #: a trajectory on the run's clock (``mavquad.control.trajectory.Scheduled``): from its
+    #: ``start_s`` on, the reference is ``trajectory.reference(t)`` at every control step
+    #: instead of the waypoint in force (the reference loop flies it, sampled only)
+    trajectory: Optional[object] = None
 
     def __post_init__(self) -> None:
         if not (math.isfinite(self.duration_s) and self.duration_s > 0):
@@ -93,6 +97,9 @@ class Scenario:
             raise ValueError("control_period_steps and record_every must be >= 1")
         if self.integration not in INTEGRATIONS:
             raise ValueError(f"integration must be one of {', '.join(INTEGRATIONS)}, got {self.integration!r}")
+        if self.trajectory is not None and self.integration != "sampled":
+            raise ValueError("a trajectory is flown with integration 'sampled' (the controller at its rate, "
+                             "the reference sampled at each control step), not 'continuous'")
 
     def physics(self) -> Physics:
         return Physics(self.params, self.dt_s, saturate=self.saturate, ground=self.ground)
@@ -326,6 +333,8 @@ def fly(controller, scenario: Scenario = Scenario(), path: Optional[str] = None,
     ext = NO_EXTERNAL
     status, reason = ExitStatus.COMPLETED, ""
     n_done = n_steps
+    traj = scenario.trajectory
+    traj_k0 = n_steps + 1 if traj is None else max(0, int(math.ceil(traj.start_s / dt - 1e-9)))
     # The loop appends ~20,000 small lists; the cyclic garbage collector would re-scan them
     # all again and again (about 15% of the loop, measured). Nothing here makes cycles.
     gc_was_enabled = gc.isenabled()
@@ -337,6 +346,9 @@ def fly(controller, scenario: Scenario = Scenario(), path: Optional[str] = None,
                 ext = wind.external(t, s)
                 e_col[:] = ext
             if k % ctrl_every == 0:
+                if k >= traj_k0:  # a trajectory: its sample at this control step (feed-forward v, a)
+                    ref = traj.reference(t)
+                    rx, ry, rz = ref.position_m
                 w = update(t, state_for_controller(t, s, acc_params, ext), ref)
                 f1, f2, f3, f4 = mix(params, w.thrust_N, *w.torque_Nm)
             step(S, f1, f2, f3, f4, E)
@@ -361,7 +373,14 @@ def fly(controller, scenario: Scenario = Scenario(), path: Optional[str] = None,
     finally:
         if gc_was_enabled:
             gc.enable()
-    return _result(controller, scenario, states, exts, refs, s, ext, ref, n_done, status, reason)
+    result = _result(controller, scenario, states, exts, refs, s, ext, ref, n_done, status, reason)
+    if traj is not None:
+        # the record's reference at each sample's own time (the controller saw it at its steps)
+        r = result.record
+        on = r.t_s >= traj.start_s - 1e-12
+        if on.any():
+            r.reference_position_m[on] = traj.trajectory.sample(r.t_s[on] - traj.start_s)[0]
+    return result
 
 
 def _result(controller, scenario, states, exts, refs, s, ext, ref, n_done, status, reason) -> Result:
@@ -653,12 +672,13 @@ def scenario_from_mission(mission, dt_s: float = 1e-3, saturate: Optional[bool] 
     on_ground = mission.start.mode == "ground"
     control_period = max(1, int(round(1.0 / (mission.controller.rate_hz * dt_s))))
     waypoints = tuple(Waypoint(tuple(p), s, y) for p, s, y in mission.direct_waypoints())
+    trajectory = mission.trajectory.scheduled() if mission.trajectory is not None else None
     wind_name = mission.sitl.wind
     wind = None if wind_name == "none" else make_wind(wind_name, params, **mission.sitl.wind_kwargs())
     scenario = Scenario(waypoints=waypoints, duration_s=mission.duration_s, params=params, dt_s=dt_s,
                         control_period_steps=control_period, saturate=saturate,
                         ground=on_ground or mission.sitl.ground, wind=wind,
                         initial_state=rest_state(params) if on_ground else None,
-                        integration=integration or mission.sitl.integration)
+                        integration=integration or mission.sitl.integration, trajectory=trajectory)
     controller = mission.build_controller(params, params.thrust_max_N if saturate else None)
     return scenario, controller
