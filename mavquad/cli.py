@@ -603,7 +603,7 @@ def _sim_setup(args: argparse.Namespace):
     if args.wind is not None:
         wind_name, wind_kw = args.wind, {}
     elif mission is not None:
-        wind_name, wind_kw = mission.sitl.wind, mission.sitl.wind_kwargs()
+        wind_name, wind_kw = mission.wind_model()
     else:
         wind_name, wind_kw = "none", {}
     wind = None if wind_name == "none" else make_wind(wind_name, params, **wind_kw)
@@ -669,7 +669,7 @@ def _sim_through_autopilot(args: argparse.Namespace) -> int:
     record.meta["source"] = "sitl inner loop (in process, no MAVLink bytes)"
     metrics = {k: _json_safe(v) for k, v in flight_metrics(record, settle_time_s=args.settle_time).items()}
     metrics.update(diverged=False, status="completed", controller=mission.controller.name, interface=args.interface,
-                   wind=mission.sitl.wind, waypoint_m=list(mission.waypoints[-1].position_m), mission=mission.name,
+                   wind=mission.wind_model()[0], waypoint_m=list(mission.waypoints[-1].position_m), mission=mission.name,
                    mission_file=mission.source, sim_time_s=server.vehicle.t_s)
     if mission.trajectory is not None:
         metrics["trajectory"] = _trajectory_summary(record, mission)

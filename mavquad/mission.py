@@ -70,6 +70,24 @@ The format (thesis frame: world x east, y north, z up; SI units; times in second
                                  # waypoint starts at 0; start times increase and are
                                  # < duration_s.
 
+    [trajectory]                 # optional: a moving reference, after the waypoints (from
+    kind = "circle"              # start_s, required with waypoints) or instead of them (start
+    start_s = 5.0                # point held from 0); kind: TRAJECTORY_KINDS (control/trajectory.py):
+                                 # "circle": centre_m, radius_m, period_s, turns (1), ramp_s (0),
+                                 # phase_rad (0); "figure8": centre_m, half_length_m, period_s,
+                                 # turns, ramp_s; "minimum_jerk": points_m = [[x, y, z], ...],
+                                 # times_s (from 0, increasing); all: yaw_rad. Refused if it ends
+                                 # after duration_s, goes below the ground, or needs more tilt
+                                 # than the controller's max_tilt_deg / the bridge's 35 deg, or
+                                 # more thrust than the vehicle's.
+
+    [wind]                       # optional, instead of sitl.wind: steady + Dryden turbulence
+    speed_m_s = 5.0              # required, [0, 30]; from_deg [0, 360] (compass, blowing from);
+    turbulence = "light"         # "none" | "light" | "moderate" | "severe" (MIL-F-8785C W20) or
+                                 # turbulence_w20_m_s; height_m (default the take-off altitude),
+                                 # drag_area_m2 (0.05), seed, start_s: the built-in simulator's.
+                                 # ArduPilot's SITL: SIM_WIND_* (--allow-param-change).
+
     [sitl]                       # optional; SITL-only: ignored, with a notice, against a
     wind = "none"                # real autopilot. wind: one of WIND_NAMES
     wind_force_N = [0.5, 0, 0]   # required for "constant" / "gust" (and only there), world
@@ -123,6 +141,11 @@ from mavquad.vehicle import _STRICT_LOWER, PARAM_BOUNDS, VEHICLE_PRESETS, Quadro
 
 #: Wind models of ``sitl.world.wind`` (kept equal to ``sitl.world.wind.WIND_NAMES`` by a test).
 WIND_NAMES = ("none", "case1", "case2", "constant", "gust")
+#: ``[wind] turbulence``: MIL-F-8785C §3.7.2.3 low-altitude intensities by the wind speed at 20 ft
+#: (15, 30, 45 kt; kept equal to ``sitl.world.wind.TURBULENCE_W20_M_S`` by a test).
+TURBULENCE_W20_M_S = {"none": 0.0, "light": 15.0 * 0.514444, "moderate": 30.0 * 0.514444,
+                      "severe": 45.0 * 0.514444}
+MAX_WIND_SPEED_M_S = 30.0
 #: Direct-run integration modes (kept equal to ``studies.direct.INTEGRATIONS`` by a test).
 INTEGRATIONS = ("sampled", "continuous")
 INTERFACES = ("direct", "attitude", "rates")
@@ -313,6 +336,28 @@ class SitlSpec:
 
 
 @dataclass(frozen=True)
+class WindSpec:
+    """``[wind]``: the air on any simulator -- a steady wind plus Dryden turbulence. The built-in
+    SITL and ``mavquad sim`` fly ``sitl.world.wind.SteadyTurbulentWind``; ArduPilot's SITL gets
+    its SIM_WIND_* parameters (``mavquad.link.sim_wind``, with --allow-param-change)."""
+
+    speed_m_s: float = 0.0
+    from_deg: float = 0.0
+    turbulence: str = "none"  # TURBULENCE_W20_M_S key, or "custom" with w20_m_s given
+    w20_m_s: float = 0.0
+    height_m: float = 2.5
+    drag_area_m2: float = 0.05
+    seed: int = 0
+    start_s: float = 0.0
+
+    def model_kwargs(self) -> dict:
+        """Keyword arguments of ``sitl.world.wind.make_wind("dryden", params, **kw)``."""
+        return {"speed_m_s": self.speed_m_s, "from_deg": self.from_deg, "w20_m_s": self.w20_m_s,
+                "height_m": self.height_m, "drag_area_m2": self.drag_area_m2, "seed": self.seed,
+                "start_s": self.start_s}
+
+
+@dataclass(frozen=True)
 class TrajectorySpec:
     """``[trajectory]``: one of TRAJECTORY_KINDS from ``start_s`` (mission time) on."""
 
@@ -342,6 +387,13 @@ class Mission:
     description: str = ""
     source: str = field(default="<string>", compare=False)
     trajectory: Optional[TrajectorySpec] = None  # flown from trajectory.start_s on, after the waypoints
+    wind: Optional[WindSpec] = None  # [wind]: steady + turbulence (instead of sitl.wind)
+
+    def wind_model(self) -> tuple:
+        """``(name, kwargs)`` of the simulators' wind: ``sitl.world.wind.make_wind(name, params, **kwargs)``."""
+        if self.wind is not None:
+            return "dryden", self.wind.model_kwargs()
+        return self.sitl.wind, self.sitl.wind_kwargs()
 
     def vehicle_params(self) -> QuadrotorParams:
         return self.vehicle.params()
@@ -428,7 +480,9 @@ def _toml_value(v) -> str:
 # Loading and validation
 # ---------------------------------------------------------------------------------------------
 
-_TOP_KEYS = ("mission", "vehicle", "controller", "start", "waypoints", "trajectory", "sitl")
+_TOP_KEYS = ("mission", "vehicle", "controller", "start", "waypoints", "trajectory", "wind", "sitl")
+_WIND_KEYS = ("speed_m_s", "from_deg", "turbulence", "turbulence_w20_m_s", "height_m", "drag_area_m2", "seed",
+              "start_s")
 _TRAJECTORY_KEYS = {
     "circle": ("kind", "start_s", "centre_m", "radius_m", "period_s", "turns", "ramp_s", "phase_rad", "yaw_rad"),
     "figure8": ("kind", "start_s", "centre_m", "half_length_m", "period_s", "turns", "ramp_s", "yaw_rad"),
@@ -686,6 +740,12 @@ def _parse_mission(data, source: str) -> Mission:
     else:
         waypoints = _parse_waypoints(source, data.get("waypoints"), start)
     sitl = _parse_sitl(_Table(source, "sitl", data.get("sitl", {}), _SITL_KEYS))
+    wind = None
+    if "wind" in data:
+        wind = _parse_wind(_Table(source, "wind", data["wind"], _WIND_KEYS), start)
+        if sitl.wind != "none":
+            raise MissionError(source, "sitl.wind", f"{sitl.wind!r} and a [wind] table: one wind at a time (remove "
+                               "sitl.wind, or the [wind] table)")
 
     starts = _direct_starts(waypoints, duration, source)  # timing is checked once, here
     if trajectory is not None and starts[-1] > trajectory.start_s:
@@ -699,7 +759,7 @@ def _parse_mission(data, source: str) -> Mission:
         raise MissionError(source, "sitl.ground", "start.mode = 'ground' needs the ground plane: "
                            "remove sitl.ground or set it to true")
     return Mission(name=name, duration_s=duration, vehicle=vehicle, controller=controller, start=start,
-                   waypoints=waypoints, sitl=sitl, description=description, source=source, trajectory=trajectory)
+                   waypoints=waypoints, sitl=sitl, description=description, source=source, trajectory=trajectory, wind=wind)
 
 
 def _parse_vehicle(t: _Table) -> VehicleSpec:
@@ -924,14 +984,21 @@ def _parse_trajectory(source: str, raw, start: StartSpec, duration_s: float, way
             raise t.error("start_s", "missing: with [[waypoints]] the trajectory needs start_s, the mission time "
                                      "at which it takes over from the waypoints")
     spec = TrajectorySpec(kind, start_s, tuple(kw))
-    traj = spec.build()
+    try:
+        with np.errstate(all="ignore"):
+            traj = spec.build()
+    except (ValueError, np.linalg.LinAlgError) as exc:
+        raise MissionError(source, "trajectory", f"{kind}: {exc}") from None
     end = start_s + traj.duration_s
     if end > duration_s + 1e-9:
         raise t.error("start_s" if start_s else "period_s",
                       f"the {kind} ends at t = {end:g} s ({start_s:g} s + {traj.duration_s:g} s), after the end of "
                       f"the mission (mission.duration_s = {duration_s:g})")
     floor = {"ground": 0.0, "takeoff": -start.altitude_m if start.altitude_m else 0.0}.get(start.mode)
-    demand = peak_demand(traj, params.g_m_s2)
+    with np.errstate(all="ignore"):
+        demand = peak_demand(traj, params.g_m_s2)
+    if not all(math.isfinite(v) for v in demand.values()):
+        raise MissionError(source, "trajectory", f"{kind}: the path is not finite (points too close in time?)")
     if floor is not None:
         zmin = float(traj.sample(np.linspace(0.0, traj.duration_s, 2001))[0][:, 2].min())
         if zmin < floor:
@@ -956,3 +1023,26 @@ def _parse_trajectory(source: str, raw, start: StartSpec, duration_s: float, way
                            f"m/s² needs {thrust_N:.3g} N of thrust, beyond the vehicle's {params.thrust_max_N:.3g} N "
                            f"(thrust_to_weight {params.thrust_to_weight:g})")
     return spec
+
+
+def _parse_wind(t: _Table, start: StartSpec) -> WindSpec:
+    """``[wind]``: speed, direction, turbulence (a MIL-F-8785C intensity or W20 itself), and the
+    built-in simulator's drag area, height, seed and clock start."""
+    speed = t.number("speed_m_s", required=True, ge=0.0, le=MAX_WIND_SPEED_M_S)
+    from_deg = t.number("from_deg", default=0.0, ge=0.0, le=360.0,
+                        hint=" (compass degrees the wind blows from: 0 north, 90 east)")
+    if t.has("turbulence") and t.has("turbulence_w20_m_s"):
+        raise t.error("turbulence_w20_m_s", "give turbulence (an intensity) or turbulence_w20_m_s, not both")
+    if t.has("turbulence_w20_m_s"):
+        turbulence, w20 = "custom", t.number("turbulence_w20_m_s", ge=0.0, le=MAX_WIND_SPEED_M_S)
+    else:
+        turbulence = t.string("turbulence", required=False, choices=tuple(TURBULENCE_W20_M_S), default="none")
+        w20 = TURBULENCE_W20_M_S[turbulence]
+    if w20 > 0 and not speed > 0:
+        raise t.error("speed_m_s", "turbulence needs a mean wind to carry it past the vehicle: speed_m_s > 0")
+    default_h = start.altitude_m if start.altitude_m is not None else 2.5
+    height = t.number("height_m", default=default_h, gt=0.0, le=MAX_COORDINATE_M)
+    drag = t.number("drag_area_m2", default=0.05, ge=0.0, le=10.0)
+    seed = t.integer("seed", 0, 0, MAX_SEED)
+    start_s = t.number("start_s", default=0.0, ge=0.0, le=MAX_DURATION_S)
+    return WindSpec(speed, from_deg, turbulence, w20, height, drag, seed, start_s)

@@ -37,7 +37,8 @@ def embedded_sitl(mission) -> SitlServer:
     n = mission.sitl.noise
     noise = SensorNoise(n.position_m, n.velocity_m_s, math.radians(n.attitude_deg), math.radians(n.gyro_deg_s),
                         n.accel_m_s2, mission.sitl.seed)
-    wind = make_wind(mission.sitl.wind, params, **mission.sitl.wind_kwargs())
+    wind_name, wind_kw = mission.wind_model()
+    wind = make_wind(wind_name, params, **wind_kw)
     step_s = 1.0 / mission.controller.rate_hz
     return SitlServer(SitlVehicle(params, wind=wind, noise=noise, wind_from_offboard=True),
                       SitlConfig(links=[], clock="lockstep", lockstep_step_s=step_s,

@@ -673,8 +673,8 @@ def scenario_from_mission(mission, dt_s: float = 1e-3, saturate: Optional[bool] 
     control_period = max(1, int(round(1.0 / (mission.controller.rate_hz * dt_s))))
     waypoints = tuple(Waypoint(tuple(p), s, y) for p, s, y in mission.direct_waypoints())
     trajectory = mission.trajectory.scheduled() if mission.trajectory is not None else None
-    wind_name = mission.sitl.wind
-    wind = None if wind_name == "none" else make_wind(wind_name, params, **mission.sitl.wind_kwargs())
+    wind_name, wind_kw = mission.wind_model()
+    wind = None if wind_name == "none" else make_wind(wind_name, params, **wind_kw)
     scenario = Scenario(waypoints=waypoints, duration_s=mission.duration_s, params=params, dt_s=dt_s,
                         control_period_steps=control_period, saturate=saturate,
                         ground=on_ground or mission.sitl.ground, wind=wind,

@@ -275,7 +275,7 @@ BROKEN = [
     ("syntax", _sub("duration_s = 5.0", "duration_s = = 5.0"), "line 3, column 14", "TOML syntax error"),
     ("unterminated", _sub('name = "t"', 'name = "t'), "line 2, column", "TOML syntax error"),
     ("unknown-top", lambda s: s + "\n[extra]\na = 1\n", "extra",
-     "unknown key; valid top-level keys: mission, vehicle, controller, start, waypoints, sitl"),
+     "unknown key; valid top-level keys: mission, vehicle, controller, start, waypoints, trajectory, wind, sitl"),
     ("unknown-gain", _sub("kp_att = 400.0", "kp_z = 1.0"), "controller.gains.kp_z",
      "valid gains of controller 'pid' (PIDGains): kp_pos, ki_pos"),
     ("bad-interface", _sub('"attitude"', '"torque"'), "controller.interface",

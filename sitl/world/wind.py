@@ -178,7 +178,184 @@ class ThesisCaseIReconstructed(Wind):
         return External(0.0, 0.0, 0.0, w1 + w4, l * w4, -l * w1, 0.0)
 
 
+# ---------------------------------------------------------------------------------------------
+# Steady wind + Dryden turbulence (MIL-F-8785C §3.7.2, MIL-HDBK-1797 Appendix A: the low-altitude
+# model), as RotorPy's DrydenWind: forming filters driven by seeded white noise.
+# ---------------------------------------------------------------------------------------------
+
+FT_M = 0.3048
+KT_M_S = 0.514444
+#: MIL-F-8785C §3.7.2.3 (Fig. 11): wind speed at 20 ft for the low-altitude turbulence intensities.
+TURBULENCE_W20_M_S = {"none": 0.0, "light": 15.0 * KT_M_S, "moderate": 30.0 * KT_M_S, "severe": 45.0 * KT_M_S}
+#: The low-altitude model holds from 10 ft to 1000 ft (MIL-F-8785C §3.7.2.3); below, 10 ft is used.
+LOW_ALTITUDE_MIN_M = 10.0 * FT_M
+LOW_ALTITUDE_MAX_M = 1000.0 * FT_M
+AIR_DENSITY_KG_M3 = 1.225  # ISA sea level
+#: The gusts are generated on this grid and interpolated linearly (the fastest Dryden pole at
+#: 3 m and 1 m/s is V / L_w = 0.33 rad/s: a 100 Hz grid resolves it a thousand times over).
+GUST_STEP_S = 0.01
+_GUST_BLOCK = 4096
+
+
+def dryden_low_altitude(height_m: float, w20_m_s: float) -> dict:
+    """MIL-F-8785C §3.7.2.3 / MIL-HDBK-1797 low altitude (h in feet, 10 <= h <= 1000):
+    L_w = h, L_u = L_v = h / (0.177 + 0.000823 h)^1.2; sigma_w = 0.1 W20,
+    sigma_u = sigma_v = sigma_w / (0.177 + 0.000823 h)^0.4. Returns metres and m/s."""
+    h_ft = min(max(height_m, LOW_ALTITUDE_MIN_M), LOW_ALTITUDE_MAX_M) / FT_M
+    k = 0.177 + 0.000823 * h_ft
+    sigma_w = 0.1 * w20_m_s
+    return {"L_u_m": h_ft / k ** 1.2 * FT_M, "L_v_m": h_ft / k ** 1.2 * FT_M, "L_w_m": h_ft * FT_M,
+            "sigma_u_m_s": sigma_w / k ** 0.4, "sigma_v_m_s": sigma_w / k ** 0.4, "sigma_w_m_s": sigma_w}
+
+
+def dryden_longitudinal(sigma_m_s: float, scale_m: float, airspeed_m_s: float, dt_s: float, n: int, rng,
+                        x0=None) -> tuple:
+    """The longitudinal forming filter H_u(s) = sigma sqrt(2 L / (pi V)) / (1 + (L / V) s)
+    (MIL-F-8785C Table III) discretised exactly: the first-order Gauss-Markov process
+    x[k+1] = phi x[k] + sigma sqrt(1 - phi^2) n[k], phi = exp(-V dt / L), whose autocorrelation
+    is sigma^2 exp(-V |tau| / L) (the Dryden u spectrum), started stationary. Returns the ``n``
+    samples and the state after them."""
+    phi = math.exp(-airspeed_m_s * dt_s / scale_m)
+    x = np.empty(n)
+    x_prev = rng.standard_normal() * sigma_m_s if x0 is None else float(x0)
+    from scipy.signal import lfilter
+
+    drive = rng.standard_normal(n) * (sigma_m_s * math.sqrt(1.0 - phi * phi))
+    # x[k] = phi x[k-1] + drive[k], x[-1] = the state before
+    x[:], _ = lfilter([1.0], [1.0, -phi], drive, zi=[phi * x_prev])
+    return x, x[-1]
+
+
+def dryden_transverse(sigma_m_s: float, scale_m: float, airspeed_m_s: float, dt_s: float, n: int, rng,
+                      x0=None) -> tuple:
+    """The lateral / vertical forming filter H(s) = sigma sqrt(L / (pi V)) (1 + sqrt(3) (L / V) s)
+    / (1 + (L / V) s)^2 (MIL-F-8785C Table III) discretised exactly.
+
+    With a = L / V and p = 1 / a, H is proportional to sqrt(3) a / (s + p) + (1 - sqrt(3)) / (s + p)^2:
+    the states x1' = -p x1 + n, x2' = x1 - p x2 (n unit white noise), y = sqrt(3) a x1 + (1 - sqrt(3)) x2.
+    Over a step d: x[k+1] = e^{-p d} [[1, 0], [d, 1]] x[k] + w[k], w ~ N(0, Q),
+    Q = int_0^d e^{-2 p t} [[1, t], [t, t^2]] dt (Van Loan); stationary covariance the same
+    integral to infinity, [[1/(2p), 1/(4p^2)], [1/(4p^2), 1/(4p^3)]], for which var(y) = 1/p^3: the
+    output is scaled by sigma p^(3/2) to variance sigma^2. Its autocorrelation is
+    sigma^2 exp(-|tau| / a) (1 - |tau| / (2 a)), the Dryden transverse one. Returns the samples
+    and the state after them."""
+    from scipy.signal import lfilter
+
+    a = scale_m / airspeed_m_s
+    p = 1.0 / a
+    d = dt_s
+    e = math.exp(-p * d)
+    e2 = e * e
+    c = 2.0 * p
+    i0 = (1.0 - e2) / c
+    i1 = (1.0 - e2 * (1.0 + c * d)) / (c * c)
+    i2 = (2.0 - e2 * (c * c * d * d + 2.0 * c * d + 2.0)) / (c ** 3)
+    q = np.linalg.cholesky(np.array([[i0, i1], [i1, i2]]))
+    if x0 is None:
+        # stationary: P = [[1/(2p), 1/(4p^2)], [1/(4p^2), 1/(4p^3)]]
+        pinf = np.array([[1.0 / (2 * p), 1.0 / (4 * p * p)], [1.0 / (4 * p * p), 1.0 / (4 * p ** 3)]])
+        x0 = np.linalg.cholesky(pinf) @ rng.standard_normal(2)
+    w = rng.standard_normal((n, 2)) @ q.T
+    # x1[k] = e x1[k-1] + w1[k]; x2[k] = e x2[k-1] + d e x1[k-1] + w2[k]
+    x1, _ = lfilter([1.0], [1.0, -e], w[:, 0], zi=[e * x0[0]])
+    x1_prev = np.concatenate([[x0[0]], x1[:-1]])
+    x2, _ = lfilter([1.0], [1.0, -e], d * e * x1_prev + w[:, 1], zi=[e * x0[1]])
+    y = (math.sqrt(3.0) * a * x1 + (1.0 - math.sqrt(3.0)) * x2) * (sigma_m_s * p ** 1.5)
+    return y, np.array([x1[-1], x2[-1]])
+
+
+class SteadyTurbulentWind(Wind):
+    """A steady wind plus Dryden turbulence, as a force on the vehicle (world ENU).
+
+    The air velocity is W(t) = W_mean + gust(t): the mean ``speed_m_s`` blowing FROM the compass
+    direction ``from_deg`` (0 north, 90 east: the meteorological convention of ArduPilot's
+    SIM_WIND_DIR), so W_mean = -speed (sin(from), cos(from), 0) in (east, north, up); the gust's
+    u component along the mean wind, v across it (horizontal, to the left of downwind), w up, each
+    the Dryden forming filter's output (``dryden_longitudinal``, ``dryden_transverse``) with the
+    low-altitude scale lengths and intensities of ``dryden_low_altitude(height_m, w20_m_s)``,
+    the frozen field carried past the hovering vehicle at the mean wind speed (Taylor's
+    hypothesis: time = distance / V). ``seed`` fixes the white noise (numpy PCG64): the same seed,
+    the same gusts, sample for sample.
+
+    The force is the drag of the air on the body, F = 1/2 rho CdA |W| W (``drag_area_m2`` = Cd A),
+    with W the air velocity alone: the thesis's vehicle has no drag of its own motion, and a force
+    of time alone is what the simulators tabulate ahead (every model here depends on time only).
+    The gusts are generated on a ``GUST_STEP_S`` grid in blocks as time advances, always from t = 0
+    in order, and interpolated linearly: a pure function of (parameters, seed, t). Zero before
+    ``start_s``; the model's clock starts there.
+    """
+
+    name = "dryden"
+
+    def __init__(self, speed_m_s: float, from_deg: float = 0.0, w20_m_s: float = 0.0, height_m: float = 2.5,
+                 drag_area_m2: float = 0.05, seed: int = 0, start_s: float = 0.0,
+                 air_density_kg_m3: float = AIR_DENSITY_KG_M3) -> None:
+        if not (math.isfinite(speed_m_s) and speed_m_s >= 0 and math.isfinite(w20_m_s) and w20_m_s >= 0):
+            raise ValueError(f"wind speed and W20 must be finite and >= 0, got {speed_m_s!r}, {w20_m_s!r}")
+        if w20_m_s > 0 and not speed_m_s > 0:
+            raise ValueError("turbulence needs a mean wind to carry it past the vehicle (speed_m_s > 0)")
+        self.speed_m_s, self.from_deg, self.w20_m_s = float(speed_m_s), float(from_deg), float(w20_m_s)
+        self.height_m, self.drag_area_m2, self.seed = float(height_m), float(drag_area_m2), int(seed)
+        self.start_s, self.air_density_kg_m3 = float(start_s), float(air_density_kg_m3)
+        self.dryden = dryden_low_altitude(self.height_m, self.w20_m_s)
+        f = math.radians(self.from_deg)
+        self.downwind = (-math.sin(f), -math.cos(f))  # unit vector the air moves along (east, north)
+        self.mean_m_s = (self.speed_m_s * self.downwind[0], self.speed_m_s * self.downwind[1], 0.0)
+        self._rng = np.random.Generator(np.random.PCG64(self.seed))
+        self._gust = np.zeros((0, 3))  # (u, v, w) on the grid from t = 0
+        self._states = (None, None, None)
+
+    def _extend(self, n_needed: int) -> None:
+        while self._gust.shape[0] < n_needed:
+            d, V = self.dryden, self.speed_m_s
+            n = _GUST_BLOCK
+            if self.w20_m_s == 0.0:
+                block = np.zeros((n, 3))
+            else:
+                su, sv, sw = self._states
+                u, su = dryden_longitudinal(d["sigma_u_m_s"], d["L_u_m"], V, GUST_STEP_S, n, self._rng, su)
+                v, sv = dryden_transverse(d["sigma_v_m_s"], d["L_v_m"], V, GUST_STEP_S, n, self._rng, sv)
+                w, sw = dryden_transverse(d["sigma_w_m_s"], d["L_w_m"], V, GUST_STEP_S, n, self._rng, sw)
+                self._states = (su, sv, sw)
+                block = np.column_stack([u, v, w])
+            self._gust = np.concatenate([self._gust, block])
+
+    def gust_m_s(self, t_s) -> np.ndarray:
+        """(u, v, w) gust [m/s] at the model times ``t_s`` (array, from the model's start), (n, 3)."""
+        t = np.maximum(np.asarray(t_s, dtype=float), 0.0)
+        k = t / GUST_STEP_S
+        self._extend(int(np.ceil(k.max())) + 2 if k.size else 0)
+        i = np.floor(k).astype(int)
+        f = (k - i)[:, None]
+        return self._gust[i] * (1.0 - f) + self._gust[i + 1] * f
+
+    def air_velocity_m_s(self, t_s) -> np.ndarray:
+        """The air's velocity in world ENU [m/s] at the model times ``t_s``: mean + gust, (n, 3)."""
+        g = self.gust_m_s(t_s)
+        ex, ey = self.downwind
+        # u along the downwind direction, v to its left (rotate +90 deg), w up
+        return np.column_stack([self.mean_m_s[0] + g[:, 0] * ex - g[:, 1] * ey,
+                                self.mean_m_s[1] + g[:, 0] * ey + g[:, 1] * ex, g[:, 2]])
+
+    def external_at(self, t_s: np.ndarray) -> np.ndarray:
+        t = np.atleast_1d(np.asarray(t_s, dtype=np.float64))
+        out = np.zeros((7, t.size))
+        on = t >= self.start_s
+        if on.any():
+            W = self.air_velocity_m_s(t[on] - self.start_s)
+            k = 0.5 * self.air_density_kg_m3 * self.drag_area_m2 * np.linalg.norm(W, axis=1)
+            out[0, on], out[1, on], out[2, on] = k * W[:, 0], k * W[:, 1], k * W[:, 2]
+        return out
+
+    def external(self, t_s: float, state) -> External:
+        if t_s < self.start_s:
+            return NO_EXTERNAL
+        return External(*self.external_at(np.array([t_s]))[:, 0].tolist())
+
+
 WIND_NAMES = ("none", "case1", "case2", "constant", "gust")
+#: make_wind's names: WIND_NAMES (a mission's sitl.wind) and "dryden" (a mission's [wind] table).
+MODEL_NAMES = WIND_NAMES + ("dryden",)
 
 
 def _pop(kw: dict, *names, what: str):
@@ -190,7 +367,8 @@ def _pop(kw: dict, *names, what: str):
 
 def make_wind(name: str, params: QuadrotorParams | None = None, **kw) -> Wind:
     """Wind model by name: "none", "case1" (profile=, start_s=), "case2" (start_s=),
-    "constant" (force=(fx, fy, fz)), "gust" (force=, start_s= or start=, duration_s= or duration=).
+    "constant" (force=(fx, fy, fz)), "gust" (force=, start_s= or start=, duration_s= or duration=),
+    "dryden" (speed_m_s=, from_deg=, w20_m_s=, height_m=, drag_area_m2=, seed=, start_s=: SteadyTurbulentWind).
     """
     key = str(name).strip().lower()
     if key == "none":
@@ -208,8 +386,12 @@ def make_wind(name: str, params: QuadrotorParams | None = None, **kw) -> Wind:
     elif key == "gust":
         w = StepGust(_pop(kw, "force", what=key), _pop(kw, "start_s", "start", what=key),
                      _pop(kw, "duration_s", "duration", what=key))
+    elif key == "dryden":
+        w = SteadyTurbulentWind(_pop(kw, "speed_m_s", what=key), kw.pop("from_deg", 0.0), kw.pop("w20_m_s", 0.0),
+                                kw.pop("height_m", 2.5), kw.pop("drag_area_m2", 0.05), kw.pop("seed", 0),
+                                kw.pop("start_s", 0.0))
     else:
-        raise ValueError(f"unknown wind {name!r}; valid names: {', '.join(WIND_NAMES)}")
+        raise ValueError(f"unknown wind {name!r}; valid names: {', '.join(MODEL_NAMES)}")
     if kw:
         raise ValueError(f"wind {key!r} got unexpected parameters: {', '.join(sorted(kw))}")
     return w
