@@ -420,7 +420,8 @@ def cmd_fly(args: argparse.Namespace) -> int:
             with ob:
                 try:
                     quiet_line = args.json or args.quiet
-                    record = fly_mission(mission, ob, tlog, progress=None if quiet_line else progress)
+                    record = fly_mission(mission, ob, tlog, progress=None if quiet_line else progress,
+                                         set_sim_wind=args.connect is not None)
                 finally:
                     if not quiet_line:
                         print(file=sys.stderr)

@@ -131,6 +131,7 @@ from typing import Any, Callable, Mapping, Optional, Union
 
 import numpy as np
 
+from mavquad.atmosphere import TURBULENCE_W20_M_S  # [wind] turbulence: MIL-F-8785C W20 by intensity
 from mavquad.control.adaptive_pd import AdaptivePDController, AdaptivePDGains
 from mavquad.control.autotune_pd import AutotunePDController, AutotunePDGains
 from mavquad.control.hosmc import HOSMCController, HOSMCGains
@@ -141,10 +142,6 @@ from mavquad.vehicle import _STRICT_LOWER, PARAM_BOUNDS, VEHICLE_PRESETS, Quadro
 
 #: Wind models of ``sitl.world.wind`` (kept equal to ``sitl.world.wind.WIND_NAMES`` by a test).
 WIND_NAMES = ("none", "case1", "case2", "constant", "gust")
-#: ``[wind] turbulence``: MIL-F-8785C §3.7.2.3 low-altitude intensities by the wind speed at 20 ft
-#: (15, 30, 45 kt; kept equal to ``sitl.world.wind.TURBULENCE_W20_M_S`` by a test).
-TURBULENCE_W20_M_S = {"none": 0.0, "light": 15.0 * 0.514444, "moderate": 30.0 * 0.514444,
-                      "severe": 45.0 * 0.514444}
 MAX_WIND_SPEED_M_S = 30.0
 #: Direct-run integration modes (kept equal to ``studies.direct.INTEGRATIONS`` by a test).
 INTEGRATIONS = ("sampled", "continuous")

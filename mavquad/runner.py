@@ -42,9 +42,13 @@ _NAN4 = (math.nan,) * 4
 _ZERO3 = (0.0, 0.0, 0.0)
 
 
-def fly_mission(mission: Mission, ob: Offboard, tlog=None, progress=None, progress_period_s: float = 1.0) -> FlightRecord:
+def fly_mission(mission: Mission, ob: Offboard, tlog=None, progress=None, progress_period_s: float = 1.0,
+                set_sim_wind: bool = False) -> FlightRecord:
     """Fly ``mission``; ``progress(t, state, reference)`` is called every ``progress_period_s``
-    of mission time (the CLI's progress line)."""
+    of mission time (the CLI's progress line). ``set_sim_wind``: the mission's ``[wind]`` is
+    set on the autopilot's own simulator (ArduPilot SITL's SIM_WIND_*, ``mavquad.link.sim_wind``)
+    before arming and restored after the flight, whatever its outcome (the built-in SITL flies
+    it in its physics instead)."""
     mission.check_autopilot()
     params = mission.vehicle_params()
     controller = mission.build_controller(params, thrust_max_N=params.thrust_max_N)
@@ -100,12 +104,21 @@ def fly_mission(mission: Mission, ob: Offboard, tlog=None, progress=None, progre
         return r
 
     ob.on_step = on_step
+    sim_wind = None
     try:
+        if set_sim_wind and mission.wind is not None:
+            from mavquad.link.sim_wind import SimWind
+
+            sim_wind = SimWind(ob.link, ob.flavour, mission.wind, ob.allow_param_change)
+            sim_wind.apply()  # before arming: a refusal leaves the vehicle untouched
         _fly(mission, ob, controller)
     except BaseException as e:
         # what flew until then, for the caller's summary (a takeover or an abort keeps its record)
         e.record = record() if rows else None
         raise
+    finally:
+        if sim_wind is not None:
+            sim_wind.restore()
     return record()
 
 

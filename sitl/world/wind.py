@@ -14,6 +14,8 @@ from typing import Callable
 
 import numpy as np
 
+# MIL-F-8785C's low-altitude scale lengths and intensities: one source, mavquad/atmosphere.py
+from mavquad.atmosphere import TURBULENCE_W20_M_S, dryden_low_altitude  # noqa: F401
 from mavquad.frames import rotation_matrix_from_quaternion
 from mavquad.vehicle import QuadrotorParams
 from sitl.world.physics import IDX, NO_EXTERNAL, External
@@ -183,29 +185,11 @@ class ThesisCaseIReconstructed(Wind):
 # model), as RotorPy's DrydenWind: forming filters driven by seeded white noise.
 # ---------------------------------------------------------------------------------------------
 
-FT_M = 0.3048
-KT_M_S = 0.514444
-#: MIL-F-8785C §3.7.2.3 (Fig. 11): wind speed at 20 ft for the low-altitude turbulence intensities.
-TURBULENCE_W20_M_S = {"none": 0.0, "light": 15.0 * KT_M_S, "moderate": 30.0 * KT_M_S, "severe": 45.0 * KT_M_S}
-#: The low-altitude model holds from 10 ft to 1000 ft (MIL-F-8785C §3.7.2.3); below, 10 ft is used.
-LOW_ALTITUDE_MIN_M = 10.0 * FT_M
-LOW_ALTITUDE_MAX_M = 1000.0 * FT_M
 AIR_DENSITY_KG_M3 = 1.225  # ISA sea level
 #: The gusts are generated on this grid and interpolated linearly (the fastest Dryden pole at
 #: 3 m and 1 m/s is V / L_w = 0.33 rad/s: a 100 Hz grid resolves it a thousand times over).
 GUST_STEP_S = 0.01
 _GUST_BLOCK = 4096
-
-
-def dryden_low_altitude(height_m: float, w20_m_s: float) -> dict:
-    """MIL-F-8785C §3.7.2.3 / MIL-HDBK-1797 low altitude (h in feet, 10 <= h <= 1000):
-    L_w = h, L_u = L_v = h / (0.177 + 0.000823 h)^1.2; sigma_w = 0.1 W20,
-    sigma_u = sigma_v = sigma_w / (0.177 + 0.000823 h)^0.4. Returns metres and m/s."""
-    h_ft = min(max(height_m, LOW_ALTITUDE_MIN_M), LOW_ALTITUDE_MAX_M) / FT_M
-    k = 0.177 + 0.000823 * h_ft
-    sigma_w = 0.1 * w20_m_s
-    return {"L_u_m": h_ft / k ** 1.2 * FT_M, "L_v_m": h_ft / k ** 1.2 * FT_M, "L_w_m": h_ft * FT_M,
-            "sigma_u_m_s": sigma_w / k ** 0.4, "sigma_v_m_s": sigma_w / k ** 0.4, "sigma_w_m_s": sigma_w}
 
 
 def dryden_longitudinal(sigma_m_s: float, scale_m: float, airspeed_m_s: float, dt_s: float, n: int, rng,
