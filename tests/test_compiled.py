@@ -33,6 +33,9 @@ pytestmark = pytest.mark.skipif(not direct.jit_enabled(), reason="MAVQUAD_NO_JIT
 
 ROOT = Path(__file__).resolve().parents[1]
 THESIS_MISSIONS = sorted((ROOT / "missions" / "thesis").glob("*.toml"))
+#: Missions with a [trajectory]: the compiled loops fly waypoints, a trajectory flies the reference loop.
+TRAJECTORY_MISSIONS = [p for p in THESIS_MISSIONS if load_mission(p).trajectory is not None]
+THESIS_MISSIONS = [p for p in THESIS_MISSIONS if p not in TRAJECTORY_MISSIONS]
 P = THESIS_QUADROTOR
 TOL_M = 1e-9
 
@@ -69,6 +72,20 @@ def test_thesis_mission_same_flight(path):
     fast = fly(controller, scenario)
     assert fast.record.meta == ref.record.meta
     assert _same_flight(ref, fast) <= TOL_M
+
+
+@pytest.mark.parametrize("path", TRAJECTORY_MISSIONS, ids=lambda p: p.stem)
+def test_trajectory_missions_fly_the_reference_loop(path):
+    """A trajectory is sampled at every control step: the compiled (waypoint) loops say why they
+    cannot fly it, and the default path is the reference loop, sample for sample."""
+    mission = load_mission(path)
+    scenario, controller = scenario_from_mission(mission)
+    assert "trajectory" in compiled.supported(controller, scenario)
+    ref = fly(controller, scenario, path="reference")
+    scenario, controller = scenario_from_mission(mission)
+    default = fly(controller, scenario)
+    assert np.array_equal(default.record.position_m, ref.record.position_m)
+    assert np.array_equal(default.record.reference_position_m, ref.record.reference_position_m)
 
 
 def _hosmc(signal="measured", **kw):
