@@ -199,3 +199,16 @@ def test_trajectory_metrics_lag_of_a_delayed_copy():
     # |p - r| = 2 sin(lag / 2) on the unit circle: 0.12284 m everywhere
     assert m["rms_error_m"] == pytest.approx(2 * math.sin(lag / 2), rel=1e-6)
     assert m["rms_error_after_lag_m"] < 1e-4
+
+
+def test_minimum_jerk_example_passes_its_corners_on_time(tmp_path, capsys):
+    path = str(REPO / "missions/examples/smooth_square.toml")
+    assert main(["sim", "--mission", path, "--out", str(tmp_path), "--json"]) == 0
+    m = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    tr = m["trajectory"]
+    assert tr["kind"] == "minimum_jerk" and (tr["start_s"], tr["end_s"]) == (1.0, 13.0)
+    assert tr["rms_error_m"] < 0.01  # measured 1.7 mm (feed-forward; 2.3 deg of tilt at most)
+    rec = FlightRecord.load_npz(tmp_path / "record.npz")
+    for t_corner, corner in ((4.0, (1, 0, 0.5)), (7.0, (1, 1, 0.5)), (10.0, (0, 1, 0))):
+        k = int(np.argmin(np.abs(rec.t_s - t_corner)))
+        assert np.allclose(rec.reference_position_m[k], corner, atol=1e-9)
