@@ -90,8 +90,14 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     w.add_argument("--ready-delay", type=_nonneg, default=None, metavar="S",
                    help="vehicle seconds from boot until arming is accepted (default 5; a real PX4 SIH "
                         "boot takes ~37 s). Before: arming TEMPORARILY_REJECTED with PX4's reason")
-    w.add_argument("--wind", choices=("none", "case1", "case2", "constant", "gust"), default="none",
-                   help="disturbance model (thesis cases I/II, constant or step gust force)")
+    w.add_argument("--wind", choices=("none", "case1", "case2", "constant", "gust", "dryden"), default="none",
+                   help="disturbance model (thesis cases I/II, constant or step gust force, or dryden: a steady "
+                        "wind + MIL-F-8785C turbulence, a mission's [wind])")
+    w.add_argument("--wind-speed", type=_nonneg, default=5.0, metavar="M/S", help="--wind dryden: mean wind (default 5)")
+    w.add_argument("--wind-from", type=_nonneg, default=270.0, metavar="DEG",
+                   help="--wind dryden: compass direction it blows from (default 270, from the west)")
+    w.add_argument("--turbulence", choices=("none", "light", "moderate", "severe"), default="light",
+                   help="--wind dryden: MIL-F-8785C intensity (default light; gusts seeded by --seed)")
     w.add_argument("--wind-force", nargs=3, type=_finite, metavar=("FX", "FY", "FZ"), default=None,
                    help="force for --wind constant/gust, world ENU [N]")
     w.add_argument("--wind-start", type=_nonneg, default=0.0, metavar="S", help="wind start time [s]")
@@ -150,6 +156,13 @@ def build(args):
         wind_kw["start_s"] = args.wind_start
     if args.wind == "gust":
         wind_kw["duration_s"] = args.gust_duration
+    if args.wind == "dryden":
+        from mavquad.atmosphere import TURBULENCE_W20_M_S
+
+        if args.turbulence != "none" and not args.wind_speed > 0:
+            raise ValueError("--turbulence needs a mean wind to carry it past the vehicle: --wind-speed > 0")
+        wind_kw.update(speed_m_s=args.wind_speed, from_deg=args.wind_from % 360.0,
+                       w20_m_s=TURBULENCE_W20_M_S[args.turbulence], seed=args.seed, start_s=args.wind_start)
     wind = make_wind(args.wind, vehicle, **wind_kw)
 
     params = default_store()

@@ -166,3 +166,20 @@ def test_wind_against_a_px4_flavoured_autopilot_is_refused_before_arming(tmp_pat
         proc.terminate()
         proc.wait(10)
         log.close()
+
+
+def test_standalone_sitl_takes_the_dryden_wind_from_its_command_line():
+    import argparse
+
+    import sitl.cli as sitl_cli
+
+    p = argparse.ArgumentParser()
+    sitl_cli.add_arguments(p)
+    vehicle, _ = sitl_cli.build(p.parse_args(["--wind", "dryden", "--wind-speed", "4", "--wind-from", "90",
+                                              "--turbulence", "moderate", "--seed", "3"]))
+    w = vehicle.wind
+    assert isinstance(w, SteadyTurbulentWind)
+    assert (w.speed_m_s, w.from_deg, w.w20_m_s, w.seed) == (4.0, 90.0, TURBULENCE_W20_M_S["moderate"], 3)
+    assert w.mean_m_s[0] == pytest.approx(-4.0)  # from the east: blowing west
+    with pytest.raises(ValueError, match="needs a mean wind"):
+        sitl_cli.build(p.parse_args(["--wind", "dryden", "--wind-speed", "0"]))
