@@ -219,6 +219,7 @@ def flight_metrics(record: FlightRecord, settle_time_s: float = 10.0,
 #: LAG_STEP_S, refined by a parabola through the best three.
 LAG_RANGE_S = (-0.5, 2.0)
 LAG_STEP_S = 0.005
+LAG_MAX_SAMPLES = 20_000
 
 
 def trajectory_metrics(record: FlightRecord, t0_s: float, t1_s: float,
@@ -254,13 +255,18 @@ def trajectory_metrics(record: FlightRecord, t0_s: float, t1_s: float,
     out["max_error_m"] = _f(en.max())
     out["rms_error_axis_m"] = _fl(np.sqrt(np.mean(e ** 2, axis=0)))
 
+    # the lag search on at most LAG_MAX_SAMPLES evenly strided samples (an hour at 250 Hz would
+    # otherwise cost 500 interpolations of 900,000 points); the reference interpolated in all of them
+    stride = max(1, len(t) // LAG_MAX_SAMPLES)
+    tq, pq = t[::stride], p[::stride]
+
     def cost(tau: float) -> float:
-        ts = t - tau
+        ts = tq - tau
         use = (ts >= t[0]) & (ts <= t[-1])
         if use.sum() < 2:
             return math.inf
         rs = np.column_stack([np.interp(ts[use], t, r[:, i]) for i in range(3)])
-        return float(np.mean(np.sum((p[use] - rs) ** 2, axis=1)))
+        return float(np.mean(np.sum((pq[use] - rs) ** 2, axis=1)))
 
     taus = np.arange(lag_range_s[0], lag_range_s[1] + LAG_STEP_S / 2, LAG_STEP_S)
     costs = np.array([cost(float(x)) for x in taus])
