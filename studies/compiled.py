@@ -161,7 +161,7 @@ def _fly_one(K, M, c, mk, dk, S, n_steps, dt, ctrl_every, rec_every, sched_k, sc
         if has_wind:
             ex = (E[0, k], E[1, k], E[2, k], E[3, k], E[4, k], E[5, k], E[6, k])
         if k % ctrl_every == 0:
-            out = LAW(K, M, t, VIEW(t, S[:, 0], dk, ex), Reference((rx, ry, rz), zero3, zero3, yaw))
+            out = LAW(K, M, t, VIEW(t, S[:, 0], dk, ex), Reference((rx, ry, rz), zero3, zero3, yaw, zero3))
             M = out[4]
             f1, f2, f3, f4 = motor_forces(mk[0], mk[1], out[0], out[1], out[2], out[3])
             cmd[0, 0] = f1
@@ -205,7 +205,7 @@ def _fly_many(K, M0, c, mk, dk, S, n_steps, dt, ctrl_every, wp, E, has_wind, lim
             col[m, 0] = S[m, i]
             good[m] = S[m, i]
         rx, ry, rz = wp[i, 0], wp[i, 1], wp[i, 2]
-        ref = Reference((rx, ry, rz), zero3, zero3, 0.0)
+        ref = Reference((rx, ry, rz), zero3, zero3, 0.0, zero3)
         ex = (0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
         w2 = 0.0
         for k in range(n_steps):
@@ -640,7 +640,7 @@ def _fly_one_continuous(K, M0, pk, mk, sat, f_max, S, n_steps, dt, rec_every, sc
             e1 = (E1[0, k], E1[1, k], E1[2, k], E1[3, k], E1[4, k], E1[5, k], E1[6, k])
             e2 = (E2[0, k], E2[1, k], E2[2, k], E2[3, k], E2[4, k], E2[5, k], E2[6, k])
             e4 = (E4[0, k], E4[1, k], E4[2, k], E4[3, k], E4[4, k], E4[5, k], E4[6, k])
-        ref = Reference((rx, ry, rz), zero3, zero3, yaw)
+        ref = Reference((rx, ry, rz), zero3, zero3, yaw, zero3)
         # set_internal_state(xc), the law at the step's start, then read back what it did to its states
         k1, M, info, d1, f = STAGE(K, xc + M[NX:], t, s, ref, e1, pk, mk, sat, f_max)
         xc = M[:NX]
@@ -720,7 +720,7 @@ def _fly_many_continuous(K, M0, pk, mk, sat, f_max, S, n_steps, dt, wp, E1, E2, 
     h6 = h / 6.0
     for v in range(i0, i1):
         rx, ry, rz = wp[v, 0], wp[v, 1], wp[v, 2]
-        ref = Reference((rx, ry, rz), zero3, zero3, 0.0)
+        ref = Reference((rx, ry, rz), zero3, zero3, 0.0, zero3)
         for i in range(13):
             s[i] = S[i, v]
             good[i] = s[i]

@@ -15,6 +15,11 @@ def _fd(traj, t, h=1e-5):
     return (pp - pm) / (2 * h), (vp - vm) / (2 * h)
 
 
+def _fd_jerk(traj, t, h=1e-5):
+    """Central finite difference of the acceleration: the jerk the HOSMC's (15), (18), (20) read."""
+    return (traj.sample(t + h)[2] - traj.sample(t - h)[2]) / (2 * h)
+
+
 def test_circle_at_full_speed_radius_speed_acceleration_and_orthogonality():
     # r = 1.5 m, T = 6 s: |v| = 2 pi 1.5 / 6 = 1.5708 m/s, |a| = 4 pi^2 1.5 / 36 = 1.6449 m/s^2
     c = Circle((1.0, -2.0, 3.0), radius_m=1.5, period_s=6.0, turns=2.0, ramp_s=2.0)
@@ -51,7 +56,9 @@ def test_circle_without_ramp_starts_tangentially_at_full_speed():
     r = c.reference(0.0)
     assert r.position_m == pytest.approx((0.0, 2.0, 2.0), abs=1e-12)
     assert r.velocity_m_s == pytest.approx((-math.pi / 2, 0.0, 0.0), abs=1e-12)  # 2 pi 2 / 8, tangent
-    assert c.reference(-1.0).velocity_m_s == pytest.approx((-math.pi / 2, 0.0, 0.0))  # clamped to the start
+    # before and after it: at rest at its start and end points
+    assert c.reference(-1.0) == (pytest.approx((0.0, 2.0, 2.0)), (0.0, 0.0, 0.0), (0.0, 0.0, 0.0), 0.0, (0.0, 0.0, 0.0))
+    assert c.reference(9.0).velocity_m_s == (0.0, 0.0, 0.0) and c.reference(9.0).position_m == pytest.approx((0, 2, 2))
 
 
 def test_figure8_derivatives_by_finite_differences_and_hand_values():
@@ -114,3 +121,25 @@ def test_scheduled_and_peak_demand():
     # |a| = 4 pi^2 2 / 16 = 4.9348 m/s^2, tilt atan(4.9348 / 9.81) = 26.70 deg
     assert d["peak_acceleration_m_s2"] == pytest.approx(4.934802200544679, rel=1e-9)
     assert d["peak_tilt_deg"] == pytest.approx(math.degrees(math.atan2(4.934802200544679, 9.81)), rel=1e-9)
+
+
+@pytest.mark.parametrize("traj", [
+    Circle((0.0, 0.0, 1.0), radius_m=1.0, period_s=4.0, turns=1.5, ramp_s=2.0, phase_rad=0.3),
+    FigureEight((0.5, 0.0, 2.0), half_length_m=2.0, period_s=10.0, turns=1.0, ramp_s=3.0),
+    MinimumJerk([[0, 0, 0], [1, 2, 0.5], [3, 1, 1], [2, -1, 0]], [0.0, 2.0, 3.5, 6.0]),
+], ids=["circle", "figure8", "minimum_jerk"])
+def test_jerk_is_the_derivative_of_the_acceleration(traj):
+    # away from the ramp joins, where the jerk steps (the smoothstep's third derivative)
+    t = np.linspace(0.013, traj.duration_s - 0.013, 401)
+    joins = [getattr(traj, "ramp_s", 0.0), traj.duration_s - getattr(traj, "ramp_s", 0.0)]
+    t = t[np.min(np.abs(t[:, None] - np.array(joins)[None, :]), axis=1) > 1e-3]
+    assert np.allclose(traj.jerk(t), _fd_jerk(traj, t), atol=1e-4)
+    r = traj.reference(float(t[7]))
+    assert r.jerk_m_s3 == pytest.approx(tuple(traj.jerk(t[7:8])[0]))
+
+
+def test_circle_jerk_at_full_speed_is_hand_checked():
+    # cruise: j = -r omega^3 (-sin, cos, 0); r = 2 m, T = 8 s: r omega^3 = 2 (pi / 4)^3 = 0.9689 m/s^3
+    c = Circle((0.0, 0.0, 0.0), radius_m=2.0, period_s=8.0, turns=1.0)
+    j = c.jerk(np.array([0.0, 2.0]))
+    assert np.allclose(j, [[0.0, -2 * (math.pi / 4) ** 3, 0.0], [2 * (math.pi / 4) ** 3, 0.0, 0.0]], atol=1e-12)

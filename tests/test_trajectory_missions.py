@@ -142,6 +142,16 @@ def test_every_thesis_controller_uses_the_reference_velocity_and_acceleration():
             for k in range(1, 4):  # the HOSMC integrates its attitude command: its torque follows a step later
                 wa, wb = a.update(0.004 * k, s, still), b.update(0.004 * k, s, ref)
             assert (wa.thrust_N, wa.torque_Nm) != (wb.thrust_N, wb.torque_Nm), (name, ref)
+    # the HOSMC's (15), (18), (20) also read the reference's jerk (Vzddot_des, Vxddot_des, Vyddot_des)
+    entry = CONTROLLERS["hosmc"]
+    for jerk in ((0.5, 0.0, 0.0), (0.0, 0.5, 0.0), (0.0, 0.0, 0.5)):
+        a, b = entry.factory(THESIS_QUADROTOR, entry.gains_type()), entry.factory(THESIS_QUADROTOR, entry.gains_type())
+        a.reset(s, 0.0)
+        b.reset(s, 0.0)
+        for k in range(1, 4):
+            wa = a.update(0.004 * k, s, still)
+            wb = b.update(0.004 * k, s, Reference((0.0, 0.0, 0.0), jerk_m_s3=jerk))
+        assert (wa.thrust_N, wa.torque_Nm) != (wb.thrust_N, wb.torque_Nm), jerk
 
 
 def test_sim_flies_the_circle_direct_and_reports_its_metrics(capsys):

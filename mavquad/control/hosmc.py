@@ -6,7 +6,11 @@ one derivative higher (jerk level). The position part, eqs (15), (18), (20), out
 ``Tdot``, ``thetadot_des``, ``phidot_des``; the attitude part, eqs (22), (24), (26), outputs
 ``taudot``. These are integrated into the controller's own states ``T, phi_des, theta_des,
 tau_phi, tau_theta, tau_psi`` (Fig. 2, spec §4.6), which are the applied inputs; the
-switching terms act before an integrator, so the applied inputs chatter much less.
+switching terms act before an integrator, so the applied inputs chatter much less. The
+reference's derivatives enter as the laws write them: its velocity and acceleration in the
+surfaces and the ``lambda (ddot_des - ddot)`` terms, its jerk (``Reference.jerk_m_s3``) as the
+Vxddot_des, Vyddot_des, Vzddot_des of (18), (20), (15) (0 for the thesis's steps; a trajectory
+supplies it, mavquad/control/trajectory.py).
 
 Signal choices (spec §4.6, A-7 to A-10): ``dS/dt`` uses the measured acceleration (the
 State's ``acceleration_m_s2``, world, and ``angular_acceleration_rad_s2``, body); the
@@ -211,6 +215,7 @@ def hosmc_position(k, T, phi_des, theta_des, Tdot, phidot_des, thetadot_des, lp,
     rx, ry, rz = ref.position_m
     rvx, rvy, rvz = ref.velocity_m_s
     rax, ray, raz = ref.acceleration_m_s2
+    rjx, rjy, rjz = ref.jerk_m_s3  # Vxddot_des, Vyddot_des, Vzddot_des of (18), (20), (15)
     phidot, thetadot, _ = rates  # (6)
     c_phi, s_phi = xp.cos(phi), xp.sin(phi)
     c_th, s_th = xp.cos(theta), xp.sin(theta)
@@ -222,6 +227,7 @@ def hosmc_position(k, T, phi_des, theta_des, Tdot, phidot_des, thetadot_des, lp,
     eax = c_psi * (rax - ax) + s_psi * (ray - ay)
     eay = -s_psi * (rax - ax) + c_psi * (ray - ay)
     rax_h, ray_h = c_psi * rax + s_psi * ray, -s_psi * rax + c_psi * ray
+    rjx_h, rjy_h = c_psi * rjx + s_psi * rjy, -s_psi * rjx + c_psi * rjy
     T_div = xp.maximum(T, 1e-3 * m * g)  # (18), (20) divide by T (kept > 0, spec A-13)
 
     # Altitude channel.
@@ -231,7 +237,7 @@ def hosmc_position(k, T, phi_des, theta_des, Tdot, phidot_des, thetadot_des, lp,
     Tdot = m / (c_phi * c_th) * (T * thetadot * s_th * c_phi / m + T * phidot * c_th * s_phi / m  # (15) [CORR C-1]
                                  + lam_z * (raz - zddot_model)
                                  + kz1 * S_z + kz2 * switch(S_z, nsz, xp) + kz3 * switch(Sd_z, ndz, xp)
-                                 + kz4 * Sd_z)  # (Vzddot_des = 0)
+                                 + kz4 * Sd_z + rjz)  # + Vzddot_des
     if has_lim > 0.0:
         Tdot = _hold(T, Tdot, t_lo, t_hi, xp)
 
@@ -242,7 +248,8 @@ def hosmc_position(k, T, phi_des, theta_des, Tdot, phidot_des, thetadot_des, lp,
     thetadot_des = m / (T_div * c_phi * c_th) * (  # (18)
         -Tdot * c_phi * s_th / m - T * (-s_phi) * phidot * s_th / m
         + lam_x * (rax_h - xddot_model)
-        + kx1 * S_x + kx2 * switch(S_x, nsx, xp) + kx3 * switch(Sd_x, ndx, xp) + kx4 * Sd_x)
+        + kx1 * S_x + kx2 * switch(S_x, nsx, xp) + kx3 * switch(Sd_x, ndx, xp) + kx4 * Sd_x
+        + rjx_h)  # + Vxddot_des
 
     # y channel (roll).
     S_y = evy + lam_y * ey  # (19)
@@ -250,7 +257,8 @@ def hosmc_position(k, T, phi_des, theta_des, Tdot, phidot_des, thetadot_des, lp,
     yddot_model = -(T / m) * s_phi
     phidot_des = m / (T_div * c_phi) * (  # (20)
         -Tdot * s_phi / m - lam_y * (ray_h - yddot_model) - ky1 * S_y
-        - ky2 * switch(S_y, nsy, xp) - ky3 * switch(Sd_y, ndy, xp) - ky4 * Sd_y)
+        - ky2 * switch(S_y, nsy, xp) - ky3 * switch(Sd_y, ndy, xp) - ky4 * Sd_y
+        - rjy_h)  # - Vyddot_des
     if has_lim > 0.0:
         thetadot_des = _hold(theta_des, xp.clip(thetadot_des, -rate, rate), theta_lo, theta_hi, xp)
         phidot_des = _hold(phi_des, xp.clip(phidot_des, -rate, rate), phi_lo, phi_hi, xp)

@@ -33,32 +33,38 @@ from mavquad.control.types import Reference
 
 
 def _phase(t, ramp_s: float, omega: float, total_rad: float, duration_s: float):
-    """``(theta, theta_dot, theta_ddot)`` at the times ``t`` (array) of the ramped phase.
+    """``(theta, theta_dot, theta_ddot, theta_dddot)`` at the times ``t`` (array) of the ramped phase.
 
     Ramp-in, tau = t / ramp_s in [0, 1]: theta_dot = omega s(tau), s = 3 tau^2 - 2 tau^3,
-    theta = omega ramp_s (tau^3 - tau^4 / 2), theta_ddot = omega 6 tau (1 - tau) / ramp_s.
-    Cruise: theta = omega ramp_s / 2 + omega (t - ramp_s). Ramp-out: the ramp-in mirrored,
-    theta(t) = total - theta_in(duration - t). Total angle: omega (duration - ramp_s).
+    theta = omega ramp_s (tau^3 - tau^4 / 2), theta_ddot = omega 6 tau (1 - tau) / ramp_s,
+    theta_dddot = omega 6 (1 - 2 tau) / ramp_s^2. Cruise: theta = omega ramp_s / 2 + omega (t - ramp_s).
+    Ramp-out: the ramp-in mirrored, theta(t) = total - theta_in(duration - t). Total angle:
+    omega (duration - ramp_s). Outside [0, duration] the phase holds, at rest (without a ramp
+    the rate steps from 0 to omega at t = 0, the tangential start, and back at the end).
     """
-    t = np.clip(np.asarray(t, dtype=float), 0.0, duration_s)
+    t_raw = np.asarray(t, dtype=float)
+    t = np.clip(t_raw, 0.0, duration_s)
+    outside = (t_raw < 0.0) | (t_raw > duration_s)  # at rest before and after
     if ramp_s <= 0.0:
-        return omega * t, np.full_like(t, omega), np.zeros_like(t)
+        thd = np.where(outside, 0.0, omega)
+        return omega * t, thd, np.zeros_like(t), np.zeros_like(t)
 
     def ramp_in(u):
         tau = u / ramp_s
         return (omega * ramp_s * (tau ** 3 - 0.5 * tau ** 4), omega * (3 * tau ** 2 - 2 * tau ** 3),
-                omega * 6.0 * tau * (1.0 - tau) / ramp_s)
+                omega * 6.0 * tau * (1.0 - tau) / ramp_s, omega * 6.0 * (1.0 - 2.0 * tau) / ramp_s ** 2)
 
-    th, thd, thdd = np.empty_like(t), np.empty_like(t), np.empty_like(t)
+    th, thd, thdd, thddd = np.empty_like(t), np.empty_like(t), np.empty_like(t), np.empty_like(t)
     a = t < ramp_s
     b = t > duration_s - ramp_s
     c = ~(a | b)
-    th[a], thd[a], thdd[a] = ramp_in(t[a])
+    th[a], thd[a], thdd[a], thddd[a] = ramp_in(t[a])
     th[c] = omega * (0.5 * ramp_s + (t[c] - ramp_s))
-    thd[c], thdd[c] = omega, 0.0
-    p, pd, pdd = ramp_in(duration_s - t[b])
-    th[b], thd[b], thdd[b] = total_rad - p, pd, -pdd
-    return th, thd, thdd
+    thd[c], thdd[c], thddd[c] = omega, 0.0, 0.0
+    p, pd, pdd, pddd = ramp_in(duration_s - t[b])
+    th[b], thd[b], thdd[b], thddd[b] = total_rad - p, pd, -pdd, pddd
+    thd[outside], thdd[outside], thddd[outside] = 0.0, 0.0, 0.0
+    return th, thd, thdd, thddd
 
 
 class _Periodic:
@@ -85,9 +91,18 @@ class _Periodic:
     def phase(self, t):
         return _phase(t, self.ramp_s, self.omega_rad_s, self.total_rad, self.duration_s)
 
+    def sample(self, t_s) -> Tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(p, v, a) at the times ``t_s``, each (n, 3)."""
+        return self.evaluate(t_s)[:3]
+
+    def jerk(self, t_s) -> np.ndarray:
+        """da/dt at the times ``t_s``, (n, 3)."""
+        return self.evaluate(t_s)[3]
+
     def reference(self, t_s: float) -> Reference:
-        p, v, a = self.sample(np.array([t_s], dtype=float))
-        return Reference(tuple(p[0].tolist()), tuple(v[0].tolist()), tuple(a[0].tolist()), self.yaw_rad)
+        p, v, a, j = self.evaluate(np.array([t_s], dtype=float))
+        return Reference(tuple(p[0].tolist()), tuple(v[0].tolist()), tuple(a[0].tolist()), self.yaw_rad,
+                         tuple(j[0].tolist()))
 
     @property
     def start_m(self) -> tuple:
@@ -96,8 +111,9 @@ class _Periodic:
 
 class Circle(_Periodic):
     """p = c + r (cos(phi0 + theta), sin(phi0 + theta), 0); v = r theta_dot (-sin, cos, 0);
-    a = r theta_ddot (-sin, cos, 0) - r theta_dot^2 (cos, sin, 0). At full speed
-    |v| = 2 pi r / T and |a| = 4 pi^2 r / T^2, pointing at the centre."""
+    a = r theta_ddot (-sin, cos, 0) - r theta_dot^2 (cos, sin, 0); jerk
+    j = r (theta_dddot - theta_dot^3) (-sin, cos, 0) - 3 r theta_dot theta_ddot (cos, sin, 0). At
+    full speed |v| = 2 pi r / T and |a| = 4 pi^2 r / T^2, pointing at the centre."""
 
     kind = "circle"
 
@@ -108,8 +124,9 @@ class Circle(_Periodic):
         super().__init__(centre_m, period_s, turns, ramp_s, yaw_rad)
         self.radius_m, self.phase_rad = float(radius_m), float(phase_rad)
 
-    def sample(self, t_s) -> Tuple[np.ndarray, np.ndarray, np.ndarray]:
-        th, thd, thdd = self.phase(t_s)
+    def evaluate(self, t_s):
+        """(p, v, a, j) at the times ``t_s``, each (n, 3)."""
+        th, thd, thdd, thddd = self.phase(t_s)
         ang = self.phase_rad + th
         c, s, r = np.cos(ang), np.sin(ang), self.radius_m
         z = np.zeros_like(th)
@@ -117,14 +134,17 @@ class Circle(_Periodic):
         p = np.column_stack([cx + r * c, cy + r * s, cz + z])
         v = np.column_stack([-r * thd * s, r * thd * c, z])
         a = np.column_stack([-r * thdd * s - r * thd ** 2 * c, r * thdd * c - r * thd ** 2 * s, z])
-        return p, v, a
+        tang, norm = r * (thddd - thd ** 3), 3.0 * r * thd * thdd
+        j = np.column_stack([-tang * s - norm * c, tang * c - norm * s, z])
+        return p, v, a, j
 
 
 class FigureEight(_Periodic):
     """Lemniscate of Gerono about c: x = A sin(theta), y = (A / 2) sin(2 theta);
     v = theta_dot (A cos(theta), A cos(2 theta)); a = theta_ddot (A cos(theta), A cos(2 theta))
-    + theta_dot^2 (-A sin(theta), -2 A sin(2 theta)). ``half_length_m`` = A: the figure spans
-    2A along x and A along y."""
+    + theta_dot^2 (-A sin(theta), -2 A sin(2 theta)); j = theta_dddot (A cos, A cos 2)
+    + 3 theta_dot theta_ddot (-A sin, -2 A sin 2) - theta_dot^3 (A cos, 4 A cos 2).
+    ``half_length_m`` = A: the figure spans 2A along x and A along y."""
 
     kind = "figure8"
 
@@ -135,8 +155,9 @@ class FigureEight(_Periodic):
         super().__init__(centre_m, period_s, turns, ramp_s, yaw_rad)
         self.half_length_m = float(half_length_m)
 
-    def sample(self, t_s) -> Tuple[np.ndarray, np.ndarray, np.ndarray]:
-        th, thd, thdd = self.phase(t_s)
+    def evaluate(self, t_s):
+        """(p, v, a, j) at the times ``t_s``, each (n, 3)."""
+        th, thd, thdd, thddd = self.phase(t_s)
         A = self.half_length_m
         s1, c1, s2, c2 = np.sin(th), np.cos(th), np.sin(2 * th), np.cos(2 * th)
         z = np.zeros_like(th)
@@ -144,7 +165,9 @@ class FigureEight(_Periodic):
         p = np.column_stack([cx + A * s1, cy + 0.5 * A * s2, cz + z])
         v = np.column_stack([thd * A * c1, thd * A * c2, z])
         a = np.column_stack([thdd * A * c1 - thd ** 2 * A * s1, thdd * A * c2 - 2.0 * thd ** 2 * A * s2, z])
-        return p, v, a
+        j = np.column_stack([A * (thddd * c1 - 3.0 * thd * thdd * s1 - thd ** 3 * c1),
+                             A * (thddd * c2 - 6.0 * thd * thdd * s2 - 4.0 * thd ** 3 * c2), z])
+        return p, v, a, j
 
 
 class MinimumJerk:
@@ -199,6 +222,15 @@ class MinimumJerk:
         self.coefficients = np.linalg.solve(A, B).reshape(n, 6, 3)
 
     def sample(self, t_s) -> Tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(p, v, a) at the times ``t_s``, each (n, 3)."""
+        return self.evaluate(t_s)[:3]
+
+    def jerk(self, t_s) -> np.ndarray:
+        """da/dt at the times ``t_s``, (n, 3)."""
+        return self.evaluate(t_s)[3]
+
+    def evaluate(self, t_s):
+        """(p, v, a, j) at the times ``t_s``, each (n, 3); at rest outside [0, duration]."""
         t = np.clip(np.asarray(t_s, dtype=float), 0.0, self.duration_s)
         i = np.clip(np.searchsorted(self.times_s, t, side="right") - 1, 0, len(self.coefficients) - 1)
         u = (t - self.times_s[i])[:, None]
@@ -206,13 +238,16 @@ class MinimumJerk:
         p = c[:, 0] + u * (c[:, 1] + u * (c[:, 2] + u * (c[:, 3] + u * (c[:, 4] + u * c[:, 5]))))
         v = c[:, 1] + u * (2 * c[:, 2] + u * (3 * c[:, 3] + u * (4 * c[:, 4] + u * 5 * c[:, 5])))
         a = 2 * c[:, 2] + u * (6 * c[:, 3] + u * (12 * c[:, 4] + u * 20 * c[:, 5]))
-        after = np.asarray(t_s, dtype=float) >= self.duration_s  # at rest at the end (exactly)
-        v[after], a[after] = 0.0, 0.0
-        return p, v, a
+        j = 6 * c[:, 3] + u * (24 * c[:, 4] + u * 60 * c[:, 5])
+        raw = np.asarray(t_s, dtype=float)
+        rest = (raw >= self.duration_s) | (raw < 0.0)  # at rest before and at the end (exactly)
+        v[rest], a[rest], j[rest] = 0.0, 0.0, 0.0
+        return p, v, a, j
 
     def reference(self, t_s: float) -> Reference:
-        p, v, a = self.sample(np.array([t_s], dtype=float))
-        return Reference(tuple(p[0].tolist()), tuple(v[0].tolist()), tuple(a[0].tolist()), self.yaw_rad)
+        p, v, a, j = self.evaluate(np.array([t_s], dtype=float))
+        return Reference(tuple(p[0].tolist()), tuple(v[0].tolist()), tuple(a[0].tolist()), self.yaw_rad,
+                         tuple(j[0].tolist()))
 
 
 class Scheduled:

@@ -30,12 +30,14 @@ class State(NamedTuple):
 
 
 class Reference(NamedTuple):
-    """A waypoint or trajectory sample; the thesis flies steps (velocity, acceleration 0)."""
+    """A waypoint or trajectory sample; the thesis flies steps (velocity, acceleration, jerk 0).
+    The jerk is the HOSMC's Vxddot_des, Vyddot_des, Vzddot_des ((15), (18), (20))."""
 
     position_m: Vec3
     velocity_m_s: Vec3 = ZERO3
     acceleration_m_s2: Vec3 = ZERO3
     yaw_rad: float = 0.0
+    jerk_m_s3: Vec3 = ZERO3
 
 
 class Wrench(NamedTuple):
