@@ -119,9 +119,44 @@ def plot_wind(record: FlightRecord, path) -> Path:
     return _overlay(record, path, W, ("Wx", "Wy", "Wz"), "force [N]", what)
 
 
+#: Written beside FIGURE_NAMES when the reference moves (a trajectory): the path seen from above.
+PATH_FIGURE_NAME = "path_xy.png"
+#: A reference with more distinct samples than this is a trajectory, not a few waypoint steps.
+MOVING_REFERENCE_SAMPLES = 50
+
+
+def moving_reference(record: FlightRecord) -> bool:
+    """Whether the record's reference moves (a trajectory) rather than steps between waypoints."""
+    r = np.asarray(record.reference_position_m, dtype=float)
+    r = r[np.isfinite(r).all(axis=1)]
+    return len(r) > 1 and int(np.count_nonzero(np.abs(np.diff(r, axis=0)).max(axis=1) > 0)) > MOVING_REFERENCE_SAMPLES
+
+
+def plot_path_xy(record: FlightRecord, path, truth: FlightRecord | None = None) -> Path:
+    """The flown path y against x [m] (seen from above, equal scales), the reference dashed, and
+    ``truth`` beside the estimate where given."""
+    p = np.asarray(record.position_m, dtype=float)
+    r = np.asarray(record.reference_position_m, dtype=float)
+    fig = Figure(figsize=(6.5, 6.0), layout="constrained")
+    ax = fig.add_subplot()
+    ax.plot(r[:, 0], r[:, 1], "--", lw=1.1, color="tab:red", label="reference")
+    ax.plot(p[:, 0], p[:, 1], lw=1.3, label="flown" if truth is None else "flown (estimate)")
+    if truth is not None:
+        q = np.asarray(truth.position_m, dtype=float)
+        ax.plot(q[:, 0], q[:, 1], lw=1.0, color="tab:green", label="flown (truth)")
+    ax.set_aspect("equal", adjustable="datalim")
+    ax.set_xlabel("x (east) [m]")
+    ax.set_ylabel("y (north) [m]")
+    ax.grid(True, alpha=0.3)
+    ax.legend(loc="best", fontsize=8)
+    ax.set_title(_title(record, "Path (from above)"))
+    return _save(fig, path)
+
+
 def write_figures(record: FlightRecord, out_dir, prefix: str = "", truth: FlightRecord | None = None) -> list[Path]:
     """Write the five figures into ``out_dir`` (created) as ``{prefix}{name}.png``; the position
-    figure draws ``truth`` beside the estimate where given.
+    figure draws ``truth`` beside the estimate where given. A record whose reference moves (a
+    trajectory) also gets ``{prefix}path_xy.png`` (:func:`plot_path_xy`), last.
 
     Names: position.png, orientation.png, motor_forces.png, motor_speeds.png, wind.png.
     Returns the paths in that order.
@@ -130,7 +165,10 @@ def write_figures(record: FlightRecord, out_dir, prefix: str = "", truth: Flight
     out_dir.mkdir(parents=True, exist_ok=True)
     paths = [plot_position(record, out_dir / f"{prefix}{FIGURE_NAMES[0]}", truth=truth)]
     funcs = (plot_orientation, plot_motor_forces, plot_motor_speeds, plot_wind)
-    return paths + [f(record, out_dir / f"{prefix}{name}") for f, name in zip(funcs, FIGURE_NAMES[1:])]
+    paths += [f(record, out_dir / f"{prefix}{name}") for f, name in zip(funcs, FIGURE_NAMES[1:])]
+    if moving_reference(record):
+        paths.append(plot_path_xy(record, out_dir / f"{prefix}{PATH_FIGURE_NAME}", truth=truth))
+    return paths
 
 
 def plot_attitude_overlay(overlay, path) -> Path:

@@ -172,6 +172,14 @@ def test_sim_record_reference_is_the_circle(tmp_path, capsys):
     on = (t >= 1.0) & (t <= 16.0)
     assert np.allclose(np.linalg.norm(ref[on] - [-1.0, 0.0, 0.0], axis=1), 1.0, atol=1e-9)
     assert np.allclose(ref[t < 1.0], 0.0)
+    # a moving reference also gets the path seen from above; a waypoint step does not
+    from mavquad.plots import PATH_FIGURE_NAME, moving_reference
+
+    assert (tmp_path / PATH_FIGURE_NAME).stat().st_size > 10_000 and moving_reference(rec)
+    import dataclasses
+
+    step = dataclasses.replace(rec, reference_position_m=np.where(t[:, None] < 5.0, 0.0, 1.0) * np.ones((1, 3)))
+    assert not moving_reference(step)
 
 
 def test_fly_circle_on_the_sitl_and_plot_from_the_tlog_reproduces_the_metrics(tmp_path, capsys):
