@@ -453,6 +453,13 @@ class Mission:
             shown = _toml_value(value)
             out.append(f"{self.source}: sitl.{key} = {shown}: ignored: SITL-only setting, "
                        "the vehicle is a real autopilot")
+        if self.wind is not None:
+            default = WindSpec()
+            for key in ("drag_area_m2", "seed", "start_s"):
+                value = getattr(self.wind, key)
+                if value != getattr(default, key):
+                    out.append(f"{self.source}: wind.{key} = {_toml_value(value)}: ignored: the built-in simulator's "
+                               "setting (ArduPilot's SITL has its own drag, random numbers and clock)")
         return out
 
     def check_autopilot(self) -> None:

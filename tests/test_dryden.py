@@ -183,3 +183,9 @@ def test_standalone_sitl_takes_the_dryden_wind_from_its_command_line():
     assert w.mean_m_s[0] == pytest.approx(-4.0)  # from the east: blowing west
     with pytest.raises(ValueError, match="needs a mean wind"):
         sitl_cli.build(p.parse_args(["--wind", "dryden", "--wind-speed", "0"]))
+
+
+def test_real_autopilot_run_announces_the_builtin_only_wind_keys():
+    notices = load_mission(AP_HOLD).notices_for_real_autopilot()
+    assert any("wind.seed = 1: ignored: the built-in simulator's setting" in n for n in notices), notices
+    assert not any("wind.speed_m_s" in n or "wind.from_deg" in n for n in notices)
