@@ -230,3 +230,17 @@ def test_minimum_jerk_example_passes_its_corners_on_time(tmp_path, capsys):
     for t_corner, corner in ((4.0, (1, 0, 0.5)), (7.0, (1, 1, 0.5)), (10.0, (0, 1, 0))):
         k = int(np.argmin(np.abs(rec.t_s - t_corner)))
         assert np.allclose(rec.reference_position_m[k], corner, atol=1e-9)
+
+
+def test_trajectory_arena_cells_are_valid_missions(tmp_path):
+    """missions/arena/sitl_trajectories.toml: each (controller, task) cell written as the arena
+    writes it is a valid mission, with the task's trajectory or [wind]."""
+    from studies.arena import load_arena, write_cell_mission
+
+    arena = load_arena(REPO / "missions/arena/sitl_trajectories.toml")
+    kinds = set()
+    for c in arena.controllers:
+        for t in arena.tasks:
+            m = load_mission(write_cell_mission(c, t, tmp_path / c.name / t.name))
+            kinds.add(m.trajectory.kind if m.trajectory is not None else ("wind" if m.wind is not None else None))
+    assert kinds == {"circle", "figure8", "wind"}
