@@ -135,6 +135,15 @@ class Safety:
 
 
 class Offboard:
+    """One vehicle flown offboard over MAVLink: connect, arm, take off, start a controller, step it
+    at ``rate_hz``, hold, land.
+
+    ``url`` is a pymavlink connection string (``udpin:0.0.0.0:14540``, ``tcp:127.0.0.1:5760``), or
+    ``transport`` an in-process link (the built-in SITL, with ``lockstep``). As a context manager
+    it connects on entry and, on any exception while it has control, hands the vehicle back to
+    the autopilot (Hold, or Land per ``safety.on_abort``) before closing the link.
+    """
+
     def __init__(self, url: Optional[str] = None, *, transport=None, lockstep: bool = False, tlog=None,
                  vehicle: QuadrotorParams = THESIS_QUADROTOR, rate_hz: float = 250.0, safety: Safety = Safety(),
                  hover_thrust_norm: Optional[float] = None, allow_param_change: bool = False,
@@ -469,7 +478,10 @@ class Offboard:
             delay = nxt - time.monotonic()
             if delay <= 0:
                 break
-            self.link.poll(delay - 0.0015 if delay > 0.0025 else 0.0)  # sleep, then spin the last 1.5 ms
+            # select() to the tick itself: Linux wakes within its timer slack (50 us), so spinning
+            # the last 1.5 ms bought no precision and cost most of the bridge's CPU (415,935 polls
+            # for 3,877 setpoints: ~45 % of a 250 Hz flight's CPU time, cProfile)
+            self.link.poll(delay)
 
     def _send_attitude(self, mask, q, rates, thrust) -> None:
         """SET_ATTITUDE_TARGET; where the link packs at send, one message object refilled each step."""
