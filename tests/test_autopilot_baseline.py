@@ -241,3 +241,28 @@ def test_arducopter_thrust_semantics_are_not_demanded_for_a_position_only_flight
                 ob.connect(2.0)
     finally:
         ob.link.close()
+
+
+def test_fly_a_circle_with_the_autopilot_sends_its_velocity_and_acceleration(tmp_path, capsys):
+    """A trajectory's reference carries velocity and acceleration: the position interface sends
+    them as SET_POSITION_TARGET_LOCAL_NED feed-forward (NED), and the emulated PX4 flies the circle."""
+    import re
+
+    text = open("missions/thesis/pid_sitl_circle.toml").read()
+    text = re.sub(r"\[controller\.gains\].*?\n\n", "", text, flags=re.S)
+    text = text.replace('name = "pid"', 'name = "autopilot"').replace('interface = "attitude"', 'interface = "position"')
+    path = tmp_path / "autopilot_circle.toml"
+    path.write_text(text)
+    assert main(["fly", str(path), "--out", str(tmp_path / "out"), "--json", "--no-figures"]) == 0
+    s = json.loads(capsys.readouterr().out)
+    # Measured at this commit: circle rms 9.3 cm, max 10.9 cm, lag 30 ms (the PID's mission beside
+    # it: 1.2 / 1.7 cm); bounds with a margin of ~1.5x
+    assert s["trajectory"]["rms_error_m"] < 0.14 and s["trajectory"]["max_error_m"] < 0.17, s["trajectory"]
+    log = mavutil.mavlink_connection(str(tmp_path / "out" / "flight.tlog"))
+    speeds, accels = [], []
+    while (m := log.recv_match(type="SET_POSITION_TARGET_LOCAL_NED")) is not None:
+        speeds.append(math.hypot(m.vx, m.vy))
+        accels.append(math.hypot(m.afx, m.afy))
+    # r 1 m, T 6 s: 2 pi r / T = 1.05 m/s and (2 pi / T)^2 r = 1.10 m/s^2 on the circle
+    assert max(speeds) == pytest.approx(2 * math.pi / 6.0, rel=1e-4)
+    assert max(accels) == pytest.approx((2 * math.pi / 6.0) ** 2, rel=1e-4)
