@@ -32,7 +32,9 @@ from sitl.world.wind import make_wind
 pytestmark = pytest.mark.skipif(not direct.jit_enabled(), reason="MAVQUAD_NO_JIT=1: nothing is compiled")
 
 ROOT = Path(__file__).resolve().parents[1]
-THESIS_MISSIONS = sorted((ROOT / "missions" / "thesis").glob("*.toml"))
+# the missions with a direct form (not the autopilot's own position controller, which needs an autopilot)
+THESIS_MISSIONS = [p for p in sorted((ROOT / "missions" / "thesis").glob("*.toml"))
+                   if "direct" in load_mission(p).controller.entry.interfaces]
 #: Missions with a [trajectory]: the compiled loops fly waypoints, a trajectory flies the reference loop.
 TRAJECTORY_MISSIONS = [p for p in THESIS_MISSIONS if load_mission(p).trajectory is not None]
 THESIS_MISSIONS = [p for p in THESIS_MISSIONS if p not in TRAJECTORY_MISSIONS]
