@@ -61,7 +61,7 @@ def test_cell_missions_are_the_controllers_mission_with_the_tasks_motion(tmp_pat
 
 
 def test_to_toml_round_trips_every_shipped_mission():
-    for p in sorted((REPO / "missions").rglob("*.toml")):
+    for p in sorted((REPO / "missions").rglob("*.toml")):  # the arena files too: plain TOML
         data = tomllib.loads(p.read_text())
         assert tomllib.loads(to_toml(data)) == data, p
 

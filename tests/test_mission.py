@@ -556,8 +556,12 @@ def test_safe_names_and_the_bom_are_accepted():
     assert parse_mission("\ufeff" + BASE).name == "t"  # some editors write a byte-order mark
 
 
+#: every mission file shipped (missions/arena/ holds arena files: studies/arena.py, tests/test_arena.py)
+SHIPPED_MISSIONS = sorted(p for p in (REPO / "missions").rglob("*.toml") if p.parent.name != "arena")
+
+
 def test_bounds_admit_every_shipped_mission_and_real_multirotors():
-    for path in sorted((REPO / "missions").rglob("*.toml")):
+    for path in SHIPPED_MISSIONS:
         m = load_mission(path)
         m.build_controller(m.vehicle_params(), m.vehicle_params().thrust_max_N)
     # A 20 g micro quad (Crazyflie-class: 3 cm arm, Ixx 1.4e-5) and a 30 kg heavy lifter.
@@ -572,7 +576,7 @@ def test_bounds_admit_every_shipped_mission_and_real_multirotors():
 
 from hypothesis import HealthCheck, given, settings, strategies as st  # noqa: E402
 
-SHIPPED_TEXTS = [(p.relative_to(REPO).as_posix(), p.read_text()) for p in sorted((REPO / "missions").rglob("*.toml"))]
+SHIPPED_TEXTS = [(p.relative_to(REPO).as_posix(), p.read_text()) for p in SHIPPED_MISSIONS]
 
 _NUMBER_TEXTS = ["0", "-0", "1", "-1", "0.5", "1e308", "-1e308", "1e-300", "1e999", "nan", "inf", "-inf", "1e6",
                  "1000001", str(2**64), "9" * 40, "0x7fffffff", "1_000", "true", '"1"', "[]", "[1, 2]", "{}"]
