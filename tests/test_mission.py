@@ -557,7 +557,7 @@ def test_safe_names_and_the_bom_are_accepted():
 
 
 def test_bounds_admit_every_shipped_mission_and_real_multirotors():
-    for path in sorted((REPO / "missions").rglob("*.toml")):
+    for path in sorted(p for p in (REPO / "missions").rglob("*.toml") if "arena" not in p.parts):  # arenas: not missions
         m = load_mission(path)
         m.build_controller(m.vehicle_params(), m.vehicle_params().thrust_max_N)
     # A 20 g micro quad (Crazyflie-class: 3 cm arm, Ixx 1.4e-5) and a 30 kg heavy lifter.
