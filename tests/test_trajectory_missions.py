@@ -132,7 +132,8 @@ def test_every_thesis_controller_uses_the_reference_velocity_and_acceleration():
     s = State(0.0, (0.0, 0.0, 0.0), (0.0, 0.0, 0.0), (1.0, 0.0, 0.0, 0.0), (0.0, 0.0, 0.0), (0.0, 0.0, 0.0),
               (0.0, 0.0, 0.0), (0.0, 0.0, 0.0))
     still = Reference((0.0, 0.0, 0.0))
-    for name, entry in CONTROLLERS.items():
+    for name in ("pid", "smc", "hosmc", "adaptive_pd", "autotune_pd"):  # the thesis's laws (not the autopilot's own)
+        entry = CONTROLLERS[name]
         for ref in (Reference((0.0, 0.0, 0.0), velocity_m_s=(0.5, 0.0, 0.0)),
                     Reference((0.0, 0.0, 0.0), acceleration_m_s2=(0.0, 0.5, 0.0))):
             a = entry.factory(THESIS_QUADROTOR, entry.gains_type())
