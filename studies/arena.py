@@ -435,8 +435,8 @@ def write_overlays(result: ArenaResult, out: Path) -> list:
             ax_z.plot(r.t_s, r.position_m[:, 2], lw=1.1, label=label)
             if not ref_drawn:
                 e = recs.estimate
-                ax_xy.plot(e.reference_position_m[:, 0], e.reference_position_m[:, 1], "k--", lw=1.0, label="reference")
-                ax_z.plot(e.t_s, e.reference_position_m[:, 2], "k--", lw=1.0, label="reference")
+                ax_xy.plot(e.reference_position_m[:, 0], e.reference_position_m[:, 1], "k--", lw=1.0, label="reference", zorder=10)
+                ax_z.plot(e.t_s, e.reference_position_m[:, 2], "k--", lw=1.0, label="reference", zorder=10)
                 ref_drawn = True
         ax_xy.set_xlabel("x east [m]")
         ax_xy.set_ylabel("y north [m]")

@@ -19,7 +19,7 @@ PAGES = sorted([ROOT / "README.md", *(ROOT / "docs").rglob("*.md"),
                 *(page for d in PACKAGES for page in (ROOT / d).rglob("*.md"))])
 
 #: Pages linked to that other branches write (issue 25); drop a name once its page is on main.
-PENDING = {"docs/results/test_suite.md", "docs/arena.md"}
+PENDING = {"docs/results/test_suite.md"}
 
 LINK = re.compile(r"(?<!!)\[[^\]]*\]\(([^)\s]+)\)|!\[[^\]]*\]\(([^)\s]+)\)")
 FENCE = re.compile(r"^(```|~~~).*?^\1", re.M | re.S)
