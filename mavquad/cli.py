@@ -118,7 +118,21 @@ def build_parser() -> argparse.ArgumentParser:
                      help="wait up to this long for the autopilot to accept arming (PX4 refuses for ~40 s after "
                           "boot, ArduPilot until its EKF uses GPS), showing its reason [s] (default 120)")
     fly.add_argument("--allow-param-change", action="store_true",
-                     help="ArduPilot: let mavquad set GUID_OPTIONS bit 3 (thrust as thrust) if it is not set")
+                     help="ArduPilot: let mavquad set GUID_OPTIONS bit 3 (thrust as thrust) if it is not set; "
+                          "with --external-position: set the estimator's parameters it needs (restored at the end)")
+    fly.add_argument("--external-position", choices=("sim-truth",), default=None, metavar="SOURCE",
+                     help="forward an external position to the autopilot's estimator, as a motion-capture lab does "
+                          "(PX4: ODOMETRY for EKF2's vision fusion; ArduPilot: VISION_POSITION_ESTIMATE for EKF3's "
+                          "ExternalNav); sim-truth relays the simulator's ground truth. Its EKF parameters are "
+                          "checked at connect (--allow-param-change sets them and restores them at the end). "
+                          "Default: the mission's [external_position], else none")
+    fly.add_argument("--external-position-rate", type=_positive, default=None, metavar="HZ",
+                     help="poses forwarded per second (default: the mission's, else 50)")
+    fly.add_argument("--external-position-latency-ms", type=_finite, default=None, metavar="MS",
+                     help="sim-truth: delay each pose by this [ms] (default: the mission's, else 0)")
+    fly.add_argument("--external-position-noise-m", type=_finite, default=None, metavar="M",
+                     help="sim-truth: Gaussian noise on each position axis [m] (seeded; default: the mission's, "
+                          "else 0)")
     fly.add_argument("--json", action="store_true", help="print the metrics as one JSON object")
     fly.set_defaults(func=cmd_fly)
 
@@ -378,6 +392,7 @@ def cmd_fly(args: argparse.Namespace) -> int:
         if args.connect is None:
             raise ValueError("--signing-key-file needs --connect (the built-in lockstep SITL does not sign)")
         signing_key = read_signing_key_file(args.signing_key_file)  # ValueError: rc 2, nothing connected
+    external = _external_position(args, mission)  # ValueError: rc 2, nothing connected
     out: Path = args.out if args.out is not None else Path("runs") / mission.name
     out.mkdir(parents=True, exist_ok=True)
     safety = Safety(geofence_m=args.geofence, on_abort=args.on_abort, max_attitude_deg=args.max_attitude,
@@ -402,12 +417,13 @@ def cmd_fly(args: argparse.Namespace) -> int:
                 server = embedded_sitl(mission)
                 ob = Offboard(transport=server.open_loopback(), lockstep=True, tlog=tlog,
                               vehicle=server.vehicle.vehicle, rate_hz=rate, safety=safety, trim_streams=True,
-                              ready_timeout_s=args.ready_timeout)
+                              ready_timeout_s=args.ready_timeout, allow_param_change=args.allow_param_change,
+                              external_position=external)
             else:
                 notices = mission.notices_for_real_autopilot()
                 ob = Offboard(args.connect, tlog=tlog, vehicle=mission.vehicle_params(), rate_hz=rate, safety=safety,
                               allow_param_change=args.allow_param_change, ready_timeout_s=args.ready_timeout,
-                              signing_key=signing_key)
+                              signing_key=signing_key, external_position=external)
             for text in notices:
                 print(f"mavquad: notice: {text}", file=sys.stderr)
             log.info("flying %s on %s", mission.name, where)
@@ -446,6 +462,7 @@ def cmd_fly(args: argparse.Namespace) -> int:
         tlog.close()
     summary = {"outcome": outcome, "reason": reason,
                "hand_back": _hand_back_summary(ob),
+               "external_position": _external_summary(ob),
                "hover_thrust_norm": ob.hover_thrust_norm if ob is not None else None,
                "hover_thrust_source": ob.hover_thrust_source if ob is not None else None,
                "link": _link_summary(ob, record)}
@@ -529,6 +546,35 @@ def _print_truth(summary: dict) -> None:
     if err and err.get("p2p_m") and None not in err["p2p_m"]:
         p2p = ", ".join(f"{v:.3f}" for v in err["p2p_m"])
         print(f"  estimate - truth max {_fmt(err.get('max_m'), ' m', nd=4)}, peak to peak x/y/z ({p2p}) m")
+
+
+def _external_position(args: argparse.Namespace, mission):
+    """The flight's ExternalPosition (None: none): the mission's [external_position], the options over it."""
+    spec = mission.external_position
+    source = args.external_position or spec.source
+    given = [f"--external-position-{n}" for n in ("rate", "latency-ms", "noise-m")
+             if getattr(args, f"external_position_{n.replace('-', '_')}") is not None]
+    if source is None:
+        if given:
+            raise ValueError(f"{', '.join(given)} needs --external-position (or the mission's [external_position])")
+        return None
+    from mavquad.link.external_pose import ExternalPosition
+
+    def pick(value, default):
+        return default if value is None else value
+
+    return ExternalPosition(source, rate_hz=pick(args.external_position_rate, spec.rate_hz),
+                            latency_ms=pick(args.external_position_latency_ms, spec.latency_ms),
+                            noise_m=pick(args.external_position_noise_m, spec.noise_m), seed=spec.seed)
+
+
+def _external_summary(ob) -> Optional[dict]:
+    ext = getattr(ob, "external", None) if ob is not None else None
+    if ext is None:
+        return None
+    out = ext.describe()
+    out["params_restored"] = ob.restored_params
+    return out
 
 
 def _hand_back_summary(ob) -> Optional[dict]:

@@ -92,6 +92,15 @@ The format (thesis frame: world x east, y north, z up; SI units; times in second
                                  # or "continuous" (the controller at every RK4 stage, its
                                  # states integrated with the plant: the thesis's simulation)
 
+    [external_position]          # optional, mavquad fly only: a pose source the bridge forwards
+    source = "sim-truth"         # to the autopilot's estimator, as a motion-capture lab does
+                                 # (mavquad.link.external_pose); required: "sim-truth" relays
+                                 # the simulator's ground truth (a real vehicle has none)
+    rate_hz = 50.0               # poses per second, in [1, 250] (default 50)
+    latency_ms = 0.0             # delay of each pose, in [0, 300] ms (default 0)
+    noise_m = 0.0                # Gaussian noise per position axis, in [0, 0.5] m (default 0)
+    seed = 0                     # the noise's seed, integer in [0, 2^31 - 1]
+
 A file is at most 1 MiB of UTF-8 text (a byte-order mark is allowed), nested at most 16
 levels deep (MAX_NESTING); anything else, and every value outside the ranges above, is a
 MissionError naming the file, the key and the problem, before anything is connected.
@@ -304,6 +313,18 @@ class SitlSpec:
 
 
 @dataclass(frozen=True)
+class ExternalPositionSpec:
+    """``[external_position]``: a pose source the bridge forwards to the autopilot's estimator
+    (``mavquad.link.external_pose``); ``source`` None: none."""
+
+    source: Optional[str] = None  # external_pose.SOURCES
+    rate_hz: float = 50.0
+    latency_ms: float = 0.0
+    noise_m: float = 0.0
+    seed: int = 0
+
+
+@dataclass(frozen=True)
 class Mission:
     name: str
     duration_s: float
@@ -312,6 +333,7 @@ class Mission:
     start: StartSpec
     waypoints: tuple  # of WaypointSpec
     sitl: SitlSpec = SitlSpec()
+    external_position: ExternalPositionSpec = ExternalPositionSpec()
     description: str = ""
     source: str = field(default="<string>", compare=False)
 
@@ -346,6 +368,9 @@ class Mission:
             if key in given:
                 out.append(f"{self.source}: sitl.{key}: ignored in direct runs: the controller sees the "
                            "true state (sensor noise is simulated by the SITL)")
+        if self.external_position.source is not None:
+            out.append(f"{self.source}: external_position: ignored in direct runs: no autopilot estimator to "
+                       "feed (mavquad fly forwards it)")
         return out
 
     def notices_for_sitl(self) -> list:
@@ -400,7 +425,8 @@ def _toml_value(v) -> str:
 # Loading and validation
 # ---------------------------------------------------------------------------------------------
 
-_TOP_KEYS = ("mission", "vehicle", "controller", "start", "waypoints", "sitl")
+_TOP_KEYS = ("mission", "vehicle", "controller", "start", "waypoints", "sitl", "external_position")
+_EXTERNAL_POSITION_KEYS = ("source", "rate_hz", "latency_ms", "noise_m", "seed")
 _MISSION_KEYS = ("name", "description", "duration_s")
 _CONTROLLER_KEYS = ("name", "interface", "rate_hz", "adaptation_freeze_s", "gains")
 _START_KEYS = ("mode", "altitude_m")
@@ -644,6 +670,8 @@ def _parse_mission(data, source: str) -> Mission:
     start = _parse_start(_Table(source, "start", data["start"], _START_KEYS))
     waypoints = _parse_waypoints(source, data.get("waypoints"), start)
     sitl = _parse_sitl(_Table(source, "sitl", data.get("sitl", {}), _SITL_KEYS))
+    external = _parse_external_position(_Table(source, "external_position", data.get("external_position", {}),
+                                               _EXTERNAL_POSITION_KEYS))
 
     _direct_starts(waypoints, duration, source)  # timing is checked once, here
     if sitl.ideal_actuators and vehicle.params().motor_time_constant_s > 0:
@@ -654,7 +682,22 @@ def _parse_mission(data, source: str) -> Mission:
         raise MissionError(source, "sitl.ground", "start.mode = 'ground' needs the ground plane: "
                            "remove sitl.ground or set it to true")
     return Mission(name=name, duration_s=duration, vehicle=vehicle, controller=controller, start=start,
-                   waypoints=waypoints, sitl=sitl, description=description, source=source)
+                   waypoints=waypoints, sitl=sitl, external_position=external, description=description,
+                   source=source)
+
+
+def _parse_external_position(t: _Table) -> ExternalPositionSpec:
+    if not t.data:
+        return ExternalPositionSpec()
+    # here, not at the top: a mission without the table is checked without pymavlink's import
+    from mavquad.link.external_pose import LATENCY_MS_RANGE, NOISE_M_RANGE, RATE_HZ_RANGE, SOURCES
+
+    return ExternalPositionSpec(
+        source=t.string("source", choices=SOURCES),
+        rate_hz=t.number("rate_hz", default=50.0, ge=RATE_HZ_RANGE[0], le=RATE_HZ_RANGE[1]),
+        latency_ms=t.number("latency_ms", default=0.0, ge=LATENCY_MS_RANGE[0], le=LATENCY_MS_RANGE[1]),
+        noise_m=t.number("noise_m", default=0.0, ge=NOISE_M_RANGE[0], le=NOISE_M_RANGE[1]),
+        seed=t.integer("seed", default=0, minimum=0, maximum=2**31 - 1))
 
 
 def _parse_vehicle(t: _Table) -> VehicleSpec:

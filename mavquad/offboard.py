@@ -50,7 +50,8 @@ from typing import Callable, Optional
 from mavquad.control.rates import rate_setpoint_from_torque
 from mavquad.control.types import AttitudeTarget, Reference, State
 from mavquad.frames import euler_from_quaternion, quaternion_from_euler
-from mavquad.link import ardupilot, px4
+from mavquad.link import ardupilot, external_pose, px4
+from mavquad.link.external_pose import ExternalPosition, Pose
 from mavquad.link.connection import RESULT_NAMES, Connection, LinkError, LinkLost
 from mavquad.link.setpoints import ATTITUDE_MASK, SetpointError, attitude_setpoint
 from mavquad.vehicle import THESIS_QUADROTOR, QuadrotorParams
@@ -98,6 +99,9 @@ HEARTBEAT_CONFIRM_S = 3.0  # an ACCEPTED mode change must show in the (1 Hz) hea
 _COMMAND_RETRY_S = 0.5  # PX4 / MAVSDK: an ACK not in 0.5 s is re-sent
 _COMMAND_RETRIES = 3
 _REJECTED_RETRY_S = 1.0  # a "not now" (TEMPORARILY_REJECTED, FAILED) is asked again after this
+TRUTH_WAIT_S = 5.0  # a simulator's truth stream (sim-truth relay) must show within this after connect
+EXTERNAL_PRESTREAM_S = 1.0  # poses forwarded this long before the estimator is told to use them
+EXTERNAL_ENGAGE_S = 10.0  # the estimate must follow the external position within this once set
 
 
 class SafetyAbort(RuntimeError):
@@ -140,7 +144,8 @@ class Offboard:
                  hover_thrust_norm: Optional[float] = None, allow_param_change: bool = False,
                  trim_streams: bool = False, servo_output_hz: Optional[float] = None,
                  on_step: Optional[Callable] = None, ready_timeout_s: float = 120.0,
-                 measure_hover: bool = True, signing_key: Optional[bytes] = None, truth: bool = True) -> None:
+                 measure_hover: bool = True, signing_key: Optional[bytes] = None, truth: bool = True,
+                 external_position: Optional[ExternalPosition] = None) -> None:
         if not (math.isfinite(rate_hz) and 0 < rate_hz <= 1000):
             raise ValueError(f"rate_hz must be in (0, 1000], got {rate_hz!r}")
         if not (math.isfinite(ready_timeout_s) and ready_timeout_s > 0):
@@ -191,6 +196,11 @@ class Offboard:
         self.requested_streams: dict = {}
         self.stream_rates_hz: dict = {}
         self._last_state_time_ms = None
+        #: the pose source forwarded to the autopilot's estimator (None: none), see send_external_pose
+        self.external = external_position
+        #: (name, value before) of every parameter the bridge changed for it, restored on exit
+        self.changed_params: list = []
+        self.restored_params: Optional[bool] = None
 
     # ------------------------------------------------------------------ lifecycle
     connect_timeout_s = 20.0
@@ -199,7 +209,10 @@ class Offboard:
         try:
             self.connect(self.connect_timeout_s)
         except BaseException:
-            self.link.close()
+            try:
+                self.restore_params()  # a check that failed half-way leaves nothing changed
+            finally:
+                self.link.close()
             raise
         return self
 
@@ -212,7 +225,10 @@ class Offboard:
             else:
                 why = f"{exc_type.__name__}: {exc}"
             self.hand_back(why)
-        self.link.close()
+        try:
+            self.restore_params()
+        finally:
+            self.link.close()
         return False
 
     def connect(self, timeout_s: float = 20.0) -> None:
@@ -243,6 +259,8 @@ class Offboard:
             if result != MAV_RESULT_ACCEPTED:
                 log.warning("the autopilot refused SERVO_OUTPUT_RAW at %g Hz (MAV_RESULT %s)", self.servo_output_hz,
                             result)
+        if self.external is not None:
+            self._start_external_position()
         if self.hover_thrust_norm is None:
             name = "MPC_THR_HOVER" if self.flavour == "px4" else "MOT_THST_HOVER"
             self.hover_thrust_norm = self._run_lockstep(
@@ -317,7 +335,8 @@ class Offboard:
         if self.lockstep:
             self._step_idle()
         else:
-            self.link.poll(0.02)
+            self.link.poll(0.005 if self.external is not None else 0.02)  # the forwarder's slots are 20-30 ms
+        self._forward_pose()
         self._watch()
 
     _reference = None
@@ -903,6 +922,8 @@ class Offboard:
         except SetpointError as e:
             raise SafetyAbort(f"the controller produced an invalid setpoint from a valid state: {e}") from e
         self._send_attitude(f.type_mask, f.q, f.body_rates_frd, f.thrust)
+        if self.external is not None:
+            self._forward_pose()
         if self.lockstep:
             self._wait_step()
         if self.on_step is not None:
@@ -969,3 +990,123 @@ class Offboard:
         if hold_s > 0:
             state = self.run(ref, hold_s)
         return state
+
+    # ------------------------------------------------------------------ external position
+    def send_external_pose(self, position_m, q, velocity_m_s=None, time_s: Optional[float] = None) -> None:
+        """Hand the bridge one pose of an external position source (a motion-capture client's):
+        ``position_m`` in the thesis frame (world ENU: x east, y north, z up; the mocap's own
+        origin, not the offboard origin), ``q`` (w, x, y, z) rotating body FLU into ENU,
+        ``velocity_m_s`` ENU or None, ``time_s`` the measurement's time on the bridge's clock
+        (``Offboard.link.clock()``; default now). The forwarder sends it at its next slot
+        (ODOMETRY to PX4, VISION_POSITION_ESTIMATE to ArduPilot) during the bridge's waits, so call
+        this from the thread that runs the bridge, e.g. from ``on_step``, or before ``connect``-time
+        checks with an ``ExternalPosition(source="api")`` given to the constructor."""
+        if self.external is None:
+            self.external = ExternalPosition("api")
+        now = self._clock() if self.flavour is not None else time.monotonic()
+        self.external.submit(external_pose.pose_from_thesis(position_m, q, velocity_m_s,
+                                                            now if time_s is None else time_s))
+        if not self.active:
+            self._forward_pose()
+
+    def _forward_pose(self) -> None:
+        ext = self.external
+        if ext is None:
+            return
+        pose = ext.due(self._clock(), getattr(self.telemetry, "truth", None))
+        if pose is None:
+            return
+        link = self.link
+        if self.flavour == "ardupilot":
+            link.send(link.mav.vision_position_estimate_encode(**external_pose.vision_position_estimate_fields(pose)))
+        else:
+            link.send(link.mav.odometry_encode(**external_pose.odometry_fields(pose)))
+
+    def _run_ticking(self, fn, *args, **kw):
+        """A blocking link call whose waits tick (the setpoint stream and the pose forwarder go on)."""
+        link = self.link
+        original = link.wait_for
+
+        def ticking_wait(predicate, timeout_s, what):
+            self._wait(predicate, timeout_s, what)
+
+        link.wait_for = ticking_wait
+        try:
+            return fn(link, *args, **kw)
+        finally:
+            link.wait_for = original
+
+    def _start_external_position(self) -> None:
+        """At connect, before anything is armed: the source gives poses, the forwarder runs, and the
+        autopilot's estimator is set to fuse them (checked; set with ``allow_param_change``)."""
+        ext = self.external
+        t = self.telemetry
+        if ext.source == "sim-truth":
+            try:
+                self._wait(lambda: getattr(t, "truth", None) is not None, TRUTH_WAIT_S, "the simulator's truth")
+            except LinkError:
+                raise LinkError("--external-position sim-truth relays a simulator's ground truth, but the vehicle "
+                                f"sent none in {TRUTH_WAIT_S:g} s (PX4 SIH: HIL_STATE_QUATERNION, ArduPilot SITL: "
+                                "SIM_STATE): a real vehicle needs a real position source (the Python API, "
+                                "Offboard.send_external_pose); nothing was armed") from None
+        # the estimator sees poses before it is told to use them
+        self._wait_for_time(self._clock() + EXTERNAL_PRESTREAM_S)
+        if ext.sent == 0:
+            raise LinkError("the external position source gave no pose to forward; nothing was armed")
+        self._check_external_params()
+
+    def _check_external_params(self) -> None:
+        ap = self._ap
+        needs = ap.external_position_params(self.external)
+        wrong = []
+        for need in needs:
+            value = self._run_ticking(lambda link, n=need.name: link.param_get(n))
+            if not need.ok(value):
+                wrong.append((need, value))
+        if not wrong:
+            return
+        at_boot = [(n, v) for n, v in wrong if n.at_boot]
+        if at_boot or not self.allow_param_change:
+            items = at_boot or wrong
+            text = "; ".join(f"{n.name} = {v:g}, needed {n.wanted(v):g} ({n.why})" for n, v in items)
+            if at_boot:
+                raise LinkError(f"the external position needs, before the autopilot boots: {text}. Set "
+                                f"{'it' if len(items) == 1 else 'them'} and reboot the autopilot; nothing was armed")
+            raise LinkError(f"the external position needs {text}. Set them, or let mavquad set them and restore "
+                            "them at the end (--allow-param-change); nothing was armed")
+        for need, value in wrong:
+            want = need.wanted(value)
+            got = self._run_ticking(lambda link, n=need.name, w=want: link.param_set(n, w))
+            self.changed_params.append((need.name, value))
+            if not need.ok(got):
+                raise LinkError(f"the autopilot did not accept {need.name} = {want:g} (it reports {got:g}); "
+                                "nothing was armed")
+            log.info("external position: %s %g -> %g (restored at the end)", need.name, value, got)
+        check = getattr(ap, "external_position_engaged", None)
+        if check is not None:
+            ok = lambda: check(self.telemetry, self.external.last_sent)  # noqa: E731
+            try:
+                self._wait(ok, EXTERNAL_ENGAGE_S, "the estimator to fuse the external position")
+            except LinkError:
+                raise LinkError(f"the autopilot took the parameters but its estimate did not follow the external "
+                                f"position within {EXTERNAL_ENGAGE_S:g} s; nothing was armed") from None
+
+    def restore_params(self) -> None:
+        """Put back every parameter the bridge changed (the external position's), while the
+        forwarder still runs; said loudly, with the values, if it cannot."""
+        changed, self.changed_params = self.changed_params, []
+        if not changed:
+            return
+        failed = []
+        for name, value in reversed(changed):
+            try:
+                got = self._run_ticking(lambda link, n=name, v=value: link.param_set(n, v))
+                if got != value and not math.isclose(got, value, rel_tol=1e-6, abs_tol=1e-9):
+                    failed.append(f"{name} (reports {got:g}, was {value:g})")
+            except Exception as e:  # a lost link: say what is left to do by hand
+                failed.append(f"{name} = {value:g} ({e})")
+        self.restored_params = not failed
+        if failed:
+            log.error("could NOT restore the parameters: %s; set them back by hand", "; ".join(failed))
+        else:
+            log.info("restored %s", ", ".join(f"{n} = {v:g}" for n, v in changed))

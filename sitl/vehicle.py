@@ -86,6 +86,9 @@ class Telemetry(NamedTuple):
     motor_forces_N: tuple
 
 
+#: Vision poses older than this are no longer fused (EKF2: the aid source times out).
+VISION_TIMEOUT_S = 1.0
+
 #: Physics steps of wind tabulated at a time (1 s at 1 kHz).
 WIND_TABLE_STEPS = 1000
 
@@ -168,6 +171,7 @@ class SitlVehicle:
         self.autopilot.reset()
         self._accel_chunk = None  # (v0x, v0y, v0z, n) of the last chunk: see _accel_world
         self._motor_cmd = (0.0, 0.0, 0.0, 0.0)
+        self._vision = None  # (pose as fused, true local position then, steps then, z offset): vision_pose
         self.estimate = self._estimate()
         self._motor_cmd = self.autopilot.update(0.0, self.estimate)
 
@@ -241,11 +245,34 @@ class SitlVehicle:
         self._wind_table = np.ascontiguousarray(table, dtype=float)
         self._wind_step0 = self.steps
 
+    def _true_local_ned(self) -> tuple:
+        s = self.state
+        px, py, pz = position_enu_to_ned(float(s[0, 0]), float(s[1, 0]), float(s[2, 0]))
+        hx, hy, hz = self.home_local_ned
+        return (px + hx, py + hy, pz + hz)
+
+    def vision_pose(self, position_ned) -> None:
+        """An external-vision position EKF2 is set to fuse (sitl.mavlink.receiver._on_odometry).
+        The estimate then follows it, as real EKF2 v1.15.2 did: horizontally it resets onto the
+        poses, its height keeps the offset it had when the poses started; between two poses it moves
+        with the vehicle (a perfect IMU), so a pose's noise and latency become the estimate's error."""
+        true_now = self._true_local_ned()
+        prev = self._vision
+        z_offset = prev[3] if prev is not None else true_now[2] - position_ned[2]
+        self._vision = (tuple(position_ned), true_now, self.steps, z_offset)
+
     def _estimate(self) -> Estimate:
         s = self.state.ravel().tolist()  # (17, 1), C-contiguous: its one column
         px, py, pz = position_enu_to_ned(s[0], s[1], s[2])  # the physics' origin is home, on the ground
         hx, hy, hz = self.home_local_ned
         pos = (px + hx, py + hy, pz + hz)  # the local NED frame
+        vision = self._vision
+        if vision is not None:
+            if (self.steps - vision[2]) * self.dt_s > VISION_TIMEOUT_S:
+                self._vision = None  # EKF2 stops fusing vision it no longer gets (the GNSS-like estimate again)
+            else:
+                (vn, ve, vd), (tn, te, td), _, dz = vision
+                pos = (vn + pos[0] - tn, ve + pos[1] - te, vd + dz + pos[2] - td)
         vel = velocity_enu_to_ned(s[3], s[4], s[5])
         q = quaternion_enu_flu_to_ned_frd(s[6], s[7], s[8], s[9])
         rates = body_rates_flu_to_frd(s[10], s[11], s[12])

@@ -55,6 +55,26 @@ MAV_CMD_COMPONENT_ARM_DISARM = mavlink.MAV_CMD_COMPONENT_ARM_DISARM
 MAV_CMD_NAV_TAKEOFF = mavlink.MAV_CMD_NAV_TAKEOFF
 
 
+#: EK3_SRCn_* value of ExternalNav; VISO_TYPE of a MAVLink source (VISION_POSITION_ESTIMATE)
+EK3_SRC_EXTNAV = 6
+VISO_TYPE_MAVLINK = 1
+
+
+def external_position_params(source) -> list:
+    """What EKF3 needs to fly on ``source`` (VISION_POSITION_ESTIMATE): a MAVLink visual-odometry
+    backend (VISO_TYPE, created at boot only) and ExternalNav as source set 1's horizontal
+    position, height and yaw; for the sim-truth relay its latency (VISO_DELAY_MS)."""
+    from mavquad.link.external_pose import need_equal
+
+    needs = [need_equal("VISO_TYPE", VISO_TYPE_MAVLINK, "MAVLink visual odometry", at_boot=True),
+             need_equal("EK3_SRC1_POSXY", EK3_SRC_EXTNAV, "horizontal position: ExternalNav"),
+             need_equal("EK3_SRC1_POSZ", EK3_SRC_EXTNAV, "height: ExternalNav"),
+             need_equal("EK3_SRC1_YAW", EK3_SRC_EXTNAV, "yaw: ExternalNav")]
+    if source.relay is not None:
+        needs.append(need_equal("VISO_DELAY_MS", round(source.latency_ms), "the relay's latency [ms]", tolerance=0.5))
+    return needs
+
+
 _NAMES = {n: name for name, n in MODES.items()}
 
 

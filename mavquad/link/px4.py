@@ -50,6 +50,43 @@ EXTRA_STREAMS: dict = {}  # HIGHRES_IMU is in the onboard set (50 Hz)
 TRUTH_STREAMS = {mavlink.MAVLINK_MSG_ID_HIL_STATE_QUATERNION: 50.0}
 
 
+#: EKF2 parameters (v1.15.2) that take an external position (ODOMETRY, vision) as its only position
+#: source; all read by a running EKF2 (measured on SIH with stock parameters: setting them while
+#: the poses stream reset the horizontal estimate onto the poses within a second; GPS off is what
+#: makes the poses absolute, with GPS on EKF2 fuses them only as relative to its GNSS position).
+EKF2_EV_CTRL_HPOS, EKF2_EV_CTRL_VPOS = 1, 2
+EKF2_HGT_REF_VISION = 3
+EKF2_GPS_CTRL_POS_ALT_VEL = 7  # bits 0-2: lon/lat, altitude, 3D velocity (bit 3, dual-antenna heading, stays)
+
+
+def external_position_params(source) -> list:
+    """What EKF2 needs to fly on ``source`` (an ``external_pose.ExternalPosition``): fuse its
+    horizontal and vertical position, take its height as the reference, not fuse GNSS; for the
+    sim-truth relay also its noise (EKF2_EVP_NOISE, EKF2's floor 0.01 m) and latency (EKF2_EV_DELAY):
+    PX4 stamps each pose with its arrival (no timesync with the bridge), the delay is its own."""
+    from mavquad.link.external_pose import need_bits, need_equal
+
+    needs = [need_bits("EKF2_EV_CTRL", EKF2_EV_CTRL_HPOS | EKF2_EV_CTRL_VPOS, 0, "fuse its horizontal and "
+                       "vertical position"),
+             need_equal("EKF2_HGT_REF", EKF2_HGT_REF_VISION, "height reference: vision"),
+             need_bits("EKF2_GPS_CTRL", 0, EKF2_GPS_CTRL_POS_ALT_VEL, "no GNSS position, altitude or velocity: "
+                       "the external position is the position")]
+    if source.relay is not None:
+        needs += [need_equal("EKF2_EVP_NOISE", max(0.01, source.noise_m), "the relay's position noise [m]",
+                             tolerance=5e-4),
+                  need_equal("EKF2_EV_DELAY", source.latency_ms, "the relay's latency [ms]", tolerance=0.5)]
+    return needs
+
+
+def external_position_engaged(telemetry, pose) -> bool:
+    """EKF2 fuses the external position: its horizontal estimate sits on the poses (it resets onto
+    them when it starts; its height keeps its offset)."""
+    p = telemetry.position_ned
+    if p is None or pose is None:
+        return False
+    return math.hypot(p[0] - pose.position_ned_m[0], p[1] - pose.position_ned_m[1]) < 0.25
+
+
 def custom_mode(name: str) -> int:
     main, sub = MODES[name]
     return (main << 16) | (sub << 24)

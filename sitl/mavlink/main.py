@@ -290,7 +290,8 @@ class SitlServer(MavlinkReceiver, MavlinkParameters, MavlinkStreams):
         self._socket_link: dict = {}
         self.stats = dict(rx_packets=0, rx_bytes=0, bad_data=0, bad_crc=0, unknown_message=0, unsigned_rejected=0,
                           wrong_target=0, commands=0, setpoints=0, setpoints_rejected=0, unhandled=0,
-                          tx_packets=0, tx_dropped=0, tx_errors=0, behind_realtime_s=0.0)
+                          tx_packets=0, tx_dropped=0, tx_errors=0, behind_realtime_s=0.0,
+                          vision_odometry=0, odometry_rejected=0)
         self._stop = threading.Event()
         self._thread: Optional[threading.Thread] = None
         self._bound = threading.Event()

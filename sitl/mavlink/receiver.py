@@ -274,6 +274,24 @@ class MavlinkReceiver:
         if msg.tc1 == 0:  # a request: answer with our clock (ns) and echo theirs
             link.send(link.mav.timesync_encode(self.vehicle.t_us * 1000, msg.ts1))
 
+    def _on_odometry(self, link: Link, msg) -> None:
+        """ODOMETRY from a companion: PX4's mavlink_receiver publishes MAV_ESTIMATOR_TYPE_VISION /
+        VIO / NAIVE / UNKNOWN as vehicle_visual_odometry (MOCAP goes to vehicle_mocap_odometry,
+        which EKF2 does not read); the pose in MAV_FRAME_LOCAL_NED or LOCAL_FRD. A usable one is
+        counted and, when EKF2's parameters select vision, followed by the estimate."""
+        ok_frame = msg.frame_id in (M.MAV_FRAME_LOCAL_NED, M.MAV_FRAME_LOCAL_FRD)
+        vision = msg.estimator_type in (M.MAV_ESTIMATOR_TYPE_UNKNOWN, M.MAV_ESTIMATOR_TYPE_NAIVE,
+                                        M.MAV_ESTIMATOR_TYPE_VISION, M.MAV_ESTIMATOR_TYPE_VIO)
+        pos = (msg.x, msg.y, msg.z)
+        if not (ok_frame and vision and all(math.isfinite(v) for v in pos)):
+            self.stats["odometry_rejected"] += 1
+            return
+        self.stats["vision_odometry"] += 1
+        params = self.autopilot.params
+        if (int(params["EKF2_EV_CTRL"]) & 3 == 3 and int(params["EKF2_HGT_REF"]) == 3
+                and not int(params["EKF2_GPS_CTRL"]) & 7):
+            self.vehicle.vision_pose(pos)
+
 
 _MAVLINK_COMMANDS = {
     M.MAV_CMD_REQUEST_MESSAGE: MavlinkReceiver._cmd_request_message,
@@ -295,6 +313,7 @@ _HANDLERS = {
     "MANUAL_CONTROL": MavlinkReceiver._on_manual_control,
     "PING": MavlinkReceiver._on_ping,
     "TIMESYNC": MavlinkReceiver._on_timesync,
+    "ODOMETRY": MavlinkReceiver._on_odometry,
     "PARAM_REQUEST_LIST": MavlinkParameters._on_param_request_list,
     "PARAM_REQUEST_READ": MavlinkParameters._on_param_request_read,
     "PARAM_SET": MavlinkParameters._on_param_set,

@@ -71,6 +71,15 @@ AUTOPILOT_PARAMS = (
     ParamDef("SYS_AUTOSTART", 4001, "int", "Airframe (4001 = generic quadcopter)", 0, 9999999),
     ParamDef("BAT1_N_CELLS", 4, "int", "Number of battery cells", 1, 16),
     ParamDef("BAT1_CAPACITY", 5000.0, "float", "Battery capacity [mAh]", 0.0, 100000.0),
+    # EKF2's external vision (ekf2 module.yaml, v1.15.2 SIH defaults as read from a real boot): the
+    # estimate follows the ODOMETRY poses only when they select vision (sitl.vehicle.SitlVehicle.vision_pose)
+    ParamDef("EKF2_EV_CTRL", 15, "int", "External vision aiding: bit 0 horizontal position, 1 vertical position, "
+             "2 velocity, 3 yaw", 0, 15),
+    ParamDef("EKF2_HGT_REF", 1, "int", "Height reference: 0 baro, 1 GNSS, 2 range, 3 vision", 0, 3),
+    ParamDef("EKF2_GPS_CTRL", 7, "int", "GNSS aiding: bit 0 lon/lat, 1 altitude, 2 3D velocity, 3 dual antenna "
+             "heading", 0, 15),
+    ParamDef("EKF2_EVP_NOISE", 0.1, "float", "Vision position noise floor [m] (PX4's minimum 0.01)", 0.0, 10.0),
+    ParamDef("EKF2_EV_DELAY", 0.0, "float", "Vision measurement delay relative to the IMU [ms]", 0.0, 300.0),
 )
 
 
