@@ -138,16 +138,15 @@ class TruthRelay:
         self.noise_m = float(noise_m)
         self._rng = random.Random(seed)
         self._queue: deque = deque()
-        self._last_key = None
+        self._last = None
 
     def push(self, now_s: float, truth) -> bool:
         """Take a truth sample (``mavquad.link.telemetry.Truth``: ``position_ned_m``,
         ``velocity_ned_m_s``, ``q_ned_frd``) received at ``now_s``; the same sample twice is taken
         once. Returns whether it was new."""
-        key = id(truth)
-        if truth is None or key == self._last_key:
+        if truth is None or truth is self._last:  # the object held, not its id (an id is reused once freed)
             return False
-        self._last_key = key
+        self._last = truth
         self._queue.append((now_s, truth))
         return True
 
@@ -169,18 +168,19 @@ class TruthRelay:
 
 
 class PoseForwarder:
-    """Paces the poses sent: at most ``rate_hz`` (a pose goes once ``0.9 / rate_hz`` s have passed
-    since the last: the 10 % lets a source at the same rate through despite its jitter), and never
-    the same pose twice (an estimator must not fuse one measurement twice). ``offer(pose)`` keeps
-    the latest pose; ``due(now_s)`` returns it when it is time to send it."""
+    """Paces the poses sent: one per slot of ``1 / rate_hz`` s on the caller's clock (the slots
+    advance by the period, not from the send, so a source faster than the rate is thinned to the
+    rate exactly), never the same pose twice (an estimator must not fuse one measurement twice) and
+    no burst after a stall. ``offer(pose)`` keeps the latest pose; ``due(now_s)`` returns it when its
+    slot has come."""
 
     def __init__(self, rate_hz: float = 50.0) -> None:
         lo, hi = RATE_HZ_RANGE
         if not (math.isfinite(rate_hz) and lo <= rate_hz <= hi):
             raise ValueError(f"external position rate must be in [{lo:g}, {hi:g}] Hz, got {rate_hz!r}")
         self.rate_hz = float(rate_hz)
-        self._spacing_s = 0.9 / rate_hz
-        self._last_s = -math.inf
+        self._period_s = 1.0 / rate_hz
+        self._next_s = -math.inf
         self._pending: Optional[Pose] = None
         self.sent = 0
 
@@ -190,10 +190,10 @@ class PoseForwarder:
 
     def due(self, now_s: float) -> Optional[Pose]:
         pose = self._pending
-        if pose is None or now_s - self._last_s < self._spacing_s:
+        if pose is None or now_s < self._next_s:
             return None
         self._pending = None
-        self._last_s = now_s
+        self._next_s = max(self._next_s + self._period_s, now_s + 0.5 * self._period_s)
         self.sent += 1
         return pose
 
