@@ -140,8 +140,10 @@ def test_forwarder_sends_at_its_rate_and_never_a_pose_twice():
 def test_px4_and_ardupilot_parameter_needs():
     relay = ExternalPosition("sim-truth", latency_ms=20.0, noise_m=0.005)
     needs = {n.name: n for n in px4.external_position_params(relay)}
-    stock = {"EKF2_EV_CTRL": 15, "EKF2_HGT_REF": 1, "EKF2_GPS_CTRL": 7, "EKF2_EVP_NOISE": 0.1, "EKF2_EV_DELAY": 0}
-    wanted = {"EKF2_EV_CTRL": 15, "EKF2_HGT_REF": 3, "EKF2_GPS_CTRL": 0, "EKF2_EVP_NOISE": 0.01, "EKF2_EV_DELAY": 20}
+    stock = {"EKF2_EV_CTRL": 15, "EKF2_HGT_REF": 1, "EKF2_GPS_CTRL": 7, "EKF2_BARO_CTRL": 1, "EKF2_EVP_NOISE": 0.1,
+             "EKF2_EV_DELAY": 0}
+    wanted = {"EKF2_EV_CTRL": 15, "EKF2_HGT_REF": 3, "EKF2_GPS_CTRL": 0, "EKF2_BARO_CTRL": 0, "EKF2_EVP_NOISE": 0.01,
+              "EKF2_EV_DELAY": 20}
     assert set(needs) == set(stock)
     for name, value in stock.items():
         n = needs[name]
@@ -151,11 +153,11 @@ def test_px4_and_ardupilot_parameter_needs():
     assert not needs["EKF2_EV_CTRL"].ok(8) and needs["EKF2_EV_CTRL"].wanted(8) == 11  # its yaw bit stays
     assert needs["EKF2_GPS_CTRL"].wanted(15) == 8  # dual-antenna heading stays
     assert {n.name for n in px4.external_position_params(ExternalPosition("api"))} == {
-        "EKF2_EV_CTRL", "EKF2_HGT_REF", "EKF2_GPS_CTRL"}  # the API's source: its own noise and latency
+        "EKF2_EV_CTRL", "EKF2_HGT_REF", "EKF2_GPS_CTRL", "EKF2_BARO_CTRL"}  # the API's source: its own noise and latency
     ap = {n.name: n for n in ardupilot.external_position_params(relay)}
     assert ap["VISO_TYPE"].at_boot and not ap["VISO_TYPE"].ok(0) and ap["VISO_TYPE"].wanted(0) == 1
     assert all(ap[k].wanted(0) == 6 for k in ("EK3_SRC1_POSXY", "EK3_SRC1_POSZ", "EK3_SRC1_YAW"))
-    assert ap["VISO_DELAY_MS"].wanted(10) == 20
+    assert ap["VISO_DELAY_MS"].wanted(10) == 30
 
 
 def test_mission_external_position_table():
@@ -187,7 +189,8 @@ def test_fly_refuses_wrong_ekf2_parameters_before_arming(tmp_path, capsys):
     err = capsys.readouterr().err
     assert rc == 1
     # each parameter named with its value and the value needed (the built-in SITL has PX4's stock values)
-    for text in ("EKF2_HGT_REF = 1, needed 3", "EKF2_GPS_CTRL = 7, needed 0", "EKF2_EVP_NOISE = 0.1, needed 0.01",
+    for text in ("EKF2_HGT_REF = 1, needed 3", "EKF2_GPS_CTRL = 7, needed 0", "EKF2_BARO_CTRL = 1, needed 0",
+                 "EKF2_EVP_NOISE = 0.1, needed 0.01",
                  "--allow-param-change", "nothing was armed"):
         assert text in err, err
     assert "EKF2_EV_CTRL" not in err  # stock 15 has both position bits
@@ -221,7 +224,7 @@ def test_fly_with_sim_truth_forwards_odometry_at_its_rate_and_restores_the_param
     # set before arming, restored after landing: PARAM_SET pairs, the last one to the stock value
     sets = [(m.param_id, m.param_value) for m in msgs if m.get_type() == "PARAM_SET"]
     names = [n for n, _ in sets]
-    assert sorted(set(names)) == ["EKF2_EVP_NOISE", "EKF2_GPS_CTRL", "EKF2_HGT_REF"] and len(sets) == 6
+    assert sorted(set(names)) == ["EKF2_BARO_CTRL", "EKF2_EVP_NOISE", "EKF2_GPS_CTRL", "EKF2_HGT_REF"] and len(sets) == 8
     last = {n: v for n, v in sets}
     assert last["EKF2_EVP_NOISE"] == pytest.approx(0.1)
     # the flight on the estimate that followed the poses, judged on the truth

@@ -71,7 +71,9 @@ def external_position_params(source) -> list:
              need_equal("EK3_SRC1_POSZ", EK3_SRC_EXTNAV, "height: ExternalNav"),
              need_equal("EK3_SRC1_YAW", EK3_SRC_EXTNAV, "yaw: ExternalNav")]
     if source.relay is not None:
-        needs.append(need_equal("VISO_DELAY_MS", round(source.latency_ms), "the relay's latency [ms]", tolerance=0.5))
+        # its stock 10 ms stands for the transport; the relay's own latency comes on top
+        needs.append(need_equal("VISO_DELAY_MS", round(source.latency_ms) + 10, "the relay's latency + 10 ms [ms]",
+                                tolerance=0.5))
     return needs
 
 

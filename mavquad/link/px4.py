@@ -61,7 +61,8 @@ EKF2_GPS_CTRL_POS_ALT_VEL = 7  # bits 0-2: lon/lat, altitude, 3D velocity (bit 3
 
 def external_position_params(source) -> list:
     """What EKF2 needs to fly on ``source`` (an ``external_pose.ExternalPosition``): fuse its
-    horizontal and vertical position, take its height as the reference, not fuse GNSS; for the
+    horizontal and vertical position, take its height as the reference, fuse neither GNSS nor the
+    barometer; for the
     sim-truth relay also its noise (EKF2_EVP_NOISE, EKF2's floor 0.01 m) and latency (EKF2_EV_DELAY):
     PX4 stamps each pose with its arrival (no timesync with the bridge), the delay is its own."""
     from mavquad.link.external_pose import need_bits, need_equal
@@ -70,7 +71,11 @@ def external_position_params(source) -> list:
                        "vertical position"),
              need_equal("EKF2_HGT_REF", EKF2_HGT_REF_VISION, "height reference: vision"),
              need_bits("EKF2_GPS_CTRL", 0, EKF2_GPS_CTRL_POS_ALT_VEL, "no GNSS position, altitude or velocity: "
-                       "the external position is the position")]
+                       "the external position is the position"),
+             # measured: with the barometer fused beside the vision height (stock EKF2_BARO_CTRL 1) the
+             # height estimate drifted 0.30 m off the truth in a 20 s SIH hold; without it, 0.03 m
+             need_equal("EKF2_BARO_CTRL", 0, "no barometer height: its drift pulls the estimate off the external "
+                        "height")]
     if source.relay is not None:
         needs += [need_equal("EKF2_EVP_NOISE", max(0.01, source.noise_m), "the relay's position noise [m]",
                              tolerance=5e-4),

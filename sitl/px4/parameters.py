@@ -78,6 +78,7 @@ AUTOPILOT_PARAMS = (
     ParamDef("EKF2_HGT_REF", 1, "int", "Height reference: 0 baro, 1 GNSS, 2 range, 3 vision", 0, 3),
     ParamDef("EKF2_GPS_CTRL", 7, "int", "GNSS aiding: bit 0 lon/lat, 1 altitude, 2 3D velocity, 3 dual antenna "
              "heading", 0, 15),
+    ParamDef("EKF2_BARO_CTRL", 1, "int", "Barometric height fusion: 0 off, 1 on", 0, 1),
     ParamDef("EKF2_EVP_NOISE", 0.1, "float", "Vision position noise floor [m] (PX4's minimum 0.01)", 0.0, 10.0),
     ParamDef("EKF2_EV_DELAY", 0.0, "float", "Vision measurement delay relative to the IMU [ms]", 0.0, 300.0),
 )

@@ -1,0 +1,100 @@
+"""The external position source against the real autopilots (issue 22, part 3): a PX4 v1.15.2 SIH
+booted with its stock parameters is flown with `mavquad fly --external-position sim-truth
+--allow-param-change` (the bridge sets EKF2 onto the forwarded ODOMETRY and restores its
+parameters at the end), and judged on the simulator's truth. ArduCopter: the refusal of a
+parameter it reads only at boot (VISO_TYPE).
+
+The targets are the issue's and a miss fails the test: estimate minus truth under 2 cm peak to peak
+over the hold (summary.json ``estimate_error.p2p_m``, every axis), and the flight within 5 cm final /
+10 cm max deviation of the truth (``truth.final_error_m``, ``truth.max_deviation_m``).
+"""
+
+from __future__ import annotations
+
+import os
+
+import pytest
+
+os.environ.setdefault("MAVLINK20", "1")
+
+import real_autopilots as ra  # noqa: E402
+from pymavlink import mavutil  # noqa: E402
+
+#: what the bridge sets on a stock SIH for the relay (mavquad.link.px4.external_position_params)
+PX4_PARAMS = ("EKF2_EV_CTRL", "EKF2_HGT_REF", "EKF2_GPS_CTRL", "EKF2_BARO_CTRL", "EKF2_EVP_NOISE", "EKF2_EV_DELAY")
+TARGET_ESTIMATE_P2P_M = 0.02
+EXTERNAL = ("--external-position", "sim-truth")
+
+
+def _odometry_sent(tlog_path):
+    log = mavutil.mavlink_connection(str(tlog_path))
+    stamps = []
+    while True:
+        m = log.recv_match(type="ODOMETRY")
+        if m is None:
+            return stamps
+        if m.get_srcSystem() == 245:
+            stamps.append(m.time_usec * 1e-6)
+
+
+def _mission(controller: str, dest):
+    if controller != "autopilot":
+        return ra.mission_file("px4", controller, dest, "attitude")
+    from mavquad.mission import CONTROLLERS
+
+    if "autopilot" not in CONTROLLERS:
+        pytest.skip("[controller] name = \"autopilot\" (PX4's own position controller) is not in this build yet")
+    return ra.mission_file("px4", "autopilot", dest, "position")
+
+
+def test_px4_refuses_stock_ekf2_parameters_naming_each(px4, tmp_path):
+    mission = ra.mission_file("px4", "pid", tmp_path, "attitude")
+    f = ra.fly(px4, mission, tmp_path / "out", *EXTERNAL, timeout_s=120)
+    assert f.returncode == 1, f.describe()
+    for text in ("EKF2_HGT_REF = 1, needed 3", "EKF2_GPS_CTRL = 7, needed 0", "EKF2_BARO_CTRL = 1, needed 0",
+                 "EKF2_EVP_NOISE = 0.1, needed 0.01", "nothing was armed"):
+        assert text in f.stderr, f.describe()
+    assert not f.tlog.ever_armed()
+    assert px4.param_get("EKF2_GPS_CTRL") == 7  # nothing was changed
+
+
+@pytest.mark.parametrize("controller", ["pid", "hosmc", "autopilot"])
+def test_px4_flies_on_the_external_position_within_the_targets(px4, tmp_path, controller):
+    before = {n: px4.param_get(n) for n in PX4_PARAMS}
+    mission = _mission(controller, tmp_path)
+    f = ra.fly(px4, mission, tmp_path / "out", *EXTERNAL, "--allow-param-change")
+    problems = ra.flight_problems(f, targets=False)
+    assert not problems, "; ".join(problems) + f.describe()
+    s = f.summary
+    ext = s["external_position"]
+    assert ext["params_restored"] is True, f.describe()
+    assert {n: px4.param_get(n) for n in PX4_PARAMS} == before  # as the user had them
+    stamps = _odometry_sent(f.out / "flight.tlog")
+    assert len(stamps) == ext["poses_sent"] and stamps, f.describe()
+    rate = (len(stamps) - 1) / (stamps[-1] - stamps[0])
+    assert rate == pytest.approx(ext["rate_hz"], rel=0.1), rate
+    ra.record_figures(f"px4 external position: {controller}", {
+        "estimate_error_p2p_m": s["estimate_error"]["p2p_m"], "truth_final_error_m": s["truth"]["final_error_m"],
+        "truth_max_deviation_m": s["truth"]["max_deviation_m"], "odometry_hz": round(rate, 1)})
+    missed = []
+    p2p = s["estimate_error"]["p2p_m"]
+    if not max(p2p) < TARGET_ESTIMATE_P2P_M:
+        missed.append(f"estimate - truth peak to peak {[round(v, 4) for v in p2p]} m, target < "
+                      f"{TARGET_ESTIMATE_P2P_M} m on every axis")
+    truth = s["truth"]
+    if not truth["final_error_m"] <= ra.TARGET_FINAL_ERROR_M:
+        missed.append(f"final error of the truth {truth['final_error_m']:.4f} m, target <= {ra.TARGET_FINAL_ERROR_M} m")
+    if not truth["max_deviation_m"] <= ra.TARGET_MAX_DEVIATION_M:
+        missed.append(f"max deviation of the truth {truth['max_deviation_m']:.4f} m, target <= "
+                      f"{ra.TARGET_MAX_DEVIATION_M} m")
+    assert not missed, "; ".join(missed) + f.describe()
+
+
+def test_arducopter_names_what_must_be_set_before_boot(arducopter, tmp_path):
+    """VISO_TYPE creates ArduPilot's visual-odometry backend at boot only: the bridge refuses, even
+    with --allow-param-change, naming it (and changes nothing)."""
+    mission = ra.mission_file("ardupilot", "pid", tmp_path, "attitude")
+    f = ra.fly(arducopter, mission, tmp_path / "out", *EXTERNAL, timeout_s=180)
+    assert f.returncode == 1, f.describe()
+    assert "before the autopilot boots: VISO_TYPE = 0, needed 1" in f.stderr, f.describe()
+    assert not f.tlog.ever_armed()
