@@ -177,10 +177,16 @@ class RealAutopilot:
     parameters.bson, log/*.ulg, px4.log; ArduCopter ``wd/``: eeprom.bin, logs/, sitl.log).
     """
 
-    def __init__(self, kind: str, workdir: Path, archive_dir: Path | None = None) -> None:
+    def __init__(self, kind: str, workdir: Path, archive_dir: Path | None = None,
+                 boot_params: dict | None = None) -> None:
         if kind not in ARCHIVES:
             raise ValueError(f"unknown autopilot {kind!r} (px4 or arducopter)")
+        if boot_params and kind != "arducopter":
+            raise ValueError("boot_params: ArduCopter only (its --defaults file); set PX4's with param_set")
         self.kind = kind
+        #: ArduCopter parameters it boots with (added to its --defaults file): the ones it reads only
+        #: at boot, e.g. VISO_TYPE (tests/test_real_external_position.py)
+        self.boot_params = dict(boot_params or {})
         self.archive_dir = Path(archive_dir) if archive_dir else autopilots_dir()
         self.base_dir = Path(workdir)
         self.workdir = self.base_dir
@@ -227,6 +233,9 @@ class RealAutopilot:
                            timeout=120)
         if r.returncode != 0:
             raise RuntimeError(f"could not unpack {archive}: {r.stderr.strip()}")
+        if self.boot_params:
+            with open(self.dist_dir / "copter.parm", "a") as defaults:
+                defaults.write("".join(f"\n{name} {value}" for name, value in self.boot_params.items()) + "\n")
         self.ap_dir = self.workdir / ("rootfs" if self.kind == "px4" else "wd")
         self.ap_dir.mkdir(exist_ok=True)
         self.log_path = self.ap_dir / ("px4.log" if self.kind == "px4" else "sitl.log")
