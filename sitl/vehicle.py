@@ -316,16 +316,15 @@ class SitlVehicle:
         hx, hy, hz = self.home_local_ned
         pos = (px + hx, py + hy, pz + hz)  # the local NED frame
         vision = self._vision
+        if vision is not None and (self.steps - vision[2]) * self.dt_s > VISION_TIMEOUT_S:
+            vision = self._vision = None  # EKF2 stops fusing vision it no longer gets (the GNSS-like estimate again)
         if vision is not None:
-            if (self.steps - vision[2]) * self.dt_s > VISION_TIMEOUT_S:
-                self._vision = None  # EKF2 stops fusing vision it no longer gets (the GNSS-like estimate again)
-            else:
-                (vn, ve, vd), (tn, te, td), _, dz = vision
-                pos = (vn + pos[0] - tn, ve + pos[1] - te, vd + dz + pos[2] - td)
+            (vn, ve, vd), (tn, te, td), _, dz = vision
+            pos = (vn + pos[0] - tn, ve + pos[1] - te, vd + dz + pos[2] - td)
         vel = velocity_enu_to_ned(s[3], s[4], s[5])
         q = quaternion_enu_flu_to_ned_frd(s[6], s[7], s[8], s[9])
         rates = body_rates_flu_to_frd(s[10], s[11], s[12])
-        if self.estimator_drift.any:
+        if self.estimator_drift.any and vision is None:  # the GNSS estimate's drift; vision replaces it
             a_h, s_h, a_v, s_v = self._drift_coeffs
             g = self._drift_rng.gauss
             bn, be, bd = self._drift_ned
