@@ -98,3 +98,42 @@ def test_arducopter_names_what_must_be_set_before_boot(arducopter, tmp_path):
     assert f.returncode == 1, f.describe()
     assert "before the autopilot boots: VISO_TYPE = 0, needed 1" in f.stderr, f.describe()
     assert not f.tlog.ever_armed()
+
+
+@pytest.fixture
+def arducopter_viso(tmp_path):
+    """A real ArduCopter booted with VISO_TYPE 1 (MAVLink visual odometry), this test's own."""
+    reason = ra.unavailable_reason("arducopter")
+    if reason:
+        pytest.skip(reason)
+    ap = ra.RealAutopilot("arducopter", tmp_path / "arducopter", boot_params={"VISO_TYPE": 1})
+    try:
+        ap.start()
+        ap.wait_listening()
+        yield ap
+    finally:
+        ap.stop()
+
+
+def test_arducopter_booted_for_vision_is_refused_when_ekf3_does_not_take_it(arducopter_viso, tmp_path):
+    """Booted with VISO_TYPE 1, the bridge sets EK3_SRC1_* onto ExternalNav at run time, waits for
+    EKF3's own "is using external nav data", and -- measured: it does not come -- refuses before
+    arming and puts the sources back (nothing is flown on an EKF that dead-reckons)."""
+    mission = ra.mission_file("ardupilot", "pid", tmp_path, "attitude")
+    f = ra.fly(arducopter_viso, mission, tmp_path / "out", *EXTERNAL, "--ready-timeout", "90", timeout_s=240)
+    assert f.returncode == 1, f.describe()
+    assert "its estimate did not follow the external position" in f.stderr, f.describe()
+    assert not f.tlog.ever_armed()
+    assert f.summary["external_position"]["params_restored"] is True, f.describe()
+    log = mavutil.mavlink_connection(str(f.out / "flight.tlog"))
+    sets, vpe = [], 0
+    while True:
+        m = log.recv_match(type=["PARAM_SET", "VISION_POSITION_ESTIMATE"])
+        if m is None:
+            break
+        if m.get_type() == "PARAM_SET":
+            sets.append((m.param_id, m.param_value))
+        elif m.get_srcSystem() == 245:
+            vpe += 1
+    assert vpe > 0
+    assert dict(sets)["EK3_SRC1_POSXY"] == 3  # the stock source (GPS) again
