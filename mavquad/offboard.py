@@ -997,21 +997,20 @@ class Offboard:
         ``position_m`` in the thesis frame (world ENU: x east, y north, z up; the mocap's own
         origin, not the offboard origin), ``q`` (w, x, y, z) rotating body FLU into ENU,
         ``velocity_m_s`` ENU or None, ``time_s`` the measurement's time on the bridge's clock
-        (``Offboard.link.clock()``; default now). The forwarder sends it at its next slot
-        (ODOMETRY to PX4, VISION_POSITION_ESTIMATE to ArduPilot) during the bridge's waits, so call
-        this from the thread that runs the bridge, e.g. from ``on_step``, or before ``connect``-time
-        checks with an ``ExternalPosition(source="api")`` given to the constructor."""
+        (default now). It only hands the pose over (safe from the mocap client's own thread): the
+        bridge's forwarder sends the latest one at its next slot (ODOMETRY to PX4,
+        VISION_POSITION_ESTIMATE to ArduPilot) in every wait, from ``connect`` on. Give the
+        constructor ``external_position=ExternalPosition("api")`` and start handing poses over
+        before ``connect``: it checks the estimator's parameters against poses already flowing."""
         if self.external is None:
             self.external = ExternalPosition("api")
-        now = self._clock() if self.flavour is not None else time.monotonic()
-        self.external.submit(external_pose.pose_from_thesis(position_m, q, velocity_m_s,
-                                                            now if time_s is None else time_s))
-        if not self.active:
-            self._forward_pose()
+        if time_s is None:
+            time_s = self._clock() if self.lockstep else time.monotonic()
+        self.external.submit(external_pose.pose_from_thesis(position_m, q, velocity_m_s, time_s))
 
     def _forward_pose(self) -> None:
         ext = self.external
-        if ext is None:
+        if ext is None or self.flavour is None:
             return
         pose = ext.due(self._clock(), getattr(self.telemetry, "truth", None))
         if pose is None:

@@ -267,3 +267,57 @@ def test_bad_external_position_options_are_one_line_errors(tmp_path, capsys, arg
     assert main(["fly", MISSION, "--out", str(tmp_path)] + args) == 2
     err = capsys.readouterr().err
     assert text in err and "Traceback" not in err and len(err.strip().splitlines()) == 1, err
+
+
+def test_api_source_from_a_mocap_thread_flies_the_built_in_sitl(tmp_path):
+    """A user's own mocap client: a thread hands poses (thesis frame, ENU/FLU) to
+    Offboard.send_external_pose; the bridge forwards them as ODOMETRY and the SITL's estimate
+    follows them. The 'mocap' here reads the simulator's truth and converts it itself."""
+    import threading
+
+    from mavquad.frames import position_ned_to_enu, quaternion_ned_frd_to_enu_flu, velocity_ned_to_enu
+    from mavquad.mission import load_mission
+    from mavquad.offboard import Offboard
+    from mavquad.runner import fly_mission
+    from mavquad.tlog import TlogWriter
+    from sitl.embedded import embedded_sitl
+
+    mission = load_mission(MISSION)
+    server = embedded_sitl(mission)
+    params = server.vehicle.autopilot.params
+    for name, value in (("EKF2_HGT_REF", 3), ("EKF2_GPS_CTRL", 0), ("EKF2_BARO_CTRL", 0)):
+        assert params.set(name, value) is None  # as the lab configured its autopilot
+    tlog = TlogWriter(tmp_path / "flight.tlog")
+    ob = Offboard(transport=server.open_loopback(), lockstep=True, tlog=tlog, vehicle=server.vehicle.vehicle,
+                  rate_hz=mission.controller.rate_hz, trim_streams=True, external_position=ExternalPosition("api"))
+    stop = threading.Event()
+    handed = [0]
+
+    def mocap():
+        last = None
+        while not stop.is_set():
+            truth = ob.telemetry.truth
+            if truth is not None and truth is not last:
+                last = truth
+                w, x, y, z = quaternion_ned_frd_to_enu_flu(*truth.q_ned_frd)
+                ob.send_external_pose(position_ned_to_enu(*truth.position_ned_m), (w, x, y, z),
+                                      velocity_ned_to_enu(*truth.velocity_ned_m_s))
+                handed[0] += 1
+            stop.wait(0.0005)
+
+    thread = threading.Thread(target=mocap, daemon=True)
+    thread.start()
+    try:
+        with ob:
+            record = fly_mission(mission, ob, tlog)
+    finally:
+        stop.set()
+        thread.join(5)
+        tlog.close()
+    assert ob.external.sent > 100 and handed[0] >= ob.external.sent
+    assert ob.changed_params == [] and ob.restored_params is None  # nothing needed changing
+    assert server.stats["vision_odometry"] == ob.external.sent
+    assert math.dist(record.position_m[-1], mission.waypoints[-1].position_m) < 0.05
+    odo = [m for m in _tlog_messages(tmp_path / "flight.tlog") if m.get_type() == "ODOMETRY"
+           and m.get_srcSystem() == 245]
+    assert len(odo) == ob.external.sent
