@@ -133,6 +133,15 @@ def test_forwarder_sends_at_its_rate_and_never_a_pose_twice():
     assert 50 * 4 <= len(sent) <= 50 * 4 * 1.12  # at most 0.9 / rate apart: 50 Hz on a 4 ms grid
     assert len(set(sent)) == len(sent)
     assert fwd.due(4.0) is None  # nothing new offered: nothing sent
+    # a source at the forwarder's own rate, its poses arriving with a jitter: each goes out on arrival
+    same = PoseForwarder(rate_hz=50.0)
+    waits = []
+    for i in range(200):
+        arrival = i * 0.02 + (0.003 if i % 3 else -0.003)
+        same.offer(Pose(arrival, (0.0, 0.0, 0.0), (1.0, 0.0, 0.0, 0.0)))
+        p = same.due(arrival)
+        waits.append(p is not None and p.time_s == arrival)
+    assert all(waits)
     with pytest.raises(ValueError, match="rate"):
         PoseForwarder(rate_hz=1000.0)
 
@@ -156,7 +165,8 @@ def test_px4_and_ardupilot_parameter_needs():
         "EKF2_EV_CTRL", "EKF2_HGT_REF", "EKF2_GPS_CTRL", "EKF2_BARO_CTRL"}  # the API's source: its own noise and latency
     ap = {n.name: n for n in ardupilot.external_position_params(relay)}
     assert ap["VISO_TYPE"].at_boot and not ap["VISO_TYPE"].ok(0) and ap["VISO_TYPE"].wanted(0) == 1
-    assert all(ap[k].wanted(0) == 6 for k in ("EK3_SRC1_POSXY", "EK3_SRC1_POSZ", "EK3_SRC1_YAW"))
+    assert all(ap[k].wanted(0) == 6 and ap[k].at_boot for k in ("EK3_SRC1_POSXY", "EK3_SRC1_POSZ", "EK3_SRC1_YAW"))
+    assert not ap["VISO_DELAY_MS"].at_boot
     assert ap["VISO_DELAY_MS"].wanted(10) == 30
 
 

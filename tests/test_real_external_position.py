@@ -100,13 +100,16 @@ def test_arducopter_names_what_must_be_set_before_boot(arducopter, tmp_path):
     assert not f.tlog.ever_armed()
 
 
-@pytest.fixture
-def arducopter_viso(tmp_path):
-    """A real ArduCopter booted with VISO_TYPE 1 (MAVLink visual odometry), this test's own."""
+#: ArduCopter booted for the external position (all read at boot only: mavquad.link.ardupilot)
+ARDUPILOT_VISION_BOOT = {"VISO_TYPE": 1, "EK3_SRC1_POSXY": 6, "EK3_SRC1_POSZ": 6, "EK3_SRC1_YAW": 6,
+                         "EK3_SRC1_VELXY": 0, "EK3_SRC1_VELZ": 0}
+
+
+def _arducopter_booted(tmp_path, boot_params):
     reason = ra.unavailable_reason("arducopter")
     if reason:
         pytest.skip(reason)
-    ap = ra.RealAutopilot("arducopter", tmp_path / "arducopter", boot_params={"VISO_TYPE": 1})
+    ap = ra.RealAutopilot("arducopter", tmp_path / "arducopter", boot_params=boot_params)
     try:
         ap.start()
         ap.wait_listening()
@@ -115,25 +118,58 @@ def arducopter_viso(tmp_path):
         ap.stop()
 
 
-def test_arducopter_booted_for_vision_is_refused_when_ekf3_does_not_take_it(arducopter_viso, tmp_path):
-    """Booted with VISO_TYPE 1, the bridge sets EK3_SRC1_* onto ExternalNav at run time, waits for
-    EKF3's own "is using external nav data", and -- measured: it does not come -- refuses before
-    arming and puts the sources back (nothing is flown on an EKF that dead-reckons)."""
+@pytest.fixture
+def arducopter_viso_only(tmp_path):
+    """A real ArduCopter booted with VISO_TYPE 1 but its EKF3 sources on GPS, this test's own."""
+    yield from _arducopter_booted(tmp_path, {"VISO_TYPE": 1})
+
+
+@pytest.fixture
+def arducopter_vision(tmp_path):
+    """A real ArduCopter booted for the external position (ARDUPILOT_VISION_BOOT), this test's own."""
+    yield from _arducopter_booted(tmp_path, ARDUPILOT_VISION_BOOT)
+
+
+def test_arducopter_names_the_sources_it_reads_at_boot(arducopter_viso_only, tmp_path):
     mission = ra.mission_file("ardupilot", "pid", tmp_path, "attitude")
-    f = ra.fly(arducopter_viso, mission, tmp_path / "out", *EXTERNAL, "--ready-timeout", "90", timeout_s=240)
+    f = ra.fly(arducopter_viso_only, mission, tmp_path / "out", *EXTERNAL, timeout_s=180)
     assert f.returncode == 1, f.describe()
-    assert "its estimate did not follow the external position" in f.stderr, f.describe()
+    for text in ("before the autopilot boots: EK3_SRC1_POSXY = 3, needed 6", "EK3_SRC1_POSZ = 1, needed 6",
+                 "EK3_SRC1_YAW = 1, needed 6", "reboot the autopilot"):
+        assert text in f.stderr, f.describe()
+    assert "VISO_TYPE" not in f.stderr.split("mavquad fly:")[-1]
     assert not f.tlog.ever_armed()
-    assert f.summary["external_position"]["params_restored"] is True, f.describe()
+
+
+def test_arducopter_flies_on_the_external_position(arducopter_vision, tmp_path):
+    """Booted for vision, the bridge forwards the truth as VISION_POSITION_ESTIMATE and flies the PID
+    mission on EKF3's ExternalNav estimate, judged on the truth (the issue's targets)."""
+    mission = ra.mission_file("ardupilot", "pid", tmp_path, "attitude")
+    f = ra.fly(arducopter_vision, mission, tmp_path / "out", *EXTERNAL)
+    problems = ra.flight_problems(f, targets=False)
+    assert not problems, "; ".join(problems) + f.describe()
+    s = f.summary
     log = mavutil.mavlink_connection(str(f.out / "flight.tlog"))
-    sets, vpe = [], 0
+    stamps = []
     while True:
-        m = log.recv_match(type=["PARAM_SET", "VISION_POSITION_ESTIMATE"])
+        m = log.recv_match(type="VISION_POSITION_ESTIMATE")
         if m is None:
             break
-        if m.get_type() == "PARAM_SET":
-            sets.append((m.param_id, m.param_value))
-        elif m.get_srcSystem() == 245:
-            vpe += 1
-    assert vpe > 0
-    assert dict(sets)["EK3_SRC1_POSXY"] == 3  # the stock source (GPS) again
+        if m.get_srcSystem() == 245:
+            stamps.append(m.usec * 1e-6)
+    assert len(stamps) == s["external_position"]["poses_sent"] and len(stamps) > 100
+    ra.record_figures("arducopter external position: pid", {
+        "estimate_error_p2p_m": (s.get("estimate_error") or {}).get("p2p_m"),
+        "truth_final_error_m": (s.get("truth") or {}).get("final_error_m"),
+        "truth_max_deviation_m": (s.get("truth") or {}).get("max_deviation_m")})
+    missed = []
+    p2p = (s.get("estimate_error") or {}).get("p2p_m") or [None]
+    if None in p2p or not max(p2p) < TARGET_ESTIMATE_P2P_M:
+        missed.append(f"estimate - truth peak to peak {p2p} m, target < {TARGET_ESTIMATE_P2P_M} m on every axis")
+    truth = s.get("truth") or {}
+    if not (truth.get("final_error_m") or 1e9) <= ra.TARGET_FINAL_ERROR_M:
+        missed.append(f"final error of the truth {truth.get('final_error_m')} m, target <= {ra.TARGET_FINAL_ERROR_M} m")
+    if not (truth.get("max_deviation_m") or 1e9) <= ra.TARGET_MAX_DEVIATION_M:
+        missed.append(f"max deviation of the truth {truth.get('max_deviation_m')} m, target <= "
+                      f"{ra.TARGET_MAX_DEVIATION_M} m")
+    assert not missed, "; ".join(missed) + f.describe()

@@ -62,14 +62,18 @@ VISO_TYPE_MAVLINK = 1
 
 def external_position_params(source) -> list:
     """What EKF3 needs to fly on ``source`` (VISION_POSITION_ESTIMATE): a MAVLink visual-odometry
-    backend (VISO_TYPE, created at boot only) and ExternalNav as source set 1's horizontal
-    position, height and yaw; for the sim-truth relay its latency (VISO_DELAY_MS)."""
+    backend (VISO_TYPE) and ExternalNav as source set 1's horizontal position, height and yaw, all
+    at boot (measured on ArduCopter 4.7.0-dev SITL: VISO_TYPE set at run time gives "PreArm:
+    VisOdom: out of memory", the backend is made at boot; booted with VISO_TYPE 1, EK3_SRC1_* switched
+    from GPS to ExternalNav at run time did not engage, EKF3 "stopped aiding" 13 s later; booted with
+    all of them, "EKF3 IMU0 is using external nav data" 3 s after boot, its estimate within 5 mm of
+    the truth); for the sim-truth relay its latency (VISO_DELAY_MS, read as it flies)."""
     from mavquad.link.external_pose import need_equal
 
     needs = [need_equal("VISO_TYPE", VISO_TYPE_MAVLINK, "MAVLink visual odometry", at_boot=True),
-             need_equal("EK3_SRC1_POSXY", EK3_SRC_EXTNAV, "horizontal position: ExternalNav"),
-             need_equal("EK3_SRC1_POSZ", EK3_SRC_EXTNAV, "height: ExternalNav"),
-             need_equal("EK3_SRC1_YAW", EK3_SRC_EXTNAV, "yaw: ExternalNav")]
+             need_equal("EK3_SRC1_POSXY", EK3_SRC_EXTNAV, "horizontal position: ExternalNav", at_boot=True),
+             need_equal("EK3_SRC1_POSZ", EK3_SRC_EXTNAV, "height: ExternalNav", at_boot=True),
+             need_equal("EK3_SRC1_YAW", EK3_SRC_EXTNAV, "yaw: ExternalNav", at_boot=True)]
     if source.relay is not None:
         # its stock 10 ms stands for the transport; the relay's own latency comes on top
         needs.append(need_equal("VISO_DELAY_MS", round(source.latency_ms) + 10, "the relay's latency + 10 ms [ms]",

@@ -168,11 +168,13 @@ class TruthRelay:
 
 
 class PoseForwarder:
-    """Paces the poses sent: one per slot of ``1 / rate_hz`` s on the caller's clock (the slots
-    advance by the period, not from the send, so a source faster than the rate is thinned to the
-    rate exactly), never the same pose twice (an estimator must not fuse one measurement twice) and
-    no burst after a stall. ``offer(pose)`` keeps the latest pose; ``due(now_s)`` returns it when its
-    slot has come."""
+    """Paces the poses sent: one per slot of ``1 / rate_hz`` s on the caller's clock, never the same
+    pose twice (an estimator must not fuse one measurement twice) and no burst after a stall. A
+    pose may go up to half a period before its slot, and the next slot is a period after the later
+    of the two: a source at the forwarder's own rate is sent as each pose arrives (no wait for a
+    slot: real PX4 stamps a pose with its arrival, so a wait is an unmodelled, varying delay), a
+    faster one is thinned to the rate. ``offer(pose)`` keeps the latest pose; ``due(now_s)``
+    returns it when it may go."""
 
     def __init__(self, rate_hz: float = 50.0) -> None:
         lo, hi = RATE_HZ_RANGE
@@ -190,10 +192,10 @@ class PoseForwarder:
 
     def due(self, now_s: float) -> Optional[Pose]:
         pose = self._pending
-        if pose is None or now_s < self._next_s:
+        if pose is None or now_s < self._next_s - 0.5 * self._period_s:
             return None
         self._pending = None
-        self._next_s = max(self._next_s + self._period_s, now_s + 0.5 * self._period_s)
+        self._next_s = max(self._next_s + self._period_s, now_s + self._period_s)
         self.sent += 1
         return pose
 
