@@ -102,6 +102,7 @@ _REJECTED_RETRY_S = 1.0  # a "not now" (TEMPORARILY_REJECTED, FAILED) is asked a
 TRUTH_WAIT_S = 5.0  # a simulator's truth stream (sim-truth relay) must show within this after connect
 EXTERNAL_PRESTREAM_S = 1.0  # poses forwarded this long before the estimator is told to use them
 EXTERNAL_ENGAGE_S = 10.0  # the estimate must follow the external position within this once set
+EXTERNAL_HANDOVER_S = 3.0  # poses forwarded this long after the parameters are restored in the air
 
 
 class SafetyAbort(RuntimeError):
@@ -1105,6 +1106,13 @@ class Offboard:
             except Exception as e:  # a lost link: say what is left to do by hand
                 failed.append(f"{name} = {value:g} ({e})")
         self.restored_params = not failed
+        if self.telemetry.armed and self.external is not None:
+            # still flying (a hand-back in the air): the poses go on a moment so that the estimator
+            # has its own sources again (PX4 SIH: GNSS, barometer) before they stop with the bridge
+            try:
+                self._wait_for_time(self._clock() + EXTERNAL_HANDOVER_S)
+            except Exception as e:  # noqa: BLE001 - the link may be what failed
+                log.warning("could not keep forwarding the external position after restoring: %s", e)
         if failed:
             log.error("could NOT restore the parameters: %s; set them back by hand", "; ".join(failed))
         else:

@@ -331,3 +331,25 @@ def test_api_source_from_a_mocap_thread_flies_the_built_in_sitl(tmp_path):
     odo = [m for m in _tlog_messages(tmp_path / "flight.tlog") if m.get_type() == "ODOMETRY"
            and m.get_srcSystem() == 245]
     assert len(odo) == ob.external.sent
+
+
+def test_abort_in_the_air_hands_back_then_restores_while_still_forwarding(tmp_path, capsys):
+    """A safety abort mid-flight (the geofence): Hold, confirmed; then the parameters are restored
+    while the poses still go out, and they go on for a moment after (the estimator gets its own
+    sources back before they stop)."""
+    rc = main(["fly", MISSION, "--external-position", "sim-truth", "--allow-param-change", "--geofence", "0.5",
+               "--out", str(tmp_path), "--json"])
+    summary = json.loads(capsys.readouterr().out)
+    assert rc == 1 and summary["outcome"] == "aborted" and "geofence" in summary["reason"], summary
+    assert summary["hand_back"]["mode"] == "HOLD" and summary["hand_back"]["confirmed"] is True
+    assert summary["external_position"]["params_restored"] is True
+    msgs = _tlog_messages(tmp_path / "flight.tlog")
+    last_set = max(i for i, m in enumerate(msgs) if m.get_type() == "PARAM_SET")
+    hold = max(i for i, m in enumerate(msgs) if m.get_type() == "COMMAND_LONG" and m.command == 176)
+    assert hold < last_set
+    after = [m.time_usec for m in msgs[last_set:] if m.get_type() == "ODOMETRY" and m.get_srcSystem() == 245]
+    assert len(after) >= 2 and (after[-1] - after[0]) * 1e-6 >= 2.5  # forwarded ~3 s after the restore
+    from mavquad.link.param_encoding import wire_to_int32  # PX4 sends int32 byte-wise
+
+    assert [wire_to_int32(m.param_value) for m in msgs if m.get_type() == "PARAM_SET"
+            and m.param_id == "EKF2_HGT_REF"] == [3, 1]
