@@ -295,6 +295,9 @@ class Offboard:
         """Ask a simulator for its ground truth. A real vehicle refuses or sends nothing: not an
         error (``truth_request`` says how it went; the tlog shows whether any came)."""
         for msg_id, rate_hz in self._ap.TRUTH_STREAMS.items():
+            ext = self.external
+            if ext is not None and ext.relay is not None:
+                rate_hz = max(rate_hz, ext.rate_hz)  # the relay forwards no faster than the truth comes
             try:
                 result = self._run_lockstep(
                     lambda link: link.command(MAV_CMD_SET_MESSAGE_INTERVAL, msg_id, 1e6 / rate_hz, retries=3))
