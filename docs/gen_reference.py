@@ -126,6 +126,8 @@ API = [
     ("Missions", "mavquad.mission", ["load_mission", "parse_mission", "Mission", "MissionError",
                                      "register_controller", "ControllerEntry"]),
     ("Flying a mission", "mavquad.runner", ["fly_mission"]),
+    ("External position (motion capture)", "mavquad.link.external_pose", ["ExternalPosition", "Pose",
+                                                                         "pose_from_thesis", "TruthRelay"]),
     ("The controller contract", "mavquad.control.types", ["Controller", "State", "Reference",
                                                           "AttitudeTarget", "Wrench"]),
     ("PID", "mavquad.control.pid", ["PIDController", "PIDGains"]),
