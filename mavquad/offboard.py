@@ -1096,7 +1096,7 @@ class Offboard:
             log.info("external position: %s %g -> %g (restored at the end)", need.name, value, got)
         check = getattr(ap, "external_position_engaged", None)
         if check is not None:
-            ok = lambda: check(self.telemetry, self.external.last_sent)  # noqa: E731
+            ok = lambda: check(self.telemetry, self.external)  # noqa: E731
             try:
                 self._wait(ok, EXTERNAL_ENGAGE_S, "the estimator to fuse the external position")
             except LinkError:

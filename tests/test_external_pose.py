@@ -353,3 +353,18 @@ def test_abort_in_the_air_hands_back_then_restores_while_still_forwarding(tmp_pa
 
     assert [wire_to_int32(m.param_value) for m in msgs if m.get_type() == "PARAM_SET"
             and m.param_id == "EKF2_HGT_REF"] == [3, 1]
+
+
+def test_engaged_checks():
+    from types import SimpleNamespace
+
+    src = ExternalPosition("sim-truth", noise_m=0.1)
+    src.last_sent = Pose(0.0, (1.0, 2.0, -1.0), (1.0, 0.0, 0.0, 0.0))
+    # PX4: the horizontal estimate on the poses (0.25 m + 3 sigma), the height free (its offset stays)
+    assert px4.external_position_engaged(SimpleNamespace(position_ned=(1.3, 2.3, 0.5)), src)
+    assert not px4.external_position_engaged(SimpleNamespace(position_ned=(1.6, 2.3, -1.0)), src)
+    assert not px4.external_position_engaged(SimpleNamespace(position_ned=None), src)
+    # ArduPilot: EKF3's own words
+    assert ardupilot.external_position_engaged(
+        SimpleNamespace(statustexts=[(6, "EKF3 IMU0 is using external nav data")]), src)
+    assert not ardupilot.external_position_engaged(SimpleNamespace(statustexts=[(6, "EKF3 IMU0 is using GPS")]), src)

@@ -81,7 +81,7 @@ def external_position_params(source) -> list:
     return needs
 
 
-def external_position_engaged(telemetry, pose) -> bool:
+def external_position_engaged(telemetry, source) -> bool:
     """EKF3 fuses the external position: it says so ("EKF3 IMU0 is using external nav data"). Its
     estimate alone cannot tell: on the SITL the GNSS estimate already sits within 2 cm of the truth,
     and after a source switch EKF3 dead-reckons for seconds before it reports "stopped aiding"."""

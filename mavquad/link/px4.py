@@ -83,13 +83,14 @@ def external_position_params(source) -> list:
     return needs
 
 
-def external_position_engaged(telemetry, pose) -> bool:
+def external_position_engaged(telemetry, source) -> bool:
     """EKF2 fuses the external position: its horizontal estimate sits on the poses (it resets onto
-    them when it starts; its height keeps its offset)."""
-    p = telemetry.position_ned
+    them when it starts; its height keeps its offset), within 0.25 m and three times the poses'
+    own noise."""
+    p, pose = telemetry.position_ned, source.last_sent
     if p is None or pose is None:
         return False
-    return math.hypot(p[0] - pose.position_ned_m[0], p[1] - pose.position_ned_m[1]) < 0.25
+    return math.hypot(p[0] - pose.position_ned_m[0], p[1] - pose.position_ned_m[1]) < 0.25 + 3.0 * source.noise_m
 
 
 def custom_mode(name: str) -> int:
