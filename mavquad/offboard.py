@@ -501,7 +501,10 @@ class Offboard:
             delay = nxt - time.monotonic()
             if delay <= 0:
                 break
-            self.link.poll(delay - 0.0015 if delay > 0.0025 else 0.0)  # sleep, then spin the last 1.5 ms
+            # select() to the tick itself: Linux wakes within its timer slack (50 us), so spinning
+            # the last 1.5 ms bought no precision and cost most of the bridge's CPU (415,935 polls
+            # for 3,877 setpoints: ~45 % of a 250 Hz flight's CPU time, cProfile)
+            self.link.poll(delay)
 
     def _send_attitude(self, mask, q, rates, thrust) -> None:
         """SET_ATTITUDE_TARGET; where the link packs at send, one message object refilled each step."""
@@ -738,6 +741,7 @@ class Offboard:
     def hold(self) -> None:
         """Leave offboard control into the autopilot's own position hold (the stream goes on until
         the vehicle shows the mode)."""
+        self._note_cpu()
         ap = self._ap
         offboard, hold = ap.custom_mode(ap.OFFBOARD_MODE), ap.custom_mode(ap.HOLD_MODE)
         self._confirm_mode = None
@@ -852,6 +856,7 @@ class Offboard:
         if self.requested_streams and not self.lockstep:
             self.check_streams()  # the vehicle is ready now (PX4 streams no attitude before)
         self.active = True
+        self._cpu_start = (time.process_time(), time.monotonic())
         if self.telemetry.custom_mode == offboard:  # ArduPilot: GUIDED since take-off
             self._allowed_modes = frozenset((offboard,))
             self.step(self._hold_ref)
@@ -883,11 +888,25 @@ class Offboard:
         self._hold_ref = Reference((0.0, 0.0, 0.0), yaw_rad=here.euler_rad[2])
         self._next_tick = None
 
+    _cpu_start = None
+    #: this process's CPU while it streamed setpoints (start to hold): {"cpu_s", "wall_s", "percent_of_core"}
+    streaming_cpu: Optional[dict] = None
+
+    def _note_cpu(self) -> None:
+        if self._cpu_start is None:
+            return
+        cpu0, wall0 = self._cpu_start
+        cpu, wall = time.process_time() - cpu0, time.monotonic() - wall0
+        self.streaming_cpu = {"cpu_s": cpu, "wall_s": wall, "percent_of_core": 100.0 * cpu / wall if wall > 0 else None}
+        self._cpu_start = None
+
     def state(self) -> State:
         return self.link.telemetry.state(self.now_s(), self.origin_enu or (0.0, 0.0, 0.0))
 
-    def step(self, reference: Reference) -> AttitudeTarget:
-        """One control step: read telemetry, watch the vehicle, check safety, compute, limit, send."""
+    def step(self, reference) -> AttitudeTarget:
+        """One control step: read telemetry, watch the vehicle, check safety, compute, limit, send.
+        ``reference``: a Reference, or a function of mission time returning one (a trajectory's
+        ``reference``), sampled at this step's state time."""
         link, t = self.link, self.link.telemetry
         if not self.lockstep:
             link.poll(0.0)
@@ -923,6 +942,8 @@ class Offboard:
             if not tilt_deg <= self.safety.max_attitude_deg:
                 raise SafetyAbort(f"loss of control: the vehicle is tilted {tilt_deg:.1f}°, beyond "
                                   f"{self.safety.max_attitude_deg:g}° (as PX4's failure detector FD_FAIL_R/P)")
+        if not isinstance(reference, Reference):
+            reference = reference(state.t_s)
         target = self.controller.position_loop(state.t_s, state, reference)
         target = self._limit(target, limits)
         if self.interface == "rates":
@@ -979,8 +1000,9 @@ class Offboard:
             return target
         return AttitudeTarget(min(target.thrust_N, thrust_max), q, target.body_rates_ff_rad_s)
 
-    def run(self, reference: Reference, duration_s: float, until: Optional[Callable[[State], bool]] = None) -> State:
-        """Fly ``reference`` for ``duration_s`` (or until ``until(state)``); returns the last state."""
+    def run(self, reference, duration_s: float, until: Optional[Callable[[State], bool]] = None) -> State:
+        """Fly ``reference`` (a Reference, or a function of mission time returning one) for
+        ``duration_s`` (or until ``until(state)``); returns the last state."""
         if not self.active:
             raise RuntimeError("offboard control is not active: call start() first")
         self._reference = reference  # what the stream keeps flying while a command is waited for

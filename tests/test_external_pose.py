@@ -176,6 +176,7 @@ def test_mission_external_position_table():
     e = m.external_position
     assert (e.source, e.rate_hz, e.latency_ms, e.noise_m, e.seed) == ("sim-truth", 50.0, 20.0, 0.01, 0)
     assert parse_mission(base).external_position.source is None
+    assert any("external_position: ignored in direct runs" in n for n in m.notices_for_direct())
     for extra, where in (('source = "mocap"', "source"), ('source = "sim-truth"\nrate_hz = 0.5', "rate_hz"),
                          ('source = "sim-truth"\nlatency_ms = 301', "latency_ms"),
                          ('source = "sim-truth"\nnoise_m = -1', "noise_m"), ("rate_hz = 30", "source"),
