@@ -32,7 +32,10 @@ Safety (every step): telemetry older than ``telemetry_timeout_s`` (or only non-f
 position outside the geofence box around the offboard origin, a measured tilt beyond
 ``max_attitude_deg`` (loss of control), a lost link, or any exception → control handed back
 (Hold, or Land if ``on_abort="land"``), confirmed, and said so; setpoints are limited to
-``max_tilt_deg`` and ``max_thrust_norm`` before they are sent. From the moment the bridge arms
+``max_tilt_deg`` and ``max_thrust_norm`` before they are sent. The ``position``
+interface (controller ``autopilot``: the autopilot's own position controller as the baseline)
+sends the reference as SET_POSITION_TARGET_LOCAL_NED instead, with the same take-off, watch and
+hand-back; the autopilot limits its own tilt and thrust then. From the moment the bridge arms
 a vehicle until it has landed and disarmed, or handed back and confirmed, every exit path
 hands back — or says plainly that it could not.
 """
@@ -53,7 +56,7 @@ from mavquad.frames import euler_from_quaternion, quaternion_from_euler
 from mavquad.link import ardupilot, external_pose, px4
 from mavquad.link.external_pose import ExternalPosition, Pose
 from mavquad.link.connection import RESULT_NAMES, Connection, LinkError, LinkLost
-from mavquad.link.setpoints import ATTITUDE_MASK, SetpointError, attitude_setpoint
+from mavquad.link.setpoints import ATTITUDE_MASK, SetpointError, attitude_setpoint, position_setpoint
 from mavquad.vehicle import THESIS_QUADROTOR, QuadrotorParams
 from pymavlink.dialects.v20 import common as mavlink
 
@@ -147,6 +150,9 @@ class Offboard:
     ``transport`` an in-process link (the built-in SITL, with ``lockstep``). As a context manager
     it connects on entry and, on any exception while it has control, hands the vehicle back to
     the autopilot (Hold, or Land per ``safety.on_abort``) before closing the link.
+    ``position_only``: the flight sends only SET_POSITION_TARGET_LOCAL_NED (interface "position",
+    the autopilot's own position controller), so ArduPilot's GUID_OPTIONS thrust bit is neither
+    demanded nor set at connect, and ``start`` accepts no other interface.
     """
 
     def __init__(self, url: Optional[str] = None, *, transport=None, lockstep: bool = False, tlog=None,
@@ -155,7 +161,7 @@ class Offboard:
                  trim_streams: bool = False, servo_output_hz: Optional[float] = None,
                  on_step: Optional[Callable] = None, ready_timeout_s: float = 120.0,
                  measure_hover: bool = True, signing_key: Optional[bytes] = None, truth: bool = True,
-                 external_position: Optional[ExternalPosition] = None) -> None:
+                 position_only: bool = False, external_position: Optional[ExternalPosition] = None) -> None:
         if not (math.isfinite(rate_hz) and 0 < rate_hz <= 1000):
             raise ValueError(f"rate_hz must be in (0, 1000], got {rate_hz!r}")
         if not (math.isfinite(ready_timeout_s) and ready_timeout_s > 0):
@@ -174,6 +180,9 @@ class Offboard:
         self.hover_thrust_source = "given" if hover_thrust_norm is not None else None
         self.measure_hover = measure_hover and hover_thrust_norm is None
         self.allow_param_change = allow_param_change
+        # Only SET_POSITION_TARGET_LOCAL_NED will be flown (the autopilot's own controller): no
+        # thrust setpoint, so ArduPilot's GUID_OPTIONS thrust bit is neither demanded nor set.
+        self.position_only = position_only
         self.trim_streams = trim_streams
         self.ready_timeout_s = ready_timeout_s
         # SERVO_OUTPUT_RAW rate to ask for (PX4 streams 10 Hz on the onboard link): the motor
@@ -251,7 +260,8 @@ class Offboard:
                 self._request_streams(px4.TELEMETRY_STREAMS)
         elif t.autopilot == MAV_AUTOPILOT_ARDUPILOTMEGA:
             self.flavour = "ardupilot"
-            ardupilot.check_thrust_semantics(self.link, self.allow_param_change)
+            if not self.position_only:
+                ardupilot.check_thrust_semantics(self.link, self.allow_param_change)
             self._request_streams(ardupilot.TELEMETRY_STREAMS)
         else:
             raise LinkError(f"autopilot type {t.autopilot} is neither PX4 ({MAV_AUTOPILOT_PX4}) nor ArduPilot "
@@ -835,6 +845,9 @@ class Offboard:
         if interface == "direct":
             raise ValueError("the 'direct' interface is in-process only (mavquad sim); over MAVLink use "
                              "'attitude' or 'rates'")
+        if self.position_only and interface != "position":
+            raise ValueError(f"this Offboard was made with position_only=True (ArduPilot's thrust semantics were not "
+                             f"checked): it flies only the 'position' interface, not {interface!r}")
         needs = set(getattr(controller, "telemetry_needs", ())) - {"position", "velocity", "attitude", "body_rates"}
         missing = needs - self.telemetry.available()
         if missing:
@@ -944,6 +957,8 @@ class Offboard:
                                   f"{self.safety.max_attitude_deg:g}° (as PX4's failure detector FD_FAIL_R/P)")
         if not isinstance(reference, Reference):
             reference = reference(state.t_s)
+        if self.interface == "position":
+            return self._step_position(state, reference)
         target = self.controller.position_loop(state.t_s, state, reference)
         target = self._limit(target, limits)
         if self.interface == "rates":
@@ -956,6 +971,28 @@ class Offboard:
         except SetpointError as e:
             raise SafetyAbort(f"the controller produced an invalid setpoint from a valid state: {e}") from e
         self._send_attitude(f.type_mask, f.q, f.body_rates_frd, f.thrust)
+        if self.external is not None:
+            self._forward_pose()
+        if self.lockstep:
+            self._wait_step()
+        if self.on_step is not None:
+            self.on_step(state.t_s, state, reference, target)
+        return target
+
+    def _step_position(self, state: State, reference: Reference) -> Reference:
+        """The position interface: the controller's output (the reference) as a
+        SET_POSITION_TARGET_LOCAL_NED for the autopilot's own position loop, which limits its
+        tilt and thrust itself (PX4 MPC_TILTMAX_AIR, ArduPilot ANGLE_MAX)."""
+        target = self.controller.position_loop(state.t_s, state, reference)
+        try:
+            f = position_setpoint(target, self.origin_enu)
+        except SetpointError as e:
+            raise SafetyAbort(f"the controller produced an invalid setpoint from a valid state: {e}") from e
+        link = self.link
+        t = link.telemetry
+        link.send(link.mav.set_position_target_local_ned_encode(
+            t.time_boot_ms & 0xFFFFFFFF, t.system_id or 1, 1, f.coordinate_frame, f.type_mask, *f.position_ned_m,
+            *f.velocity_ned_m_s, *f.acceleration_ned_m_s2, f.yaw_rad, f.yaw_rate_rad_s))
         if self.external is not None:
             self._forward_pose()
         if self.lockstep:

@@ -52,6 +52,66 @@ def test_mission_on_ready_arducopter(arducopter, tmp_path, controller, interface
             f"rates flight sent type_masks {flight.tlog.setpoint_type_masks}"
 
 
+#: issue 22's target: on one ArduCopter boot, the best thesis controller's max deviation from the
+#: TRUE position (summary.json truth.max_deviation_m, from SIM_STATE) at most this factor of
+#: ArduCopter's own position controller's on the same (14 s test) mission.
+OWN_CONTROLLER_RATIO = 1.25
+#: NOT met reliably (2026-12-24, load average 4-9; ArduCopter's own 2.6-7.7 cm from the truth):
+#: best thesis / own on the truth 0.88 (the suite's chain: PID rates 4.1 / 4.7 cm), 1.58 and 3.60
+#: (PID rates alone), 2.04 (PID attitude alone), 2.62 (HOSMC attitude alone) on the 14 s test
+#: mission; on the 20 s missions 0.44 (HOSMC 3.4 / 7.7 cm, ArduCopter's own the boot's first
+#: flight), 2.1 and 1.68 (HOSMC 8.1 / 3.8 cm and 7.7 / 4.5 cm, the HOSMC first). The estimate
+#: itself is 2-4 cm off the truth, worst on a boot's first flights (ArduCopter SITL replays a
+#: boot's first flight to the millimetre), as large as the deviations compared: which controller
+#: flies first decides as much as which flies better. A missed target fails (tests/real_autopilots.py): this assertion
+#: fails on most runs until the comparison is made on equal estimator footing.
+
+
+def test_arducopter_own_position_controller_beside_the_thesis_controllers(arducopter, tmp_path):
+    """ArduCopter's own position controller flies the same waypoint mission (controller
+    "autopilot", interface "position": SET_POSITION_TARGET_LOCAL_NED in GUIDED) on the shared
+    boot, after the thesis controllers' flights above, WITHOUT --allow-param-change (a position
+    target has no thrust: GUID_OPTIONS is not needed): it completes, lands and disarms with only
+    position targets sent, within the issue's 5 cm final / 10 cm max deviation against the
+    estimate; and the best thesis controller of the boot deviates from the truth at most
+    OWN_CONTROLLER_RATIO times as much as ArduCopter itself."""
+    thesis = [s for s in ra.boot_flights(arducopter) if s.get("controller") != "autopilot"]
+    if not any((s.get("controller"), s.get("interface")) == ("pid", "rates") for s in thesis):
+        # the best thesis controller on ArduCopter's truth (2026-12-24: PID rates 4.1 cm, HOSMC
+        # attitude 7.8 and 8.2 cm, PID attitude 8.6 cm on the 14 s test mission)
+        pid = ra.fly(arducopter, ra.mission_file("ardupilot", "pid", tmp_path, "rates"), tmp_path / "pid")
+        ra.record_figures("arducopter: pid rates (beside ArduCopter's own controller)", ra.flight_figures(pid))
+        ra.assert_flight_ok(pid, targets=False)
+        thesis.append(pid.summary)
+    flight = ra.fly(arducopter, ra.mission_file("ardupilot", "autopilot", tmp_path, "position"), tmp_path / "own")
+    figures = ra.flight_figures(flight)
+    s = flight.summary or {}
+    own = (s.get("truth") or {}).get("max_deviation_m")
+    with_truth = [t for t in thesis if (t.get("truth") or {}).get("max_deviation_m") is not None]
+    best = min(with_truth, key=lambda t: t["truth"]["max_deviation_m"]) if with_truth else None
+    figures.update(argv_has_allow_param_change="--allow-param-change" in flight.argv,
+                   setpoint_types=flight.tlog and flight.tlog.setpoint_types, truth=s.get("truth"),
+                   truth_reason=s.get("truth_reason"),
+                   thesis_on_this_boot=[{"controller": t.get("controller"), "interface": t.get("interface"),
+                                         "final_error_m": t.get("final_error_m"),
+                                         "max_deviation_m": t.get("max_deviation_m"),
+                                         "truth_max_deviation_m": (t.get("truth") or {}).get("max_deviation_m")}
+                                        for t in thesis],
+                   best_thesis_on_truth=best and f"{best['controller']} {best['interface']}",
+                   ratio_best_thesis_to_own_truth=best and own and round(best["truth"]["max_deviation_m"] / own, 3))
+    ra.record_figures("arducopter: autopilot position (ArduCopter's own controller)", figures)
+    assert "--allow-param-change" not in flight.argv
+    # completed, landed, disarmed, the setpoint rate, SIM_STATE's truth, 5 cm / 10 cm against the estimate
+    ra.assert_flight_ok(flight)
+    assert set(flight.tlog.setpoint_types) == {"SET_POSITION_TARGET_LOCAL_NED"}, figures
+    assert own is not None, f"no truth in summary.json: {s.get('truth_reason')}"
+    assert best is not None, f"no thesis flight on this boot has a truth block: {figures['thesis_on_this_boot']}"
+    assert best["truth"]["max_deviation_m"] <= OWN_CONTROLLER_RATIO * own, (
+        f"the best thesis controller ({figures['best_thesis_on_truth']}) deviated {best['truth']['max_deviation_m']:.3f} m "
+        f"from the truth, {figures['ratio_best_thesis_to_own_truth']} x ArduCopter's own {own:.3f} m (target <= "
+        f"{OWN_CONTROLLER_RATIO:g} x): {figures}")
+
+
 def _tilt_deg(d: dict) -> float:
     return math.degrees(math.acos(max(-1.0, min(1.0, math.cos(d["roll"]) * math.cos(d["pitch"])))))
 
