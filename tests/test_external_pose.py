@@ -369,3 +369,18 @@ def test_engaged_checks():
     assert ardupilot.external_position_engaged(
         SimpleNamespace(statustexts=[(6, "EKF3 IMU0 is using external nav data")]), src)
     assert not ardupilot.external_position_engaged(SimpleNamespace(statustexts=[(6, "EKF3 IMU0 is using GPS")]), src)
+
+
+def test_the_autopilots_own_controller_flies_on_the_relay(tmp_path, capsys):
+    """The position interface (PX4's own position controller on the built-in SITL's estimate): the
+    forwarder keeps its rate in those steps too."""
+    rc = main(["fly", "missions/thesis/autopilot_sitl_waypoint.toml", "--external-position", "sim-truth",
+               "--allow-param-change", "--out", str(tmp_path), "--json"])
+    summary = json.loads(capsys.readouterr().out)
+    assert rc == 0, summary
+    odo = [m.time_usec * 1e-6 for m in _tlog_messages(tmp_path / "flight.tlog")
+           if m.get_type() == "ODOMETRY" and m.get_srcSystem() == 245]
+    assert len(odo) == summary["external_position"]["poses_sent"]
+    assert (len(odo) - 1) / (odo[-1] - odo[0]) == pytest.approx(50.0, rel=0.1)
+    assert max(b - a for a, b in zip(odo, odo[1:])) < 0.1
+    assert summary["truth"]["final_error_m"] < 0.05
