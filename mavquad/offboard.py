@@ -153,6 +153,9 @@ class Offboard:
     ``position_only``: the flight sends only SET_POSITION_TARGET_LOCAL_NED (interface "position",
     the autopilot's own position controller), so ArduPilot's GUID_OPTIONS thrust bit is neither
     demanded nor set at connect, and ``start`` accepts no other interface.
+    ``external_position``: an ``ExternalPosition`` (``mavquad.link.external_pose``) forwarded to the
+    autopilot's estimator from connect to close, its estimator parameters checked at connect (set,
+    and restored on every way out, with ``allow_param_change``); see :meth:`send_external_pose`.
     """
 
     def __init__(self, url: Optional[str] = None, *, transport=None, lockstep: bool = False, tlog=None,
