@@ -1,12 +1,16 @@
-"""The external position source against the real autopilots (issue 22, part 3): a PX4 v1.15.2 SIH
+"""The external position source against the real autopilots (issue 22, part 3). A PX4 v1.15.2 SIH
 booted with its stock parameters is flown with `mavquad fly --external-position sim-truth
 --allow-param-change` (the bridge sets EKF2 onto the forwarded ODOMETRY and restores its
-parameters at the end), and judged on the simulator's truth. ArduCopter: the refusal of a
-parameter it reads only at boot (VISO_TYPE).
+parameters at the end) and judged on the simulator's truth; without --allow-param-change it is
+refused naming each parameter. ArduCopter reads VISO_TYPE and its EKF3 sources at boot only: the
+bridge names them, and an ArduCopter booted with them (RealAutopilot(boot_params=...)) is flown on
+VISION_POSITION_ESTIMATE.
 
 The targets are the issue's and a miss fails the test: estimate minus truth under 2 cm peak to peak
 over the hold (summary.json ``estimate_error.p2p_m``, every axis), and the flight within 5 cm final /
-10 cm max deviation of the truth (``truth.final_error_m``, ``truth.max_deviation_m``).
+10 cm max deviation of the truth (``truth.final_error_m``, ``truth.max_deviation_m``). Measured
+(docs/flying.md "External position"): missed on PX4 SIH (3-16 cm peak to peak, 15-23 cm final),
+narrowly on ArduCopter (3.1 / 3.9 / 1.5 cm, 5.3 cm final, 7.1 cm max).
 """
 
 from __future__ import annotations
@@ -92,7 +96,7 @@ def test_px4_flies_on_the_external_position_within_the_targets(px4, tmp_path, co
 
 def test_arducopter_names_what_must_be_set_before_boot(arducopter, tmp_path):
     """VISO_TYPE creates ArduPilot's visual-odometry backend at boot only: the bridge refuses, even
-    with --allow-param-change, naming it (and changes nothing)."""
+    with --allow-param-change (fly_argv adds it for ArduCopter), naming it (and arms nothing)."""
     mission = ra.mission_file("ardupilot", "pid", tmp_path, "attitude")
     f = ra.fly(arducopter, mission, tmp_path / "out", *EXTERNAL, timeout_s=180)
     assert f.returncode == 1, f.describe()
