@@ -13,6 +13,8 @@ for every cell). A cell already flown (its ``summary.json`` in the output) is no
     name = "sitl"                       # required
     description = "..."
     settle_time_s = 10.0                # default window start of every task's metrics
+    judge_on = "auto"                   # the ratios' frame: "truth", "estimate", or "auto" (the
+                                        # truth where every cell's estimate stayed within 5 cm of it)
     fly_options = ["--allow-param-change"]   # added to every cell's mavquad fly
 
     [[controller]]
@@ -53,7 +55,8 @@ from typing import Callable, Optional
 
 from mavquad.mission import MissionError, load_mission
 
-ARENA_KEYS = ("name", "description", "settle_time_s", "fly_options")
+ARENA_KEYS = ("name", "description", "settle_time_s", "fly_options", "judge_on")
+JUDGE_ON = ("auto", "truth", "estimate")
 CONTROLLER_KEYS = ("name", "mission")
 TASK_RESERVED = ("name", "duration_s", "settle_time_s", "description")
 #: The mission tables a task may replace (its motion) or merge into (sitl).
@@ -87,6 +90,7 @@ class Arena:
     tasks: tuple
     fly_options: tuple = ()
     description: str = ""
+    judge_on: str = "auto"  # JUDGE_ON: the frame of the ratios (auto: truth where the estimate is fair)
 
 
 class ArenaError(ValueError):
@@ -133,6 +137,9 @@ def load_arena(path) -> Arena:
     _unknown(path, "arena", head, ARENA_KEYS)
     name = _label(path, "arena.name", head.get("name"), set())
     settle = _number(path, "arena.settle_time_s", head.get("settle_time_s", 10.0), -1e-9, 3600.0)
+    judge = head.get("judge_on", "auto")
+    if judge not in JUDGE_ON:
+        raise ArenaError(path, "arena.judge_on", f"must be one of {', '.join(JUDGE_ON)}, got {judge!r}")
     opts = head.get("fly_options", [])
     if not isinstance(opts, list) or not all(isinstance(o, str) for o in opts):
         raise ArenaError(path, "arena.fly_options", f"must be a list of strings, got {opts!r}")
@@ -171,7 +178,7 @@ def load_arena(path) -> Arena:
             if k in tables:
                 raise ArenaError(path, f"{where}.{k}", "is the controller's mission's, not a task's")
         tasks.append(ArenaTask(label, duration, task_settle, tables))
-    return Arena(name, path, tuple(controllers), tuple(tasks), tuple(opts), str(head.get("description", "")))
+    return Arena(name, path, tuple(controllers), tuple(tasks), tuple(opts), str(head.get("description", "")), judge)
 
 
 # ------------------------------------------------------------------ cell missions
@@ -309,7 +316,7 @@ def run_arena(arena: Arena, out: Path, fly: Callable[[Path, Path, list], int], e
             code = fly(mission, d, args)
             (d / "exit_code").write_text(f"{code}\n")
         result.cells.append(judge_cell(d, c, t))
-    result.ratios = ratios(result.cells, [t.name for t in tsks])
+    result.ratios = ratios(result.cells, [t.name for t in tsks], arena.judge_on)
     return result
 
 
@@ -345,25 +352,31 @@ def _fair_estimate(cells: list) -> bool:
     return bool(p2p) and max(p2p) < FAIR_ESTIMATE_P2P_M
 
 
-def ratios(cells: list, tasks: list) -> list:
-    """Per task: the best thesis controller's RMS error / the autopilot's own (on the truth where
-    the estimate is fair, else on the estimate the controllers flew on)."""
+def ratios(cells: list, tasks: list, judge_on: str = "auto") -> list:
+    """Per task: the best thesis controller's RMS error / the autopilot's own, on the truth and on
+    the estimate (``ratio_truth``, ``ratio_estimate``); ``frame`` / ``ratio`` are the judged ones:
+    ``judge_on`` "truth" or "estimate", or "auto": the truth where every cell has it and the
+    estimate stayed within FAIR_ESTIMATE_P2P_M of it, else the estimate."""
+    if judge_on == "auto":
+        on_truth = all(c["truth"] is not None for c in cells) and _fair_estimate(cells)
+        frame = "truth" if on_truth else "estimate"
+    else:
+        frame = judge_on
     out = []
-    on_truth = all(c["truth"] is not None for c in cells) and _fair_estimate(cells)
-    frame = "truth" if on_truth else "estimate"
     for task in tasks:
-        done = [c for c in cells if c["task"] == task and c["outcome"] == "completed" and c[frame]]
-        own = next((c for c in done if c["controller"] == AUTOPILOT), None)
-        thesis = [c for c in done if c["controller"] != AUTOPILOT and c[frame]["rms_error_m"] is not None]
-        row = {"task": task, "frame": frame, "autopilot_rms_error_m": None, "best": None, "best_rms_error_m": None,
-               "ratio": None}
-        if own is not None and own[frame]["rms_error_m"]:
-            row["autopilot_rms_error_m"] = own[frame]["rms_error_m"]
-        if thesis:
-            best = min(thesis, key=lambda c: c[frame]["rms_error_m"])
-            row.update(best=best["controller"], best_rms_error_m=best[frame]["rms_error_m"])
-            if row["autopilot_rms_error_m"]:
-                row["ratio"] = best[frame]["rms_error_m"] / row["autopilot_rms_error_m"]
+        row = {"task": task, "frame": frame}
+        for f in ("truth", "estimate"):
+            done = [c for c in cells if c["task"] == task and c["outcome"] == "completed" and c[f]]
+            own = next((c for c in done if c["controller"] == AUTOPILOT), None)
+            thesis = [c for c in done if c["controller"] != AUTOPILOT and c[f]["rms_error_m"] is not None]
+            own_rms = own[f]["rms_error_m"] if own is not None else None
+            best = min(thesis, key=lambda c: c[f]["rms_error_m"]) if thesis else None
+            row[f"autopilot_rms_error_m_{f}"] = own_rms
+            row[f"best_{f}"] = best["controller"] if best else None
+            row[f"best_rms_error_m_{f}"] = best[f]["rms_error_m"] if best else None
+            row[f"ratio_{f}"] = best[f]["rms_error_m"] / own_rms if best and own_rms else None
+        row.update(autopilot_rms_error_m=row[f"autopilot_rms_error_m_{frame}"], best=row[f"best_{frame}"],
+                   best_rms_error_m=row[f"best_rms_error_m_{frame}"], ratio=row[f"ratio_{frame}"])
         out.append(row)
     return out
 
@@ -400,12 +413,15 @@ def arena_markdown(result: ArenaResult, header: str = "") -> str:
             row.append(text)
         lines.append("| " + " | ".join(row) + " |")
     lines += ["", "Best thesis controller against the autopilot's own position controller (RMS error; target <= 1.0):", ""]
-    lines.append("| task | judged on | the autopilot's own | best thesis controller | ratio |")
-    lines.append("|---|---|---|---|---|")
+    lines.append("| task | judged on | the autopilot's own | best thesis controller | ratio | (on the other frame) |")
+    lines.append("|---|---|---|---|---|---|")
     for r in result.ratios:
         best = f"{r['best']} {_cm(r['best_rms_error_m'])} cm" if r["best"] else "–"
         ratio = "–" if r["ratio"] is None else f"{r['ratio']:.2f}"
-        lines.append(f"| {r['task']} | {r['frame']} | {_cm(r['autopilot_rms_error_m'])} cm | {best} | {ratio} |")
+        other = "estimate" if r["frame"] == "truth" else "truth"
+        o = r.get(f"ratio_{other}")
+        lines.append(f"| {r['task']} | {r['frame']} | {_cm(r['autopilot_rms_error_m'])} cm | {best} | {ratio} | "
+                     f"{other}: {'–' if o is None else f'{o:.2f}'} |")
     return "\n".join(lines) + "\n"
 
 
