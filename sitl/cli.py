@@ -185,6 +185,12 @@ def run(args) -> int:
     except (ValueError, OSError) as e:
         print(f"mavquad sitl: error: {e}", file=sys.stderr)
         return 2
+    from sitl.vehicle import watch_compiles
+
+    # every kernel is compiled by now (sitl.vehicle.warm_kernels, before the first heartbeat): one
+    # compiled later stalls the vehicle's stream, and is said
+    watch_compiles(lambda name: log.warning("numba compiled %s while the SITL runs: its stream stalls meanwhile",
+                                            name))
     names = ", ".join(f"{lc.name} {lc.kind} {lc.local[0]}:{lc.local[1]}"
                       + (f" -> {lc.remote[0]}:{lc.remote[1]}" if lc.remote else "") for lc in config.links)
     clock = "lockstep" if config.clock == "lockstep" else f"realtime x{config.speedup:g}"

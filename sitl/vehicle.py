@@ -136,6 +136,7 @@ class SitlVehicle:
         self.physics.step_one(scratch, 0.0, 0.0, 0.0, 0.0, self._ext)
         self.physics.step_one_series(scratch, 0.0, 0.0, 0.0, 0.0, np.zeros((7, 1)), 0, 1)
         self.reset()
+        warm_kernels()  # and the autopilot's, once per process: see there
 
     def _set_boot(self, home_local_ned, ready_delay_s: float) -> None:
         home_local_ned = tuple(float(v) for v in home_local_ned)
@@ -286,6 +287,68 @@ class SitlVehicle:
         if self.noise.accel_m_s2:
             return self.telemetry()
         return _TelemetryView(self)
+
+
+_KERNELS_WARM = False
+
+
+def warm_kernels() -> None:
+    """Compile (or load from numba's cache) every kernel the vehicle calls, once per process.
+
+    numba compiles a kernel at its first call. Some first calls come only when the vehicle
+    arms (the autopilot's inner loop: attitude, rate control, allocation, land detection, ~2 s
+    to compile on a cold cache), so a realtime SITL built on a fresh install would stall its
+    stream mid-flight. Here a scratch vehicle flies a few control steps of every kind the
+    autopilot has (disarmed, take-off, OFFBOARD attitude, OFFBOARD body rates, OFFBOARD
+    position, land), through the same Python entry points a flight uses, so every dispatcher
+    has its signatures before the first vehicle is built, hence before any HEARTBEAT.
+    :func:`watch_compiles` tells when one compiles afterwards all the same.
+    """
+    global _KERNELS_WARM
+    if _KERNELS_WARM:
+        return
+    _KERNELS_WARM = True  # first: the scratch vehicle below is a SitlVehicle too
+    from sitl.px4 import commander as ap
+
+    v = SitlVehicle(ready_delay_s=0.0)
+    a = v.autopilot
+    t = 0.02
+    v.advance_to(t)  # disarmed: the land detector alone
+    a.command(t, ap.mavlink.MAV_CMD_COMPONENT_ARM_DISARM, (1.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0))
+    a.command(t, ap.mavlink.MAV_CMD_NAV_TAKEOFF, (0.0,) * 6 + (v.home[2] + 2.0,))
+    v.advance_to(t := t + 0.05)  # take-off: position control -> the inner loop
+    q = (1.0, 0.0, 0.0, 0.0)
+    a.set_attitude_target(t, 7, q, (0.0, 0.0, 0.0), 0.6)  # attitude and thrust
+    a.set_mode(t, ap.mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, ap.MAIN_OFFBOARD, 0)
+    v.advance_to(t := t + 0.05)
+    a.set_attitude_target(t, 128, q, (0.1, 0.0, 0.0), 0.6)  # body rates (attitude ignored)
+    v.advance_to(t := t + 0.05)
+    a.set_position_target_local_ned(t, ap.mavlink.MAV_FRAME_LOCAL_NED, 0x9F8, (0.0, 0.0, -1.0), (0.0,) * 3,
+                                    (0.0,) * 3, 0.0, 0.0)
+    v.advance_to(t := t + 0.05)
+    a.command(t, ap.mavlink.MAV_CMD_NAV_LAND, (0.0,) * 7)
+    v.advance_to(t + 0.05)
+    v.telemetry()
+
+
+def watch_compiles(report) -> None:
+    """From now on, ``report(name)`` whenever numba compiles a kernel in this process (a realtime
+    SITL's stream stalls for it: :func:`warm_kernels` should have compiled it); nothing
+    without numba."""
+    try:
+        from numba.core import event
+    except ImportError:
+        return
+
+    class _Listener(event.Listener):
+        def on_start(self, ev):
+            fn = getattr(ev.data.get("dispatcher"), "py_func", None)
+            report(f"{fn.__module__}.{fn.__qualname__}" if fn is not None else "?")
+
+        def on_end(self, ev):
+            pass
+
+    event.register("numba:compile", _Listener())
 
 
 class _TelemetryView:

@@ -15,7 +15,6 @@ import re
 import subprocess
 import sys
 import threading
-import warnings
 import time
 from pathlib import Path
 
@@ -278,32 +277,13 @@ def test_nan_position_in_every_state_message_aborts_naming_the_telemetry(fault_l
         assert all(math.isfinite(v) for v in (*m.q, m.thrust, m.body_roll_rate, m.body_pitch_rate, m.body_yaw_rate))
 
 
-def _vehicle_stream_stalled(f, gap_s: float = 0.3) -> bool:
-    """Whether the vehicle's messages stopped reaching the bridge for more than ``gap_s`` while
-    it was sending setpoints (its tlog): the machine stalled the SITL process or this process's
-    fault link (a numba compile, the background flights' threads), not the bridge's doing."""
-    recs = f.tlog()
-    sent = [t for t, m in recs if m.get_type() == "SET_ATTITUDE_TARGET"]
-    if not sent:
-        return False
-    seen = [t for t, m in recs if m.get_srcSystem() == 1 and sent[0] <= t <= sent[-1]] + [sent[-1]]
-    return max(b - a for a, b in zip(seen, seen[1:])) > gap_s
-
-
 def test_nan_in_odometry_alone_is_dropped_and_counted_the_flight_goes_on(fault_link, fly):
-    # Flown again, once, only when the tlog shows the vehicle's stream itself stopped (a fresh
-    # clone's suite once stalled it for 3.5 s mid-flight): the 0.5 s no-valid-state abort is then
-    # right, and says nothing about ODOMETRY alone.
-    for attempt in (1, 2):
-        bad = threading.Event()
-        link = fault_link(down=Impairment(rewrite=_nan_after(bad, "ODOMETRY")))
-        f = fly(link.url, duration=6.0, name=f"out{attempt}")
-        f.wait_progress(1.0)
-        bad.set()
-        rc = f.wait(60)
-        if rc == 0 or attempt == 2 or not _vehicle_stream_stalled(f):
-            break
-        warnings.warn(f"the vehicle's stream stalled mid-flight (attempt {attempt}): flown again\n{f.err}")
+    bad = threading.Event()
+    link = fault_link(down=Impairment(rewrite=_nan_after(bad, "ODOMETRY")))
+    f = fly(link.url, duration=6.0)
+    f.wait_progress(1.0)
+    bad.set()
+    rc = f.wait(60)
     assert rc == 0, f.err
     dropped = f.summary["link"]["dropped_telemetry"]
     assert dropped.get("ODOMETRY", 0) > 50, dropped
