@@ -95,6 +95,9 @@ def build_parser() -> argparse.ArgumentParser:
                     "PX4 is flown on the wall clock.")
     fly.add_argument("mission", type=Path, help="mission file (TOML), e.g. missions/thesis/pid_waypoint.toml")
     fly.add_argument("--connect", metavar="URL", default=None, help="autopilot connection (default: built-in SITL)")
+    fly.add_argument("--lockstep", action="store_true",
+                     help="with --connect: the autopilot is a 'mavquad sitl --lockstep' (its clock moves one control "
+                          "period per setpoint): fly it on its clock, deterministic whatever the machine's load")
     fly.add_argument("--out", type=Path, default=None, metavar="DIR",
                      help="write flight.tlog, summary.json, record.csv and figures/ here (default runs/<mission>)")
     fly.add_argument("--on-abort", choices=("hold", "land"), default="hold",
@@ -368,6 +371,8 @@ def cmd_fly(args: argparse.Namespace) -> int:
         if args.connect is None:
             raise ValueError("--signing-key-file needs --connect (the built-in lockstep SITL does not sign)")
         signing_key = read_signing_key_file(args.signing_key_file)  # ValueError: rc 2, nothing connected
+    if args.lockstep and args.connect is None:
+        raise ValueError("--lockstep needs --connect (the built-in SITL is always flown in lockstep)")
     out: Path = args.out if args.out is not None else Path("runs") / mission.name
     out.mkdir(parents=True, exist_ok=True)
     safety = Safety(geofence_m=args.geofence, on_abort=args.on_abort, max_attitude_deg=args.max_attitude,
@@ -395,7 +400,8 @@ def cmd_fly(args: argparse.Namespace) -> int:
                               ready_timeout_s=args.ready_timeout)
             else:
                 notices = mission.notices_for_real_autopilot()
-                ob = Offboard(args.connect, tlog=tlog, vehicle=mission.vehicle_params(), rate_hz=rate, safety=safety,
+                ob = Offboard(args.connect, lockstep=args.lockstep, tlog=tlog, vehicle=mission.vehicle_params(),
+                              rate_hz=rate, safety=safety,
                               allow_param_change=args.allow_param_change, ready_timeout_s=args.ready_timeout,
                               signing_key=signing_key)
             for text in notices:

@@ -78,6 +78,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="advance only per setpoint received (the mavquad bridge's deterministic mode)")
     c.add_argument("--lockstep-step-ms", type=_positive, default=4.0,
                    help="simulation time per setpoint in lockstep [ms] (default 4 = 250 Hz)")
+    c.add_argument("--lockstep-idle-step-ms", type=_positive, default=None, metavar="MS",
+                   help="lockstep: simulation time per setpoint while the vehicle is not in OFFBOARD (take-off, "
+                        "hold, landing: the autopilot flies, the client only watches) [ms] (default: the step)")
     c.add_argument("--duration", type=_positive, default=None, metavar="S",
                    help="stop after this much simulation time [s] (default: run until Ctrl-C)")
 
@@ -167,7 +170,9 @@ def build(args):
         boot["home_local_ned_m"] = tuple(args.home_local_ned)
     config = SitlConfig(links=links, system_id=int(params["MAV_SYS_ID"]),
                         clock="lockstep" if args.lockstep else "realtime", speedup=args.speedup,
-                        lockstep_step_s=args.lockstep_step_ms / 1000.0, latency_s=args.latency_ms / 1000.0,
+                        lockstep_step_s=args.lockstep_step_ms / 1000.0,
+                        lockstep_idle_step_s=None if args.lockstep_idle_step_ms is None else args.lockstep_idle_step_ms / 1000.0,
+                        latency_s=args.latency_ms / 1000.0,
                         signing_key=args.signing_key, **boot)
     sim = SitlVehicle(vehicle, params, wind=wind, noise=noise, home=home, home_local_ned=config.home_local_ned_m,
                       ready_delay_s=config.ready_delay_s)

@@ -81,6 +81,9 @@ def pytest_configure(config):
 
 
 def pytest_collection_modifyitems(session, config, items):
+    for item in items:  # a real autopilot runs in real time only (the built-in SITL: tests/test_layout.py)
+        if _AUTOPILOT_FIXTURES.keys() & set(getattr(item, "fixturenames", ())):
+            item.add_marker(pytest.mark.wallclock)
     if not _is_xdist_worker(config):
         return
     refused = config.stash.get(_NAMESPACE_REFUSED, None)

@@ -29,6 +29,9 @@ from pathlib import Path
 
 import pytest
 
+# wallclock (docs/results/test_suite.md): the emulator against a real PX4, which runs in real time only
+pytestmark = pytest.mark.wallclock
+
 import px4_session
 import real_autopilots as ra
 

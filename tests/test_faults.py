@@ -1,5 +1,7 @@
-"""Issue 14's fault table, reproduced row by row against a realtime `mavquad sitl` process and
-`mavquad fly --connect`, through tests/faultproxy.py (loopback only) where the link is at fault,
+"""Issue 14's fault table, reproduced row by row against a `mavquad sitl` process and
+`mavquad fly --connect` — in lockstep (`--lockstep` on both: the same outcome whatever the
+machine's load) unless the fault's subject is the wall clock (a pilot's timing, the offboard-loss
+failsafe, a slow link: marked ``wallclock``) — through tests/faultproxy.py (loopback only) where the link is at fault,
 with a second pymavlink client on the SITL's GCS port as the pilot. Each test asserts what the
 user sees (exit code, stderr, summary.json) and what went over the wire (the tlog, read back).
 
@@ -42,6 +44,9 @@ position_m = [1.0, 1.0, 1.0]
 """
 
 DO_SET_MODE, NAV_LAND, NAV_TAKEOFF = 176, 21, 22
+#: The SITL in lockstep (with `mavquad fly --lockstep`): the faults whose subject is not the wall
+#: clock end the same way whatever the machine's load; 20 ms steps while the autopilot flies
+LOCKSTEP = ("--lockstep", "--lockstep-idle-step-ms", 20)
 _PROGRESS = re.compile(r"t = +([0-9.]+) /")
 
 
@@ -146,6 +151,7 @@ def _last_setpoint_t(f: Fly) -> float:
 # row 1: the pilot switches mode from a GCS mid-flight
 # ------------------------------------------------------------------------------------------------
 
+@pytest.mark.wallclock  # a pilot acting at a moment of the wall clock; stopped within 1.5 s
 @pytest.mark.parametrize("pilot_mode", ["LOITER", "POSCTL"])
 def test_pilot_takeover_from_a_gcs_is_noticed_and_never_overridden(fault_link, mav_client, fly, pilot_mode):
     link = fault_link(gcs=True)
@@ -184,6 +190,7 @@ def test_pilot_takeover_from_a_gcs_is_noticed_and_never_overridden(fault_link, m
     assert pilot.flightmode() == want and pilot.armed
 
 
+@pytest.mark.wallclock  # noticed at the next 1 Hz heartbeat, on the wall clock
 @pytest.mark.parametrize("mode", ["LOITER", "POSCTL"])
 def test_a_vehicle_whose_heartbeat_reports_another_mode_is_a_takeover(fault_link, fly, mode):
     """Row 2, a hostile autopilot: the vehicle's HEARTBEAT claims LOITER / POSCTL mid-flight (the
@@ -210,6 +217,7 @@ def test_a_vehicle_whose_heartbeat_reports_another_mode_is_a_takeover(fault_link
 # row 3: the SITL's own offboard-loss failsafe fires
 # ------------------------------------------------------------------------------------------------
 
+@pytest.mark.wallclock  # the link cut for 2 s of wall clock against COM_OF_LOSS_T
 def test_the_sitls_offboard_loss_failsafe_is_reported_not_completed(fault_link, fly):
     """Everything the bridge sends is lost for 2 s (COM_OF_LOSS_T 1 s): the SITL's failsafe
     switches to POSCTL (COM_OBL_RC_ACT 0, no sticks: descend and land, as PX4 v1.15.2). The bridge still hears the vehicle: it sees the mode, says so, exits 3."""
@@ -236,9 +244,9 @@ def test_the_sitls_offboard_loss_failsafe_is_reported_not_completed(fault_link, 
 def test_a_lost_takeoff_ack_is_confirmed_by_the_heartbeat(fault_link, fly):
     """Every COMMAND_ACK of NAV_TAKEOFF is dropped on the way back: the vehicle did take off (its
     heartbeat says TAKEOFF, then HOLD); the bridge takes that as the answer and flies the mission."""
-    link = fault_link(down=Impairment(rewrite=drop_messages(
+    link = fault_link(*LOCKSTEP, down=Impairment(rewrite=drop_messages(
         lambda m: m.get_type() == "COMMAND_ACK" and m.command == NAV_TAKEOFF)))
-    f = fly(link.url, duration=6.0)
+    f = fly(link.url, "--lockstep", duration=6.0)
     rc = f.wait(120)
     assert link.proxy.stats()["down"]["rewritten_away"] >= 1  # the ACK really was lost
     assert rc == 0, f.err
@@ -249,8 +257,39 @@ def test_a_lost_takeoff_ack_is_confirmed_by_the_heartbeat(fault_link, fly):
 # row 6: NaN in ODOMETRY
 # ------------------------------------------------------------------------------------------------
 
-def _nan_after(event: threading.Event, *types):
-    hooks = [rewrite_fields(t, when=event.is_set, x=math.nan) for t in types]
+class OffboardClock:
+    """A down-direction rewrite hook that changes nothing and watches the vehicle's own clock:
+    ``after(s)`` is true once the vehicle's ODOMETRY time is ``s`` seconds past the first
+    HEARTBEAT in OFFBOARD. In lockstep that is the same packet in every run, whatever the load."""
+
+    def __init__(self) -> None:
+        from pymavlink.dialects.v20 import common
+
+        self._mav = common.MAVLink(None)
+        self._mav.robust_parsing = True
+        self.offboard = False
+        self.t0_us = None
+        self.t_us = None
+
+    def __call__(self, data: bytes) -> bytes:
+        try:
+            m = self._mav.decode(bytearray(data))
+        except Exception:
+            return data
+        if m.get_type() == "HEARTBEAT" and m.get_srcComponent() == 1 and (m.custom_mode >> 16) & 0xFF == 6:
+            self.offboard = True
+        elif m.get_type() == "ODOMETRY" and self.offboard:
+            self.t_us = m.time_usec
+            self.t0_us = self.t0_us if self.t0_us is not None else m.time_usec
+        return data
+
+    def after(self, s: float):
+        return lambda: self.t0_us is not None and self.t_us - self.t0_us >= s * 1e6
+
+
+def _nan_after(when, *types):
+    """NaN in the x field of each of ``types`` while ``when()``."""
+    hooks = [rewrite_fields(t, when=when, x=math.nan) for t in types]
 
     def hook(data):
         for h in hooks:
@@ -261,11 +300,10 @@ def _nan_after(event: threading.Event, *types):
 
 
 def test_nan_position_in_every_state_message_aborts_naming_the_telemetry(fault_link, fly):
-    bad = threading.Event()
-    link = fault_link(down=Impairment(rewrite=_nan_after(bad, "ODOMETRY", "LOCAL_POSITION_NED")))
-    f = fly(link.url, duration=10.0)
-    f.wait_progress(2.0)
-    bad.set()
+    clock = OffboardClock()
+    nan = _nan_after(clock.after(2.0), "ODOMETRY", "LOCAL_POSITION_NED")
+    link = fault_link(*LOCKSTEP, down=Impairment(rewrite=lambda data: nan(clock(data))))
+    f = fly(link.url, "--lockstep", duration=10.0)
     rc = f.wait(60)
     assert rc == 1, f.err
     assert "non-finite telemetry" in f.err and "invalid setpoint" not in f.err, f.err
@@ -278,11 +316,10 @@ def test_nan_position_in_every_state_message_aborts_naming_the_telemetry(fault_l
 
 
 def test_nan_in_odometry_alone_is_dropped_and_counted_the_flight_goes_on(fault_link, fly):
-    bad = threading.Event()
-    link = fault_link(down=Impairment(rewrite=_nan_after(bad, "ODOMETRY")))
-    f = fly(link.url, duration=6.0)
-    f.wait_progress(1.0)
-    bad.set()
+    clock = OffboardClock()
+    nan = _nan_after(clock.after(1.0), "ODOMETRY")
+    link = fault_link(*LOCKSTEP, down=Impairment(rewrite=lambda data: nan(clock(data))))
+    f = fly(link.url, "--lockstep", duration=6.0)
     rc = f.wait(60)
     assert rc == 0, f.err
     dropped = f.summary["link"]["dropped_telemetry"]
@@ -295,6 +332,7 @@ def test_nan_in_odometry_alone_is_dropped_and_counted_the_flight_goes_on(fault_l
 # row 12: a slow link (100 ms one way)
 # ------------------------------------------------------------------------------------------------
 
+@pytest.mark.wallclock  # a delay in wall-clock time, measured by TIMESYNC
 def test_a_100_ms_link_is_measured_shown_and_reported(fault_link, fly):
     link = fault_link(down=Impairment(delay_s=0.1))
     f = fly(link.url, duration=6.0)
@@ -307,6 +345,7 @@ def test_a_100_ms_link_is_measured_shown_and_reported(fault_link, fly):
     assert rtt["samples"] >= 5 and 95 <= rtt["median"] <= 200, rtt
 
 
+@pytest.mark.wallclock  # a delay in wall-clock time, measured by TIMESYNC
 def test_max_latency_hands_back_when_exceeded(fault_link, fly):
     link = fault_link(down=Impairment(delay_s=0.1))
     f = fly(link.url, "--max-latency-ms", 60, duration=10.0)

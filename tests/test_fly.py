@@ -80,28 +80,41 @@ def test_fly_bad_connection_is_a_clear_error(tmp_path, capsys):
     assert "mavquad" in err and "Traceback" not in err
 
 
-def test_same_mission_against_a_sitl_process_on_the_wall_clock(tmp_path, capsys):
-    """Changing only the connection string: the SITL as its own process on UDP, in real time."""
+def test_same_mission_against_a_lockstep_sitl_process_is_deterministic(tmp_path, capsys):
+    """Changing only the connection string: the SITL as its own process on UDP (`mavquad sitl
+    --lockstep`, `mavquad fly --connect URL --lockstep`), flown twice: the same flight bit for bit,
+    whatever the machine's load (its clock is the vehicle's). Realtime flights over UDP:
+    tests/test_faults.py, tests/test_link.py."""
     import subprocess
     import sys
     from pathlib import Path
 
     repo = Path(__file__).resolve().parents[1]
     instance = 13
-    log = open(tmp_path / "sitl.log", "w")
-    proc = subprocess.Popen([sys.executable, "-m", "sitl", "--instance", str(instance), "--no-gcs"], cwd=repo,
-                            stdout=log, stderr=subprocess.STDOUT)
-    try:
-        rc = main(["fly", str(repo / "missions/thesis/pid_waypoint.toml"), "--connect",
-                   f"udpin:127.0.0.1:{14540 + instance}", "--out", str(tmp_path / "out"), "--json"])
-        assert rc == 0, capsys.readouterr().err
-        metrics = json.loads(capsys.readouterr().out)
-        assert metrics["final_error_m"] < 0.02, metrics
-        assert metrics["connect"] == f"udpin:127.0.0.1:{14540 + instance}"
-    finally:
-        proc.terminate()
-        proc.wait(10)
-        log.close()
+    flown = []
+    for run in range(2):
+        log = open(tmp_path / f"sitl{run}.log", "w")
+        proc = subprocess.Popen([sys.executable, "-m", "sitl", "--lockstep", "--lockstep-idle-step-ms", "20",
+                                 "--instance", str(instance), "--no-gcs"],
+                                cwd=repo, stdout=log, stderr=subprocess.STDOUT)
+        try:
+            rc = main(["fly", str(repo / "missions/thesis/pid_waypoint.toml"), "--connect",
+                       f"udpin:127.0.0.1:{14540 + instance}", "--lockstep", "--out", str(tmp_path / f"out{run}"),
+                       "--json"])
+            assert rc == 0, capsys.readouterr().err
+            metrics = json.loads(capsys.readouterr().out)
+            assert metrics["final_error_m"] < 0.02, metrics
+            assert metrics["connect"] == f"udpin:127.0.0.1:{14540 + instance}"
+            flown.append((metrics["final_error_m"], metrics["max_deviation_m"], metrics["rms_error_m"],
+                          (tmp_path / f"out{run}" / "record.csv").read_text()))
+        finally:
+            proc.terminate()
+            proc.wait(10)
+            log.close()
+    assert flown[0] == flown[1]
+    # without --connect there is nothing to step but the built-in SITL, which is lockstep already
+    assert main(["fly", str(repo / "missions/thesis/pid_waypoint.toml"), "--lockstep"]) == 2
+    assert "--lockstep needs --connect" in capsys.readouterr().err
 
 
 def test_example_api_script_flies_the_embedded_sitl(tmp_path):
@@ -225,6 +238,7 @@ def test_mavlink_lockstep_matches_the_same_flight_in_process(tmp_path, capsys, i
     assert rms_sim < 0.005
 
 
+@pytest.mark.wallclock
 def test_ctrl_c_hands_control_back_and_exits_130(tmp_path):
     """Ctrl-C while `mavquad fly --connect` is flying: Hold, a message saying so, exit 130."""
     import signal
@@ -236,8 +250,9 @@ def test_ctrl_c_hands_control_back_and_exits_130(tmp_path):
     repo = Path(__file__).resolve().parents[1]
     instance = 16
     log = open(tmp_path / "sitl.log", "w")
-    sitl = subprocess.Popen([sys.executable, "-m", "sitl", "--instance", str(instance), "--no-gcs"], cwd=repo,
-                            stdout=log, stderr=subprocess.STDOUT)
+    # arming accepted at once: the subject is Ctrl-C on the wall clock, not PX4's boot wait
+    sitl = subprocess.Popen([sys.executable, "-m", "sitl", "--instance", str(instance), "--no-gcs", "--ready-delay", "0"],
+                            cwd=repo, stdout=log, stderr=subprocess.STDOUT)
     try:
         # SIGINT as in a terminal, also when the test runner was started with it ignored (a
         # background job of a non-interactive shell: Python then installs no KeyboardInterrupt)

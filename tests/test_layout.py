@@ -148,3 +148,87 @@ def test_the_checker_catches(module, source):
 ])
 def test_the_checker_lets_pass(module, source):
     assert violations(module, source) == []
+
+
+# ---------------------------------------------------------------------------------------------------
+# The tests' clocks (docs/results/test_suite.md): every test against the built-in SITL runs it in
+# lockstep, so the machine's load cannot change its outcome, unless its subject is the wall clock
+# itself (realtime streaming, the offboard-loss failsafe's timing, signing, Ctrl-C, MAVSDK); those
+# carry ``@pytest.mark.wallclock`` (the test or its module's ``pytestmark``).
+# ---------------------------------------------------------------------------------------------------
+
+#: conftest.py's fixtures that start a SITL on the wall clock (unless told ``--lockstep``).
+REALTIME_FIXTURES = frozenset({"sitl_process", "module_sitl_process", "sitl_server", "fault_link"})
+_LOCKSTEP_WORDS = ("--lockstep", 'clock="lockstep"')
+
+
+def _mark_names(decorators) -> set:
+    names = set()
+    for d in decorators:
+        node = d.func if isinstance(d, ast.Call) else d
+        if isinstance(node, ast.Attribute) and isinstance(node.value, ast.Attribute) and node.value.attr == "mark":
+            names.add(node.attr)
+    return names
+
+
+def _module_marks(tree) -> set:
+    for node in tree.body:
+        if isinstance(node, ast.Assign) and any(isinstance(t, ast.Name) and t.id == "pytestmark" for t in node.targets):
+            values = node.value.elts if isinstance(node.value, (ast.List, ast.Tuple)) else [node.value]
+            return _mark_names(values)
+    return set()
+
+
+def _starts_realtime_sitl(text: str, names_used: set, realtime_names: set) -> bool:
+    if any(w in text for w in _LOCKSTEP_WORDS):
+        return False
+    return '"-m", "sitl"' in text or bool(names_used & realtime_names)
+
+
+def unmarked_wallclock_tests(source: str) -> list:
+    """The tests in ``source`` that start a realtime built-in SITL (a realtime fixture, a
+    ``python -m sitl`` without ``--lockstep``, or a module helper or fixture that does) and
+    carry no ``wallclock`` mark."""
+    tree = ast.parse(source)
+    lines = source.splitlines()
+    module_marks = _module_marks(tree)
+    defs = []  # (node, its text, the names it uses or takes)
+    for d in tree.body:
+        if isinstance(d, (ast.FunctionDef, ast.AsyncFunctionDef, ast.ClassDef)):
+            names = set()
+            for n in ast.walk(d):
+                if isinstance(n, ast.Name):
+                    names.add(n.id)
+                elif isinstance(n, (ast.FunctionDef, ast.AsyncFunctionDef)):
+                    names.update(a.arg for a in n.args.args)
+            defs.append((d, "\n".join(lines[d.lineno - 1:d.end_lineno]), names))
+    realtime = set(REALTIME_FIXTURES)
+    for _ in range(3):  # helpers and fixtures built on each other
+        for d, text, names in defs:
+            if not d.name.startswith("test_") and _starts_realtime_sitl(text, names, realtime):
+                realtime.add(d.name)
+    return [d.name for d, text, names in defs
+            if isinstance(d, (ast.FunctionDef, ast.AsyncFunctionDef)) and d.name.startswith("test_")
+            and _starts_realtime_sitl(text, names, realtime)
+            and "wallclock" not in module_marks | _mark_names(d.decorator_list)]
+
+
+def test_every_test_on_a_realtime_sitl_is_marked_wallclock():
+    found = [f"{p.name}::{name}" for p in sorted((ROOT / "tests").glob("test_*.py"))
+             for name in unmarked_wallclock_tests(p.read_text())]
+    assert not found, "start a realtime SITL without @pytest.mark.wallclock (lockstep, or mark why not):\n" + \
+        "\n".join(found)
+
+
+@pytest.mark.parametrize("source, found", [
+    ("def test_a(sitl_process):\n    sitl_process(3)\n", ["test_a"]),
+    ("def test_a(sitl_process):\n    sitl_process(3, '--lockstep')\n", []),
+    ("import pytest\n@pytest.mark.wallclock\ndef test_a(fault_link):\n    pass\n", []),
+    ("import pytest\npytestmark = pytest.mark.wallclock\ndef test_a(fault_link):\n    pass\n", []),
+    ("import pytest\n@pytest.fixture\ndef s(module_sitl_process):\n    return 1\ndef test_a(s):\n    pass\n", ["test_a"]),
+    ('def start():\n    Popen([sys.executable, "-m", "sitl"])\ndef test_a():\n    start()\n', ["test_a"]),
+    ('def test_a():\n    Popen([sys.executable, "-m", "sitl", "--lockstep"])\n', []),
+    ("def test_a(tmp_path):\n    pass\n", []),
+])
+def test_the_wallclock_checker(source, found):
+    assert unmarked_wallclock_tests(source) == found

@@ -82,6 +82,7 @@ def sitl(tmp_path_factory):
     log.close()
 
 
+@pytest.mark.wallclock  # a hand-written 50 Hz client on the wall clock, as a user's own loop
 def test_pid_flies_the_sitl_over_mavlink(sitl):
     link = Connection(f"udpin:127.0.0.1:{14540 + INSTANCE}")
     try:

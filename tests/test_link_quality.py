@@ -148,6 +148,7 @@ def test_recent_loss_shows_in_poor_and_clears():
     assert q.poor(t) is None  # 10 s clean again
 
 
+@pytest.mark.wallclock  # TIMESYNC measures the wall-clock round trip
 def test_the_built_in_sitl_answers_timesync(sitl_process):
     """A real Connection to a realtime `python -m sitl`: TIMESYNC about once a second, answered."""
     from mavquad.link.connection import Connection

@@ -104,6 +104,7 @@ def test_no_heartbeat_is_a_clear_timeout(capsys, tmp_path):
     assert "Traceback" not in err
 
 
+@pytest.mark.wallclock  # the watchdog counts wall-clock silence
 def test_link_lost_mid_flight_trips_the_watchdog(tmp_path):
     import subprocess
     import sys

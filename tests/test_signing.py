@@ -12,6 +12,9 @@ from pathlib import Path
 
 import pytest
 
+# wallclock (docs/results/test_suite.md): the signing handshake and signed flights over a realtime link
+pytestmark = pytest.mark.wallclock
+
 from mavquad.link.signing import parse_signing_key, read_signing_key_file
 
 REPO_ROOT = Path(__file__).resolve().parents[1]

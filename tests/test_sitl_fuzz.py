@@ -19,6 +19,9 @@ import time
 
 import pytest
 
+# wallclock (docs/results/test_suite.md): hostile input while the SITL streams on its realtime clock, then a flight on it
+pytestmark = pytest.mark.wallclock
+
 os.environ["MAVLINK20"] = "1"  # before mavutil picks its dialect
 from pymavlink import mavutil  # noqa: E402
 

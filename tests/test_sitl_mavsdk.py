@@ -30,6 +30,9 @@ from pathlib import Path
 
 import pytest
 
+# wallclock (docs/results/test_suite.md): MAVSDK-Python cannot step a lockstep SITL: it flies a realtime one (speed-up)
+pytestmark = pytest.mark.wallclock
+
 try:
     import mavsdk
 except ImportError as e:  # not installed, or its native library does not load here

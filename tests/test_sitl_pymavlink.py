@@ -29,6 +29,10 @@ from pathlib import Path
 
 import pytest
 
+# wallclock (docs/results/test_suite.md): a pymavlink client as a user writes one: its setpoint stream and waits run on the wall clock,
+# against the SITL's realtime clock (PX4's failsafe timing, readiness, stream rates are subjects here)
+pytestmark = pytest.mark.wallclock
+
 os.environ["MAVLINK20"] = "1"  # before mavutil picks its dialect
 from pymavlink import mavutil  # noqa: E402
 
