@@ -94,6 +94,8 @@ HOVER_MEASURE_S = 2.0
 HOVER_SETTLE_S = 5.0  # waited for at most, after the take-off, for the vehicle to hover still
 HOVER_STILL_M_S = 0.1  # |vz| below this (and the horizontal speed below twice it): hovering still
 TAKEOFF_HOLD_SETTLED_S = 3.0  # PX4 in Hold, still, short of the take-off height this long: its take-off stands
+LOCKSTEP_RESEND_S = 0.01  # lockstep: a setpoint whose step's ODOMETRY did not come in this long is sent again
+LOCKSTEP_LOST_S = 2.0  # lockstep: no step for this long (wall clock) is a lost link
 HEARTBEAT_CONFIRM_S = 3.0  # an ACCEPTED mode change must show in the (1 Hz) heartbeat within this
 _COMMAND_RETRY_S = 0.5  # PX4 / MAVSDK: an ACK not in 0.5 s is re-sent
 _COMMAND_RETRIES = 3
@@ -424,13 +426,26 @@ class Offboard:
         self._wait_step()
 
     def _wait_step(self) -> None:
+        """Until the step's ODOMETRY. Over a network link a setpoint or its ODOMETRY may be lost
+        (a lossy radio, tests/faultproxy.py): after LOCKSTEP_RESEND_S without it the setpoint is
+        sent again (if only the ODOMETRY was lost, the vehicle steps twice: a longer step, as a
+        late packet would make it); nothing for LOCKSTEP_LOST_S is a lost link."""
         t = self.link.telemetry
         before = t.odometry_time_us
-        for _ in range(200):
-            self.link.poll(0.01)
+        start = sent = time.monotonic()
+        while True:
+            self.link.poll(0.002)
             if t.odometry_time_us > before:
                 return
-        raise LinkLost("the lockstep SITL stopped stepping")
+            now = time.monotonic()
+            if now - start > LOCKSTEP_LOST_S:
+                raise LinkLost("the lockstep SITL stopped stepping")
+            if now - sent > LOCKSTEP_RESEND_S and self._last_setpoint is not None:
+                self.link.send(self._last_setpoint)
+                self.link.quality.lockstep_resends += 1
+                sent = now
+
+    _last_setpoint = None
 
     def _pace(self) -> None:
         """Realtime: read telemetry until the next control tick (a no-op in lockstep)."""
@@ -460,6 +475,7 @@ class Offboard:
             if link.packs_at_send:
                 self._attitude_target = (link, m)
             link.send(m)
+            self._last_setpoint = m
             return
         m = msg[1]
         m.time_boot_ms = t.time_boot_ms & 0xFFFFFFFF
@@ -469,6 +485,7 @@ class Offboard:
         m.body_roll_rate, m.body_pitch_rate, m.body_yaw_rate = rates
         m.thrust = thrust
         link.send(m)
+        self._last_setpoint = m
 
     _attitude_target = None
 

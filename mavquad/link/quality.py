@@ -113,6 +113,7 @@ class LinkQuality:
         self.first_setpoint_t: Optional[float] = None
         self.last_setpoint_t: Optional[float] = None
         self.max_setpoint_gap_s = 0.0
+        self.lockstep_resends = 0  # lockstep over a network link: setpoints sent again (no ODOMETRY came)
         self._setpoint_times: deque = deque()  # of the recent window, for the achieved rate now
         self._loss_marks: deque = deque()  # (t, received, lost) of the vehicle, about once a second
         self._next_mark = -math.inf
@@ -244,6 +245,7 @@ class LinkQuality:
             "setpoint_rate_hz": self.setpoint_rate_hz(),
             "expected_setpoint_hz": self.expected_setpoint_hz,
             "max_setpoint_gap_s": self.max_setpoint_gap_s if self.setpoints > 1 else None,
+            "lockstep_resends": self.lockstep_resends,
         }
 
     def poor(self, t: float) -> Optional[str]:

@@ -167,6 +167,7 @@ class Link:
         self.last_reject_text_s = -math.inf
         self.param_queue: deque = deque()
         self.odometry_message = None  # reused on a bytes link, see _odometry
+        self.last_step_ms = None  # lockstep: the time stamp of the setpoint that made the last step
 
     # pymavlink's MAVLink.send() calls file.write(buf)
     def write(self, buf: bytes) -> None:
@@ -290,7 +291,7 @@ class SitlServer(MavlinkReceiver, MavlinkParameters, MavlinkStreams):
         self._socket_link: dict = {}
         self.stats = dict(rx_packets=0, rx_bytes=0, bad_data=0, bad_crc=0, unknown_message=0, unsigned_rejected=0,
                           wrong_target=0, commands=0, setpoints=0, setpoints_rejected=0, unhandled=0,
-                          tx_packets=0, tx_dropped=0, tx_errors=0, behind_realtime_s=0.0)
+                          tx_packets=0, tx_dropped=0, tx_errors=0, behind_realtime_s=0.0, lockstep_repeats=0)
         self._stop = threading.Event()
         self._thread: Optional[threading.Thread] = None
         self._bound = threading.Event()

@@ -12,7 +12,7 @@ from pymavlink.dialects.v20 import common as mavlink
 
 from mavquad.frames import ned_from_geodetic
 from sitl.mavlink.parameters import MavlinkParameters
-from sitl.mavlink.streams import (_BUILDERS, _ZERO3, NEED_ATTITUDE, STREAM_SETS, _build_autopilot_version,
+from sitl.mavlink.streams import (_BUILDERS, _ZERO3, NEED_ATTITUDE, STREAM_SETS, _build_autopilot_version, _odometry,
                                   _build_home_position)
 from sitl.px4 import commander as ap
 
@@ -207,6 +207,8 @@ class MavlinkReceiver:
             self.stats["wrong_target"] += 1  # not _for_us: this runs at the control rate
             return
         self.stats["setpoints"] += 1
+        if cfg.clock == "lockstep" and self._lockstep_repeat(link, msg.time_boot_ms):
+            return
         a = self.autopilot
         if a.params["MAV_FWDEXTSP"]:
             # q and thrust_body as decoded (lists): set_attitude_target only reads them
@@ -224,6 +226,8 @@ class MavlinkReceiver:
             self.stats["wrong_target"] += 1
             return
         self.stats["setpoints"] += 1
+        if self.config.clock == "lockstep" and self._lockstep_repeat(link, msg.time_boot_ms):
+            return
         if self.autopilot.params["MAV_FWDEXTSP"]:
             why = self.autopilot.set_position_target_local_ned(
                 self.vehicle.t_s, msg.coordinate_frame, msg.type_mask, (msg.x, msg.y, msg.z),
@@ -232,6 +236,21 @@ class MavlinkReceiver:
                 self._setpoint_rejected(link, why)
         if self.config.clock == "lockstep":
             self._lockstep_advance(link)
+
+    def _lockstep_repeat(self, link: Link, time_boot_ms: int) -> bool:
+        """Lockstep: a setpoint stamped with the same vehicle time as the one that made this link's
+        last step is that step asked again (its ODOMETRY was lost, or was late, on a lossy link):
+        the step's ODOMETRY is sent again and the vehicle does not advance, so a client's resend
+        never makes a step longer. (Steps of at least 1 ms only: the stamp is in milliseconds.)"""
+        cfg = self.config
+        if (link.last_step_ms == time_boot_ms and cfg.lockstep_step_s >= 0.001
+                and (cfg.lockstep_idle_step_s or 1.0) >= 0.001):
+            self.stats["lockstep_repeats"] += 1
+            est = self.vehicle.estimate
+            link.send(_odometry(self, link, est.position_ned, est.velocity_ned, est.q_ned_frd, est.rates_frd))
+            return True
+        link.last_step_ms = time_boot_ms
+        return False
 
     def _setpoint_rejected(self, link: Link, why: str) -> None:
         self.stats["setpoints_rejected"] += 1
