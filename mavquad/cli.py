@@ -12,6 +12,7 @@ import json
 import logging
 import math
 import sys
+import time
 from pathlib import Path
 from typing import Optional, Sequence
 
@@ -122,6 +123,8 @@ def build_parser() -> argparse.ArgumentParser:
                           "boot, ArduPilot until its EKF uses GPS), showing its reason [s] (default 120)")
     fly.add_argument("--allow-param-change", action="store_true",
                      help="ArduPilot: let mavquad set GUID_OPTIONS bit 3 (thrust as thrust) if it is not set")
+    fly.add_argument("--no-figures", action="store_true", help="write no figures/ (the tlog has everything to "
+                                                                "draw them later: mavquad plot)")
     fly.add_argument("--json", action="store_true", help="print the metrics as one JSON object")
     fly.set_defaults(func=cmd_fly)
 
@@ -144,6 +147,7 @@ def build_parser() -> argparse.ArgumentParser:
     _add_reproduce_parser(sub)
     _add_study_parser(sub)
     _add_tune_parser(sub)
+    _add_arena_parser(sub)
     _global_options_everywhere(parser)
     return parser
 
@@ -239,8 +243,8 @@ def cmd_reproduce(args: argparse.Namespace) -> int:
 
 
 def cmd_plot(args: argparse.Namespace) -> int:
-    from mavquad.flightlog import record_from_tlog
-    from mavquad.metrics import flight_metrics
+    from mavquad.flightlog import flight_records_from_tlog
+    from mavquad.metrics import estimate_error_metrics, flight_metrics, truth_metrics
     from mavquad.plots import write_figures
 
     from mavquad.ulog import is_ulog
@@ -255,10 +259,19 @@ def cmd_plot(args: argparse.Namespace) -> int:
         return _plot_ulog(args, out)
     if args.ulog is not None and not is_ulog(args.ulog):
         raise ValueError(f"{args.ulog}: not a ULog (no ULog header)")
-    record = record_from_tlog(args.tlog)
+    records = flight_records_from_tlog(args.tlog)
+    record = records.estimate
     out.mkdir(parents=True, exist_ok=True)
     metrics = {k: _json_safe(v) for k, v in flight_metrics(record, settle_time_s=args.settle_time).items()}
     metrics["tlog"] = str(args.tlog)
+    if records.truth is not None:
+        metrics["truth"] = {k: _json_safe(v) for k, v in truth_metrics(records.truth, args.settle_time).items()}
+        metrics["truth"]["source"] = records.truth_source
+        metrics["estimate_error"] = {k: _json_safe(v) for k, v in
+                                     estimate_error_metrics(record, records.truth, args.settle_time).items()}
+    else:
+        metrics.update(truth=None, estimate_error=None,
+                       truth_reason="no simulator ground truth in this tlog (HIL_STATE_QUATERNION / SIM_STATE)")
     overlay = None
     if args.ulog is not None:
         from mavquad.overlay import build_overlay
@@ -284,13 +297,14 @@ def cmd_plot(args: argparse.Namespace) -> int:
         metrics["ulog_overlay"] = _json_safe_dict(overlay.summary)
     record.save_csv(out / "record_from_tlog.csv")
     (out / "metrics_from_tlog.json").write_text(json.dumps(metrics, indent=2) + "\n")
-    figures = write_figures(record, out, prefix="tlog_")
+    figures = write_figures(record, out, prefix="tlog_", truth=records.truth)
     if args.json:
         print(json.dumps(metrics))
     else:
         print(f"{args.tlog}: {len(record)} samples over {record.t_s[-1]:.1f} s of offboard flight")
         print(f"  final error      {_fmt(metrics.get('final_error_m'), ' m', nd=4)}")
         print(f"  max deviation    {_fmt(metrics.get('max_deviation_m'), ' m', nd=4)}")
+        _print_truth(metrics)
         if overlay is not None:
             _print_overlay(overlay.summary)
         print(f"  wrote {out}/ (metrics_from_tlog.json, record_from_tlog.csv, {len(figures)} figures tlog_*.png"
@@ -322,16 +336,26 @@ def _plot_ulog(args: argparse.Namespace, out: Path) -> int:
     """``mavquad plot FLIGHT.ulg``: the tlog's metrics and figures, from PX4's own log."""
     from mavquad.metrics import flight_metrics
     from mavquad.plots import plot_attitude_overlay, write_figures
-    from mavquad.ulog import read_topics, record_from_ulog, setpoint_series
+    from mavquad.ulog import read_topics, record_from_ulog, setpoint_series, truth_from_ulog
 
     topics = read_topics(args.tlog)
     record = record_from_ulog(args.tlog, topics=topics)
+    truth = truth_from_ulog(topics, record)
     out.mkdir(parents=True, exist_ok=True)
     metrics = {k: _json_safe(v) for k, v in flight_metrics(record, settle_time_s=args.settle_time).items()}
-    metrics.update(ulog=str(args.tlog), segment=record.meta["segment"], segment_start_boot_s=record.meta["t0_boot_s"])
+    metrics.update(ulog=str(args.tlog), segment=record.meta["segment"], segment_start_boot_s=record.meta["t0_boot_s"],
+                   sampled_on=record.meta["sampled_on"], missing_topics=record.meta["missing"])
+    if truth is not None:
+        from mavquad.metrics import estimate_error_metrics
+
+        metrics["estimate_error"] = {k: _json_safe(v) for k, v in
+                                     estimate_error_metrics(record, truth, args.settle_time).items()}
     record.save_csv(out / "record_from_ulog.csv")
     (out / "metrics_from_ulog.json").write_text(json.dumps(metrics, indent=2) + "\n")
-    figures = write_figures(record, out, prefix="ulog_")
+    for name in record.meta["missing"]:
+        print(f"mavquad plot: {args.tlog}: no {name} in this ULog: its columns are empty (NaN) and its figure "
+              "blank", file=sys.stderr)
+    figures = write_figures(record, out, prefix="ulog_", truth=truth)
     t0 = record.meta["t0_boot_s"]
     figures.append(plot_attitude_overlay({"px4": setpoint_series(topics, t0, t0 + float(record.t_s[-1])),
                                           "t0_boot_s": t0}, out / "ulog_attitude_setpoint.png"))
@@ -452,6 +476,9 @@ def cmd_fly(args: argparse.Namespace) -> int:
                    controller=mission.controller.name, interface=mission.controller.interface,
                    waypoint_m=list(mission.waypoints[-1].position_m), tlog=str(out / "flight.tlog"),
                    tlog_records=tlog.records)
+    truth_record = None
+    if record is not None:
+        truth_record = _add_truth(summary, out / "flight.tlog", args.settle_time, ob)
     tlog_error = getattr(tlog, "error", None)
     if tlog_error:
         summary["tlog_error"] = str(tlog_error)
@@ -463,8 +490,8 @@ def cmd_fly(args: argparse.Namespace) -> int:
         if record is not None:
             record.save_csv(out / "record.csv")
         (out / "summary.json").write_text(json.dumps(_json_safe_dict(summary), indent=2) + "\n")
-        if record is not None and outcome == "completed":
-            write_figures(record, out / "figures")
+        if record is not None and outcome == "completed" and not args.no_figures:
+            write_figures(record, out / "figures", truth=truth_record)
     except OSError as e:
         print(f"mavquad fly: could not write the flight's outputs to {out}: {e.strerror or e}", file=sys.stderr)
     if args.json:
@@ -482,8 +509,46 @@ def cmd_fly(args: argparse.Namespace) -> int:
         print(f"  final error      {_fmt(summary.get('final_error_m'), ' m', nd=4)}")
         print(f"  max deviation    {_fmt(summary.get('max_deviation_m'), ' m', nd=4)}")
         print(f"  rms error        {_fmt(summary.get('rms_error_m'), ' m', nd=4)}")
+        _print_truth(summary)
         print(f"  wrote {out}/ (flight.tlog: {tlog.records} records, summary.json, record.csv, figures/)")
     return EXIT_COMPLETED
+
+
+def _add_truth(summary: dict, tlog_path: Path, settle_time_s: float, ob=None):
+    """summary.json's ``truth`` (the tracking metrics against the simulator's true position, the
+    target carried into the true frame where offboard control began) and ``estimate_error`` (the
+    estimate minus the truth since then), both read back from the tlog; ``null`` with
+    ``truth_reason`` where the vehicle gave no truth. Returns the truth record (None without)."""
+    from mavquad.flightlog import flight_records_from_tlog
+    from mavquad.metrics import estimate_error_metrics, truth_metrics
+
+    try:
+        records = flight_records_from_tlog(tlog_path)
+    except (OSError, ValueError) as e:
+        summary.update(truth=None, estimate_error=None, truth_reason=f"the tlog could not be read back: {e}")
+        return None
+    if records.truth is None:
+        asked = getattr(ob, "truth_request", None)
+        summary.update(truth=None, estimate_error=None, truth_reason=(
+            "the vehicle streamed no simulator ground truth (HIL_STATE_QUATERNION from PX4 SIH, SIM_STATE from "
+            "ArduPilot SITL): a real vehicle has none" + (f"; the request was {asked}" if asked else "")))
+        return None
+    summary["truth"] = {k: _json_safe(v) for k, v in truth_metrics(records.truth, settle_time_s).items()}
+    summary["truth"]["source"] = records.truth_source
+    summary["estimate_error"] = {k: _json_safe(v) for k, v in
+                                 estimate_error_metrics(records.estimate, records.truth, settle_time_s).items()}
+    return records.truth
+
+
+def _print_truth(summary: dict) -> None:
+    truth, err = summary.get("truth"), summary.get("estimate_error")
+    if not truth:
+        return
+    print(f"  on the truth     final {_fmt(truth.get('final_error_m'), ' m', nd=4)}, max deviation "
+          f"{_fmt(truth.get('max_deviation_m'), ' m', nd=4)}, rms {_fmt(truth.get('rms_error_m'), ' m', nd=4)}")
+    if err and err.get("p2p_m") and None not in err["p2p_m"]:
+        p2p = ", ".join(f"{v:.3f}" for v in err["p2p_m"])
+        print(f"  estimate - truth max {_fmt(err.get('max_m'), ' m', nd=4)}, peak to peak x/y/z ({p2p}) m")
 
 
 def _hand_back_summary(ob) -> Optional[dict]:
@@ -505,7 +570,10 @@ def _link_summary(ob, record) -> dict:
         out["stream_rates_hz"] = dict(ob.stream_rates_hz)
         quality = getattr(ob.link, "quality", None)
         if quality is not None and hasattr(quality, "summary"):
+            measured = out.get("setpoint_rate_hz")
             out.update(quality.summary())
+            if out.get("setpoint_rate_hz") is None:  # lockstep: the link measures no wall-clock rate
+                out["setpoint_rate_hz"] = measured
     return out
 
 
@@ -901,6 +969,73 @@ def cmd_tune(args: argparse.Namespace) -> int:
             print(f"    {k} = [{', '.join(f'{x:.4g}' for x in v)}]")
     print(f"  {s['importance_note']}")
     print(f"  wrote {args.out}/ ({', '.join(Path(p).name for p in s['written'])})")
+    return 0
+
+
+def _add_arena_parser(sub) -> None:
+    arena = sub.add_parser(
+        "arena", help="every controller against the autopilot's own on the same tasks, judged on the truth",
+        description="Fly an arena file's matrix of controllers x tasks one cell after the other (each a mavquad "
+                    "fly: take-off, the task, Hold, land), against the built-in SITL in lockstep (default) or one "
+                    "autopilot (--connect). A cell already flown in --out is not flown again. Writes arena.json, "
+                    "arena.md (one table: true RMS / max error, setpoint rate, outcome; the ratio of the best thesis "
+                    "controller to the autopilot's own per task), cells/CONTROLLER/TASK/ (tlog, summary.json, the "
+                    "cell's mission) and overlay_TASK.png. The format: studies/arena.py; shipped: missions/arena/.")
+    arena.add_argument("arena", type=Path, help="arena file (TOML), e.g. missions/arena/sitl_arena.toml")
+    arena.add_argument("--out", type=Path, default=None, metavar="DIR", help="default runs/arena-<name>")
+    arena.add_argument("--connect", metavar="URL", default=None,
+                       help="fly every cell on this autopilot (default: the built-in SITL, in lockstep)")
+    arena.add_argument("--allow-param-change", action="store_true",
+                       help="passed to every cell's mavquad fly (ArduPilot's GUID_OPTIONS, simulator wind, ...)")
+    arena.add_argument("--controllers", default=None, metavar="A,B", help="only these rows")
+    arena.add_argument("--tasks", default=None, metavar="X,Y", help="only these columns")
+    arena.add_argument("--json", action="store_true", help="print arena.json on stdout")
+    arena.set_defaults(func=cmd_arena)
+
+
+def cmd_arena(args: argparse.Namespace) -> int:
+    from studies.arena import load_arena, run_arena, write_outputs
+
+    from mavquad.progress import bar
+
+    arena = load_arena(args.arena)
+    out: Path = args.out if args.out is not None else Path("runs") / f"arena-{arena.name}"
+    extra = []
+    if args.connect:
+        extra += ["--connect", args.connect]
+    if args.allow_param_change:
+        extra.append("--allow-param-change")
+
+    def fly(mission: Path, cell_out: Path, fly_args: list) -> int:
+        # one mavquad fly in this process, quiet, no figures (the arena draws its own); what it
+        # prints goes to the cell's fly.log, so stdout stays the arena's
+        import contextlib
+
+        with open(cell_out / "fly.log", "w") as fh, contextlib.redirect_stdout(fh), contextlib.redirect_stderr(fh):
+            return main(["fly", str(mission), "--out", str(cell_out), "--quiet", "--no-figures", *fly_args])
+
+    split = (lambda v: [x for x in v.split(",") if x] if v else None)
+    cells_total = len(split(args.controllers) or arena.controllers) * len(split(args.tasks) or arena.tasks)
+    progress_bar = bar(range(cells_total), total=cells_total, desc=f"arena {arena.name}", unit="cell")
+
+    def progress(i, n, label):
+        next(progress_bar, None)
+        if not args.quiet and not args.json:
+            print(f"mavquad arena: cell {i + 1}/{n}: {label}", file=sys.stderr, flush=True)
+
+    started = time.monotonic()
+    result = run_arena(arena, out, fly, tuple(extra), controllers=split(args.controllers), tasks=split(args.tasks),
+                       progress=progress)
+    wall_s = time.monotonic() - started
+    header = f"`mavquad arena {args.arena}" + (f" --connect {args.connect}" if args.connect else "") + \
+        f"`, {time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())}: {len(result.cells)} cells, " \
+        f"{wall_s:.0f} s wall for the cells flown in this run."
+    write_outputs(result, out, header)
+    if args.json:
+        print(json.dumps(result.as_dict()))
+    else:
+        print((out / "arena.md").read_text())
+        print(f"wrote {out}/ (arena.json, arena.md, overlay_*.png, cells/)")
     return 0
 
 
