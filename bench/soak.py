@@ -12,6 +12,9 @@ Benchmark-style: it prints figures and a table, it asserts nothing about time. T
    and 50 ms delay each way, N with 30 % loss each way, against two loss-free references (no
    delay; 50 ms delay only). Tabulated: completed, within 2 cm of the reference's final position,
    handed back with the reason, taken over, tracebacks (must be 0).
+   Part ``lockstep`` (not in the default set): the same two lossy conditions, loss only, flown in
+   lockstep (`mavquad sitl --lockstep`, `mavquad fly --lockstep`): the ending must not depend on
+   the machine's load.
 3. **Takeovers**: K flights where a pilot on the GCS port switches to LOITER at t = 3 s: the time
    from the pilot's command to the bridge's last setpoint (target: 1.5 s, every time), and that
    no mode command followed.
@@ -342,6 +345,37 @@ def part_lossy(work: Path, flights: int, seed: int) -> dict:
     return {"references": {k: _brief(v) for k, v in refs.items()}, "runs": runs}
 
 
+def lockstep_flight(work: Path, name: str, loss: float, seed: int) -> dict:
+    """One lossy flight in lockstep: `mavquad sitl --lockstep` and `mavquad fly --lockstep` through
+    the proxy (loss only: a delay in lockstep only slows each step)."""
+    client, vehicle_side = free_udp_port(), free_udp_port()
+    sitl = Sitl(work, vehicle_side, None, "--lockstep", "--lockstep-idle-step-ms", 20, "--ready-delay", 0)
+    proxy = FaultProxy(sitl.port, client, up=Impairment(loss=loss), down=Impairment(loss=loss), seed=seed,
+                       vehicle_side_port=vehicle_side).start()
+    try:
+        res = fly(f"udpin:127.0.0.1:{client}", work / name, "--lockstep")
+    finally:
+        res_stats = proxy.stats()
+        proxy.stop()
+        sitl.stop()
+    res["proxy"] = res_stats
+    return res
+
+
+def part_lockstep(work: Path, flights: int, seed: int) -> dict:
+    runs = {}
+    for loss in (0.10, 0.30):
+        cname = f"lockstep {loss * 100:.0f} % loss"
+        runs[cname] = []
+        for i in range(flights):
+            b = _brief(lockstep_flight(work, f"ls{loss * 100:.0f}pct_{i}", loss, seed * 1000 + i))
+            b["from_loss_free_m"] = b["from_delay_only_m"] = None
+            runs[cname].append(b)
+            print(f"  {cname:22s} #{i}: rc {b['rc']} {b['outcome']}  final error {b['final_error_m']}  "
+                  f"{b['reason'] or ''}  ({b['wall_s']} s)", flush=True)
+    return {"references": {}, "runs": runs}
+
+
 # ------------------------------------------------------------------------------------------------
 # 3. takeovers
 # ------------------------------------------------------------------------------------------------
@@ -428,7 +462,7 @@ def main() -> None:
     ap.add_argument("--takeovers", type=int, default=5, help="pilot takeovers (default 5)")
     ap.add_argument("--fuzz", type=int, default=100_000, help="fuzzed datagrams (default 100000)")
     ap.add_argument("--seed", type=int, default=1)
-    ap.add_argument("--parts", default="fuzz,lossy,takeover")
+    ap.add_argument("--parts", default="fuzz,lossy,takeover", help="any of fuzz,lossy,lockstep,takeover")
     ap.add_argument("--json", type=Path, default=None, help="write every figure here")
     args = ap.parse_args()
     parts = set(args.parts.split(","))
@@ -453,6 +487,12 @@ def main() -> None:
             for k, v in lossy["references"].items():
                 print(f"  reference {k}: {v}")
             print(_table(lossy), flush=True)
+        if "lockstep" in parts:
+            print(f"lockstep lossy flights: {args.flights} per condition, pid_waypoint through the fault proxy, "
+                  "`mavquad sitl --lockstep` / `mavquad fly --lockstep`", flush=True)
+            ls = part_lockstep(work, args.flights, args.seed)
+            result["lockstep"] = ls
+            print(_table(ls), flush=True)
         if "takeover" in parts:
             print(f"takeovers: {args.takeovers} pilot switches to LOITER at t = 3 s", flush=True)
             tk = [takeover_flight(work, i) for i in range(args.takeovers)]

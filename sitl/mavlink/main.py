@@ -30,6 +30,7 @@ from __future__ import annotations
 
 import logging
 import math
+import os
 import select
 import socket
 import threading
@@ -454,6 +455,7 @@ class SitlServer(MavlinkReceiver, MavlinkParameters, MavlinkStreams):
                 continue
             now = time.monotonic()
             if now - last_rx < LOCKSTEP_SPIN_S:
+                os.sched_yield()  # spinning, but the client (and a proxy between) go first when the CPU is short
                 continue
             before = self.stats["rx_bytes"]
             self._poll(0.2)
