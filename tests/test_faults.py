@@ -403,8 +403,8 @@ def test_missions_that_cannot_be_flown_are_rc_2_before_connecting(tmp_path, case
 def test_ten_percent_loss_each_way_in_lockstep_completes(fault_link, fly):
     """10 % of the datagrams lost each way (seeded): the bridge sends a step's setpoint again when
     its ODOMETRY does not come, the SITL answers a repeated step without stepping twice, commands
-    are retried, and the flight completes. (Realtime flights at 10 % loss and 50 ms each way:
-    bench/soak.py, 20 of 20 completed.)"""
+    are retried, and the flight completes. (30 % loss, in lockstep and realtime, and realtime
+    flights at 10 % loss and 50 ms each way: bench/soak.py --parts lossy,lockstep.)"""
     link = fault_link(*LOCKSTEP, up=Impairment(loss=0.10), down=Impairment(loss=0.10), seed=3)
     f = fly(link.url, "--lockstep", duration=4.0)
     rc = f.wait(300)
@@ -414,16 +414,3 @@ def test_ten_percent_loss_each_way_in_lockstep_completes(fault_link, fly):
     s = f.summary
     assert s["outcome"] == "completed" and s["link"]["lockstep_resends"] > 0, s
     assert s["final_error_m"] < 0.5, s
-
-
-def test_thirty_percent_loss_in_lockstep_ends_completed_or_handed_back_with_the_reason(fault_link, fly):
-    link = fault_link(*LOCKSTEP, up=Impairment(loss=0.30), down=Impairment(loss=0.30), seed=1)
-    f = fly(link.url, "--lockstep", duration=3.0)
-    rc = f.wait(300)
-    s = f.summary
-    print(f"\n30 % loss: rc {rc}, {s['outcome']}: {s['reason']}; hand-back {s['hand_back']}")
-    if rc == 0:
-        assert s["outcome"] == "completed", s
-    else:  # never an unexplained exit 1: the reason, and the vehicle handed back (or never taken)
-        assert rc == 1 and s["outcome"] == "aborted" and s["reason"], s
-        assert s["reason"] in f.err, f.err

@@ -238,13 +238,16 @@ class MavlinkReceiver:
             self._lockstep_advance(link)
 
     def _lockstep_repeat(self, link: Link, time_boot_ms: int) -> bool:
-        """Lockstep: a setpoint stamped with the same vehicle time as the one that made this link's
-        last step is that step asked again (its ODOMETRY was lost, or was late, on a lossy link):
-        the step's ODOMETRY is sent again and the vehicle does not advance, so a client's resend
-        never makes a step longer. (Steps of at least 1 ms only: the stamp is in milliseconds.)"""
+        """Lockstep over a network link: a setpoint stamped with the same (non-zero) vehicle time
+        as the one that made this link's last step is that step asked again (its ODOMETRY was
+        lost, or late, on a lossy link): the step's ODOMETRY is sent again and the vehicle does not
+        advance, so a client's resend never makes a step longer. A client stamps each setpoint with
+        the time of the last ODOMETRY it read, as the bridge does; one that stamps nothing (0), and
+        the in-process loopback (nothing is lost there), step at every setpoint. (Steps of at
+        least 1 ms only: the stamp is in milliseconds.)"""
         cfg = self.config
-        if (link.last_step_ms == time_boot_ms and cfg.lockstep_step_s >= 0.001
-                and (cfg.lockstep_idle_step_s or 1.0) >= 0.001):
+        if (time_boot_ms and link.last_step_ms == time_boot_ms and link._kind != "loopback"
+                and cfg.lockstep_step_s >= 0.001 and (cfg.lockstep_idle_step_s or 1.0) >= 0.001):
             self.stats["lockstep_repeats"] += 1
             est = self.vehicle.estimate
             link.send(_odometry(self, link, est.position_ned, est.velocity_ned, est.q_ned_frd, est.rates_frd))
