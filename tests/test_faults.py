@@ -260,7 +260,8 @@ def test_a_lost_takeoff_ack_is_confirmed_by_the_heartbeat(fault_link, fly):
 class OffboardClock:
     """A down-direction rewrite hook that changes nothing and watches the vehicle's own clock:
     ``after(s)`` is true once the vehicle's ODOMETRY time is ``s`` seconds past the first
-    HEARTBEAT in OFFBOARD. In lockstep that is the same packet in every run, whatever the load."""
+    HEARTBEAT in OFFBOARD: a moment of the flight, not of the wall clock (in lockstep the same
+    packet in every run, whatever the load)."""
 
     def __init__(self) -> None:
         from pymavlink.dialects.v20 import common
@@ -315,11 +316,13 @@ def test_nan_position_in_every_state_message_aborts_naming_the_telemetry(fault_l
         assert all(math.isfinite(v) for v in (*m.q, m.thrust, m.body_roll_rate, m.body_pitch_rate, m.body_yaw_rate))
 
 
+@pytest.mark.wallclock  # in lockstep the step's ODOMETRY is the state (a NaN one aborts: test_bridge_watch);
+# the fallback to LOCAL_POSITION_NED and ATTITUDE_QUATERNION is the realtime bridge's
 def test_nan_in_odometry_alone_is_dropped_and_counted_the_flight_goes_on(fault_link, fly):
     clock = OffboardClock()
     nan = _nan_after(clock.after(1.0), "ODOMETRY")
-    link = fault_link(*LOCKSTEP, down=Impairment(rewrite=lambda data: nan(clock(data))))
-    f = fly(link.url, "--lockstep", duration=6.0)
+    link = fault_link(down=Impairment(rewrite=lambda data: nan(clock(data))))
+    f = fly(link.url, duration=6.0)
     rc = f.wait(60)
     assert rc == 0, f.err
     dropped = f.summary["link"]["dropped_telemetry"]

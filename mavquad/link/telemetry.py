@@ -90,7 +90,7 @@ class VehicleTelemetry:
     landed_state: int = 0
     time_boot_ms: int = 0
     odometry_time_us: int = 0  # lockstep: the step's last message is ODOMETRY at the new time
-    state_time_us: int = 0  # the vehicle time of the last valid state (ODOMETRY, LOCAL_POSITION_NED)
+    state_time_us: int = 0  # the vehicle time of the last ODOMETRY that was valid
     position_ned: Optional[tuple] = None
     velocity_ned: Optional[tuple] = None
     q_ned_frd: Optional[tuple] = None
@@ -196,8 +196,6 @@ class VehicleTelemetry:
         self.velocity_ned = (msg.vx, msg.vy, msg.vz)
         self.time_boot_ms = msg.time_boot_ms
         self.last_state_wall_s = wall_s
-        # the state is fresh on the vehicle's clock too (lockstep), as on the wall clock above
-        self.state_time_us = max(self.state_time_us, msg.time_boot_ms * 1000)
 
     def _attitude_quaternion(self, msg, wall_s):
         p, q_, r = msg.rollspeed, msg.pitchspeed, msg.yawspeed
