@@ -384,7 +384,6 @@ def cmd_fly(args: argparse.Namespace) -> int:
     from mavquad.link.connection import LinkError
     from mavquad.metrics import flight_metrics
     from mavquad.offboard import Offboard, Safety, SafetyAbort, VehicleTakeover
-    from mavquad.plots import write_figures
     from mavquad.runner import fly_mission
     from mavquad.tlog import TlogWriter, estimate_tlog_bytes, free_space_ok
 
@@ -491,6 +490,8 @@ def cmd_fly(args: argparse.Namespace) -> int:
             record.save_csv(out / "record.csv")
         (out / "summary.json").write_text(json.dumps(_json_safe_dict(summary), indent=2) + "\n")
         if record is not None and outcome == "completed" and not args.no_figures:
+            from mavquad.plots import write_figures  # matplotlib (~30 MB) only once the flight is over
+
             write_figures(record, out / "figures", truth=truth_record)
     except OSError as e:
         print(f"mavquad fly: could not write the flight's outputs to {out}: {e.strerror or e}", file=sys.stderr)
@@ -567,6 +568,9 @@ def _link_summary(ob, record) -> dict:
     if ob is not None:
         t = ob.link.telemetry
         out["dropped_telemetry"] = dict(t.dropped)
+        if ob.streaming_cpu is None:
+            ob._note_cpu()  # the flight ended before its hold: up to now
+        out["bridge_cpu"] = ob.streaming_cpu  # this process's CPU while it streamed (the SITL's too, in lockstep)
         out["stream_rates_hz"] = dict(ob.stream_rates_hz)
         quality = getattr(ob.link, "quality", None)
         if quality is not None and hasattr(quality, "summary"):

@@ -137,6 +137,15 @@ class Safety:
 
 
 class Offboard:
+    """One vehicle flown offboard over MAVLink: connect, arm, take off, start a controller, step it
+    at ``rate_hz``, hold, land.
+
+    ``url`` is a pymavlink connection string (``udpin:0.0.0.0:14540``, ``tcp:127.0.0.1:5760``), or
+    ``transport`` an in-process link (the built-in SITL, with ``lockstep``). As a context manager
+    it connects on entry and, on any exception while it has control, hands the vehicle back to
+    the autopilot (Hold, or Land per ``safety.on_abort``) before closing the link.
+    """
+
     def __init__(self, url: Optional[str] = None, *, transport=None, lockstep: bool = False, tlog=None,
                  vehicle: QuadrotorParams = THESIS_QUADROTOR, rate_hz: float = 250.0, safety: Safety = Safety(),
                  hover_thrust_norm: Optional[float] = None, allow_param_change: bool = False,
@@ -484,7 +493,10 @@ class Offboard:
             delay = nxt - time.monotonic()
             if delay <= 0:
                 break
-            self.link.poll(delay - 0.0015 if delay > 0.0025 else 0.0)  # sleep, then spin the last 1.5 ms
+            # select() to the tick itself: Linux wakes within its timer slack (50 us), so spinning
+            # the last 1.5 ms bought no precision and cost most of the bridge's CPU (415,935 polls
+            # for 3,877 setpoints: ~45 % of a 250 Hz flight's CPU time, cProfile)
+            self.link.poll(delay)
 
     def _send_attitude(self, mask, q, rates, thrust) -> None:
         """SET_ATTITUDE_TARGET; where the link packs at send, one message object refilled each step."""
@@ -723,6 +735,7 @@ class Offboard:
     def hold(self) -> None:
         """Leave offboard control into the autopilot's own position hold (the stream goes on until
         the vehicle shows the mode)."""
+        self._note_cpu()
         ap = self._ap
         offboard, hold = ap.custom_mode(ap.OFFBOARD_MODE), ap.custom_mode(ap.HOLD_MODE)
         self._confirm_mode = None
@@ -837,6 +850,7 @@ class Offboard:
         if self.requested_streams and not self.lockstep:
             self.check_streams()  # the vehicle is ready now (PX4 streams no attitude before)
         self.active = True
+        self._cpu_start = (time.process_time(), time.monotonic())
         if self.telemetry.custom_mode == offboard:  # ArduPilot: GUIDED since take-off
             self._allowed_modes = frozenset((offboard,))
             self.step(self._hold_ref)
@@ -867,6 +881,18 @@ class Offboard:
         controller.reset(here, 0.0)
         self._hold_ref = Reference((0.0, 0.0, 0.0), yaw_rad=here.euler_rad[2])
         self._next_tick = None
+
+    _cpu_start = None
+    #: this process's CPU while it streamed setpoints (start to hold): {"cpu_s", "wall_s", "percent_of_core"}
+    streaming_cpu: Optional[dict] = None
+
+    def _note_cpu(self) -> None:
+        if self._cpu_start is None:
+            return
+        cpu0, wall0 = self._cpu_start
+        cpu, wall = time.process_time() - cpu0, time.monotonic() - wall0
+        self.streaming_cpu = {"cpu_s": cpu, "wall_s": wall, "percent_of_core": 100.0 * cpu / wall if wall > 0 else None}
+        self._cpu_start = None
 
     def state(self) -> State:
         return self.link.telemetry.state(self.now_s(), self.origin_enu or (0.0, 0.0, 0.0))
