@@ -194,9 +194,14 @@ class Session:
             self._stream_stop.wait(0.05)
 
 
-def session(url: str, gcs_url: str | None = None) -> dict:
+LISTENING = "px4_session: listening"  # on stderr once both links are bound (the script's readiness)
+
+
+def session(url: str, gcs_url: str | None = None, on_listening=None) -> dict:
     s = Session(url)
     quiet = _Quiet(gcs_url) if gcs_url else None
+    if on_listening is not None:
+        on_listening()
     out: dict = {"url": url}
     try:
         return _script(s, out)
@@ -328,5 +333,5 @@ def _script(s: Session, out: dict) -> dict:
 if __name__ == "__main__":
     url = sys.argv[1]
     gcs = sys.argv[2] if len(sys.argv) > 2 else None
-    json.dump(session(url, gcs), sys.stdout)
+    json.dump(session(url, gcs, on_listening=lambda: print(LISTENING, file=sys.stderr, flush=True)), sys.stdout)
     sys.stdout.write("\n")

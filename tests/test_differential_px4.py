@@ -121,10 +121,30 @@ def _private_namespace():
     holder = subprocess.Popen(["unshare", "-n", "sh", "-c", "ip link set lo up && exec sleep 100000"],
                               stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
                               start_new_session=True)
-    time.sleep(0.3)
-    if holder.poll() is not None:
-        return None
-    return holder
+    # its own signal: the shell exec'ed sleep, so the loopback is up (not a guessed 0.3 s)
+    deadline = time.monotonic() + 20.0
+    while holder.poll() is None and time.monotonic() < deadline:
+        try:
+            if Path(f"/proc/{holder.pid}/comm").read_text().strip() == "sleep":
+                return holder
+        except OSError:
+            pass
+        time.sleep(0.02)
+    if holder.poll() is None:
+        os.killpg(holder.pid, signal.SIGKILL)
+        holder.wait(10)
+    return None
+
+
+def _wait_listening(session: subprocess.Popen, timeout_s: float = 60.0) -> None:
+    """Until the session script says its links are bound (px4_session.LISTENING on its stderr)."""
+    line: list = []
+    reader = threading.Thread(target=lambda: line.append(session.stderr.readline()), daemon=True)
+    reader.start()
+    reader.join(timeout_s)
+    if not line or px4_session.LISTENING not in line[0]:
+        raise AssertionError(f"the session did not start listening within {timeout_s:g} s "
+                             f"(exit {session.poll()}): {line[0] if line else ''!r}")
 
 
 _EMULATOR = {}
@@ -163,7 +183,7 @@ def emulator_transcript_of_a_session(tmp_path_factory):
     # it sees what is sent once at boot
     session = subprocess.Popen([*enter, sys.executable, str(SESSION), url, gcs_url], cwd=REPO_ROOT,
                                stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    time.sleep(1.0)  # python + pymavlink start-up, then the sockets are bound
+    _wait_listening(session)  # its own signal: both links bound (python + pymavlink start-up takes ~1 s)
     with open(log, "w") as out:
         proc = subprocess.Popen([*enter, *argv], cwd=REPO_ROOT, stdin=subprocess.DEVNULL, stdout=out,
                                 stderr=subprocess.STDOUT)
