@@ -191,7 +191,7 @@ def test_pilot_takeover_from_a_gcs_is_noticed_and_never_overridden(fault_link, m
 
 
 @pytest.mark.wallclock  # noticed at the next 1 Hz heartbeat, on the wall clock
-@pytest.mark.parametrize("mode", ["LOITER", "POSCTL"])
+@pytest.mark.parametrize("mode", ["POSCTL"])  # LOITER: the pilot's takeover above (the bridge reads any mode alike)
 def test_a_vehicle_whose_heartbeat_reports_another_mode_is_a_takeover(fault_link, fly, mode):
     """Row 2, a hostile autopilot: the vehicle's HEARTBEAT claims LOITER / POSCTL mid-flight (the
     proxy rewrites it through pymavlink). The bridge believes the vehicle: it stops, sends no mode
@@ -338,7 +338,7 @@ def test_nan_in_odometry_alone_is_dropped_and_counted_the_flight_goes_on(fault_l
 @pytest.mark.wallclock  # a delay in wall-clock time, measured by TIMESYNC
 def test_a_100_ms_link_is_measured_shown_and_reported(fault_link, fly):
     link = fault_link(down=Impairment(delay_s=0.1))
-    f = fly(link.url, duration=6.0)
+    f = fly(link.url, duration=4.0)  # TIMESYNC at 1 Hz from the connection on: >= 10 samples with take-off and landing
     rc = f.wait(120)
     assert rc == 0, f.err
     assert "link poor: round trip" in f.err, f.err
