@@ -116,6 +116,15 @@ The format (thesis frame: world x east, y north, z up; SI units; times in second
                                  # or "continuous" (the controller at every RK4 stage, its
                                  # states integrated with the plant: the thesis's simulation)
 
+    [external_position]          # optional, mavquad fly only: a pose source the bridge forwards
+    source = "sim-truth"         # to the autopilot's estimator, as a motion-capture lab does
+                                 # (mavquad.link.external_pose); required: "sim-truth" relays
+                                 # the simulator's ground truth (a real vehicle has none)
+    rate_hz = 50.0               # poses per second, in [1, 250] (default 50)
+    latency_ms = 0.0             # delay of each pose, in [0, 300] ms (default 0)
+    noise_m = 0.0                # Gaussian noise per position axis, in [0, 0.5] m (default 0)
+    seed = 0                     # the noise's seed, integer in [0, 2^31 - 1]
+
 A file is at most 1 MiB of UTF-8 text (a byte-order mark is allowed), nested at most 16
 levels deep (MAX_NESTING); anything else, and every value outside the ranges above, is a
 MissionError naming the file, the key and the problem, before anything is connected.
@@ -345,6 +354,18 @@ class SitlSpec:
 
 
 @dataclass(frozen=True)
+class ExternalPositionSpec:
+    """``[external_position]``: a pose source the bridge forwards to the autopilot's estimator
+    (``mavquad.link.external_pose``); ``source`` None: none."""
+
+    source: Optional[str] = None  # external_pose.SOURCES
+    rate_hz: float = 50.0
+    latency_ms: float = 0.0
+    noise_m: float = 0.0
+    seed: int = 0
+
+
+@dataclass(frozen=True)
 class WindSpec:
     """``[wind]``: the air on any simulator -- a steady wind plus Dryden turbulence. The built-in
     SITL and ``mavquad sim`` fly ``sitl.world.wind.SteadyTurbulentWind``; ArduPilot's SITL gets
@@ -397,6 +418,7 @@ class Mission:
     source: str = field(default="<string>", compare=False)
     trajectory: Optional[TrajectorySpec] = None  # flown from trajectory.start_s on, after the waypoints
     wind: Optional[WindSpec] = None  # [wind]: steady + turbulence (instead of sitl.wind)
+    external_position: ExternalPositionSpec = ExternalPositionSpec()  # [external_position]: mavquad fly only
 
     def wind_model(self) -> tuple:
         """``(name, kwargs)`` of the simulators' wind: ``sitl.world.wind.make_wind(name, params, **kwargs)``."""
@@ -435,6 +457,9 @@ class Mission:
             if key in given:
                 out.append(f"{self.source}: sitl.{key}: ignored in direct runs: the controller sees the "
                            "true state (sensor noise and the estimator's drift are simulated by the SITL)")
+        if self.external_position.source is not None:
+            out.append(f"{self.source}: external_position: ignored in direct runs: no autopilot estimator to "
+                       "feed (mavquad fly forwards it)")
         return out
 
     def notices_for_sitl(self) -> list:
@@ -503,7 +528,8 @@ def _toml_value(v) -> str:
 # Loading and validation
 # ---------------------------------------------------------------------------------------------
 
-_TOP_KEYS = ("mission", "vehicle", "controller", "start", "waypoints", "trajectory", "wind", "sitl")
+_TOP_KEYS = ("mission", "vehicle", "controller", "start", "waypoints", "trajectory", "wind", "sitl",
+             "external_position")
 _WIND_KEYS = ("speed_m_s", "from_deg", "turbulence", "turbulence_w20_m_s", "height_m", "drag_area_m2", "seed",
               "start_s")
 _TRAJECTORY_KEYS = {
@@ -511,6 +537,7 @@ _TRAJECTORY_KEYS = {
     "figure8": ("kind", "start_s", "centre_m", "half_length_m", "period_s", "turns", "ramp_s", "yaw_rad"),
     "minimum_jerk": ("kind", "start_s", "points_m", "times_s", "yaw_rad"),
 }
+_EXTERNAL_POSITION_KEYS = ("source", "rate_hz", "latency_ms", "noise_m", "seed")
 _MISSION_KEYS = ("name", "description", "duration_s")
 _CONTROLLER_KEYS = ("name", "interface", "rate_hz", "adaptation_freeze_s", "gains")
 _START_KEYS = ("mode", "altitude_m")
@@ -771,6 +798,8 @@ def _parse_mission(data, source: str) -> Mission:
         if sitl.wind != "none":
             raise MissionError(source, "sitl.wind", f"{sitl.wind!r} and a [wind] table: one wind at a time (remove "
                                "sitl.wind, or the [wind] table)")
+    external = _parse_external_position(_Table(source, "external_position", data.get("external_position", {}),
+                                               _EXTERNAL_POSITION_KEYS))
 
     starts = _direct_starts(waypoints, duration, source)  # timing is checked once, here
     if trajectory is not None and starts[-1] > trajectory.start_s:
@@ -784,7 +813,22 @@ def _parse_mission(data, source: str) -> Mission:
         raise MissionError(source, "sitl.ground", "start.mode = 'ground' needs the ground plane: "
                            "remove sitl.ground or set it to true")
     return Mission(name=name, duration_s=duration, vehicle=vehicle, controller=controller, start=start,
-                   waypoints=waypoints, sitl=sitl, description=description, source=source, trajectory=trajectory, wind=wind)
+                   waypoints=waypoints, sitl=sitl, description=description, source=source, trajectory=trajectory, wind=wind,
+                   external_position=external)
+
+
+def _parse_external_position(t: _Table) -> ExternalPositionSpec:
+    if not t.data:
+        return ExternalPositionSpec()
+    # here, not at the top: a mission without the table is checked without pymavlink's import
+    from mavquad.link.external_pose import LATENCY_MS_RANGE, NOISE_M_RANGE, RATE_HZ_RANGE, SOURCES
+
+    return ExternalPositionSpec(
+        source=t.string("source", choices=SOURCES),
+        rate_hz=t.number("rate_hz", default=50.0, ge=RATE_HZ_RANGE[0], le=RATE_HZ_RANGE[1]),
+        latency_ms=t.number("latency_ms", default=0.0, ge=LATENCY_MS_RANGE[0], le=LATENCY_MS_RANGE[1]),
+        noise_m=t.number("noise_m", default=0.0, ge=NOISE_M_RANGE[0], le=NOISE_M_RANGE[1]),
+        seed=t.integer("seed", default=0, minimum=0, maximum=2**31 - 1))
 
 
 def _parse_vehicle(t: _Table) -> VehicleSpec:

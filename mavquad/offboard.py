@@ -53,7 +53,8 @@ from typing import Callable, Optional
 from mavquad.control.rates import rate_setpoint_from_torque
 from mavquad.control.types import AttitudeTarget, Reference, State
 from mavquad.frames import euler_from_quaternion, quaternion_from_euler
-from mavquad.link import ardupilot, px4
+from mavquad.link import ardupilot, external_pose, px4
+from mavquad.link.external_pose import ExternalPosition, Pose
 from mavquad.link.connection import RESULT_NAMES, Connection, LinkError, LinkLost
 from mavquad.link.setpoints import ATTITUDE_MASK, SetpointError, attitude_setpoint, position_setpoint
 from mavquad.vehicle import THESIS_QUADROTOR, QuadrotorParams
@@ -97,10 +98,16 @@ HOVER_MEASURE_S = 2.0
 HOVER_SETTLE_S = 5.0  # waited for at most, after the take-off, for the vehicle to hover still
 HOVER_STILL_M_S = 0.1  # |vz| below this (and the horizontal speed below twice it): hovering still
 TAKEOFF_HOLD_SETTLED_S = 3.0  # PX4 in Hold, still, short of the take-off height this long: its take-off stands
+LOCKSTEP_RESEND_S = 0.01  # lockstep: a setpoint whose step's ODOMETRY did not come in this long is sent again
+LOCKSTEP_LOST_S = 2.0  # lockstep: no step for this long (wall clock) is a lost link
 HEARTBEAT_CONFIRM_S = 3.0  # an ACCEPTED mode change must show in the (1 Hz) heartbeat within this
 _COMMAND_RETRY_S = 0.5  # PX4 / MAVSDK: an ACK not in 0.5 s is re-sent
 _COMMAND_RETRIES = 3
 _REJECTED_RETRY_S = 1.0  # a "not now" (TEMPORARILY_REJECTED, FAILED) is asked again after this
+TRUTH_WAIT_S = 5.0  # a simulator's truth stream (sim-truth relay) must show within this after connect
+EXTERNAL_PRESTREAM_S = 1.0  # poses forwarded this long before the estimator is told to use them
+EXTERNAL_ENGAGE_S = 10.0  # the estimate must follow the external position within this once set
+EXTERNAL_HANDOVER_S = 3.0  # poses forwarded this long after the parameters are restored in the air
 
 
 class SafetyAbort(RuntimeError):
@@ -148,6 +155,9 @@ class Offboard:
     ``position_only``: the flight sends only SET_POSITION_TARGET_LOCAL_NED (interface "position",
     the autopilot's own position controller), so ArduPilot's GUID_OPTIONS thrust bit is neither
     demanded nor set at connect, and ``start`` accepts no other interface.
+    ``external_position``: an ``ExternalPosition`` (``mavquad.link.external_pose``) forwarded to the
+    autopilot's estimator from connect to close, its estimator parameters checked at connect (set,
+    and restored on every way out, with ``allow_param_change``); see :meth:`send_external_pose`.
     """
 
     def __init__(self, url: Optional[str] = None, *, transport=None, lockstep: bool = False, tlog=None,
@@ -156,7 +166,7 @@ class Offboard:
                  trim_streams: bool = False, servo_output_hz: Optional[float] = None,
                  on_step: Optional[Callable] = None, ready_timeout_s: float = 120.0,
                  measure_hover: bool = True, signing_key: Optional[bytes] = None, truth: bool = True,
-                 position_only: bool = False) -> None:
+                 position_only: bool = False, external_position: Optional[ExternalPosition] = None) -> None:
         if not (math.isfinite(rate_hz) and 0 < rate_hz <= 1000):
             raise ValueError(f"rate_hz must be in (0, 1000], got {rate_hz!r}")
         if not (math.isfinite(ready_timeout_s) and ready_timeout_s > 0):
@@ -210,6 +220,11 @@ class Offboard:
         self.requested_streams: dict = {}
         self.stream_rates_hz: dict = {}
         self._last_state_time_ms = None
+        #: the pose source forwarded to the autopilot's estimator (None: none), see send_external_pose
+        self.external = external_position
+        #: (name, value before) of every parameter the bridge changed for it, restored on exit
+        self.changed_params: list = []
+        self.restored_params: Optional[bool] = None
 
     # ------------------------------------------------------------------ lifecycle
     connect_timeout_s = 20.0
@@ -218,7 +233,10 @@ class Offboard:
         try:
             self.connect(self.connect_timeout_s)
         except BaseException:
-            self.link.close()
+            try:
+                self.restore_params()  # a check that failed half-way leaves nothing changed
+            finally:
+                self.link.close()
             raise
         return self
 
@@ -231,7 +249,10 @@ class Offboard:
             else:
                 why = f"{exc_type.__name__}: {exc}"
             self.hand_back(why)
-        self.link.close()
+        try:
+            self.restore_params()
+        finally:
+            self.link.close()
         return False
 
     def connect(self, timeout_s: float = 20.0) -> None:
@@ -263,6 +284,8 @@ class Offboard:
             if result != MAV_RESULT_ACCEPTED:
                 log.warning("the autopilot refused SERVO_OUTPUT_RAW at %g Hz (MAV_RESULT %s)", self.servo_output_hz,
                             result)
+        if self.external is not None:
+            self._start_external_position()
         if self.hover_thrust_norm is None:
             name = "MPC_THR_HOVER" if self.flavour == "px4" else "MOT_THST_HOVER"
             self.hover_thrust_norm = self._run_lockstep(
@@ -296,6 +319,9 @@ class Offboard:
         """Ask a simulator for its ground truth. A real vehicle refuses or sends nothing: not an
         error (``truth_request`` says how it went; the tlog shows whether any came)."""
         for msg_id, rate_hz in self._ap.TRUTH_STREAMS.items():
+            ext = self.external
+            if ext is not None and ext.relay is not None:
+                rate_hz = max(rate_hz, ext.rate_hz)  # the relay forwards no faster than the truth comes
             try:
                 result = self._run_lockstep(
                     lambda link: link.command(MAV_CMD_SET_MESSAGE_INTERVAL, msg_id, 1e6 / rate_hz, retries=3))
@@ -337,7 +363,8 @@ class Offboard:
         if self.lockstep:
             self._step_idle()
         else:
-            self.link.poll(0.02)
+            self.link.poll(0.005 if self.external is not None else 0.02)  # the forwarder's slots are 20-30 ms
+        self._forward_pose()
         self._watch()
 
     _reference = None
@@ -466,13 +493,26 @@ class Offboard:
         self._wait_step()
 
     def _wait_step(self) -> None:
+        """Until the step's ODOMETRY. Over a network link a setpoint or its ODOMETRY may be lost
+        (a lossy radio, tests/faultproxy.py): after LOCKSTEP_RESEND_S without it the setpoint is
+        sent again (if only the ODOMETRY was lost, the vehicle steps twice: a longer step, as a
+        late packet would make it); nothing for LOCKSTEP_LOST_S is a lost link."""
         t = self.link.telemetry
         before = t.odometry_time_us
-        for _ in range(200):
-            self.link.poll(0.01)
+        start = sent = time.monotonic()
+        while True:
+            self.link.poll(0.002)
             if t.odometry_time_us > before:
                 return
-        raise LinkLost("the lockstep SITL stopped stepping")
+            now = time.monotonic()
+            if now - start > LOCKSTEP_LOST_S:
+                raise LinkLost("the lockstep SITL stopped stepping")
+            if now - sent > LOCKSTEP_RESEND_S and self._last_setpoint is not None:
+                self.link.send(self._last_setpoint)
+                self.link.quality.lockstep_resends += 1
+                sent = now
+
+    _last_setpoint = None
 
     def _pace(self) -> None:
         """Realtime: read telemetry until the next control tick (a no-op in lockstep)."""
@@ -505,6 +545,7 @@ class Offboard:
             if link.packs_at_send:
                 self._attitude_target = (link, m)
             link.send(m)
+            self._last_setpoint = m
             return
         m = msg[1]
         m.time_boot_ms = t.time_boot_ms & 0xFFFFFFFF
@@ -514,6 +555,7 @@ class Offboard:
         m.body_roll_rate, m.body_pitch_rate, m.body_yaw_rate = rates
         m.thrust = thrust
         link.send(m)
+        self._last_setpoint = m
 
     _attitude_target = None
 
@@ -949,6 +991,8 @@ class Offboard:
         except SetpointError as e:
             raise SafetyAbort(f"the controller produced an invalid setpoint from a valid state: {e}") from e
         self._send_attitude(f.type_mask, f.q, f.body_rates_frd, f.thrust)
+        if self.external is not None:
+            self._forward_pose()
         if self.lockstep:
             self._wait_step()
         if self.on_step is not None:
@@ -969,6 +1013,8 @@ class Offboard:
         link.send(link.mav.set_position_target_local_ned_encode(
             t.time_boot_ms & 0xFFFFFFFF, t.system_id or 1, 1, f.coordinate_frame, f.type_mask, *f.position_ned_m,
             *f.velocity_ned_m_s, *f.acceleration_ned_m_s2, f.yaw_rad, f.yaw_rate_rad_s))
+        if self.external is not None:
+            self._forward_pose()
         if self.lockstep:
             self._wait_step()
         if self.on_step is not None:
@@ -1036,3 +1082,129 @@ class Offboard:
         if hold_s > 0:
             state = self.run(ref, hold_s)
         return state
+
+    # ------------------------------------------------------------------ external position
+    def send_external_pose(self, position_m, q, velocity_m_s=None, time_s: Optional[float] = None) -> None:
+        """Hand the bridge one pose of an external position source (a motion-capture client's):
+        ``position_m`` in the thesis frame (world ENU: x east, y north, z up; the mocap's own
+        origin, not the offboard origin), ``q`` (w, x, y, z) rotating body FLU into ENU,
+        ``velocity_m_s`` ENU or None, ``time_s`` the measurement's time on the bridge's clock
+        (default now). It only hands the pose over (safe from the mocap client's own thread): the
+        bridge's forwarder sends the latest one at its next slot (ODOMETRY to PX4,
+        VISION_POSITION_ESTIMATE to ArduPilot) in every wait, from ``connect`` on. Give the
+        constructor ``external_position=ExternalPosition("api")`` and start handing poses over
+        before ``connect``: it checks the estimator's parameters against poses already flowing."""
+        if self.external is None:
+            self.external = ExternalPosition("api")
+        if time_s is None:
+            time_s = self._clock() if self.lockstep else time.monotonic()
+        self.external.submit(external_pose.pose_from_thesis(position_m, q, velocity_m_s, time_s))
+
+    def _forward_pose(self) -> None:
+        ext = self.external
+        if ext is None or self.flavour is None:
+            return
+        pose = ext.due(self._clock(), getattr(self.telemetry, "truth", None))
+        if pose is None:
+            return
+        link = self.link
+        if self.flavour == "ardupilot":
+            link.send(link.mav.vision_position_estimate_encode(**external_pose.vision_position_estimate_fields(pose)))
+        else:
+            link.send(link.mav.odometry_encode(**external_pose.odometry_fields(pose)))
+
+    def _run_ticking(self, fn, *args, **kw):
+        """A blocking link call whose waits tick (the setpoint stream and the pose forwarder go on)."""
+        link = self.link
+        original = link.wait_for
+
+        def ticking_wait(predicate, timeout_s, what):
+            self._wait(predicate, timeout_s, what)
+
+        link.wait_for = ticking_wait
+        try:
+            return fn(link, *args, **kw)
+        finally:
+            link.wait_for = original
+
+    def _start_external_position(self) -> None:
+        """At connect, before anything is armed: the source gives poses, the forwarder runs, and the
+        autopilot's estimator is set to fuse them (checked; set with ``allow_param_change``)."""
+        ext = self.external
+        t = self.telemetry
+        if ext.source == "sim-truth":
+            try:
+                self._wait(lambda: getattr(t, "truth", None) is not None, TRUTH_WAIT_S, "the simulator's truth")
+            except LinkError:
+                raise LinkError("--external-position sim-truth relays a simulator's ground truth, but the vehicle "
+                                f"sent none in {TRUTH_WAIT_S:g} s (PX4 SIH: HIL_STATE_QUATERNION, ArduPilot SITL: "
+                                "SIM_STATE): a real vehicle needs a real position source (the Python API, "
+                                "Offboard.send_external_pose); nothing was armed") from None
+        # the estimator sees poses before it is told to use them
+        self._wait_for_time(self._clock() + EXTERNAL_PRESTREAM_S)
+        if ext.sent == 0:
+            raise LinkError("the external position source gave no pose to forward; nothing was armed")
+        self._check_external_params()
+
+    def _check_external_params(self) -> None:
+        ap = self._ap
+        needs = ap.external_position_params(self.external)
+        wrong = []
+        for need in needs:
+            value = self._run_ticking(lambda link, n=need.name: link.param_get(n))
+            if not need.ok(value):
+                wrong.append((need, value))
+        if not wrong:
+            return
+        at_boot = [(n, v) for n, v in wrong if n.at_boot]
+        if at_boot or not self.allow_param_change:
+            items = at_boot or wrong
+            text = "; ".join(f"{n.name} = {v:g}, needed {n.wanted(v):g} ({n.why})" for n, v in items)
+            if at_boot:
+                raise LinkError(f"the external position needs, before the autopilot boots: {text}. Set "
+                                f"{'it' if len(items) == 1 else 'them'} and reboot the autopilot; nothing was armed")
+            raise LinkError(f"the external position needs {text}. Set them, or let mavquad set them and restore "
+                            "them at the end (--allow-param-change); nothing was armed")
+        for need, value in wrong:
+            want = need.wanted(value)
+            got = self._run_ticking(lambda link, n=need.name, w=want: link.param_set(n, w))
+            self.changed_params.append((need.name, value))
+            if not need.ok(got):
+                raise LinkError(f"the autopilot did not accept {need.name} = {want:g} (it reports {got:g}); "
+                                "nothing was armed")
+            log.info("external position: %s %g -> %g (restored at the end)", need.name, value, got)
+        check = getattr(ap, "external_position_engaged", None)
+        if check is not None:
+            ok = lambda: check(self.telemetry, self.external)  # noqa: E731
+            try:
+                self._wait(ok, EXTERNAL_ENGAGE_S, "the estimator to fuse the external position")
+            except LinkError:
+                raise LinkError(f"the autopilot took the parameters but its estimate did not follow the external "
+                                f"position within {EXTERNAL_ENGAGE_S:g} s; nothing was armed") from None
+
+    def restore_params(self) -> None:
+        """Put back every parameter the bridge changed (the external position's), while the
+        forwarder still runs; said loudly, with the values, if it cannot."""
+        changed, self.changed_params = self.changed_params, []
+        if not changed:
+            return
+        failed = []
+        for name, value in reversed(changed):
+            try:
+                got = self._run_ticking(lambda link, n=name, v=value: link.param_set(n, v))
+                if got != value and not math.isclose(got, value, rel_tol=1e-6, abs_tol=1e-9):
+                    failed.append(f"{name} (reports {got:g}, was {value:g})")
+            except Exception as e:  # a lost link: say what is left to do by hand
+                failed.append(f"{name} = {value:g} ({e})")
+        self.restored_params = not failed
+        if self.telemetry.armed and self.external is not None:
+            # still flying (a hand-back in the air): the poses go on a moment so that the estimator
+            # has its own sources again (PX4 SIH: GNSS, barometer) before they stop with the bridge
+            try:
+                self._wait_for_time(self._clock() + EXTERNAL_HANDOVER_S)
+            except Exception as e:  # noqa: BLE001 - the link may be what failed
+                log.warning("could not keep forwarding the external position after restoring: %s", e)
+        if failed:
+            log.error("could NOT restore the parameters: %s; set them back by hand", "; ".join(failed))
+        else:
+            log.info("restored %s", ", ".join(f"{n} = {v:g}" for n, v in changed))

@@ -78,6 +78,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="advance only per setpoint received (the mavquad bridge's deterministic mode)")
     c.add_argument("--lockstep-step-ms", type=_positive, default=4.0,
                    help="simulation time per setpoint in lockstep [ms] (default 4 = 250 Hz)")
+    c.add_argument("--lockstep-idle-step-ms", type=_positive, default=None, metavar="MS",
+                   help="lockstep: simulation time per setpoint while the vehicle is not in OFFBOARD (take-off, "
+                        "hold, landing: the autopilot flies, the client only watches) [ms] (default: the step)")
     c.add_argument("--duration", type=_positive, default=None, metavar="S",
                    help="stop after this much simulation time [s] (default: run until Ctrl-C)")
 
@@ -183,7 +186,9 @@ def build(args):
         boot["home_local_ned_m"] = tuple(args.home_local_ned)
     config = SitlConfig(links=links, system_id=int(params["MAV_SYS_ID"]),
                         clock="lockstep" if args.lockstep else "realtime", speedup=args.speedup,
-                        lockstep_step_s=args.lockstep_step_ms / 1000.0, latency_s=args.latency_ms / 1000.0,
+                        lockstep_step_s=args.lockstep_step_ms / 1000.0,
+                        lockstep_idle_step_s=None if args.lockstep_idle_step_ms is None else args.lockstep_idle_step_ms / 1000.0,
+                        latency_s=args.latency_ms / 1000.0,
                         signing_key=args.signing_key, **boot)
     drift = dataclasses.replace(ESTIMATOR_DRIFTS[args.estimator_drift], seed=args.seed)
     sim = SitlVehicle(vehicle, params, wind=wind, noise=noise, home=home, home_local_ned=config.home_local_ned_m,
@@ -202,6 +207,12 @@ def run(args) -> int:
     except (ValueError, OSError) as e:
         print(f"mavquad sitl: error: {e}", file=sys.stderr)
         return 2
+    from sitl.vehicle import watch_compiles
+
+    # every kernel is compiled by now (sitl.vehicle.warm_kernels, before the first heartbeat): one
+    # compiled later stalls the vehicle's stream, and is said
+    watch_compiles(lambda name: log.warning("numba compiled %s while the SITL runs: its stream stalls meanwhile",
+                                            name))
     names = ", ".join(f"{lc.name} {lc.kind} {lc.local[0]}:{lc.local[1]}"
                       + (f" -> {lc.remote[0]}:{lc.remote[1]}" if lc.remote else "") for lc in config.links)
     clock = "lockstep" if config.clock == "lockstep" else f"realtime x{config.speedup:g}"

@@ -126,6 +126,9 @@ class Telemetry(NamedTuple):
     motor_forces_N: tuple
 
 
+#: Vision poses older than this are no longer fused (EKF2: the aid source times out).
+VISION_TIMEOUT_S = 1.0
+
 #: Physics steps of wind tabulated at a time (1 s at 1 kHz).
 WIND_TABLE_STEPS = 1000
 
@@ -185,6 +188,7 @@ class SitlVehicle:
         self.physics.step_one(scratch, 0.0, 0.0, 0.0, 0.0, self._ext)
         self.physics.step_one_series(scratch, 0.0, 0.0, 0.0, 0.0, np.zeros((7, 1)), 0, 1)
         self.reset()
+        warm_kernels()  # and the autopilot's, once per process: see there
 
     def _set_boot(self, home_local_ned, ready_delay_s: float) -> None:
         home_local_ned = tuple(float(v) for v in home_local_ned)
@@ -217,6 +221,7 @@ class SitlVehicle:
         self.autopilot.reset()
         self._accel_chunk = None  # (v0x, v0y, v0z, n) of the last chunk: see _accel_world
         self._motor_cmd = (0.0, 0.0, 0.0, 0.0)
+        self._vision = None  # (pose as fused, true local position then, steps then, z offset): vision_pose
         self.estimate = self._estimate()
         self._motor_cmd = self.autopilot.update(0.0, self.estimate)
 
@@ -290,15 +295,37 @@ class SitlVehicle:
         self._wind_table = np.ascontiguousarray(table, dtype=float)
         self._wind_step0 = self.steps
 
+    def _true_local_ned(self) -> tuple:
+        s = self.state
+        px, py, pz = position_enu_to_ned(float(s[0, 0]), float(s[1, 0]), float(s[2, 0]))
+        hx, hy, hz = self.home_local_ned
+        return (px + hx, py + hy, pz + hz)
+
+    def vision_pose(self, position_ned) -> None:
+        """An external-vision position EKF2 is set to fuse (sitl.mavlink.receiver._on_odometry).
+        The estimate then follows it, as real EKF2 v1.15.2 did: horizontally it resets onto the
+        poses, its height keeps the offset it had when the poses started; between two poses it moves
+        with the vehicle (a perfect IMU), so a pose's noise and latency become the estimate's error."""
+        true_now = self._true_local_ned()
+        prev = self._vision
+        z_offset = prev[3] if prev is not None else true_now[2] - position_ned[2]
+        self._vision = (tuple(position_ned), true_now, self.steps, z_offset)
+
     def _estimate(self) -> Estimate:
         s = self.state.ravel().tolist()  # (17, 1), C-contiguous: its one column
         px, py, pz = position_enu_to_ned(s[0], s[1], s[2])  # the physics' origin is home, on the ground
         hx, hy, hz = self.home_local_ned
         pos = (px + hx, py + hy, pz + hz)  # the local NED frame
+        vision = self._vision
+        if vision is not None and (self.steps - vision[2]) * self.dt_s > VISION_TIMEOUT_S:
+            vision = self._vision = None  # EKF2 stops fusing vision it no longer gets (the GNSS-like estimate again)
+        if vision is not None:
+            (vn, ve, vd), (tn, te, td), _, dz = vision
+            pos = (vn + pos[0] - tn, ve + pos[1] - te, vd + dz + pos[2] - td)
         vel = velocity_enu_to_ned(s[3], s[4], s[5])
         q = quaternion_enu_flu_to_ned_frd(s[6], s[7], s[8], s[9])
         rates = body_rates_flu_to_frd(s[10], s[11], s[12])
-        if self.estimator_drift.any:
+        if self.estimator_drift.any and vision is None:  # the GNSS estimate's drift; vision replaces it
             a_h, s_h, a_v, s_v = self._drift_coeffs
             g = self._drift_rng.gauss
             bn, be, bd = self._drift_ned
@@ -342,6 +369,68 @@ class SitlVehicle:
         if self.noise.accel_m_s2:
             return self.telemetry()
         return _TelemetryView(self)
+
+
+_KERNELS_WARM = False
+
+
+def warm_kernels() -> None:
+    """Compile (or load from numba's cache) every kernel the vehicle calls, once per process.
+
+    numba compiles a kernel at its first call. Some first calls come only when the vehicle
+    arms (the autopilot's inner loop: attitude, rate control, allocation, land detection, ~2 s
+    to compile on a cold cache), so a realtime SITL built on a fresh install would stall its
+    stream mid-flight. Here a scratch vehicle flies a few control steps of every kind the
+    autopilot has (disarmed, take-off, OFFBOARD attitude, OFFBOARD body rates, OFFBOARD
+    position, land), through the same Python entry points a flight uses, so every dispatcher
+    has its signatures before the first vehicle is built, hence before any HEARTBEAT.
+    :func:`watch_compiles` tells when one compiles afterwards all the same.
+    """
+    global _KERNELS_WARM
+    if _KERNELS_WARM:
+        return
+    _KERNELS_WARM = True  # first: the scratch vehicle below is a SitlVehicle too
+    from sitl.px4 import commander as ap
+
+    v = SitlVehicle(ready_delay_s=0.0)
+    a = v.autopilot
+    t = 0.02
+    v.advance_to(t)  # disarmed: the land detector alone
+    a.command(t, ap.mavlink.MAV_CMD_COMPONENT_ARM_DISARM, (1.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0))
+    a.command(t, ap.mavlink.MAV_CMD_NAV_TAKEOFF, (0.0,) * 6 + (v.home[2] + 2.0,))
+    v.advance_to(t := t + 0.05)  # take-off: position control -> the inner loop
+    q = (1.0, 0.0, 0.0, 0.0)
+    a.set_attitude_target(t, 7, q, (0.0, 0.0, 0.0), 0.6)  # attitude and thrust
+    a.set_mode(t, ap.mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, ap.MAIN_OFFBOARD, 0)
+    v.advance_to(t := t + 0.05)
+    a.set_attitude_target(t, 128, q, (0.1, 0.0, 0.0), 0.6)  # body rates (attitude ignored)
+    v.advance_to(t := t + 0.05)
+    a.set_position_target_local_ned(t, ap.mavlink.MAV_FRAME_LOCAL_NED, 0x9F8, (0.0, 0.0, -1.0), (0.0,) * 3,
+                                    (0.0,) * 3, 0.0, 0.0)
+    v.advance_to(t := t + 0.05)
+    a.command(t, ap.mavlink.MAV_CMD_NAV_LAND, (0.0,) * 7)
+    v.advance_to(t + 0.05)
+    v.telemetry()
+
+
+def watch_compiles(report) -> None:
+    """From now on, ``report(name)`` whenever numba compiles a kernel in this process (a realtime
+    SITL's stream stalls for it: :func:`warm_kernels` should have compiled it); nothing
+    without numba."""
+    try:
+        from numba.core import event
+    except ImportError:
+        return
+
+    class _Listener(event.Listener):
+        def on_start(self, ev):
+            fn = getattr(ev.data.get("dispatcher"), "py_func", None)
+            report(f"{fn.__module__}.{fn.__qualname__}" if fn is not None else "?")
+
+        def on_end(self, ev):
+            pass
+
+    event.register("numba:compile", _Listener())
 
 
 class _TelemetryView:

@@ -1,5 +1,7 @@
-"""Issue 14's fault table, reproduced row by row against a realtime `mavquad sitl` process and
-`mavquad fly --connect`, through tests/faultproxy.py (loopback only) where the link is at fault,
+"""Issue 14's fault table, reproduced row by row against a `mavquad sitl` process and
+`mavquad fly --connect` — in lockstep (`--lockstep` on both: the same outcome whatever the
+machine's load) unless the fault's subject is the wall clock (a pilot's timing, the offboard-loss
+failsafe, a slow link: marked ``wallclock``) — through tests/faultproxy.py (loopback only) where the link is at fault,
 with a second pymavlink client on the SITL's GCS port as the pilot. Each test asserts what the
 user sees (exit code, stderr, summary.json) and what went over the wire (the tlog, read back).
 
@@ -15,7 +17,6 @@ import re
 import subprocess
 import sys
 import threading
-import warnings
 import time
 from pathlib import Path
 
@@ -43,6 +44,9 @@ position_m = [1.0, 1.0, 1.0]
 """
 
 DO_SET_MODE, NAV_LAND, NAV_TAKEOFF = 176, 21, 22
+#: The SITL in lockstep (with `mavquad fly --lockstep`): the faults whose subject is not the wall
+#: clock end the same way whatever the machine's load; 20 ms steps while the autopilot flies
+LOCKSTEP = ("--lockstep", "--lockstep-idle-step-ms", 20)
 _PROGRESS = re.compile(r"t = +([0-9.]+) /")
 
 
@@ -151,6 +155,7 @@ def _last_setpoint_t(f: Fly) -> float:
 # row 1: the pilot switches mode from a GCS mid-flight
 # ------------------------------------------------------------------------------------------------
 
+@pytest.mark.wallclock  # a pilot acting at a moment of the wall clock; stopped within 1.5 s
 @pytest.mark.parametrize("pilot_mode,interface", [("LOITER", "attitude"), ("POSCTL", "attitude"),
                                                   ("LOITER", "position")])
 def test_pilot_takeover_from_a_gcs_is_noticed_and_never_overridden(fault_link, mav_client, fly, pilot_mode, interface):
@@ -192,7 +197,8 @@ def test_pilot_takeover_from_a_gcs_is_noticed_and_never_overridden(fault_link, m
     assert pilot.flightmode() == want and pilot.armed
 
 
-@pytest.mark.parametrize("mode", ["LOITER", "POSCTL"])
+@pytest.mark.wallclock  # noticed at the next 1 Hz heartbeat, on the wall clock
+@pytest.mark.parametrize("mode", ["POSCTL"])  # LOITER: the pilot's takeover above (the bridge reads any mode alike)
 def test_a_vehicle_whose_heartbeat_reports_another_mode_is_a_takeover(fault_link, fly, mode):
     """Row 2, a hostile autopilot: the vehicle's HEARTBEAT claims LOITER / POSCTL mid-flight (the
     proxy rewrites it through pymavlink). The bridge believes the vehicle: it stops, sends no mode
@@ -218,6 +224,7 @@ def test_a_vehicle_whose_heartbeat_reports_another_mode_is_a_takeover(fault_link
 # row 3: the SITL's own offboard-loss failsafe fires
 # ------------------------------------------------------------------------------------------------
 
+@pytest.mark.wallclock  # the link cut for 2 s of wall clock against COM_OF_LOSS_T
 def test_the_sitls_offboard_loss_failsafe_is_reported_not_completed(fault_link, fly):
     """Everything the bridge sends is lost for 2 s (COM_OF_LOSS_T 1 s): the SITL's failsafe
     switches to POSCTL (COM_OBL_RC_ACT 0, no sticks: descend and land, as PX4 v1.15.2). The bridge still hears the vehicle: it sees the mode, says so, exits 3."""
@@ -244,9 +251,9 @@ def test_the_sitls_offboard_loss_failsafe_is_reported_not_completed(fault_link, 
 def test_a_lost_takeoff_ack_is_confirmed_by_the_heartbeat(fault_link, fly):
     """Every COMMAND_ACK of NAV_TAKEOFF is dropped on the way back: the vehicle did take off (its
     heartbeat says TAKEOFF, then HOLD); the bridge takes that as the answer and flies the mission."""
-    link = fault_link(down=Impairment(rewrite=drop_messages(
+    link = fault_link(*LOCKSTEP, down=Impairment(rewrite=drop_messages(
         lambda m: m.get_type() == "COMMAND_ACK" and m.command == NAV_TAKEOFF)))
-    f = fly(link.url, duration=6.0)
+    f = fly(link.url, "--lockstep", duration=6.0)
     rc = f.wait(120)
     assert link.proxy.stats()["down"]["rewritten_away"] >= 1  # the ACK really was lost
     assert rc == 0, f.err
@@ -257,8 +264,40 @@ def test_a_lost_takeoff_ack_is_confirmed_by_the_heartbeat(fault_link, fly):
 # row 6: NaN in ODOMETRY
 # ------------------------------------------------------------------------------------------------
 
-def _nan_after(event: threading.Event, *types):
-    hooks = [rewrite_fields(t, when=event.is_set, x=math.nan) for t in types]
+class OffboardClock:
+    """A down-direction rewrite hook that changes nothing and watches the vehicle's own clock:
+    ``after(s)`` is true once the vehicle's ODOMETRY time is ``s`` seconds past the first
+    HEARTBEAT in OFFBOARD: a moment of the flight, not of the wall clock (in lockstep the same
+    packet in every run, whatever the load)."""
+
+    def __init__(self) -> None:
+        from pymavlink.dialects.v20 import common
+
+        self._mav = common.MAVLink(None)
+        self._mav.robust_parsing = True
+        self.offboard = False
+        self.t0_us = None
+        self.t_us = None
+
+    def __call__(self, data: bytes) -> bytes:
+        try:
+            m = self._mav.decode(bytearray(data))
+        except Exception:
+            return data
+        if m.get_type() == "HEARTBEAT" and m.get_srcComponent() == 1 and (m.custom_mode >> 16) & 0xFF == 6:
+            self.offboard = True
+        elif m.get_type() == "ODOMETRY" and self.offboard:
+            self.t_us = m.time_usec
+            self.t0_us = self.t0_us if self.t0_us is not None else m.time_usec
+        return data
+
+    def after(self, s: float):
+        return lambda: self.t0_us is not None and self.t_us - self.t0_us >= s * 1e6
+
+
+def _nan_after(when, *types):
+    """NaN in the x field of each of ``types`` while ``when()``."""
+    hooks = [rewrite_fields(t, when=when, x=math.nan) for t in types]
 
     def hook(data):
         for h in hooks:
@@ -269,11 +308,10 @@ def _nan_after(event: threading.Event, *types):
 
 
 def test_nan_position_in_every_state_message_aborts_naming_the_telemetry(fault_link, fly):
-    bad = threading.Event()
-    link = fault_link(down=Impairment(rewrite=_nan_after(bad, "ODOMETRY", "LOCAL_POSITION_NED")))
-    f = fly(link.url, duration=10.0)
-    f.wait_progress(2.0)
-    bad.set()
+    clock = OffboardClock()
+    nan = _nan_after(clock.after(2.0), "ODOMETRY", "LOCAL_POSITION_NED")
+    link = fault_link(*LOCKSTEP, down=Impairment(rewrite=lambda data: nan(clock(data))))
+    f = fly(link.url, "--lockstep", duration=10.0)
     rc = f.wait(60)
     assert rc == 1, f.err
     assert "non-finite telemetry" in f.err and "invalid setpoint" not in f.err, f.err
@@ -285,32 +323,14 @@ def test_nan_position_in_every_state_message_aborts_naming_the_telemetry(fault_l
         assert all(math.isfinite(v) for v in (*m.q, m.thrust, m.body_roll_rate, m.body_pitch_rate, m.body_yaw_rate))
 
 
-def _vehicle_stream_stalled(f, gap_s: float = 0.3) -> bool:
-    """Whether the vehicle's messages stopped reaching the bridge for more than ``gap_s`` while
-    it was sending setpoints (its tlog): the machine stalled the SITL process or this process's
-    fault link (a numba compile, the background flights' threads), not the bridge's doing."""
-    recs = f.tlog()
-    sent = [t for t, m in recs if m.get_type() == "SET_ATTITUDE_TARGET"]
-    if not sent:
-        return False
-    seen = [t for t, m in recs if m.get_srcSystem() == 1 and sent[0] <= t <= sent[-1]] + [sent[-1]]
-    return max(b - a for a, b in zip(seen, seen[1:])) > gap_s
-
-
+@pytest.mark.wallclock  # in lockstep the step's ODOMETRY is the state (a NaN one aborts: test_bridge_watch);
+# the fallback to LOCAL_POSITION_NED and ATTITUDE_QUATERNION is the realtime bridge's
 def test_nan_in_odometry_alone_is_dropped_and_counted_the_flight_goes_on(fault_link, fly):
-    # Flown again, once, only when the tlog shows the vehicle's stream itself stopped (a fresh
-    # clone's suite once stalled it for 3.5 s mid-flight): the 0.5 s no-valid-state abort is then
-    # right, and says nothing about ODOMETRY alone.
-    for attempt in (1, 2):
-        bad = threading.Event()
-        link = fault_link(down=Impairment(rewrite=_nan_after(bad, "ODOMETRY")))
-        f = fly(link.url, duration=6.0, name=f"out{attempt}")
-        f.wait_progress(1.0)
-        bad.set()
-        rc = f.wait(60)
-        if rc == 0 or attempt == 2 or not _vehicle_stream_stalled(f):
-            break
-        warnings.warn(f"the vehicle's stream stalled mid-flight (attempt {attempt}): flown again\n{f.err}")
+    clock = OffboardClock()
+    nan = _nan_after(clock.after(1.0), "ODOMETRY")
+    link = fault_link(down=Impairment(rewrite=lambda data: nan(clock(data))))
+    f = fly(link.url, duration=6.0)
+    rc = f.wait(60)
     assert rc == 0, f.err
     dropped = f.summary["link"]["dropped_telemetry"]
     assert dropped.get("ODOMETRY", 0) > 50, dropped
@@ -322,9 +342,10 @@ def test_nan_in_odometry_alone_is_dropped_and_counted_the_flight_goes_on(fault_l
 # row 12: a slow link (100 ms one way)
 # ------------------------------------------------------------------------------------------------
 
+@pytest.mark.wallclock  # a delay in wall-clock time, measured by TIMESYNC
 def test_a_100_ms_link_is_measured_shown_and_reported(fault_link, fly):
     link = fault_link(down=Impairment(delay_s=0.1))
-    f = fly(link.url, duration=6.0)
+    f = fly(link.url, duration=4.0)  # TIMESYNC at 1 Hz from the connection on: >= 10 samples with take-off and landing
     rc = f.wait(120)
     assert rc == 0, f.err
     assert "link poor: round trip" in f.err, f.err
@@ -334,6 +355,7 @@ def test_a_100_ms_link_is_measured_shown_and_reported(fault_link, fly):
     assert rtt["samples"] >= 5 and 95 <= rtt["median"] <= 200, rtt
 
 
+@pytest.mark.wallclock  # a delay in wall-clock time, measured by TIMESYNC
 def test_max_latency_hands_back_when_exceeded(fault_link, fly):
     link = fault_link(down=Impairment(delay_s=0.1))
     f = fly(link.url, "--max-latency-ms", 60, duration=10.0)
@@ -382,3 +404,23 @@ def test_missions_that_cannot_be_flown_are_rc_2_before_connecting(tmp_path, case
     assert key in r.stderr, r.stderr
     created = set(tmp_path.rglob("*")) - before
     assert not created, created  # no runs/ directory, no tlog, nothing outside either
+
+
+# ------------------------------------------------------------------------------------------------
+# a lossy link in lockstep: the same ending whatever the machine's load
+# ------------------------------------------------------------------------------------------------
+
+def test_ten_percent_loss_each_way_in_lockstep_completes(fault_link, fly):
+    """10 % of the datagrams lost each way (seeded): the bridge sends a step's setpoint again when
+    its ODOMETRY does not come, the SITL answers a repeated step without stepping twice, commands
+    are retried, and the flight completes. (30 % loss, in lockstep and realtime, and realtime
+    flights at 10 % loss and 50 ms each way: bench/soak.py --parts lossy,lockstep.)"""
+    link = fault_link(*LOCKSTEP, up=Impairment(loss=0.10), down=Impairment(loss=0.10), seed=3)
+    f = fly(link.url, "--lockstep", duration=4.0)
+    rc = f.wait(300)
+    lost = link.proxy.stats()
+    assert lost["up"]["lost"] > 50 and lost["down"]["lost"] > 50, lost
+    assert rc == 0, f.err
+    s = f.summary
+    assert s["outcome"] == "completed" and s["link"]["lockstep_resends"] > 0, s
+    assert s["final_error_m"] < 0.5, s

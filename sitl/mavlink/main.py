@@ -30,6 +30,7 @@ from __future__ import annotations
 
 import logging
 import math
+import os
 import select
 import socket
 import threading
@@ -167,6 +168,7 @@ class Link:
         self.last_reject_text_s = -math.inf
         self.param_queue: deque = deque()
         self.odometry_message = None  # reused on a bytes link, see _odometry
+        self.last_step_ms = None  # lockstep: the time stamp of the setpoint that made the last step
 
     # pymavlink's MAVLink.send() calls file.write(buf)
     def write(self, buf: bytes) -> None:
@@ -290,7 +292,8 @@ class SitlServer(MavlinkReceiver, MavlinkParameters, MavlinkStreams):
         self._socket_link: dict = {}
         self.stats = dict(rx_packets=0, rx_bytes=0, bad_data=0, bad_crc=0, unknown_message=0, unsigned_rejected=0,
                           wrong_target=0, commands=0, setpoints=0, setpoints_rejected=0, unhandled=0,
-                          tx_packets=0, tx_dropped=0, tx_errors=0, behind_realtime_s=0.0)
+                          tx_packets=0, tx_dropped=0, tx_errors=0, behind_realtime_s=0.0,
+                          vision_odometry=0, odometry_rejected=0, lockstep_repeats=0)
         self._stop = threading.Event()
         self._thread: Optional[threading.Thread] = None
         self._bound = threading.Event()
@@ -453,6 +456,7 @@ class SitlServer(MavlinkReceiver, MavlinkParameters, MavlinkStreams):
                 continue
             now = time.monotonic()
             if now - last_rx < LOCKSTEP_SPIN_S:
+                os.sched_yield()  # spinning, but the client (and a proxy between) go first when the CPU is short
                 continue
             before = self.stats["rx_bytes"]
             self._poll(0.2)

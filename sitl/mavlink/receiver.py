@@ -12,7 +12,7 @@ from pymavlink.dialects.v20 import common as mavlink
 
 from mavquad.frames import ned_from_geodetic
 from sitl.mavlink.parameters import MavlinkParameters
-from sitl.mavlink.streams import (_BUILDERS, _ZERO3, NEED_ATTITUDE, STREAM_SETS, _build_autopilot_version,
+from sitl.mavlink.streams import (_BUILDERS, _ZERO3, NEED_ATTITUDE, STREAM_SETS, _build_autopilot_version, _odometry,
                                   _build_home_position)
 from sitl.px4 import commander as ap
 
@@ -207,6 +207,8 @@ class MavlinkReceiver:
             self.stats["wrong_target"] += 1  # not _for_us: this runs at the control rate
             return
         self.stats["setpoints"] += 1
+        if cfg.clock == "lockstep" and self._lockstep_repeat(link, msg.time_boot_ms):
+            return
         a = self.autopilot
         if a.params["MAV_FWDEXTSP"]:
             # q and thrust_body as decoded (lists): set_attitude_target only reads them
@@ -224,6 +226,8 @@ class MavlinkReceiver:
             self.stats["wrong_target"] += 1
             return
         self.stats["setpoints"] += 1
+        if self.config.clock == "lockstep" and self._lockstep_repeat(link, msg.time_boot_ms):
+            return
         if self.autopilot.params["MAV_FWDEXTSP"]:
             why = self.autopilot.set_position_target_local_ned(
                 self.vehicle.t_s, msg.coordinate_frame, msg.type_mask, (msg.x, msg.y, msg.z),
@@ -232,6 +236,24 @@ class MavlinkReceiver:
                 self._setpoint_rejected(link, why)
         if self.config.clock == "lockstep":
             self._lockstep_advance(link)
+
+    def _lockstep_repeat(self, link: Link, time_boot_ms: int) -> bool:
+        """Lockstep over a network link: a setpoint stamped with the same (non-zero) vehicle time
+        as the one that made this link's last step is that step asked again (its ODOMETRY was
+        lost, or late, on a lossy link): the step's ODOMETRY is sent again and the vehicle does not
+        advance, so a client's resend never makes a step longer. A client stamps each setpoint with
+        the time of the last ODOMETRY it read, as the bridge does; one that stamps nothing (0), and
+        the in-process loopback (nothing is lost there), step at every setpoint. (Steps of at
+        least 1 ms only: the stamp is in milliseconds.)"""
+        cfg = self.config
+        if (time_boot_ms and link.last_step_ms == time_boot_ms and link._kind != "loopback"
+                and cfg.lockstep_step_s >= 0.001 and (cfg.lockstep_idle_step_s or 1.0) >= 0.001):
+            self.stats["lockstep_repeats"] += 1
+            est = self.vehicle.estimate
+            link.send(_odometry(self, link, est.position_ned, est.velocity_ned, est.q_ned_frd, est.rates_frd))
+            return True
+        link.last_step_ms = time_boot_ms
+        return False
 
     def _setpoint_rejected(self, link: Link, why: str) -> None:
         self.stats["setpoints_rejected"] += 1
@@ -274,6 +296,24 @@ class MavlinkReceiver:
         if msg.tc1 == 0:  # a request: answer with our clock (ns) and echo theirs
             link.send(link.mav.timesync_encode(self.vehicle.t_us * 1000, msg.ts1))
 
+    def _on_odometry(self, link: Link, msg) -> None:
+        """ODOMETRY from a companion: PX4's mavlink_receiver publishes MAV_ESTIMATOR_TYPE_VISION /
+        VIO / NAIVE / UNKNOWN as vehicle_visual_odometry (MOCAP goes to vehicle_mocap_odometry,
+        which EKF2 does not read); the pose in MAV_FRAME_LOCAL_NED or LOCAL_FRD. A usable one is
+        counted and, when EKF2's parameters select vision, followed by the estimate."""
+        ok_frame = msg.frame_id in (M.MAV_FRAME_LOCAL_NED, M.MAV_FRAME_LOCAL_FRD)
+        vision = msg.estimator_type in (M.MAV_ESTIMATOR_TYPE_UNKNOWN, M.MAV_ESTIMATOR_TYPE_NAIVE,
+                                        M.MAV_ESTIMATOR_TYPE_VISION, M.MAV_ESTIMATOR_TYPE_VIO)
+        pos = (msg.x, msg.y, msg.z)
+        if not (ok_frame and vision and all(math.isfinite(v) for v in pos)):
+            self.stats["odometry_rejected"] += 1
+            return
+        self.stats["vision_odometry"] += 1
+        params = self.autopilot.params
+        if (int(params["EKF2_EV_CTRL"]) & 3 == 3 and int(params["EKF2_HGT_REF"]) == 3
+                and not int(params["EKF2_GPS_CTRL"]) & 7):
+            self.vehicle.vision_pose(pos)
+
 
 _MAVLINK_COMMANDS = {
     M.MAV_CMD_REQUEST_MESSAGE: MavlinkReceiver._cmd_request_message,
@@ -295,6 +335,7 @@ _HANDLERS = {
     "MANUAL_CONTROL": MavlinkReceiver._on_manual_control,
     "PING": MavlinkReceiver._on_ping,
     "TIMESYNC": MavlinkReceiver._on_timesync,
+    "ODOMETRY": MavlinkReceiver._on_odometry,
     "PARAM_REQUEST_LIST": MavlinkParameters._on_param_request_list,
     "PARAM_REQUEST_READ": MavlinkParameters._on_param_request_read,
     "PARAM_SET": MavlinkParameters._on_param_set,
