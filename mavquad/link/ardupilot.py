@@ -78,6 +78,8 @@ def external_position_params(source) -> list:
         # its stock 10 ms stands for the transport; the relay's own latency comes on top
         needs.append(need_equal("VISO_DELAY_MS", round(source.latency_ms) + 10, "the relay's latency + 10 ms [ms]",
                                 tolerance=0.5))
+        # not VISO_POS_M_NSE: set to 0.05 at run time (stock 0.2), ArduCopter SITL aborted with a floating
+        # point exception within 0.1 s, twice in two tries
     return needs
 
 
