@@ -68,7 +68,7 @@ def test_vision_position_estimate_for_a_known_pose():
     assert (m.x, m.y, m.z) == (2.0, 1.0, -3.0)
     assert (m.roll, m.pitch) == pytest.approx((0.0, 0.0), abs=1e-7)
     assert m.yaw == pytest.approx(math.pi / 2, abs=1e-6)  # east, clockwise from north
-    assert math.isnan(m.covariance[0])
+    assert list(m.covariance) == [0.0] * 21  # no NaN to ArduPilot
 
 
 @pytest.mark.parametrize("bad", [dict(position_m=(0, 0)), dict(position_m=(0, math.nan, 0)),

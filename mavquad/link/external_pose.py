@@ -120,8 +120,11 @@ def vision_position_estimate_fields(pose: Pose, reset_counter: int = 0) -> dict:
     """VISION_POSITION_ESTIMATE's fields for ``pose``: NED position, Euler roll/pitch/yaw of FRD in NED."""
     roll, pitch, yaw = euler_from_quaternion(*pose.q_ned_frd)
     x, y, z = pose.position_ned_m
+    # covariance zeros, not MAVLink's NaN-first "unknown": ArduPilot 4.7 does not read it, and a NaN
+    # reaching its arithmetic aborts its SITL (a floating point exception, as a NaN COMMAND_LONG
+    # parameter does); an ArduPilot that reads it floors a zero error at VISO_POS_M_NSE
     return dict(usec=max(0, int(round(pose.time_s * 1e6))), x=x, y=y, z=z, roll=roll, pitch=pitch, yaw=yaw,
-                covariance=list(UNKNOWN_COVARIANCE), reset_counter=reset_counter & 0xFF)
+                covariance=[0.0] * 21, reset_counter=reset_counter & 0xFF)
 
 
 class TruthRelay:
