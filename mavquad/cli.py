@@ -70,9 +70,10 @@ def build_parser() -> argparse.ArgumentParser:
                      help="metrics window starts here [s] (default 10, as the thesis spec)")
     sim.add_argument("--out", type=Path, default=None, metavar="DIR",
                      help="write record.csv, record.npz, metrics.json and PNG figures here")
-    sim.add_argument("--interface", choices=("direct", "attitude", "rates"), default="direct",
+    sim.add_argument("--interface", choices=("direct", "attitude", "rates", "position"), default="direct",
                      help="direct (default): the controller's torques straight to the physics, as the thesis. "
-                          "attitude / rates (needs --mission): the mission flown as `mavquad fly` flies it — "
+                          "attitude / rates / position (needs --mission; position: controller 'autopilot', the "
+                          "emulated PX4's own position controller): the mission flown as `mavquad fly` flies it — "
                           "takeoff, offboard, land — through the built-in SITL's PX4 inner loop in lockstep, "
                           "with MAVLink messages handed over in process instead of bytes")
     sim.add_argument("--json", action="store_true", help="print the metrics as one JSON object")
@@ -122,7 +123,21 @@ def build_parser() -> argparse.ArgumentParser:
                      help="wait up to this long for the autopilot to accept arming (PX4 refuses for ~40 s after "
                           "boot, ArduPilot until its EKF uses GPS), showing its reason [s] (default 120)")
     fly.add_argument("--allow-param-change", action="store_true",
-                     help="ArduPilot: let mavquad set GUID_OPTIONS bit 3 (thrust as thrust) if it is not set")
+                     help="ArduPilot: let mavquad set GUID_OPTIONS bit 3 (thrust as thrust) if it is not set; "
+                          "with --external-position: set the estimator's parameters it needs (restored at the end)")
+    fly.add_argument("--external-position", choices=("sim-truth",), default=None, metavar="SOURCE",
+                     help="forward an external position to the autopilot's estimator, as a motion-capture lab does "
+                          "(PX4: ODOMETRY for EKF2's vision fusion; ArduPilot: VISION_POSITION_ESTIMATE for EKF3's "
+                          "ExternalNav); sim-truth relays the simulator's ground truth. Its EKF parameters are "
+                          "checked at connect (--allow-param-change sets them and restores them at the end). "
+                          "Default: the mission's [external_position], else none")
+    fly.add_argument("--external-position-rate", type=_positive, default=None, metavar="HZ",
+                     help="poses forwarded per second (default: the mission's, else 50)")
+    fly.add_argument("--external-position-latency-ms", type=_finite, default=None, metavar="MS",
+                     help="sim-truth: delay each pose by this [ms] (default: the mission's, else 0)")
+    fly.add_argument("--external-position-noise-m", type=_finite, default=None, metavar="M",
+                     help="sim-truth: Gaussian noise on each position axis [m] (seeded; default: the mission's, "
+                          "else 0)")
     fly.add_argument("--no-figures", action="store_true", help="write no figures/ (the tlog has everything to "
                                                                 "draw them later: mavquad plot)")
     fly.add_argument("--json", action="store_true", help="print the metrics as one JSON object")
@@ -272,6 +287,15 @@ def cmd_plot(args: argparse.Namespace) -> int:
     else:
         metrics.update(truth=None, estimate_error=None,
                        truth_reason="no simulator ground truth in this tlog (HIL_STATE_QUATERNION / SIM_STATE)")
+    moving = record.meta.get("moving_reference_s")
+    if moving:  # a trajectory was flown: its metrics over the span the logged reference moved
+        from mavquad.metrics import trajectory_metrics
+
+        metrics["trajectory"] = {"start_s": moving[0], "end_s": moving[1], **{
+            k: _json_safe(v) for k, v in trajectory_metrics(record, moving[0], moving[1]).items()}}
+        if records.truth is not None:
+            metrics["truth"]["trajectory"] = {"start_s": moving[0], "end_s": moving[1], **{
+                k: _json_safe(v) for k, v in trajectory_metrics(records.truth, moving[0], moving[1]).items()}}
     overlay = None
     if args.ulog is not None:
         from mavquad.overlay import build_overlay
@@ -396,6 +420,7 @@ def cmd_fly(args: argparse.Namespace) -> int:
         signing_key = read_signing_key_file(args.signing_key_file)  # ValueError: rc 2, nothing connected
     if args.lockstep and args.connect is None:
         raise ValueError("--lockstep needs --connect (the built-in SITL is always flown in lockstep)")
+    external = _external_position(args, mission)  # ValueError: rc 2, nothing connected
     out: Path = args.out if args.out is not None else Path("runs") / mission.name
     out.mkdir(parents=True, exist_ok=True)
     safety = Safety(geofence_m=args.geofence, on_abort=args.on_abort, max_attitude_deg=args.max_attitude,
@@ -420,13 +445,15 @@ def cmd_fly(args: argparse.Namespace) -> int:
                 server = embedded_sitl(mission)
                 ob = Offboard(transport=server.open_loopback(), lockstep=True, tlog=tlog,
                               vehicle=server.vehicle.vehicle, rate_hz=rate, safety=safety, trim_streams=True,
-                              ready_timeout_s=args.ready_timeout)
+                              ready_timeout_s=args.ready_timeout, allow_param_change=args.allow_param_change,
+                              external_position=external)
             else:
                 notices = mission.notices_for_real_autopilot()
                 ob = Offboard(args.connect, lockstep=args.lockstep, tlog=tlog, vehicle=mission.vehicle_params(),
                               rate_hz=rate, safety=safety,
                               allow_param_change=args.allow_param_change, ready_timeout_s=args.ready_timeout,
-                              signing_key=signing_key)
+                              signing_key=signing_key, position_only=mission.controller.interface == "position",
+                              external_position=external)
             for text in notices:
                 print(f"mavquad: notice: {text}", file=sys.stderr)
             log.info("flying %s on %s", mission.name, where)
@@ -443,7 +470,8 @@ def cmd_fly(args: argparse.Namespace) -> int:
             with ob:
                 try:
                     quiet_line = args.json or args.quiet
-                    record = fly_mission(mission, ob, tlog, progress=None if quiet_line else progress)
+                    record = fly_mission(mission, ob, tlog, progress=None if quiet_line else progress,
+                                         set_sim_wind=args.connect is not None)
                 finally:
                     if not quiet_line:
                         print(file=sys.stderr)
@@ -465,12 +493,15 @@ def cmd_fly(args: argparse.Namespace) -> int:
         tlog.close()
     summary = {"outcome": outcome, "reason": reason,
                "hand_back": _hand_back_summary(ob),
+               "external_position": _external_summary(ob),
                "hover_thrust_norm": ob.hover_thrust_norm if ob is not None else None,
                "hover_thrust_source": ob.hover_thrust_source if ob is not None else None,
                "link": _link_summary(ob, record)}
     if record is not None:
         metrics = flight_metrics(record, settle_time_s=args.settle_time)
         summary.update({k: _json_safe(v) for k, v in metrics.items()})
+        if mission.trajectory is not None:
+            summary["trajectory"] = _trajectory_summary(record, mission)
     summary.update(mission=mission.name, mission_file=str(args.mission), connect=args.connect or "built-in SITL",
                    controller=mission.controller.name, interface=mission.controller.interface,
                    waypoint_m=list(mission.waypoints[-1].position_m), tlog=str(out / "flight.tlog"),
@@ -478,6 +509,8 @@ def cmd_fly(args: argparse.Namespace) -> int:
     truth_record = None
     if record is not None:
         truth_record = _add_truth(summary, out / "flight.tlog", args.settle_time, ob)
+        if truth_record is not None and mission.trajectory is not None and summary.get("truth"):
+            summary["truth"]["trajectory"] = _trajectory_summary(truth_record, mission)
     tlog_error = getattr(tlog, "error", None)
     if tlog_error:
         summary["tlog_error"] = str(tlog_error)
@@ -510,6 +543,10 @@ def cmd_fly(args: argparse.Namespace) -> int:
         print(f"  final error      {_fmt(summary.get('final_error_m'), ' m', nd=4)}")
         print(f"  max deviation    {_fmt(summary.get('max_deviation_m'), ' m', nd=4)}")
         print(f"  rms error        {_fmt(summary.get('rms_error_m'), ' m', nd=4)}")
+        tr = summary.get("trajectory")
+        if tr:
+            print(f"  {tr['kind']:<16} rms {_fmt(tr['rms_error_m'], ' m', nd=4)}, max "
+                  f"{_fmt(tr['max_error_m'], ' m', nd=4)}, lag {_fmt(tr['lag_s'], ' s', nd=3)}")
         _print_truth(summary)
         print(f"  wrote {out}/ (flight.tlog: {tlog.records} records, summary.json, record.csv, figures/)")
     return EXIT_COMPLETED
@@ -550,6 +587,35 @@ def _print_truth(summary: dict) -> None:
     if err and err.get("p2p_m") and None not in err["p2p_m"]:
         p2p = ", ".join(f"{v:.3f}" for v in err["p2p_m"])
         print(f"  estimate - truth max {_fmt(err.get('max_m'), ' m', nd=4)}, peak to peak x/y/z ({p2p}) m")
+
+
+def _external_position(args: argparse.Namespace, mission):
+    """The flight's ExternalPosition (None: none): the mission's [external_position], the options over it."""
+    spec = mission.external_position
+    source = args.external_position or spec.source
+    given = [f"--external-position-{n}" for n in ("rate", "latency-ms", "noise-m")
+             if getattr(args, f"external_position_{n.replace('-', '_')}") is not None]
+    if source is None:
+        if given:
+            raise ValueError(f"{', '.join(given)} needs --external-position (or the mission's [external_position])")
+        return None
+    from mavquad.link.external_pose import ExternalPosition
+
+    def pick(value, default):
+        return default if value is None else value
+
+    return ExternalPosition(source, rate_hz=pick(args.external_position_rate, spec.rate_hz),
+                            latency_ms=pick(args.external_position_latency_ms, spec.latency_ms),
+                            noise_m=pick(args.external_position_noise_m, spec.noise_m), seed=spec.seed)
+
+
+def _external_summary(ob) -> Optional[dict]:
+    ext = getattr(ob, "external", None) if ob is not None else None
+    if ext is None:
+        return None
+    out = ext.describe()
+    out["params_restored"] = ob.restored_params
+    return out
 
 
 def _hand_back_summary(ob) -> Optional[dict]:
@@ -635,6 +701,7 @@ def _sim_setup(args: argparse.Namespace):
             raise ValueError("--controller cannot be combined with --mission (the mission names its controller "
                              "and gains)")
         mission = load_mission(args.mission)
+        mission.check_direct()
         for notice in mission.notices_for_direct():
             print(f"mavquad: notice: {notice}", file=sys.stderr)
         if mission.start.mode == "takeoff":
@@ -669,18 +736,22 @@ def _sim_setup(args: argparse.Namespace):
     if args.wind is not None:
         wind_name, wind_kw = args.wind, {}
     elif mission is not None:
-        wind_name, wind_kw = mission.sitl.wind, mission.sitl.wind_kwargs()
+        wind_name, wind_kw = mission.wind_model()
     else:
         wind_name, wind_kw = "none", {}
     wind = None if wind_name == "none" else make_wind(wind_name, params, **wind_kw)
 
     integration = args.integration or (mission.sitl.integration if mission else "sampled")
+    trajectory = None  # a mission's trajectory, unless --waypoint replaces what is flown
+    if mission is not None and mission.trajectory is not None and args.waypoint is None:
+        trajectory = mission.trajectory.scheduled()
     if integration == "continuous" and args.control_rate is not None:
         raise ValueError("--control-rate has no meaning with --integration continuous (the controller is "
                          "evaluated at every RK4 stage)")
     scenario = Scenario(waypoints=waypoints, duration_s=duration, params=params, dt_s=args.dt,
                         control_period_steps=control_period, saturate=saturate, ground=ground, wind=wind,
-                        initial_state=rest_state(params) if on_ground else None, integration=integration)
+                        initial_state=rest_state(params) if on_ground else None, integration=integration,
+                        trajectory=trajectory)
     thrust_max = params.thrust_max_N if saturate else None
     if mission is not None:
         name = mission.controller.name
@@ -731,8 +802,10 @@ def _sim_through_autopilot(args: argparse.Namespace) -> int:
     record.meta["source"] = "sitl inner loop (in process, no MAVLink bytes)"
     metrics = {k: _json_safe(v) for k, v in flight_metrics(record, settle_time_s=args.settle_time).items()}
     metrics.update(diverged=False, status="completed", controller=mission.controller.name, interface=args.interface,
-                   wind=mission.sitl.wind, waypoint_m=list(mission.waypoints[-1].position_m), mission=mission.name,
+                   wind=mission.wind_model()[0], waypoint_m=list(mission.waypoints[-1].position_m), mission=mission.name,
                    mission_file=mission.source, sim_time_s=server.vehicle.t_s)
+    if mission.trajectory is not None:
+        metrics["trajectory"] = _trajectory_summary(record, mission)
     _write_sim_outputs(args, record, metrics)
     return 0
 
@@ -777,9 +850,22 @@ def cmd_sim(args: argparse.Namespace) -> int:
     if mission is not None:
         metrics["mission"] = mission.name
         metrics["mission_file"] = mission.source
+    if scenario.trajectory is not None:
+        metrics["trajectory"] = _trajectory_summary(result.record, mission)
 
     _write_sim_outputs(args, result.record, metrics)
     return 0
+
+
+def _trajectory_summary(record, mission) -> dict:
+    """summary.json's / metrics.json's ``trajectory``: its kind and window, RMS / max error and lag
+    over it (``mavquad.metrics.trajectory_metrics``)."""
+    from mavquad.metrics import trajectory_metrics
+
+    sched = mission.trajectory.scheduled()
+    out = {"kind": mission.trajectory.kind, "start_s": sched.start_s, "end_s": sched.end_s}
+    out.update({k: _json_safe(v) for k, v in trajectory_metrics(record, sched.start_s, sched.end_s).items()})
+    return out
 
 
 def _fmt(v, unit: str = "", scale: float = 1.0, nd: int = 3) -> str:
@@ -796,6 +882,10 @@ def _print_summary(m: dict, out: Optional[Path]) -> None:
     if axis:
         print("    per axis       " + "  ".join(f"{n}={_fmt(v, ' m', nd=4)}" for n, v in zip("xyz", axis)))
     print(f"  rms error        {_fmt(m['rms_error_m'], ' m', nd=4)}")
+    tr = m.get("trajectory")
+    if tr:
+        print(f"  {tr['kind']:<16} rms {_fmt(tr['rms_error_m'], ' m', nd=4)}, max {_fmt(tr['max_error_m'], ' m', nd=4)}, "
+              f"lag {_fmt(tr['lag_s'], ' s', nd=3)} (t in [{tr['start_s']:g}, {tr['end_s']:g}] s)")
     print(f"  settling (5 cm)  {_fmt(m['settling_time_s'], ' s', nd=2)}")
     print(f"  max tilt         {_fmt(m['max_tilt_deg'], ' deg', nd=1)}")
     print(f"  chattering       {_fmt(m['chattering_n_per_s'], ' N/s', nd=2)}")

@@ -9,7 +9,10 @@ it, or the first HEARTBEAT that no longer shows it.
 Positions and time are relative to where offboard control began, as in ``mavquad fly``'s
 own record (which starts at the first setpoint, a few steps earlier); the reference comes
 from the NAMED_VALUE_FLOAT ``ref_x/ref_y/ref_z`` records mavquad logs from the offboard
-component, and any other NAMED_VALUE_FLOAT (controller internals) goes to
+component (a moving reference also logs its velocity ``ref_vx/ref_vy/ref_vz``: between two
+records the reference is then extrapolated, r + v (t - t_record), second-order accurate at the
+50 Hz it is logged at; ``meta["moving_reference_s"]`` is the [first, last] sample time it
+moved, None for waypoints alone), and any other NAMED_VALUE_FLOAT (controller internals) goes to
 ``meta["internals"]`` as ``{name: {"t_s": [...], "values": [...]}}``. Motor forces are the last SERVO_OUTPUT_RAW's outputs 1-4 through PX4's PWM range
 (``mavquad.vehicle.motor_force_from_pwm`` with ``params``, the thesis vehicle unless given);
 NaN where the log has none.
@@ -63,6 +66,9 @@ def flight_records_from_tlog(path, vehicle_system: int | None = None,
                              params: QuadrotorParams = THESIS_QUADROTOR) -> FlightRecords:
     tel = VehicleTelemetry(system_id=vehicle_system)
     ref = [np.nan, np.nan, np.nan]
+    ref_v = [0.0, 0.0, 0.0]  # the reference's velocity where logged (a trajectory), else 0
+    ref_ms = [0]  # time_boot_ms of the last reference record
+    moving = None  # [first, last] sample time with a moving reference
     rows = []
     truth_rows = []
     truth_origin = None  # the true position (local NED of Truth) at the start of offboard control
@@ -76,11 +82,16 @@ def flight_records_from_tlog(path, vehicle_system: int | None = None,
         if mtype == "NAMED_VALUE_FLOAT":
             if msg.name in ("ref_x", "ref_y", "ref_z"):
                 ref["xyz".index(msg.name[-1])] = msg.value
+                ref_ms[0] = msg.time_boot_ms
+                if msg.name == "ref_x":
+                    ref_v[:] = [0.0, 0.0, 0.0]  # a step unless its velocity follows
                 if (origin is None and tel.autopilot not in (None, mavlink.MAV_AUTOPILOT_PX4) and tel.has_state
                         and tel.armed):
                     # ArduPilot: GUIDED since take-off; the bridge's first mission step opens the window
                     s = tel.state(0.0)
                     origin, t0 = s.position_m, msg.time_boot_ms / 1000.0
+            elif msg.name in ("ref_vx", "ref_vy", "ref_vz"):
+                ref_v["xyz".index(msg.name[-1])] = msg.value
             elif origin is not None:  # a controller internal, on the vehicle's clock
                 series = internals.setdefault(msg.name, ([], []))
                 series[0].append(msg.time_boot_ms / 1000.0 - t0)
@@ -105,7 +116,7 @@ def flight_records_from_tlog(path, vehicle_system: int | None = None,
             truth_rows.append((t, position_ned_to_enu(n, e, d), velocity_ned_to_enu(*truth.velocity_ned_m_s),
                                euler_from_quaternion(*q),
                                body_rates_frd_to_flu(*truth.rates_frd) if truth.rates_frd else (np.nan,) * 3,
-                               tuple(ref)))
+                               _reference_at(ref, ref_v, ref_ms[0], truth.time_boot_ms)))
             continue
         if mtype == "COMMAND_ACK" and msg.command == MAV_CMD_DO_SET_MODE and msg.result == mavlink.MAV_RESULT_ACCEPTED:
             if asked_offboard and origin is None and tel.has_state:
@@ -129,18 +140,29 @@ def flight_records_from_tlog(path, vehicle_system: int | None = None,
             continue
         t = tel.time_boot_ms / 1000.0 - t0
         s = tel.state(t, origin)
-        rows.append((t, s.position_m, s.velocity_m_s, s.euler_rad, s.body_rates_rad_s, tuple(ref),
+        if ref_v != [0.0, 0.0, 0.0]:
+            moving = [t, t] if moving is None else [moving[0], t]
+        rows.append((t, s.position_m, s.velocity_m_s, s.euler_rad, s.body_rates_rad_s,
+                     _reference_at(ref, ref_v, ref_ms[0], tel.time_boot_ms),
                      tel.motor_forces_N(params) or _NAN4))
     if not rows:
         raise ValueError(f"{path}: no offboard flight in this tlog (no HEARTBEAT showing OFFBOARD with telemetry)")
     estimate = _flight_record(rows, params, [tuple(r[6]) for r in rows])
-    estimate.meta.update({"source": str(path), "controller": "from tlog",
+    estimate.meta.update({"source": str(path), "controller": "from tlog", "moving_reference_s": moving,
                           "internals": {k: {"t_s": t, "values": v} for k, (t, v) in internals.items()}})
     truth_record = None
     if len(truth_rows) >= 2:
         truth_record = _flight_record(truth_rows, params, [_NAN4] * len(truth_rows))
         truth_record.meta.update({"source": str(path), "controller": "from tlog (simulator truth)"})
     return FlightRecords(estimate, truth_record, tel.truth.source if truth_record is not None else None)
+
+
+def _reference_at(ref: list, ref_v: list, ref_ms: int, now_ms: int) -> tuple:
+    """The reference at ``now_ms``: the last record, carried on by its velocity where it moves."""
+    if ref_v == [0.0, 0.0, 0.0]:
+        return tuple(ref)
+    ahead_s = (now_ms - ref_ms) / 1000.0
+    return tuple(r + v * ahead_s for r, v in zip(ref, ref_v))
 
 
 def _truth_at(before, after, t0_s: float) -> tuple:

@@ -32,7 +32,10 @@ Safety (every step): telemetry older than ``telemetry_timeout_s`` (or only non-f
 position outside the geofence box around the offboard origin, a measured tilt beyond
 ``max_attitude_deg`` (loss of control), a lost link, or any exception → control handed back
 (Hold, or Land if ``on_abort="land"``), confirmed, and said so; setpoints are limited to
-``max_tilt_deg`` and ``max_thrust_norm`` before they are sent. From the moment the bridge arms
+``max_tilt_deg`` and ``max_thrust_norm`` before they are sent. The ``position``
+interface (controller ``autopilot``: the autopilot's own position controller as the baseline)
+sends the reference as SET_POSITION_TARGET_LOCAL_NED instead, with the same take-off, watch and
+hand-back; the autopilot limits its own tilt and thrust then. From the moment the bridge arms
 a vehicle until it has landed and disarmed, or handed back and confirmed, every exit path
 hands back — or says plainly that it could not.
 """
@@ -50,9 +53,10 @@ from typing import Callable, Optional
 from mavquad.control.rates import rate_setpoint_from_torque
 from mavquad.control.types import AttitudeTarget, Reference, State
 from mavquad.frames import euler_from_quaternion, quaternion_from_euler
-from mavquad.link import ardupilot, px4
+from mavquad.link import ardupilot, external_pose, px4
+from mavquad.link.external_pose import ExternalPosition, Pose
 from mavquad.link.connection import RESULT_NAMES, Connection, LinkError, LinkLost
-from mavquad.link.setpoints import ATTITUDE_MASK, SetpointError, attitude_setpoint
+from mavquad.link.setpoints import ATTITUDE_MASK, SetpointError, attitude_setpoint, position_setpoint
 from mavquad.vehicle import THESIS_QUADROTOR, QuadrotorParams
 from pymavlink.dialects.v20 import common as mavlink
 
@@ -100,6 +104,10 @@ HEARTBEAT_CONFIRM_S = 3.0  # an ACCEPTED mode change must show in the (1 Hz) hea
 _COMMAND_RETRY_S = 0.5  # PX4 / MAVSDK: an ACK not in 0.5 s is re-sent
 _COMMAND_RETRIES = 3
 _REJECTED_RETRY_S = 1.0  # a "not now" (TEMPORARILY_REJECTED, FAILED) is asked again after this
+TRUTH_WAIT_S = 5.0  # a simulator's truth stream (sim-truth relay) must show within this after connect
+EXTERNAL_PRESTREAM_S = 1.0  # poses forwarded this long before the estimator is told to use them
+EXTERNAL_ENGAGE_S = 10.0  # the estimate must follow the external position within this once set
+EXTERNAL_HANDOVER_S = 3.0  # poses forwarded this long after the parameters are restored in the air
 
 
 class SafetyAbort(RuntimeError):
@@ -144,6 +152,12 @@ class Offboard:
     ``transport`` an in-process link (the built-in SITL, with ``lockstep``). As a context manager
     it connects on entry and, on any exception while it has control, hands the vehicle back to
     the autopilot (Hold, or Land per ``safety.on_abort``) before closing the link.
+    ``position_only``: the flight sends only SET_POSITION_TARGET_LOCAL_NED (interface "position",
+    the autopilot's own position controller), so ArduPilot's GUID_OPTIONS thrust bit is neither
+    demanded nor set at connect, and ``start`` accepts no other interface.
+    ``external_position``: an ``ExternalPosition`` (``mavquad.link.external_pose``) forwarded to the
+    autopilot's estimator from connect to close, its estimator parameters checked at connect (set,
+    and restored on every way out, with ``allow_param_change``); see :meth:`send_external_pose`.
     """
 
     def __init__(self, url: Optional[str] = None, *, transport=None, lockstep: bool = False, tlog=None,
@@ -151,7 +165,8 @@ class Offboard:
                  hover_thrust_norm: Optional[float] = None, allow_param_change: bool = False,
                  trim_streams: bool = False, servo_output_hz: Optional[float] = None,
                  on_step: Optional[Callable] = None, ready_timeout_s: float = 120.0,
-                 measure_hover: bool = True, signing_key: Optional[bytes] = None, truth: bool = True) -> None:
+                 measure_hover: bool = True, signing_key: Optional[bytes] = None, truth: bool = True,
+                 position_only: bool = False, external_position: Optional[ExternalPosition] = None) -> None:
         if not (math.isfinite(rate_hz) and 0 < rate_hz <= 1000):
             raise ValueError(f"rate_hz must be in (0, 1000], got {rate_hz!r}")
         if not (math.isfinite(ready_timeout_s) and ready_timeout_s > 0):
@@ -170,6 +185,9 @@ class Offboard:
         self.hover_thrust_source = "given" if hover_thrust_norm is not None else None
         self.measure_hover = measure_hover and hover_thrust_norm is None
         self.allow_param_change = allow_param_change
+        # Only SET_POSITION_TARGET_LOCAL_NED will be flown (the autopilot's own controller): no
+        # thrust setpoint, so ArduPilot's GUID_OPTIONS thrust bit is neither demanded nor set.
+        self.position_only = position_only
         self.trim_streams = trim_streams
         self.ready_timeout_s = ready_timeout_s
         # SERVO_OUTPUT_RAW rate to ask for (PX4 streams 10 Hz on the onboard link): the motor
@@ -202,6 +220,11 @@ class Offboard:
         self.requested_streams: dict = {}
         self.stream_rates_hz: dict = {}
         self._last_state_time_ms = None
+        #: the pose source forwarded to the autopilot's estimator (None: none), see send_external_pose
+        self.external = external_position
+        #: (name, value before) of every parameter the bridge changed for it, restored on exit
+        self.changed_params: list = []
+        self.restored_params: Optional[bool] = None
 
     # ------------------------------------------------------------------ lifecycle
     connect_timeout_s = 20.0
@@ -210,7 +233,10 @@ class Offboard:
         try:
             self.connect(self.connect_timeout_s)
         except BaseException:
-            self.link.close()
+            try:
+                self.restore_params()  # a check that failed half-way leaves nothing changed
+            finally:
+                self.link.close()
             raise
         return self
 
@@ -223,7 +249,10 @@ class Offboard:
             else:
                 why = f"{exc_type.__name__}: {exc}"
             self.hand_back(why)
-        self.link.close()
+        try:
+            self.restore_params()
+        finally:
+            self.link.close()
         return False
 
     def connect(self, timeout_s: float = 20.0) -> None:
@@ -236,7 +265,8 @@ class Offboard:
                 self._request_streams(px4.TELEMETRY_STREAMS)
         elif t.autopilot == MAV_AUTOPILOT_ARDUPILOTMEGA:
             self.flavour = "ardupilot"
-            ardupilot.check_thrust_semantics(self.link, self.allow_param_change)
+            if not self.position_only:
+                ardupilot.check_thrust_semantics(self.link, self.allow_param_change)
             self._request_streams(ardupilot.TELEMETRY_STREAMS)
         else:
             raise LinkError(f"autopilot type {t.autopilot} is neither PX4 ({MAV_AUTOPILOT_PX4}) nor ArduPilot "
@@ -254,6 +284,8 @@ class Offboard:
             if result != MAV_RESULT_ACCEPTED:
                 log.warning("the autopilot refused SERVO_OUTPUT_RAW at %g Hz (MAV_RESULT %s)", self.servo_output_hz,
                             result)
+        if self.external is not None:
+            self._start_external_position()
         if self.hover_thrust_norm is None:
             name = "MPC_THR_HOVER" if self.flavour == "px4" else "MOT_THST_HOVER"
             self.hover_thrust_norm = self._run_lockstep(
@@ -287,6 +319,9 @@ class Offboard:
         """Ask a simulator for its ground truth. A real vehicle refuses or sends nothing: not an
         error (``truth_request`` says how it went; the tlog shows whether any came)."""
         for msg_id, rate_hz in self._ap.TRUTH_STREAMS.items():
+            ext = self.external
+            if ext is not None and ext.relay is not None:
+                rate_hz = max(rate_hz, ext.rate_hz)  # the relay forwards no faster than the truth comes
             try:
                 result = self._run_lockstep(
                     lambda link: link.command(MAV_CMD_SET_MESSAGE_INTERVAL, msg_id, 1e6 / rate_hz, retries=3))
@@ -328,7 +363,8 @@ class Offboard:
         if self.lockstep:
             self._step_idle()
         else:
-            self.link.poll(0.02)
+            self.link.poll(0.005 if self.external is not None else 0.02)  # the forwarder's slots are 20-30 ms
+        self._forward_pose()
         self._watch()
 
     _reference = None
@@ -829,6 +865,9 @@ class Offboard:
         if interface == "direct":
             raise ValueError("the 'direct' interface is in-process only (mavquad sim); over MAVLink use "
                              "'attitude' or 'rates'")
+        if self.position_only and interface != "position":
+            raise ValueError(f"this Offboard was made with position_only=True (ArduPilot's thrust semantics were not "
+                             f"checked): it flies only the 'position' interface, not {interface!r}")
         needs = set(getattr(controller, "telemetry_needs", ())) - {"position", "velocity", "attitude", "body_rates"}
         missing = needs - self.telemetry.available()
         if missing:
@@ -897,8 +936,10 @@ class Offboard:
     def state(self) -> State:
         return self.link.telemetry.state(self.now_s(), self.origin_enu or (0.0, 0.0, 0.0))
 
-    def step(self, reference: Reference) -> AttitudeTarget:
-        """One control step: read telemetry, watch the vehicle, check safety, compute, limit, send."""
+    def step(self, reference) -> AttitudeTarget:
+        """One control step: read telemetry, watch the vehicle, check safety, compute, limit, send.
+        ``reference``: a Reference, or a function of mission time returning one (a trajectory's
+        ``reference``), sampled at this step's state time."""
         link, t = self.link, self.link.telemetry
         if not self.lockstep:
             link.poll(0.0)
@@ -934,6 +975,10 @@ class Offboard:
             if not tilt_deg <= self.safety.max_attitude_deg:
                 raise SafetyAbort(f"loss of control: the vehicle is tilted {tilt_deg:.1f}°, beyond "
                                   f"{self.safety.max_attitude_deg:g}° (as PX4's failure detector FD_FAIL_R/P)")
+        if not isinstance(reference, Reference):
+            reference = reference(state.t_s)
+        if self.interface == "position":
+            return self._step_position(state, reference)
         target = self.controller.position_loop(state.t_s, state, reference)
         target = self._limit(target, limits)
         if self.interface == "rates":
@@ -946,6 +991,30 @@ class Offboard:
         except SetpointError as e:
             raise SafetyAbort(f"the controller produced an invalid setpoint from a valid state: {e}") from e
         self._send_attitude(f.type_mask, f.q, f.body_rates_frd, f.thrust)
+        if self.external is not None:
+            self._forward_pose()
+        if self.lockstep:
+            self._wait_step()
+        if self.on_step is not None:
+            self.on_step(state.t_s, state, reference, target)
+        return target
+
+    def _step_position(self, state: State, reference: Reference) -> Reference:
+        """The position interface: the controller's output (the reference) as a
+        SET_POSITION_TARGET_LOCAL_NED for the autopilot's own position loop, which limits its
+        tilt and thrust itself (PX4 MPC_TILTMAX_AIR, ArduPilot ANGLE_MAX)."""
+        target = self.controller.position_loop(state.t_s, state, reference)
+        try:
+            f = position_setpoint(target, self.origin_enu)
+        except SetpointError as e:
+            raise SafetyAbort(f"the controller produced an invalid setpoint from a valid state: {e}") from e
+        link = self.link
+        t = link.telemetry
+        link.send(link.mav.set_position_target_local_ned_encode(
+            t.time_boot_ms & 0xFFFFFFFF, t.system_id or 1, 1, f.coordinate_frame, f.type_mask, *f.position_ned_m,
+            *f.velocity_ned_m_s, *f.acceleration_ned_m_s2, f.yaw_rad, f.yaw_rate_rad_s))
+        if self.external is not None:
+            self._forward_pose()
         if self.lockstep:
             self._wait_step()
         if self.on_step is not None:
@@ -988,8 +1057,9 @@ class Offboard:
             return target
         return AttitudeTarget(min(target.thrust_N, thrust_max), q, target.body_rates_ff_rad_s)
 
-    def run(self, reference: Reference, duration_s: float, until: Optional[Callable[[State], bool]] = None) -> State:
-        """Fly ``reference`` for ``duration_s`` (or until ``until(state)``); returns the last state."""
+    def run(self, reference, duration_s: float, until: Optional[Callable[[State], bool]] = None) -> State:
+        """Fly ``reference`` (a Reference, or a function of mission time returning one) for
+        ``duration_s`` (or until ``until(state)``); returns the last state."""
         if not self.active:
             raise RuntimeError("offboard control is not active: call start() first")
         self._reference = reference  # what the stream keeps flying while a command is waited for
@@ -1012,3 +1082,129 @@ class Offboard:
         if hold_s > 0:
             state = self.run(ref, hold_s)
         return state
+
+    # ------------------------------------------------------------------ external position
+    def send_external_pose(self, position_m, q, velocity_m_s=None, time_s: Optional[float] = None) -> None:
+        """Hand the bridge one pose of an external position source (a motion-capture client's):
+        ``position_m`` in the thesis frame (world ENU: x east, y north, z up; the mocap's own
+        origin, not the offboard origin), ``q`` (w, x, y, z) rotating body FLU into ENU,
+        ``velocity_m_s`` ENU or None, ``time_s`` the measurement's time on the bridge's clock
+        (default now). It only hands the pose over (safe from the mocap client's own thread): the
+        bridge's forwarder sends the latest one at its next slot (ODOMETRY to PX4,
+        VISION_POSITION_ESTIMATE to ArduPilot) in every wait, from ``connect`` on. Give the
+        constructor ``external_position=ExternalPosition("api")`` and start handing poses over
+        before ``connect``: it checks the estimator's parameters against poses already flowing."""
+        if self.external is None:
+            self.external = ExternalPosition("api")
+        if time_s is None:
+            time_s = self._clock() if self.lockstep else time.monotonic()
+        self.external.submit(external_pose.pose_from_thesis(position_m, q, velocity_m_s, time_s))
+
+    def _forward_pose(self) -> None:
+        ext = self.external
+        if ext is None or self.flavour is None:
+            return
+        pose = ext.due(self._clock(), getattr(self.telemetry, "truth", None))
+        if pose is None:
+            return
+        link = self.link
+        if self.flavour == "ardupilot":
+            link.send(link.mav.vision_position_estimate_encode(**external_pose.vision_position_estimate_fields(pose)))
+        else:
+            link.send(link.mav.odometry_encode(**external_pose.odometry_fields(pose)))
+
+    def _run_ticking(self, fn, *args, **kw):
+        """A blocking link call whose waits tick (the setpoint stream and the pose forwarder go on)."""
+        link = self.link
+        original = link.wait_for
+
+        def ticking_wait(predicate, timeout_s, what):
+            self._wait(predicate, timeout_s, what)
+
+        link.wait_for = ticking_wait
+        try:
+            return fn(link, *args, **kw)
+        finally:
+            link.wait_for = original
+
+    def _start_external_position(self) -> None:
+        """At connect, before anything is armed: the source gives poses, the forwarder runs, and the
+        autopilot's estimator is set to fuse them (checked; set with ``allow_param_change``)."""
+        ext = self.external
+        t = self.telemetry
+        if ext.source == "sim-truth":
+            try:
+                self._wait(lambda: getattr(t, "truth", None) is not None, TRUTH_WAIT_S, "the simulator's truth")
+            except LinkError:
+                raise LinkError("--external-position sim-truth relays a simulator's ground truth, but the vehicle "
+                                f"sent none in {TRUTH_WAIT_S:g} s (PX4 SIH: HIL_STATE_QUATERNION, ArduPilot SITL: "
+                                "SIM_STATE): a real vehicle needs a real position source (the Python API, "
+                                "Offboard.send_external_pose); nothing was armed") from None
+        # the estimator sees poses before it is told to use them
+        self._wait_for_time(self._clock() + EXTERNAL_PRESTREAM_S)
+        if ext.sent == 0:
+            raise LinkError("the external position source gave no pose to forward; nothing was armed")
+        self._check_external_params()
+
+    def _check_external_params(self) -> None:
+        ap = self._ap
+        needs = ap.external_position_params(self.external)
+        wrong = []
+        for need in needs:
+            value = self._run_ticking(lambda link, n=need.name: link.param_get(n))
+            if not need.ok(value):
+                wrong.append((need, value))
+        if not wrong:
+            return
+        at_boot = [(n, v) for n, v in wrong if n.at_boot]
+        if at_boot or not self.allow_param_change:
+            items = at_boot or wrong
+            text = "; ".join(f"{n.name} = {v:g}, needed {n.wanted(v):g} ({n.why})" for n, v in items)
+            if at_boot:
+                raise LinkError(f"the external position needs, before the autopilot boots: {text}. Set "
+                                f"{'it' if len(items) == 1 else 'them'} and reboot the autopilot; nothing was armed")
+            raise LinkError(f"the external position needs {text}. Set them, or let mavquad set them and restore "
+                            "them at the end (--allow-param-change); nothing was armed")
+        for need, value in wrong:
+            want = need.wanted(value)
+            got = self._run_ticking(lambda link, n=need.name, w=want: link.param_set(n, w))
+            self.changed_params.append((need.name, value))
+            if not need.ok(got):
+                raise LinkError(f"the autopilot did not accept {need.name} = {want:g} (it reports {got:g}); "
+                                "nothing was armed")
+            log.info("external position: %s %g -> %g (restored at the end)", need.name, value, got)
+        check = getattr(ap, "external_position_engaged", None)
+        if check is not None:
+            ok = lambda: check(self.telemetry, self.external)  # noqa: E731
+            try:
+                self._wait(ok, EXTERNAL_ENGAGE_S, "the estimator to fuse the external position")
+            except LinkError:
+                raise LinkError(f"the autopilot took the parameters but its estimate did not follow the external "
+                                f"position within {EXTERNAL_ENGAGE_S:g} s; nothing was armed") from None
+
+    def restore_params(self) -> None:
+        """Put back every parameter the bridge changed (the external position's), while the
+        forwarder still runs; said loudly, with the values, if it cannot."""
+        changed, self.changed_params = self.changed_params, []
+        if not changed:
+            return
+        failed = []
+        for name, value in reversed(changed):
+            try:
+                got = self._run_ticking(lambda link, n=name, v=value: link.param_set(n, v))
+                if got != value and not math.isclose(got, value, rel_tol=1e-6, abs_tol=1e-9):
+                    failed.append(f"{name} (reports {got:g}, was {value:g})")
+            except Exception as e:  # a lost link: say what is left to do by hand
+                failed.append(f"{name} = {value:g} ({e})")
+        self.restored_params = not failed
+        if self.telemetry.armed and self.external is not None:
+            # still flying (a hand-back in the air): the poses go on a moment so that the estimator
+            # has its own sources again (PX4 SIH: GNSS, barometer) before they stop with the bridge
+            try:
+                self._wait_for_time(self._clock() + EXTERNAL_HANDOVER_S)
+            except Exception as e:  # noqa: BLE001 - the link may be what failed
+                log.warning("could not keep forwarding the external position after restoring: %s", e)
+        if failed:
+            log.error("could NOT restore the parameters: %s; set them back by hand", "; ".join(failed))
+        else:
+            log.info("restored %s", ", ".join(f"{n} = {v:g}" for n, v in changed))

@@ -177,10 +177,16 @@ class RealAutopilot:
     parameters.bson, log/*.ulg, px4.log; ArduCopter ``wd/``: eeprom.bin, logs/, sitl.log).
     """
 
-    def __init__(self, kind: str, workdir: Path, archive_dir: Path | None = None) -> None:
+    def __init__(self, kind: str, workdir: Path, archive_dir: Path | None = None,
+                 boot_params: dict | None = None) -> None:
         if kind not in ARCHIVES:
             raise ValueError(f"unknown autopilot {kind!r} (px4 or arducopter)")
+        if boot_params and kind != "arducopter":
+            raise ValueError("boot_params: ArduCopter only (its --defaults file); set PX4's with param_set")
         self.kind = kind
+        #: ArduCopter parameters it boots with (added to its --defaults file): the ones it reads only
+        #: at boot, e.g. VISO_TYPE (tests/test_real_external_position.py)
+        self.boot_params = dict(boot_params or {})
         self.archive_dir = Path(archive_dir) if archive_dir else autopilots_dir()
         self.base_dir = Path(workdir)
         self.workdir = self.base_dir
@@ -227,6 +233,9 @@ class RealAutopilot:
                            timeout=120)
         if r.returncode != 0:
             raise RuntimeError(f"could not unpack {archive}: {r.stderr.strip()}")
+        if self.boot_params:
+            with open(self.dist_dir / "copter.parm", "a") as defaults:
+                defaults.write("".join(f"\n{name} {value}" for name, value in self.boot_params.items()) + "\n")
         self.ap_dir = self.workdir / ("rootfs" if self.kind == "px4" else "wd")
         self.ap_dir.mkdir(exist_ok=True)
         self.log_path = self.ap_dir / ("px4.log" if self.kind == "px4" else "sitl.log")
@@ -513,9 +522,8 @@ def mavutil_v2():
 class TlogFlight:
     """What a ``mavquad fly`` tlog says, read with pymavlink as any log tool reads it.
 
-    ``setpoint_times`` are the record times (Unix s) of the bridge's SET_ATTITUDE_TARGETs (or its
-    SET_POSITION_TARGET_LOCAL_NEDs, flying the autopilot's own controller); ``setpoint_type_masks``
-    the SET_ATTITUDE_TARGET type masks;
+    ``setpoint_times`` are the record times (Unix s) of the bridge's setpoints: SET_ATTITUDE_TARGET,
+    or SET_POSITION_TARGET_LOCAL_NED for the autopilot's own controller (``setpoint_types`` counts each);
     ``heartbeats`` (t, base_mode, custom_mode) are the vehicle's (system 1, component 1);
     ``landed_states`` (t, EXTENDED_SYS_STATE.landed_state).
     """
@@ -525,6 +533,7 @@ class TlogFlight:
         self.path = Path(path)
         self.setpoint_times: list[float] = []
         self.setpoint_type_masks: set[int] = set()
+        self.setpoint_types: dict[str, int] = {}
         self.heartbeats: list[tuple] = []
         self.landed_states: list[tuple] = []
         self.statustexts: list[tuple] = []
@@ -538,11 +547,10 @@ class TlogFlight:
                 t = m.get_type()
                 self.types[t] = self.types.get(t, 0) + 1
                 src = (m.get_srcSystem(), m.get_srcComponent())
-                if t == "SET_ATTITUDE_TARGET":
+                if t in ("SET_ATTITUDE_TARGET", "SET_POSITION_TARGET_LOCAL_NED"):
                     self.setpoint_times.append(m._timestamp)
                     self.setpoint_type_masks.add(m.type_mask)
-                elif t == "SET_POSITION_TARGET_LOCAL_NED":  # the autopilot's own controller's setpoints
-                    self.setpoint_times.append(m._timestamp)
+                    self.setpoint_types[t] = self.setpoint_types.get(t, 0) + 1
                 elif t == "HEARTBEAT" and src == (vehicle_system, vehicle_component):
                     self.heartbeats.append((m._timestamp, m.base_mode, m.custom_mode))
                 elif t == "EXTENDED_SYS_STATE" and src[0] == vehicle_system:
@@ -640,8 +648,9 @@ def mission_file(flavour: str, controller: str, dest: Path, interface: str = "at
 
 def fly_argv(ap: RealAutopilot, mission: Path, out: Path, *extra) -> list[str]:
     argv = mavquad_argv() + ["fly", str(mission), "--connect", ap.url, "--out", str(out)]
-    if ap.kind == "arducopter":
-        argv.append("--allow-param-change")  # GUID_OPTIONS bit 3: SET_ATTITUDE_TARGET thrust is thrust
+    if ap.kind == "arducopter" and not re.search(r'(?m)^interface\s*=\s*"position"', mission.read_text()):
+        # GUID_OPTIONS bit 3: SET_ATTITUDE_TARGET thrust is thrust (a position target has no thrust)
+        argv.append("--allow-param-change")
     return argv + [str(a) for a in extra]
 
 
@@ -676,7 +685,24 @@ def fly(ap: RealAutopilot, mission: Path, out: Path, *extra, timeout_s: float = 
     argv = fly_argv(ap, mission, out, *extra)
     t0 = time.monotonic()
     r = ap.run(argv, timeout_s, cwd=REPO_ROOT)
-    return Flight(ap, argv, out, r.returncode, r.stdout, r.stderr, time.monotonic() - t0)
+    flight = Flight(ap, argv, out, r.returncode, r.stdout, r.stderr, time.monotonic() - t0)
+    if flight.summary is not None and flight.summary.get("outcome") == "completed":
+        _BOOT_FLIGHTS.setdefault(_boot(ap), []).append(flight.summary)
+    return flight
+
+
+#: summary.json of every completed ``fly`` per autopilot boot: a comparison on one boot (the
+#: autopilot's own controller beside the thesis controllers: issue 22) reads what flew before it.
+_BOOT_FLIGHTS: dict = {}
+
+
+def _boot(ap: RealAutopilot) -> tuple:
+    return id(ap), ap.started_at
+
+
+def boot_flights(ap: RealAutopilot) -> list:
+    """The summaries of the missions completed on ``ap``'s current boot, in the order flown."""
+    return list(_BOOT_FLIGHTS.get(_boot(ap), ()))
 
 
 def flight_figures(f: Flight) -> dict:

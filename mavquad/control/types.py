@@ -30,12 +30,14 @@ class State(NamedTuple):
 
 
 class Reference(NamedTuple):
-    """A waypoint or trajectory sample; the thesis flies steps (velocity, acceleration 0)."""
+    """A waypoint or trajectory sample; the thesis flies steps (velocity, acceleration, jerk 0).
+    The jerk is the HOSMC's Vxddot_des, Vyddot_des, Vzddot_des ((15), (18), (20))."""
 
     position_m: Vec3
     velocity_m_s: Vec3 = ZERO3
     acceleration_m_s2: Vec3 = ZERO3
     yaw_rad: float = 0.0
+    jerk_m_s3: Vec3 = ZERO3
 
 
 class Wrench(NamedTuple):
@@ -57,7 +59,7 @@ class Controller(Protocol):
     """The contract every controller in ``mavquad.control`` implements."""
 
     name: str
-    interfaces: Tuple[str, ...]  # which of "direct", "attitude", "rates" it supports
+    interfaces: Tuple[str, ...]  # which of "direct", "attitude", "rates", "position" it supports
     # Optional: State fields it reads beyond position, velocity, attitude and body rates
     # ("acceleration", "angular_acceleration"); the bridge refuses to start without them.
     telemetry_needs: Tuple[str, ...]
