@@ -151,11 +151,12 @@ def test_wind_against_a_px4_flavoured_autopilot_is_refused_before_arming(tmp_pat
     own process) has none, and the flight is refused with one line, nothing armed."""
     instance = 14
     log = open(tmp_path / "sitl.log", "w")
-    proc = subprocess.Popen([sys.executable, "-m", "sitl", "--instance", str(instance), "--no-gcs"], cwd=REPO,
-                            stdout=log, stderr=subprocess.STDOUT)
+    # lockstep (its clock is the bridge's): the refusal is the subject, not the wall clock
+    proc = subprocess.Popen([sys.executable, "-m", "sitl", "--lockstep", "--instance", str(instance), "--no-gcs"],
+                            cwd=REPO, stdout=log, stderr=subprocess.STDOUT)
     try:
-        rc = main(["fly", str(HOLD), "--connect", f"udpin:127.0.0.1:{14540 + instance}", "--out", str(tmp_path / "o"),
-                   "--quiet"])
+        rc = main(["fly", str(HOLD), "--connect", f"udpin:127.0.0.1:{14540 + instance}", "--lockstep",
+                   "--out", str(tmp_path / "o"), "--quiet"])
         err = capsys.readouterr().err
         assert rc == 1, err
         assert "[wind] against a real autopilot sets ArduPilot SITL's SIM_WIND_* parameters; this vehicle is px4" in err
