@@ -151,10 +151,9 @@ def test_wind_against_a_px4_flavoured_autopilot_is_refused_before_arming(tmp_pat
     own process) has none, and the flight is refused with one line, nothing armed."""
     instance = 14
     log = open(tmp_path / "sitl.log", "w")
-    # lockstep (its clock is the bridge's): the refusal is the subject, not the wall clock
-    proc = subprocess.Popen([sys.executable, "-m", "sitl", "--lockstep", "--instance", str(instance), "--no-gcs"],
+    proc = subprocess.Popen([sys.executable, "-m", "sitl", "--instance", str(instance), "--no-gcs", "--lockstep"],
                             cwd=REPO, stdout=log, stderr=subprocess.STDOUT)
-    try:
+    try:  # lockstep: refused before arming whatever the machine's load (the wall clock is not the subject)
         rc = main(["fly", str(HOLD), "--connect", f"udpin:127.0.0.1:{14540 + instance}", "--lockstep",
                    "--out", str(tmp_path / "o"), "--quiet"])
         err = capsys.readouterr().err
