@@ -913,8 +913,18 @@ class _RealFlights:
 
 
 def _own_tmp_path(item, factory) -> Path:
-    """What pytest's tmp_path fixture would give the test (its name, numbered)."""
-    return factory.mktemp(re.sub(r"[\W]", "_", item.name)[:30], numbered=True)
+    """What pytest's tmp_path fixture would give the test (its name, numbered). Called from the
+    background threads too: pytest's TempPathFactory.mktemp checks its argument with
+    ``(basetemp / name).resolve().parent == basetemp``, which failed once there ("is not a
+    normalized and relative path", a fresh clone under /tmp, 2026-12-24) for a plain name; the
+    same directory is then made directly."""
+    name = re.sub(r"[\W]", "_", item.name)[:30]
+    try:
+        return factory.mktemp(name, numbered=True)
+    except ValueError:
+        import tempfile
+
+        return Path(tempfile.mkdtemp(prefix=f"{name}-", dir=factory.getbasetemp()))
 
 
 _BACKGROUND: _RealFlights | None = None
