@@ -341,7 +341,7 @@ def judge_cell(d: Path, c: ArenaController, t: ArenaTask) -> dict:
         "truth_reason": s.get("truth_reason"),
         "estimate": {"rms_error_m": s.get("rms_error_m"), "max_error_m": s.get("max_deviation_m"),
                      "final_error_m": s.get("final_error_m")},
-        "estimate_error_p2p_m": err.get("p2p_m"), "lag_s": s.get("lag_s"),
+        "estimate_error_p2p_m": err.get("p2p_m"), "lag_s": (s.get("trajectory") or {}).get("lag_s"),
         "setpoint_rate_hz": (s.get("link") or {}).get("setpoint_rate_hz"),
         "settle_time_s": t.settle_time_s, "tlog": str(d / "flight.tlog"),
     }
