@@ -213,6 +213,10 @@ def test_link_closed_mid_flight_bridge_stops_at_once(arducopter, tmp_path):
     assert "Traceback" not in err, err[-3000:]
     assert figures["eof_lines"] <= 3, f"pymavlink's EOF loop: {figures}"
     assert exit_after <= 1.5, f"a closed TCP link is known at once: {figures}"
-    assert cpu_after <= 0.5 * exit_after + 0.05, f"busy while the link was closed: {figures}"
+    # No spin: pymavlink's EOF loop burns a core for as long as it runs (the exit within 1.5 s and
+    # no EOF lines above catch it). What the bridge does legitimately after the link is gone —
+    # writing summary.json, reading the tlog back for the simulator's truth (0.2 s of CPU measured,
+    # 2026-12-24, 82 % of a 0.26 s exit) — is bounded absolutely, not as a share of a short exit.
+    assert cpu_after <= 0.75, f"busy while the link was closed: {figures}"
     assert summary is not None and summary.get("outcome") == "aborted", figures
     assert summary.get("hand_back") is None or summary["hand_back"].get("confirmed") is False, figures
