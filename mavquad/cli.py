@@ -259,7 +259,7 @@ def cmd_reproduce(args: argparse.Namespace) -> int:
 
 def cmd_plot(args: argparse.Namespace) -> int:
     from mavquad.flightlog import flight_records_from_tlog
-    from mavquad.metrics import estimate_error_metrics, flight_metrics, truth_metrics
+    from mavquad.metrics import flight_metrics
     from mavquad.plots import write_figures
 
     from mavquad.ulog import is_ulog
@@ -280,10 +280,7 @@ def cmd_plot(args: argparse.Namespace) -> int:
     metrics = {k: _json_safe(v) for k, v in flight_metrics(record, settle_time_s=args.settle_time).items()}
     metrics["tlog"] = str(args.tlog)
     if records.truth is not None:
-        metrics["truth"] = {k: _json_safe(v) for k, v in truth_metrics(records.truth, args.settle_time).items()}
-        metrics["truth"]["source"] = records.truth_source
-        metrics["estimate_error"] = {k: _json_safe(v) for k, v in
-                                     estimate_error_metrics(record, records.truth, args.settle_time).items()}
+        metrics.update(_truth_blocks(records, args.settle_time))
     else:
         metrics.update(truth=None, estimate_error=None,
                        truth_reason="no simulator ground truth in this tlog (HIL_STATE_QUATERNION / SIM_STATE)")
@@ -558,7 +555,6 @@ def _add_truth(summary: dict, tlog_path: Path, settle_time_s: float, ob=None):
     estimate minus the truth since then), both read back from the tlog; ``null`` with
     ``truth_reason`` where the vehicle gave no truth. Returns the truth record (None without)."""
     from mavquad.flightlog import flight_records_from_tlog
-    from mavquad.metrics import estimate_error_metrics, truth_metrics
 
     try:
         records = flight_records_from_tlog(tlog_path)
@@ -571,11 +567,18 @@ def _add_truth(summary: dict, tlog_path: Path, settle_time_s: float, ob=None):
             "the vehicle streamed no simulator ground truth (HIL_STATE_QUATERNION from PX4 SIH, SIM_STATE from "
             "ArduPilot SITL): a real vehicle has none" + (f"; the request was {asked}" if asked else "")))
         return None
-    summary["truth"] = {k: _json_safe(v) for k, v in truth_metrics(records.truth, settle_time_s).items()}
-    summary["truth"]["source"] = records.truth_source
-    summary["estimate_error"] = {k: _json_safe(v) for k, v in
-                                 estimate_error_metrics(records.estimate, records.truth, settle_time_s).items()}
+    summary.update(_truth_blocks(records, settle_time_s))
     return records.truth
+
+
+def _truth_blocks(records, settle_time_s: float) -> dict:
+    """``truth`` and ``estimate_error`` of a tlog's records that have the truth (JSON-ready)."""
+    from mavquad.metrics import estimate_error_metrics, truth_metrics
+
+    truth = {k: _json_safe(v) for k, v in truth_metrics(records.truth, settle_time_s).items()}
+    truth["source"] = records.truth_source
+    err = estimate_error_metrics(records.estimate, records.truth, settle_time_s)
+    return {"truth": truth, "estimate_error": {k: _json_safe(v) for k, v in err.items()}}
 
 
 def _print_truth(summary: dict) -> None:

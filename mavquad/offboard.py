@@ -565,17 +565,7 @@ class Offboard:
         comes once the vehicle has stepped."""
         if not self.lockstep:
             return fn(self.link, *args, **kw)
-        link = self.link
-        original = link.wait_for
-
-        def stepping_wait(predicate, timeout_s, what):
-            self._wait(predicate, timeout_s, what)
-
-        link.wait_for = stepping_wait
-        try:
-            return fn(link, *args, **kw)
-        finally:
-            link.wait_for = original
+        return self._run_ticking(fn, *args, **kw)
 
     def _mode_is(self, name: str) -> Callable[[], bool]:
         want = self._ap.custom_mode(name)
@@ -991,6 +981,10 @@ class Offboard:
         except SetpointError as e:
             raise SafetyAbort(f"the controller produced an invalid setpoint from a valid state: {e}") from e
         self._send_attitude(f.type_mask, f.q, f.body_rates_frd, f.thrust)
+        return self._sent(state, reference, target)
+
+    def _sent(self, state: State, reference: Reference, target):
+        """After a step's setpoint went out: the pose forwarder, the lockstep step, the record."""
         if self.external is not None:
             self._forward_pose()
         if self.lockstep:
@@ -1013,13 +1007,7 @@ class Offboard:
         link.send(link.mav.set_position_target_local_ned_encode(
             t.time_boot_ms & 0xFFFFFFFF, t.system_id or 1, 1, f.coordinate_frame, f.type_mask, *f.position_ned_m,
             *f.velocity_ned_m_s, *f.acceleration_ned_m_s2, f.yaw_rad, f.yaw_rate_rad_s))
-        if self.external is not None:
-            self._forward_pose()
-        if self.lockstep:
-            self._wait_step()
-        if self.on_step is not None:
-            self.on_step(state.t_s, state, reference, target)
-        return target
+        return self._sent(state, reference, target)
 
     def _limits(self) -> tuple:
         """(safety, vehicle, hover thrust, cos of the failure detector's tilt + 1e-9, cos of the
