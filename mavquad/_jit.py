@@ -9,19 +9,49 @@ arrays (the batch reference), and compiled on floats (the kernels of studies/com
 There is no second copy of any law.
 
 ``MAVQUAD_NO_JIT=1`` (as for the physics) switches numba off: :data:`ENABLED` is False,
-:func:`jitable` is the identity and the kernels run as plain Python.
+:func:`jitable` is the identity and the kernels run as plain Python. This module is the one
+place that decides, for the controllers here and for the built-in SITL's kernels
+(sitl/world/physics.py, sitl/px4/*): they ask :data:`ENABLED` when they are imported.
+:func:`prefer_python_for_one_flight` is the default of a process that flies one vehicle once.
 """
 
 from __future__ import annotations
 
 import math
 import os
+import sys
 import types
 
 from mavquad import _xp
 
-#: Whether the kernels are compiled (numba there and MAVQUAD_NO_JIT unset or 0).
-ENABLED = os.environ.get("MAVQUAD_NO_JIT", "") in ("", "0")
+#: MAVQUAD_NO_JIT as the user set it: None when unset (then the process's command decides).
+_ASKED = os.environ.get("MAVQUAD_NO_JIT") or None
+#: Whether the kernels are compiled (MAVQUAD_NO_JIT unset or 0, unless
+#: :func:`prefer_python_for_one_flight` ran first).
+ENABLED = _ASKED in (None, "0")
+
+#: The modules that compile kernels at import (they read ENABLED then).
+_COMPILING_MODULES = ("sitl.world.physics", "sitl.px4.inner_loop", "sitl.px4.control_allocator",
+                      "sitl.px4.control_math", "sitl.px4.land_detector", "sitl.px4.mc_att_control",
+                      "sitl.px4.mc_rate_control", "studies.compiled")
+
+
+def prefer_python_for_one_flight() -> bool:
+    """Run the kernels as plain Python in this process unless MAVQUAD_NO_JIT says otherwise.
+
+    For a process whose command is one flight of one vehicle (``mavquad fly`` on the built-in
+    SITL): numba and llvmlite cost ~120 MB of RSS (a 60 s main-job flight peaks at 213 MB with
+    them, 91 MB without, figures apart) and ~1 s to import and load the cached kernels, while
+    the Python kernels cost ~40 % more CPU on a 60 s flight and about the same on a 15 s one
+    (docs/results/benchmarks_bridge.md). The results are the same to the bit (IEEE arithmetic, no
+    fast-math, the same libm). Studies, tuning, the arena and a long-running ``mavquad sitl``
+    keep numba. Returns whether the kernels will run as Python; only effective before a
+    kernel module is imported (an explicit MAVQUAD_NO_JIT always wins).
+    """
+    global ENABLED
+    if _ASKED is None and not _ACTIVE and not any(m in sys.modules for m in _COMPILING_MODULES):
+        ENABLED = False
+    return not ENABLED
 
 #: Laws marked :func:`jitable` before numba was brought in (``activate``): registered then.
 _PENDING: list = []

@@ -1146,6 +1146,13 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     set_quiet(args.quiet)
     level = logging.INFO if args.verbose else logging.ERROR if args.quiet else logging.WARNING
     logging.basicConfig(level=level, format="%(levelname)s %(name)s: %(message)s")
+    if argv is None and args.func is cmd_fly and args.connect is None:
+        # The process's own command is one flight on the built-in SITL: its kernels as plain
+        # Python (91 instead of 213 MB; mavquad._jit.prefer_python_for_one_flight). A caller of
+        # main([...]) in process (the arena, tests) keeps what its process chose.
+        from mavquad import _jit
+
+        _jit.prefer_python_for_one_flight()
     try:
         return args.func(args)
     except (ValueError, OSError) as exc:

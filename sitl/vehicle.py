@@ -20,6 +20,7 @@ from typing import NamedTuple, Optional
 
 import numpy as np
 
+from mavquad import _jit
 from mavquad.frames import (body_rates_flu_to_frd, body_flu_to_frd, geodetic_from_ned, position_enu_to_ned,
                             quaternion_enu_flu_to_ned_frd, quaternion_from_euler, quaternion_multiply,
                             quaternion_normalize, quaternion_rotate, quaternion_conjugate, velocity_enu_to_ned)
@@ -387,7 +388,7 @@ def warm_kernels() -> None:
     :func:`watch_compiles` tells when one compiles afterwards all the same.
     """
     global _KERNELS_WARM
-    if _KERNELS_WARM:
+    if _KERNELS_WARM or not _jit.ENABLED:  # plain-Python kernels: nothing to compile
         return
     _KERNELS_WARM = True  # first: the scratch vehicle below is a SitlVehicle too
     from sitl.px4 import commander as ap
@@ -417,6 +418,8 @@ def watch_compiles(report) -> None:
     """From now on, ``report(name)`` whenever numba compiles a kernel in this process (a realtime
     SITL's stream stalls for it: :func:`warm_kernels` should have compiled it); nothing
     without numba."""
+    if not _jit.ENABLED:
+        return
     try:
         from numba.core import event
     except ImportError:

@@ -290,3 +290,34 @@ def test_loss_of_control_is_an_abort_with_exit_1(tmp_path, capsys):
     with pytest.raises(SystemExit) as e:  # argparse: a clean usage error
         main(["fly", "missions/thesis/pid_waypoint.toml", "--max-attitude", "-1"])
     assert e.value.code == 2 and "--max-attitude" in capsys.readouterr().err
+
+
+
+def test_one_flight_process_runs_the_sitl_kernels_as_python_unless_asked(tmp_path):
+    """`mavquad fly` on the built-in SITL, as its own process: numba is not imported (its ~120 MB
+    of RSS buy nothing on one flight: mavquad._jit.prefer_python_for_one_flight); MAVQUAD_NO_JIT=0
+    asks for the compiled kernels. The same flight to the bit either way."""
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    repo = Path(__file__).resolve().parents[1]
+    mission = tmp_path / "short.toml"
+    mission.write_text((repo / "missions/thesis/pid_sitl_waypoint.toml").read_text()
+                       .replace("duration_s = 15.0", "duration_s = 3.0"))
+    code = ("import sys; from mavquad.cli import main; rc = main(); "
+            "print('numba loaded:', 'numba' in sys.modules); sys.exit(rc)")
+    summaries = {}
+    for no_jit, numba_loaded in ((None, False), ("0", True)):
+        env = {k: v for k, v in os.environ.items() if k != "MAVQUAD_NO_JIT"}
+        if no_jit is not None:
+            env["MAVQUAD_NO_JIT"] = no_jit
+        run = tmp_path / f"run-{no_jit}"
+        out = subprocess.run([sys.executable, "-c", code, "fly", str(mission), "--out", str(run), "--quiet",
+                              "--no-figures"], cwd=repo, env=env, capture_output=True, text=True, timeout=300)
+        assert out.returncode == 0, out.stderr
+        assert f"numba loaded: {numba_loaded}" in out.stdout
+        summaries[no_jit] = json.loads((run / "summary.json").read_text())
+        assert summaries[no_jit]["outcome"] == "completed"
+    assert summaries[None]["final_error_m"] == summaries["0"]["final_error_m"]
+    assert summaries[None]["rms_error_m"] == summaries["0"]["rms_error_m"]

@@ -11,11 +11,11 @@ mixer, through :func:`mavquad.frames.body_frd_to_flu`. ``MC_AIRMODE`` is defined
 from __future__ import annotations
 
 import math
-import os
 from typing import Mapping
 
 import numpy as np
 
+from mavquad import _jit
 from mavquad.frames import body_flu_to_frd, body_frd_to_flu
 from mavquad.vehicle import QuadrotorParams, mixer_wrench, motor_forces_from_wrench
 
@@ -222,7 +222,7 @@ def _allocate(k, st, thrust_norm, tr, tp, ty, airmode):
 # asks for plain Python. IEEE arithmetic without fast-math, and the same libm: a flight is the
 # same to the bit either way.
 
-if os.environ.get("MAVQUAD_NO_JIT", "") in ("", "0"):
+if _jit.ENABLED:
     import numba
 
     _mixer_wrench = numba.njit(cache=True)(mixer_wrench)

@@ -10,7 +10,7 @@ attitude controller's kernel (``MAVQUAD_NO_JIT=1``: Python).
 from __future__ import annotations
 
 import math
-import os
+from mavquad import _jit
 
 _isfinite = math.isfinite
 _sqrt = math.sqrt
@@ -166,7 +166,7 @@ def constrain_xy(v0x, v0y, v1x, v1y, max_norm):
 # asks for plain Python. IEEE arithmetic without fast-math, and the same libm: a flight is the
 # same to the bit either way.
 
-if os.environ.get("MAVQUAD_NO_JIT", "") in ("", "0"):
+if _jit.ENABLED:
     import numba
 
     _quat_from_two_vectors = numba.njit(cache=True)(_quat_from_two_vectors)

@@ -13,11 +13,11 @@ bit-identical).
 from __future__ import annotations
 
 import math
-import os
 from typing import Mapping
 
 import numpy as np
 
+from mavquad import _jit
 from mavquad.vehicle import QuadrotorParams
 from sitl.px4.control_allocator import _AL_N, ControlAllocator, _allocate
 from sitl.px4.land_detector import _LAND_PARAMS, _LD_N, LandDetector, _land_detect
@@ -113,7 +113,7 @@ def _inner_loop(st, par, dt_s, qw, qx, qy, qz, r0, r1, r2, use_att, dw, dx, dy, 
 # asks for plain Python. IEEE arithmetic without fast-math, and the same libm: a flight is the
 # same to the bit either way.
 
-if os.environ.get("MAVQUAD_NO_JIT", "") in ("", "0"):
+if _jit.ENABLED:
     import numba
 
     _inner_loop = numba.njit(cache=True)(_inner_loop)

@@ -11,12 +11,12 @@ Inputs are in PX4's frames (LOCAL_NED velocity, body FRD rates). Parameters (``L
 from __future__ import annotations
 
 import math
-import os
 from typing import Mapping
 
 import numpy as np
 
 from sitl.px4.parameters import ParamVector
+from mavquad import _jit
 
 NAN = float("nan")
 #: MulticopterLandDetector: "close to ground" when the distance to the ground is below this [m].
@@ -152,7 +152,7 @@ def _land_detect_disarmed(st, par, dt_s):
 # asks for plain Python. IEEE arithmetic without fast-math, and the same libm: a flight is the
 # same to the bit either way.
 
-if os.environ.get("MAVQUAD_NO_JIT", "") in ("", "0"):
+if _jit.ENABLED:
     import numba
 
     _hysteresis = numba.njit(cache=True)(_hysteresis)

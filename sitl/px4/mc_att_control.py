@@ -11,9 +11,9 @@ Parameters are defined in :mod:`sitl.px4.parameters` and read at every update. T
 from __future__ import annotations
 
 import math
-import os
 from typing import Mapping
 
+from mavquad import _jit
 from mavquad.frames import quaternion_conjugate, quaternion_multiply
 from sitl.px4.control_math import _quat_from_two_vectors
 
@@ -116,7 +116,7 @@ def _attitude_rate_sp(qw, qx, qy, qz, dw, dx, dy, dz, yawspeed_ff_rad_s, yaw_wei
 # asks for plain Python. IEEE arithmetic without fast-math, and the same libm: a flight is the
 # same to the bit either way.
 
-if os.environ.get("MAVQUAD_NO_JIT", "") in ("", "0"):
+if _jit.ENABLED:
     import numba
 
     _quaternion_multiply = numba.njit(cache=True)(quaternion_multiply)

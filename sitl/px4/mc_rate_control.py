@@ -13,12 +13,12 @@ compiled by numba (``MAVQUAD_NO_JIT=1``: Python, bit-identical).
 from __future__ import annotations
 
 import math
-import os
 from typing import Mapping
 
 import numpy as np
 
 from sitl.px4.parameters import ParamVector
+from mavquad import _jit
 
 _TWO_PI = 2.0 * math.pi
 
@@ -153,7 +153,7 @@ def _rate_pid(e, sp, ang_acc, integ, kp, ki, kd, kk, kff, lim, saturated, dt):
 # asks for plain Python. IEEE arithmetic without fast-math, and the same libm: a flight is the
 # same to the bit either way.
 
-if os.environ.get("MAVQUAD_NO_JIT", "") in ("", "0"):
+if _jit.ENABLED:
     import numba
 
     _rate_pid = numba.njit(cache=True)(_rate_pid)

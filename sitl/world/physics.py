@@ -20,12 +20,12 @@ a body-frame force along +z_B (forces on the rotor axes, wind case I) and a body
 from __future__ import annotations
 
 import math
-import os
 from dataclasses import dataclass
 from typing import NamedTuple
 
 import numpy as np
 
+from mavquad import _jit
 from mavquad.vehicle import QuadrotorParams, mixer_wrench
 
 STATE_FIELDS = (
@@ -384,7 +384,7 @@ def _rk4(c, state, w0, wm, w1, ext):
 # to the bit whether it flies alone or in a batch.
 _mixer_wrench = mixer_wrench
 
-if os.environ.get("MAVQUAD_NO_JIT", "") not in ("", "0"):
+if not _jit.ENABLED:
     _step_many = _step_many_py
     _step_one = _step_one_py
     _step_one_n = _step_one_n_py
