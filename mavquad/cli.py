@@ -8,6 +8,7 @@ with no MAVLink), reporting metrics and optionally writing time series and figur
 from __future__ import annotations
 
 import argparse
+import gc
 import json
 import logging
 import math
@@ -429,7 +430,7 @@ def cmd_fly(args: argparse.Namespace) -> int:
         print(f"mavquad fly: {space.message}; nothing was connected or armed", file=sys.stderr)
         return EXIT_ABORTED
     tlog = TlogWriter(out / "flight.tlog")
-    ob = None
+    ob = server = None
     record = None
     outcome, reason, code = "completed", None, EXIT_COMPLETED
     where = args.connect or "the built-in SITL (lockstep)"
@@ -504,8 +505,14 @@ def cmd_fly(args: argparse.Namespace) -> int:
                    waypoint_m=list(mission.waypoints[-1].position_m), tlog=str(out / "flight.tlog"),
                    tlog_records=tlog.records)
     truth_record = None
+    truth_request = getattr(ob, "truth_request", None)
+    # The flight is over and summarised: its link, telemetry and built-in SITL are let go, so the
+    # tlog's read-back below and matplotlib's ~40 MB of imports reuse their memory instead of
+    # adding to it (peak RSS: what a companion computer has to hold).
+    ob = server = None
+    gc.collect()
     if record is not None:
-        truth_record = _add_truth(summary, out / "flight.tlog", args.settle_time, ob)
+        truth_record = _add_truth(summary, out / "flight.tlog", args.settle_time, truth_request)
         if truth_record is not None and mission.trajectory is not None and summary.get("truth"):
             summary["truth"]["trajectory"] = _trajectory_summary(truth_record, mission)
     tlog_error = getattr(tlog, "error", None)
@@ -520,7 +527,7 @@ def cmd_fly(args: argparse.Namespace) -> int:
             record.save_csv(out / "record.csv")
         (out / "summary.json").write_text(json.dumps(_json_safe_dict(summary), indent=2) + "\n")
         if record is not None and outcome == "completed" and not args.no_figures:
-            from mavquad.plots import write_figures  # matplotlib (~30 MB) only once the flight is over
+            from mavquad.plots import write_figures  # matplotlib only once the flight is over
 
             write_figures(record, out / "figures", truth=truth_record)
     except OSError as e:
@@ -549,7 +556,7 @@ def cmd_fly(args: argparse.Namespace) -> int:
     return EXIT_COMPLETED
 
 
-def _add_truth(summary: dict, tlog_path: Path, settle_time_s: float, ob=None):
+def _add_truth(summary: dict, tlog_path: Path, settle_time_s: float, truth_request=None):
     """summary.json's ``truth`` (the tracking metrics against the simulator's true position, the
     target carried into the true frame where offboard control began) and ``estimate_error`` (the
     estimate minus the truth since then), both read back from the tlog; ``null`` with
@@ -562,7 +569,7 @@ def _add_truth(summary: dict, tlog_path: Path, settle_time_s: float, ob=None):
         summary.update(truth=None, estimate_error=None, truth_reason=f"the tlog could not be read back: {e}")
         return None
     if records.truth is None:
-        asked = getattr(ob, "truth_request", None)
+        asked = truth_request
         summary.update(truth=None, estimate_error=None, truth_reason=(
             "the vehicle streamed no simulator ground truth (HIL_STATE_QUATERNION from PX4 SIH, SIM_STATE from "
             "ArduPilot SITL): a real vehicle has none" + (f"; the request was {asked}" if asked else "")))

@@ -76,8 +76,12 @@ def flight_records_from_tlog(path, vehicle_system: int | None = None,
     internals: dict = {}  # name -> (t_s list, value list), NAMED_VALUE_FLOAT other than ref_*
     origin = t0 = None
     asked_offboard = seen_offboard = False
-    sample_on = "ODOMETRY" if tlog_summary(Path(path))["counts"].get("ODOMETRY") else "LOCAL_POSITION_NED"
-    for _, msg in read_tlog(Path(path)):
+    # common: every message decoded here is in it (SIM_STATE too); an ArduPilot-only one stays
+    # MAVLink_unknown, skipped below. The "all" dialect would cost its 6.6 MB of generated code
+    # in a bridge that never speaks it.
+    summary = tlog_summary(Path(path), dialect="common")
+    sample_on = "ODOMETRY" if summary["counts"].get("ODOMETRY") else "LOCAL_POSITION_NED"
+    for _, msg in read_tlog(Path(path), dialect="common"):
         mtype = msg.get_type()
         if mtype == "NAMED_VALUE_FLOAT":
             if msg.name in ("ref_x", "ref_y", "ref_z"):
