@@ -163,6 +163,7 @@ def build_parser() -> argparse.ArgumentParser:
     _add_study_parser(sub)
     _add_tune_parser(sub)
     _add_arena_parser(sub)
+    _add_schema_parser(sub)
     _global_options_everywhere(parser)
     return parser
 
@@ -1133,6 +1134,29 @@ def cmd_arena(args: argparse.Namespace) -> int:
     else:
         print((out / "arena.md").read_text())
         print(f"wrote {out}/ (arena.json, arena.md, overlay_*.png, cells/)")
+    return 0
+
+
+def _add_schema_parser(sub) -> None:
+    schema = sub.add_parser(
+        "schema", help="the mission file's JSON Schema (for editors and other tools)",
+        description="Print the JSON Schema (draft 2020-12) of a mission file, from the same models that "
+                    "validate missions (mavquad/mission.py): every table and key with its type, unit, bounds, "
+                    "default and meaning; unknown keys refused. Shipped as mavquad/schemas/mission.schema.json; "
+                    "a mission whose first line is '#:schema PATH' gets completion and errors as you type in "
+                    "editors that read it (Taplo, VS Code's Even Better TOML).")
+    schema.add_argument("--out", type=Path, default=None, metavar="FILE", help="write it here instead of stdout")
+    schema.set_defaults(func=cmd_schema)
+
+
+def cmd_schema(args: argparse.Namespace) -> int:
+    from mavquad.mission import mission_schema_text
+
+    text = mission_schema_text()
+    if args.out is None:
+        sys.stdout.write(text)
+    else:
+        args.out.write_text(text, encoding="utf-8")
     return 0
 
 

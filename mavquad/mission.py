@@ -10,120 +10,14 @@ checked: TOML syntax (with tomllib's line and column), unknown keys at every lev
 lists the valid ones), missing required keys, types (a boolean is not a number, an integer
 is a number), finiteness and ranges. This module imports nothing from ``sitl``.
 
-The format (thesis frame: world x east, y north, z up; SI units; times in seconds)::
+The format is defined once, by the pydantic models below (``mission_model()``): they give
+these checks and their messages, the JSON Schema that ``mavquad schema`` prints (shipped as
+mavquad/schemas/mission.schema.json, which editors read from each mission's ``#:schema`` line)
+and the reference docs/reference/missions.md (every table and key, with its type, unit, bounds,
+default and meaning). The tables and keys, from the models (thesis frame: world x east, y north,
+z up; SI units; times in seconds):
 
-    [mission]
-    name = "pid_waypoint"        # required: a safe file name, it becomes runs/<name>/: 1 to
-                                 # 64 of A-Z a-z 0-9 . _ -, starting with a letter or digit,
-                                 # no "..", no path separator
-    description = "..."          # optional, string of at most 2000 characters
-    duration_s = 15.0            # required, in [0.1, 3600]: flight time from the start of
-                                 # offboard control (direct runs: the whole run)
-
-    [vehicle]
-    preset = "thesis"            # required: one of VEHICLE_PRESETS (mavquad/vehicle.py):
-                                 # "thesis" (THESIS_QUADROTOR), "px4_sih_quadx" (PX4 v1.15.2
-                                 # SIH), "ardupilot_sitl_quad_plus" (ArduPilot SITL '+')
-    # optional overrides of QuadrotorParams fields, each within its physical range
-    # (vehicle.PARAM_BOUNDS: any real multirotor from 20 g to 30 kg fits):
-    # mass_kg [0.01, 100], arm_length_m [0.01, 5], Ixx_kg_m2, Iyy_kg_m2, Izz_kg_m2 [1e-7, 100]
-    # (each at most the sum of the other two), kf_N_s2 [1e-12, 1], km_N_m_s2 [1e-15, 1]
-    # (km / kf in [1e-4, 1] m), g_m_s2 [1, 30], thrust_to_weight (1, 50] (strictly above 1:
-    # a vehicle that cannot hover cannot fly), motor_time_constant_s [0, 1]
-
-    [controller]
-    name = "pid"                 # required; one of CONTROLLERS: "pid", "smc", "hosmc",
-                                 # "adaptive_pd" (Design II), "autotune_pd" (Design III),
-                                 # "autopilot" (the autopilot's own position controller: the
-                                 # baseline; no gains, interface "position", mavquad fly only)
-    interface = "attitude"       # required; "direct" | "attitude" | "rates" | "position", and
-                                 # one the controller supports (PIDController.interfaces;
-                                 # "position" is the autopilot's controller's one)
-    rate_hz = 250.0              # required, in [10, 1000]: setpoint / control rate
-    adaptation_freeze_s = 30.0   # optional, in [0, 3600]: adaptive controllers freeze their
-                                 # coefficients from then on; others ignore it (a notice)
-
-    [controller.gains]           # optional; keys: fields of the controller's gain dataclass
-    # kp_pos = [4.0, 4.0, 4.0]   # (PIDGains for "pid"); a per-axis field takes one number
-                                 # or an array of as many numbers as its default has; a
-                                 # field that takes one or four (gamma_x) either. Every
-                                 # number finite and within [-1e6, 1e6] (MAX_GAIN_ABS), and
-                                 # within the gain dataclass's own ranges (e.g. max_tilt_deg)
-
-    [start]
-    mode = "takeoff"             # required: "takeoff" (the autopilot takes off to altitude_m
-                                 # under its own control, offboard control begins there),
-                                 # "ground" (offboard control from standing on the ground) or
-                                 # "hover" (the thesis: start hovering at the origin; direct
-                                 # runs only). Direct runs start hovering at the origin for
-                                 # "takeoff" too, as the thesis does.
-    altitude_m = 2.5             # required for "takeoff" (and only there), in [0.5, 100]
-
-    [[waypoints]]                # at least one; positions relative to where offboard
-    position_m = [1.0, 1.0, 1.0] # control begins (|each| <= 1000 m; not below the ground)
-    yaw_rad = 0.0                # optional, default 0, within [-2 pi, 2 pi]
-    hold_s = 10.0                # optional, in [0, 3600]: hold after reaching it (default:
-                                 # until the next waypoint's start_s, or the end)
-    acceptance_radius_m = 0.1    # optional, default 0.1, in (0, 1000] (the bridge only)
-    start_s = 0.0                # optional, >= 0: switch to this waypoint at this time. If
-                                 # absent, the bridge switches after reaching the previous
-                                 # waypoint and holding its hold_s; direct runs (no "reached"
-                                 # test) start it at the previous start + the previous hold_s,
-                                 # so the previous waypoint then needs hold_s. The first
-                                 # waypoint starts at 0; start times increase and are
-                                 # < duration_s.
-
-    [trajectory]                 # optional: a moving reference, after the waypoints (from
-    kind = "circle"              # start_s, required with waypoints) or instead of them (start
-    start_s = 5.0                # point held from 0); kind: TRAJECTORY_KINDS (control/trajectory.py):
-                                 # "circle": centre_m, radius_m, period_s, turns (1), ramp_s (0),
-                                 # phase_rad (0); "figure8": centre_m, half_length_m, period_s,
-                                 # turns, ramp_s; "minimum_jerk": points_m = [[x, y, z], ...],
-                                 # times_s (from 0, increasing); all: yaw_rad. Refused if it ends
-                                 # after duration_s, goes below the ground, or needs more tilt
-                                 # than the controller's max_tilt_deg / the bridge's 35 deg, or
-                                 # more thrust than the vehicle's.
-
-    [wind]                       # optional, instead of sitl.wind: steady + Dryden turbulence
-    speed_m_s = 5.0              # required, [0, 30]; from_deg [0, 360] (compass, blowing from);
-    turbulence = "light"         # "none" | "light" | "moderate" | "severe" (MIL-F-8785C W20) or
-                                 # turbulence_w20_m_s; height_m (default the take-off altitude),
-                                 # drag_area_m2 (0.05), seed, start_s: the built-in simulator's.
-                                 # ArduPilot's SITL: SIM_WIND_* (--allow-param-change).
-
-    [sitl]                       # optional; SITL-only: ignored, with a notice, against a
-    wind = "none"                # real autopilot. wind: one of WIND_NAMES
-    wind_force_N = [0.5, 0, 0]   # required for "constant" / "gust" (and only there), world
-                                 # ENU, each within [-1000, 1000] N
-    wind_start_s = 0.0           # "case1", "case2", "gust": wind clock start, in [0, 3600]
-                                 # (default 0), from the start of the run (direct) or of
-                                 # offboard control (mavquad fly: the built-in SITL is calm
-                                 # until OFFBOARD)
-    gust_duration_s = 1.0        # "gust" only, in (0, 3600] (default 1)
-    noise = { position_m = 0.0, velocity_m_s = 0.0, attitude_deg = 0.0, gyro_deg_s = 0.0,
-              accel_m_s2 = 0.0 } # sensor noise sigmas, >= 0 (default 0), at most 10 m,
-                                 # 10 m/s, 45 deg, 1000 deg/s, 100 m/s^2; the SITL only:
-                                 # direct runs give the controller the true state
-    seed = 0                     # noise seed, integer in [0, 2^63 - 1]
-    estimator_drift = "none"     # the SITL's estimate: "none" (the truth, default) or
-                                 # "px4_sih_gnss" (a GNSS-aided EKF's slow position wander,
-                                 # fitted to real PX4 SIH: sitl.vehicle.ESTIMATOR_DRIFTS)
-    ideal_actuators = true       # direct runs: the thesis's ideal actuators (true, default)
-                                 # or saturated motors (false); the SITL is always saturated
-    ground = false               # direct runs: ground plane (forced on by start.mode "ground")
-    integration = "sampled"      # direct runs: "sampled" (the controller at rate_hz, its output
-                                 # held, its states stepped by Euler: a flight computer; default)
-                                 # or "continuous" (the controller at every RK4 stage, its
-                                 # states integrated with the plant: the thesis's simulation)
-
-    [external_position]          # optional, mavquad fly only: a pose source the bridge forwards
-    source = "sim-truth"         # to the autopilot's estimator, as a motion-capture lab does
-                                 # (mavquad.link.external_pose); required: "sim-truth" relays
-                                 # the simulator's ground truth (a real vehicle has none)
-    rate_hz = 50.0               # poses per second, in [1, 250] (default 50)
-    latency_ms = 0.0             # delay of each pose, in [0, 300] ms (default 0)
-    noise_m = 0.0                # Gaussian noise per position axis, in [0, 0.5] m (default 0)
-    seed = 0                     # the noise's seed, integer in [0, 2^31 - 1]
+{summary}
 
 A file is at most 1 MiB of UTF-8 text (a byte-order mark is allowed), nested at most 16
 levels deep (MAX_NESTING); anything else, and every value outside the ranges above, is a
@@ -137,14 +31,20 @@ thesis); ``interface`` is what ``mavquad fly`` sends. A motor lag
 from __future__ import annotations
 
 import difflib
+import functools
+import json
 import math
 import re
 import tomllib
 from dataclasses import dataclass, field, fields, replace
 from pathlib import Path
-from typing import Any, Callable, Mapping, Optional, Union
+from typing import Annotated, Any, Callable, ClassVar, Literal, Mapping, Optional, Union
 
 import numpy as np
+from pydantic import (BaseModel, BeforeValidator, ConfigDict, Discriminator, Field, PrivateAttr, Tag, ValidationError,
+                      WrapValidator, create_model, model_validator)
+from pydantic.json_schema import GenerateJsonSchema
+from pydantic_core import PydanticCustomError, core_schema
 
 from mavquad.atmosphere import TURBULENCE_W20_M_S  # [wind] turbulence: MIL-F-8785C W20 by intensity
 from mavquad.control.adaptive_pd import AdaptivePDController, AdaptivePDGains
@@ -154,7 +54,7 @@ from mavquad.control.hosmc import HOSMCController, HOSMCGains
 from mavquad.control.pid import PIDController, PIDGains
 from mavquad.control.smc import SMCController, SMCGains
 from mavquad.control.trajectory import Circle, FigureEight, MinimumJerk, Scheduled, peak_demand
-from mavquad.vehicle import _STRICT_LOWER, PARAM_BOUNDS, VEHICLE_PRESETS, QuadrotorParams
+from mavquad.vehicle import _BOUND_REASONS, _STRICT_LOWER, PARAM_BOUNDS, VEHICLE_PRESETS, QuadrotorParams
 
 #: Wind models of ``sitl.world.wind`` (kept equal to ``sitl.world.wind.WIND_NAMES`` by a test).
 WIND_NAMES = ("none", "case1", "case2", "constant", "gust")
@@ -525,28 +425,22 @@ def _toml_value(v) -> str:
 
 
 # ---------------------------------------------------------------------------------------------
-# Loading and validation
+# The format, defined once: pydantic models whose fields give the checks (with this module's
+# messages), the JSON Schema (``mavquad schema``, mavquad/schemas/mission.schema.json) and the
+# generated reference (docs/reference/missions.md).
 # ---------------------------------------------------------------------------------------------
 
-_TOP_KEYS = ("mission", "vehicle", "controller", "start", "waypoints", "trajectory", "wind", "sitl",
-             "external_position")
-_WIND_KEYS = ("speed_m_s", "from_deg", "turbulence", "turbulence_w20_m_s", "height_m", "drag_area_m2", "seed",
-              "start_s")
-_TRAJECTORY_KEYS = {
-    "circle": ("kind", "start_s", "centre_m", "radius_m", "period_s", "turns", "ramp_s", "phase_rad", "yaw_rad"),
-    "figure8": ("kind", "start_s", "centre_m", "half_length_m", "period_s", "turns", "ramp_s", "yaw_rad"),
-    "minimum_jerk": ("kind", "start_s", "points_m", "times_s", "yaw_rad"),
-}
-_EXTERNAL_POSITION_KEYS = ("source", "rate_hz", "latency_ms", "noise_m", "seed")
-_MISSION_KEYS = ("name", "description", "duration_s")
-_CONTROLLER_KEYS = ("name", "interface", "rate_hz", "adaptation_freeze_s", "gains")
-_START_KEYS = ("mode", "altitude_m")
-_WAYPOINT_KEYS = ("position_m", "yaw_rad", "hold_s", "acceptance_radius_m", "start_s")
-_SITL_KEYS = ("wind", "wind_force_N", "wind_start_s", "gust_duration_s", "noise", "seed",
-              "ideal_actuators", "ground", "integration", "estimator_drift")
 #: The SITL's estimator-error models by name (sitl.vehicle.ESTIMATOR_DRIFTS holds their numbers).
 ESTIMATOR_DRIFT_NAMES = ("none", "px4_sih_gnss")
-_NOISE_KEYS = tuple(f.name for f in fields(NoiseSpec))
+#: ``[external_position]``: the pose forwarder's sources and option bounds (mavquad.link.external_pose
+#: uses these: defined here so that checking a mission does not import the MAVLink stack).
+EXTERNAL_POSE_SOURCES = ("sim-truth",)
+#: a lab's mocap runs at 30-360 Hz; EKF2 buffers EV samples up to EKF2_EV_DELAY's 300 ms maximum
+EXTERNAL_POSE_RATE_HZ_RANGE = (1.0, 250.0)
+EXTERNAL_POSE_LATENCY_MS_RANGE = (0.0, 300.0)
+EXTERNAL_POSE_NOISE_M_RANGE = (0.0, 0.5)
+_RADIANS_HINT = " (radians, not degrees; 2 pi = 6.283)"
+_GAIN_HINT = " (every gain is bounded to +-1e6)"
 
 
 def _short(text: str, limit: int = 60) -> str:
@@ -575,109 +469,949 @@ def _type_name(v) -> str:
     return type(v).__name__  # dates and times
 
 
-class _Table:
-    """One TOML table under validation: typed getters that raise MissionError naming the key."""
+def _fail(problem: str, at: tuple = (), top: bool = False):
+    """Raise a problem for pydantic to collect: ``at`` is the key path below the value being
+    validated (("kp_z",), (1,)); :func:`_mission_error` turns it into a MissionError."""
+    raise PydanticCustomError("mission", "{problem}", {"problem": problem, "at": at, "top": top})
 
-    def __init__(self, source: str, path: str, data, valid: tuple, what: str = "keys") -> None:
-        self.source, self.path = source, path
-        if not isinstance(data, Mapping):
-            raise MissionError(source, path or "<top level>", f"expected a table, got {_type_name(data)}")
-        self.data = data
-        for key in data:
-            if key not in valid:
-                close = difflib.get_close_matches(str(key), valid, n=1)
-                hint = f" (did you mean {close[0]!r}?)" if close else ""
-                raise MissionError(source, self.key(key),
-                                   f"unknown key{hint}; valid {what}: {', '.join(valid)}")
 
-    def key(self, k: str) -> str:
-        k = _short(str(k))
-        return f"{self.path}.{k}" if self.path else k
+def _refuse_unknown(data: Mapping, valid: tuple, what: str = "keys") -> None:
+    for key in data:
+        if key not in valid:
+            close = difflib.get_close_matches(str(key), valid, n=1)
+            hint = f" (did you mean {close[0]!r}?)" if close else ""
+            _fail(f"unknown key{hint}; valid {what}: {', '.join(valid)}", (_short(str(key)),))
 
-    def error(self, k: str, problem: str) -> MissionError:
-        return MissionError(self.source, self.key(k), problem)
 
-    def has(self, k: str) -> bool:
-        return k in self.data
+class _Value:
+    """A mission value's type: ``check(v)`` gives the value or this module's message, and
+    ``json_schema()`` the same rule for editors: one set of numbers for both."""
 
-    def raw(self, k: str, required: bool):
-        if k not in self.data:
-            if required:
-                raise self.error(k, "missing required key")
-            return None
-        v = self.data[k]
+    def check(self, v, at: tuple = ()):
+        raise NotImplementedError
+
+    def json_schema(self) -> dict:
+        raise NotImplementedError
+
+    def _field(self, v):
         if v is None:  # TOML has no null; a dict given to parse_mission may
-            raise self.error(k, "expected a value, got None")
-        return v
+            _fail("expected a value, got None")
+        return self.check(v)
 
-    def string(self, k: str, required: bool = True, choices: Optional[tuple] = None,
-               default: Optional[str] = None) -> Optional[str]:
-        v = self.raw(k, required)
-        if v is None:
-            return default
-        if not isinstance(v, str):
-            raise self.error(k, f"expected a string, got {_type_name(v)}")
-        if choices is not None and v not in choices:
-            raise self.error(k, f"{v!r} is not one of: {', '.join(choices)}")
-        return v
+    def __get_pydantic_core_schema__(self, source, handler):
+        return core_schema.no_info_plain_validator_function(self._field)
 
-    def boolean(self, k: str, default: bool) -> bool:
-        v = self.raw(k, False)
-        if v is None:
-            return default
-        if not isinstance(v, bool):
-            raise self.error(k, f"expected true or false, got {_type_name(v)}")
-        return v
+    def __get_pydantic_json_schema__(self, schema, handler):
+        return self.json_schema()
 
-    def number(self, k: str, required: bool = False, default: Optional[float] = None, **bounds) -> Optional[float]:
-        v = self.raw(k, required)
-        if v is None:
-            return default
-        return _check_number(v, lambda problem: self.error(k, problem), **bounds)
 
-    def integer(self, k: str, default: int, minimum: int, maximum: Optional[int] = None) -> int:
-        v = self.raw(k, False)
-        if v is None:
-            return default
-        if isinstance(v, bool) or not isinstance(v, int):
-            raise self.error(k, f"expected an integer, got {_type_name(v)}")
-        if v < minimum:
-            raise self.error(k, f"must be >= {minimum}, got {v}")
-        if maximum is not None and v > maximum:
-            raise self.error(k, f"must be <= {maximum}, got {_int_text(v)}")
-        return v
+@dataclass(frozen=True)
+class Number(_Value):
+    """A finite number (an integer is one, a boolean is not) within the bounds; ``unit`` for
+    the schema and the reference."""
 
-    def vector(self, k: str, n: int, required: bool = True, **bounds) -> Optional[tuple]:
-        v = self.raw(k, required)
-        if v is None:
-            return None
+    gt: Optional[float] = None
+    ge: Optional[float] = None
+    le: Optional[float] = None
+    abs_le: Optional[float] = None
+    unit: str = ""
+    hint: str = ""  # after an upper-bound problem
+    low_hint: str = ""  # after a lower-bound problem
+    suffix: str = ""  # after every problem
+
+    def check(self, v, at: tuple = ()) -> float:
+        def err(problem):
+            _fail(problem + self.suffix, at)
+        if isinstance(v, bool) or not isinstance(v, (int, float)):
+            err(f"expected a number, got {_type_name(v)}")
+        try:
+            x = float(v)
+        except OverflowError:
+            err(f"number too large: {_int_text(v)}")
+        if not math.isfinite(x):
+            err(f"must be a finite number, got {x!r}")
+        if self.gt is not None and not x > self.gt:
+            err(f"must be > {self.gt:g}, got {x:g}{self.low_hint}")
+        if self.ge is not None and not x >= self.ge:
+            err(f"must be >= {self.ge:g}, got {x:g}{self.low_hint}")
+        if self.le is not None and not x <= self.le:
+            err(f"must be <= {self.le:g}, got {x:g}{self.hint}")
+        if self.abs_le is not None and not abs(x) <= self.abs_le:
+            err(f"must be within [-{self.abs_le:g}, {self.abs_le:g}], got {x:g}{self.hint}")
+        return x
+
+    def json_schema(self) -> dict:
+        out: dict = {"type": "number"}
+        if self.gt is not None:
+            out["exclusiveMinimum"] = self.gt
+        if self.ge is not None:
+            out["minimum"] = self.ge
+        if self.abs_le is not None:
+            out["minimum"], out["maximum"] = -self.abs_le, self.abs_le
+        if self.le is not None:
+            out["maximum"] = self.le
+        if self.unit:
+            out["x-unit"] = self.unit
+        return out
+
+
+@dataclass(frozen=True)
+class Vector(_Value):
+    """An array of ``n`` numbers, each a :class:`Number` ``element``."""
+
+    n: int
+    element: Number = Number()
+
+    def check(self, v, at: tuple = ()) -> tuple:
         if not isinstance(v, (list, tuple)):
-            raise self.error(k, f"expected an array of {n} numbers, got {_type_name(v)}")
-        if len(v) != n:
-            raise self.error(k, f"expected {n} numbers, got {len(v)}")
-        return tuple(_check_number(a, lambda problem, i=i: self.error(f"{k}[{i}]", problem), **bounds)
-                     for i, a in enumerate(v))
+            _fail(f"expected an array of {self.n} numbers, got {_type_name(v)}", at)
+        if len(v) != self.n:
+            _fail(f"expected {self.n} numbers, got {len(v)}", at)
+        return tuple(self.element.check(a, at + (i,)) for i, a in enumerate(v))
+
+    def json_schema(self) -> dict:
+        return {"type": "array", "items": self.element.json_schema(), "minItems": self.n, "maxItems": self.n}
 
 
-def _check_number(v, err, gt: Optional[float] = None, ge: Optional[float] = None,
-                  le: Optional[float] = None, abs_le: Optional[float] = None, hint: str = "") -> float:
-    if isinstance(v, bool) or not isinstance(v, (int, float)):
-        raise err(f"expected a number, got {_type_name(v)}")
-    try:
-        x = float(v)
-    except OverflowError:
-        raise err(f"number too large: {_int_text(v)}") from None
-    if not math.isfinite(x):
-        raise err(f"must be a finite number, got {x!r}")
-    if gt is not None and not x > gt:
-        raise err(f"must be > {gt:g}, got {x:g}")
-    if ge is not None and not x >= ge:
-        raise err(f"must be >= {ge:g}, got {x:g}")
-    if le is not None and not x <= le:
-        raise err(f"must be <= {le:g}, got {x:g}{hint}")
-    if abs_le is not None and not abs(x) <= abs_le:
-        raise err(f"must be within [-{abs_le:g}, {abs_le:g}], got {x:g}{hint}")
-    return x
+@dataclass(frozen=True)
+class Text(_Value):
+    """A string, one of ``choices`` if given, at most ``max_chars`` long."""
+
+    choices: Optional[tuple] = None
+    max_chars: Optional[int] = None
+
+    def check(self, v, at: tuple = ()) -> str:
+        if not isinstance(v, str):
+            _fail(f"expected a string, got {_type_name(v)}", at)
+        if self.choices is not None and v not in self.choices:
+            _fail(f"{v!r} is not one of: {', '.join(self.choices)}", at)
+        if self.max_chars is not None and len(v) > self.max_chars:
+            _fail(f"{len(v)} characters, more than {self.max_chars}", at)
+        return v
+
+    def json_schema(self) -> dict:
+        out: dict = {"type": "string"}
+        if self.choices is not None:
+            out["enum"] = list(self.choices)
+        if self.max_chars is not None:
+            out["maxLength"] = self.max_chars
+        return out
+
+
+@dataclass(frozen=True)
+class SafeName(Text):
+    """The mission's name: it becomes the directory runs/<name>/."""
+
+    def check(self, v, at: tuple = ()) -> str:
+        name = super().check(v, at)
+        if not name.strip():
+            _fail("must not be empty", at)
+        if ".." in name or "/" in name or "\\" in name or not NAME_PATTERN.fullmatch(name):
+            shown = name if len(name) <= 80 else name[:77] + "..."
+            _fail(f"{shown!r} is not a safe file name (it becomes the directory runs/<name>/): use 1 to 64 of "
+                  "A-Z a-z 0-9 . _ -, starting with a letter or digit, without '..'", at)
+        return name
+
+    def json_schema(self) -> dict:
+        return {"type": "string", "pattern": f"^{NAME_PATTERN.pattern}$", "not": {"pattern": r"\.\."}}
+
+
+@dataclass(frozen=True)
+class Flag(_Value):
+    def check(self, v, at: tuple = ()) -> bool:
+        if not isinstance(v, bool):
+            _fail(f"expected true or false, got {_type_name(v)}", at)
+        return v
+
+    def json_schema(self) -> dict:
+        return {"type": "boolean"}
+
+
+@dataclass(frozen=True)
+class Integer(_Value):
+    minimum: int
+    maximum: int
+
+    def check(self, v, at: tuple = ()) -> int:
+        if isinstance(v, bool) or not isinstance(v, int):
+            _fail(f"expected an integer, got {_type_name(v)}", at)
+        if v < self.minimum:
+            _fail(f"must be >= {self.minimum}, got {v}", at)
+        if v > self.maximum:
+            _fail(f"must be <= {self.maximum}, got {_int_text(v)}", at)
+        return v
+
+    def json_schema(self) -> dict:
+        return {"type": "integer", "minimum": self.minimum, "maximum": self.maximum}
+
+
+_GAIN = Number(abs_le=MAX_GAIN_ABS, hint=_GAIN_HINT)
+
+
+@dataclass(frozen=True)
+class PerAxisGain(_Value):
+    """A gain per axis: one number (every axis) or an array of ``n``."""
+
+    n: int
+
+    def _field(self, v):
+        return self.check(v)  # None too: "expected a number, got NoneType (or an array of n numbers)"
+
+    def check(self, v, at: tuple = ()) -> tuple:
+        if isinstance(v, (list, tuple)):
+            return Vector(self.n, _GAIN).check(v, at)
+        return (replace(_GAIN, suffix=f" (or an array of {self.n} numbers)").check(v, at),) * self.n
+
+    def json_schema(self) -> dict:
+        return {"anyOf": [_GAIN.json_schema(), Vector(self.n, _GAIN).json_schema()]}
+
+
+@dataclass(frozen=True)
+class OneOrMoreGains(_Value):
+    """A gain that takes one number or one per element (the dataclass says how many: gamma_x)."""
+
+    def check(self, v, at: tuple = ()):
+        if isinstance(v, list):
+            if not v:
+                _fail("expected one number or an array of numbers, got an empty array", at)
+            return Vector(len(v), _GAIN).check(v, at)
+        return _GAIN.check(v, at)
+
+    def json_schema(self) -> dict:
+        return {"anyOf": [_GAIN.json_schema(), {"type": "array", "items": _GAIN.json_schema(), "minItems": 1}]}
+
+
+@dataclass(frozen=True)
+class Points(_Value):
+    """``[trajectory] points_m``: 2 to MAX_TRAJECTORY_POINTS points [x, y, z]."""
+
+    def check(self, v, at: tuple = ()) -> tuple:
+        if not isinstance(v, list) or not 2 <= len(v) <= MAX_TRAJECTORY_POINTS:
+            _fail(f"expected an array of 2 to {MAX_TRAJECTORY_POINTS} points [x, y, z], got {_type_name(v)}", at)
+        for i, p in enumerate(v):
+            if p is None:
+                _fail("expected a value, got None", at + (i,))
+        return tuple(_COORDINATES.check(p, at + (i,)) for i, p in enumerate(v))
+
+    def json_schema(self) -> dict:
+        return {"type": "array", "items": _COORDINATES.json_schema(), "minItems": 2,
+                "maxItems": MAX_TRAJECTORY_POINTS}
+
+
+@dataclass(frozen=True)
+class PointTimes(_Value):
+    """``[trajectory] times_s``: one time per point of ``points_m`` (validated before it)."""
+
+    def __get_pydantic_core_schema__(self, source, handler):
+        return core_schema.with_info_plain_validator_function(self._with_points)
+
+    def _with_points(self, v, info):
+        if v is None:
+            _fail("expected a value, got None")
+        points = info.data.get("points_m", ())
+        if not isinstance(v, list) or len(v) != len(points):
+            _fail(f"expected one time per point ({len(points)} numbers), got {_type_name(v)}")
+        return tuple(_TIME.check(a, (i,)) for i, a in enumerate(v))
+
+    def json_schema(self) -> dict:
+        return {"type": "array", "items": _TIME.json_schema(), "minItems": 2, "maxItems": MAX_TRAJECTORY_POINTS}
+
+
+_TIME = Number(ge=0.0, le=MAX_DURATION_S, unit="s")
+_COORDINATE = Number(abs_le=MAX_COORDINATE_M, unit="m")
+_COORDINATES = Vector(3, _COORDINATE)
+_ANGLE = Number(abs_le=2 * math.pi, hint=_RADIANS_HINT, unit="rad")
+_SEED = Integer(0, MAX_SEED)
+
+
+def _title(name: str, info) -> str:
+    return name
+
+
+class _Table(BaseModel):
+    """One TOML table: its fields are its valid keys (an unknown one is refused with the list of
+    them, before its values are checked, as a reader expects); ``_given`` the keys the file set, in
+    file order."""
+
+    model_config = ConfigDict(extra="forbid", field_title_generator=_title, defer_build=True)
+    _what: ClassVar[str] = "keys"
+    _given: tuple = PrivateAttr(default=())
+
+    @model_validator(mode="wrap")
+    @classmethod
+    def _table(cls, data, handler):
+        if not isinstance(data, Mapping):
+            _fail(f"expected a table, got {_type_name(data)}", top=True)
+        _refuse_unknown(data, cls.keys(), cls._what)
+        cls._before_values(data)
+        table = handler(dict(data))
+        table._given = tuple(data)
+        return table
+
+    @classmethod
+    def keys(cls) -> tuple:
+        return tuple(cls.model_fields)
+
+    @classmethod
+    def _before_values(cls, data: Mapping) -> None:
+        """Checks of the table as a whole before its values (none by default)."""
+
+
+def _key_error(at: tuple, problem: str):
+    """A cross-field problem found by a model validator, at ``at`` below that model."""
+    _fail(problem, at)
+
+
+class MissionTable(_Table):
+    """[mission]: what the run is called and how long it flies."""
+
+    name: Annotated[str, SafeName()] = Field(
+        description="A safe file name, it becomes runs/<name>/: 1 to 64 of A-Z a-z 0-9 . _ -, starting with a "
+                    "letter or digit, no '..', no path separator.")
+    description: Annotated[str, Text(max_chars=MAX_DESCRIPTION_CHARS)] = Field("", description="Free text.")
+    duration_s: Annotated[float, Number(ge=MIN_DURATION_S, le=MAX_DURATION_S, unit="s")] = Field(
+        description="Flight time from the start of offboard control (direct runs: the whole run).")
+
+
+def _vehicle_field(k: str):
+    lo, hi = PARAM_BOUNDS[k]
+    bound = (Number(gt=lo, le=hi, low_hint=_BOUND_REASONS.get(k, "")) if k in _STRICT_LOWER
+             else Number(ge=lo, le=hi))
+    return (Annotated[float, bound], Field(None, description=f"Overrides the preset's QuadrotorParams.{k} "
+                                                               "(mavquad/vehicle.py, vehicle.PARAM_BOUNDS)."))
+
+
+class _VehicleBase(_Table):
+    """[vehicle]: a preset of mavquad/vehicle.py and optional overrides of its QuadrotorParams fields,
+    each within its physical range (any real multirotor from 20 g to 30 kg fits)."""
+
+    @model_validator(mode="after")
+    def _params(self):
+        try:
+            self.spec().params()
+        except ValueError as exc:  # the parameter object's cross checks (inertia, km / kf): name a key the file set
+            named = [k for k, _ in self.spec().overrides if re.search(rf"\b{re.escape(k)}\b", str(exc))]
+            _key_error((named[-1],) if named else ("preset",), str(exc))
+        return self
+
+    def spec(self) -> VehicleSpec:
+        return VehicleSpec(self.preset, tuple((k, getattr(self, k)) for k in self._given if k != "preset"))
+
+
+VehicleTable = create_model(
+    "VehicleTable", __base__=_VehicleBase, __doc__=_VehicleBase.__doc__,
+    preset=(Annotated[str, Text(choices=tuple(VEHICLE_PRESETS))],
+            Field(description="One of VEHICLE_PRESETS (mavquad/vehicle.py): 'thesis' (THESIS_QUADROTOR), "
+                              "'px4_sih_quadx' (PX4 v1.15.2 SIH), 'ardupilot_sitl_quad_plus' (ArduPilot SITL '+').")),
+    **{k: _vehicle_field(k) for k in _VEHICLE_FIELDS})
+
+
+class _Gains(_Table):
+    """[controller.gains]: fields of the controller's gain dataclass; a per-axis field takes one
+    number or an array of as many numbers as its default has. Every number within +-1e6
+    (MAX_GAIN_ABS) and within the gain dataclass's own ranges."""
+
+    _gains_type: ClassVar[type] = object
+    _gains: Any = PrivateAttr(None)  # the gain dataclass built from the table
+
+    @model_validator(mode="after")
+    def _build(self):
+        kw = {k: getattr(self, k) for k in self._given}
+        try:
+            self._gains = self._gains_type(**kw)
+        except (ValueError, TypeError) as exc:  # the gain dataclass's own checks: name the gain when the message does
+            named = [k for k in kw if re.search(rf"\b{re.escape(k)}\b", str(exc))]
+            _key_error((named[0],) if len(named) == 1 else (), str(exc))
+        return self
+
+
+def _gains_model(entry: ControllerEntry) -> type:
+    cls = entry.gains_type
+    defaults = cls()
+    one_or_more = {f.name for f in fields(cls) if f.type in ("object", object)}  # a number, or one per element
+    kinds = {}
+    for f in fields(cls):
+        d = getattr(defaults, f.name)
+        kind = (Flag() if isinstance(d, bool) else Text() if isinstance(d, str) else OneOrMoreGains()
+                if f.name in one_or_more else PerAxisGain(len(d)) if isinstance(d, tuple) else _GAIN)
+        kinds[f.name] = (Annotated[Any, kind], Field(d))
+    model = create_model(f"{cls.__name__}Table", __base__=_Gains,
+                         __doc__=f"[controller.gains] of controller {entry.name!r}: fields of {cls.__name__}. "
+                                 + (cls.__doc__ or "").strip().split("\n\n")[0], **kinds)
+    model._what = f"gains of controller {entry.name!r} ({cls.__name__})"
+    model._gains_type = cls
+    return model
+
+
+class _ControllerBase(_Table):
+    """[controller]: which controller, what it sends, how fast, and its gains."""
+
+    @model_validator(mode="after")
+    def _interface(self):
+        entry = CONTROLLERS[self.name]
+        if self.interface not in entry.interfaces:
+            name, interface = self.name, self.interface
+            if interface == "position":
+                _key_error(("interface",), f"controller {name!r} does not support interface 'position' (the "
+                           "reference sent to the autopilot's own position controller: that is controller "
+                           f"'autopilot'); {name!r} supports: {', '.join(entry.interfaces)}")
+            _key_error(("interface",), f"controller {name!r} does not support interface {interface!r}; "
+                                       f"it supports: {', '.join(entry.interfaces)}")
+        return self
+
+    def spec(self) -> ControllerSpec:
+        gains_table = getattr(self, "gains", None)
+        if CONTROLLERS[self.name].gains_type is None:
+            gains, given = None, ()
+        elif gains_table is None:
+            gains, given = CONTROLLERS[self.name].gains_type(), ()
+        else:
+            gains, given = gains_table._gains, gains_table._given
+        return ControllerSpec(self.name, self.interface, self.rate_hz, gains, self.adaptation_freeze_s, given)
+
+
+def _controller_model(entry: ControllerEntry) -> type:
+    adaptive = ("adaptive controllers freeze their coefficients from then on" if entry.adaptive else
+                f"ignored by {entry.name!r} (it does not adapt: a notice)")
+    kw: dict = dict(
+        name=(Literal[entry.name], Field(description="One of CONTROLLERS (mavquad/mission.py).")),
+        interface=(Annotated[str, Text(choices=INTERFACES)],
+                   Field(description="What mavquad fly sends: 'direct' (torques, direct runs only), 'attitude', "
+                                     "'rates' or 'position' (the autopilot's own position controller); one the "
+                                     f"controller supports: {', '.join(entry.interfaces)}.",
+                         json_schema_extra={"enum": list(entry.interfaces)})),
+        rate_hz=(Annotated[float, Number(ge=MIN_RATE_HZ, le=MAX_RATE_HZ, unit="Hz")],
+                 Field(description="Setpoint / control rate.")),
+        adaptation_freeze_s=(Annotated[float, Number(ge=0.0, le=MAX_DURATION_S, unit="s")],
+                             Field(None, description=f"Mission time of the adaptation freeze: {adaptive}.")))
+    if entry.gains_type is not None:
+        kw["gains"] = (_gains_model(entry), Field(None, description=f"Overrides of {entry.gains_type.__name__}'s "
+                                                                    "defaults."))
+    return create_model(f"Controller_{entry.name}", __base__=_ControllerBase,
+                        __doc__=f"[controller] flying {entry.name!r}." + (
+                            " The autopilot's own position controller: the baseline; no gains, interface "
+                            "'position', mavquad fly only." if entry.gains_type is None else ""), **kw)
+
+
+_CONTROLLER_KEYS = ("name", "interface", "rate_hz", "adaptation_freeze_s", "gains")
+
+
+def _controller_table(v):
+    """[controller] before its variant is chosen by ``name``: a table, known keys, a known name."""
+    if not isinstance(v, Mapping):
+        _fail(f"expected a table, got {_type_name(v)}", top=True)
+    _refuse_unknown(v, _CONTROLLER_KEYS)
+    if "name" not in v:
+        _fail("missing required key", ("name",))
+    if v["name"] is None:
+        _fail("expected a value, got None", ("name",))
+    name = Text(choices=tuple(CONTROLLERS)).check(v["name"], ("name",))
+    if CONTROLLERS[name].gains_type is None and "gains" in v:
+        keys = ", ".join(k for k in _CONTROLLER_KEYS if k != "gains")
+        _fail(f"controller {name!r} has no gains: it flies the autopilot's own position controller, whose gains "
+              f"are the autopilot's parameters (PX4 MPC_*, ArduPilot PSC_*); valid keys of [controller] for it: "
+              f"{keys}", ("gains",))
+    return v
+
+
+class StartTable(_Table):
+    """[start]: how offboard control begins."""
+
+    mode: Annotated[str, Text(choices=START_MODES)] = Field(
+        description="'takeoff' (the autopilot takes off to altitude_m under its own control, offboard control "
+                    "begins there), 'ground' (offboard control from standing on the ground) or 'hover' (the thesis: "
+                    "start hovering at the origin; direct runs only). Direct runs start hovering at the origin for "
+                    "'takeoff' too, as the thesis does.")
+    altitude_m: Annotated[float, Number(ge=MIN_TAKEOFF_ALTITUDE_M, le=MAX_TAKEOFF_ALTITUDE_M, unit="m")] = Field(
+        None, description="Take-off altitude: required for mode 'takeoff', and only there.")
+
+    @model_validator(mode="after")
+    def _altitude(self):
+        if self.mode == "takeoff" and self.altitude_m is None:
+            _key_error(("altitude_m",), "missing required key")
+        if self.mode != "takeoff" and self.altitude_m is not None:
+            _key_error(("altitude_m",), f"only for mode 'takeoff', not {self.mode!r}")
+        return self
+
+    def floor_m(self) -> Optional[float]:
+        """The ground's z relative to where offboard control begins (None: no ground, 'hover')."""
+        return {"ground": 0.0, "takeoff": -self.altitude_m if self.altitude_m else 0.0}.get(self.mode)
+
+    def ground_text(self) -> str:
+        return "the ground" if self.mode == "ground" else f"the ground ({self.altitude_m:g} m below the start)"
+
+
+class WaypointTable(_Table):
+    """[[waypoints]]: positions relative to where offboard control begins (thesis frame: x east,
+    y north, z up), flown in order."""
+
+    position_m: Annotated[tuple, _COORDINATES] = Field(description="[x, y, z]; not below the ground.")
+    yaw_rad: Annotated[float, _ANGLE] = Field(0.0, description="Heading.")
+    hold_s: Annotated[float, Number(ge=0.0, le=MAX_DURATION_S, unit="s")] = Field(
+        None, description="Hold after reaching it (default: until the next waypoint's start_s, or the end).")
+    acceptance_radius_m: Annotated[float, Number(gt=0.0, le=MAX_COORDINATE_M, unit="m")] = Field(
+        DEFAULT_ACCEPTANCE_RADIUS_M, description="Reached within this distance (the bridge only).")
+    start_s: Annotated[float, _TIME] = Field(
+        None, description="Switch to this waypoint at this time. If absent, the bridge switches after reaching the "
+                          "previous waypoint and holding its hold_s; direct runs (no 'reached' test) start it at the "
+                          "previous start + the previous hold_s, so the previous waypoint then needs hold_s. The first "
+                          "waypoint starts at 0; start times increase and are < duration_s.")
+
+    def spec(self) -> WaypointSpec:
+        return WaypointSpec(self.position_m, self.yaw_rad, self.hold_s, self.acceptance_radius_m, self.start_s)
+
+
+def _waypoints_array(v, handler, info):
+    """[[waypoints]]: an array of tables, at least one unless a [trajectory] replaces them, none
+    below the ground."""
+    if v is None:
+        if info.data.get("trajectory") is not None:
+            return None
+        _fail("missing: at least one [[waypoints]] table is required")
+    if not isinstance(v, list):
+        _fail(f"expected an array of tables ([[waypoints]]), got {_type_name(v)}")
+    if not v:
+        _fail("at least one waypoint is required")
+    waypoints = handler(v)
+    start = info.data.get("start")
+    floor = start.floor_m() if start is not None else None
+    for i, w in enumerate(waypoints):
+        if floor is not None and w.position_m[2] < floor:
+            _fail(f"z = {w.position_m[2]:g} m is below {start.ground_text()}: z is relative to where offboard "
+                  "control begins, up", (i, "position_m"))
+    return waypoints
+
+
+class _TrajectoryBase(_Table):
+    """[trajectory]: a moving reference (mavquad/control/trajectory.py), after the waypoints (from
+    start_s, required with waypoints) or instead of them (its start point held from 0). Refused if
+    it ends after duration_s, goes below the ground, or needs more tilt than the controller's
+    max_tilt_deg / the bridge's 35 deg, or more thrust than the vehicle's."""
+
+    @model_validator(mode="after")
+    def _ramp(self):
+        ramp, turns, period = getattr(self, "ramp_s", 0.0), getattr(self, "turns", 1.0), getattr(self, "period_s", 0)
+        if ramp > turns * period:
+            _key_error(("ramp_s",), f"{ramp:g} s is longer than the {turns:g} turns of {period:g} s "
+                                    f"({turns * period:g} s): the ramp-in and ramp-out would overlap")
+        times = getattr(self, "times_s", None)
+        if times is not None:
+            if times[0] != 0.0:
+                _key_error(("times_s", 0), f"must be 0 (times count from the trajectory's start_s), got {times[0]:g}")
+            for i in range(1, len(times)):
+                if not times[i] > times[i - 1]:
+                    _key_error(("times_s", i), f"{times[i]:g} s is not after times_s[{i - 1}] = {times[i - 1]:g} s")
+        return self
+
+    _listed: ClassVar[tuple] = ()  # the keys in the format's order, if not the fields' (checking) order
+
+    @classmethod
+    def keys(cls) -> tuple:
+        """kind and start_s first (every kind has them), then the kind's own keys."""
+        return cls._listed or ("kind", "start_s") + tuple(k for k in cls.model_fields if k not in ("kind", "start_s"))
+
+    def spec(self, start_s: float) -> TrajectorySpec:
+        """The trajectory class's keywords are the fields but kind and start_s."""
+        return TrajectorySpec(self.kind, start_s, tuple((k, getattr(self, k)) for k in type(self).model_fields
+                                                        if k not in ("kind", "start_s")))
+
+
+_TRAJECTORY_START = Field(None, description="Mission time at which it begins: required with [[waypoints]] (it takes "
+                                            "over from them), default 0 without.")
+_TRAJECTORY_YAW = Field(0.0, description="Heading along the path.")
+_PERIOD = Number(gt=0.0, le=MAX_DURATION_S, unit="s")
+_TURNS = Number(gt=0.0, le=1000.0)
+_RAMP = Number(ge=0.0, le=MAX_DURATION_S, unit="s")
+_RADIUS = Number(gt=0.0, le=MAX_COORDINATE_M, unit="m")
+
+
+class CircleTrajectory(_TrajectoryBase):
+    """[trajectory] kind = 'circle'."""
+
+    _what: ClassVar[str] = "keys of a 'circle' trajectory"
+    _listed: ClassVar[tuple] = ("kind", "start_s", "centre_m", "radius_m", "period_s", "turns", "ramp_s",
+                                "phase_rad", "yaw_rad")
+    kind: Literal["circle"]
+    centre_m: Annotated[tuple, _COORDINATES] = Field(description="Centre [x, y, z].")
+    radius_m: Annotated[float, _RADIUS] = Field(description="Radius.")
+    phase_rad: Annotated[float, _ANGLE] = Field(0.0, description="Starting angle on the circle.")
+    period_s: Annotated[float, _PERIOD] = Field(description="Time of one turn.")
+    turns: Annotated[float, _TURNS] = Field(1.0, description="Number of turns.")
+    ramp_s: Annotated[float, _RAMP] = Field(0.0, description="Speed ramp-in and ramp-out time.")
+    yaw_rad: Annotated[float, _ANGLE] = _TRAJECTORY_YAW
+    start_s: Annotated[float, _TIME] = _TRAJECTORY_START
+
+
+class Figure8Trajectory(_TrajectoryBase):
+    """[trajectory] kind = 'figure8'."""
+
+    _what: ClassVar[str] = "keys of a 'figure8' trajectory"
+    kind: Literal["figure8"]
+    centre_m: Annotated[tuple, _COORDINATES] = Field(description="Centre [x, y, z].")
+    half_length_m: Annotated[float, _RADIUS] = Field(description="Half the length of the figure eight.")
+    period_s: Annotated[float, _PERIOD] = Field(description="Time of one figure eight.")
+    turns: Annotated[float, _TURNS] = Field(1.0, description="Number of figure eights.")
+    ramp_s: Annotated[float, _RAMP] = Field(0.0, description="Speed ramp-in and ramp-out time.")
+    yaw_rad: Annotated[float, _ANGLE] = _TRAJECTORY_YAW
+    start_s: Annotated[float, _TIME] = _TRAJECTORY_START
+
+
+class MinimumJerkTrajectory(_TrajectoryBase):
+    """[trajectory] kind = 'minimum_jerk': through points at times."""
+
+    _what: ClassVar[str] = "keys of a 'minimum_jerk' trajectory"
+    kind: Literal["minimum_jerk"]
+    points_m: Annotated[tuple, Points()] = Field(description="[[x, y, z], ...], 2 to 1000 points.")
+    times_s: Annotated[tuple, PointTimes()] = Field(description="One time per point, from 0, increasing.")
+    yaw_rad: Annotated[float, _ANGLE] = _TRAJECTORY_YAW
+    start_s: Annotated[float, _TIME] = _TRAJECTORY_START
+
+
+_TRAJECTORIES = {"circle": CircleTrajectory, "figure8": Figure8Trajectory, "minimum_jerk": MinimumJerkTrajectory}
+
+
+def _trajectory_table(v):
+    """[trajectory] before its variant is chosen by ``kind``: a table with a known kind."""
+    if not isinstance(v, Mapping):
+        _fail(f"expected a table ([trajectory]), got {_type_name(v)}")
+    if "kind" not in v:
+        _fail("missing required key", ("kind",))
+    if v["kind"] is None:
+        _fail("expected a value, got None", ("kind",))
+    Text(choices=TRAJECTORY_KINDS).check(v["kind"], ("kind",))
+    return v
+
+
+class NoiseTable(_Table):
+    """[sitl] noise: sensor noise sigmas (the SITL only: direct runs give the controller the true state)."""
+
+    position_m: Annotated[float, Number(ge=0.0, le=MAX_NOISE["position_m"], unit="m")] = 0.0
+    velocity_m_s: Annotated[float, Number(ge=0.0, le=MAX_NOISE["velocity_m_s"], unit="m/s")] = 0.0
+    attitude_deg: Annotated[float, Number(ge=0.0, le=MAX_NOISE["attitude_deg"], unit="deg")] = 0.0
+    gyro_deg_s: Annotated[float, Number(ge=0.0, le=MAX_NOISE["gyro_deg_s"], unit="deg/s")] = 0.0
+    accel_m_s2: Annotated[float, Number(ge=0.0, le=MAX_NOISE["accel_m_s2"], unit="m/s^2")] = 0.0
+
+
+class SitlTable(_Table):
+    """[sitl]: SITL-only settings (ignored, with a notice, against a real autopilot) and the direct
+    runs' plant."""
+
+    wind: Annotated[str, Text(choices=WIND_NAMES)] = Field("none", description="Wind model of sitl.world.wind.")
+    wind_force_N: Annotated[tuple, Vector(3, Number(abs_le=MAX_WIND_FORCE_N, unit="N"))] = Field(
+        None, description="World ENU force: required for wind 'constant' / 'gust', and only there.")
+    wind_start_s: Annotated[float, _TIME] = Field(
+        0.0, description="'case1', 'case2', 'gust': wind clock start, from the start of the run (direct) or of "
+                         "offboard control (mavquad fly: the built-in SITL is calm until OFFBOARD).")
+    gust_duration_s: Annotated[float, Number(gt=0.0, le=MAX_DURATION_S, unit="s")] = Field(
+        1.0, description="'gust' only.")
+    noise: NoiseTable = Field(default_factory=NoiseTable, description="Sensor noise sigmas.")
+    seed: Annotated[int, _SEED] = Field(0, description="Noise seed.")
+    ideal_actuators: Annotated[bool, Flag()] = Field(
+        True, description="Direct runs: the thesis's ideal actuators (true) or saturated motors (false); the SITL "
+                          "is always saturated.")
+    ground: Annotated[bool, Flag()] = Field(
+        False, description="Direct runs: ground plane (forced on by start.mode 'ground').")
+    integration: Annotated[str, Text(choices=INTEGRATIONS)] = Field(
+        "sampled", description="Direct runs: 'sampled' (the controller at rate_hz, its output held, its states "
+                               "stepped by Euler: a flight computer) or 'continuous' (the controller at every RK4 "
+                               "stage, its states integrated with the plant: the thesis's simulation).")
+    estimator_drift: Annotated[str, Text(choices=ESTIMATOR_DRIFT_NAMES)] = Field(
+        "none", description="The SITL's estimate: 'none' (the truth) or 'px4_sih_gnss' (a GNSS-aided EKF's slow "
+                            "position wander, fitted to real PX4 SIH: sitl.vehicle.ESTIMATOR_DRIFTS).")
+
+    @model_validator(mode="after")
+    def _wind_keys(self):
+        wind, given = self.wind, self._given
+        if wind in ("constant", "gust") and self.wind_force_N is None:
+            _key_error(("wind_force_N",), f"missing: wind {wind!r} needs wind_force_N = [fx, fy, fz] (N, world ENU)")
+        if wind not in ("constant", "gust") and "wind_force_N" in given:
+            _key_error(("wind_force_N",), f"only for wind 'constant' or 'gust', not {wind!r}")
+        if wind not in ("case1", "case2", "gust") and "wind_start_s" in given:
+            _key_error(("wind_start_s",), f"only for wind 'case1', 'case2' or 'gust', not {wind!r}")
+        if wind != "gust" and "gust_duration_s" in given:
+            _key_error(("gust_duration_s",), f"only for wind 'gust', not {wind!r}")
+        return self
+
+    def spec(self) -> SitlSpec:
+        noise = NoiseSpec(**{k: getattr(self.noise, k) for k in _NOISE_KEYS})
+        return SitlSpec(self.wind, self.wind_force_N, self.wind_start_s, self.gust_duration_s, noise, self.seed,
+                        self.ideal_actuators, self.ground, self._given, self.integration, self.estimator_drift)
+
+
+class WindTable(_Table):
+    """[wind]: steady wind plus Dryden turbulence, instead of sitl.wind, on any simulator (the built-in
+    one flies it; ArduPilot's SITL gets SIM_WIND_*, with --allow-param-change)."""
+
+    speed_m_s: Annotated[float, Number(ge=0.0, le=MAX_WIND_SPEED_M_S, unit="m/s")] = Field(
+        description="Mean wind speed.")
+    from_deg: Annotated[float, Number(ge=0.0, le=360.0, unit="deg",
+                                      hint=" (compass degrees the wind blows from: 0 north, 90 east)")] = Field(
+        0.0, description="Compass direction the wind blows from (0 north, 90 east).")
+    turbulence: Annotated[str, Text(choices=tuple(TURBULENCE_W20_M_S))] = Field(
+        None, description="MIL-F-8785C intensity (default 'none'); or give turbulence_w20_m_s.")
+    turbulence_w20_m_s: Annotated[float, Number(ge=0.0, le=MAX_WIND_SPEED_M_S, unit="m/s")] = Field(
+        None, description="The turbulence's W20 (wind speed at 20 ft) itself, instead of turbulence.")
+    height_m: Annotated[float, Number(gt=0.0, le=MAX_COORDINATE_M, unit="m")] = Field(
+        None, description="Height the turbulence scales are taken at (default: the take-off altitude, else 2.5).")
+    drag_area_m2: Annotated[float, Number(ge=0.0, le=10.0, unit="m^2")] = Field(
+        0.05, description="The built-in simulator's drag area of the vehicle.")
+    seed: Annotated[int, _SEED] = Field(0, description="The built-in simulator's turbulence seed.")
+    start_s: Annotated[float, _TIME] = Field(0.0, description="The built-in simulator's wind clock start.")
+
+    @model_validator(mode="after")
+    def _turbulence(self):
+        if "turbulence" in self._given and "turbulence_w20_m_s" in self._given:
+            _key_error(("turbulence_w20_m_s",), "give turbulence (an intensity) or turbulence_w20_m_s, not both")
+        if self.w20_m_s() > 0 and not self.speed_m_s > 0:
+            _key_error(("speed_m_s",), "turbulence needs a mean wind to carry it past the vehicle: speed_m_s > 0")
+        return self
+
+    def w20_m_s(self) -> float:
+        if self.turbulence_w20_m_s is not None:
+            return self.turbulence_w20_m_s
+        return TURBULENCE_W20_M_S[self.turbulence or "none"]
+
+    def spec(self, start: StartTable) -> WindSpec:
+        turbulence = "custom" if self.turbulence_w20_m_s is not None else self.turbulence or "none"
+        height = self.height_m if self.height_m is not None else (
+            start.altitude_m if start.altitude_m is not None else 2.5)
+        return WindSpec(self.speed_m_s, self.from_deg, turbulence, self.w20_m_s(), height, self.drag_area_m2,
+                        self.seed, self.start_s)
+
+
+class ExternalPositionTable(_Table):
+    """[external_position]: mavquad fly only: a pose source the bridge forwards to the autopilot's
+    estimator, as a motion-capture lab does (mavquad.link.external_pose)."""
+
+    model_config = ConfigDict(json_schema_extra={"anyOf": [{"maxProperties": 0}, {"required": ["source"]}]})
+    source: Annotated[str, Text(choices=EXTERNAL_POSE_SOURCES)] = Field(
+        None, description="Required (unless the table is empty): 'sim-truth' relays the simulator's ground truth "
+                          "(a real vehicle has none).")
+    rate_hz: Annotated[float, Number(ge=EXTERNAL_POSE_RATE_HZ_RANGE[0], le=EXTERNAL_POSE_RATE_HZ_RANGE[1],
+                                     unit="Hz")] = Field(50.0, description="Poses per second.")
+    latency_ms: Annotated[float, Number(ge=EXTERNAL_POSE_LATENCY_MS_RANGE[0], le=EXTERNAL_POSE_LATENCY_MS_RANGE[1],
+                                        unit="ms")] = Field(0.0, description="Delay of each pose.")
+    noise_m: Annotated[float, Number(ge=EXTERNAL_POSE_NOISE_M_RANGE[0], le=EXTERNAL_POSE_NOISE_M_RANGE[1],
+                                     unit="m")] = Field(0.0, description="Gaussian noise per position axis.")
+    seed: Annotated[int, Integer(0, 2**31 - 1)] = Field(0, description="The noise's seed.")
+
+    @model_validator(mode="after")
+    def _source(self):
+        if self._given and self.source is None:
+            _key_error(("source",), "missing required key")
+        return self
+
+    def spec(self) -> ExternalPositionSpec:
+        return ExternalPositionSpec(self.source, self.rate_hz, self.latency_ms, self.noise_m, self.seed)
+
+
+class _MissionBase(_Table):
+    """A mavquad mission file (TOML; thesis frame: world x east, y north, z up; SI units; times in
+    seconds). The same file runs in-process with ``mavquad sim`` and against an autopilot with
+    ``mavquad fly``."""
+
+    _what: ClassVar[str] = "top-level keys"
+
+    @classmethod
+    def keys(cls) -> tuple:
+        return _TOP_KEYS  # listed in the format's order; checked in the fields' (trajectory before waypoints)
+
+    @classmethod
+    def _before_values(cls, data: Mapping) -> None:
+        for k, f in cls.model_fields.items():
+            if f.is_required() and k not in data:
+                _fail(f"missing required table [{k}]", (k,))
+
+    @model_validator(mode="after")
+    def _across_tables(self):
+        vehicle, controller, start = self.vehicle.spec(), self.controller.spec(), self.start
+        params = vehicle.params()
+        trajectory = None
+        if self.trajectory is not None:
+            trajectory = self._trajectory(params, controller)
+        waypoints = () if self.waypoints is None else tuple(w.spec() for w in self.waypoints)
+        sitl = self.sitl.spec() if self.sitl is not None else SitlSpec()
+        if self.wind is not None and sitl.wind != "none":
+            _key_error(("sitl", "wind"), f"{sitl.wind!r} and a [wind] table: one wind at a time (remove sitl.wind, "
+                                         "or the [wind] table)")
+        if waypoints:
+            try:
+                starts = _direct_starts(waypoints, self.mission.duration_s, "")  # timing is checked once, here
+            except MissionError as exc:
+                _fail(exc.problem, tuple(_split_key(exc.key)))
+            if trajectory is not None and starts[-1] > trajectory.start_s:
+                _key_error(("trajectory", "start_s"), f"the trajectory starts at t = {trajectory.start_s:g} s, "
+                           f"before the last waypoint (t = {starts[-1]:g} s): it is flown after the waypoints")
+        if sitl.ideal_actuators and params.motor_time_constant_s > 0:
+            key = ("sitl", "ideal_actuators") if "ideal_actuators" in sitl.given else ("vehicle",
+                                                                                       "motor_time_constant_s")
+            _key_error(key, "a motor lag (vehicle.motor_time_constant_s > 0) needs saturated motors: set "
+                            "sitl.ideal_actuators = false")
+        if start.mode == "ground" and "ground" in sitl.given and not sitl.ground:
+            _key_error(("sitl", "ground"), "start.mode = 'ground' needs the ground plane: remove sitl.ground or "
+                                           "set it to true")
+        return self
+
+    def _trajectory(self, params: QuadrotorParams, controller: ControllerSpec) -> TrajectorySpec:
+        """Timing against the mission, and feasibility: the peak tilt the trajectory needs within the
+        controller's and the bridge's tilt limit, its peak thrust within the vehicle's, never below
+        the ground."""
+        t, start, duration_s = self.trajectory, self.start, self.mission.duration_s
+        kind = t.kind
+        if t.start_s is None and self.waypoints is not None:
+            _key_error(("trajectory", "start_s"), "missing: with [[waypoints]] the trajectory needs start_s, the "
+                                                  "mission time at which it takes over from the waypoints")
+        start_s = t.start_s if t.start_s is not None else 0.0
+        spec = t.spec(start_s)
+        try:
+            with np.errstate(all="ignore"):
+                traj = spec.build()
+        except (ValueError, np.linalg.LinAlgError) as exc:
+            _key_error(("trajectory",), f"{kind}: {exc}")
+        end = start_s + traj.duration_s
+        if end > duration_s + 1e-9:
+            _key_error(("trajectory", "start_s" if start_s else "period_s"),
+                       f"the {kind} ends at t = {end:g} s ({start_s:g} s + {traj.duration_s:g} s), after the end of "
+                       f"the mission (mission.duration_s = {duration_s:g})")
+        with np.errstate(all="ignore"):
+            demand = peak_demand(traj, params.g_m_s2)
+        if not all(math.isfinite(v) for v in demand.values()):
+            _key_error(("trajectory",), f"{kind}: the path is not finite (points too close in time?)")
+        floor = start.floor_m()
+        if floor is not None:
+            zmin = float(traj.sample(np.linspace(0.0, traj.duration_s, 2001))[0][:, 2].min())
+            if zmin < floor:
+                _key_error(("trajectory",), f"{kind}: z = {zmin:g} m is below {start.ground_text()}: z is relative "
+                                            "to where offboard control begins, up")
+        tilt_limit, whose = BRIDGE_MAX_TILT_DEG, "the bridge's setpoint tilt limit"
+        ctl_tilt = getattr(controller.gains, "max_tilt_deg", None)
+        if ctl_tilt is not None and ctl_tilt < tilt_limit:
+            tilt_limit, whose = ctl_tilt, f"controller {controller.name!r}'s max_tilt_deg"
+        if demand["min_vertical_m_s2"] <= 0.0:
+            _key_error(("trajectory",), f"{kind}: a downward acceleration of "
+                       f"{params.g_m_s2 - demand['min_vertical_m_s2']:.3g} m/s² exceeds gravity: the rotors "
+                       "cannot pull down")
+        if demand["peak_tilt_deg"] > tilt_limit:
+            _key_error(("trajectory",), f"{kind}: peak acceleration {demand['peak_acceleration_m_s2']:.3g} m/s² "
+                       f"needs {demand['peak_tilt_deg']:.1f}° tilt, beyond {whose} ({tilt_limit:g}°): make it "
+                       "larger, slower (period_s) or ramp in (ramp_s)")
+        thrust_N = params.mass_kg * demand["peak_specific_thrust_m_s2"]
+        if thrust_N > params.thrust_max_N:
+            _key_error(("trajectory",), f"{kind}: peak acceleration {demand['peak_acceleration_m_s2']:.3g} m/s² "
+                       f"needs {thrust_N:.3g} N of thrust, beyond the vehicle's {params.thrust_max_N:.3g} N "
+                       f"(thrust_to_weight {params.thrust_to_weight:g})")
+        return spec
+
+    def to_mission(self, source: str) -> Mission:
+        """The validated file as the objects the rest of mavquad uses."""
+        start = StartSpec(self.start.mode, self.start.altitude_m)
+        trajectory = self.trajectory.spec(self.trajectory.start_s or 0.0) if self.trajectory is not None else None
+        if trajectory is not None and self.waypoints is None:
+            # no waypoints: hold the trajectory's start point until it begins
+            begin = trajectory.build()
+            waypoints = (WaypointSpec(tuple(begin.start_m), begin.yaw_rad, start_s=0.0),)
+        else:
+            waypoints = tuple(w.spec() for w in self.waypoints)
+        m = self.mission
+        return Mission(name=m.name, duration_s=m.duration_s, vehicle=self.vehicle.spec(),
+                       controller=self.controller.spec(), start=start, waypoints=waypoints,
+                       sitl=self.sitl.spec() if self.sitl is not None else SitlSpec(), description=m.description,
+                       source=source, trajectory=trajectory,
+                       wind=self.wind.spec(self.start) if self.wind is not None else None,
+                       external_position=(self.external_position.spec() if self.external_position is not None
+                                          else ExternalPositionSpec()))
+
+
+def _split_key(key: str) -> list:
+    """``"waypoints[1].start_s"`` -> ``["waypoints", 1, "start_s"]``."""
+    out: list = []
+    for part in key.split("."):
+        name, *indices = part.split("[")
+        out.append(name)
+        out.extend(int(i.rstrip("]")) for i in indices)
+    return out
+
+
+#: Top-level tables in the order they are listed and checked.
+_TOP_KEYS = ("mission", "vehicle", "controller", "start", "waypoints", "trajectory", "wind", "sitl",
+             "external_position")
+#: Fields whose model is picked by a key of theirs (the tag pydantic adds to an error's location).
+_TAGGED = ("controller", "trajectory")
+
+
+def _tag(v):
+    return v.get("name", v.get("kind")) if isinstance(v, Mapping) else getattr(v, "name", getattr(v, "kind", None))
+
+
+def mission_model() -> type:
+    """The pydantic model of a mission file, for the controllers registered now (CONTROLLERS)."""
+    return _mission_model(tuple(CONTROLLERS.items()))
+
+
+@functools.lru_cache(maxsize=4)
+def _mission_model(controllers_now: tuple) -> type:
+    controllers = tuple(Annotated[_controller_model(e), Tag(n)] for n, e in controllers_now)
+    trajectories = tuple(Annotated[m, Tag(k)] for k, m in _TRAJECTORIES.items())
+    desc = {"mission": "What the run is called and how long it flies.",
+            "vehicle": "The airframe.", "controller": "The controller, its interface, rate and gains.",
+            "start": "How offboard control begins.",
+            "waypoints": "[[waypoints]]: at least one (unless a [trajectory] replaces them).",
+            "trajectory": "A moving reference, after the waypoints or instead of them.",
+            "wind": "Steady wind + Dryden turbulence (instead of sitl.wind).",
+            "sitl": "SITL-only settings and the direct runs' plant.",
+            "external_position": "A pose source the bridge forwards to the autopilot (mavquad fly only)."}
+    defs: dict = dict(
+        mission=(MissionTable, Field(description=desc["mission"])),
+        vehicle=(VehicleTable, Field(description=desc["vehicle"])),
+        controller=(Annotated[Union[controllers], Discriminator(_tag), BeforeValidator(_controller_table)],
+                    Field(description=desc["controller"])),
+        start=(StartTable, Field(description=desc["start"])),
+        waypoints=(Annotated[list[WaypointTable], WrapValidator(_waypoints_array)],
+                   Field(None, validate_default=True, description=desc["waypoints"], json_schema_extra={"minItems": 1})),
+        trajectory=(Annotated[Union[trajectories], Discriminator(_tag), BeforeValidator(_trajectory_table)],
+                    Field(None, description=desc["trajectory"])),
+        wind=(WindTable, Field(None, description=desc["wind"])),
+        sitl=(SitlTable, Field(None, description=desc["sitl"])),
+        external_position=(ExternalPositionTable, Field(None, description=desc["external_position"])))
+    order = ("mission", "vehicle", "controller", "start", "trajectory", "waypoints", "sitl", "wind", "external_position")
+    return create_model("MissionFile", __base__=_MissionBase, __doc__=_MissionBase.__doc__,
+                        **{k: defs[k] for k in order})
+
+
+_MISSION_KEYS = MissionTable.keys()
+_START_KEYS = StartTable.keys()
+_WAYPOINT_KEYS = WaypointTable.keys()
+_SITL_KEYS = SitlTable.keys()
+_WIND_KEYS = WindTable.keys()
+_EXTERNAL_POSITION_KEYS = ExternalPositionTable.keys()
+_TRAJECTORY_KEYS = {k: m.keys() for k, m in _TRAJECTORIES.items()}
+_NOISE_KEYS = NoiseTable.keys()
+
+
+def _key_text(loc) -> str:
+    text = ""
+    for part in loc:
+        text += f"[{part}]" if isinstance(part, int) else (f".{part}" if text else str(part))
+    return text
+
+
+def _mission_error(exc: ValidationError, source: str) -> MissionError:
+    """The first problem pydantic found, in this module's words (``file: key path: problem``)."""
+    err = exc.errors(include_url=False)[0]
+    loc = [p for i, p in enumerate(err["loc"]) if not (i == 1 and err["loc"][0] in _TAGGED)]
+    ctx = err.get("ctx") or {}
+    if err["type"] == "mission":
+        loc += list(ctx.get("at", ()))
+        problem = ctx["problem"]
+        if not loc and ctx.get("top"):
+            return MissionError(source, "<top level>", problem)
+    elif err["type"] == "missing":
+        problem = f"missing required table [{loc[0]}]" if len(loc) == 1 else "missing required key"
+    else:  # not foreseen by the types above: pydantic's words, still one line naming the key
+        problem = _short(err["msg"], 200)
+    return MissionError(source, _key_text(loc), problem)
+
+
 
 
 _TOML_POS = re.compile(r"^(.*?)\s*\(at line (\d+), column (\d+)\)\s*$", re.S)
@@ -732,9 +1466,12 @@ def parse_mission(text_or_dict: Union[str, Mapping], source: str = "<string>") -
         data = text_or_dict
     _check_nesting(data, source)
     try:
-        return _parse_mission(data, source)
+        model = mission_model().model_validate(data)
+    except ValidationError as exc:
+        raise _mission_error(exc, source) from None
     except RecursionError:  # a structure this module has not foreseen: still a clean error
         raise MissionError(source, "", "structure nested too deeply to validate") from None
+    return model.to_mission(source)
 
 
 def _check_nesting(data, source: str) -> None:
@@ -753,202 +1490,6 @@ def _check_nesting(data, source: str) -> None:
             raise MissionError(source, path or "<top level>",
                                f"tables or arrays nested more than {MAX_NESTING} levels deep: no mission key is")
         stack.extend((v, p, depth + 1) for p, v in items)
-
-
-def _check_name(m: "_Table", name: str) -> None:
-    if ".." in name or "/" in name or "\\" in name or not NAME_PATTERN.fullmatch(name):
-        shown = name if len(name) <= 80 else name[:77] + "..."
-        raise m.error("name", f"{shown!r} is not a safe file name (it becomes the directory runs/<name>/): use 1 to "
-                              "64 of A-Z a-z 0-9 . _ -, starting with a letter or digit, without '..'")
-
-
-def _parse_mission(data, source: str) -> Mission:
-    top = _Table(source, "", data, _TOP_KEYS, "top-level keys")
-    for k in ("mission", "vehicle", "controller", "start"):
-        if not top.has(k):
-            raise MissionError(source, k, f"missing required table [{k}]")
-
-    m = _Table(source, "mission", data["mission"], _MISSION_KEYS)
-    name = m.string("name")
-    if not name.strip():
-        raise m.error("name", "must not be empty")
-    _check_name(m, name)
-    description = m.string("description", required=False, default="")
-    if len(description) > MAX_DESCRIPTION_CHARS:
-        raise m.error("description", f"{len(description)} characters, more than {MAX_DESCRIPTION_CHARS}")
-    duration = m.number("duration_s", required=True, ge=MIN_DURATION_S, le=MAX_DURATION_S)
-
-    vehicle = _parse_vehicle(_Table(source, "vehicle", data["vehicle"], ("preset",) + _VEHICLE_FIELDS))
-    controller = _parse_controller(_Table(source, "controller", data["controller"], _CONTROLLER_KEYS))
-    start = _parse_start(_Table(source, "start", data["start"], _START_KEYS))
-    trajectory = None
-    if "trajectory" in data:
-        trajectory = _parse_trajectory(source, data["trajectory"], start, duration, data.get("waypoints"),
-                                       vehicle.params(), controller)
-    if trajectory is not None and data.get("waypoints") is None:
-        # no waypoints: hold the trajectory's start point until it begins
-        begin = trajectory.build()
-        waypoints = (WaypointSpec(tuple(begin.start_m), begin.yaw_rad, start_s=0.0),)
-    else:
-        waypoints = _parse_waypoints(source, data.get("waypoints"), start)
-    sitl = _parse_sitl(_Table(source, "sitl", data.get("sitl", {}), _SITL_KEYS))
-    wind = None
-    if "wind" in data:
-        wind = _parse_wind(_Table(source, "wind", data["wind"], _WIND_KEYS), start)
-        if sitl.wind != "none":
-            raise MissionError(source, "sitl.wind", f"{sitl.wind!r} and a [wind] table: one wind at a time (remove "
-                               "sitl.wind, or the [wind] table)")
-    external = _parse_external_position(_Table(source, "external_position", data.get("external_position", {}),
-                                               _EXTERNAL_POSITION_KEYS))
-
-    starts = _direct_starts(waypoints, duration, source)  # timing is checked once, here
-    if trajectory is not None and starts[-1] > trajectory.start_s:
-        raise MissionError(source, "trajectory.start_s", f"the trajectory starts at t = {trajectory.start_s:g} s, "
-                           f"before the last waypoint (t = {starts[-1]:g} s): it is flown after the waypoints")
-    if sitl.ideal_actuators and vehicle.params().motor_time_constant_s > 0:
-        key = "sitl.ideal_actuators" if "ideal_actuators" in sitl.given else "vehicle.motor_time_constant_s"
-        raise MissionError(source, key, "a motor lag (vehicle.motor_time_constant_s > 0) needs saturated "
-                           "motors: set sitl.ideal_actuators = false")
-    if start.mode == "ground" and "ground" in sitl.given and not sitl.ground:
-        raise MissionError(source, "sitl.ground", "start.mode = 'ground' needs the ground plane: "
-                           "remove sitl.ground or set it to true")
-    return Mission(name=name, duration_s=duration, vehicle=vehicle, controller=controller, start=start,
-                   waypoints=waypoints, sitl=sitl, description=description, source=source, trajectory=trajectory, wind=wind,
-                   external_position=external)
-
-
-def _parse_external_position(t: _Table) -> ExternalPositionSpec:
-    if not t.data:
-        return ExternalPositionSpec()
-    # here, not at the top: a mission without the table is checked without pymavlink's import
-    from mavquad.link.external_pose import LATENCY_MS_RANGE, NOISE_M_RANGE, RATE_HZ_RANGE, SOURCES
-
-    return ExternalPositionSpec(
-        source=t.string("source", choices=SOURCES),
-        rate_hz=t.number("rate_hz", default=50.0, ge=RATE_HZ_RANGE[0], le=RATE_HZ_RANGE[1]),
-        latency_ms=t.number("latency_ms", default=0.0, ge=LATENCY_MS_RANGE[0], le=LATENCY_MS_RANGE[1]),
-        noise_m=t.number("noise_m", default=0.0, ge=NOISE_M_RANGE[0], le=NOISE_M_RANGE[1]),
-        seed=t.integer("seed", default=0, minimum=0, maximum=2**31 - 1))
-
-
-def _parse_vehicle(t: _Table) -> VehicleSpec:
-    preset = t.string("preset", choices=tuple(VEHICLE_PRESETS))
-    overrides = []
-    for k in t.data:
-        if k == "preset":
-            continue
-        lo, hi = PARAM_BOUNDS[k]
-        v = t.number(k, le=hi, **({} if k in _STRICT_LOWER else {"ge": lo}))
-        if k in _STRICT_LOWER and not v > lo:
-            why = " (all four motors at full thrust must lift more than the weight: a vehicle that cannot hover " \
-                  "cannot fly)" if k == "thrust_to_weight" else ""
-            raise t.error(k, f"must be > {lo:g}, got {v:g}{why}")
-        overrides.append((k, v))
-    spec = VehicleSpec(preset, tuple(overrides))
-    try:
-        spec.params()
-    except ValueError as exc:  # the parameter object's cross checks (inertia, km / kf): name a key the file set
-        named = [k for k, _ in overrides if re.search(rf"\b{re.escape(k)}\b", str(exc))]
-        raise MissionError(t.source, f"vehicle.{named[-1]}" if named else "vehicle.preset", str(exc)) from None
-    return spec
-
-
-def _parse_controller(t: _Table) -> ControllerSpec:
-    name = t.string("name", choices=tuple(CONTROLLERS))
-    entry = CONTROLLERS[name]
-    interface = t.string("interface", choices=INTERFACES)
-    if interface not in entry.interfaces:
-        if interface == "position":
-            raise t.error("interface", f"controller {name!r} does not support interface 'position' (the reference "
-                                       "sent to the autopilot's own position controller: that is controller "
-                                       f"'autopilot'); {name!r} supports: {', '.join(entry.interfaces)}")
-        raise t.error("interface", f"controller {name!r} does not support interface {interface!r}; "
-                                   f"it supports: {', '.join(entry.interfaces)}")
-    rate = t.number("rate_hz", required=True, ge=MIN_RATE_HZ, le=MAX_RATE_HZ)
-    freeze = t.number("adaptation_freeze_s", ge=0.0, le=MAX_DURATION_S)
-    gains, given = _parse_gains(t, entry)
-    return ControllerSpec(name, interface, rate, gains, freeze, given)
-
-
-def _parse_gains(t: _Table, entry: ControllerEntry):
-    cls = entry.gains_type
-    if cls is None:
-        if t.has("gains"):
-            keys = ", ".join(k for k in _CONTROLLER_KEYS if k != "gains")
-            raise t.error("gains", f"controller {entry.name!r} has no gains: it flies the autopilot's own position "
-                                   "controller, whose gains are the autopilot's parameters (PX4 MPC_*, ArduPilot "
-                                   f"PSC_*); valid keys of [controller] for it: {keys}")
-        return None, ()
-    defaults = cls()
-    valid = tuple(f.name for f in fields(cls))
-    if not t.has("gains"):
-        return defaults, ()
-    g = _Table(t.source, "controller.gains", t.data["gains"], valid,
-               f"gains of controller {entry.name!r} ({cls.__name__})")
-    kw = {}
-    one_or_more = {f.name for f in fields(cls) if f.type in ("object", object)}  # a number, or one per element
-    bound = {"abs_le": MAX_GAIN_ABS, "hint": " (every gain is bounded to +-1e6)"}
-    for k, v in g.data.items():
-        default = getattr(defaults, k)
-        if isinstance(default, bool):
-            kw[k] = g.boolean(k, default)
-        elif isinstance(default, str):
-            kw[k] = g.string(k)
-        elif k in one_or_more and isinstance(v, list):
-            if not v:
-                raise g.error(k, "expected one number or an array of numbers, got an empty array")
-            kw[k] = g.vector(k, len(v), **bound)
-        elif isinstance(default, tuple):
-            n = len(default)
-            if isinstance(v, (list, tuple)):
-                kw[k] = g.vector(k, n, **bound)
-            else:
-                x = _check_number(v, lambda p, k=k: g.error(k, f"{p} (or an array of {n} numbers)"), **bound)
-                kw[k] = (x,) * n
-        else:
-            kw[k] = g.number(k, **bound)
-    try:
-        gains = cls(**kw)
-    except (ValueError, TypeError) as exc:  # the gain dataclass's own checks: name the gain when the message does
-        named = [k for k in kw if re.search(rf"\b{re.escape(k)}\b", str(exc))]
-        raise MissionError(t.source, f"controller.gains.{named[0]}" if len(named) == 1 else "controller.gains",
-                           str(exc)) from None
-    return gains, tuple(kw)
-
-
-def _parse_start(t: _Table) -> StartSpec:
-    mode = t.string("mode", choices=START_MODES)
-    if mode == "takeoff":
-        alt = t.number("altitude_m", required=True, ge=MIN_TAKEOFF_ALTITUDE_M, le=MAX_TAKEOFF_ALTITUDE_M)
-    else:
-        if t.has("altitude_m"):
-            raise t.error("altitude_m", f"only for mode 'takeoff', not {mode!r}")
-        alt = None
-    return StartSpec(mode, alt)
-
-
-def _parse_waypoints(source: str, raw, start: StartSpec) -> tuple:
-    if raw is None:
-        raise MissionError(source, "waypoints", "missing: at least one [[waypoints]] table is required")
-    if not isinstance(raw, list):
-        raise MissionError(source, "waypoints", f"expected an array of tables ([[waypoints]]), got {_type_name(raw)}")
-    if not raw:
-        raise MissionError(source, "waypoints", "at least one waypoint is required")
-    floor = {"ground": 0.0, "takeoff": -start.altitude_m if start.altitude_m else 0.0}.get(start.mode)
-    out = []
-    for i, w in enumerate(raw):
-        t = _Table(source, f"waypoints[{i}]", w, _WAYPOINT_KEYS)
-        pos = t.vector("position_m", 3, abs_le=MAX_COORDINATE_M)
-        if floor is not None and pos[2] < floor:
-            where = "the ground" if start.mode == "ground" else f"the ground ({start.altitude_m:g} m below the start)"
-            raise t.error("position_m", f"z = {pos[2]:g} m is below {where}: z is relative to where "
-                                        "offboard control begins, up")
-        yaw = t.number("yaw_rad", default=0.0, abs_le=2 * math.pi, hint=" (radians, not degrees; 2 pi = 6.283)")
-        hold = t.number("hold_s", ge=0.0, le=MAX_DURATION_S)
-        radius = t.number("acceptance_radius_m", default=DEFAULT_ACCEPTANCE_RADIUS_M, gt=0.0, le=MAX_COORDINATE_M)
-        start_s = t.number("start_s", ge=0.0, le=MAX_DURATION_S)
-        out.append(WaypointSpec(pos, yaw, hold, radius, start_s))
-    return tuple(out)
 
 
 def _direct_starts(waypoints: tuple, duration_s: float, source: str) -> list:
@@ -980,150 +1521,64 @@ def _direct_starts(waypoints: tuple, duration_s: float, source: str) -> list:
     return starts
 
 
-def _parse_sitl(t: _Table) -> SitlSpec:
-    wind = t.string("wind", required=False, choices=WIND_NAMES, default="none")
-    uses_force = wind in ("constant", "gust")
-    uses_start = wind in ("case1", "case2", "gust")
-    if uses_force:
-        force = t.vector("wind_force_N", 3, required=False, abs_le=MAX_WIND_FORCE_N)
-        if force is None:
-            raise t.error("wind_force_N", f"missing: wind {wind!r} needs wind_force_N = [fx, fy, fz] (N, world ENU)")
-    else:
-        if t.has("wind_force_N"):
-            raise t.error("wind_force_N", f"only for wind 'constant' or 'gust', not {wind!r}")
-        force = None
-    if not uses_start and t.has("wind_start_s"):
-        raise t.error("wind_start_s", f"only for wind 'case1', 'case2' or 'gust', not {wind!r}")
-    if wind != "gust" and t.has("gust_duration_s"):
-        raise t.error("gust_duration_s", f"only for wind 'gust', not {wind!r}")
-    start_s = t.number("wind_start_s", default=0.0, ge=0.0, le=MAX_DURATION_S)
-    gust = t.number("gust_duration_s", default=1.0, gt=0.0, le=MAX_DURATION_S)
-    noise = NoiseSpec()
-    if t.has("noise"):
-        n = _Table(t.source, "sitl.noise", t.data["noise"], _NOISE_KEYS)
-        noise = NoiseSpec(**{k: n.number(k, default=0.0, ge=0.0, le=MAX_NOISE[k]) for k in _NOISE_KEYS})
-    seed = t.integer("seed", 0, 0, MAX_SEED)
-    ideal = t.boolean("ideal_actuators", True)
-    ground = t.boolean("ground", False)
-    integration = t.string("integration", required=False, choices=INTEGRATIONS, default="sampled")
-    drift = t.string("estimator_drift", required=False, choices=ESTIMATOR_DRIFT_NAMES, default="none")
-    return SitlSpec(wind, force, start_s, gust, noise, seed, ideal, ground, tuple(t.data), integration, drift)
+# ---------------------------------------------------------------------------------------------
+# The JSON Schema and the summary in this module's docstring, both from the models
+# ---------------------------------------------------------------------------------------------
+
+#: Where the shipped schema lives (package data); the first line of each shipped mission points at it.
+SCHEMA_PATH = Path(__file__).resolve().parent / "schemas" / "mission.schema.json"
+SCHEMA_ID = "https://github.com/mavquad/mavquad/blob/main/mavquad/schemas/mission.schema.json"
 
 
-def _parse_trajectory(source: str, raw, start: StartSpec, duration_s: float, waypoints_raw, params: QuadrotorParams,
-                      controller: ControllerSpec) -> TrajectorySpec:
-    """``[trajectory]``: keys by kind, ranges, timing against the mission, and feasibility: the
-    peak tilt the trajectory needs within the controller's and the bridge's tilt limit, its
-    peak thrust within the vehicle's, never below the ground."""
-    if not isinstance(raw, Mapping):
-        raise MissionError(source, "trajectory", f"expected a table ([trajectory]), got {_type_name(raw)}")
-    kind = _Table(source, "trajectory", {k: v for k, v in raw.items() if k == "kind"}, ("kind",)).string(
-        "kind", choices=TRAJECTORY_KINDS)
-    t = _Table(source, "trajectory", raw, _TRAJECTORY_KEYS[kind], f"keys of a {kind!r} trajectory")
-    coord = {"abs_le": MAX_COORDINATE_M}
-    kw: list = []
-    if kind in ("circle", "figure8"):
-        kw.append(("centre_m", t.vector("centre_m", 3, **coord)))
-        if kind == "circle":
-            kw.append(("radius_m", t.number("radius_m", required=True, gt=0.0, le=MAX_COORDINATE_M)))
-            kw.append(("phase_rad", t.number("phase_rad", default=0.0, abs_le=2 * math.pi,
-                                             hint=" (radians, not degrees; 2 pi = 6.283)")))
-        else:
-            kw.append(("half_length_m", t.number("half_length_m", required=True, gt=0.0, le=MAX_COORDINATE_M)))
-        period = t.number("period_s", required=True, gt=0.0, le=MAX_DURATION_S)
-        turns = t.number("turns", default=1.0, gt=0.0, le=1000.0)
-        ramp = t.number("ramp_s", default=0.0, ge=0.0, le=MAX_DURATION_S)
-        if ramp > turns * period:
-            raise t.error("ramp_s", f"{ramp:g} s is longer than the {turns:g} turns of {period:g} s "
-                                    f"({turns * period:g} s): the ramp-in and ramp-out would overlap")
-        kw += [("period_s", period), ("turns", turns), ("ramp_s", ramp)]
-    else:
-        pts = t.raw("points_m", True)
-        if not isinstance(pts, list) or not 2 <= len(pts) <= MAX_TRAJECTORY_POINTS:
-            raise t.error("points_m", f"expected an array of 2 to {MAX_TRAJECTORY_POINTS} points [x, y, z], got "
-                                      f"{_type_name(pts)}")
-        points = tuple(_Table(source, "trajectory", {f"points_m[{i}]": p}, (f"points_m[{i}]",)).vector(
-            f"points_m[{i}]", 3, **coord) for i, p in enumerate(pts))
-        times = t.raw("times_s", True)
-        if not isinstance(times, list) or len(times) != len(points):
-            raise t.error("times_s", f"expected one time per point ({len(points)} numbers), got {_type_name(times)}")
-        times_s = tuple(_check_number(v, lambda p, i=i: t.error(f"times_s[{i}]", p), ge=0.0, le=MAX_DURATION_S)
-                        for i, v in enumerate(times))
-        if times_s[0] != 0.0:
-            raise t.error("times_s[0]", f"must be 0 (times count from the trajectory's start_s), got {times_s[0]:g}")
-        for i in range(1, len(times_s)):
-            if not times_s[i] > times_s[i - 1]:
-                raise t.error(f"times_s[{i}]", f"{times_s[i]:g} s is not after times_s[{i - 1}] = {times_s[i - 1]:g} s")
-        kw += [("points_m", points), ("times_s", times_s)]
-    kw.append(("yaw_rad", t.number("yaw_rad", default=0.0, abs_le=2 * math.pi,
-                                   hint=" (radians, not degrees; 2 pi = 6.283)")))
-    if waypoints_raw is None:
-        start_s = t.number("start_s", default=0.0, ge=0.0, le=MAX_DURATION_S)
-    else:
-        start_s = t.number("start_s", ge=0.0, le=MAX_DURATION_S)
-        if start_s is None:
-            raise t.error("start_s", "missing: with [[waypoints]] the trajectory needs start_s, the mission time "
-                                     "at which it takes over from the waypoints")
-    spec = TrajectorySpec(kind, start_s, tuple(kw))
-    try:
-        with np.errstate(all="ignore"):
-            traj = spec.build()
-    except (ValueError, np.linalg.LinAlgError) as exc:
-        raise MissionError(source, "trajectory", f"{kind}: {exc}") from None
-    end = start_s + traj.duration_s
-    if end > duration_s + 1e-9:
-        raise t.error("start_s" if start_s else "period_s",
-                      f"the {kind} ends at t = {end:g} s ({start_s:g} s + {traj.duration_s:g} s), after the end of "
-                      f"the mission (mission.duration_s = {duration_s:g})")
-    floor = {"ground": 0.0, "takeoff": -start.altitude_m if start.altitude_m else 0.0}.get(start.mode)
-    with np.errstate(all="ignore"):
-        demand = peak_demand(traj, params.g_m_s2)
-    if not all(math.isfinite(v) for v in demand.values()):
-        raise MissionError(source, "trajectory", f"{kind}: the path is not finite (points too close in time?)")
-    if floor is not None:
-        zmin = float(traj.sample(np.linspace(0.0, traj.duration_s, 2001))[0][:, 2].min())
-        if zmin < floor:
-            where = "the ground" if start.mode == "ground" else f"the ground ({start.altitude_m:g} m below the start)"
-            raise MissionError(source, "trajectory", f"{kind}: z = {zmin:g} m is below {where}: z is relative to "
-                               "where offboard control begins, up")
-    tilt_limit, whose = BRIDGE_MAX_TILT_DEG, "the bridge's setpoint tilt limit"
-    ctl_tilt = getattr(controller.gains, "max_tilt_deg", None)
-    if ctl_tilt is not None and ctl_tilt < tilt_limit:
-        tilt_limit, whose = ctl_tilt, f"controller {controller.name!r}'s max_tilt_deg"
-    if demand["min_vertical_m_s2"] <= 0.0:
-        raise MissionError(source, "trajectory", f"{kind}: a downward acceleration of "
-                           f"{params.g_m_s2 - demand['min_vertical_m_s2']:.3g} m/s² exceeds gravity: the rotors "
-                           "cannot pull down")
-    if demand["peak_tilt_deg"] > tilt_limit:
-        raise MissionError(source, "trajectory", f"{kind}: peak acceleration {demand['peak_acceleration_m_s2']:.3g} "
-                           f"m/s² needs {demand['peak_tilt_deg']:.1f}° tilt, beyond {whose} ({tilt_limit:g}°): "
-                           "make it larger, slower (period_s) or ramp in (ramp_s)")
-    thrust_N = params.mass_kg * demand["peak_specific_thrust_m_s2"]
-    if thrust_N > params.thrust_max_N:
-        raise MissionError(source, "trajectory", f"{kind}: peak acceleration {demand['peak_acceleration_m_s2']:.3g} "
-                           f"m/s² needs {thrust_N:.3g} N of thrust, beyond the vehicle's {params.thrust_max_N:.3g} N "
-                           f"(thrust_to_weight {params.thrust_to_weight:g})")
-    return spec
+class _SchemaGenerator(GenerateJsonSchema):
+    """Draft 2020-12 with ``$schema`` / ``$id``; no ``default: null`` (TOML has no null: a key
+    without a default is one the file may leave out)."""
+
+    def generate(self, schema, mode="validation"):
+        out = super().generate(schema, mode=mode)
+        _drop_null_defaults(out)
+        return {"$schema": self.schema_dialect, "$id": SCHEMA_ID, **out}
 
 
-def _parse_wind(t: _Table, start: StartSpec) -> WindSpec:
-    """``[wind]``: speed, direction, turbulence (a MIL-F-8785C intensity or W20 itself), and the
-    built-in simulator's drag area, height, seed and clock start."""
-    speed = t.number("speed_m_s", required=True, ge=0.0, le=MAX_WIND_SPEED_M_S)
-    from_deg = t.number("from_deg", default=0.0, ge=0.0, le=360.0,
-                        hint=" (compass degrees the wind blows from: 0 north, 90 east)")
-    if t.has("turbulence") and t.has("turbulence_w20_m_s"):
-        raise t.error("turbulence_w20_m_s", "give turbulence (an intensity) or turbulence_w20_m_s, not both")
-    if t.has("turbulence_w20_m_s"):
-        turbulence, w20 = "custom", t.number("turbulence_w20_m_s", ge=0.0, le=MAX_WIND_SPEED_M_S)
-    else:
-        turbulence = t.string("turbulence", required=False, choices=tuple(TURBULENCE_W20_M_S), default="none")
-        w20 = TURBULENCE_W20_M_S[turbulence]
-    if w20 > 0 and not speed > 0:
-        raise t.error("speed_m_s", "turbulence needs a mean wind to carry it past the vehicle: speed_m_s > 0")
-    default_h = start.altitude_m if start.altitude_m is not None else 2.5
-    height = t.number("height_m", default=default_h, gt=0.0, le=MAX_COORDINATE_M)
-    drag = t.number("drag_area_m2", default=0.05, ge=0.0, le=10.0)
-    seed = t.integer("seed", 0, 0, MAX_SEED)
-    start_s = t.number("start_s", default=0.0, ge=0.0, le=MAX_DURATION_S)
-    return WindSpec(speed, from_deg, turbulence, w20, height, drag, seed, start_s)
+def _drop_null_defaults(node) -> None:
+    if isinstance(node, dict):
+        if "default" in node and node["default"] is None:
+            del node["default"]
+        for v in node.values():
+            _drop_null_defaults(v)
+    elif isinstance(node, list):
+        for v in node:
+            _drop_null_defaults(v)
+
+
+def mission_json_schema() -> dict:
+    """The JSON Schema (draft 2020-12) of a mission file, from the same models that validate it."""
+    return mission_model().model_json_schema(schema_generator=_SchemaGenerator)
+
+
+def mission_schema_text() -> str:
+    """The JSON Schema as ``mavquad schema`` prints it and mavquad/schemas/mission.schema.json holds it."""
+    return json.dumps(mission_json_schema(), indent=2, ensure_ascii=False) + "\n"
+
+
+def _format_summary() -> str:
+    """One line per table: its keys, and the choices of each key that has them (no schema build:
+    this runs at import)."""
+    def keys(model) -> str:
+        out = []
+        for k, f in model.model_fields.items():
+            kind = next((m for m in f.metadata if isinstance(m, Text) and m.choices), None)
+            out.append(f"{k} ({' | '.join(kind.choices)})" if kind else k)
+        return ", ".join(out)
+    lines = [f"    [mission] {keys(MissionTable)}", f"    [vehicle] preset ({' | '.join(VEHICLE_PRESETS)}), "
+             + ", ".join(_VEHICLE_FIELDS),
+             f"    [controller] name ({' | '.join(CONTROLLERS)}), interface ({' | '.join(INTERFACES)}), rate_hz, "
+             "adaptation_freeze_s, gains (the controller's gain dataclass's fields)",
+             f"    [start] {keys(StartTable)}", f"    [[waypoints]] {keys(WaypointTable)}"]
+    lines += [f"    [trajectory] kind = {k!r}: {keys(m)}" for k, m in _TRAJECTORIES.items()]
+    lines += [f"    [wind] {keys(WindTable)}", f"    [sitl] {keys(SitlTable)}", f"    [sitl.noise] {keys(NoiseTable)}",
+              f"    [external_position] {keys(ExternalPositionTable)}"]
+    return "\n".join(lines)
+
+
+__doc__ = __doc__.replace("{summary}", _format_summary())

@@ -33,17 +33,20 @@ from pymavlink.dialects.v20 import common as mavlink
 from mavquad.frames import (euler_from_quaternion, position_enu_to_ned, quaternion_conjugate,
                             quaternion_enu_flu_to_ned_frd, quaternion_normalize, quaternion_rotate,
                             velocity_enu_to_ned)
+from mavquad.mission import (EXTERNAL_POSE_LATENCY_MS_RANGE, EXTERNAL_POSE_NOISE_M_RANGE,
+                             EXTERNAL_POSE_RATE_HZ_RANGE, EXTERNAL_POSE_SOURCES)
 
 #: pose_covariance / velocity_covariance with a NaN first element: "unknown" (MAVLink), so the
 #: autopilot uses its own noise parameters (PX4 EKF2_EVP_NOISE / EKF2_EVV_NOISE / EKF2_EVA_NOISE)
 UNKNOWN_COVARIANCE = [math.nan] + [0.0] * 20
 MESSAGES = ("ODOMETRY", "VISION_POSITION_ESTIMATE")
-#: bounds of the options (mission keys and CLI): a lab's mocap runs at 30-360 Hz; EKF2 buffers
-#: EV samples up to EKF2_EV_DELAY's 300 ms maximum
-RATE_HZ_RANGE = (1.0, 250.0)
-LATENCY_MS_RANGE = (0.0, 300.0)
-NOISE_M_RANGE = (0.0, 0.5)
-SOURCES = ("sim-truth",)
+#: bounds of the options (mission keys and CLI): defined with the mission format, whose schema
+#: states them (mavquad.mission: a lab's mocap runs at 30-360 Hz; EKF2 buffers EV samples up to
+#: EKF2_EV_DELAY's 300 ms maximum)
+RATE_HZ_RANGE = EXTERNAL_POSE_RATE_HZ_RANGE
+LATENCY_MS_RANGE = EXTERNAL_POSE_LATENCY_MS_RANGE
+NOISE_M_RANGE = EXTERNAL_POSE_NOISE_M_RANGE
+SOURCES = EXTERNAL_POSE_SOURCES
 
 
 class ParamNeed(NamedTuple):
