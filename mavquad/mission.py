@@ -32,6 +32,7 @@ from __future__ import annotations
 
 import difflib
 import functools
+import inspect
 import json
 import math
 import re
@@ -484,14 +485,8 @@ def _refuse_unknown(data: Mapping, valid: tuple, what: str = "keys") -> None:
 
 
 class _Value:
-    """A mission value's type: ``check(v)`` gives the value or this module's message, and
+    """A mission value's type: its ``check(v, at)`` gives the value or this module's message, its
     ``json_schema()`` the same rule for editors: one set of numbers for both."""
-
-    def check(self, v, at: tuple = ()):
-        raise NotImplementedError
-
-    def json_schema(self) -> dict:
-        raise NotImplementedError
 
     def _field(self, v):
         if v is None:  # TOML has no null; a dict given to parse_mission may
@@ -700,7 +695,7 @@ class Points(_Value):
 
 @dataclass(frozen=True)
 class PointTimes(_Value):
-    """``[trajectory] times_s``: one time per point of ``points_m`` (validated before it)."""
+    """``[trajectory] times_s``: one time per point of ``points_m`` (a field checked before this one)."""
 
     def __get_pydantic_core_schema__(self, source, handler):
         return core_schema.with_info_plain_validator_function(self._with_points)
@@ -757,11 +752,6 @@ class _Table(BaseModel):
         """Checks of the table as a whole before its values (none by default)."""
 
 
-def _key_error(at: tuple, problem: str):
-    """A cross-field problem found by a model validator, at ``at`` below that model."""
-    _fail(problem, at)
-
-
 class MissionTable(_Table):
     """[mission]: what the run is called and how long it flies."""
 
@@ -773,12 +763,30 @@ class MissionTable(_Table):
         description="Flight time from the start of offboard control (direct runs: the whole run).")
 
 
+#: the units the names of QuadrotorParams's fields spell (for the schema and the reference)
+_VEHICLE_UNITS = {"mass_kg": "kg", "arm_length_m": "m", "Ixx_kg_m2": "kg m^2", "Iyy_kg_m2": "kg m^2",
+                  "Izz_kg_m2": "kg m^2", "kf_N_s2": "N s^2", "km_N_m_s2": "N m s^2", "g_m_s2": "m/s^2",
+                  "motor_time_constant_s": "s"}
+
+
+#: what a vehicle override means beyond its bounds
+_VEHICLE_NOTES = {
+    "Ixx_kg_m2": " Each principal moment at most the sum of the other two (a rigid body).",
+    "Iyy_kg_m2": " Each principal moment at most the sum of the other two (a rigid body).",
+    "Izz_kg_m2": " Each principal moment at most the sum of the other two (a rigid body).",
+    "km_N_m_s2": " km / kf (the yaw torque per newton of thrust) within [1e-4, 1] m.",
+    "thrust_to_weight": " Sets the rotor-speed limit; above 1: a vehicle that cannot hover cannot fly.",
+    "motor_time_constant_s": " A rotor-speed lag (0: ideal motors); direct runs need sitl.ideal_actuators = false "
+                             "for it."}
+
+
 def _vehicle_field(k: str):
     lo, hi = PARAM_BOUNDS[k]
     bound = (Number(gt=lo, le=hi, low_hint=_BOUND_REASONS.get(k, "")) if k in _STRICT_LOWER
              else Number(ge=lo, le=hi))
-    return (Annotated[float, bound], Field(None, description=f"Overrides the preset's QuadrotorParams.{k} "
-                                                               "(mavquad/vehicle.py, vehicle.PARAM_BOUNDS)."))
+    return (Annotated[float, replace(bound, unit=_VEHICLE_UNITS.get(k, ""))],
+            Field(None, description=f"Overrides the preset's QuadrotorParams.{k} (mavquad/vehicle.py, "
+                                    "vehicle.PARAM_BOUNDS)." + _VEHICLE_NOTES.get(k, "")))
 
 
 class _VehicleBase(_Table):
@@ -791,7 +799,7 @@ class _VehicleBase(_Table):
             self.spec().params()
         except ValueError as exc:  # the parameter object's cross checks (inertia, km / kf): name a key the file set
             named = [k for k, _ in self.spec().overrides if re.search(rf"\b{re.escape(k)}\b", str(exc))]
-            _key_error((named[-1],) if named else ("preset",), str(exc))
+            _fail(str(exc), (named[-1],) if named else ("preset",))
         return self
 
     def spec(self) -> VehicleSpec:
@@ -821,20 +829,30 @@ class _Gains(_Table):
             self._gains = self._gains_type(**kw)
         except (ValueError, TypeError) as exc:  # the gain dataclass's own checks: name the gain when the message does
             named = [k for k in kw if re.search(rf"\b{re.escape(k)}\b", str(exc))]
-            _key_error((named[0],) if len(named) == 1 else (), str(exc))
+            _fail(str(exc), (named[0],) if len(named) == 1 else ())
         return self
+
+
+def _field_comments(cls: type) -> dict:
+    """``{field: its trailing comment}`` in the gain dataclass's source (units, meaning), for the schema."""
+    try:
+        source = inspect.getsource(cls)
+    except (OSError, TypeError):  # a class defined where its source cannot be read
+        return {}
+    return dict(re.findall(r"^\s+(\w+)\s*:[^#\n]*=[^#\n]*#\s*(.+?)\s*$", source, re.M))
 
 
 def _gains_model(entry: ControllerEntry) -> type:
     cls = entry.gains_type
     defaults = cls()
     one_or_more = {f.name for f in fields(cls) if f.type in ("object", object)}  # a number, or one per element
+    comments = _field_comments(cls)
     kinds = {}
     for f in fields(cls):
         d = getattr(defaults, f.name)
         kind = (Flag() if isinstance(d, bool) else Text() if isinstance(d, str) else OneOrMoreGains()
                 if f.name in one_or_more else PerAxisGain(len(d)) if isinstance(d, tuple) else _GAIN)
-        kinds[f.name] = (Annotated[Any, kind], Field(d))
+        kinds[f.name] = (Annotated[Any, kind], Field(d, description=comments.get(f.name)))
     model = create_model(f"{cls.__name__}Table", __base__=_Gains,
                          __doc__=f"[controller.gains] of controller {entry.name!r}: fields of {cls.__name__}. "
                                  + (cls.__doc__ or "").strip().split("\n\n")[0], **kinds)
@@ -852,11 +870,11 @@ class _ControllerBase(_Table):
         if self.interface not in entry.interfaces:
             name, interface = self.name, self.interface
             if interface == "position":
-                _key_error(("interface",), f"controller {name!r} does not support interface 'position' (the "
-                           "reference sent to the autopilot's own position controller: that is controller "
-                           f"'autopilot'); {name!r} supports: {', '.join(entry.interfaces)}")
-            _key_error(("interface",), f"controller {name!r} does not support interface {interface!r}; "
-                                       f"it supports: {', '.join(entry.interfaces)}")
+                _fail(f"controller {name!r} does not support interface 'position' (the "
+                      "reference sent to the autopilot's own position controller: that is controller "
+                      f"'autopilot'); {name!r} supports: {', '.join(entry.interfaces)}", ("interface",))
+            _fail(f"controller {name!r} does not support interface {interface!r}; "
+                  f"it supports: {', '.join(entry.interfaces)}", ("interface",))
         return self
 
     def spec(self) -> ControllerSpec:
@@ -928,9 +946,9 @@ class StartTable(_Table):
     @model_validator(mode="after")
     def _altitude(self):
         if self.mode == "takeoff" and self.altitude_m is None:
-            _key_error(("altitude_m",), "missing required key")
+            _fail("missing required key", ("altitude_m",))
         if self.mode != "takeoff" and self.altitude_m is not None:
-            _key_error(("altitude_m",), f"only for mode 'takeoff', not {self.mode!r}")
+            _fail(f"only for mode 'takeoff', not {self.mode!r}", ("altitude_m",))
         return self
 
     def floor_m(self) -> Optional[float]:
@@ -950,7 +968,7 @@ class WaypointTable(_Table):
     hold_s: Annotated[float, Number(ge=0.0, le=MAX_DURATION_S, unit="s")] = Field(
         None, description="Hold after reaching it (default: until the next waypoint's start_s, or the end).")
     acceptance_radius_m: Annotated[float, Number(gt=0.0, le=MAX_COORDINATE_M, unit="m")] = Field(
-        DEFAULT_ACCEPTANCE_RADIUS_M, description="Reached within this distance (the bridge only).")
+        DEFAULT_ACCEPTANCE_RADIUS_M, description="When the bridge counts it reached (the bridge only).")
     start_s: Annotated[float, _TIME] = Field(
         None, description="Switch to this waypoint at this time. If absent, the bridge switches after reaching the "
                           "previous waypoint and holding its hold_s; direct runs (no 'reached' test) start it at the "
@@ -992,15 +1010,15 @@ class _TrajectoryBase(_Table):
     def _ramp(self):
         ramp, turns, period = getattr(self, "ramp_s", 0.0), getattr(self, "turns", 1.0), getattr(self, "period_s", 0)
         if ramp > turns * period:
-            _key_error(("ramp_s",), f"{ramp:g} s is longer than the {turns:g} turns of {period:g} s "
-                                    f"({turns * period:g} s): the ramp-in and ramp-out would overlap")
+            _fail(f"{ramp:g} s is longer than the {turns:g} turns of {period:g} s "
+                  f"({turns * period:g} s): the ramp-in and ramp-out would overlap", ("ramp_s",))
         times = getattr(self, "times_s", None)
         if times is not None:
             if times[0] != 0.0:
-                _key_error(("times_s", 0), f"must be 0 (times count from the trajectory's start_s), got {times[0]:g}")
+                _fail(f"must be 0 (times count from the trajectory's start_s), got {times[0]:g}", ("times_s", 0))
             for i in range(1, len(times)):
                 if not times[i] > times[i - 1]:
-                    _key_error(("times_s", i), f"{times[i]:g} s is not after times_s[{i - 1}] = {times[i - 1]:g} s")
+                    _fail(f"{times[i]:g} s is not after times_s[{i - 1}] = {times[i - 1]:g} s", ("times_s", i))
         return self
 
     _listed: ClassVar[tuple] = ()  # the keys in the format's order, if not the fields' (checking) order
@@ -1017,8 +1035,13 @@ class _TrajectoryBase(_Table):
 
 
 _TRAJECTORY_START = Field(None, description="Mission time at which it begins: required with [[waypoints]] (it takes "
-                                            "over from them), default 0 without.")
-_TRAJECTORY_YAW = Field(0.0, description="Heading along the path.")
+                                            "over from them; not before the last waypoint's start), default 0 "
+                                            "without (the start point held until then).")
+_TRAJECTORY_YAW = Field(0.0, description="Heading held along the path.")
+_RAMP_TEXT = ("The phase rate ramps from 0 to 2 pi / period_s over ramp_s (smoothstep 3 tau^2 - 2 tau^3) and back "
+              "at the end: velocity and acceleration continuous from a hover; 0 starts tangentially at full speed "
+              "(a velocity step). At most turns x period_s.")
+_KIND = "Which trajectory: one of TRAJECTORY_KINDS (mavquad/control/trajectory.py)."
 _PERIOD = Number(gt=0.0, le=MAX_DURATION_S, unit="s")
 _TURNS = Number(gt=0.0, le=1000.0)
 _RAMP = Number(ge=0.0, le=MAX_DURATION_S, unit="s")
@@ -1031,13 +1054,16 @@ class CircleTrajectory(_TrajectoryBase):
     _what: ClassVar[str] = "keys of a 'circle' trajectory"
     _listed: ClassVar[tuple] = ("kind", "start_s", "centre_m", "radius_m", "period_s", "turns", "ramp_s",
                                 "phase_rad", "yaw_rad")
-    kind: Literal["circle"]
+    kind: Literal["circle"] = Field(description=_KIND)
     centre_m: Annotated[tuple, _COORDINATES] = Field(description="Centre [x, y, z].")
     radius_m: Annotated[float, _RADIUS] = Field(description="Radius.")
-    phase_rad: Annotated[float, _ANGLE] = Field(0.0, description="Starting angle on the circle.")
-    period_s: Annotated[float, _PERIOD] = Field(description="Time of one turn.")
-    turns: Annotated[float, _TURNS] = Field(1.0, description="Number of turns.")
-    ramp_s: Annotated[float, _RAMP] = Field(0.0, description="Speed ramp-in and ramp-out time.")
+    phase_rad: Annotated[float, _ANGLE] = Field(0.0, description="The start point: centre + radius (cos, sin, 0) "
+                                                             "of it.")
+    period_s: Annotated[float, _PERIOD] = Field(description="One turn at full speed (|v| = 2 pi r / T, "
+                                                          "|a| = 4 pi^2 r / T^2).")
+    turns: Annotated[float, _TURNS] = Field(1.0, description="Number of turns; the circle lasts turns x period_s "
+                                                             "+ ramp_s.")
+    ramp_s: Annotated[float, _RAMP] = Field(0.0, description=_RAMP_TEXT)
     yaw_rad: Annotated[float, _ANGLE] = _TRAJECTORY_YAW
     start_s: Annotated[float, _TIME] = _TRAJECTORY_START
 
@@ -1046,12 +1072,15 @@ class Figure8Trajectory(_TrajectoryBase):
     """[trajectory] kind = 'figure8'."""
 
     _what: ClassVar[str] = "keys of a 'figure8' trajectory"
-    kind: Literal["figure8"]
+    kind: Literal["figure8"] = Field(description=_KIND)
     centre_m: Annotated[tuple, _COORDINATES] = Field(description="Centre [x, y, z].")
-    half_length_m: Annotated[float, _RADIUS] = Field(description="Half the length of the figure eight.")
-    period_s: Annotated[float, _PERIOD] = Field(description="Time of one figure eight.")
-    turns: Annotated[float, _TURNS] = Field(1.0, description="Number of figure eights.")
-    ramp_s: Annotated[float, _RAMP] = Field(0.0, description="Speed ramp-in and ramp-out time.")
+    half_length_m: Annotated[float, _RADIUS] = Field(
+        description="A of the lemniscate of Gerono x = A sin th, y = (A/2) sin 2 th: 2A long, A wide, starting at "
+                    "its crossing.")
+    period_s: Annotated[float, _PERIOD] = Field(description="One pair of loops at full speed.")
+    turns: Annotated[float, _TURNS] = Field(1.0, description="Number of figure eights; it lasts turns x period_s + "
+                                                             "ramp_s.")
+    ramp_s: Annotated[float, _RAMP] = Field(0.0, description=_RAMP_TEXT)
     yaw_rad: Annotated[float, _ANGLE] = _TRAJECTORY_YAW
     start_s: Annotated[float, _TIME] = _TRAJECTORY_START
 
@@ -1060,9 +1089,11 @@ class MinimumJerkTrajectory(_TrajectoryBase):
     """[trajectory] kind = 'minimum_jerk': through points at times."""
 
     _what: ClassVar[str] = "keys of a 'minimum_jerk' trajectory"
-    kind: Literal["minimum_jerk"]
+    kind: Literal["minimum_jerk"] = Field(description=_KIND)
     points_m: Annotated[tuple, Points()] = Field(description="[[x, y, z], ...], 2 to 1000 points.")
-    times_s: Annotated[tuple, PointTimes()] = Field(description="One time per point, from 0, increasing.")
+    times_s: Annotated[tuple, PointTimes()] = Field(
+        description="One time per point, from 0, increasing: the minimum-jerk spline through the points (a quintic "
+                    "per segment, C4 at the joins, at rest at both ends).")
     yaw_rad: Annotated[float, _ANGLE] = _TRAJECTORY_YAW
     start_s: Annotated[float, _TIME] = _TRAJECTORY_START
 
@@ -1085,18 +1116,25 @@ def _trajectory_table(v):
 class NoiseTable(_Table):
     """[sitl] noise: sensor noise sigmas (the SITL only: direct runs give the controller the true state)."""
 
-    position_m: Annotated[float, Number(ge=0.0, le=MAX_NOISE["position_m"], unit="m")] = 0.0
-    velocity_m_s: Annotated[float, Number(ge=0.0, le=MAX_NOISE["velocity_m_s"], unit="m/s")] = 0.0
-    attitude_deg: Annotated[float, Number(ge=0.0, le=MAX_NOISE["attitude_deg"], unit="deg")] = 0.0
-    gyro_deg_s: Annotated[float, Number(ge=0.0, le=MAX_NOISE["gyro_deg_s"], unit="deg/s")] = 0.0
-    accel_m_s2: Annotated[float, Number(ge=0.0, le=MAX_NOISE["accel_m_s2"], unit="m/s^2")] = 0.0
+    position_m: Annotated[float, Number(ge=0.0, le=MAX_NOISE["position_m"], unit="m")] = Field(
+        0.0, description="Position, per axis.")
+    velocity_m_s: Annotated[float, Number(ge=0.0, le=MAX_NOISE["velocity_m_s"], unit="m/s")] = Field(
+        0.0, description="Velocity, per axis.")
+    attitude_deg: Annotated[float, Number(ge=0.0, le=MAX_NOISE["attitude_deg"], unit="deg")] = Field(
+        0.0, description="Roll, pitch and yaw.")
+    gyro_deg_s: Annotated[float, Number(ge=0.0, le=MAX_NOISE["gyro_deg_s"], unit="deg/s")] = Field(
+        0.0, description="Body rates.")
+    accel_m_s2: Annotated[float, Number(ge=0.0, le=MAX_NOISE["accel_m_s2"], unit="m/s^2")] = Field(
+        0.0, description="Accelerometer, per axis.")
 
 
 class SitlTable(_Table):
     """[sitl]: SITL-only settings (ignored, with a notice, against a real autopilot) and the direct
     runs' plant."""
 
-    wind: Annotated[str, Text(choices=WIND_NAMES)] = Field("none", description="Wind model of sitl.world.wind.")
+    wind: Annotated[str, Text(choices=WIND_NAMES)] = Field(
+        "none", description="The thesis's Case I (reconstructed) and Case II, a constant or a step-gust world force "
+                            "(sitl.world.wind).")
     wind_force_N: Annotated[tuple, Vector(3, Number(abs_le=MAX_WIND_FORCE_N, unit="N"))] = Field(
         None, description="World ENU force: required for wind 'constant' / 'gust', and only there.")
     wind_start_s: Annotated[float, _TIME] = Field(
@@ -1104,8 +1142,8 @@ class SitlTable(_Table):
                          "offboard control (mavquad fly: the built-in SITL is calm until OFFBOARD).")
     gust_duration_s: Annotated[float, Number(gt=0.0, le=MAX_DURATION_S, unit="s")] = Field(
         1.0, description="'gust' only.")
-    noise: NoiseTable = Field(default_factory=NoiseTable, description="Sensor noise sigmas.")
-    seed: Annotated[int, _SEED] = Field(0, description="Noise seed.")
+    noise: NoiseTable = Field(default_factory=NoiseTable, description="Sensor-noise sigmas of the SITL.")
+    seed: Annotated[int, _SEED] = Field(0, description="Noise seed (and the estimator drift's).")
     ideal_actuators: Annotated[bool, Flag()] = Field(
         True, description="Direct runs: the thesis's ideal actuators (true) or saturated motors (false); the SITL "
                           "is always saturated.")
@@ -1116,20 +1154,23 @@ class SitlTable(_Table):
                                "stepped by Euler: a flight computer) or 'continuous' (the controller at every RK4 "
                                "stage, its states integrated with the plant: the thesis's simulation).")
     estimator_drift: Annotated[str, Text(choices=ESTIMATOR_DRIFT_NAMES)] = Field(
-        "none", description="The SITL's estimate: 'none' (the truth) or 'px4_sih_gnss' (a GNSS-aided EKF's slow "
-                            "position wander, fitted to real PX4 SIH: sitl.vehicle.ESTIMATOR_DRIFTS).")
+        "none", description="The SITL's estimate: 'none' (the truth) or 'px4_sih_gnss' (the truth plus a GNSS-aided "
+                            "EKF's slow position wander: a per-axis Gauss-Markov error fitted to real PX4 SIH, "
+                            "sigma 0.10 / 0.25 m and tau 2 / 5 s horizontal / vertical, "
+                            "sitl.vehicle.ESTIMATOR_DRIFTS). HIL_STATE_QUATERNION keeps giving the truth, so "
+                            "summary.json estimate_error shows the wander; ignored in direct runs.")
 
     @model_validator(mode="after")
     def _wind_keys(self):
         wind, given = self.wind, self._given
         if wind in ("constant", "gust") and self.wind_force_N is None:
-            _key_error(("wind_force_N",), f"missing: wind {wind!r} needs wind_force_N = [fx, fy, fz] (N, world ENU)")
+            _fail(f"missing: wind {wind!r} needs wind_force_N = [fx, fy, fz] (N, world ENU)", ("wind_force_N",))
         if wind not in ("constant", "gust") and "wind_force_N" in given:
-            _key_error(("wind_force_N",), f"only for wind 'constant' or 'gust', not {wind!r}")
+            _fail(f"only for wind 'constant' or 'gust', not {wind!r}", ("wind_force_N",))
         if wind not in ("case1", "case2", "gust") and "wind_start_s" in given:
-            _key_error(("wind_start_s",), f"only for wind 'case1', 'case2' or 'gust', not {wind!r}")
+            _fail(f"only for wind 'case1', 'case2' or 'gust', not {wind!r}", ("wind_start_s",))
         if wind != "gust" and "gust_duration_s" in given:
-            _key_error(("gust_duration_s",), f"only for wind 'gust', not {wind!r}")
+            _fail(f"only for wind 'gust', not {wind!r}", ("gust_duration_s",))
         return self
 
     def spec(self) -> SitlSpec:
@@ -1143,27 +1184,31 @@ class WindTable(_Table):
     one flies it; ArduPilot's SITL gets SIM_WIND_*, with --allow-param-change)."""
 
     speed_m_s: Annotated[float, Number(ge=0.0, le=MAX_WIND_SPEED_M_S, unit="m/s")] = Field(
-        description="Mean wind speed.")
+        description="The mean wind at the flight height.")
     from_deg: Annotated[float, Number(ge=0.0, le=360.0, unit="deg",
                                       hint=" (compass degrees the wind blows from: 0 north, 90 east)")] = Field(
-        0.0, description="Compass direction the wind blows from (0 north, 90 east).")
+        0.0, description="The compass direction it blows from (0 north, 90 east: ArduPilot's SIM_WIND_DIR "
+                         "convention).")
     turbulence: Annotated[str, Text(choices=tuple(TURBULENCE_W20_M_S))] = Field(
-        None, description="MIL-F-8785C intensity (default 'none'); or give turbulence_w20_m_s.")
+        None, description="MIL-F-8785C intensity by the wind at 20 ft, W20 = 0, 15, 30, 45 kt (default 'none'); "
+                          "or give turbulence_w20_m_s. Turbulence needs speed_m_s > 0.")
     turbulence_w20_m_s: Annotated[float, Number(ge=0.0, le=MAX_WIND_SPEED_M_S, unit="m/s")] = Field(
         None, description="The turbulence's W20 (wind speed at 20 ft) itself, instead of turbulence.")
     height_m: Annotated[float, Number(gt=0.0, le=MAX_COORDINATE_M, unit="m")] = Field(
-        None, description="Height the turbulence scales are taken at (default: the take-off altitude, else 2.5).")
+        None, description="Sets the turbulence's scale lengths and intensities (below 10 ft: 10 ft); default: the "
+                          "take-off altitude, else 2.5.")
     drag_area_m2: Annotated[float, Number(ge=0.0, le=10.0, unit="m^2")] = Field(
-        0.05, description="The built-in simulator's drag area of the vehicle.")
-    seed: Annotated[int, _SEED] = Field(0, description="The built-in simulator's turbulence seed.")
-    start_s: Annotated[float, _TIME] = Field(0.0, description="The built-in simulator's wind clock start.")
+        0.05, description="The built-in simulator's Cd A of the force 1/2 rho CdA |W| W.")
+    seed: Annotated[int, _SEED] = Field(0, description="The built-in simulator's seed of the gusts' white noise.")
+    start_s: Annotated[float, _TIME] = Field(0.0, description="The built-in simulator's wind clock start (from "
+                                                              "offboard control, as sitl.wind_start_s).")
 
     @model_validator(mode="after")
     def _turbulence(self):
         if "turbulence" in self._given and "turbulence_w20_m_s" in self._given:
-            _key_error(("turbulence_w20_m_s",), "give turbulence (an intensity) or turbulence_w20_m_s, not both")
+            _fail("give turbulence (an intensity) or turbulence_w20_m_s, not both", ("turbulence_w20_m_s",))
         if self.w20_m_s() > 0 and not self.speed_m_s > 0:
-            _key_error(("speed_m_s",), "turbulence needs a mean wind to carry it past the vehicle: speed_m_s > 0")
+            _fail("turbulence needs a mean wind to carry it past the vehicle: speed_m_s > 0", ("speed_m_s",))
         return self
 
     def w20_m_s(self) -> float:
@@ -1186,7 +1231,7 @@ class ExternalPositionTable(_Table):
     model_config = ConfigDict(json_schema_extra={"anyOf": [{"maxProperties": 0}, {"required": ["source"]}]})
     source: Annotated[str, Text(choices=EXTERNAL_POSE_SOURCES)] = Field(
         None, description="Required (unless the table is empty): 'sim-truth' relays the simulator's ground truth "
-                          "(a real vehicle has none).")
+                          "(a real vehicle has none: refused at connect).")
     rate_hz: Annotated[float, Number(ge=EXTERNAL_POSE_RATE_HZ_RANGE[0], le=EXTERNAL_POSE_RATE_HZ_RANGE[1],
                                      unit="Hz")] = Field(50.0, description="Poses per second.")
     latency_ms: Annotated[float, Number(ge=EXTERNAL_POSE_LATENCY_MS_RANGE[0], le=EXTERNAL_POSE_LATENCY_MS_RANGE[1],
@@ -1198,7 +1243,7 @@ class ExternalPositionTable(_Table):
     @model_validator(mode="after")
     def _source(self):
         if self._given and self.source is None:
-            _key_error(("source",), "missing required key")
+            _fail("missing required key", ("source",))
         return self
 
     def spec(self) -> ExternalPositionSpec:
@@ -1232,24 +1277,24 @@ class _MissionBase(_Table):
         waypoints = () if self.waypoints is None else tuple(w.spec() for w in self.waypoints)
         sitl = self.sitl.spec() if self.sitl is not None else SitlSpec()
         if self.wind is not None and sitl.wind != "none":
-            _key_error(("sitl", "wind"), f"{sitl.wind!r} and a [wind] table: one wind at a time (remove sitl.wind, "
-                                         "or the [wind] table)")
+            _fail(f"{sitl.wind!r} and a [wind] table: one wind at a time (remove sitl.wind, "
+                  "or the [wind] table)", ("sitl", "wind"))
         if waypoints:
             try:
                 starts = _direct_starts(waypoints, self.mission.duration_s, "")  # timing is checked once, here
             except MissionError as exc:
                 _fail(exc.problem, tuple(_split_key(exc.key)))
             if trajectory is not None and starts[-1] > trajectory.start_s:
-                _key_error(("trajectory", "start_s"), f"the trajectory starts at t = {trajectory.start_s:g} s, "
-                           f"before the last waypoint (t = {starts[-1]:g} s): it is flown after the waypoints")
+                _fail(f"the trajectory starts at t = {trajectory.start_s:g} s, before the last waypoint "
+                      f"(t = {starts[-1]:g} s): it is flown after the waypoints", ("trajectory", "start_s"))
         if sitl.ideal_actuators and params.motor_time_constant_s > 0:
             key = ("sitl", "ideal_actuators") if "ideal_actuators" in sitl.given else ("vehicle",
                                                                                        "motor_time_constant_s")
-            _key_error(key, "a motor lag (vehicle.motor_time_constant_s > 0) needs saturated motors: set "
-                            "sitl.ideal_actuators = false")
+            _fail("a motor lag (vehicle.motor_time_constant_s > 0) needs saturated motors: set "
+                  "sitl.ideal_actuators = false", key)
         if start.mode == "ground" and "ground" in sitl.given and not sitl.ground:
-            _key_error(("sitl", "ground"), "start.mode = 'ground' needs the ground plane: remove sitl.ground or "
-                                           "set it to true")
+            _fail("start.mode = 'ground' needs the ground plane: remove sitl.ground or "
+                  "set it to true", ("sitl", "ground"))
         return self
 
     def _trajectory(self, params: QuadrotorParams, controller: ControllerSpec) -> TrajectorySpec:
@@ -1259,47 +1304,47 @@ class _MissionBase(_Table):
         t, start, duration_s = self.trajectory, self.start, self.mission.duration_s
         kind = t.kind
         if t.start_s is None and self.waypoints is not None:
-            _key_error(("trajectory", "start_s"), "missing: with [[waypoints]] the trajectory needs start_s, the "
-                                                  "mission time at which it takes over from the waypoints")
+            _fail("missing: with [[waypoints]] the trajectory needs start_s, the "
+                  "mission time at which it takes over from the waypoints", ("trajectory", "start_s"))
         start_s = t.start_s if t.start_s is not None else 0.0
         spec = t.spec(start_s)
         try:
             with np.errstate(all="ignore"):
                 traj = spec.build()
         except (ValueError, np.linalg.LinAlgError) as exc:
-            _key_error(("trajectory",), f"{kind}: {exc}")
+            _fail(f"{kind}: {exc}", ("trajectory",))
         end = start_s + traj.duration_s
         if end > duration_s + 1e-9:
-            _key_error(("trajectory", "start_s" if start_s else "period_s"),
-                       f"the {kind} ends at t = {end:g} s ({start_s:g} s + {traj.duration_s:g} s), after the end of "
-                       f"the mission (mission.duration_s = {duration_s:g})")
+            _fail(f"the {kind} ends at t = {end:g} s ({start_s:g} s + {traj.duration_s:g} s), after the end of "
+                  f"the mission (mission.duration_s = {duration_s:g})",
+                  ("trajectory", "start_s" if start_s else "period_s"))
         with np.errstate(all="ignore"):
             demand = peak_demand(traj, params.g_m_s2)
         if not all(math.isfinite(v) for v in demand.values()):
-            _key_error(("trajectory",), f"{kind}: the path is not finite (points too close in time?)")
+            _fail(f"{kind}: the path is not finite (points too close in time?)", ("trajectory",))
         floor = start.floor_m()
         if floor is not None:
             zmin = float(traj.sample(np.linspace(0.0, traj.duration_s, 2001))[0][:, 2].min())
             if zmin < floor:
-                _key_error(("trajectory",), f"{kind}: z = {zmin:g} m is below {start.ground_text()}: z is relative "
-                                            "to where offboard control begins, up")
+                _fail(f"{kind}: z = {zmin:g} m is below {start.ground_text()}: z is relative "
+                      "to where offboard control begins, up", ("trajectory",))
         tilt_limit, whose = BRIDGE_MAX_TILT_DEG, "the bridge's setpoint tilt limit"
         ctl_tilt = getattr(controller.gains, "max_tilt_deg", None)
         if ctl_tilt is not None and ctl_tilt < tilt_limit:
             tilt_limit, whose = ctl_tilt, f"controller {controller.name!r}'s max_tilt_deg"
         if demand["min_vertical_m_s2"] <= 0.0:
-            _key_error(("trajectory",), f"{kind}: a downward acceleration of "
-                       f"{params.g_m_s2 - demand['min_vertical_m_s2']:.3g} m/s² exceeds gravity: the rotors "
-                       "cannot pull down")
+            _fail(f"{kind}: a downward acceleration of "
+                  f"{params.g_m_s2 - demand['min_vertical_m_s2']:.3g} m/s² exceeds gravity: the rotors "
+                  "cannot pull down", ("trajectory",))
         if demand["peak_tilt_deg"] > tilt_limit:
-            _key_error(("trajectory",), f"{kind}: peak acceleration {demand['peak_acceleration_m_s2']:.3g} m/s² "
-                       f"needs {demand['peak_tilt_deg']:.1f}° tilt, beyond {whose} ({tilt_limit:g}°): make it "
-                       "larger, slower (period_s) or ramp in (ramp_s)")
+            _fail(f"{kind}: peak acceleration {demand['peak_acceleration_m_s2']:.3g} m/s² "
+                  f"needs {demand['peak_tilt_deg']:.1f}° tilt, beyond {whose} ({tilt_limit:g}°): make it "
+                  "larger, slower (period_s) or ramp in (ramp_s)", ("trajectory",))
         thrust_N = params.mass_kg * demand["peak_specific_thrust_m_s2"]
         if thrust_N > params.thrust_max_N:
-            _key_error(("trajectory",), f"{kind}: peak acceleration {demand['peak_acceleration_m_s2']:.3g} m/s² "
-                       f"needs {thrust_N:.3g} N of thrust, beyond the vehicle's {params.thrust_max_N:.3g} N "
-                       f"(thrust_to_weight {params.thrust_to_weight:g})")
+            _fail(f"{kind}: peak acceleration {demand['peak_acceleration_m_s2']:.3g} m/s² "
+                  f"needs {thrust_N:.3g} N of thrust, beyond the vehicle's {params.thrust_max_N:.3g} N "
+                  f"(thrust_to_weight {params.thrust_to_weight:g})", ("trajectory",))
         return spec
 
     def to_mission(self, source: str) -> Mission:
@@ -1355,7 +1400,7 @@ def _mission_model(controllers_now: tuple) -> type:
     desc = {"mission": "What the run is called and how long it flies.",
             "vehicle": "The airframe.", "controller": "The controller, its interface, rate and gains.",
             "start": "How offboard control begins.",
-            "waypoints": "[[waypoints]]: at least one (unless a [trajectory] replaces them).",
+            "waypoints": "Flown in order: at least one (unless a [trajectory] replaces them).",
             "trajectory": "A moving reference, after the waypoints or instead of them.",
             "wind": "Steady wind + Dryden turbulence (instead of sitl.wind).",
             "sitl": "SITL-only settings and the direct runs' plant.",
@@ -1367,13 +1412,16 @@ def _mission_model(controllers_now: tuple) -> type:
                     Field(description=desc["controller"])),
         start=(StartTable, Field(description=desc["start"])),
         waypoints=(Annotated[list[WaypointTable], WrapValidator(_waypoints_array)],
-                   Field(None, validate_default=True, description=desc["waypoints"], json_schema_extra={"minItems": 1})),
+                   Field(None, validate_default=True, description=desc["waypoints"],
+                         json_schema_extra={"minItems": 1})),
         trajectory=(Annotated[Union[trajectories], Discriminator(_tag), BeforeValidator(_trajectory_table)],
                     Field(None, description=desc["trajectory"])),
         wind=(WindTable, Field(None, description=desc["wind"])),
         sitl=(SitlTable, Field(None, description=desc["sitl"])),
         external_position=(ExternalPositionTable, Field(None, description=desc["external_position"])))
-    order = ("mission", "vehicle", "controller", "start", "trajectory", "waypoints", "sitl", "wind", "external_position")
+    # checked in this order (the trajectory before the waypoints that it may replace); listed in _TOP_KEYS's
+    order = ("mission", "vehicle", "controller", "start", "trajectory", "waypoints", "sitl", "wind",
+             "external_position")
     return create_model("MissionFile", __base__=_MissionBase, __doc__=_MissionBase.__doc__,
                         **{k: defs[k] for k in order})
 
@@ -1553,7 +1601,9 @@ def _drop_null_defaults(node) -> None:
 
 def mission_json_schema() -> dict:
     """The JSON Schema (draft 2020-12) of a mission file, from the same models that validate it."""
-    return mission_model().model_json_schema(schema_generator=_SchemaGenerator)
+    schema = mission_model().model_json_schema(schema_generator=_SchemaGenerator)
+    schema["properties"] = {k: schema["properties"][k] for k in _TOP_KEYS}  # the format's order
+    return schema
 
 
 def mission_schema_text() -> str:

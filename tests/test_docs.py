@@ -1,7 +1,7 @@
 """The documentation cannot drift: every relative link in README.md, docs/ and the package
 READMEs resolves, the generated references (docs/reference/cli.md from the parsers,
-docs/reference/api.md from the docstrings) match what they are made from, and the how-to's
-worked example flies."""
+docs/reference/api.md from the docstrings, docs/reference/missions.md from the mission schema)
+match what they are made from, and the how-to's worked example flies."""
 
 from __future__ import annotations
 
@@ -64,7 +64,8 @@ def test_relative_links_resolve(page):
     assert not broken, f"{page.relative_to(ROOT)}:\n  " + "\n  ".join(broken)
 
 
-@pytest.mark.parametrize("page, render", [("cli.md", "render"), ("api.md", "render_api")])
+@pytest.mark.parametrize("page, render", [("cli.md", "render"), ("api.md", "render_api"),
+                                          ("missions.md", "render_missions")])
 def test_generated_reference_is_up_to_date(page, render):
     generated = runpy.run_path(str(ROOT / "docs" / "gen_reference.py"))[render]()
     committed = (ROOT / "docs" / "reference" / page).read_text(encoding="utf-8")

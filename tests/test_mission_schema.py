@@ -133,7 +133,7 @@ def test_schema_command_prints_the_shipped_schema(capsys, tmp_path):
     out, err = capsys.readouterr()
     assert err == ""
     assert out == SCHEMA_PATH.read_text(encoding="utf-8") == mission_schema_text(), \
-        "mavquad/schemas/mission.schema.json is out of date: run mavquad schema --out mavquad/schemas/mission.schema.json"
+        "mavquad/schemas/mission.schema.json is out of date: mavquad schema --out mavquad/schemas/mission.schema.json"
     parsed = json.loads(out)
     assert parsed["$schema"] == "https://json-schema.org/draft/2020-12/schema"
     assert main(["schema", "--out", str(tmp_path / "s.json")]) == 0
@@ -162,7 +162,7 @@ def test_every_table_refuses_unknown_keys_and_states_units_and_bounds(schema):
     assert schema["$defs"]["Controller_autopilot"]["properties"]["interface"]["enum"] == ["position"]
     assert "gains" not in schema["$defs"]["Controller_autopilot"]["properties"]
     assert schema["$defs"]["WaypointTable"]["properties"]["acceptance_radius_m"] == {
-        "default": 0.1, "description": "Reached within this distance (the bridge only).", "exclusiveMinimum": 0.0,
+        "default": 0.1, "description": "When the bridge counts it reached (the bridge only).", "exclusiveMinimum": 0.0,
         "maximum": 1000.0, "title": "acceptance_radius_m", "type": "number", "x-unit": "m"}
 
 
@@ -231,7 +231,8 @@ def test_schema_refuses_what_the_models_refuse(schema, edit, key):
 def test_the_validator_of_this_test_sees_every_kind_of_break(schema):
     number = {"type": "number", "minimum": 0, "maximum": 1}
     assert schema_errors(0.5, number, schema) == [] and schema_errors(1, number, schema) == []
-    assert schema_errors(True, number, schema) and schema_errors(2, number, schema) and schema_errors("a", number, schema)
+    assert schema_errors(True, number, schema) and schema_errors(2, number, schema)
+    assert schema_errors("a", number, schema)
     assert schema_errors(math.inf, number, schema)
     with pytest.raises(AssertionError, match="not checked"):
         schema_errors(1, {"multipleOf": 2}, schema)
