@@ -297,7 +297,7 @@ def _schema_type(node: dict, defs: dict) -> str:
         return "table"
     if "anyOf" in node:
         return " or ".join(_schema_type(n, defs) for n in node["anyOf"])
-    if "oneOf" in node:
+    if "allOf" in node:
         return "table"
     kind = node.get("type")
     if "const" in node:
@@ -369,7 +369,7 @@ def _tables(prop: dict, path: str, suffix: str, defs: dict, out: list) -> None:
         sections = [(ref(prop), f"[{path}]{suffix}", suffix)]
     else:  # one table per variant, chosen by a key of its own (controller name, trajectory kind)
         sections = []
-        for variant in prop.get("oneOf", ()):
+        for variant in (case["then"] for case in prop.get("allOf", ())):
             table = ref(variant)
             tag_key, tag = next((k, p["const"]) for k, p in table["properties"].items() if "const" in p)
             tag_text = f" {tag_key} = {json.dumps(tag)}"
@@ -380,7 +380,7 @@ def _tables(prop: dict, path: str, suffix: str, defs: dict, out: list) -> None:
             out.append(_cell(table["description"]).strip() + "\n")
         out.append(_rows(table, defs))
         for key, sub in table.get("properties", {}).items():
-            if "$ref" in sub or "oneOf" in sub or "$ref" in sub.get("items", {}):
+            if "$ref" in sub or "allOf" in sub or "$ref" in sub.get("items", {}):
                 _tables(sub, f"{path}.{key}", sub_suffix, defs, out)
 
 

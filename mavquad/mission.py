@@ -1585,7 +1585,25 @@ class _SchemaGenerator(GenerateJsonSchema):
     def generate(self, schema, mode="validation"):
         out = super().generate(schema, mode=mode)
         _drop_null_defaults(out)
+        for prop in out["properties"].values():
+            _tagged_as_if_then(prop, out["$defs"])
         return {"$schema": self.schema_dialect, "$id": SCHEMA_ID, **out}
+
+
+def _tagged_as_if_then(prop: dict, defs: dict) -> None:
+    """A table whose model a key picks (controller name, trajectory kind), as pydantic's ``oneOf``
+    becomes: that key's choices, and ``if key = X then`` X's table. The same rule; but a checker
+    (Taplo) then reports the chosen table's own problem ("5000 is greater than the maximum of
+    1000") instead of "not valid under any of the schemas listed in oneOf"."""
+    if "oneOf" not in prop:
+        return
+    refs = [choice["$ref"] for choice in prop.pop("oneOf")]
+    tables = [defs[ref.split("/")[-1]] for ref in refs]
+    tag = next(k for k, v in tables[0]["properties"].items() if "const" in v)
+    tags = [t["properties"][tag]["const"] for t in tables]
+    prop.update({"type": "object", "required": [tag], "properties": {tag: {"enum": tags}},
+                 "allOf": [{"if": {"properties": {tag: {"const": v}}, "required": [tag]}, "then": {"$ref": ref}}
+                           for v, ref in zip(tags, refs)]})
 
 
 def _drop_null_defaults(node) -> None:

@@ -13,6 +13,7 @@ import json
 import math
 import os
 import re
+import shutil
 import subprocess
 import sys
 import tomllib
@@ -120,6 +121,10 @@ CHECKS = {
     "$ref": _ref,
     "anyOf": _any_of,
     "oneOf": _one_of,
+    "allOf": lambda v, rule, s, root, path: [e for sub in rule for e in schema_errors(v, sub, root, path)],
+    "if": lambda v, rule, s, root, path: [] if schema_errors(v, rule, root, path) else
+    schema_errors(v, s.get("then", {}), root, path),
+    "then": lambda v, rule, s, root, path: [],  # applied by "if"
 }
 
 
@@ -236,3 +241,29 @@ def test_the_validator_of_this_test_sees_every_kind_of_break(schema):
     assert schema_errors(math.inf, number, schema)
     with pytest.raises(AssertionError, match="not checked"):
         schema_errors(1, {"multipleOf": 2}, schema)
+
+
+def _taplo():
+    found = shutil.which("taplo", path=str(Path(sys.executable).parent)) or shutil.which("taplo")
+    if found is None:
+        pytest.skip("taplo (the TOML toolkit behind Even Better TOML; the test extra installs it) is not installed")
+    return found
+
+
+def test_taplo_reads_the_schema_line_of_every_shipped_mission(tmp_path):
+    # The editors' own checker: it follows each file's relative #:schema line (a wrong path or a
+    # schema it cannot read fails the lint) and finds nothing wrong in any shipped mission...
+    taplo = _taplo()
+    done = subprocess.run([taplo, "lint", *map(str, SHIPPED)], capture_output=True, text=True, timeout=120)
+    assert done.returncode == 0, done.stderr[-3000:]
+    # ... while in a broken one it names the problems, as an editor's red squiggles would.
+    text = (REPO / "missions" / "thesis" / "pid_waypoint.toml").read_text(encoding="utf-8")
+    lines = text.splitlines(keepends=True)
+    lines[0] = f"#:schema {SCHEMA_PATH.as_posix()}\n"
+    broken = "".join(lines).replace("rate_hz = 250.0", "rate_hz = 5000.0\nrate = 3", 1)
+    (tmp_path / "broken.toml").write_text(broken, encoding="utf-8")
+    done = subprocess.run([taplo, "lint", str(tmp_path / "broken.toml")], capture_output=True, text=True,
+                          timeout=120)
+    assert done.returncode != 0
+    assert "5000.0 is greater than the maximum of 1000.0" in done.stderr
+    assert "'rate' was unexpected" in done.stderr
