@@ -31,7 +31,6 @@ thesis); ``interface`` is what ``mavquad fly`` sends. A motor lag
 from __future__ import annotations
 
 import difflib
-import functools
 import inspect
 import json
 import math
@@ -1388,12 +1387,22 @@ def _tag(v):
     return v.get("name", v.get("kind")) if isinstance(v, Mapping) else getattr(v, "name", getattr(v, "kind", None))
 
 
+#: {(name, id(entry)) of each registered controller: (the entries, the model)}; the entries held so
+#: that no id is reused while its model is cached (an entry need not be hashable)
+_MODELS: dict = {}
+
+
 def mission_model() -> type:
     """The pydantic model of a mission file, for the controllers registered now (CONTROLLERS)."""
-    return _mission_model(tuple(CONTROLLERS.items()))
+    key = tuple((name, id(entry)) for name, entry in CONTROLLERS.items())
+    if key not in _MODELS:
+        if len(_MODELS) >= 4:
+            _MODELS.pop(next(iter(_MODELS)))
+        entries = tuple(CONTROLLERS.items())
+        _MODELS[key] = (entries, _mission_model(entries))
+    return _MODELS[key][1]
 
 
-@functools.lru_cache(maxsize=4)
 def _mission_model(controllers_now: tuple) -> type:
     controllers = tuple(Annotated[_controller_model(e), Tag(n)] for n, e in controllers_now)
     trajectories = tuple(Annotated[m, Tag(k)] for k, m in _TRAJECTORIES.items())
