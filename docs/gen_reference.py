@@ -129,7 +129,7 @@ SI). Worked examples: `missions/examples/offboard_api.py` (a PID flying a square
 API = [
     ("Flying over MAVLink", "mavquad.offboard", ["Offboard", "Safety", "SafetyAbort", "VehicleTakeover"]),
     ("Missions", "mavquad.mission", ["load_mission", "parse_mission", "Mission", "MissionError",
-                                     "register_controller", "ControllerEntry"]),
+                                     "register_controller", "ControllerEntry", "mission_json_schema"]),
     ("Flying a mission", "mavquad.runner", ["fly_mission"]),
     ("External position (motion capture)", "mavquad.link.external_pose", ["ExternalPosition", "Pose",
                                                                          "pose_from_thesis", "TruthRelay"]),

@@ -20,7 +20,7 @@ z up; SI units; times in seconds):
 {summary}
 
 A file is at most 1 MiB of UTF-8 text (a byte-order mark is allowed), nested at most 16
-levels deep (MAX_NESTING); anything else, and every value outside the ranges above, is a
+levels deep (MAX_NESTING); anything else, and every value outside its range (the reference), is a
 MissionError naming the file, the key and the problem, before anything is connected.
 
 Direct runs fly the controller's direct form (its torques straight to the physics, as the
@@ -35,6 +35,7 @@ import inspect
 import json
 import math
 import re
+import textwrap
 import tomllib
 from dataclasses import dataclass, field, fields, replace
 from pathlib import Path
@@ -1643,7 +1644,8 @@ def _format_summary() -> str:
     this runs at import)."""
     def keys(model) -> str:
         out = []
-        for k, f in model.model_fields.items():
+        for k in model.keys():
+            f = model.model_fields[k]
             kind = next((m for m in f.metadata if isinstance(m, Text) and m.choices), None)
             out.append(f"{k} ({' | '.join(kind.choices)})" if kind else k)
         return ", ".join(out)
@@ -1655,7 +1657,7 @@ def _format_summary() -> str:
     lines += [f"    [trajectory] kind = {k!r}: {keys(m)}" for k, m in _TRAJECTORIES.items()]
     lines += [f"    [wind] {keys(WindTable)}", f"    [sitl] {keys(SitlTable)}", f"    [sitl.noise] {keys(NoiseTable)}",
               f"    [external_position] {keys(ExternalPositionTable)}"]
-    return "\n".join(lines)
+    return "\n".join(textwrap.fill(line, 100, subsequent_indent=" " * 8) for line in lines)
 
 
 __doc__ = __doc__.replace("{summary}", _format_summary())
