@@ -4,7 +4,9 @@
     python -m sitl &                                   # PX4-like SITL: sends to udp 14540
     python missions/examples/pymavlink_offboard.py     # --url udpin:0.0.0.0:14540
 
-Steps: wait for the autopilot's heartbeat, arm, NAV_TAKEOFF (to MIS_TAKEOFF_ALT above home),
+Steps: wait for the autopilot's heartbeat, wait until it can arm (SYS_STATUS health with
+MAV_SYS_STATUS_PREARM_CHECK, what MAVSDK's ``health.is_armable`` reads: a PX4 just booted
+refuses arming until its estimator has settled), arm, NAV_TAKEOFF (to MIS_TAKEOFF_ALT above home),
 stream SET_POSITION_TARGET_LOCAL_NED (LOCAL_NED, position + yaw) at ``--rate`` Hz, switch to
 OFFBOARD (PX4 needs the stream first), fly to ``--target N E D`` and hold it, Hold (leaving
 OFFBOARD), NAV_LAND, wait for the auto-disarm.
@@ -52,6 +54,7 @@ class Offboard:
         self.relative_alt_m = None  # GLOBAL_POSITION_INT.relative_alt: height above home
         self.params: dict = {}
         self.landed_state = None
+        self.sensors_health = None  # SYS_STATUS onboard_control_sensors_health
         self.statustexts: list[str] = []
         self.acks: list = []
 
@@ -85,6 +88,8 @@ class Offboard:
             self.params[msg.param_id] = msg.param_value
         elif t == "EXTENDED_SYS_STATE":
             self.landed_state = msg.landed_state
+        elif t == "SYS_STATUS" and msg.get_srcSystem() == self.master.target_system:
+            self.sensors_health = msg.onboard_control_sensors_health
         elif t == "COMMAND_ACK":
             self.acks.append(msg)
         elif t == "STATUSTEXT":
@@ -117,6 +122,11 @@ class Offboard:
     def mode(self) -> tuple:
         hb = self.heartbeat
         return ((hb.custom_mode >> 16) & 0xFF, (hb.custom_mode >> 24) & 0xFF) if hb else (None, None)
+
+    def armable(self) -> bool:
+        """PX4's pre-arm checks pass (its commander sets the bit in SYS_STATUS when it can arm)."""
+        return self.sensors_health is not None and bool(self.sensors_health
+                                                        & mavutil.mavlink.MAV_SYS_STATUS_PREARM_CHECK)
 
     def armed(self) -> bool:
         return bool(self.heartbeat and self.heartbeat.base_mode & mavutil.mavlink.MAV_MODE_FLAG_SAFETY_ARMED)
@@ -171,9 +181,18 @@ def main(argv=None) -> int:
     takeoff_alt = v.params.get("MIS_TAKEOFF_ALT", 2.5)
     summary["takeoff_alt_m"] = takeoff_alt
 
-    # arm, take off (MIS_TAKEOFF_ALT above home), wait for Hold there
-    if v.command(M.MAV_CMD_COMPONENT_ARM_DISARM, 1, 0) != M.MAV_RESULT_ACCEPTED:
-        return fail("arming refused")
+    # wait until it can arm
+    if not v.spin(min(60.0, left()), v.armable):
+        return fail("the vehicle never became armable (SYS_STATUS without PREARM_CHECK)")
+    # arm, take off (MIS_TAKEOFF_ALT above home), wait for Hold there. A check that fails only
+    # for a moment after the pre-arm bit ("Yaw estimate error" on a fresh boot) refuses once:
+    # tried again for up to 10 s, as a pilot would
+    arm_deadline = time.monotonic() + min(10.0, left())
+    while (result := v.command(M.MAV_CMD_COMPONENT_ARM_DISARM, 1, 0)) != M.MAV_RESULT_ACCEPTED:
+        if result not in (M.MAV_RESULT_DENIED, M.MAV_RESULT_TEMPORARILY_REJECTED, M.MAV_RESULT_FAILED) \
+                or time.monotonic() >= arm_deadline:
+            return fail("arming refused" + (f": {v.statustexts[-1]}" if v.statustexts else ""))
+        v.spin(1.0)
     if not v.spin(3.0, v.armed):
         return fail("not armed")
     if v.command(M.MAV_CMD_NAV_TAKEOFF) != M.MAV_RESULT_ACCEPTED:
