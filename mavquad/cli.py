@@ -638,7 +638,7 @@ def _link_summary(ob, record) -> dict:
         t = ob.link.telemetry
         out["dropped_telemetry"] = dict(t.dropped)
         if ob.streaming_cpu is None:
-            ob._note_cpu()  # the flight ended before its hold: up to now
+            ob.session.note_cpu()  # the flight ended before its hold: up to now
         out["bridge_cpu"] = ob.streaming_cpu  # this process's CPU while it streamed (the SITL's too, in lockstep)
         out["stream_rates_hz"] = dict(ob.stream_rates_hz)
         quality = getattr(ob.link, "quality", None)
