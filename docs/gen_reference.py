@@ -254,7 +254,7 @@ def render_api() -> str:
     out = [API_HEADER]
     for title, module, names in API:
         mod = importlib.import_module(module)
-        path = module.replace(".", "/") + ".py"
+        path = module.replace(".", "/") + ("/" if hasattr(mod, "__path__") else ".py")  # a package: its folder
         out.append(f"## {title}\n")
         out.append(f"Source: [{path}](../../{path}).\n")
         for name in names:

@@ -11,7 +11,8 @@ param7 is AMSL and its unused position/yaw parameters are NaN ("unchanged", as M
 the heartbeat shows OFFBOARD only while setpoints stream.
 
 The functions here are the simple blocking forms for scripts and tests; ``Offboard`` runs the
-same commands through its own gap-free state machine (``Offboard._command``).
+same commands through its own gap-free state machine (``VehicleActions.command``,
+``mavquad/offboard/actions.py``).
 """
 
 from __future__ import annotations
