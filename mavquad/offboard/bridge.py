@@ -9,7 +9,7 @@ part               job                                   MAVSDK
 =================  ====================================  ===================================
 ``streams``        the telemetry asked for, and checked  telemetry (``set_rate_*``)
 ``actions``        arm, take off, modes, land; commands  action (and its command sender)
-``session``        the controller stepped, limited, sent offboard
+``session``        a controller stepped, limited, sent   offboard
 ``watch``          takeover, safety rules, hand-back     (the user's own, there)
 ``external_feed``  poses to the estimator, its params    mocap (and param, for it)
 =================  ====================================  ===================================
