@@ -997,8 +997,8 @@ def _add_tune_parser(sub) -> None:
                            "says); sitl: every candidate through MAVLink on the built-in SITL in lockstep, as "
                            "`mavquad fly` (the mission's interface, takeoff first)")
     tune.add_argument("--scenario", action="append", default=None, metavar="WIND:SECONDS",
-                      help="a scenario each candidate flies: the mission with WIND (none, case1, case2) for "
-                           "SECONDS; repeat it. Default none:15, case1:60 and case2:60 (D1-0, D1-I, D1-II); --via sitl: none:15 "
+                      help="a scenario each candidate flies: the mission with WIND (none, case1, case2, or dryden: "
+                           "the mission's own [wind] table, steady + seeded Dryden turbulence) for SECONDS; repeat it. Default none:15, case1:60 and case2:60 (D1-0, D1-I, D1-II); --via sitl: none:15 "
                            "and case2:60")
     tune.add_argument("--integration", choices=("both", "sampled", "continuous"), default=None,
                       help="direct candidates: fly each scenario sampled at the mission's rate, in continuous time "

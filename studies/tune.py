@@ -8,7 +8,10 @@ controllers of Chapter 4 (PID, classical SMC, Design I's HOSMC):
   other gain stays as the mission file has it (the attitude loops at spec §10).
 * **Candidate** (:func:`evaluate`): the mission's controller with the candidate's gains flown
   on each scenario — by default D1-0 (the step to the waypoint, no wind, 15 s), D1-I and D1-II
-  (the same step in the Case I and Case II winds, 60 s; through the SITL D1-0 and D1-II) —
+  (the same step in the Case I and Case II winds, 60 s; through the SITL D1-0 and D1-II), or
+  ``dryden:SECONDS``: the same step in the mission's own ``[wind]`` table (a steady wind + Dryden
+  turbulence, its gusts seeded by the table's ``seed``: the wind of a real autopilot's SITL,
+  SIM_WIND_*, with ``drag_area_m2`` matched to that vehicle's drag; docs/howto/tune.md) —
   directly (``via="direct"``: ``studies.reproduce.
   run_mission``, the thesis's ideal actuators) or through MAVLink on the embedded SITL in
   lockstep (``via="sitl"``: ``sitl.embedded.fly_embedded``, as ``mavquad fly``).
@@ -57,7 +60,10 @@ VIAS = ("direct", "sitl")
 #: of ``mavquad reproduce``) and on a flight computer (sampled at the mission's rate). Through the
 #: SITL the controller is always sampled.
 INTEGRATION_CHOICES = {"sampled": ("sampled",), "continuous": ("continuous",), "both": ("sampled", "continuous")}
-WINDS = ("none", "case1", "case2")
+#: A scenario's wind: none (the step, D1-0), the thesis's Case I / Case II (``sitl.wind``), or
+#: "dryden": the mission's own ``[wind]`` table (a steady wind + Dryden turbulence, seeded by its
+#: ``seed``: the wind a real autopilot's SITL blows, SIM_WIND_*, on the built-in simulator).
+WINDS = ("none", "case1", "case2", "dryden")
 SETTLE_TIME_S = 10.0  # spec §9: "max dev" is over t >= 10 s
 #: Told as the objective of a candidate whose runs do not all complete (it is infeasible by
 #: its ``completed`` constraint; TPE orders it by that, not by this value). Above any measured
@@ -81,10 +87,12 @@ MIN_TRIALS_FOR_IMPORTANCE = 10
 #: HOSMC 18.0, SMC 7.7, PID 0.6 N/s) -> 36 N/s (the ideal-actuator HOSMC's limit cycle: 98 N/s).
 LIMITS = {
     "direct": {"final_error_m": 0.02, "peak_motor_force_N": 20.0, "max_tilt_deg": 35.0,
-               "chattering_n_per_s": {"none": 1.0, "case1": 3.2, "case2": 1.0}},
-    # Case I through the SITL is not a default scenario and was not measured: the Case II bound.
+               # "dryden" directly was not measured: Case I's bound (a turbulent wind as the RECON gusts)
+               "chattering_n_per_s": {"none": 1.0, "case1": 3.2, "case2": 1.0, "dryden": 3.2}},
+    # Case I and "dryden" through the SITL are not default scenarios and were not measured for the
+    # bound: the Case II one.
     "sitl": {"final_error_m": 0.02, "max_tilt_deg": 35.0,
-             "chattering_n_per_s": {"none": 36.0, "case1": 36.0, "case2": 36.0}},
+             "chattering_n_per_s": {"none": 36.0, "case1": 36.0, "case2": 36.0, "dryden": 36.0}},
 }
 #: Directly, the three D1 scenarios the tuned missions fly (docs/design1.md): D1-0, D1-I and
 #: D1-II; with D1-II alone, the first studies' best gains limit-cycled or crept in the others
@@ -199,7 +207,8 @@ def params_from_gains(controller: str, gains) -> Optional[dict]:
 
 @dataclass(frozen=True)
 class Scenario:
-    """The tuned mission flown with ``wind`` ("none": the step, D1-0) for ``duration_s``."""
+    """The tuned mission flown with ``wind`` ("none": the step, D1-0; "dryden": the mission's
+    ``[wind]`` table) for ``duration_s``."""
 
     wind: str
     duration_s: float
@@ -214,7 +223,7 @@ def parse_scenario(text: str) -> Scenario:
     wind, sep, dur = str(text).partition(":")
     if not sep or wind not in WINDS:
         raise ValueError(f"scenario {text!r}: expected WIND:SECONDS with WIND one of {', '.join(WINDS)} "
-                         "(e.g. none:15, case2:60)")
+                         "(e.g. none:15, case2:60, dryden:30)")
     try:
         d = float(dur)
     except ValueError:
@@ -238,10 +247,22 @@ def check_scenarios(scenarios: Iterable[Scenario], settle_time_s: float) -> tupl
     return scenarios
 
 
+def check_mission_wind(mission, scenarios: Iterable[Scenario], mission_path="the mission") -> None:
+    """A "dryden" scenario flies the mission's ``[wind]`` table: refused, saying so, without one."""
+    for s in scenarios:
+        if s.wind == "dryden" and mission.wind is None:
+            raise ValueError(f"scenario {s.label}: {mission_path} has no [wind] table, the wind a dryden scenario "
+                             "flies (e.g. [wind] speed_m_s = 5.0, from_deg = 270.0, turbulence = \"light\", seed = 1)")
+
+
 def _scenario_mission(mission, scenario: Scenario, gains: dict, integration: str = "sampled"):
+    """The mission of one scenario: its wind is the scenario's alone (a "dryden" one the mission's
+    ``[wind]`` table, with ``sitl.wind`` none; every other one without the table, so that the step
+    of "none" is calm even when the mission carries a [wind] table)."""
     c = mission.controller
-    return replace(mission, duration_s=scenario.duration_s,
-                   sitl=replace(mission.sitl, wind=scenario.wind, integration=integration),
+    dryden = scenario.wind == "dryden"
+    return replace(mission, duration_s=scenario.duration_s, wind=mission.wind if dryden else None,
+                   sitl=replace(mission.sitl, wind="none" if dryden else scenario.wind, integration=integration),
                    controller=replace(c, gains=replace(c.gains, **gains)))
 
 
@@ -342,10 +363,11 @@ def evaluate(controller_name: str, gains: dict, mission_path: str, scenarios: tu
     if mission.controller.name != controller_name:
         raise ValueError(f"{mission_path}: controller {mission.controller.name!r}, not {controller_name!r}")
     integrations = check_integrations(integrations, via)
+    scenarios = tuple(sc if isinstance(sc, Scenario) else parse_scenario(sc) for sc in scenarios)
+    check_mission_wind(mission, scenarios, mission_path)
     fly = _fly_direct if via == "direct" else _fly_sitl
     runs = []
     for sc in scenarios:
-        sc = sc if isinstance(sc, Scenario) else parse_scenario(sc)
         for how in integrations:
             runs.append(_run_summary(sc, fly(_scenario_mission(mission, sc, gains, how), settle_time_s), how))
     objective, constraints = score(runs, via)
@@ -449,6 +471,7 @@ def run_study(mission_path, trials: int, *, via: str = "direct", scenarios: Opti
                          "'direct' is not one (use attitude or rates)")
     scenarios = check_scenarios((s if isinstance(s, Scenario) else parse_scenario(s)
                                  for s in (scenarios or DEFAULT_SCENARIOS[via])), settle_time_s)
+    check_mission_wind(mission, scenarios, mission_path)
     storage = check_storage(storage)
     integrations = check_integrations(integration or ("both" if via == "direct" else "sampled"), via)
     study_name = study_name or f"{mission.name}-{via}"

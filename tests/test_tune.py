@@ -285,6 +285,9 @@ def test_mission_text_with_gains_keeps_the_file_and_adds_what_is_missing():
     (["--scenario", "none:5", "--scenario", "case2:20"], "to measure the chattering"),
     (["--via", "sitl", "--integration", "continuous"], "always sampled"),
     (["--jobs", "0"], "--jobs must be >= 1"),
+    (["--scenario", "none:15", "--scenario", "dryden:30"], "has no [wind] table"),
+    (["--scenario", "dryden:thirty"], "is not a number"),
+    (["--scenario", "dryden"], "expected WIND:SECONDS"),
 ])
 def test_bad_options_are_one_line_errors(capsys, tmp_path, argv, says):
     base = ["--trials", "1"] if "--trials" not in argv else []
@@ -355,3 +358,60 @@ def test_params_from_gains_inverts_the_search_space():
     # not a point of the space: x and y differ, or a gain far outside the bounds
     assert tune.params_from_gains("smc", {"lambda_pos": (1.0, 2.0, 1.0), "k_pos": (4.0, 4.0, 4.0)}) is None
     assert tune.params_from_gains("hosmc", {"lambda_pos": (9.0, 9.0, 1.0), "k_sgnS_pos": (4.0, 4.0, 4.0)}) is None
+
+
+# ------------------------------------------------------------------ the mission's own wind: dryden:SECONDS
+
+AC_WIND = "missions/ardupilot/hosmc_waypoint_wind.toml"  # ArduCopter's vehicle, 5 m/s from the west
+
+
+def _own_gains(path: str, controller: str) -> dict:
+    g = load_mission(path).controller.gains
+    return {p.name[:-3]: tuple(getattr(g, p.name[:-3])) for p in tune.SEARCH_SPACES[controller][:2]}
+
+
+def test_dryden_scenario_flies_the_missions_wind_and_the_calm_one_does_not(monkeypatch):
+    flown = []
+    real = tune._fly_direct
+    monkeypatch.setattr(tune, "_fly_direct", lambda m, st: flown.append(m) or real(m, st))
+    r = tune.evaluate("hosmc", _own_gains(AC_WIND, "hosmc"), AC_WIND, ("none:4", "dryden:4"), settle_time_s=2.0,
+                      integrations=("sampled",))
+    calm, windy = flown
+    assert calm.wind is None and calm.sitl.wind == "none"
+    assert windy.wind == load_mission(AC_WIND).wind and windy.sitl.wind == "none"
+    # The wind really blows: 5 m/s from the west (CdA 0.41: 2.1 m/s^2) pushes the HOSMC downwind
+    # (+x) by about d / K1 = 2.1 / 10 = 0.2 m; across it (y) and in the calm the step settles alike.
+    (cx, cy, _), (wx, wy, _) = (run["max_deviation_axis_m"] for run in r["runs"])
+    assert [run["wind"] for run in r["runs"]] == ["none", "dryden"]
+    assert wx > 0.15 and wx > 8 * cx, r["runs"]
+    assert wy < 0.05 and cy < 0.05
+    assert r["objective_m"] == pytest.approx(sum(r["runs"][1]["max_deviation_axis_m"]))
+
+
+def test_dryden_scenario_is_seeded_by_the_wind_table(tmp_path):
+    # The same [wind] seed, the same gusts: a candidate is reproducible; another seed, other gusts.
+    gusty = tmp_path / "gusty.toml"
+    gusty.write_text(open(AC_WIND).read().replace("turbulence_w20_m_s = 0.27", "turbulence_w20_m_s = 7.7"))
+    other = tmp_path / "other.toml"
+    other.write_text(gusty.read_text().replace("seed = 1", "seed = 2"))
+    g = _own_gains(AC_WIND, "hosmc")
+
+    def run(path):
+        return tune.evaluate("hosmc", g, str(path), ("dryden:4",), settle_time_s=2.0,
+                             integrations=("sampled",))["runs"][0]["max_deviation_axis_m"]
+
+    assert run(gusty) == run(gusty)
+    assert run(other) != run(gusty)
+
+
+def test_dryden_scenario_through_the_sitl_blows_in_the_candidates_flight(capsys, tmp_path):
+    # Through the bridge and the embedded SITL (take-off, offboard, saturating motors): the
+    # mission's [wind] on the candidate, not on the calm step.
+    code, rep, _ = _tune(capsys, AC_WIND, "--via", "sitl", "--trials", 1, "--scenario", "none:4",
+                         "--scenario", "dryden:5", "--settle-time", "3", "--out", tmp_path / "o")
+    assert code == 0
+    calm, windy = rep["all"][0]["runs"]
+    assert (calm["scenario"], windy["scenario"]) == ("none:4", "dryden:5")
+    assert [calm["status"], windy["status"]] == ["completed", "completed"]
+    assert windy["max_deviation_axis_m"][0] > 0.1 > calm["max_deviation_axis_m"][0], (calm, windy)
+    assert rep["settings"]["scenarios"] == ["none:4", "dryden:5"]
