@@ -38,7 +38,7 @@ from mavquad.frames import euler_from_quaternion, position_ned_to_enu, quaternio
 from mavquad.link import px4
 from mavquad.link.telemetry import VehicleTelemetry
 from mavquad.record import FlightRecord
-from mavquad.tlog import read_tlog, tlog_summary
+from mavquad.tlog import read_tlog
 from mavquad.vehicle import THESIS_QUADROTOR, QuadrotorParams, rotor_speed_from_force
 
 OFFBOARD_MAIN_MODE = px4.MODES[px4.OFFBOARD_MODE][0]
@@ -68,8 +68,10 @@ def flight_records_from_tlog(path, vehicle_system: int | None = None,
     ref = [np.nan, np.nan, np.nan]
     ref_v = [0.0, 0.0, 0.0]  # the reference's velocity where logged (a trajectory), else 0
     ref_ms = [0]  # time_boot_ms of the last reference record
-    moving = None  # [first, last] sample time with a moving reference
-    rows = []
+    # one pass over the tlog: a sample at every ODOMETRY where the vehicle sent it (the lockstep
+    # SITL's state, PX4's estimate at the stream's rate), else at every LOCAL_POSITION_NED; both
+    # collected, the choice made at the end (a first pass only to count them cost as much as this)
+    samples = {"ODOMETRY": ([], [None]), "LOCAL_POSITION_NED": ([], [None])}  # rows, [first, last] moving
     truth_rows = []
     truth_origin = None  # the true position (local NED of Truth) at the start of offboard control
     truth_before = None  # the last truth sample before that start
@@ -79,8 +81,6 @@ def flight_records_from_tlog(path, vehicle_system: int | None = None,
     # common: every message decoded here is in it (SIM_STATE too); an ArduPilot-only one stays
     # MAVLink_unknown, skipped below. The "all" dialect would cost its 6.6 MB of generated code
     # in a bridge that never speaks it.
-    summary = tlog_summary(Path(path), dialect="common")
-    sample_on = "ODOMETRY" if summary["counts"].get("ODOMETRY") else "LOCAL_POSITION_NED"
     for _, msg in read_tlog(Path(path), dialect="common"):
         mtype = msg.get_type()
         if mtype == "NAMED_VALUE_FLOAT":
@@ -140,15 +140,17 @@ def flight_records_from_tlog(path, vehicle_system: int | None = None,
                 seen_offboard = True
             elif origin is not None and not offboard and seen_offboard:
                 break  # offboard control ended (Hold, Land, a failsafe): the flight of interest is over
-        if origin is None or not tel.has_state or mtype != sample_on:
+        if origin is None or not tel.has_state or mtype not in samples:
             continue
+        rows, moving = samples[mtype]
         t = tel.time_boot_ms / 1000.0 - t0
         s = tel.state(t, origin)
         if ref_v != [0.0, 0.0, 0.0]:
-            moving = [t, t] if moving is None else [moving[0], t]
+            moving[0] = [t, t] if moving[0] is None else [moving[0][0], t]
         rows.append((t, s.position_m, s.velocity_m_s, s.euler_rad, s.body_rates_rad_s,
                      _reference_at(ref, ref_v, ref_ms[0], tel.time_boot_ms),
                      tel.motor_forces_N(params) or _NAN4))
+    rows, (moving,) = samples["ODOMETRY"] if samples["ODOMETRY"][0] else samples["LOCAL_POSITION_NED"]
     if not rows:
         raise ValueError(f"{path}: no offboard flight in this tlog (no HEARTBEAT showing OFFBOARD with telemetry)")
     estimate = _flight_record(rows, params, [tuple(r[6]) for r in rows])
