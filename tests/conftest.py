@@ -672,12 +672,23 @@ def _shared_fixture(kind: str):
     return ap
 
 
+#: "logs kept" lines, said in the terminal summary: a background chain ends while a foreground
+#: test runs, and a print then would land in that test's captured stdout (it broke one that
+#: parses its own stdout as JSON, in a fresh clone's run)
+_KEPT_LOGS: list = []
+
+
 def _finish_shared(ap) -> None:
     ap.stop()
     if ap.keep:
-        print(f"\n{ap.kind}: logs of failed tests kept in {ap.base_dir}")
+        _KEPT_LOGS.append(f"{ap.kind}: logs of failed tests kept in {ap.base_dir}")
     else:
         shutil.rmtree(ap.base_dir, ignore_errors=True)
+
+
+def pytest_terminal_summary(terminalreporter):
+    for line in _KEPT_LOGS:
+        terminalreporter.write_line(line)
 
 
 @pytest.fixture(scope="session")
