@@ -986,7 +986,7 @@ def _add_tune_parser(sub) -> None:
                     "docs/design1.md (every run completes, no-wind final error < 2 cm, tilt <= 35 deg, a chattering "
                     "bound; directly peak |F_i| <= 20 N). Writes DIR/best.toml (the mission with the best "
                     "feasible gains), report.md, report.json, history.png and importance.png.")
-    tune.add_argument("mission", type=Path, help="mission file (TOML) whose controller (pid, smc, hosmc) is tuned, "
+    tune.add_argument("mission", type=Path, help="mission file (TOML) whose controller (pid, smc, hosmc, adaptive_pd) is tuned, "
                                                  "e.g. missions/thesis/hosmc_wind_case2.toml")
     tune.add_argument("--trials", type=int, required=True, metavar="N",
                       help="trials the study holds when done; with --storage a resumed study runs only the "
@@ -1071,7 +1071,7 @@ def cmd_tune(args: argparse.Namespace) -> int:
         print(f"  best: trial {b['number']}, objective {100 * b['objective_m']:.3f} cm "
               "(sum of the per-axis max deviations in the wind scenario)")
         for k, v in b["gains"].items():
-            print(f"    {k} = [{', '.join(f'{x:.4g}' for x in v)}]")
+            print(f"    {k} = " + (f"[{', '.join(f'{x:.4g}' for x in v)}]" if isinstance(v, list) else f"{v:.4g}"))
     print(f"  {s['importance_note']}")
     print(f"  wrote {args.out}/ ({', '.join(Path(p).name for p in s['written'])})")
     return 0

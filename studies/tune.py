@@ -5,7 +5,10 @@ controllers of Chapter 4 (PID, classical SMC, Design I's HOSMC):
 
 * **Search space** (:data:`SEARCH_SPACES`): two principal position gains per controller, for
   the x/y axes and for the z axis separately (four parameters), each on a log scale; every
-  other gain stays as the mission file has it (the attitude loops at spec §10).
+  other gain stays as the mission file has it (the attitude loops at spec §10). Design II
+  (``adaptive_pd``, Chapter 5) is searched the same way through its initial coefficients: the
+  real root and the complex pair's frequency of the x-theta / y-phi surfaces' cubic (A9), the z
+  surface's slope and Kz (its law and adaptation unchanged; :func:`_adaptive_pd_gains`).
 * **Candidate** (:func:`evaluate`): the mission's controller with the candidate's gains flown
   on each scenario — by default D1-0 (the step to the waypoint, no wind, 15 s), D1-I and D1-II
   (the same step in the Case I and Case II winds, 60 s; through the SITL D1-0 and D1-II), or
@@ -142,7 +145,18 @@ SEARCH_SPACES = {
                   "k_pos", (1.0, 16.0), "switching gain k (C1)-(C3) [m/s^2]"),
     "hosmc": _space("lambda_pos", (0.25, 2.0), "sliding-surface slope lambda (9), (17), (19) [1/s]",
                     "k_sgnS_pos", (0.25, 32.0), "switching gain K2 on sat(S) (15), (18), (20) [m/s^3]"),
+    # Design II: its gains are the initial coefficients of the x-theta / y-phi surfaces (45) and the
+    # z loop (42), not per-axis position gains; the ranges hold the settings the SITL sweep flew
+    # (docs/arena.md, "Design II on the SITL": p 1.5-3, w 20-ish at the stability edge 25, Kz 4).
+    "adaptive_pd": (Param("p_xy", 0.5, 8.0, "real root p of the x-theta / y-phi surfaces' cubic (A9) [1/s]"),
+                    Param("w_xy", 2.0, 40.0, "natural frequency w of the cubic's complex pair (damping "
+                                             "ADAPTIVE_PD_ZETA) [rad/s]"),
+                    Param("lambda_z", 0.5, 8.0, "slope Cz1 / Cz2 of the z surface (34) [1/s] (Cz2 = 1)"),
+                    Param("K_z", 0.5, 16.0, "reaching gain Kz of (42) [1/s]")),
 }
+#: The damping of the complex pair of Design II's searched cubic (A9): (s + p)(s^2 + 2 zeta w s + w^2).
+#: Fixed, not searched: at 0.8 the SITL sweep flew every w up to its stability edge.
+ADAPTIVE_PD_ZETA = 0.8
 
 
 def _round(v: float) -> float:
@@ -155,6 +169,8 @@ def gains_from_params(controller: str, params: dict) -> dict:
     if controller not in SEARCH_SPACES:
         raise ValueError(f"controller {controller!r} has no search space; tune takes "
                          f"{', '.join(SEARCH_SPACES)}")
+    if controller == "adaptive_pd":
+        return _adaptive_pd_gains(params)
     if controller == "pid":
         per_axis = {}
         for ax in ("xy", "z"):
@@ -167,15 +183,61 @@ def gains_from_params(controller: str, params: dict) -> dict:
             for k in per_axis["xy"]}
 
 
+def _adaptive_pd_gains(params: dict) -> dict:
+    """Design II's gain fields of one point: Cx = (p w^2 / g, (w^2 + 2 zeta w p) / g, 2 zeta w + p, 1),
+    the coefficients whose sliding-surface cubic (A9) ``C4 s^3 + C3 s^2 + g C2 s + g C1`` is
+    (s + p)(s^2 + 2 zeta w s + w^2) (Hurwitz for every p, w > 0: spec §8), Cy its mirror (-, -, +, +)
+    with the same cubic; Cz = (lambda_z, 1) and Kz. C4 = 1 as in the thesis's Case I: the law (49) is
+    the same for any scale of C, the adaptation (50)-(53) is not."""
+    from mavquad.control.stability import G_M_S2
+
+    p, w, z = params["p_xy"], params["w_xy"], ADAPTIVE_PD_ZETA
+    c1, c2, c3 = _round(p * w * w / G_M_S2), _round((w * w + 2.0 * z * w * p) / G_M_S2), _round(2.0 * z * w + p)
+    return {"Cx": (c1, c2, c3, 1.0), "Cy": (-c1, -c2, c3, 1.0), "Cz": (_round(params["lambda_z"]), 1.0),
+            "Kz": _round(params["K_z"])}
+
+
+def _adaptive_pd_params(get) -> Optional[dict]:
+    """The (p, w, lambda_z, K_z) of Design II's gains when they are of :func:`_adaptive_pd_gains`'
+    form (C4 = 1, Cy the mirror of Cx, a cubic with one real root and a pair of damping
+    ADAPTIVE_PD_ZETA, Cz2 = 1), else None (e.g. the thesis's Case I: its pair is undamped)."""
+    import numpy as np
+
+    from mavquad.control.stability import G_M_S2
+
+    cx, cy, cz = (tuple(float(v) for v in get(k)) for k in ("Cx", "Cy", "Cz"))
+    kz = float(get("Kz"))
+    if cx[3] != 1.0 or cy != (-cx[0], -cx[1], cx[2], cx[3]) or cz[1] != 1.0:
+        return None
+    roots = np.roots([1.0, cx[2], G_M_S2 * cx[1], G_M_S2 * cx[0]])
+    real, pair = roots[np.abs(roots.imag) < 1e-9].real, roots[roots.imag > 1e-9]
+    if len(real) != 1 or len(pair) != 1:
+        return None
+    w = abs(pair[0])
+    if not math.isclose(-pair[0].real / w, ADAPTIVE_PD_ZETA, rel_tol=1e-3):
+        return None
+    return {"p_xy": float(-real[0]), "w_xy": float(w), "lambda_z": cz[0], "K_z": kz}
+
+
+def _values(v) -> tuple:
+    """A gain field's value(s) as a tuple of floats: a per-axis / per-coefficient tuple, or one number."""
+    return tuple(float(x) for x in v) if isinstance(v, (tuple, list)) else (float(v),)
+
+
 def params_from_gains(controller: str, gains) -> Optional[dict]:
     """The point of ``controller``'s search space that flies ``gains`` (a gains object or dict of
     x, y, z tuples), or None when there is none: x and y differ, a gain lies outside the bounds,
-    or (PID) ki is not the space's w^3 / 8. The inverse of :func:`gains_from_params` to its
+    (PID) ki is not the space's w^3 / 8, or (Design II) the coefficients are not of the space's form. The inverse of :func:`gains_from_params` to its
     rounding (a PID's ki may come back one unit off in its fourth digit)."""
     space = SEARCH_SPACES[controller]
     get = gains.get if isinstance(gains, dict) else (lambda k: getattr(gains, k, None))
     try:
-        if controller == "pid":
+        if controller == "adaptive_pd":
+            params = _adaptive_pd_params(get)
+            if params is None:
+                return None
+            ok = True
+        elif controller == "pid":
             kp, kd, ki = (tuple(float(v) for v in get(k)) for k in ("kp_pos", "kd_pos", "ki_pos"))
             params = {}
             for ax, i in (("xy", 0), ("z", 2)):
@@ -195,8 +257,8 @@ def params_from_gains(controller: str, gains) -> Optional[dict]:
     if not ok or not all(p.low <= params[p.name] <= p.high for p in space):
         return None
     back = gains_from_params(controller, params)
-    if not all(math.isclose(x, float(y), rel_tol=tol) for k, v in back.items()
-               for x, y in zip(v, get(k))):
+    if not all(math.isclose(x, y, rel_tol=tol) for k, v in back.items()
+               for x, y in zip(_values(v), _values(get(k)))):
         return None  # (PID) the mission's ki is not the space's w^3 / 8: not a point of the space
     return params
 
@@ -520,7 +582,8 @@ def run_study(mission_path, trials: int, *, via: str = "direct", scenarios: Opti
                     study.tell(trial, state=TrialState.FAIL)
                 raise
             for trial, task, res in zip(asked, tasks, results):
-                trial.set_user_attr("gains", {k: list(v) for k, v in task["gains"].items()})
+                trial.set_user_attr("gains", {k: list(v) if isinstance(v, tuple) else v
+                                              for k, v in task["gains"].items()})
                 trial.set_user_attr("runs", res["runs"])
                 trial.set_user_attr("feasible", res["feasible"])
                 for key, v in res["constraints"].items():
@@ -680,7 +743,7 @@ def write_report(study, mission_path, out_dir, top: int = 10) -> dict:
         parsed = parse_mission(text, source=str(out / "best.toml"))
         base = load_mission(mission_path)
         for k, v in best["gains"].items():  # the file says what the trial flew
-            if tuple(getattr(parsed.controller.gains, k)) != tuple(v):
+            if _values(getattr(parsed.controller.gains, k)) != _values(v):
                 raise RuntimeError(f"best.toml: {k} = {getattr(parsed.controller.gains, k)}, trial flew {v}")
         if replace(parsed.controller, gains=base.controller.gains, gains_given=()) != \
                 replace(base.controller, gains_given=()):
@@ -713,8 +776,8 @@ def report_markdown(s: dict) -> str:
         lines += ["**No feasible trial**: best.toml is not written.", ""]
     else:
         lines += [f"## Best: trial {b['number']}, objective {_cm(b['objective_m'])} cm", "",
-                  "| gain | x | y | z |", "|---|---|---|---|"]
-        lines += [f"| {k} | " + " | ".join(f"{x:.4g}" for x in v) + " |" for k, v in b["gains"].items()]
+                  "| gain | value (x, y, z for a per-axis gain) |", "|---|---|"]
+        lines += [f"| {k} | " + ", ".join(f"{x:.4g}" for x in _values(v)) + " |" for k, v in b["gains"].items()]
         lines += ["", "| scenario | integration | status | max dev x / y / z [cm] | final error [cm] | tilt [deg] | "
                       "peak force [N] | chattering [N/s] |", "|---|---|---|---|---|---|---|---|"]
         for r in b["runs"]:

@@ -65,7 +65,41 @@ def test_search_spaces_cover_the_grid_search_and_are_log_scale():
 
 def test_unknown_controller_has_no_search_space():
     with pytest.raises(ValueError, match="no search space"):
-        tune.gains_from_params("adaptive_pd", {})
+        tune.gains_from_params("autotune_pd", {})
+
+
+ADAPTIVE = "missions/thesis/adaptive_pd_sitl_waypoint.toml"
+
+
+def test_adaptive_pd_gains_are_the_coefficients_of_the_searched_cubic():
+    from mavquad.control.stability import surface_stability
+
+    g = tune.gains_from_params("adaptive_pd", {"p_xy": 2.0, "w_xy": 20.0, "lambda_z": 2.0, "K_z": 4.0})
+    # the shipped SITL settings are this point: (s + 2)(s^2 + 32 s + 400) on both axes
+    own = load_mission(ADAPTIVE).controller.gains
+    assert g == {"Cx": tuple(own.Cx), "Cy": tuple(own.Cy), "Cz": tuple(own.Cz), "Kz": own.Kz}
+    for axis, c in (("x", g["Cx"]), ("y", g["Cy"])):
+        st = surface_stability(c, axis, 1.0)
+        assert st.hurwitz
+        cubic = sorted(st.poles[1:], key=lambda r: r.imag)  # the K pole first, then the cubic's roots
+        assert cubic[1] == pytest.approx(-2.0, abs=1e-3)
+        assert abs(cubic[2]) == pytest.approx(20.0, rel=1e-3) and -cubic[2].real / abs(cubic[2]) == pytest.approx(0.8, rel=1e-3)
+    assert tune.params_from_gains("adaptive_pd", own) == pytest.approx({"p_xy": 2.0, "w_xy": 20.0, "lambda_z": 2.0,
+                                                                        "K_z": 4.0}, rel=1e-3)
+    # the thesis's Case I (its pair undamped), and a Cy that is not Cx's mirror, are not points of the space
+    assert tune.params_from_gains("adaptive_pd", load_mission("missions/thesis/adaptive_pd_case1.toml").controller.gains) is None
+    assert tune.params_from_gains("adaptive_pd", dict(g, Cy=(-1.0, -1.0, 1.0, 1.0))) is None
+
+
+def test_an_adaptive_pd_study_writes_a_best_toml_that_flies_its_trial(capsys, tmp_path):
+    code, rep, err = _tune(capsys, ADAPTIVE, "--trials", 2, *SETTLED, "--out", tmp_path / "o")
+    assert code == 0, err
+    assert rep["trials"] == 2 and rep["best"] is not None, rep
+    assert set(rep["best"]["gains"]) == {"Cx", "Cy", "Cz", "Kz"}
+    m = load_mission(tmp_path / "o" / "best.toml").controller.gains
+    for k, v in rep["best"]["gains"].items():
+        assert (tuple(getattr(m, k)) if isinstance(v, list) else getattr(m, k)) == (tuple(v) if isinstance(v, list) else v)
+    assert (m.Kx, m.gamma_x) == (1.5, 0.1)  # what the space does not search stays as the mission has it
 
 
 # ------------------------------------------------------------------ objective and constraints
@@ -300,7 +334,7 @@ def test_bad_options_are_one_line_errors(capsys, tmp_path, argv, says):
 def test_malformed_mission_and_unknown_controller_are_one_line_errors(capsys, tmp_path):
     bad = tmp_path / "bad.toml"
     bad.write_text("[mission\nname = 1\n")
-    for path, says in ((bad, "bad.toml"), ("missions/thesis/adaptive_pd_case1.toml", "no search space"),
+    for path, says in ((bad, "bad.toml"), ("missions/thesis/autotune_pd_case1.toml", "no search space"),
                        (tmp_path / "missing.toml", "missing.toml")):
         code = main(["tune", str(path), "--trials", "1", "--out", str(tmp_path / "o")])
         err = capsys.readouterr().err
