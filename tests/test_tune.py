@@ -75,17 +75,18 @@ def test_adaptive_pd_gains_are_the_coefficients_of_the_searched_cubic():
     from mavquad.control.stability import surface_stability
 
     g = tune.gains_from_params("adaptive_pd", {"p_xy": 2.0, "w_xy": 20.0, "lambda_z": 2.0, "K_z": 4.0})
-    # the shipped SITL settings are this point: (s + 2)(s^2 + 32 s + 400) on both axes
-    own = load_mission(ADAPTIVE).controller.gains
-    assert g == {"Cx": tuple(own.Cx), "Cy": tuple(own.Cy), "Cz": tuple(own.Cz), "Kz": own.Kz}
+    # (s + 2)(s^2 + 32 s + 400) = s^3 + 34 s^2 + 464 s + 800 on both axes, C4 = 1: C2 = 464 / g, C1 = 800 / g
+    assert g == {"Cx": (81.55, 47.3, 34.0, 1.0), "Cy": (-81.55, -47.3, 34.0, 1.0), "Cz": (2.0, 1.0), "Kz": 4.0}
     for axis, c in (("x", g["Cx"]), ("y", g["Cy"])):
         st = surface_stability(c, axis, 1.0)
         assert st.hurwitz
         cubic = sorted(st.poles[1:], key=lambda r: r.imag)  # the K pole first, then the cubic's roots
         assert cubic[1] == pytest.approx(-2.0, abs=1e-3)
         assert abs(cubic[2]) == pytest.approx(20.0, rel=1e-3) and -cubic[2].real / abs(cubic[2]) == pytest.approx(0.8, rel=1e-3)
-    assert tune.params_from_gains("adaptive_pd", own) == pytest.approx({"p_xy": 2.0, "w_xy": 20.0, "lambda_z": 2.0,
-                                                                        "K_z": 4.0}, rel=1e-3)
+    # the shipped SITL settings (a tune's best trial) are a point of the space, and fly as it says
+    own = load_mission(ADAPTIVE).controller.gains
+    back = tune.gains_from_params("adaptive_pd", tune.params_from_gains("adaptive_pd", own))
+    assert back == {"Cx": tuple(own.Cx), "Cy": tuple(own.Cy), "Cz": tuple(own.Cz), "Kz": own.Kz}
     # the thesis's Case I (its pair undamped), and a Cy that is not Cx's mirror, are not points of the space
     assert tune.params_from_gains("adaptive_pd", load_mission("missions/thesis/adaptive_pd_case1.toml").controller.gains) is None
     assert tune.params_from_gains("adaptive_pd", dict(g, Cy=(-1.0, -1.0, 1.0, 1.0))) is None
