@@ -12,16 +12,19 @@ what to send instead (bytes), or None to drop it: that is how a single message t
 (a take-off ACK) or a field rewritten through pymavlink's decoder and encoder (NaN in ODOMETRY).
 
 Bounded: at most ``max_queue`` datagrams wait per direction (more are dropped and counted),
-one thread, stopped by :meth:`stop` (the fixture does it at teardown). Sockets bind 127.0.0.1
+its own process (forked: see :meth:`start`), stopped by :meth:`stop` (the fixture does it at teardown). Sockets bind 127.0.0.1
 only; a datagram from any other address is ignored.
 """
 
 from __future__ import annotations
 
+import gc
 import heapq
 import itertools
+import os
 import random
 import select
+import signal
 import socket
 import threading
 import time
@@ -36,6 +39,22 @@ def free_udp_port() -> int:
     with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
         s.bind((LOOPBACK, 0))
         return s.getsockname()[1]
+
+
+def _close_inherited_fds(keep: set) -> None:
+    """In the forked proxy: close every descriptor it does not use. Another thread of the parent
+    may be between pipe() and exec of a subprocess: a write end kept open here would hold back
+    that pipe's EOF (CLOEXEC does not help a fork that never execs)."""
+    try:
+        fds = [int(n) for n in os.listdir("/proc/self/fd")]
+    except OSError:
+        return
+    for fd in fds:
+        if fd not in keep:
+            try:
+                os.close(fd)
+            except OSError:
+                pass
 
 
 @dataclass
@@ -112,37 +131,103 @@ class FaultProxy:
             s.setblocking(False)
         self.vehicle_side_port = self.vehicle_side.getsockname()[1]
         self._stop = threading.Event()
-        self._thread: Optional[threading.Thread] = None
+        self._pid: Optional[int] = None  # the proxy's process, once started
+        self._ctl = None  # the control pipe's end
         self.error: Optional[BaseException] = None
 
     # ------------------------------------------------------------------ control
+    # The proxy runs in a process of its own, forked from the one that starts it (the hooks and
+    # their closures come along). A thread in the starting process shares its GIL and its
+    # stalls: a thread sleeping 10 ms at a time in pytest's process woke up to 0.53 s late in a
+    # suite run (in-process flights, numba loads and compiles, imports, the background
+    # real-autopilot tests' work), and a proxy thread there forwards nothing for as long. A bridge's 0.5 s telemetry timeout fired so in a fresh-clone
+    # CI run (test_the_sitls_offboard_loss_failsafe_is_reported_not_completed, exit 1): the fault
+    # was the test's, not the link's. Control (set, stats, stop) goes over a pipe and is answered,
+    # so a change is in effect when set() returns.
+
     def set(self, direction: str, **changes) -> None:
-        """Change one direction's impairment while running, e.g. ``set("up", loss=1.0)``."""
-        with self._lock:
-            d = self._dirs[direction]
-            values = dict(d.impairment.__dict__)
-            values.update(changes)
-            d.impairment = Impairment(**values)
+        """Change one direction's impairment while running, e.g. ``set("up", loss=1.0)`` (plain
+        values: a rewrite hook is given at construction)."""
+        if direction not in self._dirs:
+            raise KeyError(f"direction is 'up' or 'down', not {direction!r}")
+        Impairment(**{**self._dirs[direction].impairment.__dict__, **changes})  # bad values raise here
+        if self._pid is None:
+            self._apply(direction, changes)
+        else:
+            self._call(("set", direction, changes))
 
     def stats(self) -> dict:
-        with self._lock:
-            return {k: d.stats.as_dict() for k, d in self._dirs.items()}
+        if self._pid is None:
+            return self._stats_now()
+        return self._call(("stats",))
 
     def start(self) -> "FaultProxy":
-        self._thread = threading.Thread(target=self._run_guarded, name="faultproxy", daemon=True)
-        self._thread.start()
+        import multiprocessing
+
+        ours, theirs = multiprocessing.Pipe()
+        pid = os.fork()
+        if pid == 0:  # the proxy's process: run, report, never return into the caller's code
+            code = 0
+            try:
+                ours.close()
+                self._ctl = theirs
+                _close_inherited_fds(keep={0, 1, 2, theirs.fileno(), self.vehicle_side.fileno(),
+                                           self.client_side.fileno()})
+                gc.freeze()  # the caller's heap, inherited: no collection walks it here
+                self._run_guarded()
+                theirs.send(("stopped", None if self.error is None else repr(self.error), self._stats_now()))
+            except BaseException:  # noqa: BLE001 - a child must not unwind into pytest
+                code = 1
+            finally:
+                os._exit(code)
+        theirs.close()
+        self._ctl, self._pid = ours, pid
+        for s in (self.vehicle_side, self.client_side):
+            s.close()  # the child's now: the port numbers stay known
         return self
 
     def stop(self) -> None:
-        self._stop.set()
-        if self._thread is not None:
-            self._thread.join(5.0)
-            if self._thread.is_alive():
-                raise RuntimeError("the fault proxy thread did not stop")
-        for s in (self.vehicle_side, self.client_side):
-            s.close()
-        if self.error is not None:
-            raise RuntimeError(f"the fault proxy failed: {self.error!r}") from self.error
+        if self._pid is None:
+            for s in (self.vehicle_side, self.client_side):
+                s.close()
+            return
+        pid, self._pid = self._pid, None
+        final = None
+        try:
+            self._ctl.send(("stop",))
+            if self._ctl.poll(5.0):
+                final = self._ctl.recv()
+        except (OSError, EOFError):
+            pass
+        deadline = time.monotonic() + 5.0
+        while os.waitpid(pid, os.WNOHANG) == (0, 0):
+            if time.monotonic() > deadline:
+                os.kill(pid, signal.SIGKILL)
+                os.waitpid(pid, 0)
+                raise RuntimeError("the fault proxy process did not stop")
+            time.sleep(0.01)
+        self._ctl.close()
+        if final is None:
+            raise RuntimeError("the fault proxy process ended without a word")
+        if final[1] is not None:
+            raise RuntimeError(f"the fault proxy failed: {final[1]}")
+
+    def _call(self, request):
+        if self._pid is None:
+            raise RuntimeError("the fault proxy is not running")
+        self._ctl.send(request)
+        if not self._ctl.poll(5.0):
+            raise RuntimeError(f"the fault proxy did not answer {request[0]!r}")
+        return self._ctl.recv()
+
+    def _apply(self, direction: str, changes: dict) -> None:
+        with self._lock:
+            d = self._dirs[direction]
+            d.impairment = Impairment(**{**d.impairment.__dict__, **changes})
+
+    def _stats_now(self) -> dict:
+        with self._lock:
+            return {k: d.stats.as_dict() for k, d in self._dirs.items()}
 
     def __enter__(self) -> "FaultProxy":
         return self.start()
@@ -150,14 +235,31 @@ class FaultProxy:
     def __exit__(self, *exc) -> None:
         self.stop()
 
-    # ------------------------------------------------------------------ the loop
+    # ------------------------------------------------------------------ the loop (in the proxy's process)
     def _run_guarded(self) -> None:
         try:
             self._run()
-        except BaseException as e:  # surfaced by stop()
+        except BaseException as e:  # reported by stop()
             self.error = e
 
+    def _control(self) -> None:
+        """Requests from the starting process; its end of the pipe gone: stop."""
+        try:
+            while self._ctl.poll():
+                request = self._ctl.recv()
+                if request[0] == "set":
+                    self._apply(request[1], request[2])
+                    self._ctl.send(None)
+                elif request[0] == "stats":
+                    self._ctl.send(self._stats_now())
+                elif request[0] == "stop":
+                    self._stop.set()
+                    return
+        except (EOFError, OSError):
+            self._stop.set()
+
     def _run(self) -> None:
+        ctl = self._ctl
         socks = [self.vehicle_side, self.client_side]
         while not self._stop.is_set():
             now = time.monotonic()
@@ -166,10 +268,13 @@ class FaultProxy:
                 for d in self._dirs.values():
                     if d.queue:
                         wait = min(wait, max(0.0, d.queue[0][0] - now))
-            readable, _, _ = select.select(socks, [], [], wait)
+            readable, _, _ = select.select(socks + [ctl], [], [], wait)
             now = time.monotonic()
             for s in readable:
-                self._drain(s, now)
+                if s is ctl:
+                    self._control()
+                else:
+                    self._drain(s, now)
             self._release(time.monotonic())
 
     def _drain(self, sock: socket.socket, now: float) -> None:

@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import json
 import math
+import multiprocessing
 import os
 import re
 import subprocess
@@ -203,7 +204,7 @@ def test_a_vehicle_whose_heartbeat_reports_another_mode_is_a_takeover(fault_link
     """Row 2, a hostile autopilot: the vehicle's HEARTBEAT claims LOITER / POSCTL mid-flight (the
     proxy rewrites it through pymavlink). The bridge believes the vehicle: it stops, sends no mode
     command, exits 3."""
-    lie = threading.Event()
+    lie = multiprocessing.get_context("fork").Event()  # set here, read in the proxy's process
     custom = {"LOITER": (4 << 16) | (3 << 24), "POSCTL": 3 << 16}[mode]
     link = fault_link(down=Impairment(rewrite=rewrite_fields(
         "HEARTBEAT", when=lambda: lie.is_set(), custom_mode=lambda m: custom if m.get_srcComponent() == 1
