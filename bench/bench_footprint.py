@@ -13,7 +13,8 @@ Each flight runs as its own process under wait4, so its RSS and CPU are its own.
 case: wall time, CPU seconds (user + system) of the whole run, that per flight-second (the
 mission's offboard time), the CPU while it streamed setpoints (summary.json
 ``link.bridge_cpu``: the process's own CPU from offboard start to the hold; in lockstep that
-includes the SITL it steps), peak RSS; with figures and with --no-figures.
+includes the SITL it steps), the peak RSS at the hold ("in flight": before the tlog's read-back
+and the figures) and the process's whole peak RSS; with figures and with --no-figures.
 
     python bench/bench_footprint.py [--skip-connect]
 """
@@ -51,6 +52,7 @@ def measure(argv: list, out: Path) -> dict:
     streaming = (s.get("link") or {}).get("bridge_cpu") or {}
     return {"exit": os.waitstatus_to_exitcode(status), "outcome": s.get("outcome"), "wall_s": round(wall, 2),
             "streaming_percent_of_core": streaming.get("percent_of_core"),
+            "in_flight_rss_mb": streaming.get("peak_rss_mb"),
             "cpu_s": round(cpu, 2), "flight_s": flight_s,
             "cpu_per_flight_s": round(cpu / flight_s, 3) if flight_s else None,
             "peak_rss_mb": round(ru.ru_maxrss / 1024, 1), "stderr_tail": err.strip().splitlines()[-1:]}
@@ -99,12 +101,13 @@ def main() -> int:
                     return 1
                 rows.append(("--connect (realtime mavquad sitl)", figures, json.loads(line[-1])))
     print(f"{'case':<38} {'figures':<8} {'outcome':<10} {'wall [s]':>8} {'CPU [s]':>8} "
-          f"{'CPU/flight-s':>12} {'streaming':>10} {'peak RSS [MB]':>13}")
+          f"{'CPU/flight-s':>12} {'streaming':>10} {'in flight [MB]':>14} {'peak RSS [MB]':>13}")
     for case, figures, m in rows:
         per = "-" if m["cpu_per_flight_s"] is None else f"{100 * m['cpu_per_flight_s']:.1f} %"
         st = "-" if m["streaming_percent_of_core"] is None else f"{m['streaming_percent_of_core']:.1f} %"
+        fl = "-" if m.get("in_flight_rss_mb") is None else f"{m['in_flight_rss_mb']:.1f}"
         print(f"{case:<38} {'yes' if figures else 'no':<8} {str(m['outcome']):<10} {m['wall_s']:>8.1f} "
-              f"{m['cpu_s']:>8.2f} {per:>12} {st:>10} {m['peak_rss_mb']:>13.1f}")
+              f"{m['cpu_s']:>8.2f} {per:>12} {st:>10} {fl:>14} {m['peak_rss_mb']:>13.1f}")
     print(f"load average {os.getloadavg()[0]:.1f}; targets: main job < 150 MB; --connect < 100 MB and < 10 % of a core")
     return 0
 

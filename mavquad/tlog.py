@@ -178,7 +178,8 @@ class TlogWriter:
     buffer), so a process that is killed keeps every record already written and loses at most the one
     being written; readers skip such a truncated tail. The one exception is :meth:`write_frame` with
     ``hold=True``: that record may wait for the next so both go in one ``write`` (the bridge's
-    setpoint and the vehicle's reply), and a kill then loses at most that last record. ``fsync=True`` additionally survives a machine
+    setpoint and the vehicle's reply), and a kill then loses at most that last record; and
+    :meth:`write_frames`, one poll's received frames in one ``write``. ``fsync=True`` additionally survives a machine
     crash, at a cost per record. Thread-safe: both directions of a link may log into one writer.
 
     ``clock`` gives the Unix time for records written without an explicit ``t_unix_s``.
@@ -258,6 +259,29 @@ class TlogWriter:
         record = _TS.pack(usec & ~3) + frame
         with self._lock:
             self._emit_locked(record, hold)
+
+    def write_frames(self, stamped) -> None:
+        """Several frames pymavlink decoded, each with its receive time (``(t_unix_s, frame)``
+        pairs), in one ``write``: what one ``Connection.poll`` received (a few ms of telemetry;
+        one write a message was a third of the bridge's system calls). A kill loses at most these."""
+        if not stamped:
+            return
+        pack = _TS.pack
+        records = []
+        for t_unix_s, frame in stamped:
+            usec = int(round(t_unix_s * 1e6))
+            if not 0 <= usec < 1 << 64:
+                raise ValueError(f"{t_unix_s!r} is not a Unix time that fits a uint64 of µs")
+            records.append(pack(usec & ~3) + frame)
+        with self._lock:
+            if self.error is not None or self._f.closed:
+                self._drop_locked(len(records))
+                return
+            self.records += len(records)
+            if self._held is not None:
+                records.insert(0, self._held)
+                self._held = None
+            self._write_out(b"".join(records), tuple(map(len, records)))
 
     def _write_locked(self, usec: int, packet: bytes) -> None:
         self._emit_locked(_TS.pack(usec) + packet)

@@ -31,6 +31,7 @@ from mavquad.link.param_encoding import int32_to_wire
 from mavquad.link.quality import LinkQuality
 from mavquad.link.signing import UNSIGNED_ALLOWED, silence_hint
 from mavquad.link.telemetry import VehicleTelemetry
+from mavquad.link.unread import SelectiveMAVLink, make_selective
 
 MAV_TYPE_GCS = mavlink.MAV_TYPE_GCS
 MAV_AUTOPILOT_INVALID = mavlink.MAV_AUTOPILOT_INVALID
@@ -42,6 +43,8 @@ RESULT_NAMES = {0: "ACCEPTED", 1: "TEMPORARILY_REJECTED", 2: "DENIED", 3: "UNSUP
                 5: "IN_PROGRESS", 6: "CANCELLED"}
 
 
+#: Bytes asked of a stream link (TCP, serial) per read; a UDP read is one datagram whatever it is.
+_READ_BYTES = 4096
 #: One poll reads for at most this long once its wait is over (one 250 Hz control period).
 POLL_BUDGET_S = 0.004
 
@@ -64,6 +67,7 @@ class Connection:
         self.url = url or "loopback"
         self.clock = clock
         self.tlog = tlog
+        self._rx_logged: list = []  # (t_unix_s, frame) received in the current poll, not yet written
         self.telemetry = VehicleTelemetry()
         #: No vehicle HEARTBEAT for this long (once one came) is a lost link; None: never (lockstep,
         #: where the vehicle's clock only moves when stepped and the stepping has its own bound).
@@ -78,7 +82,7 @@ class Connection:
         if self._messages and tlog is not None:
             raise ValueError("a message-object transport has no wire bytes to log: no tlog")
         if transport is not None:
-            self.mav = mavlink.MAVLink(self, source_system, source_component)
+            self.mav = SelectiveMAVLink(self, source_system, source_component)
             self.mav.robust_parsing = True
             self._master = None
         else:
@@ -94,6 +98,7 @@ class Connection:
             except Exception as e:  # pymavlink raises many kinds for a bad URL / busy port / no device
                 raise LinkError(f"cannot open {url!r}: {e}") from e
             self.mav = self._master.mav
+            make_selective(self.mav)  # the messages nobody reads stay packed (mavquad.link.unread)
             self.mav.set_send_callback(self._on_send)
             # pymavlink prints "EOF on TCP socket" and tries to reconnect, returning nothing, so a
             # reader of a closed TCP link spins forever: make the end of the link an error instead.
@@ -130,13 +135,22 @@ class Connection:
     def _peer_closed(self) -> None:
         raise LinkLost(f"the link to the vehicle was closed ({self.url}: the other end went away)")
 
+    def _flush_received(self) -> None:
+        records = self._rx_logged[:]
+        self._rx_logged.clear()
+        self.tlog.write_frames(records)
+
     def write(self, buf: bytes) -> None:  # the loopback MAVLink object writes here
         self._transport.send(buf)
         if self.tlog is not None:
+            if self._rx_logged:
+                self._flush_received()
             self.tlog.write_frame(buf, hold=True)  # packed by pymavlink; the reply's record takes it along
 
     def _on_send(self, msg, *args) -> None:  # pymavlink's send callback (URL connections)
         if self.tlog is not None:
+            if self._rx_logged:
+                self._flush_received()
             self.tlog.write_frame(msg.get_msgbuf())
 
     def send(self, msg) -> None:
@@ -150,13 +164,22 @@ class Connection:
     def _receive_batch(self):
         """What has arrived, as a sequence of messages (empty if nothing)."""
         if self._master is not None:
+            # One read (a datagram; what a stream has), parsed whole: mavutil's recv_msg would
+            # take one message per call and run its post_message bookkeeping on each (a GCS's
+            # per-system message cache, mode strings: ~11 us a message, as much as the decode),
+            # which nothing here reads.
+            m = self._master
             try:
-                msg = self._master.recv_msg()
+                data = m.recv(_READ_BYTES)
             except LinkLost:
                 raise
             except OSError as e:  # a serial device unplugged, a socket error (pyserial's errors are OSErrors)
                 raise LinkLost(f"the link to the vehicle failed ({self.url}): {e}") from e
-            return () if msg is None else (msg,)
+            if not data:
+                return ()
+            if m.first_byte:
+                m.auto_mavlink_version(data)
+            return self.mav.parse_buffer(data) or ()
         if self._messages:
             return self._transport.recv_messages()
         if self._packets:
@@ -190,6 +213,17 @@ class Connection:
         quality = self.quality if self._master is not None else None
         if quality is not None:
             self._timesync_if_due(now)
+        # what arrives is logged in one write when the poll ends, or before anything is sent
+        # meanwhile (the log stays in order): TlogWriter.write_frames
+        logged = self._rx_logged if tlog is not None else None
+        try:
+            return self._poll_loop(out, start, deadline, telemetry, quality, logged)
+        finally:
+            if logged:
+                self._flush_received()
+
+    def _poll_loop(self, out, start, deadline, telemetry, quality, logged) -> list:
+        clock = self.clock
         while True:
             batch = self._receive_batch()
             if not batch:
@@ -214,11 +248,12 @@ class Connection:
                 continue
             now = clock()  # arrived together: one receive time
             self._last_rx = now
+            wall = self.tlog.clock() if logged is not None else 0.0
             for msg in batch:
                 if msg.get_type() == "BAD_DATA":
                     continue
-                if tlog is not None:
-                    tlog.write_frame(msg.get_msgbuf())  # the frame pymavlink decoded it from
+                if logged is not None:
+                    logged.append((wall, msg.get_msgbuf()))  # the frame pymavlink decoded it from
                 telemetry.update(msg, now)
                 if quality is not None:
                     quality.observe(msg, now)

@@ -49,6 +49,14 @@ LOCKSTEP_RESEND_S = 0.01  # lockstep: a setpoint whose step's ODOMETRY did not c
 LOCKSTEP_LOST_S = 2.0  # lockstep: no step for this long (wall clock) is a lost link
 
 
+def _peak_rss_mb() -> Optional[float]:
+    try:
+        import resource
+    except ImportError:  # not POSIX
+        return None
+    return round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0, 1)  # Linux: KiB
+
+
 class OffboardSession:
     """The setpoint stream of one :class:`~mavquad.offboard.Offboard` (``ob``: its link, flavour,
     ``vehicle``, ``safety``, ``rate_hz``, ``on_step``, clocks and waits; its watch, actions,
@@ -226,7 +234,8 @@ class OffboardSession:
             return
         cpu0, wall0 = self._cpu_start
         cpu, wall = time.process_time() - cpu0, time.monotonic() - wall0
-        self.streaming_cpu = {"cpu_s": cpu, "wall_s": wall, "percent_of_core": 100.0 * cpu / wall if wall > 0 else None}
+        self.streaming_cpu = {"cpu_s": cpu, "wall_s": wall, "percent_of_core": 100.0 * cpu / wall if wall > 0 else None,
+                              "peak_rss_mb": _peak_rss_mb()}  # the process's peak so far: the flight's, before any figure
         self._cpu_start = None
 
     # ------------------------------------------------------------------ mission clock and state
@@ -360,7 +369,7 @@ class OffboardSession:
 
     # ------------------------------------------------------------------ the setpoint clock
     def pace(self) -> None:
-        """Realtime: read telemetry until the next control tick (a no-op in lockstep)."""
+        """Realtime: wait for the next control tick (a no-op in lockstep)."""
         ob = self._ob
         if ob.lockstep:
             return
@@ -371,14 +380,16 @@ class OffboardSession:
         if nxt < now - period:
             nxt = now  # fell behind by more than a period: do not burst
         self._next_tick = nxt
-        while True:  # read telemetry until the tick (poll returns early once it has read)
-            delay = nxt - time.monotonic()
-            if delay <= 0:
-                break
-            # select() to the tick itself: Linux wakes within its timer slack (50 us), so spinning
-            # the last 1.5 ms bought no precision and cost most of the bridge's CPU (415,935 polls
-            # for 3,877 setpoints: ~45 % of a 250 Hz flight's CPU time, cProfile)
-            ob.link.poll(delay)
+        delay = nxt - time.monotonic()
+        if delay > 0:
+            # Sleep to the tick; step() reads what came meanwhile, first thing. The state a step
+            # flies on is the same as if each datagram had been read on arrival, and the bridge
+            # wakes once a tick instead of once a datagram: PX4's onboard streams at 250 Hz are
+            # ~860 datagrams a second, and a wake-up (the switch, the cold caches, the select and
+            # the empty read after it) cost more than the decode of the message it brought. What
+            # it costs: a receive time (TIMESYNC's round trip, the state's age) is the step's,
+            # late by up to one period.
+            time.sleep(delay)
 
     def send_attitude(self, mask, q, rates, thrust) -> None:
         """SET_ATTITUDE_TARGET; where the link packs at send, one message object refilled each step."""
