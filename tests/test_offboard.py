@@ -94,6 +94,22 @@ def test_arming_denied_names_what_the_autopilot_said():
         assert ob.telemetry.armed and px4.current_mode(ob.link) == "HOLD"
 
 
+def test_arming_waits_for_the_autopilots_prearm_check_and_asks_once(caplog):
+    """The SITL, as PX4, clears SYS_STATUS's PREARM_CHECK health bit until it would arm (MAVSDK's
+    is_armable; PX4 v1.15.2 sets it in health alone): the bridge waits for it, then asks once,
+    with no refusal to warn about."""
+    import logging
+
+    with embedded() as ob:
+        assert ob.telemetry.prearm_ok is False  # just booted
+        with caplog.at_level(logging.INFO, logger="mavquad.offboard"):
+            ob.arm()
+        assert ob.telemetry.armed and ob.telemetry.prearm_ok
+    said = [r.getMessage() for r in caplog.records]
+    assert any("pre-arm checks" in m for m in said), said
+    assert not any("refuses to arm" in m for m in said), said
+
+
 def test_no_heartbeat_is_a_clear_timeout(capsys, tmp_path):
     from mavquad.cli import main
 

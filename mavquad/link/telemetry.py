@@ -109,6 +109,10 @@ class VehicleTelemetry:
     attitude_target_thrust: Optional[float] = None  # ATTITUDE_TARGET.thrust: what the autopilot commands
     attitude_target_samples: int = 0
     estimator_flags: Optional[int] = None  # ESTIMATOR_STATUS.flags (ESTIMATOR_STATUS_FLAGS)
+    #: SYS_STATUS's MAV_SYS_STATUS_PREARM_CHECK health bit (MAVSDK's ``health.is_armable``): the
+    #: autopilot's own "I would arm now" (PX4 v1.15.2 and ArduCopter 4.7 set it; PX4 in health
+    #: alone, not in present); None before the first SYS_STATUS
+    prearm_ok: Optional[bool] = None
     counts: dict = field(default_factory=dict)  # message type -> messages received from the vehicle
     dropped: dict = field(default_factory=dict)  # message type -> messages dropped as non-finite/out of range
     _warned_frames: set = field(default_factory=set)
@@ -253,6 +257,9 @@ class VehicleTelemetry:
     def _estimator_status(self, msg, wall_s):
         self.estimator_flags = msg.flags
 
+    def _sys_status(self, msg, wall_s):
+        self.prearm_ok = bool(msg.onboard_control_sensors_health & _PREARM_CHECK)
+
     def _hil_state_quaternion(self, msg, wall_s):
         # PX4 SIH (mavlink stream HIL_STATE_QUATERNION: vehicle_*_groundtruth), the built-in SITL
         t_ms = msg.time_usec / 1000.0
@@ -293,6 +300,8 @@ class VehicleTelemetry:
         if self.estimator_flags is not None:
             missing = [name for bit, name in _ESTIMATOR_NEEDS if not self.estimator_flags & bit]
             parts.append("estimator lacks " + ", ".join(missing) if missing else "estimator has position and attitude")
+        if self.prearm_ok is False:
+            parts.append("pre-arm checks failing (SYS_STATUS)")
         if self.home is None:
             parts.append("no home position yet")
         return "; ".join(parts)
@@ -397,8 +406,11 @@ _SYSTEM_STATUS = {0: "UNINIT", 1: "BOOT", 2: "CALIBRATING", 3: "STANDBY", 4: "AC
 _ESTIMATOR_NEEDS = ((1, "attitude"), (2, "horizontal velocity"), (4, "vertical velocity"),
                     (8, "relative horizontal position"), (32, "absolute vertical position"))
 
+_PREARM_CHECK = mavlink.MAV_SYS_STATUS_PREARM_CHECK
+
 _DECODERS = {
     "ESTIMATOR_STATUS": VehicleTelemetry._estimator_status,
+    "SYS_STATUS": VehicleTelemetry._sys_status,
     "ODOMETRY": VehicleTelemetry._odometry,
     "LOCAL_POSITION_NED": VehicleTelemetry._local_position,
     "ATTITUDE_QUATERNION": VehicleTelemetry._attitude_quaternion,

@@ -18,7 +18,7 @@ import math
 from typing import Callable, Optional
 
 from mavquad.link import px4
-from mavquad.link.connection import RESULT_NAMES, LinkError
+from mavquad.link.connection import RESULT_NAMES, LinkError, LinkLost
 from pymavlink.dialects.v20 import common as mavlink
 
 log = logging.getLogger("mavquad.offboard")
@@ -151,6 +151,21 @@ class VehicleActions:
                 log.warning("the autopilot refuses to arm yet (%s)%s; waiting up to %g s for it to be ready",
                             RESULT_NAMES.get(result, result), text, ob.ready_timeout_s)
 
+        t = ob.telemetry
+        if t.prearm_ok is False and ob.flavour in ("px4", "ardupilot"):
+            # The autopilot's own readiness signal, as MAVSDK's health.is_armable (both flavours
+            # set it, measured): no arming request before it, so no "Arming denied" on the
+            # pilot's GCS every second (PX4 refused 31 times after a cold SIH boot, ArduPilot
+            # until its EKF is ready). Not there within the timeout: ask anyway; the refusal says why.
+            log.info("waiting up to %g s for the autopilot's pre-arm checks (SYS_STATUS PREARM_CHECK)",
+                     ob.ready_timeout_s)
+            try:
+                ob._wait(lambda: t.prearm_ok is not False, max(0.0, ob.ready_timeout_s - (ob._clock() - started)),
+                         "the autopilot's pre-arm checks")
+            except LinkLost:
+                raise
+            except LinkError:
+                pass
         remaining = max(0.0, ob.ready_timeout_s - (ob._clock() - started))
         watch.in_control = True  # from the first arming request: an arming that lands late is ours
         try:

@@ -308,7 +308,9 @@ def _battery(srv):
 def _build_sys_status(srv, link, tel):
     a = srv.autopilot
     health = a.sensors_health(srv.vehicle.t_s)
-    present = ap.SENSORS_PRESENT | ap.PREARM_CHECK
+    # PX4 v1.15.2 (SIH, measured): PREARM_CHECK in health alone, never in present or enabled
+    # (present 0x0220002d, health 0x3220803f once armable); MAVSDK's is_armable reads health
+    present = ap.SENSORS_PRESENT
     remaining, volts = _battery(srv)
     return link.mav.sys_status_encode(present, present, health, 250, int(volts * 1000), 1000 if a.armed else 100,
                                       remaining, 0, 0, 0, 0, 0, 0, 0, 0, 0)

@@ -80,7 +80,7 @@ POS_FORCE_SET = mavlink.POSITION_TARGET_TYPEMASK_FORCE_SET
 POS_YAW, POS_YAW_RATE = mavlink.POSITION_TARGET_TYPEMASK_YAW_IGNORE, mavlink.POSITION_TARGET_TYPEMASK_YAW_RATE_IGNORE
 
 #: SYS_STATUS sensor bits the SITL simulates (gyro, accel, mag, baro, GPS, AHRS, battery),
-#: all present, enabled and healthy; PREARM_CHECK is added when the vehicle can arm.
+#: all present, enabled and healthy; PREARM_CHECK is added to health (alone, as PX4) when the vehicle can arm.
 SENSORS_PRESENT = (mavlink.MAV_SYS_STATUS_SENSOR_3D_GYRO | mavlink.MAV_SYS_STATUS_SENSOR_3D_ACCEL
                    | mavlink.MAV_SYS_STATUS_SENSOR_3D_MAG | mavlink.MAV_SYS_STATUS_SENSOR_ABSOLUTE_PRESSURE
                    | mavlink.MAV_SYS_STATUS_SENSOR_GPS | mavlink.MAV_SYS_STATUS_AHRS
@@ -290,7 +290,8 @@ class Autopilot:
         return None
 
     def sensors_health(self, t_s: float) -> int:
-        """SYS_STATUS onboard_control_sensors_health (present and enabled add PREARM_CHECK too)."""
+        """SYS_STATUS onboard_control_sensors_health: PREARM_CHECK while the vehicle can arm (PX4
+        v1.15.2 sets it in health only, not in present or enabled)."""
         health = SENSORS_PRESENT
         if self.armed or self.arming_check(t_s) is None:
             health |= PREARM_CHECK
