@@ -106,7 +106,7 @@ def test_arming_waits_for_the_autopilots_prearm_check_and_asks_once(caplog):
             ob.arm()
         assert ob.telemetry.armed and ob.telemetry.prearm_ok
     said = [r.getMessage() for r in caplog.records]
-    assert any("pre-arm checks" in m for m in said), said
+    assert any("waiting up to" in m and "pre-arm checks" in m for m in said), said
     assert not any("refuses to arm" in m for m in said), said
 
 

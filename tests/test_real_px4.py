@@ -57,9 +57,10 @@ def _arm_commands(tlog) -> tuple[int, int, float | None, float | None]:
 
 
 def test_fresh_boot_arming_refused_with_reason_then_bridge_waits_and_flies_pid(px4_fresh, tmp_path):
-    """From a PX4 booting now: (1) with a short --ready-timeout the bridge shows PX4's reason,
-    says it waits, gives up without arming (exit 1); (2) started before PX4 is ready, the PID
-    attitude mission waits for readiness by itself and flies to the targets, landed, disarmed.
+    """From a PX4 booting now: (1) with a short --ready-timeout the bridge says it waits, asks to
+    arm when the timeout is up, shows PX4's reason for refusing, gives up without arming (exit 1);
+    (2) started before PX4 is ready, the PID attitude mission waits for PX4's pre-arm checks by
+    itself, arms at the first request and flies to the targets, landed, disarmed.
     Every finding is collected, so one run reports them all."""
     px4 = px4_fresh
     problems = []
@@ -99,8 +100,12 @@ def test_fresh_boot_arming_refused_with_reason_then_bridge_waits_and_flies_pid(p
         sent, rejected, refused_t, accepted_t = _arm_commands(flight.tlog)
         figures.update(arm_commands=sent, arm_refusals=rejected,
                        arm_accepted_after_boot_s=accepted_t and round(accepted_t - px4.started_at_unix, 1))
-        if not rejected:
-            problems.append("the flight's first arming was not refused: its readiness wait is untested")
+        # the bridge waits for PX4's own readiness signal (SYS_STATUS PREARM_CHECK, MAVSDK's
+        # is_armable) before its first request: at 1 Hz without it, a cold boot refused 31 (one
+        # refusal is allowed: PX4's health bit and its arming check are two reads of one state)
+        if rejected > 1 or not accepted_t:
+            problems.append(f"{sent} arm commands, {rejected} refused: the bridge did not wait for PX4's pre-arm "
+                            "checks (SYS_STATUS PREARM_CHECK)")
     figures.update(started_after_boot_s=round(started_s, 1),
                    px4_refusals=reasons, early_exit=early.returncode, early_gave_up_after_s=round(early.wall_s, 1),
                    early_stderr=[line for line in err.splitlines() if line.strip()][-4:])

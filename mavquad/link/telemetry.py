@@ -300,8 +300,6 @@ class VehicleTelemetry:
         if self.estimator_flags is not None:
             missing = [name for bit, name in _ESTIMATOR_NEEDS if not self.estimator_flags & bit]
             parts.append("estimator lacks " + ", ".join(missing) if missing else "estimator has position and attitude")
-        if self.prearm_ok is False:
-            parts.append("pre-arm checks failing (SYS_STATUS)")
         if self.home is None:
             parts.append("no home position yet")
         return "; ".join(parts)

@@ -157,8 +157,8 @@ class VehicleActions:
             # set it, measured): no arming request before it, so no "Arming denied" on the
             # pilot's GCS every second (PX4 refused 31 times after a cold SIH boot, ArduPilot
             # until its EKF is ready). Not there within the timeout: ask anyway; the refusal says why.
-            log.info("waiting up to %g s for the autopilot's pre-arm checks (SYS_STATUS PREARM_CHECK)",
-                     ob.ready_timeout_s)
+            log.warning("the autopilot is not ready to arm yet (SYS_STATUS: pre-arm checks failing; %s); "
+                        "waiting up to %g s for its pre-arm checks", t.readiness(), ob.ready_timeout_s)
             try:
                 ob._wait(lambda: t.prearm_ok is not False, max(0.0, ob.ready_timeout_s - (ob._clock() - started)),
                          "the autopilot's pre-arm checks")
