@@ -166,3 +166,16 @@ def test_the_built_in_sitl_answers_timesync(sitl_process):
     assert s["rtt_ms"]["requests"] >= 3 and s["rtt_ms"]["samples"] >= 3, s
     assert 0 < s["rtt_ms"]["median"] < 50, s  # loopback: well under a millisecond usually
     assert s["vehicle"]["received"] > 100 and s["vehicle_loss"] == 0.0, s
+
+
+def test_a_statustext_chunk_numbered_like_timesync_is_not_a_timesync():
+    """STATUSTEXT has a field called ``id`` (its chunk number), which shadows pymavlink's class
+    attribute ``id``: chunk 111 (TIMESYNC's message id) of a real PX4's long text once passed for a
+    TIMESYNC and killed a flight with AttributeError 'tc1'. The link quality reads the header's id."""
+    q = LinkQuality()
+    enc = M.MAVLink(None, srcSystem=1, srcComponent=1)
+    text = M.MAVLink_statustext_message(6, b"a chunk of a long text", M.MAVLINK_MSG_ID_TIMESYNC, 1)
+    msg = M.MAVLink(None).decode(bytearray(text.pack(enc)))
+    assert msg.id == M.MAVLINK_MSG_ID_TIMESYNC  # the field, as pymavlink decodes it
+    q.observe(msg, 1.0)
+    assert q.frames == 1 and q.timesync_answered == 0

@@ -154,7 +154,7 @@ class Connection:
             self.tlog.write_frame(msg.get_msgbuf())
 
     def send(self, msg) -> None:
-        if self._master is not None and msg.id in _SETPOINT_IDS:  # a real link's setpoints: the achieved rate
+        if self._master is not None and msg.get_msgId() in _SETPOINT_IDS:  # a real link's setpoints: the achieved rate
             self.quality.setpoint_sent(self.clock())
         if self._messages:
             self._transport.send_message(stamp(msg, self.mav))

@@ -15,6 +15,6 @@ from pymavlink.dialects.v20 import common as mavlink
 def stamp(msg, mav: mavlink.MAVLink):
     """Give ``msg`` the header ``mav.send`` would (sequence number, system and component ids,
     which the receiver reads with ``get_srcSystem()`` and friends) without packing it."""
-    msg._header = mavlink.MAVLink_header(msg.id, 0, 0, 0, mav.seq, mav.srcSystem, mav.srcComponent)
+    msg._header = mavlink.MAVLink_header(type(msg).id, 0, 0, 0, mav.seq, mav.srcSystem, mav.srcComponent)
     mav.seq = (mav.seq + 1) % 256
     return msg

@@ -137,7 +137,9 @@ class LinkQuality:
             s.update(seq, t)
         if header.incompat_flags & mavlink.MAVLINK_IFLAG_SIGNED:
             self.signed_frames[key] = self.signed_frames.get(key, 0) + 1
-        if msg.id == mavlink.MAVLINK_MSG_ID_TIMESYNC:
+        # the header's id: a STATUSTEXT's field ``id`` (its chunk number) shadows pymavlink's class
+        # attribute, and chunk 111 would pass for a TIMESYNC (a real PX4 sent one: AttributeError tc1)
+        if header.msgId == mavlink.MAVLINK_MSG_ID_TIMESYNC:
             self._timesync(msg, t)
         if t >= self._next_mark and self.vehicle is not None:
             self._next_mark = t + 1.0
