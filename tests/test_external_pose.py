@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import json
 import math
+import time
 import os
 import statistics
 
@@ -332,6 +333,49 @@ def test_api_source_from_a_mocap_thread_flies_the_built_in_sitl(tmp_path):
     odo = [m for m in _tlog_messages(tmp_path / "flight.tlog") if m.get_type() == "ODOMETRY"
            and m.get_srcSystem() == 245]
     assert len(odo) == ob.external.sent
+
+
+def test_a_late_api_source_is_waited_for_on_the_wall_clock_in_lockstep():
+    """A user's mocap thread that hands its first pose 0.5 s (wall) after connect began: in lockstep
+    the prestream's second of simulation takes far less wall time than that, so the bridge waits
+    for the first pose on the wall clock (API_FIRST_POSE_WAIT_S) instead of finding none."""
+    import threading
+
+    from mavquad.frames import position_ned_to_enu, quaternion_ned_frd_to_enu_flu, velocity_ned_to_enu
+    from mavquad.mission import load_mission
+    from mavquad.offboard import Offboard
+    from sitl.embedded import embedded_sitl
+
+    mission = load_mission(MISSION)
+    server = embedded_sitl(mission)
+    params = server.vehicle.autopilot.params
+    for name, value in (("EKF2_HGT_REF", 3), ("EKF2_GPS_CTRL", 0), ("EKF2_BARO_CTRL", 0)):
+        assert params.set(name, value) is None
+    ob = Offboard(transport=server.open_loopback(), lockstep=True, vehicle=server.vehicle.vehicle,
+                  rate_hz=mission.controller.rate_hz, trim_streams=True, external_position=ExternalPosition("api"))
+    stop = threading.Event()
+    started = time.monotonic()
+
+    def late_mocap():
+        stop.wait(0.5)
+        last = None
+        while not stop.is_set():
+            truth = ob.telemetry.truth
+            if truth is not None and truth is not last:
+                last = truth
+                ob.send_external_pose(position_ned_to_enu(*truth.position_ned_m),
+                                      quaternion_ned_frd_to_enu_flu(*truth.q_ned_frd),
+                                      velocity_ned_to_enu(*truth.velocity_ned_m_s))
+            stop.wait(0.0005)
+
+    thread = threading.Thread(target=late_mocap, daemon=True)
+    thread.start()
+    try:
+        with ob:
+            assert ob.external.sent > 0 and time.monotonic() - started >= 0.5
+    finally:
+        stop.set()
+        thread.join(5)
 
 
 def test_abort_in_the_air_hands_back_then_restores_while_still_forwarding(tmp_path, capsys):

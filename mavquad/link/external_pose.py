@@ -196,6 +196,15 @@ class PoseForwarder:
         if pose is not None:
             self._pending = pose
 
+    @property
+    def pending(self) -> bool:
+        """A pose waits to be sent."""
+        return self._pending is not None
+
+    def slot_open(self, now_s: float) -> bool:
+        """A pose offered now would go at once (its slot has come)."""
+        return now_s >= self._next_s - 0.5 * self._period_s
+
     def due(self, now_s: float) -> Optional[Pose]:
         pose = self._pending
         if pose is None or now_s < self._next_s - 0.5 * self._period_s:

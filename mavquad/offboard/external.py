@@ -26,6 +26,16 @@ TRUTH_WAIT_S = 5.0  # a simulator's truth stream (sim-truth relay) must show wit
 EXTERNAL_PRESTREAM_S = 1.0  # poses forwarded this long before the estimator is told to use them
 EXTERNAL_ENGAGE_S = 10.0  # the estimate must follow the external position within this once set
 EXTERNAL_HANDOVER_S = 3.0  # poses forwarded this long after the parameters are restored in the air
+#: A user's own source (the API) runs on its own clock, the wall's: its first pose is waited for
+#: this long of wall time at connect, before the prestream. In lockstep the prestream's second of
+#: simulation can pass in less wall time than a mocap thread takes to be scheduled: a fresh-clone
+#: run once saw no pose at all in it, and nothing was armed.
+API_FIRST_POSE_WAIT_S = 5.0
+#: In lockstep the simulation runs as fast as it is stepped, and would outrun a source on the wall
+#: clock (a mocap thread got a pose in for one slot in ten): at each of the forwarder's slots with
+#: no pose waiting, the bridge gives the source up to this much wall time (sleeping, so that its
+#: thread runs) before it steps on without one.
+LOCKSTEP_POSE_WAIT_S = 0.002
 
 
 class ExternalPositionFeed:
@@ -63,7 +73,11 @@ class ExternalPositionFeed:
         ext = self.external
         if ext is None or ob.flavour is None:
             return
-        pose = ext.due(ob._clock(), getattr(ob.telemetry, "truth", None))
+        now = ob._clock()
+        if ob.lockstep and ext.relay is None and ext.sent > 0 and not ext.forwarder.pending \
+                and ext.forwarder.slot_open(now):
+            self._await_pose(LOCKSTEP_POSE_WAIT_S, tick=False)
+        pose = ext.due(now, getattr(ob.telemetry, "truth", None))
         if pose is None:
             return
         link = ob.link
@@ -86,11 +100,24 @@ class ExternalPositionFeed:
                                 f"sent none in {TRUTH_WAIT_S:g} s (PX4 SIH: HIL_STATE_QUATERNION, ArduPilot SITL: "
                                 "SIM_STATE): a real vehicle needs a real position source (the Python API, "
                                 "Offboard.send_external_pose); nothing was armed") from None
+        if ext.relay is None and ext.sent == 0 and not ext.forwarder.pending:
+            self._await_pose(API_FIRST_POSE_WAIT_S)
         # the estimator sees poses before it is told to use them
         ob._wait_for_time(ob._clock() + EXTERNAL_PRESTREAM_S)
         if ext.sent == 0:
             raise LinkError("the external position source gave no pose to forward; nothing was armed")
         self._check_params()
+
+    def _await_pose(self, timeout_s: float, tick: bool = True) -> None:
+        """Up to ``timeout_s`` of wall time for the user's source to hand a pose over, sleeping a
+        little at a time so that the source's thread runs; ``tick``: the waits go on meanwhile
+        (heartbeats, lockstep idle steps: the truth a simulated mocap reads comes on)."""
+        fwd = self.external.forwarder
+        deadline = time.monotonic() + timeout_s
+        while not fwd.pending and time.monotonic() < deadline:
+            if tick:
+                self._ob._tick()
+            time.sleep(0.0005 if tick else 0.0002)
 
     def _check_params(self) -> None:
         ob = self._ob
