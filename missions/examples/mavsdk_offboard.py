@@ -252,7 +252,19 @@ async def mission(args, summary, system, action, offboard, telemetry, info, stat
 
     # -- arm and take off
     log("arming")
-    await action.arm()
+    # is_armable and PX4's own arming check are two reads of one state: just after a landing PX4
+    # may refuse once ("height estimate not stable") although health said armable. Retry a
+    # refusal for up to 10 s, as the bridge does.
+    deadline = time.monotonic() + 10.0
+    while True:
+        try:
+            await action.arm()
+            break
+        except ActionError as e:
+            if time.monotonic() > deadline:
+                raise
+            log(f"arming refused ({e}); retrying")
+            await asyncio.sleep(1.0)
     await until(lambda: state.armed, "armed")
     takeoff_alt = await action.get_takeoff_altitude()
     log(f"taking off to {takeoff_alt:.2f} m")
