@@ -5,6 +5,7 @@ Add fixtures here; do not remove or change the ones other test modules use.
 
 from __future__ import annotations
 
+import contextlib
 import inspect
 import os
 import re
@@ -686,7 +687,28 @@ def _finish_shared(ap) -> None:
         shutil.rmtree(ap.base_dir, ignore_errors=True)
 
 
+#: the real flights' summary lines (this process's, and an xdist worker's: ``pytest_testnodedown``)
+_REAL_SUMMARIES: list = []
+
+
+def pytest_sessionfinish(session):
+    line = _BACKGROUND.summary() if _BACKGROUND is not None else ""
+    if line and _is_xdist_worker(session.config):
+        session.config.workeroutput["mavquad_real_summary"] = line
+    elif line:
+        _REAL_SUMMARIES.append(line)
+
+
+@pytest.hookimpl(optionalhook=True)
+def pytest_testnodedown(node, error):
+    line = getattr(node, "workeroutput", {}).get("mavquad_real_summary")
+    if line:
+        _REAL_SUMMARIES.append(line)
+
+
 def pytest_terminal_summary(terminalreporter):
+    for line in _REAL_SUMMARIES:
+        terminalreporter.write_line(line)
     for line in _KEPT_LOGS:
         terminalreporter.write_line(line)
 
@@ -812,12 +834,47 @@ class _BackgroundTest:
         self.warnings: list = []
         self.sections: list = []
         self.wall_s = 0.0
+        self.start_s = 0.0  # after the collection
+        self.chain = ""
+
+
+#: What a background test takes, for the order of the chains (measured on a quiet machine,
+#: 2026-12-24: the shared instances' 18 tests 37-44 s each, a fresh boot's 79-100 s with its boot)
+_SHARED_TEST_S, _FRESH_TEST_S = 42.0, 90.0
+
+
+class _LongestChainFirst:
+    """At most ``n`` flights at a time; a free slot goes to the waiting chain with the most work
+    left (longest processing time first). With plain first-come slots the shared PX4's chain, the
+    longest (11 tests, ~480 s), waited behind the fresh boots and the suite ended ~140 s after
+    its real flights could have (681 s against 540 s, the real tests alone)."""
+
+    def __init__(self, n: int) -> None:
+        self.free = n
+        self.cond = threading.Condition()
+        self.waiting: dict = {}  # chain -> work left [s]
+
+    @contextlib.contextmanager
+    def slot(self, chain: str, work_left_s: float):
+        with self.cond:
+            self.waiting[chain] = work_left_s
+            first = lambda: max(self.waiting, key=lambda k: (self.waiting[k], k))  # noqa: E731
+            while not (self.free > 0 and first() == chain):
+                self.cond.wait()
+            del self.waiting[chain]
+            self.free -= 1
+        try:
+            yield
+        finally:
+            with self.cond:
+                self.free += 1
+                self.cond.notify_all()
 
 
 class _RealFlights:
     def __init__(self, session, items) -> None:
         self.config = session.config
-        self.slots = threading.Semaphore(max(1, int(os.environ.get("MAVQUAD_REAL_JOBS", "2"))))
+        self.slots = _LongestChainFirst(max(1, int(os.environ.get("MAVQUAD_REAL_JOBS", "2"))))
         self.stopping = threading.Event()
         self.started = time.monotonic()
         self.results = {item.nodeid: _BackgroundTest() for item in items}
@@ -857,7 +914,10 @@ class _RealFlights:
                     self.results[item.nodeid].exc = pytest.skip.Exception("the test session ended first")
                     self.results[item.nodeid].done.set()
                     continue
-                with self.slots:
+                left = chain[chain.index(item):]
+                with self.slots.slot(key, sum(_FRESH_TEST_S if key.startswith("fresh ") else _SHARED_TEST_S
+                                              for _ in left)):
+                    self.results[item.nodeid].chain = key
                     shared = self._run(item) or shared
         finally:
             if shared is not None:
@@ -869,6 +929,7 @@ class _RealFlights:
         closers, aps, shared = [], [], None
         _ra.background.lines, _ra.background.warnings = res.lines, res.warnings
         t0 = time.monotonic()
+        res.start_s = t0 - self.started
         try:
             kwargs = {}
             params = getattr(getattr(item, "callspec", None), "params", {})
@@ -921,6 +982,20 @@ class _RealFlights:
 
     def stop(self) -> None:
         self.stopping.set()
+
+    def summary(self) -> str:
+        """One line for the terminal summary: how long the real flights took, chain by chain (the
+        suite cannot end before its last background flight)."""
+        done = [r for r in self.results.values() if r.done.is_set() and r.chain]
+        if not done:
+            return ""
+        chains: dict = {}
+        for r in done:
+            n, busy, end = chains.get(r.chain, (0, 0.0, 0.0))
+            chains[r.chain] = (n + 1, busy + r.wall_s, max(end, r.start_s + r.wall_s))
+        last = max(end for _, _, end in chains.values())
+        return (f"real autopilots: {len(done)} tests flown in the background, the last ended {last:.0f} s after the "
+                "collection; " + "; ".join(f"{k}: {n} tests, {busy:.0f} s" for k, (n, busy, _) in sorted(chains.items())))
 
 
 def _own_tmp_path(item, factory) -> Path:
