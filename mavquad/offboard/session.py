@@ -171,6 +171,7 @@ class OffboardSession:
         self._next_tick = None
         if ob.streams.requested_streams and not ob.lockstep:
             ob.streams.check_streams()  # the vehicle is ready now (PX4 streams no attitude before)
+            ob.streams.withdraw_repeated_attitude()
         self.active = True
         self._cpu_start = (time.process_time(), time.monotonic())
         if ob.telemetry.custom_mode == offboard:  # ArduPilot: GUIDED since take-off

@@ -159,6 +159,32 @@ class LinkStreams:
         log.info("telemetry rates: %s", self.stream_rates_hz)
         return self.stream_rates_hz
 
+    def withdraw_repeated_attitude(self) -> bool:
+        """ATTITUDE_QUATERNION was asked for at the control rate because PX4's ODOMETRY may come
+        slower (v1.15.2 SIH: its estimator's 124 Hz; the state's attitude and rates then come from
+        both). When ``check_streams`` saw ODOMETRY alone at the control rate, every
+        ATTITUDE_QUATERNION repeats the attitude and rates of an ODOMETRY of the same instant:
+        it goes back to the autopilot's default rate (PX4's onboard link: 50 Hz, still a fallback
+        if ODOMETRY stops being usable), one message fewer to read and log per step. True if
+        withdrawn."""
+        ob = self._ob
+        att_q = mavlink.MAVLINK_MSG_ID_ATTITUDE_QUATERNION
+        odometry_hz = self.stream_rates_hz.get("ODOMETRY", 0.0)
+        if (ob.flavour != "px4" or ob.lockstep or att_q not in self.requested_streams
+                or odometry_hz < 0.9 * ob.rate_hz):
+            return False
+        try:
+            result = ob._run_lockstep(lambda link: link.command(MAV_CMD_SET_MESSAGE_INTERVAL, att_q, 0))
+        except LinkLost:
+            raise
+        except LinkError as e:  # it keeps coming at the control rate: more to read, nothing wrong
+            log.debug("ATTITUDE_QUATERNION not returned to its default rate: %s", e)
+            return False
+        if result != MAV_RESULT_ACCEPTED:
+            return False
+        log.info("ODOMETRY arrives at %.0f Hz: ATTITUDE_QUATERNION back to the autopilot's default rate", odometry_hz)
+        return True
+
     def wait_ready(self) -> None:
         """Wait (``ready_timeout_s``) for the state, home and — ArduPilot — the streams it was asked for."""
         ob = self._ob
