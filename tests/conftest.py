@@ -40,7 +40,8 @@ settings.load_profile("mavquad")
 # network). Where a private namespace is refused (no CAP_SYS_ADMIN), every test goes to one
 # worker: the run is then serial, and says why. The tests of the real autopilots all go to one
 # worker (they share the booted instances, and their flights run in that worker's background:
-# "Real flights in the background" below).
+# "Real flights in the background" below), with the other tests that wait on the wall clock
+# (``wallclock``), which it runs in its foreground meanwhile; the other workers compute.
 # ===================================================================================================
 
 _CLONE_NEWNET = 0x40000000
@@ -79,19 +80,97 @@ def pytest_configure(config):
         reason = _private_network()
         if reason:
             config.stash[_NAMESPACE_REFUSED] = reason
+    elif not config.option.collectonly:
+        _start_kernel_warmup()
+
+
+# ---------------------------------------------------------------------------------------------------
+# The SITL's numba kernels, compiled once before the first test
+#
+# A SITL process prints its banner and sends its first HEARTBEAT only after its kernels are
+# compiled or loaded (sitl.vehicle.warm_kernels). On a fresh clone the cache is empty, and the
+# first SITL a worker started compiled them itself (~17 s of CPU) under the tests' 20-30 s start
+# bounds, while other workers compiled the same kernels beside it. So the session's first process
+# compiles them once, in a subprocess, while the workers start and collect; each worker's first
+# test waits for it (nothing to wait for on a warm cache: ~1 s).
+# ---------------------------------------------------------------------------------------------------
+
+_WARMUP_ENV = "MAVQUAD_TESTS_KERNELS_WARMED"  # the file the warm-up writes when done (inherited by workers)
+_WARMUP_WAIT_S = 300.0
+_WARMUP_SCRIPT = (
+    "import sys\n"
+    "try:\n"
+    "    from sitl.vehicle import warm_kernels\n"
+    "    warm_kernels()\n"
+    "    status = 'ok'\n"
+    "except BaseException as e:\n"
+    "    status = repr(e)\n"
+    "open(sys.argv[1], 'w').write(status)\n")
+_WARMUP_WAITED = False
+
+
+def _start_kernel_warmup() -> None:
+    if os.environ.get(_WARMUP_ENV):  # a pytest run inside the suite: its outer run did it
+        return
+    import tempfile
+
+    done = Path(tempfile.mkdtemp(prefix="mavquad-tests-warmup-")) / "done"
+    env = dict(os.environ, PYTHONPATH=os.pathsep.join(filter(None, [str(REPO_ROOT), os.environ.get("PYTHONPATH")])))
+    _WARMUP_OWN.append(subprocess.Popen([sys.executable, "-c", _WARMUP_SCRIPT, str(done)], cwd=REPO_ROOT, env=env,
+                                        stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL,
+                                        stderr=subprocess.DEVNULL))
+    _WARMUP_OWN.append(done.parent)
+    os.environ[_WARMUP_ENV] = str(done)
+
+
+_WARMUP_OWN: list = []  # this process's warm-up: (its process, its directory), ended at unconfigure
+
+
+def _end_kernel_warmup() -> None:
+    if _WARMUP_OWN:
+        proc, directory = _WARMUP_OWN
+        if proc.poll() is None:
+            proc.kill()
+        proc.wait()
+        shutil.rmtree(directory, ignore_errors=True)
+
+
+def _await_kernel_warmup() -> None:
+    global _WARMUP_WAITED
+    if _WARMUP_WAITED:
+        return
+    _WARMUP_WAITED = True
+    path = os.environ.get(_WARMUP_ENV)
+    if not path:
+        return
+    deadline = time.monotonic() + _WARMUP_WAIT_S
+    while not os.path.exists(path) and time.monotonic() < deadline:
+        time.sleep(0.1)
+    # not done, or failed: the tests go on; a SITL then compiles (or fails) on its own, and says so
+
+
+def _on_a_real_autopilot(item) -> bool:
+    return bool(_AUTOPILOT_FIXTURES.keys() & set(getattr(item, "fixturenames", ())))
 
 
 def pytest_collection_modifyitems(session, config, items):
     for item in items:  # a real autopilot runs in real time only (the built-in SITL: tests/test_layout.py)
-        if _AUTOPILOT_FIXTURES.keys() & set(getattr(item, "fixturenames", ())):
+        if _on_a_real_autopilot(item):
             item.add_marker(pytest.mark.wallclock)
+    # The real autopilots' tests report last (the same order in every xdist worker): their bodies
+    # fly in the background from the start, and a report waiting for its flight would hold up the
+    # tests behind it.
+    items[:] = [it for it in items if not _on_a_real_autopilot(it)] + [it for it in items if _on_a_real_autopilot(it)]
     if not _is_xdist_worker(config):
         return
     refused = config.stash.get(_NAMESPACE_REFUSED, None)
     for item in items:
         if refused:
             item.add_marker(pytest.mark.xdist_group("serial: no private network namespace"))
-        elif _AUTOPILOT_FIXTURES.keys() & set(getattr(item, "fixturenames", ())):
+        elif item.get_closest_marker("wallclock"):
+            # One worker flies the real autopilots in its background; its foreground would only
+            # wait for them, so it runs the tests that wait on the wall clock meanwhile, and the
+            # other workers compute (on two cores: ~11.5 -> ~10 min, docs/results/test_suite.md).
             item.add_marker(pytest.mark.xdist_group(_REAL_GROUP))
 
 
@@ -458,7 +537,11 @@ class SitlProcess:
                                                                          os.environ.get("PYTHONPATH")])))
         self.proc = subprocess.Popen(cmd, cwd=REPO_ROOT, stdin=subprocess.DEVNULL, stdout=subprocess.PIPE,
                                      stderr=self._stderr, text=True, env=env)
-        self.banner = self._read_banner(20.0)
+        # The banner comes after the kernels are compiled or loaded (sitl.vehicle.warm_kernels): on a
+        # fresh clone's cold numba cache that is ~17 s of CPU, which took more than 20 s of wall at
+        # nice 0 beside two computing workers (2026-12-25, test_sitl_cold_cache). A SITL that does
+        # not start at all exits (EOF at once) or is still an error after this bound.
+        self.banner = self._read_banner(BANNER_TIMEOUT_S)
 
     def _read_banner(self, timeout: float) -> str:
         out: list = []
@@ -496,6 +579,10 @@ class SitlProcess:
             self.proc.stdout.close()
         self._stderr.close()
         return self.proc.returncode
+
+
+#: How long a SITL process may take to print its banner [s] (see SitlProcess).
+BANNER_TIMEOUT_S = 120.0
 
 
 def _process_factory(tmp_dir: Path):
@@ -1025,11 +1112,13 @@ def _start_background(session) -> None:
 
 @pytest.hookimpl(tryfirst=True)
 def pytest_runtest_setup(item):
-    """In an xdist worker: the first real-autopilot test given to it starts the autopilots and the
-    background flights (the whole group comes to this worker)."""
+    """In an xdist worker: the first test of the real autopilots' group given to it starts the
+    autopilots and the background flights (the whole group comes to this worker)."""
     global _REAL_STARTED
+    _await_kernel_warmup()
+    group = item.get_closest_marker("xdist_group")
     if (not _REAL_STARTED and _is_xdist_worker(item.config)
-            and _AUTOPILOT_FIXTURES.keys() & set(getattr(item, "fixturenames", ()))):
+            and group is not None and group.args and group.args[0] == _REAL_GROUP):
         _REAL_STARTED = True
         _start_real(item.session)
 
@@ -1038,6 +1127,7 @@ _REAL_STARTED = False
 
 
 def pytest_unconfigure(config):
+    _end_kernel_warmup()
     if _BACKGROUND is not None:
         _BACKGROUND.stop()
     _ra.stop_all()
