@@ -1107,6 +1107,10 @@ def _start_background(session) -> None:
     global _BACKGROUND
     items = _RealFlights.eligible(session.items)
     if items:
+        # pytest makes its base temporary directory at the first call, with mkdir(exist_ok=False):
+        # made here, before the threads, not by a background thread and the foreground's first
+        # tmp_path at once (FileExistsError, fresh-clone ci17, 2026-12-25)
+        session.config._tmp_path_factory.getbasetemp()
         _BACKGROUND = _RealFlights(session, items)
 
 
