@@ -97,16 +97,15 @@ def pytest_configure(config):
 
 _WARMUP_ENV = "MAVQUAD_TESTS_KERNELS_WARMED"  # the file the warm-up writes when done (inherited by workers)
 _WARMUP_WAIT_S = 300.0
-_WARMUP_SCRIPT = (
+_WARMUP_SCRIPT = (  # the file is written however it ends: a failed warm-up holds nobody up
     "import sys\n"
     "try:\n"
     "    from sitl.vehicle import warm_kernels\n"
     "    warm_kernels()\n"
-    "    status = 'ok'\n"
-    "except BaseException as e:\n"
-    "    status = repr(e)\n"
-    "open(sys.argv[1], 'w').write(status)\n")
+    "finally:\n"
+    "    open(sys.argv[1], 'w').close()\n")
 _WARMUP_WAITED = False
+_WARMUP_OWN: list = []  # this process's warm-up: (its process, its directory), ended at unconfigure
 
 
 def _start_kernel_warmup() -> None:
@@ -122,8 +121,6 @@ def _start_kernel_warmup() -> None:
     _WARMUP_OWN.append(done.parent)
     os.environ[_WARMUP_ENV] = str(done)
 
-
-_WARMUP_OWN: list = []  # this process's warm-up: (its process, its directory), ended at unconfigure
 
 
 def _end_kernel_warmup() -> None:
@@ -996,14 +993,13 @@ class _RealFlights:
     def _chain(self, key: str, chain: list) -> None:
         shared = None
         try:
-            for item in chain:
+            for i, item in enumerate(chain):
                 if self.stopping.is_set():
                     self.results[item.nodeid].exc = pytest.skip.Exception("the test session ended first")
                     self.results[item.nodeid].done.set()
                     continue
-                left = chain[chain.index(item):]
-                with self.slots.slot(key, sum(_FRESH_TEST_S if key.startswith("fresh ") else _SHARED_TEST_S
-                                              for _ in left)):
+                per_test_s = _FRESH_TEST_S if key.startswith("fresh ") else _SHARED_TEST_S
+                with self.slots.slot(key, (len(chain) - i) * per_test_s):
                     self.results[item.nodeid].chain = key
                     shared = self._run(item) or shared
         finally:

@@ -207,7 +207,7 @@ class PoseForwarder:
 
     def due(self, now_s: float) -> Optional[Pose]:
         pose = self._pending
-        if pose is None or now_s < self._next_s - 0.5 * self._period_s:
+        if pose is None or not self.slot_open(now_s):
             return None
         self._pending = None
         self._next_s = max(self._next_s + self._period_s, now_s + self._period_s)
