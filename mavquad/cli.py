@@ -505,7 +505,7 @@ def cmd_fly(args: argparse.Namespace) -> int:
                    controller=mission.controller.name, interface=mission.controller.interface,
                    waypoint_m=list(mission.waypoints[-1].position_m), tlog=str(out / "flight.tlog"),
                    tlog_records=tlog.records)
-    truth_record = None
+    truth_record = figures_input = None
     truth_request = getattr(ob, "truth_request", None)
     # The flight is over and summarised: its link, telemetry and built-in SITL are let go, so the
     # tlog's read-back below and matplotlib's ~40 MB of imports reuse their memory instead of
@@ -528,9 +528,12 @@ def cmd_fly(args: argparse.Namespace) -> int:
             record.save_csv(out / "record.csv")
         (out / "summary.json").write_text(json.dumps(_json_safe_dict(summary), indent=2) + "\n")
         if record is not None and outcome == "completed" and not args.no_figures:
-            from mavquad.plots import write_figures  # matplotlib only once the flight is over
+            if getattr(args, "figures_after_exec", False):
+                figures_input = _save_figures_input(record, truth_record)
+            else:
+                from mavquad.plots import write_figures  # matplotlib only once the flight is over
 
-            write_figures(record, out / "figures", truth=truth_record)
+                write_figures(record, out / "figures", truth=truth_record)
     except OSError as e:
         print(f"mavquad fly: could not write the flight's outputs to {out}: {e.strerror or e}", file=sys.stderr)
     if args.json:
@@ -554,7 +557,45 @@ def cmd_fly(args: argparse.Namespace) -> int:
                   f"{_fmt(tr['max_error_m'], ' m', nd=4)}, lag {_fmt(tr['lag_s'], ' s', nd=3)}")
         _print_truth(summary)
         print(f"  wrote {out}/ (flight.tlog: {tlog.records} records, summary.json, record.csv, figures/)")
+    if figures_input is not None:
+        return _exec_figures(figures_input, out / "figures", EXIT_COMPLETED)
     return EXIT_COMPLETED
+
+
+def _save_figures_input(record, truth_record) -> Path:
+    """The records the figures are drawn from, in a temporary directory for
+    :mod:`mavquad._figures_process` (which removes it)."""
+    import shutil
+    import tempfile
+
+    from mavquad._figures_process import save_inputs
+
+    d = Path(tempfile.mkdtemp(prefix="mavquad-figures-"))
+    try:
+        save_inputs(record, truth_record, d)
+    except BaseException:
+        shutil.rmtree(d, ignore_errors=True)
+        raise
+    return d
+
+
+def _exec_figures(input_dir: Path, figures_dir: Path, code: int) -> int:
+    """Become the figures' process (os.execv; see :mod:`mavquad._figures_process` for why), which
+    exits with ``code``; where the exec is refused, draw them here."""
+    import os
+
+    from mavquad import _figures_process
+
+    argv = [str(input_dir), str(figures_dir), str(code)]
+    sys.stdout.flush()
+    sys.stderr.flush()
+    for handler in logging.getLogger().handlers:
+        handler.flush()
+    try:
+        os.execv(sys.executable, [sys.executable, "-m", _figures_process.__name__, *argv])
+    except OSError as e:
+        log.warning("could not start the figures' process (%s); drawing them in this one", e)
+    return _figures_process.main(argv)
 
 
 def _add_truth(summary: dict, tlog_path: Path, settle_time_s: float, truth_request=None):
@@ -1184,6 +1225,10 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
         from mavquad import _jit
 
         _jit.prefer_python_for_one_flight()
+    if argv is None and args.func is cmd_fly:
+        # the process is this one flight: its figures are drawn after an exec, by an image that
+        # holds nothing of the flight (mavquad._figures_process: peak RSS)
+        args.figures_after_exec = True
     try:
         return args.func(args)
     except (ValueError, OSError) as exc:

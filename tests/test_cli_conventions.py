@@ -27,9 +27,9 @@ REPO = Path(__file__).resolve().parents[1]
 BASIN = ["study", "basin", "--design", "3", "--samples", "4", "--duration", "1", "--settle-window", "0.5", "--json"]
 
 
-def _mavquad(*args, timeout_s: float = 180.0) -> subprocess.CompletedProcess:
+def _mavquad(*args, timeout_s: float = 180.0, env: dict | None = None) -> subprocess.CompletedProcess:
     return subprocess.run([sys.executable, "-m", "mavquad", *map(str, args)], capture_output=True, text=True,
-                          timeout=timeout_s, cwd=REPO)
+                          timeout=timeout_s, cwd=REPO, env=None if env is None else {**os.environ, **env})
 
 
 def _mavquad_stderr_on_a_terminal(*args, timeout_s: float = 180.0) -> tuple[int, str, str]:
@@ -163,11 +163,41 @@ def _square(x):
 
 
 def test_quiet_fly_has_no_progress_line(tmp_path):
-    r = _mavquad("fly", "missions/thesis/pid_waypoint.toml", "--out", tmp_path, "--quiet", timeout_s=300)
+    tmp = tmp_path / "tmp"
+    tmp.mkdir()
+    out = tmp_path / "out"
+    r = _mavquad("fly", "missions/thesis/pid_waypoint.toml", "--out", out, "--quiet", timeout_s=300,
+                 env={"TMPDIR": str(tmp)})
     assert r.returncode == 0, r.stderr
     assert "t = " not in r.stderr and "completed" in r.stdout
+    # the command's figures, drawn after its exec into mavquad._figures_process: all there, and
+    # the records it drew them from removed
+    names = {"position.png", "orientation.png", "motor_forces.png", "motor_speeds.png", "wind.png"}
+    assert {p.name for p in (out / "figures").iterdir()} == names and r.stderr == ""
+    assert all((out / "figures" / n).stat().st_size > 10_000 for n in names) and list(tmp.iterdir()) == []
     r = _mavquad("fly", "missions/thesis/pid_waypoint.toml", "--out", tmp_path, timeout_s=300)
     assert r.returncode == 0 and "mavquad fly: t = " in r.stderr
+
+
+def test_the_figures_process_keeps_the_flights_exit_code_and_removes_its_input(tmp_path, capsys):
+    import numpy as np
+
+    from mavquad import _figures_process
+    from mavquad.record import FlightRecord
+
+    k = 50
+    z3, z4 = np.zeros((k, 3)), np.zeros((k, 4))
+    rec = FlightRecord(np.linspace(0, 1, k), z3, z3, z3, z3, z3, z4, z4, z3,
+                       meta={"controller": "hosmc", "internals": {"s": np.ones(2)}})
+    for figures, code, made in ((tmp_path / "figs", 0, True), (tmp_path / "a_file", 3, False)):
+        inp = tmp_path / f"in{code}"
+        inp.mkdir()
+        _figures_process.save_inputs(rec, rec, inp)  # meta that JSON cannot hold is not needed
+        if not made:
+            figures.write_text("a file where the figures' directory should be")
+        assert _figures_process.main([str(inp), str(figures), str(code)]) == code
+        assert not inp.exists() and ((figures / "position.png").exists() if made else figures.is_file())
+    assert "could not write the figures to" in capsys.readouterr().err
 
 
 # ------------------------------------------------------------------ MAVLink ids by name
