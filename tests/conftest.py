@@ -164,11 +164,22 @@ def pytest_collection_modifyitems(session, config, items):
     for item in items:
         if refused:
             item.add_marker(pytest.mark.xdist_group("serial: no private network namespace"))
+        elif item.get_closest_marker("wallclock") and item.path.stem in _WALLCLOCK_ELSEWHERE:
+            item.add_marker(pytest.mark.xdist_group(f"wallclock: {item.path.name}"))
         elif item.get_closest_marker("wallclock"):
             # One worker flies the real autopilots in its background; its foreground would only
             # wait for them, so it runs the tests that wait on the wall clock meanwhile, and the
             # other workers compute (on two cores: ~11.5 -> ~10 min, docs/results/test_suite.md).
             item.add_marker(pytest.mark.xdist_group(_REAL_GROUP))
+
+
+#: Wall-clock modules that do not join the real autopilots' worker but go, as one unit each (their
+#: module fixtures shared), to another worker at the start (xdist gives the largest groups out
+#: first). With all 60 wall-clock tests the real worker's foreground took ~560 s against its
+#: background's ~480-540 s, and the computing workers ended ~90 s before it, a core idle meanwhile
+#: (2026-12-25, per-test timings of a -n 3 run). test_faults: 8 tests, ~165 s of flights through
+#: the fault proxy, at nice 0 beside a worker that computes at nice 10 for most of the run.
+_WALLCLOCK_ELSEWHERE = frozenset({"test_faults"})
 
 
 # The tests that only compute (direct and lockstep simulations, the studies) yield the CPU to the
@@ -898,7 +909,7 @@ def pytest_runtest_makereport(item, call):
 # collection the bodies of those tests run in background threads, while the other tests run in
 # the main thread: one chain per autopilot instance (the shared ``px4``, the shared
 # ``arducopter``, the fresh boots of each kind), in collection order, at most MAVQUAD_REAL_JOBS
-# (default 2) flights at a time. Each such test, when pytest reaches it, waits for its body and
+# (default 3) flights at a time. Each such test, when pytest reaches it, waits for its body and
 # reports what it did in its usual place: its traceback, skip, output and warnings (replayed).
 # MAVQUAD_REAL_JOBS=0 runs them in the foreground as plain tests. A test whose fixtures the
 # background cannot give (only these: the four autopilot fixtures, tmp_path, tmp_path_factory,
@@ -907,6 +918,11 @@ def pytest_runtest_makereport(item, call):
 
 _AUTOPILOT_FIXTURES = {"px4": "px4", "arducopter": "arducopter", "px4_fresh": "px4", "arducopter_fresh": "arducopter"}
 _BACKGROUND_ARGS = set(_AUTOPILOT_FIXTURES) | {"tmp_path", "tmp_path_factory"}
+#: Flights at a time. Three: the shared PX4's chain (11 tests, ~460 s) in one slot, the shared
+#: ArduCopter's and the fresh boots' (~263 + 161 + 81 s) in two; with two slots those three ran in
+#: one after the other and the real flights ended ~540 s after the collection, the suite's floor.
+#: A flight costs ~0.3 of a core (the autopilot ~0.1-0.17, the bridge ~0.14).
+_REAL_JOBS = 3
 _BACKGROUND_WAIT_S = 45 * 60.0  # no test body ends later than this after collection (each wait is bounded)
 
 
@@ -939,10 +955,16 @@ class _LongestChainFirst:
         self.waiting: dict = {}  # chain -> work left [s]
 
     @contextlib.contextmanager
-    def slot(self, chain: str, work_left_s: float):
+    def slot(self, chain: str, work_left_s: float, after_s: float = 0.0):
+        """A slot for one flight of ``chain`` (``work_left_s`` of work left, this flight included);
+        ``after_s``: its work left after this flight, for which it queues again as it frees the
+        slot, in the same step. Otherwise a chain between two of its flights is not waiting, and
+        the slot it frees goes to any chain that is, however short (the shared PX4's chain then
+        sat out the fresh ArduCopter's 84 s flight: its flights ended 553 s after the collection,
+        81 s more than its own 472 s, a -n 3 run of 2026-12-25)."""
+        first = lambda: max(self.waiting, key=lambda k: (self.waiting[k], k))  # noqa: E731
         with self.cond:
             self.waiting[chain] = work_left_s
-            first = lambda: max(self.waiting, key=lambda k: (self.waiting[k], k))  # noqa: E731
             while not (self.free > 0 and first() == chain):
                 self.cond.wait()
             del self.waiting[chain]
@@ -951,14 +973,22 @@ class _LongestChainFirst:
             yield
         finally:
             with self.cond:
+                if after_s > 0:
+                    self.waiting[chain] = after_s
                 self.free += 1
+                self.cond.notify_all()
+
+    def leave(self, chain: str) -> None:
+        """``chain`` will not ask again (it stopped early): no longer counted as waiting."""
+        with self.cond:
+            if self.waiting.pop(chain, None) is not None:
                 self.cond.notify_all()
 
 
 class _RealFlights:
     def __init__(self, session, items) -> None:
         self.config = session.config
-        self.slots = _LongestChainFirst(max(1, int(os.environ.get("MAVQUAD_REAL_JOBS", "2"))))
+        self.slots = _LongestChainFirst(max(1, int(os.environ.get("MAVQUAD_REAL_JOBS", str(_REAL_JOBS)))))
         self.stopping = threading.Event()
         self.started = time.monotonic()
         self.results = {item.nodeid: _BackgroundTest() for item in items}
@@ -977,7 +1007,7 @@ class _RealFlights:
 
     @staticmethod
     def eligible(items) -> list:
-        if int(os.environ.get("MAVQUAD_REAL_JOBS", "2")) <= 0:
+        if int(os.environ.get("MAVQUAD_REAL_JOBS", str(_REAL_JOBS))) <= 0:
             return []
         from _pytest.skipping import evaluate_skip_marks  # a test pytest will skip is not flown
 
@@ -999,10 +1029,12 @@ class _RealFlights:
                     self.results[item.nodeid].done.set()
                     continue
                 per_test_s = _FRESH_TEST_S if key.startswith("fresh ") else _SHARED_TEST_S
-                with self.slots.slot(key, (len(chain) - i) * per_test_s):
+                left = len(chain) - i
+                with self.slots.slot(key, left * per_test_s, (left - 1) * per_test_s):
                     self.results[item.nodeid].chain = key
                     shared = self._run(item) or shared
         finally:
+            self.slots.leave(key)
             if shared is not None:
                 _finish_shared(shared)
 

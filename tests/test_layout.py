@@ -232,3 +232,41 @@ def test_every_test_on_a_realtime_sitl_is_marked_wallclock():
 ])
 def test_the_wallclock_checker(source, found):
     assert unmarked_wallclock_tests(source) == found
+
+
+# ------------------------------------------------------------------ the real flights' slots
+
+def _fly_chains(slots, chains) -> list:
+    """Run ``chains`` ({name: (flights, est_s)}) through ``slots``, the first started first;
+    returns the order the flights got their slot in."""
+    import threading
+    import time
+
+    order = []
+
+    def chain(name, n, est_s):
+        for i in range(n):
+            left = n - i
+            with slots.slot(name, left * est_s, (left - 1) * est_s):
+                order.append(name)
+                time.sleep(0.02)
+        slots.leave(name)
+
+    threads = [threading.Thread(target=chain, args=(name, *spec)) for name, spec in chains.items()]
+    for t in threads:
+        t.start()
+        time.sleep(0.005)
+    for t in threads:
+        t.join(10.0)
+    return order
+
+
+def test_a_chain_between_its_flights_keeps_its_turn_by_the_work_it_has_left():
+    from conftest import _LongestChainFirst
+
+    # one slot: the long chain (4 x 1 s) goes on while it has more left than the short one (2 s)
+    order = _fly_chains(_LongestChainFirst(1), {"long": (4, 1.0), "short": (1, 2.0)})
+    assert order == ["long", "long", "short", "long", "long"]
+    # two slots, three chains: the shortest waits for the first slot freed by a chain that ends
+    order = _fly_chains(_LongestChainFirst(2), {"a": (3, 1.0), "b": (1, 1.5), "c": (1, 0.5)})
+    assert order.index("c") > order.index("b") and order.count("a") == 3

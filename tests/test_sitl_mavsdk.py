@@ -590,7 +590,9 @@ def test_arming_before_ready_refused_with_px4s_reason_then_accepted(sitl):
             assert d.texts.count("Arming denied: Resolve system health failures first\t") == len(refusals), d.texts
             # and the failing check, once (at the first refusal, before the attitude is valid)
             assert d.texts.count("Preflight Fail: vertical velocity unstable") == 1, d.texts
-            assert d.get("health").is_armable
+            # armable once ready: MAVSDK's health and armed come in two gRPC streams, not ordered
+            # against each other (a -n 3 run, 2026-12-25: armed seen, the health not yet updated)
+            await d.until(lambda: d.get("health").is_armable, "health.is_armable", 2.0)
             await d.action.disarm()
             await d.until(lambda: d.get("armed") is False, "disarmed", 2.0)
 
