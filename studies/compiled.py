@@ -33,6 +33,7 @@ around it or on the split.
 
 from __future__ import annotations
 
+import contextlib
 import math
 import os
 import time
@@ -319,16 +320,53 @@ def _kernel(template, controller, nmem: int):
 
 def _call(fn, *args):
     """Call a kernel; a first call that compiles (or loads) for longer than SLOW_COMPILE_S
-    says so once per kernel and process (a UserWarning)."""
+    says so once per kernel and process (a UserWarning). A first call holds the kernel's
+    compile lock (:func:`_compile_lock`) while it compiles or loads."""
     first = _jit.ENABLED and not getattr(fn, "signatures", None)
     t0 = time.perf_counter()
-    out = fn(*args)
+    if first:
+        with _compile_lock(fn.__qualname__):
+            out = fn(*args)
+    else:
+        out = fn(*args)
     took = time.perf_counter() - t0
     if first and took > SLOW_COMPILE_S and fn.__qualname__ not in _SAID_SLOW:
         _SAID_SLOW.add(fn.__qualname__)
         warnings.warn(f"compiling the {fn.__qualname__.split('__')[1]} kernel took {took:.0f} s; "
                       "numba caches it on disk (cache=True), later runs start at once", stacklevel=3)
     return out
+
+
+@contextlib.contextmanager
+def _compile_lock(qualname: str):
+    """One process at a time compiles a kernel: an exclusive flock(2) on a file named by the
+    kernel's cache name (its loop, law, view, memory size and source stamp), in the temporary
+    directory. numba's on-disk cache has no lock of its own, so processes that first call the
+    same kernel at once (a local Dask cluster's workers, the test suite's workers, two studies)
+    each compiled it, 10-30 s of CPU apiece (a fresh clone's test run compiled three kernels
+    twice). Waiting here, the next one finds the kernel in the cache when the first has written
+    it and loads it (~0.1 s). The lock goes with the process if it dies; where flock is missing
+    (not POSIX) or the file cannot be made, the kernel compiles without it."""
+    try:
+        import fcntl
+    except ImportError:  # pragma: no cover - not POSIX
+        yield
+        return
+    import tempfile
+
+    try:
+        d = Path(tempfile.gettempdir()) / "mavquad-compile-locks"
+        d.mkdir(mode=0o700, exist_ok=True)
+        f = open(d / f"{qualname}.lock", "a")
+    except OSError:
+        yield
+        return
+    with f:
+        fcntl.flock(f, fcntl.LOCK_EX)
+        try:
+            yield
+        finally:
+            fcntl.flock(f, fcntl.LOCK_UN)
 
 
 def _common(controller, scenario: Scenario):

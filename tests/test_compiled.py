@@ -407,3 +407,42 @@ def test_default_threads_follow_the_environment(monkeypatch):
     monkeypatch.setenv("MAVQUAD_THREADS", "zero")
     with pytest.raises(ValueError, match="MAVQUAD_THREADS"):
         compiled.default_threads()
+
+
+def test_one_process_at_a_time_compiles_a_kernel(tmp_path, monkeypatch):
+    """compiled._compile_lock: an exclusive flock per kernel name (across processes; here two
+    threads, each its own open file, which flock treats alike); the next holder gets it only
+    when the first lets go, and another kernel's lock is free meanwhile."""
+    import tempfile
+    import threading
+    import time
+
+    monkeypatch.setenv("TMPDIR", str(tmp_path))
+    monkeypatch.setattr(tempfile, "tempdir", None)  # gettempdir() reads TMPDIR again
+    events = []
+    with compiled._compile_lock("k1"):
+        def second():
+            with compiled._compile_lock("k1"):
+                events.append("second")
+
+        t = threading.Thread(target=second)
+        t.start()
+        with compiled._compile_lock("k2"):  # another kernel: not held up
+            events.append("other")
+        t.join(0.3)
+        events.append("first done")
+        assert t.is_alive()
+    t.join(5.0)
+    assert events == ["other", "first done", "second"]
+    # and a process waits for this one's lock
+    code = ("import sys, time; sys.path.insert(0, sys.argv[1]); import studies.compiled as c\n"
+            "print('waiting', flush=True); t = time.monotonic()\n"
+            "with c._compile_lock('k3'): print(time.monotonic() - t)")
+    with compiled._compile_lock("k3"):
+        p = subprocess.Popen([sys.executable, "-c", code, str(Path(__file__).resolve().parents[1])],
+                             stdout=subprocess.PIPE, text=True, env={**os.environ, "TMPDIR": str(tmp_path)})
+        assert p.stdout.readline() == "waiting\n"
+        time.sleep(0.5)
+    out, _ = p.communicate(timeout=60)
+    assert p.returncode == 0 and float(out) >= 0.45
+    assert (tmp_path / "mavquad-compile-locks" / "k3.lock").exists()
