@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import contextlib
 import inspect
+import math
 import os
 import re
 import shutil
@@ -978,6 +979,11 @@ class _LongestChainFirst:
                 self.free += 1
                 self.cond.notify_all()
 
+    def queue(self, work_s: dict) -> None:
+        """Chains (``{chain: work [s]}``) that will ask for slots, counted as waiting from now."""
+        with self.cond:
+            self.waiting.update(work_s)
+
     def leave(self, chain: str) -> None:
         """``chain`` will not ask again (it stopped early): no longer counted as waiting."""
         with self.cond:
@@ -1000,6 +1006,10 @@ class _RealFlights:
                 next(n for n in names if n in _AUTOPILOT_FIXTURES)], []).append(item)
             item.setup = lambda: None  # no fixtures in the main thread: the background holds them
             item.runtest = (lambda it: lambda: self.report(it))(item)
+        # every chain queues before any thread runs: the first thread to ask would otherwise take a
+        # slot whatever its length (with three slots and four chains the shared PX4's, the
+        # longest, waited for the fresh ArduCopter's 84 s flight: a fresh clone's run, 2026-12-25)
+        self.slots.queue({key: len(chain) * self._per_test_s(key) for key, chain in chains.items()})
         self.threads = [threading.Thread(target=self._chain, args=(key, chain), name=f"real flights: {key}",
                                          daemon=True) for key, chain in chains.items()]
         for t in self.threads:
@@ -1028,7 +1038,7 @@ class _RealFlights:
                     self.results[item.nodeid].exc = pytest.skip.Exception("the test session ended first")
                     self.results[item.nodeid].done.set()
                     continue
-                per_test_s = _FRESH_TEST_S if key.startswith("fresh ") else _SHARED_TEST_S
+                per_test_s = self._per_test_s(key)
                 left = len(chain) - i
                 with self.slots.slot(key, left * per_test_s, (left - 1) * per_test_s):
                     self.results[item.nodeid].chain = key
@@ -1037,6 +1047,10 @@ class _RealFlights:
             self.slots.leave(key)
             if shared is not None:
                 _finish_shared(shared)
+
+    @staticmethod
+    def _per_test_s(key: str) -> float:
+        return _FRESH_TEST_S if key.startswith("fresh ") else _SHARED_TEST_S
 
     def _run(self, item):
         res = self.results[item.nodeid]
@@ -1106,11 +1120,12 @@ class _RealFlights:
             return ""
         chains: dict = {}
         for r in done:
-            n, busy, end = chains.get(r.chain, (0, 0.0, 0.0))
-            chains[r.chain] = (n + 1, busy + r.wall_s, max(end, r.start_s + r.wall_s))
-        last = max(end for _, _, end in chains.values())
+            n, busy, start, end = chains.get(r.chain, (0, 0.0, math.inf, 0.0))
+            chains[r.chain] = (n + 1, busy + r.wall_s, min(start, r.start_s), max(end, r.start_s + r.wall_s))
+        last = max(end for *_, end in chains.values())
         return (f"real autopilots: {len(done)} tests flown in the background, the last ended {last:.0f} s after the "
-                "collection; " + "; ".join(f"{k}: {n} tests, {busy:.0f} s" for k, (n, busy, _) in sorted(chains.items())))
+                "collection; " + "; ".join(f"{k}: {n} tests, {busy:.0f} s (from {start:.0f} to {end:.0f} s)"
+                                           for k, (n, busy, start, end) in sorted(chains.items())))
 
 
 def _own_tmp_path(item, factory) -> Path:

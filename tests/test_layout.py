@@ -270,3 +270,7 @@ def test_a_chain_between_its_flights_keeps_its_turn_by_the_work_it_has_left():
     # two slots, three chains: the shortest waits for the first slot freed by a chain that ends
     order = _fly_chains(_LongestChainFirst(2), {"a": (3, 1.0), "b": (1, 1.5), "c": (1, 0.5)})
     assert order.index("c") > order.index("b") and order.count("a") == 3
+    # chains queued before their threads start: the first to ask does not jump the longest
+    slots = _LongestChainFirst(1)
+    slots.queue({"short": 0.5, "long": 3.0})
+    assert _fly_chains(slots, {"short": (1, 0.5), "long": (3, 1.0)}) == ["long", "long", "long", "short"]
