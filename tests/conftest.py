@@ -970,6 +970,8 @@ class _LongestChainFirst:
                 self.cond.wait()
             del self.waiting[chain]
             self.free -= 1
+            # the next longest may take a slot still free (all chains queue at the start)
+            self.cond.notify_all()
         try:
             yield
         finally:

@@ -270,6 +270,26 @@ def test_a_chain_between_its_flights_keeps_its_turn_by_the_work_it_has_left():
     # two slots, three chains: the shortest waits for the first slot freed by a chain that ends
     order = _fly_chains(_LongestChainFirst(2), {"a": (3, 1.0), "b": (1, 1.5), "c": (1, 0.5)})
     assert order.index("c") > order.index("b") and order.count("a") == 3
+    # all queued, three slots, three chains: they fly at once (the longest's start wakes the next)
+    import threading
+
+    slots, inside, most = _LongestChainFirst(3), [], []
+    slots.queue({"a": 3.0, "b": 2.0, "c": 1.0})
+    all_in = threading.Barrier(3, timeout=5.0)
+
+    def fly(name, work_s):
+        with slots.slot(name, work_s):
+            inside.append(name)
+            most.append(len(inside))
+            all_in.wait()  # BrokenBarrierError if they came one after the other
+        slots.leave(name)
+
+    threads = [threading.Thread(target=fly, args=a) for a in (("c", 1.0), ("b", 2.0), ("a", 3.0))]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join(10.0)
+    assert max(most) == 3 and not all_in.broken
     # chains queued before their threads start: the first to ask does not jump the longest
     slots = _LongestChainFirst(1)
     slots.queue({"short": 0.5, "long": 3.0})
