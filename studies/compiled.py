@@ -324,16 +324,21 @@ def _call(fn, *args):
     compile lock (:func:`_compile_lock`) while it compiles or loads."""
     first = _jit.ENABLED and not getattr(fn, "signatures", None)
     t0 = time.perf_counter()
+    waited = 0.0
     if first:
         with _compile_lock(fn.__qualname__):
+            waited = time.perf_counter() - t0
             out = fn(*args)
     else:
         out = fn(*args)
     took = time.perf_counter() - t0
     if first and took > SLOW_COMPILE_S and fn.__qualname__ not in _SAID_SLOW:
         _SAID_SLOW.add(fn.__qualname__)
-        warnings.warn(f"compiling the {fn.__qualname__.split('__')[1]} kernel took {took:.0f} s; "
-                      "numba caches it on disk (cache=True), later runs start at once", stacklevel=3)
+        how = (f"compiling the {fn.__qualname__.split('__')[1]} kernel took {took:.0f} s"
+               if waited < 1.0 else
+               f"the {fn.__qualname__.split('__')[1]} kernel took {took:.0f} s to compile or load, {waited:.0f} s "
+               "of it waiting for another process compiling it")
+        warnings.warn(f"{how}; numba caches it on disk (cache=True), later runs start at once", stacklevel=3)
     return out
 
 
