@@ -188,3 +188,106 @@ def test_packet_transport_decodes_each_item_and_resynchronises_on_anything_else(
     got = [m.get_type() for m in link.poll(0.0)]
     assert got.count("HEARTBEAT") == 2 and got.count("ATTITUDE_QUATERNION") == 3
     assert link.telemetry.heartbeats == 2 and link.telemetry.q_ned_frd == (1.0, 0.0, 0.0, 0.0)
+
+
+def _frames_for_parse_tests():
+    vehicle = M.MAVLink(None, 1, 1)
+    odo = bytes(vehicle.odometry_encode(1_000_000, M.MAV_FRAME_LOCAL_NED, M.MAV_FRAME_LOCAL_NED, 1.0, 2.0, -3.0,
+                                        [1.0, 0.0, 0.0, 0.0], 0.1, 0.2, 0.3, 0.01, 0.02, 0.03, [0.0] * 21, [0.0] * 21,
+                                        0, 0, 0).pack(vehicle))
+    att = bytes(vehicle.attitude_encode(1000, 0.1, -0.2, 0.3, 0.0, 0.0, 0.0).pack(vehicle))  # left unread
+    return vehicle, odo, att
+
+
+def test_one_whole_frame_is_decoded_directly_with_the_parsers_counters():
+    """A read that is exactly one unsigned MAVLink 2 frame skips parse_buffer's byte-wise search:
+    the same message (fields, header, frame) and the counters parse_char keeps, as a fresh parser
+    gives them."""
+    from mavquad.link.unread import SelectiveMAVLink
+
+    _, odo, att = _frames_for_parse_tests()
+    link = Connection(transport=_NoLink())
+    ref = SelectiveMAVLink(None)
+    ref.robust_parsing = True
+    calls = []
+    link.mav.parse_buffer = lambda data: calls.append(data) or SelectiveMAVLink.parse_buffer(link.mav, data)
+    for frame in (odo, att, odo):
+        (got,) = link._parse(frame)
+        (want,) = ref.parse_buffer(frame)
+        assert type(got) is type(want) and got.get_header().__dict__ == want.get_header().__dict__
+        assert bytes(got.get_msgbuf()) == bytes(want.get_msgbuf()) == frame and got.to_dict() == want.to_dict()
+    assert calls == []  # never the parser
+    for counter in ("total_packets_received", "total_bytes_received", "total_receive_errors"):
+        assert getattr(link.mav, counter) == getattr(ref, counter), counter
+    assert link.mav.total_packets_received == 3
+
+
+def test_anything_but_one_whole_unsigned_frame_goes_through_the_parser():
+    """Two frames in one read, a bad CRC, a frame in two parts (and the read after a partial one),
+    garbage, a MAVLink 1 frame, a signed frame: pymavlink's parser, with what it reports."""
+    from mavquad.link.unread import SelectiveMAVLink
+
+    vehicle, odo, att = _frames_for_parse_tests()
+    bad_crc = bytearray(odo)
+    bad_crc[-1] ^= 0xFF
+    v1 = M.MAVLink(None, 1, 1)
+    v1.WIRE_PROTOCOL_VERSION = "1.0"
+    hb_v1 = bytes(v1.heartbeat_encode(2, 12, 0, 0, 3).pack(v1, force_mavlink1=True))
+    reads = [odo + att, bytes(bad_crc), odo[:20], odo[20:], odo[:5], b"\x00junk" + att, hb_v1]
+    link = Connection(transport=_NoLink())
+    ref = SelectiveMAVLink(None)
+    ref.robust_parsing = True
+    parsed = []
+    real = link.mav.parse_buffer
+    link.mav.parse_buffer = lambda data: parsed.append(bytes(data)) or real(data)
+    for data in reads:
+        got = [m.get_type() for m in link._parse(data)]
+        assert got == [m.get_type() for m in ref.parse_buffer(data) or ()], data
+    assert parsed == reads  # every one through the parser
+    assert link.mav.total_receive_errors == ref.total_receive_errors > 0
+
+    key = bytes(range(32))
+    keyed = Connection(transport=_NoLink(), signing_key=key)
+    vehicle.signing.secret_key, vehicle.signing.sign_outgoing = key, True
+    vehicle.signing.timestamp = keyed.mav.signing.timestamp  # a stream of now, not of 2015
+    signed = bytes(vehicle.attitude_encode(2000, 0.1, -0.2, 0.3, 0.0, 0.0, 0.0).pack(vehicle))
+    parsed.clear()
+    real = keyed.mav.parse_buffer
+    keyed.mav.parse_buffer = lambda data: parsed.append(bytes(data)) or real(data)
+    (m,) = keyed._parse(signed)
+    assert m.get_type() == "ATTITUDE" and m.get_signed() and parsed == [signed]
+    assert keyed.mav.signing.goodsig_count == 1 and keyed.mav.signing.badsig_count == 0  # checked once
+    (unsigned,) = keyed._parse(att)  # a key on the link: even an unsigned frame goes to the parser
+    assert unsigned.get_type() == "BAD_DATA" and parsed[-1] == att
+
+
+def test_a_udp_link_decodes_each_datagram():
+    """The URL path (pymavlink's mavudp) feeds each datagram to the same parse: one frame each."""
+    import socket
+
+    from faultproxy import free_udp_port
+
+    _, odo, att = _frames_for_parse_tests()
+    port = free_udp_port()
+    link = Connection(f"udpin:127.0.0.1:{port}", heartbeat_timeout_s=None)
+    try:
+        with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+            for frame in (odo, att, odo + att):
+                s.sendto(frame, ("127.0.0.1", port))
+            got, deadline = [], time.monotonic() + 2.0
+            while len(got) < 4 and time.monotonic() < deadline:
+                got += [m.get_type() for m in link.poll(0.05)]
+        assert got == ["ODOMETRY", "ATTITUDE", "ODOMETRY", "ATTITUDE"]
+        assert link.mav.total_packets_received == 4 and link.telemetry.position_ned == (1.0, 2.0, -3.0)
+    finally:
+        link.close()
+
+
+class _NoLink:
+    """A byte transport with nothing to say (the tests above feed ``Connection._parse`` themselves)."""
+
+    def send(self, data):
+        pass
+
+    def recv(self):
+        return b""

@@ -37,6 +37,7 @@ MAV_TYPE_GCS = mavlink.MAV_TYPE_GCS
 MAV_AUTOPILOT_INVALID = mavlink.MAV_AUTOPILOT_INVALID
 MAV_STATE_ACTIVE = mavlink.MAV_STATE_ACTIVE
 MAV_COMP_ID_ONBOARD_COMPUTER = mavlink.MAV_COMP_ID_ONBOARD_COMPUTER
+_MAGIC_V2 = mavlink.PROTOCOL_MARKER_V2
 _SETPOINT_IDS = (mavlink.MAVLINK_MSG_ID_SET_ATTITUDE_TARGET, mavlink.MAVLINK_MSG_ID_SET_POSITION_TARGET_LOCAL_NED)
 
 RESULT_NAMES = {0: "ACCEPTED", 1: "TEMPORARILY_REJECTED", 2: "DENIED", 3: "UNSUPPORTED", 4: "FAILED",
@@ -179,27 +180,47 @@ class Connection:
                 return ()
             if m.first_byte:
                 m.auto_mavlink_version(data)
-            return self.mav.parse_buffer(data) or ()
+            return self._parse(data)
         if self._messages:
             return self._transport.recv_messages()
         if self._packets:
             out = []
             for packet in self._transport.recv_packets():
-                out.extend(self._parse_packet(packet))
+                out.extend(self._parse(packet))
             return out
         data = self._transport.recv()
-        return (self.mav.parse_buffer(data) or ()) if data else ()
+        return self._parse(data) if data else ()
 
-    def _parse_packet(self, packet: bytes) -> list:
-        """One whole packet (a loopback item): pymavlink's decode() checks the frame (length,
-        CRC) at a fraction of its byte-wise parser's cost; anything else goes through
-        parse_buffer, which resynchronises and reports BAD_DATA as usual."""
-        if self.mav.buf_len() == 0:
+    def _parse(self, data) -> list:
+        """The messages in one read: a datagram, a loopback packet, what a stream had.
+
+        A read that is exactly one whole unsigned MAVLink 2 frame, with nothing left in the parser
+        from before, goes to pymavlink's ``decode`` directly. Every UDP datagram from PX4 is one;
+        ``parse_buffer`` would only find the frame's end and then call the same ``decode``, which
+        checks the frame (length, CRC with CRC_EXTRA). The parser's framing adds ~4 us a message
+        to the decode (hot loop, this machine: ODOMETRY 19.9 against 15.6 us, an unread ATTITUDE
+        6.4 against 3.2 us), at ~680 messages a second. The counters ``parse_char`` keeps are kept
+        here too.
+
+        Anything else goes through ``parse_buffer``, which resynchronises and reports BAD_DATA as
+        usual: a partial frame, several frames, garbage, MAVLink 1, a signed frame or flags it
+        does not know, a link with a key (a signature's check has side effects, so it runs once,
+        in the parser), a parser with a callback, a frame ``decode`` refuses. Without a key,
+        ``decode`` of an unsigned frame changes nothing, so the parser may decode it again."""
+        mav = self.mav
+        n = len(data)
+        if (n >= 12 and data[0] == _MAGIC_V2 and data[2] == 0 and n == data[1] + 12 and mav.buf_index == len(mav.buf)
+                and mav.signing.secret_key is None and mav.callback is None):
             try:
-                return [self.mav.decode(bytearray(packet))]
-            except Exception:
+                msg = mav.decode(bytearray(data))
+            except Exception:  # pymavlink's MAVError, or worse: the parser says what is wrong with it
                 pass
-        return self.mav.parse_buffer(packet) or []
+            else:
+                mav.total_bytes_received += n
+                mav.total_packets_received += 1
+                mav.have_prefix_error = False
+                return [msg]
+        return mav.parse_buffer(data) or []
 
     def poll(self, timeout_s: float = 0.0) -> list:
         """Receive every message available (waiting up to ``timeout_s`` for the first)."""
