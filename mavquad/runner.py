@@ -79,12 +79,11 @@ def fly_mission(mission: Mission, ob: Offboard, tlog=None, progress=None, progre
             if moving:  # sampled at the step's state time t, stamped now (lockstep: a step later)
                 age_s = ob.now_s() - t
                 pos = tuple(p + v * age_s for p, v in zip(pos, reference.velocity_m_s))
-            for name, v in zip(("ref_x", "ref_y", "ref_z"), pos):
-                tlog.log_named_value(name, v, ms)
+            values = list(zip(("ref_x", "ref_y", "ref_z"), pos))
             if moving or last_ref[3]:
                 last_ref[3] = moving
-                for name, v in zip(("ref_vx", "ref_vy", "ref_vz"), reference.velocity_m_s):
-                    tlog.log_named_value(name, v, ms)
+                values += zip(("ref_vx", "ref_vy", "ref_vz"), reference.velocity_m_s)
+            tlog.log_named_values(values, ms)  # one write for the lot
         if internals_of is not None and t >= next_internals[0]:
             # the controller's own states (sliding surfaces, adaptive coefficients, integrators)
             # at 10 Hz: in the record's meta, and in the tlog as NAMED_VALUE_FLOAT
@@ -92,10 +91,13 @@ def fly_mission(mission: Mission, ob: Offboard, tlog=None, progress=None, progre
             values = internals_of()
             internals["t_s"].append(t)
             ms = int(telemetry.time_boot_ms)
+            logged = []
             for name, v in values.items():
-                internals.setdefault(name, []).append(float(v))
-                if tlog is not None:
-                    tlog.log_named_value(name, float(v), ms)
+                v = float(v)
+                internals.setdefault(name, []).append(v)
+                logged.append((name, v))
+            if tlog is not None:
+                tlog.log_named_values(logged, ms)  # one write for the lot (22 values for HOSMC)
 
     def record():
         r = _record(rows, mission, params)

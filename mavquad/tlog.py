@@ -176,10 +176,11 @@ class TlogWriter:
 
     Every record is built in memory and handed to the OS with one unbuffered ``write`` (no Python-side
     buffer), so a process that is killed keeps every record already written and loses at most the one
-    being written; readers skip such a truncated tail. The one exception is :meth:`write_frame` with
+    being written; readers skip such a truncated tail. The exceptions: :meth:`write_frame` with
     ``hold=True``: that record may wait for the next so both go in one ``write`` (the bridge's
     setpoint and the vehicle's reply), and a kill then loses at most that last record; and
-    :meth:`write_frames`, one poll's received frames in one ``write``. ``fsync=True`` additionally survives a machine
+    :meth:`write_frames` (one poll's received frames) and :meth:`log_named_values` (one instant's
+    values), each in one ``write``. ``fsync=True`` additionally survives a machine
     crash, at a cost per record. Thread-safe: both directions of a link may log into one writer.
 
     ``clock`` gives the Unix time for records written without an explicit ``t_unix_s``.
@@ -393,6 +394,43 @@ class TlogWriter:
         with self._lock:  # one message object per name, refilled and packed under the lock
             msg.time_boot_ms, msg.value = time_boot_ms, value
             self._pack_locked(msg, usec)
+
+    def log_named_values(self, values, time_boot_ms: int, t_unix_s: float | None = None) -> None:
+        """:meth:`log_named_value` for several ``(name, value)`` pairs of one instant, in one
+        ``write``: a controller's internals (22 values at 10 Hz for HOSMC) cost one system call
+        instead of one each. Every pair is checked before anything is written; a killed process
+        loses at most these (and a record waiting for them, see :meth:`write_frame`)."""
+        if not (type(time_boot_ms) is int and 0 <= time_boot_ms <= 0xFFFFFFFF):
+            time_boot_ms = _uint(time_boot_ms, 32, "time_boot_ms")
+        checked = []
+        names = self._names
+        for name, value in values:
+            if not (type(value) is float and -_FLOAT32_MAX <= value <= _FLOAT32_MAX):
+                value = _float32(value, "value")
+            try:
+                msg = names[name]
+            except (KeyError, TypeError):
+                msg = self._mavlink.MAVLink_named_value_float_message(time_boot_ms, _name_bytes(name), value)
+                names[name] = msg
+            checked.append((msg, value))
+        if not checked:
+            return
+        stamp = _TS.pack(_usec_field(self.clock() if t_unix_s is None else t_unix_s, 0))
+        with self._lock:  # packed in order under the lock: one sequence number a frame, as _log_own
+            if self.error is not None or self._f.closed:
+                self._drop_locked(len(checked))
+                return
+            mav = self._mav
+            records = []
+            if self._held is not None:
+                records.append(self._held)
+                self._held = None
+            for msg, value in checked:
+                msg.time_boot_ms, msg.value = time_boot_ms, value
+                records.append(stamp + msg.pack(mav))
+                mav.seq = (mav.seq + 1) % 256
+            self.records += len(checked)
+            self._write_out(b"".join(records), tuple(map(len, records)))
 
     def log_debug_array(self, name: str, values: Iterable[float], time_boot_ms: int,
                         array_id: int = 0, t_unix_s: float | None = None) -> None:

@@ -685,3 +685,52 @@ def test_fly_refuses_to_arm_when_the_disk_cannot_hold_the_tlog(tiny_disk):
     if tlog.exists():
         arms = [m for _, m in read_tlog(tlog, types="COMMAND_LONG") if m.command == 400 and m.param1 == 1]
         assert not arms
+
+
+def test_named_values_in_one_write_are_the_same_records_as_one_by_one(tmp_path):
+    """log_named_values: the bytes log_named_value writes pair by pair (sequence numbers, time
+    stamps, a waiting record taken along first), in one write; bad input writes nothing."""
+    pairs = [("S_x", 0.25), ("Sd_x", -1.5), ("L_z", math.nan), ("S_x", 0.5)]
+    sat = _Sender(245, 191).pack(M.MAVLink_set_attitude_target_message(1, 1, 1, 7, [1, 0, 0, 0], 0, 0, 0, 0.5))
+    one, batch = tmp_path / "one.tlog", tmp_path / "batch.tlog"
+    with TlogWriter(one, clock=lambda: T0) as w:
+        w.write_frame(sat.get_msgbuf(), hold=True)
+        for name, v in pairs:
+            w.log_named_value(name, v, 1400)
+    with TlogWriter(batch, clock=lambda: T0) as w:
+        w._f = _CountedFile(w._f)
+        writes = w._f.writes
+        w.write_frame(sat.get_msgbuf(), hold=True)
+        w.log_named_values(pairs, 1400)
+        assert len(writes) == 1 and w.records == 5
+        for bad in ([("ok", 1.0), ("eleven_char", 1.0)], [("ok", 1e39)], [(None, 1.0)]):
+            with pytest.raises(ValueError):
+                w.log_named_values(bad, 1400)
+        with pytest.raises(ValueError):
+            w.log_named_values([("ok", 1.0)], -1)
+        w.log_named_values([], 1400)
+        assert len(writes) == 1 and w.records == 5
+    assert batch.read_bytes() == one.read_bytes()
+    w.log_named_values(pairs, 1400)  # closed: dropped and counted
+    assert w.dropped == 4
+
+
+class _CountedFile:
+    """The writer's raw file, its writes counted (their sizes in ``writes``)."""
+
+    def __init__(self, f) -> None:
+        self._f, self.writes = f, []
+
+    def write(self, data):
+        self.writes.append(len(data))
+        return self._f.write(data)
+
+    def fileno(self):
+        return self._f.fileno()
+
+    def close(self):
+        self._f.close()
+
+    @property
+    def closed(self):
+        return self._f.closed

@@ -152,7 +152,9 @@ class Connection:
         if self.tlog is not None:
             if self._rx_logged:
                 self._flush_received()
-            self.tlog.write_frame(msg.get_msgbuf())
+            # the next record takes it along: the next poll's, 4 ms later while streaming (one
+            # write a tick instead of two), as the loopback's reply does in write()
+            self.tlog.write_frame(msg.get_msgbuf(), hold=True)
 
     def send(self, msg) -> None:
         if self._master is not None and msg.get_msgId() in _SETPOINT_IDS:  # a real link's setpoints: the achieved rate
