@@ -69,6 +69,18 @@ def test_telemetry_decodes_odometry_and_imu_into_thesis_state():
     assert all(abs(a - b) < 1e-6 for a, b in zip(s.body_rates_rad_s, (0.1, -0.2, -0.3)))
     assert all(abs(a) < 1e-6 for a in s.acceleration_m_s2)  # at rest: specific force cancels gravity
     assert t.system_id == 1 and not t.armed
+    # asked again at another time (the stop condition's, after the step's): the same State but the
+    # time, as a telemetry that never computed one gives it; a new ODOMETRY is computed afresh
+    import copy
+
+    fresh = copy.copy(t)
+    fresh._state_cache = None
+    later, origin = t.state(5.004, (0.5, 0.0, 0.0)), (0.5, 0.0, 0.0)
+    assert t.state(5.008, origin) == fresh.state(5.008, origin) and type(t.state(5.008, origin)) is type(s)
+    assert later.t_s == 5.004 and later[1:] == fresh.state(5.004, origin)[1:]
+    t.update(packed(enc.odometry_encode(5_004_000, 1, 12, 4.0, 1.0, -3.0, list(q_ned), 1.0, 0.0, 0.0, 0.1, 0.2, 0.3,
+                                        cov, cov, 0, 0, 100)))
+    assert t.state(5.008, origin).position_m[1] == pytest.approx(4.0)
 
 
 @pytest.fixture(scope="module")

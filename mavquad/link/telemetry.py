@@ -71,6 +71,9 @@ class Truth(NamedTuple):
     source: str  # the message it came from
 
 
+_new_tuple = tuple.__new__  # a State with another time: the NamedTuple's fields, without its __new__
+
+
 def _finite(*values) -> bool:
     # one subtraction for the lot: any NaN or inf makes the sum's difference with itself NaN
     s = sum(values)
@@ -356,10 +359,15 @@ class VehicleTelemetry:
                                                   self.rates_frd, self.specific_force_frd, self.angular_accel_frd)
         c = self._state_cache
         # Asked several times per control step (safety, controller, stop condition): the inputs are
-        # immutable tuples replaced on every update, so the same objects mean the same State.
-        if (c is not None and c[0] == t_s and c[1] == origin_enu and c[2] is pos and c[3] is vel
-                and c[4] is q_frd and c[5] is rates and c[6] is force and c[7] is ang_acc):
-            return c[8]
+        # immutable tuples replaced on every update, so the same objects mean the same State. On the
+        # wall clock each ask has a time of its own (the stop condition's, after the setpoint went
+        # out): only the time is new then.
+        if (c is not None and c[2] is pos and c[3] is vel and c[4] is q_frd and c[5] is rates and c[6] is force
+                and c[7] is ang_acc and c[1] == origin_enu):
+            state = c[8]
+            if c[0] == t_s:
+                return state
+            return _new_tuple(State, (t_s,) + state[1:])
         if pos is None or vel is None or q_frd is None or rates is None:
             raise RuntimeError("no position/attitude telemetry from the vehicle yet")
         x, y, z = position_ned_to_enu(*pos)
