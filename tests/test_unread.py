@@ -68,3 +68,21 @@ def test_signed_frames_and_links_with_a_key_go_through_pymavlinks_decode():
     keyed.signing.secret_key = key
     with pytest.raises(mavlink.MAVError, match="signature"):  # unsigned on a keyed link: pymavlink's rule
         keyed.decode(_frame(_attitude()))
+
+
+def test_global_position_int_is_read_only_when_its_height_is_asked():
+    """GLOBAL_POSITION_INT (50 Hz) comes unread; VehicleTelemetry.relative_alt_m decodes the last
+    one when asked: the value a full decode gives."""
+    from mavquad.link.telemetry import VehicleTelemetry
+
+    gpi = mavlink.MAVLink_global_position_int_message(5000, 473977418, 85455939, 490000, 2512, 10, -20, 30, 9000)
+    m = SelectiveMAVLink(None).decode(_frame(gpi))
+    assert type(m).__name__ == "Unread_GLOBAL_POSITION_INT" and "relative_alt" not in m.__dict__
+    t = VehicleTelemetry()
+    assert t.relative_alt_m is None
+    t.update(m, 12.5)
+    assert "relative_alt" not in m.__dict__ and t.relative_alt_wall_s == 12.5  # taken, not decoded
+    assert t.relative_alt_m == pytest.approx(2.512) and t.height_above_home_m() == pytest.approx(2.512)
+    full = VehicleTelemetry()
+    full.update(mavlink.MAVLink(None).decode(_frame(gpi)), 12.5)
+    assert full.relative_alt_m == t.relative_alt_m

@@ -107,7 +107,7 @@ class VehicleTelemetry:
     home: Optional[tuple] = None  # (lat_deg, lon_deg, alt_m)
     home_count: int = 0  # HOME_POSITION messages taken (a fresh one after arming: PX4 resets home then)
     home_local_ned: Optional[tuple] = None  # HOME_POSITION x, y, z: home in the local frame [m]
-    relative_alt_m: Optional[float] = None  # GLOBAL_POSITION_INT.relative_alt: height above home
+    _global_position_msg: object = None  # the last GLOBAL_POSITION_INT, as received: see relative_alt_m
     relative_alt_wall_s: float = -math.inf
     attitude_target_thrust: Optional[float] = None  # ATTITUDE_TARGET.thrust: what the autopilot commands
     attitude_target_samples: int = 0
@@ -254,8 +254,16 @@ class VehicleTelemetry:
         self.home_count += 1
 
     def _global_position(self, msg, wall_s):
-        self.relative_alt_m = msg.relative_alt * 1e-3
+        self._global_position_msg = msg  # not read here: see relative_alt_m
         self.relative_alt_wall_s = wall_s
+
+    @property
+    def relative_alt_m(self) -> Optional[float]:
+        """GLOBAL_POSITION_INT.relative_alt [m]: height above home; None before the first. Read
+        during the take-off only (once home is known the local position says it), so the message
+        comes unread (mavquad.link.unread) and the read decodes it: not each of its 50 a second."""
+        msg = self._global_position_msg
+        return None if msg is None else msg.relative_alt * 1e-3
 
     def _estimator_status(self, msg, wall_s):
         self.estimator_flags = msg.flags

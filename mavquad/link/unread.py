@@ -18,13 +18,14 @@ from __future__ import annotations
 
 from pymavlink.dialects.v20 import common as mavlink
 
-#: What the bridge reads of the messages it receives (mavquad.link.telemetry and
+#: What the bridge reads of the messages it receives as they arrive (mavquad.link.telemetry and
 #: mavquad.link.quality; the rest is logged). Reading another message's field still works: it
-#: is decoded then.
+#: is decoded then. GLOBAL_POSITION_INT (50 Hz on PX4's onboard link) is kept as it came and read
+#: only during the take-off (``VehicleTelemetry.relative_alt_m``).
 READ_TYPES = frozenset({
     "HEARTBEAT", "TIMESYNC", "COMMAND_ACK", "STATUSTEXT", "PARAM_VALUE", "SYS_STATUS", "ESTIMATOR_STATUS",
     "ODOMETRY", "LOCAL_POSITION_NED", "ATTITUDE_QUATERNION", "HIGHRES_IMU", "EXTENDED_SYS_STATE",
-    "SERVO_OUTPUT_RAW", "HOME_POSITION", "GLOBAL_POSITION_INT", "ATTITUDE_TARGET", "HIL_STATE_QUATERNION",
+    "SERVO_OUTPUT_RAW", "HOME_POSITION", "ATTITUDE_TARGET", "HIL_STATE_QUATERNION",
     "SIM_STATE", "GPS_GLOBAL_ORIGIN", "MESSAGE_INTERVAL", "AUTOPILOT_VERSION", "MISSION_ACK",
     "MISSION_REQUEST", "MISSION_REQUEST_INT", "MISSION_COUNT", "MISSION_ITEM_INT", "MISSION_CURRENT",
 })
