@@ -251,7 +251,8 @@ class TlogWriter:
         by construction, so the structural check of :meth:`write_bytes` is skipped. The bridge logs
         every packet of a step this way; anything from elsewhere goes through ``write_bytes``.
 
-        ``hold=True`` (what the bridge sends: the reply follows at once) lets this record wait in
+        ``hold=True`` (what the bridge sends: the loopback's reply follows at once, a network
+        link's next poll within a control period while it streams) lets this record wait in
         memory for the next one, so that both reach the OS in one ``write``; at most one record
         ever waits, so a killed process loses at most its last record, and ``close`` writes it."""
         usec = int(round(self.clock() * 1e6))
