@@ -71,6 +71,9 @@ class Truth(NamedTuple):
     source: str  # the message it came from
 
 
+_new_tuple = tuple.__new__  # a State with another time: the NamedTuple's fields, without its __new__
+
+
 def _finite(*values) -> bool:
     # one subtraction for the lot: any NaN or inf makes the sum's difference with itself NaN
     s = sum(values)
@@ -104,7 +107,7 @@ class VehicleTelemetry:
     home: Optional[tuple] = None  # (lat_deg, lon_deg, alt_m)
     home_count: int = 0  # HOME_POSITION messages taken (a fresh one after arming: PX4 resets home then)
     home_local_ned: Optional[tuple] = None  # HOME_POSITION x, y, z: home in the local frame [m]
-    relative_alt_m: Optional[float] = None  # GLOBAL_POSITION_INT.relative_alt: height above home
+    _global_position_msg: object = None  # the last GLOBAL_POSITION_INT, as received: see relative_alt_m
     relative_alt_wall_s: float = -math.inf
     attitude_target_thrust: Optional[float] = None  # ATTITUDE_TARGET.thrust: what the autopilot commands
     attitude_target_samples: int = 0
@@ -251,8 +254,16 @@ class VehicleTelemetry:
         self.home_count += 1
 
     def _global_position(self, msg, wall_s):
-        self.relative_alt_m = msg.relative_alt * 1e-3
+        self._global_position_msg = msg  # not read here: see relative_alt_m
         self.relative_alt_wall_s = wall_s
+
+    @property
+    def relative_alt_m(self) -> Optional[float]:
+        """GLOBAL_POSITION_INT.relative_alt [m]: height above home; None before the first. Read
+        during the take-off only (once home is known the local position says it), so the message
+        comes unread (mavquad.link.unread) and the read decodes it: not each of its 50 a second."""
+        msg = self._global_position_msg
+        return None if msg is None else msg.relative_alt * 1e-3
 
     def _estimator_status(self, msg, wall_s):
         self.estimator_flags = msg.flags
@@ -356,10 +367,15 @@ class VehicleTelemetry:
                                                   self.rates_frd, self.specific_force_frd, self.angular_accel_frd)
         c = self._state_cache
         # Asked several times per control step (safety, controller, stop condition): the inputs are
-        # immutable tuples replaced on every update, so the same objects mean the same State.
-        if (c is not None and c[0] == t_s and c[1] == origin_enu and c[2] is pos and c[3] is vel
-                and c[4] is q_frd and c[5] is rates and c[6] is force and c[7] is ang_acc):
-            return c[8]
+        # immutable tuples replaced on every update, so the same objects mean the same State. On the
+        # wall clock each ask has a time of its own (the stop condition's, after the setpoint went
+        # out): only the time is new then.
+        if (c is not None and c[2] is pos and c[3] is vel and c[4] is q_frd and c[5] is rates and c[6] is force
+                and c[7] is ang_acc and c[1] == origin_enu):
+            state = c[8]
+            if c[0] == t_s:
+                return state
+            return _new_tuple(State, (t_s,) + state[1:])
         if pos is None or vel is None or q_frd is None or rates is None:
             raise RuntimeError("no position/attitude telemetry from the vehicle yet")
         x, y, z = position_ned_to_enu(*pos)
