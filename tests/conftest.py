@@ -910,7 +910,7 @@ def pytest_runtest_makereport(item, call):
 # collection the bodies of those tests run in background threads, while the other tests run in
 # the main thread: one chain per autopilot instance (the shared ``px4``, the shared
 # ``arducopter``, the fresh boots of each kind), in collection order, at most MAVQUAD_REAL_JOBS
-# (default 3) flights at a time. Each such test, when pytest reaches it, waits for its body and
+# (default 2) flights at a time. Each such test, when pytest reaches it, waits for its body and
 # reports what it did in its usual place: its traceback, skip, output and warnings (replayed).
 # MAVQUAD_REAL_JOBS=0 runs them in the foreground as plain tests. A test whose fixtures the
 # background cannot give (only these: the four autopilot fixtures, tmp_path, tmp_path_factory,
@@ -919,11 +919,12 @@ def pytest_runtest_makereport(item, call):
 
 _AUTOPILOT_FIXTURES = {"px4": "px4", "arducopter": "arducopter", "px4_fresh": "px4", "arducopter_fresh": "arducopter"}
 _BACKGROUND_ARGS = set(_AUTOPILOT_FIXTURES) | {"tmp_path", "tmp_path_factory"}
-#: Flights at a time. Three: the shared PX4's chain (11 tests, ~460 s) in one slot, the shared
-#: ArduCopter's and the fresh boots' (~263 + 161 + 81 s) in two; with two slots those three ran in
-#: one after the other and the real flights ended ~540 s after the collection, the suite's floor.
-#: A flight costs ~0.3 of a core (the autopilot ~0.1-0.17, the bridge ~0.14).
-_REAL_JOBS = 3
+#: Flights at a time. Two: the shared PX4's chain (11 tests) in one slot, the shared ArduCopter's
+#: and the fresh boots' in the other. Three were tried (2026-12-25, ci23-ci26): the fresh boots
+#: then flew beside both shared chains, and each flight was slower for it (a flight costs ~0.3
+#: of a core: the autopilot 0.1-0.17, the bridge ~0.14): the shared PX4's 11 flights took
+#: 541-565 s against 454-476 s with two, and the real flights ended no earlier.
+_REAL_JOBS = 2
 _BACKGROUND_WAIT_S = 45 * 60.0  # no test body ends later than this after collection (each wait is bounded)
 
 
