@@ -461,21 +461,31 @@ def test_full_offboard_flight(sitl):
             # -- set_attitude: roll +10, then -10 (brakes the drift), then level
             alt0 = d.alt
             thrust = 0.5 / math.cos(math.radians(10.0))
+            prev = 0.0
             for roll, dur in ((10.0, 1.5), (-10.0, 1.5), (0.0, 1.0)):
                 t0 = d.t
                 await d.offboard.set_attitude(Attitude(roll, 0.0, yaw0, thrust if roll else 0.5))
                 await d.sleep(dur)
-                settled = d.window(t0 + 0.6, d.t)
+                # 0.6 s from the vehicle's first move toward the new roll, not from the call: the
+                # setpoint goes through gRPC and mavsdk_server, a few hundred ms of wall time late
+                # under load (twice that in vehicle time at SPEEDUP 2; a fresh clone's -n 3 run,
+                # 2026-12-25: the window then began on the way up, at +5.7 deg)
+                toward = math.copysign(1.0, roll - prev)
+                moved = [s[0] for s in d.window(t0) if (s[1] - prev) * toward >= 1.0]
+                assert moved, f"the roll never left {prev:+.0f} deg toward {roll:+.0f} deg: {d.describe()}"
+                settled = d.window(moved[0] + 0.6, d.t)
+                prev = roll
                 assert len(settled) > 20, f"only {len(settled)} attitude samples"
                 rolls = [s[1] for s in settled]
                 err = max(abs(r - roll) for r in rolls)
                 pitch = max(abs(s[2]) for s in settled)
                 yaw_err = max(abs(wrap180(s[3] - yaw0)) for s in settled)
                 mean = sum(rolls) / len(rolls)
-                print(f"set_attitude roll {roll:+.0f}: mean {mean:+.2f}, range {min(rolls):+.2f}..{max(rolls):+.2f}, "
-                      f"pitch {pitch:.2f}, yaw err {yaw_err:.2f} deg")
+                print(f"set_attitude roll {roll:+.0f}: moving {moved[0] - t0:.2f} s after the call; mean {mean:+.2f}, "
+                      f"range {min(rolls):+.2f}..{max(rolls):+.2f}, pitch {pitch:.2f}, yaw err {yaw_err:.2f} deg")
                 assert err < 2.0, (f"roll {roll:+.0f} deg commanded: measured {min(rolls):+.2f}..{max(rolls):+.2f} "
-                                   f"(mean {mean:+.2f}) after 0.6 s, max error {err:.2f} deg")
+                                   f"(mean {mean:+.2f}) from 0.6 s after it began to move ({moved[0] - t0:.2f} s "
+                                   f"after the call), max error {err:.2f} deg")
                 assert pitch < 2.0 and yaw_err < 3.0, f"pitch up to {pitch:.2f} deg, yaw error {yaw_err:.2f} deg"
             assert abs(d.alt - alt0) < 1.0, f"altitude {alt0:.2f} -> {d.alt:.2f} m during set_attitude"
             assert d.get("flight_mode") == FlightMode.OFFBOARD, d.describe()
