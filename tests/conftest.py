@@ -919,11 +919,11 @@ def pytest_runtest_makereport(item, call):
 
 _AUTOPILOT_FIXTURES = {"px4": "px4", "arducopter": "arducopter", "px4_fresh": "px4", "arducopter_fresh": "arducopter"}
 _BACKGROUND_ARGS = set(_AUTOPILOT_FIXTURES) | {"tmp_path", "tmp_path_factory"}
-#: Flights at a time. Two: the shared PX4's chain (11 tests) in one slot, the shared ArduCopter's
-#: and the fresh boots' in the other. Three were tried (2026-12-25, ci23-ci26): the fresh boots
-#: then flew beside both shared chains, and each flight was slower for it (a flight costs ~0.3
-#: of a core: the autopilot 0.1-0.17, the bridge ~0.14): the shared PX4's 11 flights took
-#: 541-565 s against 454-476 s with two, and the real flights ended no earlier.
+#: Flights at a time. Two: the shared PX4's chain (its boot and 11 tests, ~540 s) in one slot, the
+#: shared ArduCopter's and the fresh boots' (~550 s) in the other. Three were tried (2026-12-25,
+#: ci23-ci26): the real flights ended no earlier (541-565 s after the collection, against 549-560 s
+#: with two), since the shared PX4's chain is the end either way, and a third flight at once costs
+#: ~0.3 of a core more while the suite is short of CPU (the autopilot 0.1-0.17, the bridge ~0.14).
 _REAL_JOBS = 2
 _BACKGROUND_WAIT_S = 45 * 60.0  # no test body ends later than this after collection (each wait is bounded)
 
