@@ -1009,10 +1009,12 @@ class _RealFlights:
                 next(n for n in names if n in _AUTOPILOT_FIXTURES)], []).append(item)
             item.setup = lambda: None  # no fixtures in the main thread: the background holds them
             item.runtest = (lambda it: lambda: self.report(it))(item)
-        # every chain queues before any thread runs: the first thread to ask would otherwise take a
-        # slot whatever its length (with three slots and four chains the shared PX4's, the
-        # longest, waited for the fresh ArduCopter's 84 s flight: a fresh clone's run, 2026-12-25)
-        self.slots.queue({key: len(chain) * self._per_test_s(key) for key, chain in chains.items()})
+        # Not queued ahead (``_LongestChainFirst.queue``) and no hand-over between a chain's flights
+        # (``slot(..., after_s)``): with both, the shared PX4 flew its 11 flights back to back and
+        # in one fresh clone's run of four (ci29, 2026-12-25) refused to arm after its 8th ("Preflight
+        # Fail: High Accelerometer Bias", 200 s); in the schedule without them, which passed every
+        # run before, it rests on the ground while another chain's flight takes its slot. Not
+        # proven to be the cause; the real flights ended no earlier with them (549-560 s).
         self.threads = [threading.Thread(target=self._chain, args=(key, chain), name=f"real flights: {key}",
                                          daemon=True) for key, chain in chains.items()]
         for t in self.threads:
@@ -1043,7 +1045,7 @@ class _RealFlights:
                     continue
                 per_test_s = self._per_test_s(key)
                 left = len(chain) - i
-                with self.slots.slot(key, left * per_test_s, (left - 1) * per_test_s):
+                with self.slots.slot(key, left * per_test_s):
                     self.results[item.nodeid].chain = key
                     shared = self._run(item) or shared
         finally:
