@@ -158,7 +158,13 @@ def pytest_collection_modifyitems(session, config, items):
     # The real autopilots' tests report last (the same order in every xdist worker): their bodies
     # fly in the background from the start, and a report waiting for its flight would hold up the
     # tests behind it.
-    items[:] = [it for it in items if not _on_a_real_autopilot(it)] + [it for it in items if _on_a_real_autopilot(it)]
+    # Among them, a test that ends its shared autopilot (kills it: ``ends_shared_autopilot``) comes
+    # after every other user of that instance, which would otherwise get a new boot: the ULog test
+    # reads the shared PX4's last flight, and after the link-lost test it booted a PX4 and flew its
+    # own flight instead (~85 s of the real flights' critical chain, 2026-12-25).
+    real = [it for it in items if _on_a_real_autopilot(it)]
+    real.sort(key=lambda it: it.get_closest_marker("ends_shared_autopilot") is not None)  # stable
+    items[:] = [it for it in items if not _on_a_real_autopilot(it)] + real
     if not _is_xdist_worker(config):
         return
     refused = config.stash.get(_NAMESPACE_REFUSED, None)
@@ -825,8 +831,33 @@ def arducopter():
     _finish_shared(ap)
 
 
+#: How long a shared PX4 may fail its own pre-arm check before a test (its previous flight just
+#: landed: "horizontal velocity unstable" clears within seconds) before it is rebooted.
+_PREARM_WAIT_S = 30.0
+#: The shared instances rebooted because they would not arm, with PX4's reasons (the summary line).
+_PREARM_REBOOTS: list = []
+
+
 def _reboot_if_dirty(ap) -> None:
-    if ap is not None and ap.dirty:
+    """The shared autopilot as a test needs it: booted again if a failed test left it in an unknown
+    state, or (PX4) if it fails its own pre-arm check for _PREARM_WAIT_S. PX4 SIH's EKF2 learns an
+    accelerometer bias over back-to-back flights (accel_bias x -0.04 -> -0.12 m/s^2 over four on one
+    boot, 2026-12-25; the check fails beyond 0.75 x EKF2_ABL_LIM + 3 sigma): in ci29 the shared
+    instance refused every arming for 200 s after its eighth flight ("Preflight Fail: High
+    Accelerometer Bias"). A user power-cycles such a vehicle; the test is of a ready PX4, and the
+    bridge's behaviour before PX4 is ready has its own tests (fresh boots)."""
+    if ap is None:
+        return
+    if not ap.dirty and ap.kind == "px4" and ap.alive:
+        deadline = time.monotonic() + _PREARM_WAIT_S
+        while not (verdict := ap.preflight_check())[0] and time.monotonic() < deadline:
+            time.sleep(1.0)
+        if not verdict[0]:
+            _PREARM_REBOOTS.append(f"{ap.kind} boot {ap.boots}: {', '.join(verdict[1]) or 'no reason printed'}")
+            _ra.say(f"(the shared {ap.kind} failed its own pre-arm check for {_PREARM_WAIT_S:g} s: "
+                    f"{', '.join(verdict[1]) or 'no reason printed'}; booted again)")
+            ap.dirty = True
+    if ap.dirty:
         ap.restart()
         ap.begin_ready_wait()
         ap.wait_ready(150.0)
@@ -1009,12 +1040,13 @@ class _RealFlights:
                 next(n for n in names if n in _AUTOPILOT_FIXTURES)], []).append(item)
             item.setup = lambda: None  # no fixtures in the main thread: the background holds them
             item.runtest = (lambda it: lambda: self.report(it))(item)
-        # Not queued ahead (``_LongestChainFirst.queue``) and no hand-over between a chain's flights
-        # (``slot(..., after_s)``): with both, the shared PX4 flew its 11 flights back to back and
-        # in one fresh clone's run of four (ci29, 2026-12-25) refused to arm after its 8th ("Preflight
-        # Fail: High Accelerometer Bias", 200 s); in the schedule without them, which passed every
-        # run before, it rests on the ground while another chain's flight takes its slot. Not
-        # proven to be the cause; the real flights ended no earlier with them (549-560 s).
+        # every chain queues before any thread runs: the first thread to ask would otherwise take a
+        # slot whatever its length (the shared PX4's, the longest, waited 78 s for the fresh
+        # ArduCopter's flight: the real tests alone, 2026-12-25). Between two of its flights a chain
+        # hands its slot over in one step (``slot(..., after_s)``), so it flies back to back while it
+        # has the most work left. (ci29's shared PX4 refused to arm after eight such flights: PX4's
+        # own pre-arm check now guards each use, ``_reboot_if_dirty``.)
+        self.slots.queue({key: len(chain) * self._per_test_s(key) for key, chain in chains.items()})
         self.threads = [threading.Thread(target=self._chain, args=(key, chain), name=f"real flights: {key}",
                                          daemon=True) for key, chain in chains.items()]
         for t in self.threads:
@@ -1045,7 +1077,7 @@ class _RealFlights:
                     continue
                 per_test_s = self._per_test_s(key)
                 left = len(chain) - i
-                with self.slots.slot(key, left * per_test_s):
+                with self.slots.slot(key, left * per_test_s, (left - 1) * per_test_s):
                     self.results[item.nodeid].chain = key
                     shared = self._run(item) or shared
         finally:
@@ -1128,9 +1160,11 @@ class _RealFlights:
             n, busy, start, end = chains.get(r.chain, (0, 0.0, math.inf, 0.0))
             chains[r.chain] = (n + 1, busy + r.wall_s, min(start, r.start_s), max(end, r.start_s + r.wall_s))
         last = max(end for *_, end in chains.values())
+        rebooted = (f"; booted again for failing their own pre-arm check: {'; '.join(_PREARM_REBOOTS)}"
+                    if _PREARM_REBOOTS else "")
         return (f"real autopilots: {len(done)} tests flown in the background, the last ended {last:.0f} s after the "
                 "collection; " + "; ".join(f"{k}: {n} tests, {busy:.0f} s (from {start:.0f} to {end:.0f} s)"
-                                           for k, (n, busy, start, end) in sorted(chains.items())))
+                                           for k, (n, busy, start, end) in sorted(chains.items())) + rebooted)
 
 
 def _own_tmp_path(item, factory) -> Path:

@@ -442,16 +442,33 @@ class RealAutopilot:
 
     # ------------------------------------------------------------------ PX4 parameters
 
+    def _px4_shell(self, command: str, *args: str) -> subprocess.CompletedProcess:
+        """``command args`` at the px4 shell, as ``bin/px4-COMMAND`` runs it from its rootfs."""
+        if self.kind != "px4":
+            raise TypeError(f"px4-{command}: PX4 only")
+        # px4-<command> talks to the running px4 through /tmp/px4-sock-0: inside the private /tmp
+        return subprocess.run(self._enter(mount=True, cwd=self.ap_dir) + [f"../{ARCHIVES['px4'][1]}/bin/px4-{command}",
+                                                                          *args],
+                              stdin=subprocess.DEVNULL, capture_output=True, text=True, timeout=20)
+
     def _px4_param(self, *args: str) -> str:
         if self.kind != "px4":
             raise TypeError("param_set/param_get: PX4 only (ArduPilot: PARAM_SET over MAVLink)")
-        # px4-param talks to the running px4 through /tmp/px4-sock-0: inside the private /tmp
-        r = subprocess.run(self._enter(mount=True, cwd=self.ap_dir) + [f"../{ARCHIVES['px4'][1]}/bin/px4-param", *args],
-                           stdin=subprocess.DEVNULL, capture_output=True, text=True, timeout=20)
+        r = self._px4_shell("param", *args)
         if r.returncode != 0:
             raise RuntimeError(f"px4-param {' '.join(args)} failed (exit {r.returncode}): "
                                f"{(r.stdout + r.stderr).strip()}")
         return r.stdout
+
+    def preflight_check(self) -> tuple[bool, list[str]]:
+        """PX4's own verdict on arming now (``commander check``: the checks an arming request runs,
+        the same state as SYS_STATUS's PREARM_CHECK bit), and the failures PX4 last named on its
+        console ("Preflight Fail: High Accelerometer Bias", ...: v1.15's ``commander check`` answers
+        only OK or FAILED; PX4 prints the reasons on an arming request or a new GCS link)."""
+        r = self._px4_shell("commander", "check")
+        ok = "Preflight check: OK" in r.stdout + r.stderr
+        recent = "\n".join(self.log().splitlines()[-40:])
+        return ok, [] if ok else sorted(set(re.findall(r"Preflight Fail: (.*\S)", recent)))
 
     def param_set(self, name: str, value) -> None:
         """Set a PX4 parameter as a user at the px4 shell does (``param set NAME VALUE``)."""

@@ -294,3 +294,58 @@ def test_a_chain_between_its_flights_keeps_its_turn_by_the_work_it_has_left():
     slots = _LongestChainFirst(1)
     slots.queue({"short": 0.5, "long": 3.0})
     assert _fly_chains(slots, {"short": (1, 0.5), "long": (3, 1.0)}) == ["long", "long", "long", "short"]
+
+
+class _FakeAutopilot:
+    """What conftest's pre-arm guard uses of tests/real_autopilots.RealAutopilot."""
+
+    def __init__(self, verdicts, kind="px4"):
+        self.kind, self.alive, self.dirty, self.boots = kind, True, False, 1
+        self.verdicts, self.checks, self.calls = list(verdicts), 0, []
+
+    def preflight_check(self):
+        self.checks += 1
+        return self.verdicts.pop(0) if self.verdicts else (True, [])
+
+    def restart(self):
+        self.calls.append("restart")
+        self.dirty = False
+        self.boots += 1
+
+    def begin_ready_wait(self):
+        self.calls.append("begin_ready_wait")
+
+    def wait_ready(self, timeout_s):
+        self.calls.append("wait_ready")
+
+
+def test_a_shared_px4_failing_its_own_pre_arm_check_is_booted_again(monkeypatch):
+    import conftest
+
+    monkeypatch.setattr(conftest, "_PREARM_WAIT_S", 0.0)
+    monkeypatch.setattr(conftest, "_PREARM_REBOOTS", [])
+    said = []
+    monkeypatch.setattr(conftest._ra, "say", said.append)
+    # ready: checked once, nothing else
+    ap = _FakeAutopilot([(True, [])])
+    conftest._reboot_if_dirty(ap)
+    assert ap.checks == 1 and ap.calls == [] and said == []
+    # failing past the wait: booted again, PX4's reason said to the test and kept for the summary
+    ap = _FakeAutopilot([(False, ["High Accelerometer Bias"])])
+    conftest._reboot_if_dirty(ap)
+    assert ap.calls == ["restart", "begin_ready_wait", "wait_ready"] and ap.boots == 2
+    assert "High Accelerometer Bias" in said[0] and conftest._PREARM_REBOOTS == ["px4 boot 1: High Accelerometer Bias"]
+    # a transient failure within the wait: no reboot
+    monkeypatch.setattr(conftest, "_PREARM_WAIT_S", 5.0)
+    monkeypatch.setattr(conftest.time, "sleep", lambda s: None)
+    ap = _FakeAutopilot([(False, ["horizontal velocity unstable"]), (True, [])])
+    conftest._reboot_if_dirty(ap)
+    assert ap.checks == 2 and ap.calls == []
+    # ArduCopter is not asked (no such check wired); a dirty one is booted again without asking
+    ap = _FakeAutopilot([(False, ["x"])], kind="arducopter")
+    conftest._reboot_if_dirty(ap)
+    assert ap.checks == 0 and ap.calls == []
+    ap = _FakeAutopilot([(False, ["x"])])
+    ap.dirty = True
+    conftest._reboot_if_dirty(ap)
+    assert ap.checks == 0 and ap.calls[0] == "restart"

@@ -89,6 +89,11 @@ def test_fresh_boot_arming_refused_with_reason_then_bridge_waits_and_flies_pid(p
             problems.append(f"no TEMPORARILY_REJECTED arming in the tlog ({sent} arm commands sent)")
     if early.summary is None or early.summary.get("outcome") != "aborted":
         problems.append(f"summary.json outcome {early.summary and early.summary.get('outcome')!r}, not 'aborted'")
+    # the guard the shared PX4 gets before each test (conftest._reboot_if_dirty) sees this boot unready
+    armable, failing = px4.preflight_check()
+    if armable and ra.PX4_READY_LINE not in px4.log():
+        problems.append(f"PX4's own pre-arm check (commander check) passed while PX4 was not ready (its last "
+                        f"reasons: {failing})")
     if problems:
         problems.append("[early attempt]" + early.describe())
 
@@ -272,10 +277,11 @@ def test_offboard_loss_px4_failsafe_after_bridge_killed(px4, tmp_path):
     assert ra.px4_main_mode(final["custom_mode"]) != ra.PX4_MAIN_MODE_OFFBOARD, final
 
 
+@pytest.mark.ends_shared_autopilot
 def test_link_lost_mid_flight_bridge_stops_at_once(px4, tmp_path):
     """PX4 dies mid-flight (SIGKILL): the bridge notices the silent link (no heartbeat for 3 s),
-    exits 1 with a clear message, without spinning on the CPU meanwhile. (The shared PX4, last:
-    a later user gets a fresh boot, it is marked dirty.)"""
+    exits 1 with a clear message, without spinning on the CPU meanwhile. (The shared PX4, after
+    every other test of it (``ends_shared_autopilot``): it is marked dirty, a later user gets a new boot.)"""
     watch = ra.Watcher(px4, px4.gcs_url, tmp_path / "gcs.jsonl")
     mission = ra.mission_file("px4", "pid", tmp_path, "attitude", duration_s=60.0)
     out = tmp_path / "out"
