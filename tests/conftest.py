@@ -162,8 +162,11 @@ def pytest_collection_modifyitems(session, config, items):
     # after every other user of that instance, which would otherwise get a new boot: the ULog test
     # reads the shared PX4's last flight, and after the link-lost test it booted a PX4 and flew its
     # own flight instead (~85 s of the real flights' critical chain, 2026-12-25).
+    # And a test of the shared PX4 while it boots (``px4_booting``) comes first: it can have that
+    # boot only before any other test has had the instance.
     real = [it for it in items if _on_a_real_autopilot(it)]
-    real.sort(key=lambda it: it.get_closest_marker("ends_shared_autopilot") is not None)  # stable
+    real.sort(key=lambda it: (0 if "px4_booting" in getattr(it, "fixturenames", ()) else
+                              2 if it.get_closest_marker("ends_shared_autopilot") else 1))  # stable
     items[:] = [it for it in items if not _on_a_real_autopilot(it)] + real
     if not _is_xdist_worker(config):
         return
@@ -755,8 +758,8 @@ def pytest_collection_finish(session):
 
 
 def _start_real(session) -> None:
-    wanted = {name for item in session.items for name in getattr(item, "fixturenames", ())
-              if name in ("px4", "arducopter")}
+    wanted = {_SHARED_KIND[name] for item in session.items for name in getattr(item, "fixturenames", ())
+              if name in _SHARED_KIND}
     for kind in sorted(wanted):
         if _ra.unavailable_reason(kind) is None:
             try:
@@ -771,8 +774,31 @@ def _shared_fixture(kind: str):
     if reason:
         pytest.skip(reason)
     ap = _start_shared(kind)
+    _HANDED_OUT.add(kind)
     ap.wait_ready(150.0)
     return ap
+
+
+#: The fixtures of the shared instances: ``px4_booting`` is the shared PX4 while it first boots.
+_SHARED_KIND = {"px4": "px4", "arducopter": "arducopter", "px4_booting": "px4"}
+#: Kinds whose shared instance some test has had (a booting one is then no longer "booting now").
+_HANDED_OUT: set = set()
+_HANDED_OUT_LOCK = threading.Lock()
+
+
+def _booting_shared(kind: str):
+    """The shared ``kind`` instance if it is on its first boot, no test has had it and it is not
+    ready yet (a test of a booting autopilot then uses the boot the session waits for anyway: one
+    PX4 boot, ~40 s of real time, less), else None."""
+    if _ra.unavailable_reason(kind) or kind in _SHARED_START_ERRORS:
+        return None
+    with _HANDED_OUT_LOCK:
+        ap = _SHARED_AUTOPILOTS.get(kind)
+        if (ap is None or kind in _HANDED_OUT or ap.boots != 1 or not ap.alive or ap.ready_after_s is not None
+                or (kind == "px4" and _ra.PX4_READY_LINE in ap.log())):
+            return None
+        _HANDED_OUT.add(kind)
+        return ap
 
 
 #: "logs kept" lines, said in the terminal summary: a background chain ends while a foreground
@@ -892,6 +918,19 @@ def px4_fresh(tmp_path):
 
 
 @pytest.fixture
+def px4_booting(tmp_path):
+    """A real PX4 booting now (not ready: arming is refused for its first ~40 s): the session's
+    shared one if no test has had it yet and it is still booting (the first of its chain, flown in
+    the background from the collection on), else one of this test's own. A test of it leaves it
+    landed and disarmed, as any user of the shared instance."""
+    ap = _booting_shared("px4")
+    if ap is not None:
+        yield ap
+    else:
+        yield from _fresh_fixture("px4", tmp_path)
+
+
+@pytest.fixture
 def arducopter_fresh(tmp_path):
     """A real ArduCopter started now; its physics and EKF start when the first client connects."""
     yield from _fresh_fixture("arducopter", tmp_path)
@@ -944,11 +983,12 @@ def pytest_runtest_makereport(item, call):
 # (default 2) flights at a time. Each such test, when pytest reaches it, waits for its body and
 # reports what it did in its usual place: its traceback, skip, output and warnings (replayed).
 # MAVQUAD_REAL_JOBS=0 runs them in the foreground as plain tests. A test whose fixtures the
-# background cannot give (only these: the four autopilot fixtures, tmp_path, tmp_path_factory,
+# background cannot give (only these: the five autopilot fixtures, tmp_path, tmp_path_factory,
 # parameters) runs in the foreground, and so do all the tests sharing its autopilot.
 # ---------------------------------------------------------------------------------------------------
 
-_AUTOPILOT_FIXTURES = {"px4": "px4", "arducopter": "arducopter", "px4_fresh": "px4", "arducopter_fresh": "arducopter"}
+_AUTOPILOT_FIXTURES = {"px4": "px4", "arducopter": "arducopter", "px4_fresh": "px4", "arducopter_fresh": "arducopter",
+                       "px4_booting": "px4"}
 _BACKGROUND_ARGS = set(_AUTOPILOT_FIXTURES) | {"tmp_path", "tmp_path_factory"}
 #: Flights at a time. Two: the shared PX4's chain (its boot and 11 tests, ~540 s) in one slot, the
 #: shared ArduCopter's and the fresh boots' (~550 s) in the other. Three were tried (2026-12-25,
@@ -1035,7 +1075,7 @@ class _RealFlights:
         chains: dict = {}
         for item in items:
             names = set(item._fixtureinfo.argnames)
-            shared = [n for n in names if n in ("px4", "arducopter")]
+            shared = [_SHARED_KIND[n] for n in names if n in _SHARED_KIND]
             chains.setdefault(shared[0] if shared else "fresh " + _AUTOPILOT_FIXTURES[
                 next(n for n in names if n in _AUTOPILOT_FIXTURES)], []).append(item)
             item.setup = lambda: None  # no fixtures in the main thread: the background holds them
@@ -1064,8 +1104,9 @@ class _RealFlights:
             getattr(it, "callspec", None), "params", {})) <= _BACKGROUND_ARGS
             and not inspect.iscoroutinefunction(it.obj)]
         # a foreground test on a shared autopilot would fly it beside the background: keep all its users here
-        foreground_shared = {n for it in real if it not in ok for n in it.fixturenames if n in ("px4", "arducopter")}
-        return [it for it in ok if not foreground_shared & set(it.fixturenames)]
+        foreground_shared = {_SHARED_KIND[n] for it in real if it not in ok for n in it.fixturenames
+                             if n in _SHARED_KIND}
+        return [it for it in ok if not foreground_shared & {_SHARED_KIND.get(n) for n in it.fixturenames}]
 
     def _chain(self, key: str, chain: list) -> None:
         shared = None
@@ -1109,6 +1150,9 @@ class _RealFlights:
                 elif name in ("px4", "arducopter"):
                     ap = _shared_fixture(name)
                     _reboot_if_dirty(ap)
+                    kwargs[name] = shared = ap
+                    aps.append(ap)
+                elif name == "px4_booting" and (ap := _booting_shared("px4")) is not None:
                     kwargs[name] = shared = ap
                     aps.append(ap)
                 else:

@@ -3,8 +3,8 @@
 The built-in SITL is this project's own emulation of PX4 and can agree with the bridge on a
 mistake; these two cannot. Their archives are read from ``$MAVQUAD_AUTOPILOTS`` (default
 ``<repo>/../shared/autopilots``, its README says how they were built and what was measured on
-them). ``tests/conftest.py`` registers the fixtures ``px4``, ``px4_fresh``, ``arducopter`` and
-``arducopter_fresh`` on top of :class:`RealAutopilot`.
+them). ``tests/conftest.py`` registers the fixtures ``px4``, ``px4_fresh``, ``px4_booting``,
+``arducopter`` and ``arducopter_fresh`` on top of :class:`RealAutopilot`.
 
 Both autopilots bind every interface, so each instance runs in its own network namespace
 (``unshare -n``, loopback up), held open by a ``sleep infinity``; :meth:`RealAutopilot.run` and

@@ -349,3 +349,20 @@ def test_a_shared_px4_failing_its_own_pre_arm_check_is_booted_again(monkeypatch)
     ap.dirty = True
     conftest._reboot_if_dirty(ap)
     assert ap.checks == 0 and ap.calls[0] == "restart"
+
+
+def test_the_shared_px4_is_a_booting_one_only_once_and_only_before_it_is_ready(monkeypatch):
+    import conftest
+
+    ap = _FakeAutopilot([])
+    ap.ready_after_s, ap.log = None, lambda: "INFO  [commander] Armed by external command\n"
+    monkeypatch.setattr(conftest, "_SHARED_AUTOPILOTS", {"px4": ap})
+    monkeypatch.setattr(conftest, "_HANDED_OUT", set())
+    monkeypatch.setattr(conftest._ra, "unavailable_reason", lambda kind: None)
+    assert conftest._booting_shared("px4") is ap
+    assert conftest._booting_shared("px4") is None  # had by a test: no longer booting now
+    monkeypatch.setattr(conftest, "_HANDED_OUT", set())
+    ap.log = lambda: "INFO  [commander] Ready for takeoff!\n"
+    assert conftest._booting_shared("px4") is None  # ready: a test of a booting PX4 needs its own
+    ap.log, ap.boots = (lambda: ""), 2
+    assert conftest._booting_shared("px4") is None  # booted again: not the session's first boot

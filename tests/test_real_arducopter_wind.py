@@ -7,6 +7,7 @@ autopilot tests)."""
 from __future__ import annotations
 
 import csv
+import re
 from pathlib import Path
 
 import numpy as np
@@ -24,8 +25,17 @@ def _sim_wind_values(tlog: Path) -> list:
             if m.get_type() == "PARAM_VALUE" and m.param_id == "SIM_WIND_SPD"]
 
 
+#: Of the shipped mission's 30 s: the drift is judged from 5 s on (real time: 18 s less of the
+#: shared ArduCopter's chain, the suite's floor with the shared PX4's)
+DURATION_S = 12.0
+
+
 def test_wind_is_set_drifts_the_vehicle_and_is_restored(arducopter, tmp_path):
-    flight = ra.fly(arducopter, MISSION, tmp_path / "out")
+    text, n = re.subn(r"(?m)^duration_s\s*=\s*[0-9.eE+-]+", f"duration_s = {DURATION_S}", MISSION.read_text())
+    assert n == 1, f"{MISSION}: expected one duration_s line"
+    mission = tmp_path / MISSION.name
+    mission.write_text(text)
+    flight = ra.fly(arducopter, mission, tmp_path / "out")
     assert flight.returncode == 0, flight.describe()
     speeds = _sim_wind_values(tmp_path / "out" / "flight.tlog")
     # read (the SITL's own value), set to the mission's 5 m/s, and put back after the flight

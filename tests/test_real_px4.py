@@ -56,13 +56,14 @@ def _arm_commands(tlog) -> tuple[int, int, float | None, float | None]:
     return sent, rejected, first_refused, accepted
 
 
-def test_fresh_boot_arming_refused_with_reason_then_bridge_waits_and_flies_pid(px4_fresh, tmp_path):
+def test_fresh_boot_arming_refused_with_reason_then_bridge_waits_and_flies_pid(px4_booting, tmp_path):
     """From a PX4 booting now: (1) with a short --ready-timeout the bridge says it waits, asks to
     arm when the timeout is up, shows PX4's reason for refusing, gives up without arming (exit 1);
     (2) started before PX4 is ready, the PID attitude mission waits for PX4's pre-arm checks by
     itself, arms at the first request and flies to the targets, landed, disarmed.
-    Every finding is collected, so one run reports them all."""
-    px4 = px4_fresh
+    Every finding is collected, so one run reports them all. (The session's shared PX4 while it
+    boots, when this test is the first to have it: conftest's ``px4_booting``.)"""
+    px4 = px4_booting
     problems = []
     mission = ra.mission_file("px4", "pid", tmp_path, "attitude")
     early = ra.fly(px4, mission, tmp_path / "early", "--ready-timeout", "8", timeout_s=60)
