@@ -643,6 +643,14 @@ def mavquad_argv() -> list[str]:
     return [str(exe)] if exe.exists() else [sys.executable, "-m", "mavquad"]
 
 
+def with_duration(text: str, duration_s: float, src: Path) -> str:
+    """A mission file's ``text`` (read from ``src``) with its one [mission] ``duration_s`` set."""
+    text, n = re.subn(r"(?m)^duration_s\s*=\s*[0-9.eE+-]+", f"duration_s = {duration_s}", text)
+    if n != 1:
+        raise ValueError(f"{src}: expected one [mission] duration_s line, found {n}")
+    return text
+
+
 def mission_file(flavour: str, controller: str, dest: Path, interface: str = "attitude",
                  duration_s: float | None = TEST_DURATION_S) -> Path:
     """A copy in ``dest`` of the ``controller`` waypoint mission for ``flavour`` ("px4" or
@@ -651,9 +659,7 @@ def mission_file(flavour: str, controller: str, dest: Path, interface: str = "at
     src = own if own.exists() else REPO_ROOT / "missions" / "thesis" / THESIS_MISSIONS[controller]
     text = src.read_text()
     if duration_s is not None:
-        text, n = re.subn(r"(?m)^duration_s\s*=\s*[0-9.eE+-]+", f"duration_s = {duration_s}", text)
-        if n != 1:
-            raise ValueError(f"{src}: expected one [mission] duration_s line, found {n}")
+        text = with_duration(text, duration_s, src)
     text, n = re.subn(r'(?m)^interface\s*=\s*"[^"]*"', f'interface = "{interface}"', text)
     if n != 1:
         raise ValueError(f"{src}: expected one [controller] interface line, found {n}")

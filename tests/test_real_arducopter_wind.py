@@ -7,7 +7,6 @@ autopilot tests)."""
 from __future__ import annotations
 
 import csv
-import re
 from pathlib import Path
 
 import numpy as np
@@ -31,10 +30,8 @@ DURATION_S = 12.0
 
 
 def test_wind_is_set_drifts_the_vehicle_and_is_restored(arducopter, tmp_path):
-    text, n = re.subn(r"(?m)^duration_s\s*=\s*[0-9.eE+-]+", f"duration_s = {DURATION_S}", MISSION.read_text())
-    assert n == 1, f"{MISSION}: expected one duration_s line"
     mission = tmp_path / MISSION.name
-    mission.write_text(text)
+    mission.write_text(ra.with_duration(MISSION.read_text(), DURATION_S, MISSION))
     flight = ra.fly(arducopter, mission, tmp_path / "out")
     assert flight.returncode == 0, flight.describe()
     speeds = _sim_wind_values(tmp_path / "out" / "flight.tlog")
