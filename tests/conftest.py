@@ -862,6 +862,20 @@ def arducopter():
 _PREARM_WAIT_S = 30.0
 #: The shared instances rebooted because they would not arm, with PX4's reasons (the summary line).
 _PREARM_REBOOTS: list = []
+#: PX4's sensor voter on a failover ("%s #%i failed: %s%s%s%s%s!", VehicleMagnetometer; "fail:" in
+#: voted_sensors_update): the simulated sensor stopped delivering. Seen on PX4 v1.15.2 SIH twice,
+#: each just after the logger opened or closed a flight's ULog (arm / disarm): "MAG #0 failed:
+#: TIMEOUT!", then "No valid data from Compass 0 / Baro 0", "Battery unhealthy", again and again,
+#: and no arming for good. Between failovers the data comes back, so ``commander check`` may pass
+#: in such a window (ci31a: the guard's check passed, the test's arming was refused).
+_SENSOR_FAILOVER = re.compile(r"\b(\w+ #\d+) fail(?:ed)?: +([^!\n]*)!")
+
+
+def _sensor_failovers(ap) -> list:
+    """PX4's sensor failovers on this boot's console ("MAG #0: TIMEOUT"), none for another kind."""
+    if ap.kind != "px4":
+        return []
+    return sorted({f"{dev}: {why.strip()}" for dev, why in _SENSOR_FAILOVER.findall(ap.log())})
 
 
 def _reboot_if_dirty(ap) -> None:
@@ -871,9 +885,17 @@ def _reboot_if_dirty(ap) -> None:
     boot, 2026-12-25; the check fails beyond 0.75 x EKF2_ABL_LIM + 3 sigma): in ci29 the shared
     instance refused every arming for 200 s after its eighth flight ("Preflight Fail: High
     Accelerometer Bias"). A user power-cycles such a vehicle; the test is of a ready PX4, and the
-    bridge's behaviour before PX4 is ready has its own tests (fresh boots)."""
+    bridge's behaviour before PX4 is ready has its own tests (fresh boots). A PX4 whose console shows
+    a sensor failover on this boot (``_SENSOR_FAILOVER``) is booted again without asking it."""
     if ap is None:
         return
+    failovers = [] if ap.dirty or not ap.alive else _sensor_failovers(ap)
+    if failovers:
+        # a boot whose simulated sensors have stopped once does it again: no test of it is sound
+        _PREARM_REBOOTS.append(f"{ap.kind} boot {ap.boots}: sensor failover ({', '.join(failovers)})")
+        _ra.say(f"(the shared {ap.kind} reported a sensor failover on its console: {', '.join(failovers)}; "
+                "booted again)")
+        ap.dirty = True
     if not ap.dirty and ap.kind == "px4" and ap.alive:
         deadline = time.monotonic() + _PREARM_WAIT_S
         while not (verdict := ap.preflight_check())[0] and time.monotonic() < deadline:
@@ -1204,7 +1226,7 @@ class _RealFlights:
             n, busy, start, end = chains.get(r.chain, (0, 0.0, math.inf, 0.0))
             chains[r.chain] = (n + 1, busy + r.wall_s, min(start, r.start_s), max(end, r.start_s + r.wall_s))
         last = max(end for *_, end in chains.values())
-        rebooted = (f"; booted again for failing their own pre-arm check: {'; '.join(_PREARM_REBOOTS)}"
+        rebooted = (f"; booted again (their own pre-arm check failing, or a sensor failover): {'; '.join(_PREARM_REBOOTS)}"
                     if _PREARM_REBOOTS else "")
         return (f"real autopilots: {len(done)} tests flown in the background, the last ended {last:.0f} s after the "
                 "collection; " + "; ".join(f"{k}: {n} tests, {busy:.0f} s (from {start:.0f} to {end:.0f} s)"

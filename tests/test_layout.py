@@ -302,6 +302,10 @@ class _FakeAutopilot:
     def __init__(self, verdicts, kind="px4"):
         self.kind, self.alive, self.dirty, self.boots = kind, True, False, 1
         self.verdicts, self.checks, self.calls = list(verdicts), 0, []
+        self.console = ""
+
+    def log(self):
+        return self.console
 
     def preflight_check(self):
         self.checks += 1
@@ -349,6 +353,21 @@ def test_a_shared_px4_failing_its_own_pre_arm_check_is_booted_again(monkeypatch)
     ap.dirty = True
     conftest._reboot_if_dirty(ap)
     assert ap.checks == 0 and ap.calls[0] == "restart"
+    # a sensor failover on the console (PX4 v1.15.2's own words, ci31a): booted again, even if the
+    # check would pass in a window where the data came back
+    ap = _FakeAutopilot([(True, [])])
+    ap.console = ("INFO  [logger] closed logfile, bytes written: 8864944\n"
+                  "ERROR [vehicle_magnetometer] MAG #0 failed:  TIMEOUT!\t\n"
+                  "WARN  [health_and_arming_checks] Preflight Fail: No valid data from Compass 0\n")
+    said.clear()
+    conftest._reboot_if_dirty(ap)
+    assert ap.checks == 0 and ap.calls == ["restart", "begin_ready_wait", "wait_ready"]
+    assert "MAG #0: TIMEOUT" in said[0] and conftest._PREARM_REBOOTS[-1] == "px4 boot 1: sensor failover (MAG #0: TIMEOUT)"
+    # ... not a failure named otherwise ("LED: open /dev/led0 failed (22)" is in every boot's console)
+    ap = _FakeAutopilot([(True, [])])
+    ap.console = "INFO  [commander] LED: open /dev/led0 failed (22)\nERROR [param] Parameter X not found.\n"
+    conftest._reboot_if_dirty(ap)
+    assert ap.checks == 1 and ap.calls == []
 
 
 def test_the_shared_px4_is_a_booting_one_only_once_and_only_before_it_is_ready(monkeypatch):
