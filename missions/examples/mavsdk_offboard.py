@@ -7,7 +7,8 @@ MIS_TAKEOFF_ALT), hold, start offboard (one setpoint first, as MAVSDK requires),
 
 1. ``set_attitude``: roll +10 deg, then -10 deg (brakes the sideways drift), then level;
 2. ``set_attitude_rate``: yaw at 30 deg/s for 3 s;
-3. ``set_position_ned``: go to 2 m north, 1 m east, 3 m up (NED down = -3) and wait to arrive;
+3. ``set_position_ned``: go to 2 m north, 1 m east, 3 m up (NED down = -3) on the heading the
+   yaw left it at, and wait to arrive;
 
 then stop offboard (Hold), land and wait for the automatic disarm. At the end it prints a JSON
 summary of what it measured to stdout (progress goes to stderr); exit code 0 if every step
@@ -59,7 +60,6 @@ YAW_RATE_DEG_S = 30.0  # set_attitude_rate yaw-rate command
 YAW_PHASE_S = 3.0
 HOVER_THRUST = 0.5  # PX4 MPC_THR_HOVER default; set_attitude thrust is normalised 0..1
 TARGET_NED = (2.0, 1.0, -3.0)  # set_position_ned target [m], down negative = up
-TARGET_YAW_DEG = 0.0
 ARRIVE_RADIUS_M = 0.3
 ARRIVE_SPEED_M_S = 0.1
 
@@ -340,7 +340,11 @@ async def mission(args, summary, system, action, offboard, telemetry, info, stat
     target = TARGET_NED
     log(f"set_position_ned: north {target[0]:g} m, east {target[1]:g} m, down {target[2]:g} m")
     t0v = state.vehicle_t
-    await offboard.set_position_ned(PositionNedYaw(*target, TARGET_YAW_DEG))
+    # The heading the yaw left it at, not back to north: a 60-90 deg yaw step together with the
+    # climb saturated PX4's mixer on SIH (two motors at their minimum for half a second, its thrust
+    # cut) and the vehicle, 2.3 m up, fell to the ground and stayed there in OFFBOARD (2026-12-25).
+    target_yaw_deg = state.attitude.yaw_deg
+    await offboard.set_position_ned(PositionNedYaw(*target, target_yaw_deg))
     await until(lambda: math.dist(state.ned, target) < ARRIVE_RADIUS_M and state.speed < ARRIVE_SPEED_M_S,
                 f"arrival within {ARRIVE_RADIUS_M} m of {target} below {ARRIVE_SPEED_M_S} m/s")
     arrive_s = state.vehicle_t - t0v
@@ -354,7 +358,8 @@ async def mission(args, summary, system, action, offboard, telemetry, info, stat
                                    "final_error_m": math.dist(final, target), "time_to_arrive_s": arrive_s,
                                    "max_error_after_arrival_m": worst,
                                    "yaw_deg": state.attitude.yaw_deg,
-                                   "yaw_error_deg": abs(wrap180(state.attitude.yaw_deg - TARGET_YAW_DEG))}
+                                   "yaw_cmd_deg": target_yaw_deg,
+                                   "yaw_error_deg": abs(wrap180(state.attitude.yaw_deg - target_yaw_deg))}
 
     log("stopping offboard")
     try:
