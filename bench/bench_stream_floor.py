@@ -18,7 +18,7 @@ against ``mavquad sitl``, ~650 messages a second, one message a datagram as PX4 
 The rest of the bridge's figure (the controller, the safety watch, the State, the record) comes
 on top of layer 4. Figures vary by ±20 % between runs on this VM: compare layers of one run.
 
-    python bench/bench_stream_floor.py [--seconds 15]
+    python bench/bench_stream_floor.py [--seconds 15] [--rounds 2] [--trimmed]
 """
 
 from __future__ import annotations
@@ -48,11 +48,11 @@ TRIMMED = ("ODOMETRY", "HIGHRES_IMU", "HIL_STATE_QUATERNION", "SERVO_OUTPUT_RAW"
            "SYS_STATUS", "HEARTBEAT")
 
 SENDER = r'''
-import os, sys, time, socket
+import ast, os, sys, time, socket
 os.environ["MAVLINK20"] = "1"
 from pymavlink.dialects.v20 import common as mavlink
 port, seconds = int(sys.argv[1]), float(sys.argv[2])
-mix = eval(sys.argv[3])
+mix = ast.literal_eval(sys.argv[3])
 mav = mavlink.MAVLink(None, srcSystem=1, srcComponent=1)
 def frame(name):
     cls = getattr(mavlink, "MAVLink_" + name.lower() + "_message")
@@ -89,7 +89,7 @@ for t, n in sched:
 '''
 
 RECEIVER = r'''
-import os, sys, time, socket, resource
+import os, sys, time, socket
 os.environ["MAVLINK20"] = "1"
 layer, port, seconds, tlog_dir = sys.argv[1], int(sys.argv[2]), float(sys.argv[3]), sys.argv[4]
 sys.path.insert(0, sys.argv[5])
@@ -98,8 +98,8 @@ period = 1.0 / %(rate)r
 if layer.startswith("link"):
     from mavquad.link.connection import Connection
     from mavquad.tlog import TlogWriter
-    tlog = TlogWriter(os.path.join(tlog_dir, "floor.tlog"))
-    link = Connection(f"udpin:127.0.0.1:{port}", tlog=None if layer == "link-notlog" else tlog)
+    tlog = None if layer == "link-notlog" else TlogWriter(os.path.join(tlog_dir, "floor.tlog"))
+    link = Connection(f"udpin:127.0.0.1:{port}", tlog=tlog)
     mav = link.mav
 else:
     sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
@@ -162,7 +162,9 @@ def run_layer(layer: str, port: int, seconds: float, tmp: str, mix: dict = MIX_H
     py = sys.executable
     rx = subprocess.Popen([py, "-c", RECEIVER, layer, str(port), str(seconds), tmp, str(REPO)],
                           stdout=subprocess.PIPE, text=True)
-    time.sleep(1.5 if layer == "link" else 0.5)  # the receiver binds before the sender starts (its clock: from the first message)
+    # the receiver binds (after importing mavquad, for the link layers) before the sender starts;
+    # its measurement starts a second after the first message
+    time.sleep(1.5 if layer.startswith("link") else 0.5)
     tx = subprocess.Popen([py, "-c", SENDER, str(port), str(seconds + 5.0), repr(mix)])
     out, _ = rx.communicate(timeout=seconds + 60)
     tx.kill()

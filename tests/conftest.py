@@ -864,8 +864,8 @@ _PREARM_WAIT_S = 30.0
 _PREARM_REBOOTS: list = []
 #: PX4's sensor voter on a failover ("%s #%i failed: %s%s%s%s%s!", VehicleMagnetometer; "fail:" in
 #: voted_sensors_update): the simulated sensor stopped delivering. Seen on PX4 v1.15.2 SIH twice,
-#: each just after the logger opened or closed a flight's ULog (arm / disarm): "MAG #0 failed:
-#: TIMEOUT!", then "No valid data from Compass 0 / Baro 0", "Battery unhealthy", again and again,
+#: each just after an arm or a disarm: "MAG #0 failed: TIMEOUT!", then "No valid data from
+#: Compass 0 / Baro 0", "Battery unhealthy", again and again,
 #: and no arming for good. Between failovers the data comes back, so ``commander check`` may pass
 #: in such a window (ci31a: the guard's check passed, the test's arming was refused).
 _SENSOR_FAILOVER = re.compile(r"\b(\w+ #\d+) fail(?:ed)?: +([^!\n]*)!")
