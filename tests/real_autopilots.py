@@ -163,6 +163,10 @@ def stop_all() -> None:
             pass
 
 
+#: A passed test's flight logs are deleted but the newest this many (~40 s flights: ~7 MB each)
+NEWEST_LOGS_KEPT = 8
+
+
 class CommandTimeout(AssertionError):
     """A command run beside the autopilot did not end in time (it was killed)."""
 
@@ -498,11 +502,11 @@ class RealAutopilot:
 
     def delete_flight_logs(self) -> None:
         """ULogs are ~10 MB a flight minute: delete those no failed test needs, except the newest
-        (tests/test_ulog.py reads the session's last flight instead of flying one of its own)."""
-        logs = self.flight_logs()
-        newest = max(logs, key=lambda p: p.stat().st_mtime, default=None)
-        for p in logs:
-            if p in self._preserved_logs or p == newest:
+        NEWEST_LOGS_KEPT (tests/test_ulog.py reads one of the session's flights instead of flying one
+        of its own: the newest of an attitude flight of the bridge, not always the newest)."""
+        logs = sorted(self.flight_logs(), key=lambda p: p.stat().st_mtime)
+        for p in logs[:-NEWEST_LOGS_KEPT]:
+            if p in self._preserved_logs:
                 continue
             try:
                 p.unlink()

@@ -176,38 +176,60 @@ def _tlog_span_unix(path: Path) -> tuple[float, float] | None:
     return None if first is None else (first, last)
 
 
-def _newest_pair(px4, search_dirs) -> tuple[Path, Path] | None:
-    """The newest ULog the session's PX4 wrote, with the tlog of the same flight (its records
-    around the time PX4 closed the ULog, at disarm), or None."""
-    ulogs = sorted(px4.flight_logs(), key=lambda p: p.stat().st_mtime)
-    if not ulogs:
-        return None
-    ulog = ulogs[-1]
+def _tlog_of(ulog: Path, search_dirs) -> Path | None:
+    """The tlog of the completed ``mavquad fly`` flight (summary.json beside it) that PX4's ULog
+    ``ulog`` recorded: its records around the time PX4 closed the ULog, at disarm."""
     closed = ulog.stat().st_mtime
     best = None
     for d in search_dirs:
         for tlog in Path(d).rglob("flight.tlog"):
             if abs(tlog.stat().st_mtime - closed) > 600:
                 continue
-            span = _tlog_span_unix(tlog)
+            try:
+                completed = json.loads((tlog.parent / "summary.json").read_text()).get("outcome") == "completed"
+            except (OSError, ValueError):
+                completed = False
+            span = _tlog_span_unix(tlog) if completed else None
             if span and span[0] - 5 <= closed <= span[1] + 60:
                 gap = abs(span[1] - closed)
                 if best is None or gap < best[0]:
                     best = (gap, tlog)
-    return None if best is None else (ulog, best[1])
+    return None if best is None else best[1]
 
 
-def _session_flight(px4, tmp_path_factory) -> tuple[Path, Path, bool]:
-    """(ULog, tlog, flown here) of one flight of the session's PX4: the newest it logged; a flight
-    of our own (8 s of the PID mission) only if the session flew none with a tlog."""
+def _newest_pair(px4, search_dirs, why_not: list | None = None) -> tuple[Path, Path] | None:
+    """The newest ULog of the session's PX4 that records a completed attitude-interface flight of
+    the bridge, with that flight's tlog, or None. Not only the newest ULog: the shared boot's last
+    flights before this test are an example script's (no tlog of ours) and a bridge SIGKILLed
+    mid-flight, a position flight's setpoints are PX4's own, and a rates flight has no attitude
+    setpoint to measure PX4's response lag on (ci71, 2026-12-25: this test flew a flight of its
+    own, ~35 s of the shared PX4's chain, beside eight it could have read)."""
     import real_autopilots as ra
 
-    pair = _newest_pair(px4, [tmp_path_factory.getbasetemp()])
-    if pair is not None:
+    why_not = [] if why_not is None else why_not  # why each newer ULog was not read
+    for ulog in sorted(px4.flight_logs(), key=lambda p: p.stat().st_mtime, reverse=True)[:ra.NEWEST_LOGS_KEPT]:
+        tlog = _tlog_of(ulog, search_dirs)
+        if tlog is None:
+            why_not.append(f"{ulog.name}: no completed flight's tlog")
+            continue
         try:
-            build_overlay(pair[1], pair[0])
-        except ValueError:
-            pair = None  # not the same flight (a reboot between them)
+            interface = build_overlay(tlog, ulog).interface
+        except ValueError as e:  # not the same flight (a reboot between them), or no setpoint of ours
+            why_not.append(f"{ulog.name}: {e}")
+            continue
+        if interface != "attitude":
+            why_not.append(f"{ulog.name}: a {interface} flight")
+            continue
+        return ulog, tlog
+    return None
+
+
+def _session_flight(px4, tmp_path_factory, why_not: list | None = None) -> tuple[Path, Path, bool]:
+    """(ULog, tlog, flown here) of one flight of the session's PX4 (_newest_pair); a flight of our
+    own (8 s of the PID mission) only if the session flew none this test can read."""
+    import real_autopilots as ra
+
+    pair = _newest_pair(px4, [tmp_path_factory.getbasetemp()], why_not=why_not)
     if pair is not None:
         return pair[0], pair[1], False
     out = tmp_path_factory.mktemp("ulog_flight")
@@ -233,7 +255,8 @@ def test_real_px4_ulog_plotted_and_overlaid_on_its_tlog(px4, tmp_path, tmp_path_
     # test joins the px4 chain there, after tests/test_real_px4.py, whose last flight it reads
     import real_autopilots as ra
 
-    ulog, tlog, own = _session_flight(px4, tmp_path_factory)
+    why_not: list = []
+    ulog, tlog, own = _session_flight(px4, tmp_path_factory, why_not)
     r = _mavquad("plot", ulog, "--out", tmp_path / "ulog", "--json")
     assert r.returncode == 0, r.stderr
     m = json.loads(r.stdout)
@@ -254,7 +277,7 @@ def test_real_px4_ulog_plotted_and_overlaid_on_its_tlog(px4, tmp_path, tmp_path_
     assert s["attitude_response_lag_ms"] is not None
     assert (tmp_path / "overlay" / "attitude_overlay.png").exists()
     ra.record_figures("ulog_overlay", {
-        "ulog": ulog.name, "own_flight": own, "interface": s["interface"], "latency": lat,
+        "ulog": ulog.name, "own_flight": own, "not_read": why_not, "interface": s["interface"], "latency": lat,
         "attitude_response_lag_ms": s["attitude_response_lag_ms"], "clock": s["clock"],
         "load": os.getloadavg()[0], "date": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime())})
 
