@@ -192,34 +192,65 @@ def pytest_collection_modifyitems(session, config, items):
 _WALLCLOCK_ELSEWHERE = frozenset({"test_faults"})
 
 
-# The tests that only compute (direct and lockstep simulations, the studies) yield the CPU to the
-# ones that wait on the wall clock: a SITL or a real autopilot flying in real time beside them must
-# not miss its telemetry (a 0.5 s gap aborts a flight). Each such test runs at nice 10 (the nice
-# value of its thread and of the processes it starts; Linux keeps it per thread).
-_CPU_BOUND_MODULES = frozenset({
-    "test_basin", "test_cluster", "test_compiled", "test_continuous", "test_design1", "test_design1_mavlink",
-    "test_design2_3", "test_direct", "test_missions_design2_3", "test_physics", "test_plots",
-    "test_reproduce_adaptive", "test_reproduce_mavlink", "test_sitl_lockstep", "test_stability", "test_tune"})
-_CPU_BOUND_NICE = 10
+# The tests that do not wait on the wall clock (all but ``wallclock``: direct and lockstep
+# simulations, the studies, the command line's refusals; their outcome does not depend on the load)
+# yield the CPU to the ones that do: a SITL or a real autopilot flying in real time beside them must
+# not miss its telemetry (3 s without a heartbeat is a lost link). Each such test runs at nice +10
+# (the nice value of its thread and of the processes it starts: Linux keeps it per thread); the
+# wallclock tests, the real autopilots' background threads and what they start stay at the
+# session's own. Until 2026-12-25 only 16 computing modules were niced: in ci81 test_faults'
+# NaN-odometry flight (wallclock) shared the two cores at equal priority with the lockstep and
+# command-line tests of the other workers, its SITL slipped ("cannot keep up with speedup 1") and
+# the bridge lost the link while landing. Where the thread cannot be reniced back (no
+# CAP_SYS_NICE and a hard RLIMIT_NICE), nothing is niced: a worker would keep +10 for its later
+# wallclock tests.
+_LOAD_FREE_NICE = 10
 
 
-def _set_thread_nice(value: int) -> None:
+def _thread_nice() -> int | None:
     try:
-        os.setpriority(os.PRIO_PROCESS, 0, value)  # who=0: the calling thread (Linux/NPTL)
-    except (OSError, AttributeError):  # lowering it back needs CAP_SYS_NICE: then it stays
-        pass
+        return os.getpriority(os.PRIO_PROCESS, 0)  # who=0: the calling thread (Linux/NPTL)
+    except (OSError, AttributeError):
+        return None
+
+
+def _set_thread_nice(value: int) -> bool:
+    try:
+        os.setpriority(os.PRIO_PROCESS, 0, value)
+        return True
+    except (OSError, AttributeError):
+        return False
+
+
+def _can_renice() -> bool:
+    """Whether a thread can raise its nice value and lower it back (tried in a throwaway thread)."""
+    ok: list = []
+
+    def probe() -> None:
+        base = _thread_nice()
+        if base is not None and _set_thread_nice(base + 1):
+            ok.append(_set_thread_nice(base))
+
+    t = threading.Thread(target=probe, name="renice probe")
+    t.start()
+    t.join()
+    return bool(ok and ok[0])
+
+
+_CAN_RENICE: list = []  # [bool], found at the first test
 
 
 @pytest.hookimpl(hookwrapper=True)
 def pytest_runtest_protocol(item, nextitem):
-    cpu_bound = item.path.stem in _CPU_BOUND_MODULES
-    if cpu_bound:
-        _set_thread_nice(_CPU_BOUND_NICE)
+    if not _CAN_RENICE:
+        _CAN_RENICE.append(_can_renice())
+    base = _thread_nice() if _CAN_RENICE[0] and item.get_closest_marker("wallclock") is None else None
+    niced = base is not None and _set_thread_nice(base + _LOAD_FREE_NICE)
     try:
         yield
     finally:
-        if cpu_bound:
-            _set_thread_nice(0)
+        if niced:
+            _set_thread_nice(base)
 
 
 def pytest_report_header(config):
