@@ -6,6 +6,7 @@ Add fixtures here; do not remove or change the ones other test modules use.
 from __future__ import annotations
 
 import contextlib
+import functools
 import inspect
 import math
 import os
@@ -160,8 +161,8 @@ def pytest_collection_modifyitems(session, config, items):
     # tests behind it.
     # Among them, a test that ends its shared autopilot (kills it: ``ends_shared_autopilot``) comes
     # after every other user of that instance, which would otherwise get a new boot: the ULog test
-    # reads the shared PX4's last flight, and after the link-lost test it booted a PX4 and flew its
-    # own flight instead (~85 s of the real flights' critical chain, 2026-12-25).
+    # reads one of the shared PX4's flights of the boot, and after the link-lost test it booted a
+    # PX4 and flew its own flight instead (~85 s of the real flights' critical chain, 2026-12-25).
     # And a test of the shared PX4 while it boots (``px4_booting``) comes first: it can have that
     # boot only before any other test has had the instance.
     real = [it for it in items if _on_a_real_autopilot(it)]
@@ -222,6 +223,7 @@ def _set_thread_nice(value: int) -> bool:
         return False
 
 
+@functools.cache
 def _can_renice() -> bool:
     """Whether a thread can raise its nice value and lower it back (tried in a throwaway thread)."""
     ok: list = []
@@ -237,14 +239,9 @@ def _can_renice() -> bool:
     return bool(ok and ok[0])
 
 
-_CAN_RENICE: list = []  # [bool], found at the first test
-
-
 @pytest.hookimpl(hookwrapper=True)
 def pytest_runtest_protocol(item, nextitem):
-    if not _CAN_RENICE:
-        _CAN_RENICE.append(_can_renice())
-    base = _thread_nice() if _CAN_RENICE[0] and item.get_closest_marker("wallclock") is None else None
+    base = _thread_nice() if item.get_closest_marker("wallclock") is None and _can_renice() else None
     niced = base is not None and _set_thread_nice(base + _LOAD_FREE_NICE)
     try:
         yield

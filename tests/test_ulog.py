@@ -252,7 +252,7 @@ def _mavquad(*args, timeout_s: float = 120.0) -> subprocess.CompletedProcess:
 
 def test_real_px4_ulog_plotted_and_overlaid_on_its_tlog(px4, tmp_path, tmp_path_factory):
     # only the fixtures conftest's background runner gives (px4, tmp_path, tmp_path_factory): this
-    # test joins the px4 chain there, after tests/test_real_px4.py, whose last flight it reads
+    # test joins the px4 chain there, after tests/test_real_px4.py, one of whose flights it reads
     import real_autopilots as ra
 
     why_not: list = []
